@@ -1,0 +1,159 @@
+//! The servo of SPEC section 4:
+//! u = argmin_u sum_{c,l} w_cl / |y_cl| |y*_cl - f_cl(y_cl, u)|^2 + sum_j lambda_j u_j^2.
+//!
+//! The model is linear in u (f = f(y,0) + J u), so with z = y* - f(y,0) the objective is
+//! sum_cl w_cl (zz_cl - 2 u.jz_cl + u^T jj_cl u) + u^T diag(lambda) u, where the
+//! [`ChannelTerms`] zz = z^T z / |y|, jz = J^T z / |y|, jj = J^T J / |y| hold everything
+//! one (channel, level) contributes. The same terms give FQI's features phi(s, u).
+
+use nalgebra::{Matrix4, Vector4};
+
+/// Number of action dimensions (vx, vy, vz, wz).
+pub const ACTION_DIM: usize = 4;
+
+/// Index of (i, j), i <= j, in the packed upper triangle of a symmetric 4x4 matrix.
+pub const fn sym4_index(i: usize, j: usize) -> usize {
+    let (i, j) = if i <= j { (i, j) } else { (j, i) };
+    // rows: (0,0..3) -> 0..3, (1,1..3) -> 4..6, (2,2..3) -> 7..8, (3,3) -> 9
+    match i {
+        0 => j,
+        1 => 3 + j,
+        2 => 5 + j,
+        _ => 9,
+    }
+}
+
+/// What one (channel, level) contributes to the servo objective, already divided by |y_cl|.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct ChannelTerms {
+    /// z^T z / |y|
+    pub zz: f64,
+    /// J^T z / |y|
+    pub jz: [f64; 4],
+    /// J^T J / |y|, packed upper triangle (see [`sym4_index`]).
+    pub jj: [f64; 10],
+}
+
+impl ChannelTerms {
+    /// |z - J u|^2 / |y| for this (channel, level): FQI's feature phi_cl(s, u).
+    pub fn error(&self, u: &[f64; 4]) -> f64 {
+        let mut quad = 0.0;
+        for i in 0..4 {
+            for j in 0..4 {
+                quad += u[i] * self.jj[sym4_index(i, j)] * u[j];
+            }
+        }
+        let lin: f64 = (0..4).map(|i| u[i] * self.jz[i]).sum();
+        self.zz - 2.0 * lin + quad
+    }
+}
+
+/// How the servo treats the action bounds [-1, 1]^4.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub enum BoxMode {
+    /// Unconstrained minimiser, then clipped (the authors' default).
+    #[default]
+    Clip,
+    /// Exact minimiser over the box.
+    Exact,
+}
+
+/// The weighted normal equations H u = g of the servo, H = sum w jj + diag(lambda), g = sum w jz.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct NormalEquations {
+    pub h: Matrix4<f64>,
+    pub g: Vector4<f64>,
+}
+
+impl NormalEquations {
+    /// Accumulate `sum_k w[k] * terms[k]` plus the action penalty.
+    pub fn accumulate(terms: &[ChannelTerms], w: &[f64], lambda: &[f64; 4]) -> Self {
+        assert_eq!(terms.len(), w.len(), "one weight per (channel, level)");
+        let mut jj = [0.0f64; 10];
+        let mut jz = [0.0f64; 4];
+        for (t, &wk) in terms.iter().zip(w) {
+            if wk == 0.0 {
+                continue;
+            }
+            for k in 0..10 {
+                jj[k] += wk * t.jj[k];
+            }
+            for k in 0..4 {
+                jz[k] += wk * t.jz[k];
+            }
+        }
+        let mut h = Matrix4::from_fn(|i, j| jj[sym4_index(i, j)]);
+        for j in 0..4 {
+            h[(j, j)] += lambda[j];
+        }
+        Self { h, g: Vector4::from(jz) }
+    }
+
+    /// Solve for the action. A singular (or non-finite) system gives u = 0 (SPEC section 4).
+    pub fn solve(&self, mode: BoxMode) -> [f64; 4] {
+        let Some(u) = self.h.cholesky().map(|c| c.solve(&self.g)) else {
+            return [0.0; 4];
+        };
+        if !u.iter().all(|x| x.is_finite()) {
+            return [0.0; 4];
+        }
+        match mode {
+            BoxMode::Clip => std::array::from_fn(|j| u[j].clamp(-1.0, 1.0)),
+            BoxMode::Exact => {
+                if u.iter().all(|x| x.abs() <= 1.0) {
+                    std::array::from_fn(|j| u[j])
+                } else {
+                    self.solve_box()
+                }
+            }
+        }
+    }
+
+    /// Exact minimiser of 1/2 u^T H u - g^T u over [-1, 1]^4 by enumerating the 3^4 active sets
+    /// (each coordinate free, at -1 or at +1): H is positive definite, so the optimum is the
+    /// best feasible point among these KKT candidates.
+    fn solve_box(&self) -> [f64; 4] {
+        let mut best = [0.0f64; 4];
+        let mut best_val = f64::INFINITY;
+        for code in 0..81u32 {
+            let mut state = [0i8; 4]; // 0 free, -1 lower, +1 upper
+            let mut c = code;
+            for s in state.iter_mut() {
+                *s = (c % 3) as i8 - 1;
+                c /= 3;
+            }
+            let free: Vec<usize> = (0..4).filter(|&j| state[j] == 0).collect();
+            let mut u = [0.0f64; 4];
+            for j in 0..4 {
+                u[j] = state[j] as f64;
+            }
+            if !free.is_empty() {
+                let n = free.len();
+                let hf = nalgebra::DMatrix::from_fn(n, n, |a, b| self.h[(free[a], free[b])]);
+                let gf = nalgebra::DVector::from_fn(n, |a, _| {
+                    let i = free[a];
+                    self.g[i] - (0..4).filter(|&j| state[j] != 0).map(|j| self.h[(i, j)] * u[j]).sum::<f64>()
+                });
+                let Some(x) = hf.cholesky().map(|c| c.solve(&gf)) else { continue };
+                if x.iter().any(|v| v.abs() > 1.0 + 1e-12 || !v.is_finite()) {
+                    continue;
+                }
+                for (a, &i) in free.iter().enumerate() {
+                    u[i] = x[a].clamp(-1.0, 1.0);
+                }
+            }
+            let uv = Vector4::from(u);
+            let val = 0.5 * uv.dot(&(self.h * uv)) - self.g.dot(&uv);
+            if val < best_val {
+                best_val = val;
+                best = u;
+            }
+        }
+        best
+    }
+}
+
+/// The servo action for one state: accumulate and solve.
+pub fn servo_action(terms: &[ChannelTerms], w: &[f64], lambda: &[f64; 4], mode: BoxMode) -> [f64; 4] {
+    NormalEquations::accumulate(terms, w, lambda).solve(mode)
+}

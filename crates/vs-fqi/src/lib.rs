@@ -1,0 +1,1 @@
+//! vs-fqi: fitted Q-iteration, CEM, baselines and the evaluation protocol (SPEC sections 5-7).

@@ -1,0 +1,1 @@
+//! Umbrella package: cross-crate tests live in `tests/`, benchmarks in `benches/`.
