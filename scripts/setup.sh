@@ -2,7 +2,7 @@
 # Idempotent machine setup: system packages for headless software rendering.
 # Called by scripts/test.sh and scripts/run.sh; safe to run repeatedly.
 set -euo pipefail
-PKGS="libvulkan1 mesa-vulkan-drivers libegl1 libegl-mesa0 libgl1-mesa-dri"
+PKGS="libvulkan1 mesa-vulkan-drivers libegl1 libegl-mesa0 libgl1-mesa-dri fonts-dejavu-core"
 missing=""
 for p in $PKGS; do
   dpkg -s "$p" >/dev/null 2>&1 || missing="$missing $p"

@@ -157,3 +157,65 @@ impl NormalEquations {
 pub fn servo_action(terms: &[ChannelTerms], w: &[f64], lambda: &[f64; 4], mode: BoxMode) -> [f64; 4] {
     NormalEquations::accumulate(terms, w, lambda).solve(mode)
 }
+
+/// Servo parameters theta = (w, lambda) >= 0 (SPEC sections 4-5).
+/// `w[k]` weights (channel c, level l) with the project-wide flat index k = l * C + c.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Theta {
+    pub w: Vec<f64>,
+    pub lambda: [f64; 4],
+}
+
+impl Theta {
+    /// The paper's initialisation: w = 1, lambda = 1.
+    pub fn ones(n_cl: usize) -> Self {
+        Self { w: vec![1.0; n_cl], lambda: [1.0; 4] }
+    }
+
+    /// Number of parameters, |theta| = n_cl + 4.
+    pub fn len(&self) -> usize {
+        self.w.len() + ACTION_DIM
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.w.is_empty()
+    }
+
+    /// theta as one vector (w then lambda), the order FQI's features phi use.
+    pub fn to_vec(&self) -> Vec<f64> {
+        self.w.iter().copied().chain(self.lambda).collect()
+    }
+
+    /// Inverse of [`Theta::to_vec`]; `v.len()` must be at least 5.
+    pub fn from_slice(v: &[f64]) -> Result<Self, ThetaError> {
+        if v.len() <= ACTION_DIM {
+            return Err(ThetaError::Length { expected_at_least: ACTION_DIM + 1, found: v.len() });
+        }
+        let n = v.len() - ACTION_DIM;
+        let t = Self { w: v[..n].to_vec(), lambda: std::array::from_fn(|j| v[n + j]) };
+        t.validate(n)?;
+        Ok(t)
+    }
+
+    /// Check length, finiteness and theta >= 0.
+    pub fn validate(&self, n_cl: usize) -> Result<(), ThetaError> {
+        if self.w.len() != n_cl {
+            return Err(ThetaError::Length { expected_at_least: n_cl, found: self.w.len() });
+        }
+        for (i, &x) in self.w.iter().chain(self.lambda.iter()).enumerate() {
+            if !x.is_finite() || x < 0.0 {
+                return Err(ThetaError::Value { index: i, value: x });
+            }
+        }
+        Ok(())
+    }
+}
+
+/// A theta that cannot be used.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum ThetaError {
+    #[error("theta has {found} weights, expected {expected_at_least}")]
+    Length { expected_at_least: usize, found: usize },
+    #[error("theta[{index}] = {value}: every entry must be finite and >= 0")]
+    Value { index: usize, value: f64 },
+}

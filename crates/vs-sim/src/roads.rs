@@ -78,7 +78,7 @@ impl RoadNetwork {
     pub fn generate(params: &RoadParams, seed: u64) -> Self {
         assert!(params.nx >= 2 && params.ny >= 2, "road grid needs at least 2x2 intersections");
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x524f_4144_5300_0000);
-        let mut line = |n: usize, rng: &mut ChaCha8Rng| {
+        let line = |n: usize, rng: &mut ChaCha8Rng| {
             let mut v = Vec::with_capacity(n);
             let mut x = 0.0f32;
             for _ in 0..n {
