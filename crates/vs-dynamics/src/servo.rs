@@ -112,6 +112,10 @@ impl NormalEquations {
     /// Exact minimiser of 1/2 u^T H u - g^T u over [-1, 1]^4 by enumerating the 3^4 active sets
     /// (each coordinate free, at -1 or at +1): H is positive definite, so the optimum is the
     /// best feasible point among these KKT candidates.
+    ///
+    /// Allocation-free: for an active set, the free coordinates solve H_ff x = g_f - H_fa u_a,
+    /// written as one 4x4 system whose fixed rows and columns are replaced by the identity
+    /// (still positive definite).
     fn solve_box(&self) -> [f64; 4] {
         let mut best = [0.0f64; 4];
         let mut best_val = f64::INFINITY;
@@ -122,26 +126,30 @@ impl NormalEquations {
                 *s = (c % 3) as i8 - 1;
                 c /= 3;
             }
-            let free: Vec<usize> = (0..4).filter(|&j| state[j] == 0).collect();
-            let mut u = [0.0f64; 4];
-            for j in 0..4 {
-                u[j] = state[j] as f64;
-            }
-            if !free.is_empty() {
-                let n = free.len();
-                let hf = nalgebra::DMatrix::from_fn(n, n, |a, b| self.h[(free[a], free[b])]);
-                let gf = nalgebra::DVector::from_fn(n, |a, _| {
-                    let i = free[a];
-                    self.g[i] - (0..4).filter(|&j| state[j] != 0).map(|j| self.h[(i, j)] * u[j]).sum::<f64>()
-                });
-                let Some(x) = hf.cholesky().map(|c| c.solve(&gf)) else { continue };
-                if x.iter().any(|v| v.abs() > 1.0 + 1e-12 || !v.is_finite()) {
+            let fixed = |j: usize| state[j] != 0;
+            let mut m = Matrix4::<f64>::identity();
+            let mut rhs = Vector4::<f64>::zeros();
+            for i in 0..4 {
+                if fixed(i) {
+                    rhs[i] = state[i] as f64;
                     continue;
                 }
-                for (a, &i) in free.iter().enumerate() {
-                    u[i] = x[a].clamp(-1.0, 1.0);
+                rhs[i] = self.g[i];
+                for j in 0..4 {
+                    if fixed(j) {
+                        rhs[i] -= self.h[(i, j)] * state[j] as f64;
+                    } else {
+                        m[(i, j)] = self.h[(i, j)];
+                    }
                 }
             }
+            let Some(x) = m.cholesky().map(|ch| ch.solve(&rhs)) else {
+                continue;
+            };
+            if x.iter().any(|v| v.abs() > 1.0 + 1e-12 || !v.is_finite()) {
+                continue;
+            }
+            let u: [f64; 4] = std::array::from_fn(|j| x[j].clamp(-1.0, 1.0));
             let uv = Vector4::from(u);
             let val = 0.5 * uv.dot(&(self.h * uv)) - self.g.dot(&uv);
             if val < best_val {
@@ -218,4 +226,137 @@ pub enum ThetaError {
     Length { expected_at_least: usize, found: usize },
     #[error("theta[{index}] = {value}: every entry must be finite and >= 0")]
     Value { index: usize, value: f64 },
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    /// Terms of random (J, z) of `n` rows, computed directly.
+    fn random_terms(rng: &mut ChaCha8Rng, n: usize, scale: f64) -> ChannelTerms {
+        let mut t = ChannelTerms::default();
+        for _ in 0..n {
+            let j: [f64; 4] = std::array::from_fn(|_| rng.random_range(-1.0..1.0));
+            let z = scale * rng.random_range(-1.0..1.0);
+            t.zz += z * z / n as f64;
+            for a in 0..4 {
+                t.jz[a] += j[a] * z / n as f64;
+                for b in a..4 {
+                    t.jj[sym4_index(a, b)] += j[a] * j[b] / n as f64;
+                }
+            }
+        }
+        t
+    }
+
+    /// The servo objective, evaluated through `ChannelTerms::error` (not through H and g).
+    fn objective(terms: &[ChannelTerms], w: &[f64], lambda: &[f64; 4], u: &[f64; 4]) -> f64 {
+        terms.iter().zip(w).map(|(t, &wk)| wk * t.error(u)).sum::<f64>() + (0..4).map(|j| lambda[j] * u[j] * u[j]).sum::<f64>()
+    }
+
+    fn instance(rng: &mut ChaCha8Rng, scale: f64) -> (Vec<ChannelTerms>, Vec<f64>, [f64; 4]) {
+        let terms: Vec<ChannelTerms> = (0..6).map(|_| random_terms(rng, 5, scale)).collect();
+        let w: Vec<f64> = (0..6).map(|_| rng.random_range(0.0..2.0)).collect();
+        let lambda = std::array::from_fn(|_| rng.random_range(0.0..0.5));
+        (terms, w, lambda)
+    }
+
+    #[test]
+    fn sym4_index_packs_the_upper_triangle() {
+        let mut seen = [false; 10];
+        for i in 0..4 {
+            for j in i..4 {
+                let k = sym4_index(i, j);
+                assert!(!seen[k]);
+                seen[k] = true;
+                assert_eq!(sym4_index(j, i), k);
+            }
+        }
+        assert!(seen.iter().all(|&s| s));
+    }
+
+    #[test]
+    fn clip_mode_is_the_clipped_stationary_point() {
+        let mut rng = ChaCha8Rng::seed_from_u64(50);
+        for _ in 0..50 {
+            let (terms, w, lambda) = instance(&mut rng, 0.3);
+            let ne = NormalEquations::accumulate(&terms, &w, &lambda);
+            // Unconstrained minimiser by an independent route: LU solve, then check the
+            // objective's finite-difference gradient vanishes there.
+            let u_lu = ne.h.lu().solve(&ne.g).unwrap();
+            let u: [f64; 4] = std::array::from_fn(|j| u_lu[j]);
+            for j in 0..4 {
+                let (mut up, mut um) = (u, u);
+                up[j] += 1e-4;
+                um[j] -= 1e-4;
+                let d = (objective(&terms, &w, &lambda, &up) - objective(&terms, &w, &lambda, &um)) / 2e-4;
+                assert!(d.abs() < 1e-6, "gradient {d}");
+            }
+            let got = ne.solve(BoxMode::Clip);
+            for j in 0..4 {
+                assert!((got[j] - u[j].clamp(-1.0, 1.0)).abs() < 1e-9);
+            }
+            assert_eq!(got, servo_action(&terms, &w, &lambda, BoxMode::Clip));
+        }
+    }
+
+    #[test]
+    fn exact_mode_matches_projected_gradient_descent() {
+        let mut rng = ChaCha8Rng::seed_from_u64(51);
+        let mut some_active = 0;
+        for _ in 0..40 {
+            // A large z scale pushes the unconstrained minimiser outside the box.
+            let (terms, w, lambda) = instance(&mut rng, 4.0);
+            let ne = NormalEquations::accumulate(&terms, &w, &lambda);
+            let exact = ne.solve(BoxMode::Exact);
+            let mut u = [0.0f64; 4];
+            let step = 1.0 / (2.0 * ne.h.norm());
+            for _ in 0..20_000 {
+                for j in 0..4 {
+                    let grad: f64 = 2.0 * ((0..4).map(|k| ne.h[(j, k)] * u[k]).sum::<f64>() - ne.g[j]);
+                    u[j] = (u[j] - step * grad).clamp(-1.0, 1.0);
+                }
+            }
+            let (fe, fp) = (objective(&terms, &w, &lambda, &exact), objective(&terms, &w, &lambda, &u));
+            assert!(fe <= fp + 1e-9, "exact {fe} worse than projected gradient {fp}");
+            assert!(exact.iter().zip(&u).all(|(a, b)| (a - b).abs() < 1e-4), "{exact:?} vs {u:?}");
+            assert!(exact.iter().all(|v| v.abs() <= 1.0));
+            if exact.iter().any(|v| v.abs() == 1.0) {
+                some_active += 1;
+            }
+            let clip = ne.solve(BoxMode::Clip);
+            assert!(fe <= objective(&terms, &w, &lambda, &clip) + 1e-12);
+        }
+        assert!(some_active > 10, "the instances should exercise the box ({some_active})");
+    }
+
+    #[test]
+    fn singular_system_gives_zero_action() {
+        let terms = vec![ChannelTerms { zz: 1.0, jz: [0.5, 0.0, 0.0, 0.0], jj: [0.0; 10] }];
+        for mode in [BoxMode::Clip, BoxMode::Exact] {
+            assert_eq!(servo_action(&terms, &[1.0], &[0.0; 4], mode), [0.0; 4]);
+            let nan = vec![ChannelTerms { zz: 1.0, jz: [f64::NAN; 4], jj: [1.0; 10] }];
+            assert_eq!(servo_action(&nan, &[1.0], &[1.0; 4], mode), [0.0; 4]);
+        }
+    }
+
+    #[test]
+    fn theta_validation() {
+        let t = Theta::ones(9);
+        assert_eq!(t.len(), 13);
+        t.validate(9).unwrap();
+        assert!(t.validate(8).is_err());
+        assert_eq!(Theta::from_slice(&t.to_vec()).unwrap(), t);
+        assert!(Theta::from_slice(&[1.0; 4]).is_err());
+        let mut bad = t.clone();
+        bad.w[3] = -0.1;
+        assert!(matches!(bad.validate(9), Err(ThetaError::Value { index: 3, .. })));
+        bad.w[3] = f64::INFINITY;
+        assert!(bad.validate(9).is_err());
+        let mut bad = t;
+        bad.lambda[2] = f64::NAN;
+        assert!(matches!(bad.validate(9), Err(ThetaError::Value { index: 11, .. })));
+    }
 }

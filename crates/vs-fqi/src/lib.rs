@@ -1,2 +1,112 @@
 //! vs-fqi: fitted Q-iteration, CEM, baselines and the evaluation protocol (SPEC sections 5-7).
-pub mod report;
+//!
+//! The algorithms here are generic over a [`rollout::RolloutSource`]: anything that can run a
+//! servo policy from a list of seeded episodes and report per-step costs and, when asked, the
+//! transitions FQI learns from. They know nothing of the simulator; the adapter that drives
+//! real simulator rollouts lives beside them, and [`rollout::SyntheticSource`] is a small,
+//! exactly known toy world for tests and benchmarks.
+//!
+//! * [`fqi`]: fitted Q-iteration for the servo weights theta (SPEC 5, the paper's Algorithm 1).
+//! * [`qp`]: the two FQI solves: the closed-form alpha/b step and the theta/b QP (clarabel).
+//! * [`cem`]: the cross-entropy method baseline (SPEC 6).
+//! * [`protocol`]: fixed seeds and mean +- standard error evaluation (SPEC 7).
+
+pub mod cem;
+pub mod fqi;
+pub mod protocol;
+pub mod qp;
+pub mod rollout;
+
+use vs_dynamics::servo::ThetaError;
+
+/// Everything that can go wrong in vs-fqi's algorithms; each variant says where and why.
+#[derive(Debug, thiserror::Error)]
+pub enum FqiError {
+    /// A parameter is out of its valid range.
+    #[error("invalid parameter `{name}` = {value}: {reason}")]
+    InvalidParam {
+        name: &'static str,
+        value: String,
+        reason: &'static str,
+    },
+    /// Two pieces of data that must agree in size do not.
+    #[error("shape mismatch in {what}: expected {expected}, found {found}")]
+    Shape {
+        what: &'static str,
+        expected: usize,
+        found: usize,
+    },
+    /// A required collection is empty.
+    #[error("empty input: {0}")]
+    Empty(&'static str),
+    /// A NaN or infinity in input data.
+    #[error("non-finite value in {what} at index {index}: {value}")]
+    NonFinite {
+        what: &'static str,
+        index: usize,
+        value: f64,
+    },
+    /// theta has the wrong length or a negative / non-finite entry.
+    #[error("invalid theta: {0}")]
+    Theta(#[from] ThetaError),
+    /// clarabel rejected the problem data or settings.
+    #[error("QP setup failed ({context}): {message}")]
+    QpSetup {
+        context: &'static str,
+        message: String,
+    },
+    /// clarabel ran but did not reach a solution.
+    #[error("QP solve failed ({context}): status {status:?} after {iterations} iterations")]
+    QpFailed {
+        context: &'static str,
+        status: qp::QpStatus,
+        iterations: u32,
+    },
+    /// An episode's car-set tag is not known to the rollout source.
+    #[error("unknown car set {0:?}")]
+    UnknownCarSet(String),
+    /// The rollout source failed (simulator, renderer, features...).
+    #[error("rollout source failed: {0}")]
+    Source(String),
+}
+
+/// Check that every value is finite; `what` names the data in the error.
+pub(crate) fn check_finite(what: &'static str, values: &[f64]) -> Result<(), FqiError> {
+    match values.iter().position(|v| !v.is_finite()) {
+        Some(index) => Err(FqiError::NonFinite {
+            what,
+            index,
+            value: values[index],
+        }),
+        None => Ok(()),
+    }
+}
+
+/// Whether long-running algorithms draw indicatif progress bars (on stderr) or stay silent.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub enum Progress {
+    /// No output (tests, batch jobs).
+    #[default]
+    Hidden,
+    /// A progress bar on stderr.
+    Bar,
+}
+
+impl Progress {
+    /// A bar of `len` steps titled `msg`, or a hidden one.
+    pub(crate) fn bar(self, len: u64, msg: &'static str) -> indicatif::ProgressBar {
+        match self {
+            Progress::Hidden => indicatif::ProgressBar::hidden(),
+            Progress::Bar => {
+                let bar = indicatif::ProgressBar::new(len);
+                if let Ok(style) = indicatif::ProgressStyle::with_template(
+                    "{msg} [{elapsed_precise}] {bar:30} {pos}/{len} {per_sec}",
+                ) {
+                    bar.set_style(style);
+                }
+                bar.set_message(msg);
+                bar
+            }
+        }
+    }
+}

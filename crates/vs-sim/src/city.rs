@@ -1,1 +1,349 @@
-//! (in progress)
+//! The procedural city (SPEC section 1): a road grid ([`RoadNetwork`]) with sidewalks,
+//! blocks filled with box buildings of varied heights and facade styles, parks, street
+//! lamps along the sidewalks, traffic lights at intersections and trees. These are the
+//! distractors and occluders that make pixel servoing hard.
+//!
+//! Everything is deterministic in [`CityParams::seed`].
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::roads::{RoadNetwork, RoadParams};
+
+/// Knobs of the city generator. Lengths in metres.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
+pub struct CityParams {
+    /// Seed of the road grid and of everything placed in it.
+    pub seed: u64,
+    /// The road grid.
+    pub roads: RoadParams,
+    /// Depth of the ring of blocks built around the outermost roads.
+    pub outer_margin: f32,
+    /// Gap between the sidewalk and the building line.
+    pub setback: f32,
+    /// Lot side lengths are drawn from U[lot_min, lot_max].
+    pub lot_min: f32,
+    pub lot_max: f32,
+    /// Building heights are drawn from U[height_min, height_max] (skewed to low rises).
+    pub height_min: f32,
+    pub height_max: f32,
+    /// Probability that a lot is a park (grass and trees) instead of a building.
+    pub park_fraction: f32,
+    /// Spacing of street lamps along each sidewalk; a sidewalk tree stands midway
+    /// between consecutive lamps.
+    pub lamp_spacing: f32,
+}
+
+impl Default for CityParams {
+    fn default() -> Self {
+        Self {
+            seed: 0,
+            roads: RoadParams::default(),
+            outer_margin: 70.0,
+            setback: 1.0,
+            lot_min: 12.0,
+            lot_max: 26.0,
+            height_min: 6.0,
+            height_max: 45.0,
+            park_fraction: 0.12,
+            lamp_spacing: 24.0,
+        }
+    }
+}
+
+/// An axis-aligned box building standing on the ground.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Building {
+    /// Minimum corner (z = 0).
+    pub min: [f32; 3],
+    /// Maximum corner (z = height).
+    pub max: [f32; 3],
+    /// Base facade colour (RGB in 0..1).
+    pub color: [f32; 3],
+    /// Facade style: 0 glass tower, 1 brick, 2 concrete bands, 3 stucco.
+    pub style: u32,
+}
+
+/// Kinds of street furniture.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum PropKind {
+    Tree,
+    StreetLamp,
+    TrafficLight,
+}
+
+/// A piece of street furniture. `heading` is the direction (radians from +x) the lamp or
+/// signal arm reaches out over the road; for trees it only rotates the crown.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Prop {
+    pub kind: PropKind,
+    /// Foot of the pole / trunk on the ground.
+    pub position: [f32; 3],
+    pub heading: f32,
+}
+
+/// A grass patch (an unbuilt lot), drawn slightly above the ground.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Park {
+    pub min: [f32; 2],
+    pub max: [f32; 2],
+}
+
+/// Prop dimensions, shared by the mesh builder and [`Prop::aabb`].
+pub mod prop_dims {
+    /// Street lamp: pole height, arm length.
+    pub const LAMP_HEIGHT: f32 = 7.5;
+    pub const LAMP_ARM: f32 = 2.2;
+    /// Traffic light: pole height, arm length.
+    pub const SIGNAL_HEIGHT: f32 = 5.8;
+    pub const SIGNAL_ARM: f32 = 5.5;
+    /// Tree: trunk height, crown radius, total height.
+    pub const TREE_TRUNK: f32 = 2.4;
+    pub const TREE_CROWN: f32 = 2.2;
+    pub const TREE_HEIGHT: f32 = 7.0;
+}
+
+impl Prop {
+    /// World-space axis-aligned bounds (min, max) of the prop's mesh.
+    pub fn aabb(&self) -> ([f32; 3], [f32; 3]) {
+        use prop_dims::*;
+        let [x, y, z] = self.position;
+        let (r, reach, h) = match self.kind {
+            PropKind::Tree => (TREE_CROWN, 0.0, TREE_HEIGHT),
+            PropKind::StreetLamp => (0.3, LAMP_ARM + 0.5, LAMP_HEIGHT + 0.2),
+            PropKind::TrafficLight => (0.3, SIGNAL_ARM + 0.4, SIGNAL_HEIGHT + 0.1),
+        };
+        let (s, c) = self.heading.sin_cos();
+        let (ex, ey) = (x + c * reach, y + s * reach);
+        ([x.min(ex) - r, y.min(ey) - r, z], [x.max(ex) + r, y.max(ey) + r, z + h])
+    }
+}
+
+/// A generated city.
+#[derive(Clone, Debug, PartialEq)]
+pub struct City {
+    pub params: CityParams,
+    pub roads: RoadNetwork,
+    pub buildings: Vec<Building>,
+    pub props: Vec<Prop>,
+    pub parks: Vec<Park>,
+}
+
+/// Facade palettes per style (base colours; the shader adds windows and texture).
+const PALETTES: [&[[f32; 3]]; 4] = [
+    &[[0.45, 0.58, 0.68], [0.35, 0.45, 0.52], [0.55, 0.62, 0.66]],
+    &[[0.58, 0.30, 0.22], [0.66, 0.40, 0.28], [0.48, 0.26, 0.2]],
+    &[[0.72, 0.71, 0.68], [0.6, 0.6, 0.58], [0.8, 0.78, 0.72]],
+    &[[0.86, 0.8, 0.62], [0.82, 0.7, 0.6], [0.72, 0.78, 0.7], [0.9, 0.86, 0.8]],
+];
+
+impl City {
+    /// Generate the city from `params` (deterministic per `params.seed`).
+    pub fn generate(params: &CityParams) -> City {
+        let roads = RoadNetwork::generate(&params.roads, params.seed);
+        let mut rng = ChaCha8Rng::seed_from_u64(params.seed ^ 0x4349_5459_0000_0001);
+        let rp = &params.roads;
+        let kerb = rp.half_width() + rp.sidewalk_width;
+        let inset = kerb + params.setback;
+
+        // Block intervals along one axis: between consecutive roads, plus the outer ring.
+        let intervals = |lines: &[f32]| -> Vec<(f32, f32)> {
+            let mut v = Vec::with_capacity(lines.len() + 1);
+            let first = lines[0];
+            let last = lines[lines.len() - 1];
+            v.push((first - params.outer_margin, first - inset));
+            for w in lines.windows(2) {
+                v.push((w[0] + inset, w[1] - inset));
+            }
+            v.push((last + inset, last + params.outer_margin));
+            v
+        };
+        let (bx, by) = (intervals(&roads.xs), intervals(&roads.ys));
+
+        let mut buildings = Vec::new();
+        let mut parks = Vec::new();
+        let mut props = Vec::new();
+        let (lot_min, lot_max) = (params.lot_min.max(4.0), params.lot_max.max(params.lot_min.max(4.0)));
+        for &(x0, x1) in &bx {
+            for &(y0, y1) in &by {
+                if x1 - x0 < 4.0 || y1 - y0 < 4.0 {
+                    continue;
+                }
+                let xs = split(&mut rng, x0, x1, lot_min, lot_max);
+                let ys = split(&mut rng, y0, y1, lot_min, lot_max);
+                for wx in xs.windows(2) {
+                    for wy in ys.windows(2) {
+                        let (lx0, lx1, ly0, ly1) = (wx[0], wx[1], wy[0], wy[1]);
+                        if rng.random::<f32>() < params.park_fraction {
+                            parks.push(Park { min: [lx0, ly0], max: [lx1, ly1] });
+                            let n = rng.random_range(1..=3);
+                            for _ in 0..n {
+                                let px = rng.random_range(lx0 + 2.0..(lx1 - 2.0).max(lx0 + 2.1));
+                                let py = rng.random_range(ly0 + 2.0..(ly1 - 2.0).max(ly0 + 2.1));
+                                props.push(Prop { kind: PropKind::Tree, position: [px, py, 0.0], heading: rng.random_range(0.0..6.28) });
+                            }
+                            continue;
+                        }
+                        // Small random gaps between neighbours, never outside the lot.
+                        let g = |rng: &mut ChaCha8Rng| rng.random_range(0.3..1.6);
+                        let (gx0, gx1, gy0, gy1) = (g(&mut rng), g(&mut rng), g(&mut rng), g(&mut rng));
+                        let min = [lx0 + gx0, ly0 + gy0, 0.0];
+                        let t: f32 = rng.random::<f32>();
+                        let h = params.height_min + (params.height_max - params.height_min) * t * t.sqrt();
+                        let max = [lx1 - gx1, ly1 - gy1, h];
+                        if max[0] - min[0] < 3.0 || max[1] - min[1] < 3.0 {
+                            continue;
+                        }
+                        // Tall buildings lean to glass and concrete, low ones to brick and stucco.
+                        let style = if h > 28.0 {
+                            if rng.random::<f32>() < 0.6 { 0 } else { 2 }
+                        } else {
+                            rng.random_range(1..4u32)
+                        };
+                        let pal = PALETTES[style as usize];
+                        let base = pal[rng.random_range(0..pal.len())];
+                        let j = rng.random_range(0.9..1.1f32);
+                        let color = [(base[0] * j).min(1.0), (base[1] * j).min(1.0), (base[2] * j).min(1.0)];
+                        buildings.push(Building { min, max, color, style });
+                    }
+                }
+            }
+        }
+
+        // Street lamps and sidewalk trees along every road side, away from intersections.
+        let hw = rp.half_width();
+        let lamp_off = hw + 0.5;
+        let tree_off = hw + rp.sidewalk_width * 0.6;
+        let clear = kerb + 2.0;
+        let along = |fixed: &[f32], cross: &[f32], vertical: bool, rng: &mut ChaCha8Rng, props: &mut Vec<Prop>| {
+            // Roads end at the outermost intersections; so do their sidewalks.
+            let (lo, hi) = (cross[0], cross[cross.len() - 1]);
+            for &c in fixed {
+                for side in [-1.0f32, 1.0] {
+                    let mut s = lo + rng.random_range(0.0..params.lamp_spacing);
+                    let mut k = 0usize;
+                    while s < hi {
+                        let near_cross = cross.iter().any(|q| (s - q).abs() < clear);
+                        if !near_cross {
+                            let is_lamp = k % 2 == 0;
+                            let off = if is_lamp { lamp_off } else { tree_off };
+                            let (x, y) = if vertical { (c + side * off, s) } else { (s, c + side * off) };
+                            // The lamp arm reaches towards the road centre.
+                            let heading = match (vertical, side > 0.0) {
+                                (true, true) => std::f32::consts::PI,
+                                (true, false) => 0.0,
+                                (false, true) => -std::f32::consts::FRAC_PI_2,
+                                (false, false) => std::f32::consts::FRAC_PI_2,
+                            };
+                            let kind = if is_lamp { PropKind::StreetLamp } else { PropKind::Tree };
+                            let heading = if is_lamp { heading } else { rng.random_range(0.0..6.28) };
+                            props.push(Prop { kind, position: [x, y, 0.0], heading });
+                        }
+                        s += 0.5 * params.lamp_spacing.max(4.0);
+                        k += 1;
+                    }
+                }
+            }
+        };
+        along(&roads.xs, &roads.ys, true, &mut rng, &mut props);
+        along(&roads.ys, &roads.xs, false, &mut rng, &mut props);
+
+        // Traffic lights on the four corners of every intersection, arms over the
+        // incoming lanes (right-hand traffic: the arm reaches left from the kerb).
+        let corner = hw + 0.6;
+        for &y in &roads.ys {
+            for &x in &roads.xs {
+                use std::f32::consts::{FRAC_PI_2, PI};
+                for (dx, dy, heading) in [(1.0, -1.0, PI), (1.0, 1.0, -FRAC_PI_2), (-1.0, 1.0, 0.0), (-1.0, -1.0, FRAC_PI_2)] {
+                    props.push(Prop { kind: PropKind::TrafficLight, position: [x + dx * corner, y + dy * corner, 0.0], heading });
+                }
+            }
+        }
+
+        City { params: params.clone(), roads, buildings, props, parks }
+    }
+
+    /// Ground extent (min x, min y, max x, max y) that the city covers.
+    pub fn extent(&self) -> [f32; 4] {
+        let m = self.params.outer_margin;
+        let (xs, ys) = (&self.roads.xs, &self.roads.ys);
+        [xs[0] - m, ys[0] - m, xs[xs.len() - 1] + m, ys[ys.len() - 1] + m]
+    }
+}
+
+/// Split [a, b] into pieces of length in [min, max] (the last one absorbs the rest).
+fn split(rng: &mut ChaCha8Rng, a: f32, b: f32, min: f32, max: f32) -> Vec<f32> {
+    let mut cuts = vec![a];
+    let mut x = a;
+    loop {
+        let rest = b - x;
+        if rest <= max {
+            break;
+        }
+        let step = rng.random_range(min..=max);
+        if rest - step < min {
+            // Split the remainder evenly rather than leaving a sliver.
+            x += 0.5 * rest;
+            cuts.push(x);
+            break;
+        }
+        x += step;
+        cuts.push(x);
+    }
+    cuts.push(b);
+    cuts
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn generation_is_deterministic_per_seed() {
+        let p = CityParams::default();
+        let a = City::generate(&p);
+        assert_eq!(a, City::generate(&p));
+        let b = City::generate(&CityParams { seed: 7, ..p });
+        assert_ne!(a.buildings, b.buildings);
+    }
+
+    #[test]
+    fn buildings_are_off_roads_and_sidewalks_and_varied() {
+        let c = City::generate(&CityParams { seed: 3, ..Default::default() });
+        assert!(c.buildings.len() > 100, "{} buildings", c.buildings.len());
+        let kerb = c.params.roads.half_width() + c.params.roads.sidewalk_width;
+        for b in &c.buildings {
+            // Sample the footprint densely (1 m) and its corners.
+            let (nx, ny) = (((b.max[0] - b.min[0]) as usize).max(1), ((b.max[1] - b.min[1]) as usize).max(1));
+            for i in 0..=nx {
+                for j in 0..=ny {
+                    let x = b.min[0] + (b.max[0] - b.min[0]) * i as f32 / nx as f32;
+                    let y = b.min[1] + (b.max[1] - b.min[1]) * j as f32 / ny as f32;
+                    assert!(!c.roads.on_road(x, y), "building {b:?} on road at ({x}, {y})");
+                    assert!(c.roads.xs.iter().all(|r| (x - r).abs() > kerb), "building on a sidewalk");
+                    assert!(c.roads.ys.iter().all(|r| (y - r).abs() > kerb), "building on a sidewalk");
+                }
+            }
+            assert!(b.max[2] >= 6.0 && b.max[2] <= 45.0);
+        }
+        let hs: Vec<f32> = c.buildings.iter().map(|b| b.max[2]).collect();
+        let (lo, hi) = hs.iter().fold((f32::MAX, 0.0f32), |(l, h), &x| (l.min(x), h.max(x)));
+        assert!(lo < 12.0 && hi > 35.0, "heights {lo}..{hi}");
+        let styles: std::collections::HashSet<u32> = c.buildings.iter().map(|b| b.style).collect();
+        assert_eq!(styles.len(), 4);
+    }
+
+    #[test]
+    fn props_exist_and_stay_off_the_paved_road() {
+        let c = City::generate(&CityParams::default());
+        let count = |k| c.props.iter().filter(|p| p.kind == k).count();
+        let n_nodes = c.roads.nodes.len();
+        assert_eq!(count(PropKind::TrafficLight), 4 * n_nodes);
+        assert!(count(PropKind::StreetLamp) > 50);
+        assert!(count(PropKind::Tree) > 50);
+        for p in &c.props {
+            assert!(!c.roads.on_road(p.position[0], p.position[1]), "{p:?} stands on the road");
+        }
+    }
+}

@@ -1,0 +1,254 @@
+//! The dynamics data set of SPEC section 1 (paper appendix C): trajectories of images and
+//! normalized actions, optionally with precomputed features, as one safetensors file.
+//!
+//! | tensor | dtype | shape |
+//! | --- | --- | --- |
+//! | `images` | U8 | (N_traj, T+1, H, W, 3), RGB |
+//! | `actions` | F32 | (N_traj, T, 4), normalized u in [-1, 1] |
+//! | `car_models` | U32 | (N_traj), index of the car model of each trajectory |
+//! | `features` | F32 | (N_traj, T+1, C, h, w), raw (unstandardized) features, optional |
+//!
+//! `__metadata__`: `format` = `vservo.dynamics_dataset`, `format_version`, `feature_kind`
+//! (only with features), and every entry of [`DynamicsDataset::metadata`] under its own key
+//! prefixed with `user.` (seed, car names, generator settings...).
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+
+use crate::error::{invalid, shape_err, DynamicsError, Result};
+use crate::features::FeatureMaps;
+use crate::io::{read_bytes, write, Reader, Tensor};
+use crate::servo::ACTION_DIM;
+
+/// Value of `__metadata__["format"]` in data-set files.
+pub const DATASET_FORMAT: &str = "vservo.dynamics_dataset";
+/// The data-set format version this build writes and reads.
+pub const DATASET_FORMAT_VERSION: u32 = 1;
+
+/// Precomputed raw features of every frame.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DatasetFeatures {
+    /// Extractor name, e.g. "vgg16_conv4_3".
+    pub kind: String,
+    /// Channels C.
+    pub channels: usize,
+    /// Map height h.
+    pub height: usize,
+    /// Map width w.
+    pub width: usize,
+    /// (N_traj, T+1, C, h, w) values.
+    pub data: Vec<f32>,
+}
+
+/// Trajectories of (image, action) for learning the dynamics.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DynamicsDataset {
+    /// Number of trajectories N.
+    pub n_traj: usize,
+    /// Steps per trajectory T (each has T+1 frames).
+    pub horizon: usize,
+    /// Image height.
+    pub height: usize,
+    /// Image width.
+    pub width: usize,
+    /// RGB frames, (N, T+1, H, W, 3).
+    pub images: Vec<u8>,
+    /// Normalized actions, (N, T, 4).
+    pub actions: Vec<f32>,
+    /// Car model index per trajectory, (N).
+    pub car_models: Vec<u32>,
+    /// Optional precomputed raw features.
+    pub features: Option<DatasetFeatures>,
+    /// Free-form provenance (seed, car names, ...), stored as `user.<key>` metadata.
+    pub metadata: BTreeMap<String, String>,
+}
+
+impl DynamicsDataset {
+    /// Check every buffer length against (N, T, H, W) and that actions are finite.
+    pub fn check(&self) -> Result<()> {
+        let (n, t, h, w) = (self.n_traj, self.horizon, self.height, self.width);
+        if n == 0 || t == 0 || h == 0 || w == 0 {
+            return Err(invalid("dataset", format!("sizes N={n}, T={t}, H={h}, W={w} must be positive")));
+        }
+        if self.images.len() != n * (t + 1) * h * w * 3 {
+            return Err(shape_err(format!("dataset images (N={n}, T+1={}, {h}x{w}x3)", t + 1), n * (t + 1) * h * w * 3, self.images.len()));
+        }
+        if self.actions.len() != n * t * ACTION_DIM {
+            return Err(shape_err(format!("dataset actions (N={n}, T={t}, 4)"), n * t * ACTION_DIM, self.actions.len()));
+        }
+        if let Some(i) = self.actions.iter().position(|a| !a.is_finite()) {
+            return Err(invalid("dataset actions", format!("value #{i} is {}", self.actions[i])));
+        }
+        if self.car_models.len() != n {
+            return Err(shape_err("dataset car_models (one per trajectory)", n, self.car_models.len()));
+        }
+        if let Some(f) = &self.features {
+            let want = n * (t + 1) * f.channels * f.height * f.width;
+            if f.channels == 0 || f.height == 0 || f.width == 0 || f.data.len() != want {
+                return Err(shape_err(
+                    format!("dataset features (N={n}, T+1={}, C={}, {}x{})", t + 1, f.channels, f.height, f.width),
+                    want,
+                    f.data.len(),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// Frame `t` (0..=T) of trajectory `n`, H x W x 3 bytes.
+    pub fn image(&self, n: usize, t: usize) -> &[u8] {
+        let sz = self.height * self.width * 3;
+        let i = n * (self.horizon + 1) + t;
+        &self.images[i * sz..(i + 1) * sz]
+    }
+
+    /// Action `t` (0..T) of trajectory `n`.
+    pub fn action(&self, n: usize, t: usize) -> [f32; ACTION_DIM] {
+        let i = (n * self.horizon + t) * ACTION_DIM;
+        std::array::from_fn(|j| self.actions[i + j])
+    }
+
+    /// Raw features of frame `t` of trajectory `n`, if the data set has them.
+    pub fn feature_maps(&self, n: usize, t: usize) -> Option<FeatureMaps> {
+        let f = self.features.as_ref()?;
+        let sz = f.channels * f.height * f.width;
+        let i = n * (self.horizon + 1) + t;
+        Some(FeatureMaps { channels: f.channels, height: f.height, width: f.width, data: f.data[i * sz..(i + 1) * sz].to_vec() })
+    }
+
+    /// Write to `path` atomically.
+    pub fn save(&self, path: impl AsRef<Path>) -> Result<()> {
+        let path = path.as_ref();
+        self.check()?;
+        let (n, t, h, w) = (self.n_traj, self.horizon, self.height, self.width);
+        let mut tensors = vec![
+            ("images".to_string(), Tensor::u8(vec![n, t + 1, h, w, 3], &self.images)),
+            ("actions".to_string(), Tensor::f32(vec![n, t, ACTION_DIM], &self.actions)),
+            ("car_models".to_string(), Tensor::u32(vec![n], &self.car_models)),
+        ];
+        let mut meta = HashMap::from([
+            ("format".to_string(), DATASET_FORMAT.to_string()),
+            ("format_version".to_string(), DATASET_FORMAT_VERSION.to_string()),
+        ]);
+        if let Some(f) = &self.features {
+            tensors.push(("features".to_string(), Tensor::f32(vec![n, t + 1, f.channels, f.height, f.width], &f.data)));
+            meta.insert("feature_kind".into(), f.kind.clone());
+        }
+        for (k, v) in &self.metadata {
+            meta.insert(format!("user.{k}"), v.clone());
+        }
+        write(path, tensors, meta)
+    }
+
+    /// Read a data set written by [`DynamicsDataset::save`] (or by Python with the same layout).
+    pub fn load(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref();
+        let bytes = read_bytes(path)?;
+        let r = Reader::new(path, &bytes)?;
+        let format = r.meta("format")?;
+        if format != DATASET_FORMAT {
+            return Err(r.header_err(format!("format is `{format}`, expected `{DATASET_FORMAT}`")));
+        }
+        let version: u32 =
+            r.meta("format_version")?.parse().map_err(|e| r.header_err(format!("format_version is not an integer: {e}")))?;
+        if version != DATASET_FORMAT_VERSION {
+            return Err(DynamicsError::Version { path: path.to_path_buf(), found: version, supported: DATASET_FORMAT_VERSION });
+        }
+        let shape = r
+            .shape("images")
+            .ok_or_else(|| DynamicsError::MissingTensor { path: path.to_path_buf(), tensor: "images".into() })?;
+        if shape.len() != 5 || shape[1] < 2 || shape[4] != 3 {
+            return Err(DynamicsError::TensorShape {
+                path: path.to_path_buf(),
+                tensor: "images".into(),
+                expected: vec![shape.first().copied().unwrap_or(0), 0, 0, 0, 3],
+                found: shape,
+            });
+        }
+        let (n, t, h, w) = (shape[0], shape[1] - 1, shape[2], shape[3]);
+        let images = r.u8("images", &shape)?;
+        let actions = r.f32("actions", &[n, t, ACTION_DIM])?;
+        let car_models = r.u32("car_models", &[n])?;
+        let features = if r.has("features") {
+            let fs = r.shape("features").unwrap_or_default();
+            if fs.len() != 5 || fs[0] != n || fs[1] != t + 1 {
+                return Err(DynamicsError::TensorShape {
+                    path: path.to_path_buf(),
+                    tensor: "features".into(),
+                    expected: vec![n, t + 1, fs.get(2).copied().unwrap_or(0), 32, 32],
+                    found: fs,
+                });
+            }
+            let kind = r.meta("feature_kind")?.to_string();
+            Some(DatasetFeatures { kind, channels: fs[2], height: fs[3], width: fs[4], data: r.f32("features", &fs)? })
+        } else {
+            None
+        };
+        let metadata =
+            r.metadata.iter().filter_map(|(k, v)| k.strip_prefix("user.").map(|k| (k.to_string(), v.clone()))).collect();
+        let d = Self { n_traj: n, horizon: t, height: h, width: w, images, actions, car_models, features, metadata };
+        d.check().map_err(|e| r.header_err(e.to_string()))?;
+        Ok(d)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    pub(crate) fn small(with_features: bool) -> DynamicsDataset {
+        let mut rng = ChaCha8Rng::seed_from_u64(40);
+        let (n, t, h, w) = (3, 4, 64, 32);
+        DynamicsDataset {
+            n_traj: n,
+            horizon: t,
+            height: h,
+            width: w,
+            images: (0..n * (t + 1) * h * w * 3).map(|_| rng.random()).collect(),
+            actions: (0..n * t * 4).map(|_| rng.random_range(-1.0..1.0)).collect(),
+            car_models: vec![0, 4, 2],
+            features: with_features.then(|| DatasetFeatures {
+                kind: "test_kind".into(),
+                channels: 2,
+                height: 8,
+                width: 8,
+                data: (0..n * (t + 1) * 2 * 64).map(|_| rng.random()).collect(),
+            }),
+            metadata: BTreeMap::from([("seed".to_string(), "7".to_string())]),
+        }
+    }
+
+    #[test]
+    fn dataset_round_trips_and_rejects_bad_files() {
+        let dir = std::env::temp_dir().join(format!("vs-dynamics-ds-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        for feats in [false, true] {
+            let d = small(feats);
+            let p = dir.join(format!("ds-{feats}.safetensors"));
+            d.save(&p).unwrap();
+            let back = DynamicsDataset::load(&p).unwrap();
+            assert_eq!(back, d);
+            assert_eq!(back.action(2, 3), d.action(2, 3));
+            assert_eq!(back.image(1, 4)[..10], d.image(1, 4)[..10]);
+            let bytes = std::fs::read(&p).unwrap();
+            let t = dir.join("ds-trunc.safetensors");
+            std::fs::write(&t, &bytes[..bytes.len() / 2]).unwrap();
+            let e = DynamicsDataset::load(&t).unwrap_err();
+            assert!(matches!(e, DynamicsError::Corrupt { .. }), "{e}");
+        }
+        let mut bad = small(false);
+        bad.actions.pop();
+        assert!(bad.save(dir.join("bad.safetensors")).is_err());
+        // A model file is not a data set.
+        let m = crate::model::ModelFile {
+            feature_kind: "pixels".into(),
+            dynamics: crate::bilinear::BilinearDynamics::zeros(1, &[(2, 2)], crate::bilinear::Variant::LocallyConnected, 1).unwrap(),
+            standardizer: None,
+        };
+        let mp = dir.join("model.safetensors");
+        m.save(&mp).unwrap();
+        assert!(matches!(DynamicsDataset::load(&mp).unwrap_err(), DynamicsError::Header { .. }));
+    }
+}

@@ -1,0 +1,144 @@
+//! Small safetensors helpers shared by the dataset and model files: little-endian tensor views
+//! that borrow the caller's data, atomic writes, and typed reads with errors that name the file,
+//! the tensor and the expected vs found shape.
+
+use std::borrow::Cow;
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use safetensors::{Dtype, SafeTensorError, SafeTensors, View};
+
+use crate::error::{DynamicsError, Result};
+
+#[cfg(target_endian = "big")]
+compile_error!("vs-dynamics writes safetensors (little-endian) by reinterpreting memory; big-endian hosts are not supported");
+
+/// A tensor to write: dtype, shape and little-endian bytes (borrowed where possible).
+pub(crate) struct Tensor<'a> {
+    dtype: Dtype,
+    shape: Vec<usize>,
+    data: Cow<'a, [u8]>,
+}
+
+impl<'a> Tensor<'a> {
+    pub fn f32(shape: Vec<usize>, data: &'a [f32]) -> Self {
+        debug_assert_eq!(shape.iter().product::<usize>(), data.len());
+        Self { dtype: Dtype::F32, shape, data: Cow::Borrowed(bytemuck::cast_slice(data)) }
+    }
+
+    pub fn u8(shape: Vec<usize>, data: &'a [u8]) -> Self {
+        debug_assert_eq!(shape.iter().product::<usize>(), data.len());
+        Self { dtype: Dtype::U8, shape, data: Cow::Borrowed(data) }
+    }
+
+    pub fn u32(shape: Vec<usize>, data: &'a [u32]) -> Self {
+        debug_assert_eq!(shape.iter().product::<usize>(), data.len());
+        Self { dtype: Dtype::U32, shape, data: Cow::Borrowed(bytemuck::cast_slice(data)) }
+    }
+}
+
+impl View for Tensor<'_> {
+    fn dtype(&self) -> Dtype {
+        self.dtype
+    }
+    fn shape(&self) -> &[usize] {
+        &self.shape
+    }
+    fn data(&self) -> Cow<'_, [u8]> {
+        Cow::Borrowed(&self.data)
+    }
+    fn data_len(&self) -> usize {
+        self.data.len()
+    }
+}
+
+/// Write `tensors` and `metadata` to `path` atomically: safetensors writes a temporary file in
+/// the same directory and renames it over `path`, so readers never see a partial file.
+pub(crate) fn write(path: &Path, tensors: Vec<(String, Tensor<'_>)>, metadata: HashMap<String, String>) -> Result<()> {
+    safetensors::serialize_to_file(tensors, Some(metadata), path).map_err(|e| match e {
+        SafeTensorError::IoError(source) => DynamicsError::Io { path: path.to_path_buf(), source },
+        source => DynamicsError::Write { path: path.to_path_buf(), source },
+    })
+}
+
+/// The bytes of a safetensors file, read whole.
+pub(crate) fn read_bytes(path: &Path) -> Result<Vec<u8>> {
+    std::fs::read(path).map_err(|source| DynamicsError::Io { path: path.to_path_buf(), source })
+}
+
+/// A parsed safetensors file with typed accessors.
+pub(crate) struct Reader<'a> {
+    pub path: PathBuf,
+    st: SafeTensors<'a>,
+    pub metadata: HashMap<String, String>,
+}
+
+impl<'a> Reader<'a> {
+    pub fn new(path: &Path, bytes: &'a [u8]) -> Result<Self> {
+        let corrupt = |source| DynamicsError::Corrupt { path: path.to_path_buf(), source };
+        let (_, meta) = SafeTensors::read_metadata(bytes).map_err(corrupt)?;
+        let st = SafeTensors::deserialize(bytes).map_err(corrupt)?;
+        Ok(Self { path: path.to_path_buf(), st, metadata: meta.metadata().clone().unwrap_or_default() })
+    }
+
+    /// A required metadata string.
+    pub fn meta(&self, key: &str) -> Result<&str> {
+        self.metadata.get(key).map(String::as_str).ok_or_else(|| DynamicsError::Header {
+            path: self.path.clone(),
+            why: format!("missing key `{key}` in __metadata__"),
+        })
+    }
+
+    /// Whether a tensor exists.
+    pub fn has(&self, name: &str) -> bool {
+        self.st.names().contains(&name)
+    }
+
+    fn view(&self, name: &str, dtype: Dtype, shape: &[usize]) -> Result<&'a [u8]> {
+        let t = self.st.tensor(name).map_err(|_| DynamicsError::MissingTensor {
+            path: self.path.clone(),
+            tensor: name.to_string(),
+        })?;
+        if t.dtype() != dtype {
+            return Err(DynamicsError::TensorDtype {
+                path: self.path.clone(),
+                tensor: name.to_string(),
+                expected: format!("{dtype:?}"),
+                found: format!("{:?}", t.dtype()),
+            });
+        }
+        if t.shape() != shape {
+            return Err(DynamicsError::TensorShape {
+                path: self.path.clone(),
+                tensor: name.to_string(),
+                expected: shape.to_vec(),
+                found: t.shape().to_vec(),
+            });
+        }
+        Ok(t.data())
+    }
+
+    /// The shape of a tensor, if present.
+    pub fn shape(&self, name: &str) -> Option<Vec<usize>> {
+        self.st.tensor(name).ok().map(|t| t.shape().to_vec())
+    }
+
+    pub fn f32(&self, name: &str, shape: &[usize]) -> Result<Vec<f32>> {
+        let b = self.view(name, Dtype::F32, shape)?;
+        Ok(b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+    }
+
+    pub fn u32(&self, name: &str, shape: &[usize]) -> Result<Vec<u32>> {
+        let b = self.view(name, Dtype::U32, shape)?;
+        Ok(b.chunks_exact(4).map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+    }
+
+    pub fn u8(&self, name: &str, shape: &[usize]) -> Result<Vec<u8>> {
+        Ok(self.view(name, Dtype::U8, shape)?.to_vec())
+    }
+
+    /// A header error for this file.
+    pub fn header_err(&self, why: impl Into<String>) -> DynamicsError {
+        DynamicsError::Header { path: self.path.clone(), why: why.into() }
+    }
+}

@@ -1,0 +1,179 @@
+//! The servo's hot kernel for the locally connected model: one (channel, level) of
+//! `servo_terms`, specialised for the common shapes (n_f in {3, 5}, widths a multiple of 8, maps
+//! up to 36x36 once padded) and compiled twice: once for the baseline target, once with AVX2 + FMA
+//! selected at run time. Everything else falls back to the generic kernel in
+//! [`crate::bilinear`].
+//!
+//! Why it is fast: the weights are laid out `[row][t][dy][dx][x]`, so for one output row and
+//! one term the loop reads n_f^2 contiguous runs of N weights and multiplies them with N
+//! shifted inputs from a zero-padded copy of the map (no bounds logic in the inner loop); a
+//! fixed N (32, 16 or 8) lets the compiler keep the N accumulators in vector registers. The
+//! products that make zz, jz and jj are accumulated lane-wise in f32 (vectorised) and summed
+//! in f64 once per (channel, level), so every weight is touched exactly once per step.
+
+use crate::bilinear::{LevelGeom, Variant, N_TERMS};
+use crate::servo::{sym4_index, ChannelTerms};
+
+/// Largest padded map (H + n_f - 1) * (W + n_f - 1) the fast kernel handles (36 x 36 and a margin).
+const MAX_PAD: usize = 1600;
+
+/// The fast kernel, or None when the shape is not one it specialises.
+#[inline]
+pub(crate) fn lc_terms(g: &LevelGeom, w: &[f32], b: &[f32], y: &[f32], ys: &[f32]) -> Option<ChannelTerms> {
+    if g.variant != Variant::LocallyConnected || !(g.nf == 3 || g.nf == 5) {
+        return None;
+    }
+    if (g.h + g.nf - 1) * (g.w + g.nf - 1) > MAX_PAD || g.w % 8 != 0 {
+        return None;
+    }
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU supports the features the function is compiled for.
+            return Some(unsafe { lc_terms_avx2(g, w, b, y, ys) });
+        }
+    }
+    Some(dispatch::<false>(g, w, b, y, ys))
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn lc_terms_avx2(g: &LevelGeom, w: &[f32], b: &[f32], y: &[f32], ys: &[f32]) -> ChannelTerms {
+    dispatch::<true>(g, w, b, y, ys)
+}
+
+#[inline(always)]
+fn dispatch<const FMA: bool>(g: &LevelGeom, w: &[f32], b: &[f32], y: &[f32], ys: &[f32]) -> ChannelTerms {
+    match (g.nf, g.w % 32 == 0, g.w % 16 == 0) {
+        (5, true, _) => kernel::<5, 32, FMA>(g, w, b, y, ys),
+        (5, false, true) => kernel::<5, 16, FMA>(g, w, b, y, ys),
+        (5, false, false) => kernel::<5, 8, FMA>(g, w, b, y, ys),
+        (_, true, _) => kernel::<3, 32, FMA>(g, w, b, y, ys),
+        (_, false, true) => kernel::<3, 16, FMA>(g, w, b, y, ys),
+        (_, false, false) => kernel::<3, 8, FMA>(g, w, b, y, ys),
+    }
+}
+
+#[inline(always)]
+fn madd<const FMA: bool>(acc: f32, a: f32, b: f32) -> f32 {
+    if FMA {
+        a.mul_add(b, acc)
+    } else {
+        acc + a * b
+    }
+}
+
+/// Number of lane accumulators: zz, jz[4], jj[10].
+const N_ACC: usize = 15;
+
+#[inline(always)]
+fn kernel<const NF: usize, const N: usize, const FMA: bool>(
+    g: &LevelGeom,
+    w: &[f32],
+    b: &[f32],
+    y: &[f32],
+    y_star: &[f32],
+) -> ChannelTerms {
+    let (h, wd) = (g.h, g.w);
+    let pw = wd + NF - 1;
+    let r = NF / 2;
+    let row_w = N_TERMS * NF * NF * wd;
+    assert!(w.len() == h * row_w && b.len() == h * N_TERMS * wd && y.len() == h * wd && y_star.len() == h * wd);
+    assert!((h + NF - 1) * pw <= MAX_PAD && wd % N == 0);
+
+    let mut pad = [0.0f32; MAX_PAD];
+    for row in 0..h {
+        pad[(row + r) * pw + r..(row + r) * pw + r + wd].copy_from_slice(&y[row * wd..(row + 1) * wd]);
+    }
+    let mut lanes = [[0.0f32; N]; N_ACC];
+    for row in 0..h {
+        let wr = &w[row * row_w..(row + 1) * row_w];
+        let br = &b[row * N_TERMS * wd..(row + 1) * N_TERMS * wd];
+        for x0 in (0..wd).step_by(N) {
+            let mut a = [[0.0f32; N]; N_TERMS];
+            for (t, at) in a.iter_mut().enumerate() {
+                let mut acc: [f32; N] = br[t * wd + x0..t * wd + x0 + N].try_into().unwrap();
+                for dy in 0..NF {
+                    let prow = &pad[(row + dy) * pw + x0..(row + dy) * pw + x0 + N + NF - 1];
+                    for dx in 0..NF {
+                        let o = ((t * NF + dy) * NF + dx) * wd + x0;
+                        let ws: &[f32; N] = wr[o..o + N].try_into().unwrap();
+                        let yv: &[f32; N] = prow[dx..dx + N].try_into().unwrap();
+                        for i in 0..N {
+                            acc[i] = madd::<FMA>(acc[i], ws[i], yv[i]);
+                        }
+                    }
+                }
+                *at = acc;
+            }
+            let yr: &[f32; N] = y[row * wd + x0..row * wd + x0 + N].try_into().unwrap();
+            let sr: &[f32; N] = y_star[row * wd + x0..row * wd + x0 + N].try_into().unwrap();
+            for i in 0..N {
+                let z = sr[i] - (yr[i] + a[0][i]);
+                let j = [a[1][i], a[2][i], a[3][i], a[4][i]];
+                lanes[0][i] = madd::<FMA>(lanes[0][i], z, z);
+                for k in 0..4 {
+                    lanes[1 + k][i] = madd::<FMA>(lanes[1 + k][i], j[k], z);
+                }
+                let mut m = 5;
+                for p in 0..4 {
+                    for q in p..4 {
+                        lanes[m][i] = madd::<FMA>(lanes[m][i], j[p], j[q]);
+                        m += 1;
+                    }
+                }
+            }
+        }
+    }
+    let inv = 1.0 / (h * wd) as f64;
+    let sum = |l: &[f32; N]| l.iter().map(|&v| v as f64).sum::<f64>() * inv;
+    let mut t = ChannelTerms { zz: sum(&lanes[0]), ..Default::default() };
+    for k in 0..4 {
+        t.jz[k] = sum(&lanes[1 + k]);
+    }
+    let mut m = 5;
+    for p in 0..4 {
+        for q in p..4 {
+            t.jj[sym4_index(p, q)] = sum(&lanes[m]);
+            m += 1;
+        }
+    }
+    t
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::bilinear::channel_terms_generic;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    #[test]
+    fn fast_kernels_match_the_generic_kernel() {
+        let mut rng = ChaCha8Rng::seed_from_u64(80);
+        let mut fast_shapes = 0;
+        for &(h, wd, nf) in &[(32, 32, 5), (16, 16, 5), (8, 8, 5), (6, 24, 5), (4, 64, 3), (32, 32, 3), (5, 8, 3), (9, 12, 5), (8, 8, 7)] {
+            let g = LevelGeom { h, w: wd, nf, variant: Variant::LocallyConnected };
+            let w: Vec<f32> = (0..g.w_len()).map(|_| rng.random_range(-0.3..0.3)).collect();
+            let b: Vec<f32> = (0..g.b_len()).map(|_| rng.random_range(-0.3..0.3)).collect();
+            let y: Vec<f32> = (0..h * wd).map(|_| rng.random_range(-2.0..2.0)).collect();
+            let ys: Vec<f32> = (0..h * wd).map(|_| rng.random_range(-2.0..2.0)).collect();
+            let want = channel_terms_generic(&g, &w, &b, &y, &ys);
+            let close = |a: f64, b: f64| (a - b).abs() <= 2e-5 * (1.0 + b.abs());
+            let check = |got: &ChannelTerms, what: &str| {
+                assert!(close(got.zz, want.zz), "{what} {h}x{wd} nf{nf}: zz {} vs {}", got.zz, want.zz);
+                assert!(got.jz.iter().zip(&want.jz).all(|(a, b)| close(*a, *b)), "{what} jz");
+                assert!(got.jj.iter().zip(&want.jj).all(|(a, b)| close(*a, *b)), "{what} jj");
+            };
+            match lc_terms(&g, &w, &b, &y, &ys) {
+                Some(got) => {
+                    fast_shapes += 1;
+                    check(&got, "runtime-selected");
+                    check(&dispatch::<false>(&g, &w, &b, &y, &ys), "baseline");
+                }
+                None => assert!(wd % 8 != 0 || !(nf == 3 || nf == 5), "{h}x{wd} nf{nf} should be fast"),
+            }
+        }
+        assert_eq!(fast_shapes, 7);
+    }
+}

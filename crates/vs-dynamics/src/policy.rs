@@ -1,0 +1,282 @@
+//! The servo as a task object (SPEC section 4), in the spirit of ViSP's vpServo: a model, the
+//! weights theta, a goal, and `act` computing the control law.
+//!
+//! u = argmin_u sum_{c,l} w_cl / |y_cl| |y*_cl - f_cl(y_cl, u)|^2 + sum_j lambda_j u_j^2,
+//! solved in closed form from [`BilinearDynamics::servo_terms`] and [`NormalEquations`],
+//! then clipped to [-1, 1]^4 (or solved exactly over the box). After construction, every
+//! step reuses preallocated buffers: `act` and `act_from_image` allocate nothing.
+
+use std::sync::Arc;
+
+use crate::bilinear::BilinearDynamics;
+use crate::error::{invalid, Result};
+use crate::features::{pixel_features_into, FeatureMaps, FeaturePyramid, Standardizer, FEATURE_SIZE};
+use crate::model::ModelFile;
+use crate::servo::{BoxMode, ChannelTerms, NormalEquations};
+
+pub use crate::servo::Theta;
+
+/// A visual servo: bilinear model + theta + goal features.
+#[derive(Clone, Debug)]
+pub struct ServoPolicy {
+    model: Arc<BilinearDynamics>,
+    theta: Theta,
+    mode: BoxMode,
+    standardizer: Option<Standardizer>,
+    goal: Option<FeaturePyramid>,
+    terms: Vec<ChannelTerms>,
+    /// Scratch for image input: raw pixel features and their pyramid.
+    raw: FeatureMaps,
+    current: FeaturePyramid,
+    identity: Standardizer,
+}
+
+impl ServoPolicy {
+    /// A servo for `model` with weights `theta` (validated: one finite w >= 0 per
+    /// (channel, level), k = l * C + c, and finite lambda >= 0).
+    pub fn new(model: impl Into<Arc<BilinearDynamics>>, theta: Theta, mode: BoxMode) -> Result<Self> {
+        let model = model.into();
+        model.check()?;
+        theta.validate(model.n_cl())?;
+        let levels = model
+            .level_sizes()
+            .iter()
+            .map(|&(h, w)| FeatureMaps::zeros(model.channels, h, w))
+            .collect();
+        let current = FeaturePyramid::from_levels(levels)?;
+        let terms = vec![ChannelTerms::default(); model.n_cl()];
+        Ok(Self {
+            theta,
+            mode,
+            standardizer: None,
+            goal: None,
+            terms,
+            raw: FeatureMaps::zeros(3, FEATURE_SIZE, FEATURE_SIZE),
+            current,
+            identity: Standardizer::identity(model.channels),
+            model,
+        })
+    }
+
+    /// A servo from a loaded model file; its standardizer (if any) is used by the image methods.
+    pub fn from_model_file(file: &ModelFile, theta: Theta, mode: BoxMode) -> Result<Self> {
+        file.check()?;
+        let mut s = Self::new(file.dynamics.clone(), theta, mode)?;
+        s.standardizer = file.standardizer.clone();
+        Ok(s)
+    }
+
+    /// Use `s` to standardize raw features in the image methods.
+    pub fn with_standardizer(mut self, s: Standardizer) -> Result<Self> {
+        s.check()?;
+        if s.channels() != self.model.channels {
+            return Err(crate::error::shape_err("standardizer channels", self.model.channels, s.channels()));
+        }
+        self.standardizer = Some(s);
+        Ok(self)
+    }
+
+    /// The dynamics model.
+    pub fn model(&self) -> &BilinearDynamics {
+        &self.model
+    }
+
+    /// Current theta.
+    pub fn theta(&self) -> &Theta {
+        &self.theta
+    }
+
+    /// Replace theta (validated).
+    pub fn set_theta(&mut self, theta: Theta) -> Result<()> {
+        theta.validate(self.model.n_cl())?;
+        self.theta = theta;
+        Ok(())
+    }
+
+    /// Box handling of the action.
+    pub fn mode(&self) -> BoxMode {
+        self.mode
+    }
+
+    /// The goal features y* (standardized pyramid of the first frame).
+    pub fn set_goal(&mut self, y_star: &FeaturePyramid) -> Result<()> {
+        self.model.expect_input("servo goal y*", y_star)?;
+        match &mut self.goal {
+            Some(g) => g.clone_from(y_star),
+            None => self.goal = Some(y_star.clone()),
+        }
+        Ok(())
+    }
+
+    /// The goal from an RGB image (pixel models only).
+    pub fn set_goal_image(&mut self, rgb: &[u8], width: usize, height: usize) -> Result<()> {
+        self.pixel_pyramid(rgb, width, height)?;
+        let cur = std::mem::replace(&mut self.current, FeaturePyramid { levels: Vec::new() });
+        let r = self.set_goal(&cur);
+        self.current = cur;
+        r
+    }
+
+    /// The per-(channel, level) terms of the last `act` (what FQI's features need).
+    pub fn last_terms(&self) -> &[ChannelTerms] {
+        &self.terms
+    }
+
+    /// The normalized action in [-1, 1]^4 for current features `y` (standardized pyramid).
+    pub fn act(&mut self, y: &FeaturePyramid) -> Result<[f32; 4]> {
+        let goal = self.goal.as_ref().ok_or_else(|| invalid("servo goal", "not set: call set_goal first"))?;
+        self.model.servo_terms(y, goal, &mut self.terms)?;
+        let u = NormalEquations::accumulate(&self.terms, &self.theta.w, &self.theta.lambda).solve(self.mode);
+        Ok(u.map(|v| v as f32))
+    }
+
+    /// [`ServoPolicy::act`] on an RGB image: pixel features, standardization, pyramid, servo.
+    pub fn act_from_image(&mut self, rgb: &[u8], width: usize, height: usize) -> Result<[f32; 4]> {
+        self.pixel_pyramid(rgb, width, height)?;
+        let cur = std::mem::replace(&mut self.current, FeaturePyramid { levels: Vec::new() });
+        let r = self.act(&cur);
+        self.current = cur;
+        r
+    }
+
+    fn pixel_pyramid(&mut self, rgb: &[u8], width: usize, height: usize) -> Result<()> {
+        let l0 = &self.model.levels[0];
+        if self.model.channels != 3 || (l0.height, l0.width) != (FEATURE_SIZE, FEATURE_SIZE) {
+            return Err(invalid("image input", "this servo's model does not use 3-channel 32x32 pixel features"));
+        }
+        pixel_features_into(rgb, width, height, &mut self.raw)?;
+        match &self.standardizer {
+            Some(s) => self.current.rebuild(&self.raw, s),
+            None => self.current.rebuild(&self.raw, &self.identity),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::bilinear::Variant;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    fn setup(rng: &mut ChaCha8Rng) -> (BilinearDynamics, FeaturePyramid, FeaturePyramid) {
+        let sizes = [(8, 8), (4, 4)];
+        let mut m = BilinearDynamics::glorot(2, &sizes, Variant::LocallyConnected, 3, rng).unwrap();
+        for l in &mut m.levels {
+            for b in &mut l.b {
+                *b = rng.random_range(-0.3..0.3);
+            }
+        }
+        let mk = |rng: &mut ChaCha8Rng| {
+            let levels = sizes
+                .iter()
+                .map(|&(h, w)| FeatureMaps::new(2, h, w, (0..2 * h * w).map(|_| rng.random_range(-1.0f32..1.0)).collect()).unwrap())
+                .collect();
+            FeaturePyramid::from_levels(levels).unwrap()
+        };
+        let y = mk(rng);
+        let ys = mk(rng);
+        (m, y, ys)
+    }
+
+    /// The servo objective through predict(): independent of servo_terms and the normal equations.
+    fn objective(m: &BilinearDynamics, theta: &Theta, y: &FeaturePyramid, ys: &FeaturePyramid, u: &[f32; 4]) -> f64 {
+        let p = m.predict(y, u).unwrap();
+        let mut s = 0.0;
+        for l in 0..m.n_levels() {
+            for c in 0..m.channels {
+                let e: f64 = p.map(c, l).iter().zip(ys.map(c, l)).map(|(a, b)| ((a - b) as f64).powi(2)).sum();
+                s += theta.w[crate::features::cl_index(c, l, m.channels)] * e / p.map(c, l).len() as f64;
+            }
+        }
+        s + (0..4).map(|j| theta.lambda[j] * (u[j] as f64).powi(2)).sum::<f64>()
+    }
+
+    #[test]
+    fn exact_servo_beats_every_point_of_a_dense_grid() {
+        let mut rng = ChaCha8Rng::seed_from_u64(60);
+        for _ in 0..3 {
+            let (m, y, ys) = setup(&mut rng);
+            let theta = Theta { w: (0..4).map(|_| rng.random_range(0.1..2.0)).collect(), lambda: [0.01, 0.02, 0.0, 0.05] };
+            let mut servo = ServoPolicy::new(m.clone(), theta.clone(), BoxMode::Exact).unwrap();
+            servo.set_goal(&ys).unwrap();
+            let u = servo.act(&y).unwrap();
+            assert!(u.iter().all(|v| v.abs() <= 1.0));
+            let best = objective(&m, &theta, &y, &ys, &u);
+            let g: Vec<f32> = (0..9).map(|i| -1.0 + 0.25 * i as f32).collect();
+            for &a in &g {
+                for &b in &g {
+                    for &c in &g {
+                        for &d in &g {
+                            let o = objective(&m, &theta, &y, &ys, &[a, b, c, d]);
+                            assert!(best <= o + 1e-5 * (1.0 + o), "grid point {:?} beats the servo: {o} < {best}", [a, b, c, d]);
+                        }
+                    }
+                }
+            }
+            // Clip mode: the unconstrained minimiser (zero gradient of the independent
+            // objective), clipped.
+            let mut clip = ServoPolicy::new(m.clone(), theta.clone(), BoxMode::Clip).unwrap();
+            clip.set_goal(&ys).unwrap();
+            let uc = clip.act(&y).unwrap();
+            let free = NormalEquations::accumulate(clip.last_terms(), &theta.w, &theta.lambda);
+            let uf = free.h.lu().solve(&free.g).unwrap();
+            let uf32: [f32; 4] = std::array::from_fn(|j| uf[j] as f32);
+            for j in 0..4 {
+                let (mut p, mut q) = (uf32, uf32);
+                p[j] += 1e-2;
+                q[j] -= 1e-2;
+                let d = (objective(&m, &theta, &y, &ys, &p) - objective(&m, &theta, &y, &ys, &q)) / 2e-2;
+                assert!(d.abs() < 1e-3, "gradient {d} at the unconstrained solution");
+                assert!((uc[j] - uf32[j].clamp(-1.0, 1.0)).abs() < 1e-5);
+            }
+        }
+    }
+
+    #[test]
+    fn goal_equal_to_a_still_prediction_gives_zero_action() {
+        // If y* = f(y, 0), u = 0 is optimal (z = 0 so g = 0).
+        let mut rng = ChaCha8Rng::seed_from_u64(61);
+        let (m, y, _) = setup(&mut rng);
+        let (f0, _) = m.jacobian(&y).unwrap();
+        let mut servo = ServoPolicy::new(m.clone(), Theta::ones(m.n_cl()), BoxMode::Clip).unwrap();
+        servo.set_goal(&f0).unwrap();
+        let u = servo.act(&y).unwrap();
+        assert!(u.iter().all(|v| v.abs() < 1e-5), "{u:?}");
+    }
+
+    #[test]
+    fn bad_input_is_an_error() {
+        let mut rng = ChaCha8Rng::seed_from_u64(62);
+        let (m, y, ys) = setup(&mut rng);
+        assert!(ServoPolicy::new(m.clone(), Theta::ones(3), BoxMode::Clip).is_err());
+        let mut neg = Theta::ones(4);
+        neg.lambda[0] = -1.0;
+        assert!(ServoPolicy::new(m.clone(), neg, BoxMode::Clip).is_err());
+        let mut s = ServoPolicy::new(m, Theta::ones(4), BoxMode::Clip).unwrap();
+        assert!(s.act(&y).is_err(), "no goal yet");
+        s.set_goal(&ys).unwrap();
+        let mut wrong = y.clone();
+        wrong.levels.pop();
+        assert!(s.act(&wrong).is_err());
+        assert!(s.act_from_image(&[0u8; 128 * 128 * 3], 128, 128).is_err(), "not a pixel model");
+    }
+
+    #[test]
+    fn image_path_equals_feature_path() {
+        let mut rng = ChaCha8Rng::seed_from_u64(63);
+        let sizes = [(32, 32), (16, 16), (8, 8)];
+        let m = BilinearDynamics::glorot(3, &sizes, Variant::LocallyConnected, 5, &mut rng).unwrap();
+        let std = Standardizer { mean: vec![120.0, 110.0, 100.0], std: vec![60.0, 50.0, 40.0] };
+        let img = |rng: &mut ChaCha8Rng| (0..128 * 128 * 3).map(|_| rng.random::<u8>()).collect::<Vec<u8>>();
+        let (goal, cur) = (img(&mut rng), img(&mut rng));
+        let mut a = ServoPolicy::new(m.clone(), Theta::ones(9), BoxMode::Clip).unwrap().with_standardizer(std.clone()).unwrap();
+        a.set_goal_image(&goal, 128, 128).unwrap();
+        let ua = a.act_from_image(&cur, 128, 128).unwrap();
+        let pyr = |im: &[u8]| FeaturePyramid::build(&crate::features::pixel_features(im, 128, 128).unwrap(), &std, 3).unwrap();
+        let mut b = ServoPolicy::new(m, Theta::ones(9), BoxMode::Clip).unwrap();
+        b.set_goal(&pyr(&goal)).unwrap();
+        assert_eq!(ua, b.act(&pyr(&cur)).unwrap());
+        assert!(ua.iter().any(|&v| v != 0.0));
+    }
+}

@@ -1,0 +1,819 @@
+//! Training the bilinear dynamics with a hand-written Adam (SPEC section 3).
+//!
+//! Loss = sum over levels of 1/2 mean-over-batch |y'_l - yhat'_l|^2 + weight_decay / 2 |W|^2
+//! (biases not decayed). Gradients are analytic: with r = yhat' - y' and the term maps
+//! a_t = W_t * y + B_t, d loss / d a_t = r u_t / batch (u_0 = 1 for the drift), and the
+//! convolution-shaped backward pass of [`crate::bilinear`] carries that to W and B.
+//!
+//! Channels and levels never interact, so every (channel, level) "unit" owns a disjoint slice
+//! of the parameters and its own Adam state; each iteration runs the units in parallel with
+//! rayon on the same mini-batch. Batches are drawn (with replacement) from one seeded
+//! ChaCha8 stream, and per-unit losses are summed in a fixed order, so a run is reproducible.
+
+use std::time::Instant;
+
+use indicatif::{ProgressBar, ProgressStyle};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+
+use crate::bilinear::{backward, forward, BilinearDynamics, LevelGeom, LevelModel, Variant, N_TERMS};
+use crate::dataset::DynamicsDataset;
+use crate::error::{invalid, shape_err, Result};
+use crate::features::{pixel_features, FeatureMaps, FeaturePyramid, Standardizer};
+use crate::model::ModelFile;
+use crate::servo::ACTION_DIM;
+
+/// Every knob of training, with the paper's values as defaults (SPEC section 3).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
+pub struct TrainParams {
+    /// Adam iterations (10,000).
+    pub iterations: usize,
+    /// Transitions per mini-batch (32).
+    pub batch_size: usize,
+    /// Initial learning rate (1e-3).
+    pub learning_rate: f64,
+    /// Multiplicative learning-rate decay (0.9) ...
+    pub lr_decay: f64,
+    /// ... applied every this many iterations (1000): lr = lr0 * decay^floor(iter / every).
+    pub lr_decay_every: usize,
+    /// Adam beta1 (0.9).
+    pub beta1: f64,
+    /// Adam beta2 (0.999).
+    pub beta2: f64,
+    /// Adam epsilon (1e-8).
+    pub epsilon: f64,
+    /// L2 weight decay on W, not on biases (5e-4).
+    pub weight_decay: f64,
+    /// Seed of initialisation, batch sampling and the train/validation split.
+    pub seed: u64,
+    /// Fraction of trajectories held out for validation (0.1; the authors used a separate
+    /// 10-trajectory set next to 100 training trajectories).
+    pub val_fraction: f64,
+    /// Pyramid levels (3: 32, 16, 8).
+    pub levels: usize,
+    /// Hide the progress bar (it is also hidden when stderr is not a terminal).
+    pub quiet: bool,
+}
+
+impl Default for TrainParams {
+    fn default() -> Self {
+        Self {
+            iterations: 10_000,
+            batch_size: 32,
+            learning_rate: 1e-3,
+            lr_decay: 0.9,
+            lr_decay_every: 1000,
+            beta1: 0.9,
+            beta2: 0.999,
+            epsilon: 1e-8,
+            weight_decay: 5e-4,
+            seed: 0,
+            val_fraction: 0.1,
+            levels: crate::features::DEFAULT_LEVELS,
+            quiet: false,
+        }
+    }
+}
+
+impl TrainParams {
+    /// Reject values that would make training meaningless or non-finite.
+    pub fn check(&self) -> Result<()> {
+        let pos = |name: &str, v: f64| {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                Err(invalid(format!("train parameter {name}"), format!("{v} (must be finite and > 0)")))
+            }
+        };
+        pos("learning_rate", self.learning_rate)?;
+        pos("lr_decay", self.lr_decay)?;
+        pos("epsilon", self.epsilon)?;
+        for (name, v) in [("beta1", self.beta1), ("beta2", self.beta2)] {
+            if !(0.0..1.0).contains(&v) {
+                return Err(invalid(format!("train parameter {name}"), format!("{v} (must be in [0, 1))")));
+            }
+        }
+        if !(self.weight_decay.is_finite() && self.weight_decay >= 0.0) {
+            return Err(invalid("train parameter weight_decay", format!("{} (must be >= 0)", self.weight_decay)));
+        }
+        if !(0.0..1.0).contains(&self.val_fraction) {
+            return Err(invalid("train parameter val_fraction", format!("{} (must be in [0, 1))", self.val_fraction)));
+        }
+        if self.batch_size == 0 || self.lr_decay_every == 0 || self.levels == 0 {
+            return Err(invalid("train parameters", "batch_size, lr_decay_every and levels must be > 0"));
+        }
+        Ok(())
+    }
+
+    /// Learning rate at (0-based) iteration `iter`.
+    pub fn lr_at(&self, iter: usize) -> f64 {
+        self.learning_rate * self.lr_decay.powi((iter / self.lr_decay_every) as i32)
+    }
+}
+
+/// One transition (y_t, u_t, y_{t+1}), as indices into [`TransitionSet::frames`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Transition {
+    /// Frame of y_t.
+    pub from: usize,
+    /// Frame of y_{t+1}.
+    pub to: usize,
+    /// Normalized action u_t.
+    pub u: [f32; ACTION_DIM],
+    /// Trajectory this transition belongs to (for the train/validation split).
+    pub trajectory: usize,
+}
+
+/// Feature pyramids of every frame, stored once, plus the transitions between them.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TransitionSet {
+    /// One pyramid per frame, all with the same layout.
+    pub frames: Vec<FeaturePyramid>,
+    /// Transitions indexing `frames`.
+    pub transitions: Vec<Transition>,
+}
+
+/// Indices into [`TransitionSet::transitions`] used for training and for validation.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Split {
+    /// Training transitions.
+    pub train: Vec<usize>,
+    /// Validation transitions.
+    pub val: Vec<usize>,
+}
+
+impl TransitionSet {
+    /// Check and wrap frames and transitions (indices in range, one layout, finite actions).
+    pub fn new(frames: Vec<FeaturePyramid>, transitions: Vec<Transition>) -> Result<Self> {
+        let Some(first) = frames.first() else {
+            return Err(invalid("transition set", "no frames"));
+        };
+        let (c, sizes) = (first.channels(), first.level_sizes());
+        for (i, f) in frames.iter().enumerate() {
+            f.expect_layout(&format!("frame {i} of the transition set"), c, &sizes)?;
+        }
+        for (i, t) in transitions.iter().enumerate() {
+            if t.from >= frames.len() || t.to >= frames.len() {
+                return Err(invalid(format!("transition {i}"), format!("frames {} -> {} out of {}", t.from, t.to, frames.len())));
+            }
+            if !t.u.iter().all(|v| v.is_finite()) {
+                return Err(invalid(format!("transition {i}"), format!("non-finite action {:?}", t.u)));
+            }
+        }
+        Ok(Self { frames, transitions })
+    }
+
+    /// Build from trajectories: `frames[n]` has T+1 pyramids and `actions[n]` T actions.
+    pub fn from_trajectories(trajectories: Vec<(Vec<FeaturePyramid>, Vec<[f32; ACTION_DIM]>)>) -> Result<Self> {
+        let mut frames = Vec::new();
+        let mut transitions = Vec::new();
+        for (n, (fs, us)) in trajectories.into_iter().enumerate() {
+            if fs.len() != us.len() + 1 {
+                return Err(shape_err(format!("trajectory {n} frames (actions + 1)"), us.len() + 1, fs.len()));
+            }
+            let base = frames.len();
+            for (t, u) in us.into_iter().enumerate() {
+                transitions.push(Transition { from: base + t, to: base + t + 1, u, trajectory: n });
+            }
+            frames.extend(fs);
+        }
+        Self::new(frames, transitions)
+    }
+
+    /// Number of distinct trajectories.
+    pub fn n_trajectories(&self) -> usize {
+        let mut ids: Vec<usize> = self.transitions.iter().map(|t| t.trajectory).collect();
+        ids.sort_unstable();
+        ids.dedup();
+        ids.len()
+    }
+
+    /// Hold out round(fraction * n_traj) whole trajectories (at least one when fraction > 0
+    /// and there are two or more), chosen with a seeded shuffle.
+    pub fn split_by_trajectory(&self, val_fraction: f64, seed: u64) -> Result<Split> {
+        if !(0.0..1.0).contains(&val_fraction) {
+            return Err(invalid("validation fraction", format!("{val_fraction} (must be in [0, 1))")));
+        }
+        let mut ids: Vec<usize> = self.transitions.iter().map(|t| t.trajectory).collect();
+        ids.sort_unstable();
+        ids.dedup();
+        let val_ids = val_trajectories(&ids, val_fraction, seed);
+        let (mut train, mut val) = (Vec::new(), Vec::new());
+        for (i, t) in self.transitions.iter().enumerate() {
+            if val_ids.contains(&t.trajectory) {
+                val.push(i);
+            } else {
+                train.push(i);
+            }
+        }
+        Ok(Split { train, val })
+    }
+
+    pub(crate) fn check_model(&self, model: &BilinearDynamics) -> Result<()> {
+        self.frames[0].expect_layout("training frames for this model", model.channels, &model.level_sizes())
+    }
+
+    fn check_indices(&self, what: &str, idx: &[usize]) -> Result<()> {
+        if let Some(&i) = idx.iter().find(|&&i| i >= self.transitions.len()) {
+            return Err(invalid(what, format!("transition index {i} out of {}", self.transitions.len())));
+        }
+        Ok(())
+    }
+}
+
+/// The validation trajectories among sorted, distinct `ids`: round(fraction * n) of them (at
+/// least one when fraction > 0 and n >= 2, never all), chosen by a seeded shuffle.
+fn val_trajectories(ids: &[usize], val_fraction: f64, seed: u64) -> std::collections::HashSet<usize> {
+    let mut ids = ids.to_vec();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_5911_u64);
+    for i in (1..ids.len()).rev() {
+        ids.swap(i, rng.random_range(0..=i));
+    }
+    let mut n_val = (val_fraction * ids.len() as f64).round() as usize;
+    if val_fraction > 0.0 && ids.len() >= 2 {
+        n_val = n_val.clamp(1, ids.len() - 1);
+    }
+    ids[..n_val.min(ids.len())].iter().copied().collect()
+}
+
+/// What a training run achieved.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct TrainReport {
+    /// Data loss (no weight decay) on the whole training split after the last iteration.
+    pub final_train_loss: f64,
+    /// Data loss on the validation split (None when it is empty).
+    pub val_loss: Option<f64>,
+    /// Validation loss of the no-change prediction y' = y (None when the split is empty).
+    pub val_baseline_loss: Option<f64>,
+    /// Iterations run.
+    pub iterations: usize,
+    /// Wall-clock seconds of the Adam loop.
+    pub seconds: f64,
+    /// (iteration, mini-batch loss including weight decay) every 100 iterations and at the end.
+    pub history: Vec<(usize, f64)>,
+}
+
+/// The gradient of the loss, laid out exactly like the model's parameters.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Gradient {
+    /// One entry per level: d loss / d w and d loss / d b.
+    pub levels: Vec<LevelModel>,
+}
+
+/// One (channel, level): its parameter slices, gradient, Adam state and scratch.
+struct Unit<'a> {
+    l: usize,
+    c: usize,
+    g: LevelGeom,
+    w: &'a mut [f32],
+    b: &'a mut [f32],
+    gw: Vec<f32>,
+    gb: Vec<f32>,
+    m: Vec<f32>,
+    v: Vec<f32>,
+    mb: Vec<f32>,
+    vb: Vec<f32>,
+    gt: Vec<f32>,
+    loss: f64,
+}
+
+fn make_units(model: &mut BilinearDynamics, with_adam: bool) -> Vec<Unit<'_>> {
+    let channels = model.channels;
+    let geoms: Vec<LevelGeom> = (0..model.n_levels()).map(|l| model.geom(l)).collect();
+    let mut units = Vec::with_capacity(model.n_cl());
+    for (l, lvl) in model.levels.iter_mut().enumerate() {
+        let g = geoms[l];
+        let (nw, nb) = (g.w_len(), g.b_len());
+        for (c, (w, b)) in lvl.w.chunks_exact_mut(nw).zip(lvl.b.chunks_exact_mut(nb)).enumerate() {
+            let adam = |n: usize| if with_adam { vec![0.0f32; n] } else { Vec::new() };
+            units.push(Unit {
+                l,
+                c,
+                g,
+                w,
+                b,
+                gw: vec![0.0; nw],
+                gb: vec![0.0; nb],
+                m: adam(nw),
+                v: adam(nw),
+                mb: adam(nb),
+                vb: adam(nb),
+                gt: vec![0.0; nb],
+                loss: 0.0,
+            });
+        }
+        debug_assert!(units.len() == (l + 1) * channels);
+    }
+    // Largest units first so that rayon's splitting balances the two cores better.
+    units.sort_by_key(|u| std::cmp::Reverse(u.g.w_len()));
+    units
+}
+
+impl Unit<'_> {
+    /// Zero the gradient, then accumulate the data loss 1/2 sum_batch |r|^2 / B and its
+    /// gradient (plus weight decay) over the mini-batch.
+    fn loss_and_grad(&mut self, data: &TransitionSet, batch: &[usize], weight_decay: f32) {
+        self.gw.fill(0.0);
+        self.gb.fill(0.0);
+        let scale = 1.0 / batch.len() as f32;
+        let mut loss = 0.0f64;
+        let (g, l, c) = (self.g, self.l, self.c);
+        for &i in batch {
+            let tr = &data.transitions[i];
+            let y = data.frames[tr.from].map(c, l);
+            let y1 = data.frames[tr.to].map(c, l);
+            let u = tr.u;
+            let gt = &mut self.gt;
+            forward(&g, self.w, self.b, y, |p, a| {
+                let r = y[p] + a[0] + u[0] * a[1] + u[1] * a[2] + u[2] * a[3] + u[3] * a[4] - y1[p];
+                loss += (r as f64) * (r as f64);
+                let rs = r * scale;
+                gt[g.b_index(0, p)] = rs;
+                for j in 0..ACTION_DIM {
+                    gt[g.b_index(j + 1, p)] = rs * u[j];
+                }
+            });
+            backward(&g, &self.gt, y, &mut self.gw, &mut self.gb);
+        }
+        let mut decay = 0.0f64;
+        if weight_decay > 0.0 {
+            for (d, &w) in self.gw.iter_mut().zip(self.w.iter()) {
+                *d += weight_decay * w;
+                decay += (w as f64) * (w as f64);
+            }
+        }
+        self.loss = 0.5 * loss / batch.len() as f64 + 0.5 * weight_decay as f64 * decay;
+    }
+
+    /// Data loss only, summed (not averaged) over `idx`: 1/2 sum |r|^2.
+    fn data_loss(&mut self, data: &TransitionSet, idx: &[usize], baseline: bool) {
+        let (g, l, c) = (self.g, self.l, self.c);
+        let mut loss = 0.0f64;
+        for &i in idx {
+            let tr = &data.transitions[i];
+            let y = data.frames[tr.from].map(c, l);
+            let y1 = data.frames[tr.to].map(c, l);
+            if baseline {
+                loss += y.iter().zip(y1).map(|(&a, &b)| ((a - b) as f64).powi(2)).sum::<f64>();
+                continue;
+            }
+            let u = tr.u;
+            forward(&g, self.w, self.b, y, |p, a| {
+                let r = y[p] + a[0] + u[0] * a[1] + u[1] * a[2] + u[2] * a[3] + u[3] * a[4] - y1[p];
+                loss += (r as f64) * (r as f64);
+            });
+        }
+        self.loss = 0.5 * loss;
+    }
+
+    /// One Adam step at (1-based) step `t` with learning rate `lr`.
+    fn adam(&mut self, t: i32, lr: f64, p: &TrainParams) {
+        let (b1, b2) = (p.beta1 as f32, p.beta2 as f32);
+        let c1 = 1.0 / (1.0 - p.beta1.powi(t)) as f32;
+        let c2 = 1.0 / (1.0 - p.beta2.powi(t)) as f32;
+        let (lr, eps) = (lr as f32, p.epsilon as f32);
+        let step = |x: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]| {
+            for (((x, &g), m), v) in x.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+                *m = b1 * *m + (1.0 - b1) * g;
+                *v = b2 * *v + (1.0 - b2) * g * g;
+                *x -= lr * (*m * c1) / ((*v * c2).sqrt() + eps);
+            }
+        };
+        step(self.w, &self.gw, &mut self.m, &mut self.v);
+        step(self.b, &self.gb, &mut self.mb, &mut self.vb);
+    }
+}
+
+/// Mean over `idx` of the data loss sum_l 1/2 |y'_l - yhat'_l|^2 (no weight decay): the
+/// quantity the validation numbers of [`TrainReport`] report. `baseline` scores y' = y instead.
+pub fn mean_loss(model: &BilinearDynamics, data: &TransitionSet, idx: &[usize], baseline: bool) -> Result<f64> {
+    model.check()?;
+    data.check_model(model)?;
+    data.check_indices("loss indices", idx)?;
+    if idx.is_empty() {
+        return Err(invalid("loss indices", "empty"));
+    }
+    // Units only read the model here; a clone keeps the borrow simple and costs one copy.
+    let mut m = model.clone();
+    let mut units = make_units(&mut m, false);
+    units.par_iter_mut().for_each(|u| u.data_loss(data, idx, baseline));
+    units.sort_by_key(|u| (u.l, u.c));
+    Ok(units.iter().map(|u| u.loss).sum::<f64>() / idx.len() as f64)
+}
+
+/// The training loss on one mini-batch (data term + weight_decay / 2 |W|^2) and its analytic
+/// gradient: exactly what each Adam step uses.
+pub fn loss_and_gradient(
+    model: &BilinearDynamics,
+    data: &TransitionSet,
+    batch: &[usize],
+    weight_decay: f64,
+) -> Result<(f64, Gradient)> {
+    model.check()?;
+    data.check_model(model)?;
+    data.check_indices("batch indices", batch)?;
+    if batch.is_empty() {
+        return Err(invalid("batch", "empty"));
+    }
+    let mut m = model.clone();
+    let mut grad = Gradient {
+        levels: model
+            .levels
+            .iter()
+            .map(|l| LevelModel { height: l.height, width: l.width, w: vec![0.0; l.w.len()], b: vec![0.0; l.b.len()] })
+            .collect(),
+    };
+    let mut units = make_units(&mut m, false);
+    units.par_iter_mut().for_each(|u| u.loss_and_grad(data, batch, weight_decay as f32));
+    units.sort_by_key(|u| (u.l, u.c));
+    let loss = units.iter().map(|u| u.loss).sum();
+    for u in &units {
+        let (nw, nb) = (u.g.w_len(), u.g.b_len());
+        grad.levels[u.l].w[u.c * nw..(u.c + 1) * nw].copy_from_slice(&u.gw);
+        grad.levels[u.l].b[u.c * nb..(u.c + 1) * nb].copy_from_slice(&u.gb);
+    }
+    Ok((loss, grad))
+}
+
+/// Train `model` in place with Adam on `split.train`, then score both splits.
+pub fn train(model: &mut BilinearDynamics, data: &TransitionSet, split: &Split, params: &TrainParams) -> Result<TrainReport> {
+    params.check()?;
+    model.check()?;
+    data.check_model(model)?;
+    data.check_indices("training split", &split.train)?;
+    data.check_indices("validation split", &split.val)?;
+    if split.train.is_empty() {
+        return Err(invalid("training split", "no transitions"));
+    }
+    let bar = if params.quiet { ProgressBar::hidden() } else { ProgressBar::new(params.iterations as u64) };
+    if let Ok(style) = ProgressStyle::with_template("train dynamics {bar:30} {pos}/{len} loss {msg} [{elapsed} < {eta}]") {
+        bar.set_style(style);
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(params.seed);
+    let mut batch = vec![0usize; params.batch_size];
+    let mut history = Vec::new();
+    let start = Instant::now();
+    {
+        let mut units = make_units(model, true);
+        let wd = params.weight_decay as f32;
+        for iter in 0..params.iterations {
+            for b in batch.iter_mut() {
+                *b = split.train[rng.random_range(0..split.train.len())];
+            }
+            let lr = params.lr_at(iter);
+            let t = (iter + 1).min(i32::MAX as usize) as i32;
+            units.par_iter_mut().for_each(|u| {
+                u.loss_and_grad(data, &batch, wd);
+                u.adam(t, lr, params);
+            });
+            if iter % 100 == 0 || iter + 1 == params.iterations {
+                let mut losses: Vec<(usize, usize, f64)> = units.iter().map(|u| (u.l, u.c, u.loss)).collect();
+                losses.sort_by_key(|x| (x.0, x.1));
+                let loss: f64 = losses.iter().map(|x| x.2).sum();
+                if !loss.is_finite() {
+                    return Err(invalid("training", format!("loss became {loss} at iteration {iter} (learning rate too high?)")));
+                }
+                history.push((iter, loss));
+                bar.set_message(format!("{loss:.4}"));
+            }
+            bar.inc(1);
+        }
+    }
+    bar.finish_and_clear();
+    let seconds = start.elapsed().as_secs_f64();
+    let final_train_loss = mean_loss(model, data, &split.train, false)?;
+    let (val_loss, val_baseline_loss) = if split.val.is_empty() {
+        (None, None)
+    } else {
+        (Some(mean_loss(model, data, &split.val, false)?), Some(mean_loss(model, data, &split.val, true)?))
+    };
+    Ok(TrainReport { final_train_loss, val_loss, val_baseline_loss, iterations: params.iterations, seconds, history })
+}
+
+/// One call from a data set to a trained model: features of every frame (the data set's
+/// precomputed features, or pixel features of its images), a standardizer fitted on the
+/// training trajectories only, pyramids of `params.levels` levels, a train/validation split
+/// by trajectory, Glorot initialisation and Adam. The model is ready to save.
+pub fn train_from_dataset(
+    ds: &DynamicsDataset,
+    params: &TrainParams,
+    variant: Variant,
+    n_f: usize,
+) -> Result<(ModelFile, TrainReport)> {
+    ds.check()?;
+    params.check()?;
+    let n_frames = ds.n_traj * (ds.horizon + 1);
+    let (kind, raw): (String, Vec<FeatureMaps>) = match &ds.features {
+        Some(f) => (f.kind.clone(), (0..n_frames).map(|i| ds.feature_maps(i / (ds.horizon + 1), i % (ds.horizon + 1))).collect::<Option<_>>().ok_or_else(|| invalid("dataset features", "missing"))?),
+        None => (
+            "pixels".to_string(),
+            (0..n_frames)
+                .into_par_iter()
+                .map(|i| pixel_features(ds.image(i / (ds.horizon + 1), i % (ds.horizon + 1)), ds.width, ds.height))
+                .collect::<Result<_>>()?,
+        ),
+    };
+    let ids: Vec<usize> = (0..ds.n_traj).collect();
+    let val = val_trajectories(&ids, params.val_fraction, params.seed);
+    let standardizer =
+        Standardizer::fit(raw.iter().enumerate().filter(|(i, _)| !val.contains(&(i / (ds.horizon + 1)))).map(|(_, m)| m))?;
+    let pyramids: Vec<FeaturePyramid> =
+        raw.into_par_iter().map(|m| FeaturePyramid::build(&m, &standardizer, params.levels)).collect::<Result<_>>()?;
+    let mut it = pyramids.into_iter();
+    let trajs = (0..ds.n_traj)
+        .map(|n| {
+            let fs: Vec<FeaturePyramid> = it.by_ref().take(ds.horizon + 1).collect();
+            (fs, (0..ds.horizon).map(|t| ds.action(n, t)).collect())
+        })
+        .collect();
+    let data = TransitionSet::from_trajectories(trajs)?;
+    let split = data.split_by_trajectory(params.val_fraction, params.seed)?;
+    let first = &data.frames[0];
+    let mut rng = ChaCha8Rng::seed_from_u64(params.seed.wrapping_add(0x1417));
+    let mut dynamics = BilinearDynamics::glorot(first.channels(), &first.level_sizes(), variant, n_f, &mut rng)?;
+    let report = train(&mut dynamics, &data, &split, params)?;
+    Ok((ModelFile { feature_kind: kind, dynamics, standardizer: Some(standardizer) }, report))
+}
+
+/// Number of parameters of one (channel, level) unit (for reporting).
+pub fn unit_params(model: &BilinearDynamics, l: usize) -> usize {
+    let g = model.geom(l);
+    g.w_len() + g.b_len()
+}
+
+const _: () = assert!(N_TERMS == ACTION_DIM + 1);
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn random_set(rng: &mut ChaCha8Rng, c: usize, sizes: &[(usize, usize)], n_traj: usize, t_len: usize) -> TransitionSet {
+        let trajs = (0..n_traj)
+            .map(|_| {
+                let fs = (0..=t_len)
+                    .map(|_| {
+                        let levels = sizes
+                            .iter()
+                            .map(|&(h, w)| {
+                                FeatureMaps::new(c, h, w, (0..c * h * w).map(|_| rng.random_range(-1.0f32..1.0)).collect())
+                                    .unwrap()
+                            })
+                            .collect();
+                        FeaturePyramid::from_levels(levels).unwrap()
+                    })
+                    .collect();
+                let us = (0..t_len).map(|_| std::array::from_fn(|_| rng.random_range(-1.0f32..1.0))).collect();
+                (fs, us)
+            })
+            .collect();
+        TransitionSet::from_trajectories(trajs).unwrap()
+    }
+
+    /// Loss evaluated in f64 straight from predict(): an independent check of the training loss.
+    fn loss_f64(m: &BilinearDynamics, data: &TransitionSet, batch: &[usize], wd: f64) -> f64 {
+        let mut s = 0.0;
+        for &i in batch {
+            let t = &data.transitions[i];
+            let p = m.predict(&data.frames[t.from], &t.u).unwrap();
+            for (a, b) in p.levels.iter().zip(&data.frames[t.to].levels) {
+                s += a.data.iter().zip(&b.data).map(|(x, y)| ((x - y) as f64).powi(2)).sum::<f64>();
+            }
+        }
+        let w2: f64 = m.levels.iter().flat_map(|l| l.w.iter()).map(|&w| (w as f64).powi(2)).sum();
+        0.5 * s / batch.len() as f64 + 0.5 * wd * w2
+    }
+
+    #[test]
+    fn gradient_matches_finite_differences_for_every_parameter_kind() {
+        let mut rng = ChaCha8Rng::seed_from_u64(20);
+        let sizes = [(6, 6), (3, 3)];
+        for (v, nf) in [(Variant::LocallyConnected, 3), (Variant::FullyConnected, 0)] {
+            let data = random_set(&mut rng, 2, &sizes, 2, 3);
+            let mut m = BilinearDynamics::glorot(2, &sizes, v, nf, &mut rng).unwrap();
+            for l in &mut m.levels {
+                for b in &mut l.b {
+                    *b = rng.random_range(-0.3..0.3);
+                }
+            }
+            let batch = [0usize, 3, 5, 3];
+            let wd = 0.05;
+            let (loss, grad) = loss_and_gradient(&m, &data, &batch, wd).unwrap();
+            let l64 = loss_f64(&m, &data, &batch, wd);
+            assert!((loss - l64).abs() < 1e-4 * l64, "loss {loss} vs {l64}");
+            // Central differences are exact for a loss quadratic in each parameter; a large
+            // step keeps f32 rounding negligible.
+            let h = 0.25f32;
+            let mut checked = 0;
+            for l in 0..sizes.len() {
+                let hw = sizes[l].0 * sizes[l].1;
+                for c in 0..2 {
+                    for t in 0..N_TERMS {
+                        // biases of term t (t = 0: B_0, t = j + 1: B_j) at a corner and the centre
+                        for p in [0, hw / 2] {
+                            let bi = m.b_index(l, c, t, p);
+                            let fd = fd_at(&m, &data, &batch, wd, h, |mm| &mut mm.levels[l].b[bi]);
+                            let an = grad.levels[l].b[bi] as f64;
+                            assert!((fd - an).abs() < 2e-3 * (1.0 + an.abs()), "{v:?} B l{l} c{c} t{t} p{p}: fd {fd} an {an}");
+                            checked += 1;
+                        }
+                        // weights of term t (W_0 or W_j)
+                        let wis: Vec<usize> = match v {
+                            Variant::LocallyConnected => {
+                                let (hh, ww) = sizes[l];
+                                vec![m.lc_w_index(l, c, t, hh / 2, ww / 2, 0, 2), m.lc_w_index(l, c, t, 0, 0, 1, 1)]
+                            }
+                            Variant::FullyConnected => vec![m.fc_w_index(l, c, t, 1, hw - 1), m.fc_w_index(l, c, t, hw / 2, 0)],
+                        };
+                        for wi in wis {
+                            let fd = fd_at(&m, &data, &batch, wd, h, |mm| &mut mm.levels[l].w[wi]);
+                            let an = grad.levels[l].w[wi] as f64;
+                            assert!((fd - an).abs() < 2e-3 * (1.0 + an.abs()), "{v:?} W l{l} c{c} t{t}: fd {fd} an {an}");
+                            checked += 1;
+                        }
+                    }
+                }
+            }
+            assert_eq!(checked, sizes.len() * 2 * N_TERMS * 4);
+        }
+    }
+
+    fn fd_at(
+        m: &BilinearDynamics,
+        data: &TransitionSet,
+        batch: &[usize],
+        wd: f64,
+        h: f32,
+        at: impl Fn(&mut BilinearDynamics) -> &mut f32,
+    ) -> f64 {
+        let mut mp = m.clone();
+        *at(&mut mp) += h;
+        let mut mm = m.clone();
+        *at(&mut mm) -= h;
+        let (lp, lm) = (loss_f64(&mp, data, batch, wd), loss_f64(&mm, data, batch, wd));
+        (lp - lm) / (2.0 * h as f64)
+    }
+
+    #[test]
+    fn training_recovers_a_known_bilinear_model() {
+        let mut rng = ChaCha8Rng::seed_from_u64(21);
+        let sizes = [(8, 8), (4, 4)];
+        let mut truth = BilinearDynamics::glorot(1, &sizes, Variant::LocallyConnected, 3, &mut rng).unwrap();
+        for l in &mut truth.levels {
+            for w in &mut l.w {
+                *w *= 0.3;
+            }
+            for b in &mut l.b {
+                *b = rng.random_range(-0.2..0.2);
+            }
+        }
+        // Independent (y, u, y') pairs: random features, y' from the true model.
+        let mut frames = Vec::new();
+        let mut transitions = Vec::new();
+        // 6 x 30 pairs: enough equations (>= 144 x 64) to pin down the 3,200 parameters per unit.
+        for n in 0..6 {
+            for _ in 0..30 {
+                let levels = sizes
+                    .iter()
+                    .map(|&(h, w)| FeatureMaps::new(1, h, w, (0..h * w).map(|_| rng.random_range(-1.0f32..1.0)).collect()).unwrap())
+                    .collect();
+                let y = FeaturePyramid::from_levels(levels).unwrap();
+                let u: [f32; 4] = std::array::from_fn(|_| rng.random_range(-1.0f32..1.0));
+                let base = frames.len();
+                frames.push(truth.predict(&y, &u).unwrap());
+                frames.push(y);
+                transitions.push(Transition { from: base + 1, to: base, u, trajectory: n });
+            }
+        }
+        let data = TransitionSet::new(frames, transitions).unwrap();
+        let split = data.split_by_trajectory(0.2, 1).unwrap();
+        assert!(!split.val.is_empty() && !split.train.is_empty());
+        let params = TrainParams {
+            iterations: 3000,
+            batch_size: 32,
+            learning_rate: 1e-2,
+            lr_decay: 0.8,
+            lr_decay_every: 500,
+            weight_decay: 0.0,
+            quiet: true,
+            ..TrainParams::default()
+        };
+        let mut model = BilinearDynamics::glorot(1, &sizes, Variant::LocallyConnected, 3, &mut rng).unwrap();
+        let report = train(&mut model, &data, &split, &params).unwrap();
+        let base = report.val_baseline_loss.unwrap();
+        let val = report.val_loss.unwrap();
+        assert!(report.final_train_loss < 1e-3 * base, "train {} vs baseline {base}", report.final_train_loss);
+        assert!(val < 1e-3 * base, "val {val} vs baseline {base}");
+        // The weights that matter (those inside the image) match the truth.
+        let (mut err, mut norm) = (0.0f64, 0.0f64);
+        for (l, &(h, w)) in sizes.iter().enumerate() {
+            for t in 0..N_TERMS {
+                for row in 1..h - 1 {
+                    for x in 1..w - 1 {
+                        for dy in 0..3 {
+                            for dx in 0..3 {
+                                let i = model.lc_w_index(l, 0, t, row, x, dy, dx);
+                                err += ((model.levels[l].w[i] - truth.levels[l].w[i]) as f64).powi(2);
+                                norm += (truth.levels[l].w[i] as f64).powi(2);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        assert!(err < 1e-3 * norm, "relative weight error {}", err / norm);
+    }
+
+    #[test]
+    fn training_is_reproducible_and_rejects_bad_input() {
+        let mut rng = ChaCha8Rng::seed_from_u64(22);
+        let sizes = [(4, 4), (2, 2)];
+        let data = random_set(&mut rng, 2, &sizes, 3, 4);
+        let split = data.split_by_trajectory(0.34, 0).unwrap();
+        assert_eq!(split.train.len() + split.val.len(), 12);
+        assert_eq!(split.val.len() % 4, 0, "whole trajectories only");
+        let params = TrainParams { iterations: 20, quiet: true, ..TrainParams::default() };
+        let init = BilinearDynamics::glorot(2, &sizes, Variant::LocallyConnected, 3, &mut rng).unwrap();
+        let (mut a, mut b) = (init.clone(), init.clone());
+        let ra = train(&mut a, &data, &split, &params).unwrap();
+        let rb = train(&mut b, &data, &split, &params).unwrap();
+        assert_eq!(a, b);
+        assert_eq!(ra.history, rb.history);
+        assert_ne!(a, init);
+        let bad = TrainParams { learning_rate: f64::NAN, ..params.clone() };
+        assert!(train(&mut a, &data, &split, &bad).is_err());
+        let wrong = BilinearDynamics::zeros(3, &sizes, Variant::LocallyConnected, 3).unwrap();
+        assert!(train(&mut wrong.clone(), &data, &split, &params).is_err());
+        let oob = Split { train: vec![99], val: vec![] };
+        assert!(train(&mut a, &data, &oob, &params).is_err());
+        assert!((params.lr_at(2500) - 1e-3 * 0.81).abs() < 1e-12);
+    }
+
+    /// Images of a smooth periodic pattern that translates by 4 u_0, 4 u_1 pixels per step
+    /// (one pixel of the 32x32 map): the dynamics a locally connected model can represent.
+    fn translating_dataset(rng: &mut ChaCha8Rng, n_traj: usize, horizon: usize) -> DynamicsDataset {
+        let (h, w) = (128usize, 128usize);
+        let mut images = Vec::with_capacity(n_traj * (horizon + 1) * h * w * 3);
+        let mut actions = Vec::new();
+        let tau = std::f64::consts::TAU;
+        for _ in 0..n_traj {
+            let ph: [f64; 6] = std::array::from_fn(|_| rng.random_range(0.0..tau));
+            let (mut ox, mut oy) = (0.0f64, 0.0f64);
+            for t in 0..=horizon {
+                for y in 0..h {
+                    for x in 0..w {
+                        let (xf, yf) = (x as f64 + ox, y as f64 + oy);
+                        for c in 0..3 {
+                            let v = 128.0
+                                + 55.0 * (tau * xf / (48.0 + 8.0 * c as f64) + ph[c]).sin()
+                                + 55.0 * (tau * yf / (40.0 + 12.0 * c as f64) + ph[3 + c]).sin();
+                            images.push(v.round().clamp(0.0, 255.0) as u8);
+                        }
+                    }
+                }
+                if t < horizon {
+                    let u: [f32; 4] = std::array::from_fn(|_| rng.random_range(-1.0f32..1.0));
+                    ox += 4.0 * u[0] as f64;
+                    oy += 4.0 * u[1] as f64;
+                    actions.extend(u);
+                }
+            }
+        }
+        DynamicsDataset {
+            n_traj,
+            horizon,
+            height: h,
+            width: w,
+            images,
+            actions,
+            car_models: vec![0; n_traj],
+            features: None,
+            metadata: Default::default(),
+        }
+    }
+
+    #[test]
+    fn pixel_model_learns_translating_images() {
+        let mut rng = ChaCha8Rng::seed_from_u64(23);
+        let ds = translating_dataset(&mut rng, 6, 15);
+        let params = TrainParams {
+            iterations: 300,
+            batch_size: 16,
+            learning_rate: 1e-2,
+            lr_decay_every: 100,
+            val_fraction: 0.34,
+            quiet: true,
+            ..TrainParams::default()
+        };
+        let (file, report) = train_from_dataset(&ds, &params, Variant::LocallyConnected, 5).unwrap();
+        assert_eq!(file.feature_kind, "pixels");
+        assert_eq!(file.dynamics.level_sizes(), vec![(32, 32), (16, 16), (8, 8)]);
+        let (val, base) = (report.val_loss.unwrap(), report.val_baseline_loss.unwrap());
+        eprintln!("translating images: val {val:.4}, no-change baseline {base:.4}, train {:.4}", report.final_train_loss);
+        assert!(val < 0.5 * base, "validation loss {val} not clearly below the no-change baseline {base}");
+        // The standardizer was fitted on training trajectories: means near the pattern's 128.
+        let s = file.standardizer.as_ref().unwrap();
+        assert!(s.mean.iter().all(|&m| (m - 128.0).abs() < 20.0), "{:?}", s.mean);
+    }
+}

@@ -1,0 +1,336 @@
+//! The cross-entropy method baseline for the servo weights (SPEC section 6; the authors'
+//! `algorithms/cem.py`).
+//!
+//! ```text
+//! mean = params(theta0), std = mean                       // authors: initial std = theta
+//! for i in 0..iterations:
+//!     validate theta(mean)
+//!     draw 3 |params| candidates ~ N(mean, std^2) truncated to >= 0
+//!     score each by the mean total cost of 10 noisy rollouts (same episodes and noise seed
+//!         for every candidate of the iteration)
+//!     mean, std <- mean and std of the best 20%
+//! validate theta(mean); return the validated theta with the lowest cost
+//! ```
+//!
+//! Two parameter spaces: [`CemSpace::Unweighted`], one weight shared by every feature plus
+//! lambda (5 parameters), and [`CemSpace::Full`], all of theta.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Exp1, StandardNormal};
+use serde::{Deserialize, Serialize};
+use vs_dynamics::servo::{BoxMode, Theta, ACTION_DIM};
+
+use crate::protocol::{evaluate, EvalStats, Seeds};
+use crate::rollout::{Episode, PolicySpec, RolloutSource};
+use crate::{check_finite, FqiError, Progress};
+
+/// Which parameters CEM searches.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub enum CemSpace {
+    /// theta = (w 1, lambda): one shared feature weight and the 4 action weights.
+    #[default]
+    Unweighted,
+    /// All of theta = (w, lambda).
+    Full,
+}
+
+/// CEM hyperparameters (defaults: the authors' unweighted-feature run, cem_unweighted.yaml).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct CemParams {
+    /// CEM iterations (authors: 15 unweighted, 25 full).
+    pub iterations: usize,
+    /// Population = population_factor x |params| (authors: 3).
+    pub population_factor: usize,
+    /// Fraction of the population kept as elites (authors: 0.2).
+    pub elite_frac: f64,
+    /// Noisy rollouts that score each candidate (authors: 10).
+    pub rollouts_per_candidate: usize,
+    /// Exploration noise of the scoring rollouts.
+    pub noise_std: f64,
+    pub mode: BoxMode,
+    pub space: CemSpace,
+    /// Seeds the candidate draws.
+    pub seed: u64,
+    /// Noise seed of iteration 0's scoring rollouts; iteration i uses `noise_seed + i`.
+    pub noise_seed: u64,
+}
+
+impl Default for CemParams {
+    fn default() -> Self {
+        Self {
+            iterations: 15,
+            population_factor: 3,
+            elite_frac: 0.2,
+            rollouts_per_candidate: 10,
+            noise_std: 0.2,
+            mode: BoxMode::Clip,
+            space: CemSpace::Unweighted,
+            seed: 0,
+            noise_seed: Seeds::cem_noise(0),
+        }
+    }
+}
+
+impl CemParams {
+    pub fn validate(&self) -> Result<(), FqiError> {
+        if self.population_factor == 0 || self.rollouts_per_candidate == 0 {
+            return Err(FqiError::InvalidParam {
+                name: "population_factor/rollouts_per_candidate",
+                value: format!("{}/{}", self.population_factor, self.rollouts_per_candidate),
+                reason: "must be > 0",
+            });
+        }
+        if !(self.elite_frac > 0.0 && self.elite_frac <= 1.0) {
+            return Err(FqiError::InvalidParam {
+                name: "elite_frac",
+                value: self.elite_frac.to_string(),
+                reason: "must lie in (0, 1]",
+            });
+        }
+        crate::rollout::validate_noise(self.noise_std)
+    }
+
+    /// Number of parameters searched for `n_cl` features.
+    pub fn dim(&self, n_cl: usize) -> usize {
+        match self.space {
+            CemSpace::Unweighted => 1 + ACTION_DIM,
+            CemSpace::Full => n_cl + ACTION_DIM,
+        }
+    }
+
+    /// Population size for `n_cl` features.
+    pub fn population(&self, n_cl: usize) -> usize {
+        self.population_factor * self.dim(n_cl)
+    }
+
+    /// Elites kept out of the population: round(elite_frac x population), at least 1.
+    pub fn n_elite(&self, n_cl: usize) -> usize {
+        ((self.elite_frac * self.population(n_cl) as f64).round() as usize).max(1)
+    }
+
+    /// The searched parameters of theta (Unweighted: mean feature weight, then lambda).
+    pub fn params_of(&self, theta: &Theta) -> Vec<f64> {
+        match self.space {
+            CemSpace::Unweighted => {
+                let w = theta.w.iter().sum::<f64>() / theta.w.len().max(1) as f64;
+                std::iter::once(w).chain(theta.lambda).collect()
+            }
+            CemSpace::Full => theta.to_vec(),
+        }
+    }
+
+    /// theta of searched parameters `p`.
+    pub fn theta_of(&self, p: &[f64], n_cl: usize) -> Result<Theta, FqiError> {
+        if p.len() != self.dim(n_cl) {
+            return Err(FqiError::Shape {
+                what: "CEM parameters",
+                expected: self.dim(n_cl),
+                found: p.len(),
+            });
+        }
+        let theta = match self.space {
+            CemSpace::Unweighted => Theta {
+                w: vec![p[0]; n_cl],
+                lambda: std::array::from_fn(|j| p[1 + j]),
+            },
+            CemSpace::Full => Theta::from_slice(p)?,
+        };
+        theta.validate(n_cl)?;
+        Ok(theta)
+    }
+}
+
+/// A draw from N(mean, std^2) truncated to [0, inf). Close to the bound it rejects plain
+/// normal draws; far in the tail (mean < -std/2) it uses Robert's (1995) exponential proposal,
+/// so the cost stays bounded for any mean.
+pub fn truncated_normal_nonneg(mean: f64, std: f64, rng: &mut impl Rng) -> f64 {
+    if std <= 0.0 {
+        return mean.max(0.0);
+    }
+    let a = -mean / std; // standardized lower bound
+    let z = if a < 0.5 {
+        loop {
+            let z: f64 = rng.sample(StandardNormal);
+            if z >= a {
+                break z;
+            }
+        }
+    } else {
+        let rate = 0.5 * (a + (a * a + 4.0).sqrt());
+        loop {
+            let e: f64 = rng.sample(Exp1);
+            let z = a + e / rate;
+            let u: f64 = rng.random();
+            if u <= (-0.5 * (z - rate).powi(2)).exp() {
+                break z;
+            }
+        }
+    };
+    (mean + std * z).max(0.0)
+}
+
+/// One CEM iteration.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CemIterationRecord {
+    /// 0..=iterations; the last record is the final validation (no candidates).
+    pub iteration: usize,
+    /// theta of the distribution mean, validated.
+    pub theta: Theta,
+    pub validation: EvalStats,
+    /// Distribution std of the searched parameters at this iteration.
+    pub std: Vec<f64>,
+    /// Mean score of all candidates / of the elites / the best candidate.
+    pub population_mean_cost: Option<f64>,
+    pub elite_mean_cost: Option<f64>,
+    pub best_candidate_cost: Option<f64>,
+}
+
+/// Everything CEM produced.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CemResult {
+    /// The validated theta with the lowest validation mean cost.
+    pub best_theta: Theta,
+    pub best_validation_cost: f64,
+    pub best_index: usize,
+    pub history: Vec<CemIterationRecord>,
+    /// Rollouts spent scoring candidates (the paper's sample counts).
+    pub scoring_rollouts: usize,
+}
+
+/// The cross-entropy method (see the module docs).
+pub struct Cem;
+
+impl Cem {
+    /// Run CEM from `theta0`. `episodes_per_iter[i]` score every candidate of iteration i
+    /// (each `rollouts_per_candidate` long); `validation` picks the returned theta.
+    pub fn run(
+        source: &mut dyn RolloutSource,
+        params: &CemParams,
+        theta0: &Theta,
+        episodes_per_iter: &[Vec<Episode>],
+        validation: &[Episode],
+        progress: Progress,
+    ) -> Result<CemResult, FqiError> {
+        params.validate()?;
+        let n_cl = source.n_cl();
+        theta0.validate(n_cl)?;
+        if episodes_per_iter.len() < params.iterations {
+            return Err(FqiError::Shape {
+                what: "CEM: episode lists (one per iteration)",
+                expected: params.iterations,
+                found: episodes_per_iter.len(),
+            });
+        }
+        if let Some(bad) = episodes_per_iter[..params.iterations]
+            .iter()
+            .find(|e| e.len() != params.rollouts_per_candidate)
+        {
+            return Err(FqiError::Shape {
+                what: "CEM: episodes per candidate",
+                expected: params.rollouts_per_candidate,
+                found: bad.len(),
+            });
+        }
+        let dim = params.dim(n_cl);
+        let pop = params.population(n_cl);
+        let n_elite = params.n_elite(n_cl).min(pop);
+        let bar = progress.bar((params.iterations * pop) as u64, "CEM candidates");
+        let mut rng = ChaCha8Rng::seed_from_u64(params.seed);
+        let policy = |theta: Theta| PolicySpec::Servo {
+            theta,
+            mode: params.mode,
+        };
+        let mut mean = params.params_of(theta0);
+        let mut std = mean.clone();
+        let mut history = Vec::with_capacity(params.iterations + 1);
+        let mut candidates = vec![vec![0.0; dim]; pop];
+        let mut scores = vec![0.0; pop];
+        let mut scoring_rollouts = 0;
+        for (i, episodes) in episodes_per_iter
+            .iter()
+            .take(params.iterations)
+            .enumerate()
+        {
+            let theta = params.theta_of(&mean, n_cl)?;
+            let validation_stats = evaluate(source, &policy(theta.clone()), validation)?;
+            let noise_seed = params.noise_seed.wrapping_add(i as u64);
+            for (cand, score) in candidates.iter_mut().zip(scores.iter_mut()) {
+                for (x, (&m, &s)) in cand.iter_mut().zip(mean.iter().zip(&std)) {
+                    *x = truncated_normal_nonneg(m, s, &mut rng);
+                }
+                let rollouts = source.rollouts(
+                    &policy(params.theta_of(cand, n_cl)?),
+                    params.noise_std,
+                    noise_seed,
+                    episodes,
+                    false,
+                )?;
+                scoring_rollouts += rollouts.len();
+                *score = rollouts.iter().map(|r| r.total_cost).sum::<f64>() / rollouts.len().max(1) as f64;
+                bar.inc(1);
+            }
+            check_finite("CEM: candidate scores", &scores)?;
+            let mut order: Vec<usize> = (0..pop).collect();
+            order.sort_by(|&a, &b| scores[a].total_cmp(&scores[b]));
+            let elites = &order[..n_elite];
+            for j in 0..dim {
+                let m = elites.iter().map(|&e| candidates[e][j]).sum::<f64>() / n_elite as f64;
+                let v = elites
+                    .iter()
+                    .map(|&e| (candidates[e][j] - m).powi(2))
+                    .sum::<f64>()
+                    / n_elite as f64;
+                mean[j] = m;
+                std[j] = v.sqrt();
+            }
+            tracing::info!(iteration = i, validation_cost = validation_stats.mean, elite_cost = scores[order[0]], "CEM");
+            history.push(CemIterationRecord {
+                iteration: i,
+                theta,
+                validation: validation_stats,
+                std: std.clone(),
+                population_mean_cost: Some(scores.iter().sum::<f64>() / pop as f64),
+                elite_mean_cost: Some(elites.iter().map(|&e| scores[e]).sum::<f64>() / n_elite as f64),
+                best_candidate_cost: Some(scores[order[0]]),
+            });
+        }
+        bar.finish_and_clear();
+        let theta = params.theta_of(&mean, n_cl)?;
+        let final_stats = evaluate(source, &policy(theta.clone()), validation)?;
+        history.push(CemIterationRecord {
+            iteration: params.iterations,
+            theta,
+            validation: final_stats,
+            std,
+            population_mean_cost: None,
+            elite_mean_cost: None,
+            best_candidate_cost: None,
+        });
+        let best_index = history
+            .iter()
+            .enumerate()
+            .min_by(|a, b| a.1.validation.mean.total_cmp(&b.1.validation.mean))
+            .map(|(i, _)| i)
+            .unwrap_or(0);
+        Ok(CemResult {
+            best_theta: history[best_index].theta.clone(),
+            best_validation_cost: history[best_index].validation.mean,
+            best_index,
+            history,
+            scoring_rollouts,
+        })
+    }
+
+    /// [`Cem::run`] on the project's fixed seeds ([`Seeds::cem_schedule`], [`Seeds::validation`]).
+    pub fn run_protocol(
+        source: &mut dyn RolloutSource,
+        params: &CemParams,
+        theta0: &Theta,
+        progress: Progress,
+    ) -> Result<CemResult, FqiError> {
+        let eps = Seeds::cem_schedule(params.iterations, params.rollouts_per_candidate)?;
+        Self::run(source, params, theta0, &eps, &Seeds::validation(), progress)
+    }
+}

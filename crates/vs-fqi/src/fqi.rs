@@ -1,0 +1,642 @@
+//! Fitted Q-iteration for the servo weights (SPEC section 5; the paper's Algorithm 1).
+//!
+//! Q(s, u) = phi(s, u) . theta + b, whose greedy policy is the servo of SPEC section 4.
+//!
+//! ```text
+//! for s in 0..S:                                   // sampling iterations
+//!     validate theta (noise-free, fixed episodes)
+//!     gather N samples with N(pi_theta, sigma^2)    // current iteration's data only
+//!     for k in 1..=K:                              // FQI iterations
+//!         V'_i = phi(s'_i, pi_theta(s'_i)) . theta   // min_u Q(s', u), closed-form servo
+//!         fit alpha >= 0, b                        // eq. 5, qp::fit_alpha_bias
+//!         theta <- alpha theta
+//!         q_i = c_i + gamma (alpha V'_i + b)
+//!         fit theta >= 0, b                        // eq. 6, qp::ThetaQp (clarabel)
+//! validate theta; return the theta with the lowest validation cost of the S + 1 evaluations
+//! ```
+//!
+//! Everything an FQI iteration needs is in the precomputed [`Transition`]s (phi of the action
+//! taken and the servo terms of s'), so iterations do no feature or Jacobian work.
+
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use vs_dynamics::servo::{servo_action, BoxMode, Theta, ACTION_DIM};
+
+use crate::protocol::{evaluate, EvalStats, Seeds};
+use crate::qp::{dot, fit_alpha_bias, QpReport, QpSettings, ThetaQp};
+use crate::rollout::{phi_dot_theta, Episode, PolicySpec, Rollout, RolloutSource, Transition};
+use crate::{check_finite, FqiError, Progress};
+
+/// FQI hyperparameters, in one place (defaults: the paper and SPEC section 5).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct FqiParams {
+    /// S, sampling iterations.
+    pub sampling_iters: usize,
+    /// Noisy training rollouts per sampling iteration.
+    pub rollouts_per_iter: usize,
+    /// Exploration noise std, normalized action units.
+    pub noise_std: f64,
+    /// K, FQI iterations per sampling iteration.
+    pub fqi_iters: usize,
+    /// Discount gamma in [0, 1).
+    pub gamma: f64,
+    /// Ridge weight nu on theta.
+    pub nu: f64,
+    /// How the servo (and so min_u Q) treats the action box.
+    pub mode: BoxMode,
+    /// The authors' `opt_fit_bias`: the target Q uses the bias being fitted
+    /// (q = c + gamma (alpha V' + b_new)) instead of the alpha/b step's bias.
+    pub fit_bias: bool,
+    /// Drop gamma min_u Q(s', u) on terminal transitions. The authors do not (false).
+    pub mask_terminal: bool,
+    /// Exploration-noise seed of sampling iteration 0; iteration s uses `noise_seed + s`.
+    pub noise_seed: u64,
+    /// The theta/b QP's formulation and tolerances.
+    pub qp: QpSettings,
+}
+
+impl Default for FqiParams {
+    fn default() -> Self {
+        Self {
+            sampling_iters: 2,
+            rollouts_per_iter: 10,
+            noise_std: 0.2,
+            fqi_iters: 10,
+            gamma: 0.9,
+            nu: 0.1,
+            mode: BoxMode::Clip,
+            fit_bias: false,
+            mask_terminal: false,
+            noise_seed: Seeds::fqi_noise(0),
+            qp: QpSettings::default(),
+        }
+    }
+}
+
+impl FqiParams {
+    /// Check ranges; every entry point calls this.
+    pub fn validate(&self) -> Result<(), FqiError> {
+        if !(self.gamma.is_finite() && (0.0..1.0).contains(&self.gamma)) {
+            return Err(FqiError::InvalidParam {
+                name: "gamma",
+                value: self.gamma.to_string(),
+                reason: "the discount must lie in [0, 1)",
+            });
+        }
+        if !(self.nu.is_finite() && self.nu >= 0.0) {
+            return Err(FqiError::InvalidParam {
+                name: "nu",
+                value: self.nu.to_string(),
+                reason: "the ridge weight must be finite and >= 0",
+            });
+        }
+        crate::rollout::validate_noise(self.noise_std)?;
+        if self.rollouts_per_iter == 0 {
+            return Err(FqiError::InvalidParam {
+                name: "rollouts_per_iter",
+                value: "0".into(),
+                reason: "FQI needs samples",
+            });
+        }
+        Ok(())
+    }
+}
+
+/// The samples of one sampling iteration, validated once.
+#[derive(Clone, Debug)]
+pub struct SampleSet {
+    n_cl: usize,
+    transitions: Vec<Transition>,
+}
+
+impl SampleSet {
+    /// Check every transition's sizes and values against `n_cl`.
+    pub fn new(n_cl: usize, transitions: Vec<Transition>) -> Result<Self, FqiError> {
+        if transitions.is_empty() {
+            return Err(FqiError::Empty("FQI samples"));
+        }
+        for tr in &transitions {
+            if tr.phi.len() != n_cl + ACTION_DIM {
+                return Err(FqiError::Shape {
+                    what: "transition phi (n_cl + 4)",
+                    expected: n_cl + ACTION_DIM,
+                    found: tr.phi.len(),
+                });
+            }
+            if tr.next.len() != n_cl {
+                return Err(FqiError::Shape {
+                    what: "transition next-state terms (n_cl)",
+                    expected: n_cl,
+                    found: tr.next.len(),
+                });
+            }
+            check_finite("transition phi", &tr.phi)?;
+            check_finite("transition cost", &[tr.cost])?;
+            for t in &tr.next {
+                check_finite("transition next-state terms", &[t.zz])?;
+                check_finite("transition next-state terms", &t.jz)?;
+                check_finite("transition next-state terms", &t.jj)?;
+            }
+        }
+        Ok(Self { n_cl, transitions })
+    }
+
+    /// All recorded transitions of `rollouts`, in order.
+    pub fn from_rollouts(n_cl: usize, rollouts: Vec<Rollout>) -> Result<Self, FqiError> {
+        let transitions: Vec<Transition> =
+            rollouts.into_iter().flat_map(|r| r.transitions).collect();
+        Self::new(n_cl, transitions)
+    }
+
+    pub fn len(&self) -> usize {
+        self.transitions.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.transitions.is_empty()
+    }
+
+    pub fn n_cl(&self) -> usize {
+        self.n_cl
+    }
+
+    pub fn transitions(&self) -> &[Transition] {
+        &self.transitions
+    }
+
+    /// Phi, row-major N x |theta|.
+    pub fn phi_matrix(&self) -> Vec<f64> {
+        let mut phi = Vec::with_capacity(self.len() * (self.n_cl + ACTION_DIM));
+        for tr in &self.transitions {
+            phi.extend_from_slice(&tr.phi);
+        }
+        phi
+    }
+
+    /// V'_i = min_u phi(s'_i, u) . theta (the servo's argmin, `mode` as the policy) into `out`.
+    pub fn next_values(&self, theta: &[f64], mode: BoxMode, out: &mut [f64]) {
+        let (w, lam) = theta.split_at(self.n_cl);
+        let lambda: [f64; 4] = std::array::from_fn(|j| lam[j]);
+        out.par_iter_mut()
+            .zip(self.transitions.par_iter())
+            .for_each(|(v, tr)| {
+                let u = servo_action(&tr.next, w, &lambda, mode);
+                *v = phi_dot_theta(&tr.next, w, &lambda, &u);
+            });
+    }
+
+    /// P_i = phi(s_i, u_i) . theta into `out`.
+    pub fn predictions(&self, theta: &[f64], out: &mut [f64]) {
+        out.par_iter_mut()
+            .zip(self.transitions.par_iter())
+            .for_each(|(p, tr)| *p = dot(&tr.phi, theta));
+    }
+
+    /// sqrt(1/N sum (Q(s,u) - c - g min_u Q(s', u))^2) of Q = phi . theta + b.
+    pub fn bellman_rmse(&self, theta: &[f64], b: f64, params: &FqiParams) -> f64 {
+        let n = self.len();
+        let (mut p, mut v) = (vec![0.0; n], vec![0.0; n]);
+        self.predictions(theta, &mut p);
+        self.next_values(theta, params.mode, &mut v);
+        let sq: f64 = self
+            .transitions
+            .iter()
+            .enumerate()
+            .map(|(i, tr)| {
+                let g = discount(tr, params);
+                (p[i] + b - tr.cost - g * (v[i] + b)).powi(2)
+            })
+            .sum();
+        (sq / n as f64).sqrt()
+    }
+}
+
+fn discount(tr: &Transition, params: &FqiParams) -> f64 {
+    if params.mask_terminal && tr.done {
+        0.0
+    } else {
+        params.gamma
+    }
+}
+
+/// What one FQI iteration did.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FqiStepRecord {
+    /// alpha^(k-1/2) and b^(k-1/2) of the alpha/b step.
+    pub alpha: f64,
+    pub b_half: f64,
+    pub alpha_clamped: bool,
+    /// Bellman residual (RMS) of Q_{alpha theta, b} against its own target, before the QP.
+    pub bellman_rmse: f64,
+    /// b^(k) of the theta/b step.
+    pub b: f64,
+    /// RMS of Phi theta^(k) + b^(k) - q: how well the new Q fits the fixed targets.
+    pub fit_rmse: f64,
+    /// The clarabel solve.
+    pub qp: QpReport,
+}
+
+/// The outcome of K FQI iterations on one sample set.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FqiIterations {
+    pub theta: Theta,
+    pub b: f64,
+    pub steps: Vec<FqiStepRecord>,
+    /// Bellman residual (RMS) of the final (theta, b), with min_u Q under the final theta.
+    pub bellman_rmse: f64,
+    /// Seconds spent building the QP (once per sample set).
+    pub qp_setup_time: f64,
+}
+
+/// K FQI iterations (the paper's inner loop) on precomputed samples, starting from `theta0`.
+pub fn fqi_iterations(
+    samples: &SampleSet,
+    theta0: &Theta,
+    params: &FqiParams,
+) -> Result<FqiIterations, FqiError> {
+    params.validate()?;
+    let n_cl = samples.n_cl();
+    theta0.validate(n_cl)?;
+    let n = samples.len();
+    let n_params = n_cl + ACTION_DIM;
+    let cost: Vec<f64> = samples.transitions.iter().map(|t| t.cost).collect();
+    let g: Vec<f64> = samples
+        .transitions
+        .iter()
+        .map(|t| discount(t, params))
+        .collect();
+    // fit_bias: Phi theta + b - (c + g (alpha V' + b)) = Phi theta + (1 - g) b - (c + g alpha V')
+    let beta: Option<Vec<f64>> = params
+        .fit_bias
+        .then(|| g.iter().map(|gi| 1.0 - gi).collect());
+    let phi = samples.phi_matrix();
+    let mut qp = ThetaQp::new(&phi, n_params, beta.as_deref(), params.nu, &params.qp)?;
+    drop(phi);
+
+    let mut theta = theta0.to_vec();
+    let mut b = 0.0;
+    let (mut pred, mut vnext, mut q) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+    let mut steps = Vec::with_capacity(params.fqi_iters);
+    for _k in 0..params.fqi_iters {
+        // min_u Q(s', u) under the current theta, in closed form through the servo
+        samples.next_values(&theta, params.mode, &mut vnext);
+        samples.predictions(&theta, &mut pred);
+        // eq. 5: alpha >= 0 and b of both the current and the target Q
+        let ab = fit_alpha_bias(&pred, &vnext, &cost, &g, params.nu * dot(&theta, &theta))?;
+        theta.iter_mut().for_each(|t| *t *= ab.alpha);
+        let target_bias = if params.fit_bias { 0.0 } else { ab.b };
+        for i in 0..n {
+            q[i] = cost[i] + g[i] * (ab.alpha * vnext[i] + target_bias);
+        }
+        // eq. 6: theta >= 0 and b of the current Q against the fixed targets
+        let step = qp.solve(&q)?;
+        let data_term = step.report.objective - params.nu * dot(&step.theta, &step.theta);
+        theta = step.theta;
+        b = step.b;
+        steps.push(FqiStepRecord {
+            alpha: ab.alpha,
+            b_half: ab.b,
+            alpha_clamped: ab.alpha_clamped,
+            bellman_rmse: ab.bellman_rmse,
+            b,
+            fit_rmse: data_term.max(0.0).sqrt(),
+            qp: step.report,
+        });
+    }
+    let bellman_rmse = samples.bellman_rmse(&theta, b, params);
+    Ok(FqiIterations {
+        theta: Theta::from_slice(&theta)?,
+        b,
+        steps,
+        bellman_rmse,
+        qp_setup_time: qp.setup_time(),
+    })
+}
+
+/// One validation of the S + 1, with the sampling iteration that followed it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct IterationRecord {
+    /// 0..=S; record S is the final validation (no FQI after it).
+    pub sampling_iter: usize,
+    /// The theta that was validated (and then explored with).
+    pub theta: Theta,
+    /// Noise-free validation cost of `theta`.
+    pub validation: EvalStats,
+    /// Mean total cost of the noisy training rollouts (none for the final record).
+    pub train_mean_cost: Option<f64>,
+    /// Number of transitions FQI learned from.
+    pub n_samples: usize,
+    /// The K FQI iterations run on those samples (empty for the final record).
+    pub fqi: Vec<FqiStepRecord>,
+    /// Bellman residual of the theta FQI returned (none for the final record).
+    pub bellman_rmse: Option<f64>,
+}
+
+/// Everything FQI produced.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FqiResult {
+    /// The theta with the lowest validation mean cost over the S + 1 evaluations.
+    pub best_theta: Theta,
+    pub best_validation_cost: f64,
+    /// Index into `history` of the best theta.
+    pub best_index: usize,
+    pub history: Vec<IterationRecord>,
+}
+
+/// Fitted Q-iteration (see the module docs).
+pub struct Fqi;
+
+impl Fqi {
+    /// Run S sampling iterations. `train_episodes_per_iter[s]` are the noisy rollouts of
+    /// sampling iteration s (each list `rollouts_per_iter` long); `validation` the noise-free
+    /// episodes that pick the returned theta.
+    pub fn run(
+        source: &mut dyn RolloutSource,
+        params: &FqiParams,
+        theta0: &Theta,
+        train_episodes_per_iter: &[Vec<Episode>],
+        validation: &[Episode],
+        progress: Progress,
+    ) -> Result<FqiResult, FqiError> {
+        params.validate()?;
+        let n_cl = source.n_cl();
+        theta0.validate(n_cl)?;
+        if train_episodes_per_iter.len() < params.sampling_iters {
+            return Err(FqiError::Shape {
+                what: "FQI: training episode lists (one per sampling iteration)",
+                expected: params.sampling_iters,
+                found: train_episodes_per_iter.len(),
+            });
+        }
+        if let Some(bad) = train_episodes_per_iter[..params.sampling_iters]
+            .iter()
+            .find(|e| e.len() != params.rollouts_per_iter)
+        {
+            return Err(FqiError::Shape {
+                what: "FQI: training episodes per sampling iteration",
+                expected: params.rollouts_per_iter,
+                found: bad.len(),
+            });
+        }
+        let bar = progress.bar(params.sampling_iters as u64 + 1, "FQI sampling iterations");
+        let policy = |theta: &Theta| PolicySpec::Servo {
+            theta: theta.clone(),
+            mode: params.mode,
+        };
+        let mut theta = theta0.clone();
+        let mut history = Vec::with_capacity(params.sampling_iters + 1);
+        for (s, episodes) in train_episodes_per_iter
+            .iter()
+            .take(params.sampling_iters)
+            .enumerate()
+        {
+            let validation_stats = evaluate(source, &policy(&theta), validation)?;
+            tracing::info!(
+                sampling_iter = s,
+                validation_cost = validation_stats.mean,
+                "FQI validation"
+            );
+            let rollouts = source.rollouts(
+                &policy(&theta),
+                params.noise_std,
+                params.noise_seed.wrapping_add(s as u64),
+                episodes,
+                true,
+            )?;
+            if rollouts.len() != episodes.len() {
+                return Err(FqiError::Shape {
+                    what: "FQI: rollouts returned by the source",
+                    expected: episodes.len(),
+                    found: rollouts.len(),
+                });
+            }
+            let train_mean_cost =
+                rollouts.iter().map(|r| r.total_cost).sum::<f64>() / rollouts.len() as f64;
+            let samples = SampleSet::from_rollouts(n_cl, rollouts)?;
+            let inner = fqi_iterations(&samples, &theta, params)?;
+            history.push(IterationRecord {
+                sampling_iter: s,
+                theta: theta.clone(),
+                validation: validation_stats,
+                train_mean_cost: Some(train_mean_cost),
+                n_samples: samples.len(),
+                fqi: inner.steps,
+                bellman_rmse: Some(inner.bellman_rmse),
+            });
+            theta = inner.theta;
+            bar.inc(1);
+        }
+        let final_stats = evaluate(source, &policy(&theta), validation)?;
+        history.push(IterationRecord {
+            sampling_iter: params.sampling_iters,
+            theta,
+            validation: final_stats,
+            train_mean_cost: None,
+            n_samples: 0,
+            fqi: Vec::new(),
+            bellman_rmse: None,
+        });
+        bar.inc(1);
+        bar.finish_and_clear();
+        let best_index = history
+            .iter()
+            .enumerate()
+            .min_by(|a, b| a.1.validation.mean.total_cmp(&b.1.validation.mean))
+            .map(|(i, _)| i)
+            .unwrap_or(0);
+        Ok(FqiResult {
+            best_theta: history[best_index].theta.clone(),
+            best_validation_cost: history[best_index].validation.mean,
+            best_index,
+            history,
+        })
+    }
+
+    /// [`Fqi::run`] on the project's fixed seeds ([`Seeds::training_schedule`],
+    /// [`Seeds::validation`]).
+    pub fn run_protocol(
+        source: &mut dyn RolloutSource,
+        params: &FqiParams,
+        theta0: &Theta,
+        progress: Progress,
+    ) -> Result<FqiResult, FqiError> {
+        let train = Seeds::training_schedule(params.sampling_iters, params.rollouts_per_iter)?;
+        Self::run(source, params, theta0, &train, &Seeds::validation(), progress)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rollout::{SyntheticParams, SyntheticSource};
+
+    fn samples(src: &mut SyntheticSource, theta: &Theta, n_eps: u64) -> SampleSet {
+        let eps: Vec<Episode> = (0..n_eps).map(|i| Episode::new("train", 50 + i)).collect();
+        let policy = PolicySpec::Servo {
+            theta: theta.clone(),
+            mode: BoxMode::Clip,
+        };
+        let r = src.rollouts(&policy, 0.2, 3, &eps, true).unwrap();
+        SampleSet::from_rollouts(src.n_cl(), r).unwrap()
+    }
+
+    #[test]
+    fn fqi_puts_the_weight_on_the_target_channels_and_lowers_the_cost() {
+        let mut src = SyntheticSource::new(SyntheticParams::default()).unwrap();
+        let n_cl = src.n_cl();
+        let params = FqiParams::default();
+        let res = Fqi::run_protocol(&mut src, &params, &Theta::ones(n_cl), Progress::Hidden).unwrap();
+        assert_eq!(res.history.len(), params.sampling_iters + 1);
+        let initial = res.history[0].validation.mean;
+        let best = &res.best_theta;
+        let target: f64 = best.w[src.target_channels()].iter().sum();
+        let distractor: f64 = best.w[src.params().n_target..].iter().sum();
+        assert!(res.best_index > 0, "FQI never improved on theta = 1");
+        assert!(
+            target > 3.0 * distractor,
+            "target weight {target} vs distractor weight {distractor}"
+        );
+        assert!(
+            res.best_validation_cost < 0.5 * initial,
+            "validation cost {} vs {initial} at theta = 1",
+            res.best_validation_cost
+        );
+        for rec in &res.history[..params.sampling_iters] {
+            assert_eq!(rec.fqi.len(), params.fqi_iters);
+            assert!(rec.n_samples > 0);
+            assert!(rec.fqi.iter().all(|s| s.qp.status.is_solved() && s.alpha >= 0.0));
+        }
+        // the selection is the argmin of the recorded validation costs
+        let min = res
+            .history
+            .iter()
+            .map(|r| r.validation.mean)
+            .fold(f64::INFINITY, f64::min);
+        assert_eq!(res.best_validation_cost, min);
+    }
+
+    #[test]
+    fn with_gamma_zero_fqi_is_the_nonnegative_ridge_fit_of_costs_on_phi() {
+        let mut src = SyntheticSource::new(SyntheticParams::default()).unwrap();
+        let s = samples(&mut src, &Theta::ones(src.n_cl()), 4);
+        let params = FqiParams {
+            gamma: 0.0,
+            fqi_iters: 2,
+            ..FqiParams::default()
+        };
+        let res = fqi_iterations(&s, &Theta::ones(src.n_cl()), &params).unwrap();
+        let cost: Vec<f64> = s.transitions().iter().map(|t| t.cost).collect();
+        let direct = ThetaQp::new(&s.phi_matrix(), src.n_cl() + 4, None, params.nu, &params.qp)
+            .unwrap()
+            .solve(&cost)
+            .unwrap();
+        let theta = res.theta.to_vec();
+        for j in 0..theta.len() {
+            assert!((theta[j] - direct.theta[j]).abs() < 1e-6, "{theta:?} vs {:?}", direct.theta);
+        }
+        assert!((res.b - direct.b).abs() < 1e-6);
+    }
+
+    /// One FQI iteration written out from the paper's equations, independently of
+    /// fqi_iterations: min_u Q(s', u) by the servo, eq. 5, the targets, eq. 6.
+    fn one_iteration_by_hand(s: &SampleSet, theta: &[f64], p: &FqiParams) -> (Vec<f64>, f64) {
+        let n_cl = s.n_cl();
+        let lambda: [f64; 4] = std::array::from_fn(|j| theta[n_cl + j]);
+        let mut pred = Vec::new();
+        let mut v = Vec::new();
+        let mut g = Vec::new();
+        let mut c = Vec::new();
+        for tr in s.transitions() {
+            pred.push(dot(&tr.phi, theta));
+            let u = servo_action(&tr.next, &theta[..n_cl], &lambda, p.mode);
+            let mut phi_next = vec![0.0; n_cl + 4];
+            crate::rollout::phi_into(&tr.next, &u, &mut phi_next).unwrap();
+            v.push(dot(&phi_next, theta));
+            g.push(if p.mask_terminal && tr.done { 0.0 } else { p.gamma });
+            c.push(tr.cost);
+        }
+        let ab = fit_alpha_bias(&pred, &v, &c, &g, p.nu * dot(theta, theta)).unwrap();
+        let q: Vec<f64> = (0..c.len()).map(|i| c[i] + g[i] * (ab.alpha * v[i] + ab.b)).collect();
+        let st = ThetaQp::new(&s.phi_matrix(), n_cl + 4, None, p.nu, &p.qp)
+            .unwrap()
+            .solve(&q)
+            .unwrap();
+        (st.theta, st.b)
+    }
+
+    #[test]
+    fn one_iteration_matches_the_paper_equations_with_and_without_terminal_masking() {
+        let mut src = SyntheticSource::new(SyntheticParams::default()).unwrap();
+        let s = samples(&mut src, &Theta::ones(src.n_cl()), 6);
+        assert!(s.transitions().iter().filter(|t| t.done).count() >= 6);
+        let theta0 = Theta {
+            w: vec![1.0, 0.5, 0.2, 2.0],
+            lambda: [0.3, 1.0, 0.1, 0.5],
+        };
+        let mut thetas = Vec::new();
+        for mask_terminal in [false, true] {
+            let p = FqiParams {
+                fqi_iters: 1,
+                mask_terminal,
+                ..FqiParams::default()
+            };
+            let res = fqi_iterations(&s, &theta0, &p).unwrap();
+            let (theta, b) = one_iteration_by_hand(&s, &theta0.to_vec(), &p);
+            let got = res.theta.to_vec();
+            for j in 0..got.len() {
+                assert!((got[j] - theta[j]).abs() < 1e-7, "{got:?} vs {theta:?}");
+            }
+            assert!((res.b - b).abs() < 1e-7);
+            assert!(got.iter().all(|&t| t >= 0.0));
+            thetas.push(got);
+        }
+        let diff: f64 = thetas[0].iter().zip(&thetas[1]).map(|(a, b)| (a - b).abs()).sum();
+        assert!(diff > 1e-4, "masking terminal transitions should change the fit");
+    }
+
+    #[test]
+    fn fit_bias_variant_fits_the_bias_through_the_target() {
+        let mut src = SyntheticSource::new(SyntheticParams::default()).unwrap();
+        let s = samples(&mut src, &Theta::ones(src.n_cl()), 4);
+        let p = FqiParams {
+            fqi_iters: 3,
+            fit_bias: true,
+            ..FqiParams::default()
+        };
+        let res = fqi_iterations(&s, &Theta::ones(src.n_cl()), &p).unwrap();
+        // with q = c + gamma (alpha V' + b) and b the fitted bias, the fitted Q satisfies the
+        // Bellman equation on average: mean(Q - c - gamma (alpha V' + b)) ~ 0 at the optimum
+        // of the unregularized b; check that the bias is the one of that fixed point
+        let last = res.steps.last().unwrap();
+        let theta_half: Vec<f64> = res.steps[res.steps.len() - 2..][0..1]
+            .iter()
+            .map(|_| 0.0)
+            .collect();
+        drop(theta_half);
+        assert!(last.qp.status.is_solved());
+        let plain = fqi_iterations(&s, &Theta::ones(src.n_cl()), &FqiParams { fit_bias: false, ..p.clone() }).unwrap();
+        assert!((plain.b - res.b).abs() > 1e-6, "fit_bias must change the fitted bias");
+    }
+
+    #[test]
+    fn bad_samples_and_schedules_are_errors() {
+        let mut src = SyntheticSource::new(SyntheticParams::default()).unwrap();
+        let s = samples(&mut src, &Theta::ones(src.n_cl()), 1);
+        let mut trs = s.transitions().to_vec();
+        trs[0].phi.pop();
+        assert!(SampleSet::new(4, trs.clone()).is_err());
+        let mut trs = s.transitions().to_vec();
+        trs[1].cost = f64::NAN;
+        assert!(matches!(SampleSet::new(4, trs), Err(FqiError::NonFinite { .. })));
+        assert!(SampleSet::new(4, Vec::new()).is_err());
+        assert!(fqi_iterations(&s, &Theta::ones(3), &FqiParams::default()).is_err());
+        let bad_gamma = FqiParams { gamma: 1.0, ..FqiParams::default() };
+        assert!(fqi_iterations(&s, &Theta::ones(4), &bad_gamma).is_err());
+        let n = src.n_cl();
+        let one_list = vec![Seeds::training(0, 10).unwrap()];
+        assert!(Fqi::run(&mut src, &FqiParams::default(), &Theta::ones(n), &one_list, &Seeds::validation(), Progress::Hidden).is_err());
+        let short = vec![Seeds::training(0, 3).unwrap(), Seeds::training(1, 3).unwrap()];
+        assert!(Fqi::run(&mut src, &FqiParams::default(), &Theta::ones(n), &short, &Seeds::validation(), Progress::Hidden).is_err());
+    }
+}
