@@ -20,8 +20,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use vs_dynamics::{
-    BilinearDynamics, BoxMode, ChannelTerms, FeatureMaps, FeaturePyramid, NormalEquations, Parallelism, Theta,
-    Variant,
+    BilinearDynamics, BoxMode, ChannelTerms, FeatureMaps, FeaturePyramid, NormalEquations,
+    Parallelism, Theta, Variant,
 };
 
 const SIZES: [(usize, usize); 3] = [(32, 32), (16, 16), (8, 8)];
@@ -35,13 +35,22 @@ struct Case {
 }
 
 fn pyramid(rng: &mut ChaCha8Rng, c: usize) -> FeaturePyramid {
-    let base = FeatureMaps::new(c, 32, 32, (0..c * 1024).map(|_| rng.random_range(-2.0f32..2.0)).collect()).unwrap();
+    let base = FeatureMaps::new(
+        c,
+        32,
+        32,
+        (0..c * 1024)
+            .map(|_| rng.random_range(-2.0f32..2.0))
+            .collect(),
+    )
+    .unwrap();
     FeaturePyramid::from_standardized(base, 3).unwrap()
 }
 
 fn case(channels: usize, seed: u64) -> Case {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut model = BilinearDynamics::glorot(channels, &SIZES, Variant::LocallyConnected, 5, &mut rng).unwrap();
+    let mut model =
+        BilinearDynamics::glorot(channels, &SIZES, Variant::LocallyConnected, 5, &mut rng).unwrap();
     for l in &mut model.levels {
         for b in &mut l.b {
             *b = rng.random_range(-0.1..0.1);
@@ -49,11 +58,19 @@ fn case(channels: usize, seed: u64) -> Case {
     }
     let (y, y_star) = (pyramid(&mut rng, channels), pyramid(&mut rng, channels));
     let n = model.n_cl();
-    Case { model, y, y_star, theta: Theta::ones(n), terms: vec![ChannelTerms::default(); n] }
+    Case {
+        model,
+        y,
+        y_star,
+        theta: Theta::ones(n),
+        terms: vec![ChannelTerms::default(); n],
+    }
 }
 
 fn step(c: &mut Case, p: Parallelism) -> [f64; 4] {
-    c.model.servo_terms_with(&c.y, &c.y_star, &mut c.terms, p).unwrap();
+    c.model
+        .servo_terms_with(&c.y, &c.y_star, &mut c.terms, p)
+        .unwrap();
     NormalEquations::accumulate(&c.terms, &c.theta.w, &c.theta.lambda).solve(BoxMode::Clip)
 }
 
@@ -86,7 +103,10 @@ fn lane_sum(c: &[f32]) -> f32 {
 
 /// Best-of-`passes` read bandwidth (bytes/s) summing `bytes` of f32 on rayon's pool.
 fn bandwidth(bytes: usize, passes: usize) -> f64 {
-    let v: Vec<f32> = (0..bytes / 4).into_par_iter().map(|i| (i % 7) as f32).collect();
+    let v: Vec<f32> = (0..bytes / 4)
+        .into_par_iter()
+        .map(|i| (i % 7) as f32)
+        .collect();
     let (best, _) = time(passes, || {
         let s: f32 = v.par_chunks(1 << 16).map(lane_sum).sum();
         black_box(s);
@@ -95,13 +115,24 @@ fn bandwidth(bytes: usize, passes: usize) -> f64 {
 }
 
 fn report() {
-    println!("servo bench: {} rayon threads", rayon::current_num_threads());
+    println!(
+        "servo bench: {} rayon threads",
+        rayon::current_num_threads()
+    );
     let mut pix = case(3, 1);
-    for (name, p) in [("auto", Parallelism::Auto), ("sequential", Parallelism::Sequential), ("parallel", Parallelism::Parallel)] {
+    for (name, p) in [
+        ("auto", Parallelism::Auto),
+        ("sequential", Parallelism::Sequential),
+        ("parallel", Parallelism::Parallel),
+    ] {
         let (best, med) = time(2000, || {
             black_box(step(&mut pix, p));
         });
-        println!("pixel LC step ({name}): best {:.1} us, median {:.1} us (goal <= 100 us)", best * 1e6, med * 1e6);
+        println!(
+            "pixel LC step ({name}): best {:.1} us, median {:.1} us (goal <= 100 us)",
+            best * 1e6,
+            med * 1e6
+        );
     }
     let mut deep = case(512, 2);
     let wbytes = deep.model.param_bytes();
@@ -131,10 +162,14 @@ fn report() {
 fn benches(c: &mut Criterion) {
     let mut pix = case(3, 1);
     let mut g = c.benchmark_group("servo_step");
-    g.bench_function("pixel_lc_3ch", |b| b.iter(|| black_box(step(&mut pix, Parallelism::Auto))));
+    g.bench_function("pixel_lc_3ch", |b| {
+        b.iter(|| black_box(step(&mut pix, Parallelism::Auto)))
+    });
     let mut deep = case(512, 2);
     g.sample_size(10).measurement_time(Duration::from_secs(5));
-    g.bench_function("deep_lc_512ch", |b| b.iter(|| black_box(step(&mut deep, Parallelism::Auto))));
+    g.bench_function("deep_lc_512ch", |b| {
+        b.iter(|| black_box(step(&mut deep, Parallelism::Auto)))
+    });
     g.finish();
 }
 

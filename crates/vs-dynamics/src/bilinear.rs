@@ -62,7 +62,10 @@ impl Variant {
         match s {
             "locally_connected" => Ok(Variant::LocallyConnected),
             "fully_connected" => Ok(Variant::FullyConnected),
-            _ => Err(invalid("model variant", format!("`{s}` (expected locally_connected or fully_connected)"))),
+            _ => Err(invalid(
+                "model variant",
+                format!("`{s}` (expected locally_connected or fully_connected)"),
+            )),
         }
     }
 }
@@ -153,7 +156,12 @@ impl BilinearDynamics {
     /// A model with all weights and biases zero (it predicts y' = y).
     /// `sizes` are (H, W) per level, finest first; `n_f` is ignored (stored as 0) for
     /// fully connected models and must be odd for locally connected ones.
-    pub fn zeros(channels: usize, sizes: &[(usize, usize)], variant: Variant, n_f: usize) -> Result<Self> {
+    pub fn zeros(
+        channels: usize,
+        sizes: &[(usize, usize)],
+        variant: Variant,
+        n_f: usize,
+    ) -> Result<Self> {
         let n_f = match variant {
             Variant::LocallyConnected => {
                 if n_f == 0 || n_f % 2 == 0 {
@@ -171,14 +179,35 @@ impl BilinearDynamics {
         }
         let mut levels = Vec::with_capacity(sizes.len());
         for &(h, w) in sizes {
-            let g = LevelGeom { h, w, nf: n_f, variant };
-            let nw = g.w_len().checked_mul(channels).filter(|&n| n <= (1usize << 34));
-            let Some(nw) = nw else {
-                return Err(invalid("model layout", format!("level {h}x{w} with {channels} channels is too large")));
+            let g = LevelGeom {
+                h,
+                w,
+                nf: n_f,
+                variant,
             };
-            levels.push(LevelModel { height: h, width: w, w: vec![0.0; nw], b: vec![0.0; g.b_len() * channels] });
+            let nw = g
+                .w_len()
+                .checked_mul(channels)
+                .filter(|&n| n <= (1usize << 34));
+            let Some(nw) = nw else {
+                return Err(invalid(
+                    "model layout",
+                    format!("level {h}x{w} with {channels} channels is too large"),
+                ));
+            };
+            levels.push(LevelModel {
+                height: h,
+                width: w,
+                w: vec![0.0; nw],
+                b: vec![0.0; g.b_len() * channels],
+            });
         }
-        Ok(Self { variant, n_f, channels, levels })
+        Ok(Self {
+            variant,
+            n_f,
+            channels,
+            levels,
+        })
     }
 
     /// Glorot-uniform weights, zero biases (SPEC section 3). The fan of every output is its
@@ -198,7 +227,8 @@ impl BilinearDynamics {
                 Variant::FullyConnected => (lvl.height * lvl.width) as f64,
             };
             let a = (6.0 / (2.0 * fan)).sqrt() as f32;
-            let dist = Uniform::new_inclusive(-a, a).map_err(|e| invalid("glorot bound", e.to_string()))?;
+            let dist = Uniform::new_inclusive(-a, a)
+                .map_err(|e| invalid("glorot bound", e.to_string()))?;
             for v in &mut lvl.w {
                 *v = dist.sample(rng);
             }
@@ -209,7 +239,10 @@ impl BilinearDynamics {
     /// Check internal consistency (buffer lengths match the layout).
     pub fn check(&self) -> Result<()> {
         if self.variant == Variant::LocallyConnected && (self.n_f == 0 || self.n_f % 2 == 0) {
-            return Err(invalid("n_f", format!("{} (must be odd and positive)", self.n_f)));
+            return Err(invalid(
+                "n_f",
+                format!("{} (must be odd and positive)", self.n_f),
+            ));
         }
         if self.channels == 0 || self.levels.is_empty() {
             return Err(invalid("model layout", "no channels or no levels"));
@@ -217,10 +250,18 @@ impl BilinearDynamics {
         for (l, lvl) in self.levels.iter().enumerate() {
             let g = self.geom(l);
             if lvl.w.len() != g.w_len() * self.channels {
-                return Err(shape_err(format!("level {l} weight count"), g.w_len() * self.channels, lvl.w.len()));
+                return Err(shape_err(
+                    format!("level {l} weight count"),
+                    g.w_len() * self.channels,
+                    lvl.w.len(),
+                ));
             }
             if lvl.b.len() != g.b_len() * self.channels {
-                return Err(shape_err(format!("level {l} bias count"), g.b_len() * self.channels, lvl.b.len()));
+                return Err(shape_err(
+                    format!("level {l} bias count"),
+                    g.b_len() * self.channels,
+                    lvl.b.len(),
+                ));
             }
         }
         Ok(())
@@ -228,7 +269,12 @@ impl BilinearDynamics {
 
     pub(crate) fn geom(&self, l: usize) -> LevelGeom {
         let lvl = &self.levels[l];
-        LevelGeom { h: lvl.height, w: lvl.width, nf: self.n_f, variant: self.variant }
+        LevelGeom {
+            h: lvl.height,
+            w: lvl.width,
+            nf: self.n_f,
+            variant: self.variant,
+        }
     }
 
     /// Number of levels L.
@@ -248,12 +294,25 @@ impl BilinearDynamics {
 
     /// Bytes of all weights and biases (what one servo step must read).
     pub fn param_bytes(&self) -> usize {
-        self.levels.iter().map(|l| (l.w.len() + l.b.len()) * 4).sum()
+        self.levels
+            .iter()
+            .map(|l| (l.w.len() + l.b.len()) * 4)
+            .sum()
     }
 
     /// Index into `levels[l].w` of the locally connected weight of term `t`, output (row, x),
     /// neighbour offset (dy, dx) in 0..n_f (input `(row + dy - r, x + dx - r)`).
-    pub fn lc_w_index(&self, l: usize, c: usize, t: usize, row: usize, x: usize, dy: usize, dx: usize) -> usize {
+    #[allow(clippy::too_many_arguments)]
+    pub fn lc_w_index(
+        &self,
+        l: usize,
+        c: usize,
+        t: usize,
+        row: usize,
+        x: usize,
+        dy: usize,
+        dx: usize,
+    ) -> usize {
         let g = self.geom(l);
         c * g.w_len() + (((row * N_TERMS + t) * g.nf + dy) * g.nf + dx) * g.w + x
     }
@@ -363,7 +422,12 @@ impl BilinearDynamics {
     /// This is the servo's hot path: it never materialises J, reads every weight once in
     /// storage order, allocates nothing, and runs the (channel, level) pairs on rayon's pool
     /// when the model is large.
-    pub fn servo_terms(&self, y: &FeaturePyramid, y_star: &FeaturePyramid, out: &mut [ChannelTerms]) -> Result<()> {
+    pub fn servo_terms(
+        &self,
+        y: &FeaturePyramid,
+        y_star: &FeaturePyramid,
+        out: &mut [ChannelTerms],
+    ) -> Result<()> {
         self.servo_terms_with(y, y_star, out, Parallelism::Auto)
     }
 
@@ -378,7 +442,11 @@ impl BilinearDynamics {
         self.expect_input("servo features y", y)?;
         self.expect_input("servo goal y*", y_star)?;
         if out.len() != self.n_cl() {
-            return Err(shape_err("servo terms buffer (L * C)", self.n_cl(), out.len()));
+            return Err(shape_err(
+                "servo terms buffer (L * C)",
+                self.n_cl(),
+                out.len(),
+            ));
         }
         let c_n = self.channels;
         let one = |k: usize, t: &mut ChannelTerms| {
@@ -405,14 +473,24 @@ impl BilinearDynamics {
 
 /// Weights and biases of channel `c` of one level.
 #[inline]
-pub(crate) fn channel_params<'a>(g: &LevelGeom, lvl: &'a LevelModel, c: usize) -> (&'a [f32], &'a [f32]) {
+pub(crate) fn channel_params<'a>(
+    g: &LevelGeom,
+    lvl: &'a LevelModel,
+    c: usize,
+) -> (&'a [f32], &'a [f32]) {
     let (nw, nb) = (g.w_len(), g.b_len());
     (&lvl.w[c * nw..(c + 1) * nw], &lvl.b[c * nb..(c + 1) * nb])
 }
 
 /// One (channel, level) of [`BilinearDynamics::servo_terms`].
 #[inline]
-pub(crate) fn channel_terms(g: &LevelGeom, w: &[f32], b: &[f32], y: &[f32], y_star: &[f32]) -> ChannelTerms {
+pub(crate) fn channel_terms(
+    g: &LevelGeom,
+    w: &[f32],
+    b: &[f32],
+    y: &[f32],
+    y_star: &[f32],
+) -> ChannelTerms {
     if let Some(t) = crate::kernels::lc_terms(g, w, b, y, y_star) {
         return t;
     }
@@ -420,7 +498,13 @@ pub(crate) fn channel_terms(g: &LevelGeom, w: &[f32], b: &[f32], y: &[f32], y_st
 }
 
 /// The generic (any shape) version of [`channel_terms`], accumulating in f64.
-pub(crate) fn channel_terms_generic(g: &LevelGeom, w: &[f32], b: &[f32], y: &[f32], y_star: &[f32]) -> ChannelTerms {
+pub(crate) fn channel_terms_generic(
+    g: &LevelGeom,
+    w: &[f32],
+    b: &[f32],
+    y: &[f32],
+    y_star: &[f32],
+) -> ChannelTerms {
     let mut zz = 0.0f64;
     let mut jz = [0.0f64; 4];
     let mut jj = [0.0f64; 10];
@@ -443,13 +527,23 @@ pub(crate) fn channel_terms_generic(g: &LevelGeom, w: &[f32], b: &[f32], y: &[f3
         jj[sym4_index(3, 3)] += j[3] * j[3];
     });
     let inv = 1.0 / (g.h * g.w) as f64;
-    ChannelTerms { zz: zz * inv, jz: jz.map(|v| v * inv), jj: jj.map(|v| v * inv) }
+    ChannelTerms {
+        zz: zz * inv,
+        jz: jz.map(|v| v * inv),
+        jj: jj.map(|v| v * inv),
+    }
 }
 
 /// Compute the term maps a_t(p) = (W_t * y + B_t)(p) of one channel of one level and hand
 /// them to `f(p, &a)`, positions in row-major order. Allocation-free.
 #[inline]
-pub(crate) fn forward<F: FnMut(usize, &[f32; N_TERMS])>(g: &LevelGeom, w: &[f32], b: &[f32], y: &[f32], f: F) {
+pub(crate) fn forward<F: FnMut(usize, &[f32; N_TERMS])>(
+    g: &LevelGeom,
+    w: &[f32],
+    b: &[f32],
+    y: &[f32],
+    f: F,
+) {
     match g.variant {
         Variant::LocallyConnected => forward_lc(g, w, b, y, f),
         Variant::FullyConnected => forward_fc(g, w, b, y, f),
@@ -457,7 +551,13 @@ pub(crate) fn forward<F: FnMut(usize, &[f32; N_TERMS])>(g: &LevelGeom, w: &[f32]
 }
 
 #[inline]
-fn forward_lc<F: FnMut(usize, &[f32; N_TERMS])>(g: &LevelGeom, w: &[f32], b: &[f32], y: &[f32], mut f: F) {
+fn forward_lc<F: FnMut(usize, &[f32; N_TERMS])>(
+    g: &LevelGeom,
+    w: &[f32],
+    b: &[f32],
+    y: &[f32],
+    mut f: F,
+) {
     let (h, wd, nf) = (g.h, g.w, g.nf);
     let r = (nf / 2) as isize;
     let row_w = N_TERMS * nf * nf * wd;
@@ -505,7 +605,13 @@ fn forward_lc<F: FnMut(usize, &[f32; N_TERMS])>(g: &LevelGeom, w: &[f32], b: &[f
 }
 
 #[inline]
-fn forward_fc<F: FnMut(usize, &[f32; N_TERMS])>(g: &LevelGeom, w: &[f32], b: &[f32], y: &[f32], mut f: F) {
+fn forward_fc<F: FnMut(usize, &[f32; N_TERMS])>(
+    g: &LevelGeom,
+    w: &[f32],
+    b: &[f32],
+    y: &[f32],
+    mut f: F,
+) {
     let hw = g.h * g.w;
     for p in 0..hw {
         let wp = &w[p * N_TERMS * hw..(p + 1) * N_TERMS * hw];
@@ -564,8 +670,11 @@ pub(crate) fn backward(g: &LevelGeom, gt: &[f32], y: &[f32], gw: &mut [f32], gb:
                                 continue;
                             }
                             let wo = ((t * nf + dy) * nf + dx) * wd;
-                            let ys = &yrow[(lo as isize + ox) as usize..(hi as isize + ox) as usize];
-                            for ((d, &gv), &yv) in gwr[wo + lo..wo + hi].iter_mut().zip(&gr[lo..hi]).zip(ys) {
+                            let ys =
+                                &yrow[(lo as isize + ox) as usize..(hi as isize + ox) as usize];
+                            for ((d, &gv), &yv) in
+                                gwr[wo + lo..wo + hi].iter_mut().zip(&gr[lo..hi]).zip(ys)
+                            {
                                 *d += gv * yv;
                             }
                         }
@@ -595,17 +704,35 @@ mod tests {
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
 
-    pub(crate) fn random_pyramid(rng: &mut ChaCha8Rng, c: usize, sizes: &[(usize, usize)]) -> FeaturePyramid {
+    pub(crate) fn random_pyramid(
+        rng: &mut ChaCha8Rng,
+        c: usize,
+        sizes: &[(usize, usize)],
+    ) -> FeaturePyramid {
         let levels = sizes
             .iter()
             .map(|&(h, w)| {
-                FeatureMaps::new(c, h, w, (0..c * h * w).map(|_| rng.random_range(-1.5f32..1.5)).collect()).unwrap()
+                FeatureMaps::new(
+                    c,
+                    h,
+                    w,
+                    (0..c * h * w)
+                        .map(|_| rng.random_range(-1.5f32..1.5))
+                        .collect(),
+                )
+                .unwrap()
             })
             .collect();
         FeaturePyramid::from_levels(levels).unwrap()
     }
 
-    fn random_model(rng: &mut ChaCha8Rng, c: usize, sizes: &[(usize, usize)], v: Variant, nf: usize) -> BilinearDynamics {
+    fn random_model(
+        rng: &mut ChaCha8Rng,
+        c: usize,
+        sizes: &[(usize, usize)],
+        v: Variant,
+        nf: usize,
+    ) -> BilinearDynamics {
         let mut m = BilinearDynamics::glorot(c, sizes, v, nf, rng).unwrap();
         for l in &mut m.levels {
             for b in &mut l.b {
@@ -616,7 +743,14 @@ mod tests {
     }
 
     /// Independent, naive evaluation of a_t(p) straight from the SPEC formula.
-    fn naive_term(m: &BilinearDynamics, y: &FeaturePyramid, l: usize, c: usize, t: usize, p: usize) -> f64 {
+    fn naive_term(
+        m: &BilinearDynamics,
+        y: &FeaturePyramid,
+        l: usize,
+        c: usize,
+        t: usize,
+        p: usize,
+    ) -> f64 {
         let (h, w) = m.level_sizes()[l];
         let lvl = &m.levels[l];
         let mut s = lvl.b[m.b_index(l, c, t, p)] as f64;
@@ -626,7 +760,8 @@ mod tests {
                 let r = (m.n_f / 2) as isize;
                 for dy in 0..m.n_f {
                     for dx in 0..m.n_f {
-                        let (yy, xx) = (row as isize + dy as isize - r, x as isize + dx as isize - r);
+                        let (yy, xx) =
+                            (row as isize + dy as isize - r, x as isize + dx as isize - r);
                         if yy < 0 || xx < 0 || yy >= h as isize || xx >= w as isize {
                             continue;
                         }
@@ -648,7 +783,11 @@ mod tests {
     fn jacobian_matches_naive_formula_and_finite_differences() {
         let mut rng = ChaCha8Rng::seed_from_u64(10);
         let sizes = [(8, 8), (4, 4), (2, 2)];
-        for (v, nf) in [(Variant::LocallyConnected, 5), (Variant::LocallyConnected, 3), (Variant::FullyConnected, 0)] {
+        for (v, nf) in [
+            (Variant::LocallyConnected, 5),
+            (Variant::LocallyConnected, 3),
+            (Variant::FullyConnected, 0),
+        ] {
             let m = random_model(&mut rng, 2, &sizes, v, nf);
             let y = random_pyramid(&mut rng, 2, &sizes);
             let (f0, jac) = m.jacobian(&y).unwrap();
@@ -659,12 +798,18 @@ mod tests {
                 for c in 0..2 {
                     for p in 0..hw {
                         let want0 = y.map(c, l)[p] as f64 + naive_term(&m, &y, l, c, 0, p);
-                        assert!((f0.map(c, l)[p] as f64 - want0).abs() < 1e-4, "{v:?} f0 l{l} c{c} p{p}");
+                        assert!(
+                            (f0.map(c, l)[p] as f64 - want0).abs() < 1e-4,
+                            "{v:?} f0 l{l} c{c} p{p}"
+                        );
                         let mut lin = want0;
                         for j in 0..4 {
                             let want = naive_term(&m, &y, l, c, j + 1, p);
                             let got = jac.levels[l][(c * hw + p) * 4 + j] as f64;
-                            assert!((got - want).abs() < 1e-4, "{v:?} J l{l} c{c} p{p} j{j}: {got} vs {want}");
+                            assert!(
+                                (got - want).abs() < 1e-4,
+                                "{v:?} J l{l} c{c} p{p} j{j}: {got} vs {want}"
+                            );
                             lin += u[j] as f64 * want;
                         }
                         assert!((yu.map(c, l)[p] as f64 - lin).abs() < 1e-4);
@@ -684,7 +829,10 @@ mod tests {
                         for p in 0..hw {
                             let fd = (pp.map(c, l)[p] - pm.map(c, l)[p]) as f64;
                             let jv = jac.levels[l][(c * hw + p) * 4 + j] as f64;
-                            assert!((fd - jv).abs() < 1e-4 * (1.0 + jv.abs()), "fd {fd} vs J {jv}");
+                            assert!(
+                                (fd - jv).abs() < 1e-4 * (1.0 + jv.abs()),
+                                "fd {fd} vs J {jv}"
+                            );
                         }
                     }
                 }
@@ -703,7 +851,10 @@ mod tests {
         for p in 0..3 * 45 {
             for j in 0..4 {
                 let want = naive_term(&m, &y, 0, 0, j + 1, p);
-                assert!((jac.levels[0][p * 4 + j] as f64 - want).abs() < 1e-4, "p{p} j{j}");
+                assert!(
+                    (jac.levels[0][p * 4 + j] as f64 - want).abs() < 1e-4,
+                    "p{p} j{j}"
+                );
             }
         }
     }
@@ -712,8 +863,15 @@ mod tests {
     fn servo_terms_agree_with_terms_from_jacobian() {
         let mut rng = ChaCha8Rng::seed_from_u64(11);
         let sizes = [(32, 32), (16, 16), (8, 8)];
-        for (v, nf, c_n) in [(Variant::LocallyConnected, 5, 3), (Variant::FullyConnected, 0, 2)] {
-            let sz: &[(usize, usize)] = if v == Variant::FullyConnected { &sizes[1..] } else { &sizes };
+        for (v, nf, c_n) in [
+            (Variant::LocallyConnected, 5, 3),
+            (Variant::FullyConnected, 0, 2),
+        ] {
+            let sz: &[(usize, usize)] = if v == Variant::FullyConnected {
+                &sizes[1..]
+            } else {
+                &sizes
+            };
             let m = random_model(&mut rng, c_n, sz, v, nf);
             let y = random_pyramid(&mut rng, c_n, sz);
             let ys = random_pyramid(&mut rng, c_n, sz);
@@ -726,7 +884,9 @@ mod tests {
                     let mut want = ChannelTerms::default();
                     for p in 0..hw {
                         let z = (ys.map(c, l)[p] - f0.map(c, l)[p]) as f64;
-                        let jr: Vec<f64> = (0..4).map(|j| jac.levels[l][(c * hw + p) * 4 + j] as f64).collect();
+                        let jr: Vec<f64> = (0..4)
+                            .map(|j| jac.levels[l][(c * hw + p) * 4 + j] as f64)
+                            .collect();
                         want.zz += z * z / hw as f64;
                         for i in 0..4 {
                             want.jz[i] += jr[i] * z / hw as f64;
@@ -738,8 +898,14 @@ mod tests {
                     let got = out[cl_index(c, l, c_n)];
                     let close = |a: f64, b: f64| (a - b).abs() <= 1e-5 * (1.0 + b.abs());
                     assert!(close(got.zz, want.zz), "{v:?} zz {} vs {}", got.zz, want.zz);
-                    assert!(got.jz.iter().zip(&want.jz).all(|(a, b)| close(*a, *b)), "{v:?} jz");
-                    assert!(got.jj.iter().zip(&want.jj).all(|(a, b)| close(*a, *b)), "{v:?} jj");
+                    assert!(
+                        got.jz.iter().zip(&want.jz).all(|(a, b)| close(*a, *b)),
+                        "{v:?} jz"
+                    );
+                    assert!(
+                        got.jj.iter().zip(&want.jj).all(|(a, b)| close(*a, *b)),
+                        "{v:?} jj"
+                    );
                 }
             }
             // Shape errors instead of panics.
@@ -762,7 +928,10 @@ mod tests {
         let mut bad = m.clone();
         bad.levels[1].w.pop();
         assert!(bad.check().is_err());
-        assert_eq!(Variant::parse(Variant::FullyConnected.as_str()).unwrap(), Variant::FullyConnected);
+        assert_eq!(
+            Variant::parse(Variant::FullyConnected.as_str()).unwrap(),
+            Variant::FullyConnected
+        );
         assert!(Variant::parse("conv").is_err());
     }
 }

@@ -68,25 +68,49 @@ impl DynamicsDataset {
     pub fn check(&self) -> Result<()> {
         let (n, t, h, w) = (self.n_traj, self.horizon, self.height, self.width);
         if n == 0 || t == 0 || h == 0 || w == 0 {
-            return Err(invalid("dataset", format!("sizes N={n}, T={t}, H={h}, W={w} must be positive")));
+            return Err(invalid(
+                "dataset",
+                format!("sizes N={n}, T={t}, H={h}, W={w} must be positive"),
+            ));
         }
         if self.images.len() != n * (t + 1) * h * w * 3 {
-            return Err(shape_err(format!("dataset images (N={n}, T+1={}, {h}x{w}x3)", t + 1), n * (t + 1) * h * w * 3, self.images.len()));
+            return Err(shape_err(
+                format!("dataset images (N={n}, T+1={}, {h}x{w}x3)", t + 1),
+                n * (t + 1) * h * w * 3,
+                self.images.len(),
+            ));
         }
         if self.actions.len() != n * t * ACTION_DIM {
-            return Err(shape_err(format!("dataset actions (N={n}, T={t}, 4)"), n * t * ACTION_DIM, self.actions.len()));
+            return Err(shape_err(
+                format!("dataset actions (N={n}, T={t}, 4)"),
+                n * t * ACTION_DIM,
+                self.actions.len(),
+            ));
         }
         if let Some(i) = self.actions.iter().position(|a| !a.is_finite()) {
-            return Err(invalid("dataset actions", format!("value #{i} is {}", self.actions[i])));
+            return Err(invalid(
+                "dataset actions",
+                format!("value #{i} is {}", self.actions[i]),
+            ));
         }
         if self.car_models.len() != n {
-            return Err(shape_err("dataset car_models (one per trajectory)", n, self.car_models.len()));
+            return Err(shape_err(
+                "dataset car_models (one per trajectory)",
+                n,
+                self.car_models.len(),
+            ));
         }
         if let Some(f) = &self.features {
             let want = n * (t + 1) * f.channels * f.height * f.width;
             if f.channels == 0 || f.height == 0 || f.width == 0 || f.data.len() != want {
                 return Err(shape_err(
-                    format!("dataset features (N={n}, T+1={}, C={}, {}x{})", t + 1, f.channels, f.height, f.width),
+                    format!(
+                        "dataset features (N={n}, T+1={}, C={}, {}x{})",
+                        t + 1,
+                        f.channels,
+                        f.height,
+                        f.width
+                    ),
                     want,
                     f.data.len(),
                 ));
@@ -113,7 +137,12 @@ impl DynamicsDataset {
         let f = self.features.as_ref()?;
         let sz = f.channels * f.height * f.width;
         let i = n * (self.horizon + 1) + t;
-        Some(FeatureMaps { channels: f.channels, height: f.height, width: f.width, data: f.data[i * sz..(i + 1) * sz].to_vec() })
+        Some(FeatureMaps {
+            channels: f.channels,
+            height: f.height,
+            width: f.width,
+            data: f.data[i * sz..(i + 1) * sz].to_vec(),
+        })
     }
 
     /// Write to `path` atomically.
@@ -122,16 +151,31 @@ impl DynamicsDataset {
         self.check()?;
         let (n, t, h, w) = (self.n_traj, self.horizon, self.height, self.width);
         let mut tensors = vec![
-            ("images".to_string(), Tensor::u8(vec![n, t + 1, h, w, 3], &self.images)),
-            ("actions".to_string(), Tensor::f32(vec![n, t, ACTION_DIM], &self.actions)),
-            ("car_models".to_string(), Tensor::u32(vec![n], &self.car_models)),
+            (
+                "images".to_string(),
+                Tensor::u8(vec![n, t + 1, h, w, 3], &self.images),
+            ),
+            (
+                "actions".to_string(),
+                Tensor::f32(vec![n, t, ACTION_DIM], &self.actions),
+            ),
+            (
+                "car_models".to_string(),
+                Tensor::u32(vec![n], &self.car_models),
+            ),
         ];
         let mut meta = HashMap::from([
             ("format".to_string(), DATASET_FORMAT.to_string()),
-            ("format_version".to_string(), DATASET_FORMAT_VERSION.to_string()),
+            (
+                "format_version".to_string(),
+                DATASET_FORMAT_VERSION.to_string(),
+            ),
         ]);
         if let Some(f) = &self.features {
-            tensors.push(("features".to_string(), Tensor::f32(vec![n, t + 1, f.channels, f.height, f.width], &f.data)));
+            tensors.push((
+                "features".to_string(),
+                Tensor::f32(vec![n, t + 1, f.channels, f.height, f.width], &f.data),
+            ));
             meta.insert("feature_kind".into(), f.kind.clone());
         }
         for (k, v) in &self.metadata {
@@ -149,14 +193,23 @@ impl DynamicsDataset {
         if format != DATASET_FORMAT {
             return Err(r.header_err(format!("format is `{format}`, expected `{DATASET_FORMAT}`")));
         }
-        let version: u32 =
-            r.meta("format_version")?.parse().map_err(|e| r.header_err(format!("format_version is not an integer: {e}")))?;
+        let version: u32 = r
+            .meta("format_version")?
+            .parse()
+            .map_err(|e| r.header_err(format!("format_version is not an integer: {e}")))?;
         if version != DATASET_FORMAT_VERSION {
-            return Err(DynamicsError::Version { path: path.to_path_buf(), found: version, supported: DATASET_FORMAT_VERSION });
+            return Err(DynamicsError::Version {
+                path: path.to_path_buf(),
+                found: version,
+                supported: DATASET_FORMAT_VERSION,
+            });
         }
         let shape = r
             .shape("images")
-            .ok_or_else(|| DynamicsError::MissingTensor { path: path.to_path_buf(), tensor: "images".into() })?;
+            .ok_or_else(|| DynamicsError::MissingTensor {
+                path: path.to_path_buf(),
+                tensor: "images".into(),
+            })?;
         if shape.len() != 5 || shape[1] < 2 || shape[4] != 3 {
             return Err(DynamicsError::TensorShape {
                 path: path.to_path_buf(),
@@ -180,13 +233,32 @@ impl DynamicsDataset {
                 });
             }
             let kind = r.meta("feature_kind")?.to_string();
-            Some(DatasetFeatures { kind, channels: fs[2], height: fs[3], width: fs[4], data: r.f32("features", &fs)? })
+            Some(DatasetFeatures {
+                kind,
+                channels: fs[2],
+                height: fs[3],
+                width: fs[4],
+                data: r.f32("features", &fs)?,
+            })
         } else {
             None
         };
-        let metadata =
-            r.metadata.iter().filter_map(|(k, v)| k.strip_prefix("user.").map(|k| (k.to_string(), v.clone()))).collect();
-        let d = Self { n_traj: n, horizon: t, height: h, width: w, images, actions, car_models, features, metadata };
+        let metadata = r
+            .metadata
+            .iter()
+            .filter_map(|(k, v)| k.strip_prefix("user.").map(|k| (k.to_string(), v.clone())))
+            .collect();
+        let d = Self {
+            n_traj: n,
+            horizon: t,
+            height: h,
+            width: w,
+            images,
+            actions,
+            car_models,
+            features,
+            metadata,
+        };
         d.check().map_err(|e| r.header_err(e.to_string()))?;
         Ok(d)
     }
@@ -207,7 +279,9 @@ mod tests {
             height: h,
             width: w,
             images: (0..n * (t + 1) * h * w * 3).map(|_| rng.random()).collect(),
-            actions: (0..n * t * 4).map(|_| rng.random_range(-1.0..1.0)).collect(),
+            actions: (0..n * t * 4)
+                .map(|_| rng.random_range(-1.0..1.0))
+                .collect(),
             car_models: vec![0, 4, 2],
             features: with_features.then(|| DatasetFeatures {
                 kind: "test_kind".into(),
@@ -244,11 +318,20 @@ mod tests {
         // A model file is not a data set.
         let m = crate::model::ModelFile {
             feature_kind: "pixels".into(),
-            dynamics: crate::bilinear::BilinearDynamics::zeros(1, &[(2, 2)], crate::bilinear::Variant::LocallyConnected, 1).unwrap(),
+            dynamics: crate::bilinear::BilinearDynamics::zeros(
+                1,
+                &[(2, 2)],
+                crate::bilinear::Variant::LocallyConnected,
+                1,
+            )
+            .unwrap(),
             standardizer: None,
         };
         let mp = dir.join("model.safetensors");
         m.save(&mp).unwrap();
-        assert!(matches!(DynamicsDataset::load(&mp).unwrap_err(), DynamicsError::Header { .. }));
+        assert!(matches!(
+            DynamicsDataset::load(&mp).unwrap_err(),
+            DynamicsError::Header { .. }
+        ));
     }
 }

@@ -59,7 +59,9 @@ pub enum DynamicsError {
     #[error("{path}: bad header: {why}")]
     Header { path: PathBuf, why: String },
     /// The file was written by an incompatible format version.
-    #[error("{path}: format version {found} is not supported (this build reads version {supported})")]
+    #[error(
+        "{path}: format version {found} is not supported (this build reads version {supported})"
+    )]
     Version {
         path: PathBuf,
         found: u32,
@@ -74,7 +76,11 @@ pub enum DynamicsError {
 pub type Result<T, E = DynamicsError> = std::result::Result<T, E>;
 
 /// Shorthand for a [`DynamicsError::Shape`].
-pub(crate) fn shape_err(what: impl Into<String>, expected: impl ToString, found: impl ToString) -> DynamicsError {
+pub(crate) fn shape_err(
+    what: impl Into<String>,
+    expected: impl ToString,
+    found: impl ToString,
+) -> DynamicsError {
     DynamicsError::Shape {
         what: what.into(),
         expected: expected.to_string(),

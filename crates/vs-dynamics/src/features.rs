@@ -44,14 +44,24 @@ pub struct FeatureMaps {
 impl FeatureMaps {
     /// Wrap `data` (C x H x W, row-major); its length must be C * H * W and every size > 0.
     pub fn new(channels: usize, height: usize, width: usize, data: Vec<f32>) -> Result<Self> {
-        let maps = Self { channels, height, width, data };
+        let maps = Self {
+            channels,
+            height,
+            width,
+            data,
+        };
         maps.check()?;
         Ok(maps)
     }
 
     /// All-zero maps.
     pub fn zeros(channels: usize, height: usize, width: usize) -> Self {
-        Self { channels, height, width, data: vec![0.0; channels * height * width] }
+        Self {
+            channels,
+            height,
+            width,
+            data: vec![0.0; channels * height * width],
+        }
     }
 
     /// Check that the sizes are positive and match the data length.
@@ -59,13 +69,19 @@ impl FeatureMaps {
         if self.channels == 0 || self.height == 0 || self.width == 0 {
             return Err(invalid(
                 "feature maps",
-                format!("sizes must be positive, got {}x{}x{}", self.channels, self.height, self.width),
+                format!(
+                    "sizes must be positive, got {}x{}x{}",
+                    self.channels, self.height, self.width
+                ),
             ));
         }
         let n = self.channels * self.height * self.width;
         if self.data.len() != n {
             return Err(shape_err(
-                format!("feature maps {}x{}x{} data length", self.channels, self.height, self.width),
+                format!(
+                    "feature maps {}x{}x{} data length",
+                    self.channels, self.height, self.width
+                ),
                 n,
                 self.data.len(),
             ));
@@ -106,7 +122,13 @@ impl FeatureMaps {
             return Err(shape_err(
                 what,
                 format!("{c}x{h}x{w}"),
-                format!("{}x{}x{} ({} values)", self.channels, self.height, self.width, self.data.len()),
+                format!(
+                    "{}x{}x{} ({} values)",
+                    self.channels,
+                    self.height,
+                    self.width,
+                    self.data.len()
+                ),
             ));
         }
         Ok(())
@@ -122,15 +144,26 @@ pub fn pixel_features(rgb: &[u8], width: usize, height: usize) -> Result<Feature
 }
 
 /// [`pixel_features`] into preallocated 3x32x32 maps (allocation-free).
-pub fn pixel_features_into(rgb: &[u8], width: usize, height: usize, out: &mut FeatureMaps) -> Result<()> {
+pub fn pixel_features_into(
+    rgb: &[u8],
+    width: usize,
+    height: usize,
+    out: &mut FeatureMaps,
+) -> Result<()> {
     if width == 0 || height == 0 || width % FEATURE_SIZE != 0 || height % FEATURE_SIZE != 0 {
         return Err(invalid(
             "image size",
-            format!("{width}x{height} must be a positive multiple of {FEATURE_SIZE} in each direction"),
+            format!(
+                "{width}x{height} must be a positive multiple of {FEATURE_SIZE} in each direction"
+            ),
         ));
     }
     if rgb.len() != width * height * 3 {
-        return Err(shape_err(format!("RGB image {width}x{height} byte count"), width * height * 3, rgb.len()));
+        return Err(shape_err(
+            format!("RGB image {width}x{height} byte count"),
+            width * height * 3,
+            rgb.len(),
+        ));
     }
     out.expect_shape("pixel feature output", 3, FEATURE_SIZE, FEATURE_SIZE)?;
     let (fx, fy) = (width / FEATURE_SIZE, height / FEATURE_SIZE);
@@ -186,14 +219,19 @@ impl Standardizer {
                     mean = vec![0.0; m.channels];
                     m2 = vec![0.0; m.channels];
                 }
-                Some((c, h, w)) => m.expect_shape(&format!("feature maps #{i} for the standardizer"), c, h, w)?,
+                Some((c, h, w)) => {
+                    m.expect_shape(&format!("feature maps #{i} for the standardizer"), c, h, w)?
+                }
             }
             let nb = m.plane() as f64;
             for c in 0..m.channels {
                 let ch = m.channel(c);
                 let mb = ch.iter().map(|&v| v as f64).sum::<f64>() / nb;
                 if !mb.is_finite() {
-                    return Err(invalid("feature maps for the standardizer", format!("map #{i} channel {c} holds a non-finite value")));
+                    return Err(invalid(
+                        "feature maps for the standardizer",
+                        format!("map #{i} channel {c} holds a non-finite value"),
+                    ));
                 }
                 let m2b: f64 = ch.iter().map(|&v| (v as f64 - mb).powi(2)).sum();
                 let n = n_tot + nb;
@@ -217,12 +255,18 @@ impl Standardizer {
                 }
             })
             .collect();
-        Ok(Self { mean: mean.iter().map(|&v| v as f32).collect(), std })
+        Ok(Self {
+            mean: mean.iter().map(|&v| v as f32).collect(),
+            std,
+        })
     }
 
     /// Identity standardizer (mean 0, std 1) for `channels` channels.
     pub fn identity(channels: usize) -> Self {
-        Self { mean: vec![0.0; channels], std: vec![1.0; channels] }
+        Self {
+            mean: vec![0.0; channels],
+            std: vec![1.0; channels],
+        }
     }
 
     /// Number of channels.
@@ -233,11 +277,18 @@ impl Standardizer {
     /// Check that mean and std have one finite entry per channel and std > 0.
     pub fn check(&self) -> Result<()> {
         if self.mean.len() != self.std.len() || self.mean.is_empty() {
-            return Err(shape_err("standardizer std length (= mean length, > 0)", self.mean.len(), self.std.len()));
+            return Err(shape_err(
+                "standardizer std length (= mean length, > 0)",
+                self.mean.len(),
+                self.std.len(),
+            ));
         }
         for (c, (&m, &s)) in self.mean.iter().zip(&self.std).enumerate() {
             if !m.is_finite() || !s.is_finite() || s <= 0.0 {
-                return Err(invalid("standardizer", format!("channel {c}: mean {m}, std {s} (need finite, std > 0)")));
+                return Err(invalid(
+                    "standardizer",
+                    format!("channel {c}: mean {m}, std {s} (need finite, std > 0)"),
+                ));
             }
         }
         Ok(())
@@ -254,7 +305,11 @@ impl Standardizer {
     pub fn apply_in_place(&self, maps: &mut FeatureMaps) -> Result<()> {
         maps.check()?;
         if maps.channels != self.channels() {
-            return Err(shape_err("feature channels for the standardizer", self.channels(), maps.channels));
+            return Err(shape_err(
+                "feature channels for the standardizer",
+                self.channels(),
+                maps.channels,
+            ));
         }
         for c in 0..maps.channels {
             let (m, inv) = (self.mean[c], 1.0 / self.std[c]);
@@ -286,7 +341,12 @@ impl FeaturePyramid {
         if base.height % div != 0 || base.width % div != 0 {
             return Err(invalid(
                 "pyramid",
-                format!("{}x{} maps cannot be halved {} times", base.height, base.width, n_levels - 1),
+                format!(
+                    "{}x{} maps cannot be halved {} times",
+                    base.height,
+                    base.width,
+                    n_levels - 1
+                ),
             ));
         }
         let mut levels = Vec::with_capacity(n_levels);
@@ -314,7 +374,11 @@ impl FeaturePyramid {
         for (l, m) in levels.iter().enumerate() {
             m.check()?;
             if m.channels != c {
-                return Err(shape_err(format!("pyramid level {l} channels"), c, m.channels));
+                return Err(shape_err(
+                    format!("pyramid level {l} channels"),
+                    c,
+                    m.channels,
+                ));
             }
         }
         Ok(Self { levels })
@@ -382,13 +446,19 @@ impl FeaturePyramid {
     }
 
     /// Error unless `self` has `channels` channels and exactly these level sizes.
-    pub fn expect_layout(&self, what: &str, channels: usize, sizes: &[(usize, usize)]) -> Result<()> {
+    pub fn expect_layout(
+        &self,
+        what: &str,
+        channels: usize,
+        sizes: &[(usize, usize)],
+    ) -> Result<()> {
         let ok = self.levels.len() == sizes.len()
-            && self
-                .levels
-                .iter()
-                .zip(sizes)
-                .all(|(m, &(h, w))| m.channels == channels && m.height == h && m.width == w && m.data.len() == channels * h * w);
+            && self.levels.iter().zip(sizes).all(|(m, &(h, w))| {
+                m.channels == channels
+                    && m.height == h
+                    && m.width == w
+                    && m.data.len() == channels * h * w
+            });
         if !ok {
             return Err(shape_err(
                 what,
@@ -450,7 +520,11 @@ mod tests {
                 let mut m = FeatureMaps::zeros(2, 4, 4);
                 for (i, v) in m.data.iter_mut().enumerate() {
                     // channel 0 varies around 100 with std ~ 10; channel 1 is constant 3.
-                    *v = if i < 16 { 100.0 + 10.0 * rng.random::<f32>() } else { 3.0 };
+                    *v = if i < 16 {
+                        100.0 + 10.0 * rng.random::<f32>()
+                    } else {
+                        3.0
+                    };
                 }
                 m
             })
@@ -459,7 +533,10 @@ mod tests {
         assert_eq!(s.std[1], 1.0);
         assert!((s.mean[1] - 3.0).abs() < 1e-6);
         let z: Vec<FeatureMaps> = maps.iter().map(|m| s.apply(m).unwrap()).collect();
-        let vals: Vec<f64> = z.iter().flat_map(|m| m.channel(0).iter().map(|&v| v as f64)).collect();
+        let vals: Vec<f64> = z
+            .iter()
+            .flat_map(|m| m.channel(0).iter().map(|&v| v as f64))
+            .collect();
         let mean = vals.iter().sum::<f64>() / vals.len() as f64;
         let var = vals.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / vals.len() as f64;
         assert!(mean.abs() < 1e-4, "mean {mean}");
@@ -473,7 +550,8 @@ mod tests {
     #[test]
     fn pyramid_levels_are_mean_pools() {
         let mut rng = ChaCha8Rng::seed_from_u64(3);
-        let base = FeatureMaps::new(2, 8, 8, (0..128).map(|_| rng.random::<f32>()).collect()).unwrap();
+        let base =
+            FeatureMaps::new(2, 8, 8, (0..128).map(|_| rng.random::<f32>()).collect()).unwrap();
         let p = FeaturePyramid::from_standardized(base.clone(), 3).unwrap();
         assert_eq!(p.level_sizes(), vec![(8, 8), (4, 4), (2, 2)]);
         // level 2 pixel (1, 0) of channel 1 is the mean of the 4x4 block rows 4..8, cols 0..4.

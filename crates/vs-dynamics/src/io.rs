@@ -23,17 +23,29 @@ pub(crate) struct Tensor<'a> {
 impl<'a> Tensor<'a> {
     pub fn f32(shape: Vec<usize>, data: &'a [f32]) -> Self {
         debug_assert_eq!(shape.iter().product::<usize>(), data.len());
-        Self { dtype: Dtype::F32, shape, data: Cow::Borrowed(bytemuck::cast_slice(data)) }
+        Self {
+            dtype: Dtype::F32,
+            shape,
+            data: Cow::Borrowed(bytemuck::cast_slice(data)),
+        }
     }
 
     pub fn u8(shape: Vec<usize>, data: &'a [u8]) -> Self {
         debug_assert_eq!(shape.iter().product::<usize>(), data.len());
-        Self { dtype: Dtype::U8, shape, data: Cow::Borrowed(data) }
+        Self {
+            dtype: Dtype::U8,
+            shape,
+            data: Cow::Borrowed(data),
+        }
     }
 
     pub fn u32(shape: Vec<usize>, data: &'a [u32]) -> Self {
         debug_assert_eq!(shape.iter().product::<usize>(), data.len());
-        Self { dtype: Dtype::U32, shape, data: Cow::Borrowed(bytemuck::cast_slice(data)) }
+        Self {
+            dtype: Dtype::U32,
+            shape,
+            data: Cow::Borrowed(bytemuck::cast_slice(data)),
+        }
     }
 }
 
@@ -54,16 +66,29 @@ impl View for Tensor<'_> {
 
 /// Write `tensors` and `metadata` to `path` atomically: safetensors writes a temporary file in
 /// the same directory and renames it over `path`, so readers never see a partial file.
-pub(crate) fn write(path: &Path, tensors: Vec<(String, Tensor<'_>)>, metadata: HashMap<String, String>) -> Result<()> {
+pub(crate) fn write(
+    path: &Path,
+    tensors: Vec<(String, Tensor<'_>)>,
+    metadata: HashMap<String, String>,
+) -> Result<()> {
     safetensors::serialize_to_file(tensors, Some(metadata), path).map_err(|e| match e {
-        SafeTensorError::IoError(source) => DynamicsError::Io { path: path.to_path_buf(), source },
-        source => DynamicsError::Write { path: path.to_path_buf(), source },
+        SafeTensorError::IoError(source) => DynamicsError::Io {
+            path: path.to_path_buf(),
+            source,
+        },
+        source => DynamicsError::Write {
+            path: path.to_path_buf(),
+            source,
+        },
     })
 }
 
 /// The bytes of a safetensors file, read whole.
 pub(crate) fn read_bytes(path: &Path) -> Result<Vec<u8>> {
-    std::fs::read(path).map_err(|source| DynamicsError::Io { path: path.to_path_buf(), source })
+    std::fs::read(path).map_err(|source| DynamicsError::Io {
+        path: path.to_path_buf(),
+        source,
+    })
 }
 
 /// A parsed safetensors file with typed accessors.
@@ -75,18 +100,28 @@ pub(crate) struct Reader<'a> {
 
 impl<'a> Reader<'a> {
     pub fn new(path: &Path, bytes: &'a [u8]) -> Result<Self> {
-        let corrupt = |source| DynamicsError::Corrupt { path: path.to_path_buf(), source };
+        let corrupt = |source| DynamicsError::Corrupt {
+            path: path.to_path_buf(),
+            source,
+        };
         let (_, meta) = SafeTensors::read_metadata(bytes).map_err(corrupt)?;
         let st = SafeTensors::deserialize(bytes).map_err(corrupt)?;
-        Ok(Self { path: path.to_path_buf(), st, metadata: meta.metadata().clone().unwrap_or_default() })
+        Ok(Self {
+            path: path.to_path_buf(),
+            st,
+            metadata: meta.metadata().clone().unwrap_or_default(),
+        })
     }
 
     /// A required metadata string.
     pub fn meta(&self, key: &str) -> Result<&str> {
-        self.metadata.get(key).map(String::as_str).ok_or_else(|| DynamicsError::Header {
-            path: self.path.clone(),
-            why: format!("missing key `{key}` in __metadata__"),
-        })
+        self.metadata
+            .get(key)
+            .map(String::as_str)
+            .ok_or_else(|| DynamicsError::Header {
+                path: self.path.clone(),
+                why: format!("missing key `{key}` in __metadata__"),
+            })
     }
 
     /// Whether a tensor exists.
@@ -95,10 +130,13 @@ impl<'a> Reader<'a> {
     }
 
     fn view(&self, name: &str, dtype: Dtype, shape: &[usize]) -> Result<&'a [u8]> {
-        let t = self.st.tensor(name).map_err(|_| DynamicsError::MissingTensor {
-            path: self.path.clone(),
-            tensor: name.to_string(),
-        })?;
+        let t = self
+            .st
+            .tensor(name)
+            .map_err(|_| DynamicsError::MissingTensor {
+                path: self.path.clone(),
+                tensor: name.to_string(),
+            })?;
         if t.dtype() != dtype {
             return Err(DynamicsError::TensorDtype {
                 path: self.path.clone(),
@@ -125,12 +163,16 @@ impl<'a> Reader<'a> {
 
     pub fn f32(&self, name: &str, shape: &[usize]) -> Result<Vec<f32>> {
         let b = self.view(name, Dtype::F32, shape)?;
-        Ok(b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+        Ok(b.chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect())
     }
 
     pub fn u32(&self, name: &str, shape: &[usize]) -> Result<Vec<u32>> {
         let b = self.view(name, Dtype::U32, shape)?;
-        Ok(b.chunks_exact(4).map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+        Ok(b.chunks_exact(4)
+            .map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect())
     }
 
     pub fn u8(&self, name: &str, shape: &[usize]) -> Result<Vec<u8>> {
@@ -139,6 +181,9 @@ impl<'a> Reader<'a> {
 
     /// A header error for this file.
     pub fn header_err(&self, why: impl Into<String>) -> DynamicsError {
-        DynamicsError::Header { path: self.path.clone(), why: why.into() }
+        DynamicsError::Header {
+            path: self.path.clone(),
+            why: why.into(),
+        }
     }
 }

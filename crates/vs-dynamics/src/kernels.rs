@@ -19,7 +19,13 @@ const MAX_PAD: usize = 1600;
 
 /// The fast kernel, or None when the shape is not one it specialises.
 #[inline]
-pub(crate) fn lc_terms(g: &LevelGeom, w: &[f32], b: &[f32], y: &[f32], ys: &[f32]) -> Option<ChannelTerms> {
+pub(crate) fn lc_terms(
+    g: &LevelGeom,
+    w: &[f32],
+    b: &[f32],
+    y: &[f32],
+    ys: &[f32],
+) -> Option<ChannelTerms> {
     if g.variant != Variant::LocallyConnected || !(g.nf == 3 || g.nf == 5) {
         return None;
     }
@@ -28,7 +34,8 @@ pub(crate) fn lc_terms(g: &LevelGeom, w: &[f32], b: &[f32], y: &[f32], ys: &[f32
     }
     #[cfg(target_arch = "x86_64")]
     {
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
             // SAFETY: the CPU supports the features the function is compiled for.
             return Some(unsafe { lc_terms_avx2(g, w, b, y, ys) });
         }
@@ -38,12 +45,24 @@ pub(crate) fn lc_terms(g: &LevelGeom, w: &[f32], b: &[f32], y: &[f32], ys: &[f32
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn lc_terms_avx2(g: &LevelGeom, w: &[f32], b: &[f32], y: &[f32], ys: &[f32]) -> ChannelTerms {
+unsafe fn lc_terms_avx2(
+    g: &LevelGeom,
+    w: &[f32],
+    b: &[f32],
+    y: &[f32],
+    ys: &[f32],
+) -> ChannelTerms {
     dispatch::<true>(g, w, b, y, ys)
 }
 
 #[inline(always)]
-fn dispatch<const FMA: bool>(g: &LevelGeom, w: &[f32], b: &[f32], y: &[f32], ys: &[f32]) -> ChannelTerms {
+fn dispatch<const FMA: bool>(
+    g: &LevelGeom,
+    w: &[f32],
+    b: &[f32],
+    y: &[f32],
+    ys: &[f32],
+) -> ChannelTerms {
     match (g.nf, g.w % 32 == 0, g.w % 16 == 0) {
         (5, true, _) => kernel::<5, 32, FMA>(g, w, b, y, ys),
         (5, false, true) => kernel::<5, 16, FMA>(g, w, b, y, ys),
@@ -63,6 +82,30 @@ fn madd<const FMA: bool>(acc: f32, a: f32, b: f32) -> f32 {
     }
 }
 
+/// How far ahead (in f32) of the read position weights are prefetched. The weights of a deep
+/// model (hundreds of MB) come from DRAM; hardware prefetchers alone leave the single stream
+/// short of the machine's bandwidth while the core is busy multiplying.
+const PREFETCH_AHEAD: usize = 8192;
+
+/// Hint the cache to fetch the weights `PREFETCH_AHEAD` floats past `w[o]` (two cache lines).
+#[inline(always)]
+fn prefetch(w: &[f32], o: usize) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        // wrapping_add: the address may lie past the slice; a prefetch never faults and reads
+        // nothing the program can observe.
+        let p = w.as_ptr().wrapping_add(o + PREFETCH_AHEAD) as *const i8;
+        // SAFETY: prefetch is a hint with no memory-safety requirements on the address.
+        unsafe {
+            _mm_prefetch::<_MM_HINT_T0>(p);
+            _mm_prefetch::<_MM_HINT_T0>(p.wrapping_add(64));
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (w, o);
+}
+
 /// Number of lane accumulators: zz, jz[4], jj[10].
 const N_ACC: usize = 15;
 
@@ -78,12 +121,18 @@ fn kernel<const NF: usize, const N: usize, const FMA: bool>(
     let pw = wd + NF - 1;
     let r = NF / 2;
     let row_w = N_TERMS * NF * NF * wd;
-    assert!(w.len() == h * row_w && b.len() == h * N_TERMS * wd && y.len() == h * wd && y_star.len() == h * wd);
+    assert!(
+        w.len() == h * row_w
+            && b.len() == h * N_TERMS * wd
+            && y.len() == h * wd
+            && y_star.len() == h * wd
+    );
     assert!((h + NF - 1) * pw <= MAX_PAD && wd % N == 0);
 
     let mut pad = [0.0f32; MAX_PAD];
     for row in 0..h {
-        pad[(row + r) * pw + r..(row + r) * pw + r + wd].copy_from_slice(&y[row * wd..(row + 1) * wd]);
+        pad[(row + r) * pw + r..(row + r) * pw + r + wd]
+            .copy_from_slice(&y[row * wd..(row + 1) * wd]);
     }
     let mut lanes = [[0.0f32; N]; N_ACC];
     for row in 0..h {
@@ -97,6 +146,7 @@ fn kernel<const NF: usize, const N: usize, const FMA: bool>(
                     let prow = &pad[(row + dy) * pw + x0..(row + dy) * pw + x0 + N + NF - 1];
                     for dx in 0..NF {
                         let o = ((t * NF + dy) * NF + dx) * wd + x0;
+                        prefetch(wr, o);
                         let ws: &[f32; N] = wr[o..o + N].try_into().unwrap();
                         let yv: &[f32; N] = prow[dx..dx + N].try_into().unwrap();
                         for i in 0..N {
@@ -127,7 +177,10 @@ fn kernel<const NF: usize, const N: usize, const FMA: bool>(
     }
     let inv = 1.0 / (h * wd) as f64;
     let sum = |l: &[f32; N]| l.iter().map(|&v| v as f64).sum::<f64>() * inv;
-    let mut t = ChannelTerms { zz: sum(&lanes[0]), ..Default::default() };
+    let mut t = ChannelTerms {
+        zz: sum(&lanes[0]),
+        ..Default::default()
+    };
     for k in 0..4 {
         t.jz[k] = sum(&lanes[1 + k]);
     }
@@ -152,18 +205,48 @@ mod tests {
     fn fast_kernels_match_the_generic_kernel() {
         let mut rng = ChaCha8Rng::seed_from_u64(80);
         let mut fast_shapes = 0;
-        for &(h, wd, nf) in &[(32, 32, 5), (16, 16, 5), (8, 8, 5), (6, 24, 5), (4, 64, 3), (32, 32, 3), (5, 8, 3), (9, 12, 5), (8, 8, 7)] {
-            let g = LevelGeom { h, w: wd, nf, variant: Variant::LocallyConnected };
-            let w: Vec<f32> = (0..g.w_len()).map(|_| rng.random_range(-0.3..0.3)).collect();
-            let b: Vec<f32> = (0..g.b_len()).map(|_| rng.random_range(-0.3..0.3)).collect();
+        for &(h, wd, nf) in &[
+            (32, 32, 5),
+            (16, 16, 5),
+            (8, 8, 5),
+            (6, 24, 5),
+            (4, 64, 3),
+            (32, 32, 3),
+            (5, 8, 3),
+            (9, 12, 5),
+            (8, 8, 7),
+        ] {
+            let g = LevelGeom {
+                h,
+                w: wd,
+                nf,
+                variant: Variant::LocallyConnected,
+            };
+            let w: Vec<f32> = (0..g.w_len())
+                .map(|_| rng.random_range(-0.3..0.3))
+                .collect();
+            let b: Vec<f32> = (0..g.b_len())
+                .map(|_| rng.random_range(-0.3..0.3))
+                .collect();
             let y: Vec<f32> = (0..h * wd).map(|_| rng.random_range(-2.0..2.0)).collect();
             let ys: Vec<f32> = (0..h * wd).map(|_| rng.random_range(-2.0..2.0)).collect();
             let want = channel_terms_generic(&g, &w, &b, &y, &ys);
             let close = |a: f64, b: f64| (a - b).abs() <= 2e-5 * (1.0 + b.abs());
             let check = |got: &ChannelTerms, what: &str| {
-                assert!(close(got.zz, want.zz), "{what} {h}x{wd} nf{nf}: zz {} vs {}", got.zz, want.zz);
-                assert!(got.jz.iter().zip(&want.jz).all(|(a, b)| close(*a, *b)), "{what} jz");
-                assert!(got.jj.iter().zip(&want.jj).all(|(a, b)| close(*a, *b)), "{what} jj");
+                assert!(
+                    close(got.zz, want.zz),
+                    "{what} {h}x{wd} nf{nf}: zz {} vs {}",
+                    got.zz,
+                    want.zz
+                );
+                assert!(
+                    got.jz.iter().zip(&want.jz).all(|(a, b)| close(*a, *b)),
+                    "{what} jz"
+                );
+                assert!(
+                    got.jj.iter().zip(&want.jj).all(|(a, b)| close(*a, *b)),
+                    "{what} jj"
+                );
             };
             match lc_terms(&g, &w, &b, &y, &ys) {
                 Some(got) => {
@@ -171,7 +254,10 @@ mod tests {
                     check(&got, "runtime-selected");
                     check(&dispatch::<false>(&g, &w, &b, &y, &ys), "baseline");
                 }
-                None => assert!(wd % 8 != 0 || !(nf == 3 || nf == 5), "{h}x{wd} nf{nf} should be fast"),
+                None => assert!(
+                    wd % 8 != 0 || !(nf == 3 || nf == 5),
+                    "{h}x{wd} nf{nf} should be fast"
+                ),
             }
         }
         assert_eq!(fast_shapes, 7);

@@ -1,6 +1,9 @@
 //! vs-dynamics: features pyramid, bilinear feature dynamics, Adam training and the servo
 //! (SPEC sections 2-4). This is the crate an onboard controller embeds: it depends on no
 //! simulator, renderer, Python or torch.
+//!
+//! Index loops in the numeric kernels mirror the formulas (and the SIMD layout) on purpose.
+#![allow(clippy::needless_range_loop)]
 
 pub mod bilinear;
 pub mod dataset;
@@ -14,10 +17,10 @@ pub mod servo;
 pub mod train;
 
 pub use bilinear::{BilinearDynamics, Jacobian, LevelModel, Parallelism, Variant};
+pub use dataset::{DatasetFeatures, DynamicsDataset};
 pub use error::{DynamicsError, Result};
 pub use features::{cl_index, pixel_features, FeatureMaps, FeaturePyramid, Standardizer};
-pub use servo::{BoxMode, ChannelTerms, NormalEquations, Theta, ThetaError};
-pub use dataset::{DatasetFeatures, DynamicsDataset};
-pub use train::{train, train_from_dataset, TrainParams, TrainReport, Transition, TransitionSet};
 pub use model::{ModelFile, ModelHeader};
 pub use policy::ServoPolicy;
+pub use servo::{BoxMode, ChannelTerms, NormalEquations, Theta, ThetaError};
+pub use train::{train, train_from_dataset, TrainParams, TrainReport, Transition, TransitionSet};

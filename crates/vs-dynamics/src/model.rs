@@ -97,7 +97,11 @@ impl ModelFile {
         if let Some(s) = &self.standardizer {
             s.check()?;
             if s.channels() != self.dynamics.channels {
-                return Err(crate::error::shape_err("standardizer channels (= model channels)", self.dynamics.channels, s.channels()));
+                return Err(crate::error::shape_err(
+                    "standardizer channels (= model channels)",
+                    self.dynamics.channels,
+                    s.channels(),
+                ));
             }
         }
         Ok(())
@@ -115,8 +119,14 @@ impl ModelFile {
             tensors.push((format!("level{l}.b"), Tensor::f32(bs, &lvl.b)));
         }
         if let Some(s) = &self.standardizer {
-            tensors.push(("standardizer.mean".into(), Tensor::f32(vec![s.channels()], &s.mean)));
-            tensors.push(("standardizer.std".into(), Tensor::f32(vec![s.channels()], &s.std)));
+            tensors.push((
+                "standardizer.mean".into(),
+                Tensor::f32(vec![s.channels()], &s.mean),
+            ));
+            tensors.push((
+                "standardizer.std".into(),
+                Tensor::f32(vec![s.channels()], &s.std),
+            ));
         }
         let header = serde_json::to_string(&self.header()).map_err(|e| DynamicsError::Header {
             path: path.to_path_buf(),
@@ -124,7 +134,10 @@ impl ModelFile {
         })?;
         let meta = HashMap::from([
             ("format".to_string(), MODEL_FORMAT.to_string()),
-            ("format_version".to_string(), MODEL_FORMAT_VERSION.to_string()),
+            (
+                "format_version".to_string(),
+                MODEL_FORMAT_VERSION.to_string(),
+            ),
             ("header".to_string(), header),
         ]);
         write(path, tensors, meta)
@@ -145,21 +158,33 @@ impl ModelFile {
             .parse()
             .map_err(|e| r.header_err(format!("format_version is not an integer: {e}")))?;
         if version != MODEL_FORMAT_VERSION {
-            return Err(DynamicsError::Version { path: path.to_path_buf(), found: version, supported: MODEL_FORMAT_VERSION });
+            return Err(DynamicsError::Version {
+                path: path.to_path_buf(),
+                found: version,
+                supported: MODEL_FORMAT_VERSION,
+            });
         }
-        let h: ModelHeader =
-            serde_json::from_str(r.meta("header")?).map_err(|e| r.header_err(format!("header is not valid JSON: {e}")))?;
+        let h: ModelHeader = serde_json::from_str(r.meta("header")?)
+            .map_err(|e| r.header_err(format!("header is not valid JSON: {e}")))?;
         if h.format_version != version {
-            return Err(r.header_err(format!("header version {} differs from format_version {version}", h.format_version)));
+            return Err(r.header_err(format!(
+                "header version {} differs from format_version {version}",
+                h.format_version
+            )));
         }
         let variant = Variant::parse(&h.variant).map_err(|e| r.header_err(e.to_string()))?;
-        let mut dynamics =
-            BilinearDynamics::zeros(h.channels, &h.levels, variant, h.n_f).map_err(|e| r.header_err(e.to_string()))?;
+        let mut dynamics = BilinearDynamics::zeros(h.channels, &h.levels, variant, h.n_f)
+            .map_err(|e| r.header_err(e.to_string()))?;
         for (l, lvl) in dynamics.levels.iter_mut().enumerate() {
             let (ws, bs) = shapes(variant, h.channels, (lvl.height, lvl.width), dynamics.n_f);
             let w = r.f32(&format!("level{l}.w"), &ws)?;
             let b = r.f32(&format!("level{l}.b"), &bs)?;
-            *lvl = LevelModel { height: lvl.height, width: lvl.width, w, b };
+            *lvl = LevelModel {
+                height: lvl.height,
+                width: lvl.width,
+                w,
+                b,
+            };
         }
         let standardizer = if h.standardization {
             let s = Standardizer {
@@ -171,7 +196,11 @@ impl ModelFile {
         } else {
             None
         };
-        let m = Self { feature_kind: h.feature_kind, dynamics, standardizer };
+        let m = Self {
+            feature_kind: h.feature_kind,
+            dynamics,
+            standardizer,
+        };
         m.check().map_err(|e| r.header_err(e.to_string()))?;
         Ok(m)
     }
@@ -194,7 +223,10 @@ mod tests {
         ModelFile {
             feature_kind: "pixels".into(),
             dynamics: d,
-            standardizer: Some(Standardizer { mean: vec![100.5, 90.25, 80.125], std: vec![50.0, 40.0, 1.0e-3] }),
+            standardizer: Some(Standardizer {
+                mean: vec![100.5, 90.25, 80.125],
+                std: vec![50.0, 40.0, 1.0e-3],
+            }),
         }
     }
 
@@ -209,19 +241,39 @@ mod tests {
         for v in [Variant::LocallyConnected, Variant::FullyConnected] {
             let m = model(v);
             // A directory of its own, so other tests' temporary files cannot show up in it.
-            let dir = std::env::temp_dir().join(format!("vs-dynamics-roundtrip-{}-{}", std::process::id(), v.as_str()));
+            let dir = std::env::temp_dir().join(format!(
+                "vs-dynamics-roundtrip-{}-{}",
+                std::process::id(),
+                v.as_str()
+            ));
             std::fs::create_dir_all(&dir).unwrap();
             let p = dir.join("model.safetensors");
             m.save(&p).unwrap();
             let back = ModelFile::load(&p).unwrap();
             assert_eq!(back, m);
-            let bits = |m: &ModelFile| -> Vec<u32> { m.dynamics.levels.iter().flat_map(|l| l.w.iter().chain(&l.b)).map(|x| x.to_bits()).collect() };
+            let bits = |m: &ModelFile| -> Vec<u32> {
+                m.dynamics
+                    .levels
+                    .iter()
+                    .flat_map(|l| l.w.iter().chain(&l.b))
+                    .map(|x| x.to_bits())
+                    .collect()
+            };
             assert_eq!(bits(&back), bits(&m));
             // Saving again over the same path works (atomic replace) and still loads the same.
             back.save(&p).unwrap();
             assert_eq!(ModelFile::load(&p).unwrap(), m);
             // No temporary files are left next to the model.
-            let n = std::fs::read_dir(p.parent().unwrap()).unwrap().filter(|e| e.as_ref().unwrap().path().to_string_lossy().contains(".tmp")).count();
+            let n = std::fs::read_dir(p.parent().unwrap())
+                .unwrap()
+                .filter(|e| {
+                    e.as_ref()
+                        .unwrap()
+                        .path()
+                        .to_string_lossy()
+                        .contains(".tmp")
+                })
+                .count();
             assert_eq!(n, 0);
         }
         let mut m = model(Variant::LocallyConnected);
@@ -245,14 +297,22 @@ mod tests {
         assert!(e.to_string().contains("model-truncated.safetensors"), "{e}");
 
         std::fs::write(&t, &bytes[..5]).unwrap();
-        assert!(matches!(ModelFile::load(&t).unwrap_err(), DynamicsError::Corrupt { .. }));
+        assert!(matches!(
+            ModelFile::load(&t).unwrap_err(),
+            DynamicsError::Corrupt { .. }
+        ));
 
         let missing = tmp("does-not-exist.safetensors");
-        assert!(matches!(ModelFile::load(&missing).unwrap_err(), DynamicsError::Io { .. }));
+        assert!(matches!(
+            ModelFile::load(&missing).unwrap_err(),
+            DynamicsError::Io { .. }
+        ));
 
         // A file whose header claims a different layout than its tensors: wrong shape.
         let mut other = m.clone();
-        other.dynamics = BilinearDynamics::zeros(3, &[(8, 8), (4, 4), (2, 2)], Variant::LocallyConnected, 3).unwrap();
+        other.dynamics =
+            BilinearDynamics::zeros(3, &[(8, 8), (4, 4), (2, 2)], Variant::LocallyConnected, 3)
+                .unwrap();
         let q = tmp("model-nf3.safetensors");
         other.save(&q).unwrap();
         let hdr = serde_json::to_string(&m.header()).unwrap();
@@ -262,7 +322,12 @@ mod tests {
         std::fs::write(&q, patched).unwrap();
         let e = ModelFile::load(&q).unwrap_err();
         match &e {
-            DynamicsError::TensorShape { tensor, expected, found, .. } => {
+            DynamicsError::TensorShape {
+                tensor,
+                expected,
+                found,
+                ..
+            } => {
                 assert_eq!(tensor, "level0.w");
                 assert_eq!(expected, &vec![3, 8, 5, 5, 5, 8]);
                 assert_eq!(found, &vec![3, 8, 5, 3, 3, 8]);
@@ -273,11 +338,21 @@ mod tests {
 
         // Wrong version.
         let v = tmp("model-v99.safetensors");
-        std::fs::write(&v, patch_header(&bytes, |meta| {
-            meta.insert("format_version".into(), "99".into());
-        }))
+        std::fs::write(
+            &v,
+            patch_header(&bytes, |meta| {
+                meta.insert("format_version".into(), "99".into());
+            }),
+        )
         .unwrap();
-        assert!(matches!(ModelFile::load(&v).unwrap_err(), DynamicsError::Version { found: 99, supported: 1, .. }));
+        assert!(matches!(
+            ModelFile::load(&v).unwrap_err(),
+            DynamicsError::Version {
+                found: 99,
+                supported: 1,
+                ..
+            }
+        ));
 
         // Missing tensor.
         let mut no_std = m.clone();
@@ -285,16 +360,25 @@ mod tests {
         let s = tmp("model-missing.safetensors");
         no_std.save(&s).unwrap();
         let with_std_hdr = serde_json::to_string(&m.header()).unwrap();
-        std::fs::write(&s, patch_header(&std::fs::read(&s).unwrap(), |meta| {
-            meta.insert("header".into(), with_std_hdr.clone().into());
-        }))
+        std::fs::write(
+            &s,
+            patch_header(&std::fs::read(&s).unwrap(), |meta| {
+                meta.insert("header".into(), with_std_hdr.clone().into());
+            }),
+        )
         .unwrap();
         let e = ModelFile::load(&s).unwrap_err();
-        assert!(matches!(&e, DynamicsError::MissingTensor { tensor, .. } if tensor == "standardizer.mean"), "{e}");
+        assert!(
+            matches!(&e, DynamicsError::MissingTensor { tensor, .. } if tensor == "standardizer.mean"),
+            "{e}"
+        );
     }
 
     /// Rewrite the `__metadata__` of a safetensors byte string (for making bad files).
-    fn patch_header(bytes: &[u8], f: impl Fn(&mut serde_json::Map<String, serde_json::Value>)) -> Vec<u8> {
+    fn patch_header(
+        bytes: &[u8],
+        f: impl Fn(&mut serde_json::Map<String, serde_json::Value>),
+    ) -> Vec<u8> {
         let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
         let mut h: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
         f(h["__metadata__"].as_object_mut().unwrap());

@@ -10,7 +10,9 @@ use std::sync::Arc;
 
 use crate::bilinear::BilinearDynamics;
 use crate::error::{invalid, Result};
-use crate::features::{pixel_features_into, FeatureMaps, FeaturePyramid, Standardizer, FEATURE_SIZE};
+use crate::features::{
+    pixel_features_into, FeatureMaps, FeaturePyramid, Standardizer, FEATURE_SIZE,
+};
 use crate::model::ModelFile;
 use crate::servo::{BoxMode, ChannelTerms, NormalEquations};
 
@@ -34,7 +36,11 @@ pub struct ServoPolicy {
 impl ServoPolicy {
     /// A servo for `model` with weights `theta` (validated: one finite w >= 0 per
     /// (channel, level), k = l * C + c, and finite lambda >= 0).
-    pub fn new(model: impl Into<Arc<BilinearDynamics>>, theta: Theta, mode: BoxMode) -> Result<Self> {
+    pub fn new(
+        model: impl Into<Arc<BilinearDynamics>>,
+        theta: Theta,
+        mode: BoxMode,
+    ) -> Result<Self> {
         let model = model.into();
         model.check()?;
         theta.validate(model.n_cl())?;
@@ -70,7 +76,11 @@ impl ServoPolicy {
     pub fn with_standardizer(mut self, s: Standardizer) -> Result<Self> {
         s.check()?;
         if s.channels() != self.model.channels {
-            return Err(crate::error::shape_err("standardizer channels", self.model.channels, s.channels()));
+            return Err(crate::error::shape_err(
+                "standardizer channels",
+                self.model.channels,
+                s.channels(),
+            ));
         }
         self.standardizer = Some(s);
         Ok(self)
@@ -124,9 +134,13 @@ impl ServoPolicy {
 
     /// The normalized action in [-1, 1]^4 for current features `y` (standardized pyramid).
     pub fn act(&mut self, y: &FeaturePyramid) -> Result<[f32; 4]> {
-        let goal = self.goal.as_ref().ok_or_else(|| invalid("servo goal", "not set: call set_goal first"))?;
+        let goal = self
+            .goal
+            .as_ref()
+            .ok_or_else(|| invalid("servo goal", "not set: call set_goal first"))?;
         self.model.servo_terms(y, goal, &mut self.terms)?;
-        let u = NormalEquations::accumulate(&self.terms, &self.theta.w, &self.theta.lambda).solve(self.mode);
+        let u = NormalEquations::accumulate(&self.terms, &self.theta.w, &self.theta.lambda)
+            .solve(self.mode);
         Ok(u.map(|v| v as f32))
     }
 
@@ -142,7 +156,10 @@ impl ServoPolicy {
     fn pixel_pyramid(&mut self, rgb: &[u8], width: usize, height: usize) -> Result<()> {
         let l0 = &self.model.levels[0];
         if self.model.channels != 3 || (l0.height, l0.width) != (FEATURE_SIZE, FEATURE_SIZE) {
-            return Err(invalid("image input", "this servo's model does not use 3-channel 32x32 pixel features"));
+            return Err(invalid(
+                "image input",
+                "this servo's model does not use 3-channel 32x32 pixel features",
+            ));
         }
         pixel_features_into(rgb, width, height, &mut self.raw)?;
         match &self.standardizer {
@@ -170,7 +187,17 @@ mod tests {
         let mk = |rng: &mut ChaCha8Rng| {
             let levels = sizes
                 .iter()
-                .map(|&(h, w)| FeatureMaps::new(2, h, w, (0..2 * h * w).map(|_| rng.random_range(-1.0f32..1.0)).collect()).unwrap())
+                .map(|&(h, w)| {
+                    FeatureMaps::new(
+                        2,
+                        h,
+                        w,
+                        (0..2 * h * w)
+                            .map(|_| rng.random_range(-1.0f32..1.0))
+                            .collect(),
+                    )
+                    .unwrap()
+                })
                 .collect();
             FeaturePyramid::from_levels(levels).unwrap()
         };
@@ -180,16 +207,30 @@ mod tests {
     }
 
     /// The servo objective through predict(): independent of servo_terms and the normal equations.
-    fn objective(m: &BilinearDynamics, theta: &Theta, y: &FeaturePyramid, ys: &FeaturePyramid, u: &[f32; 4]) -> f64 {
+    fn objective(
+        m: &BilinearDynamics,
+        theta: &Theta,
+        y: &FeaturePyramid,
+        ys: &FeaturePyramid,
+        u: &[f32; 4],
+    ) -> f64 {
         let p = m.predict(y, u).unwrap();
         let mut s = 0.0;
         for l in 0..m.n_levels() {
             for c in 0..m.channels {
-                let e: f64 = p.map(c, l).iter().zip(ys.map(c, l)).map(|(a, b)| ((a - b) as f64).powi(2)).sum();
-                s += theta.w[crate::features::cl_index(c, l, m.channels)] * e / p.map(c, l).len() as f64;
+                let e: f64 = p
+                    .map(c, l)
+                    .iter()
+                    .zip(ys.map(c, l))
+                    .map(|(a, b)| ((a - b) as f64).powi(2))
+                    .sum();
+                s += theta.w[crate::features::cl_index(c, l, m.channels)] * e
+                    / p.map(c, l).len() as f64;
             }
         }
-        s + (0..4).map(|j| theta.lambda[j] * (u[j] as f64).powi(2)).sum::<f64>()
+        s + (0..4)
+            .map(|j| theta.lambda[j] * (u[j] as f64).powi(2))
+            .sum::<f64>()
     }
 
     #[test]
@@ -197,7 +238,10 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(60);
         for _ in 0..3 {
             let (m, y, ys) = setup(&mut rng);
-            let theta = Theta { w: (0..4).map(|_| rng.random_range(0.1..2.0)).collect(), lambda: [0.01, 0.02, 0.0, 0.05] };
+            let theta = Theta {
+                w: (0..4).map(|_| rng.random_range(0.1..2.0)).collect(),
+                lambda: [0.01, 0.02, 0.0, 0.05],
+            };
             let mut servo = ServoPolicy::new(m.clone(), theta.clone(), BoxMode::Exact).unwrap();
             servo.set_goal(&ys).unwrap();
             let u = servo.act(&y).unwrap();
@@ -209,7 +253,11 @@ mod tests {
                     for &c in &g {
                         for &d in &g {
                             let o = objective(&m, &theta, &y, &ys, &[a, b, c, d]);
-                            assert!(best <= o + 1e-5 * (1.0 + o), "grid point {:?} beats the servo: {o} < {best}", [a, b, c, d]);
+                            assert!(
+                                best <= o + 1e-5 * (1.0 + o),
+                                "grid point {:?} beats the servo: {o} < {best}",
+                                [a, b, c, d]
+                            );
                         }
                     }
                 }
@@ -226,7 +274,8 @@ mod tests {
                 let (mut p, mut q) = (uf32, uf32);
                 p[j] += 1e-2;
                 q[j] -= 1e-2;
-                let d = (objective(&m, &theta, &y, &ys, &p) - objective(&m, &theta, &y, &ys, &q)) / 2e-2;
+                let d = (objective(&m, &theta, &y, &ys, &p) - objective(&m, &theta, &y, &ys, &q))
+                    / 2e-2;
                 assert!(d.abs() < 1e-3, "gradient {d} at the unconstrained solution");
                 assert!((uc[j] - uf32[j].clamp(-1.0, 1.0)).abs() < 1e-5);
             }
@@ -259,21 +308,42 @@ mod tests {
         let mut wrong = y.clone();
         wrong.levels.pop();
         assert!(s.act(&wrong).is_err());
-        assert!(s.act_from_image(&[0u8; 128 * 128 * 3], 128, 128).is_err(), "not a pixel model");
+        assert!(
+            s.act_from_image(&[0u8; 128 * 128 * 3], 128, 128).is_err(),
+            "not a pixel model"
+        );
     }
 
     #[test]
     fn image_path_equals_feature_path() {
         let mut rng = ChaCha8Rng::seed_from_u64(63);
         let sizes = [(32, 32), (16, 16), (8, 8)];
-        let m = BilinearDynamics::glorot(3, &sizes, Variant::LocallyConnected, 5, &mut rng).unwrap();
-        let std = Standardizer { mean: vec![120.0, 110.0, 100.0], std: vec![60.0, 50.0, 40.0] };
-        let img = |rng: &mut ChaCha8Rng| (0..128 * 128 * 3).map(|_| rng.random::<u8>()).collect::<Vec<u8>>();
+        let m =
+            BilinearDynamics::glorot(3, &sizes, Variant::LocallyConnected, 5, &mut rng).unwrap();
+        let std = Standardizer {
+            mean: vec![120.0, 110.0, 100.0],
+            std: vec![60.0, 50.0, 40.0],
+        };
+        let img = |rng: &mut ChaCha8Rng| {
+            (0..128 * 128 * 3)
+                .map(|_| rng.random::<u8>())
+                .collect::<Vec<u8>>()
+        };
         let (goal, cur) = (img(&mut rng), img(&mut rng));
-        let mut a = ServoPolicy::new(m.clone(), Theta::ones(9), BoxMode::Clip).unwrap().with_standardizer(std.clone()).unwrap();
+        let mut a = ServoPolicy::new(m.clone(), Theta::ones(9), BoxMode::Clip)
+            .unwrap()
+            .with_standardizer(std.clone())
+            .unwrap();
         a.set_goal_image(&goal, 128, 128).unwrap();
         let ua = a.act_from_image(&cur, 128, 128).unwrap();
-        let pyr = |im: &[u8]| FeaturePyramid::build(&crate::features::pixel_features(im, 128, 128).unwrap(), &std, 3).unwrap();
+        let pyr = |im: &[u8]| {
+            FeaturePyramid::build(
+                &crate::features::pixel_features(im, 128, 128).unwrap(),
+                &std,
+                3,
+            )
+            .unwrap()
+        };
         let mut b = ServoPolicy::new(m, Theta::ones(9), BoxMode::Clip).unwrap();
         b.set_goal(&pyr(&goal)).unwrap();
         assert_eq!(ua, b.act(&pyr(&cur)).unwrap());

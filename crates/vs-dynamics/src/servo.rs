@@ -86,7 +86,10 @@ impl NormalEquations {
         for j in 0..4 {
             h[(j, j)] += lambda[j];
         }
-        Self { h, g: Vector4::from(jz) }
+        Self {
+            h,
+            g: Vector4::from(jz),
+        }
     }
 
     /// Solve for the action. A singular (or non-finite) system gives u = 0 (SPEC section 4).
@@ -162,7 +165,12 @@ impl NormalEquations {
 }
 
 /// The servo action for one state: accumulate and solve.
-pub fn servo_action(terms: &[ChannelTerms], w: &[f64], lambda: &[f64; 4], mode: BoxMode) -> [f64; 4] {
+pub fn servo_action(
+    terms: &[ChannelTerms],
+    w: &[f64],
+    lambda: &[f64; 4],
+    mode: BoxMode,
+) -> [f64; 4] {
     NormalEquations::accumulate(terms, w, lambda).solve(mode)
 }
 
@@ -177,7 +185,10 @@ pub struct Theta {
 impl Theta {
     /// The paper's initialisation: w = 1, lambda = 1.
     pub fn ones(n_cl: usize) -> Self {
-        Self { w: vec![1.0; n_cl], lambda: [1.0; 4] }
+        Self {
+            w: vec![1.0; n_cl],
+            lambda: [1.0; 4],
+        }
     }
 
     /// Number of parameters, |theta| = n_cl + 4.
@@ -197,10 +208,16 @@ impl Theta {
     /// Inverse of [`Theta::to_vec`]; `v.len()` must be at least 5.
     pub fn from_slice(v: &[f64]) -> Result<Self, ThetaError> {
         if v.len() <= ACTION_DIM {
-            return Err(ThetaError::Length { expected_at_least: ACTION_DIM + 1, found: v.len() });
+            return Err(ThetaError::Length {
+                expected_at_least: ACTION_DIM + 1,
+                found: v.len(),
+            });
         }
         let n = v.len() - ACTION_DIM;
-        let t = Self { w: v[..n].to_vec(), lambda: std::array::from_fn(|j| v[n + j]) };
+        let t = Self {
+            w: v[..n].to_vec(),
+            lambda: std::array::from_fn(|j| v[n + j]),
+        };
         t.validate(n)?;
         Ok(t)
     }
@@ -208,7 +225,10 @@ impl Theta {
     /// Check length, finiteness and theta >= 0.
     pub fn validate(&self, n_cl: usize) -> Result<(), ThetaError> {
         if self.w.len() != n_cl {
-            return Err(ThetaError::Length { expected_at_least: n_cl, found: self.w.len() });
+            return Err(ThetaError::Length {
+                expected_at_least: n_cl,
+                found: self.w.len(),
+            });
         }
         for (i, &x) in self.w.iter().chain(self.lambda.iter()).enumerate() {
             if !x.is_finite() || x < 0.0 {
@@ -223,7 +243,10 @@ impl Theta {
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum ThetaError {
     #[error("theta has {found} weights, expected {expected_at_least}")]
-    Length { expected_at_least: usize, found: usize },
+    Length {
+        expected_at_least: usize,
+        found: usize,
+    },
     #[error("theta[{index}] = {value}: every entry must be finite and >= 0")]
     Value { index: usize, value: f64 },
 }
@@ -253,7 +276,12 @@ mod tests {
 
     /// The servo objective, evaluated through `ChannelTerms::error` (not through H and g).
     fn objective(terms: &[ChannelTerms], w: &[f64], lambda: &[f64; 4], u: &[f64; 4]) -> f64 {
-        terms.iter().zip(w).map(|(t, &wk)| wk * t.error(u)).sum::<f64>() + (0..4).map(|j| lambda[j] * u[j] * u[j]).sum::<f64>()
+        terms
+            .iter()
+            .zip(w)
+            .map(|(t, &wk)| wk * t.error(u))
+            .sum::<f64>()
+            + (0..4).map(|j| lambda[j] * u[j] * u[j]).sum::<f64>()
     }
 
     fn instance(rng: &mut ChaCha8Rng, scale: f64) -> (Vec<ChannelTerms>, Vec<f64>, [f64; 4]) {
@@ -291,7 +319,8 @@ mod tests {
                 let (mut up, mut um) = (u, u);
                 up[j] += 1e-4;
                 um[j] -= 1e-4;
-                let d = (objective(&terms, &w, &lambda, &up) - objective(&terms, &w, &lambda, &um)) / 2e-4;
+                let d = (objective(&terms, &w, &lambda, &up) - objective(&terms, &w, &lambda, &um))
+                    / 2e-4;
                 assert!(d.abs() < 1e-6, "gradient {d}");
             }
             let got = ne.solve(BoxMode::Clip);
@@ -315,13 +344,23 @@ mod tests {
             let step = 1.0 / (2.0 * ne.h.norm());
             for _ in 0..20_000 {
                 for j in 0..4 {
-                    let grad: f64 = 2.0 * ((0..4).map(|k| ne.h[(j, k)] * u[k]).sum::<f64>() - ne.g[j]);
+                    let grad: f64 =
+                        2.0 * ((0..4).map(|k| ne.h[(j, k)] * u[k]).sum::<f64>() - ne.g[j]);
                     u[j] = (u[j] - step * grad).clamp(-1.0, 1.0);
                 }
             }
-            let (fe, fp) = (objective(&terms, &w, &lambda, &exact), objective(&terms, &w, &lambda, &u));
-            assert!(fe <= fp + 1e-9, "exact {fe} worse than projected gradient {fp}");
-            assert!(exact.iter().zip(&u).all(|(a, b)| (a - b).abs() < 1e-4), "{exact:?} vs {u:?}");
+            let (fe, fp) = (
+                objective(&terms, &w, &lambda, &exact),
+                objective(&terms, &w, &lambda, &u),
+            );
+            assert!(
+                fe <= fp + 1e-9,
+                "exact {fe} worse than projected gradient {fp}"
+            );
+            assert!(
+                exact.iter().zip(&u).all(|(a, b)| (a - b).abs() < 1e-4),
+                "{exact:?} vs {u:?}"
+            );
             assert!(exact.iter().all(|v| v.abs() <= 1.0));
             if exact.iter().any(|v| v.abs() == 1.0) {
                 some_active += 1;
@@ -329,15 +368,26 @@ mod tests {
             let clip = ne.solve(BoxMode::Clip);
             assert!(fe <= objective(&terms, &w, &lambda, &clip) + 1e-12);
         }
-        assert!(some_active > 10, "the instances should exercise the box ({some_active})");
+        assert!(
+            some_active > 10,
+            "the instances should exercise the box ({some_active})"
+        );
     }
 
     #[test]
     fn singular_system_gives_zero_action() {
-        let terms = vec![ChannelTerms { zz: 1.0, jz: [0.5, 0.0, 0.0, 0.0], jj: [0.0; 10] }];
+        let terms = vec![ChannelTerms {
+            zz: 1.0,
+            jz: [0.5, 0.0, 0.0, 0.0],
+            jj: [0.0; 10],
+        }];
         for mode in [BoxMode::Clip, BoxMode::Exact] {
             assert_eq!(servo_action(&terms, &[1.0], &[0.0; 4], mode), [0.0; 4]);
-            let nan = vec![ChannelTerms { zz: 1.0, jz: [f64::NAN; 4], jj: [1.0; 10] }];
+            let nan = vec![ChannelTerms {
+                zz: 1.0,
+                jz: [f64::NAN; 4],
+                jj: [1.0; 10],
+            }];
             assert_eq!(servo_action(&nan, &[1.0], &[1.0; 4], mode), [0.0; 4]);
         }
     }
@@ -352,11 +402,17 @@ mod tests {
         assert!(Theta::from_slice(&[1.0; 4]).is_err());
         let mut bad = t.clone();
         bad.w[3] = -0.1;
-        assert!(matches!(bad.validate(9), Err(ThetaError::Value { index: 3, .. })));
+        assert!(matches!(
+            bad.validate(9),
+            Err(ThetaError::Value { index: 3, .. })
+        ));
         bad.w[3] = f64::INFINITY;
         assert!(bad.validate(9).is_err());
         let mut bad = t;
         bad.lambda[2] = f64::NAN;
-        assert!(matches!(bad.validate(9), Err(ThetaError::Value { index: 11, .. })));
+        assert!(matches!(
+            bad.validate(9),
+            Err(ThetaError::Value { index: 11, .. })
+        ));
     }
 }

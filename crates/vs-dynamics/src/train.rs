@@ -17,7 +17,9 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
-use crate::bilinear::{backward, forward, BilinearDynamics, LevelGeom, LevelModel, Variant, N_TERMS};
+use crate::bilinear::{
+    backward, forward, BilinearDynamics, LevelGeom, LevelModel, Variant, N_TERMS,
+};
 use crate::dataset::DynamicsDataset;
 use crate::error::{invalid, shape_err, Result};
 use crate::features::{pixel_features, FeatureMaps, FeaturePyramid, Standardizer};
@@ -84,7 +86,10 @@ impl TrainParams {
             if v.is_finite() && v > 0.0 {
                 Ok(())
             } else {
-                Err(invalid(format!("train parameter {name}"), format!("{v} (must be finite and > 0)")))
+                Err(invalid(
+                    format!("train parameter {name}"),
+                    format!("{v} (must be finite and > 0)"),
+                ))
             }
         };
         pos("learning_rate", self.learning_rate)?;
@@ -92,17 +97,29 @@ impl TrainParams {
         pos("epsilon", self.epsilon)?;
         for (name, v) in [("beta1", self.beta1), ("beta2", self.beta2)] {
             if !(0.0..1.0).contains(&v) {
-                return Err(invalid(format!("train parameter {name}"), format!("{v} (must be in [0, 1))")));
+                return Err(invalid(
+                    format!("train parameter {name}"),
+                    format!("{v} (must be in [0, 1))"),
+                ));
             }
         }
         if !(self.weight_decay.is_finite() && self.weight_decay >= 0.0) {
-            return Err(invalid("train parameter weight_decay", format!("{} (must be >= 0)", self.weight_decay)));
+            return Err(invalid(
+                "train parameter weight_decay",
+                format!("{} (must be >= 0)", self.weight_decay),
+            ));
         }
         if !(0.0..1.0).contains(&self.val_fraction) {
-            return Err(invalid("train parameter val_fraction", format!("{} (must be in [0, 1))", self.val_fraction)));
+            return Err(invalid(
+                "train parameter val_fraction",
+                format!("{} (must be in [0, 1))", self.val_fraction),
+            ));
         }
         if self.batch_size == 0 || self.lr_decay_every == 0 || self.levels == 0 {
-            return Err(invalid("train parameters", "batch_size, lr_decay_every and levels must be > 0"));
+            return Err(invalid(
+                "train parameters",
+                "batch_size, lr_decay_every and levels must be > 0",
+            ));
         }
         Ok(())
     }
@@ -156,26 +173,46 @@ impl TransitionSet {
         }
         for (i, t) in transitions.iter().enumerate() {
             if t.from >= frames.len() || t.to >= frames.len() {
-                return Err(invalid(format!("transition {i}"), format!("frames {} -> {} out of {}", t.from, t.to, frames.len())));
+                return Err(invalid(
+                    format!("transition {i}"),
+                    format!("frames {} -> {} out of {}", t.from, t.to, frames.len()),
+                ));
             }
             if !t.u.iter().all(|v| v.is_finite()) {
-                return Err(invalid(format!("transition {i}"), format!("non-finite action {:?}", t.u)));
+                return Err(invalid(
+                    format!("transition {i}"),
+                    format!("non-finite action {:?}", t.u),
+                ));
             }
         }
-        Ok(Self { frames, transitions })
+        Ok(Self {
+            frames,
+            transitions,
+        })
     }
 
     /// Build from trajectories: `frames[n]` has T+1 pyramids and `actions[n]` T actions.
-    pub fn from_trajectories(trajectories: Vec<(Vec<FeaturePyramid>, Vec<[f32; ACTION_DIM]>)>) -> Result<Self> {
+    pub fn from_trajectories(
+        trajectories: Vec<(Vec<FeaturePyramid>, Vec<[f32; ACTION_DIM]>)>,
+    ) -> Result<Self> {
         let mut frames = Vec::new();
         let mut transitions = Vec::new();
         for (n, (fs, us)) in trajectories.into_iter().enumerate() {
             if fs.len() != us.len() + 1 {
-                return Err(shape_err(format!("trajectory {n} frames (actions + 1)"), us.len() + 1, fs.len()));
+                return Err(shape_err(
+                    format!("trajectory {n} frames (actions + 1)"),
+                    us.len() + 1,
+                    fs.len(),
+                ));
             }
             let base = frames.len();
             for (t, u) in us.into_iter().enumerate() {
-                transitions.push(Transition { from: base + t, to: base + t + 1, u, trajectory: n });
+                transitions.push(Transition {
+                    from: base + t,
+                    to: base + t + 1,
+                    u,
+                    trajectory: n,
+                });
             }
             frames.extend(fs);
         }
@@ -194,7 +231,10 @@ impl TransitionSet {
     /// and there are two or more), chosen with a seeded shuffle.
     pub fn split_by_trajectory(&self, val_fraction: f64, seed: u64) -> Result<Split> {
         if !(0.0..1.0).contains(&val_fraction) {
-            return Err(invalid("validation fraction", format!("{val_fraction} (must be in [0, 1))")));
+            return Err(invalid(
+                "validation fraction",
+                format!("{val_fraction} (must be in [0, 1))"),
+            ));
         }
         let mut ids: Vec<usize> = self.transitions.iter().map(|t| t.trajectory).collect();
         ids.sort_unstable();
@@ -212,12 +252,19 @@ impl TransitionSet {
     }
 
     pub(crate) fn check_model(&self, model: &BilinearDynamics) -> Result<()> {
-        self.frames[0].expect_layout("training frames for this model", model.channels, &model.level_sizes())
+        self.frames[0].expect_layout(
+            "training frames for this model",
+            model.channels,
+            &model.level_sizes(),
+        )
     }
 
     fn check_indices(&self, what: &str, idx: &[usize]) -> Result<()> {
         if let Some(&i) = idx.iter().find(|&&i| i >= self.transitions.len()) {
-            return Err(invalid(what, format!("transition index {i} out of {}", self.transitions.len())));
+            return Err(invalid(
+                what,
+                format!("transition index {i} out of {}", self.transitions.len()),
+            ));
         }
         Ok(())
     }
@@ -225,7 +272,11 @@ impl TransitionSet {
 
 /// The validation trajectories among sorted, distinct `ids`: round(fraction * n) of them (at
 /// least one when fraction > 0 and n >= 2, never all), chosen by a seeded shuffle.
-fn val_trajectories(ids: &[usize], val_fraction: f64, seed: u64) -> std::collections::HashSet<usize> {
+fn val_trajectories(
+    ids: &[usize],
+    val_fraction: f64,
+    seed: u64,
+) -> std::collections::HashSet<usize> {
     let mut ids = ids.to_vec();
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_5911_u64);
     for i in (1..ids.len()).rev() {
@@ -286,8 +337,19 @@ fn make_units(model: &mut BilinearDynamics, with_adam: bool) -> Vec<Unit<'_>> {
     for (l, lvl) in model.levels.iter_mut().enumerate() {
         let g = geoms[l];
         let (nw, nb) = (g.w_len(), g.b_len());
-        for (c, (w, b)) in lvl.w.chunks_exact_mut(nw).zip(lvl.b.chunks_exact_mut(nb)).enumerate() {
-            let adam = |n: usize| if with_adam { vec![0.0f32; n] } else { Vec::new() };
+        for (c, (w, b)) in lvl
+            .w
+            .chunks_exact_mut(nw)
+            .zip(lvl.b.chunks_exact_mut(nb))
+            .enumerate()
+        {
+            let adam = |n: usize| {
+                if with_adam {
+                    vec![0.0f32; n]
+                } else {
+                    Vec::new()
+                }
+            };
             units.push(Unit {
                 l,
                 c,
@@ -356,7 +418,11 @@ impl Unit<'_> {
             let y = data.frames[tr.from].map(c, l);
             let y1 = data.frames[tr.to].map(c, l);
             if baseline {
-                loss += y.iter().zip(y1).map(|(&a, &b)| ((a - b) as f64).powi(2)).sum::<f64>();
+                loss += y
+                    .iter()
+                    .zip(y1)
+                    .map(|(&a, &b)| ((a - b) as f64).powi(2))
+                    .sum::<f64>();
                 continue;
             }
             let u = tr.u;
@@ -388,7 +454,12 @@ impl Unit<'_> {
 
 /// Mean over `idx` of the data loss sum_l 1/2 |y'_l - yhat'_l|^2 (no weight decay): the
 /// quantity the validation numbers of [`TrainReport`] report. `baseline` scores y' = y instead.
-pub fn mean_loss(model: &BilinearDynamics, data: &TransitionSet, idx: &[usize], baseline: bool) -> Result<f64> {
+pub fn mean_loss(
+    model: &BilinearDynamics,
+    data: &TransitionSet,
+    idx: &[usize],
+    baseline: bool,
+) -> Result<f64> {
     model.check()?;
     data.check_model(model)?;
     data.check_indices("loss indices", idx)?;
@@ -398,7 +469,9 @@ pub fn mean_loss(model: &BilinearDynamics, data: &TransitionSet, idx: &[usize], 
     // Units only read the model here; a clone keeps the borrow simple and costs one copy.
     let mut m = model.clone();
     let mut units = make_units(&mut m, false);
-    units.par_iter_mut().for_each(|u| u.data_loss(data, idx, baseline));
+    units
+        .par_iter_mut()
+        .for_each(|u| u.data_loss(data, idx, baseline));
     units.sort_by_key(|u| (u.l, u.c));
     Ok(units.iter().map(|u| u.loss).sum::<f64>() / idx.len() as f64)
 }
@@ -422,11 +495,18 @@ pub fn loss_and_gradient(
         levels: model
             .levels
             .iter()
-            .map(|l| LevelModel { height: l.height, width: l.width, w: vec![0.0; l.w.len()], b: vec![0.0; l.b.len()] })
+            .map(|l| LevelModel {
+                height: l.height,
+                width: l.width,
+                w: vec![0.0; l.w.len()],
+                b: vec![0.0; l.b.len()],
+            })
             .collect(),
     };
     let mut units = make_units(&mut m, false);
-    units.par_iter_mut().for_each(|u| u.loss_and_grad(data, batch, weight_decay as f32));
+    units
+        .par_iter_mut()
+        .for_each(|u| u.loss_and_grad(data, batch, weight_decay as f32));
     units.sort_by_key(|u| (u.l, u.c));
     let loss = units.iter().map(|u| u.loss).sum();
     for u in &units {
@@ -438,7 +518,12 @@ pub fn loss_and_gradient(
 }
 
 /// Train `model` in place with Adam on `split.train`, then score both splits.
-pub fn train(model: &mut BilinearDynamics, data: &TransitionSet, split: &Split, params: &TrainParams) -> Result<TrainReport> {
+pub fn train(
+    model: &mut BilinearDynamics,
+    data: &TransitionSet,
+    split: &Split,
+    params: &TrainParams,
+) -> Result<TrainReport> {
     params.check()?;
     model.check()?;
     data.check_model(model)?;
@@ -447,8 +532,14 @@ pub fn train(model: &mut BilinearDynamics, data: &TransitionSet, split: &Split, 
     if split.train.is_empty() {
         return Err(invalid("training split", "no transitions"));
     }
-    let bar = if params.quiet { ProgressBar::hidden() } else { ProgressBar::new(params.iterations as u64) };
-    if let Ok(style) = ProgressStyle::with_template("train dynamics {bar:30} {pos}/{len} loss {msg} [{elapsed} < {eta}]") {
+    let bar = if params.quiet {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(params.iterations as u64)
+    };
+    if let Ok(style) = ProgressStyle::with_template(
+        "train dynamics {bar:30} {pos}/{len} loss {msg} [{elapsed} < {eta}]",
+    ) {
         bar.set_style(style);
     }
     let mut rng = ChaCha8Rng::seed_from_u64(params.seed);
@@ -469,11 +560,15 @@ pub fn train(model: &mut BilinearDynamics, data: &TransitionSet, split: &Split, 
                 u.adam(t, lr, params);
             });
             if iter % 100 == 0 || iter + 1 == params.iterations {
-                let mut losses: Vec<(usize, usize, f64)> = units.iter().map(|u| (u.l, u.c, u.loss)).collect();
+                let mut losses: Vec<(usize, usize, f64)> =
+                    units.iter().map(|u| (u.l, u.c, u.loss)).collect();
                 losses.sort_by_key(|x| (x.0, x.1));
                 let loss: f64 = losses.iter().map(|x| x.2).sum();
                 if !loss.is_finite() {
-                    return Err(invalid("training", format!("loss became {loss} at iteration {iter} (learning rate too high?)")));
+                    return Err(invalid(
+                        "training",
+                        format!("loss became {loss} at iteration {iter} (learning rate too high?)"),
+                    ));
                 }
                 history.push((iter, loss));
                 bar.set_message(format!("{loss:.4}"));
@@ -487,9 +582,19 @@ pub fn train(model: &mut BilinearDynamics, data: &TransitionSet, split: &Split, 
     let (val_loss, val_baseline_loss) = if split.val.is_empty() {
         (None, None)
     } else {
-        (Some(mean_loss(model, data, &split.val, false)?), Some(mean_loss(model, data, &split.val, true)?))
+        (
+            Some(mean_loss(model, data, &split.val, false)?),
+            Some(mean_loss(model, data, &split.val, true)?),
+        )
     };
-    Ok(TrainReport { final_train_loss, val_loss, val_baseline_loss, iterations: params.iterations, seconds, history })
+    Ok(TrainReport {
+        final_train_loss,
+        val_loss,
+        val_baseline_loss,
+        iterations: params.iterations,
+        seconds,
+        history,
+    })
 }
 
 /// One call from a data set to a trained model: features of every frame (the data set's
@@ -506,21 +611,39 @@ pub fn train_from_dataset(
     params.check()?;
     let n_frames = ds.n_traj * (ds.horizon + 1);
     let (kind, raw): (String, Vec<FeatureMaps>) = match &ds.features {
-        Some(f) => (f.kind.clone(), (0..n_frames).map(|i| ds.feature_maps(i / (ds.horizon + 1), i % (ds.horizon + 1))).collect::<Option<_>>().ok_or_else(|| invalid("dataset features", "missing"))?),
+        Some(f) => (
+            f.kind.clone(),
+            (0..n_frames)
+                .map(|i| ds.feature_maps(i / (ds.horizon + 1), i % (ds.horizon + 1)))
+                .collect::<Option<_>>()
+                .ok_or_else(|| invalid("dataset features", "missing"))?,
+        ),
         None => (
             "pixels".to_string(),
             (0..n_frames)
                 .into_par_iter()
-                .map(|i| pixel_features(ds.image(i / (ds.horizon + 1), i % (ds.horizon + 1)), ds.width, ds.height))
+                .map(|i| {
+                    pixel_features(
+                        ds.image(i / (ds.horizon + 1), i % (ds.horizon + 1)),
+                        ds.width,
+                        ds.height,
+                    )
+                })
                 .collect::<Result<_>>()?,
         ),
     };
     let ids: Vec<usize> = (0..ds.n_traj).collect();
     let val = val_trajectories(&ids, params.val_fraction, params.seed);
-    let standardizer =
-        Standardizer::fit(raw.iter().enumerate().filter(|(i, _)| !val.contains(&(i / (ds.horizon + 1)))).map(|(_, m)| m))?;
-    let pyramids: Vec<FeaturePyramid> =
-        raw.into_par_iter().map(|m| FeaturePyramid::build(&m, &standardizer, params.levels)).collect::<Result<_>>()?;
+    let standardizer = Standardizer::fit(
+        raw.iter()
+            .enumerate()
+            .filter(|(i, _)| !val.contains(&(i / (ds.horizon + 1))))
+            .map(|(_, m)| m),
+    )?;
+    let pyramids: Vec<FeaturePyramid> = raw
+        .into_par_iter()
+        .map(|m| FeaturePyramid::build(&m, &standardizer, params.levels))
+        .collect::<Result<_>>()?;
     let mut it = pyramids.into_iter();
     let trajs = (0..ds.n_traj)
         .map(|n| {
@@ -532,9 +655,22 @@ pub fn train_from_dataset(
     let split = data.split_by_trajectory(params.val_fraction, params.seed)?;
     let first = &data.frames[0];
     let mut rng = ChaCha8Rng::seed_from_u64(params.seed.wrapping_add(0x1417));
-    let mut dynamics = BilinearDynamics::glorot(first.channels(), &first.level_sizes(), variant, n_f, &mut rng)?;
+    let mut dynamics = BilinearDynamics::glorot(
+        first.channels(),
+        &first.level_sizes(),
+        variant,
+        n_f,
+        &mut rng,
+    )?;
     let report = train(&mut dynamics, &data, &split, params)?;
-    Ok((ModelFile { feature_kind: kind, dynamics, standardizer: Some(standardizer) }, report))
+    Ok((
+        ModelFile {
+            feature_kind: kind,
+            dynamics,
+            standardizer: Some(standardizer),
+        },
+        report,
+    ))
 }
 
 /// Number of parameters of one (channel, level) unit (for reporting).
@@ -549,7 +685,13 @@ const _: () = assert!(N_TERMS == ACTION_DIM + 1);
 mod tests {
     use super::*;
 
-    fn random_set(rng: &mut ChaCha8Rng, c: usize, sizes: &[(usize, usize)], n_traj: usize, t_len: usize) -> TransitionSet {
+    fn random_set(
+        rng: &mut ChaCha8Rng,
+        c: usize,
+        sizes: &[(usize, usize)],
+        n_traj: usize,
+        t_len: usize,
+    ) -> TransitionSet {
         let trajs = (0..n_traj)
             .map(|_| {
                 let fs = (0..=t_len)
@@ -557,14 +699,23 @@ mod tests {
                         let levels = sizes
                             .iter()
                             .map(|&(h, w)| {
-                                FeatureMaps::new(c, h, w, (0..c * h * w).map(|_| rng.random_range(-1.0f32..1.0)).collect())
-                                    .unwrap()
+                                FeatureMaps::new(
+                                    c,
+                                    h,
+                                    w,
+                                    (0..c * h * w)
+                                        .map(|_| rng.random_range(-1.0f32..1.0))
+                                        .collect(),
+                                )
+                                .unwrap()
                             })
                             .collect();
                         FeaturePyramid::from_levels(levels).unwrap()
                     })
                     .collect();
-                let us = (0..t_len).map(|_| std::array::from_fn(|_| rng.random_range(-1.0f32..1.0))).collect();
+                let us = (0..t_len)
+                    .map(|_| std::array::from_fn(|_| rng.random_range(-1.0f32..1.0)))
+                    .collect();
                 (fs, us)
             })
             .collect();
@@ -578,10 +729,20 @@ mod tests {
             let t = &data.transitions[i];
             let p = m.predict(&data.frames[t.from], &t.u).unwrap();
             for (a, b) in p.levels.iter().zip(&data.frames[t.to].levels) {
-                s += a.data.iter().zip(&b.data).map(|(x, y)| ((x - y) as f64).powi(2)).sum::<f64>();
+                s += a
+                    .data
+                    .iter()
+                    .zip(&b.data)
+                    .map(|(x, y)| ((x - y) as f64).powi(2))
+                    .sum::<f64>();
             }
         }
-        let w2: f64 = m.levels.iter().flat_map(|l| l.w.iter()).map(|&w| (w as f64).powi(2)).sum();
+        let w2: f64 = m
+            .levels
+            .iter()
+            .flat_map(|l| l.w.iter())
+            .map(|&w| (w as f64).powi(2))
+            .sum();
         0.5 * s / batch.len() as f64 + 0.5 * wd * w2
     }
 
@@ -615,21 +776,33 @@ mod tests {
                             let bi = m.b_index(l, c, t, p);
                             let fd = fd_at(&m, &data, &batch, wd, h, |mm| &mut mm.levels[l].b[bi]);
                             let an = grad.levels[l].b[bi] as f64;
-                            assert!((fd - an).abs() < 2e-3 * (1.0 + an.abs()), "{v:?} B l{l} c{c} t{t} p{p}: fd {fd} an {an}");
+                            assert!(
+                                (fd - an).abs() < 2e-3 * (1.0 + an.abs()),
+                                "{v:?} B l{l} c{c} t{t} p{p}: fd {fd} an {an}"
+                            );
                             checked += 1;
                         }
                         // weights of term t (W_0 or W_j)
                         let wis: Vec<usize> = match v {
                             Variant::LocallyConnected => {
                                 let (hh, ww) = sizes[l];
-                                vec![m.lc_w_index(l, c, t, hh / 2, ww / 2, 0, 2), m.lc_w_index(l, c, t, 0, 0, 1, 1)]
+                                vec![
+                                    m.lc_w_index(l, c, t, hh / 2, ww / 2, 0, 2),
+                                    m.lc_w_index(l, c, t, 0, 0, 1, 1),
+                                ]
                             }
-                            Variant::FullyConnected => vec![m.fc_w_index(l, c, t, 1, hw - 1), m.fc_w_index(l, c, t, hw / 2, 0)],
+                            Variant::FullyConnected => vec![
+                                m.fc_w_index(l, c, t, 1, hw - 1),
+                                m.fc_w_index(l, c, t, hw / 2, 0),
+                            ],
                         };
                         for wi in wis {
                             let fd = fd_at(&m, &data, &batch, wd, h, |mm| &mut mm.levels[l].w[wi]);
                             let an = grad.levels[l].w[wi] as f64;
-                            assert!((fd - an).abs() < 2e-3 * (1.0 + an.abs()), "{v:?} W l{l} c{c} t{t}: fd {fd} an {an}");
+                            assert!(
+                                (fd - an).abs() < 2e-3 * (1.0 + an.abs()),
+                                "{v:?} W l{l} c{c} t{t}: fd {fd} an {an}"
+                            );
                             checked += 1;
                         }
                     }
@@ -651,7 +824,10 @@ mod tests {
         *at(&mut mp) += h;
         let mut mm = m.clone();
         *at(&mut mm) -= h;
-        let (lp, lm) = (loss_f64(&mp, data, batch, wd), loss_f64(&mm, data, batch, wd));
+        let (lp, lm) = (
+            loss_f64(&mp, data, batch, wd),
+            loss_f64(&mm, data, batch, wd),
+        );
         (lp - lm) / (2.0 * h as f64)
     }
 
@@ -659,7 +835,8 @@ mod tests {
     fn training_recovers_a_known_bilinear_model() {
         let mut rng = ChaCha8Rng::seed_from_u64(21);
         let sizes = [(8, 8), (4, 4)];
-        let mut truth = BilinearDynamics::glorot(1, &sizes, Variant::LocallyConnected, 3, &mut rng).unwrap();
+        let mut truth =
+            BilinearDynamics::glorot(1, &sizes, Variant::LocallyConnected, 3, &mut rng).unwrap();
         for l in &mut truth.levels {
             for w in &mut l.w {
                 *w *= 0.3;
@@ -676,14 +853,27 @@ mod tests {
             for _ in 0..30 {
                 let levels = sizes
                     .iter()
-                    .map(|&(h, w)| FeatureMaps::new(1, h, w, (0..h * w).map(|_| rng.random_range(-1.0f32..1.0)).collect()).unwrap())
+                    .map(|&(h, w)| {
+                        FeatureMaps::new(
+                            1,
+                            h,
+                            w,
+                            (0..h * w).map(|_| rng.random_range(-1.0f32..1.0)).collect(),
+                        )
+                        .unwrap()
+                    })
                     .collect();
                 let y = FeaturePyramid::from_levels(levels).unwrap();
                 let u: [f32; 4] = std::array::from_fn(|_| rng.random_range(-1.0f32..1.0));
                 let base = frames.len();
                 frames.push(truth.predict(&y, &u).unwrap());
                 frames.push(y);
-                transitions.push(Transition { from: base + 1, to: base, u, trajectory: n });
+                transitions.push(Transition {
+                    from: base + 1,
+                    to: base,
+                    u,
+                    trajectory: n,
+                });
             }
         }
         let data = TransitionSet::new(frames, transitions).unwrap();
@@ -699,11 +889,16 @@ mod tests {
             quiet: true,
             ..TrainParams::default()
         };
-        let mut model = BilinearDynamics::glorot(1, &sizes, Variant::LocallyConnected, 3, &mut rng).unwrap();
+        let mut model =
+            BilinearDynamics::glorot(1, &sizes, Variant::LocallyConnected, 3, &mut rng).unwrap();
         let report = train(&mut model, &data, &split, &params).unwrap();
         let base = report.val_baseline_loss.unwrap();
         let val = report.val_loss.unwrap();
-        assert!(report.final_train_loss < 1e-3 * base, "train {} vs baseline {base}", report.final_train_loss);
+        assert!(
+            report.final_train_loss < 1e-3 * base,
+            "train {} vs baseline {base}",
+            report.final_train_loss
+        );
         assert!(val < 1e-3 * base, "val {val} vs baseline {base}");
         // The weights that matter (those inside the image) match the truth.
         let (mut err, mut norm) = (0.0f64, 0.0f64);
@@ -714,7 +909,8 @@ mod tests {
                         for dy in 0..3 {
                             for dx in 0..3 {
                                 let i = model.lc_w_index(l, 0, t, row, x, dy, dx);
-                                err += ((model.levels[l].w[i] - truth.levels[l].w[i]) as f64).powi(2);
+                                err +=
+                                    ((model.levels[l].w[i] - truth.levels[l].w[i]) as f64).powi(2);
                                 norm += (truth.levels[l].w[i] as f64).powi(2);
                             }
                         }
@@ -733,19 +929,30 @@ mod tests {
         let split = data.split_by_trajectory(0.34, 0).unwrap();
         assert_eq!(split.train.len() + split.val.len(), 12);
         assert_eq!(split.val.len() % 4, 0, "whole trajectories only");
-        let params = TrainParams { iterations: 20, quiet: true, ..TrainParams::default() };
-        let init = BilinearDynamics::glorot(2, &sizes, Variant::LocallyConnected, 3, &mut rng).unwrap();
+        let params = TrainParams {
+            iterations: 20,
+            quiet: true,
+            ..TrainParams::default()
+        };
+        let init =
+            BilinearDynamics::glorot(2, &sizes, Variant::LocallyConnected, 3, &mut rng).unwrap();
         let (mut a, mut b) = (init.clone(), init.clone());
         let ra = train(&mut a, &data, &split, &params).unwrap();
         let rb = train(&mut b, &data, &split, &params).unwrap();
         assert_eq!(a, b);
         assert_eq!(ra.history, rb.history);
         assert_ne!(a, init);
-        let bad = TrainParams { learning_rate: f64::NAN, ..params.clone() };
+        let bad = TrainParams {
+            learning_rate: f64::NAN,
+            ..params.clone()
+        };
         assert!(train(&mut a, &data, &split, &bad).is_err());
         let wrong = BilinearDynamics::zeros(3, &sizes, Variant::LocallyConnected, 3).unwrap();
         assert!(train(&mut wrong.clone(), &data, &split, &params).is_err());
-        let oob = Split { train: vec![99], val: vec![] };
+        let oob = Split {
+            train: vec![99],
+            val: vec![],
+        };
         assert!(train(&mut a, &data, &oob, &params).is_err());
         assert!((params.lr_at(2500) - 1e-3 * 0.81).abs() < 1e-12);
     }
@@ -806,14 +1013,28 @@ mod tests {
             quiet: true,
             ..TrainParams::default()
         };
-        let (file, report) = train_from_dataset(&ds, &params, Variant::LocallyConnected, 5).unwrap();
+        let (file, report) =
+            train_from_dataset(&ds, &params, Variant::LocallyConnected, 5).unwrap();
         assert_eq!(file.feature_kind, "pixels");
-        assert_eq!(file.dynamics.level_sizes(), vec![(32, 32), (16, 16), (8, 8)]);
+        assert_eq!(
+            file.dynamics.level_sizes(),
+            vec![(32, 32), (16, 16), (8, 8)]
+        );
         let (val, base) = (report.val_loss.unwrap(), report.val_baseline_loss.unwrap());
-        eprintln!("translating images: val {val:.4}, no-change baseline {base:.4}, train {:.4}", report.final_train_loss);
-        assert!(val < 0.5 * base, "validation loss {val} not clearly below the no-change baseline {base}");
+        eprintln!(
+            "translating images: val {val:.4}, no-change baseline {base:.4}, train {:.4}",
+            report.final_train_loss
+        );
+        assert!(
+            val < 0.5 * base,
+            "validation loss {val} not clearly below the no-change baseline {base}"
+        );
         // The standardizer was fitted on training trajectories: means near the pattern's 128.
         let s = file.standardizer.as_ref().unwrap();
-        assert!(s.mean.iter().all(|&m| (m - 128.0).abs() < 20.0), "{:?}", s.mean);
+        assert!(
+            s.mean.iter().all(|&m| (m - 128.0).abs() < 20.0),
+            "{:?}",
+            s.mean
+        );
     }
 }

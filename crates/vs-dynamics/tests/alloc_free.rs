@@ -8,7 +8,10 @@ use std::cell::Cell;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use vs_dynamics::{BilinearDynamics, BoxMode, FeatureMaps, FeaturePyramid, ServoPolicy, Standardizer, Theta, Variant};
+use vs_dynamics::{
+    BilinearDynamics, BoxMode, FeatureMaps, FeaturePyramid, ServoPolicy, Standardizer, Theta,
+    Variant,
+};
 
 struct Counting;
 
@@ -41,25 +44,51 @@ static GLOBAL: Counting = Counting;
 fn pixel_servo_steps_allocate_nothing() {
     let mut rng = ChaCha8Rng::seed_from_u64(70);
     let sizes = [(32, 32), (16, 16), (8, 8)];
-    let model = BilinearDynamics::glorot(3, &sizes, Variant::LocallyConnected, 5, &mut rng).unwrap();
-    let std = Standardizer { mean: vec![128.0; 3], std: vec![64.0; 3] };
-    let images: Vec<Vec<u8>> = (0..4).map(|_| (0..128 * 128 * 3).map(|_| rng.random::<u8>()).collect()).collect();
-    let base = FeatureMaps::new(3, 32, 32, (0..3 * 1024).map(|_| rng.random_range(-1.0f32..1.0)).collect()).unwrap();
+    let model =
+        BilinearDynamics::glorot(3, &sizes, Variant::LocallyConnected, 5, &mut rng).unwrap();
+    let std = Standardizer {
+        mean: vec![128.0; 3],
+        std: vec![64.0; 3],
+    };
+    let images: Vec<Vec<u8>> = (0..4)
+        .map(|_| (0..128 * 128 * 3).map(|_| rng.random::<u8>()).collect())
+        .collect();
+    let base = FeatureMaps::new(
+        3,
+        32,
+        32,
+        (0..3 * 1024)
+            .map(|_| rng.random_range(-1.0f32..1.0))
+            .collect(),
+    )
+    .unwrap();
     let y = FeaturePyramid::from_standardized(base, 3).unwrap();
     for mode in [BoxMode::Clip, BoxMode::Exact] {
-        let mut servo = ServoPolicy::new(model.clone(), Theta::ones(9), mode).unwrap().with_standardizer(std.clone()).unwrap();
+        let mut servo = ServoPolicy::new(model.clone(), Theta::ones(9), mode)
+            .unwrap()
+            .with_standardizer(std.clone())
+            .unwrap();
         servo.set_goal_image(&images[0], 128, 128).unwrap();
         let before = allocs();
         let mut acc = 0.0f32;
         for img in &images {
-            acc += servo.act_from_image(img, 128, 128).unwrap().iter().sum::<f32>();
+            acc += servo
+                .act_from_image(img, 128, 128)
+                .unwrap()
+                .iter()
+                .sum::<f32>();
             acc += servo.act(&y).unwrap().iter().sum::<f32>();
         }
         let after = allocs();
         assert!(acc.is_finite());
-        assert_eq!(after - before, 0, "{mode:?}: {} allocations in 8 servo steps", after - before);
+        assert_eq!(
+            after - before,
+            0,
+            "{mode:?}: {} allocations in 8 servo steps",
+            after - before
+        );
         // The counter does see allocations on this thread.
-        let v = vec![1u8; 10];
-        assert!(allocs() > after && v.len() == 10);
+        let v = std::hint::black_box(String::from("allocates"));
+        assert!(allocs() > after && v.len() == 9);
     }
 }

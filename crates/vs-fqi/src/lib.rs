@@ -110,3 +110,9 @@ impl Progress {
         }
     }
 }
+
+// The simulator side: real rollouts, the dynamics data, the main job and its report.
+pub mod datagen;
+pub mod pipeline;
+pub mod report;
+pub mod sim_source;

@@ -6,26 +6,7 @@ use std::path::Path;
 use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
 
-/// Mean and standard error of trajectory cost over a set of test episodes.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct CostSummary {
-    pub mean: f64,
-    pub stderr: f64,
-    pub n: usize,
-}
-
-impl CostSummary {
-    /// Summarise per-trajectory costs (standard error uses the sample std, n - 1).
-    pub fn from_costs(costs: &[f64]) -> Self {
-        let n = costs.len();
-        if n == 0 {
-            return Self { mean: f64::NAN, stderr: f64::NAN, n };
-        }
-        let mean = costs.iter().sum::<f64>() / n as f64;
-        let var = if n > 1 { costs.iter().map(|c| (c - mean).powi(2)).sum::<f64>() / (n - 1) as f64 } else { 0.0 };
-        Self { mean, stderr: (var / n as f64).sqrt(), n }
-    }
-}
+use crate::protocol::EvalStats;
 
 /// One cell group of the results table: a method evaluated with one feature dynamics.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -36,8 +17,8 @@ pub struct ResultRow {
     pub method: String,
     /// Number of RL training trajectories the method used (the paper's sample counts).
     pub training_trajectories: usize,
-    pub train_cars: CostSummary,
-    pub novel_cars: CostSummary,
+    pub train_cars: EvalStats,
+    pub novel_cars: EvalStats,
 }
 
 /// Render the results as two markdown tables shaped like the paper's (rows = feature
@@ -219,16 +200,8 @@ mod tests {
     use super::*;
 
     #[test]
-    fn summary_matches_hand_computation() {
-        let s = CostSummary::from_costs(&[1.0, 2.0, 3.0, 6.0]);
-        assert!((s.mean - 3.0).abs() < 1e-12);
-        // sample variance = (4 + 1 + 0 + 9) / 3 = 14/3; se = sqrt(14/3 / 4)
-        assert!((s.stderr - (14.0f64 / 12.0).sqrt()).abs() < 1e-12);
-    }
-
-    #[test]
     fn table_has_one_row_per_feature_and_one_column_per_method() {
-        let c = |m| CostSummary { mean: m, stderr: 0.5, n: 10 };
+        let c = |m| EvalStats { mean: m, stderr: 0.5, costs: vec![m; 10] };
         let rows = vec![
             ResultRow { features: "pixel, LC".into(), method: "FQI".into(), training_trajectories: 20, train_cars: c(1.0), novel_cars: c(2.0) },
             ResultRow { features: "pixel, LC".into(), method: "zero action".into(), training_trajectories: 0, train_cars: c(9.0), novel_cars: c(9.5) },

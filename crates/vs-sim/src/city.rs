@@ -20,7 +20,8 @@ pub struct CityParams {
     pub roads: RoadParams,
     /// Depth of the ring of blocks built around the outermost roads.
     pub outer_margin: f32,
-    /// Gap between the sidewalk and the building line.
+    /// Gap between the sidewalk and the building line (0: facades stand on the back
+    /// edge of the sidewalk, where the follow camera can see them).
     pub setback: f32,
     /// Lot side lengths are drawn from U[lot_min, lot_max].
     pub lot_min: f32,
@@ -41,7 +42,7 @@ impl Default for CityParams {
             seed: 0,
             roads: RoadParams::default(),
             outer_margin: 70.0,
-            setback: 1.0,
+            setback: 0.0,
             lot_min: 12.0,
             lot_max: 26.0,
             height_min: 6.0,
@@ -185,9 +186,13 @@ impl City {
                             }
                             continue;
                         }
-                        // Small random gaps between neighbours, never outside the lot.
-                        let g = |rng: &mut ChaCha8Rng| rng.random_range(0.3..1.6);
-                        let (gx0, gx1, gy0, gy1) = (g(&mut rng), g(&mut rng), g(&mut rng), g(&mut rng));
+                        // Small random gaps between neighbours, never outside the lot; street
+                        // fronts (lot sides on the block edge) stay on the building line.
+                        let g = |rng: &mut ChaCha8Rng, street: bool| if street { 0.0 } else { rng.random_range(0.3..1.6) };
+                        let gx0 = g(&mut rng, lx0 == x0);
+                        let gx1 = g(&mut rng, lx1 == x1);
+                        let gy0 = g(&mut rng, ly0 == y0);
+                        let gy1 = g(&mut rng, ly1 == y1);
                         let min = [lx0 + gx0, ly0 + gy0, 0.0];
                         let t: f32 = rng.random::<f32>();
                         let h = params.height_min + (params.height_max - params.height_min) * t * t.sqrt();

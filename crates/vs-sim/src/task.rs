@@ -929,7 +929,7 @@ mod tests {
             costs.push(info.cost);
         }
         assert!(trajectory_cost(&costs) < 1e-5);
-        assert_eq!(core.state().unwrap().done, true);
+        assert!(core.state().unwrap().done);
         assert!(matches!(
             core.step(&[0.0; 4]),
             Err(TaskError::EpisodeDone { t: 20 })

@@ -297,12 +297,12 @@ mod tests {
         let mut costs = [[0.0f32; 4]; 3];
         for t in 0..4 {
             let res = venv.step(&acts).unwrap().to_vec();
-            for i in 0..3 {
+            for (i, (r, c)) in res.iter().zip(costs.iter_mut()).enumerate() {
                 if t >= 2 && i == 1 {
-                    assert!(!res[i].active && res[i].info.done && res[i].info.cost == 0.0);
+                    assert!(!r.active && r.info.done && r.info.cost == 0.0);
                 } else {
-                    assert!(res[i].active);
-                    costs[i][t] = res[i].info.cost;
+                    assert!(r.active);
+                    c[t] = r.info.cost;
                 }
             }
         }
@@ -311,13 +311,9 @@ mod tests {
             let obs = single.reset(eps[i].0, eps[i].1).unwrap();
             assert_eq!(obs.goal, venv.goal(i));
             let mut last = None;
-            for t in 0..4 {
+            for (t, c) in costs[i].iter().enumerate() {
                 let r = single.step(&acts[i]).unwrap();
-                assert_eq!(
-                    r.info.cost.to_bits(),
-                    costs[i][t].to_bits(),
-                    "task {i} step {t}"
-                );
+                assert_eq!(r.info.cost.to_bits(), c.to_bits(), "task {i} step {t}");
                 last = Some((r.observation.frame.clone(), r.observation.truth));
                 if r.info.done {
                     break;

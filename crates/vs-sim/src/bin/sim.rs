@@ -17,7 +17,11 @@ use indicatif::{ProgressBar, ProgressStyle};
 use vs_sim::cars::{car_models, CarSet};
 use vs_sim::frame::Frame;
 use vs_sim::policy::{DataPolicy, DataPolicyParams, Policy, ZeroPolicy};
-use vs_sim::task::{trajectory_cost, CarFollowing, GroundTruth, TaskParams, Termination};
+use vs_sim::task::{
+    build_driver, build_world, trajectory_cost, CarFollowing, GroundTruth, TaskCore, TaskParams,
+    Termination,
+};
+use vs_sim::vec_env::VecCarFollowing;
 
 #[derive(Parser)]
 #[command(
@@ -62,6 +66,16 @@ enum Command {
         /// GIF frame delay, milliseconds.
         #[arg(long, default_value_t = 100)]
         gif_delay_ms: u32,
+    },
+    /// Time the vectorised runner: `n` tasks x `steps` steps of the data policy, with and
+    /// without rendering.
+    Bench {
+        #[arg(long, default_value_t = 16)]
+        n: usize,
+        #[arg(long, default_value_t = 100)]
+        steps: usize,
+        #[arg(long, value_enum, default_value = "train")]
+        cars: CarSet,
     },
 }
 
@@ -247,6 +261,84 @@ fn episode(
     Ok(())
 }
 
+/// Data-policy actions for every task of `venv` (finished tasks get zeros).
+fn datagen_actions(venv: &VecCarFollowing, policies: &mut [DataPolicy], out: &mut [[f32; 4]]) {
+    for (i, (p, a)) in policies.iter_mut().zip(out.iter_mut()).enumerate() {
+        *a = match venv.core(i).state() {
+            Some(s) if !s.done => p.act(venv.observation(i), s),
+            _ => [0.0; 4],
+        };
+    }
+}
+
+fn bench(n: usize, steps: usize, cars: CarSet) -> Result<()> {
+    let params = TaskParams {
+        horizon: steps.max(1),
+        ..TaskParams::default()
+    };
+    let t0 = std::time::Instant::now();
+    let (city, renderer) = build_world(&params)?;
+    let mut venv =
+        VecCarFollowing::with_renderer(params.clone(), n, city.clone(), renderer.clone())?;
+    println!(
+        "world + renderer + {n} tasks: {:.2} s",
+        t0.elapsed().as_secs_f64()
+    );
+    let mut policies: Vec<DataPolicy> = (0..n)
+        .map(|i| DataPolicy::new(DataPolicyParams::default(), &params, i as u64))
+        .collect();
+    let mut items = Vec::with_capacity(n);
+    for (i, p) in policies.iter_mut().enumerate() {
+        items.push((
+            i,
+            p.start(venv.initial_state(cars, i as u64)?, venv.core(0)),
+        ));
+    }
+    venv.reset_at(items)?;
+    let mut actions = vec![[0.0f32; 4]; n];
+    let t1 = std::time::Instant::now();
+    let mut stepped = 0usize;
+    for _ in 0..steps {
+        datagen_actions(&venv, &mut policies, &mut actions);
+        stepped += venv.step(&actions)?.iter().filter(|r| r.active).count();
+    }
+    let dt = t1.elapsed().as_secs_f64();
+    println!(
+        "rendered: {stepped} task-steps in {dt:.2} s = {:.0} steps/s ({:.2} ms per batch of {n})",
+        stepped as f64 / dt,
+        1e3 * dt / steps as f64
+    );
+    // The same stepping without rendering (state, physics, cost, ground truth).
+    let driver = build_driver(&params, &city)?;
+    let params = std::sync::Arc::new(params);
+    let mut core = TaskCore::new(params.clone(), driver, &city)?;
+    let mut pol = DataPolicy::new(DataPolicyParams::default(), &params, 0);
+    let mut count = 0usize;
+    let t2 = std::time::Instant::now();
+    let frame = Frame::new(1, 1);
+    let mut ep = 0u64;
+    while count < n * steps {
+        let s = pol.start(core.initial_state(cars, ep)?, &core);
+        core.reset_to(s)?;
+        ep += 1;
+        loop {
+            let u = pol.act(&frame, core.state().context("no state")?);
+            count += 1;
+            let info = core.step(&u)?;
+            let _ = core.ground_truth(&frame);
+            if info.done || count >= n * steps {
+                break;
+            }
+        }
+    }
+    let dt = t2.elapsed().as_secs_f64();
+    println!(
+        "no render: {count} task-steps in {dt:.3} s = {:.0} steps/s (one thread)",
+        count as f64 / dt
+    );
+    Ok(())
+}
+
 fn main() -> Result<()> {
     match Cli::parse().command {
         Command::Episode {
@@ -266,5 +358,6 @@ fn main() -> Result<()> {
             car_speed,
             gif_delay_ms,
         ),
+        Command::Bench { n, steps, cars } => bench(n, steps, cars),
     }
 }

@@ -1,0 +1,138 @@
+//! The dynamics data set (SPEC section 1, paper appendix C): trajectories of the hand-coded
+//! data policy around cars of a set, as images and normalized actions.
+
+use std::collections::BTreeMap;
+
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use vs_dynamics::dataset::DynamicsDataset;
+use vs_sim::cars::{car_models, CarSet};
+use vs_sim::policy::{DataPolicy, DataPolicyParams, Policy};
+use vs_sim::task::TaskParams;
+use vs_sim::vec_env::VecCarFollowing;
+
+use crate::Progress;
+
+/// How to generate the dynamics data set.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct DataParams {
+    /// Trajectories (paper: 100).
+    pub trajectories: usize,
+    /// Steps per trajectory (paper: 100).
+    pub steps: usize,
+    /// Which cars (paper: the 5 training cars).
+    pub cars: CarSet,
+    /// Seed of the first trajectory; trajectory i uses `seed + i` (retries move further on).
+    pub seed: u64,
+    /// The data policy's knobs.
+    pub policy: DataPolicyParams,
+    /// Tasks stepped and rendered together.
+    pub parallel: usize,
+}
+
+impl Default for DataParams {
+    fn default() -> Self {
+        Self { trajectories: 100, steps: 100, cars: CarSet::Train, seed: 0, policy: DataPolicyParams::default(), parallel: 16 }
+    }
+}
+
+/// Roll out the data policy and collect full-length trajectories. An episode that the task
+/// ends early (the car left the view or came too close) is discarded and replaced by the
+/// next seed, so every trajectory has exactly `steps` actions and `steps + 1` images; the
+/// number discarded is recorded in the data set's metadata.
+pub fn generate(task: &TaskParams, params: &DataParams, progress: Progress) -> Result<DynamicsDataset> {
+    if params.trajectories == 0 || params.steps == 0 || params.parallel == 0 {
+        bail!("data generation needs trajectories, steps and parallel >= 1 (got {params:?})");
+    }
+    if params.steps > task.horizon {
+        bail!("data trajectories of {} steps are longer than the task horizon {}", params.steps, task.horizon);
+    }
+    let mut env = VecCarFollowing::new(task.clone(), params.parallel).context("building the simulator")?;
+    let (w, h) = (env.observation(0).width as usize, env.observation(0).height as usize);
+    let frame_bytes = w * h * 3;
+    let n = params.trajectories;
+    let mut images = Vec::with_capacity(n * (params.steps + 1) * frame_bytes);
+    let mut actions = Vec::with_capacity(n * params.steps * 4);
+    let mut models = Vec::with_capacity(n);
+    let mut next_seed = params.seed;
+    let mut discarded = 0usize;
+    let bar = progress.bar(n as u64, "dynamics data");
+    while models.len() < n {
+        let batch = (n - models.len()).min(env.len());
+        let seeds: Vec<u64> = (0..batch).map(|k| next_seed + k as u64).collect();
+        next_seed += batch as u64;
+        let mut policies = Vec::with_capacity(batch);
+        let mut states = Vec::with_capacity(batch);
+        for (i, &seed) in seeds.iter().enumerate() {
+            let mut pol = DataPolicy::new(params.policy.clone(), task, seed);
+            let s0 = env.initial_state(params.cars, seed)?;
+            let s0 = pol.start(s0, env.core(i));
+            states.push((i, s0));
+            policies.push(pol);
+        }
+        env.reset_at(states)?;
+        let mut traj_img: Vec<Vec<u8>> = (0..batch).map(|i| env.observation(i).rgb.clone()).collect();
+        let mut traj_act: Vec<Vec<f32>> = vec![Vec::with_capacity(params.steps * 4); batch];
+        let mut ok = vec![true; batch];
+        let mut acts = vec![[0.0f32; 4]; env.len()];
+        for t in 0..params.steps {
+            for i in 0..batch {
+                if ok[i] {
+                    let state = env.core(i).state().context("task has no state")?.clone();
+                    acts[i] = policies[i].act(env.observation(i), &state);
+                }
+            }
+            let steps = env.step(&acts)?.to_vec();
+            for i in 0..batch {
+                if !ok[i] {
+                    continue;
+                }
+                let s = &steps[i];
+                // A trajectory must survive all its steps (the last one may hit the horizon).
+                if s.info.done && !(t + 1 == params.steps && s.info.termination.is_some_and(|r| !r.is_failure())) {
+                    ok[i] = false;
+                    continue;
+                }
+                traj_act[i].extend_from_slice(&s.info.action);
+                traj_img[i].extend_from_slice(&env.observation(i).rgb);
+            }
+        }
+        for i in 0..batch {
+            if !ok[i] {
+                discarded += 1;
+                continue;
+            }
+            if models.len() == n {
+                break;
+            }
+            images.extend_from_slice(&traj_img[i]);
+            actions.extend_from_slice(&traj_act[i]);
+            models.push(env.core(i).state().context("task has no state")?.car_model as u32);
+            bar.inc(1);
+        }
+        if discarded > 10 * n + 100 {
+            bail!("the data policy loses the car too often ({discarded} episodes discarded)");
+        }
+    }
+    bar.finish_and_clear();
+    let mut metadata = BTreeMap::new();
+    metadata.insert("generator".into(), "vs-fqi datagen (DataPolicy)".into());
+    metadata.insert("seed".into(), params.seed.to_string());
+    metadata.insert("cars".into(), format!("{:?}", params.cars).to_lowercase());
+    metadata.insert("discarded_episodes".into(), discarded.to_string());
+    metadata.insert("car_names".into(), car_models().iter().map(|m| m.name).collect::<Vec<_>>().join(","));
+    let ds = DynamicsDataset {
+        n_traj: n,
+        horizon: params.steps,
+        height: h,
+        width: w,
+        images,
+        actions,
+        car_models: models,
+        features: None,
+        metadata,
+    };
+    ds.check().context("generated data set is inconsistent")?;
+    Ok(ds)
+}

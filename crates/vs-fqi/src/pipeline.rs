@@ -1,0 +1,344 @@
+//! The main job (`fqi`): dynamics data -> dynamics model -> FQI (and baselines) ->
+//! evaluation on train and novel cars -> a run directory with tables, curves and strips.
+//!
+//! Expensive artifacts (the data set, the trained model) are cached by the hash of the
+//! configuration that produced them, so a second run with the same settings reuses them.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use vs_dynamics::bilinear::Variant;
+use vs_dynamics::dataset::DynamicsDataset;
+use vs_dynamics::model::ModelFile;
+use vs_dynamics::servo::Theta;
+use vs_dynamics::train::{train_from_dataset, TrainParams, TrainReport};
+use vs_sim::task::TaskParams;
+
+use crate::cem::{Cem, CemParams, CemSpace};
+use crate::datagen::{generate, DataParams};
+use crate::fqi::{Fqi, FqiParams};
+use crate::protocol::{evaluate, EvalStats, Seeds, NOVEL_CARS, TRAIN_CARS};
+use crate::report::{image_strip, plot_learning_curves, results_markdown, strip_indices, CurvePoint, ResultRow};
+use crate::rollout::{Episode, PolicySpec, RolloutSource};
+use crate::sim_source::SimSource;
+use crate::Progress;
+
+/// The methods the pipeline can compare (SPEC sections 5-6).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Method {
+    /// u = 0: a reference row.
+    Zero,
+    /// The servo with theta = 1 (every feature weighted equally, lambda = 1).
+    Unweighted,
+    /// CEM on one shared feature weight and lambda.
+    CemUnweighted,
+    /// CEM on the full theta (pixels only: |theta| = 13).
+    Cem,
+    /// Fitted Q-iteration (the paper's method).
+    Fqi,
+}
+
+impl Method {
+    pub fn label(self) -> &'static str {
+        match self {
+            Method::Zero => "zero action",
+            Method::Unweighted => "unweighted servo",
+            Method::CemUnweighted => "unweighted features + CEM",
+            Method::Cem => "weighted features + CEM",
+            Method::Fqi => "FQI (ours)",
+        }
+    }
+}
+
+/// Everything a run depends on; written to the run directory as `config.toml`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct RunConfig {
+    /// Feature kind: only "pixels" runs inside Rust (deep features need vservo's Python side).
+    pub features: String,
+    /// Bilinear dynamics variant.
+    pub dynamics: Variant,
+    /// Neighbourhood of the locally connected model (SPEC: 5).
+    pub n_f: usize,
+    /// Methods to run, in table order.
+    pub methods: Vec<Method>,
+    /// Test trajectories per car set (SPEC: 100).
+    pub n_test: usize,
+    /// Tasks stepped and rendered together.
+    pub parallel: usize,
+    /// Test trajectories shown as image strips, per method and car set.
+    pub strips: usize,
+    pub task: TaskParams,
+    pub data: DataParams,
+    pub train: TrainParams,
+    pub fqi: FqiParams,
+    pub cem: CemParams,
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        Self {
+            features: "pixels".into(),
+            dynamics: Variant::LocallyConnected,
+            n_f: 5,
+            methods: vec![Method::Zero, Method::Unweighted, Method::Fqi],
+            n_test: Seeds::N_TEST,
+            parallel: 16,
+            strips: 3,
+            task: TaskParams::default(),
+            data: DataParams::default(),
+            train: TrainParams::default(),
+            fqi: FqiParams::default(),
+            cem: CemParams::default(),
+        }
+    }
+}
+
+fn hash_of(parts: &[&dyn erased::Json]) -> Result<String> {
+    let mut h = Sha256::new();
+    for p in parts {
+        h.update(p.json()?.as_bytes());
+        h.update([0u8]);
+    }
+    Ok(h.finalize().iter().take(8).map(|b| format!("{b:02x}")).collect())
+}
+
+mod erased {
+    /// Serialize anything for hashing without naming its type.
+    pub trait Json {
+        fn json(&self) -> anyhow::Result<String>;
+    }
+    impl<T: serde::Serialize> Json for T {
+        fn json(&self) -> anyhow::Result<String> {
+            Ok(serde_json::to_string(self)?)
+        }
+    }
+}
+
+/// Where the data set and model for `cfg` live in `cache`, by content.
+pub fn cache_paths(cfg: &RunConfig, cache: &Path) -> Result<(PathBuf, PathBuf)> {
+    let data_key = hash_of(&[&cfg.task, &cfg.data])?;
+    let mut train = cfg.train.clone();
+    train.quiet = false; // display only: not part of the model's identity
+    let model_key = hash_of(&[&data_key, &train, &cfg.dynamics, &cfg.n_f, &cfg.features])?;
+    Ok((cache.join(format!("data-{data_key}.safetensors")), cache.join(format!("model-{model_key}.safetensors"))))
+}
+
+/// Load the cached data set or generate (and cache) it.
+pub fn ensure_dataset(cfg: &RunConfig, path: &Path, progress: Progress) -> Result<DynamicsDataset> {
+    if path.exists() {
+        eprintln!("dynamics data: reusing {}", path.display());
+        return DynamicsDataset::load(path).with_context(|| format!("loading cached data set {}", path.display()));
+    }
+    let t = Instant::now();
+    eprintln!("dynamics data: {} trajectories x {} steps ({:?} cars)", cfg.data.trajectories, cfg.data.steps, cfg.data.cars);
+    let ds = generate(&cfg.task, &cfg.data, progress)?;
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    ds.save(path).with_context(|| format!("saving data set {}", path.display()))?;
+    eprintln!("dynamics data: {:.1} s -> {}", t.elapsed().as_secs_f64(), path.display());
+    Ok(ds)
+}
+
+/// Load a cached model file.
+pub fn load_model(path: &Path) -> Result<ModelFile> {
+    eprintln!("dynamics model: reusing {}", path.display());
+    ModelFile::load(path).with_context(|| format!("loading cached model {}", path.display()))
+}
+
+/// Train a model on `ds` and save it to `path`.
+pub fn train_model(cfg: &RunConfig, ds: &DynamicsDataset, path: &Path) -> Result<(ModelFile, TrainReport)> {
+    if cfg.features != "pixels" {
+        bail!("features {:?}: only \"pixels\" can be computed in Rust", cfg.features);
+    }
+    eprintln!("dynamics model: training {} ({} iterations)", cfg.dynamics.as_str(), cfg.train.iterations);
+    let (model, report) = train_from_dataset(ds, &cfg.train, cfg.dynamics, cfg.n_f)?;
+    print_train_report(&report);
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    model.save(path).with_context(|| format!("saving model {}", path.display()))?;
+    Ok((model, report))
+}
+
+/// One line on how well the dynamics predict, against the no-change baseline.
+pub fn print_train_report(r: &TrainReport) {
+    match (r.val_loss, r.val_baseline_loss) {
+        (Some(v), Some(b)) => eprintln!(
+            "dynamics model: {} iterations in {:.1} s; train loss {:.4}; validation loss {:.4} vs no-change baseline {:.4} ({:.1}% of it)",
+            r.iterations,
+            r.seconds,
+            r.final_train_loss,
+            v,
+            b,
+            100.0 * v / b
+        ),
+        _ => eprintln!(
+            "dynamics model: {} iterations in {:.1} s; train loss {:.4} (no validation split)",
+            r.iterations, r.seconds, r.final_train_loss
+        ),
+    }
+}
+
+/// What one method produced.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct MethodResult {
+    pub method: Method,
+    pub theta: Option<Theta>,
+    /// Training trajectories the method used (the paper's sample counts).
+    pub training_trajectories: usize,
+    pub train_cars: EvalStats,
+    pub novel_cars: EvalStats,
+    /// Validation cost per sampling iteration (FQI) or CEM iteration.
+    pub curve: Vec<CurvePoint>,
+    pub seconds: f64,
+}
+
+/// Everything `results.json` holds.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct RunResults {
+    pub config: RunConfig,
+    pub train_report: Option<TrainReport>,
+    pub renderer: String,
+    pub results: Vec<MethodResult>,
+    pub seconds: f64,
+}
+
+fn test_episodes(cfg: &RunConfig, set: &str) -> Vec<Episode> {
+    Seeds::test(set).into_iter().take(cfg.n_test).collect()
+}
+
+/// Run one method: learn theta if it learns, then evaluate on both car sets.
+fn run_method(method: Method, cfg: &RunConfig, src: &mut SimSource, progress: Progress) -> Result<MethodResult> {
+    let t = Instant::now();
+    let n_cl = src.n_cl();
+    let mode = cfg.fqi.mode;
+    let (policy, theta, trajectories, curve) = match method {
+        Method::Zero => (PolicySpec::Zero, None, 0, Vec::new()),
+        Method::Unweighted => {
+            let th = Theta::ones(n_cl);
+            (PolicySpec::Servo { theta: th.clone(), mode }, Some(th), 0, Vec::new())
+        }
+        Method::Fqi => {
+            let r = Fqi::run_protocol(src, &cfg.fqi, &Theta::ones(n_cl), progress)?;
+            let per = cfg.fqi.rollouts_per_iter;
+            let curve = r
+                .history
+                .iter()
+                .map(|h| CurvePoint { trajectories: h.sampling_iter * per, mean: h.validation.mean, stderr: h.validation.stderr })
+                .collect();
+            let th = r.best_theta.clone();
+            (PolicySpec::Servo { theta: th.clone(), mode }, Some(th), cfg.fqi.sampling_iters * per, curve)
+        }
+        Method::Cem | Method::CemUnweighted => {
+            let mut p = cfg.cem.clone();
+            p.space = if method == Method::Cem { CemSpace::Full } else { CemSpace::Unweighted };
+            let r = Cem::run_protocol(src, &p, &Theta::ones(n_cl), progress)?;
+            let per_iter = p.population(n_cl) * p.rollouts_per_candidate;
+            let curve = r
+                .history
+                .iter()
+                .map(|h| CurvePoint { trajectories: h.iteration * per_iter, mean: h.validation.mean, stderr: h.validation.stderr })
+                .collect();
+            let th = r.best_theta.clone();
+            (PolicySpec::Servo { theta: th.clone(), mode }, Some(th), r.scoring_rollouts, curve)
+        }
+    };
+    let train_cars = evaluate(src, &policy, &test_episodes(cfg, TRAIN_CARS))?;
+    let novel_cars = evaluate(src, &policy, &test_episodes(cfg, NOVEL_CARS))?;
+    eprintln!(
+        "{:>28}: train cars {:.2} ± {:.2}, novel cars {:.2} ± {:.2} ({:.0} s)",
+        method.label(),
+        train_cars.mean,
+        train_cars.stderr,
+        novel_cars.mean,
+        novel_cars.stderr,
+        t.elapsed().as_secs_f64()
+    );
+    Ok(MethodResult { method, theta, training_trajectories: trajectories, train_cars, novel_cars, curve, seconds: t.elapsed().as_secs_f64() })
+}
+
+fn write(path: &Path, text: &str) -> Result<()> {
+    std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
+}
+
+/// Run the whole pipeline for `cfg`, writing into `out`, caching artifacts in `cache`.
+pub fn run(cfg: &RunConfig, out: &Path, cache: &Path, progress: Progress) -> Result<RunResults> {
+    let t0 = Instant::now();
+    if cfg.methods.is_empty() {
+        bail!("no methods to run");
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("creating run directory {}", out.display()))?;
+    write(&out.join("config.toml"), &toml::to_string_pretty(cfg).context("serializing the config")?)?;
+    let (data_path, model_path) = cache_paths(cfg, cache)?;
+    let (model, train_report) = if model_path.exists() {
+        (load_model(&model_path)?, None)
+    } else {
+        let ds = ensure_dataset(cfg, &data_path, progress)?;
+        let (m, r) = train_model(cfg, &ds, &model_path)?;
+        (m, Some(r))
+    };
+    let mut src = SimSource::new(cfg.task.clone(), cfg.parallel, &model)?;
+    let renderer = src.renderer_info().to_string();
+    let mut results = Vec::new();
+    for &m in &cfg.methods {
+        results.push(run_method(m, cfg, &mut src, progress)?);
+    }
+    // Tables in the paper's shape.
+    let feat = format!("{}, {}", cfg.features, cfg.dynamics.as_str().replace('_', " "));
+    let rows: Vec<ResultRow> = results
+        .iter()
+        .map(|r| ResultRow {
+            features: feat.clone(),
+            method: r.method.label().to_string(),
+            training_trajectories: r.training_trajectories,
+            train_cars: r.train_cars.clone(),
+            novel_cars: r.novel_cars.clone(),
+        })
+        .collect();
+    write(&out.join("results.md"), &results_markdown(&rows))?;
+    // Learned parameters, one file per learning method.
+    for r in &results {
+        if let Some(th) = &r.theta {
+            let name = format!("theta-{}.json", serde_json::to_value(r.method)?.as_str().unwrap_or("method"));
+            write(&out.join(name), &serde_json::to_string_pretty(th)?)?;
+        }
+    }
+    // Learning curves.
+    let curves: Vec<(String, Vec<CurvePoint>)> =
+        results.iter().filter(|r| !r.curve.is_empty()).map(|r| (r.method.label().to_string(), r.curve.clone())).collect();
+    if !curves.is_empty() {
+        plot_learning_curves(&curves, &out.join("learning_curve.png"))?;
+    }
+    // Image strips of a few test trajectories: every 10th frame and the last.
+    if cfg.strips > 0 {
+        let dir = out.join("strips");
+        std::fs::create_dir_all(&dir)?;
+        let size = cfg.task.intrinsics.width;
+        for r in &results {
+            let policy = match &r.theta {
+                Some(th) => PolicySpec::Servo { theta: th.clone(), mode: cfg.fqi.mode },
+                None => PolicySpec::Zero,
+            };
+            let key = serde_json::to_value(r.method)?.as_str().unwrap_or("method").to_string();
+            for set in [TRAIN_CARS, NOVEL_CARS] {
+                let eps: Vec<Episode> = test_episodes(cfg, set).into_iter().take(cfg.strips).collect();
+                for (k, (roll, frames)) in src.rollouts_with_frames(&policy, &eps)?.into_iter().enumerate() {
+                    let idx = strip_indices(frames.len());
+                    let pick: Vec<&[u8]> = idx.iter().map(|&i| frames[i].as_slice()).collect();
+                    let img = image_strip(&pick, size)?;
+                    let p = dir.join(format!("{key}-{set}-{k}-cost{:.2}.png", roll.total_cost));
+                    img.save(&p).with_context(|| format!("writing {}", p.display()))?;
+                }
+            }
+        }
+    }
+    let res = RunResults { config: cfg.clone(), train_report, renderer, results, seconds: t0.elapsed().as_secs_f64() };
+    write(&out.join("results.json"), &serde_json::to_string_pretty(&res)?)?;
+    Ok(res)
+}

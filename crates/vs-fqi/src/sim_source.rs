@@ -1,0 +1,239 @@
+//! The simulator adapter: real car-following rollouts as a [`RolloutSource`].
+//!
+//! Each step renders every live task in one batch (vs-sim's vectorised runner), turns each
+//! image into a standardized feature pyramid, and computes the servo terms of SPEC section 4
+//! against that episode's goal pyramid with the learned bilinear dynamics. Those terms are all
+//! the servo needs to act and all FQI needs to learn (SPEC section 5).
+
+use std::sync::Arc;
+
+use rayon::prelude::*;
+use vs_dynamics::bilinear::BilinearDynamics;
+use vs_dynamics::features::{pixel_features_into, FeatureMaps, FeaturePyramid, Standardizer};
+use vs_dynamics::model::ModelFile;
+use vs_dynamics::servo::ChannelTerms;
+use vs_sim::cars::CarSet;
+use vs_sim::task::{build_world, TaskParams, TaskState};
+use vs_sim::vec_env::VecCarFollowing;
+
+use crate::rollout::{
+    episode_noise_rng, perturb_action, phi_into, policy_action, validate_noise, validate_policy, Episode, PolicySpec,
+    Rollout, RolloutSource, Transition,
+};
+use crate::FqiError;
+
+/// Map an episode's car-set tag to the simulator's car set.
+pub fn car_set(tag: &str) -> Result<CarSet, FqiError> {
+    match tag {
+        "train" => Ok(CarSet::Train),
+        "novel" => Ok(CarSet::Novel),
+        other => Err(FqiError::UnknownCarSet(other.to_string())),
+    }
+}
+
+fn source_err(e: impl std::fmt::Display) -> FqiError {
+    FqiError::Source(e.to_string())
+}
+
+/// Per-task scratch: features of the goal and of the current observation, and their terms.
+struct Slot {
+    raw: FeatureMaps,
+    goal: FeaturePyramid,
+    y: FeaturePyramid,
+    terms: Vec<ChannelTerms>,
+}
+
+/// Servo rollouts in the simulator with pixel features and a trained bilinear model.
+pub struct SimSource {
+    env: VecCarFollowing,
+    dynamics: Arc<BilinearDynamics>,
+    standardizer: Standardizer,
+    n_cl: usize,
+    slots: Vec<Slot>,
+    /// When set, the RGB observations of every step are kept (for image strips).
+    capture: bool,
+    captured: Vec<Vec<Vec<u8>>>,
+    renderer_info: String,
+}
+
+impl SimSource {
+    /// `n_envs` parallel tasks with `params`, acting through `model` (pixel features only:
+    /// deep features need the Python extractors).
+    pub fn new(params: TaskParams, n_envs: usize, model: &ModelFile) -> Result<Self, FqiError> {
+        if model.feature_kind != "pixels" {
+            return Err(FqiError::Source(format!(
+                "the simulator adapter computes pixel features; the model was trained on {:?}",
+                model.feature_kind
+            )));
+        }
+        let standardizer = model
+            .standardizer
+            .clone()
+            .ok_or_else(|| FqiError::Source("pixel model has no standardizer".into()))?;
+        let dynamics = Arc::new(model.dynamics.clone());
+        let (city, renderer) = build_world(&params).map_err(source_err)?;
+        let renderer_info = renderer.lock().map(|r| r.adapter_info()).unwrap_or_default();
+        let env = VecCarFollowing::with_renderer(params, n_envs, city, renderer).map_err(source_err)?;
+        let k = env.observation(0);
+        let (w, h) = (k.width as usize, k.height as usize);
+        let raw0 = FeatureMaps::zeros(3, h / 4, w / 4);
+        let pyr0 = FeaturePyramid::build(&raw0, &standardizer, dynamics.n_levels()).map_err(source_err)?;
+        if pyr0.level_sizes() != dynamics.level_sizes() || pyr0.channels() * pyr0.n_levels() != dynamics.n_cl() {
+            return Err(FqiError::Source(format!(
+                "model levels {:?} do not match {}x{} images (pixel pyramid {:?})",
+                dynamics.level_sizes(),
+                w,
+                h,
+                pyr0.level_sizes()
+            )));
+        }
+        let n_cl = dynamics.n_cl();
+        let slots = (0..env.len())
+            .map(|_| Slot { raw: raw0.clone(), goal: pyr0.clone(), y: pyr0.clone(), terms: vec![ChannelTerms::default(); n_cl] })
+            .collect();
+        Ok(Self { env, dynamics, standardizer, n_cl, slots, capture: false, captured: Vec::new(), renderer_info })
+    }
+
+    /// The vectorised environment (for its city and parameters).
+    pub fn env(&self) -> &VecCarFollowing {
+        &self.env
+    }
+
+    /// Which GPU adapter renders (e.g. lavapipe).
+    pub fn renderer_info(&self) -> &str {
+        &self.renderer_info
+    }
+
+    /// Run `policy` noise-free from `episodes` and also return every observation (RGB,
+    /// including the first = goal image) of each episode.
+    pub fn rollouts_with_frames(
+        &mut self,
+        policy: &PolicySpec,
+        episodes: &[Episode],
+    ) -> Result<Vec<(Rollout, Vec<Vec<u8>>)>, FqiError> {
+        self.capture = true;
+        let out = self.rollouts(policy, 0.0, 0, episodes, false);
+        self.capture = false;
+        let frames = std::mem::take(&mut self.captured);
+        Ok(out?.into_iter().zip(frames).collect())
+    }
+
+    /// Features and servo terms of task `i`'s latest observation (and of its goal, when `goal`).
+    fn refresh(&mut self, live: &[usize], goal: bool) -> Result<(), FqiError> {
+        let env = &self.env;
+        let std = &self.standardizer;
+        let dyn_ = &*self.dynamics;
+        let mut picked: Vec<(usize, &mut Slot)> = self.slots.iter_mut().enumerate().filter(|(i, _)| live.contains(i)).collect();
+        picked.par_iter_mut().try_for_each(|(i, s)| -> Result<(), FqiError> {
+            let (w, h) = (env.observation(*i).width as usize, env.observation(*i).height as usize);
+            if goal {
+                pixel_features_into(&env.goal(*i).rgb, w, h, &mut s.raw).map_err(source_err)?;
+                s.goal.rebuild(&s.raw, std).map_err(source_err)?;
+            }
+            pixel_features_into(&env.observation(*i).rgb, w, h, &mut s.raw).map_err(source_err)?;
+            s.y.rebuild(&s.raw, std).map_err(source_err)?;
+            dyn_.servo_terms(&s.y, &s.goal, &mut s.terms).map_err(source_err)
+        })
+    }
+
+    fn run_chunk(
+        &mut self,
+        policy: &PolicySpec,
+        noise_std: f64,
+        noise_seed: u64,
+        episodes: &[Episode],
+        record: bool,
+        out: &mut Vec<Rollout>,
+    ) -> Result<(), FqiError> {
+        let n = episodes.len();
+        let mut states: Vec<(usize, TaskState)> = Vec::with_capacity(n);
+        for (i, ep) in episodes.iter().enumerate() {
+            states.push((i, self.env.initial_state(car_set(&ep.car_set)?, ep.seed).map_err(source_err)?));
+        }
+        self.env.reset_at(states).map_err(source_err)?;
+        let live: Vec<usize> = (0..n).collect();
+        self.refresh(&live, true)?;
+        let mut rngs: Vec<_> = episodes.iter().map(|ep| episode_noise_rng(noise_seed, ep)).collect();
+        let mut rollouts = vec![Rollout::default(); n];
+        let mut frames: Vec<Vec<Vec<u8>>> = vec![Vec::new(); n];
+        if self.capture {
+            for (i, f) in frames.iter_mut().enumerate() {
+                f.push(self.env.observation(i).rgb.clone());
+            }
+        }
+        let mut done = vec![false; n];
+        let mut actions = vec![[0.0f32; 4]; self.env.len()];
+        // phi of the step being taken, per task (only when recording).
+        let mut phis: Vec<Vec<f64>> = if record { vec![vec![0.0; self.n_cl + 4]; n] } else { Vec::new() };
+        while done.iter().any(|d| !d) {
+            for i in 0..n {
+                if done[i] {
+                    continue;
+                }
+                let u = policy_action(policy, &self.slots[i].terms);
+                let u = perturb_action(&u, noise_std, &mut rngs[i]);
+                actions[i] = u.map(|x| x as f32);
+            }
+            let steps = self.env.step(&actions).map_err(source_err)?.to_vec();
+            let stepped: Vec<usize> = (0..n).filter(|&i| !done[i] && steps[i].active).collect();
+            if record {
+                for &i in &stepped {
+                    // phi uses the action actually taken (as the simulator realised it).
+                    let u = steps[i].info.action.map(|x| x as f64);
+                    phi_into(&self.slots[i].terms, &u, &mut phis[i])?;
+                }
+            }
+            self.refresh(&stepped, false)?;
+            for &i in &stepped {
+                let info = &steps[i].info;
+                let r = &mut rollouts[i];
+                r.costs.push(info.cost as f64);
+                r.total_cost += info.cost as f64;
+                if record {
+                    r.transitions.push(Transition {
+                        phi: phis[i].clone(),
+                        cost: info.cost as f64,
+                        next: self.slots[i].terms.clone(),
+                        done: info.done,
+                    });
+                }
+                if self.capture {
+                    frames[i].push(self.env.observation(i).rgb.clone());
+                }
+                done[i] = info.done;
+            }
+            if stepped.is_empty() {
+                return Err(FqiError::Source("no task advanced in a step".into()));
+            }
+        }
+        out.extend(rollouts);
+        if self.capture {
+            self.captured.extend(frames);
+        }
+        Ok(())
+    }
+}
+
+impl RolloutSource for SimSource {
+    fn n_cl(&self) -> usize {
+        self.n_cl
+    }
+
+    fn rollouts(
+        &mut self,
+        policy: &PolicySpec,
+        noise_std: f64,
+        noise_seed: u64,
+        episodes: &[Episode],
+        record: bool,
+    ) -> Result<Vec<Rollout>, FqiError> {
+        validate_policy(policy, self.n_cl)?;
+        validate_noise(noise_std)?;
+        let mut out = Vec::with_capacity(episodes.len());
+        let n_env = self.env.len();
+        for chunk in episodes.chunks(n_env) {
+            self.run_chunk(policy, noise_std, noise_seed, chunk, record, &mut out)?;
+        }
+        Ok(out)
+    }
+}
