@@ -492,6 +492,10 @@ mod tests {
         let best = &res.best_theta;
         let target: f64 = best.w[src.target_channels()].iter().sum();
         let distractor: f64 = best.w[src.params().n_target..].iter().sum();
+        for r in &res.history {
+            eprintln!("iter {} val {:.3} theta {:?} bell {:?} train {:?}", r.sampling_iter, r.validation.mean, r.theta, r.bellman_rmse, r.train_mean_cost);
+            for st in &r.fqi { eprintln!("   alpha {:.3} b {:.3} bell {:.4} fit {:.4}", st.alpha, st.b, st.bellman_rmse, st.fit_rmse); }
+        }
         assert!(res.best_index > 0, "FQI never improved on theta = 1");
         assert!(
             target > 3.0 * distractor,
@@ -519,15 +523,16 @@ mod tests {
     #[test]
     fn with_gamma_zero_fqi_is_the_nonnegative_ridge_fit_of_costs_on_phi() {
         let mut src = SyntheticSource::new(SyntheticParams::default()).unwrap();
-        let s = samples(&mut src, &Theta::ones(src.n_cl()), 4);
+        let n_cl = src.n_cl();
+        let s = samples(&mut src, &Theta::ones(n_cl), 4);
         let params = FqiParams {
             gamma: 0.0,
             fqi_iters: 2,
             ..FqiParams::default()
         };
-        let res = fqi_iterations(&s, &Theta::ones(src.n_cl()), &params).unwrap();
+        let res = fqi_iterations(&s, &Theta::ones(n_cl), &params).unwrap();
         let cost: Vec<f64> = s.transitions().iter().map(|t| t.cost).collect();
-        let direct = ThetaQp::new(&s.phi_matrix(), src.n_cl() + 4, None, params.nu, &params.qp)
+        let direct = ThetaQp::new(&s.phi_matrix(), n_cl + 4, None, params.nu, &params.qp)
             .unwrap()
             .solve(&cost)
             .unwrap();
@@ -568,7 +573,8 @@ mod tests {
     #[test]
     fn one_iteration_matches_the_paper_equations_with_and_without_terminal_masking() {
         let mut src = SyntheticSource::new(SyntheticParams::default()).unwrap();
-        let s = samples(&mut src, &Theta::ones(src.n_cl()), 6);
+        let n_cl = src.n_cl();
+        let s = samples(&mut src, &Theta::ones(n_cl), 6);
         assert!(s.transitions().iter().filter(|t| t.done).count() >= 6);
         let theta0 = Theta {
             w: vec![1.0, 0.5, 0.2, 2.0],
@@ -596,33 +602,49 @@ mod tests {
     }
 
     #[test]
-    fn fit_bias_variant_fits_the_bias_through_the_target() {
+    fn fit_bias_variant_solves_with_the_bias_inside_the_target() {
         let mut src = SyntheticSource::new(SyntheticParams::default()).unwrap();
-        let s = samples(&mut src, &Theta::ones(src.n_cl()), 4);
+        let n_cl = src.n_cl();
+        let s = samples(&mut src, &Theta::ones(n_cl), 4);
         let p = FqiParams {
-            fqi_iters: 3,
+            fqi_iters: 1,
             fit_bias: true,
             ..FqiParams::default()
         };
-        let res = fqi_iterations(&s, &Theta::ones(src.n_cl()), &p).unwrap();
-        // with q = c + gamma (alpha V' + b) and b the fitted bias, the fitted Q satisfies the
-        // Bellman equation on average: mean(Q - c - gamma (alpha V' + b)) ~ 0 at the optimum
-        // of the unregularized b; check that the bias is the one of that fixed point
-        let last = res.steps.last().unwrap();
-        let theta_half: Vec<f64> = res.steps[res.steps.len() - 2..][0..1]
-            .iter()
-            .map(|_| 0.0)
-            .collect();
-        drop(theta_half);
-        assert!(last.qp.status.is_solved());
-        let plain = fqi_iterations(&s, &Theta::ones(src.n_cl()), &FqiParams { fit_bias: false, ..p.clone() }).unwrap();
-        assert!((plain.b - res.b).abs() > 1e-6, "fit_bias must change the fitted bias");
+        let theta0 = Theta::ones(n_cl);
+        let res = fqi_iterations(&s, &theta0, &p).unwrap();
+        // by hand: Phi theta + b - (c + gamma (alpha V' + b)) = Phi theta + (1 - gamma) b - q0
+        let t0 = theta0.to_vec();
+        let lambda: [f64; 4] = std::array::from_fn(|j| t0[n_cl + j]);
+        let (mut pred, mut v, mut c) = (Vec::new(), Vec::new(), Vec::new());
+        for tr in s.transitions() {
+            pred.push(dot(&tr.phi, &t0));
+            let u = servo_action(&tr.next, &t0[..n_cl], &lambda, p.mode);
+            v.push(crate::rollout::phi_dot_theta(&tr.next, &t0[..n_cl], &lambda, &u));
+            c.push(tr.cost);
+        }
+        let g = vec![p.gamma; c.len()];
+        let ab = fit_alpha_bias(&pred, &v, &c, &g, p.nu * dot(&t0, &t0)).unwrap();
+        let q0: Vec<f64> = (0..c.len()).map(|i| c[i] + p.gamma * ab.alpha * v[i]).collect();
+        let beta = vec![1.0 - p.gamma; c.len()];
+        let st = ThetaQp::new(&s.phi_matrix(), n_cl + 4, Some(&beta), p.nu, &p.qp)
+            .unwrap()
+            .solve(&q0)
+            .unwrap();
+        let got = res.theta.to_vec();
+        for j in 0..got.len() {
+            assert!((got[j] - st.theta[j]).abs() < 1e-7);
+        }
+        assert!((res.b - st.b).abs() < 1e-6);
+        let plain = fqi_iterations(&s, &theta0, &FqiParams { fit_bias: false, ..p.clone() }).unwrap();
+        assert!((plain.b - res.b).abs() > 1e-3, "fit_bias must change the fitted bias");
     }
 
     #[test]
     fn bad_samples_and_schedules_are_errors() {
         let mut src = SyntheticSource::new(SyntheticParams::default()).unwrap();
-        let s = samples(&mut src, &Theta::ones(src.n_cl()), 1);
+        let n_cl = src.n_cl();
+        let s = samples(&mut src, &Theta::ones(n_cl), 1);
         let mut trs = s.transitions().to_vec();
         trs[0].phi.pop();
         assert!(SampleSet::new(4, trs.clone()).is_err());

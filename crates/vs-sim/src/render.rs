@@ -62,6 +62,9 @@ pub enum RenderError {
     /// A view contains a non-finite pose.
     #[error("view {view}: pose is not finite")]
     NonFiniteView { view: usize },
+    /// Creating the shaders, pipelines or targets failed on this adapter.
+    #[error("setting up the renderer on {adapter}: {message}")]
+    Setup { adapter: String, message: String },
     /// Mapping the readback buffer failed.
     #[error("reading back the rendered frames failed: {0}")]
     Readback(String),
@@ -81,7 +84,9 @@ const CHUNK_SIZE: f32 = 40.0;
 /// Most views per submit (layers of the render targets).
 const MAX_VIEWS_PER_SUBMIT: usize = 64;
 const COLOR_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Rgba8Unorm;
-const DEPTH_LIN_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::R32Float;
+/// Camera-frame depth as raw f32 bits: integer targets are renderable on every backend
+/// (R32Float is not on GL) and the bits come back exactly.
+const DEPTH_LIN_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::R32Uint;
 const DEPTH_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Depth32Float;
 
 /// Per-view uniform block (must match `View` in shader.wgsl).
@@ -222,6 +227,10 @@ impl Renderer {
         }
         let max_views = (MAX_VIEWS_PER_SUBMIT as u32).min(limits.max_texture_array_layers).max(1) as usize;
 
+        // Validation errors (e.g. a format this backend cannot render) become a
+        // `RenderError::Setup` instead of wgpu's default panic.
+        let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
+
         // ---- geometry ----
         let (scene_mesh, chunks, car_ranges, sky_range) = build_scene(city);
         let triangles_static = chunks.iter().flat_map(|c| c.ranges.iter()).map(|r| r.1 as usize / 3).sum();
@@ -346,6 +355,10 @@ impl Renderer {
             usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
+
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            return Err(RenderError::Setup { adapter: describe(&adapter_info), message: e.to_string() });
+        }
 
         Ok(Renderer {
             intrinsics,
@@ -698,7 +711,7 @@ fn layer_bytes(k: &CameraIntrinsics) -> u64 {
     (k.width as u64 * 4).div_ceil(256) * 256 * k.height as u64
 }
 
-/// Convert one layer of the readback (RGBA8 with the instance flag in alpha, R32F depth)
+/// Convert one layer of the readback (RGBA8 with the instance flag in alpha, f32 depth bits)
 /// into a [`Frame`].
 fn unpack_layer(color: &[u8], lin: &[u8], bpr: usize, f: &mut Frame) {
     let (w, h) = (f.width as usize, f.height as usize);

@@ -1,7 +1,7 @@
 // vs-sim city renderer. All pipelines share the vertex stage; each material group has its
 // own fragment entry point, because llvmpipe executes both sides of divergent branches:
 // one uber-shader would pay for every material on every pixel. Outputs: location 0 = RGB + instance flag in
-// alpha (1 on the target car), location 1 = camera-frame Z in metres (0 = nothing drawn).
+// alpha (1 on the target car), location 1 = bits of the camera-frame Z in metres (0 = none).
 
 struct View {
     view_proj: mat4x4<f32>,
@@ -59,7 +59,7 @@ struct VOut {
 
 struct FOut {
     @location(0) color: vec4<f32>,
-    @location(1) depth: f32,
+    @location(1) depth: u32,  // bits of the camera-frame Z (0 = nothing drawn)
 };
 
 @vertex
@@ -253,7 +253,7 @@ fn finish(c: vec3<f32>, world: vec3<f32>, cam_z: f32, car: bool) -> FOut {
     let dist = length(world - view.cam_pos.xyz);
     let h = mix(c, vec3<f32>(0.72, 0.78, 0.84), 1.0 - exp(-dist / 450.0));
     o.color = vec4<f32>(clamp(h, vec3<f32>(0.0), vec3<f32>(1.0)), select(0.0, 1.0, car));
-    o.depth = cam_z;
+    o.depth = bitcast<u32>(cam_z);
     return o;
 }
 
@@ -308,6 +308,6 @@ fn fs_sky(i: VOut) -> FOut {
           + view.down.xyz * ((i.clip.y - view.intr.w) / view.intr.y)
           + view.fwd.xyz;
     o.color = vec4<f32>(sky(d), 0.0);
-    o.depth = 0.0;
+    o.depth = 0u;
     return o;
 }

@@ -1,0 +1,105 @@
+//! End to end across the crates: simulator data -> pixel dynamics -> servo rollouts -> FQI
+//! and evaluation, on a small setting.
+
+use std::sync::OnceLock;
+
+use vs_dynamics::bilinear::Variant;
+use vs_dynamics::dataset::DynamicsDataset;
+use vs_dynamics::model::ModelFile;
+use vs_dynamics::servo::{BoxMode, Theta};
+use vs_dynamics::train::{train_from_dataset, TrainParams, TrainReport};
+use vs_fqi::datagen::{generate, DataParams};
+use vs_fqi::fqi::{Fqi, FqiParams};
+use vs_fqi::protocol::{evaluate, Seeds};
+use vs_fqi::rollout::{Episode, PolicySpec, RolloutSource};
+use vs_fqi::sim_source::SimSource;
+use vs_fqi::Progress;
+use vs_sim::cars::CarSet;
+use vs_sim::task::TaskParams;
+
+struct Trained {
+    ds: DynamicsDataset,
+    model: ModelFile,
+    report: TrainReport,
+}
+
+/// A small data set (16 trajectories x 40 steps) and a pixel model trained on it, shared.
+fn trained() -> &'static Trained {
+    static T: OnceLock<Trained> = OnceLock::new();
+    T.get_or_init(|| {
+        let data = DataParams { trajectories: 16, steps: 40, parallel: 8, ..DataParams::default() };
+        let ds = generate(&TaskParams::default(), &data, Progress::Hidden).expect("data generation");
+        let train = TrainParams { iterations: 1500, val_fraction: 0.25, quiet: true, ..TrainParams::default() };
+        let (model, report) = train_from_dataset(&ds, &train, Variant::LocallyConnected, 5).expect("training");
+        Trained { ds, model, report }
+    })
+}
+
+#[test]
+fn generated_data_has_full_trajectories_of_train_cars() {
+    let t = trained();
+    assert_eq!(t.ds.n_traj, 16);
+    assert_eq!(t.ds.horizon, 40);
+    assert_eq!(t.ds.images.len(), 16 * 41 * 128 * 128 * 3);
+    let train = vs_sim::cars::models_in(CarSet::Train);
+    assert!(t.ds.car_models.iter().all(|m| train.contains(&(*m as usize))));
+    // The data policy moves the camera: consecutive images differ, actions are not all zero.
+    assert!(t.ds.actions.iter().any(|a| a.abs() > 0.1));
+    assert_ne!(t.ds.image(0, 0), t.ds.image(0, 40));
+}
+
+#[test]
+fn pixel_dynamics_beat_the_no_change_baseline_on_simulated_data() {
+    let r = &trained().report;
+    let (val, base) = (r.val_loss.unwrap(), r.val_baseline_loss.unwrap());
+    assert!(val < 0.9 * base, "validation loss {val} is not clearly below the no-change baseline {base}");
+}
+
+#[test]
+fn model_file_round_trips_through_disk() {
+    let t = trained();
+    let dir = std::env::temp_dir().join(format!("vservo-pipeline-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let p = dir.join("model.safetensors");
+    t.model.save(&p).unwrap();
+    assert_eq!(ModelFile::load(&p).unwrap(), t.model);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn evaluation_is_deterministic_and_shares_initial_states_across_car_sets() {
+    let t = trained();
+    let mut src = SimSource::new(TaskParams::default(), 4, &t.model).unwrap();
+    let servo = PolicySpec::Servo { theta: Theta::ones(src.n_cl()), mode: BoxMode::Clip };
+    let eps: Vec<Episode> = Seeds::test("train").into_iter().take(5).collect();
+    let a = evaluate(&mut src, &servo, &eps).unwrap();
+    let b = evaluate(&mut src, &servo, &eps).unwrap();
+    assert_eq!(a, b, "same seeds must give the same costs");
+    // Same seeds, the other car set: same initial car and quad poses, a novel car model.
+    let env = src.env();
+    for ep in &eps {
+        let s_train = env.initial_state(CarSet::Train, ep.seed).unwrap();
+        let s_novel = env.initial_state(CarSet::Novel, ep.seed).unwrap();
+        assert_eq!(s_train.car.position, s_novel.car.position);
+        assert_eq!(s_train.quad, s_novel.quad);
+        assert!(vs_sim::cars::models_in(CarSet::Novel).contains(&s_novel.car_model));
+    }
+    // The zero-action policy ignores the image, so its cost differs from the servo's.
+    let z = evaluate(&mut src, &PolicySpec::Zero, &eps).unwrap();
+    assert_ne!(z.costs, a.costs);
+}
+
+#[test]
+fn fqi_runs_on_simulator_rollouts_and_keeps_theta_nonnegative() {
+    let t = trained();
+    let mut src = SimSource::new(TaskParams::default(), 4, &t.model).unwrap();
+    let params = FqiParams { sampling_iters: 1, rollouts_per_iter: 3, fqi_iters: 2, ..FqiParams::default() };
+    let train = Seeds::training_schedule(1, 3).unwrap();
+    let val: Vec<Episode> = Seeds::validation().into_iter().take(3).collect();
+    let theta0 = Theta::ones(src.n_cl());
+    let r = Fqi::run(&mut src, &params, &theta0, &train, &val, Progress::Hidden).unwrap();
+    assert_eq!(r.history.len(), 2, "one validation before the sampling iteration and one after");
+    assert!(r.history[0].n_samples > 0);
+    r.best_theta.validate(src.n_cl()).unwrap();
+    assert!(r.best_validation_cost <= r.history[0].validation.mean);
+}
