@@ -27,7 +27,11 @@ fn views(city: &City, n: usize) -> Vec<View> {
 fn bench_render(c: &mut Criterion) {
     let city = City::generate(&CityParams::default());
     let mut r = Renderer::new(&city, CameraIntrinsics::default()).expect("renderer");
-    eprintln!("adapter: {}; static triangles: {}", r.adapter_info(), r.static_triangles());
+    eprintln!(
+        "adapter: {}; static triangles: {}",
+        r.adapter_info(),
+        r.static_triangles()
+    );
     let mut g = c.benchmark_group("render_128");
     g.sample_size(20);
     for n in [1usize, 16, 64] {

@@ -371,6 +371,9 @@ impl BilinearDynamics {
     /// Predicted next features yhat' for action `u` (normalized, any real values).
     pub fn predict(&self, y: &FeaturePyramid, u: &[f32; 4]) -> Result<FeaturePyramid> {
         self.expect_input("predict input", y)?;
+        if !u.iter().all(|v| v.is_finite()) {
+            return Err(invalid("predict action", format!("{u:?} is not finite")));
+        }
         let maps = self.term_maps(y);
         let mut out = y.clone();
         for (l, m) in maps.iter().enumerate() {

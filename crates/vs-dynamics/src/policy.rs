@@ -111,6 +111,13 @@ impl ServoPolicy {
     /// The goal features y* (standardized pyramid of the first frame).
     pub fn set_goal(&mut self, y_star: &FeaturePyramid) -> Result<()> {
         self.model.expect_input("servo goal y*", y_star)?;
+        if y_star
+            .levels
+            .iter()
+            .any(|m| m.data.iter().any(|v| !v.is_finite()))
+        {
+            return Err(invalid("servo goal y*", "holds non-finite values"));
+        }
         match &mut self.goal {
             Some(g) => g.clone_from(y_star),
             None => self.goal = Some(y_star.clone()),
@@ -139,6 +146,17 @@ impl ServoPolicy {
             .as_ref()
             .ok_or_else(|| invalid("servo goal", "not set: call set_goal first"))?;
         self.model.servo_terms(y, goal, &mut self.terms)?;
+        // NaN/inf features would otherwise end as a silent u = 0 (singular-system rule).
+        if let Some(k) = self
+            .terms
+            .iter()
+            .position(|t| !t.zz.is_finite() || !t.jj.iter().chain(&t.jz).all(|v| v.is_finite()))
+        {
+            return Err(invalid(
+                "servo features y",
+                format!("non-finite values in (channel, level) #{k}"),
+            ));
+        }
         let u = NormalEquations::accumulate(&self.terms, &self.theta.w, &self.theta.lambda)
             .solve(self.mode);
         Ok(u.map(|v| v as f32))

@@ -327,7 +327,18 @@ struct Unit<'a> {
     mb: Vec<f32>,
     vb: Vec<f32>,
     gt: Vec<f32>,
+    fc: FcScratch,
     loss: f64,
+}
+
+/// Batch matrices of the fully connected variant (column-major, one column per sample),
+/// sized on first use.
+#[derive(Default)]
+struct FcScratch {
+    /// Inputs y_b, HW x B.
+    y: Vec<f32>,
+    /// Term maps W y_b (no bias), 5HW x B; reused for the gradient G.
+    a: Vec<f32>,
 }
 
 fn make_units(model: &mut BilinearDynamics, with_adam: bool) -> Vec<Unit<'_>> {
@@ -363,6 +374,7 @@ fn make_units(model: &mut BilinearDynamics, with_adam: bool) -> Vec<Unit<'_>> {
                 mb: adam(nb),
                 vb: adam(nb),
                 gt: vec![0.0; nb],
+                fc: FcScratch::default(),
                 loss: 0.0,
             });
         }
@@ -377,27 +389,32 @@ impl Unit<'_> {
     /// Zero the gradient, then accumulate the data loss 1/2 sum_batch |r|^2 / B and its
     /// gradient (plus weight decay) over the mini-batch.
     fn loss_and_grad(&mut self, data: &TransitionSet, batch: &[usize], weight_decay: f32) {
-        self.gw.fill(0.0);
         self.gb.fill(0.0);
         let scale = 1.0 / batch.len() as f32;
         let mut loss = 0.0f64;
         let (g, l, c) = (self.g, self.l, self.c);
-        for &i in batch {
-            let tr = &data.transitions[i];
-            let y = data.frames[tr.from].map(c, l);
-            let y1 = data.frames[tr.to].map(c, l);
-            let u = tr.u;
-            let gt = &mut self.gt;
-            forward(&g, self.w, self.b, y, |p, a| {
-                let r = y[p] + a[0] + u[0] * a[1] + u[1] * a[2] + u[2] * a[3] + u[3] * a[4] - y1[p];
-                loss += (r as f64) * (r as f64);
-                let rs = r * scale;
-                gt[g.b_index(0, p)] = rs;
-                for j in 0..ACTION_DIM {
-                    gt[g.b_index(j + 1, p)] = rs * u[j];
-                }
-            });
-            backward(&g, &self.gt, y, &mut self.gw, &mut self.gb);
+        if g.variant == Variant::FullyConnected {
+            loss = self.fc_data_grad(data, batch);
+        } else {
+            self.gw.fill(0.0);
+            for &i in batch {
+                let tr = &data.transitions[i];
+                let y = data.frames[tr.from].map(c, l);
+                let y1 = data.frames[tr.to].map(c, l);
+                let u = tr.u;
+                let gt = &mut self.gt;
+                forward(&g, self.w, self.b, y, |p, a| {
+                    let r =
+                        y[p] + a[0] + u[0] * a[1] + u[1] * a[2] + u[2] * a[3] + u[3] * a[4] - y1[p];
+                    loss += (r as f64) * (r as f64);
+                    let rs = r * scale;
+                    gt[g.b_index(0, p)] = rs;
+                    for j in 0..ACTION_DIM {
+                        gt[g.b_index(j + 1, p)] = rs * u[j];
+                    }
+                });
+                backward(&g, &self.gt, y, &mut self.gw, &mut self.gb);
+            }
         }
         let mut decay = 0.0f64;
         if weight_decay > 0.0 {
@@ -407,6 +424,70 @@ impl Unit<'_> {
             }
         }
         self.loss = 0.5 * loss / batch.len() as f64 + 0.5 * weight_decay as f64 * decay;
+    }
+
+    /// Fully connected data term as two matrix products (faer): A = W Y for the whole batch,
+    /// then dW = G Y^T with G = d loss / d A. Returns sum |r|^2; sets `gw` and adds to `gb`.
+    fn fc_data_grad(&mut self, data: &TransitionSet, batch: &[usize]) -> f64 {
+        use faer::linalg::matmul::matmul;
+        use faer::{Accum, MatMut, MatRef, Par};
+        let (g, l, c) = (self.g, self.l, self.c);
+        let (n, nb) = (g.h * g.w, batch.len());
+        let m = N_TERMS * n;
+        self.fc.y.resize(n * nb, 0.0);
+        self.fc.a.resize(m * nb, 0.0);
+        for (col, &i) in self.fc.y.chunks_exact_mut(n).zip(batch) {
+            col.copy_from_slice(data.frames[data.transitions[i].from].map(c, l));
+        }
+        let wm = MatRef::from_row_major_slice(&*self.w, m, n);
+        let ym = MatRef::from_column_major_slice(&self.fc.y, n, nb);
+        matmul(
+            MatMut::from_column_major_slice_mut(&mut self.fc.a, m, nb),
+            Accum::Replace,
+            wm,
+            ym,
+            1.0f32,
+            Par::Seq,
+        );
+        let scale = 1.0 / nb as f32;
+        let mut loss = 0.0f64;
+        for ((col, yb), &i) in self
+            .fc
+            .a
+            .chunks_exact_mut(m)
+            .zip(self.fc.y.chunks_exact(n))
+            .zip(batch)
+        {
+            let tr = &data.transitions[i];
+            let (y1, u) = (data.frames[tr.to].map(c, l), tr.u);
+            for p in 0..n {
+                let at = &mut col[p * N_TERMS..(p + 1) * N_TERMS];
+                let bt = &self.b[p * N_TERMS..(p + 1) * N_TERMS];
+                let a: [f32; N_TERMS] = std::array::from_fn(|t| at[t] + bt[t]);
+                let r =
+                    yb[p] + a[0] + u[0] * a[1] + u[1] * a[2] + u[2] * a[3] + u[3] * a[4] - y1[p];
+                loss += (r as f64) * (r as f64);
+                let rs = r * scale;
+                at[0] = rs;
+                for j in 0..ACTION_DIM {
+                    at[j + 1] = rs * u[j];
+                }
+                for t in 0..N_TERMS {
+                    self.gb[p * N_TERMS + t] += at[t];
+                }
+            }
+        }
+        let gm = MatRef::from_column_major_slice(&self.fc.a, m, nb);
+        let yt = MatRef::from_row_major_slice(&self.fc.y, nb, n);
+        matmul(
+            MatMut::from_row_major_slice_mut(&mut self.gw, m, n),
+            Accum::Replace,
+            gm,
+            yt,
+            1.0f32,
+            Par::Seq,
+        );
+        loss
     }
 
     /// Data loss only, summed (not averaged) over `idx`: 1/2 sum |r|^2.
@@ -918,6 +999,84 @@ mod tests {
                 }
             }
         }
+        assert!(err < 1e-3 * norm, "relative weight error {}", err / norm);
+    }
+
+    #[test]
+    fn training_recovers_a_known_fully_connected_model() {
+        let mut rng = ChaCha8Rng::seed_from_u64(24);
+        let sizes = [(4, 4), (2, 2)];
+        let mut truth =
+            BilinearDynamics::glorot(2, &sizes, Variant::FullyConnected, 0, &mut rng).unwrap();
+        for l in &mut truth.levels {
+            for w in &mut l.w {
+                *w *= 0.3;
+            }
+            for b in &mut l.b {
+                *b = rng.random_range(-0.2..0.2);
+            }
+        }
+        let (mut frames, mut transitions) = (Vec::new(), Vec::new());
+        // 200 pairs x 16 values: more equations than the 1,360 parameters of a 4x4 unit.
+        for n in 0..5 {
+            for _ in 0..40 {
+                let levels = sizes
+                    .iter()
+                    .map(|&(h, w)| {
+                        FeatureMaps::new(
+                            2,
+                            h,
+                            w,
+                            (0..2 * h * w)
+                                .map(|_| rng.random_range(-1.0f32..1.0))
+                                .collect(),
+                        )
+                        .unwrap()
+                    })
+                    .collect();
+                let y = FeaturePyramid::from_levels(levels).unwrap();
+                let u: [f32; 4] = std::array::from_fn(|_| rng.random_range(-1.0f32..1.0));
+                let base = frames.len();
+                frames.push(truth.predict(&y, &u).unwrap());
+                frames.push(y);
+                transitions.push(Transition {
+                    from: base + 1,
+                    to: base,
+                    u,
+                    trajectory: n,
+                });
+            }
+        }
+        let data = TransitionSet::new(frames, transitions).unwrap();
+        let split = data.split_by_trajectory(0.2, 3).unwrap();
+        let params = TrainParams {
+            iterations: 3000,
+            batch_size: 32,
+            learning_rate: 1e-2,
+            lr_decay: 0.8,
+            lr_decay_every: 500,
+            weight_decay: 0.0,
+            quiet: true,
+            ..TrainParams::default()
+        };
+        let mut model =
+            BilinearDynamics::glorot(2, &sizes, Variant::FullyConnected, 0, &mut rng).unwrap();
+        let report = train(&mut model, &data, &split, &params).unwrap();
+        let (val, base) = (report.val_loss.unwrap(), report.val_baseline_loss.unwrap());
+        assert!(val < 1e-3 * base, "val {val} vs baseline {base}");
+        let err: f64 = model
+            .levels
+            .iter()
+            .zip(&truth.levels)
+            .flat_map(|(a, b)| a.w.iter().zip(&b.w))
+            .map(|(a, b)| ((a - b) as f64).powi(2))
+            .sum();
+        let norm: f64 = truth
+            .levels
+            .iter()
+            .flat_map(|l| l.w.iter())
+            .map(|&w| (w as f64).powi(2))
+            .sum();
         assert!(err < 1e-3 * norm, "relative weight error {}", err / norm);
     }
 

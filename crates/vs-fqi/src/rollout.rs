@@ -203,8 +203,14 @@ pub struct SyntheticParams {
     pub target_speed: f64,
     /// Per-step drift of the distractor (random direction per episode).
     pub distractor_speed: f64,
-    /// Std of the per-step random walk added to both errors.
-    pub process_noise: f64,
+    /// Std of the per-step random walk of the target's error.
+    pub target_noise: f64,
+    /// Std of the per-step random walk of the distractor's error: a distractor that moves
+    /// unpredictably, so weighting it makes the servo chase noise.
+    pub distractor_noise: f64,
+    /// rho in [0, 1]: how much of its error the distractor keeps from one step to the next
+    /// (`d' = rho (d - g u) + v_d + n_d`): 1 is a random walk, 0 a distractor that flickers.
+    pub distractor_persistence: f64,
     /// The episode fails when |e| exceeds this; the failing step's cost is multiplied by
     /// (T - t + 1), as in SPEC section 1.
     pub fail_radius: f64,
@@ -221,9 +227,11 @@ impl Default for SyntheticParams {
             horizon: 20,
             control_gain: 0.5,
             target_speed: 0.1,
-            distractor_speed: 0.25,
-            process_noise: 0.02,
-            fail_radius: 1.5,
+            distractor_speed: 0.05,
+            target_noise: 0.02,
+            distractor_noise: 0.3,
+            distractor_persistence: 0.5,
+            fail_radius: 2.0,
             structure_seed: 7,
         }
     }
@@ -233,8 +241,9 @@ impl Default for SyntheticParams {
 ///
 /// Hidden state: the target's error e and a distractor's error d, both in R^4, both 0 at reset
 /// (the goal image matches the first frame, as in the real task). Each step
-/// `e' = e + v_e - g u + noise`, `d' = d + v_d - g u + noise` with per-episode drift directions
-/// v_e, v_d. Channel k sees `y_k = M_k x_k` (x = e for target channels, d for distractor
+/// `e' = e + v_e - g u + n_e`, `d' = rho (d - g u) + v_d + n_d` with per-episode drift
+/// directions v_e, v_d, random-walk noise n_e (small) and n_d (large: the distractor moves
+/// erratically) and persistence rho. Channel k sees `y_k = M_k x_k` (x = e for target channels, d for distractor
 /// channels; M_k a fixed random `feature_dim x 4` matrix), its goal is `y*_k = 0`, and the
 /// dynamics model `f_k(y, u) = y - g M_k u` is exact up to the unmodelled drift, so
 /// `z_k = -M_k x_k` and `J_k = -g M_k`. The cost is |e| at the state reached: only the target
@@ -280,10 +289,18 @@ impl SyntheticSource {
                 });
             }
         }
+        if !(0.0..=1.0).contains(&params.distractor_persistence) {
+            return Err(FqiError::InvalidParam {
+                name: "distractor_persistence",
+                value: params.distractor_persistence.to_string(),
+                reason: "must lie in [0, 1]",
+            });
+        }
         for (name, v) in [
             ("target_speed", params.target_speed),
             ("distractor_speed", params.distractor_speed),
-            ("process_noise", params.process_noise),
+            ("target_noise", params.target_noise),
+            ("distractor_noise", params.distractor_noise),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(FqiError::InvalidParam {
@@ -297,7 +314,7 @@ impl SyntheticSource {
         let mut rng = ChaCha8Rng::seed_from_u64(params.structure_seed);
         let random_matrix = |rng: &mut ChaCha8Rng| -> Vec<f64> {
             (0..params.feature_dim * 4)
-                .map(|_| rng.sample::<f64, _>(StandardNormal) / 2.0)
+                .map(|_| rng.sample::<f64, _>(StandardNormal))
                 .collect()
         };
         let obs_train: Vec<Vec<f64>> = (0..n_cl).map(|_| random_matrix(&mut rng)).collect();
@@ -388,8 +405,10 @@ impl SyntheticSource {
             for j in 0..4 {
                 let we: f64 = world.sample(StandardNormal);
                 let wd: f64 = world.sample(StandardNormal);
-                e[j] += v_e[j] - p.control_gain * u[j] + p.process_noise * we;
-                d[j] += v_d[j] - p.control_gain * u[j] + p.process_noise * wd;
+                e[j] += v_e[j] - p.control_gain * u[j] + p.target_noise * we;
+                d[j] = p.distractor_persistence * (d[j] - p.control_gain * u[j])
+                    + v_d[j]
+                    + p.distractor_noise * wd;
             }
             let err = e.iter().map(|x| x * x).sum::<f64>().sqrt();
             let failed = err > p.fail_radius;
@@ -499,7 +518,7 @@ mod tests {
         // with no control the target drifts away at 0.1/step: |e| passes 1.5 well before T
         let mut src = SyntheticSource::new(SyntheticParams {
             horizon: 40,
-            process_noise: 0.0,
+            target_noise: 0.0,
             ..SyntheticParams::default()
         })
         .unwrap();

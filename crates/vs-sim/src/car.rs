@@ -39,6 +39,9 @@ pub enum CarError {
         length: f32,
         needed: f32,
     },
+    /// A car state does not fit this driver's road network.
+    #[error("invalid car state: {0}")]
+    BadState(String),
     /// No edge is long enough for the requested reset margins.
     #[error("no road edge is longer than the reset margins {start} m + {end} m")]
     NoEdgeForMargins { start: f32, end: f32 },
@@ -370,6 +373,36 @@ impl CarDriver {
         };
         self.update_pose(&mut state);
         Ok(state)
+    }
+
+    /// Check that `state` belongs to this road network (edges exist, `next` is a
+    /// successor of `edge`, numbers finite), e.g. before replaying a stored state.
+    pub fn validate(&self, state: &CarState) -> Result<(), CarError> {
+        let n = self.roads.edges.len();
+        if state.edge >= n || state.next >= n {
+            return Err(CarError::BadState(format!(
+                "edge {} / next {} out of range ({n} edges)",
+                state.edge, state.next
+            )));
+        }
+        if !self.roads.successors(state.edge).any(|k| k == state.next) {
+            return Err(CarError::BadState(format!(
+                "edge {} is not followed by {}",
+                state.edge, state.next
+            )));
+        }
+        let finite = match state.phase {
+            CarPhase::Straight { s } => s.is_finite(),
+            CarPhase::Turning { q, turn } => {
+                q.is_finite() && turn.radius.is_finite() && turn.radius > 0.0
+            }
+        };
+        if !(finite && state.speed.is_finite() && state.lane_offset.is_finite()) {
+            return Err(CarError::BadState(
+                "non-finite position, speed or lane offset".into(),
+            ));
+        }
+        Ok(())
     }
 
     /// Advance the car by `speed * dt` along its path (allocation-free).

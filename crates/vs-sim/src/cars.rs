@@ -12,7 +12,9 @@ use std::sync::OnceLock;
 use crate::render::mesh::{mat, Mesh, Paint};
 
 /// Which half of the car models a car belongs to.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize, clap::ValueEnum,
+)]
 #[serde(rename_all = "lowercase")]
 #[value(rename_all = "lowercase")]
 pub enum CarSet {
@@ -110,27 +112,70 @@ impl CarModel {
         let dark = Paint::new([0.06, 0.06, 0.07], mat::PAINT);
         let tire = Paint::new([0.05, 0.05, 0.05], mat::TIRE);
         let hub = Paint::new([0.55, 0.56, 0.58], mat::PAINT);
-        let rect = |x0: f32, x1: f32, y: f32, z: f32| [[x0, -y, z], [x1, -y, z], [x1, y, z], [x0, y, z]];
+        let rect =
+            |x0: f32, x1: f32, y: f32, z: f32| [[x0, -y, z], [x1, -y, z], [x1, y, z], [x0, y, z]];
 
         // Lower body: a straight bumper box ...
         // (2 cm short of the bumpers, where the light slabs sit, to avoid coplanar faces).
         let hb = hl - 0.02;
-        m.loft(&rect(-hb, hb, hw, self.ride), &rect(-hb, hb, hw, self.bumper), &[body], None, Some(dark));
+        m.loft(
+            &rect(-hb, hb, hw, self.ride),
+            &rect(-hb, hb, hw, self.bumper),
+            &[body],
+            None,
+            Some(dark),
+        );
         // ... and a shoulder tapered towards the belt line (rounded nose and tail).
         let (tr, tf) = (self.taper[0], self.taper[1]);
         let shoulder_top = rect(-hl + tr, hl - tf, hw - 0.06, self.belt);
         if self.extra == CarExtra::PickupBed {
             // The bed floor is dark: the shoulder top at the bed is the liner.
             let xb = x_at(self.cabin[0]);
-            m.loft(&rect(-hb, xb, hw, self.bumper), &rect(-hl + tr, xb, hw - 0.06, self.belt), &[body], Some(dark), None);
-            m.loft(&rect(xb, hb, hw, self.bumper), &rect(xb, hl - tf, hw - 0.06, self.belt), &[body], Some(body), None);
+            m.loft(
+                &rect(-hb, xb, hw, self.bumper),
+                &rect(-hl + tr, xb, hw - 0.06, self.belt),
+                &[body],
+                Some(dark),
+                None,
+            );
+            m.loft(
+                &rect(xb, hb, hw, self.bumper),
+                &rect(xb, hl - tf, hw - 0.06, self.belt),
+                &[body],
+                Some(body),
+                None,
+            );
             // Bed side walls and tailgate as thin boxes (painted).
             let wall_h = self.belt + 0.18;
-            m.aabox([-hl + tr, hw - 0.16, self.belt], [xb, hw - 0.06, wall_h], body, body, false);
-            m.aabox([-hl + tr, -hw + 0.06, self.belt], [xb, -hw + 0.16, wall_h], body, body, false);
-            m.aabox([-hl + tr, -hw + 0.06, self.belt], [-hl + tr + 0.1, hw - 0.06, wall_h], body, body, false);
+            m.aabox(
+                [-hl + tr, hw - 0.16, self.belt],
+                [xb, hw - 0.06, wall_h],
+                body,
+                body,
+                false,
+            );
+            m.aabox(
+                [-hl + tr, -hw + 0.06, self.belt],
+                [xb, -hw + 0.16, wall_h],
+                body,
+                body,
+                false,
+            );
+            m.aabox(
+                [-hl + tr, -hw + 0.06, self.belt],
+                [-hl + tr + 0.1, hw - 0.06, wall_h],
+                body,
+                body,
+                false,
+            );
         } else {
-            m.loft(&rect(-hb, hb, hw, self.bumper), &shoulder_top, &[body], Some(body), None);
+            m.loft(
+                &rect(-hb, hb, hw, self.bumper),
+                &shoulder_top,
+                &[body],
+                Some(body),
+                None,
+            );
         }
 
         // Cabin / greenhouse: sides are [rear, right, front, left] of the ring below.
@@ -140,7 +185,13 @@ impl CarModel {
         // Ring order: (x0,-y) (x1,-y) (x1,y) (x0,y): faces right side, front, left side, rear.
         let cab_bottom = rect(c0, c1, hw - 0.1, self.belt);
         let cab_top = rect(r0, r1, hw - 0.22, self.roof);
-        m.loft(&cab_bottom, &cab_top, &[side, glass, side, glass], Some(roof), None);
+        m.loft(
+            &cab_bottom,
+            &cab_top,
+            &[side, glass, side, glass],
+            Some(roof),
+            None,
+        );
 
         // Wheels, inside the body's width.
         let wr = self.wheel_radius;
@@ -155,7 +206,11 @@ impl CarModel {
         let tail = Paint::new([0.85, 0.05, 0.04], mat::LIGHT);
         let lz = [self.bumper - 0.16, self.bumper - 0.02];
         for y in [-1.0f32, 1.0] {
-            let (y0, y1) = if y < 0.0 { (-hw + 0.12, -hw + 0.42) } else { (hw - 0.42, hw - 0.12) };
+            let (y0, y1) = if y < 0.0 {
+                (-hw + 0.12, -hw + 0.42)
+            } else {
+                (hw - 0.42, hw - 0.12)
+            };
             m.aabox([hb - 0.03, y0, lz[0]], [hl, y1, lz[1]], head, head, false);
             m.aabox([-hl, y0, lz[0]], [-hb + 0.03, y1, lz[1]], tail, tail, false);
         }
@@ -167,22 +222,58 @@ impl CarModel {
             CarExtra::TaxiSign => {
                 let xm = 0.5 * (r0 + r1);
                 let sign = Paint::new([1.0, 0.92, 0.35], mat::LIGHT);
-                m.aabox([xm - 0.35, -0.14, top], [xm + 0.35, 0.14, self.height], sign, sign, false);
+                m.aabox(
+                    [xm - 0.35, -0.14, top],
+                    [xm + 0.35, 0.14, self.height],
+                    sign,
+                    sign,
+                    false,
+                );
             }
             CarExtra::LightBar => {
                 let xm = 0.5 * (r0 + r1);
                 let red = Paint::new([0.95, 0.08, 0.05], mat::LIGHT);
                 let blue = Paint::new([0.1, 0.25, 1.0], mat::LIGHT);
-                m.aabox([xm - 0.15, -0.6, top], [xm + 0.15, 0.0, self.height], red, red, false);
-                m.aabox([xm - 0.15, 0.0, top], [xm + 0.15, 0.6, self.height], blue, blue, false);
+                m.aabox(
+                    [xm - 0.15, -0.6, top],
+                    [xm + 0.15, 0.0, self.height],
+                    red,
+                    red,
+                    false,
+                );
+                m.aabox(
+                    [xm - 0.15, 0.0, top],
+                    [xm + 0.15, 0.6, self.height],
+                    blue,
+                    blue,
+                    false,
+                );
             }
             CarExtra::RoofRack => {
                 let rail = Paint::new([0.12, 0.12, 0.12], mat::PAINT);
                 let y = hw - 0.3;
-                m.aabox([r0 + 0.1, -y - 0.05, top], [r1 - 0.1, -y + 0.05, self.height], rail, rail, false);
-                m.aabox([r0 + 0.1, y - 0.05, top], [r1 - 0.1, y + 0.05, self.height], rail, rail, false);
+                m.aabox(
+                    [r0 + 0.1, -y - 0.05, top],
+                    [r1 - 0.1, -y + 0.05, self.height],
+                    rail,
+                    rail,
+                    false,
+                );
+                m.aabox(
+                    [r0 + 0.1, y - 0.05, top],
+                    [r1 - 0.1, y + 0.05, self.height],
+                    rail,
+                    rail,
+                    false,
+                );
                 for x in [r0 + 0.35, r1 - 0.35] {
-                    m.aabox([x - 0.04, -y, self.height - 0.04], [x + 0.04, y, self.height], rail, rail, false);
+                    m.aabox(
+                        [x - 0.04, -y, self.height - 0.04],
+                        [x + 0.04, y, self.height],
+                        rail,
+                        rail,
+                        false,
+                    );
                 }
             }
             CarExtra::Spoiler => {
@@ -190,9 +281,21 @@ impl CarModel {
                 let z0 = self.belt + 0.2;
                 let z1 = z0 + 0.08;
                 for y in [-0.55f32, 0.45] {
-                    m.aabox([-hl + tr * 0.3, y, self.belt], [-hl + tr * 0.3 + 0.1, y + 0.1, z0], wing, wing, false);
+                    m.aabox(
+                        [-hl + tr * 0.3, y, self.belt],
+                        [-hl + tr * 0.3 + 0.1, y + 0.1, z0],
+                        wing,
+                        wing,
+                        false,
+                    );
                 }
-                m.aabox([-hl, -hw + 0.05, z0], [-hl + tr * 0.3 + 0.35, hw - 0.05, z1], wing, wing, true);
+                m.aabox(
+                    [-hl, -hw + 0.05, z0],
+                    [-hl + tr * 0.3 + 0.35, hw - 0.05, z1],
+                    wing,
+                    wing,
+                    true,
+                );
             }
         }
 
@@ -207,6 +310,8 @@ impl CarModel {
     }
 }
 
+// A positional table row per model keeps the ten models readable side by side.
+#[allow(clippy::too_many_arguments)]
 const fn model(
     name: &'static str,
     set: CarSet,
@@ -249,17 +354,147 @@ use CarSet::{Novel, Train};
 /// The ten models. Indices 0..5 are [`CarSet::Train`], 5..10 [`CarSet::Novel`].
 static MODELS: [CarModel; 10] = [
     // Train.
-    model("sports_red", Train, [4.5, 1.95, 1.15], [0.12, 0.5, 0.78, 1.15], [0.28, 0.62], [0.36, 0.52], [0.55, 0.9], [0.33, 0.6], [0.85, 0.06, 0.05], [0.85, 0.06, 0.05], true, X::Spoiler),
-    model("taxi_yellow", Train, [4.7, 1.85, 1.75], [0.18, 0.6, 0.92, 1.48], [0.25, 0.72], [0.32, 0.62], [0.3, 0.45], [0.34, 0.6], [0.98, 0.78, 0.08], [0.98, 0.78, 0.08], true, X::TaxiSign),
-    model("van_white", Train, [4.9, 2.0, 2.3], [0.2, 0.65, 1.05, 2.3], [0.0, 0.82], [0.0, 0.74], [0.05, 0.25], [0.36, 0.64], [0.93, 0.93, 0.91], [0.93, 0.93, 0.91], false, X::None),
-    model("suv_dark", Train, [4.8, 2.0, 1.9], [0.28, 0.75, 1.1, 1.78], [0.04, 0.75], [0.06, 0.66], [0.1, 0.35], [0.4, 0.62], [0.14, 0.16, 0.2], [0.14, 0.16, 0.2], true, X::RoofRack),
-    model("hatch_blue", Train, [4.0, 1.8, 1.5], [0.16, 0.55, 0.88, 1.5], [0.05, 0.7], [0.1, 0.6], [0.12, 0.45], [0.31, 0.64], [0.12, 0.32, 0.85], [0.12, 0.32, 0.85], true, X::None),
+    model(
+        "sports_red",
+        Train,
+        [4.5, 1.95, 1.15],
+        [0.12, 0.5, 0.78, 1.15],
+        [0.28, 0.62],
+        [0.36, 0.52],
+        [0.55, 0.9],
+        [0.33, 0.6],
+        [0.85, 0.06, 0.05],
+        [0.85, 0.06, 0.05],
+        true,
+        X::Spoiler,
+    ),
+    model(
+        "taxi_yellow",
+        Train,
+        [4.7, 1.85, 1.75],
+        [0.18, 0.6, 0.92, 1.48],
+        [0.25, 0.72],
+        [0.32, 0.62],
+        [0.3, 0.45],
+        [0.34, 0.6],
+        [0.98, 0.78, 0.08],
+        [0.98, 0.78, 0.08],
+        true,
+        X::TaxiSign,
+    ),
+    model(
+        "van_white",
+        Train,
+        [4.9, 2.0, 2.3],
+        [0.2, 0.65, 1.05, 2.3],
+        [0.0, 0.82],
+        [0.0, 0.74],
+        [0.05, 0.25],
+        [0.36, 0.64],
+        [0.93, 0.93, 0.91],
+        [0.93, 0.93, 0.91],
+        false,
+        X::None,
+    ),
+    model(
+        "suv_dark",
+        Train,
+        [4.8, 2.0, 1.9],
+        [0.28, 0.75, 1.1, 1.78],
+        [0.04, 0.75],
+        [0.06, 0.66],
+        [0.1, 0.35],
+        [0.4, 0.62],
+        [0.14, 0.16, 0.2],
+        [0.14, 0.16, 0.2],
+        true,
+        X::RoofRack,
+    ),
+    model(
+        "hatch_blue",
+        Train,
+        [4.0, 1.8, 1.5],
+        [0.16, 0.55, 0.88, 1.5],
+        [0.05, 0.7],
+        [0.1, 0.6],
+        [0.12, 0.45],
+        [0.31, 0.64],
+        [0.12, 0.32, 0.85],
+        [0.12, 0.32, 0.85],
+        true,
+        X::None,
+    ),
     // Novel.
-    model("pickup_green", Novel, [5.2, 2.0, 1.85], [0.3, 0.75, 1.12, 1.85], [0.42, 0.75], [0.44, 0.68], [0.05, 0.4], [0.4, 0.62], [0.16, 0.45, 0.18], [0.16, 0.45, 0.18], true, X::PickupBed),
-    model("wagon_silver", Novel, [4.8, 1.85, 1.62], [0.16, 0.58, 0.92, 1.5], [0.04, 0.72], [0.06, 0.62], [0.1, 0.5], [0.33, 0.62], [0.7, 0.72, 0.75], [0.7, 0.72, 0.75], true, X::RoofRack),
-    model("compact_orange", Novel, [3.6, 1.7, 1.55], [0.16, 0.55, 0.9, 1.55], [0.1, 0.8], [0.16, 0.68], [0.15, 0.35], [0.3, 0.66], [0.98, 0.45, 0.05], [0.95, 0.95, 0.92], true, X::None),
-    model("police_bw", Novel, [4.9, 1.9, 1.62], [0.18, 0.6, 0.92, 1.48], [0.26, 0.7], [0.33, 0.6], [0.35, 0.5], [0.34, 0.6], [0.06, 0.06, 0.07], [0.95, 0.95, 0.95], true, X::LightBar),
-    model("coupe_purple", Novel, [4.4, 1.85, 1.32], [0.13, 0.52, 0.8, 1.32], [0.3, 0.64], [0.38, 0.56], [0.7, 0.7], [0.33, 0.6], [0.48, 0.14, 0.62], [0.12, 0.12, 0.14], true, X::None),
+    model(
+        "pickup_green",
+        Novel,
+        [5.2, 2.0, 1.85],
+        [0.3, 0.75, 1.12, 1.85],
+        [0.42, 0.75],
+        [0.44, 0.68],
+        [0.05, 0.4],
+        [0.4, 0.62],
+        [0.16, 0.45, 0.18],
+        [0.16, 0.45, 0.18],
+        true,
+        X::PickupBed,
+    ),
+    model(
+        "wagon_silver",
+        Novel,
+        [4.8, 1.85, 1.62],
+        [0.16, 0.58, 0.92, 1.5],
+        [0.04, 0.72],
+        [0.06, 0.62],
+        [0.1, 0.5],
+        [0.33, 0.62],
+        [0.7, 0.72, 0.75],
+        [0.7, 0.72, 0.75],
+        true,
+        X::RoofRack,
+    ),
+    model(
+        "compact_orange",
+        Novel,
+        [3.6, 1.7, 1.55],
+        [0.16, 0.55, 0.9, 1.55],
+        [0.1, 0.8],
+        [0.16, 0.68],
+        [0.15, 0.35],
+        [0.3, 0.66],
+        [0.98, 0.45, 0.05],
+        [0.95, 0.95, 0.92],
+        true,
+        X::None,
+    ),
+    model(
+        "police_bw",
+        Novel,
+        [4.9, 1.9, 1.62],
+        [0.18, 0.6, 0.92, 1.48],
+        [0.26, 0.7],
+        [0.33, 0.6],
+        [0.35, 0.5],
+        [0.34, 0.6],
+        [0.06, 0.06, 0.07],
+        [0.95, 0.95, 0.95],
+        true,
+        X::LightBar,
+    ),
+    model(
+        "coupe_purple",
+        Novel,
+        [4.4, 1.85, 1.32],
+        [0.13, 0.52, 0.8, 1.32],
+        [0.3, 0.64],
+        [0.38, 0.56],
+        [0.7, 0.7],
+        [0.33, 0.6],
+        [0.48, 0.14, 0.62],
+        [0.12, 0.12, 0.14],
+        true,
+        X::None,
+    ),
 ];
 
 /// All ten car models; indices 0..5 are the train set, 5..10 the novel set.
@@ -269,7 +504,12 @@ pub fn car_models() -> &'static [CarModel] {
 
 /// Indices (into [`car_models`]) of the models in `set`.
 pub fn models_in(set: CarSet) -> Vec<usize> {
-    MODELS.iter().enumerate().filter(|(_, m)| m.set == set).map(|(i, _)| i).collect()
+    MODELS
+        .iter()
+        .enumerate()
+        .filter(|(_, m)| m.set == set)
+        .map(|(i, _)| i)
+        .collect()
 }
 
 /// The meshes of [`car_models`], built once.
@@ -301,10 +541,19 @@ mod tests {
             let (lo, hi) = m.bbox();
             let (mlo, mhi) = mesh.bounds(|mt| mt & 0xff != mat::SHADOW).unwrap();
             for k in 0..3 {
-                assert!((mlo[k] - lo[k]).abs() < 1e-4 && (mhi[k] - hi[k]).abs() < 1e-4, "{}: mesh {mlo:?}..{mhi:?} vs bbox {lo:?}..{hi:?}", m.name);
+                assert!(
+                    (mlo[k] - lo[k]).abs() < 1e-4 && (mhi[k] - hi[k]).abs() < 1e-4,
+                    "{}: mesh {mlo:?}..{mhi:?} vs bbox {lo:?}..{hi:?}",
+                    m.name
+                );
             }
             assert!((3.5..=5.5).contains(&m.length), "{} length", m.name);
-            assert!(mesh.triangles() <= 300, "{}: {} triangles", m.name, mesh.triangles());
+            assert!(
+                mesh.triangles() <= 300,
+                "{}: {} triangles",
+                m.name,
+                mesh.triangles()
+            );
             assert!(mesh.vertices.iter().all(|v| v.material & mat::CAR_BIT != 0));
         }
     }
@@ -315,9 +564,16 @@ mod tests {
         for i in 0..ms.len() {
             for j in i + 1..ms.len() {
                 let (a, b) = (&ms[i], &ms[j]);
-                let dim = (a.length - b.length).abs() + (a.width - b.width).abs() + (a.height - b.height).abs();
+                let dim = (a.length - b.length).abs()
+                    + (a.width - b.width).abs()
+                    + (a.height - b.height).abs();
                 let paint: f32 = (0..3).map(|k| (a.paint[k] - b.paint[k]).abs()).sum();
-                assert!(dim > 0.1 || paint > 0.3, "{} vs {} too similar", a.name, b.name);
+                assert!(
+                    dim > 0.1 || paint > 0.3,
+                    "{} vs {} too similar",
+                    a.name,
+                    b.name
+                );
             }
         }
     }

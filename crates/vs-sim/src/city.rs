@@ -117,7 +117,10 @@ impl Prop {
         };
         let (s, c) = self.heading.sin_cos();
         let (ex, ey) = (x + c * reach, y + s * reach);
-        ([x.min(ex) - r, y.min(ey) - r, z], [x.max(ex) + r, y.max(ey) + r, z + h])
+        (
+            [x.min(ex) - r, y.min(ey) - r, z],
+            [x.max(ex) + r, y.max(ey) + r, z + h],
+        )
     }
 }
 
@@ -136,7 +139,12 @@ const PALETTES: [&[[f32; 3]]; 4] = [
     &[[0.45, 0.58, 0.68], [0.35, 0.45, 0.52], [0.55, 0.62, 0.66]],
     &[[0.58, 0.30, 0.22], [0.66, 0.40, 0.28], [0.48, 0.26, 0.2]],
     &[[0.72, 0.71, 0.68], [0.6, 0.6, 0.58], [0.8, 0.78, 0.72]],
-    &[[0.86, 0.8, 0.62], [0.82, 0.7, 0.6], [0.72, 0.78, 0.7], [0.9, 0.86, 0.8]],
+    &[
+        [0.86, 0.8, 0.62],
+        [0.82, 0.7, 0.6],
+        [0.72, 0.78, 0.7],
+        [0.9, 0.86, 0.8],
+    ],
 ];
 
 impl City {
@@ -165,7 +173,10 @@ impl City {
         let mut buildings = Vec::new();
         let mut parks = Vec::new();
         let mut props = Vec::new();
-        let (lot_min, lot_max) = (params.lot_min.max(4.0), params.lot_max.max(params.lot_min.max(4.0)));
+        let (lot_min, lot_max) = (
+            params.lot_min.max(4.0),
+            params.lot_max.max(params.lot_min.max(4.0)),
+        );
         for &(x0, x1) in &bx {
             for &(y0, y1) in &by {
                 if x1 - x0 < 4.0 || y1 - y0 < 4.0 {
@@ -177,40 +188,67 @@ impl City {
                     for wy in ys.windows(2) {
                         let (lx0, lx1, ly0, ly1) = (wx[0], wx[1], wy[0], wy[1]);
                         if rng.random::<f32>() < params.park_fraction {
-                            parks.push(Park { min: [lx0, ly0], max: [lx1, ly1] });
+                            parks.push(Park {
+                                min: [lx0, ly0],
+                                max: [lx1, ly1],
+                            });
                             let n = rng.random_range(1..=3);
                             for _ in 0..n {
                                 let px = rng.random_range(lx0 + 2.0..(lx1 - 2.0).max(lx0 + 2.1));
                                 let py = rng.random_range(ly0 + 2.0..(ly1 - 2.0).max(ly0 + 2.1));
-                                props.push(Prop { kind: PropKind::Tree, position: [px, py, 0.0], heading: rng.random_range(0.0..6.28) });
+                                props.push(Prop {
+                                    kind: PropKind::Tree,
+                                    position: [px, py, 0.0],
+                                    heading: rng.random_range(0.0..std::f32::consts::TAU),
+                                });
                             }
                             continue;
                         }
                         // Small random gaps between neighbours, never outside the lot; street
                         // fronts (lot sides on the block edge) stay on the building line.
-                        let g = |rng: &mut ChaCha8Rng, street: bool| if street { 0.0 } else { rng.random_range(0.3..1.6) };
+                        let g = |rng: &mut ChaCha8Rng, street: bool| {
+                            if street {
+                                0.0
+                            } else {
+                                rng.random_range(0.3..1.6)
+                            }
+                        };
                         let gx0 = g(&mut rng, lx0 == x0);
                         let gx1 = g(&mut rng, lx1 == x1);
                         let gy0 = g(&mut rng, ly0 == y0);
                         let gy1 = g(&mut rng, ly1 == y1);
                         let min = [lx0 + gx0, ly0 + gy0, 0.0];
                         let t: f32 = rng.random::<f32>();
-                        let h = params.height_min + (params.height_max - params.height_min) * t * t.sqrt();
+                        let h = params.height_min
+                            + (params.height_max - params.height_min) * t * t.sqrt();
                         let max = [lx1 - gx1, ly1 - gy1, h];
                         if max[0] - min[0] < 3.0 || max[1] - min[1] < 3.0 {
                             continue;
                         }
                         // Tall buildings lean to glass and concrete, low ones to brick and stucco.
                         let style = if h > 28.0 {
-                            if rng.random::<f32>() < 0.6 { 0 } else { 2 }
+                            if rng.random::<f32>() < 0.6 {
+                                0
+                            } else {
+                                2
+                            }
                         } else {
                             rng.random_range(1..4u32)
                         };
                         let pal = PALETTES[style as usize];
                         let base = pal[rng.random_range(0..pal.len())];
                         let j = rng.random_range(0.9..1.1f32);
-                        let color = [(base[0] * j).min(1.0), (base[1] * j).min(1.0), (base[2] * j).min(1.0)];
-                        buildings.push(Building { min, max, color, style });
+                        let color = [
+                            (base[0] * j).min(1.0),
+                            (base[1] * j).min(1.0),
+                            (base[2] * j).min(1.0),
+                        ];
+                        buildings.push(Building {
+                            min,
+                            max,
+                            color,
+                            style,
+                        });
                     }
                 }
             }
@@ -221,7 +259,11 @@ impl City {
         let lamp_off = hw + 0.5;
         let tree_off = hw + rp.sidewalk_width * 0.6;
         let clear = kerb + 2.0;
-        let along = |fixed: &[f32], cross: &[f32], vertical: bool, rng: &mut ChaCha8Rng, props: &mut Vec<Prop>| {
+        let along = |fixed: &[f32],
+                     cross: &[f32],
+                     vertical: bool,
+                     rng: &mut ChaCha8Rng,
+                     props: &mut Vec<Prop>| {
             // Roads end at the outermost intersections; so do their sidewalks.
             let (lo, hi) = (cross[0], cross[cross.len() - 1]);
             for &c in fixed {
@@ -231,9 +273,13 @@ impl City {
                     while s < hi {
                         let near_cross = cross.iter().any(|q| (s - q).abs() < clear);
                         if !near_cross {
-                            let is_lamp = k % 2 == 0;
+                            let is_lamp = k.is_multiple_of(2);
                             let off = if is_lamp { lamp_off } else { tree_off };
-                            let (x, y) = if vertical { (c + side * off, s) } else { (s, c + side * off) };
+                            let (x, y) = if vertical {
+                                (c + side * off, s)
+                            } else {
+                                (s, c + side * off)
+                            };
                             // The lamp arm reaches towards the road centre.
                             let heading = match (vertical, side > 0.0) {
                                 (true, true) => std::f32::consts::PI,
@@ -241,9 +287,21 @@ impl City {
                                 (false, true) => -std::f32::consts::FRAC_PI_2,
                                 (false, false) => std::f32::consts::FRAC_PI_2,
                             };
-                            let kind = if is_lamp { PropKind::StreetLamp } else { PropKind::Tree };
-                            let heading = if is_lamp { heading } else { rng.random_range(0.0..6.28) };
-                            props.push(Prop { kind, position: [x, y, 0.0], heading });
+                            let kind = if is_lamp {
+                                PropKind::StreetLamp
+                            } else {
+                                PropKind::Tree
+                            };
+                            let heading = if is_lamp {
+                                heading
+                            } else {
+                                rng.random_range(0.0..std::f32::consts::TAU)
+                            };
+                            props.push(Prop {
+                                kind,
+                                position: [x, y, 0.0],
+                                heading,
+                            });
                         }
                         s += 0.5 * params.lamp_spacing.max(4.0);
                         k += 1;
@@ -260,20 +318,40 @@ impl City {
         for &y in &roads.ys {
             for &x in &roads.xs {
                 use std::f32::consts::{FRAC_PI_2, PI};
-                for (dx, dy, heading) in [(1.0, -1.0, PI), (1.0, 1.0, -FRAC_PI_2), (-1.0, 1.0, 0.0), (-1.0, -1.0, FRAC_PI_2)] {
-                    props.push(Prop { kind: PropKind::TrafficLight, position: [x + dx * corner, y + dy * corner, 0.0], heading });
+                for (dx, dy, heading) in [
+                    (1.0, -1.0, PI),
+                    (1.0, 1.0, -FRAC_PI_2),
+                    (-1.0, 1.0, 0.0),
+                    (-1.0, -1.0, FRAC_PI_2),
+                ] {
+                    props.push(Prop {
+                        kind: PropKind::TrafficLight,
+                        position: [x + dx * corner, y + dy * corner, 0.0],
+                        heading,
+                    });
                 }
             }
         }
 
-        City { params: params.clone(), roads, buildings, props, parks }
+        City {
+            params: params.clone(),
+            roads,
+            buildings,
+            props,
+            parks,
+        }
     }
 
     /// Ground extent (min x, min y, max x, max y) that the city covers.
     pub fn extent(&self) -> [f32; 4] {
         let m = self.params.outer_margin;
         let (xs, ys) = (&self.roads.xs, &self.roads.ys);
-        [xs[0] - m, ys[0] - m, xs[xs.len() - 1] + m, ys[ys.len() - 1] + m]
+        [
+            xs[0] - m,
+            ys[0] - m,
+            xs[xs.len() - 1] + m,
+            ys[ys.len() - 1] + m,
+        ]
     }
 }
 
@@ -315,25 +393,42 @@ mod tests {
 
     #[test]
     fn buildings_are_off_roads_and_sidewalks_and_varied() {
-        let c = City::generate(&CityParams { seed: 3, ..Default::default() });
+        let c = City::generate(&CityParams {
+            seed: 3,
+            ..Default::default()
+        });
         assert!(c.buildings.len() > 100, "{} buildings", c.buildings.len());
         let kerb = c.params.roads.half_width() + c.params.roads.sidewalk_width;
         for b in &c.buildings {
             // Sample the footprint densely (1 m) and its corners.
-            let (nx, ny) = (((b.max[0] - b.min[0]) as usize).max(1), ((b.max[1] - b.min[1]) as usize).max(1));
+            let (nx, ny) = (
+                ((b.max[0] - b.min[0]) as usize).max(1),
+                ((b.max[1] - b.min[1]) as usize).max(1),
+            );
             for i in 0..=nx {
                 for j in 0..=ny {
                     let x = b.min[0] + (b.max[0] - b.min[0]) * i as f32 / nx as f32;
                     let y = b.min[1] + (b.max[1] - b.min[1]) * j as f32 / ny as f32;
-                    assert!(!c.roads.on_road(x, y), "building {b:?} on road at ({x}, {y})");
-                    assert!(c.roads.xs.iter().all(|r| (x - r).abs() > kerb), "building on a sidewalk");
-                    assert!(c.roads.ys.iter().all(|r| (y - r).abs() > kerb), "building on a sidewalk");
+                    assert!(
+                        !c.roads.on_road(x, y),
+                        "building {b:?} on road at ({x}, {y})"
+                    );
+                    assert!(
+                        c.roads.xs.iter().all(|r| (x - r).abs() >= kerb - 1e-3),
+                        "building on a sidewalk"
+                    );
+                    assert!(
+                        c.roads.ys.iter().all(|r| (y - r).abs() >= kerb - 1e-3),
+                        "building on a sidewalk"
+                    );
                 }
             }
             assert!(b.max[2] >= 6.0 && b.max[2] <= 45.0);
         }
         let hs: Vec<f32> = c.buildings.iter().map(|b| b.max[2]).collect();
-        let (lo, hi) = hs.iter().fold((f32::MAX, 0.0f32), |(l, h), &x| (l.min(x), h.max(x)));
+        let (lo, hi) = hs
+            .iter()
+            .fold((f32::MAX, 0.0f32), |(l, h), &x| (l.min(x), h.max(x)));
         assert!(lo < 12.0 && hi > 35.0, "heights {lo}..{hi}");
         let styles: std::collections::HashSet<u32> = c.buildings.iter().map(|b| b.style).collect();
         assert_eq!(styles.len(), 4);
@@ -348,7 +443,10 @@ mod tests {
         assert!(count(PropKind::StreetLamp) > 50);
         assert!(count(PropKind::Tree) > 50);
         for p in &c.props {
-            assert!(!c.roads.on_road(p.position[0], p.position[1]), "{p:?} stands on the road");
+            assert!(
+                !c.roads.on_road(p.position[0], p.position[1]),
+                "{p:?} stands on the road"
+            );
         }
     }
 }

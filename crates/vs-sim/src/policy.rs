@@ -239,9 +239,8 @@ impl DataPolicy {
 }
 
 impl Policy for DataPolicy {
-    fn reset(&mut self, _state: &TaskState) {
-        self.target = self.random_pose();
-    }
+    /// Nothing to do: [`DataPolicy::start`] places the quad and draws the target.
+    fn reset(&mut self, _state: &TaskState) {}
 
     fn act(&mut self, _obs: &Frame, state: &TaskState) -> [f32; 4] {
         let mean = self.mean_action(&state.quad, &state.car);
@@ -386,35 +385,5 @@ mod tests {
         }
         let mut z = ZeroPolicy;
         assert_eq!(z.act(&frame, &s), [0.0; 4]);
-    }
-}
-#[cfg(test)]
-mod scratch_debug {
-    use super::*;
-    use crate::cars::CarSet;
-    use crate::city::City;
-    use crate::task::build_driver;
-    use std::sync::Arc;
-    #[test]
-    fn scratch_dg6() {
-        let params = TaskParams::default();
-        let city = City::generate(&params.city);
-        let driver = build_driver(&params, &city).unwrap();
-        let mut c = TaskCore::new(Arc::new(params.clone()), driver, &city).unwrap();
-        let mut p = DataPolicy::new(DataPolicyParams::default(), &params, 6);
-        let s = p.start(c.initial_state(CarSet::Novel, 6).unwrap(), &c);
-        let tq = p.target().quad(s.car.position, s.car.heading);
-        println!("start {:?} clear {} ; target {:?} quad {:?} clear {}", RelPose::of(&s.quad, s.car.position, s.car.heading), c.clear_view(&s.quad, &s.car, s.car_model), p.target(), tq, c.clear_view(&tq, &s.car, s.car_model));
-        c.reset_to(s).unwrap();
-        let f = Frame::new(1,1);
-        for k in 0..100 {
-            let st = c.state().unwrap().clone();
-            let u = p.act(&f, &st);
-            c.step(&u).unwrap();
-            let st = c.state().unwrap();
-            let g = c.ground_truth(&f).unwrap();
-            if k % 10 == 0 { println!("gt occl {} coll {} centre {:?}", g.occluded, g.collided, c.physics().car_centre()); }
-            if k % 10 == 0 { println!("{k} rel {:?} quad {:?} car {:?} clear {}", RelPose::of(&st.quad, st.car.position, st.car.heading), st.quad, st.car.position, c.clear_view(&st.quad, &st.car, st.car_model)); }
-        }
     }
 }

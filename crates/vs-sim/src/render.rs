@@ -52,13 +52,20 @@ pub enum RenderError {
     /// The intrinsics cannot be rendered (zero size, non-finite or non-positive focal
     /// length, near/far out of order, or an image larger than the adapter's textures).
     #[error("cannot render with intrinsics {intrinsics:?}: {reason}")]
-    BadIntrinsics { intrinsics: CameraIntrinsics, reason: String },
-    /// The city's road grid is larger than the renderer supports.
-    #[error("road grid has {nx}x{ny} lines; the renderer supports at most {max} per axis")]
-    CityTooLarge { nx: usize, ny: usize, max: usize },
+    BadIntrinsics {
+        intrinsics: CameraIntrinsics,
+        reason: String,
+    },
+    /// The city cannot be drawn (no roads, or non-finite coordinates).
+    #[error("cannot render this city: {0}")]
+    BadCity(String),
     /// A view references a car model that does not exist.
     #[error("view {view}: car model {model} out of range (there are {count} models)")]
-    BadCarModel { view: usize, model: usize, count: usize },
+    BadCarModel {
+        view: usize,
+        model: usize,
+        count: usize,
+    },
     /// A view contains a non-finite pose.
     #[error("view {view}: pose is not finite")]
     NonFiniteView { view: usize },
@@ -77,8 +84,6 @@ pub enum RenderError {
     },
 }
 
-/// Most road lines per axis the ground shader knows about (uniform array size).
-pub const MAX_ROAD_LINES: usize = 32;
 /// Largest side of a culling chunk of static geometry, metres.
 const CHUNK_SIZE: f32 = 40.0;
 /// Most views per submit (layers of the render targets).
@@ -108,9 +113,6 @@ struct ViewUniform {
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable)]
 struct SceneUniform {
-    xs: [[f32; 4]; MAX_ROAD_LINES / 4],
-    ys: [[f32; 4]; MAX_ROAD_LINES / 4],
-    n: [u32; 4],
     road: [f32; 4],
     ext: [f32; 4],
     sun: [f32; 4],
@@ -127,7 +129,13 @@ enum Group {
     Sky = 4,
 }
 const GROUPS: usize = 5;
-const ENTRY_POINTS: [&str; GROUPS] = ["fs_generic", "fs_facade", "fs_ground", "fs_shadow", "fs_sky"];
+const ENTRY_POINTS: [&str; GROUPS] = [
+    "fs_generic",
+    "fs_facade",
+    "fs_ground",
+    "fs_shadow",
+    "fs_sky",
+];
 
 fn group_of(material: u32) -> Group {
     match material & 0xff {
@@ -201,10 +209,7 @@ impl Renderer {
     /// Upload `city` and the car models and build the pipeline for `intrinsics`.
     pub fn new(city: &City, intrinsics: CameraIntrinsics) -> Result<Renderer, RenderError> {
         validate_intrinsics(&intrinsics)?;
-        let (nx, ny) = (city.roads.xs.len(), city.roads.ys.len());
-        if nx > MAX_ROAD_LINES || ny > MAX_ROAD_LINES {
-            return Err(RenderError::CityTooLarge { nx, ny, max: MAX_ROAD_LINES });
-        }
+        validate_city(city)?;
         let (adapter, _instance) = pick_adapter()?;
         let adapter_info = adapter.get_info();
         let limits = wgpu::Limits::downlevel_webgl2_defaults().using_resolution(adapter.limits());
@@ -216,7 +221,10 @@ impl Renderer {
             memory_hints: wgpu::MemoryHints::Performance,
             trace: wgpu::Trace::Off,
         }))
-        .map_err(|source| RenderError::Device { adapter: describe(&adapter_info), source })?;
+        .map_err(|source| RenderError::Device {
+            adapter: describe(&adapter_info),
+            source,
+        })?;
 
         let max_dim = limits.max_texture_dimension_2d;
         if intrinsics.width > max_dim || intrinsics.height > max_dim {
@@ -225,7 +233,9 @@ impl Renderer {
                 reason: format!("image larger than the adapter's {max_dim} px textures"),
             });
         }
-        let max_views = (MAX_VIEWS_PER_SUBMIT as u32).min(limits.max_texture_array_layers).max(1) as usize;
+        let max_views = (MAX_VIEWS_PER_SUBMIT as u32)
+            .min(limits.max_texture_array_layers)
+            .max(1) as usize;
 
         // Validation errors (e.g. a format this backend cannot render) become a
         // `RenderError::Setup` instead of wgpu's default panic.
@@ -233,13 +243,32 @@ impl Renderer {
 
         // ---- geometry ----
         let (scene_mesh, chunks, car_ranges, sky_range) = build_scene(city);
-        let triangles_static = chunks.iter().flat_map(|c| c.ranges.iter()).map(|r| r.1 as usize / 3).sum();
-        let vertex_buf = create_init_buffer(&device, "vertices", bytemuck::cast_slice(&scene_mesh.vertices), wgpu::BufferUsages::VERTEX);
-        let index_buf = create_init_buffer(&device, "indices", bytemuck::cast_slice(&scene_mesh.indices), wgpu::BufferUsages::INDEX);
+        let triangles_static = chunks
+            .iter()
+            .flat_map(|c| c.ranges.iter())
+            .map(|r| r.1 as usize / 3)
+            .sum();
+        let vertex_buf = create_init_buffer(
+            &device,
+            "vertices",
+            bytemuck::cast_slice(&scene_mesh.vertices),
+            wgpu::BufferUsages::VERTEX,
+        );
+        let index_buf = create_init_buffer(
+            &device,
+            "indices",
+            bytemuck::cast_slice(&scene_mesh.indices),
+            wgpu::BufferUsages::INDEX,
+        );
 
         // ---- uniforms ----
         let scene_u = scene_uniform(city);
-        let scene_buf = create_init_buffer(&device, "scene", bytemuck::bytes_of(&scene_u), wgpu::BufferUsages::UNIFORM);
+        let scene_buf = create_init_buffer(
+            &device,
+            "scene",
+            bytemuck::bytes_of(&scene_u),
+            wgpu::BufferUsages::UNIFORM,
+        );
         let align = limits.min_uniform_buffer_offset_alignment as u64;
         let view_stride = (std::mem::size_of::<ViewUniform>() as u64).div_ceil(align) * align;
         let view_buf = device.create_buffer(&wgpu::BufferDescriptor {
@@ -258,7 +287,9 @@ impl Renderer {
                     ty: wgpu::BindingType::Buffer {
                         ty: wgpu::BufferBindingType::Uniform,
                         has_dynamic_offset: true,
-                        min_binding_size: wgpu::BufferSize::new(std::mem::size_of::<ViewUniform>() as u64),
+                        min_binding_size: wgpu::BufferSize::new(
+                            std::mem::size_of::<ViewUniform>() as u64
+                        ),
                     },
                     count: None,
                 },
@@ -268,7 +299,9 @@ impl Renderer {
                     ty: wgpu::BindingType::Buffer {
                         ty: wgpu::BufferBindingType::Uniform,
                         has_dynamic_offset: false,
-                        min_binding_size: wgpu::BufferSize::new(std::mem::size_of::<SceneUniform>() as u64),
+                        min_binding_size: wgpu::BufferSize::new(
+                            std::mem::size_of::<SceneUniform>() as u64,
+                        ),
                     },
                     count: None,
                 },
@@ -286,7 +319,10 @@ impl Renderer {
                         size: wgpu::BufferSize::new(std::mem::size_of::<ViewUniform>() as u64),
                     }),
                 },
-                wgpu::BindGroupEntry { binding: 1, resource: scene_buf.as_entire_binding() },
+                wgpu::BindGroupEntry {
+                    binding: 1,
+                    resource: scene_buf.as_entire_binding(),
+                },
             ],
         });
 
@@ -300,7 +336,8 @@ impl Renderer {
             bind_group_layouts: &[Some(&bgl)],
             immediate_size: 0,
         });
-        let attrs = wgpu::vertex_attr_array![0 => Float32x3, 1 => Float32x3, 2 => Float32x3, 3 => Uint32];
+        let attrs =
+            wgpu::vertex_attr_array![0 => Float32x3, 1 => Float32x3, 2 => Float32x3, 3 => Uint32];
         let pipelines = ENTRY_POINTS
             .iter()
             .map(|entry| {
@@ -337,8 +374,16 @@ impl Renderer {
                         entry_point: Some(entry),
                         compilation_options: Default::default(),
                         targets: &[
-                            Some(wgpu::ColorTargetState { format: COLOR_FORMAT, blend: None, write_mask: wgpu::ColorWrites::ALL }),
-                            Some(wgpu::ColorTargetState { format: DEPTH_LIN_FORMAT, blend: None, write_mask: wgpu::ColorWrites::ALL }),
+                            Some(wgpu::ColorTargetState {
+                                format: COLOR_FORMAT,
+                                blend: None,
+                                write_mask: wgpu::ColorWrites::ALL,
+                            }),
+                            Some(wgpu::ColorTargetState {
+                                format: DEPTH_LIN_FORMAT,
+                                blend: None,
+                                write_mask: wgpu::ColorWrites::ALL,
+                            }),
                         ],
                     }),
                     multiview_mask: None,
@@ -357,7 +402,10 @@ impl Renderer {
         });
 
         if let Some(e) = pollster::block_on(scope.pop()) {
-            return Err(RenderError::Setup { adapter: describe(&adapter_info), message: e.to_string() });
+            return Err(RenderError::Setup {
+                adapter: describe(&adapter_info),
+                message: e.to_string(),
+            });
         }
 
         Ok(Renderer {
@@ -418,10 +466,16 @@ impl Renderer {
         let count = car_models().len();
         for (k, v) in views.iter().enumerate() {
             if v.car_model >= count {
-                return Err(RenderError::BadCarModel { view: k, model: v.car_model, count });
+                return Err(RenderError::BadCarModel {
+                    view: k,
+                    model: v.car_model,
+                    count,
+                });
             }
             let finite = |m: &Matrix4<f32>| m.iter().all(|x| x.is_finite());
-            if !finite(&v.world_from_camera.to_homogeneous()) || !finite(&v.world_from_car.to_homogeneous()) {
+            if !finite(&v.world_from_camera.to_homogeneous())
+                || !finite(&v.world_from_car.to_homogeneous())
+            {
                 return Err(RenderError::NonFiniteView { view: k });
             }
         }
@@ -456,7 +510,8 @@ impl Renderer {
             let cp = v.world_from_car.translation.vector;
             let roads = [nearest(&self.road_xs, cp.x), nearest(&self.road_ys, cp.y)];
             let u = view_uniform(v, k, &proj, roads);
-            self.uniform_bytes[i * stride..i * stride + std::mem::size_of::<ViewUniform>()].copy_from_slice(bytemuck::bytes_of(&u));
+            self.uniform_bytes[i * stride..i * stride + std::mem::size_of::<ViewUniform>()]
+                .copy_from_slice(bytemuck::bytes_of(&u));
             let planes = frustum_planes(v, k);
             let list = &mut self.draws[i];
             list.clear();
@@ -464,14 +519,18 @@ impl Renderer {
             if let Some(c) = car {
                 list.push((Group::Generic, c.body.0, c.body.1));
             }
-            for (g, group) in [Group::Generic, Group::Facade, Group::Ground].into_iter().enumerate() {
+            for (g, group) in [Group::Generic, Group::Facade, Group::Ground]
+                .into_iter()
+                .enumerate()
+            {
                 let start = list.len();
                 for c in &self.chunks {
                     let (first, count) = c.ranges[g];
                     if count == 0 || !aabb_visible(&planes, c.center, c.half) {
                         continue;
                     }
-                    let merged = list.len() > start && list.last().is_some_and(|l| l.1 + l.2 == first);
+                    let merged =
+                        list.len() > start && list.last().is_some_and(|l| l.1 + l.2 == first);
                     match list.last_mut() {
                         Some(last) if merged => last.2 += count,
                         _ => list.push((group, first, count)),
@@ -485,21 +544,42 @@ impl Renderer {
                 list.push((Group::Sky, self.sky_range.0, self.sky_range.1));
             }
         }
-        self.queue.write_buffer(&self.view_buf, 0, &self.uniform_bytes[..n * stride]);
+        self.queue
+            .write_buffer(&self.view_buf, 0, &self.uniform_bytes[..n * stride]);
 
-        let mut enc = self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("vs-sim frame") });
-        let clear = wgpu::Operations { load: wgpu::LoadOp::Clear(wgpu::Color::TRANSPARENT), store: wgpu::StoreOp::Store };
+        let mut enc = self
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                label: Some("vs-sim frame"),
+            });
+        let clear = wgpu::Operations {
+            load: wgpu::LoadOp::Clear(wgpu::Color::TRANSPARENT),
+            store: wgpu::StoreOp::Store,
+        };
         for i in 0..n {
             let (color_view, lin_view, depth_view) = &self.targets.layers[i];
             let mut pass = enc.begin_render_pass(&wgpu::RenderPassDescriptor {
                 label: Some("vs-sim view"),
                 color_attachments: &[
-                    Some(wgpu::RenderPassColorAttachment { view: color_view, depth_slice: None, resolve_target: None, ops: clear }),
-                    Some(wgpu::RenderPassColorAttachment { view: lin_view, depth_slice: None, resolve_target: None, ops: clear }),
+                    Some(wgpu::RenderPassColorAttachment {
+                        view: color_view,
+                        depth_slice: None,
+                        resolve_target: None,
+                        ops: clear,
+                    }),
+                    Some(wgpu::RenderPassColorAttachment {
+                        view: lin_view,
+                        depth_slice: None,
+                        resolve_target: None,
+                        ops: clear,
+                    }),
                 ],
                 depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment {
                     view: depth_view,
-                    depth_ops: Some(wgpu::Operations { load: wgpu::LoadOp::Clear(0.0), store: wgpu::StoreOp::Discard }),
+                    depth_ops: Some(wgpu::Operations {
+                        load: wgpu::LoadOp::Clear(0.0),
+                        store: wgpu::StoreOp::Discard,
+                    }),
                     stencil_ops: None,
                 }),
                 timestamp_writes: None,
@@ -522,13 +602,26 @@ impl Renderer {
         let lb = layer_bytes(k);
         let bpr = lb / h as u64;
         let lin_offset = lb * n as u64;
-        let extent = wgpu::Extent3d { width: w, height: h, depth_or_array_layers: n as u32 };
+        let extent = wgpu::Extent3d {
+            width: w,
+            height: h,
+            depth_or_array_layers: n as u32,
+        };
         for (tex, offset) in [(&self.targets.color, 0u64), (&self.targets.lin, lin_offset)] {
             enc.copy_texture_to_buffer(
-                wgpu::TexelCopyTextureInfo { texture: tex, mip_level: 0, origin: wgpu::Origin3d::ZERO, aspect: wgpu::TextureAspect::All },
+                wgpu::TexelCopyTextureInfo {
+                    texture: tex,
+                    mip_level: 0,
+                    origin: wgpu::Origin3d::ZERO,
+                    aspect: wgpu::TextureAspect::All,
+                },
                 wgpu::TexelCopyBufferInfo {
                     buffer: &self.staging,
-                    layout: wgpu::TexelCopyBufferLayout { offset, bytes_per_row: Some(bpr as u32), rows_per_image: Some(h) },
+                    layout: wgpu::TexelCopyBufferLayout {
+                        offset,
+                        bytes_per_row: Some(bpr as u32),
+                        rows_per_image: Some(h),
+                    },
                 },
                 extent,
             );
@@ -537,25 +630,42 @@ impl Renderer {
 
         let total = 2 * lin_offset;
         let slot = self.map_result.clone();
-        *slot.lock().map_err(|_| RenderError::Readback("poisoned map lock".into()))? = None;
-        self.staging.map_async(wgpu::MapMode::Read, 0..total, move |r| {
-            if let Ok(mut s) = slot.lock() {
-                *s = Some(r);
-            }
-        });
-        self.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| RenderError::Readback(e.to_string()))?;
-        let status = self.map_result.lock().map_err(|_| RenderError::Readback("poisoned map lock".into()))?.take();
+        *slot
+            .lock()
+            .map_err(|_| RenderError::Readback("poisoned map lock".into()))? = None;
+        self.staging
+            .map_async(wgpu::MapMode::Read, 0..total, move |r| {
+                if let Ok(mut s) = slot.lock() {
+                    *s = Some(r);
+                }
+            });
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| RenderError::Readback(e.to_string()))?;
+        let status = self
+            .map_result
+            .lock()
+            .map_err(|_| RenderError::Readback("poisoned map lock".into()))?
+            .take();
         match status {
             Some(Ok(())) => {}
             Some(Err(e)) => return Err(RenderError::Readback(e.to_string())),
             None => return Err(RenderError::Readback("buffer map did not complete".into())),
         }
         {
-            let data = self.staging.get_mapped_range(0..total).map_err(|e| RenderError::Readback(e.to_string()))?;
+            let data = self
+                .staging
+                .get_mapped_range(0..total)
+                .map_err(|e| RenderError::Readback(e.to_string()))?;
             let bytes: &[u8] = &data;
             let (color, lin) = bytes.split_at(lin_offset as usize);
             for (i, f) in out.iter_mut().enumerate() {
-                unpack_layer(&color[i * lb as usize..], &lin[i * lb as usize..], bpr as usize, f);
+                unpack_layer(
+                    &color[i * lb as usize..],
+                    &lin[i * lb as usize..],
+                    bpr as usize,
+                    f,
+                );
             }
         }
         self.staging.unmap();
@@ -572,27 +682,43 @@ pub fn follow_view(world_from_car: &Isometry3<f32>, car_model: usize) -> View {
     let heading = fwd.y.atan2(fwd.x);
     let p = world_from_car.translation.vector;
     let quad = Isometry3::from_parts(
-        Translation3::new(p.x - 26.07 * heading.cos(), p.y - 26.07 * heading.sin(), p.z + 15.05),
+        Translation3::new(
+            p.x - 26.07 * heading.cos(),
+            p.y - 26.07 * heading.sin(),
+            p.z + 15.05,
+        ),
         UnitQuaternion::from_axis_angle(&Vector3::z_axis(), heading),
     );
-    View { world_from_camera: quad * CameraMount::default().body_from_camera(), car_model, world_from_car: *world_from_car }
+    View {
+        world_from_camera: quad * CameraMount::default().body_from_camera(),
+        car_model,
+        world_from_car: *world_from_car,
+    }
 }
 
 /// Pose of a car on the ground at (x, y) with `heading` (radians from +x).
 pub fn car_pose(x: f32, y: f32, heading: f32) -> Isometry3<f32> {
-    Isometry3::from_parts(Translation3::new(x, y, 0.0), UnitQuaternion::from_axis_angle(&Vector3::z_axis(), heading))
+    Isometry3::from_parts(
+        Translation3::new(x, y, 0.0),
+        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), heading),
+    )
 }
 
 /// Write the RGB image of `frame` as a PNG.
 pub fn save_png(frame: &Frame, path: impl AsRef<Path>) -> Result<(), RenderError> {
     let path = path.as_ref();
-    let img = image::RgbImage::from_raw(frame.width, frame.height, frame.rgb.clone()).ok_or_else(|| RenderError::Image {
+    let img = image::RgbImage::from_raw(frame.width, frame.height, frame.rgb.clone()).ok_or_else(
+        || RenderError::Image {
+            path: path.display().to_string(),
+            source: image::ImageError::Parameter(image::error::ParameterError::from_kind(
+                image::error::ParameterErrorKind::DimensionMismatch,
+            )),
+        },
+    )?;
+    img.save(path).map_err(|source| RenderError::Image {
         path: path.display().to_string(),
-        source: image::ImageError::Parameter(image::error::ParameterError::from_kind(
-            image::error::ParameterErrorKind::DimensionMismatch,
-        )),
-    })?;
-    img.save(path).map_err(|source| RenderError::Image { path: path.display().to_string(), source })
+        source,
+    })
 }
 
 /// Write RGB, the instance mask (white = car) and the depth (near = bright, none = black)
@@ -601,35 +727,57 @@ pub fn save_debug_png(frame: &Frame, path: impl AsRef<Path>) -> Result<(), Rende
     let path = path.as_ref();
     let (w, h) = (frame.width, frame.height);
     let mut img = image::RgbImage::new(3 * w, h);
-    let finite: Vec<f32> = frame.depth.iter().copied().filter(|d| d.is_finite()).collect();
-    let (dmin, dmax) = finite.iter().fold((f32::MAX, 0.0f32), |(a, b), &d| (a.min(d), b.max(d)));
+    let finite: Vec<f32> = frame
+        .depth
+        .iter()
+        .copied()
+        .filter(|d| d.is_finite())
+        .collect();
+    let (dmin, dmax) = finite
+        .iter()
+        .fold((f32::MAX, 0.0f32), |(a, b), &d| (a.min(d), b.max(d)));
     for v in 0..h {
         for u in 0..w {
             let i = (v * w + u) as usize;
-            img.put_pixel(u, v, image::Rgb([frame.rgb[3 * i], frame.rgb[3 * i + 1], frame.rgb[3 * i + 2]]));
-            let m = if frame.instance[i] == INSTANCE_CAR { 255 } else { 0 };
+            img.put_pixel(
+                u,
+                v,
+                image::Rgb([frame.rgb[3 * i], frame.rgb[3 * i + 1], frame.rgb[3 * i + 2]]),
+            );
+            let m = if frame.instance[i] == INSTANCE_CAR {
+                255
+            } else {
+                0
+            };
             img.put_pixel(w + u, v, image::Rgb([m, m, m]));
             let d = frame.depth[i];
-            let g = if d.is_finite() && dmax > dmin { (255.0 * (1.0 - (d - dmin) / (dmax - dmin))) as u8 } else if d.is_finite() { 255 } else { 0 };
+            let g = if d.is_finite() && dmax > dmin {
+                (255.0 * (1.0 - (d - dmin) / (dmax - dmin))) as u8
+            } else if d.is_finite() {
+                255
+            } else {
+                0
+            };
             img.put_pixel(2 * w + u, v, image::Rgb([g, g, g]));
         }
     }
-    img.save(path).map_err(|source| RenderError::Image { path: path.display().to_string(), source })
+    img.save(path).map_err(|source| RenderError::Image {
+        path: path.display().to_string(),
+        source,
+    })
 }
 
 // ---------------------------------------------------------------- adapter
 
 fn describe(info: &wgpu::AdapterInfo) -> String {
-    format!("{} ({:?}, {:?}, {} {})", info.name, info.backend, info.device_type, info.driver, info.driver_info)
+    format!(
+        "{} ({:?}, {:?}, {} {})",
+        info.name, info.backend, info.device_type, info.driver, info.driver_info
+    )
 }
 
 fn pick_adapter() -> Result<(wgpu::Adapter, wgpu::Instance), RenderError> {
-    let order: Vec<(wgpu::Backends, &str)> = match std::env::var("VSERVO_WGPU_BACKEND") {
-        Ok(s) if s.eq_ignore_ascii_case("vulkan") => vec![(wgpu::Backends::VULKAN, "vulkan")],
-        Ok(s) if s.eq_ignore_ascii_case("gl") => vec![(wgpu::Backends::GL, "gl")],
-        Ok(s) if !s.is_empty() => return Err(RenderError::BadBackend(s)),
-        _ => vec![(wgpu::Backends::VULKAN, "vulkan"), (wgpu::Backends::GL, "gl")],
-    };
+    let order = backend_order(std::env::var("VSERVO_WGPU_BACKEND").ok().as_deref())?;
     let mut tried = Vec::new();
     for (backends, name) in order {
         tried.push(name);
@@ -646,15 +794,67 @@ fn pick_adapter() -> Result<(wgpu::Adapter, wgpu::Instance), RenderError> {
             wgpu::DeviceType::Cpu => 3,
             wgpu::DeviceType::Other => 4,
         };
-        if let Some(a) = adapters.into_iter().min_by_key(|a| rank(a.get_info().device_type)) {
+        if let Some(a) = adapters
+            .into_iter()
+            .min_by_key(|a| rank(a.get_info().device_type))
+        {
             return Ok((a, instance));
         }
     }
-    Err(RenderError::NoAdapter { tried: tried.join(", ") })
+    Err(RenderError::NoAdapter {
+        tried: tried.join(", "),
+    })
+}
+
+fn validate_city(city: &City) -> Result<(), RenderError> {
+    let (xs, ys) = (&city.roads.xs, &city.roads.ys);
+    if xs.is_empty() || ys.is_empty() {
+        return Err(RenderError::BadCity("the road grid has no roads".into()));
+    }
+    let sorted = |v: &[f32]| v.windows(2).all(|w| w[0] < w[1]) && v.iter().all(|x| x.is_finite());
+    if !sorted(xs) || !sorted(ys) {
+        return Err(RenderError::BadCity(
+            "road lines must be finite and increasing".into(),
+        ));
+    }
+    let finite = |p: &[f32]| p.iter().all(|x| x.is_finite());
+    if !city
+        .buildings
+        .iter()
+        .all(|b| finite(&b.min) && finite(&b.max) && finite(&b.color))
+        || !city
+            .props
+            .iter()
+            .all(|p| finite(&p.position) && p.heading.is_finite())
+        || !city.parks.iter().all(|p| finite(&p.min) && finite(&p.max))
+    {
+        return Err(RenderError::BadCity(
+            "non-finite building, prop or park".into(),
+        ));
+    }
+    Ok(())
+}
+
+/// Backends to try, from `VSERVO_WGPU_BACKEND` (unset or empty: Vulkan, then GL).
+fn backend_order(var: Option<&str>) -> Result<Vec<(wgpu::Backends, &'static str)>, RenderError> {
+    match var.map(str::trim) {
+        Some(s) if s.eq_ignore_ascii_case("vulkan") => Ok(vec![(wgpu::Backends::VULKAN, "vulkan")]),
+        Some(s) if s.eq_ignore_ascii_case("gl") => Ok(vec![(wgpu::Backends::GL, "gl")]),
+        Some(s) if !s.is_empty() => Err(RenderError::BadBackend(s.to_string())),
+        _ => Ok(vec![
+            (wgpu::Backends::VULKAN, "vulkan"),
+            (wgpu::Backends::GL, "gl"),
+        ]),
+    }
 }
 
 fn validate_intrinsics(k: &CameraIntrinsics) -> Result<(), RenderError> {
-    let bad = |reason: &str| Err(RenderError::BadIntrinsics { intrinsics: *k, reason: reason.to_string() });
+    let bad = |reason: &str| {
+        Err(RenderError::BadIntrinsics {
+            intrinsics: *k,
+            reason: reason.to_string(),
+        })
+    };
     if k.width == 0 || k.height == 0 {
         return bad("zero image size");
     }
@@ -670,13 +870,26 @@ fn validate_intrinsics(k: &CameraIntrinsics) -> Result<(), RenderError> {
     Ok(())
 }
 
-fn create_init_buffer(device: &wgpu::Device, label: &str, data: &[u8], usage: wgpu::BufferUsages) -> wgpu::Buffer {
+fn create_init_buffer(
+    device: &wgpu::Device,
+    label: &str,
+    data: &[u8],
+    usage: wgpu::BufferUsages,
+) -> wgpu::Buffer {
     use wgpu::util::DeviceExt;
-    device.create_buffer_init(&wgpu::util::BufferInitDescriptor { label: Some(label), contents: data, usage })
+    device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+        label: Some(label),
+        contents: data,
+        usage,
+    })
 }
 
 fn make_targets(device: &wgpu::Device, k: &CameraIntrinsics, layers: u32) -> Targets {
-    let size = wgpu::Extent3d { width: k.width, height: k.height, depth_or_array_layers: layers };
+    let size = wgpu::Extent3d {
+        width: k.width,
+        height: k.height,
+        depth_or_array_layers: layers,
+    };
     let tex = |format, usage, label| {
         device.create_texture(&wgpu::TextureDescriptor {
             label: Some(label),
@@ -690,8 +903,16 @@ fn make_targets(device: &wgpu::Device, k: &CameraIntrinsics, layers: u32) -> Tar
         })
     };
     let att = wgpu::TextureUsages::RENDER_ATTACHMENT;
-    let color = tex(COLOR_FORMAT, att | wgpu::TextureUsages::COPY_SRC, "color layers");
-    let lin = tex(DEPTH_LIN_FORMAT, att | wgpu::TextureUsages::COPY_SRC, "linear depth layers");
+    let color = tex(
+        COLOR_FORMAT,
+        att | wgpu::TextureUsages::COPY_SRC,
+        "color layers",
+    );
+    let lin = tex(
+        DEPTH_LIN_FORMAT,
+        att | wgpu::TextureUsages::COPY_SRC,
+        "linear depth layers",
+    );
     let depth = tex(DEPTH_FORMAT, att, "z-buffer layers");
     let layer_view = |t: &wgpu::Texture, i: u32| {
         t.create_view(&wgpu::TextureViewDescriptor {
@@ -701,7 +922,15 @@ fn make_targets(device: &wgpu::Device, k: &CameraIntrinsics, layers: u32) -> Tar
             ..Default::default()
         })
     };
-    let layers = (0..layers).map(|i| (layer_view(&color, i), layer_view(&lin, i), layer_view(&depth, i))).collect();
+    let layers = (0..layers)
+        .map(|i| {
+            (
+                layer_view(&color, i),
+                layer_view(&lin, i),
+                layer_view(&depth, i),
+            )
+        })
+        .collect();
     Targets { color, lin, layers }
 }
 
@@ -725,8 +954,17 @@ fn unpack_layer(color: &[u8], lin: &[u8], bpr: usize, f: &mut Frame) {
         for u in 0..w {
             let px = &src_c[4 * u..4 * u + 4];
             rgb[3 * u..3 * u + 3].copy_from_slice(&px[..3]);
-            inst[u] = if px[3] >= 128 { INSTANCE_CAR } else { INSTANCE_NONE };
-            let z = f32::from_le_bytes([src_d[4 * u], src_d[4 * u + 1], src_d[4 * u + 2], src_d[4 * u + 3]]);
+            inst[u] = if px[3] >= 128 {
+                INSTANCE_CAR
+            } else {
+                INSTANCE_NONE
+            };
+            let z = f32::from_le_bytes([
+                src_d[4 * u],
+                src_d[4 * u + 1],
+                src_d[4 * u + 2],
+                src_d[4 * u + 3],
+            ]);
             dep[u] = if z > 0.0 { z } else { f32::INFINITY };
         }
     }
@@ -740,10 +978,22 @@ fn projection(k: &CameraIntrinsics) -> Matrix4<f32> {
     let (w, h) = (k.width as f32, k.height as f32);
     let (n, f) = (k.near, k.far);
     Matrix4::new(
-        2.0 * k.fx / w, 0.0, 2.0 * k.cx / w - 1.0, 0.0,
-        0.0, -2.0 * k.fy / h, 1.0 - 2.0 * k.cy / h, 0.0,
-        0.0, 0.0, -n / (f - n), n * f / (f - n),
-        0.0, 0.0, 1.0, 0.0,
+        2.0 * k.fx / w,
+        0.0,
+        2.0 * k.cx / w - 1.0,
+        0.0,
+        0.0,
+        -2.0 * k.fy / h,
+        1.0 - 2.0 * k.cy / h,
+        0.0,
+        0.0,
+        0.0,
+        -n / (f - n),
+        n * f / (f - n),
+        0.0,
+        0.0,
+        1.0,
+        0.0,
     )
 }
 
@@ -751,7 +1001,12 @@ fn v4(v: Vector3<f32>, w: f32) -> [f32; 4] {
     [v.x, v.y, v.z, w]
 }
 
-fn view_uniform(v: &View, k: &CameraIntrinsics, proj: &Matrix4<f32>, car_roads: [f32; 2]) -> ViewUniform {
+fn view_uniform(
+    v: &View,
+    k: &CameraIntrinsics,
+    proj: &Matrix4<f32>,
+    car_roads: [f32; 2],
+) -> ViewUniform {
     let cam_from_world = v.world_from_camera.inverse().to_homogeneous();
     let vp = proj * cam_from_world;
     let car = v.world_from_car.to_homogeneous();
@@ -817,12 +1072,14 @@ fn car_visible(planes: &[[f32; 4]; 6], v: &View) -> bool {
 fn sky_visible(v: &View, k: &CameraIntrinsics) -> bool {
     let r = v.world_from_camera.rotation;
     let (w, h) = (k.width as f32, k.height as f32);
-    [(0.0, 0.0), (w, 0.0), (0.0, h), (w, h)].iter().any(|&(u, vv)| {
-        let d = r * Vector3::new((u - k.cx) / k.fx, (vv - k.cy) / k.fy, 1.0);
-        // The far ground ends GROUND_FAR away: rays that dip less than that see the sky.
-        let height = v.world_from_camera.translation.vector.z.max(0.0);
-        d.z / (d.x * d.x + d.y * d.y).sqrt().max(1e-6) > -(height + 1.0) / GROUND_FAR
-    })
+    [(0.0, 0.0), (w, 0.0), (0.0, h), (w, h)]
+        .iter()
+        .any(|&(u, vv)| {
+            let d = r * Vector3::new((u - k.cx) / k.fx, (vv - k.cy) / k.fy, 1.0);
+            // The far ground ends GROUND_FAR away: rays that dip less than that see the sky.
+            let height = v.world_from_camera.translation.vector.z.max(0.0);
+            d.z / (d.x * d.x + d.y * d.y).sqrt().max(1e-6) > -(height + 1.0) / GROUND_FAR
+        })
 }
 
 // ---------------------------------------------------------------- scene geometry
@@ -832,14 +1089,7 @@ const GROUND_FAR: f32 = 3000.0;
 
 fn scene_uniform(city: &City) -> SceneUniform {
     let mut u = SceneUniform::zeroed();
-    for (i, x) in city.roads.xs.iter().enumerate() {
-        u.xs[i / 4][i % 4] = *x;
-    }
-    for (i, y) in city.roads.ys.iter().enumerate() {
-        u.ys[i / 4][i % 4] = *y;
-    }
     let rp = &city.roads.params;
-    u.n = [city.roads.xs.len() as u32, city.roads.ys.len() as u32, 0, 0];
     u.road = [rp.half_width(), rp.lane_width, rp.sidewalk_width, 3.0];
     let (xs, ys) = (&city.roads.xs, &city.roads.ys);
     u.ext = [xs[0], ys[0], xs[xs.len() - 1], ys[ys.len() - 1]];
@@ -850,7 +1100,13 @@ fn scene_uniform(city: &City) -> SceneUniform {
 
 /// The value in `lines` (non-empty) nearest to `x`.
 fn nearest(lines: &[f32], x: f32) -> f32 {
-    lines.iter().copied().fold(lines[0], |best, c| if (x - c).abs() < (x - best).abs() { c } else { best })
+    lines.iter().copied().fold(lines[0], |best, c| {
+        if (x - c).abs() < (x - best).abs() {
+            c
+        } else {
+            best
+        }
+    })
 }
 
 fn small_hash(i: u64) -> f32 {
@@ -868,12 +1124,21 @@ fn building_mesh(m: &mut Mesh, b: &crate::city::Building, idx: usize) {
     // A rooftop box (stair housing / plant room) on most buildings.
     let (sx, sy) = (b.max[0] - b.min[0], b.max[1] - b.min[1]);
     if sx > 8.0 && sy > 8.0 && small_hash(idx as u64) < 0.7 {
-        let (fx, fy) = (small_hash(idx as u64 * 3 + 1), small_hash(idx as u64 * 7 + 2));
+        let (fx, fy) = (
+            small_hash(idx as u64 * 3 + 1),
+            small_hash(idx as u64 * 7 + 2),
+        );
         let (w, d) = (2.5 + 2.0 * fx, 2.5 + 2.0 * fy);
         let x0 = b.min[0] + 1.0 + (sx - w - 2.0) * fy;
         let y0 = b.min[1] + 1.0 + (sy - d - 2.0) * fx;
         let hut = Paint::new([0.55, 0.55, 0.53], mat::PAINT);
-        m.aabox([x0, y0, b.max[2]], [x0 + w, y0 + d, b.max[2] + 2.2], hut, roof, false);
+        m.aabox(
+            [x0, y0, b.max[2]],
+            [x0 + w, y0 + d, b.max[2] + 2.2],
+            hut,
+            roof,
+            false,
+        );
     }
 }
 
@@ -897,22 +1162,62 @@ fn prop_mesh(m: &mut Mesh, p: &crate::city::Prop, idx: usize) {
                     .collect()
             };
             let zm = TREE_TRUNK + 0.45 * (TREE_HEIGHT - TREE_TRUNK);
-            m.loft(&ring(0.5 * TREE_CROWN, TREE_TRUNK), &ring(TREE_CROWN, zm), &[leaf], None, Some(leaf));
-            m.loft(&ring(TREE_CROWN, zm), &ring(0.25 * TREE_CROWN, TREE_HEIGHT), &[leaf], Some(leaf), None);
+            m.loft(
+                &ring(0.5 * TREE_CROWN, TREE_TRUNK),
+                &ring(TREE_CROWN, zm),
+                &[leaf],
+                None,
+                Some(leaf),
+            );
+            m.loft(
+                &ring(TREE_CROWN, zm),
+                &ring(0.25 * TREE_CROWN, TREE_HEIGHT),
+                &[leaf],
+                Some(leaf),
+                None,
+            );
         }
         PropKind::StreetLamp => {
             m.oriented_box([x, y], p.heading, 0.2, 0.2, [0.0, LAMP_HEIGHT], pole);
             let (ax, ay) = (x + c * 0.5 * LAMP_ARM, y + s * 0.5 * LAMP_ARM);
-            m.oriented_box([ax, ay], p.heading, LAMP_ARM, 0.12, [LAMP_HEIGHT - 0.12, LAMP_HEIGHT], pole);
+            m.oriented_box(
+                [ax, ay],
+                p.heading,
+                LAMP_ARM,
+                0.12,
+                [LAMP_HEIGHT - 0.12, LAMP_HEIGHT],
+                pole,
+            );
             let (hx, hy) = (x + c * LAMP_ARM, y + s * LAMP_ARM);
             let lamp = Paint::new([1.0, 0.96, 0.82], mat::LIGHT);
-            m.oriented_box([hx, hy], p.heading, 0.7, 0.32, [LAMP_HEIGHT - 0.3, LAMP_HEIGHT - 0.1], lamp);
-            m.oriented_box([hx, hy], p.heading, 0.75, 0.36, [LAMP_HEIGHT - 0.1, LAMP_HEIGHT + 0.05], pole);
+            m.oriented_box(
+                [hx, hy],
+                p.heading,
+                0.7,
+                0.32,
+                [LAMP_HEIGHT - 0.3, LAMP_HEIGHT - 0.1],
+                lamp,
+            );
+            m.oriented_box(
+                [hx, hy],
+                p.heading,
+                0.75,
+                0.36,
+                [LAMP_HEIGHT - 0.1, LAMP_HEIGHT + 0.05],
+                pole,
+            );
         }
         PropKind::TrafficLight => {
             m.oriented_box([x, y], p.heading, 0.26, 0.26, [0.0, SIGNAL_HEIGHT], pole);
             let (ax, ay) = (x + c * 0.5 * SIGNAL_ARM, y + s * 0.5 * SIGNAL_ARM);
-            m.oriented_box([ax, ay], p.heading, SIGNAL_ARM, 0.16, [SIGNAL_HEIGHT - 0.2, SIGNAL_HEIGHT], pole);
+            m.oriented_box(
+                [ax, ay],
+                p.heading,
+                SIGNAL_ARM,
+                0.16,
+                [SIGNAL_HEIGHT - 0.2, SIGNAL_HEIGHT],
+                pole,
+            );
             // Signal head near the arm's end, lenses facing the approaching traffic
             // (direction heading + 90 degrees).
             let (hx, hy) = (x + c * (SIGNAL_ARM - 0.6), y + s * (SIGNAL_ARM - 0.6));
@@ -924,7 +1229,14 @@ fn prop_mesh(m: &mut Mesh, p: &crate::city::Prop, idx: usize) {
             for (k, col) in lenses.iter().enumerate() {
                 let zc = z1 - 0.18 - 0.33 * k as f32;
                 let (lx, ly) = (hx + fx * 0.2, hy + fy * 0.2);
-                m.oriented_box([lx, ly], p.heading, 0.22, 0.06, [zc - 0.11, zc + 0.11], Paint::new(*col, mat::LIGHT));
+                m.oriented_box(
+                    [lx, ly],
+                    p.heading,
+                    0.22,
+                    0.06,
+                    [zc - 0.11, zc + 0.11],
+                    Paint::new(*col, mat::LIGHT),
+                );
             }
         }
     }
@@ -937,7 +1249,11 @@ fn cell_edges(lines: &[f32], lo: f32, hi: f32) -> (Vec<f32>, Vec<f32>) {
     let mut cuts = vec![lo];
     let mut road = Vec::new();
     for (k, &c) in lines.iter().enumerate() {
-        let end = if k + 1 < lines.len() { 0.5 * (c + lines[k + 1]) } else { hi };
+        let end = if k + 1 < lines.len() {
+            0.5 * (c + lines[k + 1])
+        } else {
+            hi
+        };
         let start = *cuts.last().unwrap_or(&lo);
         let pieces = ((end - start) / CHUNK_SIZE).ceil().max(1.0) as usize;
         for p in 1..=pieces {
@@ -957,8 +1273,14 @@ fn build_scene(city: &City) -> (Mesh, Vec<Chunk>, Vec<CarRanges>, (u32, u32)) {
     let (ey, ry) = cell_edges(&city.roads.ys, y0, y1);
     let (nx, ny) = (rx.len(), ry.len());
     let cell_of = |x: f32, y: f32| -> usize {
-        let i = ex.partition_point(|&e| e <= x).saturating_sub(1).min(nx - 1);
-        let j = ey.partition_point(|&e| e <= y).saturating_sub(1).min(ny - 1);
+        let i = ex
+            .partition_point(|&e| e <= x)
+            .saturating_sub(1)
+            .min(nx - 1);
+        let j = ey
+            .partition_point(|&e| e <= y)
+            .saturating_sub(1)
+            .min(ny - 1);
         i + nx * j
     };
     let mut cells: Vec<Mesh> = vec![Mesh::default(); nx * ny];
@@ -970,11 +1292,16 @@ fn build_scene(city: &City) -> (Mesh, Vec<Chunk>, Vec<CarRanges>, (u32, u32)) {
         }
     }
     for (k, b) in city.buildings.iter().enumerate() {
-        building_mesh(&mut cells[cell_of(0.5 * (b.min[0] + b.max[0]), 0.5 * (b.min[1] + b.max[1]))], b, k);
+        building_mesh(
+            &mut cells[cell_of(0.5 * (b.min[0] + b.max[0]), 0.5 * (b.min[1] + b.max[1]))],
+            b,
+            k,
+        );
     }
     let grass = Paint::new([0.25, 0.45, 0.18], mat::GRASS);
     for p in &city.parks {
-        cells[cell_of(0.5 * (p.min[0] + p.max[0]), 0.5 * (p.min[1] + p.max[1]))].ground_quad(p.min, p.max, 0.02, grass);
+        cells[cell_of(0.5 * (p.min[0] + p.max[0]), 0.5 * (p.min[1] + p.max[1]))]
+            .ground_quad(p.min, p.max, 0.02, grass);
     }
     for (k, p) in city.props.iter().enumerate() {
         prop_mesh(&mut cells[cell_of(p.position[0], p.position[1])], p, k);
@@ -1003,8 +1330,16 @@ fn build_scene(city: &City) -> (Mesh, Vec<Chunk>, Vec<CarRanges>, (u32, u32)) {
         let (lo, hi) = m.bounds(|_| true).unwrap_or(([0.0; 3], [0.0; 3]));
         chunks.push(Chunk {
             ranges: [(0, 0); GROUPS],
-            center: [0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1]), 0.5 * (lo[2] + hi[2])],
-            half: [0.5 * (hi[0] - lo[0]) + 0.01, 0.5 * (hi[1] - lo[1]) + 0.01, 0.5 * (hi[2] - lo[2]) + 0.01],
+            center: [
+                0.5 * (lo[0] + hi[0]),
+                0.5 * (lo[1] + hi[1]),
+                0.5 * (lo[2] + hi[2]),
+            ],
+            half: [
+                0.5 * (hi[0] - lo[0]) + 0.01,
+                0.5 * (hi[1] - lo[1]) + 0.01,
+                0.5 * (hi[2] - lo[2]) + 0.01,
+            ],
         });
     }
     for g in 0..GROUPS {
@@ -1032,12 +1367,20 @@ fn build_scene(city: &City) -> (Mesh, Vec<Chunk>, Vec<CarRanges>, (u32, u32)) {
             }
             r[slot] = (first, all.indices.len() as u32 - first);
         }
-        car_ranges.push(CarRanges { body: r[0], shadow: r[1] });
+        car_ranges.push(CarRanges {
+            body: r[0],
+            shadow: r[1],
+        });
     }
     let first = all.indices.len() as u32;
     let base = all.vertices.len() as u32;
     for p in [[-1.0, -1.0], [3.0, -1.0], [-1.0, 3.0]] {
-        all.vertices.push(Vertex { pos: [p[0], p[1], 0.0], normal: [0.0, 0.0, 1.0], color: [0.0; 3], material: mat::SKY });
+        all.vertices.push(Vertex {
+            pos: [p[0], p[1], 0.0],
+            normal: [0.0, 0.0, 1.0],
+            color: [0.0; 3],
+            material: mat::SKY,
+        });
     }
     all.indices.extend_from_slice(&[base, base + 1, base + 2]);
     (all, chunks, car_ranges, (first, 3))

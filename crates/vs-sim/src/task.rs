@@ -198,7 +198,9 @@ pub struct TaskParams {
     pub city: CityParams,
     /// At reset the car starts at least this far past the start of its edge, metres.
     pub reset_margin_start: f32,
-    /// ... and at least this far before its end.
+    /// ... and at least this far before its end (never less than the turning-arc start).
+    /// 0 by default: a car that starts near an intersection turns during the episode, as
+    /// in the paper, instead of every test episode being a straight drive.
     pub reset_margin_end: f32,
     /// Collision sizes.
     pub physics: PhysicsParams,
@@ -219,7 +221,7 @@ impl Default for TaskParams {
             mount: MountParams::default(),
             city: CityParams::default(),
             reset_margin_start: 30.0,
-            reset_margin_end: 10.0,
+            reset_margin_end: 0.0,
             physics: PhysicsParams::default(),
         }
     }
@@ -545,6 +547,17 @@ impl TaskCore {
         let model = car_models()
             .get(state.car_model)
             .ok_or(TaskError::BadCarModel(state.car_model))?;
+        self.driver.validate(&state.car)?;
+        let q = &state.quad;
+        if !(q.position.iter().all(|v| v.is_finite())
+            && q.yaw.is_finite()
+            && state.goal.coords.iter().all(|v| v.is_finite()))
+        {
+            return Err(TaskError::InvalidParam {
+                name: "state",
+                why: "non-finite quad pose or goal".into(),
+            });
+        }
         let (lo, hi) = model.bbox();
         self.physics.set_car_box(lo, hi);
         self.state = Some(state);
@@ -854,10 +867,24 @@ mod tests {
                 panic!("starts turning")
             };
             let len = core.driver().roads().edges[s.car.edge].length;
-            assert!(along >= 30.0 && along <= len - 10.0);
+            // Straight, past the start margin, not yet in the turning arc (which begins one
+            // corner distance, half the road width by default, before the intersection).
+            let p = TaskParams::default();
+            let end = p.reset_margin_end.max(p.city.roads.half_width());
+            assert!(along >= p.reset_margin_start && along <= len - end, "{along} of {len}");
             let n = core.initial_state(CarSet::Novel, seed).unwrap();
             assert!((5..10).contains(&n.car_model));
         }
+        // Models are drawn uniformly from the set: 200 draws hit each of the 5 ~40 times.
+        let mut counts = [0usize; 10];
+        for seed in 0..200 {
+            counts[core.initial_state(CarSet::Novel, seed).unwrap().car_model] += 1;
+        }
+        assert!(counts[..5].iter().all(|&c| c == 0));
+        assert!(
+            counts[5..].iter().all(|&c| (20..=60).contains(&c)),
+            "{counts:?}"
+        );
     }
 
     #[test]

@@ -162,12 +162,20 @@ impl VecCarFollowing {
         }
         self.views.clear();
         self.slots.clear();
+        // Per item: index of its goal image in `views`, or None when the start view is
+        // the goal view (a fresh reset), which is then rendered only once.
+        let mut goal_at = Vec::with_capacity(items.len());
         for (i, state) in items {
             let goal_view = state.goal_view;
             let view = self.cores[i].reset_to(state)?;
             self.views.push(view);
-            self.views.push(goal_view);
             self.slots.push(i);
+            if view == goal_view {
+                goal_at.push(None);
+            } else {
+                goal_at.push(Some(self.views.len()));
+                self.views.push(goal_view);
+            }
         }
         let mut r = self
             .renderer
@@ -175,9 +183,19 @@ impl VecCarFollowing {
             .map_err(|_| TaskError::RendererPoisoned)?;
         r.render_into(&self.views, &mut self.rendered)?;
         drop(r);
-        for (k, &i) in self.slots.iter().enumerate() {
-            std::mem::swap(&mut self.obs[i], &mut self.rendered[2 * k]);
-            std::mem::swap(&mut self.goals[i], &mut self.rendered[2 * k + 1]);
+        let mut next = 0;
+        for (&i, goal) in self.slots.iter().zip(&goal_at) {
+            std::mem::swap(&mut self.obs[i], &mut self.rendered[next]);
+            match goal {
+                Some(g) => {
+                    std::mem::swap(&mut self.goals[i], &mut self.rendered[*g]);
+                    next = g + 1;
+                }
+                None => {
+                    self.goals[i].clone_from(&self.obs[i]);
+                    next += 1;
+                }
+            }
             let truth = self.cores[i].ground_truth(&self.obs[i]);
             self.results[i] = VecStep {
                 info: StepInfo {
@@ -337,5 +355,12 @@ mod tests {
             Err(TaskError::NonFiniteAction { index: 0, .. })
         ));
         assert!(venv.results().iter().all(|r| r.info.t == 0));
+        // A start away from the goal pose: the goal image is still the desired view's.
+        let fresh_goal = venv.goal(2).clone();
+        let mut moved = venv.initial_state(eps[2].0, eps[2].1).unwrap();
+        moved.quad.position[2] += 2.0;
+        venv.reset_at(vec![(2, moved)]).unwrap();
+        assert_eq!(venv.goal(2), &fresh_goal);
+        assert_ne!(venv.observation(2), &fresh_goal);
     }
 }

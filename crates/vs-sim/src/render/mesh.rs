@@ -75,7 +75,11 @@ fn sub(a: [f32; 3], b: [f32; 3]) -> [f32; 3] {
 
 #[cfg(test)]
 fn cross(a: [f32; 3], b: [f32; 3]) -> [f32; 3] {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
 }
 
 fn dot(a: [f32; 3], b: [f32; 3]) -> f32 {
@@ -115,28 +119,46 @@ impl Mesh {
             return; // degenerate face (e.g. a loft edge collapsed to a point)
         }
         let n = normalize(n);
-        let c = pts.iter().fold([0.0; 3], |s, p| [s[0] + p[0], s[1] + p[1], s[2] + p[2]]);
+        let c = pts
+            .iter()
+            .fold([0.0; 3], |s, p| [s[0] + p[0], s[1] + p[1], s[2] + p[2]]);
         let k = pts.len() as f32;
         let c = [c[0] / k, c[1] / k, c[2] / k];
         let flip = dot(n, sub(c, inside)) < 0.0;
         let n = if flip { [-n[0], -n[1], -n[2]] } else { n };
         let base = self.vertices.len() as u32;
         for p in pts {
-            self.vertices.push(Vertex { pos: *p, normal: n, color: paint.color, material: paint.material });
+            self.vertices.push(Vertex {
+                pos: *p,
+                normal: n,
+                color: paint.color,
+                material: paint.material,
+            });
         }
         for i in 1..pts.len() as u32 - 1 {
             if flip {
-                self.indices.extend_from_slice(&[base, base + i + 1, base + i]);
+                self.indices
+                    .extend_from_slice(&[base, base + i + 1, base + i]);
             } else {
-                self.indices.extend_from_slice(&[base, base + i, base + i + 1]);
+                self.indices
+                    .extend_from_slice(&[base, base + i, base + i + 1]);
             }
         }
     }
 
     /// Append an upward-facing (or, with `up == false`, downward-facing) horizontal quad.
     pub fn ground_quad(&mut self, min: [f32; 2], max: [f32; 2], z: f32, paint: Paint) {
-        let pts = [[min[0], min[1], z], [max[0], min[1], z], [max[0], max[1], z], [min[0], max[1], z]];
-        self.polygon_facing_away(&pts, [0.5 * (min[0] + max[0]), 0.5 * (min[1] + max[1]), z - 1.0], paint);
+        let pts = [
+            [min[0], min[1], z],
+            [max[0], min[1], z],
+            [max[0], max[1], z],
+            [min[0], max[1], z],
+        ];
+        self.polygon_facing_away(
+            &pts,
+            [0.5 * (min[0] + max[0]), 0.5 * (min[1] + max[1]), z - 1.0],
+            paint,
+        );
     }
 
     /// Append a loft between two convex rings with the same vertex count (a prism, a
@@ -154,18 +176,30 @@ impl Mesh {
         debug_assert_eq!(n, top.len());
         let all = bottom.iter().chain(top.iter());
         let c = all.fold([0.0; 3], |s, p| [s[0] + p[0], s[1] + p[1], s[2] + p[2]]);
-        let inside = [c[0] / (2 * n) as f32, c[1] / (2 * n) as f32, c[2] / (2 * n) as f32];
+        let inside = [
+            c[0] / (2 * n) as f32,
+            c[1] / (2 * n) as f32,
+            c[2] / (2 * n) as f32,
+        ];
         for i in 0..n {
             let j = (i + 1) % n;
             let face = [bottom[i], bottom[j], top[j], top[i]];
             // Drop collapsed vertices so that a pyramid's apex gives triangles.
             let mut pts: Vec<[f32; 3]> = Vec::with_capacity(4);
             for p in face {
-                if pts.last().is_none_or(|q: &[f32; 3]| dot(sub(*q, p), sub(*q, p)) > 1e-10) {
+                if pts
+                    .last()
+                    .is_none_or(|q: &[f32; 3]| dot(sub(*q, p), sub(*q, p)) > 1e-10)
+                {
                     pts.push(p);
                 }
             }
-            if pts.len() > 3 && dot(sub(pts[0], pts[pts.len() - 1]), sub(pts[0], pts[pts.len() - 1])) <= 1e-10 {
+            if pts.len() > 3
+                && dot(
+                    sub(pts[0], pts[pts.len() - 1]),
+                    sub(pts[0], pts[pts.len() - 1]),
+                ) <= 1e-10
+            {
                 pts.pop();
             }
             self.polygon_facing_away(&pts, inside, sides[i % sides.len()]);
@@ -180,16 +214,40 @@ impl Mesh {
 
     /// Append an axis-aligned box (no bottom face unless `bottom`).
     pub fn aabox(&mut self, min: [f32; 3], max: [f32; 3], side: Paint, top: Paint, bottom: bool) {
-        let ring = |z: f32| [[min[0], min[1], z], [max[0], min[1], z], [max[0], max[1], z], [min[0], max[1], z]];
-        self.loft(&ring(min[2]), &ring(max[2]), &[side], Some(top), bottom.then_some(side));
+        let ring = |z: f32| {
+            [
+                [min[0], min[1], z],
+                [max[0], min[1], z],
+                [max[0], max[1], z],
+                [min[0], max[1], z],
+            ]
+        };
+        self.loft(
+            &ring(min[2]),
+            &ring(max[2]),
+            &[side],
+            Some(top),
+            bottom.then_some(side),
+        );
     }
 
     /// Append a box rotated by `heading` about z around `center` (footprint `len` x `wid`).
-    pub fn oriented_box(&mut self, center: [f32; 2], heading: f32, len: f32, wid: f32, z: [f32; 2], paint: Paint) {
+    pub fn oriented_box(
+        &mut self,
+        center: [f32; 2],
+        heading: f32,
+        len: f32,
+        wid: f32,
+        z: [f32; 2],
+        paint: Paint,
+    ) {
         let (s, c) = heading.sin_cos();
         let ring = |zz: f32| {
             let mut r = [[0.0; 3]; 4];
-            for (k, (a, b)) in [(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)].into_iter().enumerate() {
+            for (k, (a, b)) in [(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)]
+                .into_iter()
+                .enumerate()
+            {
                 let (lx, ly) = (0.5 * len * a, 0.5 * wid * b);
                 r[k] = [center[0] + c * lx - s * ly, center[1] + s * lx + c * ly, zz];
             }
@@ -199,13 +257,25 @@ impl Mesh {
     }
 
     /// Append a closed cylinder whose axis is the y axis (a wheel), `sides` facets.
-    pub fn cylinder_y(&mut self, center: [f32; 3], radius: f32, half_width: f32, sides: usize, tread: Paint, hub: Paint) {
+    pub fn cylinder_y(
+        &mut self,
+        center: [f32; 3],
+        radius: f32,
+        half_width: f32,
+        sides: usize,
+        tread: Paint,
+        hub: Paint,
+    ) {
         let ring = |y: f32| -> Vec<[f32; 3]> {
             (0..sides)
                 .map(|k| {
                     // Vertex k = 3/4 sides sits exactly at the bottom (the tyre touches the ground).
                     let a = k as f32 * std::f32::consts::TAU / sides as f32;
-                    [center[0] + radius * a.cos(), y, center[2] + radius * a.sin()]
+                    [
+                        center[0] + radius * a.cos(),
+                        y,
+                        center[2] + radius * a.sin(),
+                    ]
                 })
                 .collect()
         };
@@ -248,7 +318,11 @@ mod tests {
         assert_eq!(m.triangles(), 12);
         let c = [1.0, 0.5, 1.5];
         for t in m.indices.chunks(3) {
-            let (a, b, d) = (m.vertices[t[0] as usize].pos, m.vertices[t[1] as usize].pos, m.vertices[t[2] as usize].pos);
+            let (a, b, d) = (
+                m.vertices[t[0] as usize].pos,
+                m.vertices[t[1] as usize].pos,
+                m.vertices[t[2] as usize].pos,
+            );
             let n = cross(sub(b, a), sub(d, a));
             // Counter-clockwise seen from outside: the winding normal points away from the centre.
             assert!(dot(n, sub(a, c)) > 0.0, "inward triangle {t:?}");
@@ -260,7 +334,12 @@ mod tests {
     fn pyramid_loft_drops_degenerate_faces() {
         let mut m = Mesh::default();
         let p = Paint::new([1.0; 3], mat::PAINT);
-        let base = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [0.0, 1.0, 0.0]];
+        let base = [
+            [0.0, 0.0, 0.0],
+            [1.0, 0.0, 0.0],
+            [1.0, 1.0, 0.0],
+            [0.0, 1.0, 0.0],
+        ];
         let apex = [[0.5, 0.5, 1.0]; 4];
         m.loft(&base, &apex, &[p], None, Some(p));
         assert_eq!(m.triangles(), 4 + 2);

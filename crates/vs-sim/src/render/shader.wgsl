@@ -16,9 +16,6 @@ struct View {
 };
 
 struct Scene {
-    xs: array<vec4<f32>, 8>,  // x of the north-south road centre lines
-    ys: array<vec4<f32>, 8>,  // y of the east-west road centre lines
-    n: vec4<u32>,             // number of xs, ys
     road: vec4<f32>,          // half width, lane width, sidewalk width, crosswalk depth
     ext: vec4<f32>,           // x0, y0, x1, y1: outermost road centre lines
     sun: vec4<f32>,           // unit direction to the sun, w = lanes per direction

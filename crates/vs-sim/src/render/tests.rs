@@ -27,7 +27,11 @@ fn lane_pose(city: &City, j: usize) -> Isometry3<f32> {
 fn differing_pixels(a: &Frame, b: &Frame) -> usize {
     assert_eq!((a.width, a.height), (b.width, b.height));
     (0..a.instance.len())
-        .filter(|&i| a.rgb[3 * i..3 * i + 3] != b.rgb[3 * i..3 * i + 3] || a.instance[i] != b.instance[i] || a.depth[i].to_bits() != b.depth[i].to_bits())
+        .filter(|&i| {
+            a.rgb[3 * i..3 * i + 3] != b.rgb[3 * i..3 * i + 3]
+                || a.instance[i] != b.instance[i]
+                || a.depth[i].to_bits() != b.depth[i].to_bits()
+        })
         .count()
 }
 
@@ -39,7 +43,9 @@ fn cam_point(v: &View, p: Point3<f32>) -> Point3<f32> {
 fn same_views_give_identical_frames() {
     let mut g = renderer();
     let (city, r) = &mut *g;
-    let views: Vec<View> = (0..5).map(|k| follow_view(&lane_pose(city, 1 + k % 3), k)).collect();
+    let views: Vec<View> = (0..5)
+        .map(|k| follow_view(&lane_pose(city, 1 + k % 3), k))
+        .collect();
     let a = r.render(&views).unwrap();
     let b = r.render(&views).unwrap();
     for (x, y) in a.iter().zip(&b) {
@@ -58,22 +64,37 @@ fn follow_view_centres_the_car_and_mask_matches_projection() {
     for model in [2usize, 3, 6] {
         let view = follow_view(&lane_pose(city, 2), model);
         let origin = cam_point(&view, Point3::from(view.world_from_car.translation.vector));
-        assert!(origin.x.abs() < 5e-3 && origin.y.abs() < 5e-3 && (origin.z - 30.0).abs() < 0.05, "{origin:?}");
+        assert!(
+            origin.x.abs() < 5e-3 && origin.y.abs() < 5e-3 && (origin.z - 30.0).abs() < 0.05,
+            "{origin:?}"
+        );
         let f = &r.render(&[view]).unwrap()[0];
         let bb = f.car_bbox().expect("car visible");
         // Projection of the actual mesh vertices: the exact silhouette extremes.
         let mesh = &car_meshes()[model];
         let (mut lo, mut hi) = ([f32::MAX; 2], [f32::MIN; 2]);
-        for v in mesh.vertices.iter().filter(|v| v.material & 0xff != mat::SHADOW) {
+        for v in mesh
+            .vertices
+            .iter()
+            .filter(|v| v.material & 0xff != mat::SHADOW)
+        {
             let p = cam_point(&view, view.world_from_car * Point3::from(v.pos));
             let [u, vv] = k.project(&p).unwrap();
             lo = [lo[0].min(u), lo[1].min(vv)];
             hi = [hi[0].max(u), hi[1].max(vv)];
         }
         // Pixel i is covered when its centre i + 0.5 lies inside.
-        let expect = [(lo[0] - 0.5).ceil(), (lo[1] - 0.5).ceil(), (hi[0] - 0.5).floor(), (hi[1] - 0.5).floor()];
+        let expect = [
+            (lo[0] - 0.5).ceil(),
+            (lo[1] - 0.5).ceil(),
+            (hi[0] - 0.5).floor(),
+            (hi[1] - 0.5).floor(),
+        ];
         for i in 0..4 {
-            assert!((bb[i] as f32 - expect[i]).abs() <= 1.0, "model {model}: mask bbox {bb:?} vs projected mesh {expect:?}");
+            assert!(
+                (bb[i] as f32 - expect[i]).abs() <= 1.0,
+                "model {model}: mask bbox {bb:?} vs projected mesh {expect:?}"
+            );
         }
         // ... and it sits inside the projection of the 3D box, within ~2 px of it.
         let (mut blo, mut bhi) = ([f32::MAX; 2], [f32::MIN; 2]);
@@ -85,12 +106,24 @@ fn follow_view_centres_the_car_and_mask_matches_projection() {
         }
         assert!(bb[0] as f32 >= blo[0] - 1.0 && bb[2] as f32 <= bhi[0] + 1.0);
         assert!(bb[1] as f32 >= blo[1] - 1.0 && bb[3] as f32 <= bhi[1] + 1.0);
-        assert!((bb[0] as f32 - blo[0]).abs() <= 2.5 && (bb[2] as f32 + 1.0 - bhi[0]).abs() <= 2.5, "model {model}: {bb:?} vs box {blo:?}..{bhi:?}");
+        assert!(
+            (bb[0] as f32 - blo[0]).abs() <= 2.5 && (bb[2] as f32 + 1.0 - bhi[0]).abs() <= 2.5,
+            "model {model}: {bb:?} vs box {blo:?}..{bhi:?}"
+        );
         // Centred: the mask is horizontally centred and the car origin (on the ground
         // under the car) projects to the image centre, inside the mask's bbox.
-        let (cu, cv) = (0.5 * (bb[0] + bb[2] + 1) as f32, 0.5 * (bb[1] + bb[3] + 1) as f32);
-        assert!((cu - 64.0).abs() < 2.0, "model {model}: centre ({cu}, {cv})");
-        assert!(bb[1] < 64 && bb[3] >= 64, "model {model}: {bb:?} does not contain the centre row");
+        let (cu, cv) = (
+            0.5 * (bb[0] + bb[2] + 1) as f32,
+            0.5 * (bb[1] + bb[3] + 1) as f32,
+        );
+        assert!(
+            (cu - 64.0).abs() < 2.0,
+            "model {model}: centre ({cu}, {cv})"
+        );
+        assert!(
+            bb[1] < 64 && bb[3] >= 64,
+            "model {model}: {bb:?} does not contain the centre row"
+        );
         // Depth at car pixels ~ the camera-frame Z of the car's surface (~30 m).
         let (mut zmin, mut zmax) = (f32::MAX, 0.0f32);
         for i in 0..f.instance.len() {
@@ -103,8 +136,13 @@ fn follow_view_centres_the_car_and_mask_matches_projection() {
         for c in car_models()[model].bbox_corners() {
             zc.push(cam_point(&view, view.world_from_car * Point3::from(c)).z);
         }
-        let (cmin, cmax) = zc.iter().fold((f32::MAX, 0.0f32), |(a, b), &z| (a.min(z), b.max(z)));
-        assert!(zmin >= cmin - 0.05 && zmax <= cmax + 0.05, "model {model}: depth {zmin}..{zmax} outside box depth {cmin}..{cmax}");
+        let (cmin, cmax) = zc
+            .iter()
+            .fold((f32::MAX, 0.0f32), |(a, b), &z| (a.min(z), b.max(z)));
+        assert!(
+            zmin >= cmin - 0.05 && zmax <= cmax + 0.05,
+            "model {model}: depth {zmin}..{zmax} outside box depth {cmin}..{cmax}"
+        );
         // The pixel at the car's origin projection... the origin is on the ground under the
         // car, so the surface seen there is nearer than 30 m but within the car's extent.
         let d = f.depth_at(64, 64);
@@ -122,7 +160,13 @@ fn depth_matches_a_known_plane() {
     let down = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f32::consts::PI);
     let cam = Isometry3::from_parts(Translation3::new(x0 - 500.0, y0 - 500.0, 20.0), down);
     let far_car = car_pose(x0 - 900.0, y0 - 900.0, 0.0);
-    let f = &r.render(&[View { world_from_camera: cam, car_model: 0, world_from_car: far_car }]).unwrap()[0];
+    let f = &r
+        .render(&[View {
+            world_from_camera: cam,
+            car_model: 0,
+            world_from_car: far_car,
+        }])
+        .unwrap()[0];
     assert!(f.car_bbox().is_none());
     for d in &f.depth {
         assert!((d - 20.0).abs() < 1e-3, "depth {d}");
@@ -135,23 +179,35 @@ fn sky_has_infinite_depth() {
     let (city, r) = &mut *g;
     let [x0, y0, _, _] = city.extent();
     // Looking horizontally along -x from outside the city: the upper half is sky.
-    let base = Matrix4::new(0.0, 0.0, -1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0);
+    let base = Matrix4::new(
+        0.0, 0.0, -1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0,
+    );
     let rot = UnitQuaternion::from_matrix(&base.fixed_view::<3, 3>(0, 0).into_owned());
     let cam = Isometry3::from_parts(Translation3::new(x0 - 200.0, y0 - 200.0, 2.0), rot);
-    let v = View { world_from_camera: cam, car_model: 0, world_from_car: car_pose(x0 - 900.0, y0, 0.0) };
+    let v = View {
+        world_from_camera: cam,
+        car_model: 0,
+        world_from_car: car_pose(x0 - 900.0, y0, 0.0),
+    };
     let f = &r.render(&[v]).unwrap()[0];
     assert!(f.depth_at(64, 5).is_infinite());
     assert!(f.depth_at(64, 120).is_finite());
     // Sky is blue-ish, brighter in blue than red.
     let i = 3 * (5 * 128 + 64);
-    assert!(f.rgb[i + 2] > f.rgb[i] + 10, "sky rgb {:?}", &f.rgb[i..i + 3]);
+    assert!(
+        f.rgb[i + 2] > f.rgb[i] + 10,
+        "sky rgb {:?}",
+        &f.rgb[i..i + 3]
+    );
 }
 
 #[test]
 fn ten_models_look_different() {
     let mut g = renderer();
     let (city, r) = &mut *g;
-    let views: Vec<View> = (0..10).map(|m| follow_view(&lane_pose(city, 2), m)).collect();
+    let views: Vec<View> = (0..10)
+        .map(|m| follow_view(&lane_pose(city, 2), m))
+        .collect();
     let frames = r.render(&views).unwrap();
     // Crop around the image centre (where every car is) and compare pairwise.
     let crop = |f: &Frame| -> Vec<f32> {
@@ -168,8 +224,16 @@ fn ten_models_look_different() {
     for i in 0..10 {
         assert!(frames[i].car_bbox().is_some(), "model {i} not visible");
         for j in i + 1..10 {
-            let mad: f32 = crops[i].iter().zip(&crops[j]).map(|(a, b)| (a - b).abs()).sum::<f32>() / crops[i].len() as f32;
-            assert!(mad > 4.0, "models {i} and {j} look alike (mean abs diff {mad})");
+            let mad: f32 = crops[i]
+                .iter()
+                .zip(&crops[j])
+                .map(|(a, b)| (a - b).abs())
+                .sum::<f32>()
+                / crops[i].len() as f32;
+            assert!(
+                mad > 4.0,
+                "models {i} and {j} look alike (mean abs diff {mad})"
+            );
         }
     }
 }
@@ -180,14 +244,37 @@ fn bad_inputs_are_errors() {
     let (city, r) = &mut *g;
     let mut v = follow_view(&lane_pose(city, 1), 0);
     v.car_model = 10;
-    assert!(matches!(r.render(&[v]), Err(RenderError::BadCarModel { model: 10, .. })));
+    assert!(matches!(
+        r.render(&[v]),
+        Err(RenderError::BadCarModel { model: 10, .. })
+    ));
     let mut v = follow_view(&lane_pose(city, 1), 0);
     v.world_from_camera.translation.vector.x = f32::NAN;
-    assert!(matches!(r.render(&[v]), Err(RenderError::NonFiniteView { view: 0 })));
-    let mut k = CameraIntrinsics::default();
-    k.fx = 0.0;
-    assert!(matches!(Renderer::new(city, k), Err(RenderError::BadIntrinsics { .. })));
+    assert!(matches!(
+        r.render(&[v]),
+        Err(RenderError::NonFiniteView { view: 0 })
+    ));
+    let k = CameraIntrinsics {
+        fx: 0.0,
+        ..Default::default()
+    };
+    assert!(matches!(
+        Renderer::new(city, k),
+        Err(RenderError::BadIntrinsics { .. })
+    ));
     assert!(r.render(&[]).unwrap().is_empty());
+    let mut bad = city.clone();
+    bad.roads.xs.clear();
+    assert!(matches!(
+        Renderer::new(&bad, CameraIntrinsics::default()),
+        Err(RenderError::BadCity(_))
+    ));
+    let mut bad = city.clone();
+    bad.buildings[0].max[2] = f32::NAN;
+    assert!(matches!(
+        Renderer::new(&bad, CameraIntrinsics::default()),
+        Err(RenderError::BadCity(_))
+    ));
 }
 
 #[test]
@@ -195,7 +282,9 @@ fn batches_larger_than_one_submit_are_split() {
     let mut g = renderer();
     let (city, r) = &mut *g;
     let n = r.max_views_per_submit() + 3;
-    let views: Vec<View> = (0..n).map(|k| follow_view(&lane_pose(city, 1 + k % 3), k % 10)).collect();
+    let views: Vec<View> = (0..n)
+        .map(|k| follow_view(&lane_pose(city, 1 + k % 3), k % 10))
+        .collect();
     let frames = r.render(&views).unwrap();
     assert_eq!(frames.len(), n);
     let single = r.render(&views[n - 1..]).unwrap();
@@ -218,7 +307,11 @@ fn write_sample_pngs() {
                 0 => lane_pose(city, 1),
                 1 => car_pose(xs[2] - 14.0, ys[1] - 2.0, 0.0),
                 2 => car_pose(xs[3] + 2.0, ys[2] - 6.0, 0.0),
-                3 => car_pose(xs[1] + 4.0, 0.5 * (ys[2] + ys[3]), std::f32::consts::FRAC_PI_2),
+                3 => car_pose(
+                    xs[1] + 4.0,
+                    0.5 * (ys[2] + ys[3]),
+                    std::f32::consts::FRAC_PI_2,
+                ),
                 4 => car_pose(xs[2] + 6.0, ys[3] - 10.0, std::f32::consts::FRAC_PI_2),
                 5 => car_pose(xs[4] - 3.0, ys[2] + 20.0, -std::f32::consts::FRAC_PI_2),
                 6 => car_pose(xs[0] + 3.0, ys[0] + 30.0, std::f32::consts::FRAC_PI_2),
@@ -238,10 +331,39 @@ fn write_sample_pngs() {
     let car = car_pose(0.5 * (xs[2] + xs[3]), ys[2] - 4.0, 0.0);
     let (h, az) = (12.0f32, 80f32.to_radians());
     let rr = 3f32.sqrt() * h;
-    let quad_pos = Vector3::new(car.translation.x - rr * az.cos(), car.translation.y - rr * az.sin(), h);
+    let quad_pos = Vector3::new(
+        car.translation.x - rr * az.cos(),
+        car.translation.y - rr * az.sin(),
+        h,
+    );
     let yaw = (car.translation.y - quad_pos.y).atan2(car.translation.x - quad_pos.x);
-    let quad = Isometry3::from_parts(Translation3::from(quad_pos), UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw));
-    views.push(View { world_from_camera: quad * CameraMount::default().body_from_camera(), car_model: 7, world_from_car: car });
+    let quad = Isometry3::from_parts(
+        Translation3::from(quad_pos),
+        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw),
+    );
+    views.push(View {
+        world_from_camera: quad * CameraMount::default().body_from_camera(),
+        car_model: 7,
+        world_from_car: car,
+    });
+    // Street level, looking up across the road at a street-front building's facade.
+    let kerb = city.params.roads.half_width() + city.params.roads.sidewalk_width;
+    let front = city
+        .buildings
+        .iter()
+        .find(|b| (b.min[1] - ys[2] - kerb).abs() < 0.01 && b.max[2] > 15.0)
+        .unwrap();
+    println!("facade style {}", front.style);
+    let x = 0.5 * (front.min[0] + front.max[0]);
+    let eye = Isometry3::from_parts(
+        Translation3::new(x, ys[2] - 6.0, 8.0),
+        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f32::consts::FRAC_PI_2),
+    );
+    let up = CameraMount {
+        pitch: -0.2,
+        ..Default::default()
+    };
+    views[11].world_from_camera = eye * up.body_from_camera();
     let frames = r.render(&views).unwrap();
     for (i, f) in frames.iter().enumerate() {
         save_debug_png(f, format!("/tmp/vs_render_{i}.png")).unwrap();
@@ -250,10 +372,120 @@ fn write_sample_pngs() {
     let mut mosaic = image::RgbImage::new(4 * 128, 3 * 128);
     for (i, f) in frames.iter().enumerate() {
         let img = image::RgbImage::from_raw(128, 128, f.rgb.clone()).unwrap();
-        image::imageops::replace(&mut mosaic, &img, (i % 4) as i64 * 128, (i / 4) as i64 * 128);
+        image::imageops::replace(
+            &mut mosaic,
+            &img,
+            (i % 4) as i64 * 128,
+            (i / 4) as i64 * 128,
+        );
     }
-    let big = image::imageops::resize(&mosaic, 4 * 128 * 3, 3 * 128 * 3, image::imageops::FilterType::Nearest);
+    let big = image::imageops::resize(
+        &mosaic,
+        4 * 128 * 3,
+        3 * 128 * 3,
+        image::imageops::FilterType::Nearest,
+    );
     big.save("/tmp/vs_mosaic.png").unwrap();
     println!("adapter: {}", r.adapter_info());
 }
 
+#[test]
+fn renderer_is_send() {
+    fn assert_send<T: Send>() {}
+    assert_send::<Renderer>();
+}
+
+/// Camera-frame depth at which pixel (u, v)'s ray meets the ground plane z = 0.
+fn ground_depth(v: &View, k: &CameraIntrinsics, u: u32, vv: u32) -> f32 {
+    let d = v.world_from_camera.rotation
+        * Vector3::new(
+            (u as f32 + 0.5 - k.cx) / k.fx,
+            (vv as f32 + 0.5 - k.cy) / k.fy,
+            1.0,
+        );
+    let h = v.world_from_camera.translation.vector.z;
+    if d.z < -1e-6 {
+        h / -d.z
+    } else {
+        f32::INFINITY
+    }
+}
+
+#[test]
+fn follow_views_show_street_furniture_and_buildings() {
+    // The distractors/occluders must be visible from the follow camera: pixels nearer
+    // than the ground plane that are not the car (buildings, lamps, signals, trees).
+    let mut g = renderer();
+    let (city, r) = &mut *g;
+    let k = *r.intrinsics();
+    let (xs, ys) = (city.roads.xs.clone(), city.roads.ys.clone());
+    let mut views = Vec::new();
+    for j in 1..ys.len() - 1 {
+        for i in 0..xs.len() - 1 {
+            for t in [0.25f32, 0.5, 0.75] {
+                let x = xs[i] + t * (xs[i + 1] - xs[i]);
+                views.push(follow_view(&car_pose(x, ys[j] - 4.0, 0.0), (i + j) % 10));
+            }
+        }
+    }
+    let frames = r.render(&views).unwrap();
+    let mut fractions = Vec::new();
+    for (v, f) in views.iter().zip(&frames) {
+        let mut above = 0usize;
+        let mut ground = 0usize;
+        for vv in 0..k.height {
+            for u in 0..k.width {
+                let i = (vv * k.width + u) as usize;
+                let (d, gd) = (f.depth[i], ground_depth(v, &k, u, vv));
+                if f.instance[i] == INSTANCE_CAR {
+                    continue;
+                }
+                if (d - gd).abs() <= 2e-3 * gd {
+                    ground += 1;
+                } else if d < gd - 0.3 {
+                    above += 1;
+                }
+            }
+        }
+        // The projection is right everywhere: most pixels are ground at the exact depth.
+        assert!(
+            ground > f.depth.len() / 2,
+            "only {ground} ground pixels at the analytic depth"
+        );
+        fractions.push(above as f32 / f.depth.len() as f32);
+    }
+    let mean = fractions.iter().sum::<f32>() / fractions.len() as f32;
+    let with = fractions.iter().filter(|&&x| x > 0.01).count();
+    println!(
+        "distractor pixels: mean {mean:.3}, views with >1%: {with}/{}",
+        fractions.len()
+    );
+    assert!(mean > 0.03, "mean distractor fraction {mean}");
+    assert!(
+        with * 4 >= fractions.len() * 3,
+        "{with} of {} views show distractors",
+        fractions.len()
+    );
+}
+
+#[test]
+fn backend_choice_follows_the_environment_variable() {
+    let names =
+        |v: Option<&str>| backend_order(v).map(|o| o.iter().map(|b| b.1).collect::<Vec<_>>());
+    assert_eq!(names(None).unwrap(), vec!["vulkan", "gl"]);
+    assert_eq!(names(Some("")).unwrap(), vec!["vulkan", "gl"]);
+    assert_eq!(names(Some("GL")).unwrap(), vec!["gl"]);
+    assert_eq!(names(Some("vulkan")).unwrap(), vec!["vulkan"]);
+    assert!(
+        matches!(backend_order(Some("metal")), Err(RenderError::BadBackend(s)) if s == "metal")
+    );
+    // The no-adapter message tells the user what to install.
+    let msg = RenderError::NoAdapter {
+        tried: "vulkan, gl".into(),
+    }
+    .to_string();
+    assert!(
+        msg.contains("libvulkan1 mesa-vulkan-drivers")
+            && msg.contains("libegl1 libegl-mesa0 libgl1-mesa-dri")
+    );
+}
