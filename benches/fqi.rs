@@ -32,8 +32,13 @@ fn conv4_3_sized_samples() -> SampleSet {
     })
     .expect("synthetic source");
     let episodes: Vec<Episode> = (0..10).map(|i| Episode::new("train", i)).collect();
-    let policy = PolicySpec::Servo { theta: Theta::ones(N_CL), mode: BoxMode::Clip };
-    let rollouts = src.rollouts(&policy, 0.2, 1, &episodes, true).expect("rollouts");
+    let policy = PolicySpec::Servo {
+        theta: Theta::ones(N_CL),
+        mode: BoxMode::Clip,
+    };
+    let rollouts = src
+        .rollouts(&policy, 0.2, 1, &episodes, true)
+        .expect("rollouts");
     let samples = SampleSet::from_rollouts(N_CL, rollouts).expect("samples");
     assert_eq!(samples.len(), 1000);
     samples
@@ -69,9 +74,16 @@ fn bench_fqi(c: &mut Criterion) {
 
     if std::env::var_os("FQI_BENCH_RESIDUAL").is_some() {
         let phi = samples.phi_matrix();
-        let q: Vec<f64> = samples.transitions().iter().map(|t| t.cost * 10.0).collect();
+        let q: Vec<f64> = samples
+            .transitions()
+            .iter()
+            .map(|t| t.cost * 10.0)
+            .collect();
         for formulation in [QpFormulation::Dense, QpFormulation::Residual] {
-            let settings = QpSettings { formulation, ..QpSettings::default() };
+            let settings = QpSettings {
+                formulation,
+                ..QpSettings::default()
+            };
             let t = Instant::now();
             let mut qp = ThetaQp::new(&phi, N_CL + 4, None, params.nu, &settings).expect("QP");
             let s = qp.solve(&q).expect("QP solve");

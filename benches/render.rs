@@ -27,10 +27,13 @@ fn views(city: &City, n: usize) -> Vec<View> {
 fn bench_render(c: &mut Criterion) {
     let city = City::generate(&CityParams::default());
     let mut r = Renderer::new(&city, CameraIntrinsics::default()).expect("renderer");
+    let probe = views(&city, 64);
+    let tris: usize = probe.iter().map(|v| r.visible_triangles(v)).sum();
     eprintln!(
-        "adapter: {}; static triangles: {}",
+        "adapter: {}; static triangles: {}; drawn per follow view after culling: {:.0}",
         r.adapter_info(),
-        r.static_triangles()
+        r.static_triangles(),
+        tris as f64 / probe.len() as f64
     );
     let mut g = c.benchmark_group("render_128");
     g.sample_size(20);

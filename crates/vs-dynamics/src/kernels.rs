@@ -194,6 +194,182 @@ fn kernel<const NF: usize, const N: usize, const FMA: bool>(
     t
 }
 
+/// One training sample of one locally connected (channel, level), fast path: forward pass,
+/// residual r = yhat' - y', loss gradient with respect to the term maps (`gt`, bias layout,
+/// scaled by `scale` = 1 / batch) and its backward pass into `gw` and `gb`. Returns sum r^2,
+/// or None when the shape is not one the fast kernels specialise (the caller falls back).
+#[allow(clippy::too_many_arguments)]
+#[inline]
+pub(crate) fn lc_train_sample(
+    g: &LevelGeom,
+    w: &[f32],
+    b: &[f32],
+    y: &[f32],
+    y1: &[f32],
+    u: &[f32; 4],
+    scale: f32,
+    gt: &mut [f32],
+    gw: &mut [f32],
+    gb: &mut [f32],
+) -> Option<f64> {
+    if g.variant != Variant::LocallyConnected || !(g.nf == 3 || g.nf == 5) {
+        return None;
+    }
+    if (g.h + g.nf - 1) * (g.w + g.nf - 1) > MAX_PAD || g.w % 8 != 0 {
+        return None;
+    }
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: the CPU supports the features the function is compiled for.
+            return Some(unsafe { train_avx2(g, w, b, y, y1, u, scale, gt, gw, gb) });
+        }
+    }
+    Some(train_dispatch::<false>(
+        g, w, b, y, y1, u, scale, gt, gw, gb,
+    ))
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn train_avx2(
+    g: &LevelGeom,
+    w: &[f32],
+    b: &[f32],
+    y: &[f32],
+    y1: &[f32],
+    u: &[f32; 4],
+    scale: f32,
+    gt: &mut [f32],
+    gw: &mut [f32],
+    gb: &mut [f32],
+) -> f64 {
+    train_dispatch::<true>(g, w, b, y, y1, u, scale, gt, gw, gb)
+}
+
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn train_dispatch<const FMA: bool>(
+    g: &LevelGeom,
+    w: &[f32],
+    b: &[f32],
+    y: &[f32],
+    y1: &[f32],
+    u: &[f32; 4],
+    scale: f32,
+    gt: &mut [f32],
+    gw: &mut [f32],
+    gb: &mut [f32],
+) -> f64 {
+    match (g.nf, g.w % 32 == 0, g.w % 16 == 0) {
+        (5, true, _) => train_kernel::<5, 32, FMA>(g, w, b, y, y1, u, scale, gt, gw, gb),
+        (5, false, true) => train_kernel::<5, 16, FMA>(g, w, b, y, y1, u, scale, gt, gw, gb),
+        (5, false, false) => train_kernel::<5, 8, FMA>(g, w, b, y, y1, u, scale, gt, gw, gb),
+        (_, true, _) => train_kernel::<3, 32, FMA>(g, w, b, y, y1, u, scale, gt, gw, gb),
+        (_, false, true) => train_kernel::<3, 16, FMA>(g, w, b, y, y1, u, scale, gt, gw, gb),
+        (_, false, false) => train_kernel::<3, 8, FMA>(g, w, b, y, y1, u, scale, gt, gw, gb),
+    }
+}
+
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn train_kernel<const NF: usize, const N: usize, const FMA: bool>(
+    g: &LevelGeom,
+    w: &[f32],
+    b: &[f32],
+    y: &[f32],
+    y1: &[f32],
+    u: &[f32; 4],
+    scale: f32,
+    gt: &mut [f32],
+    gw: &mut [f32],
+    gb: &mut [f32],
+) -> f64 {
+    let (h, wd) = (g.h, g.w);
+    let pw = wd + NF - 1;
+    let r = NF / 2;
+    let row_w = N_TERMS * NF * NF * wd;
+    let nb = h * N_TERMS * wd;
+    assert!(
+        w.len() == h * row_w
+            && gw.len() == w.len()
+            && b.len() == nb
+            && gb.len() == nb
+            && gt.len() == nb
+    );
+    assert!(y.len() == h * wd && y1.len() == h * wd && (h + NF - 1) * pw <= MAX_PAD && wd % N == 0);
+    let ut = [1.0f32, u[0], u[1], u[2], u[3]];
+
+    let mut pad = [0.0f32; MAX_PAD];
+    for row in 0..h {
+        pad[(row + r) * pw + r..(row + r) * pw + r + wd]
+            .copy_from_slice(&y[row * wd..(row + 1) * wd]);
+    }
+    let mut loss = 0.0f64;
+    for row in 0..h {
+        let wr = &w[row * row_w..(row + 1) * row_w];
+        let br = &b[row * N_TERMS * wd..(row + 1) * N_TERMS * wd];
+        let gwr = &mut gw[row * row_w..(row + 1) * row_w];
+        for x0 in (0..wd).step_by(N) {
+            // Forward: term maps of this chunk.
+            let mut a = [[0.0f32; N]; N_TERMS];
+            for (t, at) in a.iter_mut().enumerate() {
+                let mut acc: [f32; N] = br[t * wd + x0..t * wd + x0 + N].try_into().unwrap();
+                for dy in 0..NF {
+                    let prow = &pad[(row + dy) * pw + x0..(row + dy) * pw + x0 + N + NF - 1];
+                    for dx in 0..NF {
+                        let o = ((t * NF + dy) * NF + dx) * wd + x0;
+                        let ws: &[f32; N] = wr[o..o + N].try_into().unwrap();
+                        let yv: &[f32; N] = prow[dx..dx + N].try_into().unwrap();
+                        for i in 0..N {
+                            acc[i] = madd::<FMA>(acc[i], ws[i], yv[i]);
+                        }
+                    }
+                }
+                *at = acc;
+            }
+            // Residual and d loss / d a_t = r u_t / batch.
+            let yr: &[f32; N] = y[row * wd + x0..row * wd + x0 + N].try_into().unwrap();
+            let y1r: &[f32; N] = y1[row * wd + x0..row * wd + x0 + N].try_into().unwrap();
+            let mut rs = [0.0f32; N];
+            let mut l2 = [0.0f32; N];
+            for i in 0..N {
+                let mut pred = yr[i] + a[0][i];
+                for j in 0..4 {
+                    pred = madd::<FMA>(pred, ut[j + 1], a[j + 1][i]);
+                }
+                let res = pred - y1r[i];
+                l2[i] = res * res;
+                rs[i] = res * scale;
+            }
+            loss += l2.iter().map(|&v| v as f64).sum::<f64>();
+            // Backward: the same weights in the same order, now accumulating gradients.
+            for t in 0..N_TERMS {
+                let gtr: [f32; N] = std::array::from_fn(|i| rs[i] * ut[t]);
+                let bo = (row * N_TERMS + t) * wd + x0;
+                gt[bo..bo + N].copy_from_slice(&gtr);
+                for i in 0..N {
+                    gb[bo + i] += gtr[i];
+                }
+                for dy in 0..NF {
+                    let prow = &pad[(row + dy) * pw + x0..(row + dy) * pw + x0 + N + NF - 1];
+                    for dx in 0..NF {
+                        let o = ((t * NF + dy) * NF + dx) * wd + x0;
+                        let gs: &mut [f32; N] = (&mut gwr[o..o + N]).try_into().unwrap();
+                        let yv: &[f32; N] = prow[dx..dx + N].try_into().unwrap();
+                        for i in 0..N {
+                            gs[i] = madd::<FMA>(gs[i], gtr[i], yv[i]);
+                        }
+                    }
+                }
+            }
+        }
+    }
+    loss
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -261,5 +437,65 @@ mod tests {
             }
         }
         assert_eq!(fast_shapes, 7);
+    }
+
+    #[test]
+    fn fast_training_sample_matches_the_generic_passes() {
+        use crate::bilinear::{backward, forward};
+        let mut rng = ChaCha8Rng::seed_from_u64(81);
+        for &(h, wd, nf) in &[(32, 32, 5), (16, 16, 5), (8, 8, 5), (6, 24, 3)] {
+            let g = LevelGeom {
+                h,
+                w: wd,
+                nf,
+                variant: Variant::LocallyConnected,
+            };
+            let w: Vec<f32> = (0..g.w_len())
+                .map(|_| rng.random_range(-0.3..0.3))
+                .collect();
+            let b: Vec<f32> = (0..g.b_len())
+                .map(|_| rng.random_range(-0.3..0.3))
+                .collect();
+            let y: Vec<f32> = (0..h * wd).map(|_| rng.random_range(-2.0..2.0)).collect();
+            let y1: Vec<f32> = (0..h * wd).map(|_| rng.random_range(-2.0..2.0)).collect();
+            let u = [0.3f32, -0.8, 0.5, 0.1];
+            let scale = 0.25;
+            // Generic: forward, residual, backward (starting from nonzero gradients).
+            let init_w: Vec<f32> = (0..g.w_len())
+                .map(|_| rng.random_range(-0.1..0.1))
+                .collect();
+            let init_b: Vec<f32> = (0..g.b_len())
+                .map(|_| rng.random_range(-0.1..0.1))
+                .collect();
+            let (mut gt0, mut gw0, mut gb0) =
+                (vec![0.0f32; g.b_len()], init_w.clone(), init_b.clone());
+            let mut loss0 = 0.0f64;
+            forward(&g, &w, &b, &y, |p, a| {
+                let r = y[p] + a[0] + u[0] * a[1] + u[1] * a[2] + u[2] * a[3] + u[3] * a[4] - y1[p];
+                loss0 += (r as f64).powi(2);
+                gt0[g.b_index(0, p)] = r * scale;
+                for j in 0..4 {
+                    gt0[g.b_index(j + 1, p)] = r * scale * u[j];
+                }
+            });
+            backward(&g, &gt0, &y, &mut gw0, &mut gb0);
+            let (mut gt1, mut gw1, mut gb1) = (vec![0.0f32; g.b_len()], init_w, init_b);
+            let loss1 =
+                lc_train_sample(&g, &w, &b, &y, &y1, &u, scale, &mut gt1, &mut gw1, &mut gb1)
+                    .unwrap();
+            assert!(
+                (loss0 - loss1).abs() < 1e-4 * loss0,
+                "{h}x{wd}: loss {loss0} vs {loss1}"
+            );
+            let close = |a: &[f32], b: &[f32]| {
+                a.iter()
+                    .zip(b)
+                    .all(|(x, y)| (x - y).abs() <= 1e-4 * (1.0 + y.abs()))
+            };
+            assert!(
+                close(&gt1, &gt0) && close(&gb1, &gb0) && close(&gw1, &gw0),
+                "{h}x{wd} nf{nf}: gradients differ"
+            );
+        }
     }
 }

@@ -402,6 +402,22 @@ impl Unit<'_> {
                 let y = data.frames[tr.from].map(c, l);
                 let y1 = data.frames[tr.to].map(c, l);
                 let u = tr.u;
+                let fast = crate::kernels::lc_train_sample(
+                    &g,
+                    self.w,
+                    self.b,
+                    y,
+                    y1,
+                    &u,
+                    scale,
+                    &mut self.gt,
+                    &mut self.gw,
+                    &mut self.gb,
+                );
+                if let Some(l2) = fast {
+                    loss += l2;
+                    continue;
+                }
                 let gt = &mut self.gt;
                 forward(&g, self.w, self.b, y, |p, a| {
                     let r =
@@ -830,7 +846,8 @@ mod tests {
     #[test]
     fn gradient_matches_finite_differences_for_every_parameter_kind() {
         let mut rng = ChaCha8Rng::seed_from_u64(20);
-        let sizes = [(6, 6), (3, 3)];
+        // 8x8 takes the specialised (SIMD) locally connected kernels, 4x4 the generic ones.
+        let sizes = [(8, 8), (4, 4)];
         for (v, nf) in [(Variant::LocallyConnected, 3), (Variant::FullyConnected, 0)] {
             let data = random_set(&mut rng, 2, &sizes, 2, 3);
             let mut m = BilinearDynamics::glorot(2, &sizes, v, nf, &mut rng).unwrap();

@@ -248,11 +248,7 @@ impl Cem {
         let mut candidates = vec![vec![0.0; dim]; pop];
         let mut scores = vec![0.0; pop];
         let mut scoring_rollouts = 0;
-        for (i, episodes) in episodes_per_iter
-            .iter()
-            .take(params.iterations)
-            .enumerate()
-        {
+        for (i, episodes) in episodes_per_iter.iter().take(params.iterations).enumerate() {
             let theta = params.theta_of(&mean, n_cl)?;
             let validation_stats = evaluate(source, &policy(theta.clone()), validation)?;
             let noise_seed = params.noise_seed.wrapping_add(i as u64);
@@ -268,7 +264,8 @@ impl Cem {
                     false,
                 )?;
                 scoring_rollouts += rollouts.len();
-                *score = rollouts.iter().map(|r| r.total_cost).sum::<f64>() / rollouts.len().max(1) as f64;
+                *score = rollouts.iter().map(|r| r.total_cost).sum::<f64>()
+                    / rollouts.len().max(1) as f64;
                 bar.inc(1);
             }
             check_finite("CEM: candidate scores", &scores)?;
@@ -285,14 +282,21 @@ impl Cem {
                 mean[j] = m;
                 std[j] = v.sqrt();
             }
-            tracing::info!(iteration = i, validation_cost = validation_stats.mean, elite_cost = scores[order[0]], "CEM");
+            tracing::info!(
+                iteration = i,
+                validation_cost = validation_stats.mean,
+                elite_cost = scores[order[0]],
+                "CEM"
+            );
             history.push(CemIterationRecord {
                 iteration: i,
                 theta,
                 validation: validation_stats,
                 std: std.clone(),
                 population_mean_cost: Some(scores.iter().sum::<f64>() / pop as f64),
-                elite_mean_cost: Some(elites.iter().map(|&e| scores[e]).sum::<f64>() / n_elite as f64),
+                elite_mean_cost: Some(
+                    elites.iter().map(|&e| scores[e]).sum::<f64>() / n_elite as f64,
+                ),
                 best_candidate_cost: Some(scores[order[0]]),
             });
         }
@@ -363,13 +367,21 @@ mod tests {
                 return Err(FqiError::Source("servo policies only".into()));
             };
             let t = theta.to_vec();
-            let base: f64 = t.iter().zip(&self.target).map(|(a, b)| (a - b).powi(2)).sum();
+            let base: f64 = t
+                .iter()
+                .zip(&self.target)
+                .map(|(a, b)| (a - b).powi(2))
+                .sum();
             Ok(episodes
                 .iter()
                 .map(|ep| {
                     let mut rng = crate::rollout::episode_noise_rng(noise_seed, ep);
                     let c = base + noise_std * 0.1 * rng.random::<f64>();
-                    Rollout { costs: vec![c], total_cost: c, transitions: Vec::new() }
+                    Rollout {
+                        costs: vec![c],
+                        total_cost: c,
+                        transitions: Vec::new(),
+                    }
                 })
                 .collect())
         }
@@ -380,10 +392,18 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         let n = 40_000;
         // bound at the mean: E = mean + std sqrt(2 / pi)
-        let m0: f64 = (0..n).map(|_| truncated_normal_nonneg(0.0, 1.0, &mut rng)).sum::<f64>() / n as f64;
-        assert!((m0 - (2.0 / std::f64::consts::PI).sqrt()).abs() < 0.02, "{m0}");
+        let m0: f64 = (0..n)
+            .map(|_| truncated_normal_nonneg(0.0, 1.0, &mut rng))
+            .sum::<f64>()
+            / n as f64;
+        assert!(
+            (m0 - (2.0 / std::f64::consts::PI).sqrt()).abs() < 0.02,
+            "{m0}"
+        );
         // deep tail (exponential proposal): E = -3 + phi(3) / (1 - Phi(3)) = 0.28310
-        let samples: Vec<f64> = (0..n).map(|_| truncated_normal_nonneg(-3.0, 1.0, &mut rng)).collect();
+        let samples: Vec<f64> = (0..n)
+            .map(|_| truncated_normal_nonneg(-3.0, 1.0, &mut rng))
+            .collect();
         assert!(samples.iter().all(|&x| x >= 0.0));
         let m3 = samples.iter().sum::<f64>() / n as f64;
         assert!((m3 - 0.28310).abs() < 0.01, "{m3}");
@@ -393,7 +413,10 @@ mod tests {
     #[test]
     fn cem_improves_a_simple_objective() {
         let target = vec![0.2, 3.0, 0.5, 0.05, 1.5, 0.1];
-        let mut src = QuadraticSource { n_cl: 2, target: target.clone() };
+        let mut src = QuadraticSource {
+            n_cl: 2,
+            target: target.clone(),
+        };
         let params = CemParams {
             iterations: 12,
             space: CemSpace::Full,
@@ -403,22 +426,36 @@ mod tests {
         let res = Cem::run_protocol(&mut src, &params, &theta0, Progress::Hidden).unwrap();
         let start = res.history[0].validation.mean;
         assert!(start > 4.0);
-        assert!(res.best_validation_cost < 0.1 * start, "{} vs {start}", res.best_validation_cost);
+        assert!(
+            res.best_validation_cost < 0.1 * start,
+            "{} vs {start}",
+            res.best_validation_cost
+        );
         // it moved toward the optimum from theta = 1: the large target coordinate rose
         assert!(res.best_theta.w[1] > 1.8, "{:?}", res.best_theta);
         assert_eq!(res.history.len(), params.iterations + 1);
-        assert_eq!(res.scoring_rollouts, params.iterations * params.population(2) * 10);
-        assert!(res.history.iter().all(|r| r.theta.to_vec().iter().all(|&x| x >= 0.0)));
+        assert_eq!(
+            res.scoring_rollouts,
+            params.iterations * params.population(2) * 10
+        );
+        assert!(res
+            .history
+            .iter()
+            .all(|r| r.theta.to_vec().iter().all(|&x| x >= 0.0)));
     }
 
     #[test]
     fn unweighted_cem_shares_one_feature_weight() {
         let mut src = SyntheticSource::new(SyntheticParams::default()).unwrap();
         let n_cl = src.n_cl();
-        let params = CemParams { iterations: 3, ..CemParams::default() };
+        let params = CemParams {
+            iterations: 3,
+            ..CemParams::default()
+        };
         assert_eq!(params.population(n_cl), 15);
         assert_eq!(params.n_elite(n_cl), 3);
-        let res = Cem::run_protocol(&mut src, &params, &Theta::ones(n_cl), Progress::Hidden).unwrap();
+        let res =
+            Cem::run_protocol(&mut src, &params, &Theta::ones(n_cl), Progress::Hidden).unwrap();
         for r in &res.history {
             assert!(r.theta.w.iter().all(|&w| w == r.theta.w[0]));
         }
@@ -432,8 +469,13 @@ mod tests {
     fn full_cem_improves_the_synthetic_servo() {
         let mut src = SyntheticSource::new(SyntheticParams::default()).unwrap();
         let n_cl = src.n_cl();
-        let params = CemParams { iterations: 5, space: CemSpace::Full, ..CemParams::default() };
-        let res = Cem::run_protocol(&mut src, &params, &Theta::ones(n_cl), Progress::Hidden).unwrap();
+        let params = CemParams {
+            iterations: 5,
+            space: CemSpace::Full,
+            ..CemParams::default()
+        };
+        let res =
+            Cem::run_protocol(&mut src, &params, &Theta::ones(n_cl), Progress::Hidden).unwrap();
         assert!(
             res.best_validation_cost < 0.8 * res.history[0].validation.mean,
             "{} vs {}",
@@ -444,12 +486,26 @@ mod tests {
 
     #[test]
     fn bad_parameters_are_errors() {
-        let mut src = QuadraticSource { n_cl: 2, target: vec![0.0; 6] };
+        let mut src = QuadraticSource {
+            n_cl: 2,
+            target: vec![0.0; 6],
+        };
         let theta0 = Theta::ones(2);
-        let bad = CemParams { elite_frac: 0.0, ..CemParams::default() };
+        let bad = CemParams {
+            elite_frac: 0.0,
+            ..CemParams::default()
+        };
         assert!(Cem::run_protocol(&mut src, &bad, &theta0, Progress::Hidden).is_err());
         let p = CemParams::default();
-        assert!(Cem::run(&mut src, &p, &theta0, &[], &Seeds::validation(), Progress::Hidden).is_err());
+        assert!(Cem::run(
+            &mut src,
+            &p,
+            &theta0,
+            &[],
+            &Seeds::validation(),
+            Progress::Hidden
+        )
+        .is_err());
         assert!(Cem::run_protocol(&mut src, &p, &Theta::ones(3), Progress::Hidden).is_err());
         assert!(p.theta_of(&[1.0, 2.0], 2).is_err());
         assert!(p.theta_of(&[1.0, -1.0, 1.0, 1.0, 1.0], 2).is_err());

@@ -33,7 +33,14 @@ pub struct DataParams {
 
 impl Default for DataParams {
     fn default() -> Self {
-        Self { trajectories: 100, steps: 100, cars: CarSet::Train, seed: 0, policy: DataPolicyParams::default(), parallel: 16 }
+        Self {
+            trajectories: 100,
+            steps: 100,
+            cars: CarSet::Train,
+            seed: 0,
+            policy: DataPolicyParams::default(),
+            parallel: 16,
+        }
     }
 }
 
@@ -41,15 +48,27 @@ impl Default for DataParams {
 /// ends early (the car left the view or came too close) is discarded and replaced by the
 /// next seed, so every trajectory has exactly `steps` actions and `steps + 1` images; the
 /// number discarded is recorded in the data set's metadata.
-pub fn generate(task: &TaskParams, params: &DataParams, progress: Progress) -> Result<DynamicsDataset> {
+pub fn generate(
+    task: &TaskParams,
+    params: &DataParams,
+    progress: Progress,
+) -> Result<DynamicsDataset> {
     if params.trajectories == 0 || params.steps == 0 || params.parallel == 0 {
         bail!("data generation needs trajectories, steps and parallel >= 1 (got {params:?})");
     }
     if params.steps > task.horizon {
-        bail!("data trajectories of {} steps are longer than the task horizon {}", params.steps, task.horizon);
+        bail!(
+            "data trajectories of {} steps are longer than the task horizon {}",
+            params.steps,
+            task.horizon
+        );
     }
-    let mut env = VecCarFollowing::new(task.clone(), params.parallel).context("building the simulator")?;
-    let (w, h) = (env.observation(0).width as usize, env.observation(0).height as usize);
+    let mut env =
+        VecCarFollowing::new(task.clone(), params.parallel).context("building the simulator")?;
+    let (w, h) = (
+        env.observation(0).width as usize,
+        env.observation(0).height as usize,
+    );
     let frame_bytes = w * h * 3;
     let n = params.trajectories;
     let mut images = Vec::with_capacity(n * (params.steps + 1) * frame_bytes);
@@ -72,7 +91,8 @@ pub fn generate(task: &TaskParams, params: &DataParams, progress: Progress) -> R
             policies.push(pol);
         }
         env.reset_at(states)?;
-        let mut traj_img: Vec<Vec<u8>> = (0..batch).map(|i| env.observation(i).rgb.clone()).collect();
+        let mut traj_img: Vec<Vec<u8>> =
+            (0..batch).map(|i| env.observation(i).rgb.clone()).collect();
         let mut traj_act: Vec<Vec<f32>> = vec![Vec::with_capacity(params.steps * 4); batch];
         let mut ok = vec![true; batch];
         let mut acts = vec![[0.0f32; 4]; env.len()];
@@ -90,7 +110,10 @@ pub fn generate(task: &TaskParams, params: &DataParams, progress: Progress) -> R
                 }
                 let s = &steps[i];
                 // A trajectory must survive all its steps (the last one may hit the horizon).
-                if s.info.done && !(t + 1 == params.steps && s.info.termination.is_some_and(|r| !r.is_failure())) {
+                if s.info.done
+                    && !(t + 1 == params.steps
+                        && s.info.termination.is_some_and(|r| !r.is_failure()))
+                {
                     ok[i] = false;
                     continue;
                 }
@@ -121,7 +144,14 @@ pub fn generate(task: &TaskParams, params: &DataParams, progress: Progress) -> R
     metadata.insert("seed".into(), params.seed.to_string());
     metadata.insert("cars".into(), format!("{:?}", params.cars).to_lowercase());
     metadata.insert("discarded_episodes".into(), discarded.to_string());
-    metadata.insert("car_names".into(), car_models().iter().map(|m| m.name).collect::<Vec<_>>().join(","));
+    metadata.insert(
+        "car_names".into(),
+        car_models()
+            .iter()
+            .map(|m| m.name)
+            .collect::<Vec<_>>()
+            .join(","),
+    );
     let ds = DynamicsDataset {
         n_traj: n,
         horizon: params.steps,

@@ -462,7 +462,14 @@ impl Fqi {
         progress: Progress,
     ) -> Result<FqiResult, FqiError> {
         let train = Seeds::training_schedule(params.sampling_iters, params.rollouts_per_iter)?;
-        Self::run(source, params, theta0, &train, &Seeds::validation(), progress)
+        Self::run(
+            source,
+            params,
+            theta0,
+            &train,
+            &Seeds::validation(),
+            progress,
+        )
     }
 }
 
@@ -486,7 +493,8 @@ mod tests {
         let mut src = SyntheticSource::new(SyntheticParams::default()).unwrap();
         let n_cl = src.n_cl();
         let params = FqiParams::default();
-        let res = Fqi::run_protocol(&mut src, &params, &Theta::ones(n_cl), Progress::Hidden).unwrap();
+        let res =
+            Fqi::run_protocol(&mut src, &params, &Theta::ones(n_cl), Progress::Hidden).unwrap();
         assert_eq!(res.history.len(), params.sampling_iters + 1);
         let initial = res.history[0].validation.mean;
         let best = &res.best_theta;
@@ -505,7 +513,10 @@ mod tests {
         for rec in &res.history[..params.sampling_iters] {
             assert_eq!(rec.fqi.len(), params.fqi_iters);
             assert!(rec.n_samples > 0);
-            assert!(rec.fqi.iter().all(|s| s.qp.status.is_solved() && s.alpha >= 0.0));
+            assert!(rec
+                .fqi
+                .iter()
+                .all(|s| s.qp.status.is_solved() && s.alpha >= 0.0));
         }
         // the selection is the argmin of the recorded validation costs
         let min = res
@@ -534,7 +545,11 @@ mod tests {
             .unwrap();
         let theta = res.theta.to_vec();
         for j in 0..theta.len() {
-            assert!((theta[j] - direct.theta[j]).abs() < 1e-6, "{theta:?} vs {:?}", direct.theta);
+            assert!(
+                (theta[j] - direct.theta[j]).abs() < 1e-6,
+                "{theta:?} vs {:?}",
+                direct.theta
+            );
         }
         assert!((res.b - direct.b).abs() < 1e-6);
     }
@@ -554,11 +569,17 @@ mod tests {
             let mut phi_next = vec![0.0; n_cl + 4];
             crate::rollout::phi_into(&tr.next, &u, &mut phi_next).unwrap();
             v.push(dot(&phi_next, theta));
-            g.push(if p.mask_terminal && tr.done { 0.0 } else { p.gamma });
+            g.push(if p.mask_terminal && tr.done {
+                0.0
+            } else {
+                p.gamma
+            });
             c.push(tr.cost);
         }
         let ab = fit_alpha_bias(&pred, &v, &c, &g, p.nu * dot(theta, theta)).unwrap();
-        let q: Vec<f64> = (0..c.len()).map(|i| c[i] + g[i] * (ab.alpha * v[i] + ab.b)).collect();
+        let q: Vec<f64> = (0..c.len())
+            .map(|i| c[i] + g[i] * (ab.alpha * v[i] + ab.b))
+            .collect();
         let st = ThetaQp::new(&s.phi_matrix(), n_cl + 4, None, p.nu, &p.qp)
             .unwrap()
             .solve(&q)
@@ -593,8 +614,15 @@ mod tests {
             assert!(got.iter().all(|&t| t >= 0.0));
             thetas.push(got);
         }
-        let diff: f64 = thetas[0].iter().zip(&thetas[1]).map(|(a, b)| (a - b).abs()).sum();
-        assert!(diff > 1e-4, "masking terminal transitions should change the fit");
+        let diff: f64 = thetas[0]
+            .iter()
+            .zip(&thetas[1])
+            .map(|(a, b)| (a - b).abs())
+            .sum();
+        assert!(
+            diff > 1e-4,
+            "masking terminal transitions should change the fit"
+        );
     }
 
     #[test]
@@ -616,24 +644,42 @@ mod tests {
         for tr in s.transitions() {
             pred.push(dot(&tr.phi, &t0));
             let u = servo_action(&tr.next, &t0[..n_cl], &lambda, p.mode);
-            v.push(crate::rollout::phi_dot_theta(&tr.next, &t0[..n_cl], &lambda, &u));
+            v.push(crate::rollout::phi_dot_theta(
+                &tr.next,
+                &t0[..n_cl],
+                &lambda,
+                &u,
+            ));
             c.push(tr.cost);
         }
         let g = vec![p.gamma; c.len()];
         let ab = fit_alpha_bias(&pred, &v, &c, &g, p.nu * dot(&t0, &t0)).unwrap();
-        let q0: Vec<f64> = (0..c.len()).map(|i| c[i] + p.gamma * ab.alpha * v[i]).collect();
+        let q0: Vec<f64> = (0..c.len())
+            .map(|i| c[i] + p.gamma * ab.alpha * v[i])
+            .collect();
         let beta = vec![1.0 - p.gamma; c.len()];
         let st = ThetaQp::new(&s.phi_matrix(), n_cl + 4, Some(&beta), p.nu, &p.qp)
             .unwrap()
             .solve(&q0)
             .unwrap();
         let got = res.theta.to_vec();
-        for j in 0..got.len() {
-            assert!((got[j] - st.theta[j]).abs() < 1e-7);
+        for (g, t) in got.iter().zip(&st.theta) {
+            assert!((g - t).abs() < 1e-7);
         }
         assert!((res.b - st.b).abs() < 1e-6);
-        let plain = fqi_iterations(&s, &theta0, &FqiParams { fit_bias: false, ..p.clone() }).unwrap();
-        assert!((plain.b - res.b).abs() > 1e-3, "fit_bias must change the fitted bias");
+        let plain = fqi_iterations(
+            &s,
+            &theta0,
+            &FqiParams {
+                fit_bias: false,
+                ..p.clone()
+            },
+        )
+        .unwrap();
+        assert!(
+            (plain.b - res.b).abs() > 1e-3,
+            "fit_bias must change the fitted bias"
+        );
     }
 
     #[test]
@@ -646,15 +692,40 @@ mod tests {
         assert!(SampleSet::new(4, trs.clone()).is_err());
         let mut trs = s.transitions().to_vec();
         trs[1].cost = f64::NAN;
-        assert!(matches!(SampleSet::new(4, trs), Err(FqiError::NonFinite { .. })));
+        assert!(matches!(
+            SampleSet::new(4, trs),
+            Err(FqiError::NonFinite { .. })
+        ));
         assert!(SampleSet::new(4, Vec::new()).is_err());
         assert!(fqi_iterations(&s, &Theta::ones(3), &FqiParams::default()).is_err());
-        let bad_gamma = FqiParams { gamma: 1.0, ..FqiParams::default() };
+        let bad_gamma = FqiParams {
+            gamma: 1.0,
+            ..FqiParams::default()
+        };
         assert!(fqi_iterations(&s, &Theta::ones(4), &bad_gamma).is_err());
         let n = src.n_cl();
         let one_list = vec![Seeds::training(0, 10).unwrap()];
-        assert!(Fqi::run(&mut src, &FqiParams::default(), &Theta::ones(n), &one_list, &Seeds::validation(), Progress::Hidden).is_err());
-        let short = vec![Seeds::training(0, 3).unwrap(), Seeds::training(1, 3).unwrap()];
-        assert!(Fqi::run(&mut src, &FqiParams::default(), &Theta::ones(n), &short, &Seeds::validation(), Progress::Hidden).is_err());
+        assert!(Fqi::run(
+            &mut src,
+            &FqiParams::default(),
+            &Theta::ones(n),
+            &one_list,
+            &Seeds::validation(),
+            Progress::Hidden
+        )
+        .is_err());
+        let short = vec![
+            Seeds::training(0, 3).unwrap(),
+            Seeds::training(1, 3).unwrap(),
+        ];
+        assert!(Fqi::run(
+            &mut src,
+            &FqiParams::default(),
+            &Theta::ones(n),
+            &short,
+            &Seeds::validation(),
+            Progress::Hidden
+        )
+        .is_err());
     }
 }

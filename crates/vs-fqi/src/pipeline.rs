@@ -21,7 +21,9 @@ use crate::cem::{Cem, CemParams, CemSpace};
 use crate::datagen::{generate, DataParams};
 use crate::fqi::{Fqi, FqiParams};
 use crate::protocol::{evaluate, EvalStats, Seeds, NOVEL_CARS, TRAIN_CARS};
-use crate::report::{image_strip, plot_learning_curves, results_markdown, strip_indices, CurvePoint, ResultRow};
+use crate::report::{
+    image_strip, plot_learning_curves, results_markdown, strip_indices, CurvePoint, ResultRow,
+};
 use crate::rollout::{Episode, PolicySpec, RolloutSource};
 use crate::sim_source::SimSource;
 use crate::Progress;
@@ -104,7 +106,11 @@ fn hash_of(parts: &[&dyn erased::Json]) -> Result<String> {
         h.update(p.json()?.as_bytes());
         h.update([0u8]);
     }
-    Ok(h.finalize().iter().take(8).map(|b| format!("{b:02x}")).collect())
+    Ok(h.finalize()
+        .iter()
+        .take(8)
+        .map(|b| format!("{b:02x}"))
+        .collect())
 }
 
 mod erased {
@@ -125,23 +131,35 @@ pub fn cache_paths(cfg: &RunConfig, cache: &Path) -> Result<(PathBuf, PathBuf)> 
     let mut train = cfg.train.clone();
     train.quiet = false; // display only: not part of the model's identity
     let model_key = hash_of(&[&data_key, &train, &cfg.dynamics, &cfg.n_f, &cfg.features])?;
-    Ok((cache.join(format!("data-{data_key}.safetensors")), cache.join(format!("model-{model_key}.safetensors"))))
+    Ok((
+        cache.join(format!("data-{data_key}.safetensors")),
+        cache.join(format!("model-{model_key}.safetensors")),
+    ))
 }
 
 /// Load the cached data set or generate (and cache) it.
 pub fn ensure_dataset(cfg: &RunConfig, path: &Path, progress: Progress) -> Result<DynamicsDataset> {
     if path.exists() {
         eprintln!("dynamics data: reusing {}", path.display());
-        return DynamicsDataset::load(path).with_context(|| format!("loading cached data set {}", path.display()));
+        return DynamicsDataset::load(path)
+            .with_context(|| format!("loading cached data set {}", path.display()));
     }
     let t = Instant::now();
-    eprintln!("dynamics data: {} trajectories x {} steps ({:?} cars)", cfg.data.trajectories, cfg.data.steps, cfg.data.cars);
+    eprintln!(
+        "dynamics data: {} trajectories x {} steps ({:?} cars)",
+        cfg.data.trajectories, cfg.data.steps, cfg.data.cars
+    );
     let ds = generate(&cfg.task, &cfg.data, progress)?;
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
-    ds.save(path).with_context(|| format!("saving data set {}", path.display()))?;
-    eprintln!("dynamics data: {:.1} s -> {}", t.elapsed().as_secs_f64(), path.display());
+    ds.save(path)
+        .with_context(|| format!("saving data set {}", path.display()))?;
+    eprintln!(
+        "dynamics data: {:.1} s -> {}",
+        t.elapsed().as_secs_f64(),
+        path.display()
+    );
     Ok(ds)
 }
 
@@ -152,17 +170,30 @@ pub fn load_model(path: &Path) -> Result<ModelFile> {
 }
 
 /// Train a model on `ds` and save it to `path`.
-pub fn train_model(cfg: &RunConfig, ds: &DynamicsDataset, path: &Path) -> Result<(ModelFile, TrainReport)> {
+pub fn train_model(
+    cfg: &RunConfig,
+    ds: &DynamicsDataset,
+    path: &Path,
+) -> Result<(ModelFile, TrainReport)> {
     if cfg.features != "pixels" {
-        bail!("features {:?}: only \"pixels\" can be computed in Rust", cfg.features);
+        bail!(
+            "features {:?}: only \"pixels\" can be computed in Rust",
+            cfg.features
+        );
     }
-    eprintln!("dynamics model: training {} ({} iterations)", cfg.dynamics.as_str(), cfg.train.iterations);
+    eprintln!(
+        "dynamics model: training {} ({} iterations)",
+        cfg.dynamics.as_str(),
+        cfg.train.iterations
+    );
     let (model, report) = train_from_dataset(ds, &cfg.train, cfg.dynamics, cfg.n_f)?;
     print_train_report(&report);
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
-    model.save(path).with_context(|| format!("saving model {}", path.display()))?;
+    model
+        .save(path)
+        .with_context(|| format!("saving model {}", path.display()))?;
     Ok((model, report))
 }
 
@@ -214,7 +245,12 @@ fn test_episodes(cfg: &RunConfig, set: &str) -> Vec<Episode> {
 }
 
 /// Run one method: learn theta if it learns, then evaluate on both car sets.
-fn run_method(method: Method, cfg: &RunConfig, src: &mut SimSource, progress: Progress) -> Result<MethodResult> {
+fn run_method(
+    method: Method,
+    cfg: &RunConfig,
+    src: &mut SimSource,
+    progress: Progress,
+) -> Result<MethodResult> {
     let t = Instant::now();
     let n_cl = src.n_cl();
     let mode = cfg.fqi.mode;
@@ -222,7 +258,15 @@ fn run_method(method: Method, cfg: &RunConfig, src: &mut SimSource, progress: Pr
         Method::Zero => (PolicySpec::Zero, None, 0, Vec::new()),
         Method::Unweighted => {
             let th = Theta::ones(n_cl);
-            (PolicySpec::Servo { theta: th.clone(), mode }, Some(th), 0, Vec::new())
+            (
+                PolicySpec::Servo {
+                    theta: th.clone(),
+                    mode,
+                },
+                Some(th),
+                0,
+                Vec::new(),
+            )
         }
         Method::Fqi => {
             let r = Fqi::run_protocol(src, &cfg.fqi, &Theta::ones(n_cl), progress)?;
@@ -230,23 +274,51 @@ fn run_method(method: Method, cfg: &RunConfig, src: &mut SimSource, progress: Pr
             let curve = r
                 .history
                 .iter()
-                .map(|h| CurvePoint { trajectories: h.sampling_iter * per, mean: h.validation.mean, stderr: h.validation.stderr })
+                .map(|h| CurvePoint {
+                    trajectories: h.sampling_iter * per,
+                    mean: h.validation.mean,
+                    stderr: h.validation.stderr,
+                })
                 .collect();
             let th = r.best_theta.clone();
-            (PolicySpec::Servo { theta: th.clone(), mode }, Some(th), cfg.fqi.sampling_iters * per, curve)
+            (
+                PolicySpec::Servo {
+                    theta: th.clone(),
+                    mode,
+                },
+                Some(th),
+                cfg.fqi.sampling_iters * per,
+                curve,
+            )
         }
         Method::Cem | Method::CemUnweighted => {
             let mut p = cfg.cem.clone();
-            p.space = if method == Method::Cem { CemSpace::Full } else { CemSpace::Unweighted };
+            p.space = if method == Method::Cem {
+                CemSpace::Full
+            } else {
+                CemSpace::Unweighted
+            };
             let r = Cem::run_protocol(src, &p, &Theta::ones(n_cl), progress)?;
             let per_iter = p.population(n_cl) * p.rollouts_per_candidate;
             let curve = r
                 .history
                 .iter()
-                .map(|h| CurvePoint { trajectories: h.iteration * per_iter, mean: h.validation.mean, stderr: h.validation.stderr })
+                .map(|h| CurvePoint {
+                    trajectories: h.iteration * per_iter,
+                    mean: h.validation.mean,
+                    stderr: h.validation.stderr,
+                })
                 .collect();
             let th = r.best_theta.clone();
-            (PolicySpec::Servo { theta: th.clone(), mode }, Some(th), r.scoring_rollouts, curve)
+            (
+                PolicySpec::Servo {
+                    theta: th.clone(),
+                    mode,
+                },
+                Some(th),
+                r.scoring_rollouts,
+                curve,
+            )
         }
     };
     let train_cars = evaluate(src, &policy, &test_episodes(cfg, TRAIN_CARS))?;
@@ -260,7 +332,15 @@ fn run_method(method: Method, cfg: &RunConfig, src: &mut SimSource, progress: Pr
         novel_cars.stderr,
         t.elapsed().as_secs_f64()
     );
-    Ok(MethodResult { method, theta, training_trajectories: trajectories, train_cars, novel_cars, curve, seconds: t.elapsed().as_secs_f64() })
+    Ok(MethodResult {
+        method,
+        theta,
+        training_trajectories: trajectories,
+        train_cars,
+        novel_cars,
+        curve,
+        seconds: t.elapsed().as_secs_f64(),
+    })
 }
 
 fn write(path: &Path, text: &str) -> Result<()> {
@@ -273,8 +353,12 @@ pub fn run(cfg: &RunConfig, out: &Path, cache: &Path, progress: Progress) -> Res
     if cfg.methods.is_empty() {
         bail!("no methods to run");
     }
-    std::fs::create_dir_all(out).with_context(|| format!("creating run directory {}", out.display()))?;
-    write(&out.join("config.toml"), &toml::to_string_pretty(cfg).context("serializing the config")?)?;
+    std::fs::create_dir_all(out)
+        .with_context(|| format!("creating run directory {}", out.display()))?;
+    write(
+        &out.join("config.toml"),
+        &toml::to_string_pretty(cfg).context("serializing the config")?,
+    )?;
     let (data_path, model_path) = cache_paths(cfg, cache)?;
     let (model, train_report) = if model_path.exists() {
         (load_model(&model_path)?, None)
@@ -290,7 +374,11 @@ pub fn run(cfg: &RunConfig, out: &Path, cache: &Path, progress: Progress) -> Res
         results.push(run_method(m, cfg, &mut src, progress)?);
     }
     // Tables in the paper's shape.
-    let feat = format!("{}, {}", cfg.features, cfg.dynamics.as_str().replace('_', " "));
+    let feat = format!(
+        "{}, {}",
+        cfg.features,
+        cfg.dynamics.as_str().replace('_', " ")
+    );
     let rows: Vec<ResultRow> = results
         .iter()
         .map(|r| ResultRow {
@@ -305,13 +393,19 @@ pub fn run(cfg: &RunConfig, out: &Path, cache: &Path, progress: Progress) -> Res
     // Learned parameters, one file per learning method.
     for r in &results {
         if let Some(th) = &r.theta {
-            let name = format!("theta-{}.json", serde_json::to_value(r.method)?.as_str().unwrap_or("method"));
+            let name = format!(
+                "theta-{}.json",
+                serde_json::to_value(r.method)?.as_str().unwrap_or("method")
+            );
             write(&out.join(name), &serde_json::to_string_pretty(th)?)?;
         }
     }
     // Learning curves.
-    let curves: Vec<(String, Vec<CurvePoint>)> =
-        results.iter().filter(|r| !r.curve.is_empty()).map(|r| (r.method.label().to_string(), r.curve.clone())).collect();
+    let curves: Vec<(String, Vec<CurvePoint>)> = results
+        .iter()
+        .filter(|r| !r.curve.is_empty())
+        .map(|r| (r.method.label().to_string(), r.curve.clone()))
+        .collect();
     if !curves.is_empty() {
         plot_learning_curves(&curves, &out.join("learning_curve.png"))?;
     }
@@ -322,23 +416,46 @@ pub fn run(cfg: &RunConfig, out: &Path, cache: &Path, progress: Progress) -> Res
         let size = cfg.task.intrinsics.width;
         for r in &results {
             let policy = match &r.theta {
-                Some(th) => PolicySpec::Servo { theta: th.clone(), mode: cfg.fqi.mode },
+                Some(th) => PolicySpec::Servo {
+                    theta: th.clone(),
+                    mode: cfg.fqi.mode,
+                },
                 None => PolicySpec::Zero,
             };
-            let key = serde_json::to_value(r.method)?.as_str().unwrap_or("method").to_string();
+            let key = serde_json::to_value(r.method)?
+                .as_str()
+                .unwrap_or("method")
+                .to_string();
             for set in [TRAIN_CARS, NOVEL_CARS] {
-                let eps: Vec<Episode> = test_episodes(cfg, set).into_iter().take(cfg.strips).collect();
-                for (k, (roll, frames)) in src.rollouts_with_frames(&policy, &eps)?.into_iter().enumerate() {
+                let eps: Vec<Episode> = test_episodes(cfg, set)
+                    .into_iter()
+                    .take(cfg.strips)
+                    .collect();
+                for (k, (roll, frames)) in src
+                    .rollouts_with_frames(&policy, &eps)?
+                    .into_iter()
+                    .enumerate()
+                {
                     let idx = strip_indices(frames.len());
                     let pick: Vec<&[u8]> = idx.iter().map(|&i| frames[i].as_slice()).collect();
                     let img = image_strip(&pick, size)?;
                     let p = dir.join(format!("{key}-{set}-{k}-cost{:.2}.png", roll.total_cost));
-                    img.save(&p).with_context(|| format!("writing {}", p.display()))?;
+                    img.save(&p)
+                        .with_context(|| format!("writing {}", p.display()))?;
                 }
             }
         }
     }
-    let res = RunResults { config: cfg.clone(), train_report, renderer, results, seconds: t0.elapsed().as_secs_f64() };
-    write(&out.join("results.json"), &serde_json::to_string_pretty(&res)?)?;
+    let res = RunResults {
+        config: cfg.clone(),
+        train_report,
+        renderer,
+        results,
+        seconds: t0.elapsed().as_secs_f64(),
+    };
+    write(
+        &out.join("results.json"),
+        &serde_json::to_string_pretty(&res)?,
+    )?;
     Ok(res)
 }

@@ -188,7 +188,10 @@ mod tests {
         let a = Seeds::test(TRAIN_CARS);
         let b = Seeds::test(NOVEL_CARS);
         assert_eq!(a.len(), 100);
-        assert!(a.iter().zip(&b).all(|(x, y)| x.seed == y.seed && x.car_set != y.car_set));
+        assert!(a
+            .iter()
+            .zip(&b)
+            .all(|(x, y)| x.seed == y.seed && x.car_set != y.car_set));
     }
 
     #[test]
@@ -243,8 +246,12 @@ mod tests {
             .iter()
             .map(|e| Episode::new(NOVEL_CARS, e.seed))
             .collect();
-        let zt = src.rollouts(&PolicySpec::Zero, 0.0, 0, &eps, false).unwrap();
-        let zn = src.rollouts(&PolicySpec::Zero, 0.0, 0, &novel, false).unwrap();
+        let zt = src
+            .rollouts(&PolicySpec::Zero, 0.0, 0, &eps, false)
+            .unwrap();
+        let zn = src
+            .rollouts(&PolicySpec::Zero, 0.0, 0, &novel, false)
+            .unwrap();
         assert_eq!(zt, zn);
         assert!(evaluate(&mut src, &ones, &[]).is_err());
     }

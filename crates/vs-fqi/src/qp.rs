@@ -12,8 +12,7 @@
 
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{
-    DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus,
-    SupportedConeT,
+    DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT,
 };
 use serde::{Deserialize, Serialize};
 
@@ -241,7 +240,7 @@ pub struct QpReport {
     pub status: QpStatus,
     /// Interior-point iterations.
     pub iterations: u32,
-    /// Clarabel's solve time, seconds (setup excluded; see [`ThetaQp::setup_time`]).
+    /// Wall-clock seconds of the clarabel solve (setup excluded; see [`ThetaQp::setup_time`]).
     pub solve_time: f64,
     /// 1/N |Phi theta + beta b - q|^2 + nu |theta|^2 at the returned (theta, b), original units.
     pub objective: f64,
@@ -290,7 +289,7 @@ impl ThetaQp {
         if phi.is_empty() {
             return Err(FqiError::Empty("theta/b QP: no samples"));
         }
-        if phi.len() % n_params != 0 {
+        if !phi.len().is_multiple_of(n_params) {
             return Err(FqiError::Shape {
                 what: "theta/b QP: phi length (multiple of n_params)",
                 expected: (phi.len() / n_params + 1) * n_params,
@@ -325,7 +324,9 @@ impl ThetaQp {
                 if !settings.scale_columns {
                     return 1.0;
                 }
-                let ms = (0..n_samples).map(|i| phi[i * n_params + j].powi(2)).sum::<f64>()
+                let ms = (0..n_samples)
+                    .map(|i| phi[i * n_params + j].powi(2))
+                    .sum::<f64>()
                     / n_samples as f64;
                 if ms > 1e-300 {
                     1.0 / ms.sqrt()
@@ -375,7 +376,10 @@ impl ThetaQp {
                 let a = CscMatrix::new(m + n, nx, colptr, rowval, nzval);
                 zeros_q = vec![0.0; nx];
                 let rhs = vec![0.0; m + n];
-                let cones = [SupportedConeT::ZeroConeT(m), SupportedConeT::NonnegativeConeT(n)];
+                let cones = [
+                    SupportedConeT::ZeroConeT(m),
+                    SupportedConeT::NonnegativeConeT(n),
+                ];
                 DefaultSolver::new(&p, &zeros_q, &a, &rhs, &cones, clarabel_settings)
             }
             QpFormulation::Dense => {
@@ -494,8 +498,8 @@ impl ThetaQp {
         let shift = dot(&self.beta, q) / dot(&self.beta, &self.beta);
         let update = match self.formulation {
             QpFormulation::Residual => {
-                for i in 0..m {
-                    self.rhs[i] = q[i] - shift * self.beta[i];
+                for ((r, &qi), &bi) in self.rhs[..m].iter_mut().zip(q).zip(&self.beta) {
+                    *r = qi - shift * bi;
                 }
                 self.rhs[m..].fill(0.0);
                 self.solver.update_b(&self.rhs)
@@ -506,8 +510,8 @@ impl ThetaQp {
                 for (i, &qi) in q.iter().enumerate() {
                     let qc = qi - shift * self.beta[i];
                     let row = &self.phi[i * n..(i + 1) * n];
-                    for j in 0..n {
-                        self.rhs[j] -= row[j] * self.col_scale[j] * qc;
+                    for ((r, &x), &sc) in self.rhs[..n].iter_mut().zip(row).zip(&self.col_scale) {
+                        *r -= x * sc * qc;
                     }
                     self.rhs[n] -= self.beta[i] * qc;
                 }
@@ -518,7 +522,9 @@ impl ThetaQp {
             context: "theta/b QP: updating targets",
             message: e.to_string(),
         })?;
+        let started = std::time::Instant::now();
         self.solver.solve();
+        let solve_time = started.elapsed().as_secs_f64();
         let sol = &self.solver.solution;
         let status = QpStatus::from(sol.status);
         if !status.is_solved() {
@@ -534,7 +540,7 @@ impl ThetaQp {
         let b = sol.x[n] + shift;
         check_finite("theta/b QP: solution theta", &theta)?;
         check_finite("theta/b QP: solution b", &[b])?;
-        let (iterations, solve_time) = (sol.iterations, sol.solve_time);
+        let iterations = sol.iterations;
         let objective = self.objective(&theta, b, q);
         Ok(ThetaStep {
             theta,
@@ -611,7 +617,15 @@ mod tests {
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
-    fn alpha_objective(p: &[f64], v: &[f64], c: &[f64], g: &[f64], reg: f64, a: f64, b: f64) -> f64 {
+    fn alpha_objective(
+        p: &[f64],
+        v: &[f64],
+        c: &[f64],
+        g: &[f64],
+        reg: f64,
+        a: f64,
+        b: f64,
+    ) -> f64 {
         let n = p.len() as f64;
         let s: f64 = (0..p.len())
             .map(|i| (a * (p[i] - g[i] * v[i]) + (1.0 - g[i]) * b - c[i]).powi(2))
@@ -644,7 +658,9 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let p: Vec<f64> = (0..n).map(|_| rng.random_range(0.0..3.0)).collect();
         let v: Vec<f64> = (0..n).map(|_| rng.random_range(0.0..2.0)).collect();
-        let c: Vec<f64> = (0..n).map(|i| 0.5 * p[i] + rng.random_range(0.0..0.3)).collect();
+        let c: Vec<f64> = (0..n)
+            .map(|i| 0.5 * p[i] + rng.random_range(0.0..0.3))
+            .collect();
         (p, v, c)
     }
 
@@ -662,7 +678,10 @@ mod tests {
             let (ba, bb, bf) = alpha_brute(&p, &v, &c, &g, reg);
             let f = alpha_objective(&p, &v, &c, &g, reg, fit.alpha, fit.b);
             assert!(!fit.alpha_clamped);
-            assert!(f <= bf + 1e-10, "closed form {f} worse than brute force {bf}");
+            assert!(
+                f <= bf + 1e-10,
+                "closed form {f} worse than brute force {bf}"
+            );
             assert!((fit.alpha - ba).abs() < 1e-4 && (fit.b - bb).abs() < 1e-4);
             let rmse = (f - reg * fit.alpha * fit.alpha).sqrt();
             assert!((fit.bellman_rmse - rmse).abs() < 1e-9);
@@ -699,19 +718,33 @@ mod tests {
     /// Exact solution by enumerating the support of theta (2^n subsets): for nu > 0 the
     /// optimum is the unconstrained minimiser on its own support, and it is feasible, so the
     /// best feasible support-restricted minimiser is the optimum.
-    fn qp_enumerate(phi: &[f64], n: usize, beta: &[f64], nu: f64, q: &[f64]) -> (Vec<f64>, f64, f64) {
+    fn qp_enumerate(
+        phi: &[f64],
+        n: usize,
+        beta: &[f64],
+        nu: f64,
+        q: &[f64],
+    ) -> (Vec<f64>, f64, f64) {
         let m = q.len();
         let mut best = (vec![0.0; n], 0.0, f64::INFINITY);
         for mask in 0u32..(1 << n) {
             let free: Vec<usize> = (0..n).filter(|j| mask & (1 << j) != 0).collect();
             let k = free.len() + 1;
-            let x = DMatrix::from_fn(m, k, |i, c| if c < free.len() { phi[i * n + free[c]] } else { beta[i] });
+            let x = DMatrix::from_fn(m, k, |i, c| {
+                if c < free.len() {
+                    phi[i * n + free[c]]
+                } else {
+                    beta[i]
+                }
+            });
             let mut h = x.transpose() * &x / m as f64;
             for c in 0..free.len() {
                 h[(c, c)] += nu;
             }
             let rhs = x.transpose() * DVector::from_column_slice(q) / m as f64;
-            let Some(sol) = h.cholesky().map(|ch| ch.solve(&rhs)) else { continue };
+            let Some(sol) = h.cholesky().map(|ch| ch.solve(&rhs)) else {
+                continue;
+            };
             if sol.iter().take(free.len()).any(|&t| t < 0.0) {
                 continue;
             }
@@ -760,7 +793,7 @@ mod tests {
             }
             for nu in [0.1, 1e-3] {
                 let (et, eb, eobj) = qp_enumerate(&phi, n, &beta, nu, &q);
-                assert!(et.iter().any(|&t| t == 0.0), "constraint should be active");
+                assert!(et.contains(&0.0), "constraint should be active");
                 for formulation in [QpFormulation::Residual, QpFormulation::Dense] {
                     for scale_columns in [true, false] {
                         let settings = QpSettings {
@@ -779,7 +812,12 @@ mod tests {
                             s.report.objective
                         );
                         for j in 0..n {
-                            assert!((s.theta[j] - et[j]).abs() < 1e-3 * (1.0 + et[j].abs()), "theta {:?} vs {:?}", s.theta, et);
+                            assert!(
+                                (s.theta[j] - et[j]).abs() < 1e-3 * (1.0 + et[j].abs()),
+                                "theta {:?} vs {:?}",
+                                s.theta,
+                                et
+                            );
                         }
                         assert!((s.b - eb).abs() < 1e-3 * (1.0 + eb.abs()));
                     }
@@ -791,13 +829,23 @@ mod tests {
     #[test]
     fn theta_qp_resolves_for_new_targets_like_a_fresh_solver() {
         let (phi, n, q) = small_problem(5);
-        let q2: Vec<f64> = q.iter().enumerate().map(|(i, x)| x * 0.5 + (i % 3) as f64).collect();
+        let q2: Vec<f64> = q
+            .iter()
+            .enumerate()
+            .map(|(i, x)| x * 0.5 + (i % 3) as f64)
+            .collect();
         for formulation in [QpFormulation::Residual, QpFormulation::Dense] {
-            let settings = QpSettings { formulation, ..QpSettings::default() };
+            let settings = QpSettings {
+                formulation,
+                ..QpSettings::default()
+            };
             let mut reused = ThetaQp::new(&phi, n, None, 0.1, &settings).unwrap();
             reused.solve(&q).unwrap();
             let a = reused.solve(&q2).unwrap();
-            let b = ThetaQp::new(&phi, n, None, 0.1, &settings).unwrap().solve(&q2).unwrap();
+            let b = ThetaQp::new(&phi, n, None, 0.1, &settings)
+                .unwrap()
+                .solve(&q2)
+                .unwrap();
             for j in 0..n {
                 assert!((a.theta[j] - b.theta[j]).abs() < 1e-9);
             }
@@ -821,11 +869,17 @@ mod tests {
         let mut qn = q.clone();
         qn[0] = f64::NAN;
         assert!(matches!(qp.solve(&qn), Err(FqiError::NonFinite { .. })));
-        let tight = QpSettings { max_iter: 1, ..QpSettings::default() };
+        let tight = QpSettings {
+            max_iter: 1,
+            ..QpSettings::default()
+        };
         let mut qp1 = ThetaQp::new(&phi, n, None, 0.1, &tight).unwrap();
         assert!(matches!(
             qp1.solve(&q),
-            Err(FqiError::QpFailed { status: QpStatus::MaxIterations, .. })
+            Err(FqiError::QpFailed {
+                status: QpStatus::MaxIterations,
+                ..
+            })
         ));
     }
 }

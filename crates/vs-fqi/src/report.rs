@@ -36,12 +36,19 @@ pub fn results_markdown(rows: &[ResultRow]) -> String {
     }
     let mut out = String::new();
     for (title, pick) in [
-        ("Average cost on the cars seen during learning (train cars)", 0),
+        (
+            "Average cost on the cars seen during learning (train cars)",
+            0,
+        ),
         ("Average cost on novel cars (never seen in training)", 1),
     ] {
         out.push_str(&format!("### {title}\n\n| feature dynamics |"));
         for m in &methods {
-            let n = rows.iter().find(|r| r.method == *m).map(|r| r.training_trajectories).unwrap_or(0);
+            let n = rows
+                .iter()
+                .find(|r| r.method == *m)
+                .map(|r| r.training_trajectories)
+                .unwrap_or(0);
             out.push_str(&format!(" {m} ({n}) |"));
         }
         out.push_str("\n| --- |");
@@ -52,7 +59,11 @@ pub fn results_markdown(rows: &[ResultRow]) -> String {
             for m in &methods {
                 match rows.iter().find(|r| r.features == *f && r.method == *m) {
                     Some(r) => {
-                        let s = if pick == 0 { &r.train_cars } else { &r.novel_cars };
+                        let s = if pick == 0 {
+                            &r.train_cars
+                        } else {
+                            &r.novel_cars
+                        };
                         out.push_str(&format!(" {:.2} ± {:.2} |", s.mean, s.stderr));
                     }
                     None => out.push_str(" — |"),
@@ -78,8 +89,10 @@ pub struct CurvePoint {
     pub stderr: f64,
 }
 
-const FONT_PATHS: [&str; 2] =
-    ["/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf", "/usr/share/fonts/TTF/DejaVuSans.ttf"];
+const FONT_PATHS: [&str; 2] = [
+    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/TTF/DejaVuSans.ttf",
+];
 
 fn register_font() -> bool {
     use std::sync::OnceLock;
@@ -88,7 +101,13 @@ fn register_font() -> bool {
         for p in FONT_PATHS {
             if let Ok(bytes) = std::fs::read(p) {
                 let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
-                if plotters::style::register_font("sans-serif", plotters::style::FontStyle::Normal, bytes).is_ok() {
+                if plotters::style::register_font(
+                    "sans-serif",
+                    plotters::style::FontStyle::Normal,
+                    bytes,
+                )
+                .is_ok()
+                {
                     return true;
                 }
             }
@@ -107,10 +126,20 @@ pub fn plot_learning_curves(curves: &[(String, Vec<CurvePoint>)], path: &Path) -
     let text = register_font();
     {
         let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
-        root.fill(&WHITE).map_err(|e| anyhow::anyhow!("plot: {e}"))?;
+        root.fill(&WHITE)
+            .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
         let pts = curves.iter().flat_map(|(_, c)| c.iter());
-        let xmax = pts.clone().map(|p| p.trajectories).max().unwrap_or(1).max(1) as f64;
-        let ymax = pts.map(|p| p.mean + p.stderr).filter(|v| v.is_finite()).fold(1e-3, f64::max) * 1.1;
+        let xmax = pts
+            .clone()
+            .map(|p| p.trajectories)
+            .max()
+            .unwrap_or(1)
+            .max(1) as f64;
+        let ymax = pts
+            .map(|p| p.mean + p.stderr)
+            .filter(|v| v.is_finite())
+            .fold(1e-3, f64::max)
+            * 1.1;
         let mut builder = ChartBuilder::on(&root);
         builder.margin(20);
         if text {
@@ -122,7 +151,8 @@ pub fn plot_learning_curves(curves: &[(String, Vec<CurvePoint>)], path: &Path) -
             .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
         let mut mesh = chart.configure_mesh();
         if text {
-            mesh.x_desc("training trajectories").y_desc("average validation cost");
+            mesh.x_desc("training trajectories")
+                .y_desc("average validation cost");
         } else {
             mesh.disable_x_axis().disable_y_axis();
         }
@@ -130,24 +160,33 @@ pub fn plot_learning_curves(curves: &[(String, Vec<CurvePoint>)], path: &Path) -
         let palette = [BLUE, RED, GREEN, MAGENTA, CYAN, BLACK];
         for (i, (name, c)) in curves.iter().enumerate() {
             let color = palette[i % palette.len()];
-            let series: Vec<(f64, f64)> = c.iter().map(|p| (p.trajectories as f64, p.mean)).collect();
+            let series: Vec<(f64, f64)> =
+                c.iter().map(|p| (p.trajectories as f64, p.mean)).collect();
             let s = chart
                 .draw_series(LineSeries::new(series.clone(), color.stroke_width(2)))
                 .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
             if text {
-                s.label(name.as_str())
-                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+                s.label(name.as_str()).legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+                });
             }
             chart
                 .draw_series(c.iter().map(|p| {
                     PathElement::new(
-                        vec![(p.trajectories as f64, p.mean - p.stderr), (p.trajectories as f64, p.mean + p.stderr)],
+                        vec![
+                            (p.trajectories as f64, p.mean - p.stderr),
+                            (p.trajectories as f64, p.mean + p.stderr),
+                        ],
                         color,
                     )
                 }))
                 .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
             chart
-                .draw_series(series.iter().map(|&(x, y)| Circle::new((x, y), 4, color.filled())))
+                .draw_series(
+                    series
+                        .iter()
+                        .map(|&(x, y)| Circle::new((x, y), 4, color.filled())),
+                )
                 .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
         }
         if text {
@@ -161,7 +200,8 @@ pub fn plot_learning_curves(curves: &[(String, Vec<CurvePoint>)], path: &Path) -
         root.present().map_err(|e| anyhow::anyhow!("plot: {e}"))?;
     }
     let img = image::RgbImage::from_raw(w, h, buf).context("plot buffer size")?;
-    img.save(path).with_context(|| format!("writing {}", path.display()))?;
+    img.save(path)
+        .with_context(|| format!("writing {}", path.display()))?;
     Ok(())
 }
 
@@ -171,9 +211,15 @@ pub fn image_strip(frames: &[&[u8]], size: u32) -> Result<image::RgbImage> {
     anyhow::ensure!(!frames.is_empty(), "image strip needs at least one frame");
     let gap = 2u32;
     let n = frames.len() as u32;
-    let mut out = image::RgbImage::from_pixel(n * size + (n - 1) * gap, size, image::Rgb([255, 255, 255]));
+    let mut out =
+        image::RgbImage::from_pixel(n * size + (n - 1) * gap, size, image::Rgb([255, 255, 255]));
     for (i, f) in frames.iter().enumerate() {
-        anyhow::ensure!(f.len() == (3 * size * size) as usize, "frame {i} has {} bytes, expected {}", f.len(), 3 * size * size);
+        anyhow::ensure!(
+            f.len() == (3 * size * size) as usize,
+            "frame {i} has {} bytes, expected {}",
+            f.len(),
+            3 * size * size
+        );
         let x0 = i as u32 * (size + gap);
         for v in 0..size {
             for u in 0..size {
@@ -201,20 +247,48 @@ mod tests {
 
     #[test]
     fn table_has_one_row_per_feature_and_one_column_per_method() {
-        let c = |m| EvalStats { mean: m, stderr: 0.5, costs: vec![m; 10] };
+        let c = |m| EvalStats {
+            mean: m,
+            stderr: 0.5,
+            costs: vec![m; 10],
+        };
         let rows = vec![
-            ResultRow { features: "pixel, LC".into(), method: "FQI".into(), training_trajectories: 20, train_cars: c(1.0), novel_cars: c(2.0) },
-            ResultRow { features: "pixel, LC".into(), method: "zero action".into(), training_trajectories: 0, train_cars: c(9.0), novel_cars: c(9.5) },
+            ResultRow {
+                features: "pixel, LC".into(),
+                method: "FQI".into(),
+                training_trajectories: 20,
+                train_cars: c(1.0),
+                novel_cars: c(2.0),
+            },
+            ResultRow {
+                features: "pixel, LC".into(),
+                method: "zero action".into(),
+                training_trajectories: 0,
+                train_cars: c(9.0),
+                novel_cars: c(9.5),
+            },
         ];
         let md = results_markdown(&rows);
-        assert!(md.contains("| feature dynamics | FQI (20) | zero action (0) |"), "{md}");
-        assert!(md.contains("| pixel, LC | 1.00 ± 0.50 | 9.00 ± 0.50 |"), "{md}");
-        assert!(md.contains("| pixel, LC | 2.00 ± 0.50 | 9.50 ± 0.50 |"), "{md}");
+        assert!(
+            md.contains("| feature dynamics | FQI (20) | zero action (0) |"),
+            "{md}"
+        );
+        assert!(
+            md.contains("| pixel, LC | 1.00 ± 0.50 | 9.00 ± 0.50 |"),
+            "{md}"
+        );
+        assert!(
+            md.contains("| pixel, LC | 2.00 ± 0.50 | 9.50 ± 0.50 |"),
+            "{md}"
+        );
     }
 
     #[test]
     fn strip_picks_every_tenth_and_last() {
-        assert_eq!(strip_indices(101), vec![0, 10, 20, 30, 40, 50, 60, 70, 80, 90, 100]);
+        assert_eq!(
+            strip_indices(101),
+            vec![0, 10, 20, 30, 40, 50, 60, 70, 80, 90, 100]
+        );
         assert_eq!(strip_indices(23), vec![0, 10, 20, 22]);
         let a = vec![10u8; 3 * 4 * 4];
         let b = vec![200u8; 3 * 4 * 4];
@@ -232,8 +306,16 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let p = dir.join("curve.png");
         let pts = vec![
-            CurvePoint { trajectories: 0, mean: 5.0, stderr: 0.4 },
-            CurvePoint { trajectories: 10, mean: 3.0, stderr: 0.3 },
+            CurvePoint {
+                trajectories: 0,
+                mean: 5.0,
+                stderr: 0.4,
+            },
+            CurvePoint {
+                trajectories: 10,
+                mean: 3.0,
+                stderr: 0.3,
+            },
         ];
         plot_learning_curves(&[("FQI".into(), pts)], &p).unwrap();
         let img = image::open(&p).unwrap().to_rgb8();

@@ -114,7 +114,12 @@ pub fn phi_into(terms: &[ChannelTerms], u: &[f64; 4], out: &mut [f64]) -> Result
 
 /// phi(s, u) . theta without building phi: `sum_k w_k e_k(u) + sum_j lambda_j u_j^2`.
 /// `w.len()` must equal `terms.len()` (checked by callers once, not per sample).
-pub(crate) fn phi_dot_theta(terms: &[ChannelTerms], w: &[f64], lambda: &[f64; 4], u: &[f64; 4]) -> f64 {
+pub(crate) fn phi_dot_theta(
+    terms: &[ChannelTerms],
+    w: &[f64],
+    lambda: &[f64; 4],
+    u: &[f64; 4],
+) -> f64 {
     let mut v: f64 = terms.iter().zip(w).map(|(t, &wk)| wk * t.error(u)).sum();
     for j in 0..ACTION_DIM {
         v += lambda[j] * u[j] * u[j];
@@ -362,8 +367,8 @@ impl SyntheticSource {
                 for i in 0..4 {
                     let ji = -g * row[i];
                     t.jz[i] += ji * z * inv;
-                    for j in i..4 {
-                        t.jj[vs_dynamics::servo::sym4_index(i, j)] += ji * (-g * row[j]) * inv;
+                    for (j, &mj) in row.iter().enumerate().skip(i) {
+                        t.jj[vs_dynamics::servo::sym4_index(i, j)] += ji * (-g * mj) * inv;
                     }
                 }
             }
@@ -494,10 +499,14 @@ mod tests {
         for tr in &r.transitions {
             assert_eq!(tr.phi.len(), src.n_cl() + 4);
             assert_eq!(tr.next.len(), src.n_cl());
-            assert!(tr.phi[src.n_cl()..].iter().all(|&u2| (0.0..=1.0).contains(&u2)));
+            assert!(tr.phi[src.n_cl()..]
+                .iter()
+                .all(|&u2| (0.0..=1.0).contains(&u2)));
         }
         assert!(r.transitions.last().unwrap().done);
-        assert!(r.transitions[..r.transitions.len() - 1].iter().all(|t| !t.done));
+        assert!(r.transitions[..r.transitions.len() - 1]
+            .iter()
+            .all(|t| !t.done));
     }
 
     #[test]
@@ -523,7 +532,13 @@ mod tests {
         })
         .unwrap();
         let r = &src
-            .rollouts(&PolicySpec::Zero, 0.0, 0, &[Episode::new("train", 9)], false)
+            .rollouts(
+                &PolicySpec::Zero,
+                0.0,
+                0,
+                &[Episode::new("train", 9)],
+                false,
+            )
             .unwrap()[0];
         let t = r.costs.len();
         assert!(t < 40, "episode should end early, ran {t} steps");
@@ -587,7 +602,9 @@ mod tests {
             src.rollouts(&bad, 0.0, 0, &eps, false),
             Err(FqiError::Theta(_))
         ));
-        assert!(src.rollouts(&PolicySpec::Zero, -1.0, 0, &eps, false).is_err());
+        assert!(src
+            .rollouts(&PolicySpec::Zero, -1.0, 0, &eps, false)
+            .is_err());
         assert!(matches!(
             src.rollouts(&PolicySpec::Zero, 0.0, 0, &[Episode::new("moon", 0)], false),
             Err(FqiError::UnknownCarSet(_))

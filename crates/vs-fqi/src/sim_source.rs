@@ -17,8 +17,8 @@ use vs_sim::task::{build_world, TaskParams, TaskState};
 use vs_sim::vec_env::VecCarFollowing;
 
 use crate::rollout::{
-    episode_noise_rng, perturb_action, phi_into, policy_action, validate_noise, validate_policy, Episode, PolicySpec,
-    Rollout, RolloutSource, Transition,
+    episode_noise_rng, perturb_action, phi_into, policy_action, validate_noise, validate_policy,
+    Episode, PolicySpec, Rollout, RolloutSource, Transition,
 };
 use crate::FqiError;
 
@@ -34,6 +34,9 @@ pub fn car_set(tag: &str) -> Result<CarSet, FqiError> {
 fn source_err(e: impl std::fmt::Display) -> FqiError {
     FqiError::Source(e.to_string())
 }
+
+/// The RGB observations of one episode, in order (the first is the goal image).
+pub type Frames = Vec<Vec<u8>>;
 
 /// Per-task scratch: features of the goal and of the current observation, and their terms.
 struct Slot {
@@ -52,7 +55,7 @@ pub struct SimSource {
     slots: Vec<Slot>,
     /// When set, the RGB observations of every step are kept (for image strips).
     capture: bool,
-    captured: Vec<Vec<Vec<u8>>>,
+    captured: Vec<Frames>,
     renderer_info: String,
 }
 
@@ -72,13 +75,20 @@ impl SimSource {
             .ok_or_else(|| FqiError::Source("pixel model has no standardizer".into()))?;
         let dynamics = Arc::new(model.dynamics.clone());
         let (city, renderer) = build_world(&params).map_err(source_err)?;
-        let renderer_info = renderer.lock().map(|r| r.adapter_info()).unwrap_or_default();
-        let env = VecCarFollowing::with_renderer(params, n_envs, city, renderer).map_err(source_err)?;
+        let renderer_info = renderer
+            .lock()
+            .map(|r| r.adapter_info())
+            .unwrap_or_default();
+        let env =
+            VecCarFollowing::with_renderer(params, n_envs, city, renderer).map_err(source_err)?;
         let k = env.observation(0);
         let (w, h) = (k.width as usize, k.height as usize);
         let raw0 = FeatureMaps::zeros(3, h / 4, w / 4);
-        let pyr0 = FeaturePyramid::build(&raw0, &standardizer, dynamics.n_levels()).map_err(source_err)?;
-        if pyr0.level_sizes() != dynamics.level_sizes() || pyr0.channels() * pyr0.n_levels() != dynamics.n_cl() {
+        let pyr0 =
+            FeaturePyramid::build(&raw0, &standardizer, dynamics.n_levels()).map_err(source_err)?;
+        if pyr0.level_sizes() != dynamics.level_sizes()
+            || pyr0.channels() * pyr0.n_levels() != dynamics.n_cl()
+        {
             return Err(FqiError::Source(format!(
                 "model levels {:?} do not match {}x{} images (pixel pyramid {:?})",
                 dynamics.level_sizes(),
@@ -89,9 +99,23 @@ impl SimSource {
         }
         let n_cl = dynamics.n_cl();
         let slots = (0..env.len())
-            .map(|_| Slot { raw: raw0.clone(), goal: pyr0.clone(), y: pyr0.clone(), terms: vec![ChannelTerms::default(); n_cl] })
+            .map(|_| Slot {
+                raw: raw0.clone(),
+                goal: pyr0.clone(),
+                y: pyr0.clone(),
+                terms: vec![ChannelTerms::default(); n_cl],
+            })
             .collect();
-        Ok(Self { env, dynamics, standardizer, n_cl, slots, capture: false, captured: Vec::new(), renderer_info })
+        Ok(Self {
+            env,
+            dynamics,
+            standardizer,
+            n_cl,
+            slots,
+            capture: false,
+            captured: Vec::new(),
+            renderer_info,
+        })
     }
 
     /// The vectorised environment (for its city and parameters).
@@ -110,7 +134,7 @@ impl SimSource {
         &mut self,
         policy: &PolicySpec,
         episodes: &[Episode],
-    ) -> Result<Vec<(Rollout, Vec<Vec<u8>>)>, FqiError> {
+    ) -> Result<Vec<(Rollout, Frames)>, FqiError> {
         self.capture = true;
         let out = self.rollouts(policy, 0.0, 0, episodes, false);
         self.capture = false;
@@ -123,17 +147,29 @@ impl SimSource {
         let env = &self.env;
         let std = &self.standardizer;
         let dyn_ = &*self.dynamics;
-        let mut picked: Vec<(usize, &mut Slot)> = self.slots.iter_mut().enumerate().filter(|(i, _)| live.contains(i)).collect();
-        picked.par_iter_mut().try_for_each(|(i, s)| -> Result<(), FqiError> {
-            let (w, h) = (env.observation(*i).width as usize, env.observation(*i).height as usize);
-            if goal {
-                pixel_features_into(&env.goal(*i).rgb, w, h, &mut s.raw).map_err(source_err)?;
-                s.goal.rebuild(&s.raw, std).map_err(source_err)?;
-            }
-            pixel_features_into(&env.observation(*i).rgb, w, h, &mut s.raw).map_err(source_err)?;
-            s.y.rebuild(&s.raw, std).map_err(source_err)?;
-            dyn_.servo_terms(&s.y, &s.goal, &mut s.terms).map_err(source_err)
-        })
+        let mut picked: Vec<(usize, &mut Slot)> = self
+            .slots
+            .iter_mut()
+            .enumerate()
+            .filter(|(i, _)| live.contains(i))
+            .collect();
+        picked
+            .par_iter_mut()
+            .try_for_each(|(i, s)| -> Result<(), FqiError> {
+                let (w, h) = (
+                    env.observation(*i).width as usize,
+                    env.observation(*i).height as usize,
+                );
+                if goal {
+                    pixel_features_into(&env.goal(*i).rgb, w, h, &mut s.raw).map_err(source_err)?;
+                    s.goal.rebuild(&s.raw, std).map_err(source_err)?;
+                }
+                pixel_features_into(&env.observation(*i).rgb, w, h, &mut s.raw)
+                    .map_err(source_err)?;
+                s.y.rebuild(&s.raw, std).map_err(source_err)?;
+                dyn_.servo_terms(&s.y, &s.goal, &mut s.terms)
+                    .map_err(source_err)
+            })
     }
 
     fn run_chunk(
@@ -148,14 +184,22 @@ impl SimSource {
         let n = episodes.len();
         let mut states: Vec<(usize, TaskState)> = Vec::with_capacity(n);
         for (i, ep) in episodes.iter().enumerate() {
-            states.push((i, self.env.initial_state(car_set(&ep.car_set)?, ep.seed).map_err(source_err)?));
+            states.push((
+                i,
+                self.env
+                    .initial_state(car_set(&ep.car_set)?, ep.seed)
+                    .map_err(source_err)?,
+            ));
         }
         self.env.reset_at(states).map_err(source_err)?;
         let live: Vec<usize> = (0..n).collect();
         self.refresh(&live, true)?;
-        let mut rngs: Vec<_> = episodes.iter().map(|ep| episode_noise_rng(noise_seed, ep)).collect();
+        let mut rngs: Vec<_> = episodes
+            .iter()
+            .map(|ep| episode_noise_rng(noise_seed, ep))
+            .collect();
         let mut rollouts = vec![Rollout::default(); n];
-        let mut frames: Vec<Vec<Vec<u8>>> = vec![Vec::new(); n];
+        let mut frames: Vec<Frames> = vec![Vec::new(); n];
         if self.capture {
             for (i, f) in frames.iter_mut().enumerate() {
                 f.push(self.env.observation(i).rgb.clone());
@@ -164,7 +208,11 @@ impl SimSource {
         let mut done = vec![false; n];
         let mut actions = vec![[0.0f32; 4]; self.env.len()];
         // phi of the step being taken, per task (only when recording).
-        let mut phis: Vec<Vec<f64>> = if record { vec![vec![0.0; self.n_cl + 4]; n] } else { Vec::new() };
+        let mut phis: Vec<Vec<f64>> = if record {
+            vec![vec![0.0; self.n_cl + 4]; n]
+        } else {
+            Vec::new()
+        };
         while done.iter().any(|d| !d) {
             for i in 0..n {
                 if done[i] {

@@ -53,6 +53,114 @@ impl Default for CityParams {
     }
 }
 
+/// An invalid [`CityParams`] knob.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("city parameter {name} = {value}: {reason}")]
+pub struct CityError {
+    pub name: &'static str,
+    pub value: String,
+    pub reason: &'static str,
+}
+
+impl CityParams {
+    /// Check every knob: finite lengths, at least a 2x2 road grid, min <= max pairs,
+    /// a fraction in [0, 1] and a positive lamp spacing.
+    pub fn validate(&self) -> Result<(), CityError> {
+        let r = &self.roads;
+        let bad = |name, value: String, reason| {
+            Err(CityError {
+                name,
+                value,
+                reason,
+            })
+        };
+        if r.nx < 2 || r.ny < 2 {
+            return bad(
+                "roads.nx/ny",
+                format!("{}x{}", r.nx, r.ny),
+                "need at least 2x2 intersections",
+            );
+        }
+        if r.lanes_per_direction == 0 {
+            return bad(
+                "roads.lanes_per_direction",
+                "0".into(),
+                "need at least one lane",
+            );
+        }
+        let positive = [
+            ("roads.block_min", r.block_min),
+            ("roads.block_max", r.block_max),
+            ("roads.lane_width", r.lane_width),
+            ("lot_min", self.lot_min),
+            ("lot_max", self.lot_max),
+            ("height_min", self.height_min),
+            ("height_max", self.height_max),
+            ("lamp_spacing", self.lamp_spacing),
+        ];
+        for (name, v) in positive {
+            if !(v.is_finite() && v > 0.0) {
+                return bad(name, v.to_string(), "must be finite and positive");
+            }
+        }
+        for (name, v) in [
+            ("roads.sidewalk_width", r.sidewalk_width),
+            ("outer_margin", self.outer_margin),
+            ("setback", self.setback),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return bad(name, v.to_string(), "must be finite and non-negative");
+            }
+        }
+        for (name, lo, hi) in [
+            ("roads.block_min/max", r.block_min, r.block_max),
+            ("lot_min/max", self.lot_min, self.lot_max),
+            ("height_min/max", self.height_min, self.height_max),
+        ] {
+            if lo > hi {
+                return bad(name, format!("{lo} > {hi}"), "min must not exceed max");
+            }
+        }
+        if !(0.0..=1.0).contains(&self.park_fraction) {
+            return bad(
+                "park_fraction",
+                self.park_fraction.to_string(),
+                "must lie in [0, 1]",
+            );
+        }
+        Ok(())
+    }
+
+    /// These parameters with every knob clamped into its valid range (non-finite values
+    /// fall back to the [`Default`]).
+    pub fn sanitized(&self) -> CityParams {
+        let d = CityParams::default();
+        let pos = |v: f32, dv: f32, min: f32| if v.is_finite() { v.max(min) } else { dv };
+        let mut p = self.clone();
+        let r = &mut p.roads;
+        r.nx = r.nx.max(2);
+        r.ny = r.ny.max(2);
+        r.lanes_per_direction = r.lanes_per_direction.max(1);
+        r.lane_width = pos(r.lane_width, d.roads.lane_width, 0.5);
+        r.sidewalk_width = pos(r.sidewalk_width, d.roads.sidewalk_width, 0.0);
+        r.block_min = pos(r.block_min, d.roads.block_min, 1.0);
+        r.block_max = pos(r.block_max, d.roads.block_max, 1.0).max(r.block_min);
+        p.outer_margin = pos(p.outer_margin, d.outer_margin, 0.0);
+        p.setback = pos(p.setback, d.setback, 0.0);
+        p.lot_min = pos(p.lot_min, d.lot_min, 4.0);
+        p.lot_max = pos(p.lot_max, d.lot_max, 4.0).max(p.lot_min);
+        p.height_min = pos(p.height_min, d.height_min, 1.0);
+        p.height_max = pos(p.height_max, d.height_max, 1.0).max(p.height_min);
+        p.park_fraction = if p.park_fraction.is_finite() {
+            p.park_fraction.clamp(0.0, 1.0)
+        } else {
+            d.park_fraction
+        };
+        p.lamp_spacing = pos(p.lamp_spacing, d.lamp_spacing, 8.0);
+        p
+    }
+}
+
 /// An axis-aligned box building standing on the ground.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Building {
@@ -148,8 +256,17 @@ const PALETTES: [&[[f32; 3]]; 4] = [
 ];
 
 impl City {
-    /// Generate the city from `params` (deterministic per `params.seed`).
+    /// Generate the city, rejecting invalid parameters (see [`CityParams::validate`]).
+    pub fn try_generate(params: &CityParams) -> Result<City, CityError> {
+        params.validate()?;
+        Ok(City::generate(params))
+    }
+
+    /// Generate the city from `params` (deterministic per `params.seed`). Knobs outside
+    /// their valid range are clamped to it (see [`CityParams::sanitized`]; the stored
+    /// `params` are the clamped ones); use [`City::try_generate`] to reject them instead.
     pub fn generate(params: &CityParams) -> City {
+        let params = &params.sanitized();
         let roads = RoadNetwork::generate(&params.roads, params.seed);
         let mut rng = ChaCha8Rng::seed_from_u64(params.seed ^ 0x4349_5459_0000_0001);
         let rp = &params.roads;
@@ -303,7 +420,7 @@ impl City {
                                 heading,
                             });
                         }
-                        s += 0.5 * params.lamp_spacing.max(4.0);
+                        s += 0.5 * params.lamp_spacing;
                         k += 1;
                     }
                 }
@@ -432,6 +549,54 @@ mod tests {
         assert!(lo < 12.0 && hi > 35.0, "heights {lo}..{hi}");
         let styles: std::collections::HashSet<u32> = c.buildings.iter().map(|b| b.style).collect();
         assert_eq!(styles.len(), 4);
+    }
+
+    #[test]
+    fn bad_parameters_are_rejected_or_clamped() {
+        let ok = CityParams::default();
+        assert!(ok.validate().is_ok());
+        assert_eq!(ok.sanitized(), ok);
+        let cases = [
+            CityParams {
+                lot_min: 30.0,
+                lot_max: 10.0,
+                ..ok.clone()
+            },
+            CityParams {
+                lamp_spacing: 0.0,
+                ..ok.clone()
+            },
+            CityParams {
+                setback: f32::NAN,
+                ..ok.clone()
+            },
+            CityParams {
+                park_fraction: 2.0,
+                ..ok.clone()
+            },
+            CityParams {
+                roads: RoadParams {
+                    nx: 1,
+                    ..ok.roads.clone()
+                },
+                ..ok.clone()
+            },
+            CityParams {
+                roads: RoadParams {
+                    block_min: -5.0,
+                    ..ok.roads.clone()
+                },
+                ..ok.clone()
+            },
+        ];
+        for p in &cases {
+            let e = City::try_generate(p).unwrap_err();
+            assert!(!e.to_string().is_empty());
+            // `generate` never panics: it clamps, and the clamped knobs validate.
+            let c = City::generate(p);
+            assert!(c.params.validate().is_ok(), "{:?}", c.params);
+            assert!(c.buildings.len() + c.parks.len() > 20);
+        }
     }
 
     #[test]

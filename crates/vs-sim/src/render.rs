@@ -203,6 +203,10 @@ pub struct Renderer {
     /// Per view: (pipeline, first index, index count), in drawing order.
     draws: Vec<Vec<(Group, u32, u32)>>,
     triangles_static: usize,
+    /// Frustum culling on (off only in tests, to check that culling changes no pixel).
+    cull: bool,
+    /// The city's ground box (min x, min y, max x, max y).
+    extent: [f32; 4],
 }
 
 impl Renderer {
@@ -233,9 +237,10 @@ impl Renderer {
                 reason: format!("image larger than the adapter's {max_dim} px textures"),
             });
         }
-        let max_views = (MAX_VIEWS_PER_SUBMIT as u32)
-            .min(limits.max_texture_array_layers)
-            .max(1) as usize;
+        // Targets + staging cost 20 bytes per pixel and view; keep them near 64 MiB.
+        let per_view = 20 * intrinsics.width as u64 * intrinsics.height as u64;
+        let by_memory = ((64u64 << 20) / per_view).clamp(1, MAX_VIEWS_PER_SUBMIT as u64) as u32;
+        let max_views = by_memory.min(limits.max_texture_array_layers).max(1) as usize;
 
         // Validation errors (e.g. a format this backend cannot render) become a
         // `RenderError::Setup` instead of wgpu's default panic.
@@ -431,6 +436,8 @@ impl Renderer {
             uniform_bytes: vec![0; view_stride as usize * max_views],
             draws: vec![Vec::new(); max_views],
             triangles_static,
+            cull: true,
+            extent: city.extent(),
         })
     }
 
@@ -452,6 +459,23 @@ impl Renderer {
     /// Triangles of the static city (all chunks) — culling draws a small part of it.
     pub fn static_triangles(&self) -> usize {
         self.triangles_static
+    }
+
+    /// Triangles drawn for `view` after culling (static scene, car, sky), for profiling:
+    /// the software rasterizer's cost grows with it.
+    pub fn visible_triangles(&self, view: &View) -> usize {
+        let mut list = Vec::new();
+        draw_list(
+            &self.chunks,
+            &self.car_ranges,
+            self.sky_range,
+            self.extent,
+            view,
+            &self.intrinsics,
+            self.cull,
+            &mut list,
+        );
+        list.iter().map(|d| d.2 as usize / 3).sum()
     }
 
     /// Render `views` and return one [`Frame`] per view.
@@ -512,37 +536,17 @@ impl Renderer {
             let u = view_uniform(v, k, &proj, roads);
             self.uniform_bytes[i * stride..i * stride + std::mem::size_of::<ViewUniform>()]
                 .copy_from_slice(bytemuck::bytes_of(&u));
-            let planes = frustum_planes(v, k);
             let list = &mut self.draws[i];
-            list.clear();
-            let car = car_visible(&planes, v).then_some(self.car_ranges[v.car_model]);
-            if let Some(c) = car {
-                list.push((Group::Generic, c.body.0, c.body.1));
-            }
-            for (g, group) in [Group::Generic, Group::Facade, Group::Ground]
-                .into_iter()
-                .enumerate()
-            {
-                let start = list.len();
-                for c in &self.chunks {
-                    let (first, count) = c.ranges[g];
-                    if count == 0 || !aabb_visible(&planes, c.center, c.half) {
-                        continue;
-                    }
-                    let merged =
-                        list.len() > start && list.last().is_some_and(|l| l.1 + l.2 == first);
-                    match list.last_mut() {
-                        Some(last) if merged => last.2 += count,
-                        _ => list.push((group, first, count)),
-                    }
-                }
-            }
-            if let Some(c) = car {
-                list.push((Group::Shadow, c.shadow.0, c.shadow.1));
-            }
-            if sky_visible(v, k) {
-                list.push((Group::Sky, self.sky_range.0, self.sky_range.1));
-            }
+            draw_list(
+                &self.chunks,
+                &self.car_ranges,
+                self.sky_range,
+                self.extent,
+                v,
+                k,
+                self.cull,
+                list,
+            );
         }
         self.queue
             .write_buffer(&self.view_buf, 0, &self.uniform_bytes[..n * stride]);
@@ -1027,6 +1031,50 @@ fn view_uniform(
     }
 }
 
+/// Fill `list` with the culled draws of one view, in drawing order: car body, props and
+/// roofs, facades, ground, car shadow, sky. Visible neighbouring chunks are merged.
+#[allow(clippy::too_many_arguments)] // plain data in, one list out
+fn draw_list(
+    chunks: &[Chunk],
+    car_ranges: &[CarRanges],
+    sky_range: (u32, u32),
+    extent: [f32; 4],
+    v: &View,
+    k: &CameraIntrinsics,
+    cull: bool,
+    list: &mut Vec<(Group, u32, u32)>,
+) {
+    let planes = frustum_planes(v, k);
+    list.clear();
+    let car = (!cull || car_visible(&planes, v)).then_some(car_ranges[v.car_model]);
+    if let Some(c) = car {
+        list.push((Group::Generic, c.body.0, c.body.1));
+    }
+    for (g, group) in [Group::Generic, Group::Facade, Group::Ground]
+        .into_iter()
+        .enumerate()
+    {
+        let start = list.len();
+        for c in chunks {
+            let (first, count) = c.ranges[g];
+            if count == 0 || (cull && !aabb_visible(&planes, c.center, c.half)) {
+                continue;
+            }
+            let merged = list.len() > start && list.last().is_some_and(|l| l.1 + l.2 == first);
+            match list.last_mut() {
+                Some(last) if merged => last.2 += count,
+                _ => list.push((group, first, count)),
+            }
+        }
+    }
+    if let Some(c) = car {
+        list.push((Group::Shadow, c.shadow.0, c.shadow.1));
+    }
+    if !cull || sky_visible(v, k, extent) {
+        list.push((Group::Sky, sky_range.0, sky_range.1));
+    }
+}
+
 /// World-space frustum planes (n, d), inside where n.p + d >= 0 (4 sides, near, far).
 fn frustum_planes(v: &View, k: &CameraIntrinsics) -> [[f32; 4]; 6] {
     let (w, h) = (k.width as f32, k.height as f32);
@@ -1067,18 +1115,26 @@ fn car_visible(planes: &[[f32; 4]; 6], v: &View) -> bool {
     })
 }
 
-/// Whether any image corner ray points above the horizon (otherwise the ground, which
-/// extends far beyond the city, fills the background and the sky triangle is skipped).
-fn sky_visible(v: &View, k: &CameraIntrinsics) -> bool {
+/// Whether the sky can show: some image corner ray points above the horizon, or dips so
+/// little that it meets the ground beyond what is drawn (the far ground ends GROUND_FAR
+/// outside the city `extent`, and the far plane clips). Otherwise the ground fills the
+/// background and the sky triangle is skipped.
+fn sky_visible(v: &View, k: &CameraIntrinsics, extent: [f32; 4]) -> bool {
     let r = v.world_from_camera.rotation;
+    let t = v.world_from_camera.translation.vector;
     let (w, h) = (k.width as f32, k.height as f32);
+    // Horizontal distance from the camera to the city's ground box.
+    let ox = (extent[0] - t.x).max(t.x - extent[2]).max(0.0);
+    let oy = (extent[1] - t.y).max(t.y - extent[3]).max(0.0);
+    let reach = 0.5 * k.far.min(GROUND_FAR - (ox * ox + oy * oy).sqrt());
+    if reach <= 0.0 || t.z <= 0.0 {
+        return true;
+    }
     [(0.0, 0.0), (w, 0.0), (0.0, h), (w, h)]
         .iter()
         .any(|&(u, vv)| {
             let d = r * Vector3::new((u - k.cx) / k.fx, (vv - k.cy) / k.fy, 1.0);
-            // The far ground ends GROUND_FAR away: rays that dip less than that see the sky.
-            let height = v.world_from_camera.translation.vector.z.max(0.0);
-            d.z / (d.x * d.x + d.y * d.y).sqrt().max(1e-6) > -(height + 1.0) / GROUND_FAR
+            d.z / (d.x * d.x + d.y * d.y).sqrt().max(1e-6) > -(t.z + 1.0) / reach
         })
 }
 

@@ -14,7 +14,11 @@ use vs_fqi::Progress;
 use vs_sim::cars::CarSet;
 
 #[derive(Parser, Debug)]
-#[command(name = "fqi", version, about = "Learn a visual servo with fitted Q-iteration and evaluate it against baselines")]
+#[command(
+    name = "fqi",
+    version,
+    about = "Learn a visual servo with fitted Q-iteration and evaluate it against baselines"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Option<Command>,
@@ -124,7 +128,8 @@ fn parse_cars(s: &str) -> Result<CarSet, String> {
 fn load_config(path: &Option<PathBuf>) -> Result<RunConfig> {
     match path {
         Some(p) => {
-            let text = std::fs::read_to_string(p).with_context(|| format!("reading config {}", p.display()))?;
+            let text = std::fs::read_to_string(p)
+                .with_context(|| format!("reading config {}", p.display()))?;
             toml::from_str(&text).with_context(|| format!("parsing config {}", p.display()))
         }
         None => Ok(RunConfig::default()),
@@ -133,11 +138,17 @@ fn load_config(path: &Option<PathBuf>) -> Result<RunConfig> {
 
 fn main() -> Result<()> {
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()),
+        )
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
-    let progress = if cli.run.quiet { Progress::Hidden } else { Progress::Bar };
+    let progress = if cli.run.quiet {
+        Progress::Hidden
+    } else {
+        Progress::Bar
+    };
     let mut cfg = load_config(&cli.run.config)?;
     match cli.command {
         Some(Command::Data(a)) => {
@@ -147,7 +158,8 @@ fn main() -> Result<()> {
             cfg.data.seed = a.seed;
             let t = std::time::Instant::now();
             let ds = generate(&cfg.task, &cfg.data, progress)?;
-            ds.save(&a.out).with_context(|| format!("saving {}", a.out.display()))?;
+            ds.save(&a.out)
+                .with_context(|| format!("saving {}", a.out.display()))?;
             eprintln!(
                 "wrote {} trajectories x {} steps to {} in {:.1} s",
                 ds.n_traj,
@@ -157,13 +169,17 @@ fn main() -> Result<()> {
             );
         }
         Some(Command::Train(a)) => {
-            let ds = DynamicsDataset::load(&a.data).with_context(|| format!("loading {}", a.data.display()))?;
+            let ds = DynamicsDataset::load(&a.data)
+                .with_context(|| format!("loading {}", a.data.display()))?;
             cfg.train.iterations = a.iterations;
             cfg.train.seed = a.seed;
             cfg.train.quiet = cli.run.quiet;
-            let (model, report) = vs_dynamics::train::train_from_dataset(&ds, &cfg.train, a.dynamics, a.n_f)?;
+            let (model, report) =
+                vs_dynamics::train::train_from_dataset(&ds, &cfg.train, a.dynamics, a.n_f)?;
             print_train_report(&report);
-            model.save(&a.out).with_context(|| format!("saving {}", a.out.display()))?;
+            model
+                .save(&a.out)
+                .with_context(|| format!("saving {}", a.out.display()))?;
             eprintln!("wrote model to {}", a.out.display());
         }
         None => {
@@ -203,7 +219,9 @@ fn main() -> Result<()> {
             let out = match &r.out {
                 Some(o) => o.clone(),
                 None => {
-                    let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH)?.as_secs();
+                    let secs = std::time::SystemTime::now()
+                        .duration_since(std::time::UNIX_EPOCH)?
+                        .as_secs();
                     PathBuf::from(format!("runs/run-{secs}"))
                 }
             };

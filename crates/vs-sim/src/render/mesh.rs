@@ -64,6 +64,7 @@ pub struct Paint {
 }
 
 impl Paint {
+    /// A face paint: colour (RGB in 0..1) and material id (see [`mat`]).
     pub const fn new(color: [f32; 3], material: u32) -> Self {
         Self { color, material }
     }
@@ -146,7 +147,7 @@ impl Mesh {
         }
     }
 
-    /// Append an upward-facing (or, with `up == false`, downward-facing) horizontal quad.
+    /// Append an upward-facing horizontal quad at height `z`.
     pub fn ground_quad(&mut self, min: [f32; 2], max: [f32; 2], z: f32, paint: Paint) {
         let pts = [
             [min[0], min[1], z],

@@ -420,11 +420,11 @@ fn follow_views_show_street_furniture_and_buildings() {
     let k = *r.intrinsics();
     let (xs, ys) = (city.roads.xs.clone(), city.roads.ys.clone());
     let mut views = Vec::new();
-    for j in 1..ys.len() - 1 {
-        for i in 0..xs.len() - 1 {
+    for (j, y) in ys.iter().enumerate().take(ys.len() - 1).skip(1) {
+        for (i, w) in xs.windows(2).enumerate() {
             for t in [0.25f32, 0.5, 0.75] {
-                let x = xs[i] + t * (xs[i + 1] - xs[i]);
-                views.push(follow_view(&car_pose(x, ys[j] - 4.0, 0.0), (i + j) % 10));
+                let x = w[0] + t * (w[1] - w[0]);
+                views.push(follow_view(&car_pose(x, y - 4.0, 0.0), (i + j) % 10));
             }
         }
     }
@@ -488,4 +488,125 @@ fn backend_choice_follows_the_environment_variable() {
         msg.contains("libvulkan1 mesa-vulkan-drivers")
             && msg.contains("libegl1 libegl-mesa0 libgl1-mesa-dri")
     );
+}
+
+#[test]
+fn culling_changes_no_pixel_and_draws_a_small_part_of_the_city() {
+    let mut g = renderer();
+    let (city, r) = &mut *g;
+    let (xs, ys) = (city.roads.xs.clone(), city.roads.ys.clone());
+    let mut views: Vec<View> = (0..12)
+        .map(|k| {
+            let (i, j) = (k % (xs.len() - 1), 1 + k % (ys.len() - 2));
+            let x = xs[i] + (0.2 + 0.05 * k as f32) * (xs[i + 1] - xs[i]);
+            follow_view(&car_pose(x, ys[j] - 4.0, 0.0), k % 10)
+        })
+        .collect();
+    // Plus a high overview and a horizon view that sees the sky.
+    let mut high = follow_view(&car_pose(xs[2], ys[2], 0.6), 0);
+    high.world_from_camera.translation.vector.z += 60.0;
+    views.push(high);
+    let level = Isometry3::from_parts(
+        Translation3::new(xs[1], ys[1] - 5.0, 10.0),
+        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 0.3),
+    );
+    let up = CameraMount {
+        pitch: -0.1,
+        ..Default::default()
+    };
+    views.push(View {
+        world_from_camera: level * up.body_from_camera(),
+        car_model: 3,
+        world_from_car: car_pose(xs[1] + 20.0, ys[1] - 4.0, 0.3),
+    });
+    let culled = r.render(&views).unwrap();
+    let follow_tris = r.visible_triangles(&views[0]);
+    r.cull = false;
+    let all = r.render(&views);
+    let all_tris = r.visible_triangles(&views[0]);
+    r.cull = true;
+    let all = all.unwrap();
+    for (i, (a, b)) in culled.iter().zip(&all).enumerate() {
+        assert_eq!(
+            differing_pixels(a, b),
+            0,
+            "view {i}: culling changed pixels"
+        );
+    }
+    assert!(
+        culled[13].depth.iter().any(|d| d.is_infinite()),
+        "horizon view shows no sky"
+    );
+    assert!(
+        follow_tris * 10 < all_tris,
+        "follow view draws {follow_tris} of {all_tris} triangles"
+    );
+}
+
+#[test]
+fn png_writer_round_trips_and_reports_bad_paths() {
+    let mut f = Frame::new(4, 3);
+    for (i, c) in f.rgb.iter_mut().enumerate() {
+        *c = (i * 7 % 256) as u8;
+    }
+    let path = std::env::temp_dir().join(format!("vs_sim_png_test_{}.png", std::process::id()));
+    save_png(&f, &path).unwrap();
+    let back = image::open(&path).unwrap().to_rgb8();
+    std::fs::remove_file(&path).ok();
+    assert_eq!(back.dimensions(), (4, 3));
+    assert_eq!(back.into_raw(), f.rgb);
+    let err = save_png(&f, "/nonexistent-dir/x.png").unwrap_err();
+    assert!(matches!(err, RenderError::Image { .. }));
+    let mut short = f.clone();
+    short.rgb.pop();
+    assert!(save_png(&short, "/tmp/never-written.png").is_err());
+}
+
+#[test]
+fn other_image_sizes_keep_the_projection() {
+    // A 96x64 image with an off-centre principal point: the car's mask must still match
+    // the projection of its mesh (conventions hold for any intrinsics).
+    let city = City::generate(&CityParams::default());
+    let k = CameraIntrinsics {
+        width: 96,
+        height: 64,
+        fx: 150.0,
+        fy: 140.0,
+        cx: 40.0,
+        cy: 36.0,
+        near: 0.1,
+        far: 1000.0,
+    };
+    let mut r = Renderer::new(&city, k).unwrap();
+    let view = follow_view(&lane_pose(&city, 2), 4);
+    let f = &r.render(&[view]).unwrap()[0];
+    assert_eq!((f.width, f.height, f.rgb.len()), (96, 64, 96 * 64 * 3));
+    let bb = f.car_bbox().expect("car visible");
+    let (mut lo, mut hi) = ([f32::MAX; 2], [f32::MIN; 2]);
+    for v in car_meshes()[4]
+        .vertices
+        .iter()
+        .filter(|v| v.material & 0xff != mat::SHADOW)
+    {
+        let p = cam_point(&view, view.world_from_car * Point3::from(v.pos));
+        let [u, vv] = k.project(&p).unwrap();
+        lo = [lo[0].min(u), lo[1].min(vv)];
+        hi = [hi[0].max(u), hi[1].max(vv)];
+    }
+    let expect = [
+        (lo[0] - 0.5).ceil(),
+        (lo[1] - 0.5).ceil(),
+        (hi[0] - 0.5).floor(),
+        (hi[1] - 0.5).floor(),
+    ];
+    for i in 0..4 {
+        assert!(
+            (bb[i] as f32 - expect[i]).abs() <= 1.0,
+            "mask bbox {bb:?} vs projected mesh {expect:?}"
+        );
+    }
+    // The car origin projects to the principal point.
+    let o = cam_point(&view, Point3::from(view.world_from_car.translation.vector));
+    let [u, v] = k.project(&o).unwrap();
+    assert!((u - 40.0).abs() < 0.1 && (v - 36.0).abs() < 0.1);
 }
