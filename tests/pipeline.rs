@@ -27,10 +27,22 @@ struct Trained {
 fn trained() -> &'static Trained {
     static T: OnceLock<Trained> = OnceLock::new();
     T.get_or_init(|| {
-        let data = DataParams { trajectories: 16, steps: 40, parallel: 8, ..DataParams::default() };
-        let ds = generate(&TaskParams::default(), &data, Progress::Hidden).expect("data generation");
-        let train = TrainParams { iterations: 1500, val_fraction: 0.25, quiet: true, ..TrainParams::default() };
-        let (model, report) = train_from_dataset(&ds, &train, Variant::LocallyConnected, 5).expect("training");
+        let data = DataParams {
+            trajectories: 16,
+            steps: 40,
+            parallel: 8,
+            ..DataParams::default()
+        };
+        let ds =
+            generate(&TaskParams::default(), &data, Progress::Hidden).expect("data generation");
+        let train = TrainParams {
+            iterations: 1500,
+            val_fraction: 0.25,
+            quiet: true,
+            ..TrainParams::default()
+        };
+        let (model, report) =
+            train_from_dataset(&ds, &train, Variant::LocallyConnected, 5).expect("training");
         Trained { ds, model, report }
     })
 }
@@ -42,7 +54,11 @@ fn generated_data_has_full_trajectories_of_train_cars() {
     assert_eq!(t.ds.horizon, 40);
     assert_eq!(t.ds.images.len(), 16 * 41 * 128 * 128 * 3);
     let train = vs_sim::cars::models_in(CarSet::Train);
-    assert!(t.ds.car_models.iter().all(|m| train.contains(&(*m as usize))));
+    assert!(t
+        .ds
+        .car_models
+        .iter()
+        .all(|m| train.contains(&(*m as usize))));
     // The data policy moves the camera: consecutive images differ, actions are not all zero.
     assert!(t.ds.actions.iter().any(|a| a.abs() > 0.1));
     assert_ne!(t.ds.image(0, 0), t.ds.image(0, 40));
@@ -52,7 +68,10 @@ fn generated_data_has_full_trajectories_of_train_cars() {
 fn pixel_dynamics_beat_the_no_change_baseline_on_simulated_data() {
     let r = &trained().report;
     let (val, base) = (r.val_loss.unwrap(), r.val_baseline_loss.unwrap());
-    assert!(val < 0.9 * base, "validation loss {val} is not clearly below the no-change baseline {base}");
+    assert!(
+        val < 0.9 * base,
+        "validation loss {val} is not clearly below the no-change baseline {base}"
+    );
 }
 
 #[test]
@@ -70,7 +89,10 @@ fn model_file_round_trips_through_disk() {
 fn evaluation_is_deterministic_and_shares_initial_states_across_car_sets() {
     let t = trained();
     let mut src = SimSource::new(TaskParams::default(), 4, &t.model).unwrap();
-    let servo = PolicySpec::Servo { theta: Theta::ones(src.n_cl()), mode: BoxMode::Clip };
+    let servo = PolicySpec::Servo {
+        theta: Theta::ones(src.n_cl()),
+        mode: BoxMode::Clip,
+    };
     let eps: Vec<Episode> = Seeds::test("train").into_iter().take(5).collect();
     let a = evaluate(&mut src, &servo, &eps).unwrap();
     let b = evaluate(&mut src, &servo, &eps).unwrap();
@@ -93,12 +115,21 @@ fn evaluation_is_deterministic_and_shares_initial_states_across_car_sets() {
 fn fqi_runs_on_simulator_rollouts_and_keeps_theta_nonnegative() {
     let t = trained();
     let mut src = SimSource::new(TaskParams::default(), 4, &t.model).unwrap();
-    let params = FqiParams { sampling_iters: 1, rollouts_per_iter: 3, fqi_iters: 2, ..FqiParams::default() };
+    let params = FqiParams {
+        sampling_iters: 1,
+        rollouts_per_iter: 3,
+        fqi_iters: 2,
+        ..FqiParams::default()
+    };
     let train = Seeds::training_schedule(1, 3).unwrap();
     let val: Vec<Episode> = Seeds::validation().into_iter().take(3).collect();
     let theta0 = Theta::ones(src.n_cl());
     let r = Fqi::run(&mut src, &params, &theta0, &train, &val, Progress::Hidden).unwrap();
-    assert_eq!(r.history.len(), 2, "one validation before the sampling iteration and one after");
+    assert_eq!(
+        r.history.len(),
+        2,
+        "one validation before the sampling iteration and one after"
+    );
     assert!(r.history[0].n_samples > 0);
     r.best_theta.validate(src.n_cl()).unwrap();
     assert!(r.best_validation_cost <= r.history[0].validation.mean);

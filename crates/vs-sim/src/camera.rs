@@ -112,7 +112,10 @@ mod tests {
     fn mount_looks_forward_and_down() {
         let t = CameraMount::default().body_from_camera();
         let fwd = t.rotation * Vector3::z(); // optical axis in body frame
-        assert!(fwd.x > 0.8 && fwd.z < -0.45 && fwd.y.abs() < 1e-6, "{fwd:?}");
+        assert!(
+            fwd.x > 0.8 && fwd.z < -0.45 && fwd.y.abs() < 1e-6,
+            "{fwd:?}"
+        );
         let right = t.rotation * Vector3::x();
         assert!((right - Vector3::new(0.0, -1.0, 0.0)).norm() < 1e-6);
     }

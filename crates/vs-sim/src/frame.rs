@@ -37,7 +37,13 @@ pub struct Frame {
 impl Frame {
     pub fn new(width: u32, height: u32) -> Self {
         let n = (width * height) as usize;
-        Self { width, height, rgb: vec![0; 3 * n], instance: vec![0; n], depth: vec![f32::INFINITY; n] }
+        Self {
+            width,
+            height,
+            rgb: vec![0; 3 * n],
+            instance: vec![0; n],
+            depth: vec![f32::INFINITY; n],
+        }
     }
 
     /// Bounding box [u_min, v_min, u_max, v_max] (pixel indices, inclusive) of the car's

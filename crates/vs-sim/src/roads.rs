@@ -76,7 +76,10 @@ pub struct RoadNetwork {
 impl RoadNetwork {
     /// Generate the grid from `params` and `seed`; the same inputs give the same network.
     pub fn generate(params: &RoadParams, seed: u64) -> Self {
-        assert!(params.nx >= 2 && params.ny >= 2, "road grid needs at least 2x2 intersections");
+        assert!(
+            params.nx >= 2 && params.ny >= 2,
+            "road grid needs at least 2x2 intersections"
+        );
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x524f_4144_5300_0000);
         let line = |n: usize, rng: &mut ChaCha8Rng| {
             let mut v = Vec::with_capacity(n);
@@ -103,7 +106,12 @@ impl RoadNetwork {
             let (pa, pb) = (nodes[a], nodes[b]);
             let (dx, dy) = (pb[0] - pa[0], pb[1] - pa[1]);
             out_edges[a].push(edges.len());
-            edges.push(Edge { from: a, to: b, length: (dx * dx + dy * dy).sqrt(), heading: dy.atan2(dx) });
+            edges.push(Edge {
+                from: a,
+                to: b,
+                length: (dx * dx + dy * dy).sqrt(),
+                heading: dy.atan2(dx),
+            });
         };
         for j in 0..params.ny {
             for i in 0..params.nx {
@@ -118,13 +126,23 @@ impl RoadNetwork {
                 }
             }
         }
-        Self { params: params.clone(), xs, ys, nodes, edges, out_edges }
+        Self {
+            params: params.clone(),
+            xs,
+            ys,
+            nodes,
+            edges,
+            out_edges,
+        }
     }
 
     /// Edges a car on `edge` may continue onto at its end node: every outgoing edge but the U-turn.
     pub fn successors(&self, edge: usize) -> impl Iterator<Item = usize> + '_ {
         let e = &self.edges[edge];
-        self.out_edges[e.to].iter().copied().filter(move |&k| self.edges[k].to != e.from)
+        self.out_edges[e.to]
+            .iter()
+            .copied()
+            .filter(move |&k| self.edges[k].to != e.from)
     }
 
     /// Signed heading change from `a` to `b`, in (-pi, pi].

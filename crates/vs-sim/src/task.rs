@@ -871,7 +871,10 @@ mod tests {
             // corner distance, half the road width by default, before the intersection).
             let p = TaskParams::default();
             let end = p.reset_margin_end.max(p.city.roads.half_width());
-            assert!(along >= p.reset_margin_start && along <= len - end, "{along} of {len}");
+            assert!(
+                along >= p.reset_margin_start && along <= len - end,
+                "{along} of {len}"
+            );
             let n = core.initial_state(CarSet::Novel, seed).unwrap();
             assert!((5..10).contains(&n.car_model));
         }
