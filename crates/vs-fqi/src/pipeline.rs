@@ -87,7 +87,12 @@ impl Default for RunConfig {
             features: "pixels".into(),
             dynamics: Variant::LocallyConnected,
             n_f: 5,
-            methods: vec![Method::Zero, Method::Unweighted, Method::Fqi],
+            methods: vec![
+                Method::Zero,
+                Method::Unweighted,
+                Method::CemUnweighted,
+                Method::Fqi,
+            ],
             n_test: Seeds::N_TEST,
             parallel: 16,
             strips: 3,
@@ -275,6 +280,7 @@ fn run_method(
                 .history
                 .iter()
                 .map(|h| CurvePoint {
+                    iteration: h.sampling_iter,
                     trajectories: h.sampling_iter * per,
                     mean: h.validation.mean,
                     stderr: h.validation.stderr,
@@ -304,6 +310,7 @@ fn run_method(
                 .history
                 .iter()
                 .map(|h| CurvePoint {
+                    iteration: h.iteration,
                     trajectories: h.iteration * per_iter,
                     mean: h.validation.mean,
                     stderr: h.validation.stderr,

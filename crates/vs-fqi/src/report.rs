@@ -81,9 +81,12 @@ pub fn results_markdown(rows: &[ResultRow]) -> String {
     out
 }
 
-/// One point of a learning curve: validation cost after a number of training trajectories.
+/// One point of a learning curve: the validation cost of the theta at one iteration.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct CurvePoint {
+    /// Sampling iteration (FQI) or CEM iteration; 0 is the initial theta.
+    pub iteration: usize,
+    /// RL training trajectories used before this validation.
     pub trajectories: usize,
     pub mean: f64,
     pub stderr: f64,
@@ -116,7 +119,7 @@ fn register_font() -> bool {
     })
 }
 
-/// Plot validation cost against training trajectories, one line per method, to a PNG.
+/// Plot validation cost per (sampling) iteration, one line per method, to a PNG.
 /// Text needs the DejaVu font (Debian `fonts-dejavu-core`, installed by scripts/setup.sh);
 /// without it the curves are drawn without labels.
 pub fn plot_learning_curves(curves: &[(String, Vec<CurvePoint>)], path: &Path) -> Result<()> {
@@ -129,12 +132,7 @@ pub fn plot_learning_curves(curves: &[(String, Vec<CurvePoint>)], path: &Path) -
         root.fill(&WHITE)
             .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
         let pts = curves.iter().flat_map(|(_, c)| c.iter());
-        let xmax = pts
-            .clone()
-            .map(|p| p.trajectories)
-            .max()
-            .unwrap_or(1)
-            .max(1) as f64;
+        let xmax = pts.clone().map(|p| p.iteration).max().unwrap_or(1).max(1) as f64;
         let ymax = pts
             .map(|p| p.mean + p.stderr)
             .filter(|v| v.is_finite())
@@ -151,7 +149,7 @@ pub fn plot_learning_curves(curves: &[(String, Vec<CurvePoint>)], path: &Path) -
             .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
         let mut mesh = chart.configure_mesh();
         if text {
-            mesh.x_desc("training trajectories")
+            mesh.x_desc("sampling iteration")
                 .y_desc("average validation cost");
         } else {
             mesh.disable_x_axis().disable_y_axis();
@@ -160,8 +158,7 @@ pub fn plot_learning_curves(curves: &[(String, Vec<CurvePoint>)], path: &Path) -
         let palette = [BLUE, RED, GREEN, MAGENTA, CYAN, BLACK];
         for (i, (name, c)) in curves.iter().enumerate() {
             let color = palette[i % palette.len()];
-            let series: Vec<(f64, f64)> =
-                c.iter().map(|p| (p.trajectories as f64, p.mean)).collect();
+            let series: Vec<(f64, f64)> = c.iter().map(|p| (p.iteration as f64, p.mean)).collect();
             let s = chart
                 .draw_series(LineSeries::new(series.clone(), color.stroke_width(2)))
                 .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
@@ -174,8 +171,8 @@ pub fn plot_learning_curves(curves: &[(String, Vec<CurvePoint>)], path: &Path) -
                 .draw_series(c.iter().map(|p| {
                     PathElement::new(
                         vec![
-                            (p.trajectories as f64, p.mean - p.stderr),
-                            (p.trajectories as f64, p.mean + p.stderr),
+                            (p.iteration as f64, p.mean - p.stderr),
+                            (p.iteration as f64, p.mean + p.stderr),
                         ],
                         color,
                     )
@@ -307,11 +304,13 @@ mod tests {
         let p = dir.join("curve.png");
         let pts = vec![
             CurvePoint {
+                iteration: 0,
                 trajectories: 0,
                 mean: 5.0,
                 stderr: 0.4,
             },
             CurvePoint {
+                iteration: 1,
                 trajectories: 10,
                 mean: 3.0,
                 stderr: 0.3,
