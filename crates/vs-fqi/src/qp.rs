@@ -8,7 +8,8 @@
 //!   `min_{alpha >= 0, b} 1/N sum r_i^2 + nu alpha^2 |theta|^2` is a 2-variable least squares.
 //! * [`ThetaQp`]: `min_{theta >= 0, b} 1/N |Phi theta + beta b - q|^2 + nu |theta|^2`, a QP
 //!   solved with clarabel. Phi is the same for all K FQI iterations of a sampling iteration,
-//!   so the solver is built once and only the targets q change between solves.
+//!   so everything that depends on Phi alone (scaling, Gram matrix, or a whole solver) is
+//!   built once and only the targets q change between solves.
 
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{
@@ -126,16 +127,27 @@ pub fn fit_alpha_bias(
 /// How the theta/b QP is handed to clarabel.
 ///
 /// Measured on the FQI benchmark problem (N = 1000 samples, |theta| = 1540, 2 shared cores,
-/// see benches/fqi.rs): `Dense` about 1.1-2 s per solve, `Residual` about 14 s per solve.
+/// see benches/fqi.rs): `WorkingSet` about 0.1-0.3 s per solve, `Dense` about 1.1-2 s,
+/// `Residual` about 14 s. Only a few hundred of the 1540 theta_j are positive at the
+/// optimum, and a dense interior-point iteration costs |theta|^3, hence `WorkingSet`.
 /// The residual form has the smaller Schur complement (N x N) on paper, but in the KKT matrix
 /// every theta_j is its own elimination-tree leaf, so the sparse LDL applies it as n rank-1
 /// updates instead of one dense factorization; `Dense` hands it one dense supernode.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub enum QpFormulation {
+    /// Dense Hessian over a working set of theta's coordinates, the others fixed at 0, with b
+    /// eliminated in closed form (b = beta.(q - Phi theta) / beta.beta, so Phi's columns and q
+    /// are projected off beta). It starts from the steepest descending coordinates at
+    /// theta = 0, and after each clarabel solve adds the outside coordinates with the most
+    /// negative slopes, until those slopes certify (by nu-strong convexity) that fixing the
+    /// rest at 0 costs at most `working_set_tol` of the objective: the result is the optimum of
+    /// the full QP. Each round is a fresh (small) clarabel solve; needs nu > 0 to skip any
+    /// coordinate (with nu = 0 the first working set is all of theta).
+    #[default]
+    WorkingSet,
     /// Variables (theta, b) with the dense Hessian `Phi^T Phi / N + nu I` in P: one dense
     /// (n + 1) x (n + 1) factorization per interior-point iteration. Between FQI iterations only
     /// the linear term changes.
-    #[default]
     Dense,
     /// Variables (theta, b, r) with the residual `r = Phi theta + beta b - q` as an equality
     /// constraint: P is diagonal and Phi sits only in the constraint matrix. Between FQI
@@ -145,6 +157,7 @@ pub enum QpFormulation {
 
 /// Settings of the theta/b QP. The tolerances are clarabel's (on its scaled problem).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct QpSettings {
     /// Which problem clarabel sees.
     pub formulation: QpFormulation,
@@ -160,7 +173,10 @@ pub struct QpSettings {
     pub tol_feas: f64,
     /// Interior-point iteration limit.
     pub max_iter: u32,
-    /// Iterative refinement of each KKT solve: step limit and relative / absolute tolerance.
+    /// Iterative refinement of each KKT solve (clarabel's default; ~10-20% of the
+    /// `WorkingSet` solve time on the benchmark, kept for robustness on ill-conditioned data).
+    pub refine_enable: bool,
+    /// Iterative refinement: step limit and relative / absolute tolerance.
     /// Each step costs a multiply with the KKT matrix and a triangular solve.
     pub refine_max_iter: u32,
     pub refine_reltol: f64,
@@ -169,24 +185,35 @@ pub struct QpSettings {
     pub direct_solve_method: String,
     /// Threads for the faer KKT solver; 0 lets it choose.
     pub max_threads: u32,
+    /// Clarabel's own Ruiz equilibration. Off by default: `scale_columns` already balances
+    /// the data, and equilibrating on top took ~2.5x the interior-point iterations on the
+    /// benchmark (`WorkingSet`; 13 instead of 10 for `Dense`) for the same objective.
+    pub equilibrate: bool,
+    /// `WorkingSet` only: stop adding coordinates once the bound on the objective lost by
+    /// fixing the outside ones at 0 is below this fraction of the objective.
+    pub working_set_tol: f64,
 }
 
 impl Default for QpSettings {
-    /// Dense formulation, column scaling, faer, and tolerances of 1e-7 (clarabel's own
-    /// default is 1e-8): the fitted theta is a regression estimate from noisy samples.
+    /// Working-set formulation, column scaling, faer, and clarabel's default tolerances of
+    /// 1e-8: on the benchmark 1e-7 left the K = 10 theta 2% off a 1e-10 solve, 1e-8 0.3%, for
+    /// ~10% more time (1e-9: 0.01%, ~15% more).
     fn default() -> Self {
         Self {
-            formulation: QpFormulation::Dense,
+            formulation: QpFormulation::WorkingSet,
             scale_columns: true,
-            tol_gap_abs: 1e-7,
-            tol_gap_rel: 1e-7,
-            tol_feas: 1e-7,
+            tol_gap_abs: 1e-8,
+            tol_gap_rel: 1e-8,
+            tol_feas: 1e-8,
             max_iter: 100,
+            refine_enable: true,
             refine_max_iter: 10,
             refine_reltol: 1e-13,
             refine_abstol: 1e-12,
             direct_solve_method: "faer".to_string(),
             max_threads: 0,
+            equilibrate: false,
+            working_set_tol: 1e-9,
         }
     }
 }
@@ -238,10 +265,17 @@ impl QpStatus {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct QpReport {
     pub status: QpStatus,
-    /// Interior-point iterations.
+    /// Interior-point iterations (summed over the working-set rounds).
     pub iterations: u32,
-    /// Wall-clock seconds of the clarabel solve (setup excluded; see [`ThetaQp::setup_time`]).
+    /// Wall-clock seconds of the clarabel solve(s), including each working-set round's
+    /// solver setup (the once-per-Phi setup is [`ThetaQp::setup_time`]).
     pub solve_time: f64,
+    /// Clarabel solves behind this result (1 except for `WorkingSet`).
+    #[serde(default)]
+    pub rounds: u32,
+    /// Coordinates of theta the last clarabel solve had free (|theta| except for `WorkingSet`).
+    #[serde(default)]
+    pub working_set: usize,
     /// 1/N |Phi theta + beta b - q|^2 + nu |theta|^2 at the returned (theta, b), original units.
     pub objective: f64,
 }
@@ -265,11 +299,27 @@ pub struct ThetaQp {
     beta: Vec<f64>,
     /// theta_j = col_scale[j] * t_j, t the solver's variable.
     col_scale: Vec<f64>,
-    formulation: QpFormulation,
-    solver: DefaultSolver<f64>,
-    /// Scratch for the right-hand side / linear term handed to clarabel.
-    rhs: Vec<f64>,
+    backend: Backend,
     setup_time: f64,
+}
+
+/// What [`ThetaQp::new`] prepares from Phi alone.
+enum Backend {
+    /// One clarabel solver over all of (theta, b), re-solved with new targets.
+    Full {
+        formulation: QpFormulation,
+        solver: Box<DefaultSolver<f64>>,
+        /// Scratch for the right-hand side / linear term handed to clarabel.
+        rhs: Vec<f64>,
+    },
+    /// `QpFormulation::WorkingSet`: with M = (I - beta beta^T / beta.beta) Phi S, the solver
+    /// objective is 1/2 t^T G t - (M^T q)^T t with G = M^T M + N nu S^2.
+    WorkingSet {
+        m: faer::Mat<f64>,
+        gram: faer::Mat<f64>,
+        settings: Box<DefaultSettings<f64>>,
+        tol: f64,
+    },
 }
 
 impl ThetaQp {
@@ -340,6 +390,58 @@ impl ThetaQp {
         let nnf = m as f64 * nu;
         let zeros_q;
         let solver = match settings.formulation {
+            QpFormulation::WorkingSet => {
+                if !(settings.working_set_tol.is_finite() && settings.working_set_tol > 0.0) {
+                    return Err(FqiError::InvalidParam {
+                        name: "working_set_tol",
+                        value: settings.working_set_tol.to_string(),
+                        reason: "tolerances must be finite and > 0",
+                    });
+                }
+                let bb = dot(&beta, &beta);
+                // beta.Phi_j / beta.beta: projecting it off eliminates b (none if beta = 0)
+                let coef: Vec<f64> = (0..n)
+                    .map(|j| {
+                        let bp: f64 = (0..m).map(|i| beta[i] * phi[i * n + j]).sum();
+                        if bb > 0.0 {
+                            bp / bb
+                        } else {
+                            0.0
+                        }
+                    })
+                    .collect();
+                let mm = faer::Mat::<f64>::from_fn(m, n, |i, j| {
+                    (phi[i * n + j] - beta[i] * coef[j]) * col_scale[j]
+                });
+                let mut gram = faer::Mat::<f64>::zeros(n, n);
+                faer::linalg::matmul::matmul(
+                    &mut gram,
+                    faer::Accum::Replace,
+                    mm.transpose(),
+                    &mm,
+                    1.0,
+                    faer::Par::rayon(0),
+                );
+                for j in 0..n {
+                    gram[(j, j)] += nnf * col_scale[j] * col_scale[j];
+                }
+                let backend = Backend::WorkingSet {
+                    m: mm,
+                    gram,
+                    settings: Box::new(clarabel_settings),
+                    tol: settings.working_set_tol,
+                };
+                return Ok(Self {
+                    n_samples,
+                    n_params,
+                    nu,
+                    phi: phi.to_vec(),
+                    beta,
+                    col_scale,
+                    backend,
+                    setup_time: start.elapsed().as_secs_f64(),
+                });
+            }
             QpFormulation::Residual => {
                 // x = (t [n], b, r [m]); minimise N/2 * objective = 1/2 |r|^2 + N nu/2 |S t|^2
                 // s.t. Phi S t + beta b - r = q (zero cone), -t <= 0 (nonnegative cone).
@@ -436,7 +538,7 @@ impl ThetaQp {
         })?;
         let rhs = match settings.formulation {
             QpFormulation::Residual => vec![0.0; m + n],
-            QpFormulation::Dense => vec![0.0; n + 1],
+            _ => vec![0.0; n + 1],
         };
         Ok(Self {
             n_samples,
@@ -445,9 +547,11 @@ impl ThetaQp {
             phi: phi.to_vec(),
             beta,
             col_scale,
-            formulation: settings.formulation,
-            solver,
-            rhs,
+            backend: Backend::Full {
+                formulation: settings.formulation,
+                solver: Box::new(solver),
+                rhs,
+            },
             setup_time: start.elapsed().as_secs_f64(),
         })
     }
@@ -469,15 +573,7 @@ impl ThetaQp {
 
     /// 1/N |Phi theta + beta b - q|^2 + nu |theta|^2.
     pub fn objective(&self, theta: &[f64], b: f64, q: &[f64]) -> f64 {
-        let n = self.n_params;
-        let data: f64 = (0..self.n_samples)
-            .map(|i| {
-                let row = &self.phi[i * n..(i + 1) * n];
-                let r = dot(row, theta) + self.beta[i] * b - q[i];
-                r * r
-            })
-            .sum();
-        data / self.n_samples as f64 + self.nu * dot(theta, theta)
+        objective_at(&self.phi, &self.beta, self.nu, theta, b, q)
     }
 
     /// Solve for targets `q` (length N). Fails with the clarabel status unless it is
@@ -495,52 +591,114 @@ impl ThetaQp {
         // Solve for b - shift against q - shift beta, shift = beta.q / beta.beta: the same
         // problem, but the targets' common level (large: Q ~ c / (1 - gamma)) no longer sits in
         // the solver's objective, where it would swamp the relative duality-gap tolerance.
-        let shift = dot(&self.beta, q) / dot(&self.beta, &self.beta);
-        let update = match self.formulation {
-            QpFormulation::Residual => {
-                for ((r, &qi), &bi) in self.rhs[..m].iter_mut().zip(q).zip(&self.beta) {
-                    *r = qi - shift * bi;
-                }
-                self.rhs[m..].fill(0.0);
-                self.solver.update_b(&self.rhs)
-            }
-            QpFormulation::Dense => {
-                // linear term -(M^T q)
-                self.rhs.fill(0.0);
-                for (i, &qi) in q.iter().enumerate() {
-                    let qc = qi - shift * self.beta[i];
-                    let row = &self.phi[i * n..(i + 1) * n];
-                    for ((r, &x), &sc) in self.rhs[..n].iter_mut().zip(row).zip(&self.col_scale) {
-                        *r -= x * sc * qc;
+        let bb = dot(&self.beta, &self.beta);
+        let shift = if bb > 0.0 {
+            dot(&self.beta, q) / bb
+        } else {
+            0.0
+        };
+        let (t, b_solver, status, iterations, solve_time, rounds, working_set) = match &mut self
+            .backend
+        {
+            Backend::Full {
+                formulation,
+                solver,
+                rhs,
+            } => {
+                let update = match formulation {
+                    QpFormulation::Residual => {
+                        for ((r, &qi), &bi) in rhs[..m].iter_mut().zip(q).zip(&self.beta) {
+                            *r = qi - shift * bi;
+                        }
+                        rhs[m..].fill(0.0);
+                        solver.update_b(rhs)
                     }
-                    self.rhs[n] -= self.beta[i] * qc;
+                    _ => {
+                        // linear term -(M^T q)
+                        rhs.fill(0.0);
+                        for (i, &qi) in q.iter().enumerate() {
+                            let qc = qi - shift * self.beta[i];
+                            let row = &self.phi[i * n..(i + 1) * n];
+                            for ((r, &x), &sc) in rhs[..n].iter_mut().zip(row).zip(&self.col_scale)
+                            {
+                                *r -= x * sc * qc;
+                            }
+                            rhs[n] -= self.beta[i] * qc;
+                        }
+                        solver.update_q(rhs)
+                    }
+                };
+                update.map_err(|e| FqiError::QpSetup {
+                    context: "theta/b QP: updating targets",
+                    message: e.to_string(),
+                })?;
+                let started = std::time::Instant::now();
+                solver.solve();
+                let solve_time = started.elapsed().as_secs_f64();
+                let sol = &solver.solution;
+                let status = QpStatus::from(sol.status);
+                if !status.is_solved() {
+                    return Err(FqiError::QpFailed {
+                        context: "theta/b QP",
+                        status,
+                        iterations: sol.iterations,
+                    });
                 }
-                self.solver.update_q(&self.rhs)
+                let t = sol.x[..n].to_vec();
+                (
+                    t,
+                    Some(sol.x[n] + shift),
+                    status,
+                    sol.iterations,
+                    solve_time,
+                    1,
+                    n,
+                )
+            }
+            Backend::WorkingSet {
+                m: mm,
+                gram,
+                settings,
+                tol,
+            } => {
+                let started = std::time::Instant::now();
+                let qc = faer::Col::<f64>::from_fn(m, |i| q[i] - shift * self.beta[i]);
+                let mut c = faer::Col::<f64>::zeros(n);
+                faer::linalg::matmul::matmul(
+                    &mut c,
+                    faer::Accum::Replace,
+                    mm.transpose(),
+                    &qc,
+                    1.0,
+                    faer::Par::Seq,
+                );
+                let c: Vec<f64> = c.iter().copied().collect();
+                let (phi, beta, nu, scale) = (&self.phi, &self.beta, self.nu, &self.col_scale);
+                let objective = |t: &[f64]| {
+                    let theta: Vec<f64> = t.iter().zip(scale).map(|(t, s)| t * s).collect();
+                    objective_at(phi, beta, nu, &theta, bias_at(phi, beta, &theta, q), q)
+                };
+                let ws = solve_working_set(gram, &c, scale, nu, m, *tol, settings, objective)?;
+                let solve_time = started.elapsed().as_secs_f64();
+                (
+                    ws.t,
+                    None,
+                    ws.status,
+                    ws.iterations,
+                    solve_time,
+                    ws.rounds,
+                    ws.size,
+                )
             }
         };
-        update.map_err(|e| FqiError::QpSetup {
-            context: "theta/b QP: updating targets",
-            message: e.to_string(),
-        })?;
-        let started = std::time::Instant::now();
-        self.solver.solve();
-        let solve_time = started.elapsed().as_secs_f64();
-        let sol = &self.solver.solution;
-        let status = QpStatus::from(sol.status);
-        if !status.is_solved() {
-            return Err(FqiError::QpFailed {
-                context: "theta/b QP",
-                status,
-                iterations: sol.iterations,
-            });
-        }
-        let theta: Vec<f64> = (0..n)
-            .map(|j| (sol.x[j] * self.col_scale[j]).max(0.0))
+        let theta: Vec<f64> = t
+            .iter()
+            .zip(&self.col_scale)
+            .map(|(t, s)| (t * s).max(0.0))
             .collect();
-        let b = sol.x[n] + shift;
+        let b = b_solver.unwrap_or_else(|| bias_at(&self.phi, &self.beta, &theta, q));
         check_finite("theta/b QP: solution theta", &theta)?;
         check_finite("theta/b QP: solution b", &[b])?;
-        let iterations = sol.iterations;
         let objective = self.objective(&theta, b, q);
         Ok(ThetaStep {
             theta,
@@ -549,9 +707,156 @@ impl ThetaQp {
                 status,
                 iterations,
                 solve_time,
+                rounds,
+                working_set,
                 objective,
             },
         })
+    }
+}
+
+/// 1/N |Phi theta + beta b - q|^2 + nu |theta|^2, Phi row-major with |theta| columns.
+fn objective_at(phi: &[f64], beta: &[f64], nu: f64, theta: &[f64], b: f64, q: &[f64]) -> f64 {
+    let data: f64 = phi
+        .chunks_exact(theta.len())
+        .zip(beta.iter().zip(q))
+        .map(|(row, (&bi, &qi))| (dot(row, theta) + bi * b - qi).powi(2))
+        .sum();
+    data / q.len() as f64 + nu * dot(theta, theta)
+}
+
+/// The optimal b for a given theta: beta.(q - Phi theta) / beta.beta (0 if beta = 0).
+fn bias_at(phi: &[f64], beta: &[f64], theta: &[f64], q: &[f64]) -> f64 {
+    let bb = dot(beta, beta);
+    if bb == 0.0 {
+        return 0.0;
+    }
+    let num: f64 = phi
+        .chunks_exact(theta.len())
+        .zip(beta.iter().zip(q))
+        .map(|(row, (&bi, &qi))| bi * (qi - dot(row, theta)))
+        .sum();
+    num / bb
+}
+
+/// Coordinates in `WorkingSet`'s first working set, and the least it adds per round. On the
+/// benchmark the optimum has ~100-300 positive theta_j of 1540.
+const WORKING_SET_STEP: usize = 100;
+
+/// Outcome of [`solve_working_set`], in the solver's variables t.
+struct WorkingSetSolution {
+    t: Vec<f64>,
+    status: QpStatus,
+    iterations: u32,
+    rounds: u32,
+    size: usize,
+}
+
+/// min 1/2 t^T G t - c^T t s.t. t >= 0, by clarabel solves over a growing working set (see
+/// [`QpFormulation::WorkingSet`]). `objective(t)` is the original objective F at theta = S t.
+///
+/// F(theta) = 2/N (1/2 t^T G t - c^T t) + const is 2 nu-strongly convex in theta, so with
+/// g_j = dF/dtheta_j = 2/N (G t - c)_j / s_j, any feasible theta has
+/// F(theta) - F* <= sum_j d_j^2 / (4 nu), d the projected gradient: ~0 on the coordinates the
+/// last solve had free (to its tolerance) and min(g_j, 0) on the fixed ones.
+#[allow(clippy::too_many_arguments)]
+fn solve_working_set(
+    gram: &faer::Mat<f64>,
+    c: &[f64],
+    col_scale: &[f64],
+    nu: f64,
+    n_samples: usize,
+    tol: f64,
+    settings: &DefaultSettings<f64>,
+    objective: impl Fn(&[f64]) -> f64,
+) -> Result<WorkingSetSolution, FqiError> {
+    let n = c.len();
+    let mut in_set = vec![false; n];
+    // start with the coordinates that decrease F from theta = 0; with nu = 0 there is no
+    // bound to certify a fixed coordinate, so all are free
+    // |dF/dtheta_j| at theta = 0 is 2/N c_j / s_j: start from the steepest coordinates
+    let mut set: Vec<usize> = if nu == 0.0 {
+        (0..n).collect()
+    } else {
+        let mut order: Vec<usize> = (0..n).filter(|&j| c[j] > 0.0).collect();
+        order.sort_by(|&a, &b| (c[b] / col_scale[b]).total_cmp(&(c[a] / col_scale[a])));
+        order.truncate(WORKING_SET_STEP);
+        order
+    };
+    if set.is_empty() {
+        set.push(0); // theta = 0 is optimal; let clarabel confirm it
+    }
+    let (mut iterations, mut rounds) = (0, 0);
+    loop {
+        set.sort_unstable();
+        for &j in &set {
+            in_set[j] = true;
+        }
+        let k = set.len();
+        let (mut colptr, mut rowval, mut nzval) = (
+            Vec::with_capacity(k + 1),
+            Vec::with_capacity(k * (k + 1) / 2),
+            Vec::with_capacity(k * (k + 1) / 2),
+        );
+        colptr.push(0);
+        for (cj, &j) in set.iter().enumerate() {
+            for (ci, &i) in set[..=cj].iter().enumerate() {
+                rowval.push(ci);
+                nzval.push(gram[(i, j)]);
+            }
+            colptr.push(rowval.len());
+        }
+        let p = CscMatrix::new(k, k, colptr, rowval, nzval);
+        let lin: Vec<f64> = set.iter().map(|&j| -c[j]).collect();
+        let a = CscMatrix::new(k, k, (0..=k).collect(), (0..k).collect(), vec![-1.0; k]);
+        let zeros = vec![0.0; k];
+        let cones = [SupportedConeT::NonnegativeConeT(k)];
+        let mut solver = DefaultSolver::new(&p, &lin, &a, &zeros, &cones, settings.clone())
+            .map_err(|e| FqiError::QpSetup {
+                context: "theta/b QP: working-set round",
+                message: e.to_string(),
+            })?;
+        solver.solve();
+        rounds += 1;
+        let sol = &solver.solution;
+        iterations += sol.iterations;
+        let status = QpStatus::from(sol.status);
+        if !status.is_solved() {
+            return Err(FqiError::QpFailed {
+                context: "theta/b QP (working set)",
+                status,
+                iterations,
+            });
+        }
+        let mut t = vec![0.0; n];
+        for (&j, &x) in set.iter().zip(&sol.x) {
+            t[j] = x.max(0.0);
+        }
+        // slopes of the fixed coordinates: (G t - c)_j over the free part of t only
+        let mut violators = Vec::new();
+        let mut bound = 0.0;
+        for j in (0..n).filter(|&j| !in_set[j]) {
+            let gt: f64 = set.iter().map(|&i| gram[(i, j)] * t[i]).sum(); // G symmetric
+            let slope = gt - c[j];
+            if slope < 0.0 {
+                let g = 2.0 * slope / (n_samples as f64 * col_scale[j]);
+                bound += g * g / (4.0 * nu);
+                violators.push((j, g * g));
+            }
+        }
+        if violators.is_empty() || bound <= tol * objective(&t) {
+            return Ok(WorkingSetSolution {
+                t,
+                status,
+                iterations,
+                rounds,
+                size: k,
+            });
+        }
+        // grow by the largest bound terms, geometrically so that rounds stay O(log n)
+        violators.sort_by(|a, b| b.1.total_cmp(&a.1));
+        let add = WORKING_SET_STEP.max(k / 2);
+        set.extend(violators.into_iter().take(add).map(|v| v.0));
     }
 }
 
@@ -583,6 +888,8 @@ fn clarabel_settings(s: &QpSettings) -> Result<DefaultSettings<f64>, FqiError> {
         .iterative_refinement_abstol(s.refine_abstol)
         .direct_solve_method(s.direct_solve_method.clone())
         .max_threads(s.max_threads)
+        .iterative_refinement_enable(s.refine_enable)
+        .equilibrate_enable(s.equilibrate)
         .build()
         .map_err(|e| FqiError::QpSetup {
             context: "clarabel settings",
@@ -794,7 +1101,11 @@ mod tests {
             for nu in [0.1, 1e-3] {
                 let (et, eb, eobj) = qp_enumerate(&phi, n, &beta, nu, &q);
                 assert!(et.contains(&0.0), "constraint should be active");
-                for formulation in [QpFormulation::Residual, QpFormulation::Dense] {
+                for formulation in [
+                    QpFormulation::Residual,
+                    QpFormulation::Dense,
+                    QpFormulation::WorkingSet,
+                ] {
                     for scale_columns in [true, false] {
                         let settings = QpSettings {
                             formulation,
@@ -834,7 +1145,11 @@ mod tests {
             .enumerate()
             .map(|(i, x)| x * 0.5 + (i % 3) as f64)
             .collect();
-        for formulation in [QpFormulation::Residual, QpFormulation::Dense] {
+        for formulation in [
+            QpFormulation::Residual,
+            QpFormulation::Dense,
+            QpFormulation::WorkingSet,
+        ] {
             let settings = QpSettings {
                 formulation,
                 ..QpSettings::default()
@@ -851,6 +1166,61 @@ mod tests {
             }
             let (_, _, eobj) = qp_enumerate(&phi, n, &vec![1.0; q.len()], 0.1, &q2);
             assert!((a.report.objective - eobj).abs() < 1e-5 * eobj);
+        }
+    }
+
+    /// More coordinates than the first working set, most of them inactive at the optimum:
+    /// the working set has to grow over several rounds and still reach the full optimum.
+    #[test]
+    fn working_set_grows_to_the_full_optimum() {
+        let (m, n) = (150, 400);
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let phi: Vec<f64> = (0..m * n)
+            .map(|i| (1.0 + (i % n) as f64 / 40.0) * rng.random_range(0.0..1.0))
+            .collect();
+        // positive weights on a few columns, negative (so clipped) on many
+        let truth: Vec<f64> = (0..n)
+            .map(|j| match j % 7 {
+                0 => 1.0,
+                1 | 2 => -0.5,
+                _ => 0.05 * rng.random_range(-1.0..1.0),
+            })
+            .collect();
+        let q: Vec<f64> = (0..m)
+            .map(|i| dot(&phi[i * n..(i + 1) * n], &truth) + 3.0 + rng.random_range(-0.2..0.2))
+            .collect();
+        let mut beta = vec![1.0; m];
+        beta[7] = 0.1;
+        for nu in [0.1, 1e-3] {
+            let tight = QpSettings {
+                formulation: QpFormulation::Dense,
+                tol_gap_abs: 1e-11,
+                tol_gap_rel: 1e-11,
+                tol_feas: 1e-11,
+                ..QpSettings::default()
+            };
+            let reference = ThetaQp::new(&phi, n, Some(&beta), nu, &tight)
+                .unwrap()
+                .solve(&q)
+                .unwrap();
+            let s = ThetaQp::new(&phi, n, Some(&beta), nu, &QpSettings::default())
+                .unwrap()
+                .solve(&q)
+                .unwrap();
+            assert_eq!(s.report.status, QpStatus::Solved);
+            assert!(
+                s.report.rounds > 1 && s.report.working_set < n,
+                "{:?}",
+                s.report
+            );
+            let eobj = reference.report.objective;
+            let rel = (s.report.objective - eobj) / eobj;
+            assert!(
+                rel.abs() < 1e-6,
+                "nu={nu}: {} vs {eobj}",
+                s.report.objective
+            );
+            assert!((s.b - reference.b).abs() < 1e-3 * (1.0 + reference.b.abs()));
         }
     }
 
