@@ -13,7 +13,7 @@ use sha2::{Digest, Sha256};
 use vs_dynamics::bilinear::Variant;
 use vs_dynamics::dataset::DynamicsDataset;
 use vs_dynamics::model::ModelFile;
-use vs_dynamics::servo::Theta;
+use vs_dynamics::servo::{BoxMode, Theta};
 use vs_dynamics::train::{train_from_dataset, TrainParams, TrainReport};
 use vs_sim::task::TaskParams;
 
@@ -249,6 +249,32 @@ fn test_episodes(cfg: &RunConfig, set: &str) -> Vec<Episode> {
     Seeds::test(set).into_iter().take(cfg.n_test).collect()
 }
 
+/// The servo with `theta`, or the zero-action policy for a method without one.
+fn policy_of(theta: Option<&Theta>, mode: BoxMode) -> PolicySpec {
+    match theta {
+        Some(th) => PolicySpec::Servo {
+            theta: th.clone(),
+            mode,
+        },
+        None => PolicySpec::Zero,
+    }
+}
+
+/// Validation cost per iteration, with `per_iter` training trajectories spent per iteration.
+fn learning_curve<'a>(
+    history: impl Iterator<Item = (usize, &'a EvalStats)>,
+    per_iter: usize,
+) -> Vec<CurvePoint> {
+    history
+        .map(|(iteration, v)| CurvePoint {
+            iteration,
+            trajectories: iteration * per_iter,
+            mean: v.mean,
+            stderr: v.stderr,
+        })
+        .collect()
+}
+
 /// Run one method: learn theta if it learns, then evaluate on both car sets.
 fn run_method(
     method: Method,
@@ -259,43 +285,18 @@ fn run_method(
     let t = Instant::now();
     let n_cl = src.n_cl();
     let mode = cfg.fqi.mode;
-    let (policy, theta, trajectories, curve) = match method {
-        Method::Zero => (PolicySpec::Zero, None, 0, Vec::new()),
-        Method::Unweighted => {
-            let th = Theta::ones(n_cl);
-            (
-                PolicySpec::Servo {
-                    theta: th.clone(),
-                    mode,
-                },
-                Some(th),
-                0,
-                Vec::new(),
-            )
-        }
+    // A learning method yields its theta, the trajectories it used, and its learning curve.
+    let (theta, trajectories, curve) = match method {
+        Method::Zero => (None, 0, Vec::new()),
+        Method::Unweighted => (Some(Theta::ones(n_cl)), 0, Vec::new()),
         Method::Fqi => {
             let r = Fqi::run_protocol(src, &cfg.fqi, &Theta::ones(n_cl), progress)?;
             let per = cfg.fqi.rollouts_per_iter;
-            let curve = r
-                .history
-                .iter()
-                .map(|h| CurvePoint {
-                    iteration: h.sampling_iter,
-                    trajectories: h.sampling_iter * per,
-                    mean: h.validation.mean,
-                    stderr: h.validation.stderr,
-                })
-                .collect();
-            let th = r.best_theta.clone();
-            (
-                PolicySpec::Servo {
-                    theta: th.clone(),
-                    mode,
-                },
-                Some(th),
-                cfg.fqi.sampling_iters * per,
-                curve,
-            )
+            let curve = learning_curve(
+                r.history.iter().map(|h| (h.sampling_iter, &h.validation)),
+                per,
+            );
+            (Some(r.best_theta), cfg.fqi.sampling_iters * per, curve)
         }
         Method::Cem | Method::CemUnweighted => {
             let mut p = cfg.cem.clone();
@@ -305,29 +306,12 @@ fn run_method(
                 CemSpace::Unweighted
             };
             let r = Cem::run_protocol(src, &p, &Theta::ones(n_cl), progress)?;
-            let per_iter = p.population(n_cl) * p.rollouts_per_candidate;
-            let curve = r
-                .history
-                .iter()
-                .map(|h| CurvePoint {
-                    iteration: h.iteration,
-                    trajectories: h.iteration * per_iter,
-                    mean: h.validation.mean,
-                    stderr: h.validation.stderr,
-                })
-                .collect();
-            let th = r.best_theta.clone();
-            (
-                PolicySpec::Servo {
-                    theta: th.clone(),
-                    mode,
-                },
-                Some(th),
-                r.scoring_rollouts,
-                curve,
-            )
+            let per = p.population(n_cl) * p.rollouts_per_candidate;
+            let curve = learning_curve(r.history.iter().map(|h| (h.iteration, &h.validation)), per);
+            (Some(r.best_theta), r.scoring_rollouts, curve)
         }
     };
+    let policy = policy_of(theta.as_ref(), mode);
     let train_cars = evaluate(src, &policy, &test_episodes(cfg, TRAIN_CARS))?;
     let novel_cars = evaluate(src, &policy, &test_episodes(cfg, NOVEL_CARS))?;
     eprintln!(
@@ -422,13 +406,7 @@ pub fn run(cfg: &RunConfig, out: &Path, cache: &Path, progress: Progress) -> Res
         std::fs::create_dir_all(&dir)?;
         let size = cfg.task.intrinsics.width;
         for r in &results {
-            let policy = match &r.theta {
-                Some(th) => PolicySpec::Servo {
-                    theta: th.clone(),
-                    mode: cfg.fqi.mode,
-                },
-                None => PolicySpec::Zero,
-            };
+            let policy = policy_of(r.theta.as_ref(), cfg.fqi.mode);
             let key = serde_json::to_value(r.method)?
                 .as_str()
                 .unwrap_or("method")

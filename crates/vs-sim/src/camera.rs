@@ -4,7 +4,7 @@ use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaterni
 
 /// Pinhole intrinsics. Pixel (u, v) has its centre at (u + 0.5, v + 0.5);
 /// a camera-frame point (X, Y, Z) projects to (fx X/Z + cx, fy Y/Z + cy).
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct CameraIntrinsics {
     pub width: u32,
     pub height: u32,

@@ -267,7 +267,7 @@ mod tests {
     fn random_start_poses_keep_the_car_in_the_image_centre() {
         let params = TaskParams::default();
         let c = core(params.clone());
-        let k = params.intrinsics.intrinsics();
+        let k = params.intrinsics;
         let mut pol = DataPolicy::new(DataPolicyParams::default(), &params, 3);
         let mut azimuths = Vec::new();
         for seed in 0..20 {

@@ -101,76 +101,6 @@ impl MountParams {
     }
 }
 
-/// Serializable mirror of [`CameraIntrinsics`].
-#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct IntrinsicsParams {
-    pub width: u32,
-    pub height: u32,
-    pub fx: f32,
-    pub fy: f32,
-    pub cx: f32,
-    pub cy: f32,
-    pub near: f32,
-    pub far: f32,
-}
-
-impl Default for IntrinsicsParams {
-    fn default() -> Self {
-        Self::from(CameraIntrinsics::default())
-    }
-}
-
-impl From<CameraIntrinsics> for IntrinsicsParams {
-    fn from(k: CameraIntrinsics) -> Self {
-        let CameraIntrinsics {
-            width,
-            height,
-            fx,
-            fy,
-            cx,
-            cy,
-            near,
-            far,
-        } = k;
-        Self {
-            width,
-            height,
-            fx,
-            fy,
-            cx,
-            cy,
-            near,
-            far,
-        }
-    }
-}
-
-impl IntrinsicsParams {
-    /// The intrinsics as the camera module's type.
-    pub fn intrinsics(&self) -> CameraIntrinsics {
-        let Self {
-            width,
-            height,
-            fx,
-            fy,
-            cx,
-            cy,
-            near,
-            far,
-        } = *self;
-        CameraIntrinsics {
-            width,
-            height,
-            fx,
-            fy,
-            cx,
-            cy,
-            near,
-            far,
-        }
-    }
-}
-
 /// All knobs of the task, with the SPEC's values as defaults.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default)]
@@ -191,7 +121,7 @@ pub struct TaskParams {
     /// Action bounds (SPEC: 10 m/s per axis, pi/2 rad/s).
     pub bounds: ActionBounds,
     /// Camera intrinsics (128 x 128, f = 277.1 px).
-    pub intrinsics: IntrinsicsParams,
+    pub intrinsics: CameraIntrinsics,
     /// Camera mount on the quad.
     pub mount: MountParams,
     /// The city.
@@ -217,7 +147,7 @@ impl Default for TaskParams {
             min_distance: 4.0,
             desired_offset: [-3.0_f32.sqrt() * h, 0.0, h],
             bounds: ActionBounds::default(),
-            intrinsics: IntrinsicsParams::default(),
+            intrinsics: CameraIntrinsics::default(),
             mount: MountParams::default(),
             city: CityParams::default(),
             reset_margin_start: 30.0,
@@ -464,7 +394,7 @@ impl TaskCore {
         )?;
         Ok(Self {
             mount: params.mount.mount(),
-            intrinsics: params.intrinsics.intrinsics(),
+            intrinsics: params.intrinsics,
             params,
             driver,
             physics,
@@ -645,7 +575,7 @@ pub type SharedRenderer = Arc<Mutex<Renderer>>;
 pub fn build_world(params: &TaskParams) -> Result<(Arc<City>, SharedRenderer), TaskError> {
     params.validate()?;
     let city = Arc::new(City::generate(&params.city));
-    let renderer = Renderer::new(&city, params.intrinsics.intrinsics())?;
+    let renderer = Renderer::new(&city, params.intrinsics)?;
     Ok((city, Arc::new(Mutex::new(renderer))))
 }
 
@@ -1035,7 +965,7 @@ mod tests {
             CarFollowing::with_renderer(TaskParams::default(), city.clone(), renderer.clone())
                 .unwrap();
         let mut b = CarFollowing::with_renderer(TaskParams::default(), city, renderer).unwrap();
-        let k = a.params().intrinsics.intrinsics();
+        let k = a.params().intrinsics;
         for seed in [7u64, 8] {
             let model = a.initial_state(CarSet::Train, seed).unwrap().car_model;
             let model = &car_models()[model];
