@@ -4,8 +4,10 @@
 use std::collections::BTreeMap;
 
 use anyhow::{bail, Context, Result};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use vs_dynamics::dataset::DynamicsDataset;
+use vs_dynamics::dataset::{DatasetFeatures, DynamicsDataset};
+use vs_dynamics::features::pixel_features;
 use vs_sim::cars::{car_models, CarSet};
 use vs_sim::policy::{DataPolicy, DataPolicyParams, Policy};
 use vs_sim::task::TaskParams;
@@ -47,7 +49,8 @@ impl Default for DataParams {
 /// Roll out the data policy and collect full-length trajectories. An episode that the task
 /// ends early (the car left the view or came too close) is discarded and replaced by the
 /// next seed, so every trajectory has exactly `steps` actions and `steps + 1` images; the
-/// number discarded is recorded in the data set's metadata.
+/// number discarded is recorded in the data set's metadata. Raw pixel features of every
+/// frame are stored beside the images.
 pub fn generate(
     task: &TaskParams,
     params: &DataParams,
@@ -152,6 +155,7 @@ pub fn generate(
             .collect::<Vec<_>>()
             .join(","),
     );
+    let features = pixel_features_of(&images, w, h)?;
     let ds = DynamicsDataset {
         n_traj: n,
         horizon: params.steps,
@@ -160,9 +164,27 @@ pub fn generate(
         images,
         actions,
         car_models: models,
-        features: None,
+        features: Some(features),
         metadata,
     };
     ds.check().context("generated data set is inconsistent")?;
     Ok(ds)
+}
+
+/// Raw (unstandardized) pixel features of every frame: RGB block means at 32x32, in
+/// frame order, as the data set stores them next to the images.
+fn pixel_features_of(images: &[u8], w: usize, h: usize) -> Result<DatasetFeatures> {
+    let maps = images
+        .par_chunks_exact(w * h * 3)
+        .map(|f| pixel_features(f, w, h))
+        .collect::<std::result::Result<Vec<_>, _>>()
+        .context("pixel features of the data set")?;
+    let (channels, height, width) = maps.first().map(|m| m.shape()).context("empty data set")?;
+    Ok(DatasetFeatures {
+        kind: "pixels".into(),
+        channels,
+        height,
+        width,
+        data: maps.into_iter().flat_map(|m| m.data).collect(),
+    })
 }

@@ -344,6 +344,12 @@ pub fn run(cfg: &RunConfig, out: &Path, cache: &Path, progress: Progress) -> Res
     if cfg.methods.is_empty() {
         bail!("no methods to run");
     }
+    if cfg.features != "pixels" {
+        bail!(
+            "features {:?}: the Rust pipeline computes only \"pixels\" (deep VGG16 / EfficientNet features need vservo's Python side)",
+            cfg.features
+        );
+    }
     std::fs::create_dir_all(out)
         .with_context(|| format!("creating run directory {}", out.display()))?;
     write(
@@ -359,6 +365,7 @@ pub fn run(cfg: &RunConfig, out: &Path, cache: &Path, progress: Progress) -> Res
         (m, Some(r))
     };
     let mut src = SimSource::new(cfg.task.clone(), cfg.parallel, &model)?;
+    src.set_progress(progress);
     let renderer = src.renderer_info().to_string();
     let mut results = Vec::new();
     for &m in &cfg.methods {

@@ -20,7 +20,7 @@ use crate::rollout::{
     episode_noise_rng, perturb_action, phi_into, policy_action, validate_noise, validate_policy,
     Episode, PolicySpec, Rollout, RolloutSource, Transition,
 };
-use crate::FqiError;
+use crate::{FqiError, Progress};
 
 /// Map an episode's car-set tag to the simulator's car set.
 pub fn car_set(tag: &str) -> Result<CarSet, FqiError> {
@@ -57,6 +57,7 @@ pub struct SimSource {
     capture: bool,
     captured: Vec<Frames>,
     renderer_info: String,
+    progress: Progress,
 }
 
 impl SimSource {
@@ -115,12 +116,18 @@ impl SimSource {
             capture: false,
             captured: Vec::new(),
             renderer_info,
+            progress: Progress::Hidden,
         })
     }
 
     /// The vectorised environment (for its city and parameters).
     pub fn env(&self) -> &VecCarFollowing {
         &self.env
+    }
+
+    /// Show a progress bar (episodes done) on every batch of rollouts.
+    pub fn set_progress(&mut self, progress: Progress) {
+        self.progress = progress;
     }
 
     /// Which GPU adapter renders (e.g. lavapipe).
@@ -279,9 +286,12 @@ impl RolloutSource for SimSource {
         validate_noise(noise_std)?;
         let mut out = Vec::with_capacity(episodes.len());
         let n_env = self.env.len();
+        let bar = self.progress.bar(episodes.len() as u64, "rollouts");
         for chunk in episodes.chunks(n_env) {
             self.run_chunk(policy, noise_std, noise_seed, chunk, record, &mut out)?;
+            bar.inc(chunk.len() as u64);
         }
+        bar.finish_and_clear();
         Ok(out)
     }
 }

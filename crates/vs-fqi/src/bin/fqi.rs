@@ -75,6 +75,13 @@ struct RunArgs {
     /// Car speed, m/s (paper 1.0; the authors' code 2.5).
     #[arg(long)]
     car_speed: Option<f32>,
+    /// Features: only "pixels" is computed in Rust (deep features need the Python side).
+    #[arg(long)]
+    features: Option<String>,
+    /// Seed of the data set, the model's training and the exploration noise of FQI and CEM
+    /// (validation and test episodes keep their fixed seeds, so runs stay comparable).
+    #[arg(long)]
+    seed: Option<u64>,
     /// No progress bars.
     #[arg(long, global = true)]
     quiet: bool,
@@ -211,6 +218,16 @@ fn main() -> Result<()> {
             if let Some(v) = r.parallel {
                 cfg.parallel = v;
                 cfg.data.parallel = v;
+            }
+            if let Some(v) = &r.features {
+                cfg.features = v.clone();
+            }
+            if let Some(v) = r.seed {
+                cfg.data.seed = v;
+                cfg.train.seed = v;
+                cfg.fqi.noise_seed = v;
+                cfg.cem.seed = v;
+                cfg.cem.noise_seed = v;
             }
             if let Some(v) = r.car_speed {
                 cfg.task.car_speed = v;
