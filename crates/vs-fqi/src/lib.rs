@@ -112,6 +112,7 @@ impl Progress {
 }
 
 // The simulator side: real rollouts, the dynamics data, the main job and its report.
+pub mod classical;
 pub mod datagen;
 pub mod pipeline;
 pub mod report;
