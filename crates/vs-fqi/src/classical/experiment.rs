@@ -256,9 +256,10 @@ pub fn classical_markdown(res: &ClassicalResults) -> String {
         "\nCells: mean ± standard error of the undiscounted trajectory cost over {} test \
          trajectories per car set (lower is better). The gain (in parentheses) is the one \
          of {} gains in [{lo}, {hi}] with the lowest mean cost on the {} validation \
-         trajectories (train cars). Controller steps/s: the source and the law alone, one \
-         thread; with rendering: the whole loop (car, quad, physics, batched rendering, \
-         ground truth, control) with {} tasks in parallel on {}. IBVS corner depths: the \
+         trajectories (train cars). Controller steps/s: the source (for IBVS including the \
+         box from the instance-id image) and the law alone, one thread; with rendering: \
+         the whole loop (car, quad, physics, batched rendering, ground truth, control) \
+         with {} tasks in parallel on {}. IBVS corner depths: the \
          car origin's ground-truth depth; interaction matrix: {} (--interaction).\n\n",
         cfg.n_test,
         cfg.gains.len(),

@@ -189,9 +189,10 @@ impl ClassicalRunner {
             }
             for i in 0..n {
                 actions[i] = [0.0; 4];
-                let (Some(j), Some(goal)) = (slot_job[i], goals[i].as_ref()) else {
-                    continue;
-                };
+                let Some(j) = slot_job[i] else { continue };
+                let goal = goals[i].as_ref().ok_or_else(|| {
+                    FqiError::Source(format!("task {i} (job {j}) has no episode goal"))
+                })?;
                 let core = self.env.core(i);
                 let (Some(state), Some(truth)) = (core.state(), self.env.results()[i].truth) else {
                     return Err(FqiError::Source(format!(
