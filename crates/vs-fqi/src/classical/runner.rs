@@ -57,7 +57,8 @@ pub struct ClassicalRollout {
 pub struct BatchTiming {
     /// Wall time of the whole batch: simulation, rendering, ground truth and control.
     pub wall_seconds: f64,
-    /// Time spent in the controllers alone (sources + laws), summed over calls.
+    /// Time spent in the controllers alone (sources, including the box from the instance-id
+    /// image for IBVS, and laws), summed over calls.
     pub controller_seconds: f64,
     /// Environment steps taken, all tasks together.
     pub steps: usize,
@@ -194,21 +195,26 @@ impl ClassicalRunner {
                     FqiError::Source(format!("task {i} (job {j}) has no episode goal"))
                 })?;
                 let core = self.env.core(i);
-                let (Some(state), Some(truth)) = (core.state(), self.env.results()[i].truth) else {
+                let (Some(state), Some(mut truth)) = (core.state(), self.env.results()[i].truth)
+                else {
                     return Err(FqiError::Source(format!(
                         "task {i} lost its state or ground truth mid-episode"
                     )));
                 };
+                let controller = &jobs[j].controller;
+                let t0 = Instant::now();
+                if controller.variant.uses_box() {
+                    // The box source's own work, timed with the controller: the visible box
+                    // from the instance-id image (the same box as the ground truth's).
+                    truth.bbox = self.env.observation(i).car_bbox();
+                }
                 let input = SourceInput {
                     truth: &truth,
                     car: &state.car,
                     driver: core.driver(),
                     dt: self.dt,
                 };
-                let t0 = Instant::now();
-                let step = jobs[j]
-                    .controller
-                    .act(&self.kin, &self.intrinsics, goal, &input)?;
+                let step = controller.act(&self.kin, &self.intrinsics, goal, &input)?;
                 ctrl += t0.elapsed();
                 acc[i].blind_steps += usize::from(step.blind);
                 acc[i].clipped_steps += usize::from(step.clipped);

@@ -104,6 +104,11 @@ impl Variant {
         !matches!(self, Variant::Zero)
     }
 
+    /// Whether it servos on the visible box (IBVS).
+    pub fn uses_box(&self) -> bool {
+        matches!(self, Variant::IbvsBbox | Variant::IbvsNextBbox)
+    }
+
     /// Whether it uses the car's next pose (known car motion).
     pub fn uses_next_frame(&self) -> bool {
         matches!(
