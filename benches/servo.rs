@@ -71,7 +71,9 @@ fn step(c: &mut Case, p: Parallelism) -> [f64; 4] {
     c.model
         .servo_terms_with(&c.y, &c.y_star, &mut c.terms, p)
         .unwrap();
-    NormalEquations::accumulate(&c.terms, &c.theta.w, &c.theta.lambda).solve(BoxMode::Clip)
+    NormalEquations::accumulate(&c.terms, &c.theta.w, &c.theta.lambda)
+        .and_then(|ne| ne.solve(BoxMode::Clip))
+        .expect("servo solve")
 }
 
 /// (best, median) seconds of `f` over `n` runs after one warm-up.

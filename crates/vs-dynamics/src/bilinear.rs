@@ -82,6 +82,29 @@ pub enum Parallelism {
     Parallel,
 }
 
+/// The most weights a model may hold (2^34 f32 values, 64 GiB): a bound that keeps every size
+/// computation in range and a corrupt header from asking for absurd allocations.
+pub const MAX_WEIGHTS: usize = 1 << 34;
+
+/// (weights, biases) of one level of `channels` channels, or None on overflow.
+fn level_counts(
+    channels: usize,
+    h: usize,
+    w: usize,
+    nf: usize,
+    variant: Variant,
+) -> Option<(usize, usize)> {
+    let hw = h.checked_mul(w)?;
+    let per_channel = match variant {
+        Variant::LocallyConnected => hw.checked_mul(N_TERMS)?.checked_mul(nf)?.checked_mul(nf)?,
+        Variant::FullyConnected => hw.checked_mul(N_TERMS)?.checked_mul(hw)?,
+    };
+    Some((
+        per_channel.checked_mul(channels)?,
+        hw.checked_mul(N_TERMS)?.checked_mul(channels)?,
+    ))
+}
+
 /// Geometry of one level: everything the kernels need besides the numbers.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub(crate) struct LevelGeom {
@@ -154,14 +177,45 @@ pub struct Jacobian {
 
 impl BilinearDynamics {
     /// A model with all weights and biases zero (it predicts y' = y).
-    /// `sizes` are (H, W) per level, finest first; `n_f` is ignored (stored as 0) for
-    /// fully connected models and must be odd for locally connected ones.
+    /// `sizes` are (H, W) per level, finest first, and must form a pyramid (each level exactly
+    /// half the one before, see [`crate::features::check_pyramid_sizes`]); `n_f` is ignored
+    /// (stored as 0) for fully connected models and must be odd for locally connected ones.
     pub fn zeros(
         channels: usize,
         sizes: &[(usize, usize)],
         variant: Variant,
         n_f: usize,
     ) -> Result<Self> {
+        let (n_f, counts) = Self::check_layout(channels, sizes, variant, n_f)?;
+        let levels = sizes
+            .iter()
+            .zip(counts)
+            .map(|(&(h, w), (nw, nb))| LevelModel {
+                height: h,
+                width: w,
+                w: vec![0.0; nw],
+                b: vec![0.0; nb],
+            })
+            .collect();
+        Ok(Self {
+            variant,
+            n_f,
+            channels,
+            levels,
+        })
+    }
+
+    /// Check a layout before anything is allocated for it (what [`BilinearDynamics::zeros`]
+    /// and model files rely on): channels > 0, `n_f` odd and positive for the locally
+    /// connected variant, `sizes` a pyramid, and at most [`MAX_WEIGHTS`] weights, all sizes
+    /// computed without overflow. Returns the stored `n_f` (0 for fully connected) and the
+    /// (weight, bias) counts of every level.
+    pub fn check_layout(
+        channels: usize,
+        sizes: &[(usize, usize)],
+        variant: Variant,
+        n_f: usize,
+    ) -> Result<(usize, Vec<(usize, usize)>)> {
         let n_f = match variant {
             Variant::LocallyConnected => {
                 if n_f == 0 || n_f % 2 == 0 {
@@ -171,43 +225,30 @@ impl BilinearDynamics {
             }
             Variant::FullyConnected => 0,
         };
-        if channels == 0 || sizes.is_empty() || sizes.iter().any(|&(h, w)| h == 0 || w == 0) {
+        if channels == 0 {
             return Err(invalid(
                 "model layout",
-                format!("{channels} channels, levels {sizes:?} (need channels > 0, at least one level, sizes > 0)"),
+                format!("{channels} channels, levels {sizes:?} (need channels > 0)"),
             ));
         }
-        let mut levels = Vec::with_capacity(sizes.len());
+        crate::features::check_pyramid_sizes("model levels", sizes)?;
+        let mut total = 0usize;
+        let mut counts = Vec::with_capacity(sizes.len());
         for &(h, w) in sizes {
-            let g = LevelGeom {
-                h,
-                w,
-                nf: n_f,
-                variant,
-            };
-            let nw = g
-                .w_len()
-                .checked_mul(channels)
-                .filter(|&n| n <= (1usize << 34));
-            let Some(nw) = nw else {
+            let c = level_counts(channels, h, w, n_f, variant)
+                .filter(|&(nw, _)| total.checked_add(nw).is_some_and(|t| t <= MAX_WEIGHTS));
+            let Some((nw, nb)) = c else {
                 return Err(invalid(
                     "model layout",
-                    format!("level {h}x{w} with {channels} channels is too large"),
+                    format!(
+                        "{channels} channels, levels {sizes:?}, n_f {n_f}: more than {MAX_WEIGHTS} weights"
+                    ),
                 ));
             };
-            levels.push(LevelModel {
-                height: h,
-                width: w,
-                w: vec![0.0; nw],
-                b: vec![0.0; g.b_len() * channels],
-            });
+            total += nw;
+            counts.push((nw, nb));
         }
-        Ok(Self {
-            variant,
-            n_f,
-            channels,
-            levels,
-        })
+        Ok((n_f, counts))
     }
 
     /// Glorot-uniform weights, zero biases (SPEC section 3). The fan of every output is its
@@ -236,8 +277,26 @@ impl BilinearDynamics {
         Ok(m)
     }
 
-    /// Check internal consistency (buffer lengths match the layout).
+    /// Check the model: the layout (as [`BilinearDynamics::check_layout`]), buffer lengths
+    /// that match it, and finite weights and biases. The finiteness scan reads every
+    /// parameter once; the per-step methods run only the cheap structural part.
     pub fn check(&self) -> Result<()> {
+        self.check_structure()?;
+        for (l, lvl) in self.levels.iter().enumerate() {
+            for (what, v) in [("weight", &lvl.w), ("bias", &lvl.b)] {
+                if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+                    return Err(invalid(
+                        format!("model level {l} {what}s"),
+                        format!("{what} #{i} is {} (must be finite)", v[i]),
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The structural part of [`BilinearDynamics::check`]; allocation-free when it holds.
+    pub(crate) fn check_structure(&self) -> Result<()> {
         if self.variant == Variant::LocallyConnected && (self.n_f == 0 || self.n_f % 2 == 0) {
             return Err(invalid(
                 "n_f",
@@ -247,21 +306,30 @@ impl BilinearDynamics {
         if self.channels == 0 || self.levels.is_empty() {
             return Err(invalid("model layout", "no channels or no levels"));
         }
+        crate::features::check_halving(
+            "model levels",
+            self.levels.iter().map(|l| (l.height, l.width)),
+        )?;
+        let mut total = 0usize;
         for (l, lvl) in self.levels.iter().enumerate() {
-            let g = self.geom(l);
-            if lvl.w.len() != g.w_len() * self.channels {
+            let counts = level_counts(self.channels, lvl.height, lvl.width, self.n_f, self.variant)
+                .filter(|&(nw, _)| total.checked_add(nw).is_some_and(|t| t <= MAX_WEIGHTS));
+            let Some((nw, nb)) = counts else {
+                return Err(invalid(
+                    "model layout",
+                    format!("level {l} has more than {MAX_WEIGHTS} weights in total"),
+                ));
+            };
+            total += nw;
+            if lvl.w.len() != nw {
                 return Err(shape_err(
                     format!("level {l} weight count"),
-                    g.w_len() * self.channels,
+                    nw,
                     lvl.w.len(),
                 ));
             }
-            if lvl.b.len() != g.b_len() * self.channels {
-                return Err(shape_err(
-                    format!("level {l} bias count"),
-                    g.b_len() * self.channels,
-                    lvl.b.len(),
-                ));
+            if lvl.b.len() != nb {
+                return Err(shape_err(format!("level {l} bias count"), nb, lvl.b.len()));
             }
         }
         Ok(())
@@ -370,6 +438,7 @@ impl BilinearDynamics {
 
     /// Predicted next features yhat' for action `u` (normalized, any real values).
     pub fn predict(&self, y: &FeaturePyramid, u: &[f32; 4]) -> Result<FeaturePyramid> {
+        self.check_structure()?;
         self.expect_input("predict input", y)?;
         if !u.iter().all(|v| v.is_finite()) {
             return Err(invalid("predict action", format!("{u:?} is not finite")));
@@ -396,6 +465,7 @@ impl BilinearDynamics {
     /// `(f(y, 0), J)`: the prediction at u = 0 and the exact Jacobian d yhat' / d u
     /// (J_cj = W_cj * y_c + B_cj: the model is linear in u).
     pub fn jacobian(&self, y: &FeaturePyramid) -> Result<(FeaturePyramid, Jacobian)> {
+        self.check_structure()?;
         self.expect_input("jacobian input", y)?;
         let maps = self.term_maps(y);
         let mut f0 = y.clone();
@@ -442,6 +512,8 @@ impl BilinearDynamics {
         out: &mut [ChannelTerms],
         parallelism: Parallelism,
     ) -> Result<()> {
+        // The fields are public: the buffers must match the layout before slicing them.
+        self.check_structure()?;
         self.expect_input("servo features y", y)?;
         self.expect_input("servo goal y*", y_star)?;
         if out.len() != self.n_cl() {

@@ -67,9 +67,27 @@ pub enum DynamicsError {
         found: u32,
         supported: u32,
     },
+    /// A tensor read from a file holds NaN or infinity.
+    #[error("{path}: tensor `{tensor}` value #{index} is {value} (every value must be finite)")]
+    NonFinite {
+        path: PathBuf,
+        tensor: String,
+        index: usize,
+        value: f32,
+    },
     /// A servo parameter vector that cannot be used.
     #[error(transparent)]
     Theta(#[from] crate::servo::ThetaError),
+    /// A theta file that cannot be read (unparsable, or a value out of range).
+    #[error("{path}: {source}")]
+    ThetaFile {
+        path: PathBuf,
+        #[source]
+        source: crate::servo::ThetaError,
+    },
+    /// The servo's normal equations cannot be formed or solved (lengths, NaN/inf).
+    #[error(transparent)]
+    Servo(#[from] crate::servo::ServoError),
 }
 
 /// Result alias of this crate.

@@ -304,6 +304,13 @@ impl Standardizer {
     /// Standardize `maps` in place (allocation-free).
     pub fn apply_in_place(&self, maps: &mut FeatureMaps) -> Result<()> {
         maps.check()?;
+        if self.std.len() != self.mean.len() {
+            return Err(shape_err(
+                "standardizer std length (= mean length)",
+                self.mean.len(),
+                self.std.len(),
+            ));
+        }
         if maps.channels != self.channels() {
             return Err(shape_err(
                 "feature channels for the standardizer",
@@ -319,6 +326,43 @@ impl Standardizer {
         }
         Ok(())
     }
+}
+
+/// Check that `sizes` (H, W) per level, finest first, form a pyramid: at least one level,
+/// sizes positive, each level exactly half the height and width of the one before.
+/// `what` names the thing in the error (e.g. "model file levels").
+pub fn check_pyramid_sizes(what: &str, sizes: &[(usize, usize)]) -> Result<()> {
+    if sizes.is_empty() {
+        return Err(invalid(what, "needs at least one level"));
+    }
+    check_halving(what, sizes.iter().copied())
+}
+
+/// [`check_pyramid_sizes`] over an iterator (allocation-free when the sizes are valid).
+pub(crate) fn check_halving(what: &str, sizes: impl Iterator<Item = (usize, usize)>) -> Result<()> {
+    let mut prev: Option<(usize, usize)> = None;
+    for (l, (h, w)) in sizes.enumerate() {
+        if h == 0 || w == 0 {
+            return Err(invalid(
+                what,
+                format!("level {l} is {h}x{w}: sizes must be positive"),
+            ));
+        }
+        if let Some((ph, pw)) = prev {
+            if h.checked_mul(2) != Some(ph) || w.checked_mul(2) != Some(pw) {
+                return Err(invalid(
+                    what,
+                    format!(
+                        "level {l} is {h}x{w}, but each level must be exactly half the one \
+                         before (level {} is {ph}x{pw})",
+                        l - 1
+                    ),
+                ));
+            }
+        }
+        prev = Some((h, w));
+    }
+    Ok(())
 }
 
 /// The multiscale feature pyramid: level 0 is the standardized 32x32 map, level l + 1 a 2x2
@@ -365,13 +409,23 @@ impl FeaturePyramid {
         Self::from_standardized(standardizer.apply(raw)?, n_levels)
     }
 
-    /// Wrap given levels (checked: same channels, each level half the size of the previous).
+    /// Wrap given levels (checked: same channels, each level exactly half the size of the
+    /// previous, see [`FeaturePyramid::check`]).
     pub fn from_levels(levels: Vec<FeatureMaps>) -> Result<Self> {
-        let Some(first) = levels.first() else {
+        let p = Self { levels };
+        p.check()?;
+        Ok(p)
+    }
+
+    /// Check the pyramid's geometry (allocation-free when it holds): at least one level, every
+    /// level's maps consistent, one channel count, and each level exactly half the height and
+    /// width of the one before (SPEC section 2: a 2x2 mean pool of the level below).
+    pub fn check(&self) -> Result<()> {
+        let Some(first) = self.levels.first() else {
             return Err(invalid("pyramid", "needs at least one level"));
         };
         let c = first.channels;
-        for (l, m) in levels.iter().enumerate() {
+        for (l, m) in self.levels.iter().enumerate() {
             m.check()?;
             if m.channels != c {
                 return Err(shape_err(
@@ -381,12 +435,14 @@ impl FeaturePyramid {
                 ));
             }
         }
-        Ok(Self { levels })
+        check_halving("pyramid", self.levels.iter().map(|m| (m.height, m.width)))
     }
 
     /// Overwrite this pyramid from new raw maps (same shapes), allocation-free: standardize into
     /// level 0, then pool.
     pub fn rebuild(&mut self, raw: &FeatureMaps, standardizer: &Standardizer) -> Result<()> {
+        // The levels are public: check the geometry the pooling relies on.
+        self.check()?;
         let (c, h, w) = self.levels[0].shape();
         raw.expect_shape("raw feature maps", c, h, w)?;
         self.levels[0].data.copy_from_slice(&raw.data);
@@ -415,9 +471,9 @@ impl FeaturePyramid {
         }
     }
 
-    /// Number of channels C.
+    /// Number of channels C (0 for a pyramid without levels).
     pub fn channels(&self) -> usize {
-        self.levels[0].channels
+        self.levels.first().map_or(0, |m| m.channels)
     }
 
     /// Number of levels L.
@@ -545,6 +601,43 @@ mod tests {
         assert!(Standardizer::fit(std::iter::empty()).is_err());
         let bad = FeatureMaps::zeros(3, 4, 4);
         assert!(s.apply(&bad).is_err());
+    }
+
+    #[test]
+    fn from_levels_requires_each_level_exactly_half_the_previous() {
+        let z = |c, h, w| FeatureMaps::zeros(c, h, w);
+        assert!(FeaturePyramid::from_levels(vec![z(2, 8, 8), z(2, 4, 4), z(2, 2, 2)]).is_ok());
+        assert!(FeaturePyramid::from_levels(vec![z(1, 3, 45)]).is_ok());
+        for bad in [
+            vec![z(2, 8, 8), z(2, 8, 8)],
+            vec![z(2, 8, 8), z(2, 4, 3)],
+            vec![z(2, 9, 9), z(2, 4, 4)],
+            vec![z(2, 8, 8), z(2, 4, 4), z(2, 4, 4)],
+            vec![z(2, 8, 8), z(3, 4, 4)],
+            vec![],
+        ] {
+            let sizes: Vec<_> = bad.iter().map(|m| m.shape()).collect();
+            assert!(FeaturePyramid::from_levels(bad).is_err(), "{sizes:?}");
+        }
+        assert!(check_pyramid_sizes("t", &[(32, 32), (16, 16), (8, 8)]).is_ok());
+        assert!(check_pyramid_sizes("t", &[(32, 32), (32, 32)]).is_err());
+        assert!(check_pyramid_sizes("t", &[(usize::MAX, 2), (usize::MAX / 2 + 1, 1)]).is_err());
+        assert!(check_pyramid_sizes("t", &[]).is_err());
+        // The levels are public: rebuilding a hand-made bad pyramid is an error, not a panic.
+        let mut p = FeaturePyramid {
+            levels: vec![z(1, 8, 8), z(1, 8, 8)],
+        };
+        assert!(p.rebuild(&z(1, 8, 8), &Standardizer::identity(1)).is_err());
+        let mut empty = FeaturePyramid { levels: Vec::new() };
+        assert!(empty
+            .rebuild(&z(1, 8, 8), &Standardizer::identity(1))
+            .is_err());
+        assert_eq!(empty.channels(), 0);
+        let short = Standardizer {
+            mean: vec![0.0; 2],
+            std: vec![1.0],
+        };
+        assert!(short.apply(&z(2, 4, 4)).is_err());
     }
 
     #[test]

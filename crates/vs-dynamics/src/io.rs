@@ -83,6 +83,46 @@ pub(crate) fn write(
     })
 }
 
+/// Write `bytes` to `path` atomically: a sibling temporary file (unique name, created new),
+/// flushed to disk, then renamed over `path`. On any failure the temporary file is removed, so
+/// neither a partial `path` nor a stray temporary is left behind.
+pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    use std::io::Write;
+    use std::sync::atomic::{AtomicU64, Ordering};
+    static COUNTER: AtomicU64 = AtomicU64::new(0);
+    let io_err = |source| DynamicsError::Io {
+        path: path.to_path_buf(),
+        source,
+    };
+    let name = path.file_name().ok_or_else(|| {
+        io_err(std::io::Error::new(
+            std::io::ErrorKind::InvalidInput,
+            "not a file path",
+        ))
+    })?;
+    let dir = path
+        .parent()
+        .filter(|d| !d.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let tmp = dir.join(format!(
+        ".{}.tmp-{}-{}",
+        name.to_string_lossy(),
+        std::process::id(),
+        COUNTER.fetch_add(1, Ordering::Relaxed)
+    ));
+    let result = (|| {
+        let mut f = std::fs::File::create_new(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+        drop(f);
+        std::fs::rename(&tmp, path)
+    })();
+    if result.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    result.map_err(io_err)
+}
+
 /// The bytes of a safetensors file, read whole.
 pub(crate) fn read_bytes(path: &Path) -> Result<Vec<u8>> {
     std::fs::read(path).map_err(|source| DynamicsError::Io {
@@ -166,6 +206,21 @@ impl<'a> Reader<'a> {
         Ok(b.chunks_exact(4)
             .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
             .collect())
+    }
+
+    /// [`Reader::f32`], then every value must be finite (the error names the tensor and the
+    /// index of the first bad value).
+    pub fn f32_finite(&self, name: &str, shape: &[usize]) -> Result<Vec<f32>> {
+        let v = self.f32(name, shape)?;
+        if let Some(index) = v.iter().position(|x| !x.is_finite()) {
+            return Err(DynamicsError::NonFinite {
+                path: self.path.clone(),
+                tensor: name.to_string(),
+                index,
+                value: v[index],
+            });
+        }
+        Ok(v)
     }
 
     pub fn u32(&self, name: &str, shape: &[usize]) -> Result<Vec<u32>> {

@@ -22,5 +22,5 @@ pub use error::{DynamicsError, Result};
 pub use features::{cl_index, pixel_features, FeatureMaps, FeaturePyramid, Standardizer};
 pub use model::{ModelFile, ModelHeader};
 pub use policy::ServoPolicy;
-pub use servo::{BoxMode, ChannelTerms, NormalEquations, Theta, ThetaError};
+pub use servo::{BoxMode, ChannelTerms, NormalEquations, ServoError, Theta, ThetaError};
 pub use train::{train, train_from_dataset, TrainParams, TrainReport, Transition, TransitionSet};

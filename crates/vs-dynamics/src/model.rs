@@ -108,9 +108,15 @@ impl ModelFile {
     }
 
     /// Write the model to `path` atomically (temporary file in the same directory + rename).
+    /// A model that fails [`ModelFile::check`] is refused before anything is written.
     pub fn save(&self, path: impl AsRef<Path>) -> Result<()> {
         let path = path.as_ref();
         self.check()?;
+        self.write_unchecked(path)
+    }
+
+    /// The file format of [`ModelFile::save`], without the checks (tests make bad files).
+    fn write_unchecked(&self, path: &Path) -> Result<()> {
         let d = &self.dynamics;
         let mut tensors = Vec::new();
         for (l, lvl) in d.levels.iter().enumerate() {
@@ -173,23 +179,31 @@ impl ModelFile {
             )));
         }
         let variant = Variant::parse(&h.variant).map_err(|e| r.header_err(e.to_string()))?;
-        let mut dynamics = BilinearDynamics::zeros(h.channels, &h.levels, variant, h.n_f)
-            .map_err(|e| r.header_err(e.to_string()))?;
-        for (l, lvl) in dynamics.levels.iter_mut().enumerate() {
-            let (ws, bs) = shapes(variant, h.channels, (lvl.height, lvl.width), dynamics.n_f);
-            let w = r.f32(&format!("level{l}.w"), &ws)?;
-            let b = r.f32(&format!("level{l}.b"), &bs)?;
-            *lvl = LevelModel {
-                height: lvl.height,
-                width: lvl.width,
-                w,
-                b,
-            };
+        // The whole layout (a pyramid, n_f, sizes without overflow) is checked before any
+        // tensor is read, and each tensor must then have exactly the shape the header implies,
+        // so a corrupt header can neither index out of bounds later nor ask for a huge buffer.
+        let (n_f, _) = BilinearDynamics::check_layout(h.channels, &h.levels, variant, h.n_f)
+            .map_err(|e| r.header_err(format!("levels {:?}: {e}", h.levels)))?;
+        let mut levels = Vec::with_capacity(h.levels.len());
+        for (l, &(height, width)) in h.levels.iter().enumerate() {
+            let (ws, bs) = shapes(variant, h.channels, (height, width), n_f);
+            levels.push(LevelModel {
+                height,
+                width,
+                w: r.f32_finite(&format!("level{l}.w"), &ws)?,
+                b: r.f32_finite(&format!("level{l}.b"), &bs)?,
+            });
         }
+        let dynamics = BilinearDynamics {
+            variant,
+            n_f,
+            channels: h.channels,
+            levels,
+        };
         let standardizer = if h.standardization {
             let s = Standardizer {
-                mean: r.f32("standardizer.mean", &[h.channels])?,
-                std: r.f32("standardizer.std", &[h.channels])?,
+                mean: r.f32_finite("standardizer.mean", &[h.channels])?,
+                std: r.f32_finite("standardizer.std", &[h.channels])?,
             };
             s.check().map_err(|e| r.header_err(e.to_string()))?;
             Some(s)
@@ -372,6 +386,100 @@ mod tests {
             matches!(&e, DynamicsError::MissingTensor { tensor, .. } if tensor == "standardizer.mean"),
             "{e}"
         );
+    }
+
+    /// A model that skips the layout checks of `BilinearDynamics::zeros`.
+    fn raw_model(sizes: &[(usize, usize)], nf: usize) -> ModelFile {
+        let levels = sizes
+            .iter()
+            .map(|&(h, w)| LevelModel {
+                height: h,
+                width: w,
+                w: vec![0.01; 3 * h * N_TERMS * nf * nf * w],
+                b: vec![0.0; 3 * h * w * N_TERMS],
+            })
+            .collect();
+        ModelFile {
+            feature_kind: "pixels".into(),
+            dynamics: BilinearDynamics {
+                variant: Variant::LocallyConnected,
+                n_f: nf,
+                channels: 3,
+                levels,
+            },
+            standardizer: Some(Standardizer::identity(3)),
+        }
+    }
+
+    #[test]
+    fn load_rejects_level_sizes_that_are_not_a_pyramid() {
+        // Tensors consistent with their header, but the levels are not halvings: the servo's
+        // pyramid pooling would index out of bounds on such a "loadable" file.
+        for sizes in [
+            vec![(32, 32), (32, 32)],
+            vec![(32, 32), (16, 8)],
+            vec![(8, 8), (4, 4), (1, 1)],
+            vec![(9, 9), (4, 4)],
+        ] {
+            let m = raw_model(&sizes, 1);
+            let p = tmp(&format!(
+                "model-levels-{}x{}.safetensors",
+                sizes[1].0, sizes[1].1
+            ));
+            m.write_unchecked(&p).unwrap();
+            let e = ModelFile::load(&p).unwrap_err();
+            assert!(matches!(e, DynamicsError::Header { .. }), "{sizes:?}: {e}");
+            let msg = e.to_string();
+            assert!(
+                msg.contains("half") && msg.contains(&p.display().to_string()),
+                "{msg}"
+            );
+            // and such a model cannot be saved either
+            assert!(m.save(tmp("model-levels-refused.safetensors")).is_err());
+            assert!(!tmp("model-levels-refused.safetensors").exists());
+        }
+        // The valid pyramid of the same kind loads.
+        let ok = raw_model(&[(32, 32), (16, 16), (8, 8)], 1);
+        let p = tmp("model-levels-ok.safetensors");
+        ok.save(&p).unwrap();
+        assert_eq!(ModelFile::load(&p).unwrap(), ok);
+    }
+
+    #[test]
+    fn load_rejects_non_finite_values_naming_tensor_and_index() {
+        let base = model(Variant::LocallyConnected);
+        let cases: [(&str, usize, f32); 4] = [
+            ("level0.w", 17, f32::NAN),
+            ("level1.b", 5, f32::INFINITY),
+            ("standardizer.mean", 2, f32::NEG_INFINITY),
+            ("standardizer.std", 0, f32::NAN),
+        ];
+        for (tensor, index, value) in cases {
+            let mut m = base.clone();
+            let s = m.standardizer.as_mut().unwrap();
+            match tensor {
+                "level0.w" => m.dynamics.levels[0].w[index] = value,
+                "level1.b" => m.dynamics.levels[1].b[index] = value,
+                "standardizer.mean" => s.mean[index] = value,
+                _ => s.std[index] = value,
+            }
+            assert!(m.save(tmp("model-nan-refused.safetensors")).is_err());
+            let p = tmp(&format!("model-nan-{tensor}.safetensors"));
+            m.write_unchecked(&p).unwrap();
+            match ModelFile::load(&p).unwrap_err() {
+                DynamicsError::NonFinite {
+                    tensor: t,
+                    index: i,
+                    path,
+                    ..
+                } => {
+                    assert_eq!((t.as_str(), i), (tensor, index));
+                    assert_eq!(path, p);
+                }
+                other => panic!("{tensor}: expected a non-finite error, got {other}"),
+            }
+        }
+        assert!(!tmp("model-nan-refused.safetensors").exists());
     }
 
     /// Rewrite the `__metadata__` of a safetensors byte string (for making bad files).

@@ -157,8 +157,8 @@ impl ServoPolicy {
                 format!("non-finite values in (channel, level) #{k}"),
             ));
         }
-        let u = NormalEquations::accumulate(&self.terms, &self.theta.w, &self.theta.lambda)
-            .solve(self.mode);
+        let u = NormalEquations::accumulate(&self.terms, &self.theta.w, &self.theta.lambda)?
+            .solve(self.mode)?;
         Ok(u.map(|v| v as f32))
     }
 
@@ -285,7 +285,8 @@ mod tests {
             let mut clip = ServoPolicy::new(m.clone(), theta.clone(), BoxMode::Clip).unwrap();
             clip.set_goal(&ys).unwrap();
             let uc = clip.act(&y).unwrap();
-            let free = NormalEquations::accumulate(clip.last_terms(), &theta.w, &theta.lambda);
+            let free =
+                NormalEquations::accumulate(clip.last_terms(), &theta.w, &theta.lambda).unwrap();
             let uf = free.h.lu().solve(&free.g).unwrap();
             let uf32: [f32; 4] = std::array::from_fn(|j| uf[j] as f32);
             for j in 0..4 {
@@ -330,6 +331,49 @@ mod tests {
             s.act_from_image(&[0u8; 128 * 128 * 3], 128, 128).is_err(),
             "not a pixel model"
         );
+    }
+
+    #[test]
+    fn models_that_would_index_out_of_bounds_are_errors() {
+        let img: Vec<u8> = (0..128 * 128 * 3).map(|i| (i % 251) as u8).collect();
+        // Levels that are not halvings (what a corrupt header once produced): the image
+        // path's pooling would read past level 0.
+        let bad = BilinearDynamics {
+            variant: Variant::LocallyConnected,
+            n_f: 1,
+            channels: 3,
+            levels: [(32, 32), (32, 32)]
+                .iter()
+                .map(|&(h, w)| crate::bilinear::LevelModel {
+                    height: h,
+                    width: w,
+                    w: vec![0.0; 3 * h * 5 * w],
+                    b: vec![0.0; 3 * h * 5 * w],
+                })
+                .collect(),
+        };
+        let e = ServoPolicy::new(bad, Theta::ones(6), BoxMode::Clip).unwrap_err();
+        assert!(e.to_string().contains("half"), "{e}");
+        // Weights with a NaN: refused up front rather than acting as u = 0.
+        let mut rng = ChaCha8Rng::seed_from_u64(64);
+        let sizes = [(32, 32), (16, 16), (8, 8)];
+        let mut m =
+            BilinearDynamics::glorot(3, &sizes, Variant::LocallyConnected, 3, &mut rng).unwrap();
+        let good = m.clone();
+        m.levels[2].w[11] = f32::NAN;
+        let e = ServoPolicy::new(m, Theta::ones(9), BoxMode::Clip).unwrap_err();
+        assert!(e.to_string().contains("level 2"), "{e}");
+        // A model corrupted after construction (fields are public): the step reports it.
+        let mut s = ServoPolicy::new(good, Theta::ones(9), BoxMode::Clip).unwrap();
+        s.set_goal_image(&img, 128, 128).unwrap();
+        let mut broken = (*s.model).clone();
+        broken.levels[0].b[3] = f32::INFINITY;
+        s.model = Arc::new(broken);
+        assert!(s.act_from_image(&img, 128, 128).is_err());
+        let mut shrunk = (*s.model).clone();
+        shrunk.levels[1].w.truncate(10);
+        s.model = Arc::new(shrunk);
+        assert!(s.act_from_image(&img, 128, 128).is_err());
     }
 
     #[test]

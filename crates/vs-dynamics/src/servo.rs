@@ -66,9 +66,21 @@ pub struct NormalEquations {
 }
 
 impl NormalEquations {
-    /// Accumulate `sum_k w[k] * terms[k]` plus the action penalty.
-    pub fn accumulate(terms: &[ChannelTerms], w: &[f64], lambda: &[f64; 4]) -> Self {
-        assert_eq!(terms.len(), w.len(), "one weight per (channel, level)");
+    /// Accumulate `sum_k w[k] * terms[k]` plus the action penalty; `w` holds one weight per
+    /// (channel, level) term. A term whose weight is 0 is skipped (so it cannot contribute a
+    /// NaN).
+    pub fn accumulate(
+        terms: &[ChannelTerms],
+        w: &[f64],
+        lambda: &[f64; 4],
+    ) -> Result<Self, ServoError> {
+        if terms.len() != w.len() {
+            return Err(ServoError::Length {
+                what: "servo weights w (one per (channel, level) term)",
+                expected: terms.len(),
+                found: w.len(),
+            });
+        }
         let mut jj = [0.0f64; 10];
         let mut jz = [0.0f64; 4];
         for (t, &wk) in terms.iter().zip(w) {
@@ -86,21 +98,38 @@ impl NormalEquations {
         for j in 0..4 {
             h[(j, j)] += lambda[j];
         }
-        Self {
+        Ok(Self {
             h,
             g: Vector4::from(jz),
-        }
+        })
     }
 
-    /// Solve for the action. A singular (or non-finite) system gives u = 0 (SPEC section 4).
-    pub fn solve(&self, mode: BoxMode) -> [f64; 4] {
-        let Some(u) = self.h.cholesky().map(|c| c.solve(&self.g)) else {
-            return [0.0; 4];
-        };
-        if !u.iter().all(|x| x.is_finite()) {
-            return [0.0; 4];
+    /// Solve for the action. A finite but singular system gives u = 0 (SPEC section 4); a
+    /// system holding NaN or infinity is an error, never a silent u = 0: it means the model,
+    /// the features or theta are corrupt.
+    pub fn solve(&self, mode: BoxMode) -> Result<[f64; 4], ServoError> {
+        if let Some(i) = self.h.iter().position(|x| !x.is_finite()) {
+            return Err(ServoError::NonFinite {
+                what: "H (column-major)",
+                index: i,
+                value: self.h[i],
+            });
         }
-        match mode {
+        if let Some(i) = self.g.iter().position(|x| !x.is_finite()) {
+            return Err(ServoError::NonFinite {
+                what: "g",
+                index: i,
+                value: self.g[i],
+            });
+        }
+        let Some(u) = self.h.cholesky().map(|c| c.solve(&self.g)) else {
+            return Ok([0.0; 4]);
+        };
+        // Finite data whose solution overflows: numerically singular, the same rule.
+        if !u.iter().all(|x| x.is_finite()) {
+            return Ok([0.0; 4]);
+        }
+        Ok(match mode {
             BoxMode::Clip => std::array::from_fn(|j| u[j].clamp(-1.0, 1.0)),
             BoxMode::Exact => {
                 if u.iter().all(|x| x.abs() <= 1.0) {
@@ -109,7 +138,7 @@ impl NormalEquations {
                     self.solve_box()
                 }
             }
-        }
+        })
     }
 
     /// Exact minimiser of 1/2 u^T H u - g^T u over [-1, 1]^4 by enumerating the 3^4 active sets
@@ -164,14 +193,37 @@ impl NormalEquations {
     }
 }
 
-/// The servo action for one state: accumulate and solve.
+/// The servo action for one state: accumulate and solve (errors as
+/// [`NormalEquations::accumulate`] and [`NormalEquations::solve`]).
 pub fn servo_action(
     terms: &[ChannelTerms],
     w: &[f64],
     lambda: &[f64; 4],
     mode: BoxMode,
-) -> [f64; 4] {
-    NormalEquations::accumulate(terms, w, lambda).solve(mode)
+) -> Result<[f64; 4], ServoError> {
+    NormalEquations::accumulate(terms, w, lambda)?.solve(mode)
+}
+
+/// Why the servo's normal equations could not give an action.
+#[derive(Debug, thiserror::Error, Clone, PartialEq)]
+pub enum ServoError {
+    /// Inputs whose lengths disagree.
+    #[error("servo: {what} has length {found}, expected {expected}")]
+    Length {
+        what: &'static str,
+        expected: usize,
+        found: usize,
+    },
+    /// The normal equations hold NaN or infinity.
+    #[error(
+        "servo: normal equations {what}[{index}] = {value}: the model, the features or theta \
+         hold NaN or infinity"
+    )]
+    NonFinite {
+        what: &'static str,
+        index: usize,
+        value: f64,
+    },
 }
 
 /// Servo parameters theta = (w, lambda) >= 0 (SPEC sections 4-5).
@@ -222,6 +274,55 @@ impl Theta {
         Ok(t)
     }
 
+    /// Parse theta from JSON, `{"w": [...], "lambda": [l0, l1, l2, l3]}` (what
+    /// [`Theta::save`] and serde write), and check it: at least one weight, every entry finite
+    /// and >= 0. The number of weights is checked against a model later, by
+    /// [`Theta::validate`].
+    pub fn from_json_str(json: &str) -> Result<Self, ThetaError> {
+        let t: Theta = serde_json::from_str(json).map_err(|e| ThetaError::Parse(e.to_string()))?;
+        t.check_nonempty()?;
+        t.validate(t.w.len())?;
+        Ok(t)
+    }
+
+    /// Read and check a theta file written by [`Theta::save`] (see [`Theta::from_json_str`]).
+    pub fn load(path: impl AsRef<std::path::Path>) -> crate::Result<Self> {
+        let path = path.as_ref();
+        let text = std::fs::read_to_string(path).map_err(|source| crate::DynamicsError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::from_json_str(&text).map_err(|source| crate::DynamicsError::ThetaFile {
+            path: path.to_path_buf(),
+            source,
+        })
+    }
+
+    /// Write theta as pretty JSON to `path` atomically (temporary file + rename): a reader
+    /// never sees a partial file, and a failed save leaves no file behind.
+    pub fn save(&self, path: impl AsRef<std::path::Path>) -> crate::Result<()> {
+        let path = path.as_ref();
+        let file_err = |source| crate::DynamicsError::ThetaFile {
+            path: path.to_path_buf(),
+            source,
+        };
+        self.check_nonempty().map_err(file_err)?;
+        self.validate(self.w.len()).map_err(file_err)?;
+        let json = serde_json::to_string_pretty(self)
+            .map_err(|e| file_err(ThetaError::Parse(e.to_string())))?;
+        crate::io::write_atomic(path, json.as_bytes())
+    }
+
+    fn check_nonempty(&self) -> Result<(), ThetaError> {
+        if self.w.is_empty() {
+            return Err(ThetaError::Length {
+                expected_at_least: 1,
+                found: 0,
+            });
+        }
+        Ok(())
+    }
+
     /// Check length, finiteness and theta >= 0.
     pub fn validate(&self, n_cl: usize) -> Result<(), ThetaError> {
         if self.w.len() != n_cl {
@@ -249,6 +350,9 @@ pub enum ThetaError {
     },
     #[error("theta[{index}] = {value}: every entry must be finite and >= 0")]
     Value { index: usize, value: f64 },
+    /// Theta text that is not the JSON of a theta.
+    #[error("theta is not valid JSON of {{\"w\": [...], \"lambda\": [4 values]}}: {0}")]
+    Parse(String),
 }
 
 #[cfg(test)]
@@ -310,7 +414,7 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(50);
         for _ in 0..50 {
             let (terms, w, lambda) = instance(&mut rng, 0.3);
-            let ne = NormalEquations::accumulate(&terms, &w, &lambda);
+            let ne = NormalEquations::accumulate(&terms, &w, &lambda).unwrap();
             // Unconstrained minimiser by an independent route: LU solve, then check the
             // objective's finite-difference gradient vanishes there.
             let u_lu = ne.h.lu().solve(&ne.g).unwrap();
@@ -323,11 +427,14 @@ mod tests {
                     / 2e-4;
                 assert!(d.abs() < 1e-6, "gradient {d}");
             }
-            let got = ne.solve(BoxMode::Clip);
+            let got = ne.solve(BoxMode::Clip).unwrap();
             for j in 0..4 {
                 assert!((got[j] - u[j].clamp(-1.0, 1.0)).abs() < 1e-9);
             }
-            assert_eq!(got, servo_action(&terms, &w, &lambda, BoxMode::Clip));
+            assert_eq!(
+                got,
+                servo_action(&terms, &w, &lambda, BoxMode::Clip).unwrap()
+            );
         }
     }
 
@@ -338,8 +445,8 @@ mod tests {
         for _ in 0..40 {
             // A large z scale pushes the unconstrained minimiser outside the box.
             let (terms, w, lambda) = instance(&mut rng, 4.0);
-            let ne = NormalEquations::accumulate(&terms, &w, &lambda);
-            let exact = ne.solve(BoxMode::Exact);
+            let ne = NormalEquations::accumulate(&terms, &w, &lambda).unwrap();
+            let exact = ne.solve(BoxMode::Exact).unwrap();
             let mut u = [0.0f64; 4];
             let step = 1.0 / (2.0 * ne.h.norm());
             for _ in 0..20_000 {
@@ -365,7 +472,7 @@ mod tests {
             if exact.iter().any(|v| v.abs() == 1.0) {
                 some_active += 1;
             }
-            let clip = ne.solve(BoxMode::Clip);
+            let clip = ne.solve(BoxMode::Clip).unwrap();
             assert!(fe <= objective(&terms, &w, &lambda, &clip) + 1e-12);
         }
         assert!(
@@ -375,21 +482,156 @@ mod tests {
     }
 
     #[test]
-    fn singular_system_gives_zero_action() {
+    fn singular_system_gives_zero_action_but_a_non_finite_one_is_an_error() {
         let terms = vec![ChannelTerms {
             zz: 1.0,
             jz: [0.5, 0.0, 0.0, 0.0],
             jj: [0.0; 10],
         }];
         for mode in [BoxMode::Clip, BoxMode::Exact] {
-            assert_eq!(servo_action(&terms, &[1.0], &[0.0; 4], mode), [0.0; 4]);
-            let nan = vec![ChannelTerms {
-                zz: 1.0,
-                jz: [f64::NAN; 4],
-                jj: [1.0; 10],
-            }];
-            assert_eq!(servo_action(&nan, &[1.0], &[1.0; 4], mode), [0.0; 4]);
+            // Finite and singular: the documented u = 0 (SPEC section 4).
+            assert_eq!(
+                servo_action(&terms, &[1.0], &[0.0; 4], mode).unwrap(),
+                [0.0; 4]
+            );
+            // NaN / inf anywhere in the weighted system: an error, never a silent u = 0.
+            for bad in [f64::NAN, f64::INFINITY] {
+                let nan = vec![ChannelTerms {
+                    zz: 1.0,
+                    jz: [bad; 4],
+                    jj: [1.0; 10],
+                }];
+                let e = servo_action(&nan, &[1.0], &[1.0; 4], mode).unwrap_err();
+                assert!(matches!(e, ServoError::NonFinite { what: "g", .. }), "{e}");
+                let mut jj = [0.0; 10];
+                jj[sym4_index(1, 1)] = bad;
+                let t = vec![ChannelTerms {
+                    zz: 1.0,
+                    jz: [0.1; 4],
+                    jj,
+                }];
+                assert!(matches!(
+                    servo_action(&t, &[1.0], &[1.0; 4], mode),
+                    Err(ServoError::NonFinite { .. })
+                ));
+                // A bad lambda is as bad as a bad term.
+                let mut lam = [1.0; 4];
+                lam[2] = bad;
+                assert!(servo_action(&terms, &[1.0], &lam, mode).is_err());
+            }
+            // A NaN term with weight 0 does not enter the system.
+            let mixed = vec![
+                terms[0],
+                ChannelTerms {
+                    zz: f64::NAN,
+                    jz: [f64::NAN; 4],
+                    jj: [f64::NAN; 10],
+                },
+            ];
+            assert_eq!(
+                servo_action(&mixed, &[1.0, 0.0], &[0.0; 4], mode).unwrap(),
+                [0.0; 4]
+            );
         }
+    }
+
+    #[test]
+    fn mismatched_lengths_are_errors_not_panics() {
+        let terms = [ChannelTerms::default(); 2];
+        for w in [&[1.0][..], &[1.0; 3][..], &[][..]] {
+            let e = NormalEquations::accumulate(&terms, w, &[1.0; 4]).unwrap_err();
+            assert_eq!(
+                e,
+                ServoError::Length {
+                    what: "servo weights w (one per (channel, level) term)",
+                    expected: 2,
+                    found: w.len()
+                }
+            );
+            assert!(servo_action(&terms, w, &[1.0; 4], BoxMode::Exact).is_err());
+        }
+    }
+
+    #[test]
+    fn theta_json_loader_checks_values_and_save_is_atomic() {
+        let t = Theta {
+            w: vec![0.5, 0.0, 2.25],
+            lambda: [0.1, 1.0, 0.0, 3.0],
+        };
+        let json = serde_json::to_string(&t).unwrap();
+        assert_eq!(Theta::from_json_str(&json).unwrap(), t);
+        for (bad, why) in [
+            (
+                r#"{"w": [1.0, -0.5], "lambda": [1, 1, 1, 1]}"#,
+                "negative w",
+            ),
+            (
+                r#"{"w": [1.0], "lambda": [1, 1, -1e-9, 1]}"#,
+                "negative lambda",
+            ),
+            (r#"{"w": [], "lambda": [1, 1, 1, 1]}"#, "no weights"),
+            (r#"{"w": [1e999], "lambda": [1, 1, 1, 1]}"#, "infinite"),
+            (
+                r#"{"w": [null], "lambda": [1, 1, 1, 1]}"#,
+                "NaN written by serde",
+            ),
+            (r#"{"w": [1.0], "lambda": [1, 1, 1]}"#, "three lambdas"),
+            (r#"{"w": [1.0]}"#, "no lambda"),
+            (r#"{"w": [1.0], "lambda": [1, 1, 1, 1]"#, "truncated"),
+            ("", "empty"),
+        ] {
+            assert!(Theta::from_json_str(bad).is_err(), "{why}: {bad}");
+        }
+        let dir = std::env::temp_dir().join(format!("vs-dynamics-theta-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("theta.json");
+        t.save(&p).unwrap();
+        assert_eq!(Theta::load(&p).unwrap(), t);
+        // Bitwise round trip, also for values whose shortest decimal form is hard to parse back
+        // (found by the loader fuzzer: serde_json needs its float_roundtrip feature).
+        let awkward = Theta {
+            w: vec![
+                7.059439365640958e-69,
+                0.1 + 0.2,
+                f64::MIN_POSITIVE,
+                5e-324,
+                1e300,
+            ],
+            lambda: [2.0f64.sqrt(), 1.0 / 3.0, 0.0, 123456.789e-10],
+        };
+        awkward.save(&p).unwrap();
+        let back = Theta::load(&p).unwrap();
+        let bits = |t: &Theta| t.to_vec().iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&back), bits(&awkward));
+        t.save(&p).unwrap();
+        // A theta that cannot be saved leaves the previous file as it was.
+        let mut neg = t.clone();
+        neg.w[1] = -1.0;
+        let e = neg.save(&p).unwrap_err();
+        assert!(e.to_string().contains("theta.json"), "{e}");
+        assert_eq!(Theta::load(&p).unwrap(), t);
+        std::fs::write(&p, r#"{"w": [1.0, -2.0], "lambda": [1, 1, 1, 1]}"#).unwrap();
+        let e = Theta::load(&p).unwrap_err();
+        assert!(
+            matches!(
+                &e,
+                crate::DynamicsError::ThetaFile {
+                    source: ThetaError::Value { index: 1, .. },
+                    ..
+                }
+            ),
+            "{e}"
+        );
+        // Saving into a missing directory fails and creates nothing.
+        assert!(t.save(dir.join("missing").join("theta.json")).is_err());
+        assert!(!dir.join("missing").exists());
+        let leftovers: Vec<_> = std::fs::read_dir(&dir)
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .filter(|n| n.to_string_lossy().contains(".tmp"))
+            .collect();
+        assert!(leftovers.is_empty(), "{leftovers:?}");
+        std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]

@@ -174,31 +174,59 @@ impl SampleSet {
         phi
     }
 
+    /// Error unless `theta` has |theta| = n_cl + 4 entries and `out` one slot per sample.
+    fn check_lengths(&self, theta: &[f64], out: usize) -> Result<(), FqiError> {
+        if theta.len() != self.n_cl + ACTION_DIM {
+            return Err(FqiError::Shape {
+                what: "FQI samples: theta (n_cl + 4)",
+                expected: self.n_cl + ACTION_DIM,
+                found: theta.len(),
+            });
+        }
+        if out != self.len() {
+            return Err(FqiError::Shape {
+                what: "FQI samples: output buffer (one value per sample)",
+                expected: self.len(),
+                found: out,
+            });
+        }
+        Ok(())
+    }
+
     /// V'_i = min_u phi(s'_i, u) . theta (the servo's argmin, `mode` as the policy) into `out`.
-    pub fn next_values(&self, theta: &[f64], mode: BoxMode, out: &mut [f64]) {
+    pub fn next_values(
+        &self,
+        theta: &[f64],
+        mode: BoxMode,
+        out: &mut [f64],
+    ) -> Result<(), FqiError> {
+        self.check_lengths(theta, out.len())?;
         let (w, lam) = theta.split_at(self.n_cl);
         let lambda: [f64; 4] = std::array::from_fn(|j| lam[j]);
         out.par_iter_mut()
             .zip(self.transitions.par_iter())
-            .for_each(|(v, tr)| {
-                let u = servo_action(&tr.next, w, &lambda, mode);
+            .try_for_each(|(v, tr)| {
+                let u = servo_action(&tr.next, w, &lambda, mode)?;
                 *v = phi_dot_theta(&tr.next, w, &lambda, &u);
-            });
+                Ok(())
+            })
     }
 
     /// P_i = phi(s_i, u_i) . theta into `out`.
-    pub fn predictions(&self, theta: &[f64], out: &mut [f64]) {
+    pub fn predictions(&self, theta: &[f64], out: &mut [f64]) -> Result<(), FqiError> {
+        self.check_lengths(theta, out.len())?;
         out.par_iter_mut()
             .zip(self.transitions.par_iter())
             .for_each(|(p, tr)| *p = dot(&tr.phi, theta));
+        Ok(())
     }
 
     /// sqrt(1/N sum (Q(s,u) - c - g min_u Q(s', u))^2) of Q = phi . theta + b.
-    pub fn bellman_rmse(&self, theta: &[f64], b: f64, params: &FqiParams) -> f64 {
+    pub fn bellman_rmse(&self, theta: &[f64], b: f64, params: &FqiParams) -> Result<f64, FqiError> {
         let n = self.len();
         let (mut p, mut v) = (vec![0.0; n], vec![0.0; n]);
-        self.predictions(theta, &mut p);
-        self.next_values(theta, params.mode, &mut v);
+        self.predictions(theta, &mut p)?;
+        self.next_values(theta, params.mode, &mut v)?;
         let sq: f64 = self
             .transitions
             .iter()
@@ -208,7 +236,7 @@ impl SampleSet {
                 (p[i] + b - tr.cost - g * (v[i] + b)).powi(2)
             })
             .sum();
-        (sq / n as f64).sqrt()
+        Ok((sq / n as f64).sqrt())
     }
 }
 
@@ -280,8 +308,8 @@ pub fn fqi_iterations(
     let mut steps = Vec::with_capacity(params.fqi_iters);
     for _k in 0..params.fqi_iters {
         // min_u Q(s', u) under the current theta, in closed form through the servo
-        samples.next_values(&theta, params.mode, &mut vnext);
-        samples.predictions(&theta, &mut pred);
+        samples.next_values(&theta, params.mode, &mut vnext)?;
+        samples.predictions(&theta, &mut pred)?;
         // eq. 5: alpha >= 0 and b of both the current and the target Q
         let ab = fit_alpha_bias(&pred, &vnext, &cost, &g, params.nu * dot(&theta, &theta))?;
         theta.iter_mut().for_each(|t| *t *= ab.alpha);
@@ -304,7 +332,7 @@ pub fn fqi_iterations(
             qp: step.report,
         });
     }
-    let bellman_rmse = samples.bellman_rmse(&theta, b, params);
+    let bellman_rmse = samples.bellman_rmse(&theta, b, params)?;
     Ok(FqiIterations {
         theta: Theta::from_slice(&theta)?,
         b,
@@ -518,6 +546,23 @@ mod tests {
                 .iter()
                 .all(|s| s.qp.status.is_solved() && s.alpha >= 0.0));
         }
+        // The learned theta beats theta = 1 on held-out test episodes (not the validation
+        // episodes that selected it), on both car sets, by a clear margin.
+        let policy = |theta: &Theta| PolicySpec::Servo {
+            theta: theta.clone(),
+            mode: params.mode,
+        };
+        for set in ["train", "novel"] {
+            let eps: Vec<Episode> = Seeds::test(set).into_iter().take(50).collect();
+            let learned = evaluate(&mut src, &policy(best), &eps).unwrap().mean;
+            let ones = evaluate(&mut src, &policy(&Theta::ones(n_cl)), &eps)
+                .unwrap()
+                .mean;
+            assert!(
+                learned < 0.7 * ones,
+                "{set} cars: test cost {learned} with FQI's theta vs {ones} with theta = 1"
+            );
+        }
         // the selection is the argmin of the recorded validation costs
         let min = res
             .history
@@ -565,7 +610,7 @@ mod tests {
         let mut c = Vec::new();
         for tr in s.transitions() {
             pred.push(dot(&tr.phi, theta));
-            let u = servo_action(&tr.next, &theta[..n_cl], &lambda, p.mode);
+            let u = servo_action(&tr.next, &theta[..n_cl], &lambda, p.mode).unwrap();
             let mut phi_next = vec![0.0; n_cl + 4];
             crate::rollout::phi_into(&tr.next, &u, &mut phi_next).unwrap();
             v.push(dot(&phi_next, theta));
@@ -643,7 +688,7 @@ mod tests {
         let (mut pred, mut v, mut c) = (Vec::new(), Vec::new(), Vec::new());
         for tr in s.transitions() {
             pred.push(dot(&tr.phi, &t0));
-            let u = servo_action(&tr.next, &t0[..n_cl], &lambda, p.mode);
+            let u = servo_action(&tr.next, &t0[..n_cl], &lambda, p.mode).unwrap();
             v.push(crate::rollout::phi_dot_theta(
                 &tr.next,
                 &t0[..n_cl],
@@ -680,6 +725,38 @@ mod tests {
             (plain.b - res.b).abs() > 1e-3,
             "fit_bias must change the fitted bias"
         );
+    }
+
+    #[test]
+    fn sample_set_methods_reject_bad_lengths_and_values() {
+        let mut src = SyntheticSource::new(SyntheticParams::default()).unwrap();
+        let n_cl = src.n_cl();
+        let s = samples(&mut src, &Theta::ones(n_cl), 2);
+        let n = s.len();
+        let theta = Theta::ones(n_cl).to_vec();
+        let mut out = vec![0.0; n];
+        s.next_values(&theta, BoxMode::Clip, &mut out).unwrap();
+        s.predictions(&theta, &mut out).unwrap();
+        let params = FqiParams::default();
+        assert!(s.bellman_rmse(&theta, 0.0, &params).unwrap().is_finite());
+        for bad in [&theta[..n_cl], &theta[..n_cl + 3], &[1.0; 2][..]] {
+            assert!(matches!(
+                s.next_values(bad, BoxMode::Clip, &mut out),
+                Err(FqiError::Shape { .. })
+            ));
+            assert!(s.predictions(bad, &mut out).is_err());
+            assert!(s.bellman_rmse(bad, 0.0, &params).is_err());
+        }
+        let mut long = vec![0.0; n + 1];
+        assert!(s.next_values(&theta, BoxMode::Clip, &mut long).is_err());
+        assert!(s.predictions(&theta, &mut out[..n - 1]).is_err());
+        // A NaN weight reaches the servo's normal equations: an error, not V' from u = 0.
+        let mut nan = theta.clone();
+        nan[0] = f64::NAN;
+        assert!(matches!(
+            s.next_values(&nan, BoxMode::Clip, &mut out),
+            Err(FqiError::Servo(_))
+        ));
     }
 
     #[test]

@@ -49,6 +49,10 @@ pub enum FqiError {
     /// theta has the wrong length or a negative / non-finite entry.
     #[error("invalid theta: {0}")]
     Theta(#[from] ThetaError),
+    /// The servo could not act: mismatched lengths, or NaN / infinity in its system (a corrupt
+    /// model, features or theta; never silently replaced by u = 0).
+    #[error("{0}")]
+    Servo(#[from] vs_dynamics::servo::ServoError),
     /// clarabel rejected the problem data or settings.
     #[error("QP setup failed ({context}): {message}")]
     QpSetup {

@@ -127,11 +127,14 @@ pub(crate) fn phi_dot_theta(
     v
 }
 
-/// The policy's action for one state, before exploration noise.
-pub fn policy_action(policy: &PolicySpec, terms: &[ChannelTerms]) -> [f64; 4] {
+/// The policy's action for one state, before exploration noise. A servo whose system holds
+/// NaN or infinity (corrupt model or features) is an error, not a silent u = 0.
+pub fn policy_action(policy: &PolicySpec, terms: &[ChannelTerms]) -> Result<[f64; 4], FqiError> {
     match policy {
-        PolicySpec::Servo { theta, mode } => servo_action(terms, &theta.w, &theta.lambda, *mode),
-        PolicySpec::Zero => [0.0; 4],
+        PolicySpec::Servo { theta, mode } => {
+            Ok(servo_action(terms, &theta.w, &theta.lambda, *mode)?)
+        }
+        PolicySpec::Zero => Ok([0.0; 4]),
     }
 }
 
@@ -399,7 +402,7 @@ impl SyntheticSource {
             transitions: Vec::with_capacity(if record { p.horizon } else { 0 }),
         };
         for t in 1..=p.horizon {
-            let u = perturb_action(&policy_action(policy, &terms), noise_std, &mut noise);
+            let u = perturb_action(&policy_action(policy, &terms)?, noise_std, &mut noise);
             let phi = if record {
                 let mut phi = vec![0.0; n_cl + ACTION_DIM];
                 phi_into(&terms, &u, &mut phi)?;
@@ -474,6 +477,7 @@ impl RolloutSource for SyntheticSource {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use vs_dynamics::servo::ServoError;
 
     fn source() -> SyntheticSource {
         SyntheticSource::new(SyntheticParams::default()).unwrap()
@@ -588,6 +592,59 @@ mod tests {
         assert!((std0 - 0.2).abs() < 0.01, "std {std0}");
         // a mean on the bound gives samples on one side only
         assert!(sum[3] / (n as f64) < -0.8);
+    }
+
+    #[test]
+    fn a_non_finite_servo_system_is_an_error_not_a_zero_action() {
+        let policy = PolicySpec::Servo {
+            theta: Theta::ones(2),
+            mode: BoxMode::Clip,
+        };
+        let mut jj = [0.0; 10];
+        for i in 0..4 {
+            jj[vs_dynamics::servo::sym4_index(i, i)] = 1.0;
+        }
+        let ok = ChannelTerms {
+            zz: 1.0,
+            jz: [0.4, -0.2, 0.1, 0.3],
+            jj,
+        };
+        let mut terms = vec![ok; 2];
+        let u = policy_action(&policy, &terms).unwrap();
+        assert!(u.iter().any(|&x| x != 0.0));
+        for bad in [f64::NAN, f64::INFINITY] {
+            terms[1].jz[2] = bad;
+            assert!(
+                matches!(
+                    policy_action(&policy, &terms),
+                    Err(FqiError::Servo(ServoError::NonFinite { .. }))
+                ),
+                "{bad}"
+            );
+        }
+        // A finite singular system keeps the documented u = 0.
+        let singular = PolicySpec::Servo {
+            theta: Theta {
+                w: vec![1.0; 2],
+                lambda: [0.0; 4],
+            },
+            mode: BoxMode::Exact,
+        };
+        let flat = vec![
+            ChannelTerms {
+                zz: 1.0,
+                jz: [0.5, 0.0, 0.0, 0.0],
+                jj: [0.0; 10],
+            };
+            2
+        ];
+        assert_eq!(policy_action(&singular, &flat).unwrap(), [0.0; 4]);
+        // One weight per term.
+        assert!(matches!(
+            policy_action(&policy, &flat[..1]),
+            Err(FqiError::Servo(ServoError::Length { .. }))
+        ));
+        assert_eq!(policy_action(&PolicySpec::Zero, &terms).unwrap(), [0.0; 4]);
     }
 
     #[test]

@@ -225,7 +225,7 @@ impl SimSource {
                 if done[i] {
                     continue;
                 }
-                let u = policy_action(policy, &self.slots[i].terms);
+                let u = policy_action(policy, &self.slots[i].terms)?;
                 let u = perturb_action(&u, noise_std, &mut rngs[i]);
                 actions[i] = u.map(|x| x as f32);
             }
