@@ -145,9 +145,11 @@ impl CemParams {
 /// A draw from N(mean, std^2) truncated to [0, inf). Close to the bound it rejects plain
 /// normal draws; far in the tail (mean < -std/2) it uses Robert's (1995) exponential proposal,
 /// so the cost stays bounded for any mean.
-pub fn truncated_normal_nonneg(mean: f64, std: f64, rng: &mut impl Rng) -> f64 {
+/// A non-finite mean or std (which would make the rejection loops spin forever) is an error.
+pub fn truncated_normal_nonneg(mean: f64, std: f64, rng: &mut impl Rng) -> Result<f64, FqiError> {
+    check_finite("truncated normal: mean, std", &[mean, std])?;
     if std <= 0.0 {
-        return mean.max(0.0);
+        return Ok(mean.max(0.0));
     }
     let a = -mean / std; // standardized lower bound
     let z = if a < 0.5 {
@@ -168,7 +170,7 @@ pub fn truncated_normal_nonneg(mean: f64, std: f64, rng: &mut impl Rng) -> f64 {
             }
         }
     };
-    (mean + std * z).max(0.0)
+    Ok((mean + std * z).max(0.0))
 }
 
 /// One CEM iteration.
@@ -254,7 +256,7 @@ impl Cem {
             let noise_seed = params.noise_seed.wrapping_add(i as u64);
             for (cand, score) in candidates.iter_mut().zip(scores.iter_mut()) {
                 for (x, (&m, &s)) in cand.iter_mut().zip(mean.iter().zip(&std)) {
-                    *x = truncated_normal_nonneg(m, s, &mut rng);
+                    *x = truncated_normal_nonneg(m, s, &mut rng)?;
                 }
                 let rollouts = source.rollouts(
                     &policy(params.theta_of(cand, n_cl)?),
@@ -272,6 +274,8 @@ impl Cem {
             let mut order: Vec<usize> = (0..pop).collect();
             order.sort_by(|&a, &b| scores[a].total_cmp(&scores[b]));
             let elites = &order[..n_elite];
+            // The record pairs theta(mean) with the std it was sampled with, before the update.
+            let sampled_std = std.clone();
             for j in 0..dim {
                 let m = elites.iter().map(|&e| candidates[e][j]).sum::<f64>() / n_elite as f64;
                 let v = elites
@@ -292,7 +296,7 @@ impl Cem {
                 iteration: i,
                 theta,
                 validation: validation_stats,
-                std: std.clone(),
+                std: sampled_std,
                 population_mean_cost: Some(scores.iter().sum::<f64>() / pop as f64),
                 elite_mean_cost: Some(
                     elites.iter().map(|&e| scores[e]).sum::<f64>() / n_elite as f64,
@@ -393,7 +397,7 @@ mod tests {
         let n = 40_000;
         // bound at the mean: E = mean + std sqrt(2 / pi)
         let m0: f64 = (0..n)
-            .map(|_| truncated_normal_nonneg(0.0, 1.0, &mut rng))
+            .map(|_| truncated_normal_nonneg(0.0, 1.0, &mut rng).unwrap())
             .sum::<f64>()
             / n as f64;
         assert!(
@@ -402,12 +406,18 @@ mod tests {
         );
         // deep tail (exponential proposal): E = -3 + phi(3) / (1 - Phi(3)) = 0.28310
         let samples: Vec<f64> = (0..n)
-            .map(|_| truncated_normal_nonneg(-3.0, 1.0, &mut rng))
+            .map(|_| truncated_normal_nonneg(-3.0, 1.0, &mut rng).unwrap())
             .collect();
         assert!(samples.iter().all(|&x| x >= 0.0));
         let m3 = samples.iter().sum::<f64>() / n as f64;
         assert!((m3 - 0.28310).abs() < 0.01, "{m3}");
-        assert_eq!(truncated_normal_nonneg(-2.0, 0.0, &mut rng), 0.0);
+        assert_eq!(truncated_normal_nonneg(-2.0, 0.0, &mut rng).unwrap(), 0.0);
+        for (m, s) in [(f64::NAN, 1.0), (0.0, f64::NAN), (0.0, f64::INFINITY)] {
+            assert!(matches!(
+                truncated_normal_nonneg(m, s, &mut rng),
+                Err(FqiError::NonFinite { .. })
+            ));
+        }
     }
 
     #[test]
@@ -444,25 +454,85 @@ mod tests {
             .all(|r| r.theta.to_vec().iter().all(|&x| x >= 0.0)));
     }
 
+    /// Distance of the searched parameters of `theta` from `target` (in the searched space).
+    fn distance(p: &CemParams, theta: &Theta, target: &[f64]) -> f64 {
+        p.params_of(theta)
+            .iter()
+            .zip(target)
+            .map(|(a, b)| (a - b).powi(2))
+            .sum::<f64>()
+            .sqrt()
+    }
+
     #[test]
-    fn unweighted_cem_shares_one_feature_weight() {
-        let mut src = SyntheticSource::new(SyntheticParams::default()).unwrap();
-        let n_cl = src.n_cl();
+    fn unweighted_cem_shares_one_feature_weight_and_its_mean_moves_to_the_optimum() {
+        // The optimum (w = 2.5 for every feature, lambda = (0.3, 2, 0.05, 1)) lies in the
+        // unweighted space, 2.3 away from theta = 1 there.
+        let optimum = [2.5, 0.3, 2.0, 0.05, 1.0];
+        let mut src = QuadraticSource {
+            n_cl: 2,
+            target: vec![2.5, 2.5, 0.3, 2.0, 0.05, 1.0],
+        };
         let params = CemParams {
-            iterations: 3,
+            iterations: 8,
             ..CemParams::default()
         };
-        assert_eq!(params.population(n_cl), 15);
-        assert_eq!(params.n_elite(n_cl), 3);
-        let res =
-            Cem::run_protocol(&mut src, &params, &Theta::ones(n_cl), Progress::Hidden).unwrap();
+        assert_eq!(params.population(2), 15);
+        assert_eq!(params.n_elite(2), 3);
+        let res = Cem::run_protocol(&mut src, &params, &Theta::ones(2), Progress::Hidden).unwrap();
         for r in &res.history {
             assert!(r.theta.w.iter().all(|&w| w == r.theta.w[0]));
         }
-        for r in &res.history[..3] {
-            assert!(r.elite_mean_cost.unwrap() <= r.population_mean_cost.unwrap());
-            assert!(r.best_candidate_cost.unwrap() <= r.elite_mean_cost.unwrap());
-        }
+        let d: Vec<f64> = res
+            .history
+            .iter()
+            .map(|r| distance(&params, &r.theta, &optimum))
+            .collect();
+        assert!(d[0] > 2.0, "{d:?}");
+        // The distribution mean closes in on the optimum: a CEM that ignored the scores, or
+        // kept the worst candidates, would not.
+        assert!(*d.last().unwrap() < 0.45 * d[0], "distances {d:?}");
+        assert!(d[d.len() / 2] < d[0], "distances {d:?}");
+        let final_w = res.history.last().unwrap().theta.w[0];
+        assert!((final_w - 2.5).abs() < 0.5, "shared weight {final_w}");
+        // and its std shrinks as it concentrates
+        let s0: f64 = res.history[0].std.iter().sum();
+        let s_end: f64 = res.history.last().unwrap().std.iter().sum();
+        assert!(s_end < 0.5 * s0, "std {s0} -> {s_end}");
+    }
+
+    #[test]
+    fn history_pairs_each_theta_with_the_std_it_was_sampled_with() {
+        let mut src = QuadraticSource {
+            n_cl: 2,
+            target: vec![0.2, 3.0, 0.5, 0.05, 1.5, 0.1],
+        };
+        let theta0 = Theta {
+            w: vec![1.0, 2.0],
+            lambda: [0.5, 1.0, 1.5, 0.25],
+        };
+        let run = |iterations: usize, src: &mut QuadraticSource| {
+            let p = CemParams {
+                iterations,
+                space: CemSpace::Full,
+                ..CemParams::default()
+            };
+            Cem::run_protocol(src, &p, &theta0, Progress::Hidden).unwrap()
+        };
+        let short = run(3, &mut src);
+        let long = run(4, &mut src);
+        // Iteration 0 samples around theta0 with the authors' initial std = theta0.
+        assert_eq!(short.history[0].theta, theta0);
+        assert_eq!(short.history[0].std, theta0.to_vec());
+        // A run one iteration longer repeats the shorter one; the shorter run's final record
+        // (its last mean and std) is exactly the distribution the longer run samples from at
+        // that iteration.
+        assert_eq!(short.history[..3], long.history[..3]);
+        let (end, same) = (&short.history[3], &long.history[3]);
+        assert_eq!(end.theta, same.theta);
+        assert_eq!(end.std, same.std);
+        // consecutive records hold different stds (each the one of its own iteration)
+        assert!(long.history.windows(2).all(|w| w[0].std != w[1].std));
     }
 
     #[test]
