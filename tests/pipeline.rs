@@ -5,6 +5,7 @@ use std::sync::OnceLock;
 
 use vs_dynamics::bilinear::Variant;
 use vs_dynamics::dataset::DynamicsDataset;
+use vs_dynamics::extractor::PixelFeatures;
 use vs_dynamics::model::ModelFile;
 use vs_dynamics::servo::{BoxMode, Theta};
 use vs_dynamics::train::{train_from_dataset, TrainParams, TrainReport};
@@ -97,7 +98,8 @@ fn model_file_round_trips_through_disk() {
 #[test]
 fn evaluation_is_deterministic_and_shares_initial_states_across_car_sets() {
     let t = trained();
-    let mut src = SimSource::new(TaskParams::default(), 4, &t.model).unwrap();
+    let mut src =
+        SimSource::new(TaskParams::default(), 4, &t.model, Box::new(PixelFeatures)).unwrap();
     let servo = PolicySpec::Servo {
         theta: Theta::ones(src.n_cl()),
         mode: BoxMode::Clip,
@@ -121,9 +123,10 @@ fn evaluation_is_deterministic_and_shares_initial_states_across_car_sets() {
 }
 
 #[test]
-fn fqi_runs_on_simulator_rollouts_and_keeps_theta_nonnegative() {
+fn fqi_on_simulator_rollouts_learns_from_its_own_rollouts_and_returns_what_it_validated() {
     let t = trained();
-    let mut src = SimSource::new(TaskParams::default(), 4, &t.model).unwrap();
+    let mut src =
+        SimSource::new(TaskParams::default(), 4, &t.model, Box::new(PixelFeatures)).unwrap();
     let params = FqiParams {
         sampling_iters: 1,
         rollouts_per_iter: 3,
@@ -139,7 +142,45 @@ fn fqi_runs_on_simulator_rollouts_and_keeps_theta_nonnegative() {
         2,
         "one validation before the sampling iteration and one after"
     );
-    assert!(r.history[0].n_samples > 0);
-    r.best_theta.validate(src.n_cl()).unwrap();
-    assert!(r.best_validation_cost <= r.history[0].validation.mean);
+    let servo = |theta: &Theta| PolicySpec::Servo {
+        theta: theta.clone(),
+        mode: params.mode,
+    };
+    // Record 0 is theta0 with its own validation (rerun independently: same costs).
+    assert_eq!(r.history[0].theta, theta0);
+    assert_eq!(
+        r.history[0].validation,
+        evaluate(&mut src, &servo(&theta0), &val).unwrap()
+    );
+    // FQI learned from exactly the transitions of theta0's noisy rollouts with the
+    // iteration's noise seed.
+    let noisy = src
+        .rollouts(
+            &servo(&theta0),
+            params.noise_std,
+            params.noise_seed,
+            &train[0],
+            true,
+        )
+        .unwrap();
+    let n: usize = noisy.iter().map(|r| r.transitions.len()).sum();
+    assert_eq!(r.history[0].n_samples, n);
+    let mean_cost = noisy.iter().map(|r| r.total_cost).sum::<f64>() / 3.0;
+    assert_eq!(r.history[0].train_mean_cost, Some(mean_cost));
+    assert!(r.history[0]
+        .fqi
+        .iter()
+        .all(|s| s.qp.status.is_solved() && s.alpha >= 0.0));
+    // It moved theta, and record 1 holds that theta with its own validation.
+    let learned = &r.history[1].theta;
+    assert_ne!(learned, &theta0, "FQI left theta unchanged");
+    assert_eq!(
+        r.history[1].validation,
+        evaluate(&mut src, &servo(learned), &val).unwrap()
+    );
+    // The returned theta is the validated one with the lower cost (the first on a tie).
+    let best = usize::from(r.history[1].validation.mean < r.history[0].validation.mean);
+    assert_eq!(r.best_index, best);
+    assert_eq!(&r.best_theta, &r.history[best].theta);
+    assert_eq!(r.best_validation_cost, r.history[best].validation.mean);
 }

@@ -40,6 +40,100 @@ pub struct DatasetFeatures {
     pub data: Vec<f32>,
 }
 
+/// Value of `__metadata__["format"]` in feature files (a data set's features, cached apart
+/// from its images so that one set of images serves every extractor).
+pub const FEATURES_FORMAT: &str = "vservo.dataset_features";
+
+impl DatasetFeatures {
+    /// Number of frames these features cover.
+    pub fn n_frames(&self) -> usize {
+        let plane = self.channels * self.height * self.width;
+        if plane == 0 {
+            0
+        } else {
+            self.data.len() / plane
+        }
+    }
+
+    fn check(&self) -> Result<()> {
+        let plane = self.channels * self.height * self.width;
+        if plane == 0 || self.data.is_empty() || self.data.len() % plane != 0 {
+            return Err(shape_err(
+                format!(
+                    "dataset features ({} x {} x {} per frame)",
+                    self.channels, self.height, self.width
+                ),
+                format!("a positive multiple of {plane}"),
+                self.data.len(),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Write to `path` atomically: tensor `features` (frames, C, h, w) plus `feature_kind` and
+    /// the free-form `provenance` entries as `user.<key>` metadata.
+    pub fn save(
+        &self,
+        path: impl AsRef<Path>,
+        provenance: &BTreeMap<String, String>,
+    ) -> Result<()> {
+        self.check()?;
+        let mut meta = HashMap::from([
+            ("format".to_string(), FEATURES_FORMAT.to_string()),
+            (
+                "format_version".to_string(),
+                DATASET_FORMAT_VERSION.to_string(),
+            ),
+            ("feature_kind".to_string(), self.kind.clone()),
+        ]);
+        for (k, v) in provenance {
+            meta.insert(format!("user.{k}"), v.clone());
+        }
+        let shape = vec![self.n_frames(), self.channels, self.height, self.width];
+        write(
+            path.as_ref(),
+            vec![("features".to_string(), Tensor::f32(shape, &self.data))],
+            meta,
+        )
+    }
+
+    /// Read a file written by [`DatasetFeatures::save`].
+    pub fn load(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref();
+        let bytes = read_bytes(path)?;
+        let r = Reader::new(path, &bytes)?;
+        let format = r.meta("format")?;
+        if format != FEATURES_FORMAT {
+            return Err(r.header_err(format!(
+                "format is `{format}`, expected `{FEATURES_FORMAT}`"
+            )));
+        }
+        let shape = r
+            .shape("features")
+            .ok_or_else(|| DynamicsError::MissingTensor {
+                path: path.to_path_buf(),
+                tensor: "features".into(),
+            })?;
+        if shape.len() != 4 || shape.iter().any(|&d| d == 0) {
+            return Err(DynamicsError::TensorShape {
+                path: path.to_path_buf(),
+                tensor: "features".into(),
+                expected: vec![0, 0, 32, 32],
+                found: shape,
+            });
+        }
+        let f = Self {
+            kind: r.meta("feature_kind")?.to_string(),
+            channels: shape[1],
+            height: shape[2],
+            width: shape[3],
+            data: r.f32("features", &shape)?,
+        };
+        f.check().map_err(|e| r.header_err(e.to_string()))?;
+        Ok(f)
+    }
+}
+
 /// Trajectories of (image, action) for learning the dynamics.
 #[derive(Clone, Debug, PartialEq)]
 pub struct DynamicsDataset {

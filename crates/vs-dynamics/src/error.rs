@@ -88,6 +88,9 @@ pub enum DynamicsError {
     /// The servo's normal equations cannot be formed or solved (lengths, NaN/inf).
     #[error(transparent)]
     Servo(#[from] crate::servo::ServoError),
+    /// The work was cancelled through [`crate::cancel`] (e.g. Ctrl-C from Python).
+    #[error("cancelled")]
+    Cancelled,
 }
 
 /// Result alias of this crate.

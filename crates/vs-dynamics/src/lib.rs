@@ -6,8 +6,10 @@
 #![allow(clippy::needless_range_loop)]
 
 pub mod bilinear;
+pub mod cancel;
 pub mod dataset;
 pub mod error;
+pub mod extractor;
 pub mod features;
 mod io;
 mod kernels;
@@ -19,6 +21,7 @@ pub mod train;
 pub use bilinear::{BilinearDynamics, Jacobian, LevelModel, Parallelism, Variant};
 pub use dataset::{DatasetFeatures, DynamicsDataset};
 pub use error::{DynamicsError, Result};
+pub use extractor::{FeatureExtractor, PixelFeatures};
 pub use features::{cl_index, pixel_features, FeatureMaps, FeaturePyramid, Standardizer};
 pub use model::{ModelFile, ModelHeader};
 pub use policy::ServoPolicy;

@@ -647,6 +647,9 @@ pub fn train(
         let mut units = make_units(model, true);
         let wd = params.weight_decay as f32;
         for iter in 0..params.iterations {
+            if crate::cancel::cancelled() {
+                return Err(crate::error::DynamicsError::Cancelled);
+            }
             for b in batch.iter_mut() {
                 *b = split.train[rng.random_range(0..split.train.len())];
             }

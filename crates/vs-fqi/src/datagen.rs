@@ -4,10 +4,10 @@
 use std::collections::BTreeMap;
 
 use anyhow::{bail, Context, Result};
-use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use vs_dynamics::dataset::{DatasetFeatures, DynamicsDataset};
-use vs_dynamics::features::pixel_features;
+use vs_dynamics::extractor::FeatureExtractor;
+use vs_dynamics::features::FeatureMaps;
 use vs_sim::cars::{car_models, CarSet};
 use vs_sim::policy::{DataPolicy, DataPolicyParams, Policy};
 use vs_sim::task::TaskParams;
@@ -49,8 +49,8 @@ impl Default for DataParams {
 /// Roll out the data policy and collect full-length trajectories. An episode that the task
 /// ends early (the car left the view or came too close) is discarded and replaced by the
 /// next seed, so every trajectory has exactly `steps` actions and `steps + 1` images; the
-/// number discarded is recorded in the data set's metadata. Raw pixel features of every
-/// frame are stored beside the images.
+/// number discarded is recorded in the data set's metadata. Features are not computed here:
+/// [`dataset_features`] adds those of any extractor.
 pub fn generate(
     task: &TaskParams,
     params: &DataParams,
@@ -100,6 +100,9 @@ pub fn generate(
         let mut ok = vec![true; batch];
         let mut acts = vec![[0.0f32; 4]; env.len()];
         for t in 0..params.steps {
+            if vs_dynamics::cancel::cancelled() {
+                return Err(vs_dynamics::DynamicsError::Cancelled.into());
+            }
             for i in 0..batch {
                 if ok[i] {
                     let state = env.core(i).state().context("task has no state")?.clone();
@@ -155,7 +158,6 @@ pub fn generate(
             .collect::<Vec<_>>()
             .join(","),
     );
-    let features = pixel_features_of(&images, w, h)?;
     let ds = DynamicsDataset {
         n_traj: n,
         horizon: params.steps,
@@ -164,27 +166,66 @@ pub fn generate(
         images,
         actions,
         car_models: models,
-        features: Some(features),
+        features: None,
         metadata,
     };
     ds.check().context("generated data set is inconsistent")?;
     Ok(ds)
 }
 
-/// Raw (unstandardized) pixel features of every frame: RGB block means at 32x32, in
-/// frame order, as the data set stores them next to the images.
-fn pixel_features_of(images: &[u8], w: usize, h: usize) -> Result<DatasetFeatures> {
-    let maps = images
-        .par_chunks_exact(w * h * 3)
-        .map(|f| pixel_features(f, w, h))
-        .collect::<std::result::Result<Vec<_>, _>>()
-        .context("pixel features of the data set")?;
-    let (channels, height, width) = maps.first().map(|m| m.shape()).context("empty data set")?;
+/// Frames per extractor call when featurizing a data set (bounded memory, long batches).
+pub const FEATURE_BATCH: usize = 64;
+
+/// Raw (unstandardized) features of every frame of `ds` with `extractor`, in frame order, as
+/// the data set stores them next to the images: batches of [`FEATURE_BATCH`] frames, one
+/// extractor call each.
+pub fn dataset_features(
+    ds: &DynamicsDataset,
+    extractor: &mut dyn FeatureExtractor,
+    progress: Progress,
+) -> Result<DatasetFeatures> {
+    ds.check().context("data set to featurize")?;
+    let (w, h) = (ds.width, ds.height);
+    let (fh, fw) = extractor.map_size(w, h)?;
+    let c = extractor.channels();
+    let n_frames = ds.n_traj * (ds.horizon + 1);
+    let plane = c * fh * fw;
+    let mut data = Vec::with_capacity(n_frames * plane);
+    let mut out = vec![FeatureMaps::zeros(c, fh, fw); FEATURE_BATCH.min(n_frames)];
+    let bar = progress.bar(n_frames as u64, "features");
+    for (k, chunk) in ds.images.chunks(FEATURE_BATCH * w * h * 3).enumerate() {
+        if vs_dynamics::cancel::cancelled() {
+            return Err(vs_dynamics::DynamicsError::Cancelled.into());
+        }
+        let frames: Vec<&[u8]> = chunk.chunks_exact(w * h * 3).collect();
+        let out = &mut out[..frames.len()];
+        extractor.extract(&frames, w, h, out).with_context(|| {
+            format!(
+                "{} features of data set frames {}..{}",
+                extractor.kind(),
+                k * FEATURE_BATCH,
+                k * FEATURE_BATCH + frames.len()
+            )
+        })?;
+        for m in out.iter() {
+            if m.shape() != (c, fh, fw) {
+                bail!(
+                    "the {} extractor returned {:?} maps, announced {:?}",
+                    extractor.kind(),
+                    m.shape(),
+                    (c, fh, fw)
+                );
+            }
+            data.extend_from_slice(&m.data);
+        }
+        bar.inc(frames.len() as u64);
+    }
+    bar.finish_and_clear();
     Ok(DatasetFeatures {
-        kind: "pixels".into(),
-        channels,
-        height,
-        width,
-        data: maps.into_iter().flat_map(|m| m.data).collect(),
+        kind: extractor.kind().to_string(),
+        channels: c,
+        height: fh,
+        width: fw,
+        data,
     })
 }

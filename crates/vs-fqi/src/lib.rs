@@ -72,6 +72,9 @@ pub enum FqiError {
     /// The rollout source failed (simulator, renderer, features...).
     #[error("rollout source failed: {0}")]
     Source(String),
+    /// The work was cancelled through `vs_dynamics::cancel` (e.g. Ctrl-C from Python).
+    #[error("cancelled")]
+    Cancelled,
 }
 
 /// Check that every value is finite; `what` names the data in the error.

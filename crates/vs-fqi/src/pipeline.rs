@@ -1,8 +1,13 @@
 //! The main job (`fqi`): dynamics data -> dynamics model -> FQI (and baselines) ->
 //! evaluation on train and novel cars -> a run directory with tables, curves and strips.
 //!
-//! Expensive artifacts (the data set, the trained model) are cached by the hash of the
-//! configuration that produced them, so a second run with the same settings reuses them.
+//! Expensive artifacts (the data set's images, its features per extractor, the trained model)
+//! are cached by the hash of the configuration that produced them, so a second run with the
+//! same settings reuses them, and a sweep over feature layers generates the images once.
+//!
+//! Features come from one [`FeatureExtractor`] (pixels, or a torch extractor served by the
+//! sidecar of `vs-features`), opened before any other work so that a missing Python, torch
+//! or weights file fails at once; everything downstream knows only the trait.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -11,14 +16,16 @@ use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use vs_dynamics::bilinear::Variant;
-use vs_dynamics::dataset::DynamicsDataset;
+use vs_dynamics::dataset::{DatasetFeatures, DynamicsDataset};
+use vs_dynamics::extractor::FeatureExtractor;
 use vs_dynamics::model::ModelFile;
 use vs_dynamics::servo::{BoxMode, Theta};
 use vs_dynamics::train::{train_from_dataset, TrainParams, TrainReport};
+use vs_features::{FeatureSpec, SidecarOptions};
 use vs_sim::task::TaskParams;
 
 use crate::cem::{Cem, CemParams, CemSpace};
-use crate::datagen::{generate, DataParams};
+use crate::datagen::{dataset_features, generate, DataParams};
 use crate::fqi::{Fqi, FqiParams};
 use crate::protocol::{evaluate, EvalStats, Seeds, NOVEL_CARS, TRAIN_CARS};
 use crate::report::{
@@ -60,8 +67,14 @@ impl Method {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct RunConfig {
-    /// Feature kind: only "pixels" runs inside Rust (deep features need vservo's Python side).
+    /// Features: "pixels", "efficientnet-lite0:<layer>[@upsample]" or "vgg16:<layer>" (the
+    /// torch extractors run in vservo's Python sidecar).
     pub features: String,
+    /// Weights file of a torch extractor (VGG16's ImageNet weights; EfficientNet-Lite0 uses
+    /// the ones its PyPI package ships when unset).
+    pub feature_weights: Option<PathBuf>,
+    /// torch threads of the feature sidecar (unset: torch's default).
+    pub torch_threads: Option<usize>,
     /// Bilinear dynamics variant.
     pub dynamics: Variant,
     /// Neighbourhood of the locally connected model (SPEC: 5).
@@ -85,6 +98,8 @@ impl Default for RunConfig {
     fn default() -> Self {
         Self {
             features: "pixels".into(),
+            feature_weights: None,
+            torch_threads: None,
             dynamics: Variant::LocallyConnected,
             n_f: 5,
             methods: vec![
@@ -130,16 +145,47 @@ mod erased {
     }
 }
 
-/// Where the data set and model for `cfg` live in `cache`, by content.
-pub fn cache_paths(cfg: &RunConfig, cache: &Path) -> Result<(PathBuf, PathBuf)> {
+/// Where a run's cached artifacts live, by content.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct CachePaths {
+    /// Images and actions: depends on the task and data settings only.
+    pub data: PathBuf,
+    /// The data set's features with one extractor (kind and weights fingerprint).
+    pub features: PathBuf,
+    /// The dynamics model trained on those features.
+    pub model: PathBuf,
+}
+
+/// Where the data set, its features and the model for `cfg` live in `cache`; `fingerprint`
+/// identifies the extractor's weights ([`FeatureExtractor::fingerprint`]).
+pub fn cache_paths(cfg: &RunConfig, fingerprint: &str, cache: &Path) -> Result<CachePaths> {
     let data_key = hash_of(&[&cfg.task, &cfg.data])?;
+    let features_key = hash_of(&[&data_key, &cfg.features, &fingerprint])?;
     let mut train = cfg.train.clone();
     train.quiet = false; // display only: not part of the model's identity
-    let model_key = hash_of(&[&data_key, &train, &cfg.dynamics, &cfg.n_f, &cfg.features])?;
-    Ok((
-        cache.join(format!("data-{data_key}.safetensors")),
-        cache.join(format!("model-{model_key}.safetensors")),
-    ))
+    let model_key = hash_of(&[&features_key, &train, &cfg.dynamics, &cfg.n_f])?;
+    Ok(CachePaths {
+        data: cache.join(format!("data-{data_key}.safetensors")),
+        features: cache.join(format!("features-{features_key}.safetensors")),
+        model: cache.join(format!("model-{model_key}.safetensors")),
+    })
+}
+
+/// Parse `cfg.features` and open its extractor (starting the torch sidecar if needed).
+pub fn open_extractor(cfg: &RunConfig) -> Result<Box<dyn FeatureExtractor>> {
+    let spec = FeatureSpec::parse(&cfg.features, cfg.feature_weights.clone())?;
+    let options = SidecarOptions {
+        python: None,
+        threads: cfg.torch_threads,
+    };
+    Ok(vs_features::open(&spec, &options)?)
+}
+
+fn create_parent(path: &Path) -> Result<()> {
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    Ok(())
 }
 
 /// Load the cached data set or generate (and cache) it.
@@ -155,9 +201,7 @@ pub fn ensure_dataset(cfg: &RunConfig, path: &Path, progress: Progress) -> Resul
         cfg.data.trajectories, cfg.data.steps, cfg.data.cars
     );
     let ds = generate(&cfg.task, &cfg.data, progress)?;
-    if let Some(dir) = path.parent() {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    }
+    create_parent(path)?;
     ds.save(path)
         .with_context(|| format!("saving data set {}", path.display()))?;
     eprintln!(
@@ -166,6 +210,50 @@ pub fn ensure_dataset(cfg: &RunConfig, path: &Path, progress: Progress) -> Resul
         path.display()
     );
     Ok(ds)
+}
+
+/// Load the cached features of `ds` or compute (and cache) them with `extractor`.
+pub fn ensure_features(
+    ds: &DynamicsDataset,
+    extractor: &mut dyn FeatureExtractor,
+    path: &Path,
+    progress: Progress,
+) -> Result<DatasetFeatures> {
+    let n_frames = ds.n_traj * (ds.horizon + 1);
+    if path.exists() {
+        eprintln!("features: reusing {}", path.display());
+        let f = DatasetFeatures::load(path)
+            .with_context(|| format!("loading cached features {}", path.display()))?;
+        if f.n_frames() != n_frames || f.kind != extractor.kind() {
+            bail!(
+                "cached features {} hold {} frames of {:?}, the data set has {} frames for {:?}",
+                path.display(),
+                f.n_frames(),
+                f.kind,
+                n_frames,
+                extractor.kind()
+            );
+        }
+        return Ok(f);
+    }
+    let t = Instant::now();
+    eprintln!("features: {} of {n_frames} frames", extractor.kind());
+    let f = dataset_features(ds, extractor, progress)?;
+    create_parent(path)?;
+    let provenance = std::collections::BTreeMap::from([
+        ("fingerprint".to_string(), extractor.fingerprint()),
+        ("n_traj".to_string(), ds.n_traj.to_string()),
+        ("horizon".to_string(), ds.horizon.to_string()),
+    ]);
+    f.save(path, &provenance)
+        .with_context(|| format!("saving features {}", path.display()))?;
+    eprintln!(
+        "features: {:.1} s ({:.2} ms/frame) -> {}",
+        t.elapsed().as_secs_f64(),
+        1e3 * t.elapsed().as_secs_f64() / n_frames as f64,
+        path.display()
+    );
+    Ok(f)
 }
 
 /// Load a cached model file.
@@ -180,12 +268,6 @@ pub fn train_model(
     ds: &DynamicsDataset,
     path: &Path,
 ) -> Result<(ModelFile, TrainReport)> {
-    if cfg.features != "pixels" {
-        bail!(
-            "features {:?}: only \"pixels\" can be computed in Rust",
-            cfg.features
-        );
-    }
     eprintln!(
         "dynamics model: training {} ({} iterations)",
         cfg.dynamics.as_str(),
@@ -193,9 +275,7 @@ pub fn train_model(
     );
     let (model, report) = train_from_dataset(ds, &cfg.train, cfg.dynamics, cfg.n_f)?;
     print_train_report(&report);
-    if let Some(dir) = path.parent() {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    }
+    create_parent(path)?;
     model
         .save(path)
         .with_context(|| format!("saving model {}", path.display()))?;
@@ -233,6 +313,9 @@ pub struct MethodResult {
     /// Validation cost per sampling iteration (FQI) or CEM iteration.
     pub curve: Vec<CurvePoint>,
     pub seconds: f64,
+    /// How the servo of this method treats the action box (the mode it learned under).
+    #[serde(default)]
+    pub mode: BoxMode,
 }
 
 /// Everything `results.json` holds.
@@ -275,6 +358,15 @@ fn learning_curve<'a>(
         .collect()
 }
 
+/// The box mode a method's servo learns and is evaluated under: CEM's own for the CEM
+/// baselines, FQI's otherwise.
+fn servo_mode(method: Method, cfg: &RunConfig) -> BoxMode {
+    match method {
+        Method::Cem | Method::CemUnweighted => cfg.cem.mode,
+        Method::Zero | Method::Unweighted | Method::Fqi => cfg.fqi.mode,
+    }
+}
+
 /// Run one method: learn theta if it learns, then evaluate on both car sets.
 fn run_method(
     method: Method,
@@ -284,7 +376,7 @@ fn run_method(
 ) -> Result<MethodResult> {
     let t = Instant::now();
     let n_cl = src.n_cl();
-    let mode = cfg.fqi.mode;
+    let mode = servo_mode(method, cfg);
     // A learning method yields its theta, the trajectories it used, and its learning curve.
     let (theta, trajectories, curve) = match method {
         Method::Zero => (None, 0, Vec::new()),
@@ -331,6 +423,7 @@ fn run_method(
         novel_cars,
         curve,
         seconds: t.elapsed().as_secs_f64(),
+        mode,
     })
 }
 
@@ -338,33 +431,53 @@ fn write(path: &Path, text: &str) -> Result<()> {
     std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
 }
 
-/// Run the whole pipeline for `cfg`, writing into `out`, caching artifacts in `cache`.
+/// Run the whole pipeline for `cfg`, writing into `out`, caching artifacts in `cache`; the
+/// extractor comes from `cfg.features` (opened before any other work).
 pub fn run(cfg: &RunConfig, out: &Path, cache: &Path, progress: Progress) -> Result<RunResults> {
+    if cfg.methods.is_empty() {
+        bail!("no methods to run");
+    }
+    let extractor = open_extractor(cfg)?;
+    run_with_extractor(cfg, extractor, out, cache, progress)
+}
+
+/// [`run`] with a given extractor (e.g. a Python callable from the bindings); `cfg.features`
+/// is replaced by the extractor's kind in the recorded config.
+pub fn run_with_extractor(
+    cfg: &RunConfig,
+    mut extractor: Box<dyn FeatureExtractor>,
+    out: &Path,
+    cache: &Path,
+    progress: Progress,
+) -> Result<RunResults> {
     let t0 = Instant::now();
     if cfg.methods.is_empty() {
         bail!("no methods to run");
     }
-    if cfg.features != "pixels" {
-        bail!(
-            "features {:?}: the Rust pipeline computes only \"pixels\" (deep VGG16 / EfficientNet features need vservo's Python side)",
-            cfg.features
-        );
-    }
+    let mut cfg = cfg.clone();
+    cfg.features = extractor.kind().to_string();
+    let cfg = &cfg;
     std::fs::create_dir_all(out)
         .with_context(|| format!("creating run directory {}", out.display()))?;
     write(
         &out.join("config.toml"),
         &toml::to_string_pretty(cfg).context("serializing the config")?,
     )?;
-    let (data_path, model_path) = cache_paths(cfg, cache)?;
-    let (model, train_report) = if model_path.exists() {
-        (load_model(&model_path)?, None)
+    let paths = cache_paths(cfg, &extractor.fingerprint(), cache)?;
+    let (model, train_report) = if paths.model.exists() {
+        (load_model(&paths.model)?, None)
     } else {
-        let ds = ensure_dataset(cfg, &data_path, progress)?;
-        let (m, r) = train_model(cfg, &ds, &model_path)?;
+        let mut ds = ensure_dataset(cfg, &paths.data, progress)?;
+        ds.features = Some(ensure_features(
+            &ds,
+            extractor.as_mut(),
+            &paths.features,
+            progress,
+        )?);
+        let (m, r) = train_model(cfg, &ds, &paths.model)?;
         (m, Some(r))
     };
-    let mut src = SimSource::new(cfg.task.clone(), cfg.parallel, &model)?;
+    let mut src = SimSource::new(cfg.task.clone(), cfg.parallel, &model, extractor)?;
     src.set_progress(progress);
     let renderer = src.renderer_info().to_string();
     let mut results = Vec::new();
@@ -413,7 +526,7 @@ pub fn run(cfg: &RunConfig, out: &Path, cache: &Path, progress: Progress) -> Res
         std::fs::create_dir_all(&dir)?;
         let size = cfg.task.intrinsics.width;
         for r in &results {
-            let policy = policy_of(r.theta.as_ref(), cfg.fqi.mode);
+            let policy = policy_of(r.theta.as_ref(), r.mode);
             let key = serde_json::to_value(r.method)?
                 .as_str()
                 .unwrap_or("method")
@@ -450,4 +563,23 @@ pub fn run(cfg: &RunConfig, out: &Path, cache: &Path, progress: Progress) -> Res
         &serde_json::to_string_pretty(&res)?,
     )?;
     Ok(res)
+}
+
+#[cfg(test)]
+mod mode_tests {
+    use super::*;
+
+    #[test]
+    fn each_method_is_evaluated_under_its_own_box_mode() {
+        let mut cfg = RunConfig::default();
+        cfg.fqi.mode = BoxMode::Clip;
+        cfg.cem.mode = BoxMode::Exact;
+        assert_eq!(servo_mode(Method::Cem, &cfg), BoxMode::Exact);
+        assert_eq!(servo_mode(Method::CemUnweighted, &cfg), BoxMode::Exact);
+        assert_eq!(servo_mode(Method::Fqi, &cfg), BoxMode::Clip);
+        assert_eq!(servo_mode(Method::Unweighted, &cfg), BoxMode::Clip);
+        (cfg.fqi.mode, cfg.cem.mode) = (BoxMode::Exact, BoxMode::Clip);
+        assert_eq!(servo_mode(Method::Cem, &cfg), BoxMode::Clip);
+        assert_eq!(servo_mode(Method::Fqi, &cfg), BoxMode::Exact);
+    }
 }

@@ -1,15 +1,18 @@
 //! The simulator adapter: real car-following rollouts as a [`RolloutSource`].
 //!
-//! Each step renders every live task in one batch (vs-sim's vectorised runner), turns each
-//! image into a standardized feature pyramid, and computes the servo terms of SPEC section 4
-//! against that episode's goal pyramid with the learned bilinear dynamics. Those terms are all
-//! the servo needs to act and all FQI needs to learn (SPEC section 5).
+//! Each step renders every live task in one batch (vs-sim's vectorised runner), extracts the
+//! features of all those frames in one call of the [`FeatureExtractor`] (pixels, the torch
+//! sidecar, ONNX: the source knows only the trait), turns each into a standardized feature
+//! pyramid, and computes the servo terms of SPEC section 4 against that episode's goal pyramid
+//! with the learned bilinear dynamics. Those terms are all the servo needs to act and all FQI
+//! needs to learn (SPEC section 5).
 
 use std::sync::Arc;
 
 use rayon::prelude::*;
 use vs_dynamics::bilinear::BilinearDynamics;
-use vs_dynamics::features::{pixel_features_into, FeatureMaps, FeaturePyramid, Standardizer};
+use vs_dynamics::extractor::FeatureExtractor;
+use vs_dynamics::features::{FeatureMaps, FeaturePyramid, Standardizer};
 use vs_dynamics::model::ModelFile;
 use vs_dynamics::servo::ChannelTerms;
 use vs_sim::cars::CarSet;
@@ -40,19 +43,21 @@ pub type Frames = Vec<Vec<u8>>;
 
 /// Per-task scratch: features of the goal and of the current observation, and their terms.
 struct Slot {
-    raw: FeatureMaps,
     goal: FeaturePyramid,
     y: FeaturePyramid,
     terms: Vec<ChannelTerms>,
 }
 
-/// Servo rollouts in the simulator with pixel features and a trained bilinear model.
+/// Servo rollouts in the simulator with a feature extractor and a trained bilinear model.
 pub struct SimSource {
     env: VecCarFollowing,
+    extractor: Box<dyn FeatureExtractor>,
     dynamics: Arc<BilinearDynamics>,
     standardizer: Standardizer,
     n_cl: usize,
     slots: Vec<Slot>,
+    /// Raw features of one step's frames (goals first on a reset), reused every step.
+    raw: Vec<FeatureMaps>,
     /// When set, the RGB observations of every step are kept (for image strips).
     capture: bool,
     captured: Vec<Frames>,
@@ -61,19 +66,34 @@ pub struct SimSource {
 }
 
 impl SimSource {
-    /// `n_envs` parallel tasks with `params`, acting through `model` (pixel features only:
-    /// deep features need the Python extractors).
-    pub fn new(params: TaskParams, n_envs: usize, model: &ModelFile) -> Result<Self, FqiError> {
-        if model.feature_kind != "pixels" {
+    /// `n_envs` parallel tasks with `params`, acting through `model` on the features of
+    /// `extractor`, which must be the extractor the model was trained on (same kind and
+    /// channel count).
+    pub fn new(
+        params: TaskParams,
+        n_envs: usize,
+        model: &ModelFile,
+        extractor: Box<dyn FeatureExtractor>,
+    ) -> Result<Self, FqiError> {
+        if model.feature_kind != extractor.kind() {
             return Err(FqiError::Source(format!(
-                "the simulator adapter computes pixel features; the model was trained on {:?}",
-                model.feature_kind
+                "the model was trained on {:?} features, the extractor computes {:?}",
+                model.feature_kind,
+                extractor.kind()
+            )));
+        }
+        if model.dynamics.channels != extractor.channels() {
+            return Err(FqiError::Source(format!(
+                "the model has {} channels, the {:?} extractor gives {}",
+                model.dynamics.channels,
+                extractor.kind(),
+                extractor.channels()
             )));
         }
         let standardizer = model
             .standardizer
             .clone()
-            .ok_or_else(|| FqiError::Source("pixel model has no standardizer".into()))?;
+            .ok_or_else(|| FqiError::Source("the model has no standardizer".into()))?;
         let dynamics = Arc::new(model.dynamics.clone());
         let (city, renderer) = build_world(&params).map_err(source_err)?;
         let renderer_info = renderer
@@ -84,24 +104,25 @@ impl SimSource {
             VecCarFollowing::with_renderer(params, n_envs, city, renderer).map_err(source_err)?;
         let k = env.observation(0);
         let (w, h) = (k.width as usize, k.height as usize);
-        let raw0 = FeatureMaps::zeros(3, h / 4, w / 4);
+        let (fh, fw) = extractor.map_size(w, h).map_err(source_err)?;
+        let raw0 = FeatureMaps::zeros(extractor.channels(), fh, fw);
         let pyr0 =
             FeaturePyramid::build(&raw0, &standardizer, dynamics.n_levels()).map_err(source_err)?;
         if pyr0.level_sizes() != dynamics.level_sizes()
             || pyr0.channels() * pyr0.n_levels() != dynamics.n_cl()
         {
             return Err(FqiError::Source(format!(
-                "model levels {:?} do not match {}x{} images (pixel pyramid {:?})",
+                "model levels {:?} do not match {}x{} images ({} feature pyramid {:?})",
                 dynamics.level_sizes(),
                 w,
                 h,
+                extractor.kind(),
                 pyr0.level_sizes()
             )));
         }
         let n_cl = dynamics.n_cl();
         let slots = (0..env.len())
             .map(|_| Slot {
-                raw: raw0.clone(),
                 goal: pyr0.clone(),
                 y: pyr0.clone(),
                 terms: vec![ChannelTerms::default(); n_cl],
@@ -109,10 +130,12 @@ impl SimSource {
             .collect();
         Ok(Self {
             env,
+            extractor,
             dynamics,
             standardizer,
             n_cl,
             slots,
+            raw: Vec::new(),
             capture: false,
             captured: Vec::new(),
             renderer_info,
@@ -149,9 +172,36 @@ impl SimSource {
         Ok(out?.into_iter().zip(frames).collect())
     }
 
-    /// Features and servo terms of task `i`'s latest observation (and of its goal, when `goal`).
+    /// The feature extractor's kind (e.g. "pixels").
+    pub fn feature_kind(&self) -> &str {
+        self.extractor.kind()
+    }
+
+    /// Features and servo terms of the latest observations of the `live` tasks (and of their
+    /// goals, when `goal`): one batched extractor call for all frames, then pyramids and
+    /// servo terms per task in parallel.
     fn refresh(&mut self, live: &[usize], goal: bool) -> Result<(), FqiError> {
+        if live.is_empty() {
+            return Ok(());
+        }
         let env = &self.env;
+        let (w, h) = (
+            env.observation(0).width as usize,
+            env.observation(0).height as usize,
+        );
+        let mut images: Vec<&[u8]> = Vec::with_capacity(live.len() * 2);
+        if goal {
+            images.extend(live.iter().map(|&i| env.goal(i).rgb.as_slice()));
+        }
+        images.extend(live.iter().map(|&i| env.observation(i).rgb.as_slice()));
+        if self.raw.len() < images.len() {
+            self.raw.resize(images.len(), FeatureMaps::zeros(1, 1, 1));
+        }
+        let raw = &mut self.raw[..images.len()];
+        self.extractor
+            .extract(&images, w, h, raw)
+            .map_err(source_err)?;
+        let (goal_raw, obs_raw) = raw.split_at(if goal { live.len() } else { 0 });
         let std = &self.standardizer;
         let dyn_ = &*self.dynamics;
         let mut picked: Vec<(usize, &mut Slot)> = self
@@ -162,18 +212,12 @@ impl SimSource {
             .collect();
         picked
             .par_iter_mut()
-            .try_for_each(|(i, s)| -> Result<(), FqiError> {
-                let (w, h) = (
-                    env.observation(*i).width as usize,
-                    env.observation(*i).height as usize,
-                );
+            .enumerate()
+            .try_for_each(|(k, (_, s))| -> Result<(), FqiError> {
                 if goal {
-                    pixel_features_into(&env.goal(*i).rgb, w, h, &mut s.raw).map_err(source_err)?;
-                    s.goal.rebuild(&s.raw, std).map_err(source_err)?;
+                    s.goal.rebuild(&goal_raw[k], std).map_err(source_err)?;
                 }
-                pixel_features_into(&env.observation(*i).rgb, w, h, &mut s.raw)
-                    .map_err(source_err)?;
-                s.y.rebuild(&s.raw, std).map_err(source_err)?;
+                s.y.rebuild(&obs_raw[k], std).map_err(source_err)?;
                 dyn_.servo_terms(&s.y, &s.goal, &mut s.terms)
                     .map_err(source_err)
             })
@@ -221,6 +265,9 @@ impl SimSource {
             Vec::new()
         };
         while done.iter().any(|d| !d) {
+            if vs_dynamics::cancel::cancelled() {
+                return Err(FqiError::Cancelled);
+            }
             for i in 0..n {
                 if done[i] {
                     continue;

@@ -8,8 +8,8 @@ use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand};
 use vs_dynamics::bilinear::Variant;
 use vs_dynamics::dataset::DynamicsDataset;
-use vs_fqi::datagen::generate;
-use vs_fqi::pipeline::{print_train_report, run, Method, RunConfig};
+use vs_fqi::datagen::{dataset_features, generate};
+use vs_fqi::pipeline::{open_extractor, print_train_report, run, Method, RunConfig};
 use vs_fqi::Progress;
 use vs_sim::cars::CarSet;
 
@@ -75,9 +75,17 @@ struct RunArgs {
     /// Car speed, m/s (paper 1.0; the authors' code 2.5).
     #[arg(long)]
     car_speed: Option<f32>,
-    /// Features: only "pixels" is computed in Rust (deep features need the Python side).
+    /// Features: pixels, efficientnet-lite0:<block1..block7>[@upsample] or
+    /// vgg16:<conv1_2|conv2_2|conv3_3|conv4_3|conv5_3> (torch extractors run in vservo's
+    /// Python sidecar: `bash scripts/setup-python.sh`, or set VSERVO_PYTHON).
     #[arg(long)]
     features: Option<String>,
+    /// Weights file of a torch extractor (VGG16: torchvision's vgg16-397923af.pth).
+    #[arg(long)]
+    weights: Option<PathBuf>,
+    /// torch threads of the feature sidecar.
+    #[arg(long)]
+    torch_threads: Option<usize>,
     /// Seed of the data set, the model's training and the exploration noise of FQI and CEM
     /// (validation and test episodes keep their fixed seeds, so runs stay comparable).
     #[arg(long)]
@@ -100,6 +108,12 @@ struct DataArgs {
     cars: CarSet,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Also store these features of every frame (pixels, efficientnet-lite0:<layer>, ...).
+    #[arg(long)]
+    features: Option<String>,
+    /// Weights file of a torch extractor.
+    #[arg(long)]
+    weights: Option<PathBuf>,
 }
 
 #[derive(Args, Debug)]
@@ -164,7 +178,19 @@ fn main() -> Result<()> {
             cfg.data.cars = a.cars;
             cfg.data.seed = a.seed;
             let t = std::time::Instant::now();
-            let ds = generate(&cfg.task, &cfg.data, progress)?;
+            // Open the extractor first: a missing Python or weights file fails before any work.
+            let mut extractor = match &a.features {
+                Some(f) => {
+                    cfg.features = f.clone();
+                    cfg.feature_weights = a.weights.clone();
+                    Some(open_extractor(&cfg)?)
+                }
+                None => None,
+            };
+            let mut ds = generate(&cfg.task, &cfg.data, progress)?;
+            if let Some(ex) = extractor.as_mut() {
+                ds.features = Some(dataset_features(&ds, ex.as_mut(), progress)?);
+            }
             ds.save(&a.out)
                 .with_context(|| format!("saving {}", a.out.display()))?;
             eprintln!(
@@ -221,6 +247,12 @@ fn main() -> Result<()> {
             }
             if let Some(v) = &r.features {
                 cfg.features = v.clone();
+            }
+            if let Some(v) = &r.weights {
+                cfg.feature_weights = Some(v.clone());
+            }
+            if let Some(v) = r.torch_threads {
+                cfg.torch_threads = Some(v);
             }
             if let Some(v) = r.seed {
                 cfg.data.seed = v;

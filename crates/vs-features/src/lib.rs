@@ -1,0 +1,161 @@
+//! vs-features: the feature extractors that are not plain pixels, behind vs-dynamics'
+//! [`FeatureExtractor`] seam (CONVENTIONS, "Features are one seam").
+//!
+//! * [`FeatureSpec`]: the names users write (`pixels`, `efficientnet-lite0:block3`,
+//!   `vgg16:conv4_3`), parsed once.
+//! * [`sidecar::TorchSidecar`]: the torch extractors of the Python package, served by a small
+//!   sidecar process (`python -m vservo.features.serve`) over a binary pipe protocol, one
+//!   batched call per step.
+//! * [`open`]: a spec to a boxed extractor; the pipeline knows nothing else.
+
+pub mod sidecar;
+
+use std::path::PathBuf;
+
+pub use sidecar::{SidecarOptions, TorchSidecar};
+use vs_dynamics::extractor::{FeatureExtractor, PixelFeatures, PIXELS};
+
+/// Everything that can go wrong opening or running an extractor; each says what to do.
+#[derive(Debug, thiserror::Error)]
+pub enum FeatureError {
+    /// The spec string names no known extractor or layer.
+    #[error("unknown features {spec:?}: {why}")]
+    Spec { spec: String, why: String },
+    /// No Python interpreter could be started.
+    #[error("cannot start Python ({python}) for the {spec} feature sidecar: {source}. {hint}")]
+    NoPython {
+        python: String,
+        spec: String,
+        hint: String,
+        #[source]
+        source: std::io::Error,
+    },
+    /// The sidecar refused to start (torch missing, weights missing, bad layer...).
+    #[error("the {spec} feature sidecar ({python}) failed to start: {message}")]
+    Startup {
+        python: String,
+        spec: String,
+        message: String,
+    },
+    /// The sidecar answered with an error or broke the protocol.
+    #[error("the {spec} feature sidecar: {message}")]
+    Protocol { spec: String, message: String },
+}
+
+/// A parsed `--features` value.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum FeatureSpec {
+    /// RGB block means (SPEC section 2), computed in Rust.
+    Pixels,
+    /// A torch extractor of `vservo.features`: `efficientnet-lite0:<layer>[@upsample]` or
+    /// `vgg16:<layer>`, with an optional weights file.
+    Torch {
+        spec: String,
+        weights: Option<PathBuf>,
+    },
+}
+
+/// EfficientNet-Lite0 layers the Python package offers.
+pub const EFFICIENTNET_LAYERS: [&str; 7] = [
+    "block1", "block2", "block3", "block4", "block5", "block6", "block7",
+];
+/// VGG16 layers the Python package offers.
+pub const VGG16_LAYERS: [&str; 5] = ["conv1_2", "conv2_2", "conv3_3", "conv4_3", "conv5_3"];
+
+impl FeatureSpec {
+    /// Parse `pixels`, `efficientnet-lite0:<layer>[@upsample]` or `vgg16:<layer>`; `weights`
+    /// is a weights file for the torch extractors (required in practice for VGG16, whose
+    /// ImageNet weights no package ships).
+    pub fn parse(spec: &str, weights: Option<PathBuf>) -> Result<Self, FeatureError> {
+        let err = |why: String| FeatureError::Spec {
+            spec: spec.to_string(),
+            why,
+        };
+        if spec == PIXELS {
+            if weights.is_some() {
+                return Err(err("pixel features take no weights file".into()));
+            }
+            return Ok(Self::Pixels);
+        }
+        let (name, layer) = spec.split_once(':').ok_or_else(|| {
+            err("expected pixels, efficientnet-lite0:<layer> or vgg16:<layer>".into())
+        })?;
+        let (layer, mode) = layer.split_once('@').unwrap_or((layer, ""));
+        let ok = match name {
+            "efficientnet-lite0" => {
+                EFFICIENTNET_LAYERS.contains(&layer) && matches!(mode, "" | "upsample")
+            }
+            "vgg16" => VGG16_LAYERS.contains(&layer) && mode.is_empty(),
+            _ => {
+                return Err(err(format!(
+                    "unknown extractor {name:?} (efficientnet-lite0, vgg16)"
+                )))
+            }
+        };
+        if !ok {
+            let layers = if name == "vgg16" {
+                VGG16_LAYERS.join(", ")
+            } else {
+                format!("{} (optionally @upsample)", EFFICIENTNET_LAYERS.join(", "))
+            };
+            return Err(err(format!("{name} offers layers {layers}")));
+        }
+        Ok(Self::Torch {
+            spec: spec.to_string(),
+            weights,
+        })
+    }
+
+    /// The feature kind models trained on these features record.
+    pub fn kind(&self) -> &str {
+        match self {
+            Self::Pixels => PIXELS,
+            Self::Torch { spec, .. } => spec,
+        }
+    }
+}
+
+/// Open the extractor of `spec` (starting the sidecar for torch extractors).
+pub fn open(
+    spec: &FeatureSpec,
+    options: &SidecarOptions,
+) -> Result<Box<dyn FeatureExtractor>, FeatureError> {
+    Ok(match spec {
+        FeatureSpec::Pixels => Box::new(PixelFeatures),
+        FeatureSpec::Torch { spec, weights } => {
+            Box::new(TorchSidecar::start(spec, weights.as_deref(), options)?)
+        }
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn specs_parse_and_bad_ones_name_the_choices() {
+        assert_eq!(
+            FeatureSpec::parse("pixels", None).unwrap(),
+            FeatureSpec::Pixels
+        );
+        let s = FeatureSpec::parse("efficientnet-lite0:block3", None).unwrap();
+        assert_eq!(s.kind(), "efficientnet-lite0:block3");
+        assert!(FeatureSpec::parse("efficientnet-lite0:block4@upsample", None).is_ok());
+        assert!(FeatureSpec::parse("vgg16:conv4_3", Some("w.pth".into())).is_ok());
+        for bad in [
+            "vgg16:conv9_9",
+            "resnet:layer1",
+            "efficientnet-lite0:block3@zoom",
+            "vgg16:conv4_3@upsample",
+            "efficientnet-lite0",
+        ] {
+            let e = FeatureSpec::parse(bad, None).unwrap_err().to_string();
+            assert!(e.contains(bad), "{e}");
+        }
+        let e = FeatureSpec::parse("vgg16:conv9_9", None)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("conv4_3"), "{e}");
+        assert!(FeatureSpec::parse("pixels", Some("w".into())).is_err());
+    }
+}
