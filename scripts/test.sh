@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# The test command (README): set up this machine, then run the default test suite.
+# The test command (README): set up this machine and the project venv, then run the Rust
+# tests and the Python tests, and print one closing line that counts both.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
@@ -7,12 +8,33 @@ bash scripts/setup.sh
 export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-/tmp/vservo-runtime-$(id -u)}"
 mkdir -p -m 700 "$XDG_RUNTIME_DIR"
 
+# The venv (.venv: torch, gymnasium, SB3, OpenCV, ONNX, Ray; reused while pyproject.toml is
+# unchanged) and the wheel built from this checkout. Rust tests of the torch sidecar use it.
+bash scripts/setup-python.sh
+export VSERVO_PYTHON="$PWD/.venv/bin/python"
+export VSERVO_REQUIRE_PYTHON=1
+
+rust_log="$(mktemp)"
+py_log="$(mktemp)"
+trap 'rm -f "$rust_log" "$py_log"' EXIT
+set +e
 # (tests/dependencies.rs in vs-dynamics proves the servo crate pulls in no simulator,
 # renderer, physics, Python or torch.)
-log="$(mktemp)"
-trap 'rm -f "$log"' EXIT
-cargo test --workspace --exclude vs-py --release 2>&1 | tee "$log"
+cargo test --workspace --exclude vs-py --release 2>&1 | tee "$rust_log"
+rust_rc=${PIPESTATUS[0]}
+.venv/bin/python -m pytest -q python/tests 2>&1 | tee "$py_log"
+py_rc=${PIPESTATUS[0]}
+set -e
 
-# One closing line for the whole suite (cargo prints one per test binary, doc tests last).
-awk '/^test result:/ { for (i = 1; i <= NF; i++) { if ($(i) ~ /^passed/) p += $(i-1); if ($(i) ~ /^failed/) f += $(i-1) } }
-     END { printf "vservo: %d passed, %d failed\n", p, f }' "$log"
+# One closing line for the whole suite (cargo prints one line per test binary, pytest one).
+rust=$(awk '/^test result:/ { for (i = 1; i <= NF; i++) { if ($(i) ~ /^passed/) p += $(i-1); if ($(i) ~ /^failed/) f += $(i-1) } }
+     END { printf "%d %d", p, f }' "$rust_log")
+py=$(tail -n 1 "$py_log" | awk '{ for (i = 2; i <= NF; i++) { if ($(i) ~ /^passed/) p += $(i-1); if ($(i) ~ /^(failed|errors?)/) f += $(i-1) } }
+     END { printf "%d %d", p, f }')
+read -r rp rf <<<"$rust"
+read -r pp pf <<<"$py"
+# A test binary that failed to build prints no result line: count it as a failure.
+[ "$rust_rc" -ne 0 ] && [ "$rf" -eq 0 ] && rf=1
+[ "$py_rc" -ne 0 ] && [ "$pf" -eq 0 ] && pf=1
+echo "vservo: $((rp + pp)) passed, $((rf + pf)) failed (Rust $rp passed, $rf failed; Python $pp passed, $pf failed)"
+[ $((rf + pf)) -eq 0 ]

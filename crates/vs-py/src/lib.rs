@@ -1,1 +1,40 @@
+//! vs-py: the pyo3 bindings, Python module `vservo._core`. Only type conversion and error
+//! mapping live here (CONVENTIONS: the polars / tokenizers shape); the work is done by
+//! vs-sim, vs-dynamics and vs-fqi. Users import `vservo`, which re-exports this module with
+//! docstrings, type stubs and the gymnasium environments.
 
+mod arrays;
+mod env;
+mod errors;
+mod extractor;
+mod learn;
+mod params;
+
+use pyo3::prelude::*;
+
+/// Raise a panic inside Rust (tests check that it arrives as `VservoError`, never a crash).
+#[pyfunction]
+fn _panic_for_tests() -> PyResult<()> {
+    errors::guard(|| panic!("deliberate test panic"))
+}
+
+#[pymodule]
+fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    m.add_class::<env::PyVecTask>()?;
+    m.add_function(wrap_pyfunction!(env::car_model_names, m)?)?;
+    m.add_class::<learn::PyDataset>()?;
+    m.add_class::<learn::PyStandardizer>()?;
+    m.add_class::<learn::PyModel>()?;
+    m.add_class::<learn::PyTheta>()?;
+    m.add_class::<learn::PyServo>()?;
+    m.add_function(wrap_pyfunction!(learn::generate_dynamics_data, m)?)?;
+    m.add_function(wrap_pyfunction!(learn::train_dynamics, m)?)?;
+    m.add_function(wrap_pyfunction!(learn::fqi, m)?)?;
+    m.add_function(wrap_pyfunction!(learn::cem, m)?)?;
+    m.add_function(wrap_pyfunction!(learn::evaluate, m)?)?;
+    m.add_function(wrap_pyfunction!(learn::run_pipeline, m)?)?;
+    m.add_function(wrap_pyfunction!(learn::default_params, m)?)?;
+    m.add_function(wrap_pyfunction!(_panic_for_tests, m)?)?;
+    Ok(())
+}

@@ -1,0 +1,1038 @@
+//! The method from Python: data sets, standardizer, dynamics models, theta, the servo, FQI,
+//! CEM, evaluation and the whole pipeline. Each function converts its arguments, calls the
+//! Rust function of the same name in vs-dynamics / vs-fqi, and converts the result back.
+
+use std::path::PathBuf;
+
+use pyo3::prelude::*;
+use pyo3::types::{PyDict, PyList};
+use vs_dynamics::bilinear::Variant;
+use vs_dynamics::dataset::{DatasetFeatures, DynamicsDataset};
+use vs_dynamics::extractor::{FeatureExtractor, PixelFeatures, PIXELS};
+use vs_dynamics::features::{FeatureMaps, FeaturePyramid, Standardizer, FEATURE_SIZE};
+use vs_dynamics::model::ModelFile;
+use vs_dynamics::servo::{BoxMode, Theta};
+use vs_dynamics::train::{train_from_dataset, TrainParams, TrainReport};
+use vs_dynamics::ServoPolicy;
+use vs_fqi::cem::{Cem, CemParams, CemSpace};
+use vs_fqi::datagen::{dataset_features, generate, DataParams};
+use vs_fqi::fqi::{Fqi, FqiParams};
+use vs_fqi::pipeline::{run_with_extractor, RunConfig};
+use vs_fqi::protocol::{evaluate as eval_protocol, Seeds};
+use vs_fqi::rollout::{Episode, PolicySpec};
+use vs_fqi::sim_source::SimSource;
+use vs_fqi::Progress;
+use vs_sim::cars::CarSet;
+use vs_sim::task::TaskParams;
+
+use crate::arrays::{checked, finite_f32, to_numpy};
+use crate::errors::{guard, run_long, value_err, IntoPy, PyErrSlot};
+use crate::extractor::PyExtractor;
+use crate::params::{from_json, merged};
+
+fn progress(show: bool) -> Progress {
+    if show {
+        Progress::Bar
+    } else {
+        Progress::Hidden
+    }
+}
+
+fn car_set(s: &str) -> PyResult<CarSet> {
+    match s {
+        "train" => Ok(CarSet::Train),
+        "novel" => Ok(CarSet::Novel),
+        _ => Err(value_err(format!(
+            "car set must be \"train\" or \"novel\", got {s:?}"
+        ))),
+    }
+}
+
+fn box_mode(s: &str) -> PyResult<BoxMode> {
+    match s {
+        "clip" => Ok(BoxMode::Clip),
+        "box" | "exact" => Ok(BoxMode::Exact),
+        _ => Err(value_err(format!(
+            "mode must be \"clip\" or \"box\" (exact box-constrained solve), got {s:?}"
+        ))),
+    }
+}
+
+/// The extractor for `features` (a Python callable) or, when None, the one `kind` implies
+/// (pixels only: deep features must be passed as a callable).
+fn extractor_for(
+    features: Option<&Bound<'_, PyAny>>,
+    kind: &str,
+    slot: &PyErrSlot,
+) -> PyResult<Box<dyn FeatureExtractor>> {
+    match features {
+        Some(f) => Ok(Box::new(PyExtractor::new(f, slot.clone())?)),
+        None if kind == PIXELS => Ok(Box::new(PixelFeatures)),
+        None => Err(value_err(format!(
+            "this model uses {kind:?} features: pass features=<callable>, e.g. \
+             vservo.features.open_extractor({kind:?})"
+        ))),
+    }
+}
+
+// ----------------------------------------------------------------------------------------
+// Data sets.
+
+/// Trajectories of images and normalized actions for learning the dynamics (SPEC 1).
+#[pyclass(name = "DynamicsDataset", module = "vservo._core")]
+pub struct PyDataset {
+    pub inner: DynamicsDataset,
+}
+
+#[pymethods]
+impl PyDataset {
+    /// Read a data set file (safetensors) written by `save`, `fqi data` or the pipeline cache.
+    #[staticmethod]
+    fn load(py: Python<'_>, path: PathBuf) -> PyResult<Self> {
+        let inner = py.detach(|| DynamicsDataset::load(&path)).py()?;
+        Ok(Self { inner })
+    }
+
+    /// Write to `path` atomically.
+    fn save(&self, py: Python<'_>, path: PathBuf) -> PyResult<()> {
+        py.detach(|| self.inner.save(&path)).py()
+    }
+
+    /// Build a data set from arrays: images uint8 (N, T+1, H, W, 3), actions float32
+    /// (N, T, 4), car_models uint32 (N,), optional raw features float32 (N, T+1, C, h, w)
+    /// named `feature_kind`.
+    #[staticmethod]
+    #[pyo3(signature = (images, actions, car_models, features=None, feature_kind=None))]
+    fn from_arrays(
+        images: &Bound<'_, PyAny>,
+        actions: &Bound<'_, PyAny>,
+        car_models: &Bound<'_, PyAny>,
+        features: Option<&Bound<'_, PyAny>>,
+        feature_kind: Option<String>,
+    ) -> PyResult<Self> {
+        guard(|| {
+            let im = checked::<u8>(
+                images,
+                "images",
+                "(N, T+1, H, W, 3) uint8",
+                &[None, None, None, None, Some(3)],
+            )?;
+            let (n, t1, h, w) = (im.shape[0], im.shape[1], im.shape[2], im.shape[3]);
+            if t1 < 2 {
+                return Err(value_err("images need T+1 >= 2 frames per trajectory"));
+            }
+            let act = finite_f32(
+                actions,
+                "actions",
+                "(N, T, 4) float32",
+                &[Some(n), Some(t1 - 1), Some(4)],
+            )?;
+            let cm = checked::<u32>(car_models, "car_models", "(N,) uint32", &[Some(n)])?;
+            let feats = match features {
+                None => None,
+                Some(f) => {
+                    let a = finite_f32(
+                        f,
+                        "features",
+                        "(N, T+1, C, h, w) float32",
+                        &[Some(n), Some(t1), None, None, None],
+                    )?;
+                    Some(DatasetFeatures {
+                        kind: feature_kind
+                            .clone()
+                            .unwrap_or_else(|| "python:array".into()),
+                        channels: a.shape[2],
+                        height: a.shape[3],
+                        width: a.shape[4],
+                        data: a.as_slice().to_vec(),
+                    })
+                }
+            };
+            let inner = DynamicsDataset {
+                n_traj: n,
+                horizon: t1 - 1,
+                height: h,
+                width: w,
+                images: im.as_slice().to_vec(),
+                actions: act.as_slice().to_vec(),
+                car_models: cm.as_slice().to_vec(),
+                features: feats,
+                metadata: Default::default(),
+            };
+            inner.check().py()?;
+            Ok(Self { inner })
+        })
+    }
+
+    /// Number of trajectories N.
+    #[getter]
+    fn n_traj(&self) -> usize {
+        self.inner.n_traj
+    }
+
+    /// Steps per trajectory T (each trajectory has T+1 images).
+    #[getter]
+    fn horizon(&self) -> usize {
+        self.inner.horizon
+    }
+
+    /// Images, uint8 (N, T+1, H, W, 3) (a copy).
+    #[getter]
+    fn images<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        let d = &self.inner;
+        Ok(to_numpy(
+            py,
+            d.images.clone(),
+            &[d.n_traj, d.horizon + 1, d.height, d.width, 3],
+        )?
+        .into_any())
+    }
+
+    /// Normalized actions, float32 (N, T, 4) (a copy).
+    #[getter]
+    fn actions<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        let d = &self.inner;
+        Ok(to_numpy(py, d.actions.clone(), &[d.n_traj, d.horizon, 4])?.into_any())
+    }
+
+    /// Car model index of each trajectory, uint32 (N,).
+    #[getter]
+    fn car_models<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        Ok(to_numpy(py, self.inner.car_models.clone(), &[self.inner.n_traj])?.into_any())
+    }
+
+    /// Raw features float32 (N, T+1, C, h, w), or None.
+    #[getter]
+    fn features<'py>(&self, py: Python<'py>) -> PyResult<Option<Bound<'py, PyAny>>> {
+        let d = &self.inner;
+        d.features
+            .as_ref()
+            .map(|f| {
+                Ok(to_numpy(
+                    py,
+                    f.data.clone(),
+                    &[d.n_traj, d.horizon + 1, f.channels, f.height, f.width],
+                )?
+                .into_any())
+            })
+            .transpose()
+    }
+
+    /// Name of the stored features ("pixels", "efficientnet-lite0:block3", ...), or None.
+    #[getter]
+    fn feature_kind(&self) -> Option<String> {
+        self.inner.features.as_ref().map(|f| f.kind.clone())
+    }
+
+    /// Provenance entries (seed, car names, ...).
+    #[getter]
+    fn metadata(&self) -> std::collections::BTreeMap<String, String> {
+        self.inner.metadata.clone()
+    }
+
+    /// A copy with the raw features of every frame computed by `features` (a callable, see
+    /// `vservo.features`); None computes pixel features.
+    #[pyo3(signature = (features=None, progress=true))]
+    fn with_features(
+        &self,
+        py: Python<'_>,
+        features: Option<&Bound<'_, PyAny>>,
+        progress: bool,
+    ) -> PyResult<Self> {
+        let slot = PyErrSlot::default();
+        let mut ex = extractor_for(features, PIXELS, &slot)?;
+        let ds = &self.inner;
+        let f = run_long(py, &slot, || {
+            dataset_features(ds, ex.as_mut(), self::progress(progress))
+        })?;
+        let mut inner = self.inner.clone();
+        inner.features = Some(f);
+        Ok(Self { inner })
+    }
+
+    fn __repr__(&self) -> String {
+        let d = &self.inner;
+        format!(
+            "DynamicsDataset({} trajectories x {} steps, {}x{} images, features {:?})",
+            d.n_traj,
+            d.horizon,
+            d.width,
+            d.height,
+            d.features.as_ref().map(|f| f.kind.as_str())
+        )
+    }
+}
+
+/// Roll out the data policy around cars of `cars` and collect `trajectories` full-length
+/// trajectories of `steps` steps (SPEC 1, paper appendix C).
+#[pyfunction]
+#[pyo3(signature = (trajectories=100, steps=100, cars="train", seed=0, parallel=16, task=None, data=None, features=None, progress=true))]
+#[allow(clippy::too_many_arguments)]
+pub fn generate_dynamics_data(
+    py: Python<'_>,
+    trajectories: usize,
+    steps: usize,
+    cars: &str,
+    seed: u64,
+    parallel: usize,
+    task: Option<&Bound<'_, PyDict>>,
+    data: Option<&Bound<'_, PyDict>>,
+    features: Option<&Bound<'_, PyAny>>,
+    progress: bool,
+) -> PyResult<PyDataset> {
+    let task: TaskParams = merged(task, "task")?;
+    let mut params: DataParams = merged(data, "data")?;
+    params.trajectories = trajectories;
+    params.steps = steps;
+    params.cars = car_set(cars)?;
+    params.seed = seed;
+    params.parallel = parallel;
+    let slot = PyErrSlot::default();
+    let mut ex = match features {
+        Some(f) => Some(extractor_for(Some(f), PIXELS, &slot)?),
+        None => None,
+    };
+    let inner = run_long(py, &slot, || -> anyhow::Result<DynamicsDataset> {
+        let mut ds = generate(&task, &params, self::progress(progress))?;
+        if let Some(ex) = ex.as_mut() {
+            ds.features = Some(dataset_features(
+                &ds,
+                ex.as_mut(),
+                self::progress(progress),
+            )?);
+        }
+        Ok(ds)
+    })?;
+    Ok(PyDataset { inner })
+}
+
+// ----------------------------------------------------------------------------------------
+// Standardizer and models.
+
+/// Per-channel standardization (y - mean_c) / std_c (SPEC 2).
+#[pyclass(name = "Standardizer", module = "vservo._core")]
+#[derive(Clone)]
+pub struct PyStandardizer {
+    pub inner: Standardizer,
+}
+
+fn maps_of(a: &[f32], shape: &[usize]) -> Vec<FeatureMaps> {
+    let (c, h, w) = (shape[1], shape[2], shape[3]);
+    a.chunks_exact(c * h * w)
+        .map(|d| FeatureMaps {
+            channels: c,
+            height: h,
+            width: w,
+            data: d.to_vec(),
+        })
+        .collect()
+}
+
+#[pymethods]
+impl PyStandardizer {
+    /// Fit mean and population std per channel over raw features float32 (N, C, H, W).
+    #[staticmethod]
+    fn fit(features: &Bound<'_, PyAny>) -> PyResult<Self> {
+        guard(|| {
+            let a = finite_f32(
+                features,
+                "features",
+                "(N, C, H, W) float32",
+                &[None, None, None, None],
+            )?;
+            let maps = maps_of(a.as_slice(), &a.shape);
+            Ok(Self {
+                inner: Standardizer::fit(&maps).py()?,
+            })
+        })
+    }
+
+    /// A standardizer from per-channel mean and std (float32 arrays of length C, std > 0).
+    #[new]
+    fn new(mean: Vec<f32>, std: Vec<f32>) -> PyResult<Self> {
+        let inner = Standardizer { mean, std };
+        inner.check().py()?;
+        Ok(Self { inner })
+    }
+
+    /// Per-channel means, float32 (C,).
+    #[getter]
+    fn mean<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        Ok(to_numpy(py, self.inner.mean.clone(), &[self.inner.mean.len()])?.into_any())
+    }
+
+    /// Per-channel standard deviations, float32 (C,).
+    #[getter]
+    fn std<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        Ok(to_numpy(py, self.inner.std.clone(), &[self.inner.std.len()])?.into_any())
+    }
+
+    /// Standardized copy of raw features float32 (N, C, H, W).
+    fn apply<'py>(
+        &self,
+        py: Python<'py>,
+        features: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        guard(|| {
+            let a = finite_f32(
+                features,
+                "features",
+                "(N, C, H, W) float32",
+                &[None, None, None, None],
+            )?;
+            let mut out = Vec::with_capacity(a.as_slice().len());
+            for m in maps_of(a.as_slice(), &a.shape) {
+                out.extend(self.inner.apply(&m).py()?.data);
+            }
+            Ok(to_numpy(py, out, &a.shape)?.into_any())
+        })
+    }
+
+    fn __repr__(&self) -> String {
+        format!("Standardizer({} channels)", self.inner.channels())
+    }
+}
+
+/// A trained bilinear feature-dynamics model with its standardizer and feature kind: the
+/// file an onboard servo loads (SPEC 3).
+#[pyclass(name = "BilinearDynamics", module = "vservo._core")]
+pub struct PyModel {
+    pub inner: ModelFile,
+    pub report: Option<TrainReport>,
+}
+
+impl PyModel {
+    fn pyramid_of(&self, features: &Bound<'_, PyAny>, name: &str) -> PyResult<FeaturePyramid> {
+        let m = &self.inner;
+        let c = m.dynamics.channels;
+        let (h, w) = m
+            .dynamics
+            .level_sizes()
+            .first()
+            .copied()
+            .unwrap_or((FEATURE_SIZE, FEATURE_SIZE));
+        let a = finite_f32(
+            features,
+            name,
+            &format!("({c}, {h}, {w}) float32"),
+            &[Some(c), Some(h), Some(w)],
+        )?;
+        let raw = FeatureMaps::new(c, h, w, a.as_slice().to_vec()).py()?;
+        let std = m
+            .standardizer
+            .clone()
+            .unwrap_or_else(|| Standardizer::identity(c));
+        FeaturePyramid::build(&raw, &std, m.dynamics.n_levels()).py()
+    }
+}
+
+fn pyramid_list<'py>(py: Python<'py>, p: &FeaturePyramid) -> PyResult<Bound<'py, PyList>> {
+    let items = p
+        .levels
+        .iter()
+        .map(|m| to_numpy(py, m.data.clone(), &[m.channels, m.height, m.width]))
+        .collect::<PyResult<Vec<_>>>()?;
+    PyList::new(py, items)
+}
+
+#[pymethods]
+impl PyModel {
+    /// Read a model file written by `save`, `fqi train` or the pipeline cache.
+    #[staticmethod]
+    fn load(py: Python<'_>, path: PathBuf) -> PyResult<Self> {
+        let inner = py.detach(|| ModelFile::load(&path)).py()?;
+        Ok(Self {
+            inner,
+            report: None,
+        })
+    }
+
+    /// Write to `path` atomically.
+    fn save(&self, py: Python<'_>, path: PathBuf) -> PyResult<()> {
+        py.detach(|| self.inner.save(&path)).py()
+    }
+
+    /// The features the model was trained on ("pixels", "efficientnet-lite0:block3", ...).
+    #[getter]
+    fn feature_kind(&self) -> String {
+        self.inner.feature_kind.clone()
+    }
+
+    /// Channels C.
+    #[getter]
+    fn channels(&self) -> usize {
+        self.inner.dynamics.channels
+    }
+
+    /// (H, W) of each pyramid level, finest first.
+    #[getter]
+    fn levels(&self) -> Vec<(usize, usize)> {
+        self.inner.dynamics.level_sizes()
+    }
+
+    /// Number of (channel, level) terms; |theta| = n_cl + 4.
+    #[getter]
+    fn n_cl(&self) -> usize {
+        self.inner.dynamics.n_cl()
+    }
+
+    /// "locally_connected" or "fully_connected".
+    #[getter]
+    fn variant(&self) -> &'static str {
+        self.inner.dynamics.variant.as_str()
+    }
+
+    /// The training report (losses, validation vs no-change) when trained in this process.
+    #[getter]
+    fn report<'py>(&self, py: Python<'py>) -> PyResult<Option<Bound<'py, PyAny>>> {
+        self.report.as_ref().map(|r| from_json(py, r)).transpose()
+    }
+
+    /// The standardizer of raw features, if the model has one.
+    #[getter]
+    fn standardizer(&self) -> Option<PyStandardizer> {
+        self.inner
+            .standardizer
+            .clone()
+            .map(|inner| PyStandardizer { inner })
+    }
+
+    /// The standardized pyramid of raw features float32 (C, 32, 32): a list of (C, H_l, W_l).
+    fn pyramid<'py>(
+        &self,
+        py: Python<'py>,
+        features: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyList>> {
+        guard(|| pyramid_list(py, &self.pyramid_of(features, "features")?))
+    }
+
+    /// The predicted standardized pyramid after action `u` (4 floats in [-1, 1]) from raw
+    /// features float32 (C, 32, 32).
+    fn predict<'py>(
+        &self,
+        py: Python<'py>,
+        features: &Bound<'py, PyAny>,
+        u: [f32; 4],
+    ) -> PyResult<Bound<'py, PyList>> {
+        guard(|| {
+            if u.iter().any(|v| !v.is_finite()) {
+                return Err(value_err(format!("u must be finite, got {u:?}")));
+            }
+            let y = self.pyramid_of(features, "features")?;
+            pyramid_list(py, &self.inner.dynamics.predict(&y, &u).py()?)
+        })
+    }
+
+    fn __repr__(&self) -> String {
+        let d = &self.inner.dynamics;
+        format!(
+            "BilinearDynamics({}, {} channels, levels {:?}, {})",
+            self.inner.feature_kind,
+            d.channels,
+            d.level_sizes(),
+            d.variant.as_str()
+        )
+    }
+}
+
+/// Train a bilinear model on `dataset` (SPEC 3). The data set's features are used when present
+/// (or computed with the `features` callable first); otherwise pixel features of its images.
+/// `params`: TrainParams overrides (iterations, seed, batch_size, learning_rate, ...).
+#[pyfunction]
+#[pyo3(signature = (dataset, dynamics="locally_connected", n_f=5, features=None, progress=true, params=None))]
+pub fn train_dynamics(
+    py: Python<'_>,
+    dataset: &PyDataset,
+    dynamics: &str,
+    n_f: usize,
+    features: Option<&Bound<'_, PyAny>>,
+    progress: bool,
+    params: Option<&Bound<'_, PyDict>>,
+) -> PyResult<PyModel> {
+    let variant = Variant::parse(dynamics).py()?;
+    let mut p: TrainParams = merged(params, "train")?;
+    p.quiet = !progress;
+    let slot = PyErrSlot::default();
+    let mut ex = match features {
+        Some(f) => Some(extractor_for(Some(f), PIXELS, &slot)?),
+        None => None,
+    };
+    let ds = &dataset.inner;
+    let (inner, report) = run_long(py, &slot, || -> anyhow::Result<(ModelFile, TrainReport)> {
+        let owned;
+        let ds = match ex.as_mut() {
+            Some(ex) if ds.features.as_ref().map(|f| f.kind.as_str()) != Some(ex.kind()) => {
+                let mut d = ds.clone();
+                d.features = Some(dataset_features(ds, ex.as_mut(), self::progress(progress))?);
+                owned = d;
+                &owned
+            }
+            _ => ds,
+        };
+        Ok(train_from_dataset(ds, &p, variant, n_f)?)
+    })?;
+    Ok(PyModel {
+        inner,
+        report: Some(report),
+    })
+}
+
+// ----------------------------------------------------------------------------------------
+// Theta and the servo.
+
+/// The servo's weights theta = (w, lambda) >= 0: one w per (channel, level), flat index
+/// k = l * C + c, and lambda for the 4 action components (SPEC 4).
+#[pyclass(name = "Theta", module = "vservo._core")]
+#[derive(Clone)]
+pub struct PyTheta {
+    pub inner: Theta,
+}
+
+#[pymethods]
+impl PyTheta {
+    /// theta from w (length n_cl) and lambda (length 4), all finite and >= 0.
+    #[new]
+    fn new(w: Vec<f64>, lambda_: Vec<f64>) -> PyResult<Self> {
+        let mut v = w;
+        if lambda_.len() != 4 {
+            return Err(value_err(format!(
+                "lambda_ must have 4 entries, got {}",
+                lambda_.len()
+            )));
+        }
+        v.extend(lambda_);
+        Ok(Self {
+            inner: Theta::from_slice(&v).py()?,
+        })
+    }
+
+    /// w = 1, lambda = 1 (the unweighted servo; FQI's start).
+    #[staticmethod]
+    fn ones(n_cl: usize) -> Self {
+        Self {
+            inner: Theta::ones(n_cl),
+        }
+    }
+
+    /// Read a theta JSON file (`theta-<method>.json` of a run directory).
+    #[staticmethod]
+    fn load(path: PathBuf) -> PyResult<Self> {
+        guard(|| {
+            let text = std::fs::read_to_string(&path)
+                .map_err(|e| anyhow::Error::new(e).context(format!("reading {}", path.display())))
+                .py()?;
+            let inner: Theta = serde_json::from_str(&text)
+                .map_err(|e| value_err(format!("{}: not a theta file: {e}", path.display())))?;
+            let mut v = inner.w.clone();
+            v.extend(inner.lambda);
+            Theta::from_slice(&v).map_err(|e| value_err(format!("{}: {e}", path.display())))?;
+            Ok(Self { inner })
+        })
+    }
+
+    /// Write as JSON (the format of the run directory's `theta-<method>.json`).
+    fn save(&self, path: PathBuf) -> PyResult<()> {
+        let text =
+            serde_json::to_string_pretty(&self.inner).map_err(|e| value_err(e.to_string()))?;
+        std::fs::write(&path, text)
+            .map_err(|e| anyhow::Error::new(e).context(format!("writing {}", path.display())))
+            .py()
+    }
+
+    /// Feature weights, float64 (n_cl,).
+    #[getter]
+    fn w<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        Ok(to_numpy(py, self.inner.w.clone(), &[self.inner.w.len()])?.into_any())
+    }
+
+    /// Action weights lambda, float64 (4,).
+    #[getter]
+    fn lambda_<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        Ok(to_numpy(py, self.inner.lambda.to_vec(), &[4])?.into_any())
+    }
+
+    /// Number of (channel, level) weights.
+    #[getter]
+    fn n_cl(&self) -> usize {
+        self.inner.w.len()
+    }
+
+    fn __len__(&self) -> usize {
+        self.inner.len()
+    }
+
+    fn __eq__(&self, other: &Self) -> bool {
+        self.inner == other.inner
+    }
+
+    fn __repr__(&self) -> String {
+        format!(
+            "Theta({} feature weights, lambda {:?})",
+            self.inner.w.len(),
+            self.inner.lambda
+        )
+    }
+}
+
+/// The servo (SPEC 4): a model, theta and a goal; `act` computes the action.
+#[pyclass(name = "ServoPolicy", module = "vservo._core")]
+pub struct PyServo {
+    servo: ServoPolicy,
+    model: ModelFile,
+    /// The Mutex makes the class shareable across Python threads (extractors are Send only).
+    extractor: std::sync::Mutex<Box<dyn FeatureExtractor>>,
+    slot: PyErrSlot,
+}
+
+impl PyServo {
+    fn raw_pyramid(&self, raw: &FeatureMaps) -> PyResult<FeaturePyramid> {
+        let std = self
+            .model
+            .standardizer
+            .clone()
+            .unwrap_or_else(|| Standardizer::identity(raw.channels));
+        FeaturePyramid::build(raw, &std, self.model.dynamics.n_levels()).py()
+    }
+
+    fn image_pyramid(
+        &mut self,
+        py: Python<'_>,
+        rgb: &Bound<'_, PyAny>,
+        name: &str,
+    ) -> PyResult<FeaturePyramid> {
+        let a = checked::<u8>(rgb, name, "(H, W, 3) uint8", &[None, None, Some(3)])?;
+        let (h, w) = (a.shape[0], a.shape[1]);
+        let slot = self.slot.clone();
+        let ex = self
+            .extractor
+            .get_mut()
+            .map_err(|_| value_err("the servo's extractor failed earlier (poisoned)"))?;
+        let img = a.as_slice();
+        let maps = run_long(py, &slot, || ex.extract_vec(&[img], w, h))?;
+        self.raw_pyramid(&maps[0])
+    }
+
+    fn feature_pyramid(&self, features: &Bound<'_, PyAny>, name: &str) -> PyResult<FeaturePyramid> {
+        let d = &self.model.dynamics;
+        let (h, w) = d.level_sizes()[0];
+        let c = d.channels;
+        let a = finite_f32(
+            features,
+            name,
+            &format!("({c}, {h}, {w}) float32"),
+            &[Some(c), Some(h), Some(w)],
+        )?;
+        let raw = FeatureMaps::new(c, h, w, a.as_slice().to_vec()).py()?;
+        self.raw_pyramid(&raw)
+    }
+
+    fn set_goal_any(&mut self, py: Python<'_>, goal: &Bound<'_, PyAny>) -> PyResult<()> {
+        let is_image = goal
+            .cast::<numpy::PyUntypedArray>()
+            .map(|a| {
+                numpy::PyUntypedArrayMethods::ndim(a) == 3
+                    && numpy::PyUntypedArrayMethods::shape(a)[2] == 3
+                    && numpy::PyArrayDescrMethods::is_equiv_to(
+                        &numpy::PyUntypedArrayMethods::dtype(a),
+                        &numpy::dtype::<u8>(py),
+                    )
+            })
+            .unwrap_or(false);
+        let y = if is_image {
+            self.image_pyramid(py, goal, "goal")?
+        } else {
+            self.feature_pyramid(goal, "goal")?
+        };
+        self.servo.set_goal(&y).py()
+    }
+}
+
+#[pymethods]
+impl PyServo {
+    /// `model`: a BilinearDynamics; `theta`: a Theta (or None for theta = 1); `goal`: the goal
+    /// image x* (uint8 (H, W, 3)) or its raw features (float32 (C, 32, 32)); `features`: the
+    /// feature callable for images (default: pixels, which pixel models need no callable
+    /// for); `mode`: "clip" (clip the solution to [-1, 1]) or "box" (exact box solve).
+    #[new]
+    #[pyo3(signature = (model, theta, goal, features=None, mode="clip"))]
+    fn new(
+        py: Python<'_>,
+        model: &PyModel,
+        theta: Option<&PyTheta>,
+        goal: &Bound<'_, PyAny>,
+        features: Option<&Bound<'_, PyAny>>,
+        mode: &str,
+    ) -> PyResult<Self> {
+        let file = model.inner.clone();
+        let theta = theta
+            .map(|t| t.inner.clone())
+            .unwrap_or_else(|| Theta::ones(file.dynamics.n_cl()));
+        let servo = ServoPolicy::from_model_file(&file, theta, box_mode(mode)?).py()?;
+        let slot = PyErrSlot::default();
+        let extractor = extractor_for(features, &file.feature_kind, &slot);
+        // A feature-space servo needs no extractor; only images do.
+        let extractor: Box<dyn FeatureExtractor> = match extractor {
+            Ok(e) => e,
+            Err(_) if features.is_none() => Box::new(PixelFeatures),
+            Err(e) => return Err(e),
+        };
+        if features.is_some() && extractor.kind() != file.feature_kind {
+            return Err(value_err(format!(
+                "the model was trained on {:?} features, the callable computes {:?}",
+                file.feature_kind,
+                extractor.kind()
+            )));
+        }
+        let mut me = Self {
+            servo,
+            model: file,
+            extractor: std::sync::Mutex::new(extractor),
+            slot,
+        };
+        me.set_goal_any(py, goal)?;
+        Ok(me)
+    }
+
+    /// Replace the goal (an image or raw features, as in the constructor).
+    fn set_goal(&mut self, py: Python<'_>, goal: &Bound<'_, PyAny>) -> PyResult<()> {
+        self.set_goal_any(py, goal)
+    }
+
+    /// The normalized action (float32 (4,), in [-1, 1]) for raw features float32 (C, 32, 32).
+    fn act<'py>(
+        &mut self,
+        py: Python<'py>,
+        features: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let y = self.feature_pyramid(features, "features")?;
+        let u = guard(|| self.servo.act(&y).py())?;
+        Ok(to_numpy(py, u.to_vec(), &[4])?.into_any())
+    }
+
+    /// The normalized action for an RGB image uint8 (H, W, 3): features (the model's
+    /// extractor), standardization, pyramid, servo.
+    fn act_image<'py>(
+        &mut self,
+        py: Python<'py>,
+        rgb: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let kind = self
+            .extractor
+            .lock()
+            .map(|e| e.kind().to_string())
+            .unwrap_or_default();
+        if kind != self.model.feature_kind {
+            return Err(value_err(format!(
+                "this servo's model uses {:?} features: pass features=<callable> to ServoPolicy to act on images",
+                self.model.feature_kind
+            )));
+        }
+        let y = self.image_pyramid(py, rgb, "rgb")?;
+        let u = guard(|| self.servo.act(&y).py())?;
+        Ok(to_numpy(py, u.to_vec(), &[4])?.into_any())
+    }
+
+    /// The current theta.
+    #[getter]
+    fn theta(&self) -> PyTheta {
+        PyTheta {
+            inner: self.servo.theta().clone(),
+        }
+    }
+}
+
+// ----------------------------------------------------------------------------------------
+// FQI, CEM, evaluation, the pipeline.
+
+fn source(
+    model: &PyModel,
+    features: Option<&Bound<'_, PyAny>>,
+    task: Option<&Bound<'_, PyDict>>,
+    parallel: usize,
+    show: bool,
+    slot: &PyErrSlot,
+) -> PyResult<(TaskParams, Box<dyn FeatureExtractor>, usize, Progress)> {
+    let task: TaskParams = merged(task, "task")?;
+    let ex = extractor_for(features, &model.inner.feature_kind, slot)?;
+    if parallel == 0 {
+        return Err(value_err("parallel must be >= 1"));
+    }
+    Ok((task, ex, parallel, progress(show)))
+}
+
+/// Fitted Q-iteration for the servo weights (SPEC 5) with the project's fixed seeds, from
+/// theta = 1. `params`: FqiParams overrides. Returns a dict (best_theta as a Theta,
+/// best_validation_cost, best_index, history).
+#[pyfunction]
+#[pyo3(signature = (model, features=None, task=None, parallel=16, progress=true, params=None))]
+pub fn fqi<'py>(
+    py: Python<'py>,
+    model: &PyModel,
+    features: Option<&Bound<'py, PyAny>>,
+    task: Option<&Bound<'py, PyDict>>,
+    parallel: usize,
+    progress: bool,
+    params: Option<&Bound<'py, PyDict>>,
+) -> PyResult<Bound<'py, PyAny>> {
+    let p: FqiParams = merged(params, "fqi")?;
+    let slot = PyErrSlot::default();
+    let (task, ex, n, prog) = source(model, features, task, parallel, progress, &slot)?;
+    let file = &model.inner;
+    let r = run_long(py, &slot, || -> anyhow::Result<_> {
+        let mut src = SimSource::new(task, n, file, ex)?;
+        src.set_progress(prog);
+        let theta0 = Theta::ones(file.dynamics.n_cl());
+        Ok(Fqi::run_protocol(&mut src, &p, &theta0, prog)?)
+    })?;
+    let d = from_json(py, &r)?;
+    d.set_item(
+        "best_theta",
+        PyTheta {
+            inner: r.best_theta,
+        },
+    )?;
+    Ok(d)
+}
+
+/// The cross-entropy method on theta (SPEC 6): `space` "unweighted" (one shared w plus lambda)
+/// or "full". `params`: CemParams overrides. Returns a dict like `fqi`'s.
+#[pyfunction]
+#[pyo3(signature = (model, features=None, space="unweighted", task=None, parallel=16, progress=true, params=None))]
+#[allow(clippy::too_many_arguments)]
+pub fn cem<'py>(
+    py: Python<'py>,
+    model: &PyModel,
+    features: Option<&Bound<'py, PyAny>>,
+    space: &str,
+    task: Option<&Bound<'py, PyDict>>,
+    parallel: usize,
+    progress: bool,
+    params: Option<&Bound<'py, PyDict>>,
+) -> PyResult<Bound<'py, PyAny>> {
+    let mut p: CemParams = merged(params, "cem")?;
+    p.space = match space {
+        "unweighted" => CemSpace::Unweighted,
+        "full" => CemSpace::Full,
+        _ => {
+            return Err(value_err(format!(
+                "space must be \"unweighted\" or \"full\", got {space:?}"
+            )))
+        }
+    };
+    let slot = PyErrSlot::default();
+    let (task, ex, n, prog) = source(model, features, task, parallel, progress, &slot)?;
+    let file = &model.inner;
+    let r = run_long(py, &slot, || -> anyhow::Result<_> {
+        let mut src = SimSource::new(task, n, file, ex)?;
+        src.set_progress(prog);
+        let theta0 = Theta::ones(file.dynamics.n_cl());
+        Ok(Cem::run_protocol(&mut src, &p, &theta0, prog)?)
+    })?;
+    let d = from_json(py, &r)?;
+    d.set_item(
+        "best_theta",
+        PyTheta {
+            inner: r.best_theta,
+        },
+    )?;
+    Ok(d)
+}
+
+/// Mean +- standard error of trajectory cost of the servo with `theta` (None: the zero-action
+/// policy) on the `n` fixed test episodes of `car_set` (SPEC 7), or on `seeds` if given.
+/// Returns a dict (mean, stderr, costs).
+#[pyfunction]
+#[pyo3(signature = (model, theta=None, features=None, car_set="train", n=100, seeds=None, mode="clip", task=None, parallel=16, progress=true))]
+#[allow(clippy::too_many_arguments)]
+pub fn evaluate<'py>(
+    py: Python<'py>,
+    model: &PyModel,
+    theta: Option<&PyTheta>,
+    features: Option<&Bound<'py, PyAny>>,
+    car_set: &str,
+    n: usize,
+    seeds: Option<Vec<u64>>,
+    mode: &str,
+    task: Option<&Bound<'py, PyDict>>,
+    parallel: usize,
+    progress: bool,
+) -> PyResult<Bound<'py, PyAny>> {
+    self::car_set(car_set)?;
+    let mode = box_mode(mode)?;
+    let episodes: Vec<Episode> = match seeds {
+        Some(s) => s.into_iter().map(|s| Episode::new(car_set, s)).collect(),
+        None => {
+            if n == 0 || n > Seeds::N_TEST {
+                return Err(value_err(format!(
+                    "n must be in 1..={} (the fixed test episodes), got {n}; pass seeds=[...] for others",
+                    Seeds::N_TEST
+                )));
+            }
+            Seeds::test(car_set).into_iter().take(n).collect()
+        }
+    };
+    if episodes.is_empty() {
+        return Err(value_err("no episodes to evaluate"));
+    }
+    let policy = match theta {
+        Some(t) => PolicySpec::Servo {
+            theta: t.inner.clone(),
+            mode,
+        },
+        None => PolicySpec::Zero,
+    };
+    let slot = PyErrSlot::default();
+    let (task, ex, n_env, prog) = source(model, features, task, parallel, progress, &slot)?;
+    let file = &model.inner;
+    let r = run_long(py, &slot, || -> anyhow::Result<_> {
+        let mut src = SimSource::new(task, n_env, file, ex)?;
+        src.set_progress(prog);
+        Ok(eval_protocol(&mut src, &policy, &episodes)?)
+    })?;
+    from_json(py, &r)
+}
+
+/// The whole `fqi` pipeline (data, features, model, methods, evaluation, report) for a config
+/// (a dict of RunConfig overrides, the shape of a run directory's config.toml), writing the
+/// run directory `out` and caching artifacts in `cache`. `features`: a feature callable
+/// (default: the config's `features`, which must then be "pixels" or a spec the torch
+/// sidecar serves). Returns results.json's content as a dict.
+#[pyfunction]
+#[pyo3(signature = (config=None, out=PathBuf::from("runs/python"), cache=PathBuf::from("runs/cache"), features=None, progress=true))]
+pub fn run_pipeline<'py>(
+    py: Python<'py>,
+    config: Option<&Bound<'py, PyDict>>,
+    out: PathBuf,
+    cache: PathBuf,
+    features: Option<&Bound<'py, PyAny>>,
+    progress: bool,
+) -> PyResult<Bound<'py, PyAny>> {
+    let cfg: RunConfig = merged(config, "config")?;
+    let slot = PyErrSlot::default();
+    let ex = match features {
+        Some(f) => Some(extractor_for(Some(f), PIXELS, &slot)?),
+        None => None,
+    };
+    let r = run_long(py, &slot, || -> anyhow::Result<_> {
+        let ex = match ex {
+            Some(e) => e,
+            None => vs_fqi::pipeline::open_extractor(&cfg)?,
+        };
+        run_with_extractor(&cfg, ex, &out, &cache, self::progress(progress))
+    })?;
+    from_json(py, &r)
+}
+
+/// The defaults of every parameter struct, as dicts (for docs and for building configs).
+#[pyfunction]
+pub fn default_params(py: Python<'_>) -> PyResult<Bound<'_, PyAny>> {
+    let all = serde_json::json!({
+        "task": TaskParams::default(),
+        "data": DataParams::default(),
+        "train": TrainParams::default(),
+        "fqi": FqiParams::default(),
+        "cem": CemParams::default(),
+        "config": RunConfig::default(),
+    });
+    from_json(py, &all)
+}

@@ -1,0 +1,176 @@
+"""The method from Python: the same numbers as the Rust path, pluggable features, files,
+the servo, and errors that are exceptions (never a crash)."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+import vservo
+from conftest import TINY_DATA, TINY_FQI, TINY_TASK, TINY_TRAIN
+
+
+def _config():
+    return {
+        "methods": ["fqi"],
+        "n_test": 2,
+        "parallel": 4,
+        "strips": 0,
+        "task": TINY_TASK,
+        "data": {k: TINY_DATA[k] for k in ("trajectories", "steps", "seed", "parallel")},
+        "train": TINY_TRAIN,
+        "fqi": TINY_FQI,
+    }
+
+
+@pytest.fixture(scope="module")
+def pipeline_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    res = vservo.run_pipeline(_config(), out=str(out / "run"), cache=str(out / "cache"),
+                              progress=False)
+    return out, res
+
+
+def test_python_steps_give_exactly_the_theta_of_the_rust_pipeline(pipeline_run, tiny_model):
+    out, res = pipeline_run
+    rust_theta = res["results"][0]["theta"]
+    r = vservo.fqi(tiny_model, task=TINY_TASK, parallel=4, progress=False, **TINY_FQI)
+    assert r.theta.w.tolist() == rust_theta["w"]
+    assert r.theta.lambda_.tolist() == rust_theta["lambda"]
+    # Every iteration agrees, including the learned theta's validation (not just the start).
+    learned = r.history[-1]["theta"]
+    assert learned["w"] != [1.0] * len(learned["w"]), "FQI must have moved theta"
+    curve = [p["mean"] for p in res["results"][0]["curve"]]
+    assert curve == [h["validation"]["mean"] for h in r.history]
+    # ... and the file the run directory holds loads to the same theta.
+    assert vservo.Theta.load(str(out / "run" / "theta-fqi.json")) == r.theta
+    # The evaluation numbers agree too.
+    ev = vservo.evaluate(tiny_model, r.theta, n=2, task=TINY_TASK, parallel=4, progress=False)
+    assert ev.costs == res["results"][0]["train_cars"]["costs"]
+
+
+def test_numpy_pixel_callable_reproduces_the_rust_pixel_features(tiny_data, tiny_model):
+    rust = tiny_data.with_features(None, progress=False)
+    py = tiny_data.with_features(vservo.pixel_features, progress=False)
+    assert rust.feature_kind == py.feature_kind == "pixels"
+    assert np.array_equal(rust.features, py.features)
+    # Training on the callable's features gives the same model as on the Rust ones.
+    m = vservo.train_dynamics(tiny_data, features=vservo.pixel_features, progress=False,
+                              **TINY_TRAIN)
+    ones = vservo.Theta.ones(m.n_cl)
+    a = vservo.evaluate(m, ones, features=vservo.pixel_features, n=2, task=TINY_TASK,
+                        parallel=4, progress=False)
+    b = vservo.evaluate(tiny_model, ones, n=2, task=TINY_TASK, parallel=4, progress=False)
+    assert a.costs == b.costs
+
+
+def test_dataset_model_theta_files_round_trip(tmp_path, tiny_data, tiny_model):
+    p = tmp_path / "data.safetensors"
+    tiny_data.save(str(p))
+    back = vservo.DynamicsDataset.load(str(p))
+    assert np.array_equal(back.images, tiny_data.images)
+    assert np.array_equal(back.actions, tiny_data.actions)
+    assert back.images.shape == (6, 11, 128, 128, 3)
+    m = tmp_path / "model.safetensors"
+    tiny_model.save(str(m))
+    loaded = vservo.BilinearDynamics.load(str(m))
+    assert loaded.n_cl == tiny_model.n_cl == 9 and loaded.feature_kind == "pixels"
+    f = vservo.pixel_features(tiny_data.images[0, :1])[0]
+    for x, y in zip(loaded.pyramid(f), tiny_model.pyramid(f)):
+        assert np.array_equal(x, y)
+    t = vservo.Theta(np.linspace(0, 1, 9).tolist(), [1, 2, 3, 4])
+    t.save(str(tmp_path / "theta.json"))
+    assert vservo.Theta.load(str(tmp_path / "theta.json")) == t
+    assert json.loads((tmp_path / "theta.json").read_text())["lambda"] == [1, 2, 3, 4]
+    arr = vservo.DynamicsDataset.from_arrays(tiny_data.images, tiny_data.actions,
+                                             tiny_data.car_models)
+    assert arr.n_traj == 6 and arr.horizon == 10
+
+
+def test_servo_acts_on_images_and_features_alike(tiny_data, tiny_model):
+    goal = tiny_data.images[0, 0]
+    frame = tiny_data.images[0, 3]
+    theta = vservo.Theta.ones(tiny_model.n_cl)
+    s = vservo.ServoPolicy(tiny_model, theta, goal)
+    u_img = s.act_image(frame)
+    u_feat = s.act(vservo.pixel_features(frame[None])[0])
+    assert u_img.dtype == np.float32 and u_img.shape == (4,)
+    assert np.array_equal(u_img, u_feat)
+    assert np.all(np.abs(u_img) <= 1.0)
+    # The goal itself needs no correction beyond the model's drift term; a different frame
+    # gives a different action.
+    assert not np.array_equal(s.act_image(goal), u_img)
+    # A goal given as features is the same goal.
+    s2 = vservo.ServoPolicy(tiny_model, theta, vservo.pixel_features(goal[None])[0])
+    assert np.array_equal(s2.act_image(frame), u_img)
+
+
+def test_standardizer_fits_and_applies():
+    rng = np.random.default_rng(0)
+    x = (rng.normal(5.0, 2.0, (10, 2, 4, 4))).astype(np.float32)
+    s = vservo.Standardizer.fit(x)
+    z = s.apply(x)
+    assert abs(float(z[:, 0].mean())) < 1e-5 and abs(float(z[:, 0].std()) - 1) < 1e-4
+    assert s.mean.shape == (2,)
+
+
+def test_bad_inputs_raise_documented_exceptions(tmp_path, tiny_data, tiny_model):
+    env = vservo.CarFollowEnv(task={"horizon": 5})
+    env.reset(seed=0)
+    with pytest.raises(vservo.InvalidInputError):
+        env.step(np.array([np.nan, 0, 0, 0], np.float32))
+    with pytest.raises(ValueError):
+        env.step(np.zeros(3, np.float32))
+    s = vservo.ServoPolicy(tiny_model, None, tiny_data.images[0, 0])
+    with pytest.raises(ValueError, match="uint8"):
+        s.act_image(tiny_data.images[0, 0].astype(np.float32))
+    with pytest.raises(ValueError, match=r"\(3, 32, 32\)"):
+        s.act(np.zeros((3, 16, 16), np.float32))
+    with pytest.raises(ValueError, match="non-finite"):
+        s.act(np.full((3, 32, 32), np.nan, np.float32))
+    with pytest.raises(ValueError, match="C-contiguous"):
+        s.act(np.zeros((32, 32, 3), np.float32).transpose(2, 0, 1))
+    with pytest.raises(FileNotFoundError) as e:
+        vservo.BilinearDynamics.load(str(tmp_path / "missing.safetensors"))
+    assert isinstance(e.value, vservo.VservoError)
+    m = tmp_path / "m.safetensors"
+    tiny_model.save(str(m))
+    data = m.read_bytes()
+    (tmp_path / "t.safetensors").write_bytes(data[: len(data) // 2])
+    with pytest.raises(vservo.FileFormatError):
+        vservo.BilinearDynamics.load(str(tmp_path / "t.safetensors"))
+    with pytest.raises(ValueError, match="unknown parameter `itertions`"):
+        vservo.train_dynamics(tiny_data, itertions=5, progress=False)
+    with pytest.raises(ValueError):
+        vservo.Theta([1.0, -1.0], [1, 1, 1, 1])
+    with pytest.raises(ValueError):
+        vservo.evaluate(tiny_model, vservo.Theta.ones(3), n=1, task=TINY_TASK, progress=False)
+    # A panic inside Rust arrives as an exception; the process survives.
+    with pytest.raises(vservo.VservoError, match="panic"):
+        vservo._core._panic_for_tests()
+    assert math.isfinite(vservo.evaluate(tiny_model, None, n=1, task=TINY_TASK,
+                                         progress=False).mean)
+
+
+def test_a_feature_callable_that_raises_surfaces_its_own_exception(tiny_model):
+    class Boom:
+        kind = "pixels"
+        channels = 3
+
+        def __call__(self, images):
+            raise RuntimeError("boom from the callable")
+
+    with pytest.raises(RuntimeError, match="boom from the callable"):
+        vservo.evaluate(tiny_model, None, features=Boom(), n=1, task=TINY_TASK, progress=False)
+
+    class WrongShape:
+        kind = "pixels"
+        channels = 3
+
+        def __call__(self, images):
+            return np.zeros((len(images), 3, 16, 16), np.float32)
+
+    with pytest.raises(ValueError, match="32, 32"):
+        vservo.evaluate(tiny_model, None, features=WrongShape(), n=1, task=TINY_TASK,
+                        progress=False)

@@ -1,0 +1,186 @@
+"""vservo: learned visual servoing with deep features and fitted Q-iteration (Lee, Levine &
+Abbeel, ICLR 2017), a Rust core with Python bindings.
+
+The Rust core (``vservo._core``) does the work; this package re-exports it with keyword
+arguments, adds the gymnasium environments (:mod:`vservo.env`) and, with the ``torch`` extra,
+the deep feature extractors (:mod:`vservo.features`).
+
+A pixel servo, trained and evaluated from Python::
+
+    import vservo
+    data = vservo.generate_dynamics_data(trajectories=20, steps=20)
+    model = vservo.train_dynamics(data, iterations=500)
+    result = vservo.fqi(model, sampling_iters=1, rollouts_per_iter=4, fqi_iters=2)
+    print(vservo.evaluate(model, result.theta, n=10))
+
+Features are pluggable: any callable mapping uint8 images (N, 128, 128, 3) to float32 features
+(N, C, 32, 32) can be passed as ``features=`` to data generation, training, FQI, CEM,
+evaluation and the servo (e.g. ``vservo.features.EfficientNetLite0("block3")``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable, Dict, List, Optional, Sequence
+
+import numpy as np
+
+from . import _core
+from ._core import (
+    BilinearDynamics,
+    DynamicsDataset,
+    ServoPolicy,
+    Standardizer,
+    Theta,
+    VecTask,
+    car_model_names,
+    default_params,
+)
+from .env import CarFollowEnv, CarFollowVecEnv, register
+from .errors import (
+    FileFormatError,
+    InvalidInputError,
+    VservoError,
+    VservoFileNotFoundError,
+    VservoIOError,
+)
+from .pixels import PixelFeatures, pixel_features
+
+__version__: str = _core.__version__
+
+#: A feature callable: uint8 images (N, H, W, 3) -> float32 features (N, C, 32, 32).
+FeatureFn = Callable[[np.ndarray], np.ndarray]
+
+
+@dataclass
+class LearnResult:
+    """What :func:`fqi` or :func:`cem` learned: the best validated theta, its validation cost,
+    which evaluation it came from, and the per-iteration history (validation cost, samples,
+    theta ...) as dicts."""
+
+    theta: Theta
+    best_validation_cost: float
+    best_index: int
+    history: List[Dict[str, Any]] = field(default_factory=list)
+    scoring_rollouts: Optional[int] = None
+
+
+@dataclass
+class EvalResult:
+    """Mean +- standard error of trajectory cost over the episodes, and each episode's cost."""
+
+    mean: float
+    stderr: float
+    costs: List[float]
+
+    def __str__(self) -> str:
+        return f"{self.mean:.2f} ± {self.stderr:.2f} ({len(self.costs)} trajectories)"
+
+
+def generate_dynamics_data(trajectories: int = 100, steps: int = 100, cars: str = "train",
+                           seed: int = 0, parallel: int = 16, task: Optional[Dict[str, Any]] = None,
+                           features: Optional[FeatureFn] = None, progress: bool = True,
+                           **data: Any) -> DynamicsDataset:
+    """Roll out the data policy (SPEC 1, paper appendix C) and return the dynamics data set:
+    ``trajectories`` full trajectories of ``steps`` steps around ``cars`` ("train"/"novel").
+    With ``features``, the raw features of every frame are stored too. ``task`` overrides task
+    parameters (e.g. ``{"car_speed": 2.5}``); other keywords override DataParams (e.g.
+    ``policy={"avoid_occlusion": False}``)."""
+    return _core.generate_dynamics_data(trajectories, steps, cars, seed, parallel, task,
+                                        data or None, features, progress)
+
+
+def train_dynamics(dataset: DynamicsDataset, iterations: int = 10_000,
+                   dynamics: str = "locally_connected", n_f: int = 5, seed: int = 0,
+                   features: Optional[FeatureFn] = None, progress: bool = True,
+                   **params: Any) -> BilinearDynamics:
+    """Train the bilinear feature dynamics (SPEC 3) with Adam on ``dataset``'s features (or
+    ``features`` computed first, or pixel features). Other keywords override TrainParams
+    (``batch_size``, ``learning_rate``, ``val_fraction``, ``levels``, ...). The returned
+    model's ``report`` holds the training and validation losses."""
+    params = dict(params, iterations=iterations, seed=seed)
+    return _core.train_dynamics(dataset, dynamics, n_f, features, progress, params)
+
+
+def _learn(d: Dict[str, Any]) -> LearnResult:
+    return LearnResult(theta=d["best_theta"], best_validation_cost=d["best_validation_cost"],
+                       best_index=d["best_index"], history=d["history"],
+                       scoring_rollouts=d.get("scoring_rollouts"))
+
+
+def fqi(model: BilinearDynamics, features: Optional[FeatureFn] = None, sampling_iters: int = 2,
+        rollouts_per_iter: int = 10, fqi_iters: int = 10, task: Optional[Dict[str, Any]] = None,
+        parallel: int = 16, progress: bool = True, **params: Any) -> LearnResult:
+    """Fitted Q-iteration for theta (SPEC 5, Algorithm 1) with the project's fixed seeds: S
+    sampling iterations of noisy rollouts, K FQI iterations each, validation before each and
+    after the last; the best validated theta wins. Other keywords override FqiParams
+    (``gamma``, ``nu``, ``noise_std``, ``mode``, ``noise_seed``, ...)."""
+    params = dict(params, sampling_iters=sampling_iters, rollouts_per_iter=rollouts_per_iter,
+                  fqi_iters=fqi_iters)
+    return _learn(_core.fqi(model, features, task, parallel, progress, params))
+
+
+def cem(model: BilinearDynamics, features: Optional[FeatureFn] = None, space: str = "unweighted",
+        iterations: int = 15, task: Optional[Dict[str, Any]] = None, parallel: int = 16,
+        progress: bool = True, **params: Any) -> LearnResult:
+    """The cross-entropy method on theta (SPEC 6): ``space`` "unweighted" (one shared feature
+    weight and lambda) or "full". Other keywords override CemParams (``population_factor``,
+    ``elite_frac``, ``rollouts_per_candidate``, ``seed``, ...)."""
+    params = dict(params, iterations=iterations)
+    return _learn(_core.cem(model, features, space, task, parallel, progress, params))
+
+
+def evaluate(model: BilinearDynamics, theta: Optional[Theta] = None,
+             features: Optional[FeatureFn] = None, car_set: str = "train", n: int = 100,
+             seeds: Optional[Sequence[int]] = None, mode: str = "clip",
+             task: Optional[Dict[str, Any]] = None, parallel: int = 16,
+             progress: bool = True) -> EvalResult:
+    """Test cost of the servo with ``theta`` (None: the zero action) on the first ``n`` of the
+    100 fixed test episodes of ``car_set`` (SPEC 7), or on the episodes of ``seeds``."""
+    d = _core.evaluate(model, theta, features, car_set, n,
+                       None if seeds is None else [int(s) for s in seeds], mode, task, parallel,
+                       progress)
+    return EvalResult(mean=d["mean"], stderr=d["stderr"], costs=d["costs"])
+
+
+def run_pipeline(config: Optional[Dict[str, Any]] = None, out: str = "runs/python",
+                 cache: str = "runs/cache", features: Optional[FeatureFn] = None,
+                 progress: bool = True) -> Dict[str, Any]:
+    """The whole ``fqi`` pipeline (what ``cargo run --release --bin fqi`` runs) for ``config``
+    (RunConfig overrides, the shape of a run directory's config.toml: ``{"methods": ["fqi"],
+    "n_test": 10, "train": {"iterations": 500}, ...}``). Writes the run directory ``out``;
+    returns the content of its results.json."""
+    return _core.run_pipeline(config, out, cache, features, progress)
+
+
+register()
+
+__all__ = [
+    "BilinearDynamics",
+    "CarFollowEnv",
+    "CarFollowVecEnv",
+    "DynamicsDataset",
+    "EvalResult",
+    "FeatureFn",
+    "FileFormatError",
+    "InvalidInputError",
+    "LearnResult",
+    "PixelFeatures",
+    "ServoPolicy",
+    "Standardizer",
+    "Theta",
+    "VecTask",
+    "VservoError",
+    "VservoFileNotFoundError",
+    "VservoIOError",
+    "car_model_names",
+    "cem",
+    "default_params",
+    "evaluate",
+    "fqi",
+    "generate_dynamics_data",
+    "pixel_features",
+    "register",
+    "run_pipeline",
+    "train_dynamics",
+]
