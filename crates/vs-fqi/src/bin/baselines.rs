@@ -50,7 +50,7 @@ struct ClassicalArgs {
     #[arg(long, value_delimiter = ',')]
     variants: Option<Vec<Variant>>,
     /// Where IBVS evaluates its interaction matrix: current, desired or mean.
-    #[arg(long, default_value = "current")]
+    #[arg(long, default_value = "mean")]
     interaction: InteractionAt,
     /// Car speed, m/s (paper 1.0; the authors' code 2.5).
     #[arg(long)]

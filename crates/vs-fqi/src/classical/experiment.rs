@@ -37,7 +37,7 @@ impl Default for ClassicalConfig {
             gains: gain_grid(0.05, 2.0, 0.05).unwrap_or_default(),
             n_test: Seeds::N_TEST,
             parallel: 32,
-            interaction: InteractionAt::Current,
+            interaction: InteractionAt::Mean,
         }
     }
 }

@@ -210,11 +210,13 @@ pub fn step_jacobian(
 #[serde(rename_all = "snake_case")]
 pub enum InteractionAt {
     /// At the current points and depths (the classical choice).
-    #[default]
     Current,
     /// At the goal points and depths.
     Desired,
-    /// The mean of the two (the authors' code's default, "both").
+    /// The mean of the two: the authors' code's default ("both"), and the lower validation
+    /// cost here for both box sources (the box is whole pixels, and with the current matrix
+    /// alone the quad drifts inside the rounding dead band, mostly in depth).
+    #[default]
     Mean,
 }
 
