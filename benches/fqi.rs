@@ -71,7 +71,9 @@ fn first_targets(samples: &SampleSet, theta0: &Theta, params: &FqiParams) -> Vec
     let (n, theta) = (samples.len(), theta0.to_vec());
     let (mut pred, mut v) = (vec![0.0; n], vec![0.0; n]);
     samples.predictions(&theta, &mut pred).expect("predictions");
-    samples.next_values(&theta, params.mode, &mut v).expect("next values");
+    samples
+        .next_values(&theta, params.mode, &mut v)
+        .expect("next values");
     let cost: Vec<f64> = samples.transitions().iter().map(|t| t.cost).collect();
     let g = vec![params.gamma; n];
     let reg = params.nu * theta.iter().map(|t| t * t).sum::<f64>();
