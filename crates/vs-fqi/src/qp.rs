@@ -571,9 +571,22 @@ impl ThetaQp {
         self.setup_time
     }
 
-    /// 1/N |Phi theta + beta b - q|^2 + nu |theta|^2.
-    pub fn objective(&self, theta: &[f64], b: f64, q: &[f64]) -> f64 {
-        objective_at(&self.phi, &self.beta, self.nu, theta, b, q)
+    /// 1/N |Phi theta + beta b - q|^2 + nu |theta|^2; `theta` needs n_params entries and `q`
+    /// n_samples.
+    pub fn objective(&self, theta: &[f64], b: f64, q: &[f64]) -> Result<f64, FqiError> {
+        for (what, expected, found) in [
+            ("theta/b QP objective: theta", self.n_params, theta.len()),
+            ("theta/b QP objective: targets q", self.n_samples, q.len()),
+        ] {
+            if found != expected {
+                return Err(FqiError::Shape {
+                    what,
+                    expected,
+                    found,
+                });
+            }
+        }
+        Ok(objective_at(&self.phi, &self.beta, self.nu, theta, b, q))
     }
 
     /// Solve for targets `q` (length N). Fails with the clarabel status unless it is
@@ -699,7 +712,7 @@ impl ThetaQp {
         let b = b_solver.unwrap_or_else(|| bias_at(&self.phi, &self.beta, &theta, q));
         check_finite("theta/b QP: solution theta", &theta)?;
         check_finite("theta/b QP: solution b", &[b])?;
-        let objective = self.objective(&theta, b, q);
+        let objective = self.objective(&theta, b, q)?;
         Ok(ThetaStep {
             theta,
             b,
@@ -1236,6 +1249,15 @@ mod tests {
         assert!(ThetaQp::new(&bad, n, None, 0.1, &s).is_err());
         let mut qp = ThetaQp::new(&phi, n, None, 0.1, &s).unwrap();
         assert!(qp.solve(&q[1..]).is_err());
+        // (the objective once panicked on an empty theta and summed silently over a short q)
+        let theta = vec![0.5; n];
+        assert!(qp.objective(&theta, 0.0, &q).unwrap().is_finite());
+        assert!(matches!(
+            qp.objective(&[], 0.0, &q),
+            Err(FqiError::Shape { .. })
+        ));
+        assert!(qp.objective(&theta[1..], 0.0, &q).is_err());
+        assert!(qp.objective(&theta, 0.0, &q[1..]).is_err());
         let mut qn = q.clone();
         qn[0] = f64::NAN;
         assert!(matches!(qp.solve(&qn), Err(FqiError::NonFinite { .. })));
