@@ -656,11 +656,14 @@ fn forward_lc<F: FnMut(usize, &[f32; N_TERMS])>(
                     let yrow = &y[yy as usize * wd..(yy as usize + 1) * wd];
                     for dx in 0..nf {
                         let ox = dx as isize - r;
-                        let lo = (x0 as isize).max(-ox) as usize;
-                        let hi = (x1 as isize).min(wd as isize - ox) as usize;
+                        // Compared as signed numbers: for a map narrower than the
+                        // neighbourhood radius, `wd - ox` is negative.
+                        let lo = (x0 as isize).max(-ox);
+                        let hi = (x1 as isize).min(wd as isize - ox);
                         if lo >= hi {
                             continue;
                         }
+                        let (lo, hi) = (lo as usize, hi as usize);
                         let wo = ((t * nf + dy) * nf + dx) * wd;
                         let ws = &wr[wo + lo..wo + hi];
                         let ys = &yrow[(lo as isize + ox) as usize..(hi as isize + ox) as usize];
@@ -739,11 +742,12 @@ pub(crate) fn backward(g: &LevelGeom, gt: &[f32], y: &[f32], gw: &mut [f32], gb:
                         let yrow = &y[yy as usize * wd..(yy as usize + 1) * wd];
                         for dx in 0..nf {
                             let ox = dx as isize - r;
-                            let lo = (-ox).max(0) as usize;
-                            let hi = (wd as isize - ox).min(wd as isize) as usize;
+                            let lo = (-ox).max(0);
+                            let hi = (wd as isize - ox).min(wd as isize);
                             if lo >= hi {
                                 continue;
                             }
+                            let (lo, hi) = (lo as usize, hi as usize);
                             let wo = ((t * nf + dy) * nf + dx) * wd;
                             let ys =
                                 &yrow[(lo as isize + ox) as usize..(hi as isize + ox) as usize];
@@ -930,6 +934,72 @@ mod tests {
                     (jac.levels[0][p * 4 + j] as f64 - want).abs() < 1e-4,
                     "p{p} j{j}"
                 );
+            }
+        }
+    }
+
+    #[test]
+    fn levels_narrower_than_the_neighbourhood_radius_work() {
+        // A 6-level pyramid ends at 1x1: with n_f = 5 (radius 2) the column bounds of the
+        // generic kernels went negative and panicked (found by the loader fuzzer).
+        let mut rng = ChaCha8Rng::seed_from_u64(14);
+        for (sizes, nf) in [
+            (vec![(4, 4), (2, 2), (1, 1)], 5),
+            (vec![(11, 1)], 5),
+            (vec![(2, 2), (1, 1)], 7),
+        ] {
+            let m = random_model(&mut rng, 2, &sizes, Variant::LocallyConnected, nf);
+            let y = random_pyramid(&mut rng, 2, &sizes);
+            let (f0, jac) = m.jacobian(&y).unwrap();
+            for (l, &(h, w)) in sizes.iter().enumerate() {
+                for c in 0..2 {
+                    for p in 0..h * w {
+                        let want0 = y.map(c, l)[p] as f64 + naive_term(&m, &y, l, c, 0, p);
+                        assert!((f0.map(c, l)[p] as f64 - want0).abs() < 1e-4);
+                        for j in 0..4 {
+                            let want = naive_term(&m, &y, l, c, j + 1, p);
+                            let got = jac.levels[l][(c * h * w + p) * 4 + j] as f64;
+                            assert!((got - want).abs() < 1e-4, "{sizes:?} n_f {nf}");
+                        }
+                    }
+                }
+            }
+            let mut terms = vec![ChannelTerms::default(); m.n_cl()];
+            m.servo_terms(&y, &y, &mut terms).unwrap();
+            // Backward: d/dW of <gt, a> is gt(row, x) * y(row + dy - r, x + dx - r).
+            for (l, &(h, w)) in sizes.iter().enumerate() {
+                let g = m.geom(l);
+                let gt: Vec<f32> = (0..g.b_len())
+                    .map(|_| rng.random_range(-1.0..1.0))
+                    .collect();
+                let (mut gw, mut gb) = (vec![0.0f32; g.w_len()], vec![0.0f32; g.b_len()]);
+                let yl = y.map(0, l);
+                backward(&g, &gt, yl, &mut gw, &mut gb);
+                let r = (nf / 2) as isize;
+                for t in 0..N_TERMS {
+                    for row in 0..h {
+                        for x in 0..w {
+                            let gv = gt[g.b_index(t, row * w + x)];
+                            for dy in 0..nf {
+                                for dx in 0..nf {
+                                    let (yy, xx) = (
+                                        row as isize + dy as isize - r,
+                                        x as isize + dx as isize - r,
+                                    );
+                                    let inside =
+                                        yy >= 0 && xx >= 0 && yy < h as isize && xx < w as isize;
+                                    let want = if inside {
+                                        gv * yl[yy as usize * w + xx as usize]
+                                    } else {
+                                        0.0
+                                    };
+                                    let got = gw[m.lc_w_index(l, 0, t, row, x, dy, dx)];
+                                    assert!((got - want).abs() < 1e-6, "{sizes:?} n_f {nf}");
+                                }
+                            }
+                        }
+                    }
+                }
             }
         }
     }
