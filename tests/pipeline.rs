@@ -63,15 +63,22 @@ fn generated_data_has_full_trajectories_of_train_cars() {
     // The data policy moves the camera: consecutive images differ, actions are not all zero.
     assert!(t.ds.actions.iter().any(|a| a.abs() > 0.1));
     assert_ne!(t.ds.image(0, 0), t.ds.image(0, 40));
-    // Raw pixel features of every frame are stored beside the images.
-    let f = t.ds.features.as_ref().expect("data set stores features");
+    // Features of every frame through the extractor seam, in frame order.
+    assert!(t.ds.features.is_none(), "generation stores images only");
+    let f = vs_fqi::datagen::dataset_features(
+        &t.ds,
+        &mut PixelFeatures,
+        vs_dynamics::FeatureDtype::F32,
+        Progress::Hidden,
+    )
+    .unwrap();
     assert_eq!(
         (f.kind.as_str(), f.channels, f.height, f.width),
         ("pixels", 3, 32, 32)
     );
     assert_eq!(f.data.len(), 16 * 41 * 3 * 32 * 32);
     let direct = vs_dynamics::features::pixel_features(t.ds.image(3, 7), 128, 128).unwrap();
-    assert_eq!(t.ds.feature_maps(3, 7).unwrap(), direct);
+    assert_eq!(f.frame(3 * 41 + 7), direct);
 }
 
 #[test]

@@ -6,7 +6,7 @@
 //! | `images` | U8 | (N_traj, T+1, H, W, 3), RGB |
 //! | `actions` | F32 | (N_traj, T, 4), normalized u in [-1, 1] |
 //! | `car_models` | U32 | (N_traj), index of the car model of each trajectory |
-//! | `features` | F32 | (N_traj, T+1, C, h, w), raw (unstandardized) features, optional |
+//! | `features` | F32 or F16 | (N_traj, T+1, C, h, w), raw (unstandardized) features, optional |
 //!
 //! `__metadata__`: `format` = `vservo.dynamics_dataset`, `format_version`, `feature_kind`
 //! (only with features), and every entry of [`DynamicsDataset::metadata`] under its own key
@@ -14,6 +14,10 @@
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
+use std::sync::Arc;
+
+use half::f16;
+use safetensors::Dtype;
 
 use crate::error::{invalid, shape_err, DynamicsError, Result};
 use crate::features::FeatureMaps;
@@ -25,10 +29,106 @@ pub const DATASET_FORMAT: &str = "vservo.dynamics_dataset";
 /// The data-set format version this build writes and reads.
 pub const DATASET_FORMAT_VERSION: u32 = 1;
 
+/// How raw feature values are stored in memory and on disk.
+#[derive(
+    Clone, Copy, Debug, Default, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum FeatureDtype {
+    /// 32-bit floats: exact (pixel block means are multiples of 1/16).
+    #[default]
+    F32,
+    /// 16-bit floats: half the memory and disk, 11 significant bits (relative error <= 2^-11),
+    /// what lets 512 deep channels x 10,000 frames train in 24 GB.
+    F16,
+}
+
+/// Raw feature values, shared (cloning is cheap: training reads the data set's own buffer).
+#[derive(Clone, Debug, PartialEq)]
+pub enum FeatureData {
+    F32(Arc<Vec<f32>>),
+    F16(Arc<Vec<f16>>),
+}
+
+impl FeatureData {
+    /// `values` stored as `dtype` (rounded to nearest when F16).
+    pub fn from_f32(values: Vec<f32>, dtype: FeatureDtype) -> Self {
+        match dtype {
+            FeatureDtype::F32 => Self::F32(Arc::new(values)),
+            FeatureDtype::F16 => {
+                Self::F16(Arc::new(values.iter().map(|&v| f16::from_f32(v)).collect()))
+            }
+        }
+    }
+
+    /// The storage type.
+    pub fn dtype(&self) -> FeatureDtype {
+        match self {
+            Self::F32(_) => FeatureDtype::F32,
+            Self::F16(_) => FeatureDtype::F16,
+        }
+    }
+
+    /// Number of values.
+    pub fn len(&self) -> usize {
+        match self {
+            Self::F32(v) => v.len(),
+            Self::F16(v) => v.len(),
+        }
+    }
+
+    /// True when there are no values.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Values `start..start + out.len()` as f32 into `out`.
+    pub fn read_into(&self, start: usize, out: &mut [f32]) {
+        match self {
+            Self::F32(v) => out.copy_from_slice(&v[start..start + out.len()]),
+            Self::F16(v) => {
+                let n = out.len();
+                for (o, h) in out.iter_mut().zip(&v[start..start + n]) {
+                    *o = h.to_f32();
+                }
+            }
+        }
+    }
+
+    /// All values as f32.
+    pub fn to_f32_vec(&self) -> Vec<f32> {
+        let mut out = vec![0.0; self.len()];
+        self.read_into(0, &mut out);
+        out
+    }
+
+    /// Index of the first non-finite value, if any.
+    pub fn first_non_finite(&self) -> Option<usize> {
+        match self {
+            Self::F32(v) => v.iter().position(|x| !x.is_finite()),
+            Self::F16(v) => v.iter().position(|x| !x.is_finite()),
+        }
+    }
+
+    fn tensor(&self, shape: Vec<usize>) -> Tensor<'_> {
+        match self {
+            Self::F32(v) => Tensor::f32(shape, v),
+            Self::F16(v) => Tensor::f16(shape, v),
+        }
+    }
+
+    fn read(r: &Reader<'_>, name: &str, shape: &[usize]) -> Result<Self> {
+        Ok(match r.dtype(name) {
+            Some(Dtype::F16) => Self::F16(Arc::new(r.f16(name, shape)?)),
+            _ => Self::F32(Arc::new(r.f32(name, shape)?)),
+        })
+    }
+}
+
 /// Precomputed raw features of every frame.
 #[derive(Clone, Debug, PartialEq)]
 pub struct DatasetFeatures {
-    /// Extractor name, e.g. "vgg16_conv4_3".
+    /// Extractor name, e.g. "efficientnet-lite0:block3".
     pub kind: String,
     /// Channels C.
     pub channels: usize,
@@ -36,8 +136,8 @@ pub struct DatasetFeatures {
     pub height: usize,
     /// Map width w.
     pub width: usize,
-    /// (N_traj, T+1, C, h, w) values.
-    pub data: Vec<f32>,
+    /// (N_traj, T+1, C, h, w) values, frame after frame.
+    pub data: FeatureData,
 }
 
 /// Value of `__metadata__["format"]` in feature files (a data set's features, cached apart
@@ -47,16 +147,33 @@ pub const FEATURES_FORMAT: &str = "vservo.dataset_features";
 impl DatasetFeatures {
     /// Number of frames these features cover.
     pub fn n_frames(&self) -> usize {
+        self.data
+            .len()
+            .checked_div(self.channels * self.height * self.width)
+            .unwrap_or(0)
+    }
+
+    /// Raw features of frame `i` (frames in data-set order).
+    pub fn frame(&self, i: usize) -> FeatureMaps {
         let plane = self.channels * self.height * self.width;
-        if plane == 0 {
-            0
-        } else {
-            self.data.len() / plane
+        let mut data = vec![0.0; plane];
+        self.data.read_into(i * plane, &mut data);
+        FeatureMaps {
+            channels: self.channels,
+            height: self.height,
+            width: self.width,
+            data,
         }
     }
 
     fn check(&self) -> Result<()> {
         let plane = self.channels * self.height * self.width;
+        if let Some(i) = self.data.first_non_finite() {
+            return Err(invalid(
+                format!("{} features", self.kind),
+                format!("value #{i} is not finite"),
+            ));
+        }
         if plane == 0 || self.data.is_empty() || self.data.len() % plane != 0 {
             return Err(shape_err(
                 format!(
@@ -92,7 +209,7 @@ impl DatasetFeatures {
         let shape = vec![self.n_frames(), self.channels, self.height, self.width];
         write(
             path.as_ref(),
-            vec![("features".to_string(), Tensor::f32(shape, &self.data))],
+            vec![("features".to_string(), self.data.tensor(shape))],
             meta,
         )
     }
@@ -114,7 +231,7 @@ impl DatasetFeatures {
                 path: path.to_path_buf(),
                 tensor: "features".into(),
             })?;
-        if shape.len() != 4 || shape.iter().any(|&d| d == 0) {
+        if shape.len() != 4 || shape.contains(&0) {
             return Err(DynamicsError::TensorShape {
                 path: path.to_path_buf(),
                 tensor: "features".into(),
@@ -127,7 +244,7 @@ impl DatasetFeatures {
             channels: shape[1],
             height: shape[2],
             width: shape[3],
-            data: r.f32("features", &shape)?,
+            data: FeatureData::read(&r, "features", &shape)?,
         };
         f.check().map_err(|e| r.header_err(e.to_string()))?;
         Ok(f)
@@ -195,6 +312,12 @@ impl DynamicsDataset {
             ));
         }
         if let Some(f) = &self.features {
+            if let Some(i) = f.data.first_non_finite() {
+                return Err(invalid(
+                    "dataset features",
+                    format!("value #{i} is not finite"),
+                ));
+            }
             let want = n * (t + 1) * f.channels * f.height * f.width;
             if f.channels == 0 || f.height == 0 || f.width == 0 || f.data.len() != want {
                 return Err(shape_err(
@@ -229,14 +352,7 @@ impl DynamicsDataset {
     /// Raw features of frame `t` of trajectory `n`, if the data set has them.
     pub fn feature_maps(&self, n: usize, t: usize) -> Option<FeatureMaps> {
         let f = self.features.as_ref()?;
-        let sz = f.channels * f.height * f.width;
-        let i = n * (self.horizon + 1) + t;
-        Some(FeatureMaps {
-            channels: f.channels,
-            height: f.height,
-            width: f.width,
-            data: f.data[i * sz..(i + 1) * sz].to_vec(),
-        })
+        Some(f.frame(n * (self.horizon + 1) + t))
     }
 
     /// Write to `path` atomically.
@@ -268,7 +384,7 @@ impl DynamicsDataset {
         if let Some(f) = &self.features {
             tensors.push((
                 "features".to_string(),
-                Tensor::f32(vec![n, t + 1, f.channels, f.height, f.width], &f.data),
+                f.data.tensor(vec![n, t + 1, f.channels, f.height, f.width]),
             ));
             meta.insert("feature_kind".into(), f.kind.clone());
         }
@@ -332,7 +448,7 @@ impl DynamicsDataset {
                 channels: fs[2],
                 height: fs[3],
                 width: fs[4],
-                data: r.f32("features", &fs)?,
+                data: FeatureData::read(&r, "features", &fs)?,
             })
         } else {
             None
@@ -382,7 +498,10 @@ mod tests {
                 channels: 2,
                 height: 8,
                 width: 8,
-                data: (0..n * (t + 1) * 2 * 64).map(|_| rng.random()).collect(),
+                data: FeatureData::from_f32(
+                    (0..n * (t + 1) * 2 * 64).map(|_| rng.random()).collect(),
+                    FeatureDtype::F32,
+                ),
             }),
             metadata: BTreeMap::from([("seed".to_string(), "7".to_string())]),
         }

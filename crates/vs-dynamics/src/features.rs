@@ -206,12 +206,15 @@ impl Standardizer {
     /// so that it standardizes to 0 instead of NaN. Statistics accumulate in f64 (Chan's
     /// pairwise merge of per-map means and squared deviations), so large data sets do not lose
     /// precision. An empty set or a non-finite value is an error.
-    pub fn fit<'a>(maps: impl IntoIterator<Item = &'a FeatureMaps>) -> Result<Self> {
+    pub fn fit<M: std::borrow::Borrow<FeatureMaps>>(
+        maps: impl IntoIterator<Item = M>,
+    ) -> Result<Self> {
         let mut n_tot = 0.0f64;
         let mut mean: Vec<f64> = Vec::new();
         let mut m2: Vec<f64> = Vec::new();
         let mut shape = None;
         for (i, m) in maps.into_iter().enumerate() {
+            let m = m.borrow();
             m.check()?;
             match shape {
                 None => {
@@ -598,7 +601,7 @@ mod tests {
         assert!(mean.abs() < 1e-4, "mean {mean}");
         assert!((var - 1.0).abs() < 1e-4, "var {var}");
         assert!(z.iter().all(|m| m.channel(1).iter().all(|&v| v == 0.0)));
-        assert!(Standardizer::fit(std::iter::empty()).is_err());
+        assert!(Standardizer::fit(std::iter::empty::<FeatureMaps>()).is_err());
         let bad = FeatureMaps::zeros(3, 4, 4);
         assert!(s.apply(&bad).is_err());
     }

@@ -30,6 +30,15 @@ impl<'a> Tensor<'a> {
         }
     }
 
+    pub fn f16(shape: Vec<usize>, data: &'a [half::f16]) -> Self {
+        debug_assert_eq!(shape.iter().product::<usize>(), data.len());
+        Self {
+            dtype: Dtype::F16,
+            shape,
+            data: Cow::Borrowed(bytemuck::cast_slice(data)),
+        }
+    }
+
     pub fn u8(shape: Vec<usize>, data: &'a [u8]) -> Self {
         debug_assert_eq!(shape.iter().product::<usize>(), data.len());
         Self {
@@ -123,12 +132,43 @@ pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     result.map_err(io_err)
 }
 
-/// The bytes of a safetensors file, read whole.
-pub(crate) fn read_bytes(path: &Path) -> Result<Vec<u8>> {
-    std::fs::read(path).map_err(|source| DynamicsError::Io {
+/// The bytes of a file: read whole when small, memory-mapped when large, so that loading a
+/// multi-gigabyte feature set costs one copy (into the typed vectors), not two.
+pub(crate) enum FileBytes {
+    Read(Vec<u8>),
+    Mapped(memmap2::Mmap),
+}
+
+impl std::ops::Deref for FileBytes {
+    type Target = [u8];
+    fn deref(&self) -> &[u8] {
+        match self {
+            FileBytes::Read(v) => v,
+            FileBytes::Mapped(m) => m,
+        }
+    }
+}
+
+/// Files above this size are memory-mapped.
+const MAP_ABOVE: u64 = 64 << 20;
+
+/// The bytes of a safetensors file. Our writers replace files by rename (never in place), so
+/// a mapped file does not change under the reader.
+pub(crate) fn read_bytes(path: &Path) -> Result<FileBytes> {
+    let io_err = |source| DynamicsError::Io {
         path: path.to_path_buf(),
         source,
-    })
+    };
+    let file = std::fs::File::open(path).map_err(io_err)?;
+    let len = file.metadata().map_err(io_err)?.len();
+    if len > MAP_ABOVE {
+        // SAFETY: the mapping is read-only and our files are only ever replaced by rename.
+        let map = unsafe { memmap2::Mmap::map(&file) }.map_err(io_err)?;
+        return Ok(FileBytes::Mapped(map));
+    }
+    let mut v = Vec::with_capacity(len as usize);
+    std::io::Read::read_to_end(&mut &file, &mut v).map_err(io_err)?;
+    Ok(FileBytes::Read(v))
 }
 
 /// A parsed safetensors file with typed accessors.
@@ -227,6 +267,18 @@ impl<'a> Reader<'a> {
         let b = self.view(name, Dtype::U32, shape)?;
         Ok(b.chunks_exact(4)
             .map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect())
+    }
+
+    /// The dtype of a tensor, if it exists.
+    pub fn dtype(&self, name: &str) -> Option<Dtype> {
+        self.st.tensor(name).ok().map(|t| t.dtype())
+    }
+
+    pub fn f16(&self, name: &str, shape: &[usize]) -> Result<Vec<half::f16>> {
+        let b = self.view(name, Dtype::F16, shape)?;
+        Ok(b.chunks_exact(2)
+            .map(|c| half::f16::from_bits(u16::from_le_bytes([c[0], c[1]])))
             .collect())
     }
 

@@ -19,7 +19,7 @@ pub mod servo;
 pub mod train;
 
 pub use bilinear::{BilinearDynamics, Jacobian, LevelModel, Parallelism, Variant};
-pub use dataset::{DatasetFeatures, DynamicsDataset};
+pub use dataset::{DatasetFeatures, DynamicsDataset, FeatureData, FeatureDtype};
 pub use error::{DynamicsError, Result};
 pub use extractor::{FeatureExtractor, PixelFeatures};
 pub use features::{cl_index, pixel_features, FeatureMaps, FeaturePyramid, Standardizer};

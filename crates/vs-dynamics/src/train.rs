@@ -20,7 +20,7 @@ use rayon::prelude::*;
 use crate::bilinear::{
     backward, forward, BilinearDynamics, LevelGeom, LevelModel, Variant, N_TERMS,
 };
-use crate::dataset::DynamicsDataset;
+use crate::dataset::{DatasetFeatures, DynamicsDataset, FeatureData, FeatureDtype};
 use crate::error::{invalid, shape_err, Result};
 use crate::features::{pixel_features, FeatureMaps, FeaturePyramid, Standardizer};
 use crate::model::ModelFile;
@@ -143,11 +143,143 @@ pub struct Transition {
     pub trajectory: usize,
 }
 
-/// Feature pyramids of every frame, stored once, plus the transitions between them.
+/// Raw level-0 feature maps of every frame plus the standardizer: training standardizes and
+/// pools each (frame, channel, level) map when it reads it, with exactly the arithmetic of
+/// [`FeaturePyramid::build`], so no pyramid is ever stored. With f16 data this holds 512
+/// channels x 10,000 frames in about 10 GB, where f32 pyramids would take 27 GB.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RawFrames {
+    /// Frame after frame, C x H x W each (the data set's buffer, shared).
+    pub data: FeatureData,
+    /// Channels C.
+    pub channels: usize,
+    /// Level-0 height H.
+    pub height: usize,
+    /// Level-0 width W.
+    pub width: usize,
+    /// Pyramid levels L.
+    pub levels: usize,
+    /// Per-channel standardization of the raw values.
+    pub standardizer: Standardizer,
+}
+
+/// The features training reads: explicit standardized pyramids (any values; tests and small
+/// sets) or raw frames pooled on the fly.
+#[derive(Clone, Debug, PartialEq)]
+pub enum FrameStore {
+    /// One pyramid per frame, all with the same layout.
+    Pyramids(Vec<FeaturePyramid>),
+    /// Raw level-0 maps, standardized and pooled when read.
+    Raw(RawFrames),
+}
+
+impl FrameStore {
+    /// Number of frames.
+    pub fn len(&self) -> usize {
+        match self {
+            Self::Pyramids(p) => p.len(),
+            Self::Raw(r) => r.data.len() / (r.channels * r.height * r.width).max(1),
+        }
+    }
+
+    /// True when there are no frames.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Channels C.
+    pub fn channels(&self) -> usize {
+        match self {
+            Self::Pyramids(p) => p.first().map_or(0, |f| f.channels()),
+            Self::Raw(r) => r.channels,
+        }
+    }
+
+    /// (H_l, W_l) of every level.
+    pub fn level_sizes(&self) -> Vec<(usize, usize)> {
+        match self {
+            Self::Pyramids(p) => p.first().map(|f| f.level_sizes()).unwrap_or_default(),
+            Self::Raw(r) => (0..r.levels)
+                .map(|l| (r.height >> l, r.width >> l))
+                .collect(),
+        }
+    }
+
+    /// The standardized map of channel `c`, level `l` of `frame`; `scratch` holds the pooled
+    /// levels of a raw frame (sized on first use).
+    pub fn map<'a>(
+        &'a self,
+        frame: usize,
+        c: usize,
+        l: usize,
+        scratch: &'a mut Vec<f32>,
+    ) -> &'a [f32] {
+        match self {
+            Self::Pyramids(p) => p[frame].map(c, l),
+            Self::Raw(r) => {
+                let (h, w) = (r.height, r.width);
+                let total: usize = (0..=l).map(|k| (h >> k) * (w >> k)).sum();
+                scratch.resize(total, 0.0);
+                let base = &mut scratch[..h * w];
+                r.data.read_into((frame * r.channels + c) * h * w, base);
+                // As Standardizer::apply_in_place, then FeaturePyramid's 2x2 mean pools.
+                let (m, inv) = (r.standardizer.mean[c], 1.0 / r.standardizer.std[c]);
+                for v in base.iter_mut() {
+                    *v = (*v - m) * inv;
+                }
+                let mut start = 0;
+                for k in 1..=l {
+                    let (sh, sw) = (h >> (k - 1), w >> (k - 1));
+                    let (dh, dw) = (h >> k, w >> k);
+                    let (src, dst) = scratch[start..].split_at_mut(sh * sw);
+                    for y in 0..dh {
+                        for x in 0..dw {
+                            let i = 2 * y * sw + 2 * x;
+                            dst[y * dw + x] =
+                                0.25 * (src[i] + src[i + 1] + src[i + sw] + src[i + sw + 1]);
+                        }
+                    }
+                    start += sh * sw;
+                }
+                &scratch[start..start + (h >> l) * (w >> l)]
+            }
+        }
+    }
+
+    /// The whole standardized pyramid of `frame` (materialized).
+    pub fn pyramid(&self, frame: usize) -> Result<FeaturePyramid> {
+        match self {
+            Self::Pyramids(p) => Ok(p[frame].clone()),
+            Self::Raw(r) => {
+                let plane = r.channels * r.height * r.width;
+                let mut raw = FeatureMaps::zeros(r.channels, r.height, r.width);
+                r.data.read_into(frame * plane, &mut raw.data);
+                FeaturePyramid::build(&raw, &r.standardizer, r.levels)
+            }
+        }
+    }
+
+    fn expect_layout(&self, what: &str, channels: usize, sizes: &[(usize, usize)]) -> Result<()> {
+        if self.channels() != channels || self.level_sizes() != sizes {
+            return Err(shape_err(
+                what,
+                format!("{channels} channels, levels {sizes:?}"),
+                format!(
+                    "{} channels, levels {:?}",
+                    self.channels(),
+                    self.level_sizes()
+                ),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Feature maps of every frame, stored once, plus the transitions between them.
 #[derive(Clone, Debug, PartialEq)]
 pub struct TransitionSet {
-    /// One pyramid per frame, all with the same layout.
-    pub frames: Vec<FeaturePyramid>,
+    /// The frames' features.
+    pub frames: FrameStore,
     /// Transitions indexing `frames`.
     pub transitions: Vec<Transition>,
 }
@@ -171,11 +303,44 @@ impl TransitionSet {
         for (i, f) in frames.iter().enumerate() {
             f.expect_layout(&format!("frame {i} of the transition set"), c, &sizes)?;
         }
+        Self::with_store(FrameStore::Pyramids(frames), transitions)
+    }
+
+    /// Wrap raw frames (checked: sizes divisible by 2^(L-1), standardizer of C channels) and
+    /// transitions.
+    pub fn from_raw(raw: RawFrames, transitions: Vec<Transition>) -> Result<Self> {
+        raw.standardizer.check()?;
+        let div = 1usize << raw.levels.saturating_sub(1);
+        if raw.levels == 0
+            || raw.channels == 0
+            || raw.height % div != 0
+            || raw.width % div != 0
+            || raw.standardizer.channels() != raw.channels
+            || raw.data.len() % (raw.channels * raw.height * raw.width) != 0
+        {
+            return Err(invalid(
+                "raw training frames",
+                format!(
+                    "{} values of {} x {} x {} with {} levels and a {}-channel standardizer",
+                    raw.data.len(),
+                    raw.channels,
+                    raw.height,
+                    raw.width,
+                    raw.levels,
+                    raw.standardizer.channels()
+                ),
+            ));
+        }
+        Self::with_store(FrameStore::Raw(raw), transitions)
+    }
+
+    fn with_store(frames: FrameStore, transitions: Vec<Transition>) -> Result<Self> {
+        let n = frames.len();
         for (i, t) in transitions.iter().enumerate() {
-            if t.from >= frames.len() || t.to >= frames.len() {
+            if t.from >= n || t.to >= n {
                 return Err(invalid(
                     format!("transition {i}"),
-                    format!("frames {} -> {} out of {}", t.from, t.to, frames.len()),
+                    format!("frames {} -> {} out of {n}", t.from, t.to),
                 ));
             }
             if !t.u.iter().all(|v| v.is_finite()) {
@@ -252,7 +417,7 @@ impl TransitionSet {
     }
 
     pub(crate) fn check_model(&self, model: &BilinearDynamics) -> Result<()> {
-        self.frames[0].expect_layout(
+        self.frames.expect_layout(
             "training frames for this model",
             model.channels,
             &model.level_sizes(),
@@ -328,6 +493,9 @@ struct Unit<'a> {
     vb: Vec<f32>,
     gt: Vec<f32>,
     fc: FcScratch,
+    /// Scratch for the maps of y and y' when frames are pooled on the fly.
+    sy: Vec<f32>,
+    sy1: Vec<f32>,
     loss: f64,
 }
 
@@ -375,6 +543,8 @@ fn make_units(model: &mut BilinearDynamics, with_adam: bool) -> Vec<Unit<'_>> {
                 vb: adam(nb),
                 gt: vec![0.0; nb],
                 fc: FcScratch::default(),
+                sy: Vec::new(),
+                sy1: Vec::new(),
                 loss: 0.0,
             });
         }
@@ -399,8 +569,8 @@ impl Unit<'_> {
             self.gw.fill(0.0);
             for &i in batch {
                 let tr = &data.transitions[i];
-                let y = data.frames[tr.from].map(c, l);
-                let y1 = data.frames[tr.to].map(c, l);
+                let y = data.frames.map(tr.from, c, l, &mut self.sy);
+                let y1 = data.frames.map(tr.to, c, l, &mut self.sy1);
                 let u = tr.u;
                 let fast = crate::kernels::lc_train_sample(
                     &g,
@@ -453,7 +623,10 @@ impl Unit<'_> {
         self.fc.y.resize(n * nb, 0.0);
         self.fc.a.resize(m * nb, 0.0);
         for (col, &i) in self.fc.y.chunks_exact_mut(n).zip(batch) {
-            col.copy_from_slice(data.frames[data.transitions[i].from].map(c, l));
+            col.copy_from_slice(
+                data.frames
+                    .map(data.transitions[i].from, c, l, &mut self.sy),
+            );
         }
         let wm = MatRef::from_row_major_slice(&*self.w, m, n);
         let ym = MatRef::from_column_major_slice(&self.fc.y, n, nb);
@@ -475,7 +648,7 @@ impl Unit<'_> {
             .zip(batch)
         {
             let tr = &data.transitions[i];
-            let (y1, u) = (data.frames[tr.to].map(c, l), tr.u);
+            let (y1, u) = (data.frames.map(tr.to, c, l, &mut self.sy1), tr.u);
             for p in 0..n {
                 let at = &mut col[p * N_TERMS..(p + 1) * N_TERMS];
                 let bt = &self.b[p * N_TERMS..(p + 1) * N_TERMS];
@@ -512,8 +685,8 @@ impl Unit<'_> {
         let mut loss = 0.0f64;
         for &i in idx {
             let tr = &data.transitions[i];
-            let y = data.frames[tr.from].map(c, l);
-            let y1 = data.frames[tr.to].map(c, l);
+            let y = data.frames.map(tr.from, c, l, &mut self.sy);
+            let y1 = data.frames.map(tr.to, c, l, &mut self.sy1);
             if baseline {
                 loss += y
                     .iter()
@@ -710,17 +883,11 @@ pub fn train_from_dataset(
     ds.check()?;
     params.check()?;
     let n_frames = ds.n_traj * (ds.horizon + 1);
-    let (kind, raw): (String, Vec<FeatureMaps>) = match &ds.features {
-        Some(f) => (
-            f.kind.clone(),
-            (0..n_frames)
-                .map(|i| ds.feature_maps(i / (ds.horizon + 1), i % (ds.horizon + 1)))
-                .collect::<Option<_>>()
-                .ok_or_else(|| invalid("dataset features", "missing"))?,
-        ),
-        None => (
-            "pixels".to_string(),
-            (0..n_frames)
+    // The data set's raw features (shared, not copied), or pixel features of its images.
+    let (kind, feats) = match &ds.features {
+        Some(f) => (f.kind.clone(), f.clone()),
+        None => {
+            let maps = (0..n_frames)
                 .into_par_iter()
                 .map(|i| {
                     pixel_features(
@@ -729,39 +896,53 @@ pub fn train_from_dataset(
                         ds.height,
                     )
                 })
-                .collect::<Result<_>>()?,
-        ),
+                .collect::<Result<Vec<_>>>()?;
+            let data = maps.into_iter().flat_map(|m| m.data).collect();
+            (
+                "pixels".to_string(),
+                DatasetFeatures {
+                    kind: "pixels".into(),
+                    channels: 3,
+                    height: crate::features::FEATURE_SIZE,
+                    width: crate::features::FEATURE_SIZE,
+                    data: FeatureData::from_f32(data, FeatureDtype::F32),
+                },
+            )
+        }
     };
     let ids: Vec<usize> = (0..ds.n_traj).collect();
     let val = val_trajectories(&ids, params.val_fraction, params.seed);
+    // Statistics over the training trajectories only, one frame at a time.
     let standardizer = Standardizer::fit(
-        raw.iter()
-            .enumerate()
-            .filter(|(i, _)| !val.contains(&(i / (ds.horizon + 1))))
-            .map(|(_, m)| m),
+        (0..n_frames)
+            .filter(|i| !val.contains(&(i / (ds.horizon + 1))))
+            .map(|i| feats.frame(i)),
     )?;
-    let pyramids: Vec<FeaturePyramid> = raw
-        .into_par_iter()
-        .map(|m| FeaturePyramid::build(&m, &standardizer, params.levels))
-        .collect::<Result<_>>()?;
-    let mut it = pyramids.into_iter();
-    let trajs = (0..ds.n_traj)
-        .map(|n| {
-            let fs: Vec<FeaturePyramid> = it.by_ref().take(ds.horizon + 1).collect();
-            (fs, (0..ds.horizon).map(|t| ds.action(n, t)).collect())
-        })
-        .collect();
-    let data = TransitionSet::from_trajectories(trajs)?;
+    let mut transitions = Vec::with_capacity(ds.n_traj * ds.horizon);
+    for n in 0..ds.n_traj {
+        for t in 0..ds.horizon {
+            let from = n * (ds.horizon + 1) + t;
+            transitions.push(Transition {
+                from,
+                to: from + 1,
+                u: ds.action(n, t),
+                trajectory: n,
+            });
+        }
+    }
+    let raw = RawFrames {
+        data: feats.data,
+        channels: feats.channels,
+        height: feats.height,
+        width: feats.width,
+        levels: params.levels,
+        standardizer: standardizer.clone(),
+    };
+    let data = TransitionSet::from_raw(raw, transitions)?;
     let split = data.split_by_trajectory(params.val_fraction, params.seed)?;
-    let first = &data.frames[0];
+    let (channels, sizes) = (data.frames.channels(), data.frames.level_sizes());
     let mut rng = ChaCha8Rng::seed_from_u64(params.seed.wrapping_add(0x1417));
-    let mut dynamics = BilinearDynamics::glorot(
-        first.channels(),
-        &first.level_sizes(),
-        variant,
-        n_f,
-        &mut rng,
-    )?;
+    let mut dynamics = BilinearDynamics::glorot(channels, &sizes, variant, n_f, &mut rng)?;
     let report = train(&mut dynamics, &data, &split, params)?;
     Ok((
         ModelFile {
@@ -827,8 +1008,14 @@ mod tests {
         let mut s = 0.0;
         for &i in batch {
             let t = &data.transitions[i];
-            let p = m.predict(&data.frames[t.from], &t.u).unwrap();
-            for (a, b) in p.levels.iter().zip(&data.frames[t.to].levels) {
+            let p = m
+                .predict(&data.frames.pyramid(t.from).unwrap(), &t.u)
+                .unwrap();
+            for (a, b) in p
+                .levels
+                .iter()
+                .zip(&data.frames.pyramid(t.to).unwrap().levels)
+            {
                 s += a
                     .data
                     .iter()
@@ -1214,6 +1401,176 @@ mod tests {
             s.mean.iter().all(|&m| (m - 128.0).abs() < 20.0),
             "{:?}",
             s.mean
+        );
+    }
+
+    /// A small data set with smooth random raw "deep" features (8 channels, values ~0..6 like
+    /// ReLU6 activations) whose maps shift with the action, so a model can learn something.
+    fn feature_dataset(dtype: FeatureDtype) -> DynamicsDataset {
+        let mut rng = ChaCha8Rng::seed_from_u64(77);
+        let (n, t, c) = (6, 8, 8);
+        let mut data = Vec::with_capacity(n * (t + 1) * c * 1024);
+        let mut actions = Vec::new();
+        for _ in 0..n {
+            let (mut ox, mut oy) = (rng.random_range(0.0..6.0f32), rng.random_range(0.0..6.0f32));
+            for k in 0..=t {
+                for ch in 0..c {
+                    for y in 0..32 {
+                        for x in 0..32 {
+                            let v = 3.0
+                                + 2.5
+                                    * ((x as f32 + ox) * 0.3 + ch as f32).sin()
+                                    * ((y as f32 + oy) * 0.2).cos();
+                            data.push(v + rng.random_range(-0.05..0.05));
+                        }
+                    }
+                }
+                if k < t {
+                    let u: [f32; 4] = std::array::from_fn(|_| rng.random_range(-1.0..1.0));
+                    ox += 0.8 * u[1];
+                    oy += 0.8 * u[2];
+                    actions.extend_from_slice(&u);
+                }
+            }
+        }
+        DynamicsDataset {
+            n_traj: n,
+            horizon: t,
+            height: 32,
+            width: 32,
+            images: vec![0; n * (t + 1) * 32 * 32 * 3],
+            actions,
+            car_models: vec![0; n],
+            features: Some(DatasetFeatures {
+                kind: "test:deep".into(),
+                channels: c,
+                height: 32,
+                width: 32,
+                data: FeatureData::from_f32(data, dtype),
+            }),
+            metadata: Default::default(),
+        }
+    }
+
+    fn small_params() -> TrainParams {
+        TrainParams {
+            iterations: 400,
+            batch_size: 8,
+            learning_rate: 3e-3,
+            val_fraction: 0.34,
+            quiet: true,
+            ..TrainParams::default()
+        }
+    }
+
+    #[test]
+    fn raw_frames_pooled_on_the_fly_equal_stored_pyramids_bitwise() {
+        let ds = feature_dataset(FeatureDtype::F32);
+        let p = small_params();
+        let (file, report) = train_from_dataset(&ds, &p, Variant::LocallyConnected, 3).unwrap();
+        // The same training on explicitly built pyramids (the pre-FrameStore path).
+        let std = file.standardizer.clone().unwrap();
+        let trajs = (0..ds.n_traj)
+            .map(|n| {
+                let fs = (0..=ds.horizon)
+                    .map(|t| {
+                        FeaturePyramid::build(&ds.feature_maps(n, t).unwrap(), &std, p.levels)
+                            .unwrap()
+                    })
+                    .collect();
+                (fs, (0..ds.horizon).map(|t| ds.action(n, t)).collect())
+            })
+            .collect();
+        let data = TransitionSet::from_trajectories(trajs).unwrap();
+        let split = data.split_by_trajectory(p.val_fraction, p.seed).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(p.seed.wrapping_add(0x1417));
+        let mut m = BilinearDynamics::glorot(
+            8,
+            &data.frames.level_sizes(),
+            Variant::LocallyConnected,
+            3,
+            &mut rng,
+        )
+        .unwrap();
+        let r2 = train(&mut m, &data, &split, &p).unwrap();
+        assert_eq!(
+            m, file.dynamics,
+            "weights differ between raw and pyramid frames"
+        );
+        assert_eq!(
+            report.val_loss.map(f64::to_bits),
+            r2.val_loss.map(f64::to_bits)
+        );
+        // The store's materialized pyramid is FeaturePyramid::build's.
+        let raw = TransitionSet::from_raw(
+            RawFrames {
+                data: ds.features.as_ref().unwrap().data.clone(),
+                channels: 8,
+                height: 32,
+                width: 32,
+                levels: 3,
+                standardizer: std.clone(),
+            },
+            Vec::new(),
+        )
+        .unwrap();
+        assert_eq!(
+            raw.frames.pyramid(5).unwrap(),
+            data.frames.pyramid(5).unwrap()
+        );
+    }
+
+    #[test]
+    fn f16_features_round_trip_and_train_a_model_close_to_f32() {
+        let d32 = feature_dataset(FeatureDtype::F32);
+        let d16 = feature_dataset(FeatureDtype::F16);
+        let (f32s, f16s) = (
+            d32.features.as_ref().unwrap().data.to_f32_vec(),
+            d16.features.as_ref().unwrap().data.to_f32_vec(),
+        );
+        // Round to nearest: relative error at most 2^-11 (values here are far from subnormal).
+        for (a, b) in f32s.iter().zip(&f16s) {
+            assert!(
+                (a - b).abs() <= a.abs() * (2f32).powi(-11) + 1e-7,
+                "{a} vs {b}"
+            );
+        }
+        // On disk too.
+        let dir = std::env::temp_dir().join(format!("vs-dyn-f16-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("ds.safetensors");
+        d16.save(&path).unwrap();
+        let back = DynamicsDataset::load(&path).unwrap();
+        assert_eq!(back, d16);
+        assert_eq!(
+            back.features.as_ref().unwrap().data.dtype(),
+            FeatureDtype::F16
+        );
+        std::fs::remove_dir_all(&dir).ok();
+        // Models trained on each: validation losses within 1% and weights within 2% of
+        // their scale (the f16 rounding is ~5e-4 relative, far below the data's noise).
+        let p = small_params();
+        let (m32, r32) = train_from_dataset(&d32, &p, Variant::LocallyConnected, 3).unwrap();
+        let (m16, r16) = train_from_dataset(&d16, &p, Variant::LocallyConnected, 3).unwrap();
+        let (v32, v16) = (r32.val_loss.unwrap(), r16.val_loss.unwrap());
+        assert!(
+            (v32 - v16).abs() <= 0.01 * v32,
+            "val loss f32 {v32} vs f16 {v16}"
+        );
+        assert!(
+            v32 < 0.9 * r32.val_baseline_loss.unwrap(),
+            "the model must learn something"
+        );
+        let (w32, w16) = (&m32.dynamics.levels[0].w, &m16.dynamics.levels[0].w);
+        let scale = w32.iter().fold(0f32, |m, v| m.max(v.abs()));
+        let worst = w32
+            .iter()
+            .zip(w16)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(
+            worst <= 0.02 * scale,
+            "max weight difference {worst} (scale {scale})"
         );
     }
 }

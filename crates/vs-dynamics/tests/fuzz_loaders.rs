@@ -607,9 +607,12 @@ fn small_dataset(with_features: bool) -> DynamicsDataset {
             channels: 3,
             height: 8,
             width: 8,
-            data: (0..n * (t + 1) * 3 * 64)
-                .map(|_| rng.random_range(0.0..255.0))
-                .collect(),
+            data: vs_dynamics::FeatureData::from_f32(
+                (0..n * (t + 1) * 3 * 64)
+                    .map(|_| rng.random_range(0.0..255.0))
+                    .collect(),
+                vs_dynamics::FeatureDtype::F32,
+            ),
         }),
         metadata: BTreeMap::from([("seed".to_string(), "3".to_string())]),
     }

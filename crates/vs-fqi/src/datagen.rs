@@ -5,7 +5,7 @@ use std::collections::BTreeMap;
 
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
-use vs_dynamics::dataset::{DatasetFeatures, DynamicsDataset};
+use vs_dynamics::dataset::{DatasetFeatures, DynamicsDataset, FeatureData, FeatureDtype};
 use vs_dynamics::extractor::FeatureExtractor;
 use vs_dynamics::features::FeatureMaps;
 use vs_sim::cars::{car_models, CarSet};
@@ -178,10 +178,12 @@ pub const FEATURE_BATCH: usize = 64;
 
 /// Raw (unstandardized) features of every frame of `ds` with `extractor`, in frame order, as
 /// the data set stores them next to the images: batches of [`FEATURE_BATCH`] frames, one
-/// extractor call each.
+/// extractor call each, converted to `dtype` batch by batch (so f16 storage never holds an
+/// f32 copy of the whole set).
 pub fn dataset_features(
     ds: &DynamicsDataset,
     extractor: &mut dyn FeatureExtractor,
+    dtype: FeatureDtype,
     progress: Progress,
 ) -> Result<DatasetFeatures> {
     ds.check().context("data set to featurize")?;
@@ -190,7 +192,12 @@ pub fn dataset_features(
     let c = extractor.channels();
     let n_frames = ds.n_traj * (ds.horizon + 1);
     let plane = c * fh * fw;
-    let mut data = Vec::with_capacity(n_frames * plane);
+    let mut data32: Vec<f32> = Vec::new();
+    let mut data16: Vec<half::f16> = Vec::new();
+    match dtype {
+        FeatureDtype::F32 => data32.reserve_exact(n_frames * plane),
+        FeatureDtype::F16 => data16.reserve_exact(n_frames * plane),
+    }
     let mut out = vec![FeatureMaps::zeros(c, fh, fw); FEATURE_BATCH.min(n_frames)];
     let bar = progress.bar(n_frames as u64, "features");
     for (k, chunk) in ds.images.chunks(FEATURE_BATCH * w * h * 3).enumerate() {
@@ -216,7 +223,10 @@ pub fn dataset_features(
                     (c, fh, fw)
                 );
             }
-            data.extend_from_slice(&m.data);
+            match dtype {
+                FeatureDtype::F32 => data32.extend_from_slice(&m.data),
+                FeatureDtype::F16 => data16.extend(m.data.iter().map(|&v| half::f16::from_f32(v))),
+            }
         }
         bar.inc(frames.len() as u64);
     }
@@ -226,6 +236,9 @@ pub fn dataset_features(
         channels: c,
         height: fh,
         width: fw,
-        data,
+        data: match dtype {
+            FeatureDtype::F32 => FeatureData::F32(std::sync::Arc::new(data32)),
+            FeatureDtype::F16 => FeatureData::F16(std::sync::Arc::new(data16)),
+        },
     })
 }

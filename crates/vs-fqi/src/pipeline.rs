@@ -16,7 +16,7 @@ use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use vs_dynamics::bilinear::Variant;
-use vs_dynamics::dataset::{DatasetFeatures, DynamicsDataset};
+use vs_dynamics::dataset::{DatasetFeatures, DynamicsDataset, FeatureDtype};
 use vs_dynamics::extractor::FeatureExtractor;
 use vs_dynamics::model::ModelFile;
 use vs_dynamics::servo::{BoxMode, Theta};
@@ -75,6 +75,10 @@ pub struct RunConfig {
     pub feature_weights: Option<PathBuf>,
     /// torch threads of the feature sidecar (unset: torch's default).
     pub torch_threads: Option<usize>,
+    /// How the data set's features are stored, in memory and in the cache: "f32" or "f16"
+    /// (unset: f32 for pixels, which are exact multiples of 1/16, f16 for deep features,
+    /// which then take half the memory: 512 channels x 10,000 frames fit in 24 GB).
+    pub feature_dtype: Option<FeatureDtype>,
     /// Bilinear dynamics variant.
     pub dynamics: Variant,
     /// Neighbourhood of the locally connected model (SPEC: 5).
@@ -100,6 +104,7 @@ impl Default for RunConfig {
             features: "pixels".into(),
             feature_weights: None,
             torch_threads: None,
+            feature_dtype: None,
             dynamics: Variant::LocallyConnected,
             n_f: 5,
             methods: vec![
@@ -145,6 +150,18 @@ mod erased {
     }
 }
 
+impl RunConfig {
+    /// The feature storage type: `feature_dtype`, or f32 for pixels and f16 otherwise.
+    pub fn dtype(&self) -> FeatureDtype {
+        self.feature_dtype
+            .unwrap_or(if self.features == vs_dynamics::extractor::PIXELS {
+                FeatureDtype::F32
+            } else {
+                FeatureDtype::F16
+            })
+    }
+}
+
 /// Where a run's cached artifacts live, by content.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct CachePaths {
@@ -160,7 +177,7 @@ pub struct CachePaths {
 /// identifies the extractor's weights ([`FeatureExtractor::fingerprint`]).
 pub fn cache_paths(cfg: &RunConfig, fingerprint: &str, cache: &Path) -> Result<CachePaths> {
     let data_key = hash_of(&[&cfg.task, &cfg.data])?;
-    let features_key = hash_of(&[&data_key, &cfg.features, &fingerprint])?;
+    let features_key = hash_of(&[&data_key, &cfg.features, &fingerprint, &cfg.dtype()])?;
     let mut train = cfg.train.clone();
     train.quiet = false; // display only: not part of the model's identity
     let model_key = hash_of(&[&features_key, &train, &cfg.dynamics, &cfg.n_f])?;
@@ -216,6 +233,7 @@ pub fn ensure_dataset(cfg: &RunConfig, path: &Path, progress: Progress) -> Resul
 pub fn ensure_features(
     ds: &DynamicsDataset,
     extractor: &mut dyn FeatureExtractor,
+    dtype: FeatureDtype,
     path: &Path,
     progress: Progress,
 ) -> Result<DatasetFeatures> {
@@ -238,7 +256,7 @@ pub fn ensure_features(
     }
     let t = Instant::now();
     eprintln!("features: {} of {n_frames} frames", extractor.kind());
-    let f = dataset_features(ds, extractor, progress)?;
+    let f = dataset_features(ds, extractor, dtype, progress)?;
     create_parent(path)?;
     let provenance = std::collections::BTreeMap::from([
         ("fingerprint".to_string(), extractor.fingerprint()),
@@ -471,6 +489,7 @@ pub fn run_with_extractor(
         ds.features = Some(ensure_features(
             &ds,
             extractor.as_mut(),
+            cfg.dtype(),
             &paths.features,
             progress,
         )?);

@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 use vs_dynamics::bilinear::Variant;
-use vs_dynamics::dataset::{DatasetFeatures, DynamicsDataset};
+use vs_dynamics::dataset::{DatasetFeatures, DynamicsDataset, FeatureData, FeatureDtype};
 use vs_dynamics::extractor::{FeatureExtractor, PixelFeatures, PIXELS};
 use vs_dynamics::features::{FeatureMaps, FeaturePyramid, Standardizer, FEATURE_SIZE};
 use vs_dynamics::model::ModelFile;
@@ -44,6 +44,19 @@ fn car_set(s: &str) -> PyResult<CarSet> {
         "novel" => Ok(CarSet::Novel),
         _ => Err(value_err(format!(
             "car set must be \"train\" or \"novel\", got {s:?}"
+        ))),
+    }
+}
+
+/// "f32", "f16" or "auto" (f32 for pixels, f16 otherwise, as the pipeline's default).
+fn feature_dtype(s: &str, kind: &str) -> PyResult<FeatureDtype> {
+    match s {
+        "f32" => Ok(FeatureDtype::F32),
+        "f16" => Ok(FeatureDtype::F16),
+        "auto" if kind == PIXELS => Ok(FeatureDtype::F32),
+        "auto" => Ok(FeatureDtype::F16),
+        _ => Err(value_err(format!(
+            "dtype must be \"f32\", \"f16\" or \"auto\", got {s:?}"
         ))),
     }
 }
@@ -144,7 +157,7 @@ impl PyDataset {
                         channels: a.shape[2],
                         height: a.shape[3],
                         width: a.shape[4],
-                        data: a.as_slice().to_vec(),
+                        data: FeatureData::from_f32(a.as_slice().to_vec(), FeatureDtype::F32),
                     })
                 }
             };
@@ -210,7 +223,7 @@ impl PyDataset {
             .map(|f| {
                 Ok(to_numpy(
                     py,
-                    f.data.clone(),
+                    f.data.to_f32_vec(),
                     &[d.n_traj, d.horizon + 1, f.channels, f.height, f.width],
                 )?
                 .into_any())
@@ -230,20 +243,32 @@ impl PyDataset {
         self.inner.metadata.clone()
     }
 
+    /// How the features are stored: "f32" or "f16".
+    #[getter]
+    fn feature_dtype(&self) -> Option<&'static str> {
+        self.inner.features.as_ref().map(|f| match f.data.dtype() {
+            FeatureDtype::F32 => "f32",
+            FeatureDtype::F16 => "f16",
+        })
+    }
+
     /// A copy with the raw features of every frame computed by `features` (a callable, see
-    /// `vservo.features`); None computes pixel features.
-    #[pyo3(signature = (features=None, progress=true))]
+    /// `vservo.features`); None computes pixel features. `dtype`: "f32", "f16" or "auto"
+    /// (f32 for pixels, f16 for anything else).
+    #[pyo3(signature = (features=None, progress=true, dtype="auto"))]
     fn with_features(
         &self,
         py: Python<'_>,
         features: Option<&Bound<'_, PyAny>>,
         progress: bool,
+        dtype: &str,
     ) -> PyResult<Self> {
         let slot = PyErrSlot::default();
         let mut ex = extractor_for(features, PIXELS, &slot)?;
+        let dtype = feature_dtype(dtype, ex.kind())?;
         let ds = &self.inner;
         let f = run_long(py, &slot, || {
-            dataset_features(ds, ex.as_mut(), self::progress(progress))
+            dataset_features(ds, ex.as_mut(), dtype, self::progress(progress))
         })?;
         let mut inner = self.inner.clone();
         inner.features = Some(f);
@@ -295,9 +320,11 @@ pub fn generate_dynamics_data(
     let inner = run_long(py, &slot, || -> anyhow::Result<DynamicsDataset> {
         let mut ds = generate(&task, &params, self::progress(progress))?;
         if let Some(ex) = ex.as_mut() {
+            let dtype = feature_dtype("auto", ex.kind())?;
             ds.features = Some(dataset_features(
                 &ds,
                 ex.as_mut(),
+                dtype,
                 self::progress(progress),
             )?);
         }
@@ -563,7 +590,13 @@ pub fn train_dynamics(
         let ds = match ex.as_mut() {
             Some(ex) if ds.features.as_ref().map(|f| f.kind.as_str()) != Some(ex.kind()) => {
                 let mut d = ds.clone();
-                d.features = Some(dataset_features(ds, ex.as_mut(), self::progress(progress))?);
+                let dtype = feature_dtype("auto", ex.kind())?;
+                d.features = Some(dataset_features(
+                    ds,
+                    ex.as_mut(),
+                    dtype,
+                    self::progress(progress),
+                )?);
                 owned = d;
                 &owned
             }

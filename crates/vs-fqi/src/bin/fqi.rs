@@ -189,7 +189,7 @@ fn main() -> Result<()> {
             };
             let mut ds = generate(&cfg.task, &cfg.data, progress)?;
             if let Some(ex) = extractor.as_mut() {
-                ds.features = Some(dataset_features(&ds, ex.as_mut(), progress)?);
+                ds.features = Some(dataset_features(&ds, ex.as_mut(), cfg.dtype(), progress)?);
             }
             ds.save(&a.out)
                 .with_context(|| format!("saving {}", a.out.display()))?;
