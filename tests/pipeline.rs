@@ -191,3 +191,21 @@ fn fqi_on_simulator_rollouts_learns_from_its_own_rollouts_and_returns_what_it_va
     assert_eq!(&r.best_theta, &r.history[best].theta);
     assert_eq!(r.best_validation_cost, r.history[best].validation.mean);
 }
+
+#[test]
+fn a_corrupt_model_is_an_error_on_the_evaluation_path_not_a_zero_action() {
+    // A NaN bias (as a corrupted file would hold, were it not rejected at load) makes the
+    // servo's system NaN: evaluation must fail, not score the run as the zero-action policy.
+    let t = trained();
+    let mut bad = t.model.clone();
+    bad.dynamics.levels[0].b[0] = f32::NAN;
+    let servo = PolicySpec::Servo {
+        theta: Theta::ones(bad.dynamics.n_cl()),
+        mode: BoxMode::Clip,
+    };
+    let eps: Vec<Episode> = Seeds::test("train").into_iter().take(1).collect();
+    let result = SimSource::new(TaskParams::default(), 1, &bad, Box::new(PixelFeatures))
+        .and_then(|mut src| evaluate(&mut src, &servo, &eps));
+    let e = result.expect_err("a NaN model was evaluated");
+    assert!(e.to_string().contains("NaN"), "{e}");
+}
