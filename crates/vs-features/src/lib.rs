@@ -6,14 +6,20 @@
 //! * [`sidecar::TorchSidecar`]: the torch extractors of the Python package, served by a small
 //!   sidecar process (`python -m vservo.features.serve`) over a binary pipe protocol, one
 //!   batched call per step.
+//! * [`onnx::OnnxFeatures`]: a feature function exported by `python -m vservo.export` run
+//!   natively (tract or ONNX Runtime), with no Python: `onnx:FILE.onnx`.
 //! * [`open`]: a spec to a boxed extractor; the pipeline knows nothing else.
+//! * [`check_model`]: an extractor against a dynamics model (kind, channels), at load time.
 
+pub mod onnx;
 pub mod sidecar;
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
+pub use onnx::{find_onnxruntime, Backend, InputLayout, OnnxFeatures, OnnxMeta, OnnxOptions};
 pub use sidecar::{SidecarOptions, TorchSidecar};
 use vs_dynamics::extractor::{FeatureExtractor, PixelFeatures, PIXELS};
+use vs_dynamics::model::ModelFile;
 
 /// Everything that can go wrong opening or running an extractor; each says what to do.
 #[derive(Debug, thiserror::Error)]
@@ -40,6 +46,13 @@ pub enum FeatureError {
     /// The sidecar answered with an error or broke the protocol.
     #[error("the {spec} feature sidecar: {message}")]
     Protocol { spec: String, message: String },
+    /// An exported ONNX feature model that cannot be used (missing, truncated, wrong shape,
+    /// no backend...).
+    #[error("ONNX features {path}: {message}")]
+    Onnx { path: String, message: String },
+    /// An extractor that does not compute the features a dynamics model was trained on.
+    #[error("features for the model {model}: {why}")]
+    ModelMismatch { model: String, why: String },
 }
 
 /// A parsed `--features` value.
@@ -53,6 +66,10 @@ pub enum FeatureSpec {
         spec: String,
         weights: Option<PathBuf>,
     },
+    /// `onnx:FILE.onnx`: an export of `python -m vservo.export`, run natively; `kind` is the
+    /// feature kind its JSON sidecar records (read when parsing, so that a missing export
+    /// fails before any other work).
+    Onnx { path: PathBuf, kind: String },
 }
 
 /// EfficientNet-Lite0 layers the Python package offers.
@@ -71,6 +88,22 @@ impl FeatureSpec {
             spec: spec.to_string(),
             why,
         };
+        if let Some(file) = spec.strip_prefix("onnx:") {
+            if weights.is_some() {
+                return Err(err(
+                    "an ONNX export holds its weights: give no weights file".into(),
+                ));
+            }
+            if file.is_empty() {
+                return Err(err("expected onnx:FILE.onnx".into()));
+            }
+            let path = PathBuf::from(file);
+            let meta = OnnxMeta::load(&path)?;
+            return Ok(Self::Onnx {
+                path,
+                kind: meta.kind,
+            });
+        }
         if spec == PIXELS {
             if weights.is_some() {
                 return Err(err("pixel features take no weights file".into()));
@@ -78,7 +111,10 @@ impl FeatureSpec {
             return Ok(Self::Pixels);
         }
         let (name, layer) = spec.split_once(':').ok_or_else(|| {
-            err("expected pixels, efficientnet-lite0:<layer> or vgg16:<layer>".into())
+            err(
+                "expected pixels, efficientnet-lite0:<layer>, vgg16:<layer> or onnx:FILE.onnx"
+                    .into(),
+            )
         })?;
         let (layer, mode) = layer.split_once('@').unwrap_or((layer, ""));
         let ok = match name {
@@ -111,11 +147,14 @@ impl FeatureSpec {
         match self {
             Self::Pixels => PIXELS,
             Self::Torch { spec, .. } => spec,
+            Self::Onnx { kind, .. } => kind,
         }
     }
 }
 
-/// Open the extractor of `spec` (starting the sidecar for torch extractors).
+/// Open the extractor of `spec` (starting the sidecar for torch extractors; loading ONNX
+/// exports in-process with the default backend, or `$VSERVO_ONNX_BACKEND`, and
+/// `options.threads` intra-op threads).
 pub fn open(
     spec: &FeatureSpec,
     options: &SidecarOptions,
@@ -125,7 +164,49 @@ pub fn open(
         FeatureSpec::Torch { spec, weights } => {
             Box::new(TorchSidecar::start(spec, weights.as_deref(), options)?)
         }
+        FeatureSpec::Onnx { path, .. } => Box::new(OnnxFeatures::open(
+            path,
+            &OnnxOptions {
+                threads: options.threads,
+                ..OnnxOptions::default()
+            },
+        )?),
     })
+}
+
+/// Error unless `extractor` computes the features `model` (loaded from `path`, for the
+/// message) was trained on: the same kind and channel count, and a standardizer to apply.
+/// Call it when loading, before the first frame.
+pub fn check_model(
+    extractor: &dyn FeatureExtractor,
+    model: &ModelFile,
+    path: &Path,
+) -> Result<(), FeatureError> {
+    let (kind, channels) = (extractor.kind(), extractor.channels());
+    let why = if model.dynamics.channels != channels {
+        Some(format!(
+            "it was trained on {:?} features with {} channels; the extractor computes {kind:?} \
+             with {channels}",
+            model.feature_kind, model.dynamics.channels
+        ))
+    } else if model.feature_kind != kind {
+        Some(format!(
+            "it was trained on {:?} features; the extractor computes {kind:?} (same channel \
+             count, other features: use the extractor the model names)",
+            model.feature_kind
+        ))
+    } else if model.standardizer.is_none() {
+        Some("it has no standardizer for its features".to_string())
+    } else {
+        None
+    };
+    match why {
+        Some(why) => Err(FeatureError::ModelMismatch {
+            model: path.display().to_string(),
+            why,
+        }),
+        None => Ok(()),
+    }
 }
 
 #[cfg(test)]
