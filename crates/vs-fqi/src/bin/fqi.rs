@@ -77,7 +77,8 @@ struct RunArgs {
     car_speed: Option<f32>,
     /// Features: pixels, efficientnet-lite0:<block1..block7>[@upsample] or
     /// vgg16:<conv1_2|conv2_2|conv3_3|conv4_3|conv5_3> (torch extractors run in vservo's
-    /// Python sidecar: `bash scripts/setup-python.sh`, or set VSERVO_PYTHON).
+    /// Python sidecar: `bash scripts/setup-python.sh`, or set VSERVO_PYTHON), or
+    /// onnx:FILE.onnx (an export of `python -m vservo.export`, run natively, no Python).
     #[arg(long)]
     features: Option<String>,
     /// Weights file of a torch extractor (VGG16: torchvision's vgg16-397923af.pth).

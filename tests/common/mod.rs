@@ -1,0 +1,131 @@
+//! Shared by the ONNX feature and onboard tests: the venv's Python, one export of the
+//! EfficientNet-Lite0 block3 feature function (both input layouts), rendered frames, torch's
+//! features of them.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+
+use vs_sim::cars::CarSet;
+use vs_sim::task::TaskParams;
+use vs_sim::vec_env::VecCarFollowing;
+
+/// The extractor exported for these tests.
+pub const SPEC: &str = "efficientnet-lite0:block3";
+
+/// The venv's Python from VSERVO_PYTHON; None (with a notice) when unset, unless
+/// VSERVO_REQUIRE_PYTHON=1, which makes it a failure.
+pub fn python() -> Option<PathBuf> {
+    match std::env::var_os("VSERVO_PYTHON") {
+        Some(p) if !p.is_empty() => Some(PathBuf::from(p)),
+        _ => {
+            assert!(
+                std::env::var("VSERVO_REQUIRE_PYTHON").as_deref() != Ok("1"),
+                "VSERVO_REQUIRE_PYTHON=1 but VSERVO_PYTHON is not set"
+            );
+            eprintln!("skipping: set VSERVO_PYTHON to the project venv's python to run");
+            None
+        }
+    }
+}
+
+pub struct Exports {
+    pub dir: PathBuf,
+    /// uint8 NHWC input (the default layout).
+    pub nhwc: PathBuf,
+    /// float32 NCHW input.
+    pub nchw: PathBuf,
+}
+
+/// `python -m vservo.export` of [`SPEC`] in both layouts, once per test binary.
+pub fn exports(py: &Path) -> &'static Exports {
+    static E: OnceLock<Exports> = OnceLock::new();
+    E.get_or_init(|| {
+        let dir = std::env::temp_dir().join(format!(
+            "vservo-onnx-{}-{}",
+            std::process::id(),
+            std::env::current_exe()
+                .ok()
+                .and_then(|p| p.file_stem().map(|s| s.to_string_lossy().into_owned()))
+                .unwrap_or_default()
+        ));
+        std::fs::create_dir_all(&dir).unwrap();
+        let nhwc = dir.join("block3.onnx");
+        let nchw = dir.join("block3-nchw.onnx");
+        for (out, layout) in [(&nhwc, "nhwc-uint8"), (&nchw, "nchw-float")] {
+            let st = Command::new(py)
+                .args([
+                    "-m",
+                    "vservo.export",
+                    SPEC,
+                    "--layout",
+                    layout,
+                    "--threads",
+                    "2",
+                ])
+                .arg("--out")
+                .arg(out)
+                .output()
+                .unwrap();
+            assert!(
+                st.status.success(),
+                "export failed: {}{}",
+                String::from_utf8_lossy(&st.stdout),
+                String::from_utf8_lossy(&st.stderr)
+            );
+            assert!(out.is_file() && out.with_extension("json").is_file());
+        }
+        Exports { dir, nhwc, nchw }
+    })
+}
+
+/// Frames rendered by the simulator: the start views of three test episodes (train and
+/// novel cars) and two steps of each under a fixed action.
+pub fn rendered_frames() -> Vec<Vec<u8>> {
+    let mut env = VecCarFollowing::new(TaskParams::default(), 3).expect("simulator");
+    env.reset(&[
+        (CarSet::Train, 1_000_000),
+        (CarSet::Novel, 1_000_001),
+        (CarSet::Train, 1_000_002),
+    ])
+    .unwrap();
+    let mut frames: Vec<Vec<u8>> = (0..3).map(|i| env.observation(i).rgb.clone()).collect();
+    for _ in 0..2 {
+        env.step(&[[0.3, -0.2, 0.1, 0.25]; 3]).unwrap();
+        frames.extend((0..3).map(|i| env.observation(i).rgb.clone()));
+    }
+    frames
+}
+
+/// torch's features of `frames` (vservo.features, the module the export came from).
+pub fn torch_features(py: &Path, frames: &[Vec<u8>], dir: &Path) -> Vec<f32> {
+    let raw = dir.join(format!("frames-{}.u8", frames.len()));
+    std::fs::write(&raw, frames.concat()).unwrap();
+    let out = raw.with_extension("f32");
+    let code = format!(
+        "import numpy as np; from vservo.features import open_extractor; \
+         x = np.fromfile({raw:?}, dtype=np.uint8).reshape(-1, 128, 128, 3); \
+         open_extractor({SPEC:?}, threads=2)(x).astype('<f4').tofile({out:?})",
+        raw = raw.display().to_string(),
+        out = out.display().to_string()
+    );
+    let st = Command::new(py).args(["-c", &code]).status().unwrap();
+    assert!(st.success(), "torch features failed");
+    std::fs::read(&out)
+        .unwrap()
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect()
+}
+
+/// max |got - want| / max(1, max |want|): the tolerance measure of the export check.
+pub fn max_rel_diff(got: &[f32], want: &[f32]) -> f64 {
+    assert_eq!(got.len(), want.len(), "lengths");
+    let scale = want.iter().fold(1f64, |m, v| m.max(v.abs() as f64));
+    let diff = got
+        .iter()
+        .zip(want)
+        .fold(0f64, |m, (g, w)| m.max((*g as f64 - *w as f64).abs()));
+    diff / scale
+}

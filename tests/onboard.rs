@@ -1,0 +1,251 @@
+//! The onboard example (`crates/vs-features/examples/onboard.rs`) in a short closed loop in
+//! the simulator: its actions equal the `fqi` pipeline's rollout of the same episode with
+//! the same model and weights (vs_fqi::sim_source::SimSource), with pixel features and with
+//! ONNX features (issue 10, item 4).
+//!
+//! The example binary is built by `cargo test` for the workspace (with the `sim` feature this
+//! package's dev-dependency turns on); the ONNX case needs the venv (VSERVO_PYTHON).
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use rand::{Rng, SeedableRng};
+use vs_dynamics::bilinear::Variant;
+use vs_dynamics::extractor::{FeatureExtractor, PixelFeatures};
+use vs_dynamics::model::ModelFile;
+use vs_dynamics::servo::{servo_action, BoxMode, Theta};
+use vs_dynamics::train::{train_from_dataset, TrainParams};
+use vs_dynamics::FeatureDtype;
+use vs_features::{OnnxFeatures, OnnxOptions};
+use vs_fqi::datagen::{dataset_features, generate, DataParams};
+use vs_fqi::rollout::{Episode, PolicySpec, RolloutSource};
+use vs_fqi::sim_source::SimSource;
+use vs_fqi::Progress;
+use vs_sim::task::TaskParams;
+
+/// The onboard example beside this test binary.
+fn onboard_binary() -> PathBuf {
+    let exe = std::env::current_exe().unwrap();
+    let dir = exe.parent().and_then(Path::parent).unwrap();
+    let p = dir
+        .join("examples")
+        .join(format!("onboard{}", std::env::consts::EXE_SUFFIX));
+    assert!(
+        p.is_file(),
+        "{} not built: run the workspace's tests (cargo test --workspace builds examples), or \
+         cargo build --example onboard --features vs-features/sim with the same profile",
+        p.display()
+    );
+    p
+}
+
+/// A small model on `extractor`'s features (quality is beside the point: equality is).
+fn tiny_model(extractor: &mut dyn FeatureExtractor) -> ModelFile {
+    let data = DataParams {
+        trajectories: 4,
+        steps: 8,
+        parallel: 4,
+        ..DataParams::default()
+    };
+    let mut ds = generate(&TaskParams::default(), &data, Progress::Hidden).unwrap();
+    ds.features =
+        Some(dataset_features(&ds, extractor, FeatureDtype::F32, Progress::Hidden).unwrap());
+    let train = TrainParams {
+        iterations: 60,
+        val_fraction: 0.25,
+        quiet: true,
+        ..TrainParams::default()
+    };
+    train_from_dataset(&ds, &train, Variant::LocallyConnected, 5)
+        .unwrap()
+        .0
+}
+
+fn theta_for(n_cl: usize) -> Theta {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+    Theta {
+        w: (0..n_cl).map(|_| rng.random_range(0.1..2.0)).collect(),
+        lambda: [0.3, 0.5, 0.4, 0.6],
+    }
+}
+
+/// The pipeline's actions and costs for `episode`: its rollout with transitions recorded.
+/// Action t >= 1 is the servo on the terms the rollout recorded after step t - 1 (what the
+/// source acted on); action 0 is known through phi's u_j^2.
+struct PipelineRun {
+    actions: Vec<Option<[f32; 4]>>,
+    u0_squared: [f64; 4],
+    costs: Vec<f64>,
+}
+
+fn pipeline_run(
+    model: &ModelFile,
+    extractor: Box<dyn FeatureExtractor>,
+    theta: &Theta,
+    episode: &Episode,
+) -> PipelineRun {
+    let mut src = SimSource::new(TaskParams::default(), 1, model, extractor).unwrap();
+    let policy = PolicySpec::Servo {
+        theta: theta.clone(),
+        mode: BoxMode::Clip,
+    };
+    let r = src
+        .rollouts(&policy, 0.0, 0, std::slice::from_ref(episode), true)
+        .unwrap()
+        .remove(0);
+    let n_cl = src.n_cl();
+    let mut actions = vec![None];
+    for tr in &r.transitions[..r.transitions.len() - 1] {
+        let u = servo_action(&tr.next, &theta.w, &theta.lambda, BoxMode::Clip).unwrap();
+        actions.push(Some(u.map(|x| x.clamp(-1.0, 1.0) as f32)));
+    }
+    let phi0 = &r.transitions[0].phi;
+    PipelineRun {
+        actions,
+        u0_squared: std::array::from_fn(|j| phi0[n_cl + j]),
+        costs: r.costs,
+    }
+}
+
+struct OnboardRun {
+    actions: Vec<[f32; 4]>,
+    costs: Vec<f64>,
+}
+
+fn onboard_run(
+    dir: &Path,
+    model: &ModelFile,
+    theta: &Theta,
+    features: &str,
+    extra: &[&str],
+    episode: &Episode,
+) -> OnboardRun {
+    let mp = dir.join("model.safetensors");
+    let tp = dir.join("theta.json");
+    model.save(&mp).unwrap();
+    theta.save(&tp).unwrap();
+    let out = dir.join("actions.json");
+    let st = Command::new(onboard_binary())
+        .arg("--model")
+        .arg(&mp)
+        .arg("--theta")
+        .arg(&tp)
+        .args(["--features", features, "--sim", "--quiet"])
+        .args([
+            "--cars",
+            &episode.car_set,
+            "--seed",
+            &episode.seed.to_string(),
+        ])
+        .args(extra)
+        .arg("--actions-out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    let log = String::from_utf8_lossy(&st.stderr).into_owned();
+    assert!(st.status.success(), "onboard failed:\n{log}");
+    eprintln!("{}", log.trim());
+    let doc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    let actions = doc["actions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|a| std::array::from_fn(|j| a[j].as_f64().unwrap() as f32))
+        .collect();
+    let costs = doc["costs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c.as_f64().unwrap())
+        .collect();
+    OnboardRun { actions, costs }
+}
+
+fn assert_same_loop(onboard: &OnboardRun, pipe: &PipelineRun) {
+    assert!(
+        onboard.actions.len() > 5,
+        "a loop of {} steps",
+        onboard.actions.len()
+    );
+    assert_eq!(onboard.actions.len(), pipe.actions.len(), "episode lengths");
+    assert_eq!(onboard.costs, pipe.costs, "per-step costs");
+    for (t, (a, p)) in onboard.actions.iter().zip(&pipe.actions).enumerate() {
+        match p {
+            Some(p) => assert_eq!(a, p, "action at step {t}"),
+            None => {
+                let sq: [f64; 4] = std::array::from_fn(|j| (a[j] as f64) * (a[j] as f64));
+                assert_eq!(sq, pipe.u0_squared, "first action (through phi)");
+            }
+        }
+    }
+    // Not a trivial loop: the servo acts.
+    assert!(onboard
+        .actions
+        .iter()
+        .any(|a| a.iter().any(|v| v.abs() > 1e-3)));
+}
+
+#[test]
+fn onboard_pixel_loop_equals_the_pipeline_rollout() {
+    let dir = std::env::temp_dir().join(format!("vservo-onboard-px-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let model = tiny_model(&mut PixelFeatures);
+    let theta = theta_for(model.dynamics.n_cl());
+    for episode in [
+        Episode::new("train", 1_000_003),
+        Episode::new("novel", 1_000_004),
+    ] {
+        let pipe = pipeline_run(&model, Box::new(PixelFeatures), &theta, &episode);
+        let onboard = onboard_run(&dir, &model, &theta, "pixels", &[], &episode);
+        assert_same_loop(&onboard, &pipe);
+    }
+    // A model of other features is refused before the loop starts.
+    let mut other = model.clone();
+    other.feature_kind = "efficientnet-lite0:block3".into();
+    let mp = dir.join("other.safetensors");
+    other.save(&mp).unwrap();
+    theta.save(dir.join("t.json")).unwrap();
+    let st = Command::new(onboard_binary())
+        .arg("--model")
+        .arg(&mp)
+        .arg("--theta")
+        .arg(dir.join("t.json"))
+        .args(["--features", "pixels", "--sim"])
+        .output()
+        .unwrap();
+    assert!(!st.status.success());
+    let err = String::from_utf8_lossy(&st.stderr);
+    assert!(
+        err.contains("efficientnet-lite0:block3") && err.contains("pixels"),
+        "{err}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn onboard_onnx_loop_equals_the_pipeline_rollout() {
+    let Some(py) = common::python() else { return };
+    let ex = common::exports(&py);
+    let dir = ex.dir.join("onboard");
+    std::fs::create_dir_all(&dir).unwrap();
+    let open = || OnnxFeatures::open(&ex.nhwc, &OnnxOptions::default()).unwrap();
+    let mut f = open();
+    let backend = f.backend().name();
+    let model = tiny_model(&mut f);
+    assert_eq!(model.feature_kind, common::SPEC);
+    let theta = theta_for(model.dynamics.n_cl());
+    let episode = Episode::new("train", 1_000_005);
+    let pipe = pipeline_run(&model, Box::new(open()), &theta, &episode);
+    let onboard = onboard_run(
+        &dir,
+        &model,
+        &theta,
+        &ex.nhwc.display().to_string(),
+        &["--backend", backend],
+        &episode,
+    );
+    assert_same_loop(&onboard, &pipe);
+}
