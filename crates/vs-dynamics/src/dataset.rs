@@ -87,10 +87,9 @@ impl FeatureData {
         match self {
             Self::F32(v) => out.copy_from_slice(&v[start..start + out.len()]),
             Self::F16(v) => {
-                let n = out.len();
-                for (o, h) in out.iter_mut().zip(&v[start..start + n]) {
-                    *o = h.to_f32();
-                }
+                use half::slice::HalfFloatSliceExt;
+                // Vectorized (F16C) when the CPU has it.
+                v[start..start + out.len()].convert_to_f32_slice(out);
             }
         }
     }

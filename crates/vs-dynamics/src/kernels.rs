@@ -309,65 +309,282 @@ fn train_kernel<const NF: usize, const N: usize, const FMA: bool>(
     }
     let mut loss = 0.0f64;
     for row in 0..h {
-        let wr = &w[row * row_w..(row + 1) * row_w];
-        let br = &b[row * N_TERMS * wd..(row + 1) * N_TERMS * wd];
-        let gwr = &mut gw[row * row_w..(row + 1) * row_w];
-        for x0 in (0..wd).step_by(N) {
-            // Forward: term maps of this chunk.
-            let mut a = [[0.0f32; N]; N_TERMS];
-            for (t, at) in a.iter_mut().enumerate() {
-                let mut acc: [f32; N] = br[t * wd + x0..t * wd + x0 + N].try_into().unwrap();
-                for dy in 0..NF {
-                    let prow = &pad[(row + dy) * pw + x0..(row + dy) * pw + x0 + N + NF - 1];
-                    for dx in 0..NF {
-                        let o = ((t * NF + dy) * NF + dx) * wd + x0;
-                        let ws: &[f32; N] = wr[o..o + N].try_into().unwrap();
-                        let yv: &[f32; N] = prow[dx..dx + N].try_into().unwrap();
-                        for i in 0..N {
-                            acc[i] = madd::<FMA>(acc[i], ws[i], yv[i]);
-                        }
+        train_row::<NF, N, FMA>(
+            wd,
+            row,
+            &pad[..(h + NF - 1) * pw],
+            y,
+            y1,
+            &ut,
+            scale,
+            &w[row * row_w..(row + 1) * row_w],
+            &b[row * N_TERMS * wd..(row + 1) * N_TERMS * wd],
+            &mut gw[row * row_w..(row + 1) * row_w],
+            &mut gb[row * N_TERMS * wd..(row + 1) * N_TERMS * wd],
+            &mut gt[row * N_TERMS * wd..(row + 1) * N_TERMS * wd],
+            &mut loss,
+        );
+    }
+    loss
+}
+
+/// One output row of one sample: forward, residual, backward (the body of the training
+/// kernels, shared so that the per-sample and the batched kernel compute bitwise alike).
+/// `gt` (bias layout, this row) receives d loss / d a_t unless it is empty.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn train_row<const NF: usize, const N: usize, const FMA: bool>(
+    wd: usize,
+    row: usize,
+    pad: &[f32],
+    y: &[f32],
+    y1: &[f32],
+    ut: &[f32; N_TERMS],
+    scale: f32,
+    wr: &[f32],
+    br: &[f32],
+    gwr: &mut [f32],
+    gbr: &mut [f32],
+    gt: &mut [f32],
+    loss: &mut f64,
+) {
+    let pw = wd + NF - 1;
+    for x0 in (0..wd).step_by(N) {
+        // Forward: term maps of this chunk.
+        let mut a = [[0.0f32; N]; N_TERMS];
+        for (t, at) in a.iter_mut().enumerate() {
+            let mut acc: [f32; N] = br[t * wd + x0..t * wd + x0 + N].try_into().unwrap();
+            for dy in 0..NF {
+                let prow = &pad[(row + dy) * pw + x0..(row + dy) * pw + x0 + N + NF - 1];
+                for dx in 0..NF {
+                    let o = ((t * NF + dy) * NF + dx) * wd + x0;
+                    let ws: &[f32; N] = wr[o..o + N].try_into().unwrap();
+                    let yv: &[f32; N] = prow[dx..dx + N].try_into().unwrap();
+                    for i in 0..N {
+                        acc[i] = madd::<FMA>(acc[i], ws[i], yv[i]);
                     }
                 }
-                *at = acc;
             }
-            // Residual and d loss / d a_t = r u_t / batch.
-            let yr: &[f32; N] = y[row * wd + x0..row * wd + x0 + N].try_into().unwrap();
-            let y1r: &[f32; N] = y1[row * wd + x0..row * wd + x0 + N].try_into().unwrap();
-            let mut rs = [0.0f32; N];
-            let mut l2 = [0.0f32; N];
-            for i in 0..N {
-                let mut pred = yr[i] + a[0][i];
-                for j in 0..4 {
-                    pred = madd::<FMA>(pred, ut[j + 1], a[j + 1][i]);
-                }
-                let res = pred - y1r[i];
-                l2[i] = res * res;
-                rs[i] = res * scale;
+            *at = acc;
+        }
+        // Residual and d loss / d a_t = r u_t / batch.
+        let yr: &[f32; N] = y[row * wd + x0..row * wd + x0 + N].try_into().unwrap();
+        let y1r: &[f32; N] = y1[row * wd + x0..row * wd + x0 + N].try_into().unwrap();
+        let mut rs = [0.0f32; N];
+        let mut l2 = [0.0f32; N];
+        for i in 0..N {
+            let mut pred = yr[i] + a[0][i];
+            for j in 0..4 {
+                pred = madd::<FMA>(pred, ut[j + 1], a[j + 1][i]);
             }
-            loss += l2.iter().map(|&v| v as f64).sum::<f64>();
-            // Backward: the same weights in the same order, now accumulating gradients.
-            for t in 0..N_TERMS {
-                let gtr: [f32; N] = std::array::from_fn(|i| rs[i] * ut[t]);
-                let bo = (row * N_TERMS + t) * wd + x0;
+            let res = pred - y1r[i];
+            l2[i] = res * res;
+            rs[i] = res * scale;
+        }
+        *loss += l2.iter().map(|&v| v as f64).sum::<f64>();
+        // Backward: the same weights in the same order, now accumulating gradients.
+        for t in 0..N_TERMS {
+            let gtr: [f32; N] = std::array::from_fn(|i| rs[i] * ut[t]);
+            let bo = t * wd + x0;
+            if !gt.is_empty() {
                 gt[bo..bo + N].copy_from_slice(&gtr);
-                for i in 0..N {
-                    gb[bo + i] += gtr[i];
-                }
-                for dy in 0..NF {
-                    let prow = &pad[(row + dy) * pw + x0..(row + dy) * pw + x0 + N + NF - 1];
-                    for dx in 0..NF {
-                        let o = ((t * NF + dy) * NF + dx) * wd + x0;
-                        let gs: &mut [f32; N] = (&mut gwr[o..o + N]).try_into().unwrap();
-                        let yv: &[f32; N] = prow[dx..dx + N].try_into().unwrap();
-                        for i in 0..N {
-                            gs[i] = madd::<FMA>(gs[i], gtr[i], yv[i]);
-                        }
-                    }
+            }
+            for i in 0..N {
+                gbr[bo + i] += gtr[i];
+            }
+            for dy in 0..NF {
+                let prow = &pad[(row + dy) * pw + x0..(row + dy) * pw + x0 + N + NF - 1];
+                for dx in 0..NF {
+                    let o = ((t * NF + dy) * NF + dx) * wd + x0;
+                    let gs: &mut [f32; N] = (&mut gwr[o..o + N]).try_into().unwrap();
+                    let yv: &[f32; N] = prow[dx..dx + N].try_into().unwrap();
+                    fma_lanes::<N, FMA>(gs, &gtr, yv);
                 }
             }
         }
     }
-    loss
+}
+
+/// `acc[i] = madd(acc[i], a[i], b[i])` for every lane. With FMA on x86_64 this is explicit
+/// AVX2 (`vfmadd` on 8 lanes, the same fused rounding as `f32::mul_add`, so bitwise equal):
+/// LLVM's SLP vectorizer leaves this loop scalar when the kernel around it grows (measured
+/// in the batched kernel), so it is not left to chance.
+#[inline(always)]
+fn fma_lanes<const N: usize, const FMA: bool>(acc: &mut [f32; N], a: &[f32; N], b: &[f32; N]) {
+    #[cfg(target_arch = "x86_64")]
+    if FMA && N % 8 == 0 {
+        use std::arch::x86_64::{_mm256_fmadd_ps, _mm256_loadu_ps, _mm256_storeu_ps};
+        for k in (0..N).step_by(8) {
+            // SAFETY: FMA = true is only instantiated inside `#[target_feature(enable =
+            // "avx2,fma")]` functions called after runtime detection; k + 8 <= N.
+            unsafe {
+                let r = _mm256_fmadd_ps(
+                    _mm256_loadu_ps(a.as_ptr().add(k)),
+                    _mm256_loadu_ps(b.as_ptr().add(k)),
+                    _mm256_loadu_ps(acc.as_ptr().add(k)),
+                );
+                _mm256_storeu_ps(acc.as_mut_ptr().add(k), r);
+            }
+        }
+        return;
+    }
+    for i in 0..N {
+        acc[i] = madd::<FMA>(acc[i], a[i], b[i]);
+    }
+}
+
+/// A whole mini-batch of one locally connected (channel, level), fast path: for each output
+/// row, every sample's forward pass, residual and backward pass in turn, so that the row's
+/// weights and gradients (16 KB each for a 32-wide map, n_f = 5) stay in L1 across the batch
+/// instead of streaming through the cache once per sample. Every sum is taken in the order
+/// of [`lc_train_sample`] called sample after sample (gradients accumulate over samples in
+/// batch order, each sample's loss over (row, chunk) in order, then the samples' losses in
+/// batch order), so the result is bitwise that of the per-sample loop.
+/// `pads` and `losses` are scratch. Returns sum r^2, or None for shapes without a fast kernel.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn lc_train_batch(
+    g: &LevelGeom,
+    w: &[f32],
+    b: &[f32],
+    ys: &[&[f32]],
+    y1s: &[&[f32]],
+    us: &[[f32; 4]],
+    scale: f32,
+    gw: &mut [f32],
+    gb: &mut [f32],
+    pads: &mut Vec<f32>,
+    losses: &mut Vec<f64>,
+) -> Option<f64> {
+    if g.variant != Variant::LocallyConnected || !(g.nf == 3 || g.nf == 5) {
+        return None;
+    }
+    if (g.h + g.nf - 1) * (g.w + g.nf - 1) > MAX_PAD || g.w % 8 != 0 {
+        return None;
+    }
+    assert!(ys.len() == y1s.len() && ys.len() == us.len());
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: the CPU supports the features the function is compiled for.
+            return Some(unsafe { batch_avx2(g, w, b, ys, y1s, us, scale, gw, gb, pads, losses) });
+        }
+    }
+    Some(batch_dispatch::<false>(
+        g, w, b, ys, y1s, us, scale, gw, gb, pads, losses,
+    ))
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn batch_avx2(
+    g: &LevelGeom,
+    w: &[f32],
+    b: &[f32],
+    ys: &[&[f32]],
+    y1s: &[&[f32]],
+    us: &[[f32; 4]],
+    scale: f32,
+    gw: &mut [f32],
+    gb: &mut [f32],
+    pads: &mut Vec<f32>,
+    losses: &mut Vec<f64>,
+) -> f64 {
+    batch_dispatch::<true>(g, w, b, ys, y1s, us, scale, gw, gb, pads, losses)
+}
+
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn batch_dispatch<const FMA: bool>(
+    g: &LevelGeom,
+    w: &[f32],
+    b: &[f32],
+    ys: &[&[f32]],
+    y1s: &[&[f32]],
+    us: &[[f32; 4]],
+    scale: f32,
+    gw: &mut [f32],
+    gb: &mut [f32],
+    pads: &mut Vec<f32>,
+    losses: &mut Vec<f64>,
+) -> f64 {
+    macro_rules! go {
+        ($nf:literal, $n:literal) => {
+            batch_kernel::<$nf, $n, FMA>(g, w, b, ys, y1s, us, scale, gw, gb, pads, losses)
+        };
+    }
+    match (g.nf, g.w % 32 == 0, g.w % 16 == 0) {
+        (5, true, _) => go!(5, 32),
+        (5, false, true) => go!(5, 16),
+        (5, false, false) => go!(5, 8),
+        (_, true, _) => go!(3, 32),
+        (_, false, true) => go!(3, 16),
+        (_, false, false) => go!(3, 8),
+    }
+}
+
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn batch_kernel<const NF: usize, const N: usize, const FMA: bool>(
+    g: &LevelGeom,
+    w: &[f32],
+    b: &[f32],
+    ys: &[&[f32]],
+    y1s: &[&[f32]],
+    us: &[[f32; 4]],
+    scale: f32,
+    gw: &mut [f32],
+    gb: &mut [f32],
+    pads: &mut Vec<f32>,
+    losses: &mut Vec<f64>,
+) -> f64 {
+    let (h, wd) = (g.h, g.w);
+    let pw = wd + NF - 1;
+    let plane = (h + NF - 1) * pw;
+    let r = NF / 2;
+    let row_w = N_TERMS * NF * NF * wd;
+    let nb = h * N_TERMS * wd;
+    let bs = ys.len();
+    assert!(w.len() == h * row_w && gw.len() == w.len() && b.len() == nb && gb.len() == nb);
+    assert!(plane <= MAX_PAD && wd % N == 0);
+    assert!(ys.iter().chain(y1s).all(|y| y.len() == h * wd));
+    pads.clear();
+    pads.resize(bs * plane, 0.0);
+    for (pad, y) in pads.chunks_exact_mut(plane).zip(ys) {
+        for row in 0..h {
+            pad[(row + r) * pw + r..(row + r) * pw + r + wd]
+                .copy_from_slice(&y[row * wd..(row + 1) * wd]);
+        }
+    }
+    losses.clear();
+    losses.resize(bs, 0.0);
+    for row in 0..h {
+        let wr = &w[row * row_w..(row + 1) * row_w];
+        let br = &b[row * N_TERMS * wd..(row + 1) * N_TERMS * wd];
+        let gwr = &mut gw[row * row_w..(row + 1) * row_w];
+        let gbr = &mut gb[row * N_TERMS * wd..(row + 1) * N_TERMS * wd];
+        for s in 0..bs {
+            let u = &us[s];
+            let ut = [1.0f32, u[0], u[1], u[2], u[3]];
+            train_row::<NF, N, FMA>(
+                wd,
+                row,
+                &pads[s * plane..(s + 1) * plane],
+                ys[s],
+                y1s[s],
+                &ut,
+                scale,
+                wr,
+                br,
+                gwr,
+                gbr,
+                &mut [],
+                &mut losses[s],
+            );
+        }
+    }
+    losses.iter().fold(0.0, |acc, &l| acc + l)
 }
 
 #[cfg(test)]
@@ -495,6 +712,77 @@ mod tests {
             assert!(
                 close(&gt1, &gt0) && close(&gb1, &gb0) && close(&gw1, &gw0),
                 "{h}x{wd} nf{nf}: gradients differ"
+            );
+        }
+    }
+
+    #[test]
+    fn batched_training_kernel_equals_the_per_sample_loop_bitwise() {
+        let mut rng = ChaCha8Rng::seed_from_u64(82);
+        for &(h, wd, nf) in &[(32, 32, 5), (16, 16, 5), (8, 8, 5), (6, 24, 3)] {
+            let g = LevelGeom {
+                h,
+                w: wd,
+                nf,
+                variant: Variant::LocallyConnected,
+            };
+            let w: Vec<f32> = (0..g.w_len())
+                .map(|_| rng.random_range(-0.3..0.3))
+                .collect();
+            let b: Vec<f32> = (0..g.b_len())
+                .map(|_| rng.random_range(-0.3..0.3))
+                .collect();
+            let bs = 5;
+            let ys: Vec<Vec<f32>> = (0..bs)
+                .map(|_| (0..h * wd).map(|_| rng.random_range(-2.0..2.0)).collect())
+                .collect();
+            let y1s: Vec<Vec<f32>> = (0..bs)
+                .map(|_| (0..h * wd).map(|_| rng.random_range(-2.0..2.0)).collect())
+                .collect();
+            let us: Vec<[f32; 4]> = (0..bs)
+                .map(|_| std::array::from_fn(|_| rng.random_range(-1.0..1.0)))
+                .collect();
+            let (mut gw0, mut gb0, mut gt) = (
+                vec![0.0; g.w_len()],
+                vec![0.0; g.b_len()],
+                vec![0.0; g.b_len()],
+            );
+            let mut loss0 = 0.0f64;
+            for s in 0..bs {
+                loss0 += lc_train_sample(
+                    &g, &w, &b, &ys[s], &y1s[s], &us[s], 0.2, &mut gt, &mut gw0, &mut gb0,
+                )
+                .unwrap();
+            }
+            let (mut gw1, mut gb1) = (vec![0.0; g.w_len()], vec![0.0; g.b_len()]);
+            let yr: Vec<&[f32]> = ys.iter().map(|v| v.as_slice()).collect();
+            let y1r: Vec<&[f32]> = y1s.iter().map(|v| v.as_slice()).collect();
+            let loss1 = lc_train_batch(
+                &g,
+                &w,
+                &b,
+                &yr,
+                &y1r,
+                &us,
+                0.2,
+                &mut gw1,
+                &mut gb1,
+                &mut Vec::new(),
+                &mut Vec::new(),
+            )
+            .unwrap();
+            assert_eq!(loss0.to_bits(), loss1.to_bits(), "{h}x{wd}");
+            assert!(
+                gw0.iter()
+                    .zip(&gw1)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "{h}x{wd} gw"
+            );
+            assert!(
+                gb0.iter()
+                    .zip(&gb1)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "{h}x{wd} gb"
             );
         }
     }

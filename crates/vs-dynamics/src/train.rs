@@ -496,6 +496,11 @@ struct Unit<'a> {
     /// Scratch for the maps of y and y' when frames are pooled on the fly.
     sy: Vec<f32>,
     sy1: Vec<f32>,
+    /// ... one per batch sample for the batched kernel, with its padded maps and losses.
+    sys: Vec<Vec<f32>>,
+    sy1s: Vec<Vec<f32>>,
+    pads: Vec<f32>,
+    losses: Vec<f64>,
     loss: f64,
 }
 
@@ -545,6 +550,10 @@ fn make_units(model: &mut BilinearDynamics, with_adam: bool) -> Vec<Unit<'_>> {
                 fc: FcScratch::default(),
                 sy: Vec::new(),
                 sy1: Vec::new(),
+                sys: Vec::new(),
+                sy1s: Vec::new(),
+                pads: Vec::new(),
+                losses: Vec::new(),
                 loss: 0.0,
             });
         }
@@ -567,39 +576,71 @@ impl Unit<'_> {
             loss = self.fc_data_grad(data, batch);
         } else {
             self.gw.fill(0.0);
-            for &i in batch {
-                let tr = &data.transitions[i];
-                let y = data.frames.map(tr.from, c, l, &mut self.sy);
-                let y1 = data.frames.map(tr.to, c, l, &mut self.sy1);
-                let u = tr.u;
-                let fast = crate::kernels::lc_train_sample(
-                    &g,
-                    self.w,
-                    self.b,
-                    y,
-                    y1,
-                    &u,
-                    scale,
-                    &mut self.gt,
-                    &mut self.gw,
-                    &mut self.gb,
-                );
-                if let Some(l2) = fast {
-                    loss += l2;
-                    continue;
-                }
-                let gt = &mut self.gt;
-                forward(&g, self.w, self.b, y, |p, a| {
-                    let r =
-                        y[p] + a[0] + u[0] * a[1] + u[1] * a[2] + u[2] * a[3] + u[3] * a[4] - y1[p];
-                    loss += (r as f64) * (r as f64);
-                    let rs = r * scale;
-                    gt[g.b_index(0, p)] = rs;
-                    for j in 0..ACTION_DIM {
-                        gt[g.b_index(j + 1, p)] = rs * u[j];
+            // The whole batch at once when a fast kernel exists (weights stay in L1 per row).
+            if self.sys.len() < batch.len() {
+                self.sys.resize_with(batch.len(), Vec::new);
+                self.sy1s.resize_with(batch.len(), Vec::new);
+            }
+            let ys: Vec<&[f32]> = batch
+                .iter()
+                .zip(self.sys.iter_mut())
+                .map(|(&i, s)| data.frames.map(data.transitions[i].from, c, l, s))
+                .collect();
+            let y1s: Vec<&[f32]> = batch
+                .iter()
+                .zip(self.sy1s.iter_mut())
+                .map(|(&i, s)| data.frames.map(data.transitions[i].to, c, l, s))
+                .collect();
+            let us: Vec<[f32; ACTION_DIM]> = batch.iter().map(|&i| data.transitions[i].u).collect();
+            if let Some(l2) = crate::kernels::lc_train_batch(
+                &g,
+                self.w,
+                self.b,
+                &ys,
+                &y1s,
+                &us,
+                scale,
+                &mut self.gw,
+                &mut self.gb,
+                &mut self.pads,
+                &mut self.losses,
+            ) {
+                loss = l2;
+            } else {
+                for &i in batch {
+                    let tr = &data.transitions[i];
+                    let y = data.frames.map(tr.from, c, l, &mut self.sy);
+                    let y1 = data.frames.map(tr.to, c, l, &mut self.sy1);
+                    let u = tr.u;
+                    let fast = crate::kernels::lc_train_sample(
+                        &g,
+                        self.w,
+                        self.b,
+                        y,
+                        y1,
+                        &u,
+                        scale,
+                        &mut self.gt,
+                        &mut self.gw,
+                        &mut self.gb,
+                    );
+                    if let Some(l2) = fast {
+                        loss += l2;
+                        continue;
                     }
-                });
-                backward(&g, &self.gt, y, &mut self.gw, &mut self.gb);
+                    let gt = &mut self.gt;
+                    forward(&g, self.w, self.b, y, |p, a| {
+                        let r = y[p] + a[0] + u[0] * a[1] + u[1] * a[2] + u[2] * a[3] + u[3] * a[4]
+                            - y1[p];
+                        loss += (r as f64) * (r as f64);
+                        let rs = r * scale;
+                        gt[g.b_index(0, p)] = rs;
+                        for j in 0..ACTION_DIM {
+                            gt[g.b_index(j + 1, p)] = rs * u[j];
+                        }
+                    });
+                    backward(&g, &self.gt, y, &mut self.gw, &mut self.gb);
+                }
             }
         }
         let mut decay = 0.0f64;

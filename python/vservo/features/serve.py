@@ -38,7 +38,7 @@ def _hello(out: BinaryIO, msg: dict) -> None:
 
 
 def serve(spec: str, weights: Optional[str], threads: Optional[int], inp: BinaryIO,
-          out: BinaryIO) -> int:
+          out: BinaryIO, backend: str = "auto") -> int:
     """Run the protocol on binary streams; returns the process exit code."""
     try:
         import numpy as np
@@ -46,7 +46,7 @@ def serve(spec: str, weights: Optional[str], threads: Optional[int], inp: Binary
 
         from . import open_extractor
 
-        ex = open_extractor(spec, weights=weights, threads=threads)
+        ex = open_extractor(spec, weights=weights, threads=threads, backend=backend)
     except ImportError as e:
         _hello(out, {"ok": False, "error": (
             f"{e}. The deep features need torch and vservo's torch extra in the Python that "
@@ -62,7 +62,7 @@ def serve(spec: str, weights: Optional[str], threads: Optional[int], inp: Binary
         "ok": True, "kind": ex.kind, "channels": ex.channels, "height": 32, "width": 32,
         "fingerprint": ex.fingerprint,
         "versions": {"torch": torch.__version__, "vservo": getattr(vservo, "__version__", "?"),
-                     "threads": torch.get_num_threads()},
+                     "threads": torch.get_num_threads(), "backend": ex.backend},
     })
     while True:
         head = _read_exact(inp, 16)
@@ -94,11 +94,13 @@ def main(argv: Optional[list] = None) -> int:
     p.add_argument("--spec", required=True)
     p.add_argument("--weights", default=None)
     p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--backend", default="auto", choices=["auto", "torch", "onnxruntime"],
+                   help="inference engine (auto: onnxruntime when installed, else torch)")
     a = p.parse_args(argv)
     # Nothing but protocol bytes may reach stdout: keep the real one, point prints at stderr.
     out = sys.stdout.buffer
     sys.stdout = sys.stderr
-    return serve(a.spec, a.weights, a.threads, sys.stdin.buffer, out)
+    return serve(a.spec, a.weights, a.threads, sys.stdin.buffer, out, a.backend)
 
 
 if __name__ == "__main__":
