@@ -106,6 +106,9 @@ fn parse_args() -> Result<Args> {
     if a.loops == 0 {
         bail!("--loops must be at least 1");
     }
+    if a.sim && !cfg!(feature = "sim") {
+        bail!("--sim needs the simulator: build the example with `--features vs-features/sim`");
+    }
     Ok(a)
 }
 

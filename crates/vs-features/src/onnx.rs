@@ -1,14 +1,15 @@
 //! The native ONNX feature runtime: a feature function exported by `python -m vservo.export`
 //! (`FILE.onnx` + `FILE.json`) run in-process, with no Python.
 //!
-//! Two backends behind cargo features, measured side by side in `benches/onnx_features.py`
-//! (see the README for the table and why the default is what it is):
+//! Two backends behind cargo features (both on by default), measured side by side by
+//! `cargo bench --bench onnx` (the README has the table):
 //!
-//! * [`Backend::Tract`] (`tract`, the default feature): tract-onnx, pure Rust, nothing to
-//!   install;
 //! * [`Backend::Ort`] (`ort`): ONNX Runtime through the `ort` crate, loading
-//!   `libonnxruntime.so` at run time ([`find_onnxruntime`]: the one the `onnxruntime` PyPI
-//!   wheel ships, `ORT_DYLIB_PATH`, or an explicit path); nothing is downloaded at build time.
+//!   `libonnxruntime.so` at run time ([`find_onnxruntime`]: `ORT_DYLIB_PATH`, or the one the
+//!   `onnxruntime` PyPI wheel ships); nothing is downloaded at build time. The default when
+//!   the library is found: it runs at ONNX Runtime's own speed;
+//! * [`Backend::Tract`] (`tract`): tract-onnx, pure Rust, nothing to install, 3-7x slower on
+//!   the dilated depthwise networks here: the fallback that runs everywhere.
 //!
 //! Loading checks, in order, each failure a [`FeatureError::Onnx`] that names the file: the
 //! JSON sidecar (present, this format, sane shapes), the ONNX file (present, the size and
@@ -1033,5 +1034,86 @@ impl OnnxFeatures {
             return Err((Some(i / plane), "non-finite feature value".to_string()));
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sidecar(dir: &Path, edit: impl FnOnce(&mut serde_json::Value)) -> PathBuf {
+        let mut m = serde_json::json!({
+            "format": FORMAT, "kind": "efficientnet-lite0:block3", "channels": 40,
+            "map_size": [32, 32],
+            "input": {"name": "images", "layout": "nhwc-uint8", "dtype": "uint8",
+                      "shape": ["N", 128, 128, 3]},
+            "output": {"name": "features", "dtype": "float32", "shape": ["N", 40, 32, 32]},
+            "fingerprint": "abc", "onnx": {"bytes": 3, "sha256": "00"}, "versions": {}
+        });
+        edit(&mut m);
+        std::fs::create_dir_all(dir).unwrap();
+        let p = dir.join("f.onnx");
+        std::fs::write(p.with_extension("json"), m.to_string()).unwrap();
+        p
+    }
+
+    #[test]
+    fn sidecars_parse_and_inconsistent_ones_are_errors() {
+        let dir =
+            std::env::temp_dir().join(format!("vs-features-onnx-meta-{}", std::process::id()));
+        let m = OnnxMeta::load(&sidecar(&dir.join("ok"), |_| {})).unwrap();
+        assert_eq!(
+            (m.kind.as_str(), m.channels),
+            ("efficientnet-lite0:block3", 40)
+        );
+        assert_eq!(
+            (m.image, m.map, m.layout),
+            ((128, 128), (32, 32), InputLayout::NhwcU8)
+        );
+        assert_eq!(m.input_shape(5), [5, 128, 128, 3]);
+        let m = OnnxMeta::load(&sidecar(&dir.join("nchw"), |m| {
+            m["input"] = serde_json::json!({"name": "images", "layout": "nchw-float",
+                "dtype": "float32", "shape": ["N", 3, 128, 128]});
+        }))
+        .unwrap();
+        assert_eq!(m.input_shape(2), [2, 3, 128, 128]);
+        type Edit = fn(&mut serde_json::Value);
+        let bad: [(&str, Edit); 6] = [
+            ("format", |m| m["format"] = "x/2".into()),
+            ("disagrees", |m| m["channels"] = 41.into()),
+            ("3-channel", |m| {
+                m["input"]["shape"] = serde_json::json!(["N", 128, 128, 4])
+            }),
+            ("layout", |m| m["input"]["dtype"] = "int64".into()),
+            ("rank 4", |m| {
+                m["output"]["shape"] = serde_json::json!(["N", 40, 32])
+            }),
+            ("not a vservo export sidecar", |m| m["kind"] = 3.into()),
+        ];
+        for (i, (want, edit)) in bad.into_iter().enumerate() {
+            let p = sidecar(&dir.join(format!("bad{i}")), edit);
+            let e = OnnxMeta::load(&p).unwrap_err().to_string();
+            assert!(e.contains(want) && e.contains("f.onnx"), "{want}: {e}");
+        }
+        let e = OnnxMeta::load(&dir.join("none/f.onnx"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("JSON sidecar"), "{e}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn backends_parse_and_resolve() {
+        assert_eq!(Backend::parse("tract").unwrap(), Backend::Tract);
+        assert_eq!(Backend::parse("onnxruntime").unwrap(), Backend::Ort);
+        assert!(Backend::parse("tvm").is_err());
+        for b in Backend::available() {
+            let o = OnnxOptions {
+                backend: Some(b),
+                ..OnnxOptions::default()
+            };
+            assert_eq!(o.resolve_backend().unwrap(), b);
+        }
+        assert_eq!(Backend::Tract.max_batch(), 1);
     }
 }
