@@ -504,21 +504,7 @@ pub fn run_with_extractor(
         results.push(run_method(m, cfg, &mut src, progress)?);
     }
     // Tables in the paper's shape.
-    let feat = format!(
-        "{}, {}",
-        cfg.features,
-        cfg.dynamics.as_str().replace('_', " ")
-    );
-    let rows: Vec<ResultRow> = results
-        .iter()
-        .map(|r| ResultRow {
-            features: feat.clone(),
-            method: r.method.label().to_string(),
-            training_trajectories: r.training_trajectories,
-            train_cars: r.train_cars.clone(),
-            novel_cars: r.novel_cars.clone(),
-        })
-        .collect();
+    let rows = result_rows(cfg, &results);
     write(&out.join("results.md"), &results_markdown(&rows))?;
     // Learned parameters, one file per learning method.
     for r in &results {
@@ -601,4 +587,124 @@ mod mode_tests {
         assert_eq!(servo_mode(Method::Cem, &cfg), BoxMode::Clip);
         assert_eq!(servo_mode(Method::Fqi, &cfg), BoxMode::Exact);
     }
+}
+
+/// The table rows of one run's methods (feature dynamics = features and variant).
+fn result_rows(cfg: &RunConfig, results: &[MethodResult]) -> Vec<ResultRow> {
+    let feat = format!(
+        "{}, {}",
+        cfg.features,
+        cfg.dynamics.as_str().replace('_', " ")
+    );
+    results
+        .iter()
+        .map(|r| ResultRow {
+            features: feat.clone(),
+            method: r.method.label().to_string(),
+            training_trajectories: r.training_trajectories,
+            train_cars: r.train_cars.clone(),
+            novel_cars: r.novel_cars.clone(),
+        })
+        .collect()
+}
+
+/// A sweep over feature extractors: one run directory per extractor plus the merged table.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct SweepResults {
+    /// Each extractor's run, in the order given.
+    pub runs: Vec<RunResults>,
+    /// The extractor whose FQI theta had the lowest validation cost (validation's pick),
+    /// with that cost; None when no run had FQI.
+    pub validation_pick: Option<(String, f64)>,
+    pub seconds: f64,
+}
+
+/// The directory name of one extractor's run inside a sweep ("efficientnet-lite0:block3"
+/// -> "efficientnet-lite0-block3").
+pub fn sweep_slug(features: &str) -> String {
+    features
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '_' || c == '-' {
+                c
+            } else {
+                '-'
+            }
+        })
+        .collect()
+}
+
+/// Run the pipeline of `cfg` once per entry of `features` (sharing the cache: the data set's
+/// images are rendered once), into `out/<slug>`; a run whose results.json already holds the
+/// same config is reused, so an interrupted sweep resumes where it stopped. Writes the merged
+/// `out/results.md`, `out/results.json` and prints validation's pick (the extractor whose
+/// FQI validation cost is lowest).
+pub fn sweep(
+    cfg: &RunConfig,
+    features: &[String],
+    out: &Path,
+    cache: &Path,
+    progress: Progress,
+) -> Result<SweepResults> {
+    let t0 = Instant::now();
+    if features.is_empty() {
+        bail!("a sweep needs at least one feature extractor");
+    }
+    // Every spec must parse before any work starts.
+    for f in features {
+        FeatureSpec::parse(f, cfg.feature_weights.clone())?;
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let mut runs = Vec::new();
+    for f in features {
+        let mut c = cfg.clone();
+        c.features = f.clone();
+        let dir = out.join(sweep_slug(f));
+        let done = std::fs::read_to_string(dir.join("results.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str::<RunResults>(&t).ok())
+            .filter(|r| r.config == c);
+        let r = match done {
+            Some(r) => {
+                eprintln!("sweep: {f}: reusing {}", dir.display());
+                r
+            }
+            None => {
+                eprintln!("sweep: {f} -> {}", dir.display());
+                run(&c, &dir, cache, progress)?
+            }
+        };
+        runs.push(r);
+        // The merged table so far, so a long sweep shows its progress on disk.
+        let rows: Vec<ResultRow> = runs
+            .iter()
+            .flat_map(|r| result_rows(&r.config, &r.results))
+            .collect();
+        write(&out.join("results.md"), &results_markdown(&rows))?;
+    }
+    let validation_pick = runs
+        .iter()
+        .filter_map(|r| {
+            let fqi = r.results.iter().find(|m| m.method == Method::Fqi)?;
+            let best = fqi
+                .curve
+                .iter()
+                .map(|p| p.mean)
+                .fold(f64::INFINITY, f64::min);
+            best.is_finite().then(|| (r.config.features.clone(), best))
+        })
+        .min_by(|a, b| a.1.total_cmp(&b.1));
+    if let Some((f, v)) = &validation_pick {
+        eprintln!("sweep: validation picks {f} (FQI validation cost {v:.3})");
+    }
+    let res = SweepResults {
+        runs,
+        validation_pick,
+        seconds: t0.elapsed().as_secs_f64(),
+    };
+    write(
+        &out.join("results.json"),
+        &serde_json::to_string_pretty(&res)?,
+    )?;
+    Ok(res)
 }

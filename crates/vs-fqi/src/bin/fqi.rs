@@ -9,7 +9,7 @@ use clap::{Args, Parser, Subcommand};
 use vs_dynamics::bilinear::Variant;
 use vs_dynamics::dataset::DynamicsDataset;
 use vs_fqi::datagen::{dataset_features, generate};
-use vs_fqi::pipeline::{open_extractor, print_train_report, run, Method, RunConfig};
+use vs_fqi::pipeline::{open_extractor, print_train_report, run, sweep, Method, RunConfig};
 use vs_fqi::Progress;
 use vs_sim::cars::CarSet;
 
@@ -23,7 +23,20 @@ struct Cli {
     #[command(subcommand)]
     command: Option<Command>,
     #[command(flatten)]
+    global: GlobalArgs,
+    #[command(flatten)]
     run: RunArgs,
+}
+
+/// Options every command takes.
+#[derive(Args, Debug)]
+struct GlobalArgs {
+    /// Start from this TOML config (a run directory's config.toml works); flags override it.
+    #[arg(long, global = true)]
+    config: Option<PathBuf>,
+    /// No progress bars.
+    #[arg(long, global = true)]
+    quiet: bool,
 }
 
 #[derive(Subcommand, Debug)]
@@ -32,13 +45,22 @@ enum Command {
     Data(DataArgs),
     /// Train a bilinear dynamics model from a data set.
     Train(TrainArgs),
+    /// Run the pipeline once per feature extractor (the run options apply to each) and
+    /// write the merged table: `fqi sweep --layers efficientnet-lite0:block1,...`.
+    Sweep(SweepArgs),
+}
+
+#[derive(Args, Debug)]
+struct SweepArgs {
+    /// Feature extractors, comma-separated (e.g. pixels,efficientnet-lite0:block2).
+    #[arg(long, value_delimiter = ',', required = true)]
+    layers: Vec<String>,
+    #[command(flatten)]
+    run: RunArgs,
 }
 
 #[derive(Args, Debug)]
 struct RunArgs {
-    /// Start from this TOML config (a run directory's config.toml works); flags override it.
-    #[arg(long, global = true)]
-    config: Option<PathBuf>,
     /// Run directory (default: runs/<timestamp>).
     #[arg(long)]
     out: Option<PathBuf>,
@@ -91,9 +113,6 @@ struct RunArgs {
     /// (validation and test episodes keep their fixed seeds, so runs stay comparable).
     #[arg(long)]
     seed: Option<u64>,
-    /// No progress bars.
-    #[arg(long, global = true)]
-    quiet: bool,
 }
 
 #[derive(Args, Debug)]
@@ -166,12 +185,12 @@ fn main() -> Result<()> {
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
-    let progress = if cli.run.quiet {
+    let progress = if cli.global.quiet {
         Progress::Hidden
     } else {
         Progress::Bar
     };
-    let mut cfg = load_config(&cli.run.config)?;
+    let mut cfg = load_config(&cli.global.config)?;
     match cli.command {
         Some(Command::Data(a)) => {
             cfg.data.trajectories = a.trajectories;
@@ -207,7 +226,7 @@ fn main() -> Result<()> {
                 .with_context(|| format!("loading {}", a.data.display()))?;
             cfg.train.iterations = a.iterations;
             cfg.train.seed = a.seed;
-            cfg.train.quiet = cli.run.quiet;
+            cfg.train.quiet = cli.global.quiet;
             let (model, report) =
                 vs_dynamics::train::train_from_dataset(&ds, &cfg.train, a.dynamics, a.n_f)?;
             print_train_report(&report);
@@ -216,56 +235,23 @@ fn main() -> Result<()> {
                 .with_context(|| format!("saving {}", a.out.display()))?;
             eprintln!("wrote model to {}", a.out.display());
         }
+        Some(Command::Sweep(a)) => {
+            apply_run_args(&mut cfg, &a.run, cli.global.quiet);
+            let out = a
+                .run
+                .out
+                .clone()
+                .unwrap_or_else(|| PathBuf::from("runs/sweep"));
+            let res = sweep(&cfg, &a.layers, &out, &a.run.cache, progress)?;
+            println!("{}", std::fs::read_to_string(out.join("results.md"))?);
+            if let Some((f, v)) = &res.validation_pick {
+                println!("validation picks {f} (FQI validation cost {v:.3})");
+            }
+            eprintln!("sweep directory: {} ({:.0} s)", out.display(), res.seconds);
+        }
         None => {
             let r = &cli.run;
-            if let Some(m) = &r.methods {
-                cfg.methods = m.clone();
-            }
-            if let Some(v) = r.dynamics {
-                cfg.dynamics = v;
-            }
-            if let Some(v) = r.sampling_iters {
-                cfg.fqi.sampling_iters = v;
-            }
-            if let Some(v) = r.fqi_iters {
-                cfg.fqi.fqi_iters = v;
-            }
-            if let Some(v) = r.cem_iters {
-                cfg.cem.iterations = v;
-            }
-            if let Some(v) = r.n_test {
-                cfg.n_test = v;
-            }
-            if let Some(v) = r.data_trajectories {
-                cfg.data.trajectories = v;
-            }
-            if let Some(v) = r.train_iters {
-                cfg.train.iterations = v;
-            }
-            if let Some(v) = r.parallel {
-                cfg.parallel = v;
-                cfg.data.parallel = v;
-            }
-            if let Some(v) = &r.features {
-                cfg.features = v.clone();
-            }
-            if let Some(v) = &r.weights {
-                cfg.feature_weights = Some(v.clone());
-            }
-            if let Some(v) = r.torch_threads {
-                cfg.torch_threads = Some(v);
-            }
-            if let Some(v) = r.seed {
-                cfg.data.seed = v;
-                cfg.train.seed = v;
-                cfg.fqi.noise_seed = v;
-                cfg.cem.seed = v;
-                cfg.cem.noise_seed = v;
-            }
-            if let Some(v) = r.car_speed {
-                cfg.task.car_speed = v;
-            }
-            cfg.train.quiet = r.quiet;
+            apply_run_args(&mut cfg, r, cli.global.quiet);
             let out = match &r.out {
                 Some(o) => o.clone(),
                 None => {
@@ -281,4 +267,56 @@ fn main() -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// Apply the run flags given on the command line to `cfg`.
+fn apply_run_args(cfg: &mut RunConfig, r: &RunArgs, quiet: bool) {
+    if let Some(m) = &r.methods {
+        cfg.methods = m.clone();
+    }
+    if let Some(v) = r.dynamics {
+        cfg.dynamics = v;
+    }
+    if let Some(v) = r.sampling_iters {
+        cfg.fqi.sampling_iters = v;
+    }
+    if let Some(v) = r.fqi_iters {
+        cfg.fqi.fqi_iters = v;
+    }
+    if let Some(v) = r.cem_iters {
+        cfg.cem.iterations = v;
+    }
+    if let Some(v) = r.n_test {
+        cfg.n_test = v;
+    }
+    if let Some(v) = r.data_trajectories {
+        cfg.data.trajectories = v;
+    }
+    if let Some(v) = r.train_iters {
+        cfg.train.iterations = v;
+    }
+    if let Some(v) = r.parallel {
+        cfg.parallel = v;
+        cfg.data.parallel = v;
+    }
+    if let Some(v) = &r.features {
+        cfg.features = v.clone();
+    }
+    if let Some(v) = &r.weights {
+        cfg.feature_weights = Some(v.clone());
+    }
+    if let Some(v) = r.torch_threads {
+        cfg.torch_threads = Some(v);
+    }
+    if let Some(v) = r.seed {
+        cfg.data.seed = v;
+        cfg.train.seed = v;
+        cfg.fqi.noise_seed = v;
+        cfg.cem.seed = v;
+        cfg.cem.noise_seed = v;
+    }
+    if let Some(v) = r.car_speed {
+        cfg.task.car_speed = v;
+    }
+    cfg.train.quiet = quiet;
 }
