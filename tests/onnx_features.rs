@@ -77,6 +77,8 @@ fn onnx_features_equal_torch_on_rendered_frames() {
     );
     let opened = vs_features::open(&spec, &Default::default()).unwrap();
     assert_eq!(opened.kind(), SPEC);
+    // The fingerprint names the torch extractor's weights (the sidecar's digest) and this
+    // runtime, so cached features of the two stay apart while models are interchangeable.
     let sidecar = vs_features::TorchSidecar::start(
         SPEC,
         None,
@@ -86,7 +88,11 @@ fn onnx_features_equal_torch_on_rendered_frames() {
         },
     )
     .unwrap();
-    assert_eq!(opened.fingerprint(), sidecar.fingerprint());
+    assert_eq!(sidecar.kind(), opened.kind());
+    let weights = sidecar.fingerprint();
+    let weights = weights.split('+').next().unwrap();
+    assert!(!weights.is_empty());
+    assert_eq!(opened.fingerprint(), format!("{weights}+onnx"));
     assert!(FeatureSpec::parse(&format!("onnx:{}", ex.nhwc.display()), Some("w".into())).is_err());
 }
 

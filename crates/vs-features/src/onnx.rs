@@ -942,9 +942,11 @@ impl FeatureExtractor for OnnxFeatures {
         self.meta.channels
     }
 
-    /// The torch extractor's fingerprint (its weights): features cached from either agree.
+    /// The torch extractor's fingerprint (its weights) marked as computed by this runtime:
+    /// the kind matches the torch extractor's (models are interchangeable), the cached
+    /// features stay apart (they differ from torch's by ~1e-6 relative).
     fn fingerprint(&self) -> String {
-        self.meta.fingerprint.clone()
+        format!("{}+onnx", self.meta.fingerprint)
     }
 
     fn map_size(&self, width: usize, height: usize) -> DynResult<(usize, usize)> {
