@@ -145,12 +145,21 @@ def evaluate(model: BilinearDynamics, theta: Optional[Theta] = None,
 
 def run_pipeline(config: Optional[Dict[str, Any]] = None, out: str = "runs/python",
                  cache: str = "runs/cache", features: Optional[FeatureFn] = None,
-                 progress: bool = True) -> Dict[str, Any]:
+                 progress: bool = True, threads: Optional[int] = None) -> Dict[str, Any]:
     """The whole ``fqi`` pipeline (what ``cargo run --release --bin fqi`` runs) for ``config``
     (RunConfig overrides, the shape of a run directory's config.toml: ``{"methods": ["fqi"],
     "n_test": 10, "train": {"iterations": 500}, ...}``). Writes the run directory ``out``;
-    returns the content of its results.json."""
-    return _core.run_pipeline(config, out, cache, features, progress)
+    returns the content of its results.json. ``threads`` sizes the Rust thread pool (default:
+    all cores)."""
+    return _core.run_pipeline(config, out, cache, features, progress, threads)
+
+
+def prepare_artifacts(config: Optional[Dict[str, Any]] = None, cache: str = "runs/cache",
+                      stage: str = "model", progress: bool = True,
+                      threads: Optional[int] = None) -> Dict[str, Any]:
+    """Build ``config``'s cached artifacts up to ``stage`` ("data", "features", "model"),
+    reusing what the cache holds; returns their paths and ``built`` (what this call made)."""
+    return _core.prepare_artifacts(config, cache, stage, progress, threads)
 
 
 register()
@@ -180,6 +189,7 @@ __all__ = [
     "fqi",
     "generate_dynamics_data",
     "pixel_features",
+    "prepare_artifacts",
     "register",
     "run_pipeline",
     "train_dynamics",

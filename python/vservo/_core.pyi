@@ -171,6 +171,14 @@ def run_pipeline(
     cache: str = "runs/cache",
     features: Optional[FeatureFn] = None,
     progress: bool = True,
+    threads: Optional[int] = None,
+) -> Dict[str, Any]: ...
+def prepare_artifacts(
+    config: Optional[Dict[str, Any]] = None,
+    cache: str = "runs/cache",
+    stage: str = "model",
+    progress: bool = True,
+    threads: Optional[int] = None,
 ) -> Dict[str, Any]: ...
 def default_params() -> Dict[str, Any]: ...
 def _panic_for_tests() -> None: ...

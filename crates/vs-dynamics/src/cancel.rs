@@ -48,6 +48,11 @@ pub fn scope<R>(token: &CancelToken, f: impl FnOnce() -> R) -> R {
     f()
 }
 
+/// The current thread's token, to carry into work handed to another thread (e.g. a pool).
+pub fn current() -> Option<CancelToken> {
+    CURRENT.with(|c| c.borrow().clone())
+}
+
 /// Whether the current thread's work was asked to stop.
 pub fn cancelled() -> bool {
     CURRENT.with(|c| c.borrow().as_ref().is_some_and(CancelToken::is_cancelled))

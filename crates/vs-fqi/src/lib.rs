@@ -120,6 +120,7 @@ impl Progress {
 
 // The simulator side: real rollouts, the dynamics data, the main job and its report.
 pub mod classical;
+pub mod artifacts;
 pub mod datagen;
 pub mod pipeline;
 pub mod report;

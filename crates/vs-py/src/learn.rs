@@ -14,6 +14,7 @@ use vs_dynamics::model::ModelFile;
 use vs_dynamics::servo::{BoxMode, Theta};
 use vs_dynamics::train::{train_from_dataset, TrainParams, TrainReport};
 use vs_dynamics::ServoPolicy;
+use vs_fqi::artifacts::{prepare, Stage};
 use vs_fqi::cem::{Cem, CemParams, CemSpace};
 use vs_fqi::datagen::{dataset_features, generate, DataParams};
 use vs_fqi::fqi::{Fqi, FqiParams};
@@ -1030,8 +1031,9 @@ pub fn evaluate<'py>(
 /// run directory `out` and caching artifacts in `cache`. `features`: a feature callable
 /// (default: the config's `features`, which must then be "pixels" or a spec the torch
 /// sidecar serves). Returns results.json's content as a dict.
+/// `threads` (>= 1) sizes the Rust thread pool of the work (None: all cores).
 #[pyfunction]
-#[pyo3(signature = (config=None, out=PathBuf::from("runs/python"), cache=PathBuf::from("runs/cache"), features=None, progress=true))]
+#[pyo3(signature = (config=None, out=PathBuf::from("runs/python"), cache=PathBuf::from("runs/cache"), features=None, progress=true, threads=None))]
 pub fn run_pipeline<'py>(
     py: Python<'py>,
     config: Option<&Bound<'py, PyDict>>,
@@ -1039,6 +1041,7 @@ pub fn run_pipeline<'py>(
     cache: PathBuf,
     features: Option<&Bound<'py, PyAny>>,
     progress: bool,
+    threads: Option<usize>,
 ) -> PyResult<Bound<'py, PyAny>> {
     let cfg: RunConfig = merged(config, "config")?;
     let slot = PyErrSlot::default();
@@ -1046,12 +1049,71 @@ pub fn run_pipeline<'py>(
         Some(f) => Some(extractor_for(Some(f), PIXELS, &slot)?),
         None => None,
     };
+    let pool = thread_pool(threads)?;
     let r = run_long(py, &slot, || -> anyhow::Result<_> {
-        let ex = match ex {
-            Some(e) => e,
-            None => vs_fqi::pipeline::open_extractor(&cfg)?,
-        };
-        run_with_extractor(&cfg, ex, &out, &cache, self::progress(progress))
+        in_pool(&pool, || {
+            let ex = match ex {
+                Some(e) => e,
+                None => vs_fqi::pipeline::open_extractor(&cfg)?,
+            };
+            run_with_extractor(&cfg, ex, &out, &cache, self::progress(progress))
+        })
+    })?;
+    from_json(py, &r)
+}
+
+/// A rayon pool of `threads` workers, or None for the global pool (all cores).
+fn thread_pool(threads: Option<usize>) -> PyResult<Option<rayon::ThreadPool>> {
+    match threads {
+        None => Ok(None),
+        Some(0) => Err(value_err("threads must be >= 1")),
+        Some(n) => rayon::ThreadPoolBuilder::new()
+            .num_threads(n)
+            .build()
+            .map(Some)
+            .map_err(|e| value_err(format!("cannot build a pool of {n} threads: {e}"))),
+    }
+}
+
+/// Run `f` in `pool` (or here), keeping this thread's cancellation token (Ctrl-C).
+fn in_pool<T: Send>(pool: &Option<rayon::ThreadPool>, f: impl FnOnce() -> T + Send) -> T {
+    match (pool, vs_dynamics::cancel::current()) {
+        (Some(p), Some(token)) => p.install(|| vs_dynamics::cancel::scope(&token, f)),
+        (Some(p), None) => p.install(f),
+        (None, _) => f(),
+    }
+}
+
+/// Build the cached artifacts of `config` up to `stage` ("data", "features" or "model") in
+/// `cache`, reusing what exists; returns a dict of their paths and `built` (which of them
+/// this call created). Sweeps build every shared artifact once this way before its cells.
+#[pyfunction]
+#[pyo3(signature = (config=None, cache=PathBuf::from("runs/cache"), stage="model", progress=true, threads=None))]
+pub fn prepare_artifacts<'py>(
+    py: Python<'py>,
+    config: Option<&Bound<'py, PyDict>>,
+    cache: PathBuf,
+    stage: &str,
+    progress: bool,
+    threads: Option<usize>,
+) -> PyResult<Bound<'py, PyAny>> {
+    let cfg: RunConfig = merged(config, "config")?;
+    let stage = match stage {
+        "data" => Stage::Data,
+        "features" => Stage::Features,
+        "model" => Stage::Model,
+        _ => {
+            return Err(value_err(format!(
+                "stage must be \"data\", \"features\" or \"model\", got {stage:?}"
+            )))
+        }
+    };
+    let pool = thread_pool(threads)?;
+    let slot = PyErrSlot::default();
+    let r = run_long(py, &slot, || {
+        in_pool(&pool, || {
+            prepare(&cfg, &cache, stage, self::progress(progress))
+        })
     })?;
     from_json(py, &r)
 }

@@ -1,0 +1,378 @@
+"""Sweeps that outgrow one machine: a grid of pipeline runs as Ray tasks (the ``ray`` extra).
+
+``python -m vservo.sweep GRID.toml --out DIR [--address ray://host:10001 | auto] [--budget NAME]``
+
+A grid file (see ``sweeps/table1.toml``)::
+
+    [sweep]
+    name = "table1"
+    cpus_per_cell = 2            # Ray num_cpus of each task; the Rust side uses that many threads
+    memory_gb = 4                # Ray memory of each task (a table {default = 4, "<features>" = 12} too)
+
+    [base]                       # RunConfig overrides shared by every cell (config.toml's shape)
+    methods = ["unweighted", "fqi"]
+
+    [grid]                       # axes: the cartesian product gives the cells
+    features = ["pixels", "efficientnet-lite0:block3"]
+    dynamics = ["locally_connected"]
+    seed = [0]
+
+    [budgets.small]              # overrides chosen with --budget small (merged over [base])
+    n_test = 20
+
+An axis is a RunConfig key (``features``, ``dynamics``, ``n_f``, ``methods``) or ``seed``
+(sets every seed as ``fqi --seed`` does) or a dotted key (``train.iterations``). Both car sets
+are evaluated inside every cell.
+
+Shared artifacts are built once per key before the cells that need them: the data sets'
+images, their features per extractor, the dynamics models, each in the content-addressed
+cache (``DIR/cache`` unless ``--cache``: it must be on storage every node sees), as Ray tasks
+in three waves (data, features, models); cells then find them and only learn and evaluate.
+A cell that fails is retried once, reported with its error, and the rest go on. A sweep that
+is interrupted resumes: finished cells (``DIR/cells/<cell>/results.json`` with the same config)
+are skipped. ``DIR/results.md`` and ``DIR/results.csv`` hold the merged table;
+``DIR/sweep.json`` every cell's status and which artifacts each wave built.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import csv
+import hashlib
+import itertools
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Any, Dict, List, Optional, Tuple
+
+try:  # Python 3.11+
+    import tomllib
+except ImportError:  # pragma: no cover - Python 3.9/3.10
+    import tomli as tomllib  # type: ignore[no-redef]
+
+METHOD_LABELS = {
+    "zero": "zero action",
+    "unweighted": "unweighted servo",
+    "cem-unweighted": "unweighted features + CEM",
+    "cem": "weighted features + CEM",
+    "fqi": "FQI (ours)",
+}
+
+
+@dataclass
+class Cell:
+    """One run of the pipeline: its name and full config overrides."""
+
+    name: str
+    config: Dict[str, Any]
+    status: str = "pending"
+    error: Optional[str] = None
+    attempts: int = 0
+    seconds: Optional[float] = None
+
+
+@dataclass
+class Grid:
+    name: str
+    cpus_per_cell: int
+    memory_gb: Dict[str, float]
+    cells: List[Cell] = field(default_factory=list)
+
+
+def _set(cfg: Dict[str, Any], key: str, value: Any) -> None:
+    if key == "seed":
+        for section, names in (("data", ["seed"]), ("train", ["seed"]),
+                               ("fqi", ["noise_seed"]), ("cem", ["seed", "noise_seed"])):
+            for n in names:
+                cfg.setdefault(section, {})[n] = value
+        return
+    *path, last = key.split(".")
+    d = cfg
+    for p in path:
+        d = d.setdefault(p, {})
+    d[last] = value
+
+
+def _merge(a: Dict[str, Any], b: Dict[str, Any]) -> Dict[str, Any]:
+    out = copy.deepcopy(a)
+    for k, v in b.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+def _slug(point: Dict[str, Any]) -> str:
+    parts = []
+    for k, v in point.items():
+        s = "-".join(map(str, v)) if isinstance(v, list) else str(v)
+        parts.append(f"{k.split('.')[-1]}={s}")
+    text = "_".join(parts)
+    safe = "".join(c if c.isalnum() or c in "=-_." else "-" for c in text)
+    digest = hashlib.sha256(text.encode()).hexdigest()[:6]
+    return f"{safe[:80]}_{digest}"
+
+
+def load_grid(path: str, budget: Optional[str] = None) -> Grid:
+    """Expand a grid file into cells (see the module docs)."""
+    with open(path, "rb") as f:
+        g = tomllib.load(f)
+    meta = g.get("sweep", {})
+    base = g.get("base", {})
+    if budget is not None:
+        budgets = g.get("budgets", {})
+        if budget not in budgets:
+            raise ValueError(f"{path}: no [budgets.{budget}] (have: {', '.join(budgets) or 'none'})")
+        base = _merge(base, budgets[budget])
+    axes = g.get("grid", {})
+    if not axes:
+        raise ValueError(f"{path}: [grid] needs at least one axis")
+    for k, v in axes.items():
+        if not isinstance(v, list) or not v:
+            raise ValueError(f"{path}: grid axis {k!r} must be a non-empty list")
+    mem = meta.get("memory_gb", 4)
+    memory = dict(mem) if isinstance(mem, dict) else {"default": float(mem)}
+    memory.setdefault("default", 4.0)
+    grid = Grid(name=meta.get("name", os.path.splitext(os.path.basename(path))[0]),
+                cpus_per_cell=int(meta.get("cpus_per_cell", 1)), memory_gb=memory)
+    keys = list(axes)
+    for values in itertools.product(*(axes[k] for k in keys)):
+        point = dict(zip(keys, values))
+        cfg = copy.deepcopy(base)
+        for k, v in point.items():
+            _set(cfg, k, v)
+        cfg.setdefault("torch_threads", grid.cpus_per_cell)
+        grid.cells.append(Cell(name=_slug(point), config=cfg))
+    return grid
+
+
+def _artifact_key(cfg: Dict[str, Any], stage: str) -> str:
+    """What determines an artifact (mirrors the Rust cache keys, coarser is fine: it only
+    decides which cells' artifacts are built by the same task)."""
+    keep = {"task": cfg.get("task"), "data": cfg.get("data")}
+    if stage in ("features", "model"):
+        keep.update(features=cfg.get("features", "pixels"),
+                    feature_weights=cfg.get("feature_weights"),
+                    feature_dtype=cfg.get("feature_dtype"))
+    if stage == "model":
+        keep.update(train=cfg.get("train"), dynamics=cfg.get("dynamics"), n_f=cfg.get("n_f"))
+    return json.dumps(keep, sort_keys=True)
+
+
+def _done(cell_dir: str, cfg: Dict[str, Any]) -> bool:
+    """Whether a finished results.json holds this config (resume)."""
+    try:
+        with open(os.path.join(cell_dir, "results.json")) as f:
+            res = json.load(f)
+        with open(os.path.join(cell_dir, "sweep-config.json")) as f:
+            return json.load(f) == cfg and "results" in res
+    except (OSError, ValueError):
+        return False
+
+
+def _memory_bytes(grid: Grid, cfg: Dict[str, Any]) -> int:
+    gb = grid.memory_gb.get(cfg.get("features", "pixels"), grid.memory_gb["default"])
+    return int(gb * 2**30)
+
+
+def _run_cell(cfg: Dict[str, Any], out: str, cache: str, threads: int) -> Dict[str, Any]:
+    import vservo
+
+    t = time.time()
+    res = vservo.run_pipeline(cfg, out=out, cache=cache, progress=False, threads=threads)
+    with open(os.path.join(out, "sweep-config.json"), "w") as f:
+        json.dump(cfg, f, sort_keys=True)
+    return {"seconds": time.time() - t, "results": res}
+
+
+def _prepare(cfg: Dict[str, Any], cache: str, stage: str, threads: int) -> Dict[str, Any]:
+    import vservo
+
+    return vservo.prepare_artifacts(cfg, cache, stage, progress=False, threads=threads)
+
+
+def results_rows(cells: List[Cell], out: str) -> List[Dict[str, Any]]:
+    """One row per (cell, method) from the cells' results.json files."""
+    rows = []
+    for c in cells:
+        try:
+            with open(os.path.join(out, "cells", c.name, "results.json")) as f:
+                res = json.load(f)
+        except (OSError, ValueError):
+            continue
+        cfg = res["config"]
+        feats = f"{cfg['features']}, {cfg['dynamics'].replace('_', ' ')}"
+        for m in res["results"]:
+            rows.append({
+                "cell": c.name, "features": feats, "method": METHOD_LABELS.get(m["method"], m["method"]),
+                "trajectories": m["training_trajectories"],
+                "train_mean": m["train_cars"]["mean"], "train_se": m["train_cars"]["stderr"],
+                "train_n": len(m["train_cars"]["costs"]),
+                "novel_mean": m["novel_cars"]["mean"], "novel_se": m["novel_cars"]["stderr"],
+                "novel_n": len(m["novel_cars"]["costs"]),
+            })
+    return rows
+
+
+def write_tables(rows: List[Dict[str, Any]], out: str) -> None:
+    """``results.md`` in the main table's shape (rows: feature dynamics; columns: methods,
+    with the training trajectories each used) and ``results.csv``."""
+    features = list(dict.fromkeys(r["features"] for r in rows))
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    lines = []
+    for title, k in (("Average cost on the cars seen during learning (train cars)", "train"),
+                     ("Average cost on novel cars (never seen in training)", "novel")):
+        head = [f"{m} ({next(r['trajectories'] for r in rows if r['method'] == m)})" for m in methods]
+        lines += [f"### {title}", "", "| feature dynamics | " + " | ".join(head) + " |",
+                  "| --- |" + " ---: |" * len(methods)]
+        for f in features:
+            cells = []
+            for m in methods:
+                r = [x for x in rows if x["features"] == f and x["method"] == m]
+                cells.append(f"{r[0][k + '_mean']:.2f} ± {r[0][k + '_se']:.2f}" if r else "")
+            lines.append(f"| {f} | " + " | ".join(cells) + " |")
+        lines.append("")
+    n = max((r["train_n"] for r in rows), default=0)
+    lines.append(f"Cells: mean ± standard error of the trajectory cost over {n} test trajectories "
+                 "per car set (lower is better); after each method, the RL training "
+                 "trajectories it used.")
+    with open(os.path.join(out, "results.md"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+    with open(os.path.join(out, "results.csv"), "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["cell"])
+        w.writeheader()
+        w.writerows(rows)
+
+
+def _fmt_eta(s: float) -> str:
+    return f"{s / 60:.1f} min" if s >= 60 else f"{s:.0f} s"
+
+
+def run_sweep(grid: Grid, out: str, cache: Optional[str] = None, address: Optional[str] = None,
+              local_cpus: Optional[int] = None, log=print) -> Dict[str, Any]:
+    """Run every unfinished cell of ``grid`` on Ray; returns the sweep summary (also written
+    to ``DIR/sweep.json``)."""
+    import ray
+
+    out = os.path.abspath(out)
+    cache = os.path.abspath(cache or os.path.join(out, "cache"))
+    os.makedirs(os.path.join(out, "cells"), exist_ok=True)
+    t0 = time.time()
+    if address is not None:
+        ray.init(address=address, ignore_reinit_error=True, log_to_driver=False)
+    else:
+        ray.init(num_cpus=local_cpus or os.cpu_count(), ignore_reinit_error=True,
+                 log_to_driver=False, include_dashboard=False)
+    try:
+        todo = [c for c in grid.cells if not _done(os.path.join(out, "cells", c.name), c.config)]
+        for c in grid.cells:
+            if c not in todo:
+                c.status = "done (resumed)"
+        log(f"sweep {grid.name}: {len(grid.cells)} cells, {len(grid.cells) - len(todo)} already done")
+        cpus = grid.cpus_per_cell
+        # Waves of shared artifacts: each key built by one task, every wave after the last.
+        builds: Dict[str, List[str]] = {}
+        prepare = ray.remote(_prepare)
+        for stage in ("data", "features", "model"):
+            firsts: Dict[str, Cell] = {}
+            for c in todo:
+                firsts.setdefault(_artifact_key(c.config, stage), c)
+            refs = {
+                prepare.options(num_cpus=cpus, memory=_memory_bytes(grid, c.config),
+                                max_retries=1, retry_exceptions=True)
+                .remote(c.config, cache, stage, cpus): c
+                for c in firsts.values()
+            }
+            for ref, c in refs.items():
+                try:
+                    r = ray.get(ref)
+                    for what in r["built"]:
+                        builds.setdefault(what, []).append(c.name)
+                except Exception as e:  # noqa: BLE001 - reported per cell, the sweep goes on
+                    c.status, c.error = "failed", f"building {stage}: {_short(e)}"
+            log(f"sweep: {stage} artifacts ready ({len(refs)} keys)")
+        run_cell = ray.remote(_run_cell)
+        pending: Dict[Any, Cell] = {}
+        for c in todo:
+            if c.status == "failed":
+                continue
+            c.attempts = 1
+            ref = run_cell.options(num_cpus=cpus, memory=_memory_bytes(grid, c.config),
+                                   max_retries=1, retry_exceptions=True).remote(
+                c.config, os.path.join(out, "cells", c.name), cache, cpus)
+            pending[ref] = c
+            c.status = "running"
+        durations: List[float] = []
+        while pending:
+            ready, _ = ray.wait(list(pending), num_returns=1, timeout=30)
+            for ref in ready:
+                c = pending.pop(ref)
+                try:
+                    r = ray.get(ref)
+                    c.status, c.seconds = "done", r["seconds"]
+                    durations.append(r["seconds"])
+                except Exception as e:  # noqa: BLE001
+                    c.status, c.error, c.attempts = "failed", _short(e), 2
+            done = sum(c.status.startswith("done") for c in grid.cells)
+            failed = sum(c.status == "failed" for c in grid.cells)
+            running = len(pending)
+            eta = ""
+            if durations and running:
+                par = max(1, int(ray.cluster_resources().get("CPU", 1)) // cpus)
+                eta = f", ETA {_fmt_eta(sum(durations) / len(durations) * running / par)}"
+            log(f"sweep: {done} done, {running} running, {failed} failed{eta}")
+            write_tables(results_rows(grid.cells, out), out)
+    finally:
+        ray.shutdown()
+    rows = results_rows(grid.cells, out)
+    write_tables(rows, out)
+    summary = {
+        "name": grid.name,
+        "seconds": time.time() - t0,
+        "cells": [{"name": c.name, "status": c.status, "error": c.error, "attempts": c.attempts,
+                   "seconds": c.seconds, "config": c.config} for c in grid.cells],
+        "builds": builds,
+    }
+    with open(os.path.join(out, "sweep.json"), "w") as f:
+        json.dump(summary, f, indent=2)
+    for c in grid.cells:
+        if c.status == "failed":
+            log(f"sweep: cell {c.name} failed after {c.attempts} attempts: {c.error}")
+    return summary
+
+
+def _short(e: BaseException) -> str:
+    text = str(e).strip().splitlines()
+    # Ray wraps task errors; keep the original exception's last line.
+    return next((l for l in reversed(text) if l.strip()), type(e).__name__)[:500]
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m vservo.sweep", description=__doc__.splitlines()[0])
+    p.add_argument("grid", help="grid file (TOML), e.g. sweeps/table1.toml")
+    p.add_argument("--out", required=True, help="sweep directory")
+    p.add_argument("--address", default=None,
+                   help="Ray cluster (ray://host:10001 or auto); default: a local Ray with this machine's cores")
+    p.add_argument("--cache", default=None, help="artifact cache (default: OUT/cache; shared storage on a cluster)")
+    p.add_argument("--budget", default=None, help="a [budgets.NAME] table of the grid file")
+    p.add_argument("--cpus", type=int, default=None, help="CPUs of the local Ray (default: all)")
+    a = p.parse_args(argv)
+    try:
+        grid = load_grid(a.grid, a.budget)
+    except (OSError, ValueError, tomllib.TOMLDecodeError) as e:
+        print(f"vservo.sweep: {e}", file=sys.stderr)
+        return 2
+    s = run_sweep(grid, a.out, a.cache, a.address, a.cpus)
+    with open(os.path.join(a.out, "results.md")) as f:
+        print(f.read())
+    failed = [c for c in s["cells"] if c["status"] == "failed"]
+    print(f"sweep directory: {a.out} ({s['seconds']:.0f} s, {len(failed)} failed)")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
