@@ -63,7 +63,9 @@ class FeatureNet(nn.Module):
             x = F.interpolate(
                 x, size=(self.input_size, self.input_size), mode="bilinear", align_corners=False
             )
-        x = (x - self.mean) * self.inv_std
+        mean: torch.Tensor = self.mean  # type: ignore[assignment]  # registered buffers
+        inv_std: torch.Tensor = self.inv_std  # type: ignore[assignment]
+        x = (x - mean) * inv_std
         y = self.body(x)
         h = y.shape[-1]
         if h > FEATURE_SIZE:
@@ -142,7 +144,8 @@ class TorchExtractor:
         example = torch.zeros((1, 128, 128, 3), dtype=torch.uint8)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            torch.onnx.export(self.net, (example,), buf, input_names=["images"],
+            torch.onnx.export(self.net, (example,), buf,  # type: ignore[arg-type]
+                              input_names=["images"],
                               output_names=["features"], dynamic_axes={"images": {0: "n"},
                                                                       "features": {0: "n"}},
                               dynamo=False)

@@ -82,7 +82,7 @@ def serve(spec: str, weights: Optional[str], threads: Optional[int], inp: Binary
             feats = np.ascontiguousarray(ex(images), dtype="<f4")
             nn_, c, fh, fw = feats.shape
             out.write(RESP + struct.pack("<IIIII", 0, nn_, c, fh, fw))
-            out.write(memoryview(feats).cast("B"))
+            out.write(feats.tobytes())
         except Exception as e:  # reported to the Rust side; the session goes on
             msg = f"{type(e).__name__}: {e}".encode()
             out.write(RESP + struct.pack("<II", 1, len(msg)) + msg)
