@@ -1,9 +1,13 @@
 #!/usr/bin/env bash
-# The main job (README): set up this machine, then run the full FQI pipeline with defaults.
-# Extra arguments go to the `fqi` binary, e.g. `bash scripts/run.sh --help`.
+# The main job (README): set up this machine and the Python side (the default features are
+# EfficientNet-Lite0's, served by vservo's torch sidecar from .venv), then run the full FQI
+# pipeline with defaults. Extra arguments go to the `fqi` binary, e.g. `bash scripts/run.sh
+# --help` or `bash scripts/run.sh --features pixels`.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
+bash scripts/setup-python.sh
+export VSERVO_PYTHON="$PWD/.venv/bin/python"
 # Mesa's window-system probing complains on stderr when this is unset; give it a private dir.
 export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-/tmp/vservo-runtime-$(id -u)}"
 mkdir -p -m 700 "$XDG_RUNTIME_DIR"
