@@ -95,7 +95,7 @@ pub(crate) fn write(
 /// Write `bytes` to `path` atomically: a sibling temporary file (unique name, created new),
 /// flushed to disk, then renamed over `path`. On any failure the temporary file is removed, so
 /// neither a partial `path` nor a stray temporary is left behind.
-pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     use std::io::Write;
     use std::sync::atomic::{AtomicU64, Ordering};
     static COUNTER: AtomicU64 = AtomicU64::new(0);

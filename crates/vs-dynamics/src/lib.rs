@@ -7,6 +7,7 @@
 
 pub mod bilinear;
 pub mod cancel;
+pub mod checkpoint;
 pub mod dataset;
 pub mod error;
 pub mod extractor;
@@ -19,11 +20,16 @@ pub mod servo;
 pub mod train;
 
 pub use bilinear::{BilinearDynamics, Jacobian, LevelModel, Parallelism, Variant};
+pub use checkpoint::TrainCheckpoint;
 pub use dataset::{DatasetFeatures, DynamicsDataset, FeatureData, FeatureDtype};
 pub use error::{DynamicsError, Result};
 pub use extractor::{FeatureExtractor, PixelFeatures};
 pub use features::{cl_index, pixel_features, FeatureMaps, FeaturePyramid, Standardizer};
+pub use io::write_atomic;
 pub use model::{ModelFile, ModelHeader};
 pub use policy::ServoPolicy;
 pub use servo::{BoxMode, ChannelTerms, NormalEquations, ServoError, Theta, ThetaError};
-pub use train::{train, train_from_dataset, TrainParams, TrainReport, Transition, TransitionSet};
+pub use train::{
+    train, train_checkpointed, train_from_dataset, train_from_dataset_checkpointed,
+    TrainCheckpoints, TrainParams, TrainReport, Transition, TransitionSet,
+};

@@ -20,6 +20,7 @@ use rayon::prelude::*;
 use crate::bilinear::{
     backward, forward, BilinearDynamics, LevelGeom, LevelModel, Variant, N_TERMS,
 };
+use crate::checkpoint::TrainCheckpoint;
 use crate::dataset::{DatasetFeatures, DynamicsDataset, FeatureData, FeatureDtype};
 use crate::error::{invalid, shape_err, Result};
 use crate::features::{pixel_features, FeatureMaps, FeaturePyramid, Standardizer};
@@ -835,6 +836,119 @@ pub fn train(
     split: &Split,
     params: &TrainParams,
 ) -> Result<TrainReport> {
+    train_checkpointed(model, data, split, params, TrainCheckpoints::none())
+}
+
+/// Receives the training state (e.g. to write it to disk with [`TrainCheckpoint::save`]).
+pub type SaveCheckpoint<'a> = dyn FnMut(&TrainCheckpoint) -> Result<()> + 'a;
+
+/// Checkpointing of [`train_checkpointed`]: a state to continue from, and a hook that receives
+/// the state every `every` iterations (a resumed run then ends bitwise where an uninterrupted
+/// one would: weights, Adam moments, mini-batch stream and loss history are all restored).
+pub struct TrainCheckpoints<'a> {
+    /// Continue from this state instead of iteration 0 (the model's weights are replaced).
+    pub resume: Option<TrainCheckpoint>,
+    /// Call `save` after every `every` completed iterations (0: never), except after the last.
+    pub every: usize,
+    pub save: Option<&'a mut SaveCheckpoint<'a>>,
+}
+
+impl TrainCheckpoints<'_> {
+    /// No resume, no checkpoints.
+    pub fn none() -> Self {
+        Self {
+            resume: None,
+            every: 0,
+            save: None,
+        }
+    }
+}
+
+/// Error unless `cp` can continue training `model` under `params`.
+fn check_resume(
+    cp: &TrainCheckpoint,
+    model: &BilinearDynamics,
+    params: &TrainParams,
+) -> Result<()> {
+    if cp.iteration > params.iterations {
+        return Err(invalid(
+            "training checkpoint",
+            format!(
+                "it has {} iterations done, more than the {} asked for",
+                cp.iteration, params.iterations
+            ),
+        ));
+    }
+    for (what, levels) in [
+        ("weights", &cp.weights),
+        ("Adam first moments", &cp.adam_m),
+        ("Adam second moments", &cp.adam_v),
+    ] {
+        let layout = |ls: &[LevelModel]| -> Vec<(usize, usize, usize, usize)> {
+            ls.iter()
+                .map(|l| (l.height, l.width, l.w.len(), l.b.len()))
+                .collect()
+        };
+        if layout(levels) != layout(&model.levels) {
+            return Err(shape_err(
+                format!("training checkpoint {what} (levels: h, w, weights, biases)"),
+                format!("{:?}", layout(&model.levels)),
+                format!("{:?}", layout(levels)),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// The training state of `units` (one per (channel, level)) after `iteration` iterations.
+fn snapshot(
+    units: &[Unit<'_>],
+    shapes: &[(usize, usize, usize, usize)],
+    iteration: usize,
+    rng: &ChaCha8Rng,
+    history: &[(usize, f64)],
+) -> TrainCheckpoint {
+    let empty = || -> Vec<LevelModel> {
+        shapes
+            .iter()
+            .map(|&(height, width, nw, nb)| LevelModel {
+                height,
+                width,
+                w: vec![0.0; nw],
+                b: vec![0.0; nb],
+            })
+            .collect()
+    };
+    let (mut weights, mut adam_m, mut adam_v) = (empty(), empty(), empty());
+    for u in units {
+        let (nw, nb) = (u.g.w_len(), u.g.b_len());
+        let (ws, bs) = (u.c * nw..(u.c + 1) * nw, u.c * nb..(u.c + 1) * nb);
+        weights[u.l].w[ws.clone()].copy_from_slice(u.w);
+        weights[u.l].b[bs.clone()].copy_from_slice(u.b);
+        adam_m[u.l].w[ws.clone()].copy_from_slice(&u.m);
+        adam_m[u.l].b[bs.clone()].copy_from_slice(&u.mb);
+        adam_v[u.l].w[ws].copy_from_slice(&u.v);
+        adam_v[u.l].b[bs].copy_from_slice(&u.vb);
+    }
+    TrainCheckpoint {
+        iteration,
+        rng_word_pos: rng.get_word_pos(),
+        weights,
+        adam_m,
+        adam_v,
+        history: history.to_vec(),
+    }
+}
+
+/// [`train`], resuming from `ckpt.resume` if given and handing the state to `ckpt.save` every
+/// `ckpt.every` iterations. The report's `seconds` counts this call's iterations only.
+pub fn train_checkpointed(
+    model: &mut BilinearDynamics,
+    data: &TransitionSet,
+    split: &Split,
+    params: &TrainParams,
+    mut ckpt: TrainCheckpoints<'_>,
+) -> Result<TrainReport> {
     params.check()?;
     model.check()?;
     data.check_model(model)?;
@@ -843,6 +957,26 @@ pub fn train(
     if split.train.is_empty() {
         return Err(invalid("training split", "no transitions"));
     }
+    let mut rng = ChaCha8Rng::seed_from_u64(params.seed);
+    let mut history = Vec::new();
+    let mut first = 0;
+    let mut moments = None;
+    if let Some(cp) = ckpt.resume.take() {
+        check_resume(&cp, model, params)?;
+        for (lvl, w) in model.levels.iter_mut().zip(cp.weights) {
+            (lvl.w, lvl.b) = (w.w, w.b);
+        }
+        model.check()?;
+        rng.set_word_pos(cp.rng_word_pos);
+        history = cp.history;
+        first = cp.iteration;
+        moments = Some((cp.adam_m, cp.adam_v));
+    }
+    let shapes: Vec<(usize, usize, usize, usize)> = model
+        .levels
+        .iter()
+        .map(|l| (l.height, l.width, l.w.len(), l.b.len()))
+        .collect();
     let bar = if params.quiet {
         ProgressBar::hidden()
     } else {
@@ -853,14 +987,23 @@ pub fn train(
     ) {
         bar.set_style(style);
     }
-    let mut rng = ChaCha8Rng::seed_from_u64(params.seed);
+    bar.set_position(first as u64);
     let mut batch = vec![0usize; params.batch_size];
-    let mut history = Vec::new();
     let start = Instant::now();
     {
         let mut units = make_units(model, true);
+        if let Some((m, v)) = &moments {
+            for u in units.iter_mut() {
+                let (nw, nb) = (u.g.w_len(), u.g.b_len());
+                let (ws, bs) = (u.c * nw..(u.c + 1) * nw, u.c * nb..(u.c + 1) * nb);
+                u.m.copy_from_slice(&m[u.l].w[ws.clone()]);
+                u.mb.copy_from_slice(&m[u.l].b[bs.clone()]);
+                u.v.copy_from_slice(&v[u.l].w[ws]);
+                u.vb.copy_from_slice(&v[u.l].b[bs]);
+            }
+        }
         let wd = params.weight_decay as f32;
-        for iter in 0..params.iterations {
+        for iter in first..params.iterations {
             if crate::cancel::cancelled() {
                 return Err(crate::error::DynamicsError::Cancelled);
             }
@@ -888,6 +1031,12 @@ pub fn train(
                 bar.set_message(format!("{loss:.4}"));
             }
             bar.inc(1);
+            let done = iter + 1;
+            if ckpt.every > 0 && done % ckpt.every == 0 && done < params.iterations {
+                if let Some(save) = ckpt.save.as_mut() {
+                    save(&snapshot(&units, &shapes, done, &rng, &history))?;
+                }
+            }
         }
     }
     bar.finish_and_clear();
@@ -920,6 +1069,18 @@ pub fn train_from_dataset(
     params: &TrainParams,
     variant: Variant,
     n_f: usize,
+) -> Result<(ModelFile, TrainReport)> {
+    train_from_dataset_checkpointed(ds, params, variant, n_f, TrainCheckpoints::none())
+}
+
+/// [`train_from_dataset`] with [`train_checkpointed`]'s resume and checkpoint hook (the
+/// checkpoint holds the weights, so resuming skips nothing but the Adam iterations done).
+pub fn train_from_dataset_checkpointed(
+    ds: &DynamicsDataset,
+    params: &TrainParams,
+    variant: Variant,
+    n_f: usize,
+    ckpt: TrainCheckpoints<'_>,
 ) -> Result<(ModelFile, TrainReport)> {
     ds.check()?;
     params.check()?;
@@ -984,7 +1145,7 @@ pub fn train_from_dataset(
     let (channels, sizes) = (data.frames.channels(), data.frames.level_sizes());
     let mut rng = ChaCha8Rng::seed_from_u64(params.seed.wrapping_add(0x1417));
     let mut dynamics = BilinearDynamics::glorot(channels, &sizes, variant, n_f, &mut rng)?;
-    let report = train(&mut dynamics, &data, &split, params)?;
+    let report = train_checkpointed(&mut dynamics, &data, &split, params, ckpt)?;
     Ok((
         ModelFile {
             feature_kind: kind,
@@ -1362,6 +1523,93 @@ mod tests {
         };
         assert!(train(&mut a, &data, &oob, &params).is_err());
         assert!((params.lr_at(2500) - 1e-3 * 0.81).abs() < 1e-12);
+    }
+
+    #[test]
+    fn resuming_from_any_checkpoint_ends_bitwise_where_an_uninterrupted_run_does() {
+        let mut rng = ChaCha8Rng::seed_from_u64(23);
+        let sizes = [(4, 4), (2, 2), (1, 1)];
+        let data = random_set(&mut rng, 2, &sizes, 4, 5);
+        let split = data.split_by_trajectory(0.25, 0).unwrap();
+        // Decay steps inside the run, history entries on both sides of the checkpoints.
+        let params = TrainParams {
+            iterations: 230,
+            lr_decay_every: 50,
+            batch_size: 5,
+            quiet: true,
+            ..TrainParams::default()
+        };
+        for (variant, n_f) in [(Variant::LocallyConnected, 3), (Variant::FullyConnected, 0)] {
+            let init = BilinearDynamics::glorot(2, &sizes, variant, n_f, &mut rng).unwrap();
+            let mut whole = init.clone();
+            let full = train(&mut whole, &data, &split, &params).unwrap();
+            // Record every checkpoint of one run (it must not change the run itself).
+            let mut saved = Vec::new();
+            let mut save = |c: &TrainCheckpoint| {
+                saved.push(c.clone());
+                Ok(())
+            };
+            let mut m = init.clone();
+            let ckpt = TrainCheckpoints {
+                resume: None,
+                every: 70,
+                save: Some(&mut save),
+            };
+            let r = train_checkpointed(&mut m, &data, &split, &params, ckpt).unwrap();
+            assert_eq!(m, whole, "{variant:?}: checkpointing changed the run");
+            assert_eq!(r.history, full.history);
+            assert_eq!(
+                saved.iter().map(|c| c.iteration).collect::<Vec<_>>(),
+                [70, 140, 210]
+            );
+            for cp in saved {
+                let k = cp.iteration;
+                // Resume into a model that holds other weights: the checkpoint replaces them.
+                let mut resumed =
+                    BilinearDynamics::glorot(2, &sizes, variant, n_f, &mut rng).unwrap();
+                let ckpt = TrainCheckpoints {
+                    resume: Some(cp),
+                    every: 0,
+                    save: None,
+                };
+                let rr = train_checkpointed(&mut resumed, &data, &split, &params, ckpt).unwrap();
+                assert_eq!(resumed, whole, "{variant:?}: resumed at {k}");
+                assert_eq!(rr.history, full.history, "{variant:?}: resumed at {k}");
+                assert_eq!(
+                    rr.final_train_loss.to_bits(),
+                    full.final_train_loss.to_bits()
+                );
+            }
+        }
+        // A checkpoint of another layout, or past the end, is refused.
+        let init =
+            BilinearDynamics::glorot(2, &sizes, Variant::LocallyConnected, 3, &mut rng).unwrap();
+        let mut saved = None;
+        let mut save = |c: &TrainCheckpoint| {
+            saved.get_or_insert_with(|| c.clone());
+            Ok(())
+        };
+        let ckpt = TrainCheckpoints {
+            resume: None,
+            every: 10,
+            save: Some(&mut save),
+        };
+        train_checkpointed(&mut init.clone(), &data, &split, &params, ckpt).unwrap();
+        let cp = saved.unwrap();
+        let mut wrong = cp.clone();
+        wrong.adam_v[1].b.pop();
+        let mut late = cp.clone();
+        late.iteration = params.iterations + 1;
+        let other =
+            BilinearDynamics::glorot(2, &sizes, Variant::LocallyConnected, 1, &mut rng).unwrap();
+        for (bad, model) in [(wrong, &init), (late, &init), (cp, &other)] {
+            let ckpt = TrainCheckpoints {
+                resume: Some(bad),
+                every: 0,
+                save: None,
+            };
+            assert!(train_checkpointed(&mut model.clone(), &data, &split, &params, ckpt).is_err());
+        }
     }
 
     /// Images of a smooth periodic pattern that translates by 4 u_0, 4 u_1 pixels per step
