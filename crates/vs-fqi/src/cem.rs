@@ -23,7 +23,7 @@ use vs_dynamics::servo::{BoxMode, Theta, ACTION_DIM};
 
 use crate::protocol::{evaluate, EvalStats, Seeds};
 use crate::rollout::{Episode, PolicySpec, RolloutSource};
-use crate::{check_finite, FqiError, Progress};
+use crate::{check_finite, Checkpoints, FqiError, Progress};
 
 /// Which parameters CEM searches.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -80,6 +80,20 @@ impl CemParams {
                 name: "population_factor/rollouts_per_candidate",
                 value: format!("{}/{}", self.population_factor, self.rollouts_per_candidate),
                 reason: "must be > 0",
+            });
+        }
+        if self.rollouts_per_candidate as u64 > Seeds::PER_ITER {
+            return Err(FqiError::InvalidParam {
+                name: "rollouts_per_candidate",
+                value: self.rollouts_per_candidate.to_string(),
+                reason: "must lie in 1..=1000 (more would overlap the next iteration's seeds)",
+            });
+        }
+        if self.iterations > Seeds::MAX_CEM_ITERS {
+            return Err(FqiError::InvalidParam {
+                name: "iterations",
+                value: self.iterations.to_string(),
+                reason: "must be at most 800 (more would run into the test episodes' seeds)",
             });
         }
         if !(self.elite_frac > 0.0 && self.elite_frac <= 1.0) {
@@ -201,6 +215,54 @@ pub struct CemResult {
     pub scoring_rollouts: usize,
 }
 
+/// CEM's state after an iteration: the records so far, the updated distribution and the
+/// position of the candidate stream, enough to continue bitwise where it stopped.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CemCheckpoint {
+    /// The records of the iterations done, 0..history.len().
+    pub history: Vec<CemIterationRecord>,
+    /// Distribution mean and std of the searched parameters for the next iteration.
+    pub mean: Vec<f64>,
+    pub std: Vec<f64>,
+    /// Position (in 32-bit words) of the ChaCha8 stream seeded with `CemParams::seed`.
+    pub rng_word_pos: u128,
+    /// Scoring rollouts spent so far.
+    pub scoring_rollouts: usize,
+}
+
+impl CemCheckpoint {
+    /// Error unless this state can continue a run of `params` searching `dim` parameters.
+    fn check(&self, params: &CemParams, dim: usize) -> Result<(), FqiError> {
+        if self.history.len() > params.iterations {
+            return Err(FqiError::Checkpoint(format!(
+                "CEM checkpoint holds {} iterations, the run has {}",
+                self.history.len(),
+                params.iterations
+            )));
+        }
+        if let Some((i, _)) = self
+            .history
+            .iter()
+            .enumerate()
+            .find(|(i, r)| r.iteration != *i || r.best_candidate_cost.is_none())
+        {
+            return Err(FqiError::Checkpoint(format!(
+                "CEM checkpoint record {i} is not iteration {i}"
+            )));
+        }
+        if self.mean.len() != dim || self.std.len() != dim {
+            return Err(FqiError::Shape {
+                what: "CEM checkpoint: mean and std (searched parameters)",
+                expected: dim,
+                found: self.mean.len().min(self.std.len()),
+            });
+        }
+        check_finite("CEM checkpoint: mean", &self.mean)?;
+        check_finite("CEM checkpoint: std", &self.std)?;
+        Ok(())
+    }
+}
+
 /// The cross-entropy method (see the module docs).
 pub struct Cem;
 
@@ -214,6 +276,28 @@ impl Cem {
         episodes_per_iter: &[Vec<Episode>],
         validation: &[Episode],
         progress: Progress,
+    ) -> Result<CemResult, FqiError> {
+        Self::run_checkpointed(
+            source,
+            params,
+            theta0,
+            episodes_per_iter,
+            validation,
+            progress,
+            Checkpoints::none(),
+        )
+    }
+
+    /// [`Cem::run`], continuing from `ckpt.resume` if given and handing the state to
+    /// `ckpt.save` after every iteration.
+    pub fn run_checkpointed(
+        source: &mut dyn RolloutSource,
+        params: &CemParams,
+        theta0: &Theta,
+        episodes_per_iter: &[Vec<Episode>],
+        validation: &[Episode],
+        progress: Progress,
+        mut ckpt: Checkpoints<'_, CemCheckpoint>,
     ) -> Result<CemResult, FqiError> {
         params.validate()?;
         let n_cl = source.n_cl();
@@ -250,7 +334,19 @@ impl Cem {
         let mut candidates = vec![vec![0.0; dim]; pop];
         let mut scores = vec![0.0; pop];
         let mut scoring_rollouts = 0;
-        for (i, episodes) in episodes_per_iter.iter().take(params.iterations).enumerate() {
+        if let Some(cp) = ckpt.resume.take() {
+            cp.check(params, dim)?;
+            bar.inc((cp.history.len() * pop) as u64);
+            rng.set_word_pos(cp.rng_word_pos);
+            (history, mean, std, scoring_rollouts) =
+                (cp.history, cp.mean, cp.std, cp.scoring_rollouts);
+        }
+        for (i, episodes) in episodes_per_iter
+            .iter()
+            .take(params.iterations)
+            .enumerate()
+            .skip(history.len())
+        {
             let theta = params.theta_of(&mean, n_cl)?;
             let validation_stats = evaluate(source, &policy(theta.clone()), validation)?;
             let noise_seed = params.noise_seed.wrapping_add(i as u64);
@@ -303,6 +399,13 @@ impl Cem {
                 ),
                 best_candidate_cost: Some(scores[order[0]]),
             });
+            ckpt.save(&CemCheckpoint {
+                history: history.clone(),
+                mean: mean.clone(),
+                std: std.clone(),
+                rng_word_pos: rng.get_word_pos(),
+                scoring_rollouts,
+            })?;
         }
         bar.finish_and_clear();
         let theta = params.theta_of(&mean, n_cl)?;
@@ -338,8 +441,28 @@ impl Cem {
         theta0: &Theta,
         progress: Progress,
     ) -> Result<CemResult, FqiError> {
+        Self::run_protocol_checkpointed(source, params, theta0, progress, Checkpoints::none())
+    }
+
+    /// [`Cem::run_protocol`] with [`Cem::run_checkpointed`]'s resume and hook.
+    pub fn run_protocol_checkpointed(
+        source: &mut dyn RolloutSource,
+        params: &CemParams,
+        theta0: &Theta,
+        progress: Progress,
+        ckpt: Checkpoints<'_, CemCheckpoint>,
+    ) -> Result<CemResult, FqiError> {
+        params.validate()?;
         let eps = Seeds::cem_schedule(params.iterations, params.rollouts_per_candidate)?;
-        Self::run(source, params, theta0, &eps, &Seeds::validation(), progress)
+        Self::run_checkpointed(
+            source,
+            params,
+            theta0,
+            &eps,
+            &Seeds::validation(),
+            progress,
+            ckpt,
+        )
     }
 }
 
@@ -533,6 +656,60 @@ mod tests {
         assert_eq!(end.std, same.std);
         // consecutive records hold different stds (each the one of its own iteration)
         assert!(long.history.windows(2).all(|w| w[0].std != w[1].std));
+    }
+
+    #[test]
+    fn a_run_resumed_after_any_iteration_equals_the_uninterrupted_run() {
+        let mut src = QuadraticSource {
+            n_cl: 2,
+            target: vec![0.2, 3.0, 0.5, 0.05, 1.5, 0.1],
+        };
+        let params = CemParams {
+            iterations: 4,
+            space: CemSpace::Full,
+            ..CemParams::default()
+        };
+        let theta0 = Theta::ones(2);
+        let plain = Cem::run_protocol(&mut src, &params, &theta0, Progress::Hidden).unwrap();
+        let mut saved = Vec::new();
+        let mut save = |c: &CemCheckpoint| {
+            // Through JSON, as the pipeline stores it (the stream position is a u128).
+            saved.push(serde_json::to_string(c).unwrap());
+            Ok(())
+        };
+        let ckpt = Checkpoints {
+            resume: None,
+            save: Some(&mut save),
+        };
+        let full =
+            Cem::run_protocol_checkpointed(&mut src, &params, &theta0, Progress::Hidden, ckpt)
+                .unwrap();
+        assert_eq!(full, plain);
+        assert_eq!(saved.len(), params.iterations);
+        for (k, json) in saved.iter().enumerate() {
+            let cp: CemCheckpoint = serde_json::from_str(json).unwrap();
+            assert_eq!(cp.history.len(), k + 1);
+            // The candidate stream has moved on (a resume that restarted it would differ).
+            assert!(cp.rng_word_pos > 0);
+            let ckpt = Checkpoints {
+                resume: Some(cp),
+                save: None,
+            };
+            let resumed =
+                Cem::run_protocol_checkpointed(&mut src, &params, &theta0, Progress::Hidden, ckpt)
+                    .unwrap();
+            assert_eq!(resumed, full, "resumed after iteration {k}");
+        }
+        let mut bad: CemCheckpoint = serde_json::from_str(&saved[1]).unwrap();
+        bad.mean.pop();
+        let ckpt = Checkpoints {
+            resume: Some(bad),
+            save: None,
+        };
+        assert!(
+            Cem::run_protocol_checkpointed(&mut src, &params, &theta0, Progress::Hidden, ckpt)
+                .is_err()
+        );
     }
 
     #[test]

@@ -46,6 +46,13 @@ impl Default for DataParams {
     }
 }
 
+impl DataParams {
+    /// Check every value against its range and `task` (trajectories fit its horizon).
+    pub fn validate(&self, task: &TaskParams) -> Result<(), crate::validate::ConfigError> {
+        crate::validate::validate_data(self, task)
+    }
+}
+
 /// Roll out the data policy and collect full-length trajectories. An episode that the task
 /// ends early (the car left the view or came too close) is discarded and replaced by the
 /// next seed, so every trajectory has exactly `steps` actions and `steps + 1` images; the
@@ -56,16 +63,7 @@ pub fn generate(
     params: &DataParams,
     progress: Progress,
 ) -> Result<DynamicsDataset> {
-    if params.trajectories == 0 || params.steps == 0 || params.parallel == 0 {
-        bail!("data generation needs trajectories, steps and parallel >= 1 (got {params:?})");
-    }
-    if params.steps > task.horizon {
-        bail!(
-            "data trajectories of {} steps are longer than the task horizon {}",
-            params.steps,
-            task.horizon
-        );
-    }
+    params.validate(task)?;
     let mut env =
         VecCarFollowing::new(task.clone(), params.parallel).context("building the simulator")?;
     let (w, h) = (

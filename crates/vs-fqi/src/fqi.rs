@@ -25,7 +25,7 @@ use vs_dynamics::servo::{servo_action, BoxMode, Theta, ACTION_DIM};
 use crate::protocol::{evaluate, EvalStats, Seeds};
 use crate::qp::{dot, fit_alpha_bias, QpReport, QpSettings, ThetaQp};
 use crate::rollout::{phi_dot_theta, Episode, PolicySpec, Rollout, RolloutSource, Transition};
-use crate::{check_finite, FqiError, Progress};
+use crate::{check_finite, Checkpoints, FqiError, Progress};
 
 /// FQI hyperparameters, in one place (defaults: the paper and SPEC section 5).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -92,14 +92,21 @@ impl FqiParams {
             });
         }
         crate::rollout::validate_noise(self.noise_std)?;
-        if self.rollouts_per_iter == 0 {
+        if self.rollouts_per_iter == 0 || self.rollouts_per_iter as u64 > Seeds::PER_ITER {
             return Err(FqiError::InvalidParam {
                 name: "rollouts_per_iter",
-                value: "0".into(),
-                reason: "FQI needs samples",
+                value: self.rollouts_per_iter.to_string(),
+                reason: "must lie in 1..=1000 (FQI needs samples; more would overlap the next iteration's seeds)",
             });
         }
-        Ok(())
+        if self.sampling_iters > Seeds::MAX_FQI_ITERS {
+            return Err(FqiError::InvalidParam {
+                name: "sampling_iters",
+                value: self.sampling_iters.to_string(),
+                reason: "must be at most 100 (more would run into CEM's training seeds)",
+            });
+        }
+        self.qp.validate()
     }
 }
 
@@ -372,6 +379,44 @@ pub struct FqiResult {
     pub history: Vec<IterationRecord>,
 }
 
+/// FQI's state after a sampling iteration: enough to continue bitwise where it stopped (each
+/// sampling iteration's rollouts depend only on theta and the fixed seeds).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FqiCheckpoint {
+    /// The records of the sampling iterations done, 0..history.len().
+    pub history: Vec<IterationRecord>,
+    /// The theta FQI returned after the last of them: the next iteration's.
+    pub theta: Theta,
+}
+
+impl FqiCheckpoint {
+    /// Error unless this state can continue a run of `params` over `n_cl` features.
+    fn check(&self, params: &FqiParams, n_cl: usize) -> Result<(), FqiError> {
+        if self.history.len() > params.sampling_iters {
+            return Err(FqiError::Checkpoint(format!(
+                "FQI checkpoint holds {} sampling iterations, the run has {}",
+                self.history.len(),
+                params.sampling_iters
+            )));
+        }
+        if let Some((i, _)) = self
+            .history
+            .iter()
+            .enumerate()
+            .find(|(i, r)| r.sampling_iter != *i || r.bellman_rmse.is_none())
+        {
+            return Err(FqiError::Checkpoint(format!(
+                "FQI checkpoint record {i} is not sampling iteration {i}"
+            )));
+        }
+        self.theta.validate(n_cl)?;
+        for r in &self.history {
+            r.theta.validate(n_cl)?;
+        }
+        Ok(())
+    }
+}
+
 /// Fitted Q-iteration (see the module docs).
 pub struct Fqi;
 
@@ -386,6 +431,28 @@ impl Fqi {
         train_episodes_per_iter: &[Vec<Episode>],
         validation: &[Episode],
         progress: Progress,
+    ) -> Result<FqiResult, FqiError> {
+        Self::run_checkpointed(
+            source,
+            params,
+            theta0,
+            train_episodes_per_iter,
+            validation,
+            progress,
+            Checkpoints::none(),
+        )
+    }
+
+    /// [`Fqi::run`], continuing from `ckpt.resume` if given and handing the state to
+    /// `ckpt.save` after every sampling iteration.
+    pub fn run_checkpointed(
+        source: &mut dyn RolloutSource,
+        params: &FqiParams,
+        theta0: &Theta,
+        train_episodes_per_iter: &[Vec<Episode>],
+        validation: &[Episode],
+        progress: Progress,
+        mut ckpt: Checkpoints<'_, FqiCheckpoint>,
     ) -> Result<FqiResult, FqiError> {
         params.validate()?;
         let n_cl = source.n_cl();
@@ -414,10 +481,16 @@ impl Fqi {
         };
         let mut theta = theta0.clone();
         let mut history = Vec::with_capacity(params.sampling_iters + 1);
+        if let Some(cp) = ckpt.resume.take() {
+            cp.check(params, n_cl)?;
+            bar.inc(cp.history.len() as u64);
+            (history, theta) = (cp.history, cp.theta);
+        }
         for (s, episodes) in train_episodes_per_iter
             .iter()
             .take(params.sampling_iters)
             .enumerate()
+            .skip(history.len())
         {
             let validation_stats = evaluate(source, &policy(&theta), validation)?;
             tracing::info!(
@@ -453,6 +526,10 @@ impl Fqi {
                 bellman_rmse: Some(inner.bellman_rmse),
             });
             theta = inner.theta;
+            ckpt.save(&FqiCheckpoint {
+                history: history.clone(),
+                theta: theta.clone(),
+            })?;
             bar.inc(1);
         }
         let final_stats = evaluate(source, &policy(&theta), validation)?;
@@ -489,14 +566,27 @@ impl Fqi {
         theta0: &Theta,
         progress: Progress,
     ) -> Result<FqiResult, FqiError> {
+        Self::run_protocol_checkpointed(source, params, theta0, progress, Checkpoints::none())
+    }
+
+    /// [`Fqi::run_protocol`] with [`Fqi::run_checkpointed`]'s resume and hook.
+    pub fn run_protocol_checkpointed(
+        source: &mut dyn RolloutSource,
+        params: &FqiParams,
+        theta0: &Theta,
+        progress: Progress,
+        ckpt: Checkpoints<'_, FqiCheckpoint>,
+    ) -> Result<FqiResult, FqiError> {
+        params.validate()?;
         let train = Seeds::training_schedule(params.sampling_iters, params.rollouts_per_iter)?;
-        Self::run(
+        Self::run_checkpointed(
             source,
             params,
             theta0,
             &train,
             &Seeds::validation(),
             progress,
+            ckpt,
         )
     }
 }
@@ -570,6 +660,89 @@ mod tests {
             .map(|r| r.validation.mean)
             .fold(f64::INFINITY, f64::min);
         assert_eq!(res.best_validation_cost, min);
+    }
+
+    /// `r` with the QP's wall-clock solve times zeroed (the only field a rerun may change).
+    fn without_times(mut r: FqiResult) -> FqiResult {
+        for rec in &mut r.history {
+            for step in &mut rec.fqi {
+                step.qp.solve_time = 0.0;
+            }
+        }
+        r
+    }
+
+    #[test]
+    fn a_run_resumed_after_any_sampling_iteration_equals_the_uninterrupted_run() {
+        let mut src = SyntheticSource::new(SyntheticParams::default()).unwrap();
+        let n_cl = src.n_cl();
+        let params = FqiParams {
+            sampling_iters: 3,
+            fqi_iters: 3,
+            ..FqiParams::default()
+        };
+        let theta0 = Theta::ones(n_cl);
+        let plain = Fqi::run_protocol(&mut src, &params, &theta0, Progress::Hidden).unwrap();
+        let mut saved = Vec::new();
+        let mut save = |c: &FqiCheckpoint| {
+            // Through JSON, as the pipeline stores it: theta and costs must round-trip bitwise.
+            saved.push(serde_json::to_string(c).unwrap());
+            Ok(())
+        };
+        let ckpt = Checkpoints {
+            resume: None,
+            save: Some(&mut save),
+        };
+        let full =
+            Fqi::run_protocol_checkpointed(&mut src, &params, &theta0, Progress::Hidden, ckpt)
+                .unwrap();
+        assert_eq!(without_times(full.clone()), without_times(plain));
+        assert_eq!(saved.len(), params.sampling_iters);
+        // The run's theta changes every iteration, so resuming from the wrong state shows.
+        assert!(full.history.windows(2).all(|w| w[0].theta != w[1].theta));
+        for (k, json) in saved.iter().enumerate() {
+            let cp: FqiCheckpoint = serde_json::from_str(json).unwrap();
+            assert_eq!(cp.history.len(), k + 1);
+            let ckpt = Checkpoints {
+                resume: Some(cp),
+                save: None,
+            };
+            let resumed =
+                Fqi::run_protocol_checkpointed(&mut src, &params, &theta0, Progress::Hidden, ckpt)
+                    .unwrap();
+            assert_eq!(
+                without_times(resumed),
+                without_times(full.clone()),
+                "resumed after sampling iteration {k}"
+            );
+        }
+        // A state that does not fit the run is refused.
+        let mut cp: FqiCheckpoint = serde_json::from_str(&saved[0]).unwrap();
+        cp.theta = Theta::ones(n_cl + 1);
+        let short = FqiParams {
+            sampling_iters: 1,
+            ..params.clone()
+        };
+        let two: FqiCheckpoint = serde_json::from_str(&saved[1]).unwrap();
+        for (p, bad) in [(&params, cp), (&short, two)] {
+            let ckpt = Checkpoints {
+                resume: Some(bad),
+                save: None,
+            };
+            assert!(
+                Fqi::run_protocol_checkpointed(&mut src, p, &theta0, Progress::Hidden, ckpt)
+                    .is_err()
+            );
+        }
+        // A failing hook stops the run with its error.
+        let mut fail = |_: &FqiCheckpoint| Err(FqiError::Checkpoint("disk full".into()));
+        let ckpt = Checkpoints {
+            resume: None,
+            save: Some(&mut fail),
+        };
+        let e = Fqi::run_protocol_checkpointed(&mut src, &params, &theta0, Progress::Hidden, ckpt)
+            .unwrap_err();
+        assert!(e.to_string().contains("disk full"), "{e}");
     }
 
     #[test]

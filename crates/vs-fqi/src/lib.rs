@@ -75,6 +75,37 @@ pub enum FqiError {
     /// The work was cancelled through `vs_dynamics::cancel` (e.g. Ctrl-C from Python).
     #[error("cancelled")]
     Cancelled,
+    /// A checkpoint could not be written, or does not fit the run it should resume.
+    #[error("checkpoint: {0}")]
+    Checkpoint(String),
+}
+
+/// Receives an algorithm's state after each of its iterations (e.g. to write it to disk).
+pub type SaveState<'a, C> = dyn FnMut(&C) -> Result<(), FqiError> + 'a;
+
+/// Resuming an iterative algorithm ([`fqi::Fqi`], [`cem::Cem`]): the state to continue from
+/// (what the hook received after the last completed iteration), and the hook. A resumed run
+/// returns bitwise what an uninterrupted one would.
+pub struct Checkpoints<'a, C> {
+    pub resume: Option<C>,
+    pub save: Option<&'a mut SaveState<'a, C>>,
+}
+
+impl<C> Checkpoints<'_, C> {
+    /// Start from scratch, save nothing.
+    pub fn none() -> Self {
+        Self {
+            resume: None,
+            save: None,
+        }
+    }
+
+    pub(crate) fn save(&mut self, state: &C) -> Result<(), FqiError> {
+        match self.save.as_mut() {
+            Some(f) => f(state),
+            None => Ok(()),
+        }
+    }
 }
 
 /// Check that every value is finite; `what` names the data in the error.
@@ -119,9 +150,13 @@ impl Progress {
 }
 
 // The simulator side: real rollouts, the dynamics data, the main job and its report.
-pub mod classical;
 pub mod artifacts;
+pub mod cache;
+pub mod classical;
+pub mod cli;
 pub mod datagen;
 pub mod pipeline;
 pub mod report;
+pub mod resume;
 pub mod sim_source;
+pub mod validate;

@@ -16,14 +16,18 @@ use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use vs_dynamics::bilinear::Variant;
+use vs_dynamics::checkpoint::TrainCheckpoint;
 use vs_dynamics::dataset::{DatasetFeatures, DynamicsDataset, FeatureDtype};
 use vs_dynamics::extractor::FeatureExtractor;
 use vs_dynamics::model::ModelFile;
 use vs_dynamics::servo::{BoxMode, Theta};
-use vs_dynamics::train::{train_from_dataset, TrainParams, TrainReport};
+use vs_dynamics::train::{
+    train_from_dataset_checkpointed, TrainCheckpoints, TrainParams, TrainReport,
+};
 use vs_features::{FeatureSpec, SidecarOptions};
 use vs_sim::task::TaskParams;
 
+use crate::cache::{self, Obtained};
 use crate::cem::{Cem, CemParams, CemSpace};
 use crate::datagen::{dataset_features, generate, DataParams};
 use crate::fqi::{Fqi, FqiParams};
@@ -31,9 +35,16 @@ use crate::protocol::{evaluate, EvalStats, Seeds, NOVEL_CARS, TRAIN_CARS};
 use crate::report::{
     image_strip, plot_learning_curves, results_markdown, strip_indices, CurvePoint, ResultRow,
 };
+use crate::resume::{RunDir, RunState, CHECKPOINTS, RUN_STATE};
 use crate::rollout::{Episode, PolicySpec, RolloutSource};
 use crate::sim_source::SimSource;
-use crate::Progress;
+pub use crate::validate::ConfigError;
+use crate::{Checkpoints, FqiError, Progress};
+
+/// The training checkpoint in a run directory's `checkpoints/`.
+const TRAIN_CHECKPOINT: &str = "train.safetensors";
+/// The training report in a run directory's `checkpoints/`.
+const TRAIN_REPORT: &str = "train-report.json";
 
 /// The methods the pipeline can compare (SPEC sections 5-6).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
@@ -91,6 +102,10 @@ pub struct RunConfig {
     pub parallel: usize,
     /// Test trajectories shown as image strips, per method and car set.
     pub strips: usize,
+    /// Dynamics training writes a checkpoint into the run directory every this many Adam
+    /// iterations (0: never), for `fqi --resume`. Not part of the model's identity: results
+    /// are bitwise the same for any value.
+    pub train_checkpoint_every: usize,
     pub task: TaskParams,
     pub data: DataParams,
     pub train: TrainParams,
@@ -116,6 +131,7 @@ impl Default for RunConfig {
             n_test: Seeds::N_TEST,
             parallel: 16,
             strips: 3,
+            train_checkpoint_every: 500,
             task: TaskParams::default(),
             data: DataParams::default(),
             train: TrainParams::default(),
@@ -207,26 +223,41 @@ fn create_parent(path: &Path) -> Result<()> {
 
 /// Load the cached data set or generate (and cache) it.
 pub fn ensure_dataset(cfg: &RunConfig, path: &Path, progress: Progress) -> Result<DynamicsDataset> {
-    if path.exists() {
+    Ok(obtain_dataset(cfg, path, progress)?.0)
+}
+
+/// [`ensure_dataset`], saying whether it was built here ([`cache::load_or_build`]: a corrupt
+/// file is moved aside and rebuilt, a concurrent builder of the same file is waited for).
+pub fn obtain_dataset(
+    cfg: &RunConfig,
+    path: &Path,
+    progress: Progress,
+) -> Result<(DynamicsDataset, Obtained)> {
+    let load = |p: &Path| {
+        DynamicsDataset::load(p).with_context(|| format!("loading cached data set {}", p.display()))
+    };
+    let mut build = || {
+        let t = Instant::now();
+        eprintln!(
+            "dynamics data: {} trajectories x {} steps ({:?} cars)",
+            cfg.data.trajectories, cfg.data.steps, cfg.data.cars
+        );
+        let ds = generate(&cfg.task, &cfg.data, progress)?;
+        create_parent(path)?;
+        ds.save(path)
+            .with_context(|| format!("saving data set {}", path.display()))?;
+        eprintln!(
+            "dynamics data: {:.1} s -> {}",
+            t.elapsed().as_secs_f64(),
+            path.display()
+        );
+        Ok(ds)
+    };
+    let r = cache::load_or_build(path, "dynamics data", &load, &mut build)?;
+    if r.1 == Obtained::Reused {
         eprintln!("dynamics data: reusing {}", path.display());
-        return DynamicsDataset::load(path)
-            .with_context(|| format!("loading cached data set {}", path.display()));
     }
-    let t = Instant::now();
-    eprintln!(
-        "dynamics data: {} trajectories x {} steps ({:?} cars)",
-        cfg.data.trajectories, cfg.data.steps, cfg.data.cars
-    );
-    let ds = generate(&cfg.task, &cfg.data, progress)?;
-    create_parent(path)?;
-    ds.save(path)
-        .with_context(|| format!("saving data set {}", path.display()))?;
-    eprintln!(
-        "dynamics data: {:.1} s -> {}",
-        t.elapsed().as_secs_f64(),
-        path.display()
-    );
-    Ok(ds)
+    Ok(r)
 }
 
 /// Load the cached features of `ds` or compute (and cache) them with `extractor`.
@@ -237,41 +268,60 @@ pub fn ensure_features(
     path: &Path,
     progress: Progress,
 ) -> Result<DatasetFeatures> {
+    Ok(obtain_features(ds, extractor, dtype, path, progress)?.0)
+}
+
+/// [`ensure_features`], saying whether they were computed here (see [`obtain_dataset`]); a
+/// cached file with another frame count or kind counts as corrupt.
+pub fn obtain_features(
+    ds: &DynamicsDataset,
+    extractor: &mut dyn FeatureExtractor,
+    dtype: FeatureDtype,
+    path: &Path,
+    progress: Progress,
+) -> Result<(DatasetFeatures, Obtained)> {
     let n_frames = ds.n_traj * (ds.horizon + 1);
-    if path.exists() {
-        eprintln!("features: reusing {}", path.display());
-        let f = DatasetFeatures::load(path)
-            .with_context(|| format!("loading cached features {}", path.display()))?;
-        if f.n_frames() != n_frames || f.kind != extractor.kind() {
+    let kind = extractor.kind().to_string();
+    let load = |p: &Path| {
+        let f = DatasetFeatures::load(p)
+            .with_context(|| format!("loading cached features {}", p.display()))?;
+        if f.n_frames() != n_frames || f.kind != kind {
             bail!(
                 "cached features {} hold {} frames of {:?}, the data set has {} frames for {:?}",
-                path.display(),
+                p.display(),
                 f.n_frames(),
                 f.kind,
                 n_frames,
-                extractor.kind()
+                kind
             );
         }
-        return Ok(f);
+        Ok(f)
+    };
+    let mut build = || {
+        let t = Instant::now();
+        eprintln!("features: {} of {n_frames} frames", extractor.kind());
+        let f = dataset_features(ds, extractor, dtype, progress)?;
+        create_parent(path)?;
+        let provenance = std::collections::BTreeMap::from([
+            ("fingerprint".to_string(), extractor.fingerprint()),
+            ("n_traj".to_string(), ds.n_traj.to_string()),
+            ("horizon".to_string(), ds.horizon.to_string()),
+        ]);
+        f.save(path, &provenance)
+            .with_context(|| format!("saving features {}", path.display()))?;
+        eprintln!(
+            "features: {:.1} s ({:.2} ms/frame) -> {}",
+            t.elapsed().as_secs_f64(),
+            1e3 * t.elapsed().as_secs_f64() / n_frames as f64,
+            path.display()
+        );
+        Ok(f)
+    };
+    let r = cache::load_or_build(path, "features", &load, &mut build)?;
+    if r.1 == Obtained::Reused {
+        eprintln!("features: reusing {}", path.display());
     }
-    let t = Instant::now();
-    eprintln!("features: {} of {n_frames} frames", extractor.kind());
-    let f = dataset_features(ds, extractor, dtype, progress)?;
-    create_parent(path)?;
-    let provenance = std::collections::BTreeMap::from([
-        ("fingerprint".to_string(), extractor.fingerprint()),
-        ("n_traj".to_string(), ds.n_traj.to_string()),
-        ("horizon".to_string(), ds.horizon.to_string()),
-    ]);
-    f.save(path, &provenance)
-        .with_context(|| format!("saving features {}", path.display()))?;
-    eprintln!(
-        "features: {:.1} s ({:.2} ms/frame) -> {}",
-        t.elapsed().as_secs_f64(),
-        1e3 * t.elapsed().as_secs_f64() / n_frames as f64,
-        path.display()
-    );
-    Ok(f)
+    Ok(r)
 }
 
 /// Load a cached model file.
@@ -280,24 +330,118 @@ pub fn load_model(path: &Path) -> Result<ModelFile> {
     ModelFile::load(path).with_context(|| format!("loading cached model {}", path.display()))
 }
 
-/// Train a model on `ds` and save it to `path`.
+/// Train a model on `ds` and save it to `path` (with its digest, see [`cache`]).
 pub fn train_model(
     cfg: &RunConfig,
     ds: &DynamicsDataset,
     path: &Path,
 ) -> Result<(ModelFile, TrainReport)> {
-    eprintln!(
-        "dynamics model: training {} ({} iterations)",
-        cfg.dynamics.as_str(),
-        cfg.train.iterations
-    );
-    let (model, report) = train_from_dataset(ds, &cfg.train, cfg.dynamics, cfg.n_f)?;
+    let r = train_model_checkpointed(cfg, ds, path, None)?;
+    cache::write_digest(path)?;
+    Ok(r)
+}
+
+/// Train a model on `ds` and save it to `path`; with a run directory, resume from its training
+/// checkpoint (when it belongs to this model) and write one every
+/// `cfg.train_checkpoint_every` iterations, and record the report there before the model
+/// enters the cache.
+fn train_model_checkpointed(
+    cfg: &RunConfig,
+    ds: &DynamicsDataset,
+    path: &Path,
+    run_dir: Option<&RunDir>,
+) -> Result<(ModelFile, TrainReport)> {
+    // The checkpoint is tagged with the model's cache name, which hashes everything the
+    // weights depend on: a checkpoint of other settings is never resumed.
+    let tag = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let ckpt_path = run_dir.map(|d| d.path(TRAIN_CHECKPOINT));
+    let resume =
+        ckpt_path
+            .as_deref()
+            .filter(|p| p.exists())
+            .and_then(|p| match TrainCheckpoint::load(p) {
+                Ok((c, t)) if t == tag => Some(c),
+                Ok((_, t)) => {
+                    eprintln!(
+                        "dynamics model: ignoring {} (a checkpoint of {t}, not {tag})",
+                        p.display()
+                    );
+                    None
+                }
+                Err(e) => {
+                    eprintln!(
+                    "dynamics model: ignoring unreadable checkpoint ({}); training from the start",
+                    format!("{e}").replace('\n', " ")
+                );
+                    None
+                }
+            });
+    match &resume {
+        Some(c) => eprintln!(
+            "dynamics model: resuming {} at iteration {} of {}",
+            cfg.dynamics.as_str(),
+            c.iteration,
+            cfg.train.iterations
+        ),
+        None => eprintln!(
+            "dynamics model: training {} ({} iterations)",
+            cfg.dynamics.as_str(),
+            cfg.train.iterations
+        ),
+    }
+    let mut save = |c: &TrainCheckpoint| match &ckpt_path {
+        Some(p) => c.save(p, &tag),
+        None => Ok(()),
+    };
+    let ckpt = TrainCheckpoints {
+        resume,
+        every: if run_dir.is_some() {
+            cfg.train_checkpoint_every
+        } else {
+            0
+        },
+        save: Some(&mut save),
+    };
+    let (model, report) =
+        train_from_dataset_checkpointed(ds, &cfg.train, cfg.dynamics, cfg.n_f, ckpt)?;
     print_train_report(&report);
+    if let Some(d) = run_dir {
+        d.save_json(TRAIN_REPORT, &report)?;
+    }
     create_parent(path)?;
     model
         .save(path)
         .with_context(|| format!("saving model {}", path.display()))?;
     Ok((model, report))
+}
+
+/// The model of `cfg`: cached, or trained from the (cached or generated) data set and
+/// features; a training report when it was trained by this run (now or before an
+/// interruption, as recorded in the run directory).
+fn obtain_model(
+    cfg: &RunConfig,
+    paths: &CachePaths,
+    extractor: &mut dyn FeatureExtractor,
+    run_dir: &RunDir,
+    progress: Progress,
+) -> Result<(ModelFile, Option<TrainReport>)> {
+    let load = |p: &Path| load_model(p);
+    let mut build = || {
+        let mut ds = ensure_dataset(cfg, &paths.data, progress)?;
+        ds.features = Some(ensure_features(
+            &ds,
+            extractor,
+            cfg.dtype(),
+            &paths.features,
+            progress,
+        )?);
+        Ok(train_model_checkpointed(cfg, &ds, &paths.model, Some(run_dir))?.0)
+    };
+    let (model, _) = cache::load_or_build(&paths.model, "dynamics model", &load, &mut build)?;
+    Ok((model, run_dir.load_json_or_restart(TRAIN_REPORT)))
 }
 
 /// One line on how well the dynamics predict, against the no-change baseline.
@@ -385,11 +529,40 @@ fn servo_mode(method: Method, cfg: &RunConfig) -> BoxMode {
     }
 }
 
-/// Run one method: learn theta if it learns, then evaluate on both car sets.
+/// The name of `method` in files (theta-<key>.json, checkpoints): its kebab-case config name.
+fn method_key(method: Method) -> String {
+    serde_json::to_value(method)
+        .ok()
+        .and_then(|v| v.as_str().map(str::to_string))
+        .unwrap_or_else(|| "method".into())
+}
+
+/// A hook that writes an algorithm's state to checkpoint `name` of `run_dir`.
+fn saver<'a, C: Serialize>(
+    run_dir: &'a RunDir,
+    name: &'a str,
+) -> impl FnMut(&C) -> std::result::Result<(), FqiError> + 'a {
+    move |c: &C| {
+        run_dir
+            .save_json(name, c)
+            .map_err(|e| FqiError::Checkpoint(format!("{e:#}")))
+    }
+}
+
+fn say_resuming(method: Method, done: usize, of: usize) {
+    eprintln!(
+        "{:>28}: resuming after iteration {done} of {of}",
+        method.label()
+    );
+}
+
+/// Run one method: learn theta if it learns (resuming from and checkpointing into `run_dir`),
+/// then evaluate on both car sets.
 fn run_method(
     method: Method,
     cfg: &RunConfig,
     src: &mut SimSource,
+    run_dir: &RunDir,
     progress: Progress,
 ) -> Result<MethodResult> {
     let t = Instant::now();
@@ -400,7 +573,18 @@ fn run_method(
         Method::Zero => (None, 0, Vec::new()),
         Method::Unweighted => (Some(Theta::ones(n_cl)), 0, Vec::new()),
         Method::Fqi => {
-            let r = Fqi::run_protocol(src, &cfg.fqi, &Theta::ones(n_cl), progress)?;
+            let name = format!("learn-{}.json", method_key(method));
+            let mut save = saver(run_dir, &name);
+            let resume: Option<crate::fqi::FqiCheckpoint> = run_dir.load_json_or_restart(&name);
+            if let Some(c) = &resume {
+                say_resuming(method, c.history.len(), cfg.fqi.sampling_iters);
+            }
+            let ckpt = Checkpoints {
+                resume,
+                save: Some(&mut save),
+            };
+            let r =
+                Fqi::run_protocol_checkpointed(src, &cfg.fqi, &Theta::ones(n_cl), progress, ckpt)?;
             let per = cfg.fqi.rollouts_per_iter;
             let curve = learning_curve(
                 r.history.iter().map(|h| (h.sampling_iter, &h.validation)),
@@ -415,7 +599,17 @@ fn run_method(
             } else {
                 CemSpace::Unweighted
             };
-            let r = Cem::run_protocol(src, &p, &Theta::ones(n_cl), progress)?;
+            let name = format!("learn-{}.json", method_key(method));
+            let mut save = saver(run_dir, &name);
+            let resume: Option<crate::cem::CemCheckpoint> = run_dir.load_json_or_restart(&name);
+            if let Some(c) = &resume {
+                say_resuming(method, c.history.len(), p.iterations);
+            }
+            let ckpt = Checkpoints {
+                resume,
+                save: Some(&mut save),
+            };
+            let r = Cem::run_protocol_checkpointed(src, &p, &Theta::ones(n_cl), progress, ckpt)?;
             let per = p.population(n_cl) * p.rollouts_per_candidate;
             let curve = learning_curve(r.history.iter().map(|h| (h.iteration, &h.validation)), per);
             (Some(r.best_theta), r.scoring_rollouts, curve)
@@ -445,63 +639,124 @@ fn run_method(
     })
 }
 
+/// Write a run file atomically (a reader, e.g. a sweep deciding what to reuse, never sees
+/// half a results.json).
 fn write(path: &Path, text: &str) -> Result<()> {
-    std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
+    vs_dynamics::write_atomic(path, text.as_bytes())
+        .with_context(|| format!("writing {}", path.display()))
 }
 
 /// Run the whole pipeline for `cfg`, writing into `out`, caching artifacts in `cache`; the
-/// extractor comes from `cfg.features` (opened before any other work).
+/// extractor comes from `cfg.features` (opened before any other work). The whole config is
+/// validated first: a bad value fails with a [`ConfigError`] before the extractor is opened
+/// or `out` created.
 pub fn run(cfg: &RunConfig, out: &Path, cache: &Path, progress: Progress) -> Result<RunResults> {
-    if cfg.methods.is_empty() {
-        bail!("no methods to run");
-    }
+    cfg.validate()?;
     let extractor = open_extractor(cfg)?;
     run_with_extractor(cfg, extractor, out, cache, progress)
 }
 
 /// [`run`] with a given extractor (e.g. a Python callable from the bindings); `cfg.features`
 /// is replaced by the extractor's kind in the recorded config.
+///
+/// The run directory is created only after the config validated. It holds checkpoints while
+/// the run works ([`crate::resume`]); a run that fails before checkpointing anything removes
+/// what it created, one that fails later keeps the directory for [`resume`].
 pub fn run_with_extractor(
     cfg: &RunConfig,
-    mut extractor: Box<dyn FeatureExtractor>,
+    extractor: Box<dyn FeatureExtractor>,
     out: &Path,
     cache: &Path,
     progress: Progress,
 ) -> Result<RunResults> {
-    let t0 = Instant::now();
-    if cfg.methods.is_empty() {
-        bail!("no methods to run");
+    cfg.validate()?;
+    let state = RunState {
+        requested: cfg.clone(),
+        cache: cache.to_path_buf(),
+        kind: extractor.kind().to_string(),
+        fingerprint: extractor.fingerprint(),
+    };
+    let run_dir = RunDir::start(out, &state)?;
+    execute(cfg, extractor, run_dir, cache, progress, false)
+}
+
+/// Continue the interrupted run in `out` from its checkpoints (`fqi --resume DIR`), with the
+/// config and extractor it started with and its cache (or `cache`, when given). The results
+/// are bitwise those the run would have produced uninterrupted (wall-clock seconds aside).
+pub fn resume(out: &Path, cache: Option<&Path>, progress: Progress) -> Result<RunResults> {
+    let (run_dir, state) = RunDir::reopen(out)?;
+    let cfg = &state.requested;
+    cfg.validate()?;
+    let extractor = open_extractor(cfg)?;
+    if extractor.kind() != state.kind || extractor.fingerprint() != state.fingerprint {
+        bail!(
+            "{} was run with the extractor {} (fingerprint {}); {:?} now opens {} ({}): cannot resume",
+            out.display(),
+            state.kind,
+            state.fingerprint,
+            cfg.features,
+            extractor.kind(),
+            extractor.fingerprint()
+        );
     }
+    let cache = cache.unwrap_or(&state.cache);
+    eprintln!("resume: {} from its checkpoints", out.display());
+    execute(cfg, extractor, run_dir, cache, progress, true)
+}
+
+/// The pipeline proper, in the locked run directory `run_dir`.
+fn execute(
+    cfg: &RunConfig,
+    extractor: Box<dyn FeatureExtractor>,
+    run_dir: RunDir,
+    cache: &Path,
+    progress: Progress,
+    resuming: bool,
+) -> Result<RunResults> {
+    match execute_in(cfg, extractor, &run_dir, cache, progress, resuming) {
+        Ok(res) => {
+            run_dir.finish()?;
+            Ok(res)
+        }
+        Err(e) => Err(run_dir.fail(e)),
+    }
+}
+
+fn execute_in(
+    cfg: &RunConfig,
+    mut extractor: Box<dyn FeatureExtractor>,
+    run_dir: &RunDir,
+    cache: &Path,
+    progress: Progress,
+    resuming: bool,
+) -> Result<RunResults> {
+    let t0 = Instant::now();
     let mut cfg = cfg.clone();
     cfg.features = extractor.kind().to_string();
     let cfg = &cfg;
-    std::fs::create_dir_all(out)
-        .with_context(|| format!("creating run directory {}", out.display()))?;
-    write(
-        &out.join("config.toml"),
-        &toml::to_string_pretty(cfg).context("serializing the config")?,
-    )?;
+    let out = run_dir.root();
+    if !resuming {
+        write(
+            &out.join("config.toml"),
+            &toml::to_string_pretty(cfg).context("serializing the config")?,
+        )?;
+    }
     let paths = cache_paths(cfg, &extractor.fingerprint(), cache)?;
-    let (model, train_report) = if paths.model.exists() {
-        (load_model(&paths.model)?, None)
-    } else {
-        let mut ds = ensure_dataset(cfg, &paths.data, progress)?;
-        ds.features = Some(ensure_features(
-            &ds,
-            extractor.as_mut(),
-            cfg.dtype(),
-            &paths.features,
-            progress,
-        )?);
-        let (m, r) = train_model(cfg, &ds, &paths.model)?;
-        (m, Some(r))
-    };
+    let (model, train_report) = obtain_model(cfg, &paths, extractor.as_mut(), run_dir, progress)?;
     let mut src = SimSource::new(cfg.task.clone(), cfg.parallel, &model, extractor)?;
     src.set_progress(progress);
     let renderer = src.renderer_info().to_string();
     let mut results = Vec::new();
     for &m in &cfg.methods {
-        results.push(run_method(m, cfg, &mut src, progress)?);
+        let name = format!("method-{}.json", method_key(m));
+        if let Some(r) = run_dir.load_json_or_restart::<MethodResult>(&name) {
+            eprintln!("{:>28}: evaluated before the interruption", m.label());
+            results.push(r);
+            continue;
+        }
+        let r = run_method(m, cfg, &mut src, run_dir, progress)?;
+        run_dir.save_json(&name, &r)?;
+        results.push(r);
     }
     // Tables in the paper's shape.
     let rows = result_rows(cfg, &results);
@@ -509,10 +764,7 @@ pub fn run_with_extractor(
     // Learned parameters, one file per learning method.
     for r in &results {
         if let Some(th) = &r.theta {
-            let name = format!(
-                "theta-{}.json",
-                serde_json::to_value(r.method)?.as_str().unwrap_or("method")
-            );
+            let name = format!("theta-{}.json", method_key(r.method));
             write(&out.join(name), &serde_json::to_string_pretty(th)?)?;
         }
     }
@@ -532,10 +784,7 @@ pub fn run_with_extractor(
         let size = cfg.task.intrinsics.width;
         for r in &results {
             let policy = policy_of(r.theta.as_ref(), r.mode);
-            let key = serde_json::to_value(r.method)?
-                .as_str()
-                .unwrap_or("method")
-                .to_string();
+            let key = method_key(r.method);
             for set in [TRAIN_CARS, NOVEL_CARS] {
                 let eps: Vec<Episode> = test_episodes(cfg, set)
                     .into_iter()
@@ -650,9 +899,11 @@ pub fn sweep(
     if features.is_empty() {
         bail!("a sweep needs at least one feature extractor");
     }
-    // Every spec must parse before any work starts.
+    // Every extractor's whole config must validate before any work starts.
     for f in features {
-        FeatureSpec::parse(f, cfg.feature_weights.clone())?;
+        let mut c = cfg.clone();
+        c.features = f.clone();
+        c.validate()?;
     }
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let mut runs = Vec::new();
@@ -670,8 +921,18 @@ pub fn sweep(
                 r
             }
             None => {
-                eprintln!("sweep: {f} -> {}", dir.display());
-                run(&c, &dir, cache, progress)?
+                // An interrupted run of this very config continues from its checkpoints.
+                let interrupted = std::fs::read(dir.join(CHECKPOINTS).join(RUN_STATE))
+                    .ok()
+                    .and_then(|b| serde_json::from_slice::<RunState>(&b).ok())
+                    .is_some_and(|s| s.requested == c);
+                if interrupted {
+                    eprintln!("sweep: {f}: resuming {}", dir.display());
+                    resume(&dir, Some(cache), progress)?
+                } else {
+                    eprintln!("sweep: {f} -> {}", dir.display());
+                    run(&c, &dir, cache, progress)?
+                }
             }
         };
         runs.push(r);

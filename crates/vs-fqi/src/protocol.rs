@@ -39,6 +39,11 @@ impl Seeds {
     pub const TEST_BASE: u64 = 1_000_000;
     /// Room per iteration inside the training and CEM ranges.
     pub const PER_ITER: u64 = 1_000;
+    /// FQI sampling iterations whose training seeds stay below the CEM range (100).
+    pub const MAX_FQI_ITERS: usize =
+        ((Self::CEM_BASE - Self::TRAIN_BASE) / Self::PER_ITER) as usize;
+    /// CEM iterations whose seeds stay below the test range (800).
+    pub const MAX_CEM_ITERS: usize = ((Self::TEST_BASE - Self::CEM_BASE) / Self::PER_ITER) as usize;
 
     fn range(base: u64, n: usize, car_set: &str) -> Vec<Episode> {
         (0..n as u64)
@@ -54,6 +59,13 @@ impl Seeds {
     /// `n` training episodes of FQI sampling iteration `iter`; `n` must be at most 1000.
     pub fn training(iter: usize, n: usize) -> Result<Vec<Episode>, FqiError> {
         Self::check_per_iter(n)?;
+        if iter >= Self::MAX_FQI_ITERS {
+            return Err(FqiError::InvalidParam {
+                name: "FQI sampling iteration",
+                value: iter.to_string(),
+                reason: "at most 99, or its seeds would be CEM's",
+            });
+        }
         Ok(Self::range(
             Self::TRAIN_BASE + Self::PER_ITER * iter as u64,
             n,
@@ -70,6 +82,13 @@ impl Seeds {
     /// candidate of that iteration).
     pub fn cem(iter: usize, n: usize) -> Result<Vec<Episode>, FqiError> {
         Self::check_per_iter(n)?;
+        if iter >= Self::MAX_CEM_ITERS {
+            return Err(FqiError::InvalidParam {
+                name: "CEM iteration",
+                value: iter.to_string(),
+                reason: "at most 799, or its seeds would be the test episodes'",
+            });
+        }
         Ok(Self::range(
             Self::CEM_BASE + Self::PER_ITER * iter as u64,
             n,
@@ -179,12 +198,19 @@ mod tests {
             }
         };
         push(Seeds::validation());
-        for s in 0..20 {
+        // Every iteration the schedules allow, at the largest size they allow.
+        for s in 0..Seeds::MAX_FQI_ITERS {
             push(Seeds::training(s, 1000).unwrap());
-            push(Seeds::cem(s, 1000).unwrap());
+        }
+        for i in 0..Seeds::MAX_CEM_ITERS {
+            push(Seeds::cem(i, 1000).unwrap());
         }
         push(Seeds::test(TRAIN_CARS));
         assert!(Seeds::training(0, 1001).is_err());
+        // One iteration further would reuse CEM's (resp. the test episodes') seeds.
+        assert!(Seeds::training(Seeds::MAX_FQI_ITERS, 1).is_err());
+        assert!(Seeds::cem(Seeds::MAX_CEM_ITERS, 1).is_err());
+        assert!(Seeds::training_schedule(Seeds::MAX_FQI_ITERS + 1, 10).is_err());
         let a = Seeds::test(TRAIN_CARS);
         let b = Seeds::test(NOVEL_CARS);
         assert_eq!(a.len(), 100);

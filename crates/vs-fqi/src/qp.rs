@@ -194,6 +194,50 @@ pub struct QpSettings {
     pub working_set_tol: f64,
 }
 
+impl QpSettings {
+    /// Check the tolerances, limits and solver name before clarabel sees them.
+    pub fn validate(&self) -> Result<(), FqiError> {
+        let positive = [
+            ("qp.tol_gap_abs", self.tol_gap_abs),
+            ("qp.tol_gap_rel", self.tol_gap_rel),
+            ("qp.tol_feas", self.tol_feas),
+            ("qp.refine_reltol", self.refine_reltol),
+            ("qp.refine_abstol", self.refine_abstol),
+        ];
+        for (name, v) in positive {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(FqiError::InvalidParam {
+                    name,
+                    value: v.to_string(),
+                    reason: "a tolerance must be finite and > 0",
+                });
+            }
+        }
+        if !(self.working_set_tol.is_finite() && self.working_set_tol >= 0.0) {
+            return Err(FqiError::InvalidParam {
+                name: "qp.working_set_tol",
+                value: self.working_set_tol.to_string(),
+                reason: "must be finite and >= 0",
+            });
+        }
+        if self.max_iter == 0 {
+            return Err(FqiError::InvalidParam {
+                name: "qp.max_iter",
+                value: "0".into(),
+                reason: "must be >= 1",
+            });
+        }
+        if !["faer", "qdldl"].contains(&self.direct_solve_method.as_str()) {
+            return Err(FqiError::InvalidParam {
+                name: "qp.direct_solve_method",
+                value: format!("{:?}", self.direct_solve_method),
+                reason: "must be \"faer\" or \"qdldl\"",
+            });
+        }
+        Ok(())
+    }
+}
+
 impl Default for QpSettings {
     /// Working-set formulation, column scaling, faer, and clarabel's default tolerances of
     /// 1e-8: on the benchmark 1e-7 left the K = 10 theta 2% off a 1e-10 solve, 1e-8 0.3%, for

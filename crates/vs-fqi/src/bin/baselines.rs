@@ -4,14 +4,20 @@
 //! gain selection on the 10 validation trajectories for every variant, then the test
 //! trajectories with train and novel cars; writes DIR/results.json and DIR/results.md and
 //! prints the table.
+//!
+//! A flag out of range gives one line naming it and its valid range, exit status 2, before
+//! DIR is created; failures during the work exit with status 1.
 
 use std::path::PathBuf;
+use std::process::ExitCode;
 
 use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand};
 use vs_fqi::classical::{
     classical_markdown, parse_gains, run_classical, ClassicalConfig, InteractionAt, Variant,
 };
+use vs_fqi::cli::{float_in, int_in, parse_args};
+use vs_fqi::validate::{limits, validate_task};
 use vs_fqi::Progress;
 
 #[derive(Parser, Debug)]
@@ -37,13 +43,13 @@ struct ClassicalArgs {
     #[arg(long)]
     out: PathBuf,
     /// Test trajectories per car set (1..=100).
-    #[arg(long, default_value_t = 100)]
+    #[arg(long, default_value_t = 100, value_parser = int_in(limits::N_TEST))]
     n_test: usize,
     /// Tasks stepped and rendered together.
-    #[arg(long, default_value_t = 32)]
+    #[arg(long, default_value_t = 32, value_parser = int_in(limits::PARALLEL))]
     parallel: usize,
     /// Gains tried on the validation trajectories: lo:hi:step or a comma-separated list.
-    #[arg(long, default_value = "0.05:2.0:0.05")]
+    #[arg(long, default_value = "0.05:2.0:0.05", value_parser = checked_gains)]
     gains: String,
     /// Variants, comma-separated (default: all): zero, ibvs-bbox, ibvs-next-bbox,
     /// pbvs-pose, pbvs-pose-no-rotation, pbvs-next-pose, pbvs-next-pose-no-rotation.
@@ -52,12 +58,17 @@ struct ClassicalArgs {
     /// Where IBVS evaluates its interaction matrix: current, desired or mean.
     #[arg(long, default_value = "mean")]
     interaction: InteractionAt,
-    /// Car speed, m/s (paper 1.0; the authors' code 2.5).
-    #[arg(long)]
+    /// Car speed, m/s (paper 1.0; the authors' code 2.5; 0..=30).
+    #[arg(long, value_parser = float_in(limits::CAR_SPEED), allow_negative_numbers = true)]
     car_speed: Option<f32>,
     /// No progress bars.
     #[arg(long)]
     quiet: bool,
+}
+
+/// `--gains` as given, once it parses (so a bad list is a usage error).
+fn checked_gains(s: &str) -> Result<String, String> {
+    parse_gains(s).map(|_| s.to_string()).map_err(|e| e.to_string())
 }
 
 fn classical(args: ClassicalArgs) -> Result<()> {
@@ -74,7 +85,10 @@ fn classical(args: ClassicalArgs) -> Result<()> {
     if let Some(s) = args.car_speed {
         cfg.task.car_speed = s;
     }
-    cfg.task.validate().context("task parameters")?;
+    if let Err(e) = validate_task(&cfg.task) {
+        eprintln!("error: invalid config value {e}");
+        std::process::exit(2);
+    }
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let progress = if args.quiet {
@@ -94,8 +108,16 @@ fn classical(args: ClassicalArgs) -> Result<()> {
     Ok(())
 }
 
-fn main() -> Result<()> {
-    match Cli::parse().command {
+fn main() -> ExitCode {
+    let cli: Cli = parse_args();
+    let r = match cli.command {
         Command::Classical(args) => classical(args),
+    };
+    match r {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("Error: {e:#}");
+            ExitCode::FAILURE
+        }
     }
 }

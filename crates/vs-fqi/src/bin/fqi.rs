@@ -1,17 +1,31 @@
 //! `fqi`: the main job. With no subcommand it runs the whole pipeline (dynamics data ->
 //! dynamics model -> FQI and baselines -> evaluation -> run directory). `fqi data` and
-//! `fqi train` run the first two stages alone.
+//! `fqi train` run the first two stages alone; `fqi --resume DIR` continues an interrupted
+//! run from its checkpoints.
+//!
+//! Every flag and config value is checked before any work starts: a bad one gives one line
+//! on stderr that names it and its valid range, and exit status 2 (clap's usage errors too).
+//! Failures during the work exit with status 1.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
 
 use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand};
 use vs_dynamics::bilinear::Variant;
 use vs_dynamics::dataset::DynamicsDataset;
+use vs_fqi::cli::{float_in, int_in, parse_args, parse_seed};
 use vs_fqi::datagen::{dataset_features, generate};
-use vs_fqi::pipeline::{open_extractor, print_train_report, run, sweep, Method, RunConfig};
+use vs_fqi::pipeline::{
+    open_extractor, print_train_report, resume, run, sweep, ConfigError, Method, RunConfig,
+};
+use vs_fqi::resume::{CHECKPOINTS, RUN_STATE};
+use vs_fqi::validate::{limits, validate_data, validate_task, validate_train};
 use vs_fqi::Progress;
 use vs_sim::cars::CarSet;
+
+/// The default artifact cache.
+const CACHE: &str = "runs/cache";
 
 #[derive(Parser, Debug)]
 #[command(
@@ -24,6 +38,10 @@ struct Cli {
     command: Option<Command>,
     #[command(flatten)]
     global: GlobalArgs,
+    /// Continue the interrupted run in this directory from its checkpoints, with the config
+    /// it started with (combines with --cache and --quiet only).
+    #[arg(long, value_name = "DIR")]
+    resume: Option<PathBuf>,
     #[command(flatten)]
     run: RunArgs,
 }
@@ -64,38 +82,38 @@ struct RunArgs {
     /// Run directory (default: runs/<timestamp>).
     #[arg(long)]
     out: Option<PathBuf>,
-    /// Cache of data sets and models, shared between runs.
-    #[arg(long, default_value = "runs/cache")]
-    cache: PathBuf,
+    /// Cache of data sets and models, shared between runs [default: runs/cache].
+    #[arg(long)]
+    cache: Option<PathBuf>,
     /// Methods to run, comma-separated.
     #[arg(long, value_enum, value_delimiter = ',')]
     methods: Option<Vec<Method>>,
     /// Bilinear dynamics variant.
     #[arg(long, value_parser = parse_variant)]
     dynamics: Option<Variant>,
-    /// FQI sampling iterations S.
-    #[arg(long)]
+    /// FQI sampling iterations S (1..=100).
+    #[arg(long, value_parser = int_in(limits::SAMPLING_ITERS))]
     sampling_iters: Option<usize>,
     /// FQI iterations K per sampling iteration.
-    #[arg(long)]
+    #[arg(long, value_parser = int_in(limits::FQI_ITERS))]
     fqi_iters: Option<usize>,
-    /// CEM iterations.
-    #[arg(long)]
+    /// CEM iterations (1..=800).
+    #[arg(long, value_parser = int_in(limits::CEM_ITERS))]
     cem_iters: Option<usize>,
-    /// Test trajectories per car set.
-    #[arg(long)]
+    /// Test trajectories per car set (1..=100).
+    #[arg(long, value_parser = int_in(limits::N_TEST))]
     n_test: Option<usize>,
     /// Dynamics data: trajectories.
-    #[arg(long)]
+    #[arg(long, value_parser = int_in(limits::DATA_TRAJECTORIES))]
     data_trajectories: Option<usize>,
     /// Dynamics model: Adam iterations.
-    #[arg(long)]
+    #[arg(long, value_parser = int_in(limits::TRAIN_ITERS))]
     train_iters: Option<usize>,
     /// Tasks stepped and rendered together.
-    #[arg(long)]
+    #[arg(long, value_parser = int_in(limits::PARALLEL))]
     parallel: Option<usize>,
-    /// Car speed, m/s (paper 1.0; the authors' code 2.5).
-    #[arg(long)]
+    /// Car speed, m/s (paper 1.0; the authors' code 2.5; 0..=30).
+    #[arg(long, value_parser = float_in(limits::CAR_SPEED), allow_negative_numbers = true)]
     car_speed: Option<f32>,
     /// Features: pixels, efficientnet-lite0:<block1..block7>[@upsample] or
     /// vgg16:<conv1_2|conv2_2|conv3_3|conv4_3|conv5_3> (torch extractors run in vservo's
@@ -107,11 +125,11 @@ struct RunArgs {
     #[arg(long)]
     weights: Option<PathBuf>,
     /// torch threads of the feature sidecar.
-    #[arg(long)]
+    #[arg(long, value_parser = int_in(limits::TORCH_THREADS))]
     torch_threads: Option<usize>,
     /// Seed of the data set, the model's training and the exploration noise of FQI and CEM
     /// (validation and test episodes keep their fixed seeds, so runs stay comparable).
-    #[arg(long)]
+    #[arg(long, value_parser = parse_seed, allow_negative_numbers = true)]
     seed: Option<u64>,
 }
 
@@ -120,13 +138,14 @@ struct DataArgs {
     /// Output file (safetensors).
     #[arg(long)]
     out: PathBuf,
-    #[arg(long, default_value_t = 100)]
+    #[arg(long, default_value_t = 100, value_parser = int_in(limits::DATA_TRAJECTORIES))]
     trajectories: usize,
-    #[arg(long, default_value_t = 100)]
+    /// Steps per trajectory (at most the task horizon).
+    #[arg(long, default_value_t = 100, value_parser = int_in(limits::HORIZON))]
     steps: usize,
     #[arg(long, value_parser = parse_cars, default_value = "train")]
     cars: CarSet,
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 0, value_parser = parse_seed, allow_negative_numbers = true)]
     seed: u64,
     /// Also store these features of every frame (pixels, efficientnet-lite0:<layer>, ...).
     #[arg(long)]
@@ -144,13 +163,14 @@ struct TrainArgs {
     /// Output model file (safetensors).
     #[arg(long)]
     out: PathBuf,
-    #[arg(long, default_value_t = 10_000)]
+    #[arg(long, default_value_t = 10_000, value_parser = int_in(limits::TRAIN_ITERS))]
     iterations: usize,
     #[arg(long, value_parser = parse_variant, default_value = "locally_connected")]
     dynamics: Variant,
-    #[arg(long, default_value_t = 5)]
+    /// Neighbourhood of the locally connected model (odd, 1..=31).
+    #[arg(long, default_value_t = 5, value_parser = int_in(limits::N_F))]
     n_f: usize,
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 0, value_parser = parse_seed, allow_negative_numbers = true)]
     seed: u64,
 }
 
@@ -166,30 +186,191 @@ fn parse_cars(s: &str) -> Result<CarSet, String> {
     }
 }
 
-fn load_config(path: &Option<PathBuf>) -> Result<RunConfig> {
-    match path {
-        Some(p) => {
-            let text = std::fs::read_to_string(p)
-                .with_context(|| format!("reading config {}", p.display()))?;
-            toml::from_str(&text).with_context(|| format!("parsing config {}", p.display()))
-        }
-        None => Ok(RunConfig::default()),
+/// A command-line mistake found before any work: one line, exit status 2.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+struct Usage(String);
+
+/// Config keys under which the run flags land, for error lines that name the flag.
+const RUN_FLAGS: &[(&str, &str)] = &[
+    ("methods", "--methods"),
+    ("fqi.sampling_iters", "--sampling-iters"),
+    ("fqi.fqi_iters", "--fqi-iters"),
+    ("cem.iterations", "--cem-iters"),
+    ("n_test", "--n-test"),
+    ("data.trajectories", "--data-trajectories"),
+    ("train.iterations", "--train-iters"),
+    ("parallel", "--parallel"),
+    ("data.parallel", "--parallel"),
+    ("task.car_speed", "--car-speed"),
+    ("features", "--features"),
+    ("torch_threads", "--torch-threads"),
+];
+const DATA_FLAGS: &[(&str, &str)] = &[
+    ("data.trajectories", "--trajectories"),
+    ("data.steps", "--steps"),
+    ("features", "--features"),
+];
+const TRAIN_FLAGS: &[(&str, &str)] = &[("train.iterations", "--iterations"), ("n_f", "--n-f")];
+
+/// The error line of a config value out of range, naming its flag where it has one.
+fn config_line(e: &ConfigError, flags: &[(&str, &str)]) -> String {
+    match flags.iter().find(|(k, _)| *k == e.key) {
+        Some((_, flag)) => format!(
+            "error: invalid {flag} ({} = {}): valid {}",
+            e.key, e.value, e.valid
+        ),
+        None => format!(
+            "error: invalid config value {} = {}: valid {}",
+            e.key, e.value, e.valid
+        ),
     }
 }
 
-fn main() -> Result<()> {
+/// Keys of `given` (recursively) that `known` lacks: misspelt config keys, which serde's
+/// defaults would otherwise drop without a word.
+fn unknown_keys(given: &toml::Table, known: &toml::Table, prefix: &str, out: &mut Vec<String>) {
+    for (k, v) in given {
+        let key = format!("{prefix}{k}");
+        match (v, known.get(k)) {
+            (_, None) => out.push(key),
+            (toml::Value::Table(g), Some(toml::Value::Table(n))) => {
+                unknown_keys(g, n, &format!("{key}."), out)
+            }
+            _ => {}
+        }
+    }
+}
+
+fn load_config(path: &Option<PathBuf>) -> Result<RunConfig> {
+    let Some(p) = path else {
+        return Ok(RunConfig::default());
+    };
+    let text = std::fs::read_to_string(p)
+        .map_err(|e| Usage(format!("error: --config {}: {e}", p.display())))?;
+    let cfg: RunConfig = toml::from_str(&text).map_err(|e| {
+        // The line number and the line itself, which names the key.
+        let line = e
+            .span()
+            .map(|s| {
+                let n = text[..s.start].matches('\n').count();
+                let src = text.lines().nth(n).unwrap_or("").trim();
+                format!("line {} ({src}): ", n + 1)
+            })
+            .unwrap_or_default();
+        Usage(format!(
+            "error: --config {}: {line}{}",
+            p.display(),
+            e.message().replace('\n', " ")
+        ))
+    })?;
+    let given: toml::Table = text.parse().unwrap_or_default();
+    let known = toml::Table::try_from(&cfg).context("re-encoding the config")?;
+    let mut unknown = Vec::new();
+    unknown_keys(&given, &known, "", &mut unknown);
+    if !unknown.is_empty() {
+        return Err(Usage(format!(
+            "error: --config {}: unknown key {} (valid: the keys of a run directory's config.toml)",
+            p.display(),
+            unknown.join(", ")
+        ))
+        .into());
+    }
+    Ok(cfg)
+}
+
+/// The run flags given (other than --out and --cache), by name.
+fn run_flags_given(r: &RunArgs) -> Vec<&'static str> {
+    let given = [
+        ("--methods", r.methods.is_some()),
+        ("--dynamics", r.dynamics.is_some()),
+        ("--sampling-iters", r.sampling_iters.is_some()),
+        ("--fqi-iters", r.fqi_iters.is_some()),
+        ("--cem-iters", r.cem_iters.is_some()),
+        ("--n-test", r.n_test.is_some()),
+        ("--data-trajectories", r.data_trajectories.is_some()),
+        ("--train-iters", r.train_iters.is_some()),
+        ("--parallel", r.parallel.is_some()),
+        ("--car-speed", r.car_speed.is_some()),
+        ("--features", r.features.is_some()),
+        ("--weights", r.weights.is_some()),
+        ("--torch-threads", r.torch_threads.is_some()),
+        ("--seed", r.seed.is_some()),
+    ];
+    given.iter().filter(|g| g.1).map(|g| g.0).collect()
+}
+
+fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()),
         )
         .with_writer(std::io::stderr)
         .init();
-    let cli = Cli::parse();
+    let cli: Cli = parse_args();
+    let flags = match &cli.command {
+        Some(Command::Data(_)) => DATA_FLAGS,
+        Some(Command::Train(_)) => TRAIN_FLAGS,
+        _ => RUN_FLAGS,
+    };
+    match real_main(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            if let Some(c) = e.downcast_ref::<ConfigError>() {
+                eprintln!("{}", config_line(c, flags));
+                ExitCode::from(2)
+            } else if let Some(u) = e.downcast_ref::<Usage>() {
+                eprintln!("{u}");
+                ExitCode::from(2)
+            } else {
+                eprintln!("Error: {e:#}");
+                ExitCode::FAILURE
+            }
+        }
+    }
+}
+
+fn print_results(out: &Path, seconds: f64) -> Result<()> {
+    println!("{}", std::fs::read_to_string(out.join("results.md"))?);
+    eprintln!("run directory: {} ({seconds:.0} s)", out.display());
+    Ok(())
+}
+
+fn real_main(cli: Cli) -> Result<()> {
     let progress = if cli.global.quiet {
         Progress::Hidden
     } else {
         Progress::Bar
     };
+    if let Some(dir) = &cli.resume {
+        let mut extra = run_flags_given(&cli.run);
+        if cli.global.config.is_some() {
+            extra.push("--config");
+        }
+        if cli.run.out.is_some() {
+            extra.push("--out");
+        }
+        if cli.command.is_some() || !extra.is_empty() {
+            return Err(Usage(format!(
+                "error: --resume takes its settings from {}; it combines with --cache and --quiet only (got {})",
+                dir.display(),
+                if extra.is_empty() { "a subcommand".to_string() } else { extra.join(", ") }
+            ))
+            .into());
+        }
+        let state = dir.join(CHECKPOINTS).join(RUN_STATE);
+        if !state.exists() {
+            return Err(Usage(format!(
+                "error: invalid --resume {}: valid a run directory with checkpoints ({} is missing{})",
+                dir.display(),
+                state.display(),
+                if dir.join("results.json").exists() { "; that run finished" } else { "" }
+            ))
+            .into());
+        }
+        let res = resume(dir, cli.run.cache.as_deref(), progress)?;
+        return print_results(dir, res.seconds);
+    }
     let mut cfg = load_config(&cli.global.config)?;
     match cli.command {
         Some(Command::Data(a)) => {
@@ -197,12 +378,16 @@ fn main() -> Result<()> {
             cfg.data.steps = a.steps;
             cfg.data.cars = a.cars;
             cfg.data.seed = a.seed;
+            validate_task(&cfg.task)?;
+            validate_data(&cfg.data, &cfg.task)?;
             let t = std::time::Instant::now();
             // Open the extractor first: a missing Python or weights file fails before any work.
             let mut extractor = match &a.features {
                 Some(f) => {
                     cfg.features = f.clone();
                     cfg.feature_weights = a.weights.clone();
+                    vs_features::FeatureSpec::parse(&cfg.features, cfg.feature_weights.clone())
+                        .map_err(|e| Usage(format!("error: invalid --features {f:?}: {e}")))?;
                     Some(open_extractor(&cfg)?)
                 }
                 None => None,
@@ -222,11 +407,12 @@ fn main() -> Result<()> {
             );
         }
         Some(Command::Train(a)) => {
-            let ds = DynamicsDataset::load(&a.data)
-                .with_context(|| format!("loading {}", a.data.display()))?;
             cfg.train.iterations = a.iterations;
             cfg.train.seed = a.seed;
             cfg.train.quiet = cli.global.quiet;
+            validate_train(&cfg.train, a.dynamics, a.n_f)?;
+            let ds = DynamicsDataset::load(&a.data)
+                .with_context(|| format!("loading {}", a.data.display()))?;
             let (model, report) =
                 vs_dynamics::train::train_from_dataset(&ds, &cfg.train, a.dynamics, a.n_f)?;
             print_train_report(&report);
@@ -242,7 +428,8 @@ fn main() -> Result<()> {
                 .out
                 .clone()
                 .unwrap_or_else(|| PathBuf::from("runs/sweep"));
-            let res = sweep(&cfg, &a.layers, &out, &a.run.cache, progress)?;
+            let cache = a.run.cache.clone().unwrap_or_else(|| CACHE.into());
+            let res = sweep(&cfg, &a.layers, &out, &cache, progress)?;
             println!("{}", std::fs::read_to_string(out.join("results.md"))?);
             if let Some((f, v)) = &res.validation_pick {
                 println!("validation picks {f} (FQI validation cost {v:.3})");
@@ -252,6 +439,7 @@ fn main() -> Result<()> {
         None => {
             let r = &cli.run;
             apply_run_args(&mut cfg, r, cli.global.quiet);
+            cfg.validate()?;
             let out = match &r.out {
                 Some(o) => o.clone(),
                 None => {
@@ -261,9 +449,9 @@ fn main() -> Result<()> {
                     PathBuf::from(format!("runs/run-{secs}"))
                 }
             };
-            let res = run(&cfg, &out, &r.cache, progress)?;
-            println!("{}", std::fs::read_to_string(out.join("results.md"))?);
-            eprintln!("run directory: {} ({:.0} s)", out.display(), res.seconds);
+            let cache = r.cache.clone().unwrap_or_else(|| CACHE.into());
+            let res = run(&cfg, &out, &cache, progress)?;
+            print_results(&out, res.seconds)?;
         }
     }
     Ok(())
