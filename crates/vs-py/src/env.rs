@@ -6,6 +6,7 @@ use numpy::PyArrayMethods;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 use vs_sim::cars::{car_models, CarSet};
+use vs_sim::frame::{Frame, INSTANCE_CAR};
 use vs_sim::task::{TaskParams, Termination};
 use vs_sim::vec_env::VecCarFollowing;
 
@@ -170,6 +171,35 @@ impl PyVecTask {
         self.frames(py, out, true)
     }
 
+    /// Per-pixel depth of the latest images (or, with `goal=True`, of the goal images):
+    /// float32 (n, H, W), camera-frame Z in metres, inf where nothing was drawn.
+    #[pyo3(signature = (goal=false))]
+    fn depths<'py>(&self, py: Python<'py>, goal: bool) -> PyResult<Bound<'py, PyAny>> {
+        let (n, (h, w)) = (self.env.len(), self.size);
+        let mut data = Vec::with_capacity(n * h * w);
+        for i in 0..n {
+            data.extend_from_slice(&self.frame(i, goal).depth);
+        }
+        Ok(to_numpy(py, data, &[n, h, w])?.into_any())
+    }
+
+    /// Instance masks of the latest images (or of the goal images): uint8 (n, H, W), 1 where
+    /// the target car is visible, 0 elsewhere (the instance-id render target).
+    #[pyo3(signature = (goal=false))]
+    fn instance_masks<'py>(&self, py: Python<'py>, goal: bool) -> PyResult<Bound<'py, PyAny>> {
+        let (n, (h, w)) = (self.env.len(), self.size);
+        let mut data = Vec::with_capacity(n * h * w);
+        for i in 0..n {
+            data.extend(
+                self.frame(i, goal)
+                    .instance
+                    .iter()
+                    .map(|&v| u8::from(v == INSTANCE_CAR)),
+            );
+        }
+        Ok(to_numpy(py, data, &[n, h, w])?.into_any())
+    }
+
     /// Ground truth of every task after the last step or reset, as a dict of arrays:
     /// car_in_camera float32 (n, 3) (car origin in the camera frame: X right, Y down, Z
     /// forward, metres), goal_in_camera (n, 3) (its value at reset), bbox int32 (n, 4)
@@ -230,6 +260,14 @@ impl PyVecTask {
 }
 
 impl PyVecTask {
+    fn frame(&self, i: usize, goal: bool) -> &Frame {
+        if goal {
+            self.env.goal(i)
+        } else {
+            self.env.observation(i)
+        }
+    }
+
     fn frames<'py>(
         &self,
         py: Python<'py>,

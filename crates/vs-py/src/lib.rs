@@ -4,11 +4,13 @@
 //! docstrings, type stubs and the gymnasium environments.
 
 mod arrays;
+mod classical;
 mod env;
 mod errors;
 mod extractor;
 mod learn;
 mod params;
+mod terms;
 
 use pyo3::prelude::*;
 
@@ -36,6 +38,8 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(learn::run_pipeline, m)?)?;
     m.add_function(wrap_pyfunction!(learn::prepare_artifacts, m)?)?;
     m.add_function(wrap_pyfunction!(learn::default_params, m)?)?;
+    m.add_class::<classical::PyQuadKinematics>()?;
+    m.add_function(wrap_pyfunction!(terms::servo_terms, m)?)?;
     m.add_function(wrap_pyfunction!(_panic_for_tests, m)?)?;
     Ok(())
 }

@@ -1,0 +1,96 @@
+"""``python -m vservo.baselines {opencv,trpo,figure} --out DIR``: one command per table.
+
+* ``opencv``: IBVS on OpenCV point sources (CSRT and KCF trackers, SIFT, AKAZE, ORB), gain
+  selection on the 10 validation trajectories, test on 100 + 100.
+* ``trpo``: the TRPO baselines (servo weights; end to end on position, pixels, deep features)
+  with a budget (``--budget small``, the default, or ``full``, the paper's).
+* ``figure``: the sample-efficiency figure (test cost against training trajectories, log x)
+  from an ``fqi`` run directory's results.json and a ``trpo`` run directory.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from typing import List, Optional
+
+if not os.environ.get("XDG_RUNTIME_DIR"):  # Mesa's window-system probing complains otherwise
+    _d = os.path.join("/tmp", f"vservo-runtime-{os.getuid()}")
+    os.makedirs(_d, mode=0o700, exist_ok=True)
+    os.environ["XDG_RUNTIME_DIR"] = _d
+
+
+def _opencv(a: argparse.Namespace) -> None:
+    from .experiments import parse_gains, run_opencv
+
+    run_opencv(a.out, [s.strip() for s in a.sources.split(",") if s.strip()],
+               parse_gains(a.gains), n_test=a.n_test, n_envs=a.n_envs,
+               task={"car_speed": a.car_speed} if a.car_speed is not None else None,
+               progress=not a.quiet)
+    print(open(os.path.join(a.out, "results.md")).read())
+
+
+def _trpo(a: argparse.Namespace) -> None:
+    from .trpo_experiment import run_trpo
+
+    run_trpo(a.out, budget=a.budget,
+             variants=[s.strip() for s in a.variants.split(",") if s.strip()],
+             model_path=a.model, layer=a.layer, pixel_size=a.pixel_size, n_envs=a.n_envs,
+             seed=a.seed, threads=a.threads, iterations=a.iterations, progress=not a.quiet)
+    print(open(os.path.join(a.out, "results.md")).read())
+
+
+def _figure(a: argparse.Namespace) -> None:
+    from .trpo_experiment import sample_efficiency
+
+    text = sample_efficiency(a.fqi, a.trpo, a.out)
+    print(text)
+
+
+def main(argv: Optional[List[str]] = None) -> None:
+    """The command line."""
+    p = argparse.ArgumentParser(prog="python -m vservo.baselines", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    o = sub.add_parser("opencv", help="IBVS on OpenCV point sources")
+    o.add_argument("--out", required=True)
+    o.add_argument("--sources", default="csrt,kcf,sift,akaze,orb")
+    o.add_argument("--gains", default="0.05:2.0:0.05", help="lo:hi:step or g1,g2,...")
+    o.add_argument("--n-test", type=int, default=100)
+    o.add_argument("--n-envs", type=int, default=16)
+    o.add_argument("--car-speed", type=float, default=None)
+    o.add_argument("--quiet", action="store_true")
+    o.set_defaults(func=_opencv)
+
+    t = sub.add_parser("trpo", help="TRPO baselines")
+    t.add_argument("--out", required=True)
+    t.add_argument("--budget", choices=["small", "full"], default="small")
+    t.add_argument("--variants", default="servo,position,pixels,features")
+    t.add_argument("--model", default=None,
+                   help="dynamics model of the servo variant (default: a cached "
+                        "efficientnet-lite0 model in runs/cache, else a cached pixel model)")
+    t.add_argument("--layer", default="block3", help="EfficientNet-Lite0 layer of 'features'")
+    t.add_argument("--pixel-size", type=int, default=None,
+                   help="image side the pixel CNN sees (default: the budget's)")
+    t.add_argument("--iterations", type=int, default=None,
+                   help="override every variant's iterations (smoke runs)")
+    t.add_argument("--n-envs", type=int, default=16)
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--threads", type=int, default=2, help="torch threads")
+    t.add_argument("--quiet", action="store_true")
+    t.set_defaults(func=_trpo)
+
+    f = sub.add_parser("figure", help="sample-efficiency figure")
+    f.add_argument("--fqi", required=True, help="results.json of an `fqi` run directory")
+    f.add_argument("--trpo", required=True, help="a `trpo` run directory")
+    f.add_argument("--out", required=True, help="directory for sample_efficiency.png/.md")
+    f.set_defaults(func=_figure)
+
+    a = p.parse_args(argv)
+    a.func(a)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

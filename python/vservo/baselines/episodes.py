@@ -1,0 +1,204 @@
+"""Episodes of the car-following task driven by a Python policy, batched over one
+:class:`vservo.VecTask` (the states step in Rust in parallel, the views render in one batch).
+
+A *batch policy* sees every task of the batch at once through a :class:`Step` and returns one
+normalized action per task. This is how the OpenCV IBVS sources and the TRPO policies are
+evaluated with the project's fixed seeds (SPEC 7): the same episodes, the same cost and the
+same termination rules as the Rust evaluation (``vservo.evaluate``).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Dict, List, Optional, Protocol, Sequence, Tuple
+
+import numpy as np
+
+from .. import _core
+from ..errors import InvalidInputError
+
+#: Seeds of the evaluation protocol (crates/vs-fqi/src/protocol.rs).
+VALIDATION_BASE = 1_000
+N_VALIDATION = 10
+TEST_BASE = 1_000_000
+N_TEST = 100
+#: Seeds of TRPO's training episodes (disjoint from every range of the protocol).
+TRPO_BASE = 3_000_000
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One episode: the car set, the episode seed (car, place, initial pose) and a tag the
+    policy may read (e.g. the gain of a gain search)."""
+
+    car_set: str
+    seed: int
+    tag: Any = None
+
+
+def validation_episodes() -> List[Episode]:
+    """The 10 validation episodes (train cars, seeds 1000..1009)."""
+    return [Episode("train", VALIDATION_BASE + i) for i in range(N_VALIDATION)]
+
+
+def test_episodes(car_set: str, n: int = N_TEST) -> List[Episode]:
+    """The first ``n`` of the 100 test episodes (seeds 1000000.., the same for both sets)."""
+    if not 1 <= n <= N_TEST:
+        raise InvalidInputError(f"n must be in 1..={N_TEST}, got {n}")
+    return [Episode(car_set, TEST_BASE + i) for i in range(n)]
+
+
+@dataclass
+class Step:
+    """What a batch policy sees at one step, for all ``n`` tasks of the batch.
+
+    ``images``/``goals``: uint8 (n, H, W, 3); ``truth``: the ground truth of
+    :meth:`vservo.VecTask.truth` (``car_in_camera``, ``goal_in_camera``, ``bbox`` ...);
+    ``fresh``: bool (n,), True for tasks whose episode began at this step (reset the per-task
+    state); ``active``: bool (n,), False for tasks without a running episode (their action is
+    ignored); ``tags``: each task's :attr:`Episode.tag`; ``task``: the VecTask, for the
+    per-pixel ground truth a source may ask for (:meth:`depths`, :meth:`goal_masks`)."""
+
+    images: np.ndarray
+    goals: np.ndarray
+    truth: Dict[str, Any]
+    fresh: np.ndarray
+    active: np.ndarray
+    tags: List[Any]
+    task: Any
+    _cache: Dict[str, np.ndarray] = field(default_factory=dict)
+
+    @property
+    def n(self) -> int:
+        return int(self.images.shape[0])
+
+    def depths(self) -> np.ndarray:
+        """Depth of the current images, float32 (n, H, W) (camera Z, metres; inf: sky)."""
+        if "depths" not in self._cache:
+            self._cache["depths"] = self.task.depths()
+        return self._cache["depths"]
+
+    def goal_depths(self) -> np.ndarray:
+        """Depth of the goal images, float32 (n, H, W)."""
+        if "goal_depths" not in self._cache:
+            self._cache["goal_depths"] = self.task.depths(goal=True)
+        return self._cache["goal_depths"]
+
+    def goal_masks(self) -> np.ndarray:
+        """The goal images' instance masks, uint8 (n, H, W), 1 on the target car."""
+        if "goal_masks" not in self._cache:
+            self._cache["goal_masks"] = self.task.instance_masks(goal=True)
+        return self._cache["goal_masks"]
+
+
+class BatchPolicy(Protocol):
+    """A policy over a batch of tasks."""
+
+    def act(self, step: Step) -> np.ndarray:
+        """Normalized actions float32 (n, 4) for every task (inactive ones are ignored)."""
+
+
+@dataclass
+class EpisodeResult:
+    """One episode's outcome."""
+
+    episode: Episode
+    cost: float
+    steps: int
+    termination: Optional[str]
+
+
+@dataclass
+class RunStats:
+    """Episodes run by :func:`run_episodes`, in the order given, and where the time went."""
+
+    results: List[EpisodeResult]
+    wall_s: float
+    policy_s: float
+    steps: int
+
+    @property
+    def costs(self) -> List[float]:
+        return [r.cost for r in self.results]
+
+    @property
+    def failures(self) -> int:
+        """Episodes the task ended early (car too close or out of view)."""
+        return sum(r.termination not in (None, "horizon") for r in self.results)
+
+    @property
+    def policy_rate(self) -> float:
+        """Policy calls per second (features included, simulator excluded), per task step."""
+        return self.steps / self.policy_s if self.policy_s > 0 else float("inf")
+
+    @property
+    def loop_rate(self) -> float:
+        """Steps per second of the whole loop (simulation, rendering, policy)."""
+        return self.steps / self.wall_s if self.wall_s > 0 else float("inf")
+
+
+def mean_stderr(costs: Sequence[float]) -> Tuple[float, float]:
+    """Mean and standard error (sample std with n - 1, over sqrt n; 0 for one value), as the
+    Rust protocol reports them."""
+    c = np.asarray(costs, dtype=np.float64)
+    if c.size == 0:
+        raise InvalidInputError("no costs")
+    if c.size == 1:
+        return float(c[0]), 0.0
+    return float(c.mean()), float(c.std(ddof=1) / np.sqrt(c.size))
+
+
+def run_episodes(policy: BatchPolicy, episodes: Sequence[Episode], n_envs: int = 16,
+                 task: Optional[Dict[str, Any]] = None, vec_task: Any = None) -> RunStats:
+    """Run ``policy`` without exploration noise on ``episodes``, ``n_envs`` at a time, and
+    return each episode's undiscounted cost (the sum of the task's step costs, early
+    termination rules and terminal multiplier included)."""
+    if n_envs < 1:
+        raise InvalidInputError(f"n_envs must be >= 1, got {n_envs}")
+    episodes = list(episodes)
+    if not episodes:
+        raise InvalidInputError("no episodes to run")
+    n = min(n_envs, len(episodes))
+    vt = vec_task if vec_task is not None else _core.VecTask(n, task)
+    n = len(vt)
+    results: List[Optional[EpisodeResult]] = [None] * len(episodes)
+    t0 = time.perf_counter()
+    policy_s, steps = 0.0, 0
+    for start in range(0, len(episodes), n):
+        chunk = episodes[start:start + n]
+        k = len(chunk)
+        idx = list(range(k))
+        vt.reset(idx, [e.car_set for e in chunk], [int(e.seed) for e in chunk])
+        running = np.zeros(n, dtype=bool)
+        running[:k] = True
+        fresh = running.copy()
+        cost = np.zeros(k, dtype=np.float64)
+        length = np.zeros(k, dtype=np.int64)
+        term: List[Optional[str]] = [None] * k
+        tags = [e.tag for e in chunk] + [None] * (n - k)
+        while running.any():
+            step = Step(vt.observations(), vt.goals(), vt.truth(), fresh, running.copy(), tags, vt)
+            tp = time.perf_counter()
+            actions = np.asarray(policy.act(step), dtype=np.float32)
+            policy_s += time.perf_counter() - tp
+            if actions.shape != (n, 4):
+                raise InvalidInputError(f"policy returned actions of shape {actions.shape}, "
+                                        f"expected ({n}, 4)")
+            actions = np.ascontiguousarray(np.where(running[:, None], actions, 0.0), np.float32)
+            c, done, why, active, _t = vt.step(actions)
+            stepped = active & running
+            steps += int(stepped.sum())
+            for j in np.flatnonzero(stepped[:k]):
+                i = int(j)
+                cost[i] += float(c[i])
+                length[i] += 1
+                if done[i]:
+                    term[i] = why[i]
+                    running[i] = False
+            running &= active
+            fresh = np.zeros(n, dtype=bool)
+        for i, e in enumerate(chunk):
+            results[start + i] = EpisodeResult(e, float(cost[i]), int(length[i]), term[i])
+    wall = time.perf_counter() - t0
+    return RunStats([r for r in results if r is not None], wall, policy_s, steps)
