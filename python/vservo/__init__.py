@@ -20,12 +20,24 @@ evaluation and the servo (e.g. ``vservo.features.EfficientNetLite0("block3")``).
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from typing import Any, Callable, Dict, List, Optional, Sequence
 
 import numpy as np
 
-from . import _core
+# Mesa's window-system probing (the headless renderer) prints "XDG_RUNTIME_DIR is invalid or
+# not set" on stderr when it is unset: give it a private directory, as a desktop session would.
+if not os.environ.get("XDG_RUNTIME_DIR"):
+    _uid = os.getuid() if hasattr(os, "getuid") else 0
+    _runtime_dir = os.path.join("/tmp", f"vservo-runtime-{_uid}")
+    try:
+        os.makedirs(_runtime_dir, mode=0o700, exist_ok=True)
+        os.environ["XDG_RUNTIME_DIR"] = _runtime_dir
+    except OSError:
+        pass
+
+from . import _core  # noqa: E402
 from ._core import (
     BilinearDynamics,
     DynamicsDataset,
