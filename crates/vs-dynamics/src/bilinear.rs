@@ -21,8 +21,13 @@
 //!   colour channels): `w` is `[c][p][t][q]` (C, HW, 5, HW) and `b` is `[c][p][t]` (C, HW, 5),
 //!   output position `p`, input position `q`.
 
-use rand::Rng;
-use rand_distr::{Distribution, Uniform};
+// Glorot initialisation (training; the unit tests draw models with it in every build).
+#[cfg(any(feature = "train", test))]
+use rand::{
+    distr::{Distribution, Uniform},
+    Rng,
+};
+#[cfg(feature = "parallel")]
 use rayon::prelude::*;
 
 use crate::error::{invalid, shape_err, Result};
@@ -71,6 +76,10 @@ impl Variant {
 }
 
 /// Where [`BilinearDynamics::servo_terms_with`] runs the (channel, level) pairs.
+///
+/// The thread pool needs the crate's `parallel` feature (on by default). Without it there is
+/// no pool: `Auto` and `Parallel` run on the calling thread exactly as `Sequential` does, with
+/// the same results.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum Parallelism {
     /// Rayon's pool for large models, the calling thread for small ones.
@@ -253,7 +262,8 @@ impl BilinearDynamics {
 
     /// Glorot-uniform weights, zero biases (SPEC section 3). The fan of every output is its
     /// receptive field: fan_in = fan_out = n_f^2 (locally connected) or HW (fully connected),
-    /// so the bound is sqrt(6 / (2 fan)).
+    /// so the bound is sqrt(6 / (2 fan)). Needs the `train` feature.
+    #[cfg(any(feature = "train", test))]
     pub fn glorot<R: Rng + ?Sized>(
         channels: usize,
         sizes: &[(usize, usize)],
@@ -494,7 +504,7 @@ impl BilinearDynamics {
     ///
     /// This is the servo's hot path: it never materialises J, reads every weight once in
     /// storage order, allocates nothing, and runs the (channel, level) pairs on rayon's pool
-    /// when the model is large.
+    /// when the model is large (with the `parallel` feature; see [`Parallelism`]).
     pub fn servo_terms(
         &self,
         y: &FeaturePyramid,
@@ -531,15 +541,18 @@ impl BilinearDynamics {
             *t = channel_terms(&g, w, b, y.map(c, l), y_star.map(c, l));
         };
         let total: usize = self.levels.iter().map(|l| l.w.len()).sum();
-        let parallel = match parallelism {
-            Parallelism::Auto => total >= PAR_MIN_WEIGHTS,
-            Parallelism::Sequential => false,
-            Parallelism::Parallel => true,
-        };
-        if !parallel {
-            out.iter_mut().enumerate().for_each(|(k, t)| one(k, t));
-        } else {
+        // Without the `parallel` feature there is no pool: every choice runs on this thread.
+        let parallel = cfg!(feature = "parallel")
+            && match parallelism {
+                Parallelism::Auto => total >= PAR_MIN_WEIGHTS,
+                Parallelism::Sequential => false,
+                Parallelism::Parallel => true,
+            };
+        if parallel {
+            #[cfg(feature = "parallel")]
             out.par_iter_mut().enumerate().for_each(|(k, t)| one(k, t));
+        } else {
+            out.iter_mut().enumerate().for_each(|(k, t)| one(k, t));
         }
         debug_assert_eq!(cl_index(c_n - 1, self.levels.len() - 1, c_n), out.len() - 1);
         Ok(())
@@ -721,6 +734,7 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
 
 /// Backward pass of one channel of one level for one sample: with `gt` the loss gradient with
 /// respect to the term maps (bias layout), add d/dW to `gw` and d/dB to `gb`.
+#[cfg(any(feature = "train", test))]
 pub(crate) fn backward(g: &LevelGeom, gt: &[f32], y: &[f32], gw: &mut [f32], gb: &mut [f32]) {
     for (d, &s) in gb.iter_mut().zip(gt) {
         *d += s;

@@ -134,7 +134,8 @@ pub fn reshape(m: &mut FeatureMaps, channels: usize, height: usize, width: usize
 }
 
 /// Pixel features (SPEC section 2): RGB block means to 32 x 32, raw 0..255 values, C = 3.
-/// Frames of a batch are independent and run in parallel (rayon).
+/// Frames of a batch are independent and run in parallel on rayon's pool with the `parallel`
+/// feature (on by default), one after another on the calling thread without it.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct PixelFeatures;
 
@@ -162,8 +163,13 @@ impl FeatureExtractor for PixelFeatures {
             reshape(o, 3, FEATURE_SIZE, FEATURE_SIZE);
             pixel_features_into(im, width, height, o)
         };
-        use rayon::prelude::*;
-        images.par_iter().zip(out.par_iter_mut()).try_for_each(run)
+        #[cfg(feature = "parallel")]
+        {
+            use rayon::prelude::*;
+            images.par_iter().zip(out.par_iter_mut()).try_for_each(run)
+        }
+        #[cfg(not(feature = "parallel"))]
+        images.iter().zip(out.iter_mut()).try_for_each(run)
     }
 }
 

@@ -20,6 +20,8 @@ pub(crate) struct Tensor<'a> {
     data: Cow<'a, [u8]>,
 }
 
+// Some dtypes only data sets and checkpoints write (the `train` feature).
+#[cfg_attr(not(feature = "train"), allow(dead_code))]
 impl<'a> Tensor<'a> {
     pub fn f32(shape: Vec<usize>, data: &'a [f32]) -> Self {
         debug_assert_eq!(shape.iter().product::<usize>(), data.len());
@@ -30,6 +32,7 @@ impl<'a> Tensor<'a> {
         }
     }
 
+    #[cfg(feature = "train")] // only feature data sets store f16
     pub fn f16(shape: Vec<usize>, data: &'a [half::f16]) -> Self {
         debug_assert_eq!(shape.iter().product::<usize>(), data.len());
         Self {
@@ -178,6 +181,8 @@ pub(crate) struct Reader<'a> {
     pub metadata: HashMap<String, String>,
 }
 
+// Some accessors only data sets and checkpoints read (the `train` feature).
+#[cfg_attr(not(feature = "train"), allow(dead_code))]
 impl<'a> Reader<'a> {
     pub fn new(path: &Path, bytes: &'a [u8]) -> Result<Self> {
         let corrupt = |source| DynamicsError::Corrupt {
@@ -275,6 +280,7 @@ impl<'a> Reader<'a> {
         self.st.tensor(name).ok().map(|t| t.dtype())
     }
 
+    #[cfg(feature = "train")] // only feature data sets store f16
     pub fn f16(&self, name: &str, shape: &[usize]) -> Result<Vec<half::f16>> {
         let b = self.view(name, Dtype::F16, shape)?;
         Ok(b.chunks_exact(2)

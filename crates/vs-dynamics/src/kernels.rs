@@ -200,6 +200,7 @@ fn kernel<const NF: usize, const N: usize, const FMA: bool>(
 /// or None when the shape is not one the fast kernels specialise (the caller falls back).
 #[allow(clippy::too_many_arguments)]
 #[inline]
+#[cfg(feature = "train")]
 pub(crate) fn lc_train_sample(
     g: &LevelGeom,
     w: &[f32],
@@ -234,6 +235,7 @@ pub(crate) fn lc_train_sample(
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)]
+#[cfg(feature = "train")]
 unsafe fn train_avx2(
     g: &LevelGeom,
     w: &[f32],
@@ -251,6 +253,7 @@ unsafe fn train_avx2(
 
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
+#[cfg(feature = "train")]
 fn train_dispatch<const FMA: bool>(
     g: &LevelGeom,
     w: &[f32],
@@ -275,6 +278,7 @@ fn train_dispatch<const FMA: bool>(
 
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
+#[cfg(feature = "train")]
 fn train_kernel<const NF: usize, const N: usize, const FMA: bool>(
     g: &LevelGeom,
     w: &[f32],
@@ -333,6 +337,7 @@ fn train_kernel<const NF: usize, const N: usize, const FMA: bool>(
 /// `gt` (bias layout, this row) receives d loss / d a_t unless it is empty.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
+#[cfg(feature = "train")]
 fn train_row<const NF: usize, const N: usize, const FMA: bool>(
     wd: usize,
     row: usize,
@@ -410,6 +415,7 @@ fn train_row<const NF: usize, const N: usize, const FMA: bool>(
 /// LLVM's SLP vectorizer leaves this loop scalar when the kernel around it grows (measured
 /// in the batched kernel), so it is not left to chance.
 #[inline(always)]
+#[cfg(feature = "train")]
 fn fma_lanes<const N: usize, const FMA: bool>(acc: &mut [f32; N], a: &[f32; N], b: &[f32; N]) {
     #[cfg(target_arch = "x86_64")]
     if FMA && N % 8 == 0 {
@@ -442,6 +448,7 @@ fn fma_lanes<const N: usize, const FMA: bool>(acc: &mut [f32; N], a: &[f32; N], 
 /// batch order), so the result is bitwise that of the per-sample loop.
 /// `pads` and `losses` are scratch. Returns sum r^2, or None for shapes without a fast kernel.
 #[allow(clippy::too_many_arguments)]
+#[cfg(feature = "train")]
 pub(crate) fn lc_train_batch(
     g: &LevelGeom,
     w: &[f32],
@@ -478,6 +485,7 @@ pub(crate) fn lc_train_batch(
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)]
+#[cfg(feature = "train")]
 unsafe fn batch_avx2(
     g: &LevelGeom,
     w: &[f32],
@@ -496,6 +504,7 @@ unsafe fn batch_avx2(
 
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
+#[cfg(feature = "train")]
 fn batch_dispatch<const FMA: bool>(
     g: &LevelGeom,
     w: &[f32],
@@ -526,6 +535,7 @@ fn batch_dispatch<const FMA: bool>(
 
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
+#[cfg(feature = "train")]
 fn batch_kernel<const NF: usize, const N: usize, const FMA: bool>(
     g: &LevelGeom,
     w: &[f32],
@@ -656,6 +666,7 @@ mod tests {
         assert_eq!(fast_shapes, 7);
     }
 
+    #[cfg(feature = "train")]
     #[test]
     fn fast_training_sample_matches_the_generic_passes() {
         use crate::bilinear::{backward, forward};
@@ -716,6 +727,7 @@ mod tests {
         }
     }
 
+    #[cfg(feature = "train")]
     #[test]
     fn batched_training_kernel_equals_the_per_sample_loop_bitwise() {
         let mut rng = ChaCha8Rng::seed_from_u64(82);

@@ -44,8 +44,14 @@ static GLOBAL: Counting = Counting;
 fn pixel_servo_steps_allocate_nothing() {
     let mut rng = ChaCha8Rng::seed_from_u64(70);
     let sizes = [(32, 32), (16, 16), (8, 8)];
-    let model =
-        BilinearDynamics::glorot(3, &sizes, Variant::LocallyConnected, 5, &mut rng).unwrap();
+    // Random weights drawn here (not `glorot`, which needs the `train` feature), so that the
+    // lean build (`--no-default-features`, no thread pool) runs this test too.
+    let mut model = BilinearDynamics::zeros(3, &sizes, Variant::LocallyConnected, 5).unwrap();
+    for lvl in &mut model.levels {
+        for w in &mut lvl.w {
+            *w = rng.random_range(-0.35f32..0.35);
+        }
+    }
     let std = Standardizer {
         mean: vec![128.0; 3],
         std: vec![64.0; 3],
