@@ -174,6 +174,24 @@ def prepare_artifacts(config: Optional[Dict[str, Any]] = None, cache: str = "run
     return _core.prepare_artifacts(config, cache, stage, progress, threads)
 
 
+def run_classical(config: Optional[Dict[str, Any]] = None, out: str = "runs/classical",
+                  progress: bool = True, threads: Optional[int] = None) -> Dict[str, Any]:
+    """The classical IBVS/PBVS baselines on ground truth (what ``baselines classical`` runs):
+    for each variant, the gain with the lowest mean cost on the 10 validation trajectories,
+    then the first ``n_test`` test trajectories with train and with novel cars.
+
+    ``config`` overrides ClassicalConfig's defaults (every variant, gains 0.05..2.0 step 0.05,
+    ``n_test`` 100), e.g. ``{"variants": ["pbvs-next-pose"], "gains": "0.1:2.0:0.1",
+    "n_test": 20, "task": {"car_speed": 2.5}}``; ``gains`` is a list or a "lo:hi:step" string.
+    Variants: zero, ibvs-bbox, ibvs-next-bbox, pbvs-pose, pbvs-pose-no-rotation,
+    pbvs-next-pose, pbvs-next-pose-no-rotation. An unknown key or a bad value raises
+    :class:`InvalidInputError` before ``out`` is created. Writes ``out/results.json`` and
+    ``out/results.md`` (the table); returns results.json's content (``config``, ``rows``: per
+    variant its ``gain``, gain ``search``, ``train_cars`` and ``novel_cars`` costs, ...).
+    ``threads`` sizes the Rust thread pool (default: all cores); Ctrl-C stops the run."""
+    return _core.run_classical(config, out, progress, threads)
+
+
 register()
 
 __all__ = [
@@ -203,6 +221,7 @@ __all__ = [
     "pixel_features",
     "prepare_artifacts",
     "register",
+    "run_classical",
     "run_pipeline",
     "train_dynamics",
 ]

@@ -32,6 +32,14 @@ A cell that fails is retried once, reported with its error, and the rest go on. 
 is interrupted resumes: finished cells (``DIR/cells/<cell>/results.json`` with the same config)
 are skipped. ``DIR/results.md`` and ``DIR/results.csv`` hold the merged table;
 ``DIR/sweep.json`` every cell's status and which artifacts each wave built.
+
+A grid with ``kind = "classical"`` in ``[sweep]`` (see ``sweeps/ibvs.toml``) runs the classical
+IBVS/PBVS baselines instead (:func:`vservo.run_classical`, ``baselines classical``): ``[base]``,
+the budgets and the axes are ClassicalConfig keys (``gains`` a list or "lo:hi:step",
+``n_test``, ``parallel``, ``interaction``, ``task.car_speed``, ...), and the axis ``variant``
+gives each cell one variant (``variants = [it]``). There are no shared artifacts: each cell
+selects its gains and evaluates on its own. ``DIR/results.md`` is then one table (method,
+chosen gain, validation cost, train and novel cars); reporting, retries and resume are as above.
 """
 
 from __future__ import annotations
@@ -61,13 +69,18 @@ METHOD_LABELS = {
     "fqi": "FQI (ours)",
 }
 
+#: Grid kinds: cells of the learning pipeline, or of the classical baselines.
+KINDS = ("pipeline", "classical")
+
 
 @dataclass
 class Cell:
-    """One run of the pipeline: its name and full config overrides."""
+    """One run of the pipeline (or of the classical baselines): its name, full config
+    overrides and its point of the grid (axis -> value)."""
 
     name: str
     config: Dict[str, Any]
+    point: Dict[str, Any] = field(default_factory=dict)
     status: str = "pending"
     error: Optional[str] = None
     attempts: int = 0
@@ -80,10 +93,14 @@ class Grid:
     cpus_per_cell: int
     memory_gb: Dict[str, float]
     cells: List[Cell] = field(default_factory=list)
+    kind: str = "pipeline"
 
 
-def _set(cfg: Dict[str, Any], key: str, value: Any) -> None:
-    if key == "seed":
+def _set(cfg: Dict[str, Any], key: str, value: Any, kind: str = "pipeline") -> None:
+    if kind == "classical" and key == "variant":
+        cfg["variants"] = [value]
+        return
+    if kind == "pipeline" and key == "seed":
         for section, names in (("data", ["seed"]), ("train", ["seed"]),
                                ("fqi", ["noise_seed"]), ("cem", ["seed", "noise_seed"])):
             for n in names:
@@ -122,6 +139,9 @@ def load_grid(path: str, budget: Optional[str] = None) -> Grid:
     with open(path, "rb") as f:
         g = tomllib.load(f)
     meta = g.get("sweep", {})
+    kind = meta.get("kind", "pipeline")
+    if kind not in KINDS:
+        raise ValueError(f"{path}: [sweep] kind must be one of {', '.join(map(repr, KINDS))}, got {kind!r}")
     base = g.get("base", {})
     if budget is not None:
         budgets = g.get("budgets", {})
@@ -138,15 +158,16 @@ def load_grid(path: str, budget: Optional[str] = None) -> Grid:
     memory = dict(mem) if isinstance(mem, dict) else {"default": float(mem)}
     memory.setdefault("default", 4.0)
     grid = Grid(name=meta.get("name", os.path.splitext(os.path.basename(path))[0]),
-                cpus_per_cell=int(meta.get("cpus_per_cell", 1)), memory_gb=memory)
+                cpus_per_cell=int(meta.get("cpus_per_cell", 1)), memory_gb=memory, kind=kind)
     keys = list(axes)
     for values in itertools.product(*(axes[k] for k in keys)):
         point = dict(zip(keys, values))
         cfg = copy.deepcopy(base)
         for k, v in point.items():
-            _set(cfg, k, v)
-        cfg.setdefault("torch_threads", grid.cpus_per_cell)
-        grid.cells.append(Cell(name=_slug(point), config=cfg))
+            _set(cfg, k, v, kind)
+        if kind == "pipeline":
+            cfg.setdefault("torch_threads", grid.cpus_per_cell)
+        grid.cells.append(Cell(name=_slug(point), config=cfg, point=point))
     return grid
 
 
@@ -163,13 +184,13 @@ def _artifact_key(cfg: Dict[str, Any], stage: str) -> str:
     return json.dumps(keep, sort_keys=True)
 
 
-def _done(cell_dir: str, cfg: Dict[str, Any]) -> bool:
+def _done(cell_dir: str, cfg: Dict[str, Any], kind: str = "pipeline") -> bool:
     """Whether a finished results.json holds this config (resume)."""
     try:
         with open(os.path.join(cell_dir, "results.json")) as f:
             res = json.load(f)
         with open(os.path.join(cell_dir, "sweep-config.json")) as f:
-            return json.load(f) == cfg and "results" in res
+            return json.load(f) == cfg and ("rows" if kind == "classical" else "results") in res
     except (OSError, ValueError):
         return False
 
@@ -184,6 +205,16 @@ def _run_cell(cfg: Dict[str, Any], out: str, cache: str, threads: int) -> Dict[s
 
     t = time.time()
     res = vservo.run_pipeline(cfg, out=out, cache=cache, progress=False, threads=threads)
+    with open(os.path.join(out, "sweep-config.json"), "w") as f:
+        json.dump(cfg, f, sort_keys=True)
+    return {"seconds": time.time() - t, "results": res}
+
+
+def _run_classical_cell(cfg: Dict[str, Any], out: str, threads: int) -> Dict[str, Any]:
+    import vservo
+
+    t = time.time()
+    res = vservo.run_classical(cfg, out=out, progress=False, threads=threads)
     with open(os.path.join(out, "sweep-config.json"), "w") as f:
         json.dump(cfg, f, sort_keys=True)
     return {"seconds": time.time() - t, "results": res}
@@ -248,6 +279,79 @@ def write_tables(rows: List[Dict[str, Any]], out: str) -> None:
         w.writerows(rows)
 
 
+def _point_suffix(point: Dict[str, Any]) -> str:
+    """The cell's axes other than its variant, e.g. " (car_speed=2.5)" ("" when none)."""
+    rest = [f"{k.split('.')[-1]}={v}" for k, v in point.items() if k != "variant"]
+    return f" ({', '.join(rest)})" if rest else ""
+
+
+def classical_rows(cells: List[Cell], out: str) -> List[Dict[str, Any]]:
+    """One row per (cell, variant) from the classical cells' results.json files."""
+    rows = []
+    for c in cells:
+        try:
+            with open(os.path.join(out, "cells", c.name, "results.json")) as f:
+                res = json.load(f)
+        except (OSError, ValueError):
+            continue
+        for r in res.get("rows", []):
+            search = r.get("search")
+            val = search["points"][search["best"]]["validation"] if search else None
+            rows.append({
+                "cell": c.name, "variant": r["variant"],
+                "method": r["label"] + _point_suffix(c.point), "gain": r["gain"],
+                "validation_mean": val["mean"] if val else None,
+                "validation_se": val["stderr"] if val else None,
+                "validation_n": len(val["costs"]) if val else None,
+                "train_mean": r["train_cars"]["mean"], "train_se": r["train_cars"]["stderr"],
+                "train_n": len(r["train_cars"]["costs"]),
+                "novel_mean": r["novel_cars"]["mean"], "novel_se": r["novel_cars"]["stderr"],
+                "novel_n": len(r["novel_cars"]["costs"]),
+                "train_failures": r["train_summary"]["failures"],
+                "novel_failures": r["novel_summary"]["failures"],
+                "gains_tried": len(search["points"]) if search else 0,
+            })
+    return rows
+
+
+def _fmt_cost(mean: float, se: float) -> str:
+    """mean ± s.e. as the classical table writes it (4 decimals below 0.1)."""
+    return f"{mean:.4f} ± {se:.4f}" if abs(mean) < 0.1 else f"{mean:.2f} ± {se:.2f}"
+
+
+def write_classical_tables(rows: List[Dict[str, Any]], out: str) -> None:
+    """``results.md`` in the classical baselines' shape (``baselines classical``: method,
+    chosen gain, validation cost, train and novel cars) and ``results.csv``."""
+    lines = ["### Classical visual servoing with ground-truth sources (IBVS, PBVS)", "",
+             "| method | (gain) | validation (train cars) | train cars | novel cars |",
+             "| --- | ---: | ---: | ---: | ---: |"]
+    for r in rows:
+        gain = "—" if r["gain"] is None else f"({r['gain']:.2f})"
+        val = "—" if r["validation_mean"] is None else _fmt_cost(r["validation_mean"], r["validation_se"])
+        lines.append(f"| {r['method']} | {gain} | {val} | {_fmt_cost(r['train_mean'], r['train_se'])} "
+                     f"| {_fmt_cost(r['novel_mean'], r['novel_se'])} |")
+    n = max((r["train_n"] for r in rows), default=0)
+    nv = max((r["validation_n"] or 0 for r in rows), default=0)
+    lines += ["", f"Cells: mean ± standard error of the undiscounted trajectory cost over {n} test "
+              "trajectories per car set (lower is better). The gain (in parentheses) is the one "
+              f"with the lowest mean cost on the {nv} validation trajectories (train cars); each "
+              "cell's results.md has its failures, blind and clipped steps and rates."]
+    with open(os.path.join(out, "results.md"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+    with open(os.path.join(out, "results.csv"), "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["cell"])
+        w.writeheader()
+        w.writerows(rows)
+
+
+def _write_results(grid: Grid, out: str) -> None:
+    """The merged tables of ``grid``'s kind."""
+    if grid.kind == "classical":
+        write_classical_tables(classical_rows(grid.cells, out), out)
+    else:
+        write_tables(results_rows(grid.cells, out), out)
+
+
 def _fmt_eta(s: float) -> str:
     return f"{s / 60:.1f} min" if s >= 60 else f"{s:.0f} s"
 
@@ -268,7 +372,8 @@ def run_sweep(grid: Grid, out: str, cache: Optional[str] = None, address: Option
         ray.init(num_cpus=local_cpus or os.cpu_count(), ignore_reinit_error=True,
                  log_to_driver=False, include_dashboard=False)
     try:
-        todo = [c for c in grid.cells if not _done(os.path.join(out, "cells", c.name), c.config)]
+        todo = [c for c in grid.cells
+                if not _done(os.path.join(out, "cells", c.name), c.config, grid.kind)]
         for c in grid.cells:
             if c not in todo:
                 c.status = "done (resumed)"
@@ -277,7 +382,9 @@ def run_sweep(grid: Grid, out: str, cache: Optional[str] = None, address: Option
         # Waves of shared artifacts: each key built by one task, every wave after the last.
         builds: Dict[str, List[str]] = {}
         prepare = ray.remote(_prepare)
-        for stage in ("data", "features", "model"):
+        # Classical cells share nothing: no waves.
+        stages = ("data", "features", "model") if grid.kind == "pipeline" else ()
+        for stage in stages:
             firsts: Dict[str, Cell] = {}
             for c in todo:
                 firsts.setdefault(_artifact_key(c.config, stage), c)
@@ -295,15 +402,16 @@ def run_sweep(grid: Grid, out: str, cache: Optional[str] = None, address: Option
                 except Exception as e:  # noqa: BLE001 - reported per cell, the sweep goes on
                     c.status, c.error = "failed", f"building {stage}: {_short(e)}"
             log(f"sweep: {stage} artifacts ready ({len(refs)} keys)")
-        run_cell = ray.remote(_run_cell)
+        run_cell = ray.remote(_run_cell if grid.kind == "pipeline" else _run_classical_cell)
         pending: Dict[Any, Cell] = {}
         for c in todo:
             if c.status == "failed":
                 continue
             c.attempts = 1
+            cell_dir = os.path.join(out, "cells", c.name)
+            args = (c.config, cell_dir, cache, cpus) if grid.kind == "pipeline" else (c.config, cell_dir, cpus)
             ref = run_cell.options(num_cpus=cpus, memory=_memory_bytes(grid, c.config),
-                                   max_retries=1, retry_exceptions=True).remote(
-                c.config, os.path.join(out, "cells", c.name), cache, cpus)
+                                   max_retries=1, retry_exceptions=True).remote(*args)
             pending[ref] = c
             c.status = "running"
         durations: List[float] = []
@@ -325,13 +433,13 @@ def run_sweep(grid: Grid, out: str, cache: Optional[str] = None, address: Option
                 par = max(1, int(ray.cluster_resources().get("CPU", 1)) // cpus)
                 eta = f", ETA {_fmt_eta(sum(durations) / len(durations) * running / par)}"
             log(f"sweep: {done} done, {running} running, {failed} failed{eta}")
-            write_tables(results_rows(grid.cells, out), out)
+            _write_results(grid, out)
     finally:
         ray.shutdown()
-    rows = results_rows(grid.cells, out)
-    write_tables(rows, out)
+    _write_results(grid, out)
     summary = {
         "name": grid.name,
+        "kind": grid.kind,
         "seconds": time.time() - t0,
         "cells": [{"name": c.name, "status": c.status, "error": c.error, "attempts": c.attempts,
                    "seconds": c.seconds, "config": c.config} for c in grid.cells],

@@ -31,7 +31,7 @@ use crate::errors::{guard, run_long, value_err, IntoPy, PyErrSlot};
 use crate::extractor::PyExtractor;
 use crate::params::{from_json, merged};
 
-fn progress(show: bool) -> Progress {
+pub(crate) fn progress(show: bool) -> Progress {
     if show {
         Progress::Bar
     } else {
@@ -1063,7 +1063,7 @@ pub fn run_pipeline<'py>(
 }
 
 /// A rayon pool of `threads` workers, or None for the global pool (all cores).
-fn thread_pool(threads: Option<usize>) -> PyResult<Option<rayon::ThreadPool>> {
+pub(crate) fn thread_pool(threads: Option<usize>) -> PyResult<Option<rayon::ThreadPool>> {
     match threads {
         None => Ok(None),
         Some(0) => Err(value_err("threads must be >= 1")),
@@ -1076,7 +1076,10 @@ fn thread_pool(threads: Option<usize>) -> PyResult<Option<rayon::ThreadPool>> {
 }
 
 /// Run `f` in `pool` (or here), keeping this thread's cancellation token (Ctrl-C).
-fn in_pool<T: Send>(pool: &Option<rayon::ThreadPool>, f: impl FnOnce() -> T + Send) -> T {
+pub(crate) fn in_pool<T: Send>(
+    pool: &Option<rayon::ThreadPool>,
+    f: impl FnOnce() -> T + Send,
+) -> T {
     match (pool, vs_dynamics::cancel::current()) {
         (Some(p), Some(token)) => p.install(|| vs_dynamics::cancel::scope(&token, f)),
         (Some(p), None) => p.install(f),

@@ -5,6 +5,7 @@
 
 mod arrays;
 mod classical;
+mod classical_run;
 mod env;
 mod errors;
 mod extractor;
@@ -39,6 +40,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(learn::prepare_artifacts, m)?)?;
     m.add_function(wrap_pyfunction!(learn::default_params, m)?)?;
     m.add_class::<classical::PyQuadKinematics>()?;
+    m.add_function(wrap_pyfunction!(classical_run::run_classical, m)?)?;
     m.add_function(wrap_pyfunction!(terms::servo_terms, m)?)?;
     m.add_function(wrap_pyfunction!(_panic_for_tests, m)?)?;
     Ok(())

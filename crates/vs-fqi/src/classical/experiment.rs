@@ -110,6 +110,13 @@ pub fn validate_config(cfg: &ClassicalConfig) -> Result<(), FqiError> {
     if cfg.gains.is_empty() {
         return Err(FqiError::Empty("classical: no gains"));
     }
+    if let Some(g) = cfg.gains.iter().find(|g| !(g.is_finite() && **g >= 0.0)) {
+        return Err(FqiError::InvalidParam {
+            name: "gains",
+            value: g.to_string(),
+            reason: "every gain must be finite and >= 0",
+        });
+    }
     if cfg.n_test == 0 || cfg.n_test > Seeds::N_TEST {
         return Err(FqiError::InvalidParam {
             name: "n_test",

@@ -160,6 +160,10 @@ impl ClassicalRunner {
         let mut actions = vec![[0.0f32; 4]; n];
         let mut next_job = 0;
         loop {
+            // Ctrl-C from the Python bindings (`vs_dynamics::cancel`): stop at the next step.
+            if vs_dynamics::cancel::cancelled() {
+                return Err(FqiError::Cancelled);
+            }
             // Fill every free task with the next job (one render call for all of them).
             let mut items = Vec::new();
             for (i, slot) in slot_job.iter_mut().enumerate() {
