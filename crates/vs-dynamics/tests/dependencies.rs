@@ -132,3 +132,112 @@ fn lean_build_has_no_training_progress_bars_or_thread_pool() {
         assert!(names.contains(&name), "lean tree lacks {name}:\n{tree}");
     }
 }
+
+/// A deterministic pseudo-random value in [-scale, scale) (splitmix64).
+fn noise(state: &mut u64, scale: f32) -> f32 {
+    *state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    let mut z = *state;
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^= z >> 31;
+    scale * (2.0 * (z >> 40) as f32 / (1u64 << 24) as f32 - 1.0)
+}
+
+#[test]
+fn lean_servo_gives_bitwise_the_full_builds_actions() {
+    use vs_dynamics::{
+        BilinearDynamics, BoxMode, FeatureMaps, FeaturePyramid, ModelFile, ServoPolicy,
+        Standardizer, Theta, Variant,
+    };
+    // 16 channels: over the size at which the full build runs the servo on rayon's pool, so
+    // the threaded path of this build is compared with the lean build's sequential one.
+    let (channels, sizes) = (16, [(32, 32), (16, 16), (8, 8)]);
+    let mut state = 7u64;
+    let mut dynamics =
+        BilinearDynamics::zeros(channels, &sizes, Variant::LocallyConnected, 5).unwrap();
+    for lvl in &mut dynamics.levels {
+        lvl.w.iter_mut().for_each(|w| *w = noise(&mut state, 0.05));
+        lvl.b.iter_mut().for_each(|b| *b = noise(&mut state, 0.05));
+    }
+    let frame = |state: &mut u64| {
+        let data = (0..channels * 32 * 32)
+            .map(|_| 3.0 + noise(state, 2.0))
+            .collect();
+        FeatureMaps::new(channels, 32, 32, data).unwrap()
+    };
+    let frames: Vec<FeatureMaps> = (0..4).map(|_| frame(&mut state)).collect();
+    let standardizer = Standardizer::fit(frames.iter()).unwrap();
+    let file = ModelFile {
+        feature_kind: "test:16".into(),
+        dynamics,
+        standardizer: Some(standardizer.clone()),
+    };
+    let n_cl = file.dynamics.n_cl();
+    let theta = Theta {
+        w: (0..n_cl)
+            .map(|_| 0.5 + noise(&mut state, 0.5) as f64)
+            .collect(),
+        lambda: [0.01, 0.02, 0.03, 0.04],
+    };
+
+    let dir = std::env::temp_dir().join(format!("vservo-lean-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let (model_path, theta_path, feats_path) = (
+        dir.join("model.safetensors"),
+        dir.join("theta.json"),
+        dir.join("features.f32"),
+    );
+    file.save(&model_path).unwrap();
+    theta.save(&theta_path).unwrap();
+    let bytes: Vec<u8> = frames
+        .iter()
+        .flat_map(|m| m.data.iter().flat_map(|v| v.to_le_bytes()))
+        .collect();
+    std::fs::write(&feats_path, bytes).unwrap();
+
+    // This (full) build's actions.
+    let mut servo = ServoPolicy::from_model_file(&file, theta, BoxMode::Clip).unwrap();
+    let pyramid = |m: &FeatureMaps| FeaturePyramid::build(m, &standardizer, 3).unwrap();
+    servo.set_goal(&pyramid(&frames[0])).unwrap();
+    let expected: Vec<String> = frames[1..]
+        .iter()
+        .map(|m| format!("{:?}", servo.act(&pyramid(m)).unwrap()))
+        .collect();
+
+    // The lean build's, from the files.
+    let root = concat!(env!("CARGO_MANIFEST_DIR"), "/../..");
+    let out = std::process::Command::new(env!("CARGO"))
+        .args([
+            "run",
+            "--offline",
+            "--release",
+            "--quiet",
+            "--manifest-path",
+            &format!("{root}/Cargo.toml"),
+            "-p",
+            "vs-dynamics",
+            "--no-default-features",
+            "--example",
+            "lean_servo",
+            "--",
+        ])
+        .args([&model_path, &theta_path, &feats_path])
+        .env("CARGO_TARGET_DIR", format!("{root}/target/lean"))
+        .output()
+        .expect("run cargo run --example lean_servo");
+    let _ = std::fs::remove_dir_all(&dir);
+    assert!(
+        out.status.success(),
+        "the lean servo example failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let got: Vec<String> = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .map(str::to_string)
+        .collect();
+    assert_eq!(got, expected, "lean build vs full build actions");
+    assert!(
+        expected.iter().any(|a| a != "[0.0, 0.0, 0.0, 0.0]"),
+        "a servo that always outputs 0 would pass: {expected:?}"
+    );
+}
