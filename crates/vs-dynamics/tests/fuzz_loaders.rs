@@ -1,8 +1,11 @@
 //! Fuzzing of the vs-dynamics loaders (issue 11): [`DynamicsDataset::load`],
-//! [`ModelFile::load`] and the theta JSON loader ([`Theta::from_json_str`] / [`Theta::load`]),
-//! with proptest-generated truncated, bit-flipped and header-mutated inputs (the safetensors
-//! JSON header: tensor shapes, dtypes, offsets, names, the header length; the metadata values:
-//! format, version, the model header's levels, channels, n_f, variant...).
+//! [`ModelFile::load`], [`DatasetFeatures::load`] (the cached feature files, F32 and F16),
+//! [`TrainCheckpoint::load`] (resumable training) and the theta JSON loader
+//! ([`Theta::from_json_str`] / [`Theta::load`]), with proptest-generated truncated,
+//! bit-flipped and header-mutated inputs (the safetensors JSON header: tensor shapes, dtypes,
+//! offsets, names, the header length; the metadata values: format, version, the model
+//! header's levels, channels, n_f, variant, a checkpoint's iteration, batch-stream position,
+//! levels and loss history...).
 //!
 //! The promise checked: every input gives an error that names the file, or a value that is
 //! usable (a loaded model drives the servo, a loaded data set trains) — never a panic. A
@@ -27,9 +30,12 @@ use proptest::test_runner::{Config, RngAlgorithm, TestCaseError, TestRng, TestRu
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde_json::Value;
+use vs_dynamics::dataset::FEATURES_FORMAT;
+use vs_dynamics::train::TrainCheckpoints;
 use vs_dynamics::{
-    BilinearDynamics, BoxMode, DatasetFeatures, DynamicsDataset, FeatureMaps, FeaturePyramid,
-    ModelFile, ServoPolicy, Standardizer, Theta, TrainParams, Variant,
+    BilinearDynamics, BoxMode, DatasetFeatures, DynamicsDataset, FeatureData, FeatureDtype,
+    FeatureMaps, FeaturePyramid, ModelFile, ServoPolicy, Standardizer, Theta, TrainCheckpoint,
+    TrainParams, Variant,
 };
 
 // ---------------------------------------------------------------------------------------------
@@ -124,6 +130,8 @@ enum HeaderMutation {
     Levels(Vec<(u64, u64)>),
     /// Replace `__metadata__` by a non-object, or the header by garbage JSON.
     Garbage(Value),
+    /// Set the metadata value under a given key (a loader's own keys: iteration, levels...).
+    NamedMeta(&'static str, String),
 }
 
 fn interesting_u64() -> impl Strategy<Value = u64> {
@@ -373,6 +381,11 @@ fn apply_header(h: &mut serde_json::Map<String, Value>, m: &HeaderMutation) {
         }),
         HeaderMutation::Garbage(v) => {
             h.insert("__metadata__".into(), v.clone());
+        }
+        HeaderMutation::NamedMeta(k, v) => {
+            if let Some(meta) = h.get_mut("__metadata__").and_then(Value::as_object_mut) {
+                meta.insert(k.to_string(), Value::from(v.clone()));
+            }
         }
     }
 }
@@ -707,6 +720,35 @@ fn fuzz_safetensors<T>(
     load: impl Fn(&Path) -> vs_dynamics::Result<T> + Copy,
     exercise: impl Fn(&T) + Copy,
 ) {
+    fuzz_safetensors_with(name, originals, mutation(), load, exercise)
+}
+
+/// [`mutation`] or, one time in three, a value of one of a loader's own metadata keys.
+fn mutation_or_meta(
+    keys: &'static [(&'static str, &'static [&'static str])],
+) -> impl Strategy<Value = Mutation> {
+    let named = prop::sample::select(keys)
+        .prop_flat_map(|(k, values)| {
+            (
+                Just(k),
+                prop_oneof![
+                    3 => prop::sample::select(values).prop_map(str::to_string),
+                    1 => meta_string(),
+                ],
+            )
+        })
+        .prop_map(|(k, v)| Mutation::Header(HeaderMutation::NamedMeta(k, v)));
+    prop_oneof![2 => mutation(), 1 => named]
+}
+
+/// [`fuzz_safetensors`] with the generated mutations drawn from `mutations`.
+fn fuzz_safetensors_with<T>(
+    name: &str,
+    originals: &[Vec<u8>],
+    mutations: impl Strategy<Value = Mutation>,
+    load: impl Fn(&Path) -> vs_dynamics::Result<T> + Copy,
+    exercise: impl Fn(&T) + Copy,
+) {
     let dir = scratch(name);
     let tried = AtomicUsize::new(0);
     let loaded = AtomicUsize::new(0);
@@ -728,7 +770,7 @@ fn fuzz_safetensors<T>(
     // Generated: 1 to 4 mutations in a row.
     let strategy = (
         prop::sample::select((0..originals.len()).collect::<Vec<_>>()),
-        prop::collection::vec(mutation(), 1..=4),
+        prop::collection::vec(mutations, 1..=4),
     );
     let result = runner().run(&strategy, |(k, muts)| {
         let (bytes, truncated) = mutate(&originals[k], &muts);
@@ -840,6 +882,229 @@ fn dataset_load_never_panics() {
         |p| DynamicsDataset::load(p),
         exercise_dataset,
     );
+}
+
+/// The cached feature files of `DatasetFeatures::save` (one set of images serves every
+/// extractor): F32 and F16 storage, square and non-square maps, with provenance entries.
+#[test]
+fn dataset_features_load_never_panics() {
+    let dir = scratch("features-originals");
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let mut originals = Vec::new();
+    for (kind, c, h, w, frames, dtype) in [
+        ("pixels", 3, 8, 8, 9, FeatureDtype::F32),
+        ("efficientnet-lite0:block3", 5, 4, 6, 7, FeatureDtype::F16),
+    ] {
+        let f = DatasetFeatures {
+            kind: kind.into(),
+            channels: c,
+            height: h,
+            width: w,
+            data: FeatureData::from_f32(
+                (0..frames * c * h * w)
+                    .map(|_| rng.random_range(-3.0..255.0))
+                    .collect(),
+                dtype,
+            ),
+        };
+        let provenance = BTreeMap::from([
+            ("dataset".to_string(), "0123abcd".to_string()),
+            ("fingerprint".to_string(), format!("{kind}+weights")),
+        ]);
+        let p = dir.join("f.safetensors");
+        f.save(&p, &provenance).unwrap();
+        assert_eq!(DatasetFeatures::load(&p).unwrap(), f);
+        originals.push(std::fs::read(&p).unwrap());
+    }
+    std::fs::remove_dir_all(&dir).ok();
+    const KEYS: &[(&str, &[&str])] = &[
+        (
+            "format",
+            &[
+                FEATURES_FORMAT,
+                "vservo.dynamics_dataset",
+                "vservo.dynamics_model",
+                "",
+            ],
+        ),
+        ("format_version", &["1", "2", "0", "-1", "one"]),
+        ("feature_kind", &["", "pixels", "vgg16:conv3_3", "\u{0}"]),
+        ("user.dataset", &["", "ffff"]),
+    ];
+    let roundtrip = scratch("features-roundtrip");
+    fuzz_safetensors_with(
+        "DatasetFeatures::load",
+        &originals,
+        mutation_or_meta(KEYS),
+        |p| DatasetFeatures::load(p),
+        |f| exercise_features(f, &roundtrip),
+    );
+    std::fs::remove_dir_all(&roundtrip).ok();
+}
+
+/// Use features that loaded: every frame reads, a standardizer fits, and they save and load
+/// back equal (same storage type).
+fn exercise_features(f: &DatasetFeatures, dir: &Path) {
+    let plane = f.channels * f.height * f.width;
+    let n = f.n_frames();
+    assert!(n > 0 && n * plane == f.data.len(), "{f:?}");
+    assert!(f.data.first_non_finite().is_none());
+    for i in [0, n / 2, n - 1] {
+        assert_eq!(f.frame(i).shape(), (f.channels, f.height, f.width));
+    }
+    let _ = Standardizer::fit((0..n).map(|i| f.frame(i)));
+    let p = dir.join("again.safetensors");
+    f.save(&p, &BTreeMap::new()).unwrap();
+    assert_eq!(&DatasetFeatures::load(&p).unwrap(), f);
+}
+
+/// Training parameters of the checkpoint originals: 8x8 features, 2 levels, 4 iterations.
+fn checkpoint_params() -> TrainParams {
+    TrainParams {
+        iterations: 4,
+        batch_size: 4,
+        val_fraction: 0.0,
+        levels: 2,
+        quiet: true,
+        ..TrainParams::default()
+    }
+}
+
+/// The checkpoints a training run writes (`TrainCheckpoint::save(path, tag)`), taken after 2
+/// of 4 iterations of a locally connected (n_f = 1) and a fully connected model.
+#[test]
+fn train_checkpoint_load_never_panics() {
+    let dir = scratch("checkpoint-originals");
+    let ds = small_dataset(true);
+    let mut originals = Vec::new();
+    for variant in [Variant::LocallyConnected, Variant::FullyConnected] {
+        let mut taken = Vec::new();
+        let mut save = |c: &TrainCheckpoint| -> vs_dynamics::Result<()> {
+            taken.push(c.clone());
+            Ok(())
+        };
+        let ckpt = TrainCheckpoints {
+            resume: None,
+            every: 2,
+            save: Some(&mut save),
+        };
+        vs_dynamics::train::train_from_dataset_checkpointed(
+            &ds,
+            &checkpoint_params(),
+            variant,
+            1,
+            ckpt,
+        )
+        .unwrap();
+        assert_eq!(taken.len(), 1);
+        let p = dir.join("train.safetensors");
+        taken[0].save(&p, &format!("model-{variant:?}")).unwrap();
+        originals.push(std::fs::read(&p).unwrap());
+    }
+    std::fs::remove_dir_all(&dir).ok();
+    const KEYS: &[(&str, &[&str])] = &[
+        (
+            "format",
+            &["vservo-train-checkpoint", "vservo.dynamics_model", ""],
+        ),
+        ("format_version", &["1", "2", "0", "-1", "4294967296"]),
+        (
+            "iteration",
+            &[
+                "0",
+                "2",
+                "4",
+                "5",
+                "-1",
+                "1e3",
+                "18446744073709551615",
+                "18446744073709551616",
+            ],
+        ),
+        (
+            "rng_word_pos",
+            &[
+                "0",
+                "7",
+                "18446744073709551616",
+                "340282366920938463463374607431768211455",
+                "340282366920938463463374607431768211456",
+                "-3",
+            ],
+        ),
+        (
+            "levels",
+            &[
+                // the two originals' levels (LC n_f = 1, FC), swapped, cut, extended, broken
+                "[[8,8,960,960],[4,4,240,240]]",
+                "[[8,8,61440,960],[4,4,3840,240]]",
+                "[[8,8,61440,960],[4,4,240,240]]",
+                "[[4,4,240,240],[8,8,960,960]]",
+                "[[8,8,960,960]]",
+                "[[8,8,960,960],[4,4,240,240],[2,2,60,60]]",
+                "[]",
+                "[[0,0,0,0],[0,0,0,0]]",
+                "[[18446744073709551615,18446744073709551615,960,960],[4,4,240,240]]",
+                "[[8,8,960],[4,4,240,240]]",
+                "[[8,8,960,960,1],[4,4,240,240]]",
+                "[[8,8,-960,960]]",
+                "{}",
+                "null",
+            ],
+        ),
+        (
+            "history",
+            &[
+                "[]",
+                "[[0,0.5]]",
+                "[[0,0.5],[0,0.25]]",
+                "[[18446744073709551615,1.0]]",
+                "[[0,1e308],[1,-1e308]]",
+                "[[0,1e999]]",
+                "[[0,NaN]]",
+                "[[0]]",
+                "[[-1,0.5]]",
+                "{\"0\":0.5}",
+            ],
+        ),
+        ("tag", &["", "model-x", "\u{0}"]),
+    ];
+    let roundtrip = scratch("checkpoint-roundtrip");
+    fuzz_safetensors_with(
+        "TrainCheckpoint::load",
+        &originals,
+        mutation_or_meta(KEYS),
+        |p| TrainCheckpoint::load(p),
+        |c| exercise_checkpoint(c, &ds, &roundtrip),
+    );
+    std::fs::remove_dir_all(&roundtrip).ok();
+}
+
+/// Use a checkpoint that loaded: it saves and loads back equal with its tag, and resuming
+/// training from it (into both variants: at most one has its layout) ends or errs.
+fn exercise_checkpoint((c, tag): &(TrainCheckpoint, String), ds: &DynamicsDataset, dir: &Path) {
+    assert_eq!(c.weights.len(), c.adam_m.len());
+    assert_eq!(c.weights.len(), c.adam_v.len());
+    let p = dir.join("again.safetensors");
+    c.save(&p, tag).unwrap();
+    assert_eq!(
+        &TrainCheckpoint::load(&p).unwrap(),
+        &(c.clone(), tag.clone())
+    );
+    for variant in [Variant::LocallyConnected, Variant::FullyConnected] {
+        let ckpt = TrainCheckpoints {
+            resume: Some(c.clone()),
+            every: 0,
+            save: None,
+        };
+        let _ = vs_dynamics::train::train_from_dataset_checkpointed(
+            ds,
+            &checkpoint_params(),
+            variant,
+            1,
+            ckpt,
+        );
+    }
 }
 
 /// JSON values shaped like a theta, with every field liable to be wrong.

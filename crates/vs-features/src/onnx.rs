@@ -546,11 +546,76 @@ mod tract_backend {
         Ok(())
     }
 
+    /// Run `f`, turning a panic into an error: tract indexes and `expect`s its way through
+    /// some malformed graphs (a graph output naming no tensor, a pool with an empty
+    /// kernel_shape, strides or pads) instead of erring (found by tests/fuzz_onnx.rs).
+    fn guarded<T>(what: &str, f: impl FnOnce() -> Result<T, String>) -> Result<T, String> {
+        std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)).unwrap_or_else(|p| {
+            let why = p
+                .downcast_ref::<String>()
+                .map(String::as_str)
+                .or_else(|| p.downcast_ref::<&str>().copied())
+                .unwrap_or("no message");
+            Err(format!(
+                "tract failed {what} ({why}): the graph is malformed or not a vservo export"
+            ))
+        })
+    }
+
+    /// Error unless every Transpose's `perm` is a permutation: tract grows memory without
+    /// bound on one that is not, e.g. `[0, 3, 1, 0]` (found by tests/fuzz_onnx.rs).
+    fn check_permutations(g: &tract_onnx::pb::GraphProto) -> Result<(), String> {
+        check_nodes(&g.node)
+    }
+
+    fn check_nodes(nodes: &[tract_onnx::pb::NodeProto]) -> Result<(), String> {
+        for n in nodes {
+            if n.op_type == "Transpose" {
+                if let Some(a) = n.attribute.iter().find(|a| a.name == "perm") {
+                    let mut seen = vec![false; a.ints.len()];
+                    for &p in &a.ints {
+                        match usize::try_from(p).ok().filter(|&p| p < seen.len()) {
+                            Some(p) if !seen[p] => seen[p] = true,
+                            _ => {
+                                return Err(format!(
+                                    "node {:?}: Transpose perm {:?} is not a permutation",
+                                    n.name, a.ints
+                                ))
+                            }
+                        }
+                    }
+                }
+            }
+            for a in &n.attribute {
+                for g in a.g.iter().chain(&a.graphs) {
+                    check_permutations(g)?;
+                }
+            }
+        }
+        Ok(())
+    }
+
     impl TractEngine {
         pub(super) fn load(bytes: &[u8], meta: &OnnxMeta, threads: usize) -> Result<Self, String> {
+            guarded("reading the graph", || {
+                Self::load_unguarded(bytes, meta, threads)
+            })
+        }
+
+        fn load_unguarded(bytes: &[u8], meta: &OnnxMeta, threads: usize) -> Result<Self, String> {
             let mut r = bytes;
-            let model = tract_onnx::onnx()
-                .model_for_read(&mut r)
+            let onnx = tract_onnx::onnx();
+            let proto = onnx
+                .proto_model_for_read(&mut r)
+                .map_err(|e| format!("tract cannot read the graph: {e:#}"))?;
+            if let Some(g) = &proto.graph {
+                check_permutations(g)?;
+            }
+            for f in &proto.functions {
+                check_nodes(&f.node)?;
+            }
+            let model = onnx
+                .model_for_proto_model(&proto)
                 .map_err(|e| format!("tract cannot read the graph: {e:#}"))?;
             let typed = model
                 .into_typed()
@@ -634,6 +699,25 @@ mod tract_backend {
 
     impl Engine for TractEngine {
         fn run(
+            &mut self,
+            shape: [usize; 4],
+            input: Input<'_>,
+            out_shape: [usize; 4],
+            out: &mut [f32],
+        ) -> Result<(), String> {
+            let r = guarded("running the graph", || {
+                self.run_unguarded(shape, input, out_shape, out)
+            });
+            if r.is_err() {
+                // A plan that failed (or panicked) mid-run is not reused.
+                self.plans.remove(&shape[0]);
+            }
+            r
+        }
+    }
+
+    impl TractEngine {
+        fn run_unguarded(
             &mut self,
             shape: [usize; 4],
             input: Input<'_>,

@@ -231,8 +231,9 @@ pub struct CemCheckpoint {
 }
 
 impl CemCheckpoint {
-    /// Error unless this state can continue a run of `params` searching `dim` parameters.
-    fn check(&self, params: &CemParams, dim: usize) -> Result<(), FqiError> {
+    /// Error unless this state can continue a run of `params` over `n_cl` features.
+    fn check(&self, params: &CemParams, n_cl: usize) -> Result<(), FqiError> {
+        let dim = params.dim(n_cl);
         if self.history.len() > params.iterations {
             return Err(FqiError::Checkpoint(format!(
                 "CEM checkpoint holds {} iterations, the run has {}",
@@ -259,6 +260,11 @@ impl CemCheckpoint {
         }
         check_finite("CEM checkpoint: mean", &self.mean)?;
         check_finite("CEM checkpoint: std", &self.std)?;
+        // The recorded thetas compete for the result: an invalid one would be returned as the
+        // best (found by fuzz_config's cem_checkpoint_json_never_panics).
+        for r in &self.history {
+            r.theta.validate(n_cl)?;
+        }
         Ok(())
     }
 }
@@ -335,7 +341,7 @@ impl Cem {
         let mut scores = vec![0.0; pop];
         let mut scoring_rollouts = 0;
         if let Some(cp) = ckpt.resume.take() {
-            cp.check(params, dim)?;
+            cp.check(params, n_cl)?;
             bar.inc((cp.history.len() * pop) as u64);
             rng.set_word_pos(cp.rng_word_pos);
             (history, mean, std, scoring_rollouts) =

@@ -163,6 +163,22 @@ pub fn validate_task(t: &TaskParams) -> Result<(), ConfigError> {
     non_negative("task.reset_margin_start", t.reset_margin_start as f64)?;
     non_negative("task.reset_margin_end", t.reset_margin_end as f64)?;
     positive("task.physics.quad_radius", t.physics.quad_radius as f64)?;
+    // The renderer refuses these only once the run has started (found by fuzz_config's
+    // run_config_toml_never_panics: `cx = nan` validated).
+    let k = &t.intrinsics;
+    if ![k.fx, k.fy, k.cx, k.cy, k.near, k.far]
+        .iter()
+        .all(|v| v.is_finite())
+    {
+        return Err(err(
+            "task.intrinsics",
+            format!(
+                "fx {} fy {} cx {} cy {} near {} far {}",
+                k.fx, k.fy, k.cx, k.cy, k.near, k.far
+            ),
+            "finite fx, fy, cx, cy, near and far",
+        ));
+    }
     t.city.validate().map_err(|e| {
         err(
             format!("task.city.{}", e.name),
@@ -356,6 +372,8 @@ mod tests {
             }),
             ("task.city.roads.nx/ny", |c| c.task.city.roads.nx = 1),
             ("task.intrinsics", |c| c.task.intrinsics.width = 0),
+            ("task.intrinsics", |c| c.task.intrinsics.cx = f32::NAN),
+            ("task.intrinsics", |c| c.task.intrinsics.far = f32::INFINITY),
             ("task.bounds", |c| c.task.bounds.linear[1] = -1.0),
             ("data.trajectories", |c| c.data.trajectories = 0),
             ("data.steps", |c| c.data.steps = 0),
