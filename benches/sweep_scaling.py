@@ -7,9 +7,11 @@
 
 all in one run, against one warm artifact cache (the shared data set and models are built
 before the timings, so every mode times the same cell work). Prints a markdown table with
-each mode's speed-up against 1 worker and its overhead per cell against the sequential run.
+each mode's fixed cost (the same sweep rerun once every cell is done: Ray's start and stop),
+the cells' time (the rest), the speed-up of the cells against 1 worker, and the overhead per
+cell (worker-seconds beyond the sequential run's).
 
-Run: .venv/bin/python benches/sweep_scaling.py [--out DIR] [--cells-per-model 4]
+Run: .venv/bin/python benches/sweep_scaling.py [--out DIR] [--seeds 2]
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from typing import Tuple
 
 from vservo import run_pipeline
 from vservo.sweep import load_grid, run_sweep
@@ -33,13 +36,13 @@ cpus_per_cell = 1
 memory_gb = 1
 
 [base]
-n_test = 6
-parallel = 4
+n_test = 16
+parallel = 8
 strips = 0
-task = {{ horizon = 40 }}
+task = {{ horizon = 60 }}
 data = {{ trajectories = 8, steps = 20, parallel = 4 }}
 train = {{ iterations = 300 }}
-fqi = {{ sampling_iters = 2, rollouts_per_iter = 4, fqi_iters = 2 }}
+fqi = {{ sampling_iters = 2, rollouts_per_iter = 5, fqi_iters = 2 }}
 
 [grid]
 methods = [["zero", "unweighted"], ["fqi"]]
@@ -51,7 +54,9 @@ def ray_cli() -> str:
     return os.path.join(os.path.dirname(sys.executable), "ray")
 
 
-def timed_sweep(grid_file: str, out: str, cache: str, **kw) -> float:
+def timed_sweep(grid_file: str, out: str, cache: str, **kw) -> Tuple[float, float]:
+    """Wall time of the sweep, and of the same sweep again once every cell is done (Ray's
+    start and stop, the resume check: the fixed cost of a sweep)."""
     shutil.rmtree(out, ignore_errors=True)
     t = time.perf_counter()
     s = run_sweep(load_grid(grid_file), out, cache=cache, log=lambda *_: None, **kw)
@@ -59,7 +64,9 @@ def timed_sweep(grid_file: str, out: str, cache: str, **kw) -> float:
     bad = [c["name"] for c in s["cells"] if c["status"] != "done"]
     if bad:
         raise SystemExit(f"cells failed: {bad}")
-    return dt
+    t = time.perf_counter()
+    run_sweep(load_grid(grid_file), out, cache=cache, log=lambda *_: None, **kw)
+    return dt, time.perf_counter() - t
 
 
 def main() -> None:
@@ -83,6 +90,7 @@ def main() -> None:
         run_pipeline(c.config, out=os.path.join(root, "warm", c.name), cache=cache,
                      progress=False, threads=1)
 
+    load0 = os.getloadavg()[0]
     t = time.perf_counter()
     for c in grid.cells:
         run_pipeline(c.config, out=os.path.join(root, "seq", c.name), cache=cache,
@@ -114,22 +122,25 @@ def main() -> None:
     n_nodes = nodes.count("node_")
 
     rows = [
-        ("sequential, one process, no Ray", t_seq),
-        ("local Ray, 1 worker", t1),
-        ("local Ray, 2 workers", t2),
-        (f"Ray cluster, {n_nodes} nodes x 1 CPU (head + second raylet)", t_nodes),
+        ("sequential, one process, no Ray", (t_seq, 0.0), 1),
+        ("local Ray, 1 worker", t1, 1),
+        ("local Ray, 2 workers", t2, 2),
+        (f"Ray cluster, {n_nodes} nodes x 1 CPU (head + second raylet)", t_nodes, 2),
     ]
     print(f"grid: {n} cells ({a.seeds} data sets/models, shared); cache warm; "
-          f"load average before: {os.getloadavg()[0]:.1f}")
+          f"load average before: {load0:.1f}, after: {os.getloadavg()[0]:.1f}")
     print()
-    print("| mode | wall time (s) | speed-up vs 1 worker | overhead per cell vs sequential (s) |")
-    print("| --- | ---: | ---: | ---: |")
-    for name, tt in rows:
-        workers = 1 if "sequential" in name or "1 worker" in name else 2
-        over = (tt * workers - t_seq) / n
-        print(f"| {name} | {tt:.1f} | {t1 / tt:.2f}x | {over:+.2f} |")
+    print("| mode | wall time (s) | of it fixed (Ray start/stop, s) | cells (s) "
+          "| speed-up vs 1 worker, cells | overhead per cell vs sequential (s) |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: |")
+    base = t1[0] - t1[1]
+    for name, (tt, fixed), workers in rows:
+        cells = tt - fixed
+        over = (cells * workers - t_seq) / n
+        print(f"| {name} | {tt:.1f} | {fixed:.1f} | {cells:.1f} | {base / cells:.2f}x "
+              f"| {over:+.2f} |")
     with open(os.path.join(root, "scaling.json"), "w") as f:
-        json.dump({"cells": n, "seconds": dict(rows)}, f, indent=2)
+        json.dump({"cells": n, "seconds": {r[0]: r[1] for r in rows}}, f, indent=2)
 
 
 if __name__ == "__main__":

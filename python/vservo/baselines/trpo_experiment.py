@@ -250,9 +250,17 @@ def sample_efficiency(fqi_results: str, trpo_dir: str, out: str) -> str:
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.6), sharey=True)
     colors = {"servo": "tab:orange", "position": "tab:green", "pixels": "tab:purple",
               "features": "tab:brown"}
-    names = {"servo": f"{kind} dynamics + TRPO (servo weights)",
+    # Each TRPO variant is labelled with the features it ran on (the servo's dynamics may
+    # differ from the FQI run's).
+    variants = trpo_res.get("variants", {})
+
+    def _kind_of(v: str) -> str:
+        return str(variants.get(v, {}).get("info", {}).get("feature_kind", "deep"))
+
+    names = {"servo": f"{_kind_of('servo')} dynamics + TRPO (servo weights)",
              "position": "TRPO: ground-truth position (MLP)",
-             "pixels": "TRPO: raw pixels (CNN)", "features": "TRPO: deep features (CNN)"}
+             "pixels": "TRPO: raw pixels (CNN)",
+             "features": f"TRPO: {_kind_of('features')} features (CNN)"}
     for ax, cs in zip(axes, ("train", "novel")):
         for key, label, style in (("fqi", f"FQI ({kind})", dict(color="tab:red", marker="*",
                                                                   ms=14)),
