@@ -113,13 +113,15 @@ def main() -> None:
         subprocess.run([ray_cli(), "start", "--address", f"127.0.0.1:{port}",
                         "--node-manager-port", "6394", "--object-manager-port", "6395",
                         *common], env=env, check=True, capture_output=True)
-        nodes = subprocess.run([ray_cli(), "status", "--address", f"127.0.0.1:{port}"],
-                               env=env, capture_output=True, text=True).stdout
+        import ray
+
+        ray.init(address=f"127.0.0.1:{port}", log_to_driver=False)
+        n_nodes = sum(1 for n in ray.nodes() if n.get("Alive"))
+        ray.shutdown()
         t_nodes = timed_sweep(grid_file, os.path.join(root, "nodes"), cache,
                               address=f"127.0.0.1:{port}")
     finally:
         subprocess.run([ray_cli(), "stop", "--force"], env=env, capture_output=True)
-    n_nodes = nodes.count("node_")
 
     rows = [
         ("sequential, one process, no Ray", (t_seq, 0.0), 1),
