@@ -440,13 +440,15 @@ fn fma_lanes<const N: usize, const FMA: bool>(acc: &mut [f32; N], a: &[f32; N], 
 }
 
 /// A whole mini-batch of one locally connected (channel, level), fast path: for each output
-/// row, every sample's forward pass, residual and backward pass in turn, so that the row's
-/// weights and gradients (16 KB each for a 32-wide map, n_f = 5) stay in L1 across the batch
-/// instead of streaming through the cache once per sample. Every sum is taken in the order
+/// row, every sample's forward pass, residual and backward pass, so that the row's weights and
+/// gradients (16 KB each for a 32-wide map, n_f = 5) stay in L1 across the batch instead of
+/// streaming through the cache once per sample (with AVX2 + FMA the register-blocked kernel
+/// of [`blocked`], which adds each gradient vector over the batch in registers and stores it
+/// once; otherwise [`train_row`] sample after sample). Every sum is taken in the order
 /// of [`lc_train_sample`] called sample after sample (gradients accumulate over samples in
 /// batch order, each sample's loss over (row, chunk) in order, then the samples' losses in
 /// batch order), so the result is bitwise that of the per-sample loop.
-/// `pads` and `losses` are scratch. Returns sum r^2, or None for shapes without a fast kernel.
+/// `scratch` is reused across calls. Returns sum r^2, or None for shapes without a fast kernel.
 #[allow(clippy::too_many_arguments)]
 #[cfg(feature = "train")]
 pub(crate) fn lc_train_batch(
@@ -459,47 +461,483 @@ pub(crate) fn lc_train_batch(
     scale: f32,
     gw: &mut [f32],
     gb: &mut [f32],
-    pads: &mut Vec<f32>,
-    losses: &mut Vec<f64>,
+    scratch: &mut TrainScratch,
 ) -> Option<f64> {
-    if g.variant != Variant::LocallyConnected || !(g.nf == 3 || g.nf == 5) {
-        return None;
-    }
-    if (g.h + g.nf - 1) * (g.w + g.nf - 1) > MAX_PAD || g.w % 8 != 0 {
+    if !has_fast_training_kernel(g) {
         return None;
     }
     assert!(ys.len() == y1s.len() && ys.len() == us.len());
+    assert!(w.len() == g.w_len() && gw.len() == w.len());
+    assert!(b.len() == g.b_len() && gb.len() == b.len());
     #[cfg(target_arch = "x86_64")]
     {
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            // SAFETY: the CPU supports the features the function is compiled for.
-            return Some(unsafe { batch_avx2(g, w, b, ys, y1s, us, scale, gw, gb, pads, losses) });
+        if avx2_fma() {
+            let out = blocked::Out {
+                w: w.as_ptr() as *mut f32,
+                b: b.as_ptr() as *mut f32,
+                gw: gw.as_mut_ptr(),
+                gb: gb.as_mut_ptr(),
+                m: std::ptr::null_mut(),
+                v: std::ptr::null_mut(),
+                mb: std::ptr::null_mut(),
+                vb: std::ptr::null_mut(),
+                step: AdamStep::default(),
+            };
+            // SAFETY: the CPU supports the kernel's features; the slices have the lengths the
+            // kernel indexes (checked above) and, without ADAM, w and b are only read.
+            return Some(unsafe {
+                blocked::dispatch::<false>(g, &out, ys, y1s, us, scale, scratch)
+            });
         }
     }
+    // The portable kernel refills the padded maps itself.
+    scratch.pad_shape = (0, 0);
     Some(batch_dispatch::<false>(
-        g, w, b, ys, y1s, us, scale, gw, gb, pads, losses,
+        g,
+        w,
+        b,
+        ys,
+        y1s,
+        us,
+        scale,
+        gw,
+        gb,
+        &mut scratch.pads,
+        &mut scratch.losses,
     ))
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
+/// True when the CPU runs the AVX2 + FMA kernels.
+#[cfg(feature = "train")]
+#[inline]
+fn avx2_fma() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// True when [`lc_train_batch`] and [`lc_train_sample`] have a fast kernel for this shape.
+#[cfg(feature = "train")]
+#[inline]
+fn has_fast_training_kernel(g: &LevelGeom) -> bool {
+    g.variant == Variant::LocallyConnected
+        && (g.nf == 3 || g.nf == 5)
+        && (g.h + g.nf - 1) * (g.w + g.nf - 1) <= MAX_PAD
+        && g.w % 8 == 0
+}
+
+/// True when [`lc_train_batch_adam`] runs for this shape on this CPU (the fused step exists
+/// only as AVX2 + FMA code; elsewhere training computes the gradient and steps separately).
+#[cfg(feature = "train")]
+pub(crate) fn has_fused_adam_kernel(g: &LevelGeom) -> bool {
+    has_fast_training_kernel(g) && avx2_fma()
+}
+
+/// Scratch of the batched training kernels (sized on first use).
+#[cfg(feature = "train")]
+#[derive(Default)]
+pub(crate) struct TrainScratch {
+    /// Every sample's zero-padded input map ...
+    pads: Vec<f32>,
+    /// ... for this (batch size, padded map size) (zero before the first use).
+    pad_shape: (usize, usize),
+    /// d loss / d a_t of one 8-lane chunk for every sample: [sample][term][8].
+    gt: Vec<f32>,
+    /// Squared residuals of one output row for every sample: [sample][x].
+    l2: Vec<f32>,
+    /// Every sample's sum r^2.
+    losses: Vec<f64>,
+}
+
+/// One Adam step's constants, in f32 exactly as the training loop's separate step computes
+/// them, plus the weight decay added to the weights' (not the biases') gradient.
+#[cfg(feature = "train")]
+#[derive(Clone, Copy, Debug, Default)]
+pub(crate) struct AdamStep {
+    pub b1: f32,
+    pub b2: f32,
+    /// 1 / (1 - beta1^t) and 1 / (1 - beta2^t).
+    pub c1: f32,
+    pub c2: f32,
+    pub lr: f32,
+    pub eps: f32,
+    pub weight_decay: f32,
+}
+
+/// A whole training iteration of one locally connected (channel, level): the mini-batch's
+/// gradient as [`lc_train_batch`] computes it (from zero), weight decay added, then one Adam
+/// step on `w`, `b` and their moments, fused so that each parameter and moment passes
+/// through the core once per iteration (a weight only feeds its own output pixel, so it can
+/// be stepped as soon as its row's forward passes are done). Every operation is the one the
+/// separate passes do, in the same order: the result is bitwise theirs.
+/// Returns sum r^2, or None when [`has_fused_adam_kernel`] is false.
 #[allow(clippy::too_many_arguments)]
 #[cfg(feature = "train")]
-unsafe fn batch_avx2(
+pub(crate) fn lc_train_batch_adam(
     g: &LevelGeom,
-    w: &[f32],
-    b: &[f32],
+    w: &mut [f32],
+    b: &mut [f32],
     ys: &[&[f32]],
     y1s: &[&[f32]],
     us: &[[f32; 4]],
     scale: f32,
-    gw: &mut [f32],
-    gb: &mut [f32],
-    pads: &mut Vec<f32>,
-    losses: &mut Vec<f64>,
-) -> f64 {
-    batch_dispatch::<true>(g, w, b, ys, y1s, us, scale, gw, gb, pads, losses)
+    step: AdamStep,
+    (m, v): (&mut [f32], &mut [f32]),
+    (mb, vb): (&mut [f32], &mut [f32]),
+    scratch: &mut TrainScratch,
+) -> Option<f64> {
+    if !has_fused_adam_kernel(g) {
+        return None;
+    }
+    assert!(ys.len() == y1s.len() && ys.len() == us.len());
+    assert!(w.len() == g.w_len() && m.len() == w.len() && v.len() == w.len());
+    assert!(b.len() == g.b_len() && mb.len() == b.len() && vb.len() == b.len());
+    #[cfg(target_arch = "x86_64")]
+    {
+        let out = blocked::Out {
+            w: w.as_mut_ptr(),
+            b: b.as_mut_ptr(),
+            gw: std::ptr::null_mut(),
+            gb: std::ptr::null_mut(),
+            m: m.as_mut_ptr(),
+            v: v.as_mut_ptr(),
+            mb: mb.as_mut_ptr(),
+            vb: vb.as_mut_ptr(),
+            step,
+        };
+        // SAFETY: has_fused_adam_kernel checked the CPU's features; the slices have the
+        // lengths the kernel indexes (checked above) and are borrowed mutably here.
+        Some(unsafe { blocked::dispatch::<true>(g, &out, ys, y1s, us, scale, scratch) })
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (w, b, ys, y1s, us, scale, step, m, v, mb, vb, scratch);
+        None
+    }
+}
+
+/// The AVX2 + FMA batched training kernel, register-blocked: for each output row and 8-lane
+/// chunk, every sample's forward pass (two samples per weight load, all five terms per input
+/// load), then every weight's gradient summed over the batch in registers (five terms times
+/// two horizontal taps per pass over the samples) and stored, or stepped by Adam, once.
+/// Per lane, each sum runs in the order of [`train_row`]: a term map from its bias over
+/// (dy, dx); a gradient from the previous value over the samples in batch order.
+#[cfg(all(feature = "train", target_arch = "x86_64"))]
+mod blocked {
+    use super::{AdamStep, TrainScratch, N_TERMS};
+    use crate::bilinear::LevelGeom;
+    use std::arch::x86_64::*;
+
+    /// Where the kernel reads parameters and puts results. Without ADAM, `w` and `b` are read
+    /// and the gradient is added to `gw`, `gb`; with ADAM, `w`, `b`, `m`, `v`, `mb`, `vb` are
+    /// updated in place and `gw`, `gb` are unused.
+    pub(super) struct Out {
+        pub w: *mut f32,
+        pub b: *mut f32,
+        pub gw: *mut f32,
+        pub gb: *mut f32,
+        pub m: *mut f32,
+        pub v: *mut f32,
+        pub mb: *mut f32,
+        pub vb: *mut f32,
+        pub step: AdamStep,
+    }
+
+    /// # Safety
+    /// AVX2 and FMA are available; `out`'s pointers address `g.w_len()` (weights, moments,
+    /// gradient) or `g.b_len()` (biases) floats as the mode requires, with no other live
+    /// reference to what the mode writes; every map in `ys`, `y1s` has h * w floats.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn dispatch<const ADAM: bool>(
+        g: &LevelGeom,
+        out: &Out,
+        ys: &[&[f32]],
+        y1s: &[&[f32]],
+        us: &[[f32; 4]],
+        scale: f32,
+        sc: &mut TrainScratch,
+    ) -> f64 {
+        match (g.nf, g.w % 32 == 0, g.w % 16 == 0) {
+            (5, true, _) => kernel::<5, 32, ADAM>(g, out, ys, y1s, us, scale, sc),
+            (5, false, true) => kernel::<5, 16, ADAM>(g, out, ys, y1s, us, scale, sc),
+            (5, false, false) => kernel::<5, 8, ADAM>(g, out, ys, y1s, us, scale, sc),
+            (_, true, _) => kernel::<3, 32, ADAM>(g, out, ys, y1s, us, scale, sc),
+            (_, false, true) => kernel::<3, 16, ADAM>(g, out, ys, y1s, us, scale, sc),
+            (_, false, false) => kernel::<3, 8, ADAM>(g, out, ys, y1s, us, scale, sc),
+        }
+    }
+
+    /// Adam on 8 parameters: exactly `Unit::adam`'s scalar expression, lane-wise (IEEE mul,
+    /// add, div and sqrt round alike in scalar and vector form).
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn adam8(x: *mut f32, m: *mut f32, v: *mut f32, g: __m256, s: &AdamStep) {
+        let b1 = _mm256_set1_ps(s.b1);
+        let b2 = _mm256_set1_ps(s.b2);
+        let omb1 = _mm256_set1_ps(1.0 - s.b1);
+        let omb2 = _mm256_set1_ps(1.0 - s.b2);
+        let mv = _mm256_add_ps(
+            _mm256_mul_ps(b1, _mm256_loadu_ps(m)),
+            _mm256_mul_ps(omb1, g),
+        );
+        let vv = _mm256_add_ps(
+            _mm256_mul_ps(b2, _mm256_loadu_ps(v)),
+            _mm256_mul_ps(_mm256_mul_ps(omb2, g), g),
+        );
+        _mm256_storeu_ps(m, mv);
+        _mm256_storeu_ps(v, vv);
+        let num = _mm256_mul_ps(
+            _mm256_set1_ps(s.lr),
+            _mm256_mul_ps(mv, _mm256_set1_ps(s.c1)),
+        );
+        let den = _mm256_add_ps(
+            _mm256_sqrt_ps(_mm256_mul_ps(vv, _mm256_set1_ps(s.c2))),
+            _mm256_set1_ps(s.eps),
+        );
+        _mm256_storeu_ps(
+            x,
+            _mm256_sub_ps(_mm256_loadu_ps(x), _mm256_div_ps(num, den)),
+        );
+    }
+
+    /// Hint the cache to fetch the line holding `p` (any address: a prefetch never faults).
+    #[inline(always)]
+    fn prefetch(p: *const f32) {
+        // SAFETY: prefetch is a hint with no memory-safety requirements on the address.
+        unsafe { _mm_prefetch::<_MM_HINT_T0>(p as *const i8) };
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn kernel<const NF: usize, const N: usize, const ADAM: bool>(
+        g: &LevelGeom,
+        out: &Out,
+        ys: &[&[f32]],
+        y1s: &[&[f32]],
+        us: &[[f32; 4]],
+        scale: f32,
+        sc: &mut TrainScratch,
+    ) -> f64 {
+        let (h, wd) = (g.h, g.w);
+        let pw = wd + NF - 1;
+        let plane = (h + NF - 1) * pw;
+        let r = NF / 2;
+        let row_w = N_TERMS * NF * NF * wd;
+        let row_b = N_TERMS * wd;
+        let bs = ys.len();
+        assert!(plane <= super::MAX_PAD && wd % N == 0 && N % 8 == 0);
+        assert!(ys.iter().chain(y1s).all(|y| y.len() == h * wd));
+        // The borders stay zero from the first fill: later calls of the same shape only
+        // overwrite the interiors.
+        if sc.pad_shape != (bs, plane) {
+            sc.pads.clear();
+            sc.pads.resize(bs * plane, 0.0);
+            sc.pad_shape = (bs, plane);
+        }
+        for (pad, y) in sc.pads.chunks_exact_mut(plane).zip(ys) {
+            for row in 0..h {
+                pad[(row + r) * pw + r..(row + r) * pw + r + wd]
+                    .copy_from_slice(&y[row * wd..(row + 1) * wd]);
+            }
+        }
+        // Fully written before they are read (per chunk and per row).
+        sc.gt.resize(bs * N_TERMS * 8, 0.0);
+        sc.l2.resize(bs * wd, 0.0);
+        sc.losses.clear();
+        sc.losses.resize(bs, 0.0);
+        let pads = sc.pads.as_ptr();
+        let gt = sc.gt.as_mut_ptr();
+        let l2 = sc.l2.as_mut_ptr();
+        let uts: Vec<[__m256; N_TERMS]> = us
+            .iter()
+            .map(|u| {
+                [
+                    _mm256_set1_ps(1.0),
+                    _mm256_set1_ps(u[0]),
+                    _mm256_set1_ps(u[1]),
+                    _mm256_set1_ps(u[2]),
+                    _mm256_set1_ps(u[3]),
+                ]
+            })
+            .collect();
+        let vscale = _mm256_set1_ps(scale);
+        let decay = _mm256_set1_ps(out.step.weight_decay);
+        let with_decay = out.step.weight_decay > 0.0;
+        for row in 0..h {
+            let wr = out.w.add(row * row_w);
+            let br = out.b.add(row * row_b);
+            for xv in (0..wd).step_by(8) {
+                // Residual and d loss / d a_t of sample s from its term maps `a`.
+                let finish = |s: usize, a: &[__m256; N_TERMS]| {
+                    let yr = _mm256_loadu_ps(ys[s].as_ptr().add(row * wd + xv));
+                    let y1r = _mm256_loadu_ps(y1s[s].as_ptr().add(row * wd + xv));
+                    let ut = &uts[s];
+                    let mut pred = _mm256_add_ps(yr, a[0]);
+                    for j in 0..4 {
+                        pred = _mm256_fmadd_ps(ut[j + 1], a[j + 1], pred);
+                    }
+                    let res = _mm256_sub_ps(pred, y1r);
+                    _mm256_storeu_ps(l2.add(s * wd + xv), _mm256_mul_ps(res, res));
+                    let rs = _mm256_mul_ps(res, vscale);
+                    for (t, &u) in ut.iter().enumerate() {
+                        _mm256_storeu_ps(gt.add((s * N_TERMS + t) * 8), _mm256_mul_ps(rs, u));
+                    }
+                };
+                if ADAM {
+                    // This chunk's moments, needed once the forward passes below are done.
+                    for k in 0..N_TERMS * NF * NF {
+                        let o = row * row_w + k * wd + xv;
+                        prefetch(out.m.add(o));
+                        prefetch(out.v.add(o));
+                    }
+                }
+                // Forward, two samples per weight load.
+                let mut s = 0;
+                while s < bs {
+                    let two = s + 1 < bs;
+                    let p0 = pads.add(s * plane + row * pw + xv);
+                    let p1 = if two { p0.add(plane) } else { p0 };
+                    let mut a0: [__m256; N_TERMS] =
+                        std::array::from_fn(|t| _mm256_loadu_ps(br.add(t * wd + xv)));
+                    let mut a1 = a0;
+                    for dy in 0..NF {
+                        for dx in 0..NF {
+                            let y0 = _mm256_loadu_ps(p0.add(dy * pw + dx));
+                            let y1 = _mm256_loadu_ps(p1.add(dy * pw + dx));
+                            for t in 0..N_TERMS {
+                                let wv =
+                                    _mm256_loadu_ps(wr.add(((t * NF + dy) * NF + dx) * wd + xv));
+                                a0[t] = _mm256_fmadd_ps(wv, y0, a0[t]);
+                                a1[t] = _mm256_fmadd_ps(wv, y1, a1[t]);
+                            }
+                        }
+                    }
+                    finish(s, &a0);
+                    if two {
+                        finish(s + 1, &a1);
+                    }
+                    s += 2;
+                }
+                // Biases: d loss / d b_t summed over the batch.
+                for t in 0..N_TERMS {
+                    let o = row * row_b + t * wd + xv;
+                    let mut acc = if ADAM {
+                        _mm256_setzero_ps()
+                    } else {
+                        _mm256_loadu_ps(out.gb.add(o))
+                    };
+                    for s in 0..bs {
+                        acc = _mm256_add_ps(acc, _mm256_loadu_ps(gt.add((s * N_TERMS + t) * 8)));
+                    }
+                    if ADAM {
+                        adam8(out.b.add(o), out.mb.add(o), out.vb.add(o), acc, &out.step);
+                    } else {
+                        _mm256_storeu_ps(out.gb.add(o), acc);
+                    }
+                }
+                // Weights: five terms times two taps per pass over the batch.
+                let at = Chunk {
+                    row,
+                    xv,
+                    row_w,
+                    pw,
+                    plane,
+                    bs,
+                    pads,
+                    gt,
+                };
+                for dy in 0..NF {
+                    let mut dx = 0;
+                    while dx + 2 <= NF {
+                        weights::<NF, 2, ADAM>(&at, out, dy, dx, decay, with_decay);
+                        dx += 2;
+                    }
+                    if dx < NF {
+                        weights::<NF, 1, ADAM>(&at, out, dy, dx, decay, with_decay);
+                    }
+                }
+            }
+            // This row's squared residuals, summed per N-lane chunk as train_row sums them.
+            for (s, loss) in sc.losses.iter_mut().enumerate() {
+                for x0 in (0..wd).step_by(N) {
+                    let l: [f32; N] = std::array::from_fn(|i| *l2.add(s * wd + x0 + i));
+                    *loss += l.iter().map(|&v| v as f64).sum::<f64>();
+                }
+            }
+        }
+        sc.losses.iter().fold(0.0, |acc, &l| acc + l)
+    }
+
+    /// One row's 8-lane chunk in the padded inputs and the batch's term gradients.
+    struct Chunk {
+        row: usize,
+        xv: usize,
+        row_w: usize,
+        pw: usize,
+        plane: usize,
+        bs: usize,
+        pads: *const f32,
+        gt: *const f32,
+    }
+
+    /// The batch's gradient of the weights of taps (dy, dx..dx + K) of all five terms at one
+    /// chunk, summed over the samples in registers, then stored or stepped.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn weights<const NF: usize, const K: usize, const ADAM: bool>(
+        c: &Chunk,
+        out: &Out,
+        dy: usize,
+        dx: usize,
+        decay: __m256,
+        with_decay: bool,
+    ) {
+        let wd = c.pw + 1 - NF;
+        let off = |t: usize, k: usize| c.row * c.row_w + ((t * NF + dy) * NF + dx + k) * wd + c.xv;
+        let mut acc = [[_mm256_setzero_ps(); K]; N_TERMS];
+        for (t, a) in acc.iter_mut().enumerate() {
+            for (k, a) in a.iter_mut().enumerate() {
+                let o = off(t, k);
+                if ADAM {
+                    // The next row's weights, read by its forward passes.
+                    prefetch(out.w.wrapping_add(o + c.row_w));
+                } else {
+                    *a = _mm256_loadu_ps(out.gw.add(o));
+                }
+            }
+        }
+        for s in 0..c.bs {
+            let p = c.pads.add(s * c.plane + (c.row + dy) * c.pw + c.xv + dx);
+            let y: [__m256; K] = std::array::from_fn(|k| _mm256_loadu_ps(p.add(k)));
+            for (t, a) in acc.iter_mut().enumerate() {
+                let gv = _mm256_loadu_ps(c.gt.add((s * N_TERMS + t) * 8));
+                for k in 0..K {
+                    a[k] = _mm256_fmadd_ps(gv, y[k], a[k]);
+                }
+            }
+        }
+        for (t, a) in acc.iter().enumerate() {
+            for (k, &a) in a.iter().enumerate() {
+                let o = off(t, k);
+                if ADAM {
+                    let x = out.w.add(o);
+                    let gr = if with_decay {
+                        _mm256_add_ps(a, _mm256_mul_ps(decay, _mm256_loadu_ps(x)))
+                    } else {
+                        a
+                    };
+                    adam8(x, out.m.add(o), out.v.add(o), gr, &out.step);
+                } else {
+                    _mm256_storeu_ps(out.gw.add(o), a);
+                }
+            }
+        }
+    }
 }
 
 #[inline(always)]
@@ -779,8 +1217,7 @@ mod tests {
                 0.2,
                 &mut gw1,
                 &mut gb1,
-                &mut Vec::new(),
-                &mut Vec::new(),
+                &mut TrainScratch::default(),
             )
             .unwrap();
             assert_eq!(loss0.to_bits(), loss1.to_bits(), "{h}x{wd}");

@@ -6,8 +6,10 @@
 //! convolution-shaped backward pass of [`crate::bilinear`] carries that to W and B.
 //!
 //! Channels and levels never interact, so every (channel, level) "unit" owns a disjoint slice
-//! of the parameters and its own Adam state; each iteration runs the units in parallel with
-//! rayon on the same mini-batch. Batches are drawn (with replacement) from one seeded
+//! of the parameters and its own Adam state; each iteration runs the channels (each with its
+//! levels' units) in parallel with rayon on the same mini-batch. For the locally connected
+//! model the gradient and the Adam step are one fused pass over the parameters
+//! ([`crate::kernels::lc_train_batch_adam`]), bitwise the separate passes. Batches are drawn (with replacement) from one seeded
 //! ChaCha8 stream, and per-unit losses are summed in a fixed order, so a run is reproducible.
 
 use std::time::Instant;
@@ -500,8 +502,7 @@ struct Unit<'a> {
     /// ... one per batch sample for the batched kernel, with its padded maps and losses.
     sys: Vec<Vec<f32>>,
     sy1s: Vec<Vec<f32>>,
-    pads: Vec<f32>,
-    losses: Vec<f64>,
+    scratch: crate::kernels::TrainScratch,
     loss: f64,
 }
 
@@ -553,8 +554,7 @@ fn make_units(model: &mut BilinearDynamics, with_adam: bool) -> Vec<Unit<'_>> {
                 sy1: Vec::new(),
                 sys: Vec::new(),
                 sy1s: Vec::new(),
-                pads: Vec::new(),
-                losses: Vec::new(),
+                scratch: Default::default(),
                 loss: 0.0,
             });
         }
@@ -566,6 +566,91 @@ fn make_units(model: &mut BilinearDynamics, with_adam: bool) -> Vec<Unit<'_>> {
 }
 
 impl Unit<'_> {
+    /// One training iteration of this unit: the mini-batch loss and gradient, then Adam step
+    /// `t` with learning rate `lr`. Fused into one pass over the parameters where the kernel
+    /// exists (bitwise the separate passes); `self.loss` is set only when `with_loss`.
+    #[allow(clippy::too_many_arguments)]
+    fn train_step(
+        &mut self,
+        data: &TransitionSet,
+        batch: &[usize],
+        weight_decay: f32,
+        t: i32,
+        lr: f64,
+        p: &TrainParams,
+        with_loss: bool,
+    ) {
+        if !crate::kernels::has_fused_adam_kernel(&self.g) {
+            self.loss_and_grad(data, batch, weight_decay);
+            self.adam(t, lr, p);
+            return;
+        }
+        let (l, c) = (self.l, self.c);
+        let (mut sys, mut sy1s) = (
+            std::mem::take(&mut self.sys),
+            std::mem::take(&mut self.sy1s),
+        );
+        if sys.len() < batch.len() {
+            sys.resize_with(batch.len(), Vec::new);
+            sy1s.resize_with(batch.len(), Vec::new);
+        }
+        let ys: Vec<&[f32]> = batch
+            .iter()
+            .zip(sys.iter_mut())
+            .map(|(&i, s)| data.frames.map(data.transitions[i].from, c, l, s))
+            .collect();
+        let y1s: Vec<&[f32]> = batch
+            .iter()
+            .zip(sy1s.iter_mut())
+            .map(|(&i, s)| data.frames.map(data.transitions[i].to, c, l, s))
+            .collect();
+        let us: Vec<[f32; ACTION_DIM]> = batch.iter().map(|&i| data.transitions[i].u).collect();
+        self.fused_step(&ys, &y1s, &us, weight_decay, t, lr, p, with_loss);
+        (self.sys, self.sy1s) = (sys, sy1s);
+    }
+
+    /// [`Self::train_step`] with the fused kernel, on the batch's maps of this unit's level.
+    #[allow(clippy::too_many_arguments)]
+    fn fused_step(
+        &mut self,
+        ys: &[&[f32]],
+        y1s: &[&[f32]],
+        us: &[[f32; ACTION_DIM]],
+        weight_decay: f32,
+        t: i32,
+        lr: f64,
+        p: &TrainParams,
+        with_loss: bool,
+    ) {
+        // The decay term of the loss, from the weights before the step (as loss_and_grad).
+        let mut decay = 0.0f64;
+        if with_loss && weight_decay > 0.0 {
+            for &w in self.w.iter() {
+                decay += (w as f64) * (w as f64);
+            }
+        }
+        let n = ys.len();
+        let l2 = crate::kernels::lc_train_batch_adam(
+            &self.g,
+            self.w,
+            self.b,
+            ys,
+            y1s,
+            us,
+            1.0 / n as f32,
+            adam_step(t, lr, p, weight_decay),
+            (&mut self.m, &mut self.v),
+            (&mut self.mb, &mut self.vb),
+            &mut self.scratch,
+        )
+        .expect("the fused kernel exists for this unit");
+        self.loss = if with_loss {
+            0.5 * l2 / n as f64 + 0.5 * weight_decay as f64 * decay
+        } else {
+            f64::NAN
+        };
+    }
+
     /// Zero the gradient, then accumulate the data loss 1/2 sum_batch |r|^2 / B and its
     /// gradient (plus weight decay) over the mini-batch.
     fn loss_and_grad(&mut self, data: &TransitionSet, batch: &[usize], weight_decay: f32) {
@@ -603,8 +688,7 @@ impl Unit<'_> {
                 scale,
                 &mut self.gw,
                 &mut self.gb,
-                &mut self.pads,
-                &mut self.losses,
+                &mut self.scratch,
             ) {
                 loss = l2;
             } else {
@@ -748,10 +832,8 @@ impl Unit<'_> {
 
     /// One Adam step at (1-based) step `t` with learning rate `lr`.
     fn adam(&mut self, t: i32, lr: f64, p: &TrainParams) {
-        let (b1, b2) = (p.beta1 as f32, p.beta2 as f32);
-        let c1 = 1.0 / (1.0 - p.beta1.powi(t)) as f32;
-        let c2 = 1.0 / (1.0 - p.beta2.powi(t)) as f32;
-        let (lr, eps) = (lr as f32, p.epsilon as f32);
+        let s = adam_step(t, lr, p, 0.0);
+        let (b1, b2, c1, c2, lr, eps) = (s.b1, s.b2, s.c1, s.c2, s.lr, s.eps);
         let step = |x: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]| {
             for (((x, &g), m), v) in x.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
                 *m = b1 * *m + (1.0 - b1) * g;
@@ -761,6 +843,77 @@ impl Unit<'_> {
         };
         step(self.w, &self.gw, &mut self.m, &mut self.v);
         step(self.b, &self.gb, &mut self.mb, &mut self.vb);
+    }
+}
+
+/// The pooled maps of one channel's batch frames, every level (raw frames only).
+#[derive(Default)]
+struct ChannelMaps {
+    ys: Vec<Vec<f32>>,
+    y1s: Vec<Vec<f32>>,
+}
+
+/// One training iteration of one channel's units (all its levels, in level order). Raw frames
+/// are standardized and pooled once per frame for all levels rather than once per level: the
+/// maps are the very values [`FrameStore::map`] gives each level.
+#[allow(clippy::too_many_arguments)]
+fn train_channel(
+    units: &mut [Unit<'_>],
+    maps: &mut ChannelMaps,
+    data: &TransitionSet,
+    batch: &[usize],
+    weight_decay: f32,
+    t: i32,
+    lr: f64,
+    p: &TrainParams,
+    with_loss: bool,
+) {
+    let shared = matches!(data.frames, FrameStore::Raw(_))
+        && units
+            .iter()
+            .enumerate()
+            .all(|(l, u)| u.l == l && crate::kernels::has_fused_adam_kernel(&u.g));
+    if !shared {
+        for u in units.iter_mut() {
+            u.train_step(data, batch, weight_decay, t, lr, p, with_loss);
+        }
+        return;
+    }
+    let (c, top) = (units[0].c, units.len() - 1);
+    if maps.ys.len() < batch.len() {
+        maps.ys.resize_with(batch.len(), Vec::new);
+        maps.y1s.resize_with(batch.len(), Vec::new);
+    }
+    for ((&i, y), y1) in batch.iter().zip(&mut maps.ys).zip(&mut maps.y1s) {
+        let tr = &data.transitions[i];
+        data.frames.map(tr.from, c, top, y);
+        data.frames.map(tr.to, c, top, y1);
+    }
+    let us: Vec<[f32; ACTION_DIM]> = batch.iter().map(|&i| data.transitions[i].u).collect();
+    // Level l's map starts after those of levels 0..l in the pooled scratch.
+    let mut start = 0;
+    for u in units.iter_mut() {
+        let n = u.g.h * u.g.w;
+        fn level(v: &[Vec<f32>], range: std::ops::Range<usize>) -> Vec<&[f32]> {
+            v.iter().map(|m| &m[range.clone()]).collect()
+        }
+        let ys = level(&maps.ys[..batch.len()], start..start + n);
+        let y1s = level(&maps.y1s[..batch.len()], start..start + n);
+        u.fused_step(&ys, &y1s, &us, weight_decay, t, lr, p, with_loss);
+        start += n;
+    }
+}
+
+/// Adam's constants of (1-based) step `t` as f32, shared by the separate and the fused step.
+fn adam_step(t: i32, lr: f64, p: &TrainParams, weight_decay: f32) -> crate::kernels::AdamStep {
+    crate::kernels::AdamStep {
+        b1: p.beta1 as f32,
+        b2: p.beta2 as f32,
+        c1: 1.0 / (1.0 - p.beta1.powi(t)) as f32,
+        c2: 1.0 / (1.0 - p.beta2.powi(t)) as f32,
+        lr: lr as f32,
+        eps: p.epsilon as f32,
+        weight_decay,
     }
 }
 
@@ -989,6 +1142,7 @@ pub fn train_checkpointed(
     }
     bar.set_position(first as u64);
     let mut batch = vec![0usize; params.batch_size];
+    let model_levels = model.n_levels();
     let start = Instant::now();
     {
         let mut units = make_units(model, true);
@@ -1002,6 +1156,12 @@ pub fn train_checkpointed(
                 u.vb.copy_from_slice(&v[u.l].b[bs]);
             }
         }
+        // One rayon task per channel, its levels in order (see train_channel).
+        let n_levels = model_levels.max(1);
+        units.sort_by_key(|u| (u.c, u.l));
+        let mut maps: Vec<ChannelMaps> = (0..units.len() / n_levels)
+            .map(|_| ChannelMaps::default())
+            .collect();
         let wd = params.weight_decay as f32;
         for iter in first..params.iterations {
             if crate::cancel::cancelled() {
@@ -1012,11 +1172,12 @@ pub fn train_checkpointed(
             }
             let lr = params.lr_at(iter);
             let t = (iter + 1).min(i32::MAX as usize) as i32;
-            units.par_iter_mut().for_each(|u| {
-                u.loss_and_grad(data, &batch, wd);
-                u.adam(t, lr, params);
-            });
-            if iter % 100 == 0 || iter + 1 == params.iterations {
+            let log = iter % 100 == 0 || iter + 1 == params.iterations;
+            units
+                .par_chunks_mut(n_levels)
+                .zip(maps.par_iter_mut())
+                .for_each(|(us, mp)| train_channel(us, mp, data, &batch, wd, t, lr, params, log));
+            if log {
                 let mut losses: Vec<(usize, usize, f64)> =
                     units.iter().map(|u| (u.l, u.c, u.loss)).collect();
                 losses.sort_by_key(|x| (x.0, x.1));
@@ -1861,5 +2022,123 @@ mod tests {
             worst <= 0.02 * scale,
             "max weight difference {worst} (scale {scale})"
         );
+    }
+
+    /// FNV-1a over the bits of everything a training run produces.
+    fn fnv(h: &mut u64, bits: u64, bytes: usize) {
+        for k in 0..bytes {
+            *h ^= (bits >> (8 * k)) & 0xff;
+            *h = h.wrapping_mul(0x100_0000_01b3);
+        }
+    }
+
+    fn hash_levels(h: &mut u64, levels: &[LevelModel]) {
+        for l in levels {
+            for &x in l.w.iter().chain(&l.b) {
+                fnv(h, x.to_bits() as u64, 4);
+            }
+        }
+    }
+
+    /// Hash of a short LC training run (weights, Adam moments at a checkpoint, loss history),
+    /// on raw f16 frames pooled on the fly (batch 32, n_f = 5, levels 32/16/8) and on explicit
+    /// pyramids (odd batch, n_f = 3, levels 48, 24 and 12 wide: the last without a fast kernel).
+    fn lc_training_hash() -> u64 {
+        let mut h = 0xcbf2_9ce4_8422_2325u64;
+        let mut rng = ChaCha8Rng::seed_from_u64(4242);
+        // Raw f16 frames, as deep features are trained.
+        let (c, frames) = (4, 24);
+        let values = (0..frames * c * 1024)
+            .map(|_| rng.random_range(0.0f32..6.0))
+            .collect();
+        let raw = RawFrames {
+            data: FeatureData::from_f32(values, FeatureDtype::F16),
+            channels: c,
+            height: 32,
+            width: 32,
+            levels: 3,
+            standardizer: Standardizer {
+                mean: vec![3.0; c],
+                std: vec![1.7; c],
+            },
+        };
+        let transitions = (0..frames - 1)
+            .map(|i| Transition {
+                from: i,
+                to: i + 1,
+                u: std::array::from_fn(|_| rng.random_range(-1.0f32..1.0)),
+                trajectory: i / 6,
+            })
+            .collect();
+        let raw_set = TransitionSet::from_raw(raw, transitions).unwrap();
+        let pyr_set = random_set(&mut rng, 3, &[(8, 48), (4, 24), (2, 12)], 3, 5);
+        // (data, level sizes, n_f, batch size, iterations)
+        type Run<'a> = (&'a TransitionSet, &'a [(usize, usize)], usize, usize, usize);
+        let runs: [Run; 2] = [
+            (&raw_set, &[(32, 32), (16, 16), (8, 8)], 5, 32, 12),
+            (&pyr_set, &[(8, 48), (4, 24), (2, 12)], 3, 7, 103),
+        ];
+        for (set, sizes, nf, batch_size, iterations) in runs {
+            let channels = set.frames.channels();
+            let mut m =
+                BilinearDynamics::glorot(channels, sizes, Variant::LocallyConnected, nf, &mut rng)
+                    .unwrap();
+            let split = Split {
+                train: (0..set.transitions.len()).collect(),
+                val: vec![0, 1],
+            };
+            let params = TrainParams {
+                iterations,
+                batch_size,
+                learning_rate: 3e-3,
+                quiet: true,
+                ..TrainParams::default()
+            };
+            let mut snaps = Vec::new();
+            let mut save = |cp: &TrainCheckpoint| {
+                snaps.push(cp.clone());
+                Ok(())
+            };
+            let ck = TrainCheckpoints {
+                resume: None,
+                every: iterations - 2,
+                save: Some(&mut save),
+            };
+            let report = train_checkpointed(&mut m, set, &split, &params, ck).unwrap();
+            assert_eq!(snaps.len(), 1);
+            hash_levels(&mut h, &m.levels);
+            for cp in &snaps {
+                hash_levels(&mut h, &cp.weights);
+                hash_levels(&mut h, &cp.adam_m);
+                hash_levels(&mut h, &cp.adam_v);
+            }
+            for &(i, l) in &report.history {
+                fnv(&mut h, i as u64, 8);
+                fnv(&mut h, l.to_bits(), 8);
+            }
+            for l in [
+                report.final_train_loss,
+                report.val_loss.unwrap(),
+                report.val_baseline_loss.unwrap(),
+            ] {
+                fnv(&mut h, l.to_bits(), 8);
+            }
+        }
+        h
+    }
+
+    /// Training reproduces bitwise what the code that measured the README's tables computed
+    /// (the hash was recorded with that code, before the kernels were rewritten for speed).
+    /// The value belongs to the AVX2 + FMA kernels, which every x86_64 machine this project
+    /// trains on runs; other targets take the portable kernels and round differently.
+    #[test]
+    fn lc_training_is_bitwise_that_of_the_reference_code() {
+        let h = lc_training_hash();
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            assert_eq!(h, 0xb9c6_0233_97d5_22fe, "hash {h:#018x}");
+        }
+        let _ = h;
     }
 }
