@@ -224,6 +224,17 @@ impl DatasetFeatures {
                 "format is `{format}`, expected `{FEATURES_FORMAT}`"
             )));
         }
+        let version: u32 = r
+            .meta("format_version")?
+            .parse()
+            .map_err(|e| r.header_err(format!("format_version is not an integer: {e}")))?;
+        if version != DATASET_FORMAT_VERSION {
+            return Err(DynamicsError::Version {
+                path: path.to_path_buf(),
+                found: version,
+                supported: DATASET_FORMAT_VERSION,
+            });
+        }
         let shape = r
             .shape("features")
             .ok_or_else(|| DynamicsError::MissingTensor {
@@ -524,6 +535,20 @@ mod tests {
             let e = DynamicsDataset::load(&t).unwrap_err();
             assert!(matches!(e, DynamicsError::Corrupt { .. }), "{e}");
         }
+        // A feature cache of another format version is refused, not misread.
+        let f = small(true).features.unwrap();
+        let fp = dir.join("features.safetensors");
+        f.save(&fp, &BTreeMap::new()).unwrap();
+        assert_eq!(DatasetFeatures::load(&fp).unwrap(), f);
+        let v99 = dir.join("features-v99.safetensors");
+        let patched = crate::model::tests::patch_header(&std::fs::read(&fp).unwrap(), |meta| {
+            meta.insert("format_version".into(), "99".into());
+        });
+        std::fs::write(&v99, patched).unwrap();
+        assert!(matches!(
+            DatasetFeatures::load(&v99).unwrap_err(),
+            DynamicsError::Version { found: 99, .. }
+        ));
         let mut bad = small(false);
         bad.actions.pop();
         assert!(bad.save(dir.join("bad.safetensors")).is_err());

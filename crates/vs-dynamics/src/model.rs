@@ -221,7 +221,7 @@ impl ModelFile {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
@@ -483,7 +483,8 @@ mod tests {
     }
 
     /// Rewrite the `__metadata__` of a safetensors byte string (for making bad files).
-    fn patch_header(
+    /// `bytes` (a safetensors file) with its `__metadata__` edited by `f`.
+    pub(crate) fn patch_header(
         bytes: &[u8],
         f: impl Fn(&mut serde_json::Map<String, serde_json::Value>),
     ) -> Vec<u8> {
