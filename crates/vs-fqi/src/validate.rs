@@ -371,6 +371,18 @@ mod tests {
                 c.task.physics.quad_radius = 0.0
             }),
             ("task.city.roads.nx/ny", |c| c.task.city.roads.nx = 1),
+            // Finite but far too large: the city would exhaust memory.
+            ("task.city.roads.nx/ny", |c| {
+                c.task.city.roads.nx = 9_000_000_000_000_000_000
+            }),
+            ("task.city.outer_margin", |c| {
+                c.task.city.outer_margin = 1e30
+            }),
+            ("task.city.lot_min", |c| {
+                c.task.city.roads.nx = 32;
+                c.task.city.roads.ny = 32;
+                c.task.city.roads.block_max = 1000.0;
+            }),
             ("task.intrinsics", |c| c.task.intrinsics.width = 0),
             ("task.intrinsics", |c| c.task.intrinsics.cx = f32::NAN),
             ("task.intrinsics", |c| c.task.intrinsics.far = f32::INFINITY),

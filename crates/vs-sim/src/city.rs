@@ -10,6 +10,16 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::roads::{RoadNetwork, RoadParams};
 
+/// Most intersections along each axis.
+const MAX_INTERSECTIONS: usize = 32;
+/// Most lanes per direction.
+const MAX_LANES: usize = 8;
+/// Longest length knob, metres.
+const MAX_LENGTH: f32 = 1000.0;
+/// Most lots, and most street lamps, a valid city may have (a guard against knobs that
+/// would exhaust memory: e.g. nx = 9e18 or lot_min = 1e-6).
+const MAX_ITEMS: f64 = 200_000.0;
+
 /// Knobs of the city generator. Lengths in metres.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default)]
@@ -121,6 +131,39 @@ impl CityParams {
                 return bad(name, format!("{lo} > {hi}"), "min must not exceed max");
             }
         }
+        if r.nx > MAX_INTERSECTIONS || r.ny > MAX_INTERSECTIONS {
+            return bad(
+                "roads.nx/ny",
+                format!("{}x{}", r.nx, r.ny),
+                "at most 32x32 intersections",
+            );
+        }
+        if r.lanes_per_direction > MAX_LANES {
+            return bad(
+                "roads.lanes_per_direction",
+                r.lanes_per_direction.to_string(),
+                "at most 8 lanes per direction",
+            );
+        }
+        for (name, v) in self.lengths() {
+            if v > MAX_LENGTH {
+                return bad(name, v.to_string(), "at most 1000 m");
+            }
+        }
+        if self.lot_estimate() > MAX_ITEMS {
+            return bad(
+                "lot_min",
+                self.lot_min.to_string(),
+                "too small for the city's size: more than 200,000 lots",
+            );
+        }
+        if self.lamp_estimate() > MAX_ITEMS {
+            return bad(
+                "lamp_spacing",
+                self.lamp_spacing.to_string(),
+                "too small for the city's size: more than 200,000 lamps",
+            );
+        }
         if !(0.0..=1.0).contains(&self.park_fraction) {
             return bad(
                 "park_fraction",
@@ -129,6 +172,43 @@ impl CityParams {
             );
         }
         Ok(())
+    }
+
+    /// Every length knob with its name (metres).
+    fn lengths(&self) -> [(&'static str, f32); 11] {
+        let r = &self.roads;
+        [
+            ("roads.block_min", r.block_min),
+            ("roads.block_max", r.block_max),
+            ("roads.lane_width", r.lane_width),
+            ("roads.sidewalk_width", r.sidewalk_width),
+            ("outer_margin", self.outer_margin),
+            ("setback", self.setback),
+            ("lot_min", self.lot_min),
+            ("lot_max", self.lot_max),
+            ("height_min", self.height_min),
+            ("height_max", self.height_max),
+            ("lamp_spacing", self.lamp_spacing),
+        ]
+    }
+
+    /// Upper estimate of the lots the generator cuts: (nx + 1) (ny + 1) blocks (the outer
+    /// ring included) of side at most max(block_max, outer_margin), lots of side at least
+    /// max(lot_min, 4) (the generator's floor). Bounds memory before anything is built.
+    fn lot_estimate(&self) -> f64 {
+        let r = &self.roads;
+        let blocks = (r.nx as f64 + 1.0) * (r.ny as f64 + 1.0);
+        let side = r.block_max.max(self.outer_margin) as f64;
+        blocks * (side / self.lot_min.max(4.0) as f64 + 1.0).powi(2)
+    }
+
+    /// Upper estimate of the street lamps: both sidewalks of every road, at most
+    /// max(nx, ny) block lengths long, one lamp per max(lamp_spacing, 8) metres.
+    fn lamp_estimate(&self) -> f64 {
+        let r = &self.roads;
+        let roads = r.nx as f64 + r.ny as f64;
+        let length = r.nx.max(r.ny) as f64 * r.block_max as f64 + 2.0 * self.outer_margin as f64;
+        4.0 * roads * (length / self.lamp_spacing.max(8.0) as f64 + 1.0)
     }
 
     /// These parameters with every knob clamped into its valid range (non-finite values
@@ -157,6 +237,33 @@ impl CityParams {
             d.park_fraction
         };
         p.lamp_spacing = pos(p.lamp_spacing, d.lamp_spacing, 8.0);
+        // The upper bounds: size, then lots and lamps coarsened until they fit.
+        let r = &mut p.roads;
+        r.nx = r.nx.min(MAX_INTERSECTIONS);
+        r.ny = r.ny.min(MAX_INTERSECTIONS);
+        r.lanes_per_direction = r.lanes_per_direction.min(MAX_LANES);
+        for v in [
+            &mut r.block_min,
+            &mut r.block_max,
+            &mut r.lane_width,
+            &mut r.sidewalk_width,
+            &mut p.outer_margin,
+            &mut p.setback,
+            &mut p.lot_min,
+            &mut p.lot_max,
+            &mut p.height_min,
+            &mut p.height_max,
+            &mut p.lamp_spacing,
+        ] {
+            *v = v.min(MAX_LENGTH);
+        }
+        while p.lot_estimate() > MAX_ITEMS {
+            p.lot_min *= 1.25;
+        }
+        p.lot_max = p.lot_max.max(p.lot_min);
+        while p.lamp_estimate() > MAX_ITEMS {
+            p.lamp_spacing *= 1.25;
+        }
         p
     }
 }
@@ -584,6 +691,35 @@ mod tests {
             CityParams {
                 roads: RoadParams {
                     block_min: -5.0,
+                    ..ok.roads.clone()
+                },
+                ..ok.clone()
+            },
+            // Knobs whose city would not fit in memory.
+            CityParams {
+                roads: RoadParams {
+                    nx: 9_000_000_000_000_000_000,
+                    ..ok.roads.clone()
+                },
+                ..ok.clone()
+            },
+            CityParams {
+                roads: RoadParams {
+                    lanes_per_direction: 1 << 40,
+                    ..ok.roads.clone()
+                },
+                ..ok.clone()
+            },
+            CityParams {
+                outer_margin: 1e30,
+                ..ok.clone()
+            },
+            CityParams {
+                roads: RoadParams {
+                    nx: 32,
+                    ny: 32,
+                    block_min: 900.0,
+                    block_max: 1000.0,
                     ..ok.roads.clone()
                 },
                 ..ok.clone()
