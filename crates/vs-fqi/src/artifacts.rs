@@ -37,7 +37,12 @@ pub struct Prepared {
 }
 
 /// Build `cfg`'s artifacts up to `stage` in `cache` (what exists is reused).
-pub fn prepare(cfg: &RunConfig, cache: &Path, stage: Stage, progress: Progress) -> Result<Prepared> {
+pub fn prepare(
+    cfg: &RunConfig,
+    cache: &Path,
+    stage: Stage,
+    progress: Progress,
+) -> Result<Prepared> {
     let mut built = Vec::new();
     if stage == Stage::Data {
         let data = cache_paths(cfg, "", cache)?.data;

@@ -587,7 +587,10 @@ fn bad_invocations_exit_2_with_one_line_before_any_work() {
         (vec!["--gains", "1:0:0.1"], vec!["--gains", "lo <= hi"]),
         (vec!["--gains", "0.5,x"], vec!["--gains", "number"]),
         (vec!["--car-speed", "-2"], vec!["--car-speed", "0..=30"]),
-        (vec!["--variants", "ibvs-sift"], vec!["--variants", "pbvs-pose"]),
+        (
+            vec!["--variants", "ibvs-sift"],
+            vec!["--variants", "pbvs-pose"],
+        ),
     ];
     for (extra, wants) in &cases {
         let r = Command::new(env!("CARGO_BIN_EXE_baselines"))
@@ -600,9 +603,17 @@ fn bad_invocations_exit_2_with_one_line_before_any_work() {
         let lines: Vec<&str> = err.lines().filter(|l| !l.trim().is_empty()).collect();
         assert_eq!(lines.len(), 1, "baselines {extra:?}: not one line:\n{err}");
         for w in wants {
-            assert!(lines[0].contains(w), "baselines {extra:?}: {w:?} missing in {:?}", lines[0]);
+            assert!(
+                lines[0].contains(w),
+                "baselines {extra:?}: {w:?} missing in {:?}",
+                lines[0]
+            );
         }
-        assert!(!out.exists(), "baselines {extra:?} created {}", out.display());
+        assert!(
+            !out.exists(),
+            "baselines {extra:?} created {}",
+            out.display()
+        );
     }
     let _ = std::fs::remove_dir_all(&d);
 }

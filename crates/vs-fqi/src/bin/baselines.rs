@@ -68,7 +68,9 @@ struct ClassicalArgs {
 
 /// `--gains` as given, once it parses (so a bad list is a usage error).
 fn checked_gains(s: &str) -> Result<String, String> {
-    parse_gains(s).map(|_| s.to_string()).map_err(|e| e.to_string())
+    parse_gains(s)
+        .map(|_| s.to_string())
+        .map_err(|e| e.to_string())
 }
 
 fn classical(args: ClassicalArgs) -> Result<()> {
