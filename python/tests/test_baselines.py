@@ -311,3 +311,29 @@ def test_sample_efficiency_figure_from_run_directories(tmp_path):
     assert (tmp_path / "fig" / "sample_efficiency.png").stat().st_size > 10_000
     assert "2100 trajectories (105x FQI's)" in text and "1.12x FQI's" in text
     assert "never matched" in text
+    # Variants from two run directories are drawn together; one variant twice is refused.
+    other = tmp_path / "trpo-position"
+    other.mkdir()
+    (other / "results.json").write_text(json.dumps(
+        {"budget": "small", "variants": {"position": {"checkpoints": cps}}}))
+    text = sample_efficiency(str(tmp_path / "fqi.json"), [str(trpo_dir), str(other)],
+                             str(tmp_path / "fig2"))
+    assert "TRPO servo" in text and "TRPO position" in text
+    with pytest.raises(vservo.InvalidInputError, match="more than one"):
+        sample_efficiency(str(tmp_path / "fqi.json"), [str(trpo_dir), str(trpo_dir)],
+                          str(tmp_path / "fig3"))
+
+
+def test_opencv_budgets_give_the_documented_gain_grids():
+    from vservo.baselines.experiments import OPENCV_BUDGETS, parse_gains
+    from vservo.errors import InvalidInputError
+
+    full = parse_gains(OPENCV_BUDGETS["full"]["gains"])
+    small = parse_gains(OPENCV_BUDGETS["small"]["gains"])
+    assert len(full) == 40 and full[0] == 0.05 and full[-1] == 2.0
+    assert small == [0.25, 0.5, 1.0, 1.5, 2.0]
+    assert set(small) <= set(full)
+    assert OPENCV_BUDGETS["full"]["n_test"] == 100 and OPENCV_BUDGETS["small"]["n_test"] == 20
+    assert parse_gains("0.5,1.5") == [0.5, 1.5]
+    with pytest.raises(InvalidInputError):
+        parse_gains("1:2")

@@ -1,7 +1,10 @@
 """``python -m vservo.baselines {opencv,trpo,figure} --out DIR``: one command per table.
 
 * ``opencv``: IBVS on OpenCV point sources (CSRT and KCF trackers, SIFT, AKAZE, ORB), gain
-  selection on the 10 validation trajectories, test on 100 + 100.
+  selection on the 10 validation trajectories, test on both car sets, with a budget
+  (``--budget small``, the default: gains 0.25, 0.5, 1, 1.5, 2 and 20 + 20 test
+  trajectories, ~15 minutes here; ``full``: 0.05, 0.1, ..., 2.0 and 100 + 100, about two
+  hours of CSRT alone, which runs at ~19 steps/s).
 * ``trpo``: the TRPO baselines (servo weights; end to end on position, pixels, deep features)
   with a budget (``--budget small``, the default, or ``full``, the paper's).
 * ``figure``: the sample-efficiency figure (test cost against training trajectories, log x)
@@ -24,8 +27,13 @@ if not os.environ.get("XDG_RUNTIME_DIR"):  # Mesa's window-system probing compla
 def _opencv(a: argparse.Namespace) -> None:
     from .experiments import parse_gains, run_opencv
 
+    from .experiments import OPENCV_BUDGETS
+
+    budget = OPENCV_BUDGETS[a.budget]
+    gains = parse_gains(a.gains if a.gains is not None else budget["gains"])
+    n_test = a.n_test if a.n_test is not None else budget["n_test"]
     run_opencv(a.out, [s.strip() for s in a.sources.split(",") if s.strip()],
-               parse_gains(a.gains), n_test=a.n_test, n_envs=a.n_envs,
+               gains, n_test=n_test, n_envs=a.n_envs,
                task={"car_speed": a.car_speed} if a.car_speed is not None else None,
                progress=not a.quiet)
     print(open(os.path.join(a.out, "results.md")).read())
@@ -57,8 +65,13 @@ def main(argv: Optional[List[str]] = None) -> None:
     o = sub.add_parser("opencv", help="IBVS on OpenCV point sources")
     o.add_argument("--out", required=True)
     o.add_argument("--sources", default="csrt,kcf,sift,akaze,orb")
-    o.add_argument("--gains", default="0.05:2.0:0.05", help="lo:hi:step or g1,g2,...")
-    o.add_argument("--n-test", type=int, default=100)
+    o.add_argument("--budget", choices=["small", "full"], default="small",
+                   help="small: 5 gains, 20 + 20 test trajectories; full: the protocol's 40 "
+                        "gains (0.05:2.0:0.05), 100 + 100")
+    o.add_argument("--gains", default=None,
+                   help="lo:hi:step or g1,g2,... (overrides the budget's grid)")
+    o.add_argument("--n-test", type=int, default=None,
+                   help="test trajectories per car set (overrides the budget's)")
     o.add_argument("--n-envs", type=int, default=16)
     o.add_argument("--car-speed", type=float, default=None)
     o.add_argument("--quiet", action="store_true")
@@ -84,7 +97,8 @@ def main(argv: Optional[List[str]] = None) -> None:
 
     f = sub.add_parser("figure", help="sample-efficiency figure")
     f.add_argument("--fqi", required=True, help="results.json of an `fqi` run directory")
-    f.add_argument("--trpo", required=True, help="a `trpo` run directory")
+    f.add_argument("--trpo", required=True, nargs="+",
+                   help="`trpo` run directories (their variants are drawn together)")
     f.add_argument("--out", required=True, help="directory for sample_efficiency.png/.md")
     f.set_defaults(func=_figure)
 

@@ -28,6 +28,16 @@ def gain_grid(lo: float = 0.05, hi: float = 2.0, step: float = 0.05) -> List[flo
     return [round((lo + k * step) * 1e9) / 1e9 for k in range(n)]
 
 
+#: The OpenCV table's budgets: gain grid and test trajectories per car set. "full" is the
+#: protocol (SPEC 6: 40 gains, as the Rust baselines use; 100 + 100 test trajectories), about
+#: two hours of CSRT alone here (it runs at ~19 steps/s); "small" (5 gains, 20 + 20) is the
+#: budget of the README's table (14 minutes).
+OPENCV_BUDGETS: Dict[str, Dict[str, Any]] = {
+    "small": {"gains": "0.25,0.5,1.0,1.5,2.0", "n_test": 20},
+    "full": {"gains": "0.05:2.0:0.05", "n_test": 100},
+}
+
+
 def parse_gains(s: str) -> List[float]:
     """``lo:hi:step`` or ``g1,g2,...``."""
     parts = s.split(":")

@@ -229,10 +229,30 @@ def _fqi_methods(fqi_json: Dict[str, Any]) -> Dict[str, Dict[str, Any]]:
     return out
 
 
-def sample_efficiency(fqi_results: str, trpo_dir: str, out: str) -> str:
+def merged_trpo_results(trpo_dirs: Sequence[str]) -> Dict[str, Any]:
+    """The variants of several ``trpo`` run directories (e.g. variants run in parallel
+    processes, each in its own directory) as one results dict. A variant in two directories
+    is an error: which one to draw would be a guess."""
+    merged: Dict[str, Any] = {"budget": None, "variants": {}}
+    budgets = []
+    for d in trpo_dirs:
+        res = _read_json(os.path.join(d, "results.json"))
+        if res is None:
+            raise InvalidInputError(f"{d}/results.json not found")
+        budgets.append(res.get("budget"))
+        for v, r in res.get("variants", {}).items():
+            if v in merged["variants"]:
+                raise InvalidInputError(f"TRPO variant {v!r} is in more than one of {trpo_dirs}")
+            merged["variants"][v] = r
+    merged["budget"] = budgets[0] if len(set(budgets)) == 1 else ",".join(map(str, budgets))
+    return merged
+
+
+def sample_efficiency(fqi_results: str, trpo_dir: Any, out: str) -> str:
     """Draw ``out/sample_efficiency.png`` (test cost against training trajectories, log x,
     train and novel cars) and write ``out/sample_efficiency.md`` (the numbers and the ">100x"
-    statement); returns the markdown."""
+    statement); returns the markdown. ``trpo_dir``: a ``trpo`` run directory, or a list of
+    them (see :func:`merged_trpo_results`)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -241,9 +261,7 @@ def sample_efficiency(fqi_results: str, trpo_dir: str, out: str) -> str:
     fqi = _read_json(fqi_results)
     if fqi is None:
         raise InvalidInputError(f"{fqi_results} not found")
-    trpo_res = _read_json(os.path.join(trpo_dir, "results.json"))
-    if trpo_res is None:
-        raise InvalidInputError(f"{trpo_dir}/results.json not found")
+    trpo_res = merged_trpo_results([trpo_dir] if isinstance(trpo_dir, str) else trpo_dir)
     meth = _fqi_methods(fqi)
     kind = fqi.get("config", {}).get("features", "?")
     os.makedirs(out, exist_ok=True)
