@@ -107,23 +107,7 @@ impl TrainCheckpoint {
         let path = path.as_ref();
         let bytes = read_bytes(path)?;
         let r = Reader::new(path, &bytes)?;
-        let format = r.meta("format")?;
-        if format != TRAIN_CHECKPOINT_FORMAT {
-            return Err(r.header_err(format!(
-                "format is `{format}`, expected `{TRAIN_CHECKPOINT_FORMAT}`"
-            )));
-        }
-        let version: u32 = r
-            .meta("format_version")?
-            .parse()
-            .map_err(|e| r.header_err(format!("format_version is not an integer: {e}")))?;
-        if version != TRAIN_CHECKPOINT_VERSION {
-            return Err(DynamicsError::Version {
-                path: path.to_path_buf(),
-                found: version,
-                supported: TRAIN_CHECKPOINT_VERSION,
-            });
-        }
+        r.expect_format(TRAIN_CHECKPOINT_FORMAT, TRAIN_CHECKPOINT_VERSION)?;
         let iteration: usize = r
             .meta("iteration")?
             .parse()

@@ -218,23 +218,7 @@ impl DatasetFeatures {
         let path = path.as_ref();
         let bytes = read_bytes(path)?;
         let r = Reader::new(path, &bytes)?;
-        let format = r.meta("format")?;
-        if format != FEATURES_FORMAT {
-            return Err(r.header_err(format!(
-                "format is `{format}`, expected `{FEATURES_FORMAT}`"
-            )));
-        }
-        let version: u32 = r
-            .meta("format_version")?
-            .parse()
-            .map_err(|e| r.header_err(format!("format_version is not an integer: {e}")))?;
-        if version != DATASET_FORMAT_VERSION {
-            return Err(DynamicsError::Version {
-                path: path.to_path_buf(),
-                found: version,
-                supported: DATASET_FORMAT_VERSION,
-            });
-        }
+        r.expect_format(FEATURES_FORMAT, DATASET_FORMAT_VERSION)?;
         let shape = r
             .shape("features")
             .ok_or_else(|| DynamicsError::MissingTensor {
@@ -409,21 +393,7 @@ impl DynamicsDataset {
         let path = path.as_ref();
         let bytes = read_bytes(path)?;
         let r = Reader::new(path, &bytes)?;
-        let format = r.meta("format")?;
-        if format != DATASET_FORMAT {
-            return Err(r.header_err(format!("format is `{format}`, expected `{DATASET_FORMAT}`")));
-        }
-        let version: u32 = r
-            .meta("format_version")?
-            .parse()
-            .map_err(|e| r.header_err(format!("format_version is not an integer: {e}")))?;
-        if version != DATASET_FORMAT_VERSION {
-            return Err(DynamicsError::Version {
-                path: path.to_path_buf(),
-                found: version,
-                supported: DATASET_FORMAT_VERSION,
-            });
-        }
+        r.expect_format(DATASET_FORMAT, DATASET_FORMAT_VERSION)?;
         let shape = r
             .shape("images")
             .ok_or_else(|| DynamicsError::MissingTensor {

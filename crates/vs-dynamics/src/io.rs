@@ -292,6 +292,27 @@ impl<'a> Reader<'a> {
         Ok(self.view(name, Dtype::U8, shape)?.to_vec())
     }
 
+    /// Check `__metadata__["format"]` and `["format_version"]`: a file of another format is a
+    /// header error, one of another version a [`DynamicsError::Version`] naming both.
+    pub fn expect_format(&self, format: &str, version: u32) -> Result<()> {
+        let found = self.meta("format")?;
+        if found != format {
+            return Err(self.header_err(format!("format is `{found}`, expected `{format}`")));
+        }
+        let found: u32 = self
+            .meta("format_version")?
+            .parse()
+            .map_err(|e| self.header_err(format!("format_version is not an integer: {e}")))?;
+        if found != version {
+            return Err(DynamicsError::Version {
+                path: self.path.clone(),
+                found,
+                supported: version,
+            });
+        }
+        Ok(())
+    }
+
     /// A header error for this file.
     pub fn header_err(&self, why: impl Into<String>) -> DynamicsError {
         DynamicsError::Header {

@@ -155,21 +155,8 @@ impl ModelFile {
         let path = path.as_ref();
         let bytes = read_bytes(path)?;
         let r = Reader::new(path, &bytes)?;
-        let format = r.meta("format")?;
-        if format != MODEL_FORMAT {
-            return Err(r.header_err(format!("format is `{format}`, expected `{MODEL_FORMAT}`")));
-        }
-        let version: u32 = r
-            .meta("format_version")?
-            .parse()
-            .map_err(|e| r.header_err(format!("format_version is not an integer: {e}")))?;
-        if version != MODEL_FORMAT_VERSION {
-            return Err(DynamicsError::Version {
-                path: path.to_path_buf(),
-                found: version,
-                supported: MODEL_FORMAT_VERSION,
-            });
-        }
+        r.expect_format(MODEL_FORMAT, MODEL_FORMAT_VERSION)?;
+        let version = MODEL_FORMAT_VERSION;
         let h: ModelHeader = serde_json::from_str(r.meta("header")?)
             .map_err(|e| r.header_err(format!("header is not valid JSON: {e}")))?;
         if h.format_version != version {
