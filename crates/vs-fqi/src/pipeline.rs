@@ -141,6 +141,25 @@ impl Default for RunConfig {
     }
 }
 
+/// The features of the `fqi` binary's default run: the layer the sweep's validation rule
+/// (lowest FQI validation cost) picked among the layers measured (README, "Deep features").
+pub const DEFAULT_RUN_FEATURES: &str = "efficientnet-lite0:block4";
+
+impl RunConfig {
+    /// The `fqi` binary's default run (no `--config`): [`DEFAULT_RUN_FEATURES`] and the methods
+    /// that fit its 20-minute budget on a 2-core machine (zero action, unweighted servo, FQI;
+    /// CEM's 2,250 rollouts through a deep extractor take longer, so it is opt-in with
+    /// `--methods`). Everything else is [`RunConfig::default`], the library's default (pixels,
+    /// no Python needed), which also fills the keys a `--config` file leaves out.
+    pub fn main_run() -> Self {
+        Self {
+            features: DEFAULT_RUN_FEATURES.into(),
+            methods: vec![Method::Zero, Method::Unweighted, Method::Fqi],
+            ..Self::default()
+        }
+    }
+}
+
 fn hash_of(parts: &[&dyn erased::Json]) -> Result<String> {
     let mut h = Sha256::new();
     for p in parts {

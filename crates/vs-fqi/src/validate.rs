@@ -336,8 +336,9 @@ mod tests {
     use crate::pipeline::Method;
 
     #[test]
-    fn the_default_config_is_valid() {
+    fn the_default_configs_are_valid() {
         RunConfig::default().validate().unwrap();
+        RunConfig::main_run().validate().unwrap();
     }
 
     /// Each entry breaks one value; validation must name exactly that key. (Before this

@@ -50,6 +50,9 @@ struct Cli {
 #[derive(Args, Debug)]
 struct GlobalArgs {
     /// Start from this TOML config (a run directory's config.toml works); flags override it.
+    /// Without it a run starts from the default run (efficientnet-lite0:block4, methods
+    /// zero,unweighted,fqi); keys a config file leaves out take the library defaults (pixels,
+    /// methods zero,unweighted,cem-unweighted,fqi).
     #[arg(long, global = true)]
     config: Option<PathBuf>,
     /// No progress bars.
@@ -85,7 +88,7 @@ struct RunArgs {
     /// Cache of data sets and models, shared between runs [default: runs/cache].
     #[arg(long)]
     cache: Option<PathBuf>,
-    /// Methods to run, comma-separated.
+    /// Methods to run, comma-separated [default: zero,unweighted,fqi].
     #[arg(long, value_enum, value_delimiter = ',')]
     methods: Option<Vec<Method>>,
     /// Bilinear dynamics variant.
@@ -118,7 +121,8 @@ struct RunArgs {
     /// Features: pixels, efficientnet-lite0:<block1..block7>[@upsample] or
     /// vgg16:<conv1_2|conv2_2|conv3_3|conv4_3|conv5_3> (torch extractors run in vservo's
     /// Python sidecar: `bash scripts/setup-python.sh`, or set VSERVO_PYTHON), or
-    /// onnx:FILE.onnx (an export of `python -m vservo.export`, run natively, no Python).
+    /// onnx:FILE.onnx (an export of `python -m vservo.export`, run natively, no Python)
+    /// [default: efficientnet-lite0:block4, the layer validation picked].
     #[arg(long)]
     features: Option<String>,
     /// Weights file of a torch extractor (VGG16: torchvision's vgg16-397923af.pth).
@@ -244,7 +248,7 @@ fn unknown_keys(given: &toml::Table, known: &toml::Table, prefix: &str, out: &mu
 
 fn load_config(path: &Option<PathBuf>) -> Result<RunConfig> {
     let Some(p) = path else {
-        return Ok(RunConfig::default());
+        return Ok(RunConfig::main_run());
     };
     let text = std::fs::read_to_string(p)
         .map_err(|e| Usage(format!("error: --config {}: {e}", p.display())))?;
@@ -507,4 +511,29 @@ fn apply_run_args(cfg: &mut RunConfig, r: &RunArgs, quiet: bool) {
         cfg.task.car_speed = v;
     }
     cfg.train.quiet = quiet;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::{CommandFactory, ValueEnum};
+
+    #[test]
+    fn the_help_names_the_default_run() {
+        let help = Cli::command().render_long_help().to_string();
+        let want = vs_fqi::pipeline::DEFAULT_RUN_FEATURES;
+        assert!(help.contains(want), "--help does not name {want}:\n{help}");
+        let methods = RunConfig::main_run()
+            .methods
+            .iter()
+            .map(|m| m.to_possible_value().unwrap().get_name().to_string())
+            .collect::<Vec<_>>()
+            .join(",");
+        assert!(help.contains(&methods), "--help does not name {methods}");
+    }
+
+    #[test]
+    fn no_config_means_the_default_run() {
+        assert_eq!(load_config(&None).unwrap(), RunConfig::main_run());
+    }
 }
