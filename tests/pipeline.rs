@@ -1,11 +1,13 @@
 //! End to end across the crates: simulator data -> pixel dynamics -> servo rollouts -> FQI
 //! and evaluation, on a small setting.
 
-use std::sync::OnceLock;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, OnceLock};
 
 use vs_dynamics::bilinear::Variant;
 use vs_dynamics::dataset::DynamicsDataset;
-use vs_dynamics::extractor::PixelFeatures;
+use vs_dynamics::extractor::{FeatureExtractor, PixelFeatures};
+use vs_dynamics::features::FeatureMaps;
 use vs_dynamics::model::ModelFile;
 use vs_dynamics::servo::{BoxMode, Theta};
 use vs_dynamics::train::{train_from_dataset, TrainParams, TrainReport};
@@ -127,6 +129,58 @@ fn evaluation_is_deterministic_and_shares_initial_states_across_car_sets() {
     // The zero-action policy ignores the image, so its cost differs from the servo's.
     let z = evaluate(&mut src, &PolicySpec::Zero, &eps).unwrap();
     assert_ne!(z.costs, a.costs);
+}
+
+/// Pixel features that count the frames they were asked for.
+struct Counting(Arc<AtomicUsize>);
+
+impl FeatureExtractor for Counting {
+    fn kind(&self) -> &str {
+        PixelFeatures.kind()
+    }
+    fn channels(&self) -> usize {
+        PixelFeatures.channels()
+    }
+    fn extract(
+        &mut self,
+        images: &[&[u8]],
+        width: usize,
+        height: usize,
+        out: &mut [FeatureMaps],
+    ) -> vs_dynamics::Result<()> {
+        self.0.fetch_add(images.len(), Ordering::Relaxed);
+        PixelFeatures.extract(images, width, height, out)
+    }
+}
+
+#[test]
+fn zero_action_rollouts_extract_no_features_unless_recorded() {
+    let t = trained();
+    let frames = Arc::new(AtomicUsize::new(0));
+    let mut src = SimSource::new(
+        TaskParams::default(),
+        4,
+        &t.model,
+        Box::new(Counting(frames.clone())),
+    )
+    .unwrap();
+    let eps: Vec<Episode> = Seeds::test("train").into_iter().take(3).collect();
+    let z = evaluate(&mut src, &PolicySpec::Zero, &eps).unwrap();
+    assert_eq!(frames.load(Ordering::Relaxed), 0);
+    // The same costs as through a source whose features are computed.
+    let mut plain =
+        SimSource::new(TaskParams::default(), 4, &t.model, Box::new(PixelFeatures)).unwrap();
+    let servo = PolicySpec::Servo {
+        theta: Theta::ones(plain.n_cl()),
+        mode: BoxMode::Clip,
+    };
+    evaluate(&mut plain, &servo, &eps).unwrap();
+    assert_eq!(evaluate(&mut plain, &PolicySpec::Zero, &eps).unwrap(), z);
+    // Recorded zero-action transitions carry the servo terms, so their features are computed.
+    let r = src.rollouts(&PolicySpec::Zero, 0.0, 0, &eps, true).unwrap();
+    let steps: usize = r.iter().map(|r| r.transitions.len()).sum();
+    assert_eq!(frames.load(Ordering::Relaxed), 2 * eps.len() + steps);
+    assert_eq!(r.iter().map(|r| r.total_cost).collect::<Vec<_>>(), z.costs);
 }
 
 #[test]

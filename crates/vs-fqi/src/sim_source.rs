@@ -243,8 +243,13 @@ impl SimSource {
             ));
         }
         self.env.reset_at(states).map_err(source_err)?;
+        // The zero action reads no features: unless its transitions are recorded, its rollouts
+        // extract none (through a deep extractor that is most of a rollout's time).
+        let needs_features = record || !matches!(policy, PolicySpec::Zero);
         let live: Vec<usize> = (0..n).collect();
-        self.refresh(&live, true)?;
+        if needs_features {
+            self.refresh(&live, true)?;
+        }
         let mut rngs: Vec<_> = episodes
             .iter()
             .map(|ep| episode_noise_rng(noise_seed, ep))
@@ -285,7 +290,9 @@ impl SimSource {
                     phi_into(&self.slots[i].terms, &u, &mut phis[i])?;
                 }
             }
-            self.refresh(&stepped, false)?;
+            if needs_features {
+                self.refresh(&stepped, false)?;
+            }
             for &i in &stepped {
                 let info = &steps[i].info;
                 let r = &mut rollouts[i];
