@@ -446,10 +446,19 @@ fn obtain_model(
     extractor: &mut dyn FeatureExtractor,
     run_dir: &RunDir,
     progress: Progress,
+    stages: &mut Vec<Stage>,
 ) -> Result<(ModelFile, Option<TrainReport>)> {
+    let t = Instant::now();
     let load = |p: &Path| load_model(p);
+    let mut built = Vec::new();
     let mut build = || {
+        let mut t = Instant::now();
+        let mut lap = |name: &str| {
+            built.push(Stage::new(name, t));
+            t = Instant::now();
+        };
         let mut ds = ensure_dataset(cfg, &paths.data, progress)?;
+        lap("dynamics data");
         ds.features = Some(ensure_features(
             &ds,
             extractor,
@@ -457,10 +466,42 @@ fn obtain_model(
             &paths.features,
             progress,
         )?);
-        Ok(train_model_checkpointed(cfg, &ds, &paths.model, Some(run_dir))?.0)
+        lap("features");
+        let model = train_model_checkpointed(cfg, &ds, &paths.model, Some(run_dir))?.0;
+        lap("dynamics training");
+        Ok(model)
     };
     let (model, _) = cache::load_or_build(&paths.model, "dynamics model", &load, &mut build)?;
+    if built.is_empty() {
+        stages.push(Stage::new("dynamics model (cached)", t));
+    }
+    stages.extend(built);
     Ok((model, run_dir.load_json_or_restart(TRAIN_REPORT)))
+}
+
+/// Wall time of one stage of a run (`results.json`, and the run's last line).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Stage {
+    pub name: String,
+    pub seconds: f64,
+}
+
+impl Stage {
+    fn new(name: &str, since: Instant) -> Self {
+        Self {
+            name: name.into(),
+            seconds: since.elapsed().as_secs_f64(),
+        }
+    }
+}
+
+/// "name 12 s, ..." of stages.
+pub fn stages_line(stages: &[Stage]) -> String {
+    stages
+        .iter()
+        .map(|s| format!("{} {:.0} s", s.name, s.seconds))
+        .collect::<Vec<_>>()
+        .join(", ")
 }
 
 /// One line on how well the dynamics predict, against the no-change baseline.
@@ -507,6 +548,10 @@ pub struct RunResults {
     pub renderer: String,
     pub results: Vec<MethodResult>,
     pub seconds: f64,
+    /// Wall time per stage of the process that finished the run (a resumed run's stages
+    /// before the interruption are in their methods' `seconds` only); empty in older files.
+    #[serde(default)]
+    pub stages: Vec<Stage>,
 }
 
 fn test_episodes(cfg: &RunConfig, set: &str) -> Vec<Episode> {
@@ -761,8 +806,18 @@ fn execute_in(
         )?;
     }
     let paths = cache_paths(cfg, &extractor.fingerprint(), cache)?;
-    let (model, train_report) = obtain_model(cfg, &paths, extractor.as_mut(), run_dir, progress)?;
+    let mut stages = Vec::new();
+    let (model, train_report) = obtain_model(
+        cfg,
+        &paths,
+        extractor.as_mut(),
+        run_dir,
+        progress,
+        &mut stages,
+    )?;
+    let t = Instant::now();
     let mut src = SimSource::new(cfg.task.clone(), cfg.parallel, &model, extractor)?;
+    stages.push(Stage::new("simulator", t));
     src.set_progress(progress);
     let renderer = src.renderer_info().to_string();
     let mut results = Vec::new();
@@ -774,6 +829,10 @@ fn execute_in(
             continue;
         }
         let r = run_method(m, cfg, &mut src, run_dir, progress)?;
+        stages.push(Stage {
+            name: m.label().into(),
+            seconds: r.seconds,
+        });
         run_dir.save_json(&name, &r)?;
         results.push(r);
     }
@@ -797,6 +856,7 @@ fn execute_in(
         plot_learning_curves(&curves, &out.join("learning_curve.png"))?;
     }
     // Image strips of a few test trajectories: every 10th frame and the last.
+    let t = Instant::now();
     if cfg.strips > 0 {
         let dir = out.join("strips");
         std::fs::create_dir_all(&dir)?;
@@ -824,12 +884,16 @@ fn execute_in(
             }
         }
     }
+    if cfg.strips > 0 {
+        stages.push(Stage::new("strips", t));
+    }
     let res = RunResults {
         config: cfg.clone(),
         train_report,
         renderer,
         results,
         seconds: t0.elapsed().as_secs_f64(),
+        stages,
     };
     write(
         &out.join("results.json"),

@@ -12,7 +12,8 @@
 //! * bad flags and config values exit with status 2 and one line naming the value and its
 //!   valid range, before any work (no run directory, no cache).
 //!
-//! Wall-clock fields (`seconds`) are the only ones left out of the comparisons.
+//! Wall-clock fields (`seconds`, and `stages`, the wall time per stage of the process that
+//! finished the run) are the only ones left out of the comparisons.
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
@@ -123,11 +124,30 @@ fn baseline() -> &'static (PathBuf, PathBuf) {
     B.get_or_init(|| tiny_run("baseline", 2))
 }
 
+/// The stage names of a run's results.json, after checking that their times are finite and
+/// add up to no more than the run's.
+fn stages(dir: &Path) -> Vec<String> {
+    let v: Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("results.json")).unwrap()).unwrap();
+    let stages = v["stages"].as_array().expect("results.json has stages");
+    let total: f64 = stages.iter().map(|s| s["seconds"].as_f64().unwrap()).sum();
+    assert!(
+        total.is_finite() && total <= v["seconds"].as_f64().unwrap(),
+        "stages {total} s in a run of {} s",
+        v["seconds"]
+    );
+    stages
+        .iter()
+        .map(|s| s["name"].as_str().unwrap().to_string())
+        .collect()
+}
+
 /// `v` without its wall-clock fields.
 fn strip_seconds(v: &mut Value) {
     match v {
         Value::Object(m) => {
             m.remove("seconds");
+            m.remove("stages");
             m.values_mut().for_each(strip_seconds);
         }
         Value::Array(a) => a.iter_mut().for_each(strip_seconds),
@@ -357,6 +377,26 @@ fn two_runs_sharing_a_fresh_cache_both_finish_and_build_each_artifact_once() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("dynamics model: reusing"), "{err}");
     assert!(!err.contains("corrupt"), "{err}");
+    // Each run records where its time went: a run that built the model its data, features and
+    // training, one that reused it the loading; then the simulator and each method.
+    let built = stages(&baseline().0);
+    assert_eq!(
+        built[..4],
+        [
+            "dynamics data",
+            "features",
+            "dynamics training",
+            "simulator"
+        ],
+        "{built:?}"
+    );
+    let reused = stages(&third);
+    assert_eq!(
+        reused[..2],
+        ["dynamics model (cached)", "simulator"],
+        "{reused:?}"
+    );
+    assert_eq!(built[4..], reused[2..], "the methods' stages");
     // The run that waited reused the model (no training report); all else is equal.
     let strip = |mut v: Value| {
         v.as_object_mut().unwrap().remove("train_report");

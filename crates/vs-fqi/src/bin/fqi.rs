@@ -18,6 +18,7 @@ use vs_fqi::cli::{float_in, int_in, parse_args, parse_seed};
 use vs_fqi::datagen::{dataset_features, generate};
 use vs_fqi::pipeline::{
     open_extractor, print_train_report, resume, run, sweep, ConfigError, Method, RunConfig,
+    RunResults,
 };
 use vs_fqi::resume::{CHECKPOINTS, RUN_STATE};
 use vs_fqi::validate::{limits, validate_data, validate_task, validate_train};
@@ -334,9 +335,10 @@ fn main() -> ExitCode {
     }
 }
 
-fn print_results(out: &Path, seconds: f64) -> Result<()> {
+fn print_results(out: &Path, res: &RunResults) -> Result<()> {
     println!("{}", std::fs::read_to_string(out.join("results.md"))?);
-    eprintln!("run directory: {} ({seconds:.0} s)", out.display());
+    eprintln!("stages: {}", vs_fqi::pipeline::stages_line(&res.stages));
+    eprintln!("run directory: {} ({:.0} s)", out.display(), res.seconds);
     Ok(())
 }
 
@@ -373,7 +375,7 @@ fn real_main(cli: Cli) -> Result<()> {
             .into());
         }
         let res = resume(dir, cli.run.cache.as_deref(), progress)?;
-        return print_results(dir, res.seconds);
+        return print_results(dir, &res);
     }
     let mut cfg = load_config(&cli.global.config)?;
     match cli.command {
@@ -455,7 +457,7 @@ fn real_main(cli: Cli) -> Result<()> {
             };
             let cache = r.cache.clone().unwrap_or_else(|| CACHE.into());
             let res = run(&cfg, &out, &cache, progress)?;
-            print_results(&out, res.seconds)?;
+            print_results(&out, &res)?;
         }
     }
     Ok(())
