@@ -154,6 +154,9 @@ def test_bad_inputs_raise_documented_exceptions(tmp_path, tiny_data, tiny_model)
 
 
 def test_a_feature_callable_that_raises_surfaces_its_own_exception(tiny_model):
+    # The servo reads features; the zero action (theta None) does not call the extractor.
+    servo = vservo.Theta.ones(tiny_model.n_cl)
+
     class Boom:
         kind = "pixels"
         channels = 3
@@ -162,7 +165,7 @@ def test_a_feature_callable_that_raises_surfaces_its_own_exception(tiny_model):
             raise RuntimeError("boom from the callable")
 
     with pytest.raises(RuntimeError, match="boom from the callable"):
-        vservo.evaluate(tiny_model, None, features=Boom(), n=1, task=TINY_TASK, progress=False)
+        vservo.evaluate(tiny_model, servo, features=Boom(), n=1, task=TINY_TASK, progress=False)
 
     class WrongShape:
         kind = "pixels"
@@ -172,5 +175,5 @@ def test_a_feature_callable_that_raises_surfaces_its_own_exception(tiny_model):
             return np.zeros((len(images), 3, 16, 16), np.float32)
 
     with pytest.raises(ValueError, match="32, 32"):
-        vservo.evaluate(tiny_model, None, features=WrongShape(), n=1, task=TINY_TASK,
+        vservo.evaluate(tiny_model, servo, features=WrongShape(), n=1, task=TINY_TASK,
                         progress=False)
