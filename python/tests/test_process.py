@@ -13,8 +13,11 @@ import pytest
 
 from conftest import REPO
 
+# The child restores Python's SIGINT handler: a suite started in the background by a shell
+# without job control (`cmd &`) inherits SIGINT ignored, and Python then keeps it ignored.
 CHILD = textwrap.dedent("""
-    import sys, time, vservo
+    import signal, sys, time, vservo
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     print("started", flush=True)
     try:
         vservo.generate_dynamics_data(trajectories=2000, steps=100, parallel=4, progress=False)
