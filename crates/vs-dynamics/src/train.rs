@@ -805,9 +805,56 @@ impl Unit<'_> {
         loss
     }
 
-    /// Data loss only, summed (not averaged) over `idx`: 1/2 sum |r|^2.
+    /// Data loss only, summed (not averaged) over `idx`: 1/2 sum |r|^2. The locally connected
+    /// model takes the batched training kernel, 32 transitions at a time (its gradient is
+    /// discarded): several times faster than the per-pixel loop below, which sums in another
+    /// order, so the two agree to rounding (a test checks 1e-5 relative), not bitwise.
     fn data_loss(&mut self, data: &TransitionSet, idx: &[usize], baseline: bool) {
         let (g, l, c) = (self.g, self.l, self.c);
+        if !baseline && g.variant == Variant::LocallyConnected {
+            let mut loss = 0.0f64;
+            let mut fast = true;
+            for chunk in idx.chunks(32) {
+                if self.sys.len() < chunk.len() {
+                    self.sys.resize_with(chunk.len(), Vec::new);
+                    self.sy1s.resize_with(chunk.len(), Vec::new);
+                }
+                let ys: Vec<&[f32]> = chunk
+                    .iter()
+                    .zip(self.sys.iter_mut())
+                    .map(|(&i, s)| data.frames.map(data.transitions[i].from, c, l, s))
+                    .collect();
+                let y1s: Vec<&[f32]> = chunk
+                    .iter()
+                    .zip(self.sy1s.iter_mut())
+                    .map(|(&i, s)| data.frames.map(data.transitions[i].to, c, l, s))
+                    .collect();
+                let us: Vec<[f32; ACTION_DIM]> =
+                    chunk.iter().map(|&i| data.transitions[i].u).collect();
+                match crate::kernels::lc_train_batch(
+                    &g,
+                    self.w,
+                    self.b,
+                    &ys,
+                    &y1s,
+                    &us,
+                    1.0,
+                    &mut self.gw,
+                    &mut self.gb,
+                    &mut self.scratch,
+                ) {
+                    Some(l2) => loss += l2,
+                    None => {
+                        fast = false;
+                        break;
+                    }
+                }
+            }
+            if fast {
+                self.loss = 0.5 * loss;
+                return;
+            }
+        }
         let mut loss = 0.0f64;
         for &i in idx {
             let tr = &data.transitions[i];
@@ -2040,7 +2087,8 @@ mod tests {
         }
     }
 
-    /// Hash of a short LC training run (weights, Adam moments at a checkpoint, loss history),
+    /// Hash of a short LC training run (weights, Adam moments at a checkpoint, loss history;
+    /// the final train / validation losses are checked against [`reference_mean_loss`]),
     /// on raw f16 frames pooled on the fly (batch 32, n_f = 5, levels 32/16/8) and on explicit
     /// pyramids (odd batch, n_f = 3, levels 48, 24 and 12 wide: the last without a fast kernel).
     fn lc_training_hash() -> u64 {
@@ -2116,19 +2164,55 @@ mod tests {
                 fnv(&mut h, i as u64, 8);
                 fnv(&mut h, l.to_bits(), 8);
             }
-            for l in [
-                report.final_train_loss,
-                report.val_loss.unwrap(),
-                report.val_baseline_loss.unwrap(),
-            ] {
-                fnv(&mut h, l.to_bits(), 8);
+            // The reported losses are sums taken in another order than the reference's f64
+            // loop: checked against it to a relative 1e-5, not hashed.
+            let ends = [
+                (report.final_train_loss, &split.train, false),
+                (report.val_loss.unwrap(), &split.val, false),
+                (report.val_baseline_loss.unwrap(), &split.val, true),
+            ];
+            for (got, idx, baseline) in ends {
+                let want = reference_mean_loss(&m, set, idx, baseline);
+                assert!(
+                    (got - want).abs() <= 1e-5 * want.abs(),
+                    "loss {got} vs reference {want}"
+                );
             }
         }
         h
     }
 
+    /// The mean data loss over `idx` as the plain f64 loop of the definition (the baseline
+    /// scores y' = y), independent of the kernels [`mean_loss`] uses.
+    fn reference_mean_loss(
+        m: &BilinearDynamics,
+        data: &TransitionSet,
+        idx: &[usize],
+        baseline: bool,
+    ) -> f64 {
+        if baseline {
+            let mut s = 0.0f64;
+            for &i in idx {
+                let tr = &data.transitions[i];
+                let (p, p1) = (
+                    data.frames.pyramid(tr.from).unwrap(),
+                    data.frames.pyramid(tr.to).unwrap(),
+                );
+                for (a, b) in p.levels.iter().zip(&p1.levels) {
+                    for (&x, &y) in a.data.iter().zip(&b.data) {
+                        s += ((x - y) as f64).powi(2);
+                    }
+                }
+            }
+            return 0.5 * s / idx.len() as f64;
+        }
+        loss_f64(m, data, idx, 0.0)
+    }
+
     /// Training reproduces bitwise what the code that measured the README's tables computed
-    /// (the hash was recorded with that code, before the kernels were rewritten for speed).
+    /// (the hash was recorded with that code, before the kernels were rewritten for speed;
+    /// since the reported losses left the hash for their own check, it covers weights, Adam
+    /// moments and loss history, and that code gives this same value).
     /// The value belongs to the AVX2 + FMA kernels, which every x86_64 machine this project
     /// trains on runs; other targets take the portable kernels and round differently.
     #[test]
@@ -2137,7 +2221,7 @@ mod tests {
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
         {
-            assert_eq!(h, 0xb9c6_0233_97d5_22fe, "hash {h:#018x}");
+            assert_eq!(h, 0x76c7_2777_206d_bf28, "hash {h:#018x}");
         }
         let _ = h;
     }
