@@ -143,16 +143,18 @@ impl Default for RunConfig {
 
 /// The features of the `fqi` binary's default run: the layer the sweep's validation rule
 /// (lowest FQI validation cost) picked among the layers measured, pixels and
-/// EfficientNet-Lite0 block1..block6 (README, "Deep features"). It is also among the
-/// slowest to run (stage times in the README); block4, validation's pick before block6 was
-/// measured, runs in a fraction of its time.
-pub const DEFAULT_RUN_FEATURES: &str = "efficientnet-lite0:block6";
+/// EfficientNet-Lite0 block1..block7 (README, "Deep features"): block7, by 0.009 over block6,
+/// far inside either's standard error. It is the slowest layer to run (stage times in the
+/// README); block4, validation's pick before block6 and block7 were measured, runs in a
+/// fraction of its time.
+pub const DEFAULT_RUN_FEATURES: &str = "efficientnet-lite0:block7";
 
 impl RunConfig {
     /// The `fqi` binary's default run (no `--config`): [`DEFAULT_RUN_FEATURES`] and the methods
     /// zero action, unweighted servo and FQI (CEM's 2,250 rollouts through a deep extractor
-    /// take many times longer than FQI's 20, so it is opt-in with `--methods`). Everything else is [`RunConfig::default`], the library's default (pixels,
-    /// no Python needed), which also fills the keys a `--config` file leaves out.
+    /// take many times longer than FQI's 20, so it is opt-in with `--methods`). Everything
+    /// else is [`RunConfig::default`], the library's default (pixels, no Python needed),
+    /// which also fills the keys a `--config` file leaves out.
     pub fn main_run() -> Self {
         Self {
             features: DEFAULT_RUN_FEATURES.into(),

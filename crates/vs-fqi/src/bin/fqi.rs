@@ -51,7 +51,7 @@ struct Cli {
 #[derive(Args, Debug)]
 struct GlobalArgs {
     /// Start from this TOML config (a run directory's config.toml works); flags override it.
-    /// Without it a run starts from the default run (efficientnet-lite0:block6, methods
+    /// Without it a run starts from the default run (efficientnet-lite0:block7, methods
     /// zero,unweighted,fqi); keys a config file leaves out take the library defaults (pixels,
     /// methods zero,unweighted,cem-unweighted,fqi).
     #[arg(long, global = true)]
@@ -123,7 +123,7 @@ struct RunArgs {
     /// vgg16:<conv1_2|conv2_2|conv3_3|conv4_3|conv5_3> (torch extractors run in vservo's
     /// Python sidecar: `bash scripts/setup-python.sh`, or set VSERVO_PYTHON), or
     /// onnx:FILE.onnx (an export of `python -m vservo.export`, run natively, no Python)
-    /// [default: efficientnet-lite0:block6, the layer validation picked].
+    /// [default: efficientnet-lite0:block7, the layer validation picked].
     #[arg(long)]
     features: Option<String>,
     /// Weights file of a torch extractor (VGG16: torchvision's vgg16-397923af.pth).
