@@ -8,9 +8,19 @@ bash scripts/setup.sh
 export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-/tmp/vservo-runtime-$(id -u)}"
 mkdir -p -m 700 "$XDG_RUNTIME_DIR"
 
+# The Rust test build runs in the background while the venv installs (pip waits on the
+# network, cargo on the CPU); the wheel's build then waits for cargo's lock and reuses the
+# dependencies it compiled (one build of wgpu, rapier, ort and friends, not two).
+build_log="$(mktemp)"
+cargo test --workspace --exclude vs-py --release --no-run >"$build_log" 2>&1 &
+build_pid=$!
 # The venv (.venv: torch, gymnasium, SB3, OpenCV, ONNX, Ray; reused while pyproject.toml is
 # unchanged) and the wheel built from this checkout. Rust tests of the torch sidecar use it.
 bash scripts/setup-python.sh
+build_rc=0
+wait "$build_pid" || build_rc=$?
+echo "test: Rust test build finished (exit $build_rc; its errors, if any, follow from cargo test)"
+rm -f "$build_log"
 export VSERVO_PYTHON="$PWD/.venv/bin/python"
 export VSERVO_REQUIRE_PYTHON=1
 
@@ -19,10 +29,14 @@ py_log="$(mktemp)"
 trap 'rm -f "$rust_log" "$py_log"' EXIT
 set +e
 # (tests/dependencies.rs in vs-dynamics proves the servo crate pulls in no simulator,
-# renderer, physics, Python or torch.)
-cargo test --workspace --exclude vs-py --release 2>&1 | tee "$rust_log"
+# renderer, physics, Python or torch; tests/architecture.rs that the crates layer one way.)
+# --include-ignored: the tests that need the venv are #[ignore = "needs VSERVO_PYTHON"] so
+# that a plain `cargo test` lists them as skipped; here the venv exists, so they run. (The
+# one other ignored test, write_sample_pngs, writes images for a human and checks nothing.)
+cargo test --workspace --exclude vs-py --release -- --include-ignored --skip write_sample_pngs \
+  2>&1 | tee "$rust_log"
 rust_rc=${PIPESTATUS[0]}
-.venv/bin/python -m pytest -q python/tests 2>&1 | tee "$py_log"
+.venv/bin/python -m pytest -q --durations=10 python/tests 2>&1 | tee "$py_log"
 py_rc=${PIPESTATUS[0]}
 set -e
 

@@ -1,10 +1,10 @@
-//! The onboard example (`crates/vs-features/examples/onboard.rs`) in a short closed loop in
+//! The onboard binary (`crates/vs-cli/src/bin/onboard.rs`) in a short closed loop in
 //! the simulator: its actions equal the `fqi` pipeline's rollout of the same episode with
-//! the same model and weights (vs_fqi::sim_source::SimSource), with pixel features and with
+//! the same model and weights (vs_experiment::sim_source::SimSource), with pixel features and with
 //! ONNX features (issue 10, item 4).
 //!
-//! The example binary is built by `cargo test` for the workspace (with the `sim` feature this
-//! package's dev-dependency turns on); the ONNX case needs the venv (VSERVO_PYTHON).
+//! The binary is built by `cargo test` for the workspace (vs-cli's integration tests need its
+//! binaries); the ONNX case needs the venv (VSERVO_PYTHON).
 
 mod common;
 
@@ -18,24 +18,22 @@ use vs_dynamics::model::ModelFile;
 use vs_dynamics::servo::{servo_action, BoxMode, Theta};
 use vs_dynamics::train::{train_from_dataset, TrainParams};
 use vs_dynamics::FeatureDtype;
+use vs_experiment::datagen::{dataset_features, generate, DataParams};
+use vs_experiment::sim_source::SimSource;
 use vs_features::{OnnxFeatures, OnnxOptions};
-use vs_fqi::datagen::{dataset_features, generate, DataParams};
 use vs_fqi::rollout::{Episode, PolicySpec, RolloutSource};
-use vs_fqi::sim_source::SimSource;
 use vs_fqi::Progress;
 use vs_sim::task::TaskParams;
 
-/// The onboard example beside this test binary.
+/// The onboard binary beside this test binary.
 fn onboard_binary() -> PathBuf {
     let exe = std::env::current_exe().unwrap();
     let dir = exe.parent().and_then(Path::parent).unwrap();
-    let p = dir
-        .join("examples")
-        .join(format!("onboard{}", std::env::consts::EXE_SUFFIX));
+    let p = dir.join(format!("onboard{}", std::env::consts::EXE_SUFFIX));
     assert!(
         p.is_file(),
-        "{} not built: run the workspace's tests (cargo test --workspace builds examples), or \
-         cargo build --example onboard --features vs-features/sim with the same profile",
+        "{} not built: run the workspace's tests (cargo test --workspace builds vs-cli's \
+         binaries), or cargo build --bin onboard with the same profile",
         p.display()
     );
     p
@@ -226,8 +224,77 @@ fn onboard_pixel_loop_equals_the_pipeline_rollout() {
 }
 
 #[test]
+fn onboard_loads_its_servo_from_a_run_directory() {
+    use std::collections::BTreeMap;
+    use vs_dynamics::bundle::{BundledServo, ServoBundle};
+
+    let dir = std::env::temp_dir().join(format!("vservo-onboard-run-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let model = tiny_model(&mut PixelFeatures);
+    let theta = theta_for(model.dynamics.n_cl());
+    let episode = Episode::new("train", 1_000_005);
+    // onboard_run writes model.safetensors and theta.json into `dir`: the bundle names them.
+    let by_files = onboard_run(&dir, &model, &theta, "pixels", &[], &episode);
+    let mut servos = BTreeMap::new();
+    servos.insert(
+        "fqi".to_string(),
+        BundledServo {
+            theta: Some("theta.json".into()),
+            mode: BoxMode::Clip,
+        },
+    );
+    ServoBundle::new(
+        "model.safetensors".into(),
+        "pixels",
+        "pixels",
+        "fqi",
+        servos,
+    )
+    .unwrap()
+    .save(&dir)
+    .unwrap();
+    let out = dir.join("actions-run.json");
+    let st = Command::new(onboard_binary())
+        .arg("--run")
+        .arg(&dir)
+        .args(["--sim", "--quiet", "--cars", "train", "--seed", "1000005"])
+        .arg("--actions-out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "onboard --run failed:\n{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let doc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    let actions: Vec<[f32; 4]> = doc["actions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|a| std::array::from_fn(|j| a[j].as_f64().unwrap() as f32))
+        .collect();
+    assert_eq!(
+        actions, by_files.actions,
+        "--run DIR acts as --model/--theta"
+    );
+    // A method the run did not evaluate is an error naming what it did.
+    let st = Command::new(onboard_binary())
+        .arg("--run")
+        .arg(&dir)
+        .args(["--method", "cem", "--sim"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&st.stderr);
+    assert!(!st.status.success() && err.contains("fqi"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+#[ignore = "needs VSERVO_PYTHON"]
 fn onboard_onnx_loop_equals_the_pipeline_rollout() {
-    let Some(py) = common::python() else { return };
+    let py = common::python();
     let ex = common::exports(&py);
     let dir = ex.dir.join("onboard");
     std::fs::create_dir_all(&dir).unwrap();

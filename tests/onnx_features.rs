@@ -27,8 +27,9 @@ fn options(backend: Backend) -> OnnxOptions {
 }
 
 #[test]
+#[ignore = "needs VSERVO_PYTHON"]
 fn onnx_features_equal_torch_on_rendered_frames() {
-    let Some(py) = python() else { return };
+    let py = python();
     let ex = exports(&py);
     let frames = rendered_frames();
     let refs: Vec<&[u8]> = frames.iter().map(|f| f.as_slice()).collect();
@@ -161,8 +162,9 @@ fn open_err(path: &Path, backend: Backend) -> String {
 }
 
 #[test]
+#[ignore = "needs VSERVO_PYTHON"]
 fn bad_onnx_files_are_clear_errors_and_model_mismatches_are_caught_at_load() {
-    let Some(py) = python() else { return };
+    let py = python();
     let ex = exports(&py);
     let dir = ex.dir.join("bad");
     let good = std::fs::read(&ex.nhwc).unwrap();
@@ -278,8 +280,9 @@ fn fqi_binary() -> PathBuf {
 }
 
 #[test]
+#[ignore = "needs VSERVO_PYTHON"]
 fn fqi_pipeline_runs_on_onnx_features_with_no_python() {
-    let Some(py) = python() else { return };
+    let py = python();
     let ex = exports(&py);
     let out = ex.dir.join("fqi-run");
     std::fs::create_dir_all(&out).unwrap();

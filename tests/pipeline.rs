@@ -11,11 +11,11 @@ use vs_dynamics::features::FeatureMaps;
 use vs_dynamics::model::ModelFile;
 use vs_dynamics::servo::{BoxMode, Theta};
 use vs_dynamics::train::{train_from_dataset, TrainParams, TrainReport};
-use vs_fqi::datagen::{generate, DataParams};
+use vs_experiment::datagen::{generate, DataParams};
+use vs_experiment::sim_source::SimSource;
 use vs_fqi::fqi::{Fqi, FqiParams};
 use vs_fqi::protocol::{evaluate, Seeds};
 use vs_fqi::rollout::{Episode, PolicySpec, RolloutSource};
-use vs_fqi::sim_source::SimSource;
 use vs_fqi::Progress;
 use vs_sim::cars::CarSet;
 use vs_sim::task::TaskParams;
@@ -67,7 +67,7 @@ fn generated_data_has_full_trajectories_of_train_cars() {
     assert_ne!(t.ds.image(0, 0), t.ds.image(0, 40));
     // Features of every frame through the extractor seam, in frame order.
     assert!(t.ds.features.is_none(), "generation stores images only");
-    let f = vs_fqi::datagen::dataset_features(
+    let f = vs_experiment::datagen::dataset_features(
         &t.ds,
         &mut PixelFeatures,
         vs_dynamics::FeatureDtype::F32,

@@ -1,5 +1,11 @@
 """Shared fixtures: a tiny task (short horizon) and a tiny pixel data set and model, built
-once per session, so the suite stays within its time budget on 2 cores."""
+once per session, so the suite stays within its time budget on 2 cores.
+
+Markers (tiers): `torch` (needs the torch extra, or SB3 on torch), `ray` (needs Ray),
+`slow` (over ~20 s on 2 cores). The README's test command runs every tier; e.g.
+`pytest -m "not slow"` is the quick tier, `pytest -m "not torch and not ray"` needs only the
+wheel and numpy/gymnasium. Modules of a tier whose dependency is missing are skipped, unless
+VSERVO_REQUIRE_PYTHON=1 (the test command), where a missing dependency is a failure."""
 
 import os
 import pathlib
@@ -14,6 +20,27 @@ if not os.environ.get("XDG_RUNTIME_DIR"):
     os.environ["XDG_RUNTIME_DIR"] = d
 
 import vservo  # noqa: E402
+
+TIERS = {
+    "torch": "needs torch (the `torch` extra; SB3 for the `rl` extra)",
+    "ray": "needs Ray (the `ray` extra)",
+    "slow": "takes over ~20 s on 2 cores",
+}
+
+
+def pytest_configure(config):
+    for name, why in TIERS.items():
+        config.addinivalue_line("markers", f"{name}: {why}")
+
+
+def require(module: str):
+    """Import `module` for a tier's test module: skip the module when it is missing, except
+    under VSERVO_REQUIRE_PYTHON=1 (the README's test command), where that is an error."""
+    if os.environ.get("VSERVO_REQUIRE_PYTHON") == "1":
+        import importlib
+
+        return importlib.import_module(module)
+    return pytest.importorskip(module)
 
 REPO = pathlib.Path(__file__).resolve().parents[2]
 #: Episodes of 20 steps instead of 100: same task, 5x cheaper rollouts.

@@ -50,6 +50,26 @@ def test_python_steps_give_exactly_the_theta_of_the_rust_pipeline(pipeline_run, 
     assert ev.costs == res["results"][0]["train_cars"]["costs"]
 
 
+def test_a_run_directory_is_a_servo_bundle(pipeline_run, tiny_data):
+    out, res = pipeline_run
+    run = out / "run"
+    bundle = json.loads((run / "servo.json").read_text())
+    assert bundle["serve"] == "fqi" and bundle["features"] == "pixels"
+    assert bundle["servos"]["fqi"]["theta"] == "theta-fqi.json"
+    # The servo loaded from the directory alone is the one built from its parts.
+    model = vservo.BilinearDynamics.load(bundle["model"])
+    theta = vservo.Theta.load(str(run / "theta-fqi.json"))
+    goal, frame = tiny_data.images[1, 0], tiny_data.images[1, 4]
+    loaded = vservo.load_servo(str(run), goal)
+    assert loaded.theta == theta
+    assert np.array_equal(loaded.act_image(frame),
+                          vservo.ServoPolicy(model, theta, goal).act_image(frame))
+    with pytest.raises(vservo.VservoError, match="cem"):
+        vservo.load_servo(str(run), goal, method="cem")
+    with pytest.raises(vservo.VservoError, match="servo.json"):
+        vservo.load_servo(str(out), goal)
+
+
 def test_numpy_pixel_callable_reproduces_the_rust_pixel_features(tiny_data, tiny_model):
     rust = tiny_data.with_features(None, progress=False)
     py = tiny_data.with_features(vservo.pixel_features, progress=False)

@@ -6,12 +6,16 @@ import json
 
 import numpy as np
 import pytest
-import torch
+from conftest import require
 
-import vservo
-from vservo import _core
-from vservo.baselines import episodes as ep
-from vservo.baselines import servo_torch as st
+torch = require("torch")
+
+import vservo  # noqa: E402
+from vservo import _core  # noqa: E402
+from vservo.baselines import episodes as ep  # noqa: E402
+from vservo.baselines import servo_torch as st  # noqa: E402
+
+pytestmark = pytest.mark.torch
 
 TINY = {"horizon": 10}
 

@@ -7,12 +7,17 @@ import subprocess
 import sys
 
 import numpy as np
-import onnx
-import onnxruntime as ort
 import pytest
+from conftest import require
 
-from vservo import export as ve
-from vservo.features import open_extractor
+onnx = require("onnx")
+ort = require("onnxruntime")
+require("torch")
+
+from vservo import export as ve  # noqa: E402
+from vservo.features import open_extractor  # noqa: E402
+
+pytestmark = pytest.mark.torch
 
 SPEC = "efficientnet-lite0:block1"  # the smallest layer: a quick export
 

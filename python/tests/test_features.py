@@ -3,13 +3,17 @@ VGG16's weights-file errors."""
 
 import numpy as np
 import pytest
-import torch
-import torch.nn.functional as F
-from skimage import data as skdata
+from conftest import require
 
-from vservo import features as vf
-from vservo.features import efficientnet as eff
-from vservo.features import vgg
+torch = require("torch")
+import torch.nn.functional as F  # noqa: E402
+from skimage import data as skdata  # noqa: E402
+
+from vservo import features as vf  # noqa: E402
+from vservo.features import efficientnet as eff  # noqa: E402
+from vservo.features import vgg  # noqa: E402
+
+pytestmark = pytest.mark.torch
 
 EGYPTIAN_CAT = 285  # ImageNet class of scikit-image's "chelsea"
 ESPRESSO = 967  # ... of "coffee"

@@ -1,8 +1,13 @@
 """The env with stable-baselines3 (the `rl` extra)."""
 
-import stable_baselines3 as sb3
+import pytest
+from conftest import require
 
-import vservo
+sb3 = require("stable_baselines3")
+
+import vservo  # noqa: E402
+
+pytestmark = pytest.mark.torch
 
 
 def test_ppo_runs_a_few_hundred_steps():

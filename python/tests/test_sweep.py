@@ -5,9 +5,14 @@ import json
 import os
 
 import pytest
+from conftest import require
 
-from vservo import run_pipeline
-from vservo.sweep import load_grid, run_sweep
+require("ray")
+
+from vservo import run_pipeline  # noqa: E402
+from vservo.sweep import load_grid, run_sweep  # noqa: E402
+
+pytestmark = pytest.mark.ray
 
 GRID = """
 [sweep]

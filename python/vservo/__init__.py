@@ -166,6 +166,16 @@ def run_pipeline(config: Optional[Dict[str, Any]] = None, out: str = "runs/pytho
     return _core.run_pipeline(config, out, cache, features, progress, threads)
 
 
+def load_servo(run_dir: str, goal: Any, method: Optional[str] = None,
+               features: Optional[FeatureFn] = None) -> ServoPolicy:
+    """The servo an ``fqi`` run directory recorded (its ``servo.json``: the model file, each
+    method's theta and box mode), with goal ``goal`` (an image or raw features, as for
+    :class:`ServoPolicy`). ``method``: which of the run's servos (default: the one the bundle
+    serves, FQI when it ran); ``features``: the feature callable for images (deep-feature
+    models need one)."""
+    return _core.load_servo(run_dir, goal, method, features)
+
+
 def prepare_artifacts(config: Optional[Dict[str, Any]] = None, cache: str = "runs/cache",
                       stage: str = "model", progress: bool = True,
                       threads: Optional[int] = None) -> Dict[str, Any]:
@@ -218,6 +228,7 @@ __all__ = [
     "evaluate",
     "fqi",
     "generate_dynamics_data",
+    "load_servo",
     "pixel_features",
     "prepare_artifacts",
     "register",

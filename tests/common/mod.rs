@@ -14,21 +14,7 @@ use vs_sim::vec_env::VecCarFollowing;
 /// The extractor exported for these tests.
 pub const SPEC: &str = "efficientnet-lite0:block3";
 
-/// The venv's Python from VSERVO_PYTHON; None (with a notice) when unset, unless
-/// VSERVO_REQUIRE_PYTHON=1, which makes it a failure.
-pub fn python() -> Option<PathBuf> {
-    match std::env::var_os("VSERVO_PYTHON") {
-        Some(p) if !p.is_empty() => Some(PathBuf::from(p)),
-        _ => {
-            assert!(
-                std::env::var("VSERVO_REQUIRE_PYTHON").as_deref() != Ok("1"),
-                "VSERVO_REQUIRE_PYTHON=1 but VSERVO_PYTHON is not set"
-            );
-            eprintln!("skipping: set VSERVO_PYTHON to the project venv's python to run");
-            None
-        }
-    }
-}
+pub use vs_testkit::python;
 
 pub struct Exports {
     pub dir: PathBuf,

@@ -21,6 +21,9 @@
 //!   colour channels): `w` is `[c][p][t][q]` (C, HW, 5, HW) and `b` is `[c][p][t]` (C, HW, 5),
 //!   output position `p`, input position `q`.
 
+/// The SIMD kernels of the locally connected model (forward, Jacobian terms, training).
+pub(crate) mod kernels;
+
 // Glorot initialisation (training; the unit tests draw models with it in every build).
 #[cfg(any(feature = "train", test))]
 use rand::{
@@ -579,7 +582,7 @@ pub(crate) fn channel_terms(
     y: &[f32],
     y_star: &[f32],
 ) -> ChannelTerms {
-    if let Some(t) = crate::kernels::lc_terms(g, w, b, y, y_star) {
+    if let Some(t) = crate::bilinear::kernels::lc_terms(g, w, b, y, y_star) {
         return t;
     }
     channel_terms_generic(g, w, b, y, y_star)

@@ -77,20 +77,58 @@ pub enum DynamicsError {
     },
     /// A servo parameter vector that cannot be used.
     #[error(transparent)]
-    Theta(#[from] crate::servo::ThetaError),
+    Theta(#[from] ThetaError),
     /// A theta file that cannot be read (unparsable, or a value out of range).
     #[error("{path}: {source}")]
     ThetaFile {
         path: PathBuf,
         #[source]
-        source: crate::servo::ThetaError,
+        source: ThetaError,
     },
     /// The servo's normal equations cannot be formed or solved (lengths, NaN/inf).
     #[error(transparent)]
-    Servo(#[from] crate::servo::ServoError),
+    Servo(#[from] ServoError),
     /// The work was cancelled through [`crate::cancel`] (e.g. Ctrl-C from Python).
     #[error("cancelled")]
     Cancelled,
+}
+
+/// Why the servo's normal equations could not give an action (re-exported by
+/// [`crate::servo`]).
+#[derive(Debug, thiserror::Error, Clone, PartialEq)]
+pub enum ServoError {
+    /// Inputs whose lengths disagree.
+    #[error("servo: {what} has length {found}, expected {expected}")]
+    Length {
+        what: &'static str,
+        expected: usize,
+        found: usize,
+    },
+    /// The normal equations hold NaN or infinity.
+    #[error(
+        "servo: normal equations {what}[{index}] = {value}: the model, the features or theta \
+         hold NaN or infinity"
+    )]
+    NonFinite {
+        what: &'static str,
+        index: usize,
+        value: f64,
+    },
+}
+
+/// A theta that cannot be used (re-exported by [`crate::servo`]).
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum ThetaError {
+    #[error("theta has {found} weights, expected {expected_at_least}")]
+    Length {
+        expected_at_least: usize,
+        found: usize,
+    },
+    #[error("theta[{index}] = {value}: every entry must be finite and >= 0")]
+    Value { index: usize, value: f64 },
+    /// Theta text that is not the JSON of a theta.
+    #[error("theta is not valid JSON of {{\"w\": [...], \"lambda\": [4 values]}}: {0}")]
+    Parse(String),
 }
 
 /// Result alias of this crate.

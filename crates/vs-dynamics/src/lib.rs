@@ -12,6 +12,7 @@
 #![allow(clippy::needless_range_loop)]
 
 pub mod bilinear;
+pub mod bundle;
 pub mod cancel;
 #[cfg(feature = "train")]
 pub mod checkpoint;
@@ -21,7 +22,6 @@ pub mod error;
 pub mod extractor;
 pub mod features;
 mod io;
-mod kernels;
 pub mod model;
 pub mod policy;
 pub mod servo;
@@ -29,6 +29,7 @@ pub mod servo;
 pub mod train;
 
 pub use bilinear::{BilinearDynamics, Jacobian, LevelModel, Parallelism, Variant};
+pub use bundle::{BundleServo, BundledServo, ServoBundle, SERVO_BUNDLE};
 #[cfg(feature = "train")]
 pub use checkpoint::TrainCheckpoint;
 #[cfg(feature = "train")]

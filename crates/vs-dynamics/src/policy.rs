@@ -72,6 +72,14 @@ impl ServoPolicy {
         Ok(s)
     }
 
+    /// The servo a run directory serves ([`crate::ServoBundle`], `DIR/servo.json`): its
+    /// model file, and the theta and box mode of `method` (None: the method the bundle
+    /// serves, FQI when it ran). The model's feature spec is checked against the bundle's.
+    pub fn load(dir: impl AsRef<std::path::Path>, method: Option<&str>) -> Result<Self> {
+        let s = crate::bundle::BundleServo::open(dir, method)?;
+        Self::from_model_file(&s.model, s.theta, s.mode)
+    }
+
     /// Use `s` to standardize raw features in the image methods.
     pub fn with_standardizer(mut self, s: Standardizer) -> Result<Self> {
         s.check()?;

@@ -6,6 +6,7 @@
 //! [`ChannelTerms`] zz = z^T z / |y|, jz = J^T z / |y|, jj = J^T J / |y| hold everything
 //! one (channel, level) contributes. The same terms give FQI's features phi(s, u).
 
+pub use crate::error::{ServoError, ThetaError};
 use nalgebra::{Matrix4, Vector4};
 
 /// Number of action dimensions (vx, vy, vz, wz).
@@ -204,28 +205,6 @@ pub fn servo_action(
     NormalEquations::accumulate(terms, w, lambda)?.solve(mode)
 }
 
-/// Why the servo's normal equations could not give an action.
-#[derive(Debug, thiserror::Error, Clone, PartialEq)]
-pub enum ServoError {
-    /// Inputs whose lengths disagree.
-    #[error("servo: {what} has length {found}, expected {expected}")]
-    Length {
-        what: &'static str,
-        expected: usize,
-        found: usize,
-    },
-    /// The normal equations hold NaN or infinity.
-    #[error(
-        "servo: normal equations {what}[{index}] = {value}: the model, the features or theta \
-         hold NaN or infinity"
-    )]
-    NonFinite {
-        what: &'static str,
-        index: usize,
-        value: f64,
-    },
-}
-
 /// Servo parameters theta = (w, lambda) >= 0 (SPEC sections 4-5).
 /// `w[k]` weights (channel c, level l) with the project-wide flat index k = l * C + c.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -338,21 +317,6 @@ impl Theta {
         }
         Ok(())
     }
-}
-
-/// A theta that cannot be used.
-#[derive(Debug, thiserror::Error, PartialEq)]
-pub enum ThetaError {
-    #[error("theta has {found} weights, expected {expected_at_least}")]
-    Length {
-        expected_at_least: usize,
-        found: usize,
-    },
-    #[error("theta[{index}] = {value}: every entry must be finite and >= 0")]
-    Value { index: usize, value: f64 },
-    /// Theta text that is not the JSON of a theta.
-    #[error("theta is not valid JSON of {{\"w\": [...], \"lambda\": [4 values]}}: {0}")]
-    Parse(String),
 }
 
 #[cfg(test)]

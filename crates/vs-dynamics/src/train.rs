@@ -9,7 +9,7 @@
 //! of the parameters and its own Adam state; each iteration runs the channels (each with its
 //! levels' units) in parallel with rayon on the same mini-batch. For the locally connected
 //! model the gradient and the Adam step are one fused pass over the parameters
-//! ([`crate::kernels::lc_train_batch_adam`]), bitwise the separate passes. Batches are drawn (with replacement) from one seeded
+//! ([`crate::bilinear::kernels::lc_train_batch_adam`]), bitwise the separate passes. Batches are drawn (with replacement) from one seeded
 //! ChaCha8 stream, and per-unit losses are summed in a fixed order, so a run is reproducible.
 
 use std::time::Instant;
@@ -502,7 +502,7 @@ struct Unit<'a> {
     /// ... one per batch sample for the batched kernel, with its padded maps and losses.
     sys: Vec<Vec<f32>>,
     sy1s: Vec<Vec<f32>>,
-    scratch: crate::kernels::TrainScratch,
+    scratch: crate::bilinear::kernels::TrainScratch,
     loss: f64,
 }
 
@@ -580,7 +580,7 @@ impl Unit<'_> {
         p: &TrainParams,
         with_loss: bool,
     ) {
-        if !crate::kernels::has_fused_adam_kernel(&self.g) {
+        if !crate::bilinear::kernels::has_fused_adam_kernel(&self.g) {
             self.loss_and_grad(data, batch, weight_decay);
             self.adam(t, lr, p);
             return;
@@ -630,7 +630,7 @@ impl Unit<'_> {
             }
         }
         let n = ys.len();
-        let l2 = crate::kernels::lc_train_batch_adam(
+        let l2 = crate::bilinear::kernels::lc_train_batch_adam(
             &self.g,
             self.w,
             self.b,
@@ -678,7 +678,7 @@ impl Unit<'_> {
                 .map(|(&i, s)| data.frames.map(data.transitions[i].to, c, l, s))
                 .collect();
             let us: Vec<[f32; ACTION_DIM]> = batch.iter().map(|&i| data.transitions[i].u).collect();
-            if let Some(l2) = crate::kernels::lc_train_batch(
+            if let Some(l2) = crate::bilinear::kernels::lc_train_batch(
                 &g,
                 self.w,
                 self.b,
@@ -697,7 +697,7 @@ impl Unit<'_> {
                     let y = data.frames.map(tr.from, c, l, &mut self.sy);
                     let y1 = data.frames.map(tr.to, c, l, &mut self.sy1);
                     let u = tr.u;
-                    let fast = crate::kernels::lc_train_sample(
+                    let fast = crate::bilinear::kernels::lc_train_sample(
                         &g,
                         self.w,
                         self.b,
@@ -831,7 +831,7 @@ impl Unit<'_> {
                     .collect();
                 let us: Vec<[f32; ACTION_DIM]> =
                     chunk.iter().map(|&i| data.transitions[i].u).collect();
-                match crate::kernels::lc_train_batch(
+                match crate::bilinear::kernels::lc_train_batch(
                     &g,
                     self.w,
                     self.b,
@@ -919,7 +919,7 @@ fn train_channel(
         && units
             .iter()
             .enumerate()
-            .all(|(l, u)| u.l == l && crate::kernels::has_fused_adam_kernel(&u.g));
+            .all(|(l, u)| u.l == l && crate::bilinear::kernels::has_fused_adam_kernel(&u.g));
     if !shared {
         for u in units.iter_mut() {
             u.train_step(data, batch, weight_decay, t, lr, p, with_loss);
@@ -952,8 +952,13 @@ fn train_channel(
 }
 
 /// Adam's constants of (1-based) step `t` as f32, shared by the separate and the fused step.
-fn adam_step(t: i32, lr: f64, p: &TrainParams, weight_decay: f32) -> crate::kernels::AdamStep {
-    crate::kernels::AdamStep {
+fn adam_step(
+    t: i32,
+    lr: f64,
+    p: &TrainParams,
+    weight_decay: f32,
+) -> crate::bilinear::kernels::AdamStep {
+    crate::bilinear::kernels::AdamStep {
         b1: p.beta1 as f32,
         b2: p.beta2 as f32,
         c1: 1.0 / (1.0 - p.beta1.powi(t)) as f32,

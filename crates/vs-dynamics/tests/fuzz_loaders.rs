@@ -20,13 +20,12 @@
 //! fed to its loader.
 
 use std::collections::BTreeMap;
-use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use proptest::prelude::*;
 use proptest::sample::Index;
-use proptest::test_runner::{Config, RngAlgorithm, TestCaseError, TestRng, TestRunner};
+use proptest::test_runner::TestCaseError;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde_json::Value;
@@ -37,49 +36,10 @@ use vs_dynamics::{
     FeatureMaps, FeaturePyramid, ModelFile, ServoPolicy, Standardizer, Theta, TrainCheckpoint,
     TrainParams, Variant,
 };
+use vs_testkit::{fuzz_cases as cases, fuzz_runner as runner, no_panic};
 
 // ---------------------------------------------------------------------------------------------
-// Harness
-
-fn cases() -> u32 {
-    std::env::var("VSERVO_FUZZ_CASES")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(300)
-}
-
-fn runner() -> TestRunner {
-    let seed = std::env::var("VSERVO_FUZZ_SEED")
-        .ok()
-        .and_then(|v| v.parse::<u64>().ok())
-        .unwrap_or(11);
-    let mut bytes = [0u8; 32];
-    bytes[..8].copy_from_slice(&seed.to_le_bytes());
-    let config = Config {
-        cases: cases(),
-        failure_persistence: None,
-        ..Config::default()
-    };
-    TestRunner::new_with_rng(config, TestRng::from_seed(RngAlgorithm::ChaCha, &bytes))
-}
-
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("vs-dynamics-fuzz-{}-{name}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
-/// Run `f`, turning a panic into a test failure that says what panicked.
-fn no_panic<T>(what: &str, f: impl FnOnce() -> T) -> Result<T, TestCaseError> {
-    catch_unwind(AssertUnwindSafe(f)).map_err(|p| {
-        let msg = p
-            .downcast_ref::<String>()
-            .cloned()
-            .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
-            .unwrap_or_default();
-        TestCaseError::fail(format!("{what} panicked: {msg}"))
-    })
-}
+// Harness (vs-testkit)
 
 /// Files left in `dir` whose name marks a temporary of an atomic write.
 fn temporaries(dir: &Path) -> Vec<String> {
@@ -1362,4 +1322,9 @@ fn save_writes_only_what_load_accepts() {
     if let Err(e) = result {
         panic!("save: {e}");
     }
+}
+
+/// A fresh scratch directory of this fuzz target.
+fn scratch(name: &str) -> PathBuf {
+    vs_testkit::scratch("vs-dynamics-fuzz", name)
 }

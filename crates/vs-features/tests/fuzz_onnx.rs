@@ -33,55 +33,15 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 
 use proptest::prelude::*;
 use proptest::sample::Index;
-use proptest::test_runner::{Config, RngAlgorithm, TestCaseError, TestRng, TestRunner};
+use proptest::test_runner::TestCaseError;
 use serde_json::Value;
 use sha2::{Digest, Sha256};
 use vs_dynamics::extractor::FeatureExtractor;
 use vs_features::{Backend, FeatureSpec, OnnxFeatures, OnnxMeta, OnnxOptions};
+use vs_testkit::{fuzz_cases as cases, fuzz_runner as runner, no_panic};
 
 // ---------------------------------------------------------------------------------------------
-// Harness (as in vs-dynamics' fuzz_loaders)
-
-fn cases() -> u32 {
-    std::env::var("VSERVO_FUZZ_CASES")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(300)
-}
-
-fn runner() -> TestRunner {
-    let seed = std::env::var("VSERVO_FUZZ_SEED")
-        .ok()
-        .and_then(|v| v.parse::<u64>().ok())
-        .unwrap_or(11);
-    let mut bytes = [0u8; 32];
-    bytes[..8].copy_from_slice(&seed.to_le_bytes());
-    let config = Config {
-        cases: cases(),
-        failure_persistence: None,
-        ..Config::default()
-    };
-    TestRunner::new_with_rng(config, TestRng::from_seed(RngAlgorithm::ChaCha, &bytes))
-}
-
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("vs-features-fuzz-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
-/// Run `f`, turning a panic into a test failure that says what panicked.
-fn no_panic<T>(what: &str, f: impl FnOnce() -> T) -> Result<T, TestCaseError> {
-    catch_unwind(AssertUnwindSafe(f)).map_err(|p| {
-        let msg = p
-            .downcast_ref::<String>()
-            .cloned()
-            .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
-            .unwrap_or_default();
-        TestCaseError::fail(format!("{what} panicked: {msg}"))
-    })
-}
+// Harness (vs-testkit)
 
 fn options(backend: Backend) -> OnnxOptions {
     OnnxOptions {
@@ -91,15 +51,31 @@ fn options(backend: Backend) -> OnnxOptions {
     }
 }
 
-/// tract, and ONNX Runtime too when its library is found (the default backend then).
+/// The backends to fuzz: tract when compiled in (the `tract` feature), and ONNX Runtime
+/// when its library is found (the venv's, through VSERVO_PYTHON, or ORT_DYLIB_PATH).
+/// Without tract the tests are ignored unless asked for (`--include-ignored`), and then ONNX
+/// Runtime must be found.
 fn backends() -> Vec<Backend> {
-    let mut b = vec![Backend::Tract];
+    let mut b = Vec::new();
+    if Backend::Tract.compiled() {
+        b.push(Backend::Tract);
+    }
     if Backend::Ort.compiled() && vs_features::find_onnxruntime().is_some() {
         b.push(Backend::Ort);
     } else {
         eprintln!("fuzz_onnx: ONNX Runtime not found, fuzzing the tract backend only");
     }
+    assert!(
+        !b.is_empty(),
+        "no ONNX backend to fuzz: build with `--features tract`, or set VSERVO_PYTHON to the \
+         project venv's python (its onnxruntime) or ORT_DYLIB_PATH"
+    );
     b
+}
+
+/// The first backend to fuzz (for the checks that run on one).
+fn first_backend() -> Backend {
+    backends()[0]
 }
 
 /// "tract 12, ort 10": inputs opened per backend.
@@ -534,6 +510,10 @@ fn check_open(
 }
 
 #[test]
+#[cfg_attr(
+    not(feature = "tract"),
+    ignore = "needs VSERVO_PYTHON (ONNX Runtime from its venv) or the tract feature"
+)]
 fn the_hand_encoded_exports_open_and_extract() {
     let dir = scratch("valid");
     for (model, nhwc) in [(nhwc_model(), true), (nchw_model(), false)] {
@@ -553,7 +533,7 @@ fn the_hand_encoded_exports_open_and_extract() {
         // Every truncation of the model is an error (its size is recorded).
         for len in (0..bytes.len()).step_by(3) {
             std::fs::write(&p, &bytes[..len]).unwrap();
-            assert!(OnnxFeatures::open(&p, &options(Backend::Tract)).is_err());
+            assert!(OnnxFeatures::open(&p, &options(first_backend())).is_err());
         }
         std::fs::write(&p, &bytes).unwrap();
     }
@@ -563,6 +543,10 @@ fn the_hand_encoded_exports_open_and_extract() {
 /// Graphs on which tract itself panicked or grew memory without bound, before the loader
 /// guarded against them: now errors that name the file, on every backend.
 #[test]
+#[cfg_attr(
+    not(feature = "tract"),
+    ignore = "needs VSERVO_PYTHON (ONNX Runtime from its venv) or the tract feature"
+)]
 fn malformed_graphs_found_by_fuzzing_are_errors() {
     let dir = scratch("regressions");
     let mut no_output = nhwc_model();
@@ -769,6 +753,10 @@ fn apply_json(original: &str, edits: &[JsonEdit]) -> (Vec<u8>, bool) {
 }
 
 #[test]
+#[cfg_attr(
+    not(feature = "tract"),
+    ignore = "needs VSERVO_PYTHON (ONNX Runtime from its venv) or the tract feature"
+)]
 fn onnx_sidecar_json_never_panics() {
     let dir = scratch("sidecar");
     let exports: Vec<(Vec<u8>, String)> = [(nhwc_model(), true), (nchw_model(), false)]
@@ -786,7 +774,7 @@ fn onnx_sidecar_json_never_panics() {
         for len in (0..side.len()).step_by((side.len() / 60).max(1)) {
             let p = write_export(&dir, model, &side.as_bytes()[..len]);
             tried.fetch_add(1, Ordering::Relaxed);
-            if let Err(e) = check_open(&p, true, "the sidecar", Backend::Tract) {
+            if let Err(e) = check_open(&p, true, "the sidecar", first_backend()) {
                 panic!("sidecar truncated to {len} bytes: {e}");
             }
         }
@@ -800,7 +788,7 @@ fn onnx_sidecar_json_never_panics() {
         let (bytes, truncated) = apply_json(side, &edits);
         let p = write_export(&dir, model, &bytes);
         tried.fetch_add(1, Ordering::Relaxed);
-        if check_open(&p, truncated, "the sidecar", Backend::Tract)? {
+        if check_open(&p, truncated, "the sidecar", first_backend())? {
             opened.fetch_add(1, Ordering::Relaxed);
         }
         Ok(())
@@ -873,6 +861,10 @@ fn apply_bytes(original: &[u8], edits: &[ByteEdit]) -> (Vec<u8>, bool) {
 }
 
 #[test]
+#[cfg_attr(
+    not(feature = "tract"),
+    ignore = "needs VSERVO_PYTHON (ONNX Runtime from its venv) or the tract feature"
+)]
 fn onnx_model_bytes_never_panic() {
     let dir = scratch("model-bytes");
     let exports: Vec<(Model, bool)> = vec![(nhwc_model(), true), (nchw_model(), false)];
@@ -1203,6 +1195,10 @@ fn apply_graph(m: &mut Model, e: &GraphEdit) {
 }
 
 #[test]
+#[cfg_attr(
+    not(feature = "tract"),
+    ignore = "needs VSERVO_PYTHON (ONNX Runtime from its venv) or the tract feature"
+)]
 fn onnx_model_graphs_never_panic() {
     let dir = scratch("graphs");
     let exports: Vec<(Model, bool)> = vec![(nhwc_model(), true), (nchw_model(), false)];
@@ -1242,4 +1238,9 @@ fn onnx_model_graphs_never_panic() {
     if let Err(e) = result {
         panic!("graphs: {e}");
     }
+}
+
+/// A fresh scratch directory of this fuzz target.
+fn scratch(name: &str) -> PathBuf {
+    vs_testkit::scratch("vs-features-fuzz", name)
 }

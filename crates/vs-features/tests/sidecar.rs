@@ -1,8 +1,8 @@
 //! The torch sidecar against `vservo.features` called directly, and its errors.
 //!
-//! These tests need the project venv (torch, vservo): the test command exports
-//! VSERVO_PYTHON and VSERVO_REQUIRE_PYTHON=1 after building it. Run alone without a Python
-//! they print a notice and return, unless VSERVO_REQUIRE_PYTHON=1 (then they fail).
+//! These tests need the project venv (torch, vservo), so they are `#[ignore]`d in a plain
+//! `cargo test`: the README's test command builds the venv, exports VSERVO_PYTHON and runs
+//! them with `--include-ignored`.
 
 use std::path::PathBuf;
 use std::process::Command;
@@ -10,19 +10,7 @@ use std::process::Command;
 use vs_dynamics::extractor::FeatureExtractor;
 use vs_features::{FeatureError, SidecarOptions, TorchSidecar};
 
-fn python() -> Option<PathBuf> {
-    match std::env::var_os("VSERVO_PYTHON") {
-        Some(p) if !p.is_empty() => Some(PathBuf::from(p)),
-        _ => {
-            assert!(
-                std::env::var("VSERVO_REQUIRE_PYTHON").as_deref() != Ok("1"),
-                "VSERVO_REQUIRE_PYTHON=1 but VSERVO_PYTHON is not set"
-            );
-            eprintln!("skipping: set VSERVO_PYTHON to the project venv's python to run");
-            None
-        }
-    }
-}
+use vs_testkit::python;
 
 /// Deterministic test images: smooth gradients plus a pseudo-random texture.
 fn images(n: usize) -> Vec<Vec<u8>> {
@@ -43,8 +31,9 @@ fn images(n: usize) -> Vec<Vec<u8>> {
 }
 
 #[test]
+#[ignore = "needs VSERVO_PYTHON"]
 fn sidecar_features_equal_direct_python_features() {
-    let Some(py) = python() else { return };
+    let py = python();
     let imgs = images(5);
     let spec = "efficientnet-lite0:block3";
     let opts = SidecarOptions {
@@ -95,8 +84,9 @@ fn sidecar_features_equal_direct_python_features() {
 }
 
 #[test]
+#[ignore = "needs VSERVO_PYTHON"]
 fn sidecar_errors_say_what_to_do() {
-    let Some(py) = python() else { return };
+    let py = python();
     let opts = SidecarOptions {
         python: Some(py.clone()),
         threads: None,

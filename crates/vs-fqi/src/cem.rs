@@ -74,26 +74,30 @@ impl Default for CemParams {
 }
 
 impl CemParams {
+    /// The largest population factor (population = factor x |searched parameters|).
+    pub const MAX_POPULATION_FACTOR: usize = 1000;
+
     pub fn validate(&self) -> Result<(), FqiError> {
-        if self.population_factor == 0 || self.rollouts_per_candidate == 0 {
+        if !(1..=Self::MAX_POPULATION_FACTOR).contains(&self.population_factor) {
             return Err(FqiError::InvalidParam {
-                name: "population_factor/rollouts_per_candidate",
-                value: format!("{}/{}", self.population_factor, self.rollouts_per_candidate),
-                reason: "must be > 0",
+                name: "population_factor",
+                value: self.population_factor.to_string(),
+                reason: "must lie in 1..=1000 (population = factor x |searched parameters|)",
             });
         }
-        if self.rollouts_per_candidate as u64 > Seeds::PER_ITER {
+        if self.rollouts_per_candidate == 0 || self.rollouts_per_candidate as u64 > Seeds::PER_ITER
+        {
             return Err(FqiError::InvalidParam {
                 name: "rollouts_per_candidate",
                 value: self.rollouts_per_candidate.to_string(),
                 reason: "must lie in 1..=1000 (more would overlap the next iteration's seeds)",
             });
         }
-        if self.iterations > Seeds::MAX_CEM_ITERS {
+        if !(1..=Seeds::MAX_CEM_ITERS).contains(&self.iterations) {
             return Err(FqiError::InvalidParam {
                 name: "iterations",
                 value: self.iterations.to_string(),
-                reason: "must be at most 800 (more would run into the test episodes' seeds)",
+                reason: "must lie in 1..=800 (more would run into the test episodes' seeds)",
             });
         }
         if !(self.elite_frac > 0.0 && self.elite_frac <= 1.0) {

@@ -48,7 +48,9 @@ pub struct FqiParams {
     /// The authors' `opt_fit_bias`: the target Q uses the bias being fitted
     /// (q = c + gamma (alpha V' + b_new)) instead of the alpha/b step's bias.
     pub fit_bias: bool,
-    /// Drop gamma min_u Q(s', u) on terminal transitions. The authors do not (false).
+    /// Drop gamma min_u Q(s', u) on failure transitions (the car too close or out of view),
+    /// whose successor has no value; the horizon T is a time limit and keeps its bootstrap.
+    /// The authors mask nothing (false).
     pub mask_terminal: bool,
     /// Exploration-noise seed of sampling iteration 0; iteration s uses `noise_seed + s`.
     pub noise_seed: u64,
@@ -76,6 +78,9 @@ impl Default for FqiParams {
 
 impl FqiParams {
     /// Check ranges; every entry point calls this.
+    /// The most FQI iterations K per sampling iteration.
+    pub const MAX_FQI_ITERS: usize = 10_000;
+
     pub fn validate(&self) -> Result<(), FqiError> {
         if !(self.gamma.is_finite() && (0.0..1.0).contains(&self.gamma)) {
             return Err(FqiError::InvalidParam {
@@ -92,6 +97,13 @@ impl FqiParams {
             });
         }
         crate::rollout::validate_noise(self.noise_std)?;
+        if !(1..=Self::MAX_FQI_ITERS).contains(&self.fqi_iters) {
+            return Err(FqiError::InvalidParam {
+                name: "fqi_iters",
+                value: self.fqi_iters.to_string(),
+                reason: "must lie in 1..=10000",
+            });
+        }
         if self.rollouts_per_iter == 0 || self.rollouts_per_iter as u64 > Seeds::PER_ITER {
             return Err(FqiError::InvalidParam {
                 name: "rollouts_per_iter",
@@ -99,11 +111,11 @@ impl FqiParams {
                 reason: "must lie in 1..=1000 (FQI needs samples; more would overlap the next iteration's seeds)",
             });
         }
-        if self.sampling_iters > Seeds::MAX_FQI_ITERS {
+        if !(1..=Seeds::MAX_FQI_ITERS).contains(&self.sampling_iters) {
             return Err(FqiError::InvalidParam {
                 name: "sampling_iters",
                 value: self.sampling_iters.to_string(),
-                reason: "must be at most 100 (more would run into CEM's training seeds)",
+                reason: "must lie in 1..=100 (more would run into CEM's training seeds)",
             });
         }
         self.qp.validate()
@@ -248,7 +260,7 @@ impl SampleSet {
 }
 
 fn discount(tr: &Transition, params: &FqiParams) -> f64 {
-    if params.mask_terminal && tr.done {
+    if params.mask_terminal && tr.failure {
         0.0
     } else {
         params.gamma
@@ -787,7 +799,7 @@ mod tests {
             let mut phi_next = vec![0.0; n_cl + 4];
             crate::rollout::phi_into(&tr.next, &u, &mut phi_next).unwrap();
             v.push(dot(&phi_next, theta));
-            g.push(if p.mask_terminal && tr.done {
+            g.push(if p.mask_terminal && tr.failure {
                 0.0
             } else {
                 p.gamma
@@ -809,8 +821,20 @@ mod tests {
     fn one_iteration_matches_the_paper_equations_with_and_without_terminal_masking() {
         let mut src = SyntheticSource::new(SyntheticParams::default()).unwrap();
         let n_cl = src.n_cl();
-        let s = samples(&mut src, &Theta::ones(n_cl), 6);
-        assert!(s.transitions().iter().filter(|t| t.done).count() >= 6);
+        let base = samples(&mut src, &Theta::ones(n_cl), 6);
+        assert!(base.transitions().iter().filter(|t| t.done).count() >= 6);
+        // The same samples with the first `n` episode ends marked as failures, the others as
+        // the horizon (a time limit).
+        let with_failures = |n: usize| {
+            let mut trs = base.transitions().to_vec();
+            let mut ends = 0;
+            for t in trs.iter_mut() {
+                t.failure = t.done && ends < n;
+                ends += t.done as usize;
+            }
+            SampleSet::new(n_cl, trs).unwrap()
+        };
+        let s = with_failures(3);
         let theta0 = Theta {
             w: vec![1.0, 0.5, 0.2, 2.0],
             lambda: [0.3, 1.0, 0.1, 0.5],
@@ -841,6 +865,18 @@ mod tests {
             diff > 1e-4,
             "masking terminal transitions should change the fit"
         );
+        // Episodes that only reached the horizon keep their bootstrap: with no failure,
+        // masking changes nothing (it used to drop gamma min_u Q(s', u) at t = T too).
+        let horizon_only = with_failures(0);
+        let fit = |mask_terminal| {
+            let p = FqiParams {
+                fqi_iters: 1,
+                mask_terminal,
+                ..FqiParams::default()
+            };
+            fqi_iterations(&horizon_only, &theta0, &p).unwrap().theta
+        };
+        assert_eq!(fit(true), fit(false));
     }
 
     #[test]

@@ -1,10 +1,11 @@
-//! vs-fqi: fitted Q-iteration, CEM, baselines and the evaluation protocol (SPEC sections 5-7).
+//! vs-fqi: the learning algorithms: fitted Q-iteration, CEM and the evaluation protocol
+//! (SPEC sections 5-7).
 //!
 //! The algorithms here are generic over a [`rollout::RolloutSource`]: anything that can run a
 //! servo policy from a list of seeded episodes and report per-step costs and, when asked, the
-//! transitions FQI learns from. They know nothing of the simulator; the adapter that drives
-//! real simulator rollouts lives beside them, and [`rollout::SyntheticSource`] is a small,
-//! exactly known toy world for tests and benchmarks.
+//! transitions FQI learns from. They know no simulator, renderer or ONNX runtime: the adapter
+//! that drives real simulator rollouts is `vs_experiment::sim_source`, and
+//! [`rollout::SyntheticSource`] is a small, exactly known toy world for tests and benchmarks.
 //!
 //! * [`fqi`]: fitted Q-iteration for the servo weights theta (SPEC 5, the paper's Algorithm 1).
 //! * [`qp`]: the two FQI solves: the closed-form alpha/b step and the theta/b QP (clarabel).
@@ -132,7 +133,7 @@ pub enum Progress {
 
 impl Progress {
     /// A bar of `len` steps titled `msg`, or a hidden one.
-    pub(crate) fn bar(self, len: u64, msg: &'static str) -> indicatif::ProgressBar {
+    pub fn bar(self, len: u64, msg: &'static str) -> indicatif::ProgressBar {
         match self {
             Progress::Hidden => indicatif::ProgressBar::hidden(),
             Progress::Bar => {
@@ -148,15 +149,3 @@ impl Progress {
         }
     }
 }
-
-// The simulator side: real rollouts, the dynamics data, the main job and its report.
-pub mod artifacts;
-pub mod cache;
-pub mod classical;
-pub mod cli;
-pub mod datagen;
-pub mod pipeline;
-pub mod report;
-pub mod resume;
-pub mod sim_source;
-pub mod validate;

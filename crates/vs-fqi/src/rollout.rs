@@ -32,6 +32,9 @@ pub struct Transition {
     pub next: Vec<ChannelTerms>,
     /// The episode ended with this transition (failure or horizon).
     pub done: bool,
+    /// It ended by failure (the car too close or out of view), not by the horizon T: the
+    /// only transitions without a successor state's value (a time limit keeps its bootstrap).
+    pub failure: bool,
 }
 
 /// The outcome of one episode.
@@ -435,6 +438,7 @@ impl SyntheticSource {
                     cost,
                     next: terms.clone(),
                     done,
+                    failure: failed,
                 });
             }
             if done {

@@ -1,14 +1,14 @@
 //! The classical IBVS law for point sources built in Python (OpenCV trackers and keypoints,
 //! `vservo.baselines`): the task's kinematics and intrinsics, pixel -> normalized image
-//! coordinates, and `vs_fqi::classical::law::ibvs_action`. Conversion and error mapping only;
+//! coordinates, and `vs_baselines::law::ibvs_action`. Conversion and error mapping only;
 //! the math is in vs-fqi (`classical::law`, `classical::sources`).
 
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
-use vs_fqi::classical::law::{
+use vs_baselines::law::{
     ibvs_action, interaction_matrix, pixels_to_normalized, IbvsLaw, InteractionAt, QuadKinematics,
 };
-use vs_fqi::classical::sources::bbox_corners;
+use vs_baselines::sources::bbox_corners;
 use vs_sim::camera::CameraIntrinsics;
 use vs_sim::task::TaskParams;
 
@@ -29,7 +29,7 @@ fn vector_of(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<Vec<f64>> {
 }
 
 /// The robot as the laws see it: the task's step length, action bounds and camera mount
-/// (`vs_fqi::classical::QuadKinematics::from_task`), with the task's camera intrinsics.
+/// (`vs_baselines::QuadKinematics::from_task`), with the task's camera intrinsics.
 #[pyclass(name = "QuadKinematics", module = "vservo._core", frozen)]
 pub struct PyQuadKinematics {
     kin: QuadKinematics,
@@ -136,7 +136,7 @@ impl PyQuadKinematics {
     }
 
     /// The IBVS law u = -gain J^+ (s - s*) clipped to [-1, 1]^4
-    /// (`vs_fqi::classical::law::ibvs_action`): `points`, `goal_points` normalized image
+    /// (`vs_baselines::law::ibvs_action`): `points`, `goal_points` normalized image
     /// coordinates float64 (N, 2) in corresponding order, `depths`, `goal_depths` their
     /// camera-frame depths float64 (N,) (metres, > 0); `interaction`: "current", "desired" or
     /// "mean" (the default, as the Rust baselines). Returns (u float64 (4,), unclipped

@@ -1,16 +1,16 @@
 //! The classical-baselines experiment from Python (what `baselines classical` runs): a dict of
-//! `vs_fqi::classical::ClassicalConfig` overrides in, results.json / results.md written, the
+//! `vs_baselines::ClassicalConfig` overrides in, results.json / results.md written, the
 //! results back as a dict. Conversion, validation and file writing only; the experiment is
-//! `vs_fqi::classical::run_classical`.
+//! `vs_baselines::run_classical`.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
-use vs_fqi::classical::experiment::validate_config;
-use vs_fqi::classical::{classical_markdown, parse_gains, run_classical as run, ClassicalConfig};
-use vs_fqi::validate::validate_task;
+use vs_baselines::experiment::validate_config;
+use vs_baselines::{classical_markdown, parse_gains, run_classical as run, ClassicalConfig};
+use vs_experiment::validate::validate_task;
 
 use crate::errors::{run_long, value_err, IntoPy, PyErrSlot};
 use crate::learn::{in_pool, progress, thread_pool};

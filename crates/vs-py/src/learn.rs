@@ -14,14 +14,14 @@ use vs_dynamics::model::ModelFile;
 use vs_dynamics::servo::{BoxMode, Theta};
 use vs_dynamics::train::{train_from_dataset, TrainParams, TrainReport};
 use vs_dynamics::ServoPolicy;
-use vs_fqi::artifacts::{prepare, Stage};
+use vs_experiment::artifacts::{prepare, Stage};
+use vs_experiment::datagen::{dataset_features, generate, DataParams};
+use vs_experiment::pipeline::{run_with_extractor, RunConfig};
+use vs_experiment::sim_source::SimSource;
 use vs_fqi::cem::{Cem, CemParams, CemSpace};
-use vs_fqi::datagen::{dataset_features, generate, DataParams};
 use vs_fqi::fqi::{Fqi, FqiParams};
-use vs_fqi::pipeline::{run_with_extractor, RunConfig};
 use vs_fqi::protocol::{evaluate as eval_protocol, Seeds};
 use vs_fqi::rollout::{Episode, PolicySpec};
-use vs_fqi::sim_source::SimSource;
 use vs_fqi::Progress;
 use vs_sim::cars::CarSet;
 use vs_sim::task::TaskParams;
@@ -719,6 +719,40 @@ pub struct PyServo {
 }
 
 impl PyServo {
+    /// The Python servo around `servo` (of model file `file`): the feature callable for
+    /// images (`features`, default pixels) checked against the model, then the goal.
+    fn with_servo(
+        py: Python<'_>,
+        servo: ServoPolicy,
+        file: ModelFile,
+        goal: &Bound<'_, PyAny>,
+        features: Option<&Bound<'_, PyAny>>,
+    ) -> PyResult<Self> {
+        let slot = PyErrSlot::default();
+        let extractor = extractor_for(features, &file.feature_kind, &slot);
+        // A feature-space servo needs no extractor; only images do.
+        let extractor: Box<dyn FeatureExtractor> = match extractor {
+            Ok(e) => e,
+            Err(_) if features.is_none() => Box::new(PixelFeatures),
+            Err(e) => return Err(e),
+        };
+        if features.is_some() && extractor.kind() != file.feature_kind {
+            return Err(value_err(format!(
+                "the model was trained on {:?} features, the callable computes {:?}",
+                file.feature_kind,
+                extractor.kind()
+            )));
+        }
+        let mut me = Self {
+            servo,
+            model: file,
+            extractor: std::sync::Mutex::new(extractor),
+            slot,
+        };
+        me.set_goal_any(py, goal)?;
+        Ok(me)
+    }
+
     fn raw_pyramid(&self, raw: &FeatureMaps) -> PyResult<FeaturePyramid> {
         let std = self
             .model
@@ -802,29 +836,7 @@ impl PyServo {
             .map(|t| t.inner.clone())
             .unwrap_or_else(|| Theta::ones(file.dynamics.n_cl()));
         let servo = ServoPolicy::from_model_file(&file, theta, box_mode(mode)?).py()?;
-        let slot = PyErrSlot::default();
-        let extractor = extractor_for(features, &file.feature_kind, &slot);
-        // A feature-space servo needs no extractor; only images do.
-        let extractor: Box<dyn FeatureExtractor> = match extractor {
-            Ok(e) => e,
-            Err(_) if features.is_none() => Box::new(PixelFeatures),
-            Err(e) => return Err(e),
-        };
-        if features.is_some() && extractor.kind() != file.feature_kind {
-            return Err(value_err(format!(
-                "the model was trained on {:?} features, the callable computes {:?}",
-                file.feature_kind,
-                extractor.kind()
-            )));
-        }
-        let mut me = Self {
-            servo,
-            model: file,
-            extractor: std::sync::Mutex::new(extractor),
-            slot,
-        };
-        me.set_goal_any(py, goal)?;
-        Ok(me)
+        Self::with_servo(py, servo, file, goal, features)
     }
 
     /// Replace the goal (an image or raw features, as in the constructor).
@@ -1054,7 +1066,7 @@ pub fn run_pipeline<'py>(
         in_pool(&pool, || {
             let ex = match ex {
                 Some(e) => e,
-                None => vs_fqi::pipeline::open_extractor(&cfg)?,
+                None => vs_experiment::pipeline::open_extractor(&cfg)?,
             };
             run_with_extractor(&cfg, ex, &out, &cache, self::progress(progress))
         })
@@ -1133,4 +1145,22 @@ pub fn default_params(py: Python<'_>) -> PyResult<Bound<'_, PyAny>> {
         "config": RunConfig::default(),
     });
     from_json(py, &all)
+}
+
+/// The servo a run directory recorded (its servo.json bundle: model file, theta, box mode),
+/// with goal `goal` (image or raw features, as for ServoPolicy). `method`: which of the run's
+/// servos (default: the one the bundle serves, FQI when it ran); `features`: the feature
+/// callable for images (needed for deep-feature models).
+#[pyfunction]
+#[pyo3(signature = (run_dir, goal, method=None, features=None))]
+pub fn load_servo(
+    py: Python<'_>,
+    run_dir: std::path::PathBuf,
+    goal: &Bound<'_, PyAny>,
+    method: Option<&str>,
+    features: Option<&Bound<'_, PyAny>>,
+) -> PyResult<PyServo> {
+    let s = vs_dynamics::BundleServo::open(&run_dir, method).py()?;
+    let servo = ServoPolicy::from_model_file(&s.model, s.theta, s.mode).py()?;
+    PyServo::with_servo(py, servo, s.model, goal, features)
 }

@@ -1,6 +1,6 @@
 //! vs-py: the pyo3 bindings, Python module `vservo._core`. Only type conversion and error
 //! mapping live here (CONVENTIONS: the polars / tokenizers shape); the work is done by
-//! vs-sim, vs-dynamics and vs-fqi. Users import `vservo`, which re-exports this module with
+//! vs-sim, vs-dynamics, vs-features, vs-fqi, vs-baselines and vs-experiment. Users import `vservo`, which re-exports this module with
 //! docstrings, type stubs and the gymnasium environments.
 
 mod arrays;
@@ -11,6 +11,7 @@ mod errors;
 mod extractor;
 mod learn;
 mod params;
+mod protocol;
 mod terms;
 
 use pyo3::prelude::*;
@@ -37,11 +38,16 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(learn::cem, m)?)?;
     m.add_function(wrap_pyfunction!(learn::evaluate, m)?)?;
     m.add_function(wrap_pyfunction!(learn::run_pipeline, m)?)?;
+    m.add_function(wrap_pyfunction!(learn::load_servo, m)?)?;
     m.add_function(wrap_pyfunction!(learn::prepare_artifacts, m)?)?;
     m.add_function(wrap_pyfunction!(learn::default_params, m)?)?;
     m.add_class::<classical::PyQuadKinematics>()?;
     m.add_function(wrap_pyfunction!(classical_run::run_classical, m)?)?;
     m.add_function(wrap_pyfunction!(terms::servo_terms, m)?)?;
+    m.add_function(wrap_pyfunction!(protocol::protocol_seeds, m)?)?;
+    m.add_function(wrap_pyfunction!(protocol::eval_stats, m)?)?;
+    m.add_function(wrap_pyfunction!(protocol::gain_grid, m)?)?;
+    m.add_function(wrap_pyfunction!(protocol::parse_gains, m)?)?;
     m.add_function(wrap_pyfunction!(_panic_for_tests, m)?)?;
     Ok(())
 }

@@ -10,37 +10,6 @@ use serde_json::Value;
 
 use crate::errors::value_err;
 
-fn merge(base: &mut Value, over: Value, path: &str) -> PyResult<()> {
-    match (base, over) {
-        (Value::Object(b), Value::Object(o)) => {
-            for (k, v) in o {
-                let here = if path.is_empty() {
-                    k.clone()
-                } else {
-                    format!("{path}.{k}")
-                };
-                match b.get_mut(&k) {
-                    Some(slot) => merge(slot, v, &here)?,
-                    None => {
-                        let mut valid: Vec<&String> = b.keys().collect();
-                        valid.sort();
-                        let valid: Vec<&str> = valid.iter().map(|s| s.as_str()).collect();
-                        return Err(value_err(format!(
-                            "unknown parameter `{here}`; valid: {}",
-                            valid.join(", ")
-                        )));
-                    }
-                }
-            }
-            Ok(())
-        }
-        (slot, v) => {
-            *slot = v;
-            Ok(())
-        }
-    }
-}
-
 /// A Python object (dict, list, numbers, strings, None) as JSON, through Python's `json`.
 pub fn to_json(obj: &Bound<'_, PyAny>) -> PyResult<Value> {
     let py = obj.py();
@@ -57,16 +26,16 @@ pub fn from_json<'py>(py: Python<'py>, v: &impl Serialize) -> PyResult<Bound<'py
     py.import("json")?.call_method1("loads", (text,))
 }
 
-/// `T::default()` overridden by the entries of `overrides` (nested dicts merge).
+/// `T::default()` overridden by the entries of `overrides` (nested dicts merge), through
+/// the experiment crate's one overlay ([`vs_experiment::config::overlay`]).
 pub fn merged<T: Serialize + DeserializeOwned + Default>(
     overrides: Option<&Bound<'_, PyDict>>,
     what: &str,
 ) -> PyResult<T> {
-    let mut base =
-        serde_json::to_value(T::default()).map_err(|e| value_err(format!("{what}: {e}")))?;
-    if let Some(o) = overrides {
-        merge(&mut base, to_json(o.as_any())?, "")
-            .map_err(|e| value_err(format!("{what}: {e}")))?;
-    }
-    serde_json::from_value(base).map_err(|e| value_err(format!("{what}: {e}")))
+    let over = match overrides {
+        Some(o) => to_json(o.as_any())?,
+        None => Value::Object(Default::default()),
+    };
+    vs_experiment::config::overlay(&T::default(), over)
+        .map_err(|e| value_err(format!("{what}: {e}")))
 }

@@ -9,19 +9,47 @@
 
 use std::sync::OnceLock;
 
-use crate::render::mesh::{mat, Mesh, Paint};
+use crate::mesh::{mat, Mesh, Paint};
 
 /// Which half of the car models a car belongs to.
-#[derive(
-    Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize, clap::ValueEnum,
-)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
-#[value(rename_all = "lowercase")]
 pub enum CarSet {
     /// Cars used to collect dynamics data and fit the servo weights.
     Train,
     /// Cars never seen in training (test only).
     Novel,
+}
+
+impl CarSet {
+    /// Both sets, train first (the order of every results table).
+    pub const ALL: [CarSet; 2] = [CarSet::Train, CarSet::Novel];
+
+    /// The set's name in configs, on the command line and in results: `train` or `novel`.
+    pub fn name(self) -> &'static str {
+        match self {
+            CarSet::Train => "train",
+            CarSet::Novel => "novel",
+        }
+    }
+}
+
+impl std::fmt::Display for CarSet {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for CarSet {
+    type Err = String;
+
+    /// `train` or `novel` (the error names both).
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        CarSet::ALL
+            .into_iter()
+            .find(|c| c.name() == s)
+            .ok_or_else(|| format!("unknown car set {s:?} (valid: train, novel)"))
+    }
 }
 
 /// A per-model body detail that makes the silhouette distinctive.
@@ -580,8 +608,14 @@ mod tests {
 
     #[test]
     fn car_set_names_are_lowercase() {
-        use clap::ValueEnum;
-        assert_eq!(CarSet::from_str("novel", false).unwrap(), CarSet::Novel);
-        assert_eq!(serde_json::to_string(&CarSet::Train).unwrap(), "\"train\"");
+        assert_eq!("novel".parse::<CarSet>(), Ok(CarSet::Novel));
+        assert!("Novel".parse::<CarSet>().is_err());
+        for c in CarSet::ALL {
+            assert_eq!(
+                serde_json::to_string(&c).unwrap(),
+                format!("\"{}\"", c.name())
+            );
+            assert_eq!(c.to_string().parse::<CarSet>(), Ok(c));
+        }
     }
 }

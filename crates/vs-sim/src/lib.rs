@@ -12,6 +12,7 @@ pub mod car;
 pub mod cars;
 pub mod city;
 pub mod frame;
+pub mod mesh;
 pub mod physics;
 pub mod policy;
 pub mod quad;

@@ -15,7 +15,8 @@
 //! Adapter choice: Vulkan first (Mesa lavapipe on CPU-only machines), then GL (EGL +
 //! llvmpipe); `VSERVO_WGPU_BACKEND=vulkan|gl` forces one.
 
-pub mod mesh;
+/// The meshes (plain geometry, shared with the car models), at their old path.
+pub use crate::mesh;
 
 use std::path::Path;
 use std::sync::{Arc, Mutex};

@@ -44,7 +44,7 @@ def _trpo(a: argparse.Namespace) -> None:
 
     run_trpo(a.out, budget=a.budget,
              variants=[s.strip() for s in a.variants.split(",") if s.strip()],
-             model_path=a.model, layer=a.layer, pixel_size=a.pixel_size, n_envs=a.n_envs,
+             model_path=a.model, run_dir=a.run, layer=a.layer, pixel_size=a.pixel_size, n_envs=a.n_envs,
              seed=a.seed, threads=a.threads, iterations=a.iterations, progress=not a.quiet)
     print(open(os.path.join(a.out, "results.md")).read())
 
@@ -81,9 +81,11 @@ def main(argv: Optional[List[str]] = None) -> None:
     t.add_argument("--out", required=True)
     t.add_argument("--budget", choices=["small", "full"], default="small")
     t.add_argument("--variants", default="servo,position,pixels,features")
+    t.add_argument("--run", default=None,
+                   help="an fqi run directory: the servo variant uses the dynamics model its "
+                        "servo.json records")
     t.add_argument("--model", default=None,
-                   help="dynamics model of the servo variant (default: a cached "
-                        "efficientnet-lite0 model in runs/cache, else a cached pixel model)")
+                   help="or the dynamics model file of the servo variant")
     t.add_argument("--layer", default="block3", help="EfficientNet-Lite0 layer of 'features'")
     t.add_argument("--pixel-size", type=int, default=None,
                    help="image side the pixel CNN sees (default: the budget's)")

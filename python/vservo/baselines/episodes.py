@@ -18,11 +18,12 @@ import numpy as np
 from .. import _core
 from ..errors import InvalidInputError
 
-#: Seeds of the evaluation protocol (crates/vs-fqi/src/protocol.rs).
-VALIDATION_BASE = 1_000
-N_VALIDATION = 10
-TEST_BASE = 1_000_000
-N_TEST = 100
+#: Seeds of the evaluation protocol, read from the Rust protocol (vs_fqi::protocol::Seeds).
+_SEEDS = _core.protocol_seeds()
+VALIDATION_BASE: int = _SEEDS["validation_base"]
+N_VALIDATION: int = _SEEDS["n_validation"]
+TEST_BASE: int = _SEEDS["test_base"]
+N_TEST: int = _SEEDS["n_test"]
 #: Seeds of TRPO's training episodes (disjoint from every range of the protocol).
 TRPO_BASE = 3_000_000
 
@@ -139,14 +140,11 @@ class RunStats:
 
 
 def mean_stderr(costs: Sequence[float]) -> Tuple[float, float]:
-    """Mean and standard error (sample std with n - 1, over sqrt n; 0 for one value), as the
-    Rust protocol reports them."""
-    c = np.asarray(costs, dtype=np.float64)
-    if c.size == 0:
+    """Mean and standard error (sample std with n - 1, over sqrt n; 0 for one value), from
+    the Rust protocol (vs_fqi::protocol::EvalStats), as every results table reports them."""
+    if len(costs) == 0:
         raise InvalidInputError("no costs")
-    if c.size == 1:
-        return float(c[0]), 0.0
-    return float(c.mean()), float(c.std(ddof=1) / np.sqrt(c.size))
+    return _core.eval_stats([float(c) for c in costs])
 
 
 def run_episodes(policy: BatchPolicy, episodes: Sequence[Episode], n_envs: int = 16,

@@ -20,12 +20,9 @@ from . import episodes as ep
 
 
 def gain_grid(lo: float = 0.05, hi: float = 2.0, step: float = 0.05) -> List[float]:
-    """``lo, lo + step, ..., hi`` rounded to 1e-9 (0.05:2.0:0.05 gives the 40 gains of the
-    Rust baselines, vs_fqi::classical::gain_grid)."""
-    if not (0 <= lo <= hi and step > 0):
-        raise InvalidInputError(f"bad gain grid {lo}:{hi}:{step}")
-    n = int(np.floor((hi - lo) / step + 1e-9)) + 1
-    return [round((lo + k * step) * 1e9) / 1e9 for k in range(n)]
+    """``lo, lo + step, ..., hi`` (0.05:2.0:0.05 gives the protocol's 40 gains): the Rust
+    baselines' grid (vs_baselines::gain_grid)."""
+    return _core.gain_grid(float(lo), float(hi), float(step))
 
 
 #: The OpenCV table's budgets: gain grid and test trajectories per car set. "full" is the
@@ -39,13 +36,8 @@ OPENCV_BUDGETS: Dict[str, Dict[str, Any]] = {
 
 
 def parse_gains(s: str) -> List[float]:
-    """``lo:hi:step`` or ``g1,g2,...``."""
-    parts = s.split(":")
-    if len(parts) == 3:
-        return gain_grid(*(float(p) for p in parts))
-    if len(parts) == 1:
-        return [float(g) for g in s.split(",")]
-    raise InvalidInputError(f"gains must be lo:hi:step or a comma-separated list, got {s!r}")
+    """``lo:hi:step`` or ``g1,g2,...`` (vs_baselines::parse_gains)."""
+    return _core.parse_gains(s)
 
 
 def _stats(costs: Sequence[float]) -> Dict[str, Any]:

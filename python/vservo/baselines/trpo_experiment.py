@@ -9,10 +9,10 @@ and every TRPO variant, and states the paper's ">100x" comparison from our numbe
 
 from __future__ import annotations
 
-import glob
+import json
 import os
 import time
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
 
@@ -32,28 +32,22 @@ BUDGETS: Dict[str, Dict[str, int]] = {
 PIXEL_SIZE = {"small": 32, "full": 32}
 
 
-def find_model(layer: str, cache: str = "runs/cache") -> Tuple[Optional[str], Optional[str]]:
-    """A cached dynamics model for the servo variant: an EfficientNet-Lite0 model (``layer``
-    preferred), else a pixel model (the newest). Returns (path, feature kind)."""
-    found: List[Tuple[int, float, str, str]] = []
-    for p in glob.glob(os.path.join(cache, "model-*.safetensors")):
-        try:
-            kind = _core.BilinearDynamics.load(p).feature_kind
-        except Exception:  # noqa: BLE001 - a file another job is writing, or a stale one
-            continue
-        if kind == f"efficientnet-lite0:{layer}":
-            rank = 0
-        elif kind.startswith("efficientnet-lite0:"):
-            rank = 1
-        elif kind == "pixels":
-            rank = 2
-        else:
-            continue
-        found.append((rank, -os.path.getmtime(p), p, kind))
-    if not found:
-        return None, None
-    found.sort()
-    return found[0][2], found[0][3]
+def bundled_model(run_dir: str) -> str:
+    """The dynamics model file an ``fqi`` run directory used, from its ``servo.json``."""
+    path = os.path.join(run_dir, "servo.json")
+    try:
+        with open(path) as f:
+            bundle = json.load(f)
+    except FileNotFoundError:
+        raise InvalidInputError(
+            f"{path} not found: pass the run directory of an `fqi` run that evaluated a servo"
+        ) from None
+    except json.JSONDecodeError as e:
+        raise InvalidInputError(f"{path}: not a servo bundle ({e})") from None
+    model = bundle.get("model") if isinstance(bundle, dict) else None
+    if not isinstance(model, str):
+        raise InvalidInputError(f"{path}: no model file recorded")
+    return os.path.join(run_dir, model)
 
 
 def _features_for(kind: str, threads: int):
@@ -74,11 +68,14 @@ def _strip(result: Any) -> Dict[str, Any]:
 
 
 def run_trpo(out: str, budget: str = "small", variants: Sequence[str] = ("servo", "position",
-             "pixels", "features"), model_path: Optional[str] = None, layer: str = "block3",
+             "pixels", "features"), model_path: Optional[str] = None,
+             run_dir: Optional[str] = None, layer: str = "block3",
              pixel_size: Optional[int] = None, n_envs: int = 16, seed: int = 0, threads: int = 2,
              iterations: Optional[int] = None, task: Optional[Dict[str, Any]] = None,
              progress: bool = True) -> Dict[str, Any]:
-    """Train and test each TRPO variant; writes ``out/results.json`` and ``out/results.md``."""
+    """Train and test each TRPO variant; writes ``out/results.json`` and ``out/results.md``.
+    The servo variant acts through the dynamics model of ``run_dir`` (an ``fqi`` run
+    directory: the model its servo.json records) or of ``model_path``."""
     import torch
 
     from . import trpo
@@ -107,11 +104,14 @@ def run_trpo(out: str, budget: str = "small", variants: Sequence[str] = ("servo"
         kw: Dict[str, Any] = {}
         info: Dict[str, Any] = {}
         if v == "servo":
-            mp, kind = (model_path, None) if model_path else find_model(layer)
+            if model_path and run_dir:
+                raise InvalidInputError("pass a run directory or a model file, not both")
+            mp = model_path or (bundled_model(run_dir) if run_dir else None)
             if mp is None:
                 raise InvalidInputError(
-                    "no dynamics model for the servo variant: pass --model, or make one with "
-                    "`cargo run --release --bin fqi -- --features pixels --out runs/pixels`")
+                    "no dynamics model for the servo variant: pass --run DIR (an fqi run "
+                    "directory) or --model FILE; make one with `cargo run --release --bin fqi "
+                    "-- --features pixels --out runs/pixels`")
             model = _core.BilinearDynamics.load(mp)
             kind = model.feature_kind
             kw["model"] = model

@@ -292,9 +292,10 @@ fn batches_larger_than_one_submit_are_split() {
     assert!(frames.iter().all(|f| f.car_bbox().is_some()));
 }
 
-/// Not a check: writes sample images for a human to look at (`cargo test -- --ignored`).
+/// Not a check: writes sample images for a human to look at
+/// (`cargo test -p vs-sim write_sample_pngs -- --ignored`); the test command skips it.
 #[test]
-#[ignore]
+#[ignore = "writes sample images for a human to look at, checks nothing"]
 fn write_sample_pngs() {
     let mut g = renderer();
     let (city, r) = &mut *g;

@@ -1,0 +1,213 @@
+//! Gain selection (paper appendix, IBVS and PBVS tables): every gain of a grid is rolled
+//! out on the 10 validation trajectories, all in one parallel batch, and the gain with the
+//! lowest mean validation cost is kept.
+
+use serde::{Deserialize, Serialize};
+
+use crate::law::InteractionAt;
+use crate::runner::{BatchTiming, ClassicalRunner, Job};
+use crate::sources::{Controller, Variant};
+use vs_fqi::protocol::EvalStats;
+use vs_fqi::rollout::Episode;
+use vs_fqi::FqiError;
+
+/// `lo, lo + step, ..., hi` (inclusive, up to rounding), each rounded to 1e-9 so that
+/// 0.05:2.0:0.05 gives exactly 0.05, 0.1, ..., 2.0 (40 values).
+pub fn gain_grid(lo: f64, hi: f64, step: f64) -> Result<Vec<f64>, FqiError> {
+    let bad = |value: String, reason| {
+        Err(FqiError::InvalidParam {
+            name: "gain grid",
+            value,
+            reason,
+        })
+    };
+    if !(lo.is_finite() && hi.is_finite() && step.is_finite()) {
+        return bad(
+            format!("{lo}:{hi}:{step}"),
+            "bounds and step must be finite",
+        );
+    }
+    if lo < 0.0 || hi < lo || step <= 0.0 {
+        return bad(
+            format!("{lo}:{hi}:{step}"),
+            "need 0 <= lo <= hi and step > 0",
+        );
+    }
+    let n = ((hi - lo) / step + 1e-9).floor() as usize + 1;
+    if n > 100_000 {
+        return bad(format!("{lo}:{hi}:{step}"), "more than 100000 gains");
+    }
+    Ok((0..n)
+        .map(|k| ((lo + k as f64 * step) * 1e9).round() / 1e9)
+        .collect())
+}
+
+/// Parse `lo:hi:step` (a grid) or `g1,g2,...` (a list).
+pub fn parse_gains(s: &str) -> Result<Vec<f64>, FqiError> {
+    let num = |t: &str| {
+        t.trim().parse::<f64>().map_err(|e| FqiError::InvalidParam {
+            name: "gains",
+            value: format!("{t:?} in {s:?} ({e})"),
+            reason: "expected a number (lo:hi:step or a comma-separated list)",
+        })
+    };
+    let parts: Vec<&str> = s.split(':').collect();
+    let gains = match parts.as_slice() {
+        [lo, hi, step] => gain_grid(num(lo)?, num(hi)?, num(step)?)?,
+        [list] => list.split(',').map(num).collect::<Result<Vec<_>, _>>()?,
+        _ => {
+            return Err(FqiError::InvalidParam {
+                name: "gains",
+                value: s.to_string(),
+                reason: "expected lo:hi:step or a comma-separated list",
+            })
+        }
+    };
+    if gains.is_empty() {
+        return Err(FqiError::Empty("gains"));
+    }
+    if let Some(g) = gains.iter().find(|g| !(g.is_finite() && **g >= 0.0)) {
+        return Err(FqiError::InvalidParam {
+            name: "gains",
+            value: g.to_string(),
+            reason: "every gain must be finite and >= 0",
+        });
+    }
+    Ok(gains)
+}
+
+/// The validation cost of one gain.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct GainPoint {
+    pub gain: f64,
+    pub validation: EvalStats,
+}
+
+/// The outcome of a gain search: every gain's validation cost and the chosen one.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct GainSearch {
+    pub points: Vec<GainPoint>,
+    /// Index into `points` of the lowest mean validation cost (the smallest such gain on ties).
+    pub best: usize,
+}
+
+impl GainSearch {
+    /// The chosen gain.
+    pub fn gain(&self) -> f64 {
+        self.points[self.best].gain
+    }
+
+    /// Its validation statistics.
+    pub fn validation(&self) -> &EvalStats {
+        &self.points[self.best].validation
+    }
+}
+
+/// Pick the gain with the lowest mean validation cost.
+pub fn select_gain(gains: &[f64], stats: Vec<EvalStats>) -> Result<GainSearch, FqiError> {
+    if gains.is_empty() {
+        return Err(FqiError::Empty("gain search: no gains"));
+    }
+    if stats.len() != gains.len() {
+        return Err(FqiError::Shape {
+            what: "gain search: validation results per gain",
+            expected: gains.len(),
+            found: stats.len(),
+        });
+    }
+    let points: Vec<GainPoint> = gains
+        .iter()
+        .zip(stats)
+        .map(|(&gain, validation)| GainPoint { gain, validation })
+        .collect();
+    let mut best = 0;
+    for (i, p) in points.iter().enumerate() {
+        if p.validation.mean < points[best].validation.mean {
+            best = i;
+        }
+    }
+    Ok(GainSearch { points, best })
+}
+
+/// Roll out `variant` with every gain on every episode (one batch), then [`select_gain`].
+pub fn search_gains(
+    runner: &mut ClassicalRunner,
+    variant: Variant,
+    interaction: InteractionAt,
+    gains: &[f64],
+    episodes: &[Episode],
+) -> Result<(GainSearch, BatchTiming), FqiError> {
+    if episodes.is_empty() {
+        return Err(FqiError::Empty("gain search: no validation episodes"));
+    }
+    let jobs: Vec<Job> = gains
+        .iter()
+        .flat_map(|&gain| {
+            episodes.iter().map(move |e| Job {
+                episode: e.clone(),
+                controller: Controller {
+                    variant,
+                    gain,
+                    interaction,
+                },
+            })
+        })
+        .collect();
+    let (rollouts, timing) = runner.run(&jobs, "gain search")?;
+    let stats = rollouts
+        .chunks(episodes.len())
+        .map(|c| EvalStats::from_costs(c.iter().map(|r| r.total_cost).collect()))
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok((select_gain(gains, stats)?, timing))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_default_grid_has_40_exact_gains() {
+        let g = gain_grid(0.05, 2.0, 0.05).unwrap();
+        assert_eq!(g.len(), 40);
+        assert_eq!(g[0], 0.05);
+        assert_eq!(g[1], 0.1);
+        assert_eq!(g[19], 1.0);
+        assert_eq!(g[39], 2.0);
+        assert_eq!(parse_gains("0.05:2.0:0.05").unwrap(), g);
+        assert_eq!(parse_gains("0.5, 1").unwrap(), vec![0.5, 1.0]);
+        assert!(parse_gains("1:0:0.1").is_err());
+        assert!(parse_gains("0:1:0").is_err());
+        assert!(parse_gains("a,b").is_err());
+        assert!(parse_gains("1:2").is_err());
+        assert!(parse_gains("-1").is_err());
+    }
+
+    #[test]
+    fn selection_is_the_argmin_of_the_mean_validation_cost() {
+        let gains = [0.1, 0.2, 0.3, 0.4, 0.5];
+        // Means 3, 1.5, 2, 1.5, 4: the minimum 1.5 is shared; the smaller gain wins.
+        let costs = [
+            vec![2.0, 4.0],
+            vec![1.0, 2.0],
+            vec![0.0, 4.0],
+            vec![1.5, 1.5],
+            vec![4.0, 4.0],
+        ];
+        let stats = costs
+            .iter()
+            .map(|c| EvalStats::from_costs(c.clone()).unwrap())
+            .collect();
+        let s = select_gain(&gains, stats).unwrap();
+        assert_eq!(s.best, 1);
+        assert_eq!(s.gain(), 0.2);
+        assert_eq!(s.validation().mean, 1.5);
+        // A strictly better later gain is found.
+        let stats = [5.0, 4.0, 3.0, 0.5, 0.7]
+            .iter()
+            .map(|&m| EvalStats::from_costs(vec![m]).unwrap())
+            .collect();
+        assert_eq!(select_gain(&gains, stats).unwrap().gain(), 0.4);
+        assert!(select_gain(&gains, vec![]).is_err());
+        assert!(select_gain(&[], vec![]).is_err());
+    }
+}

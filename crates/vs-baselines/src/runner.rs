@@ -1,0 +1,282 @@
+//! Rollouts of the classical baselines in the simulator: N tasks stepped in parallel and
+//! rendered in one batch (vs-sim's [`VecCarFollowing`]), fed from a queue of jobs
+//! (episode + controller). A task that finishes is reset at once with the next job, so the
+//! batch stays full when episodes end early.
+
+use std::time::{Duration, Instant};
+
+use serde::{Deserialize, Serialize};
+use vs_sim::camera::CameraIntrinsics;
+use vs_sim::cars::CarSet;
+use vs_sim::task::{build_world, SharedRenderer, TaskParams, Termination};
+use vs_sim::vec_env::VecCarFollowing;
+
+use crate::law::QuadKinematics;
+use crate::sources::{Controller, EpisodeGoal, SourceInput};
+use vs_fqi::protocol::{EvalStats, NOVEL_CARS, TRAIN_CARS};
+use vs_fqi::rollout::Episode;
+use vs_fqi::{FqiError, Progress};
+
+fn sim_err(e: impl std::fmt::Display) -> FqiError {
+    FqiError::Source(e.to_string())
+}
+
+/// The simulator's car set for an episode's tag ("train" / "novel").
+fn car_set(tag: &str) -> Result<CarSet, FqiError> {
+    match tag {
+        TRAIN_CARS => Ok(CarSet::Train),
+        NOVEL_CARS => Ok(CarSet::Novel),
+        other => Err(FqiError::UnknownCarSet(other.to_string())),
+    }
+}
+
+/// One rollout to run: which episode, with which controller.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Job {
+    pub episode: Episode,
+    pub controller: Controller,
+}
+
+/// The outcome of one job.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct ClassicalRollout {
+    /// Undiscounted trajectory cost (SPEC section 1).
+    pub total_cost: f64,
+    /// Steps taken.
+    pub steps: usize,
+    /// Why the episode ended.
+    pub termination: Option<Termination>,
+    /// Steps on which the source saw no car pixel (zero action).
+    pub blind_steps: usize,
+    /// Steps on which the law's action was clipped to the box.
+    pub clipped_steps: usize,
+}
+
+/// Timing of one batch of jobs.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct BatchTiming {
+    /// Wall time of the whole batch: simulation, rendering, ground truth and control.
+    pub wall_seconds: f64,
+    /// Time spent in the controllers alone (sources, including the box from the instance-id
+    /// image for IBVS, and laws), summed over calls.
+    pub controller_seconds: f64,
+    /// Environment steps taken, all tasks together.
+    pub steps: usize,
+}
+
+impl BatchTiming {
+    /// Steps per second of the controller alone (one thread).
+    pub fn controller_rate(&self) -> f64 {
+        self.steps as f64 / self.controller_seconds.max(1e-12)
+    }
+
+    /// Steps per second of the whole loop, rendering included, all parallel tasks together.
+    pub fn rate_with_rendering(&self) -> f64 {
+        self.steps as f64 / self.wall_seconds.max(1e-12)
+    }
+}
+
+/// Runs classical controllers in the simulator.
+pub struct ClassicalRunner {
+    env: VecCarFollowing,
+    kin: QuadKinematics,
+    intrinsics: CameraIntrinsics,
+    dt: f32,
+    progress: Progress,
+    renderer_info: String,
+}
+
+impl ClassicalRunner {
+    /// `parallel` tasks with `params`, with their own city and renderer.
+    pub fn new(params: TaskParams, parallel: usize) -> Result<Self, FqiError> {
+        let (city, renderer) = build_world(&params).map_err(sim_err)?;
+        Self::with_world(params, parallel, city, renderer)
+    }
+
+    /// `parallel` tasks drawing with a shared renderer (`city` must be the renderer's).
+    pub fn with_world(
+        params: TaskParams,
+        parallel: usize,
+        city: std::sync::Arc<vs_sim::city::City>,
+        renderer: SharedRenderer,
+    ) -> Result<Self, FqiError> {
+        let kin = QuadKinematics::from_task(&params)?;
+        let (intrinsics, dt) = (params.intrinsics, params.dt);
+        let renderer_info = renderer
+            .lock()
+            .map(|r| r.adapter_info())
+            .unwrap_or_default();
+        let env =
+            VecCarFollowing::with_renderer(params, parallel, city, renderer).map_err(sim_err)?;
+        Ok(Self {
+            env,
+            kin,
+            intrinsics,
+            dt,
+            progress: Progress::Hidden,
+            renderer_info,
+        })
+    }
+
+    /// Show a progress bar (jobs done) on every batch.
+    pub fn set_progress(&mut self, progress: Progress) {
+        self.progress = progress;
+    }
+
+    /// Which GPU adapter renders.
+    pub fn renderer_info(&self) -> &str {
+        &self.renderer_info
+    }
+
+    /// Number of tasks stepped together.
+    pub fn parallel(&self) -> usize {
+        self.env.len()
+    }
+
+    /// The kinematics the laws use.
+    pub fn kinematics(&self) -> &QuadKinematics {
+        &self.kin
+    }
+
+    /// Run every job to the end of its episode; results in job order.
+    pub fn run(
+        &mut self,
+        jobs: &[Job],
+        msg: &'static str,
+    ) -> Result<(Vec<ClassicalRollout>, BatchTiming), FqiError> {
+        for j in jobs {
+            j.controller.validate()?;
+            car_set(&j.episode.car_set)?;
+        }
+        let n = self.env.len();
+        let start = Instant::now();
+        let mut ctrl = Duration::ZERO;
+        let mut steps = 0usize;
+        let bar = self.progress.bar(jobs.len() as u64, msg);
+        let mut slot_job: Vec<Option<usize>> = vec![None; n];
+        let mut goals: Vec<Option<EpisodeGoal>> = vec![None; n];
+        let mut acc: Vec<ClassicalRollout> = vec![ClassicalRollout::default(); n];
+        let mut out: Vec<Option<ClassicalRollout>> = vec![None; jobs.len()];
+        let mut actions = vec![[0.0f32; 4]; n];
+        let mut next_job = 0;
+        loop {
+            // Ctrl-C from the Python bindings (`vs_dynamics::cancel`): stop at the next step.
+            if vs_dynamics::cancel::cancelled() {
+                return Err(FqiError::Cancelled);
+            }
+            // Fill every free task with the next job (one render call for all of them).
+            let mut items = Vec::new();
+            for (i, slot) in slot_job.iter_mut().enumerate() {
+                if slot.is_none() && next_job < jobs.len() {
+                    let ep = &jobs[next_job].episode;
+                    let state = self
+                        .env
+                        .initial_state(car_set(&ep.car_set)?, ep.seed)
+                        .map_err(sim_err)?;
+                    items.push((i, state));
+                    *slot = Some(next_job);
+                    acc[i] = ClassicalRollout::default();
+                    next_job += 1;
+                }
+            }
+            if !items.is_empty() {
+                let fresh: Vec<usize> = items.iter().map(|(i, _)| *i).collect();
+                self.env.reset_at(items).map_err(sim_err)?;
+                for i in fresh {
+                    let state = self.env.core(i).state().ok_or_else(|| {
+                        FqiError::Source(format!("task {i} has no state after its reset"))
+                    })?;
+                    goals[i] = Some(EpisodeGoal::new(state, self.env.goal(i), &self.intrinsics));
+                }
+            }
+            if slot_job.iter().all(Option::is_none) {
+                break;
+            }
+            for i in 0..n {
+                actions[i] = [0.0; 4];
+                let Some(j) = slot_job[i] else { continue };
+                let goal = goals[i].as_ref().ok_or_else(|| {
+                    FqiError::Source(format!("task {i} (job {j}) has no episode goal"))
+                })?;
+                let core = self.env.core(i);
+                let (Some(state), Some(mut truth)) = (core.state(), self.env.results()[i].truth)
+                else {
+                    return Err(FqiError::Source(format!(
+                        "task {i} lost its state or ground truth mid-episode"
+                    )));
+                };
+                let controller = &jobs[j].controller;
+                let t0 = Instant::now();
+                if controller.variant.uses_box() {
+                    // The box source's own work, timed with the controller: the visible box
+                    // from the instance-id image (the same box as the ground truth's).
+                    truth.bbox = self.env.observation(i).car_bbox();
+                }
+                let input = SourceInput {
+                    truth: &truth,
+                    car: &state.car,
+                    driver: core.driver(),
+                    dt: self.dt,
+                };
+                let step = controller.act(&self.kin, &self.intrinsics, goal, &input)?;
+                ctrl += t0.elapsed();
+                acc[i].blind_steps += usize::from(step.blind);
+                acc[i].clipped_steps += usize::from(step.clipped);
+                actions[i] = step.u.map(|x| x as f32);
+            }
+            let results = self.env.step(&actions).map_err(sim_err)?;
+            for i in 0..n {
+                let Some(j) = slot_job[i] else { continue };
+                let r = &results[i];
+                if !r.active {
+                    return Err(FqiError::Source(format!(
+                        "task {i} (job {j}, seed {}) did not advance",
+                        jobs[j].episode.seed
+                    )));
+                }
+                steps += 1;
+                acc[i].steps += 1;
+                acc[i].total_cost += f64::from(r.info.cost);
+                if r.info.done {
+                    acc[i].termination = r.info.termination;
+                    out[j] = Some(std::mem::take(&mut acc[i]));
+                    slot_job[i] = None;
+                    goals[i] = None;
+                    bar.inc(1);
+                }
+            }
+        }
+        bar.finish_and_clear();
+        let timing = BatchTiming {
+            wall_seconds: start.elapsed().as_secs_f64(),
+            controller_seconds: ctrl.as_secs_f64(),
+            steps,
+        };
+        let out = out
+            .into_iter()
+            .enumerate()
+            .map(|(j, r)| r.ok_or_else(|| FqiError::Source(format!("job {j} never finished"))))
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok((out, timing))
+    }
+
+    /// Run one controller from each episode: mean +- standard error of the trajectory costs
+    /// (SPEC section 7), the rollouts and the timing.
+    pub fn evaluate(
+        &mut self,
+        controller: &Controller,
+        episodes: &[Episode],
+        msg: &'static str,
+    ) -> Result<(EvalStats, Vec<ClassicalRollout>, BatchTiming), FqiError> {
+        let jobs: Vec<Job> = episodes
+            .iter()
+            .map(|e| Job {
+                episode: e.clone(),
+                controller: *controller,
+            })
+            .collect();
+        let (rollouts, timing) = self.run(&jobs, msg)?;
+        let stats = EvalStats::from_costs(rollouts.iter().map(|r| r.total_cost).collect())?;
+        Ok((stats, rollouts, timing))
+    }
+}

@@ -1,0 +1,496 @@
+//! `fqi`: the main job. With no subcommand it runs the whole pipeline (dynamics data ->
+//! dynamics model -> FQI and baselines -> evaluation -> run directory). `fqi data` and
+//! `fqi train` run the first two stages alone; `fqi --resume DIR` continues an interrupted
+//! run from its checkpoints.
+//!
+//! Every flag and config value is checked before any work starts: a bad one gives one line
+//! on stderr that names it and its valid range, and exit status 2 (clap's usage errors too).
+//! Failures during the work exit with status 1.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::{Context, Result};
+use clap::{Args, Parser, Subcommand};
+use vs_cli::{float_in, int_in, parse_args, parse_seed};
+use vs_dynamics::bilinear::Variant;
+use vs_dynamics::dataset::DynamicsDataset;
+use vs_experiment::datagen::{dataset_features, generate};
+use vs_experiment::pipeline::{
+    open_extractor, print_train_report, resume, run, sweep, ConfigError, Method, RunConfig,
+    RunResults,
+};
+use vs_experiment::resume::{CHECKPOINTS, RUN_STATE};
+use vs_experiment::validate::{limits, validate_data, validate_task, validate_train};
+use vs_fqi::Progress;
+use vs_sim::cars::CarSet;
+
+/// The default artifact cache.
+const CACHE: &str = "runs/cache";
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "fqi",
+    version,
+    about = "Learn a visual servo with fitted Q-iteration and evaluate it against baselines"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
+    #[command(flatten)]
+    global: GlobalArgs,
+    /// Continue the interrupted run in this directory from its checkpoints, with the config
+    /// it started with (combines with --cache and --quiet only).
+    #[arg(long, value_name = "DIR")]
+    resume: Option<PathBuf>,
+    #[command(flatten)]
+    run: RunArgs,
+}
+
+/// Options every command takes.
+#[derive(Args, Debug)]
+struct GlobalArgs {
+    /// A TOML config (a run directory's config.toml works) applied onto the default run
+    /// (efficientnet-lite0:block7, methods zero,unweighted,fqi): the keys it leaves out keep
+    /// the default run's values; flags override both.
+    #[arg(long, global = true)]
+    config: Option<PathBuf>,
+    /// No progress bars.
+    #[arg(long, global = true)]
+    quiet: bool,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Generate the dynamics data set with the simulator's data policy.
+    Data(DataArgs),
+    /// Train a bilinear dynamics model from a data set.
+    Train(TrainArgs),
+    /// Run the pipeline once per feature extractor (the run options apply to each) and
+    /// write the merged table: `fqi sweep --layers efficientnet-lite0:block1,...`.
+    Sweep(SweepArgs),
+}
+
+#[derive(Args, Debug)]
+struct SweepArgs {
+    /// Feature extractors, comma-separated (e.g. pixels,efficientnet-lite0:block2).
+    #[arg(long, value_delimiter = ',', required = true)]
+    layers: Vec<String>,
+    #[command(flatten)]
+    run: RunArgs,
+}
+
+#[derive(Args, Debug)]
+struct RunArgs {
+    /// Run directory (default: runs/<timestamp>).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Cache of data sets and models, shared between runs [default: runs/cache].
+    #[arg(long)]
+    cache: Option<PathBuf>,
+    /// Methods to run, comma-separated [default: zero,unweighted,fqi].
+    #[arg(long, value_delimiter = ',', value_parser = vs_cli::method_parser())]
+    methods: Option<Vec<Method>>,
+    /// Bilinear dynamics variant.
+    #[arg(long, value_parser = parse_variant)]
+    dynamics: Option<Variant>,
+    /// FQI sampling iterations S (1..=100).
+    #[arg(long, value_parser = int_in(limits::SAMPLING_ITERS))]
+    sampling_iters: Option<usize>,
+    /// FQI iterations K per sampling iteration.
+    #[arg(long, value_parser = int_in(limits::FQI_ITERS))]
+    fqi_iters: Option<usize>,
+    /// CEM iterations (1..=800).
+    #[arg(long, value_parser = int_in(limits::CEM_ITERS))]
+    cem_iters: Option<usize>,
+    /// Test trajectories per car set (1..=100).
+    #[arg(long, value_parser = int_in(limits::N_TEST))]
+    n_test: Option<usize>,
+    /// Dynamics data: trajectories.
+    #[arg(long, value_parser = int_in(limits::DATA_TRAJECTORIES))]
+    data_trajectories: Option<usize>,
+    /// Dynamics model: Adam iterations.
+    #[arg(long, value_parser = int_in(limits::TRAIN_ITERS))]
+    train_iters: Option<usize>,
+    /// Tasks stepped and rendered together.
+    #[arg(long, value_parser = int_in(limits::PARALLEL))]
+    parallel: Option<usize>,
+    /// Car speed, m/s (paper 1.0; the authors' code 2.5; 0..=30).
+    #[arg(long, value_parser = float_in(limits::CAR_SPEED), allow_negative_numbers = true)]
+    car_speed: Option<f32>,
+    /// Features: pixels, efficientnet-lite0:<block1..block7>[@upsample] or
+    /// vgg16:<conv1_2|conv2_2|conv3_3|conv4_3|conv5_3> (torch extractors run in vservo's
+    /// Python sidecar: `bash scripts/setup-python.sh`, or set VSERVO_PYTHON), or
+    /// onnx:FILE.onnx (an export of `python -m vservo.export`, run natively, no Python)
+    /// [default: efficientnet-lite0:block7, the layer validation picked].
+    #[arg(long)]
+    features: Option<String>,
+    /// Weights file of a torch extractor (VGG16: torchvision's vgg16-397923af.pth).
+    #[arg(long)]
+    weights: Option<PathBuf>,
+    /// torch threads of the feature sidecar.
+    #[arg(long, value_parser = int_in(limits::TORCH_THREADS))]
+    torch_threads: Option<usize>,
+    /// Seed of the data set, the model's training and the exploration noise of FQI and CEM
+    /// (validation and test episodes keep their fixed seeds, so runs stay comparable).
+    #[arg(long, value_parser = parse_seed, allow_negative_numbers = true)]
+    seed: Option<u64>,
+}
+
+#[derive(Args, Debug)]
+struct DataArgs {
+    /// Output file (safetensors).
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value_t = 100, value_parser = int_in(limits::DATA_TRAJECTORIES))]
+    trajectories: usize,
+    /// Steps per trajectory (at most the task horizon).
+    #[arg(long, default_value_t = 100, value_parser = int_in(limits::HORIZON))]
+    steps: usize,
+    #[arg(long, value_parser = vs_cli::car_set_parser(), default_value = "train")]
+    cars: CarSet,
+    #[arg(long, default_value_t = 0, value_parser = parse_seed, allow_negative_numbers = true)]
+    seed: u64,
+    /// Also store these features of every frame (pixels, efficientnet-lite0:<layer>, ...).
+    #[arg(long)]
+    features: Option<String>,
+    /// Weights file of a torch extractor.
+    #[arg(long)]
+    weights: Option<PathBuf>,
+}
+
+#[derive(Args, Debug)]
+struct TrainArgs {
+    /// Data set written by `fqi data`.
+    #[arg(long)]
+    data: PathBuf,
+    /// Output model file (safetensors).
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value_t = 10_000, value_parser = int_in(limits::TRAIN_ITERS))]
+    iterations: usize,
+    #[arg(long, value_parser = parse_variant, default_value = "locally_connected")]
+    dynamics: Variant,
+    /// Neighbourhood of the locally connected model (odd, 1..=31).
+    #[arg(long, default_value_t = 5, value_parser = int_in(limits::N_F))]
+    n_f: usize,
+    #[arg(long, default_value_t = 0, value_parser = parse_seed, allow_negative_numbers = true)]
+    seed: u64,
+}
+
+fn parse_variant(s: &str) -> Result<Variant, String> {
+    Variant::parse(&s.replace('-', "_")).map_err(|e| e.to_string())
+}
+
+/// A command-line mistake found before any work: one line, exit status 2.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+struct Usage(String);
+
+/// Config keys under which the run flags land, for error lines that name the flag.
+const RUN_FLAGS: &[(&str, &str)] = &[
+    ("methods", "--methods"),
+    ("fqi.sampling_iters", "--sampling-iters"),
+    ("fqi.fqi_iters", "--fqi-iters"),
+    ("cem.iterations", "--cem-iters"),
+    ("n_test", "--n-test"),
+    ("data.trajectories", "--data-trajectories"),
+    ("train.iterations", "--train-iters"),
+    ("parallel", "--parallel"),
+    ("data.parallel", "--parallel"),
+    ("task.car_speed", "--car-speed"),
+    ("features", "--features"),
+    ("torch_threads", "--torch-threads"),
+];
+const DATA_FLAGS: &[(&str, &str)] = &[
+    ("data.trajectories", "--trajectories"),
+    ("data.steps", "--steps"),
+    ("features", "--features"),
+];
+const TRAIN_FLAGS: &[(&str, &str)] = &[("train.iterations", "--iterations"), ("n_f", "--n-f")];
+
+/// The error line of a config value out of range, naming its flag where it has one.
+fn config_line(e: &ConfigError, flags: &[(&str, &str)]) -> String {
+    match flags.iter().find(|(k, _)| *k == e.key) {
+        Some((_, flag)) => format!(
+            "error: invalid {flag} ({} = {}): valid {}",
+            e.key, e.value, e.valid
+        ),
+        None => format!(
+            "error: invalid config value {} = {}: valid {}",
+            e.key, e.value, e.valid
+        ),
+    }
+}
+
+/// The run's config: [`RunConfig::main_run`] (the documented default run), with a config
+/// file's keys applied onto it.
+fn load_config(path: &Option<PathBuf>) -> Result<RunConfig> {
+    let base = RunConfig::main_run();
+    let Some(p) = path else {
+        return Ok(base);
+    };
+    let text = std::fs::read_to_string(p)
+        .map_err(|e| Usage(format!("error: --config {}: {e}", p.display())))?;
+    RunConfig::from_toml_over(&text, &base)
+        .map_err(|e| Usage(format!("error: --config {}: {e}", p.display())).into())
+}
+
+/// The run flags given (other than --out and --cache), by name.
+fn run_flags_given(r: &RunArgs) -> Vec<&'static str> {
+    let given = [
+        ("--methods", r.methods.is_some()),
+        ("--dynamics", r.dynamics.is_some()),
+        ("--sampling-iters", r.sampling_iters.is_some()),
+        ("--fqi-iters", r.fqi_iters.is_some()),
+        ("--cem-iters", r.cem_iters.is_some()),
+        ("--n-test", r.n_test.is_some()),
+        ("--data-trajectories", r.data_trajectories.is_some()),
+        ("--train-iters", r.train_iters.is_some()),
+        ("--parallel", r.parallel.is_some()),
+        ("--car-speed", r.car_speed.is_some()),
+        ("--features", r.features.is_some()),
+        ("--weights", r.weights.is_some()),
+        ("--torch-threads", r.torch_threads.is_some()),
+        ("--seed", r.seed.is_some()),
+    ];
+    given.iter().filter(|g| g.1).map(|g| g.0).collect()
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli: Cli = parse_args();
+    let flags = match &cli.command {
+        Some(Command::Data(_)) => DATA_FLAGS,
+        Some(Command::Train(_)) => TRAIN_FLAGS,
+        _ => RUN_FLAGS,
+    };
+    match real_main(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            if let Some(c) = e.downcast_ref::<ConfigError>() {
+                eprintln!("{}", config_line(c, flags));
+                ExitCode::from(2)
+            } else if let Some(u) = e.downcast_ref::<Usage>() {
+                eprintln!("{u}");
+                ExitCode::from(2)
+            } else {
+                eprintln!("Error: {e:#}");
+                ExitCode::FAILURE
+            }
+        }
+    }
+}
+
+fn print_results(out: &Path, res: &RunResults) -> Result<()> {
+    println!("{}", std::fs::read_to_string(out.join("results.md"))?);
+    eprintln!(
+        "stages: {}",
+        vs_experiment::pipeline::stages_line(&res.stages)
+    );
+    eprintln!("run directory: {} ({:.0} s)", out.display(), res.seconds);
+    Ok(())
+}
+
+fn real_main(cli: Cli) -> Result<()> {
+    let progress = if cli.global.quiet {
+        Progress::Hidden
+    } else {
+        Progress::Bar
+    };
+    if let Some(dir) = &cli.resume {
+        let mut extra = run_flags_given(&cli.run);
+        if cli.global.config.is_some() {
+            extra.push("--config");
+        }
+        if cli.run.out.is_some() {
+            extra.push("--out");
+        }
+        if cli.command.is_some() || !extra.is_empty() {
+            return Err(Usage(format!(
+                "error: --resume takes its settings from {}; it combines with --cache and --quiet only (got {})",
+                dir.display(),
+                if extra.is_empty() { "a subcommand".to_string() } else { extra.join(", ") }
+            ))
+            .into());
+        }
+        let state = dir.join(CHECKPOINTS).join(RUN_STATE);
+        if !state.exists() {
+            return Err(Usage(format!(
+                "error: invalid --resume {}: valid a run directory with checkpoints ({} is missing{})",
+                dir.display(),
+                state.display(),
+                if dir.join("results.json").exists() { "; that run finished" } else { "" }
+            ))
+            .into());
+        }
+        let res = resume(dir, cli.run.cache.as_deref(), progress)?;
+        return print_results(dir, &res);
+    }
+    let mut cfg = load_config(&cli.global.config)?;
+    match cli.command {
+        Some(Command::Data(a)) => {
+            cfg.data.trajectories = a.trajectories;
+            cfg.data.steps = a.steps;
+            cfg.data.cars = a.cars;
+            cfg.data.seed = a.seed;
+            validate_task(&cfg.task)?;
+            validate_data(&cfg.data, &cfg.task)?;
+            let t = std::time::Instant::now();
+            // Open the extractor first: a missing Python or weights file fails before any work.
+            let mut extractor = match &a.features {
+                Some(f) => {
+                    cfg.features = f.clone();
+                    cfg.feature_weights = a.weights.clone();
+                    vs_features::FeatureSpec::parse(&cfg.features, cfg.feature_weights.clone())
+                        .map_err(|e| Usage(format!("error: invalid --features {f:?}: {e}")))?;
+                    Some(open_extractor(&cfg)?)
+                }
+                None => None,
+            };
+            let mut ds = generate(&cfg.task, &cfg.data, progress)?;
+            if let Some(ex) = extractor.as_mut() {
+                ds.features = Some(dataset_features(&ds, ex.as_mut(), cfg.dtype(), progress)?);
+            }
+            ds.save(&a.out)
+                .with_context(|| format!("saving {}", a.out.display()))?;
+            eprintln!(
+                "wrote {} trajectories x {} steps to {} in {:.1} s",
+                ds.n_traj,
+                ds.horizon,
+                a.out.display(),
+                t.elapsed().as_secs_f64()
+            );
+        }
+        Some(Command::Train(a)) => {
+            cfg.train.iterations = a.iterations;
+            cfg.train.seed = a.seed;
+            cfg.train.quiet = cli.global.quiet;
+            validate_train(&cfg.train, a.dynamics, a.n_f)?;
+            let ds = DynamicsDataset::load(&a.data)
+                .with_context(|| format!("loading {}", a.data.display()))?;
+            let (model, report) =
+                vs_dynamics::train::train_from_dataset(&ds, &cfg.train, a.dynamics, a.n_f)?;
+            print_train_report(&report);
+            model
+                .save(&a.out)
+                .with_context(|| format!("saving {}", a.out.display()))?;
+            eprintln!("wrote model to {}", a.out.display());
+        }
+        Some(Command::Sweep(a)) => {
+            apply_run_args(&mut cfg, &a.run, cli.global.quiet);
+            let out = a
+                .run
+                .out
+                .clone()
+                .unwrap_or_else(|| PathBuf::from("runs/sweep"));
+            let cache = a.run.cache.clone().unwrap_or_else(|| CACHE.into());
+            let res = sweep(&cfg, &a.layers, &out, &cache, progress)?;
+            println!("{}", std::fs::read_to_string(out.join("results.md"))?);
+            if let Some((f, v)) = &res.validation_pick {
+                println!("validation picks {f} (FQI validation cost {v:.3})");
+            }
+            eprintln!("sweep directory: {} ({:.0} s)", out.display(), res.seconds);
+        }
+        None => {
+            let r = &cli.run;
+            apply_run_args(&mut cfg, r, cli.global.quiet);
+            cfg.validate()?;
+            let out = match &r.out {
+                Some(o) => o.clone(),
+                None => {
+                    let secs = std::time::SystemTime::now()
+                        .duration_since(std::time::UNIX_EPOCH)?
+                        .as_secs();
+                    PathBuf::from(format!("runs/run-{secs}"))
+                }
+            };
+            let cache = r.cache.clone().unwrap_or_else(|| CACHE.into());
+            let res = run(&cfg, &out, &cache, progress)?;
+            print_results(&out, &res)?;
+        }
+    }
+    Ok(())
+}
+
+/// Apply the run flags given on the command line to `cfg`.
+fn apply_run_args(cfg: &mut RunConfig, r: &RunArgs, quiet: bool) {
+    if let Some(m) = &r.methods {
+        cfg.methods = m.clone();
+    }
+    if let Some(v) = r.dynamics {
+        cfg.dynamics = v;
+    }
+    if let Some(v) = r.sampling_iters {
+        cfg.fqi.sampling_iters = v;
+    }
+    if let Some(v) = r.fqi_iters {
+        cfg.fqi.fqi_iters = v;
+    }
+    if let Some(v) = r.cem_iters {
+        cfg.cem.iterations = v;
+    }
+    if let Some(v) = r.n_test {
+        cfg.n_test = v;
+    }
+    if let Some(v) = r.data_trajectories {
+        cfg.data.trajectories = v;
+    }
+    if let Some(v) = r.train_iters {
+        cfg.train.iterations = v;
+    }
+    if let Some(v) = r.parallel {
+        cfg.parallel = v;
+        cfg.data.parallel = v;
+    }
+    if let Some(v) = &r.features {
+        cfg.features = v.clone();
+    }
+    if let Some(v) = &r.weights {
+        cfg.feature_weights = Some(v.clone());
+    }
+    if let Some(v) = r.torch_threads {
+        cfg.torch_threads = Some(v);
+    }
+    if let Some(v) = r.seed {
+        cfg.data.seed = v;
+        cfg.train.seed = v;
+        cfg.fqi.noise_seed = v;
+        cfg.cem.seed = v;
+        cfg.cem.noise_seed = v;
+    }
+    if let Some(v) = r.car_speed {
+        cfg.task.car_speed = v;
+    }
+    cfg.train.quiet = quiet;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::CommandFactory;
+
+    #[test]
+    fn the_help_names_the_default_run() {
+        let help = Cli::command().render_long_help().to_string();
+        let want = vs_experiment::pipeline::DEFAULT_RUN_FEATURES;
+        assert!(help.contains(want), "--help does not name {want}:\n{help}");
+        let methods = RunConfig::main_run()
+            .methods
+            .iter()
+            .map(|m| m.key())
+            .collect::<Vec<_>>()
+            .join(",");
+        assert!(help.contains(&methods), "--help does not name {methods}");
+    }
+
+    #[test]
+    fn no_config_means_the_default_run() {
+        assert_eq!(load_config(&None).unwrap(), RunConfig::main_run());
+    }
+}

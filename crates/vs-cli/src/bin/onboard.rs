@@ -1,0 +1,408 @@
+//! The onboard controller (issue 10): camera frame in, action out, with no Python, torch,
+//! simulator or renderer in the loop.
+//!
+//!     cargo run --release --bin onboard -- --run RUN_DIR --frames DIR
+//!     cargo run --release --bin onboard -- --model MODEL --theta THETA \
+//!         --features FILE.onnx --frames DIR
+//!     cargo run --release --bin onboard -- --model MODEL \
+//!         --theta THETA --features FILE.onnx --sim [--seed S --cars train|novel]
+//!
+//! The first frame is the goal image x* (set once); every frame (the first included) then
+//! goes frame -> features (the ONNX export, or `pixels`) -> standardized pyramid ->
+//! `ServoPolicy::act` -> action, timed per frame (features + servo, batch 1). Frames come from
+//! a directory of 128x128 PNGs in name order (e.g. what `sim episode --out DIR` writes), or
+//! from the simulator itself: `--sim` runs the closed loop on
+//! the benchmark episode of `--seed` (the pipeline's seeds, SPEC 7) and applies each action.
+//!
+//! Output: one line per frame, `t u_vx u_vy u_vz u_wz` (normalized actions), then a summary
+//! on stderr (frames/s of features + servo, the backend); `--actions-out FILE.json` also
+//! writes the actions (and, with `--sim`, the simulator's per-step costs).
+//!
+//! Options: `--backend ort|tract`, `--threads N` (intra-op threads of the feature runtime),
+//! `--mode clip|exact` (with --model: the servo's box handling; default clip, the
+//! pipeline's; with --run the bundle records it), `--method M` (with --run: which of the
+//! run's servos, default the one its bundle serves), `--loops N`
+//! (replay the frame directory N times for a steadier rate), `--quiet` (no per-frame lines).
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use vs_dynamics::bundle::BundleServo;
+use vs_dynamics::extractor::{FeatureExtractor, PixelFeatures};
+use vs_dynamics::features::{FeatureMaps, FeaturePyramid};
+use vs_dynamics::model::ModelFile;
+use vs_dynamics::policy::ServoPolicy;
+use vs_dynamics::servo::{BoxMode, Theta};
+use vs_features::{check_model, Backend, OnnxFeatures, OnnxOptions};
+
+const USAGE: &str = "usage: onboard (--run RUN_DIR [--method M] | --model MODEL --theta THETA \
+[--mode clip|exact]) [--features FILE.onnx|pixels] (--frames DIR [--loops N] | --sim [--seed S] [--cars train|novel]) [--backend ort|tract] \
+[--threads N] [--actions-out FILE.json] [--quiet]";
+
+#[derive(Debug, Default)]
+enum ServoSource {
+    /// `--run DIR [--method M]`: the servo the run recorded (servo.json).
+    Run {
+        dir: PathBuf,
+        method: Option<String>,
+    },
+    /// `--model MODEL --theta THETA [--mode M]`.
+    Files {
+        model: PathBuf,
+        theta: PathBuf,
+        mode: BoxMode,
+    },
+    #[default]
+    Missing,
+}
+
+#[derive(Debug, Default)]
+struct Args {
+    /// Where the servo comes from: a run directory's bundle, or a model and theta file.
+    servo: ServoSource,
+    features: String,
+    frames: Option<PathBuf>,
+    sim: bool,
+    seed: u64,
+    cars: String,
+    loops: usize,
+    backend: Option<Backend>,
+    threads: Option<usize>,
+    actions_out: Option<PathBuf>,
+    quiet: bool,
+}
+
+fn parse_args() -> Result<Args> {
+    let mut a = Args {
+        seed: 1_000_000, // the first test episode (SPEC 7)
+        cars: "train".into(),
+        loops: 1,
+        ..Args::default()
+    };
+    let mut it = std::env::args().skip(1);
+    let mut model = None;
+    let mut theta = None;
+    let mut mode = None;
+    let mut run = None;
+    let mut method = None;
+    let mut features = None;
+    while let Some(k) = it.next() {
+        let mut val = |name: &str| {
+            it.next()
+                .with_context(|| format!("{name} needs a value\n{USAGE}"))
+        };
+        match k.as_str() {
+            "--run" => run = Some(PathBuf::from(val("--run")?)),
+            "--method" => method = Some(val("--method")?),
+            "--model" => model = Some(PathBuf::from(val("--model")?)),
+            "--theta" => theta = Some(PathBuf::from(val("--theta")?)),
+            "--features" => features = Some(val("--features")?),
+            "--frames" => a.frames = Some(PathBuf::from(val("--frames")?)),
+            "--sim" => a.sim = true,
+            "--seed" => a.seed = val("--seed")?.parse().context("--seed")?,
+            "--cars" => a.cars = val("--cars")?,
+            "--loops" => a.loops = val("--loops")?.parse().context("--loops")?,
+            "--backend" => a.backend = Some(Backend::parse(&val("--backend")?)?),
+            "--threads" => a.threads = Some(val("--threads")?.parse().context("--threads")?),
+            "--mode" => {
+                mode = Some(match val("--mode")?.as_str() {
+                    "clip" => BoxMode::Clip,
+                    "exact" => BoxMode::Exact,
+                    m => bail!("--mode {m:?}: use clip or exact"),
+                })
+            }
+            "--actions-out" => a.actions_out = Some(PathBuf::from(val("--actions-out")?)),
+            "--quiet" => a.quiet = true,
+            "-h" | "--help" => {
+                println!("{USAGE}");
+                std::process::exit(0);
+            }
+            other => bail!("unknown argument {other:?}\n{USAGE}"),
+        }
+    }
+    a.servo = match (run, model, theta) {
+        (Some(dir), None, None) => {
+            if mode.is_some() {
+                bail!("--mode comes from the run's bundle with --run\n{USAGE}");
+            }
+            ServoSource::Run { dir, method }
+        }
+        (None, Some(model), Some(theta)) => {
+            if method.is_some() {
+                bail!("--method needs --run\n{USAGE}");
+            }
+            ServoSource::Files {
+                model,
+                theta,
+                mode: mode.unwrap_or_default(),
+            }
+        }
+        (Some(_), _, _) => bail!("give --run DIR or --model and --theta, not both\n{USAGE}"),
+        _ => bail!("--run DIR, or --model and --theta, are required\n{USAGE}"),
+    };
+    // Pixel servos need no feature file; deep ones name their ONNX export.
+    a.features = features.unwrap_or_else(|| vs_dynamics::extractor::PIXELS.to_string());
+    if a.sim == a.frames.is_some() {
+        bail!("give exactly one of --frames DIR and --sim\n{USAGE}");
+    }
+    if a.loops == 0 {
+        bail!("--loops must be at least 1");
+    }
+    Ok(a)
+}
+
+/// Where frames come from; `advance` applies the action to the world (if any) and gives
+/// the next frame, or None at the end.
+trait FrameSource {
+    fn first(&mut self) -> Result<Vec<u8>>;
+    fn advance(&mut self, action: [f32; 4]) -> Result<Option<Vec<u8>>>;
+    /// Per-step costs (simulator only).
+    fn costs(&self) -> Vec<f64> {
+        Vec::new()
+    }
+}
+
+/// 128x128 RGB PNGs of a directory, in file-name order, replayed `loops` times.
+struct DirFrames {
+    files: Vec<PathBuf>,
+    next: usize,
+    loops: usize,
+}
+
+impl DirFrames {
+    fn new(dir: &Path, loops: usize) -> Result<Self> {
+        let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
+            .with_context(|| format!("reading the frame directory {}", dir.display()))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.extension().is_some_and(|e| e.eq_ignore_ascii_case("png")))
+            .collect();
+        files.sort();
+        if files.is_empty() {
+            bail!("no .png frames in {}", dir.display());
+        }
+        Ok(Self {
+            files,
+            next: 0,
+            loops,
+        })
+    }
+
+    fn read(&self, i: usize) -> Result<Vec<u8>> {
+        let p = &self.files[i % self.files.len()];
+        let img = image::open(p)
+            .with_context(|| format!("reading frame {}", p.display()))?
+            .to_rgb8();
+        if img.dimensions() != (128, 128) {
+            bail!(
+                "frame {} is {}x{}, the servo takes 128x128",
+                p.display(),
+                img.width(),
+                img.height()
+            );
+        }
+        Ok(img.into_raw())
+    }
+}
+
+impl FrameSource for DirFrames {
+    fn first(&mut self) -> Result<Vec<u8>> {
+        self.next = 1;
+        self.read(0)
+    }
+
+    fn advance(&mut self, _action: [f32; 4]) -> Result<Option<Vec<u8>>> {
+        if self.next >= self.files.len() * self.loops {
+            return Ok(None);
+        }
+        self.next += 1;
+        self.read(self.next - 1).map(Some)
+    }
+}
+
+mod sim {
+    use super::*;
+    use vs_sim::cars::CarSet;
+    use vs_sim::task::TaskParams;
+    use vs_sim::vec_env::VecCarFollowing;
+
+    /// The benchmark episode `seed` (default task parameters, as the `fqi` pipeline), one
+    /// task, each action applied by the simulator.
+    pub struct SimFrames {
+        env: VecCarFollowing,
+        costs: Vec<f64>,
+    }
+
+    impl SimFrames {
+        pub fn new(cars: &str, seed: u64) -> Result<Self> {
+            let set: CarSet = cars
+                .parse()
+                .map_err(|e: String| anyhow::anyhow!("--cars: {e}"))?;
+            let mut env = VecCarFollowing::new(TaskParams::default(), 1)
+                .context("building the simulator (renderer, city)")?;
+            let state = env.initial_state(set, seed)?;
+            env.reset_at(vec![(0, state)])?;
+            Ok(Self {
+                env,
+                costs: Vec::new(),
+            })
+        }
+    }
+
+    impl FrameSource for SimFrames {
+        fn first(&mut self) -> Result<Vec<u8>> {
+            // A fresh reset starts at the goal view: the first observation is x*.
+            Ok(self.env.goal(0).rgb.clone())
+        }
+
+        fn advance(&mut self, action: [f32; 4]) -> Result<Option<Vec<u8>>> {
+            let s = self.env.step(&[action])?[0];
+            if !s.active {
+                return Ok(None);
+            }
+            self.costs.push(s.info.cost as f64);
+            if s.info.done {
+                return Ok(None);
+            }
+            Ok(Some(self.env.observation(0).rgb.clone()))
+        }
+
+        fn costs(&self) -> Vec<f64> {
+            self.costs.clone()
+        }
+    }
+}
+
+fn open_features(a: &Args) -> Result<Box<dyn FeatureExtractor>> {
+    if a.features == "pixels" {
+        return Ok(Box::new(PixelFeatures));
+    }
+    let path = a.features.strip_prefix("onnx:").unwrap_or(&a.features);
+    let opts = OnnxOptions {
+        backend: a.backend,
+        threads: a.threads,
+        ort_library: None,
+    };
+    let ex = OnnxFeatures::open(path, &opts)?;
+    eprintln!(
+        "onboard: features {} ({}, {} channels) on {} with {} thread(s)",
+        path,
+        ex.kind(),
+        ex.channels(),
+        ex.backend().name(),
+        ex.threads()
+    );
+    Ok(Box::new(ex))
+}
+
+fn median(v: &[f64]) -> f64 {
+    let mut s = v.to_vec();
+    s.sort_by(|a, b| a.total_cmp(b));
+    s.get(s.len() / 2).copied().unwrap_or(f64::NAN)
+}
+
+fn main() -> Result<()> {
+    let a = parse_args()?;
+    // Load and check everything before the first frame.
+    let (model, model_path, theta, mode) = match &a.servo {
+        ServoSource::Run { dir, method } => {
+            let s = BundleServo::open(dir, method.as_deref())
+                .with_context(|| format!("loading the servo of the run {}", dir.display()))?;
+            let path = s.bundle.model_path(dir);
+            (s.model, path, s.theta, s.mode)
+        }
+        ServoSource::Files { model, theta, mode } => {
+            let m = ModelFile::load(model)
+                .with_context(|| format!("loading the model {}", model.display()))?;
+            let t =
+                Theta::load(theta).with_context(|| format!("loading theta {}", theta.display()))?;
+            (m, model.clone(), t, *mode)
+        }
+        ServoSource::Missing => unreachable!("parse_args always sets the servo"),
+    };
+    let mut features = open_features(&a)?;
+    check_model(features.as_ref(), &model, &model_path)?;
+    let standardizer = model
+        .standardizer
+        .clone()
+        .context("the model has no standardizer")?;
+    let levels = model.dynamics.n_levels();
+    let mut servo = ServoPolicy::from_model_file(&model, theta, mode)
+        .with_context(|| format!("the servo weights for the model {}", model_path.display()))?;
+    let mut source: Box<dyn FrameSource> = match (&a.frames, a.sim) {
+        (Some(dir), _) => Box::new(DirFrames::new(dir, a.loops)?),
+        (None, true) => Box::new(sim::SimFrames::new(&a.cars, a.seed)?),
+        (None, false) => bail!("give exactly one of --frames DIR and --sim\n{USAGE}"),
+    };
+
+    let (w, h) = (128, 128);
+    let (fh, fw) = features.map_size(w, h)?;
+    let mut raw = vec![FeatureMaps::zeros(features.channels(), fh, fw)];
+    let mut frame = source.first()?;
+    features.extract(&[&frame], w, h, &mut raw)?;
+    let mut y = FeaturePyramid::build(&raw[0], &standardizer, levels)?;
+    servo.set_goal(&y)?;
+
+    let mut out = std::io::BufWriter::new(std::io::stdout().lock());
+    let mut actions: Vec<[f32; 4]> = Vec::new();
+    let (mut t_feat, mut t_servo) = (Vec::new(), Vec::new());
+    let t_all = Instant::now();
+    loop {
+        // The goal frame's features are y already; every later frame is featurized here.
+        let t0 = Instant::now();
+        if !actions.is_empty() {
+            features.extract(&[&frame], w, h, &mut raw)?;
+            y.rebuild(&raw[0], &standardizer)?;
+        }
+        let t1 = Instant::now();
+        let u = servo.act(&y)?;
+        let t2 = Instant::now();
+        if !actions.is_empty() {
+            t_feat.push((t1 - t0).as_secs_f64());
+        }
+        t_servo.push((t2 - t1).as_secs_f64());
+        if !a.quiet {
+            writeln!(out, "{} {} {} {} {}", actions.len(), u[0], u[1], u[2], u[3])?;
+        }
+        actions.push(u);
+        match source.advance(u)? {
+            Some(f) => frame = f,
+            None => break,
+        }
+    }
+    out.flush()?;
+    let wall = t_all.elapsed().as_secs_f64();
+    let n = t_feat.len();
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+    let loop_s = mean(&t_feat) + mean(&t_servo);
+    eprintln!(
+        "onboard: {} frames; features {:.2} ms (median {:.2}), servo {:.3} ms (median {:.3}) \
+         per frame: {:.0} frames/s closed loop (features + servo, batch 1); wall {:.2} s with \
+         frame I/O",
+        actions.len(),
+        1e3 * mean(&t_feat),
+        1e3 * median(&t_feat),
+        1e3 * mean(&t_servo),
+        1e3 * median(&t_servo),
+        if n > 0 { 1.0 / loop_s } else { f64::NAN },
+        wall
+    );
+    if let Some(p) = &a.actions_out {
+        let doc = serde_json::json!({
+            "model": model_path,
+            "run": match &a.servo { ServoSource::Run { dir, .. } => Some(dir), _ => None },
+            "theta": match &a.servo { ServoSource::Files { theta, .. } => Some(theta), _ => None },
+            "features": a.features,
+            "kind": features.kind(),
+            "actions": actions,
+            "costs": source.costs(),
+            "features_ms_mean": 1e3 * mean(&t_feat),
+            "servo_ms_mean": 1e3 * mean(&t_servo),
+            "frames_per_s": if n > 0 { 1.0 / loop_s } else { f64::NAN },
+        });
+        std::fs::write(p, serde_json::to_string_pretty(&doc)?)
+            .with_context(|| format!("writing {}", p.display()))?;
+    }
+    Ok(())
+}

@@ -1,0 +1,266 @@
+//! A servo bundle: what a run directory records so that the servo it learned can be loaded
+//! from it alone ([`crate::ServoPolicy::load`], `vservo.load_servo`, `onboard --run DIR`).
+//!
+//! `servo.json` names the model file the run used (the cached model, by absolute path, or a
+//! path relative to the directory), the feature spec and the extractor's weights
+//! fingerprint the model was trained on, each learned method's theta file, the method it
+//! serves by default (the paper's method when it ran) and each method's box mode.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{invalid, DynamicsError, Result};
+use crate::model::ModelFile;
+use crate::servo::{BoxMode, Theta};
+
+/// The bundle's file name in a run directory.
+pub const SERVO_BUNDLE: &str = "servo.json";
+/// The bundle format's name and version (`format`, `version` in the file).
+pub const BUNDLE_FORMAT: &str = "vservo-servo-bundle";
+pub const BUNDLE_VERSION: u32 = 1;
+
+/// One method's servo: its theta file (None: theta = 1, every weight and lambda 1) and
+/// the box mode it was evaluated under.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct BundledServo {
+    /// The theta file, relative to the run directory.
+    pub theta: Option<PathBuf>,
+    pub mode: BoxMode,
+}
+
+/// The contents of `servo.json`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ServoBundle {
+    pub format: String,
+    pub version: u32,
+    /// The dynamics model file (absolute, or relative to the run directory).
+    pub model: PathBuf,
+    /// The feature spec of the model (`pixels`, `efficientnet-lite0:block7`, ...).
+    pub features: String,
+    /// The feature extractor's weights fingerprint the model was trained with.
+    pub fingerprint: String,
+    /// The method [`crate::ServoPolicy::load`] serves.
+    pub serve: String,
+    /// Every servo the run evaluated, by method name (`unweighted`, `fqi`, ...).
+    pub servos: BTreeMap<String, BundledServo>,
+}
+
+impl ServoBundle {
+    /// A bundle for `model`; `serve` must be one of `servos`.
+    pub fn new(
+        model: PathBuf,
+        features: impl Into<String>,
+        fingerprint: impl Into<String>,
+        serve: impl Into<String>,
+        servos: BTreeMap<String, BundledServo>,
+    ) -> Result<Self> {
+        let b = Self {
+            format: BUNDLE_FORMAT.into(),
+            version: BUNDLE_VERSION,
+            model,
+            features: features.into(),
+            fingerprint: fingerprint.into(),
+            serve: serve.into(),
+            servos,
+        };
+        b.check(Path::new(SERVO_BUNDLE))?;
+        Ok(b)
+    }
+
+    fn check(&self, path: &Path) -> Result<()> {
+        let header = |why: String| DynamicsError::Header {
+            path: path.to_path_buf(),
+            why,
+        };
+        if self.format != BUNDLE_FORMAT {
+            return Err(header(format!(
+                "format {:?} is not {BUNDLE_FORMAT:?}",
+                self.format
+            )));
+        }
+        if self.version != BUNDLE_VERSION {
+            return Err(DynamicsError::Version {
+                path: path.to_path_buf(),
+                found: self.version,
+                supported: BUNDLE_VERSION,
+            });
+        }
+        if !self.servos.contains_key(&self.serve) {
+            return Err(header(format!(
+                "serves {:?}, which is not among its servos {:?}",
+                self.serve,
+                self.servos.keys().collect::<Vec<_>>()
+            )));
+        }
+        Ok(())
+    }
+
+    /// The bundle of run directory `dir` (`dir/servo.json`), checked.
+    pub fn load(dir: impl AsRef<Path>) -> Result<Self> {
+        let path = dir.as_ref().join(SERVO_BUNDLE);
+        let text = std::fs::read_to_string(&path).map_err(|source| DynamicsError::Io {
+            path: path.clone(),
+            source,
+        })?;
+        let b: Self = serde_json::from_str(&text).map_err(|e| DynamicsError::Header {
+            path: path.clone(),
+            why: e.to_string(),
+        })?;
+        b.check(&path)?;
+        Ok(b)
+    }
+
+    /// Write `dir/servo.json` (atomically).
+    pub fn save(&self, dir: impl AsRef<Path>) -> Result<()> {
+        let path = dir.as_ref().join(SERVO_BUNDLE);
+        let text = serde_json::to_string_pretty(self)
+            .map_err(|e| invalid("servo bundle", e.to_string()))?;
+        crate::io::write_atomic(&path, text.as_bytes())
+    }
+
+    /// The model file's path, resolved against run directory `dir`.
+    pub fn model_path(&self, dir: impl AsRef<Path>) -> PathBuf {
+        dir.as_ref().join(&self.model)
+    }
+
+    /// The servo of `method` (None: the one the bundle serves): its theta (loaded from the
+    /// run directory `dir`, or theta = 1 for `n_cl` weights) and box mode.
+    pub fn servo(
+        &self,
+        dir: impl AsRef<Path>,
+        method: Option<&str>,
+        n_cl: usize,
+    ) -> Result<(Theta, BoxMode)> {
+        let name = method.unwrap_or(&self.serve);
+        let s = self.servos.get(name).ok_or_else(|| {
+            invalid(
+                format!(
+                    "servo {name:?} of {}",
+                    dir.as_ref().join(SERVO_BUNDLE).display()
+                ),
+                format!(
+                    "the run evaluated {:?}",
+                    self.servos.keys().collect::<Vec<_>>()
+                ),
+            )
+        })?;
+        let theta = match &s.theta {
+            Some(t) => Theta::load(dir.as_ref().join(t))?,
+            None => Theta::ones(n_cl),
+        };
+        Ok((theta, s.mode))
+    }
+}
+
+/// A bundle's servo, loaded: what [`crate::ServoPolicy::load`] builds from.
+#[derive(Clone, Debug)]
+pub struct BundleServo {
+    pub bundle: ServoBundle,
+    pub model: ModelFile,
+    pub theta: Theta,
+    pub mode: BoxMode,
+}
+
+impl BundleServo {
+    /// Load run directory `dir`'s bundle, its model file (whose feature spec must be the
+    /// bundle's) and the theta and box mode of `method` (None: the one it serves).
+    pub fn open(dir: impl AsRef<Path>, method: Option<&str>) -> Result<Self> {
+        let dir = dir.as_ref();
+        let bundle = ServoBundle::load(dir)?;
+        let path = bundle.model_path(dir);
+        let model = ModelFile::load(&path)?;
+        if model.feature_kind != bundle.features {
+            return Err(invalid(
+                format!("model {}", path.display()),
+                format!(
+                    "it was trained on {:?} features, but {} records {:?}",
+                    model.feature_kind,
+                    dir.join(SERVO_BUNDLE).display(),
+                    bundle.features
+                ),
+            ));
+        }
+        let (theta, mode) = bundle.servo(dir, method, model.dynamics.n_cl())?;
+        Ok(Self {
+            bundle,
+            model,
+            theta,
+            mode,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn bundle() -> ServoBundle {
+        let mut servos = BTreeMap::new();
+        servos.insert(
+            "unweighted".to_string(),
+            BundledServo {
+                theta: None,
+                mode: BoxMode::Clip,
+            },
+        );
+        servos.insert(
+            "fqi".to_string(),
+            BundledServo {
+                theta: Some("theta-fqi.json".into()),
+                mode: BoxMode::Exact,
+            },
+        );
+        ServoBundle::new("model.safetensors".into(), "pixels", "fp", "fqi", servos).unwrap()
+    }
+
+    fn scratch(name: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("vs-bundle-{}-{name}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).unwrap();
+        d
+    }
+
+    #[test]
+    fn a_bundle_round_trips_and_resolves_its_servos() {
+        let d = scratch("roundtrip");
+        let b = bundle();
+        b.save(&d).unwrap();
+        let back = ServoBundle::load(&d).unwrap();
+        assert_eq!(back, b);
+        assert_eq!(back.model_path(&d), d.join("model.safetensors"));
+        let theta = Theta {
+            w: vec![0.5, 2.0, 0.0],
+            lambda: [1.0, 0.5, 0.25, 2.0],
+        };
+        theta.save(d.join("theta-fqi.json")).unwrap();
+        let (t, mode) = back.servo(&d, None, 3).unwrap();
+        assert_eq!((t, mode), (theta, BoxMode::Exact));
+        let (t, mode) = back.servo(&d, Some("unweighted"), 3).unwrap();
+        assert_eq!((t, mode), (Theta::ones(3), BoxMode::Clip));
+        let e = back.servo(&d, Some("cem"), 3).unwrap_err().to_string();
+        assert!(e.contains("cem") && e.contains("fqi"), "{e}");
+        std::fs::remove_dir_all(d).ok();
+    }
+
+    #[test]
+    fn bad_bundles_are_errors_naming_the_file() {
+        let d = scratch("bad");
+        let e = ServoBundle::load(&d).unwrap_err().to_string();
+        assert!(e.contains(SERVO_BUNDLE), "{e}");
+        let mut b = bundle();
+        b.version = 7;
+        std::fs::write(d.join(SERVO_BUNDLE), serde_json::to_string(&b).unwrap()).unwrap();
+        let e = ServoBundle::load(&d).unwrap_err().to_string();
+        assert!(e.contains("version 7"), "{e}");
+        let mut b = bundle();
+        b.serve = "cem".into();
+        std::fs::write(d.join(SERVO_BUNDLE), serde_json::to_string(&b).unwrap()).unwrap();
+        let e = ServoBundle::load(&d).unwrap_err().to_string();
+        assert!(e.contains("cem") && e.contains(SERVO_BUNDLE), "{e}");
+        std::fs::write(d.join(SERVO_BUNDLE), "{\"format\": 3").unwrap();
+        assert!(ServoBundle::load(&d).is_err());
+        std::fs::remove_dir_all(d).ok();
+    }
+}

@@ -1,0 +1,377 @@
+//! The run configuration: what a run depends on ([`RunConfig`], written to each run
+//! directory as `config.toml`), the methods it compares ([`Method`]) and the dynamics data
+//! settings ([`DataParams`]), each with its documented default. Validation lives in
+//! [`crate::validate`]; the stages that consume a config in [`crate::pipeline`].
+
+use std::path::PathBuf;
+
+use serde::{Deserialize, Serialize};
+use vs_dynamics::bilinear::Variant;
+use vs_dynamics::dataset::FeatureDtype;
+use vs_dynamics::train::TrainParams;
+use vs_fqi::cem::CemParams;
+use vs_fqi::fqi::FqiParams;
+use vs_fqi::protocol::Seeds;
+use vs_sim::cars::CarSet;
+use vs_sim::policy::DataPolicyParams;
+use vs_sim::task::TaskParams;
+
+/// The methods the pipeline can compare (SPEC sections 5-6).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Method {
+    /// u = 0: a reference row.
+    Zero,
+    /// The servo with theta = 1 (every feature weighted equally, lambda = 1).
+    Unweighted,
+    /// CEM on one shared feature weight and lambda.
+    CemUnweighted,
+    /// CEM on the full theta (pixels only: |theta| = 13).
+    Cem,
+    /// Fitted Q-iteration (the paper's method).
+    Fqi,
+}
+
+impl Method {
+    /// Every method, in the order of the results tables.
+    pub const ALL: [Method; 5] = [
+        Method::Zero,
+        Method::Unweighted,
+        Method::CemUnweighted,
+        Method::Cem,
+        Method::Fqi,
+    ];
+
+    /// The method's name in configs, on the command line and in file names (kebab-case).
+    pub fn key(self) -> &'static str {
+        match self {
+            Method::Zero => "zero",
+            Method::Unweighted => "unweighted",
+            Method::CemUnweighted => "cem-unweighted",
+            Method::Cem => "cem",
+            Method::Fqi => "fqi",
+        }
+    }
+
+    pub fn label(self) -> &'static str {
+        match self {
+            Method::Zero => "zero action",
+            Method::Unweighted => "unweighted servo",
+            Method::CemUnweighted => "unweighted features + CEM",
+            Method::Cem => "weighted features + CEM",
+            Method::Fqi => "FQI (ours)",
+        }
+    }
+}
+
+impl std::str::FromStr for Method {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Method::ALL
+            .into_iter()
+            .find(|m| m.key() == s)
+            .ok_or_else(|| {
+                let keys: Vec<&str> = Method::ALL.iter().map(|m| m.key()).collect();
+                format!("unknown method {s:?} (valid: {})", keys.join(", "))
+            })
+    }
+}
+
+/// Everything a run depends on; written to the run directory as `config.toml`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct RunConfig {
+    /// Features: "pixels", "efficientnet-lite0:<layer>[@upsample]" or "vgg16:<layer>" (the
+    /// torch extractors run in vservo's Python sidecar).
+    pub features: String,
+    /// Weights file of a torch extractor (VGG16's ImageNet weights; EfficientNet-Lite0 uses
+    /// the ones its PyPI package ships when unset).
+    pub feature_weights: Option<PathBuf>,
+    /// torch threads of the feature sidecar (unset: torch's default).
+    pub torch_threads: Option<usize>,
+    /// How the data set's features are stored, in memory and in the cache: "f32" or "f16"
+    /// (unset: f32 for pixels, which are exact multiples of 1/16, f16 for deep features,
+    /// which then take half the memory: 512 channels x 10,000 frames fit in 24 GB).
+    pub feature_dtype: Option<FeatureDtype>,
+    /// Bilinear dynamics variant.
+    pub dynamics: Variant,
+    /// Neighbourhood of the locally connected model (SPEC: 5).
+    pub n_f: usize,
+    /// Methods to run, in table order.
+    pub methods: Vec<Method>,
+    /// Test trajectories per car set (SPEC: 100).
+    pub n_test: usize,
+    /// Tasks stepped and rendered together.
+    pub parallel: usize,
+    /// Test trajectories shown as image strips, per method and car set.
+    pub strips: usize,
+    /// Dynamics training writes a checkpoint into the run directory every this many Adam
+    /// iterations (0: never), for `fqi --resume`. Not part of the model's identity: results
+    /// are bitwise the same for any value.
+    pub train_checkpoint_every: usize,
+    pub task: TaskParams,
+    pub data: DataParams,
+    pub train: TrainParams,
+    pub fqi: FqiParams,
+    pub cem: CemParams,
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        Self {
+            features: "pixels".into(),
+            feature_weights: None,
+            torch_threads: None,
+            feature_dtype: None,
+            dynamics: Variant::LocallyConnected,
+            n_f: 5,
+            methods: vec![
+                Method::Zero,
+                Method::Unweighted,
+                Method::CemUnweighted,
+                Method::Fqi,
+            ],
+            n_test: Seeds::N_TEST,
+            parallel: 16,
+            strips: 3,
+            train_checkpoint_every: 500,
+            task: TaskParams::default(),
+            data: DataParams::default(),
+            train: TrainParams::default(),
+            fqi: FqiParams::default(),
+            cem: CemParams::default(),
+        }
+    }
+}
+
+/// The features of the `fqi` binary's default run: the layer the sweep's validation rule
+/// (lowest FQI validation cost) picked among the layers measured, pixels and
+/// EfficientNet-Lite0 block1..block7 (README, "Deep features"): block7, by 0.009 over block6,
+/// far inside either's standard error. It is the slowest layer to run (stage times in the
+/// README); block4, validation's pick before block6 and block7 were measured, runs in a
+/// fraction of its time.
+pub const DEFAULT_RUN_FEATURES: &str = "efficientnet-lite0:block7";
+
+impl RunConfig {
+    /// The `fqi` binary's default run (no `--config`): [`DEFAULT_RUN_FEATURES`] and the methods
+    /// zero action, unweighted servo and FQI (CEM's 2,250 rollouts through a deep extractor
+    /// take many times longer than FQI's 20, so it is opt-in with `--methods`). Everything
+    /// else is [`RunConfig::default`], the library's default (pixels, no Python needed),
+    /// which also fills the keys a `--config` file leaves out.
+    pub fn main_run() -> Self {
+        Self {
+            features: DEFAULT_RUN_FEATURES.into(),
+            methods: vec![Method::Zero, Method::Unweighted, Method::Fqi],
+            ..Self::default()
+        }
+    }
+}
+
+impl RunConfig {
+    /// The feature storage type: `feature_dtype`, or f32 for pixels and f16 otherwise.
+    pub fn dtype(&self) -> FeatureDtype {
+        self.feature_dtype
+            .unwrap_or(if self.features == vs_dynamics::extractor::PIXELS {
+                FeatureDtype::F32
+            } else {
+                FeatureDtype::F16
+            })
+    }
+}
+
+/// How to generate the dynamics data set.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct DataParams {
+    /// Trajectories (paper: 100).
+    pub trajectories: usize,
+    /// Steps per trajectory (paper: 100).
+    pub steps: usize,
+    /// Which cars (paper: the 5 training cars).
+    pub cars: CarSet,
+    /// Seed of the first trajectory; trajectory i uses `seed + i` (retries move further on).
+    pub seed: u64,
+    /// The data policy's knobs.
+    pub policy: DataPolicyParams,
+    /// Tasks stepped and rendered together.
+    pub parallel: usize,
+}
+
+impl Default for DataParams {
+    fn default() -> Self {
+        Self {
+            trajectories: 100,
+            steps: 100,
+            cars: CarSet::Train,
+            seed: 0,
+            policy: DataPolicyParams::default(),
+            parallel: 16,
+        }
+    }
+}
+
+/// Why a config (a file's TOML, or a Python dict) could not be applied onto its default.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+pub enum OverrideError {
+    /// Keys the config does not have (typos, which serde's defaults would drop silently),
+    /// as `a.b` paths, with the valid keys beside the first of them.
+    #[error(
+        "unknown parameter {}; valid{}: {}",
+        keys.iter().map(|k| format!("`{k}`")).collect::<Vec<_>>().join(", "),
+        keys[0].rsplit_once('.').map(|(t, _)| format!(" in `{t}`")).unwrap_or_default(),
+        valid.join(", ")
+    )]
+    UnknownKeys {
+        keys: Vec<String>,
+        valid: Vec<String>,
+    },
+    /// The text is not TOML, or a value has the wrong type; `line` is 1-based with the line's
+    /// text, when the parser knows it.
+    #[error("{}{message}", line.as_ref().map(|(n, src)| format!("line {n} ({src}): ")).unwrap_or_default())]
+    Parse {
+        line: Option<(usize, String)>,
+        message: String,
+    },
+}
+
+/// Keys of `given` (recursively, `a.b` paths) that `known` lacks, each with the keys
+/// `known` has at its level.
+fn unknown_keys(
+    given: &serde_json::Value,
+    known: &serde_json::Value,
+    prefix: &str,
+) -> Vec<(String, Vec<String>)> {
+    let mut out = Vec::new();
+    if let (Some(g), Some(k)) = (given.as_object(), known.as_object()) {
+        for (key, v) in g {
+            let path = format!("{prefix}{key}");
+            match k.get(key) {
+                None => out.push((path, k.keys().cloned().collect())),
+                Some(kv) if v.is_object() && kv.is_object() => {
+                    out.extend(unknown_keys(v, kv, &format!("{path}.")))
+                }
+                Some(_) => {}
+            }
+        }
+    }
+    out
+}
+
+/// Overwrite `base`'s entries by `over`'s, recursively (nested tables merge).
+fn merge(base: &mut serde_json::Value, over: serde_json::Value) {
+    match (base, over) {
+        (serde_json::Value::Object(b), serde_json::Value::Object(o)) => {
+            for (k, v) in o {
+                match b.get_mut(&k) {
+                    Some(slot) => merge(slot, v),
+                    None => {
+                        b.insert(k, v);
+                    }
+                }
+            }
+        }
+        (slot, v) => *slot = v,
+    }
+}
+
+/// `base` with the entries of `overrides` (a JSON object, nested objects merge) applied
+/// through serde: the one way a config file, a command line or a Python dict changes a
+/// default. Unknown keys are an error naming them.
+pub fn overlay<T: Serialize + serde::de::DeserializeOwned>(
+    base: &T,
+    overrides: serde_json::Value,
+) -> Result<T, OverrideError> {
+    let parse = |e: serde_json::Error| OverrideError::Parse {
+        line: None,
+        message: e.to_string(),
+    };
+    let mut value = serde_json::to_value(base).map_err(parse)?;
+    let mut unknown = unknown_keys(&overrides, &value, "");
+    unknown.sort();
+    if let Some((_, valid)) = unknown.first() {
+        let mut valid = valid.clone();
+        valid.sort();
+        return Err(OverrideError::UnknownKeys {
+            keys: unknown.into_iter().map(|(k, _)| k).collect(),
+            valid,
+        });
+    }
+    merge(&mut value, overrides);
+    serde_json::from_value(value).map_err(parse)
+}
+
+impl RunConfig {
+    /// A config file's TOML applied onto `base` (the `fqi` binary's is
+    /// [`RunConfig::main_run`], so a file with one key changes that key of the default run
+    /// and nothing else). Syntax and type errors name the line; unknown keys are errors.
+    pub fn from_toml_over(text: &str, base: &RunConfig) -> Result<RunConfig, OverrideError> {
+        // Typed first, for errors that name the line and the expected type.
+        let located = |e: toml::de::Error| OverrideError::Parse {
+            line: e.span().map(|s| {
+                let n = text[..s.start.min(text.len())].matches('\n').count();
+                (n + 1, text.lines().nth(n).unwrap_or("").trim().to_string())
+            }),
+            message: e.message().replace('\n', " "),
+        };
+        toml::from_str::<RunConfig>(text).map_err(located)?;
+        let given: serde_json::Value = toml::from_str(text).map_err(located)?;
+        overlay(base, given)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_config_file_changes_only_its_keys_of_the_base() {
+        let base = RunConfig::main_run();
+        let c = RunConfig::from_toml_over("n_test = 7\n[fqi]\nnu = 0.5\n", &base).unwrap();
+        let mut want = base.clone();
+        want.n_test = 7;
+        want.fqi.nu = 0.5;
+        assert_eq!(c, want);
+        assert_eq!(RunConfig::from_toml_over("", &base).unwrap(), base);
+        // Unknown keys, at any depth, are named.
+        let e = RunConfig::from_toml_over("n_tset = 1\n[fqi]\ngama = 0.5\n", &base).unwrap_err();
+        let OverrideError::UnknownKeys { keys, valid } = &e else {
+            panic!("{e}")
+        };
+        assert_eq!(keys, &["fqi.gama".to_string(), "n_tset".to_string()]);
+        assert!(valid.contains(&"gamma".to_string()), "{valid:?}");
+        assert!(
+            e.to_string()
+                .starts_with("unknown parameter `fqi.gama`, `n_tset`; valid in `fqi`: "),
+            "{e}"
+        );
+        // A wrong type names its line.
+        let e = RunConfig::from_toml_over("\nn_test = \"many\"\n", &base)
+            .unwrap_err()
+            .to_string();
+        assert!(e.starts_with("line 2 (n_test = \"many\"): "), "{e}");
+    }
+
+    #[test]
+    fn overlay_merges_nested_objects_and_refuses_unknown_keys() {
+        let base = RunConfig::default();
+        let c = overlay(
+            &base,
+            serde_json::json!({"fqi": {"gamma": 0.5}, "strips": 0}),
+        )
+        .unwrap();
+        assert_eq!((c.fqi.gamma, c.strips, c.fqi.nu), (0.5, 0, base.fqi.nu));
+        let e = overlay(&base, serde_json::json!({"fqi": {"gama": 0.5}})).unwrap_err();
+        assert!(matches!(&e, OverrideError::UnknownKeys { keys, .. } if keys == &["fqi.gama"]));
+        assert!(overlay(&base, serde_json::json!({"n_test": "x"})).is_err());
+    }
+
+    #[test]
+    fn method_keys_are_the_serde_names_and_parse_back() {
+        for m in Method::ALL {
+            assert_eq!(serde_json::to_value(m).unwrap(), serde_json::json!(m.key()));
+            assert_eq!(m.key().parse::<Method>(), Ok(m));
+        }
+        assert!("cem_unweighted".parse::<Method>().is_err());
+    }
+}

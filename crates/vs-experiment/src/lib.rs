@@ -1,0 +1,25 @@
+//! vs-experiment: the machinery that turns the algorithms into experiments (SPEC section 7).
+//!
+//! It wires the simulator (vs-sim), the features (vs-features), the dynamics (vs-dynamics)
+//! and the learning algorithms (vs-fqi) into the main job and its sweeps:
+//!
+//! * [`config`]: the run configuration and its defaults; [`validate`]: its ranges, checked
+//!   before any work starts (errors name the key path).
+//! * [`datagen`]: the dynamics data set (SPEC 1, paper appendix C) and its features.
+//! * [`sim_source`]: the simulator adapter, a [`vs_fqi::rollout::RolloutSource`] that renders
+//!   and steps real episodes.
+//! * [`cache`]: the content-addressed, self-repairing artifact cache; [`artifacts`]: building
+//!   a run's artifacts ahead of the runs that share them.
+//! * [`pipeline`]: the stages of a run (data, features, training, each method, strips) and
+//!   the sweep over configurations; [`resume`]: the run directory and its checkpoints;
+//!   [`report`]: tables, learning curves and image strips.
+
+pub mod artifacts;
+pub mod cache;
+pub mod config;
+pub mod datagen;
+pub mod pipeline;
+pub mod report;
+pub mod resume;
+pub mod sim_source;
+pub mod validate;

@@ -1,0 +1,966 @@
+//! The main job (`fqi`): dynamics data -> dynamics model -> FQI (and baselines) ->
+//! evaluation on train and novel cars -> a run directory with tables, curves and strips.
+//!
+//! Expensive artifacts (the data set's images, its features per extractor, the trained model)
+//! are cached by the hash of the configuration that produced them, so a second run with the
+//! same settings reuses them, and a sweep over feature layers generates the images once.
+//!
+//! Features come from one [`FeatureExtractor`] (pixels, or a torch extractor served by the
+//! sidecar of `vs-features`), opened before any other work so that a missing Python, torch
+//! or weights file fails at once; everything downstream knows only the trait.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use vs_dynamics::bundle::{BundledServo, ServoBundle};
+use vs_dynamics::checkpoint::TrainCheckpoint;
+use vs_dynamics::dataset::{DatasetFeatures, DynamicsDataset, FeatureDtype};
+use vs_dynamics::extractor::FeatureExtractor;
+use vs_dynamics::model::ModelFile;
+use vs_dynamics::servo::{BoxMode, Theta};
+use vs_dynamics::train::{train_from_dataset_checkpointed, TrainCheckpoints, TrainReport};
+use vs_features::{FeatureSpec, SidecarOptions};
+
+use crate::cache::{self, Obtained};
+pub use crate::config::{Method, RunConfig, DEFAULT_RUN_FEATURES};
+use crate::datagen::{dataset_features, generate};
+use crate::report::{
+    image_strip, plot_learning_curves, results_markdown, strip_indices, CurvePoint, ResultRow,
+};
+use crate::resume::{RunDir, RunState, CHECKPOINTS, RUN_STATE};
+use crate::sim_source::SimSource;
+pub use crate::validate::ConfigError;
+use vs_fqi::cem::{Cem, CemSpace};
+use vs_fqi::fqi::Fqi;
+use vs_fqi::protocol::{evaluate, EvalStats, Seeds, NOVEL_CARS, TRAIN_CARS};
+use vs_fqi::rollout::{Episode, PolicySpec, RolloutSource};
+use vs_fqi::{Checkpoints, FqiError, Progress};
+
+/// The training checkpoint in a run directory's `checkpoints/`.
+const TRAIN_CHECKPOINT: &str = "train.safetensors";
+/// The training report in a run directory's `checkpoints/`.
+const TRAIN_REPORT: &str = "train-report.json";
+
+fn hash_of(parts: &[&dyn erased::Json]) -> Result<String> {
+    let mut h = Sha256::new();
+    for p in parts {
+        h.update(p.json()?.as_bytes());
+        h.update([0u8]);
+    }
+    Ok(h.finalize()
+        .iter()
+        .take(8)
+        .map(|b| format!("{b:02x}"))
+        .collect())
+}
+
+mod erased {
+    /// Serialize anything for hashing without naming its type.
+    pub trait Json {
+        fn json(&self) -> anyhow::Result<String>;
+    }
+    impl<T: serde::Serialize> Json for T {
+        fn json(&self) -> anyhow::Result<String> {
+            Ok(serde_json::to_string(self)?)
+        }
+    }
+}
+
+/// Where a run's cached artifacts live, by content.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct CachePaths {
+    /// Images and actions: depends on the task and data settings only.
+    pub data: PathBuf,
+    /// The data set's features with one extractor (kind and weights fingerprint).
+    pub features: PathBuf,
+    /// The dynamics model trained on those features.
+    pub model: PathBuf,
+}
+
+/// Where the data set, its features and the model for `cfg` live in `cache`; `fingerprint`
+/// identifies the extractor's weights ([`FeatureExtractor::fingerprint`]).
+pub fn cache_paths(cfg: &RunConfig, fingerprint: &str, cache: &Path) -> Result<CachePaths> {
+    let data_key = hash_of(&[&cfg.task, &cfg.data])?;
+    let features_key = hash_of(&[&data_key, &cfg.features, &fingerprint, &cfg.dtype()])?;
+    let mut train = cfg.train.clone();
+    train.quiet = false; // display only: not part of the model's identity
+    let model_key = hash_of(&[&features_key, &train, &cfg.dynamics, &cfg.n_f])?;
+    Ok(CachePaths {
+        data: cache.join(format!("data-{data_key}.safetensors")),
+        features: cache.join(format!("features-{features_key}.safetensors")),
+        model: cache.join(format!("model-{model_key}.safetensors")),
+    })
+}
+
+/// Parse `cfg.features` and open its extractor (starting the torch sidecar if needed).
+pub fn open_extractor(cfg: &RunConfig) -> Result<Box<dyn FeatureExtractor>> {
+    let spec = FeatureSpec::parse(&cfg.features, cfg.feature_weights.clone())?;
+    let options = SidecarOptions {
+        python: None,
+        threads: cfg.torch_threads,
+    };
+    Ok(vs_features::open(&spec, &options)?)
+}
+
+fn create_parent(path: &Path) -> Result<()> {
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    Ok(())
+}
+
+/// Load the cached data set or generate (and cache) it.
+pub fn ensure_dataset(cfg: &RunConfig, path: &Path, progress: Progress) -> Result<DynamicsDataset> {
+    Ok(obtain_dataset(cfg, path, progress)?.0)
+}
+
+/// [`ensure_dataset`], saying whether it was built here ([`cache::load_or_build`]: a corrupt
+/// file is moved aside and rebuilt, a concurrent builder of the same file is waited for).
+pub fn obtain_dataset(
+    cfg: &RunConfig,
+    path: &Path,
+    progress: Progress,
+) -> Result<(DynamicsDataset, Obtained)> {
+    let load = |p: &Path| {
+        DynamicsDataset::load(p).with_context(|| format!("loading cached data set {}", p.display()))
+    };
+    let mut build = || {
+        let t = Instant::now();
+        eprintln!(
+            "dynamics data: {} trajectories x {} steps ({:?} cars)",
+            cfg.data.trajectories, cfg.data.steps, cfg.data.cars
+        );
+        let ds = generate(&cfg.task, &cfg.data, progress)?;
+        create_parent(path)?;
+        ds.save(path)
+            .with_context(|| format!("saving data set {}", path.display()))?;
+        eprintln!(
+            "dynamics data: {:.1} s -> {}",
+            t.elapsed().as_secs_f64(),
+            path.display()
+        );
+        Ok(ds)
+    };
+    let r = cache::load_or_build(path, "dynamics data", &load, &mut build)?;
+    if r.1 == Obtained::Reused {
+        eprintln!("dynamics data: reusing {}", path.display());
+    }
+    Ok(r)
+}
+
+/// Load the cached features of `ds` or compute (and cache) them with `extractor`.
+pub fn ensure_features(
+    ds: &DynamicsDataset,
+    extractor: &mut dyn FeatureExtractor,
+    dtype: FeatureDtype,
+    path: &Path,
+    progress: Progress,
+) -> Result<DatasetFeatures> {
+    Ok(obtain_features(ds, extractor, dtype, path, progress)?.0)
+}
+
+/// [`ensure_features`], saying whether they were computed here (see [`obtain_dataset`]); a
+/// cached file with another frame count or kind counts as corrupt.
+pub fn obtain_features(
+    ds: &DynamicsDataset,
+    extractor: &mut dyn FeatureExtractor,
+    dtype: FeatureDtype,
+    path: &Path,
+    progress: Progress,
+) -> Result<(DatasetFeatures, Obtained)> {
+    let n_frames = ds.n_traj * (ds.horizon + 1);
+    let kind = extractor.kind().to_string();
+    let load = |p: &Path| {
+        let f = DatasetFeatures::load(p)
+            .with_context(|| format!("loading cached features {}", p.display()))?;
+        if f.n_frames() != n_frames || f.kind != kind {
+            bail!(
+                "cached features {} hold {} frames of {:?}, the data set has {} frames for {:?}",
+                p.display(),
+                f.n_frames(),
+                f.kind,
+                n_frames,
+                kind
+            );
+        }
+        Ok(f)
+    };
+    let mut build = || {
+        let t = Instant::now();
+        eprintln!("features: {} of {n_frames} frames", extractor.kind());
+        let f = dataset_features(ds, extractor, dtype, progress)?;
+        create_parent(path)?;
+        let provenance = std::collections::BTreeMap::from([
+            ("fingerprint".to_string(), extractor.fingerprint()),
+            ("n_traj".to_string(), ds.n_traj.to_string()),
+            ("horizon".to_string(), ds.horizon.to_string()),
+        ]);
+        f.save(path, &provenance)
+            .with_context(|| format!("saving features {}", path.display()))?;
+        eprintln!(
+            "features: {:.1} s ({:.2} ms/frame) -> {}",
+            t.elapsed().as_secs_f64(),
+            1e3 * t.elapsed().as_secs_f64() / n_frames as f64,
+            path.display()
+        );
+        Ok(f)
+    };
+    let r = cache::load_or_build(path, "features", &load, &mut build)?;
+    if r.1 == Obtained::Reused {
+        eprintln!("features: reusing {}", path.display());
+    }
+    Ok(r)
+}
+
+/// Load a cached model file.
+pub fn load_model(path: &Path) -> Result<ModelFile> {
+    eprintln!("dynamics model: reusing {}", path.display());
+    ModelFile::load(path).with_context(|| format!("loading cached model {}", path.display()))
+}
+
+/// Train a model on `ds` and save it to `path` (with its digest, see [`cache`]).
+pub fn train_model(
+    cfg: &RunConfig,
+    ds: &DynamicsDataset,
+    path: &Path,
+) -> Result<(ModelFile, TrainReport)> {
+    let r = train_model_checkpointed(cfg, ds, path, None)?;
+    cache::write_digest(path)?;
+    Ok(r)
+}
+
+/// Train a model on `ds` and save it to `path`; with a run directory, resume from its training
+/// checkpoint (when it belongs to this model) and write one every
+/// `cfg.train_checkpoint_every` iterations, and record the report there before the model
+/// enters the cache.
+fn train_model_checkpointed(
+    cfg: &RunConfig,
+    ds: &DynamicsDataset,
+    path: &Path,
+    run_dir: Option<&RunDir>,
+) -> Result<(ModelFile, TrainReport)> {
+    // The checkpoint is tagged with the model's cache name, which hashes everything the
+    // weights depend on: a checkpoint of other settings is never resumed.
+    let tag = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let ckpt_path = run_dir.map(|d| d.path(TRAIN_CHECKPOINT));
+    let resume =
+        ckpt_path
+            .as_deref()
+            .filter(|p| p.exists())
+            .and_then(|p| match TrainCheckpoint::load(p) {
+                Ok((c, t)) if t == tag => Some(c),
+                Ok((_, t)) => {
+                    eprintln!(
+                        "dynamics model: ignoring {} (a checkpoint of {t}, not {tag})",
+                        p.display()
+                    );
+                    None
+                }
+                Err(e) => {
+                    eprintln!(
+                    "dynamics model: ignoring unreadable checkpoint ({}); training from the start",
+                    format!("{e}").replace('\n', " ")
+                );
+                    None
+                }
+            });
+    match &resume {
+        Some(c) => eprintln!(
+            "dynamics model: resuming {} at iteration {} of {}",
+            cfg.dynamics.as_str(),
+            c.iteration,
+            cfg.train.iterations
+        ),
+        None => eprintln!(
+            "dynamics model: training {} ({} iterations)",
+            cfg.dynamics.as_str(),
+            cfg.train.iterations
+        ),
+    }
+    let mut save = |c: &TrainCheckpoint| match &ckpt_path {
+        Some(p) => c.save(p, &tag),
+        None => Ok(()),
+    };
+    let ckpt = TrainCheckpoints {
+        resume,
+        every: if run_dir.is_some() {
+            cfg.train_checkpoint_every
+        } else {
+            0
+        },
+        save: Some(&mut save),
+    };
+    let (model, report) =
+        train_from_dataset_checkpointed(ds, &cfg.train, cfg.dynamics, cfg.n_f, ckpt)?;
+    print_train_report(&report);
+    if let Some(d) = run_dir {
+        d.save_json(TRAIN_REPORT, &report)?;
+    }
+    create_parent(path)?;
+    model
+        .save(path)
+        .with_context(|| format!("saving model {}", path.display()))?;
+    Ok((model, report))
+}
+
+/// The model of `cfg`: cached, or trained from the (cached or generated) data set and
+/// features; a training report when it was trained by this run (now or before an
+/// interruption, as recorded in the run directory).
+fn obtain_model(
+    cfg: &RunConfig,
+    paths: &CachePaths,
+    extractor: &mut dyn FeatureExtractor,
+    run_dir: &RunDir,
+    progress: Progress,
+    stages: &mut Vec<Stage>,
+) -> Result<(ModelFile, Option<TrainReport>)> {
+    let t = Instant::now();
+    let load = |p: &Path| load_model(p);
+    let mut built = Vec::new();
+    let mut build = || {
+        let mut t = Instant::now();
+        let mut lap = |name: &str| {
+            built.push(Stage::new(name, t));
+            t = Instant::now();
+        };
+        let mut ds = ensure_dataset(cfg, &paths.data, progress)?;
+        lap("dynamics data");
+        ds.features = Some(ensure_features(
+            &ds,
+            extractor,
+            cfg.dtype(),
+            &paths.features,
+            progress,
+        )?);
+        lap("features");
+        let model = train_model_checkpointed(cfg, &ds, &paths.model, Some(run_dir))?.0;
+        lap("dynamics training");
+        Ok(model)
+    };
+    let (model, _) = cache::load_or_build(&paths.model, "dynamics model", &load, &mut build)?;
+    if built.is_empty() {
+        stages.push(Stage::new("dynamics model (cached)", t));
+    }
+    stages.extend(built);
+    Ok((model, run_dir.load_json_or_restart(TRAIN_REPORT)))
+}
+
+/// Wall time of one stage of a run (`results.json`, and the run's last line).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Stage {
+    pub name: String,
+    pub seconds: f64,
+}
+
+impl Stage {
+    fn new(name: &str, since: Instant) -> Self {
+        Self {
+            name: name.into(),
+            seconds: since.elapsed().as_secs_f64(),
+        }
+    }
+}
+
+/// "name 12 s, ..." of stages.
+pub fn stages_line(stages: &[Stage]) -> String {
+    stages
+        .iter()
+        .map(|s| format!("{} {:.0} s", s.name, s.seconds))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+/// One line on how well the dynamics predict, against the no-change baseline.
+pub fn print_train_report(r: &TrainReport) {
+    match (r.val_loss, r.val_baseline_loss) {
+        (Some(v), Some(b)) => eprintln!(
+            "dynamics model: {} iterations in {:.1} s; train loss {:.4}; validation loss {:.4} vs no-change baseline {:.4} ({:.1}% of it)",
+            r.iterations,
+            r.seconds,
+            r.final_train_loss,
+            v,
+            b,
+            100.0 * v / b
+        ),
+        _ => eprintln!(
+            "dynamics model: {} iterations in {:.1} s; train loss {:.4} (no validation split)",
+            r.iterations, r.seconds, r.final_train_loss
+        ),
+    }
+}
+
+/// What one method produced.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct MethodResult {
+    pub method: Method,
+    pub theta: Option<Theta>,
+    /// Training trajectories the method used (the paper's sample counts).
+    pub training_trajectories: usize,
+    pub train_cars: EvalStats,
+    pub novel_cars: EvalStats,
+    /// Validation cost per sampling iteration (FQI) or CEM iteration.
+    pub curve: Vec<CurvePoint>,
+    pub seconds: f64,
+    /// How the servo of this method treats the action box (the mode it learned under).
+    #[serde(default)]
+    pub mode: BoxMode,
+}
+
+/// Everything `results.json` holds.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct RunResults {
+    pub config: RunConfig,
+    pub train_report: Option<TrainReport>,
+    pub renderer: String,
+    pub results: Vec<MethodResult>,
+    pub seconds: f64,
+    /// Wall time per stage of the process that finished the run (a resumed run's stages
+    /// before the interruption are in their methods' `seconds` only); empty in older files.
+    #[serde(default)]
+    pub stages: Vec<Stage>,
+}
+
+fn test_episodes(cfg: &RunConfig, set: &str) -> Vec<Episode> {
+    Seeds::test(set).into_iter().take(cfg.n_test).collect()
+}
+
+/// The servo with `theta`, or the zero-action policy for a method without one.
+fn policy_of(theta: Option<&Theta>, mode: BoxMode) -> PolicySpec {
+    match theta {
+        Some(th) => PolicySpec::Servo {
+            theta: th.clone(),
+            mode,
+        },
+        None => PolicySpec::Zero,
+    }
+}
+
+/// Validation cost per iteration, with `per_iter` training trajectories spent per iteration.
+fn learning_curve<'a>(
+    history: impl Iterator<Item = (usize, &'a EvalStats)>,
+    per_iter: usize,
+) -> Vec<CurvePoint> {
+    history
+        .map(|(iteration, v)| CurvePoint {
+            iteration,
+            trajectories: iteration * per_iter,
+            mean: v.mean,
+            stderr: v.stderr,
+        })
+        .collect()
+}
+
+/// The box mode a method's servo learns and is evaluated under: CEM's own for the CEM
+/// baselines, FQI's otherwise.
+fn servo_mode(method: Method, cfg: &RunConfig) -> BoxMode {
+    match method {
+        Method::Cem | Method::CemUnweighted => cfg.cem.mode,
+        Method::Zero | Method::Unweighted | Method::Fqi => cfg.fqi.mode,
+    }
+}
+
+/// The servo bundle of a run ([`ServoBundle`], `servo.json`): the model file (absolute), the
+/// feature spec and fingerprint, and every evaluated servo's theta file and box mode; it
+/// serves the paper's method when it ran, else the best-informed one that did. None when
+/// the run evaluated no servo (the zero action only).
+fn servo_bundle(
+    cfg: &RunConfig,
+    results: &[MethodResult],
+    model: &Path,
+    fingerprint: &str,
+) -> Result<Option<ServoBundle>> {
+    let servos: BTreeMap<String, BundledServo> = results
+        .iter()
+        .filter(|r| r.theta.is_some())
+        .map(|r| {
+            let file = PathBuf::from(format!("theta-{}.json", method_key(r.method)));
+            let servo = BundledServo {
+                theta: Some(file),
+                mode: r.mode,
+            };
+            (method_key(r.method).to_string(), servo)
+        })
+        .collect();
+    let preference = [
+        Method::Fqi,
+        Method::Cem,
+        Method::CemUnweighted,
+        Method::Unweighted,
+    ];
+    let Some(serve) = preference.iter().find(|m| servos.contains_key(m.key())) else {
+        return Ok(None);
+    };
+    let model = std::path::absolute(model)
+        .with_context(|| format!("the absolute path of {}", model.display()))?;
+    let bundle = ServoBundle::new(model, &cfg.features, fingerprint, serve.key(), servos)?;
+    Ok(Some(bundle))
+}
+
+/// The name of `method` in files (theta-<key>.json, checkpoints): its kebab-case config name.
+fn method_key(method: Method) -> &'static str {
+    method.key()
+}
+
+/// A hook that writes an algorithm's state to checkpoint `name` of `run_dir`.
+fn saver<'a, C: Serialize>(
+    run_dir: &'a RunDir,
+    name: &'a str,
+) -> impl FnMut(&C) -> std::result::Result<(), FqiError> + 'a {
+    move |c: &C| {
+        run_dir
+            .save_json(name, c)
+            .map_err(|e| FqiError::Checkpoint(format!("{e:#}")))
+    }
+}
+
+fn say_resuming(method: Method, done: usize, of: usize) {
+    eprintln!(
+        "{:>28}: resuming after iteration {done} of {of}",
+        method.label()
+    );
+}
+
+/// Run one method: learn theta if it learns (resuming from and checkpointing into `run_dir`),
+/// then evaluate on both car sets.
+fn run_method(
+    method: Method,
+    cfg: &RunConfig,
+    src: &mut SimSource,
+    run_dir: &RunDir,
+    progress: Progress,
+) -> Result<MethodResult> {
+    let t = Instant::now();
+    let n_cl = src.n_cl();
+    let mode = servo_mode(method, cfg);
+    // A learning method yields its theta, the trajectories it used, and its learning curve.
+    let (theta, trajectories, curve) = match method {
+        Method::Zero => (None, 0, Vec::new()),
+        Method::Unweighted => (Some(Theta::ones(n_cl)), 0, Vec::new()),
+        Method::Fqi => {
+            let name = format!("learn-{}.json", method_key(method));
+            let mut save = saver(run_dir, &name);
+            let resume: Option<vs_fqi::fqi::FqiCheckpoint> = run_dir.load_json_or_restart(&name);
+            if let Some(c) = &resume {
+                say_resuming(method, c.history.len(), cfg.fqi.sampling_iters);
+            }
+            let ckpt = Checkpoints {
+                resume,
+                save: Some(&mut save),
+            };
+            let r =
+                Fqi::run_protocol_checkpointed(src, &cfg.fqi, &Theta::ones(n_cl), progress, ckpt)?;
+            let per = cfg.fqi.rollouts_per_iter;
+            let curve = learning_curve(
+                r.history.iter().map(|h| (h.sampling_iter, &h.validation)),
+                per,
+            );
+            (Some(r.best_theta), cfg.fqi.sampling_iters * per, curve)
+        }
+        Method::Cem | Method::CemUnweighted => {
+            let mut p = cfg.cem.clone();
+            p.space = if method == Method::Cem {
+                CemSpace::Full
+            } else {
+                CemSpace::Unweighted
+            };
+            let name = format!("learn-{}.json", method_key(method));
+            let mut save = saver(run_dir, &name);
+            let resume: Option<vs_fqi::cem::CemCheckpoint> = run_dir.load_json_or_restart(&name);
+            if let Some(c) = &resume {
+                say_resuming(method, c.history.len(), p.iterations);
+            }
+            let ckpt = Checkpoints {
+                resume,
+                save: Some(&mut save),
+            };
+            let r = Cem::run_protocol_checkpointed(src, &p, &Theta::ones(n_cl), progress, ckpt)?;
+            let per = p.population(n_cl) * p.rollouts_per_candidate;
+            let curve = learning_curve(r.history.iter().map(|h| (h.iteration, &h.validation)), per);
+            (Some(r.best_theta), r.scoring_rollouts, curve)
+        }
+    };
+    let policy = policy_of(theta.as_ref(), mode);
+    let train_cars = evaluate(src, &policy, &test_episodes(cfg, TRAIN_CARS))?;
+    let novel_cars = evaluate(src, &policy, &test_episodes(cfg, NOVEL_CARS))?;
+    eprintln!(
+        "{:>28}: train cars {:.2} ± {:.2}, novel cars {:.2} ± {:.2} ({:.0} s)",
+        method.label(),
+        train_cars.mean,
+        train_cars.stderr,
+        novel_cars.mean,
+        novel_cars.stderr,
+        t.elapsed().as_secs_f64()
+    );
+    Ok(MethodResult {
+        method,
+        theta,
+        training_trajectories: trajectories,
+        train_cars,
+        novel_cars,
+        curve,
+        seconds: t.elapsed().as_secs_f64(),
+        mode,
+    })
+}
+
+/// Write a run file atomically (a reader, e.g. a sweep deciding what to reuse, never sees
+/// half a results.json).
+fn write(path: &Path, text: &str) -> Result<()> {
+    vs_dynamics::write_atomic(path, text.as_bytes())
+        .with_context(|| format!("writing {}", path.display()))
+}
+
+/// Run the whole pipeline for `cfg`, writing into `out`, caching artifacts in `cache`; the
+/// extractor comes from `cfg.features` (opened before any other work). The whole config is
+/// validated first: a bad value fails with a [`ConfigError`] before the extractor is opened
+/// or `out` created.
+pub fn run(cfg: &RunConfig, out: &Path, cache: &Path, progress: Progress) -> Result<RunResults> {
+    cfg.validate()?;
+    let extractor = open_extractor(cfg)?;
+    run_with_extractor(cfg, extractor, out, cache, progress)
+}
+
+/// [`run`] with a given extractor (e.g. a Python callable from the bindings); `cfg.features`
+/// is replaced by the extractor's kind in the recorded config.
+///
+/// The run directory is created only after the config validated. It holds checkpoints while
+/// the run works ([`crate::resume`]); a run that fails before checkpointing anything removes
+/// what it created, one that fails later keeps the directory for [`resume`].
+pub fn run_with_extractor(
+    cfg: &RunConfig,
+    extractor: Box<dyn FeatureExtractor>,
+    out: &Path,
+    cache: &Path,
+    progress: Progress,
+) -> Result<RunResults> {
+    cfg.validate()?;
+    let state = RunState {
+        requested: cfg.clone(),
+        cache: cache.to_path_buf(),
+        kind: extractor.kind().to_string(),
+        fingerprint: extractor.fingerprint(),
+    };
+    let run_dir = RunDir::start(out, &state)?;
+    execute(cfg, extractor, run_dir, cache, progress, false)
+}
+
+/// Continue the interrupted run in `out` from its checkpoints (`fqi --resume DIR`), with the
+/// config and extractor it started with and its cache (or `cache`, when given). The results
+/// are bitwise those the run would have produced uninterrupted (wall-clock seconds aside).
+pub fn resume(out: &Path, cache: Option<&Path>, progress: Progress) -> Result<RunResults> {
+    let (run_dir, state) = RunDir::reopen(out)?;
+    let cfg = &state.requested;
+    cfg.validate()?;
+    let extractor = open_extractor(cfg)?;
+    if extractor.kind() != state.kind || extractor.fingerprint() != state.fingerprint {
+        bail!(
+            "{} was run with the extractor {} (fingerprint {}); {:?} now opens {} ({}): cannot resume",
+            out.display(),
+            state.kind,
+            state.fingerprint,
+            cfg.features,
+            extractor.kind(),
+            extractor.fingerprint()
+        );
+    }
+    let cache = cache.unwrap_or(&state.cache);
+    eprintln!("resume: {} from its checkpoints", out.display());
+    execute(cfg, extractor, run_dir, cache, progress, true)
+}
+
+/// The pipeline proper, in the locked run directory `run_dir`.
+fn execute(
+    cfg: &RunConfig,
+    extractor: Box<dyn FeatureExtractor>,
+    run_dir: RunDir,
+    cache: &Path,
+    progress: Progress,
+    resuming: bool,
+) -> Result<RunResults> {
+    match execute_in(cfg, extractor, &run_dir, cache, progress, resuming) {
+        Ok(res) => {
+            run_dir.finish()?;
+            Ok(res)
+        }
+        Err(e) => Err(run_dir.fail(e)),
+    }
+}
+
+fn execute_in(
+    cfg: &RunConfig,
+    mut extractor: Box<dyn FeatureExtractor>,
+    run_dir: &RunDir,
+    cache: &Path,
+    progress: Progress,
+    resuming: bool,
+) -> Result<RunResults> {
+    let t0 = Instant::now();
+    let mut cfg = cfg.clone();
+    cfg.features = extractor.kind().to_string();
+    let cfg = &cfg;
+    let out = run_dir.root();
+    if !resuming {
+        write(
+            &out.join("config.toml"),
+            &toml::to_string_pretty(cfg).context("serializing the config")?,
+        )?;
+    }
+    let fingerprint = extractor.fingerprint();
+    let paths = cache_paths(cfg, &fingerprint, cache)?;
+    let mut stages = Vec::new();
+    let (model, train_report) = obtain_model(
+        cfg,
+        &paths,
+        extractor.as_mut(),
+        run_dir,
+        progress,
+        &mut stages,
+    )?;
+    let t = Instant::now();
+    let mut src = SimSource::new(cfg.task.clone(), cfg.parallel, &model, extractor)?;
+    stages.push(Stage::new("simulator", t));
+    src.set_progress(progress);
+    let renderer = src.renderer_info().to_string();
+    let mut results = Vec::new();
+    for &m in &cfg.methods {
+        let name = format!("method-{}.json", method_key(m));
+        if let Some(r) = run_dir.load_json_or_restart::<MethodResult>(&name) {
+            eprintln!("{:>28}: evaluated before the interruption", m.label());
+            results.push(r);
+            continue;
+        }
+        let r = run_method(m, cfg, &mut src, run_dir, progress)?;
+        stages.push(Stage {
+            name: m.label().into(),
+            seconds: r.seconds,
+        });
+        run_dir.save_json(&name, &r)?;
+        results.push(r);
+    }
+    // Tables in the paper's shape.
+    let rows = result_rows(cfg, &results);
+    write(&out.join("results.md"), &results_markdown(&rows))?;
+    // Learned parameters, one file per learning method, and the bundle that names them with
+    // the model they act on, so that the servo loads from this directory alone.
+    for r in &results {
+        if let Some(th) = &r.theta {
+            let name = format!("theta-{}.json", method_key(r.method));
+            write(&out.join(name), &serde_json::to_string_pretty(th)?)?;
+        }
+    }
+    if let Some(bundle) = servo_bundle(cfg, &results, &paths.model, &fingerprint)? {
+        bundle.save(out)?;
+    }
+    // Learning curves.
+    let curves: Vec<(String, Vec<CurvePoint>)> = results
+        .iter()
+        .filter(|r| !r.curve.is_empty())
+        .map(|r| (r.method.label().to_string(), r.curve.clone()))
+        .collect();
+    if !curves.is_empty() {
+        plot_learning_curves(&curves, &out.join("learning_curve.png"))?;
+    }
+    // Image strips of a few test trajectories: every 10th frame and the last.
+    let t = Instant::now();
+    if cfg.strips > 0 {
+        let dir = out.join("strips");
+        std::fs::create_dir_all(&dir)?;
+        let size = cfg.task.intrinsics.width;
+        for r in &results {
+            let policy = policy_of(r.theta.as_ref(), r.mode);
+            let key = method_key(r.method);
+            for set in [TRAIN_CARS, NOVEL_CARS] {
+                let eps: Vec<Episode> = test_episodes(cfg, set)
+                    .into_iter()
+                    .take(cfg.strips)
+                    .collect();
+                for (k, (roll, frames)) in src
+                    .rollouts_with_frames(&policy, &eps)?
+                    .into_iter()
+                    .enumerate()
+                {
+                    let idx = strip_indices(frames.len());
+                    let pick: Vec<&[u8]> = idx.iter().map(|&i| frames[i].as_slice()).collect();
+                    let img = image_strip(&pick, size)?;
+                    let p = dir.join(format!("{key}-{set}-{k}-cost{:.2}.png", roll.total_cost));
+                    img.save(&p)
+                        .with_context(|| format!("writing {}", p.display()))?;
+                }
+            }
+        }
+    }
+    if cfg.strips > 0 {
+        stages.push(Stage::new("strips", t));
+    }
+    let res = RunResults {
+        config: cfg.clone(),
+        train_report,
+        renderer,
+        results,
+        seconds: t0.elapsed().as_secs_f64(),
+        stages,
+    };
+    write(
+        &out.join("results.json"),
+        &serde_json::to_string_pretty(&res)?,
+    )?;
+    Ok(res)
+}
+
+#[cfg(test)]
+mod mode_tests {
+    use super::*;
+
+    #[test]
+    fn each_method_is_evaluated_under_its_own_box_mode() {
+        let mut cfg = RunConfig::default();
+        cfg.fqi.mode = BoxMode::Clip;
+        cfg.cem.mode = BoxMode::Exact;
+        assert_eq!(servo_mode(Method::Cem, &cfg), BoxMode::Exact);
+        assert_eq!(servo_mode(Method::CemUnweighted, &cfg), BoxMode::Exact);
+        assert_eq!(servo_mode(Method::Fqi, &cfg), BoxMode::Clip);
+        assert_eq!(servo_mode(Method::Unweighted, &cfg), BoxMode::Clip);
+        (cfg.fqi.mode, cfg.cem.mode) = (BoxMode::Exact, BoxMode::Clip);
+        assert_eq!(servo_mode(Method::Cem, &cfg), BoxMode::Clip);
+        assert_eq!(servo_mode(Method::Fqi, &cfg), BoxMode::Exact);
+    }
+}
+
+/// The table rows of one run's methods (feature dynamics = features and variant).
+fn result_rows(cfg: &RunConfig, results: &[MethodResult]) -> Vec<ResultRow> {
+    let feat = format!(
+        "{}, {}",
+        cfg.features,
+        cfg.dynamics.as_str().replace('_', " ")
+    );
+    results
+        .iter()
+        .map(|r| ResultRow {
+            features: feat.clone(),
+            method: r.method.label().to_string(),
+            training_trajectories: r.training_trajectories,
+            train_cars: r.train_cars.clone(),
+            novel_cars: r.novel_cars.clone(),
+        })
+        .collect()
+}
+
+/// A sweep over feature extractors: one run directory per extractor plus the merged table.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct SweepResults {
+    /// Each extractor's run, in the order given.
+    pub runs: Vec<RunResults>,
+    /// The extractor whose FQI theta had the lowest validation cost (validation's pick),
+    /// with that cost; None when no run had FQI.
+    pub validation_pick: Option<(String, f64)>,
+    pub seconds: f64,
+}
+
+/// The directory name of one extractor's run inside a sweep ("efficientnet-lite0:block3"
+/// -> "efficientnet-lite0-block3").
+pub fn sweep_slug(features: &str) -> String {
+    features
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '_' || c == '-' {
+                c
+            } else {
+                '-'
+            }
+        })
+        .collect()
+}
+
+/// Run the pipeline of `cfg` once per entry of `features` (sharing the cache: the data set's
+/// images are rendered once), into `out/<slug>`; a run whose results.json already holds the
+/// same config is reused, so an interrupted sweep resumes where it stopped. Writes the merged
+/// `out/results.md`, `out/results.json` and prints validation's pick (the extractor whose
+/// FQI validation cost is lowest).
+pub fn sweep(
+    cfg: &RunConfig,
+    features: &[String],
+    out: &Path,
+    cache: &Path,
+    progress: Progress,
+) -> Result<SweepResults> {
+    let t0 = Instant::now();
+    if features.is_empty() {
+        bail!("a sweep needs at least one feature extractor");
+    }
+    // Every extractor's whole config must validate before any work starts.
+    for f in features {
+        let mut c = cfg.clone();
+        c.features = f.clone();
+        c.validate()?;
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let mut runs = Vec::new();
+    for f in features {
+        let mut c = cfg.clone();
+        c.features = f.clone();
+        let dir = out.join(sweep_slug(f));
+        let done = std::fs::read_to_string(dir.join("results.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str::<RunResults>(&t).ok())
+            .filter(|r| r.config == c);
+        let r = match done {
+            Some(r) => {
+                eprintln!("sweep: {f}: reusing {}", dir.display());
+                r
+            }
+            None => {
+                // An interrupted run of this very config continues from its checkpoints.
+                let interrupted = std::fs::read(dir.join(CHECKPOINTS).join(RUN_STATE))
+                    .ok()
+                    .and_then(|b| serde_json::from_slice::<RunState>(&b).ok())
+                    .is_some_and(|s| s.requested == c);
+                if interrupted {
+                    eprintln!("sweep: {f}: resuming {}", dir.display());
+                    resume(&dir, Some(cache), progress)?
+                } else {
+                    eprintln!("sweep: {f} -> {}", dir.display());
+                    run(&c, &dir, cache, progress)?
+                }
+            }
+        };
+        runs.push(r);
+        // The merged table so far, so a long sweep shows its progress on disk.
+        let rows: Vec<ResultRow> = runs
+            .iter()
+            .flat_map(|r| result_rows(&r.config, &r.results))
+            .collect();
+        write(&out.join("results.md"), &results_markdown(&rows))?;
+    }
+    let validation_pick = runs
+        .iter()
+        .filter_map(|r| {
+            let fqi = r.results.iter().find(|m| m.method == Method::Fqi)?;
+            let best = fqi
+                .curve
+                .iter()
+                .map(|p| p.mean)
+                .fold(f64::INFINITY, f64::min);
+            best.is_finite().then(|| (r.config.features.clone(), best))
+        })
+        .min_by(|a, b| a.1.total_cmp(&b.1));
+    if let Some((f, v)) = &validation_pick {
+        eprintln!("sweep: validation picks {f} (FQI validation cost {v:.3})");
+    }
+    let res = SweepResults {
+        runs,
+        validation_pick,
+        seconds: t0.elapsed().as_secs_f64(),
+    };
+    write(
+        &out.join("results.json"),
+        &serde_json::to_string_pretty(&res)?,
+    )?;
+    Ok(res)
+}

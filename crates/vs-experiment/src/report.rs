@@ -1,0 +1,326 @@
+//! Run-directory artifacts (SPEC section 7): results tables in the paper's shape, the
+//! learning curve, and image strips of test trajectories.
+
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use serde::{Deserialize, Serialize};
+
+use vs_fqi::protocol::EvalStats;
+
+/// One cell group of the results table: a method evaluated with one feature dynamics.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ResultRow {
+    /// Feature dynamics, e.g. "pixel, locally connected".
+    pub features: String,
+    /// Method, e.g. "FQI", "unweighted servo", "zero action".
+    pub method: String,
+    /// Number of RL training trajectories the method used (the paper's sample counts).
+    pub training_trajectories: usize,
+    pub train_cars: EvalStats,
+    pub novel_cars: EvalStats,
+}
+
+/// Render the results as two markdown tables shaped like the paper's (rows = feature
+/// dynamics, columns = methods): one for the training cars, one for the novel cars.
+pub fn results_markdown(rows: &[ResultRow]) -> String {
+    let mut features: Vec<&str> = Vec::new();
+    let mut methods: Vec<&str> = Vec::new();
+    for r in rows {
+        if !features.contains(&r.features.as_str()) {
+            features.push(&r.features);
+        }
+        if !methods.contains(&r.method.as_str()) {
+            methods.push(&r.method);
+        }
+    }
+    let mut out = String::new();
+    for (title, pick) in [
+        (
+            "Average cost on the cars seen during learning (train cars)",
+            0,
+        ),
+        ("Average cost on novel cars (never seen in training)", 1),
+    ] {
+        out.push_str(&format!("### {title}\n\n| feature dynamics |"));
+        for m in &methods {
+            let n = rows
+                .iter()
+                .find(|r| r.method == *m)
+                .map(|r| r.training_trajectories)
+                .unwrap_or(0);
+            out.push_str(&format!(" {m} ({n}) |"));
+        }
+        out.push_str("\n| --- |");
+        out.push_str(&" ---: |".repeat(methods.len()));
+        out.push('\n');
+        for f in &features {
+            out.push_str(&format!("| {f} |"));
+            for m in &methods {
+                match rows.iter().find(|r| r.features == *f && r.method == *m) {
+                    Some(r) => {
+                        let s = if pick == 0 {
+                            &r.train_cars
+                        } else {
+                            &r.novel_cars
+                        };
+                        out.push_str(&format!(" {:.2} ± {:.2} |", s.mean, s.stderr));
+                    }
+                    None => out.push_str(" — |"),
+                }
+            }
+            out.push('\n');
+        }
+        out.push('\n');
+    }
+    out.push_str(
+        "Cells: mean ± standard error of the undiscounted trajectory cost over the test \
+         trajectories (lower is better). The number after each method is how many \
+         trajectories of RL training it used.\n",
+    );
+    out
+}
+
+/// One point of a learning curve: the validation cost of the theta at one iteration.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CurvePoint {
+    /// Sampling iteration (FQI) or CEM iteration; 0 is the initial theta.
+    pub iteration: usize,
+    /// RL training trajectories used before this validation.
+    pub trajectories: usize,
+    pub mean: f64,
+    pub stderr: f64,
+}
+
+const FONT_PATHS: [&str; 2] = [
+    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/TTF/DejaVuSans.ttf",
+];
+
+fn register_font() -> bool {
+    use std::sync::OnceLock;
+    static OK: OnceLock<bool> = OnceLock::new();
+    *OK.get_or_init(|| {
+        for p in FONT_PATHS {
+            if let Ok(bytes) = std::fs::read(p) {
+                let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+                if plotters::style::register_font(
+                    "sans-serif",
+                    plotters::style::FontStyle::Normal,
+                    bytes,
+                )
+                .is_ok()
+                {
+                    return true;
+                }
+            }
+        }
+        false
+    })
+}
+
+/// Plot validation cost per (sampling) iteration, one line per method, to a PNG.
+/// Text needs the DejaVu font (Debian `fonts-dejavu-core`, installed by scripts/setup.sh);
+/// without it the curves are drawn without labels.
+pub fn plot_learning_curves(curves: &[(String, Vec<CurvePoint>)], path: &Path) -> Result<()> {
+    use plotters::prelude::*;
+    let (w, h) = (720u32, 480u32);
+    let mut buf = vec![255u8; (w * h * 3) as usize];
+    let text = register_font();
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+        root.fill(&WHITE)
+            .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
+        let pts = curves.iter().flat_map(|(_, c)| c.iter());
+        let xmax = pts.clone().map(|p| p.iteration).max().unwrap_or(1).max(1) as f64;
+        let ymax = pts
+            .map(|p| p.mean + p.stderr)
+            .filter(|v| v.is_finite())
+            .fold(1e-3, f64::max)
+            * 1.1;
+        let mut builder = ChartBuilder::on(&root);
+        builder.margin(20);
+        if text {
+            builder.caption("Validation cost per sampling iteration", ("sans-serif", 20));
+            builder.x_label_area_size(40).y_label_area_size(60);
+        }
+        let mut chart = builder
+            .build_cartesian_2d(0.0..xmax * 1.05, 0.0..ymax)
+            .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
+        let mut mesh = chart.configure_mesh();
+        if text {
+            mesh.x_desc("sampling iteration")
+                .y_desc("average validation cost");
+        } else {
+            mesh.disable_x_axis().disable_y_axis();
+        }
+        mesh.draw().map_err(|e| anyhow::anyhow!("plot: {e}"))?;
+        let palette = [BLUE, RED, GREEN, MAGENTA, CYAN, BLACK];
+        for (i, (name, c)) in curves.iter().enumerate() {
+            let color = palette[i % palette.len()];
+            let series: Vec<(f64, f64)> = c.iter().map(|p| (p.iteration as f64, p.mean)).collect();
+            let s = chart
+                .draw_series(LineSeries::new(series.clone(), color.stroke_width(2)))
+                .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
+            if text {
+                s.label(name.as_str()).legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+                });
+            }
+            chart
+                .draw_series(c.iter().map(|p| {
+                    PathElement::new(
+                        vec![
+                            (p.iteration as f64, p.mean - p.stderr),
+                            (p.iteration as f64, p.mean + p.stderr),
+                        ],
+                        color,
+                    )
+                }))
+                .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
+            chart
+                .draw_series(
+                    series
+                        .iter()
+                        .map(|&(x, y)| Circle::new((x, y), 4, color.filled())),
+                )
+                .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
+        }
+        if text {
+            chart
+                .configure_series_labels()
+                .background_style(WHITE.mix(0.8))
+                .border_style(BLACK)
+                .draw()
+                .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
+        }
+        root.present().map_err(|e| anyhow::anyhow!("plot: {e}"))?;
+    }
+    let img = image::RgbImage::from_raw(w, h, buf).context("plot buffer size")?;
+    img.save(path)
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(())
+}
+
+/// Concatenate RGB frames (all `size` x `size`) left to right with a 2-pixel white gap.
+/// The caller picks the frames (the paper shows every 10th step and the last).
+pub fn image_strip(frames: &[&[u8]], size: u32) -> Result<image::RgbImage> {
+    anyhow::ensure!(!frames.is_empty(), "image strip needs at least one frame");
+    let gap = 2u32;
+    let n = frames.len() as u32;
+    let mut out =
+        image::RgbImage::from_pixel(n * size + (n - 1) * gap, size, image::Rgb([255, 255, 255]));
+    for (i, f) in frames.iter().enumerate() {
+        anyhow::ensure!(
+            f.len() == (3 * size * size) as usize,
+            "frame {i} has {} bytes, expected {}",
+            f.len(),
+            3 * size * size
+        );
+        let x0 = i as u32 * (size + gap);
+        for v in 0..size {
+            for u in 0..size {
+                let k = (3 * (v * size + u)) as usize;
+                out.put_pixel(x0 + u, v, image::Rgb([f[k], f[k + 1], f[k + 2]]));
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// Indices of the frames the paper shows of a trajectory of `len` observations:
+/// every 10th and the last.
+pub fn strip_indices(len: usize) -> Vec<usize> {
+    let mut v: Vec<usize> = (0..len).step_by(10).collect();
+    if len > 0 && v.last() != Some(&(len - 1)) {
+        v.push(len - 1);
+    }
+    v
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn table_has_one_row_per_feature_and_one_column_per_method() {
+        let c = |m| EvalStats {
+            mean: m,
+            stderr: 0.5,
+            costs: vec![m; 10],
+        };
+        let rows = vec![
+            ResultRow {
+                features: "pixel, LC".into(),
+                method: "FQI".into(),
+                training_trajectories: 20,
+                train_cars: c(1.0),
+                novel_cars: c(2.0),
+            },
+            ResultRow {
+                features: "pixel, LC".into(),
+                method: "zero action".into(),
+                training_trajectories: 0,
+                train_cars: c(9.0),
+                novel_cars: c(9.5),
+            },
+        ];
+        let md = results_markdown(&rows);
+        assert!(
+            md.contains("| feature dynamics | FQI (20) | zero action (0) |"),
+            "{md}"
+        );
+        assert!(
+            md.contains("| pixel, LC | 1.00 ± 0.50 | 9.00 ± 0.50 |"),
+            "{md}"
+        );
+        assert!(
+            md.contains("| pixel, LC | 2.00 ± 0.50 | 9.50 ± 0.50 |"),
+            "{md}"
+        );
+    }
+
+    #[test]
+    fn strip_picks_every_tenth_and_last() {
+        assert_eq!(
+            strip_indices(101),
+            vec![0, 10, 20, 30, 40, 50, 60, 70, 80, 90, 100]
+        );
+        assert_eq!(strip_indices(23), vec![0, 10, 20, 22]);
+        let a = vec![10u8; 3 * 4 * 4];
+        let b = vec![200u8; 3 * 4 * 4];
+        let img = image_strip(&[&a, &b], 4).unwrap();
+        assert_eq!(img.dimensions(), (10, 4));
+        assert_eq!(img.get_pixel(0, 0).0, [10, 10, 10]);
+        assert_eq!(img.get_pixel(4, 0).0, [255, 255, 255]);
+        assert_eq!(img.get_pixel(6, 3).0, [200, 200, 200]);
+        assert!(image_strip(&[&a[..5]], 4).is_err());
+    }
+
+    #[test]
+    fn learning_curve_png_is_written() {
+        let dir = std::env::temp_dir().join(format!("vservo-curve-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("curve.png");
+        let pts = vec![
+            CurvePoint {
+                iteration: 0,
+                trajectories: 0,
+                mean: 5.0,
+                stderr: 0.4,
+            },
+            CurvePoint {
+                iteration: 1,
+                trajectories: 10,
+                mean: 3.0,
+                stderr: 0.3,
+            },
+        ];
+        plot_learning_curves(&[("FQI".into(), pts)], &p).unwrap();
+        let img = image::open(&p).unwrap().to_rgb8();
+        assert_eq!(img.dimensions(), (720, 480));
+        // something other than the white background was drawn
+        assert!(img.pixels().any(|px| px.0 != [255, 255, 255]));
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}

@@ -1,0 +1,488 @@
+//! The whole run configuration checked before any work starts (issue 11, finding 6): the
+//! first value out of range gives one [`ConfigError`] that names its key, the value and the
+//! valid range. [`RunConfig::validate`] checks every section (task, data, train, FQI, CEM and
+//! the run's own settings); after the explicit ranges below, each section's own validator runs
+//! as a backstop, so a rule added there is enforced here too.
+//!
+//! The ranges in [`limits`] are shared with the `fqi` binary's flag parsers.
+
+use std::fmt::Display;
+use std::ops::RangeInclusive;
+
+use vs_dynamics::bilinear::Variant;
+use vs_dynamics::train::TrainParams;
+use vs_features::FeatureSpec;
+use vs_sim::task::{TaskError, TaskParams};
+
+use crate::config::DataParams;
+use crate::config::RunConfig;
+use vs_fqi::cem::CemParams;
+use vs_fqi::fqi::FqiParams;
+use vs_fqi::protocol::Seeds;
+use vs_fqi::FqiError;
+
+/// A configuration value out of its valid range.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("{key} = {value}: valid {valid}")]
+pub struct ConfigError {
+    /// Where the value lives in the config, e.g. `n_test` or `fqi.sampling_iters`.
+    pub key: String,
+    /// The value found.
+    pub value: String,
+    /// The valid range (or the rule the value breaks).
+    pub valid: String,
+}
+
+fn err(key: impl Into<String>, value: impl Display, valid: impl Into<String>) -> ConfigError {
+    ConfigError {
+        key: key.into(),
+        value: value.to_string(),
+        valid: valid.into(),
+    }
+}
+
+/// The ranges the `fqi` binary's flags share with [`RunConfig::validate`].
+pub mod limits {
+    use std::ops::RangeInclusive;
+
+    use vs_fqi::protocol::Seeds;
+
+    /// Test trajectories per car set (there are 100 test seeds).
+    pub const N_TEST: RangeInclusive<usize> = 1..=Seeds::N_TEST;
+    /// Image strips per method and car set (at most n_test are drawn).
+    pub const N_TEST_OR_NONE: RangeInclusive<usize> = 0..=Seeds::N_TEST;
+    /// Tasks stepped and rendered together.
+    pub const PARALLEL: RangeInclusive<usize> = 1..=1024;
+    /// Threads of the torch sidecar.
+    pub const TORCH_THREADS: RangeInclusive<usize> = 1..=1024;
+    /// FQI sampling iterations (their training seeds must stay below CEM's).
+    pub const SAMPLING_ITERS: RangeInclusive<usize> = 1..=Seeds::MAX_FQI_ITERS;
+    /// FQI iterations K per sampling iteration.
+    pub const FQI_ITERS: RangeInclusive<usize> = 1..=vs_fqi::fqi::FqiParams::MAX_FQI_ITERS;
+    /// Rollouts per FQI sampling iteration or per CEM candidate (1000 seeds per iteration).
+    pub const ROLLOUTS: RangeInclusive<usize> = 1..=Seeds::PER_ITER as usize;
+    /// CEM iterations (their seeds must stay below the test seeds).
+    pub const CEM_ITERS: RangeInclusive<usize> = 1..=Seeds::MAX_CEM_ITERS;
+    /// CEM population = factor x |searched parameters|.
+    pub const POPULATION_FACTOR: RangeInclusive<usize> =
+        1..=vs_fqi::cem::CemParams::MAX_POPULATION_FACTOR;
+    /// Dynamics data trajectories.
+    pub const DATA_TRAJECTORIES: RangeInclusive<usize> = 1..=100_000;
+    /// Episode horizon T.
+    pub const HORIZON: RangeInclusive<usize> = 1..=100_000;
+    /// Adam iterations.
+    pub const TRAIN_ITERS: RangeInclusive<usize> = 1..=100_000_000;
+    /// Mini-batch size.
+    pub const BATCH_SIZE: RangeInclusive<usize> = 1..=1 << 16;
+    /// Pyramid levels of 32x32 maps (32, 16, 8, 4, 2, 1).
+    pub const LEVELS: RangeInclusive<usize> = 1..=6;
+    /// Neighbourhood of the locally connected model (odd).
+    pub const N_F: RangeInclusive<usize> = 1..=31;
+    /// Car speed, m/s.
+    pub const CAR_SPEED: RangeInclusive<f32> = 0.0..=30.0;
+}
+
+fn in_range<T: PartialOrd + Display>(
+    key: &str,
+    v: T,
+    r: &RangeInclusive<T>,
+) -> Result<(), ConfigError> {
+    if r.contains(&v) {
+        Ok(())
+    } else {
+        Err(err(key, v, format!("{}..={}", r.start(), r.end())))
+    }
+}
+
+/// `v` finite and > 0.
+fn positive(key: &str, v: f64) -> Result<(), ConfigError> {
+    if v.is_finite() && v > 0.0 {
+        Ok(())
+    } else {
+        Err(err(key, v, "> 0 (finite)"))
+    }
+}
+
+/// `v` finite and >= 0.
+fn non_negative(key: &str, v: f64) -> Result<(), ConfigError> {
+    if v.is_finite() && v >= 0.0 {
+        Ok(())
+    } else {
+        Err(err(key, v, ">= 0 (finite)"))
+    }
+}
+
+/// `v` in [0, 1).
+fn unit_open(key: &str, v: f64) -> Result<(), ConfigError> {
+    if (0.0..1.0).contains(&v) {
+        Ok(())
+    } else {
+        Err(err(key, v, "[0, 1)"))
+    }
+}
+
+/// A finite `[lo, hi]` pair with lo <= hi (and lo >= `min` when given).
+fn ordered_pair(key: &str, p: [f32; 2], min: Option<f32>) -> Result<(), ConfigError> {
+    let ok = p.iter().all(|v| v.is_finite()) && p[0] <= p[1] && min.is_none_or(|m| p[0] >= m);
+    if ok {
+        return Ok(());
+    }
+    let valid = match min {
+        Some(m) => format!("finite [lo, hi] with {m} <= lo <= hi"),
+        None => "finite [lo, hi] with lo <= hi".into(),
+    };
+    Err(err(key, format!("{p:?}"), valid))
+}
+
+/// A section validator's own error, under `section`.
+fn backstop(section: &str, e: impl Display) -> ConfigError {
+    err(section, "(see the rule)", e.to_string())
+}
+
+/// An [`FqiError::InvalidParam`] of the FQI or CEM parameters, under `section`.
+fn from_fqi(section: &str, e: FqiError) -> ConfigError {
+    match e {
+        FqiError::InvalidParam {
+            name,
+            value,
+            reason,
+        } => err(format!("{section}.{name}"), value, reason),
+        e => backstop(section, e),
+    }
+}
+
+/// Check the task parameters (every knob the simulator relies on).
+pub fn validate_task(t: &TaskParams) -> Result<(), ConfigError> {
+    positive("task.dt", t.dt as f64)?;
+    in_range("task.horizon", t.horizon, &limits::HORIZON)?;
+    if !t.car_speed.is_finite() {
+        return Err(err("task.car_speed", t.car_speed, "0..=30 (m/s)"));
+    }
+    in_range("task.car_speed", t.car_speed, &limits::CAR_SPEED)?;
+    ordered_pair("task.lane_offset", t.lane_offset, None)?;
+    non_negative("task.min_distance", t.min_distance as f64)?;
+    non_negative("task.reset_margin_start", t.reset_margin_start as f64)?;
+    non_negative("task.reset_margin_end", t.reset_margin_end as f64)?;
+    positive("task.physics.quad_radius", t.physics.quad_radius as f64)?;
+    // The renderer refuses these only once the run has started (found by fuzz_config's
+    // run_config_toml_never_panics: `cx = nan` validated).
+    let k = &t.intrinsics;
+    if ![k.fx, k.fy, k.cx, k.cy, k.near, k.far]
+        .iter()
+        .all(|v| v.is_finite())
+    {
+        return Err(err(
+            "task.intrinsics",
+            format!(
+                "fx {} fy {} cx {} cy {} near {} far {}",
+                k.fx, k.fy, k.cx, k.cy, k.near, k.far
+            ),
+            "finite fx, fy, cx, cy, near and far",
+        ));
+    }
+    t.city.validate().map_err(|e| {
+        err(
+            format!("task.city.{}", e.name),
+            e.value.clone(),
+            e.reason.to_string(),
+        )
+    })?;
+    t.validate().map_err(|e| match e {
+        TaskError::InvalidParam { name, why } => {
+            let value = serde_json::to_value(t)
+                .ok()
+                .and_then(|v| v.get(name).map(|x| x.to_string()))
+                .unwrap_or_default();
+            err(format!("task.{name}"), value, why)
+        }
+        e => backstop("task", e),
+    })
+}
+
+impl DataParams {
+    /// Check every value against its range and `task` (trajectories fit its horizon).
+    pub fn validate(&self, task: &TaskParams) -> Result<(), ConfigError> {
+        validate_data(self, task)
+    }
+}
+
+/// Check the dynamics data settings against the task (trajectories fit its horizon).
+pub fn validate_data(d: &DataParams, task: &TaskParams) -> Result<(), ConfigError> {
+    in_range(
+        "data.trajectories",
+        d.trajectories,
+        &limits::DATA_TRAJECTORIES,
+    )?;
+    in_range("data.steps", d.steps, &(1..=task.horizon))?;
+    in_range("data.parallel", d.parallel, &limits::PARALLEL)?;
+    let p = &d.policy;
+    ordered_pair("data.policy.height", p.height, Some(f32::MIN_POSITIVE))?;
+    ordered_pair("data.policy.azimuth", p.azimuth, None)?;
+    positive("data.policy.radius_per_height", p.radius_per_height as f64)?;
+    if !(p.tightness > 0.0 && p.tightness <= 1.0) {
+        return Err(err("data.policy.tightness", p.tightness, "(0, 1]"));
+    }
+    non_negative("data.policy.noise_std", p.noise_std as f64)
+}
+
+/// Check the training settings and the model's shape parameters.
+pub fn validate_train(t: &TrainParams, variant: Variant, n_f: usize) -> Result<(), ConfigError> {
+    in_range("train.iterations", t.iterations, &limits::TRAIN_ITERS)?;
+    in_range("train.batch_size", t.batch_size, &limits::BATCH_SIZE)?;
+    positive("train.learning_rate", t.learning_rate)?;
+    positive("train.lr_decay", t.lr_decay)?;
+    in_range("train.lr_decay_every", t.lr_decay_every, &(1..=usize::MAX))?;
+    unit_open("train.beta1", t.beta1)?;
+    unit_open("train.beta2", t.beta2)?;
+    positive("train.epsilon", t.epsilon)?;
+    non_negative("train.weight_decay", t.weight_decay)?;
+    unit_open("train.val_fraction", t.val_fraction)?;
+    in_range("train.levels", t.levels, &limits::LEVELS)?;
+    if variant == Variant::LocallyConnected && !(limits::N_F.contains(&n_f) && n_f % 2 == 1) {
+        return Err(err("n_f", n_f, "an odd number in 1..=31"));
+    }
+    t.check().map_err(|e| backstop("train", e))
+}
+
+/// Check the FQI settings: [`FqiParams::validate`], the one place of their rules, with the
+/// keys under `fqi.`.
+pub fn validate_fqi(f: &FqiParams) -> Result<(), ConfigError> {
+    f.validate().map_err(|e| from_fqi("fqi", e))
+}
+
+/// Check the CEM settings: [`CemParams::validate`], with the keys under `cem.`.
+pub fn validate_cem(c: &CemParams) -> Result<(), ConfigError> {
+    c.validate().map_err(|e| from_fqi("cem", e))
+}
+
+impl RunConfig {
+    /// Check every value of the run before any work starts; the first one out of range is the
+    /// error. The feature spec is parsed (an `onnx:FILE` export's sidecar is read), but no
+    /// extractor is opened.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        FeatureSpec::parse(&self.features, self.feature_weights.clone()).map_err(|e| {
+            err(
+                "features",
+                format!("{:?}", self.features),
+                format!(
+                    "pixels, efficientnet-lite0:<layer>[@upsample], vgg16:<layer> or onnx:FILE ({e})"
+                ),
+            )
+        })?;
+        if let Some(t) = self.torch_threads {
+            in_range("torch_threads", t, &limits::TORCH_THREADS)?;
+        }
+        let names = |ms: &[crate::config::Method]| {
+            let v: Vec<_> = ms
+                .iter()
+                .filter_map(|m| serde_json::to_value(m).ok())
+                .filter_map(|v| v.as_str().map(str::to_string))
+                .collect();
+            format!("[{}]", v.join(","))
+        };
+        const METHODS: &str = "zero, unweighted, cem-unweighted, cem, fqi";
+        if self.methods.is_empty() {
+            return Err(err(
+                "methods",
+                "[]",
+                format!("a non-empty list of {METHODS}"),
+            ));
+        }
+        if let Some(i) =
+            (1..self.methods.len()).find(|&i| self.methods[..i].contains(&self.methods[i]))
+        {
+            return Err(err(
+                "methods",
+                names(&self.methods),
+                format!("each of {METHODS} at most once (method #{} repeats)", i + 1),
+            ));
+        }
+        in_range("n_test", self.n_test, &limits::N_TEST)?;
+        in_range("parallel", self.parallel, &limits::PARALLEL)?;
+        in_range("strips", self.strips, &limits::N_TEST_OR_NONE)?;
+        validate_task(&self.task)?;
+        validate_data(&self.data, &self.task)?;
+        validate_train(&self.train, self.dynamics, self.n_f)?;
+        validate_fqi(&self.fqi)?;
+        validate_cem(&self.cem)?;
+        debug_assert!(Seeds::N_TEST == *limits::N_TEST.end());
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::Method;
+
+    /// The flags' ranges (limits, used by the `fqi` binary's parsers) are the parameter
+    /// structs' own rules: each bound is accepted, one past it is refused.
+    #[test]
+    fn the_flag_limits_are_the_parameters_own_rules() {
+        type Set = fn(&mut RunConfig, usize);
+        let cases: [(&str, RangeInclusive<usize>, Set); 5] = [
+            ("fqi.sampling_iters", limits::SAMPLING_ITERS, |c, v| {
+                c.fqi.sampling_iters = v
+            }),
+            ("fqi.fqi_iters", limits::FQI_ITERS, |c, v| {
+                c.fqi.fqi_iters = v
+            }),
+            ("fqi.rollouts_per_iter", limits::ROLLOUTS, |c, v| {
+                c.fqi.rollouts_per_iter = v
+            }),
+            ("cem.iterations", limits::CEM_ITERS, |c, v| {
+                c.cem.iterations = v
+            }),
+            (
+                "cem.population_factor",
+                limits::POPULATION_FACTOR,
+                |c, v| c.cem.population_factor = v,
+            ),
+        ];
+        for (key, range, set) in cases {
+            for (v, ok) in [
+                (*range.start(), true),
+                (*range.end(), true),
+                (*range.start() - 1, false),
+                (*range.end() + 1, false),
+            ] {
+                let mut c = RunConfig::default();
+                set(&mut c, v);
+                match c.validate() {
+                    Ok(()) => assert!(ok, "{key} = {v} passed"),
+                    Err(e) => {
+                        assert!(!ok, "{key} = {v} refused: {e}");
+                        assert_eq!(e.key, key, "{e}");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_default_configs_are_valid() {
+        RunConfig::default().validate().unwrap();
+        RunConfig::main_run().validate().unwrap();
+    }
+
+    /// Each entry breaks one value; validation must name exactly that key. (Before this
+    /// module, `n_test = 0` failed after the model was loaded, and several of these -
+    /// `fqi.sampling_iters = 101`, `cem.iterations = 801`, `task.car_speed = -1`,
+    /// `data.policy.tightness = 0` - were never checked at all.)
+    #[test]
+    fn every_bad_value_is_named_with_its_valid_range() {
+        type Edit = fn(&mut RunConfig);
+        let cases: Vec<(&str, Edit)> = vec![
+            ("features", |c| c.features = "resnet:layer9".into()),
+            ("torch_threads", |c| c.torch_threads = Some(0)),
+            ("methods", |c| c.methods.clear()),
+            ("methods", |c| {
+                c.methods = vec![Method::Fqi, Method::Zero, Method::Fqi]
+            }),
+            ("n_test", |c| c.n_test = 0),
+            ("n_test", |c| c.n_test = 101),
+            ("parallel", |c| c.parallel = 0),
+            ("strips", |c| c.strips = 101),
+            ("task.dt", |c| c.task.dt = 0.0),
+            ("task.horizon", |c| c.task.horizon = 0),
+            ("task.car_speed", |c| c.task.car_speed = -1.0),
+            ("task.car_speed", |c| c.task.car_speed = f32::NAN),
+            ("task.lane_offset", |c| c.task.lane_offset = [6.0, 2.0]),
+            ("task.min_distance", |c| c.task.min_distance = f32::INFINITY),
+            ("task.reset_margin_start", |c| {
+                c.task.reset_margin_start = -5.0
+            }),
+            ("task.physics.quad_radius", |c| {
+                c.task.physics.quad_radius = 0.0
+            }),
+            ("task.city.roads.nx/ny", |c| c.task.city.roads.nx = 1),
+            // Finite but far too large: the city would exhaust memory.
+            ("task.city.roads.nx/ny", |c| {
+                c.task.city.roads.nx = 9_000_000_000_000_000_000
+            }),
+            ("task.city.outer_margin", |c| {
+                c.task.city.outer_margin = 1e30
+            }),
+            ("task.city.lot_min", |c| {
+                c.task.city.roads.nx = 32;
+                c.task.city.roads.ny = 32;
+                c.task.city.roads.block_max = 1000.0;
+            }),
+            ("task.intrinsics", |c| c.task.intrinsics.width = 0),
+            ("task.intrinsics", |c| c.task.intrinsics.cx = f32::NAN),
+            ("task.intrinsics", |c| c.task.intrinsics.far = f32::INFINITY),
+            ("task.bounds", |c| c.task.bounds.linear[1] = -1.0),
+            ("data.trajectories", |c| c.data.trajectories = 0),
+            ("data.steps", |c| c.data.steps = 0),
+            ("data.steps", |c| c.data.steps = c.task.horizon + 1),
+            ("data.parallel", |c| c.data.parallel = 0),
+            ("data.policy.height", |c| {
+                c.data.policy.height = [18.0, 12.0]
+            }),
+            ("data.policy.height", |c| c.data.policy.height = [0.0, 12.0]),
+            ("data.policy.azimuth", |c| {
+                c.data.policy.azimuth = [f32::NAN, 1.0]
+            }),
+            ("data.policy.radius_per_height", |c| {
+                c.data.policy.radius_per_height = 0.0
+            }),
+            ("data.policy.tightness", |c| c.data.policy.tightness = 0.0),
+            ("data.policy.noise_std", |c| c.data.policy.noise_std = -0.1),
+            ("train.iterations", |c| c.train.iterations = 0),
+            ("train.batch_size", |c| c.train.batch_size = 0),
+            ("train.learning_rate", |c| c.train.learning_rate = 0.0),
+            ("train.lr_decay", |c| c.train.lr_decay = f64::NAN),
+            ("train.lr_decay_every", |c| c.train.lr_decay_every = 0),
+            ("train.beta1", |c| c.train.beta1 = 1.0),
+            ("train.beta2", |c| c.train.beta2 = -0.1),
+            ("train.epsilon", |c| c.train.epsilon = 0.0),
+            ("train.weight_decay", |c| c.train.weight_decay = -1e-4),
+            ("train.val_fraction", |c| c.train.val_fraction = 1.0),
+            ("train.levels", |c| c.train.levels = 0),
+            ("train.levels", |c| c.train.levels = 7),
+            ("n_f", |c| c.n_f = 4),
+            ("n_f", |c| c.n_f = 0),
+            ("fqi.sampling_iters", |c| c.fqi.sampling_iters = 0),
+            ("fqi.sampling_iters", |c| c.fqi.sampling_iters = 101),
+            ("fqi.rollouts_per_iter", |c| c.fqi.rollouts_per_iter = 1001),
+            ("fqi.fqi_iters", |c| c.fqi.fqi_iters = 0),
+            ("fqi.noise_std", |c| c.fqi.noise_std = f64::INFINITY),
+            ("fqi.gamma", |c| c.fqi.gamma = 1.0),
+            ("fqi.nu", |c| c.fqi.nu = -1.0),
+            ("fqi.qp.tol_feas", |c| c.fqi.qp.tol_feas = 0.0),
+            ("fqi.qp.max_iter", |c| c.fqi.qp.max_iter = 0),
+            ("fqi.qp.direct_solve_method", |c| {
+                c.fqi.qp.direct_solve_method = "mkl".into()
+            }),
+            ("cem.iterations", |c| c.cem.iterations = 0),
+            ("cem.iterations", |c| c.cem.iterations = 801),
+            ("cem.population_factor", |c| c.cem.population_factor = 0),
+            ("cem.elite_frac", |c| c.cem.elite_frac = 0.0),
+            ("cem.elite_frac", |c| c.cem.elite_frac = 1.5),
+            ("cem.rollouts_per_candidate", |c| {
+                c.cem.rollouts_per_candidate = 0
+            }),
+            ("cem.noise_std", |c| c.cem.noise_std = -0.2),
+        ];
+        for (key, edit) in cases {
+            let mut c = RunConfig::default();
+            edit(&mut c);
+            let e = c.validate().expect_err(key);
+            assert_eq!(e.key, key, "{e}");
+            let line = e.to_string();
+            assert!(!line.contains('\n') && !e.valid.is_empty(), "{line}");
+        }
+        // The fully connected variant ignores n_f.
+        let mut c = RunConfig {
+            dynamics: Variant::FullyConnected,
+            n_f: 0,
+            ..RunConfig::default()
+        };
+        c.validate().unwrap();
+        c.n_test = 0;
+        assert_eq!(
+            c.validate().unwrap_err().to_string(),
+            "n_test = 0: valid 1..=100"
+        );
+    }
+}
