@@ -37,6 +37,7 @@ def _frames(n, seed):
     return np.random.default_rng(seed).integers(0, 256, (n, 128, 128, 3), dtype=np.uint8)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("layout", ve.LAYOUTS)
 def test_export_matches_torch_at_any_batch(exported, layout):
     path, meta = exported[layout]
@@ -82,6 +83,7 @@ def test_sidecar_describes_the_graph(exported, layout):
     assert dims[1:] == [16, 32, 32]
 
 
+@pytest.mark.slow
 def test_cli_writes_both_files_and_reports_bad_input(tmp_path):
     out = tmp_path / "m.onnx"
     r = subprocess.run([sys.executable, "-m", "vservo.export", SPEC, "--out", str(out),

@@ -49,6 +49,7 @@ def test_dilated_variants_keep_the_top1_label(net, output_stride):
         assert int(net(x).argmax()) == int(dil(x).argmax()) == EGYPTIAN_CAT
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["dilate", "upsample"])
 def test_every_efficientnet_layer_has_the_documented_shape(mode):
     images = np.random.default_rng(0).integers(0, 256, (2, 128, 128, 3), dtype=np.uint8)
@@ -69,6 +70,7 @@ def test_layers_before_the_first_dilation_are_the_plain_network():
     np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_vgg16_dilated_random_weights_have_the_documented_shapes():
     images = np.random.default_rng(2).integers(0, 256, (1, 128, 128, 3), dtype=np.uint8)
     for layer in vf.VGG16_LAYERS:

@@ -59,6 +59,7 @@ def _readme_python_example():
     return m.group(1)
 
 
+@pytest.mark.slow
 def test_readme_python_example_runs_as_written(tmp_path):
     code = _readme_python_example()
     r = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
@@ -67,6 +68,7 @@ def test_readme_python_example_runs_as_written(tmp_path):
     assert "±" in r.stdout
 
 
+@pytest.mark.slow
 def test_type_stubs_check_with_mypy():
     r = subprocess.run([sys.executable, "-m", "mypy", "--no-incremental",
                         str(REPO / "python" / "vservo")],

@@ -40,6 +40,7 @@ def _strip(res):
             for m in res["results"]]
 
 
+@pytest.mark.slow
 def test_sweep_on_ray(tmp_path):
     grid_file = tmp_path / "grid.toml"
     grid_file.write_text(GRID)
@@ -106,6 +107,7 @@ def _classical_strip(res):
              r["train_summary"], r["novel_summary"]) for r in res["rows"]]
 
 
+@pytest.mark.slow
 def test_classical_sweep_on_ray(tmp_path):
     from vservo import run_classical
 
