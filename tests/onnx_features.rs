@@ -292,7 +292,9 @@ fn fqi_pipeline_runs_on_onnx_features_with_no_python() {
         "strips = 0\n[data]\ntrajectories = 4\nsteps = 8\n[task]\nhorizon = 12\n",
     )
     .unwrap();
-    // No Python reachable: a bogus VSERVO_PYTHON and a PATH without interpreters.
+    // No Python reachable: a bogus VSERVO_PYTHON and a PATH without interpreters. ONNX
+    // Runtime's library (what the onnxruntime wheel ships) is given by path, as on a robot.
+    let ort = vs_features::find_onnxruntime().expect("ONNX Runtime's library in the venv");
     let st = Command::new(fqi_binary())
         .args(["--features", &format!("onnx:{}", ex.nhwc.display())])
         .args([
@@ -310,6 +312,7 @@ fn fqi_pipeline_runs_on_onnx_features_with_no_python() {
         .arg("--cache")
         .arg(out.join("cache"))
         .env("VSERVO_PYTHON", "/nonexistent/python")
+        .env("ORT_DYLIB_PATH", &ort)
         .env("PATH", "/nonexistent")
         .output()
         .unwrap();
