@@ -480,12 +480,12 @@ fn servo_bundle(
         .iter()
         .filter(|r| r.theta.is_some())
         .map(|r| {
-            let file = PathBuf::from(format!("theta-{}.json", method_key(r.method)));
+            let file = PathBuf::from(format!("theta-{}.json", r.method.key()));
             let servo = BundledServo {
                 theta: Some(file),
                 mode: r.mode,
             };
-            (method_key(r.method).to_string(), servo)
+            (r.method.key().to_string(), servo)
         })
         .collect();
     let preference = [
@@ -501,11 +501,6 @@ fn servo_bundle(
         .with_context(|| format!("the absolute path of {}", model.display()))?;
     let bundle = ServoBundle::new(model, &cfg.features, fingerprint, serve.key(), servos)?;
     Ok(Some(bundle))
-}
-
-/// The name of `method` in files (theta-<key>.json, checkpoints): its kebab-case config name.
-fn method_key(method: Method) -> &'static str {
-    method.key()
 }
 
 /// A hook that writes an algorithm's state to checkpoint `name` of `run_dir`.
@@ -544,7 +539,7 @@ fn run_method(
         Method::Zero => (None, 0, Vec::new()),
         Method::Unweighted => (Some(Theta::ones(n_cl)), 0, Vec::new()),
         Method::Fqi => {
-            let name = format!("learn-{}.json", method_key(method));
+            let name = format!("learn-{}.json", method.key());
             let mut save = saver(run_dir, &name);
             let resume: Option<vs_fqi::fqi::FqiCheckpoint> = run_dir.load_json_or_restart(&name);
             if let Some(c) = &resume {
@@ -570,7 +565,7 @@ fn run_method(
             } else {
                 CemSpace::Unweighted
             };
-            let name = format!("learn-{}.json", method_key(method));
+            let name = format!("learn-{}.json", method.key());
             let mut save = saver(run_dir, &name);
             let resume: Option<vs_fqi::cem::CemCheckpoint> = run_dir.load_json_or_restart(&name);
             if let Some(c) = &resume {
@@ -730,7 +725,7 @@ fn execute_in(
     let renderer = src.renderer_info().to_string();
     let mut results = Vec::new();
     for &m in &cfg.methods {
-        let name = format!("method-{}.json", method_key(m));
+        let name = format!("method-{}.json", m.key());
         if let Some(r) = run_dir.load_json_or_restart::<MethodResult>(&name) {
             eprintln!("{:>28}: evaluated before the interruption", m.label());
             results.push(r);
@@ -751,7 +746,7 @@ fn execute_in(
     // the model they act on, so that the servo loads from this directory alone.
     for r in &results {
         if let Some(th) = &r.theta {
-            let name = format!("theta-{}.json", method_key(r.method));
+            let name = format!("theta-{}.json", r.method.key());
             write(&out.join(name), &serde_json::to_string_pretty(th)?)?;
         }
     }
@@ -775,7 +770,7 @@ fn execute_in(
         let size = cfg.task.intrinsics.width;
         for r in &results {
             let policy = policy_of(r.theta.as_ref(), r.mode);
-            let key = method_key(r.method);
+            let key = r.method.key();
             for set in [TRAIN_CARS, NOVEL_CARS] {
                 let eps: Vec<Episode> = test_episodes(cfg, set)
                     .into_iter()
