@@ -448,7 +448,11 @@ fn fma_lanes<const N: usize, const FMA: bool>(acc: &mut [f32; N], a: &[f32; N], 
 /// of [`lc_train_sample`] called sample after sample (gradients accumulate over samples in
 /// batch order, each sample's loss over (row, chunk) in order, then the samples' losses in
 /// batch order), so the result is bitwise that of the per-sample loop.
-/// `scratch` is reused across calls. Returns sum r^2, or None for shapes without a fast kernel.
+/// Shapes without that kernel (widths that are not a multiple of 8: the 4x4, 2x2 and 1x1
+/// levels of the native-resolution deep features) take [`narrow::train_batch`], which puts
+/// the batch on the vector lanes instead of the columns (not bitwise the per-sample loop:
+/// its sums run over the batch first).
+/// `scratch` is reused across calls. Returns sum r^2, or None for the fully connected variant.
 #[allow(clippy::too_many_arguments)]
 #[cfg(feature = "train")]
 pub(crate) fn lc_train_batch(
@@ -464,7 +468,9 @@ pub(crate) fn lc_train_batch(
     scratch: &mut TrainScratch,
 ) -> Option<f64> {
     if !has_fast_training_kernel(g) {
-        return None;
+        return (g.variant == Variant::LocallyConnected).then(|| {
+            narrow::train_batch(g, w, b, ys, y1s, us, scale, gw, gb, &mut scratch.narrow)
+        });
     }
     assert!(ys.len() == y1s.len() && ys.len() == us.len());
     assert!(w.len() == g.w_len() && gw.len() == w.len());
@@ -552,6 +558,185 @@ pub(crate) struct TrainScratch {
     l2: Vec<f32>,
     /// Every sample's sum r^2.
     losses: Vec<f64>,
+    /// The narrow kernel's maps, position-major with the batch on the lanes.
+    narrow: Vec<[f32; narrow::LANES]>,
+}
+
+/// The training data term for locally connected maps narrower than the column kernels' 8
+/// lanes (any shape in fact): the samples of the batch are the vector lanes. For each output
+/// position, each term's map a_t = W_t * y + B_t of up to [`LANES`] samples at once, the
+/// residual, then each weight's gradient as one dot product over the lanes; taps outside the
+/// map (zero padding) are skipped, so a 1x1 level costs one tap instead of n_f^2.
+#[cfg(feature = "train")]
+pub(crate) mod narrow {
+    use super::{LevelGeom, N_TERMS};
+
+    /// Samples per lane group.
+    pub const LANES: usize = 32;
+    type Lanes = [f32; LANES];
+
+    /// Sum of one lane group in 8 partial sums (vectorisable).
+    #[inline(always)]
+    fn hsum(v: &Lanes) -> f32 {
+        let mut acc = [0.0f32; 8];
+        for k in 0..LANES / 8 {
+            for i in 0..8 {
+                acc[i] += v[k * 8 + i];
+            }
+        }
+        ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]))
+    }
+
+    /// Adds the gradient of 1/2 sum_batch |r|^2 * `scale` over the batch to `gw` and `gb`;
+    /// returns sum r^2 (the contract of [`super::lc_train_batch`]).
+    #[allow(clippy::too_many_arguments)]
+    pub fn train_batch(
+        g: &LevelGeom,
+        w: &[f32],
+        b: &[f32],
+        ys: &[&[f32]],
+        y1s: &[&[f32]],
+        us: &[[f32; 4]],
+        scale: f32,
+        gw: &mut [f32],
+        gb: &mut [f32],
+        maps: &mut Vec<Lanes>,
+    ) -> f64 {
+        assert!(ys.len() == y1s.len() && ys.len() == us.len());
+        assert!(w.len() == g.w_len() && gw.len() == w.len());
+        assert!(b.len() == g.b_len() && gb.len() == b.len());
+        #[cfg(target_arch = "x86_64")]
+        {
+            if super::avx2_fma() {
+                // SAFETY: the CPU has AVX2 and FMA; the body is safe code.
+                return unsafe { train_batch_avx2(g, w, b, ys, y1s, us, scale, gw, gb, maps) };
+            }
+        }
+        body::<false>(g, w, b, ys, y1s, us, scale, gw, gb, maps)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn train_batch_avx2(
+        g: &LevelGeom,
+        w: &[f32],
+        b: &[f32],
+        ys: &[&[f32]],
+        y1s: &[&[f32]],
+        us: &[[f32; 4]],
+        scale: f32,
+        gw: &mut [f32],
+        gb: &mut [f32],
+        maps: &mut Vec<Lanes>,
+    ) -> f64 {
+        body::<true>(g, w, b, ys, y1s, us, scale, gw, gb, maps)
+    }
+
+    /// `FMA`: fused multiply-adds (only where the CPU has them: elsewhere `mul_add` is a
+    /// library call).
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    fn body<const FMA: bool>(
+        g: &LevelGeom,
+        w: &[f32],
+        b: &[f32],
+        ys: &[&[f32]],
+        y1s: &[&[f32]],
+        us: &[[f32; 4]],
+        scale: f32,
+        gw: &mut [f32],
+        gb: &mut [f32],
+        maps: &mut Vec<Lanes>,
+    ) -> f64 {
+        let (h, wd, nf) = (g.h, g.w, g.nf);
+        let (r, hw) = (nf / 2, h * wd);
+        let row_w = N_TERMS * nf * nf * wd;
+        let mut loss = 0.0f64;
+        let mut start = 0;
+        while start < ys.len() {
+            let n = (ys.len() - start).min(LANES);
+            // y then y', position-major, lanes = samples (unused lanes zero).
+            maps.clear();
+            maps.resize(2 * hw, [0.0; LANES]);
+            // mult[t]: the factor of term t per lane (1 for the drift, u_j), 0 off the batch.
+            let mut mult = [[0.0f32; LANES]; N_TERMS];
+            for s in 0..n {
+                let (y, y1) = (ys[start + s], y1s[start + s]);
+                for p in 0..hw {
+                    maps[p][s] = y[p];
+                    maps[hw + p][s] = y1[p];
+                }
+                mult[0][s] = 1.0;
+                for j in 0..4 {
+                    mult[j + 1][s] = us[start + s][j];
+                }
+            }
+            for row in 0..h {
+                // Input rows row + dy - r inside the map.
+                let (dy0, dy1) = (r.saturating_sub(row), nf.min(h + r - row));
+                let wr = &w[row * row_w..(row + 1) * row_w];
+                for x in 0..wd {
+                    let (dx0, dx1) = (r.saturating_sub(x), nf.min(wd + r - x));
+                    let p = row * wd + x;
+                    let mut acc = [[0.0f32; LANES]; N_TERMS];
+                    for (t, a) in acc.iter_mut().enumerate() {
+                        *a = [b[(row * N_TERMS + t) * wd + x]; LANES];
+                        for dy in dy0..dy1 {
+                            let q0 = (row + dy - r) * wd;
+                            for dx in dx0..dx1 {
+                                let wv = wr[((t * nf + dy) * nf + dx) * wd + x];
+                                let q = &maps[q0 + x + dx - r];
+                                for l in 0..LANES {
+                                    a[l] = if FMA {
+                                        wv.mul_add(q[l], a[l])
+                                    } else {
+                                        wv * q[l] + a[l]
+                                    };
+                                }
+                            }
+                        }
+                    }
+                    let (y, y1) = (&maps[p], &maps[hw + p]);
+                    let mut res = [0.0f32; LANES];
+                    for l in 0..LANES {
+                        let pred = y[l]
+                            + acc[0][l]
+                            + mult[1][l] * acc[1][l]
+                            + mult[2][l] * acc[2][l]
+                            + mult[3][l] * acc[3][l]
+                            + mult[4][l] * acc[4][l];
+                        // Lanes past the batch have mult[0] = 0.
+                        res[l] = (pred - y1[l]) * mult[0][l];
+                    }
+                    for &v in &res[..n] {
+                        loss += (v as f64) * (v as f64);
+                    }
+                    let gwr = &mut gw[row * row_w..(row + 1) * row_w];
+                    for t in 0..N_TERMS {
+                        let mut gt = [0.0f32; LANES];
+                        for l in 0..LANES {
+                            gt[l] = res[l] * scale * mult[t][l];
+                        }
+                        gb[(row * N_TERMS + t) * wd + x] += hsum(&gt);
+                        for dy in dy0..dy1 {
+                            let q0 = (row + dy - r) * wd;
+                            for dx in dx0..dx1 {
+                                let q = &maps[q0 + x + dx - r];
+                                let mut m = [0.0f32; LANES];
+                                for l in 0..LANES {
+                                    m[l] = gt[l] * q[l];
+                                }
+                                gwr[((t * nf + dy) * nf + dx) * wd + x] += hsum(&m);
+                            }
+                        }
+                    }
+                }
+            }
+            start += n;
+        }
+        loss
+    }
 }
 
 /// One Adam step's constants, in f32 exactly as the training loop's separate step computes
@@ -1162,6 +1347,100 @@ mod tests {
                 close(&gt1, &gt0) && close(&gb1, &gb0) && close(&gw1, &gw0),
                 "{h}x{wd} nf{nf}: gradients differ"
             );
+        }
+    }
+
+    #[cfg(feature = "train")]
+    #[test]
+    fn narrow_training_kernel_matches_the_generic_passes() {
+        use crate::bilinear::{backward, forward};
+        let mut rng = ChaCha8Rng::seed_from_u64(83);
+        // The native-resolution levels (4x4, 2x2, 1x1), odd shapes, and one the column
+        // kernels also cover (8x8), with a batch inside one lane group and one across two.
+        for &(h, wd, nf, bs) in &[
+            (4, 4, 5, 32),
+            (2, 2, 5, 5),
+            (1, 1, 5, 37),
+            (3, 5, 3, 9),
+            (8, 8, 5, 33),
+            (4, 12, 5, 3),
+        ] {
+            let g = LevelGeom {
+                h,
+                w: wd,
+                nf,
+                variant: Variant::LocallyConnected,
+            };
+            let w: Vec<f32> = (0..g.w_len()).map(|_| rng.random_range(-0.3..0.3)).collect();
+            let b: Vec<f32> = (0..g.b_len()).map(|_| rng.random_range(-0.3..0.3)).collect();
+            let ys: Vec<Vec<f32>> = (0..bs)
+                .map(|_| (0..h * wd).map(|_| rng.random_range(-2.0..2.0)).collect())
+                .collect();
+            let y1s: Vec<Vec<f32>> = (0..bs)
+                .map(|_| (0..h * wd).map(|_| rng.random_range(-2.0..2.0)).collect())
+                .collect();
+            let us: Vec<[f32; 4]> = (0..bs)
+                .map(|_| std::array::from_fn(|_| rng.random_range(-1.0..1.0)))
+                .collect();
+            let scale = 1.0 / bs as f32;
+            let (mut gw0, mut gb0) = (vec![0.0f32; g.w_len()], vec![0.0f32; g.b_len()]);
+            let mut loss0 = 0.0f64;
+            for s in 0..bs {
+                let (y, y1, u) = (&ys[s], &y1s[s], us[s]);
+                let mut gt = vec![0.0f32; g.b_len()];
+                forward(&g, &w, &b, y, |p, a| {
+                    let r = y[p] + a[0] + u[0] * a[1] + u[1] * a[2] + u[2] * a[3] + u[3] * a[4]
+                        - y1[p];
+                    loss0 += (r as f64).powi(2);
+                    gt[g.b_index(0, p)] = r * scale;
+                    for j in 0..4 {
+                        gt[g.b_index(j + 1, p)] = r * scale * u[j];
+                    }
+                });
+                backward(&g, &gt, y, &mut gw0, &mut gb0);
+            }
+            let yr: Vec<&[f32]> = ys.iter().map(|v| v.as_slice()).collect();
+            let y1r: Vec<&[f32]> = y1s.iter().map(|v| v.as_slice()).collect();
+            let (mut gw1, mut gb1) = (vec![0.0f32; g.w_len()], vec![0.0f32; g.b_len()]);
+            let mut maps = Vec::new();
+            let loss1 = narrow::train_batch(
+                &g, &w, &b, &yr, &y1r, &us, scale, &mut gw1, &mut gb1, &mut maps,
+            );
+            assert!(
+                (loss0 - loss1).abs() <= 1e-5 * loss0,
+                "{h}x{wd}: loss {loss0} vs {loss1}"
+            );
+            let close = |a: &[f32], b: &[f32]| {
+                a.iter()
+                    .zip(b)
+                    .all(|(x, y)| (x - y).abs() <= 1e-5 * (1.0 + y.abs()))
+            };
+            assert!(close(&gb1, &gb0), "{h}x{wd} nf{nf}: bias gradients differ");
+            assert!(close(&gw1, &gw0), "{h}x{wd} nf{nf}: weight gradients differ");
+            // Weights whose every tap lies in the zero padding get no gradient.
+            if (h, wd) == (1, 1) {
+                let nonzero = gw1.iter().filter(|v| **v != 0.0).count();
+                assert_eq!(nonzero, N_TERMS, "1x1: only the centre tap of each term");
+            }
+            // Through the dispatcher: narrow shapes take this kernel, not None.
+            if wd % 8 != 0 {
+                let (mut gw2, mut gb2) = (vec![0.0f32; g.w_len()], vec![0.0f32; g.b_len()]);
+                let l2 = lc_train_batch(
+                    &g,
+                    &w,
+                    &b,
+                    &yr,
+                    &y1r,
+                    &us,
+                    scale,
+                    &mut gw2,
+                    &mut gb2,
+                    &mut TrainScratch::default(),
+                )
+                .expect("narrow shapes have a batched kernel");
+                assert_eq!(l2.to_bits(), loss1.to_bits());
+                assert_eq!(gw2, gw1);
+            }
         }
     }
 
