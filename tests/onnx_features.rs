@@ -97,12 +97,75 @@ fn onnx_features_equal_torch_on_rendered_frames() {
     assert!(FeatureSpec::parse(&format!("onnx:{}", ex.nhwc.display()), Some("w".into())).is_err());
 }
 
+/// The resolution modes (issue 21) exported to ONNX and run here equal the independent torch
+/// reference (python/tests/reference.py: EfficientNet-Lite0 in functional ops from the state
+/// dict, F.interpolate for the resize) on rendered frames, to 1e-5 relative.
+#[test]
+#[ignore = "needs VSERVO_PYTHON"]
+fn onnx_resolution_modes_equal_the_torch_reference() {
+    let py = python();
+    let dir = exports(&py).dir.join("modes");
+    std::fs::create_dir_all(&dir).unwrap();
+    let frames = rendered_frames();
+    let refs: Vec<&[u8]> = frames.iter().map(|f| f.as_slice()).collect();
+    let raw = dir.join("frames.u8");
+    std::fs::write(&raw, frames.concat()).unwrap();
+    let reference = Path::new(env!("CARGO_MANIFEST_DIR")).join("python/tests/reference.py");
+    for (spec, side, channels) in [
+        ("efficientnet-lite0:block7@native", 4, 320),
+        ("efficientnet-lite0:block5@os8-32", 32, 112),
+    ] {
+        let name = spec.replace([':', '@'], "-");
+        let onnx = dir.join(format!("{name}.onnx"));
+        let st = Command::new(&py)
+            .args(["-m", "vservo.export", spec, "--threads", "2", "--out"])
+            .arg(&onnx)
+            .output()
+            .unwrap();
+        assert!(
+            st.status.success(),
+            "export {spec}: {}",
+            String::from_utf8_lossy(&st.stderr)
+        );
+        let out = dir.join(format!("{name}.f32"));
+        let st = Command::new(&py)
+            .arg(&reference)
+            .args([spec])
+            .arg(&raw)
+            .arg(&out)
+            .status()
+            .unwrap();
+        assert!(st.success(), "reference features of {spec}");
+        let want: Vec<f32> = std::fs::read(&out)
+            .unwrap()
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect();
+        for backend in Backend::available() {
+            let mut f = OnnxFeatures::open(&onnx, &options(backend)).unwrap();
+            assert_eq!(f.kind(), spec);
+            assert_eq!(f.map_size(128, 128).unwrap(), (side, side), "{spec}");
+            let got = f.extract_vec(&refs, 128, 128).unwrap();
+            assert!(got.iter().all(|m| m.shape() == (channels, side, side)));
+            let got: Vec<f32> = got.iter().flat_map(|m| m.data.clone()).collect();
+            let rel = max_rel_diff(&got, &want);
+            eprintln!("{spec} on {backend:?}: max |diff| / scale = {rel:.2e}");
+            assert!(rel <= 1e-5, "{spec} on {backend:?}: relative {rel}");
+        }
+    }
+}
+
 fn model_of(kind: &str, channels: usize) -> ModelFile {
+    model_at(kind, channels, 32)
+}
+
+/// A model whose pyramid starts at `base` x `base` (three levels).
+fn model_at(kind: &str, channels: usize, base: usize) -> ModelFile {
     use rand::SeedableRng;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
     let dynamics = BilinearDynamics::glorot(
         channels,
-        &[(32, 32), (16, 16), (8, 8)],
+        &[(base, base), (base / 2, base / 2), (base / 4, base / 4)],
         Variant::LocallyConnected,
         3,
         &mut rng,
@@ -244,8 +307,9 @@ fn bad_onnx_files_are_clear_errors_and_model_mismatches_are_caught_at_load() {
     // check_model: kind and channels against a dynamics model, before any frame.
     let f = OnnxFeatures::open(&ex.nhwc, &OnnxOptions::default()).unwrap();
     let path = Path::new("model.safetensors");
-    check_model(&f, &model_of(SPEC, 40), path).expect("matching model");
-    let e = check_model(&f, &model_of("pixels", 3), path).unwrap_err();
+    let image = (128, 128);
+    check_model(&f, &model_of(SPEC, 40), path, image).expect("matching model");
+    let e = check_model(&f, &model_of("pixels", 3), path, image).unwrap_err();
     assert!(matches!(e, FeatureError::ModelMismatch { .. }), "{e}");
     let s = e.to_string();
     assert!(
@@ -256,13 +320,28 @@ fn bad_onnx_files_are_clear_errors_and_model_mismatches_are_caught_at_load() {
         &f,
         &model_of("efficientnet-lite0:block3@upsample", 40),
         path,
+        image,
     )
     .unwrap_err()
     .to_string();
     assert!(e.contains("other features"), "{e}");
+    // A model of another resolution (a 16x16 pyramid base: block3@native) refuses these 32x32
+    // maps at load time, naming both sizes and both kinds.
+    let e = check_model(
+        &f,
+        &model_at("efficientnet-lite0:block3@native", 40, 16),
+        path,
+        image,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        e.contains("16x16") && e.contains("32x32") && e.contains("@native") && e.contains(SPEC),
+        "{e}"
+    );
     let mut m = model_of(SPEC, 40);
     m.standardizer = None;
-    assert!(check_model(&f, &m, path).is_err());
+    assert!(check_model(&f, &m, path, image).is_err());
 }
 
 /// The `fqi` binary beside this test binary (cargo builds it for the workspace's tests).

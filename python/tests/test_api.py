@@ -197,3 +197,36 @@ def test_a_feature_callable_that_raises_surfaces_its_own_exception(tiny_model):
     with pytest.raises(ValueError, match="32, 32"):
         vservo.evaluate(tiny_model, servo, features=WrongShape(), n=1, task=TINY_TASK,
                         progress=False)
+
+
+def test_feature_callables_of_any_map_size_make_their_own_pyramid(tiny_data):
+    """A callable's maps set the pyramid's base (issue 21): 8x8 by its `map_size`, 16x16 as
+    probed on a black frame; a model of one size refuses features of another."""
+
+    class Blocks:
+        kind = "test:rgb-blocks-8"
+        channels = 3
+        map_size = (8, 8)
+
+        def __call__(self, images):
+            x = images.astype(np.float32).reshape(len(images), 8, 16, 8, 16, 3)
+            return np.ascontiguousarray(x.mean(axis=(2, 4)).transpose(0, 3, 1, 2))
+
+    def probed(images):
+        x = images.astype(np.float32).reshape(len(images), 16, 8, 16, 8, 3)
+        return np.ascontiguousarray(x.mean(axis=(2, 4)).transpose(0, 3, 1, 2))
+
+    models = {}
+    for f, side in ((Blocks(), 8), (probed, 16)):
+        data = tiny_data.with_features(f, progress=False)
+        assert data.features.shape[-2:] == (side, side)
+        m = vservo.train_dynamics(data, iterations=20, progress=False)
+        assert m.levels == [(side, side), (side // 2, side // 2), (side // 4, side // 4)]
+        servo = vservo.ServoPolicy(m, None, tiny_data.images[0, 0], features=f)
+        u = servo.act_image(tiny_data.images[0, 3])
+        assert u.shape == (4,) and np.isfinite(u).all()
+        models[side] = m
+    mislabeled = Blocks()
+    mislabeled.kind = models[16].feature_kind
+    with pytest.raises(ValueError, match="16x16.*8x8"):
+        vservo.ServoPolicy(models[16], None, tiny_data.images[0, 0], features=mislabeled)

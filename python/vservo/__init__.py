@@ -14,8 +14,10 @@ A pixel servo, trained and evaluated from Python::
     print(vservo.evaluate(model, result.theta, n=10))
 
 Features are pluggable: any callable mapping uint8 images (N, 128, 128, 3) to float32 features
-(N, C, 32, 32) can be passed as ``features=`` to data generation, training, FQI, CEM,
-evaluation and the servo (e.g. ``vservo.features.EfficientNetLite0("block3")``).
+(N, C, H, W) can be passed as ``features=`` to data generation, training, FQI, CEM,
+evaluation and the servo (e.g. ``vservo.features.EfficientNetLite0("block3")``). H x W is
+32 x 32, or what its ``map_size`` attribute says (probed on one frame when it has no
+``channels``): the pyramid starts there (e.g. 4 x 4 for ``block7@native``).
 """
 
 from __future__ import annotations
@@ -60,7 +62,8 @@ from .pixels import PixelFeatures, pixel_features
 
 __version__: str = _core.__version__
 
-#: A feature callable: uint8 images (N, H, W, 3) -> float32 features (N, C, 32, 32).
+#: A feature callable: uint8 images (N, H, W, 3) -> float32 features (N, C, h, w), (h, w) its
+#: ``map_size`` (32 x 32 by default).
 FeatureFn = Callable[[np.ndarray], np.ndarray]
 
 

@@ -4,13 +4,14 @@
     python -m vservo.export vgg16:conv4_3 --weights vgg16-397923af.pth --out conv4_3.onnx
 
 writes ``FILE.onnx``, the whole feature function of :class:`vservo.features.FeatureNet`
-(input normalization, the dilated network up to the layer, the block mean to 32x32) with a
+(input normalization, the network up to the layer at the spec's resolution mode, the block
+mean to 32x32 where larger or the resize to 32x32 of the ``-32`` modes) with a
 dynamic batch dimension, and ``FILE.json`` beside it, which the Rust loader
 (``vs_features::OnnxFeatures``) reads first and checks the ONNX file against:
 
 * ``kind``: the feature kind models record (``"efficientnet-lite0:block3"``), the same as the
   torch extractor's, so a model trained on torch features runs with the ONNX runtime;
-* ``channels``, ``map_size`` (32 x 32), ``input`` (name, layout, dtype, shape), ``output``;
+* ``channels``, ``map_size`` (32 x 32, or the layer's own size: ``@native``, ``@os8``), ``input`` (name, layout, dtype, shape), ``output``;
 * ``fingerprint``: the torch extractor's (a digest of its weights file);
 * ``onnx``: file name, size in bytes, SHA-256 and opset (a truncated or replaced ONNX file is
   caught before parsing);
@@ -135,8 +136,8 @@ class _NchwFloat:
 def export(spec: str, out: str, weights: Optional[str] = None, layout: str = "nhwc-uint8",
            pretrained: bool = True, opset: Optional[int] = None, check: bool = True,
            threads: Optional[int] = None, verbose: bool = False) -> Dict[str, Any]:
-    """Export the extractor of ``spec`` (``efficientnet-lite0:<layer>[@upsample]`` or
-    ``vgg16:<layer>``) to ``out`` (ONNX) and its JSON sidecar; returns the sidecar's content.
+    """Export the extractor of ``spec`` (``efficientnet-lite0:<layer>[@<mode>]`` or
+    ``vgg16:<layer>[@<mode>]``, modes of :mod:`vservo.features.resolution`) to ``out`` (ONNX) and its JSON sidecar; returns the sidecar's content.
 
     ``weights``: a weights file (VGG16 needs one: no package ships its ImageNet weights);
     ``pretrained=False``: seeded random weights (tests); ``opset``: the ONNX opset (default:
@@ -147,7 +148,7 @@ def export(spec: str, out: str, weights: Optional[str] = None, layout: str = "nh
     import torch
 
     import vservo
-    from .features import FEATURE_SIZE, open_extractor
+    from .features import open_extractor
 
     ex = open_extractor(spec, weights=weights, pretrained=pretrained, threads=threads)
     net = ex.net.eval()
@@ -185,6 +186,7 @@ def export(spec: str, out: str, weights: Optional[str] = None, layout: str = "nh
             os.remove(tmp)
     opsets = {o.domain or "ai.onnx": int(o.version) for o in model.opset_import}
     c = ex.channels
+    fh, fw = ex.map_size
     if layout == "nhwc-uint8":
         inp = {"name": "images", "layout": layout, "dtype": "uint8",
                "shape": ["N", IMAGE_SIZE, IMAGE_SIZE, 3]}
@@ -206,10 +208,9 @@ def export(spec: str, out: str, weights: Optional[str] = None, layout: str = "nh
         "extractor": spec.partition(":")[0],
         "layer": getattr(ex, "layer", spec.partition(":")[2]),
         "channels": c,
-        "map_size": [FEATURE_SIZE, FEATURE_SIZE],
+        "map_size": [fh, fw],
         "input": inp,
-        "output": {"name": "features", "dtype": "float32", "shape": ["N", c, FEATURE_SIZE,
-                                                                    FEATURE_SIZE]},
+        "output": {"name": "features", "dtype": "float32", "shape": ["N", c, fh, fw]},
         "fingerprint": ex.fingerprint,
         "weights": os.path.abspath(weights) if weights else ("random" if not pretrained
                                                             else "package"),
@@ -234,8 +235,9 @@ def main(argv: Optional[list] = None) -> int:
         description="Export a feature extractor (normalization, network, block mean) as ONNX "
                     "with a dynamic batch, plus a JSON sidecar for the Rust feature runtime.",
     )
-    p.add_argument("spec", help="efficientnet-lite0:<block1..block7>[@upsample] or "
-                                "vgg16:<conv1_2..conv5_3>")
+    p.add_argument("spec", help="efficientnet-lite0:<block1..block7>[@MODE] or "
+                                "vgg16:<conv1_2..conv5_3>[@MODE]; MODE: dilate (default), "
+                                "os8, native, os8-32, native-32, upsample (EfficientNet)")
     p.add_argument("--out", required=True, help="the ONNX file to write (FILE.json beside it)")
     p.add_argument("--weights", help="weights file (VGG16: torchvision's vgg16-397923af.pth)")
     p.add_argument("--layout", default="nhwc-uint8", choices=LAYOUTS,

@@ -265,7 +265,7 @@ impl RunConfig {
                 "features",
                 format!("{:?}", self.features),
                 format!(
-                    "pixels, efficientnet-lite0:<layer>[@upsample], vgg16:<layer> or onnx:FILE ({e})"
+                    "pixels, efficientnet-lite0:<layer>[@<mode>], vgg16:<layer>[@<mode>] or onnx:FILE ({e})"
                 ),
             )
         })?;

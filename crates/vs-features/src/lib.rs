@@ -60,8 +60,8 @@ pub enum FeatureError {
 pub enum FeatureSpec {
     /// RGB block means (SPEC section 2), computed in Rust.
     Pixels,
-    /// A torch extractor of `vservo.features`: `efficientnet-lite0:<layer>[@upsample]` or
-    /// `vgg16:<layer>`, with an optional weights file.
+    /// A torch extractor of `vservo.features`: `efficientnet-lite0:<layer>[@<mode>]` or
+    /// `vgg16:<layer>[@<mode>]` (modes: [`RESOLUTION_MODES`]), with an optional weights file.
     Torch {
         spec: String,
         weights: Option<PathBuf>,
@@ -78,9 +78,18 @@ pub const EFFICIENTNET_LAYERS: [&str; 7] = [
 ];
 /// VGG16 layers the Python package offers.
 pub const VGG16_LAYERS: [&str; 5] = ["conv1_2", "conv2_2", "conv3_3", "conv4_3", "conv5_3"];
+/// The resolution knob of the deep extractors, written after `@` (`vservo.features.resolution`
+/// spells the same): `dilate` (the default, written as nothing: 32x32 by dilation after output
+/// stride 4), `os8` (dilation after stride 8: 16x16 maps for the deeper layers), `native` (the
+/// plain network: EfficientNet-Lite0 block7 at 4x4), `os8-32` / `native-32` (those resized to
+/// 32x32), `upsample` (EfficientNet-Lite0 only: the plain network on an upsampled image).
+/// Without `-32` the pyramid starts at the layer's own size.
+pub const RESOLUTION_MODES: [&str; 6] = ["dilate", "os8", "native", "os8-32", "native-32", "upsample"];
 
 impl FeatureSpec {
-    /// Parse `pixels`, `efficientnet-lite0:<layer>[@upsample]` or `vgg16:<layer>`; `weights`
+    /// Parse `pixels`, `efficientnet-lite0:<layer>[@<mode>]` or `vgg16:<layer>[@<mode>]`
+    /// (modes: [`RESOLUTION_MODES`]; `@dilate` is the default and normalizes to no suffix, so
+    /// both spellings name one kind and one cache entry); `weights`
     /// is a weights file for the torch extractors (required in practice for VGG16, whose
     /// ImageNet weights no package ships).
     pub fn parse(spec: &str, weights: Option<PathBuf>) -> Result<Self, FeatureError> {
@@ -117,29 +126,37 @@ impl FeatureSpec {
             )
         })?;
         let (layer, mode) = layer.split_once('@').unwrap_or((layer, ""));
-        let ok = match name {
-            "efficientnet-lite0" => {
-                EFFICIENTNET_LAYERS.contains(&layer) && matches!(mode, "" | "upsample")
-            }
-            "vgg16" => VGG16_LAYERS.contains(&layer) && mode.is_empty(),
+        let layers: &[&str] = match name {
+            "efficientnet-lite0" => &EFFICIENTNET_LAYERS,
+            "vgg16" => &VGG16_LAYERS,
             _ => {
                 return Err(err(format!(
                     "unknown extractor {name:?} (efficientnet-lite0, vgg16)"
                 )))
             }
         };
-        if !ok {
-            let layers = if name == "vgg16" {
-                VGG16_LAYERS.join(", ")
-            } else {
-                format!("{} (optionally @upsample)", EFFICIENTNET_LAYERS.join(", "))
-            };
-            return Err(err(format!("{name} offers layers {layers}")));
+        if !layers.contains(&layer) {
+            return Err(err(format!(
+                "{name} offers layers {} (each optionally @<mode>)",
+                layers.join(", ")
+            )));
         }
-        Ok(Self::Torch {
-            spec: spec.to_string(),
-            weights,
-        })
+        let modes: Vec<&str> = RESOLUTION_MODES
+            .into_iter()
+            .filter(|m| *m != "upsample" || name == "efficientnet-lite0")
+            .collect();
+        if !mode.is_empty() && !modes.contains(&mode) {
+            return Err(err(format!(
+                "{name} offers the resolution modes {} (after @; dilate is the default)",
+                modes.join(", ")
+            )));
+        }
+        let spec = if mode == "dilate" {
+            format!("{name}:{layer}")
+        } else {
+            spec.to_string()
+        };
+        Ok(Self::Torch { spec, weights })
     }
 
     /// The feature kind models trained on these features record.
@@ -175,30 +192,43 @@ pub fn open(
 }
 
 /// Error unless `extractor` computes the features `model` (loaded from `path`, for the
-/// message) was trained on: the same kind and channel count, and a standardizer to apply.
-/// Call it when loading, before the first frame.
+/// message) was trained on: the same kind and channel count, maps of the model's pyramid base
+/// for `image` (width, height) frames (a model of one resolution refuses features of another,
+/// naming both), and a standardizer to apply. Call it when loading, before the first frame.
 pub fn check_model(
     extractor: &dyn FeatureExtractor,
     model: &ModelFile,
     path: &Path,
+    image: (usize, usize),
 ) -> Result<(), FeatureError> {
     let (kind, channels) = (extractor.kind(), extractor.channels());
-    let why = if model.dynamics.channels != channels {
-        Some(format!(
-            "it was trained on {:?} features with {} channels; the extractor computes {kind:?} \
-             with {channels}",
-            model.feature_kind, model.dynamics.channels
-        ))
-    } else if model.feature_kind != kind {
-        Some(format!(
-            "it was trained on {:?} features; the extractor computes {kind:?} (same channel \
-             count, other features: use the extractor the model names)",
-            model.feature_kind
-        ))
-    } else if model.standardizer.is_none() {
-        Some("it has no standardizer for its features".to_string())
-    } else {
-        None
+    let trained = &model.feature_kind;
+    let why = match extractor.map_size(image.0, image.1) {
+        Err(e) => Some(format!(
+            "the extractor {kind:?} refuses {}x{} frames: {e}",
+            image.0, image.1
+        )),
+        Ok(_) if model.dynamics.channels != channels => Some(format!(
+            "it was trained on {trained:?} features with {} channels; the extractor computes \
+             {kind:?} with {channels}",
+            model.dynamics.channels
+        )),
+        Ok((fh, fw)) => match model.dynamics.level_sizes().first() {
+            Some(&(mh, mw)) if (mh, mw) != (fh, fw) => Some(format!(
+                "its pyramid starts at {mh}x{mw} ({trained:?} features); the extractor {kind:?} \
+                 gives {fh}x{fw} maps for {}x{} frames: use the resolution mode the model was \
+                 trained at",
+                image.0, image.1
+            )),
+            _ if trained != kind => Some(format!(
+                "it was trained on {trained:?} features; the extractor computes {kind:?} (same \
+                 channel count and map size, other features: use the extractor the model names)"
+            )),
+            _ if model.standardizer.is_none() => {
+                Some("it has no standardizer for its features".to_string())
+            }
+            _ => None,
+        },
     };
     match why {
         Some(why) => Err(FeatureError::ModelMismatch {
@@ -223,6 +253,22 @@ mod tests {
         assert_eq!(s.kind(), "efficientnet-lite0:block3");
         assert!(FeatureSpec::parse("efficientnet-lite0:block4@upsample", None).is_ok());
         assert!(FeatureSpec::parse("vgg16:conv4_3", Some("w.pth".into())).is_ok());
+        // The resolution modes: one spelling, `@dilate` the default (normalized away).
+        for mode in RESOLUTION_MODES {
+            let s = FeatureSpec::parse(&format!("efficientnet-lite0:block7@{mode}"), None).unwrap();
+            let want = if mode == "dilate" {
+                "efficientnet-lite0:block7".to_string()
+            } else {
+                format!("efficientnet-lite0:block7@{mode}")
+            };
+            assert_eq!(s.kind(), want);
+            let vgg = FeatureSpec::parse(&format!("vgg16:conv5_3@{mode}"), None);
+            assert_eq!(vgg.is_ok(), mode != "upsample", "{mode}");
+        }
+        let e = FeatureSpec::parse("efficientnet-lite0:block7@native-16", None)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("native-16") && e.contains("os8-32"), "{e}");
         for bad in [
             "vgg16:conv9_9",
             "resnet:layer1",

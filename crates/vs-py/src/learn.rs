@@ -525,7 +525,8 @@ impl PyModel {
             .map(|inner| PyStandardizer { inner })
     }
 
-    /// The standardized pyramid of raw features float32 (C, 32, 32): a list of (C, H_l, W_l).
+    /// The standardized pyramid of raw features float32 (C, H, W) (the model's base, 32 x 32 by
+    /// default): a list of (C, H_l, W_l).
     fn pyramid<'py>(
         &self,
         py: Python<'py>,
@@ -535,7 +536,7 @@ impl PyModel {
     }
 
     /// The predicted standardized pyramid after action `u` (4 floats in [-1, 1]) from raw
-    /// features float32 (C, 32, 32).
+    /// features float32 (C, H, W) at the model's pyramid base.
     fn predict<'py>(
         &self,
         py: Python<'py>,
@@ -743,6 +744,18 @@ impl PyServo {
                 extractor.kind()
             )));
         }
+        if features.is_some() {
+            // A model of one resolution refuses features of another, naming both.
+            let base = file.dynamics.level_sizes().first().copied();
+            let maps = extractor.map_size(128, 128).py()?;
+            if let Some(base) = base.filter(|b| *b != maps) {
+                return Err(value_err(format!(
+                    "the model's pyramid starts at {}x{} ({:?} features), the callable gives \
+                     {}x{} maps for 128x128 frames: use the resolution the model was trained at",
+                    base.0, base.1, file.feature_kind, maps.0, maps.1
+                )));
+            }
+        }
         let mut me = Self {
             servo,
             model: file,
@@ -818,8 +831,8 @@ impl PyServo {
 #[pymethods]
 impl PyServo {
     /// `model`: a BilinearDynamics; `theta`: a Theta (or None for theta = 1); `goal`: the goal
-    /// image x* (uint8 (H, W, 3)) or its raw features (float32 (C, 32, 32)); `features`: the
-    /// feature callable for images (default: pixels, which pixel models need no callable
+    /// image x* (uint8 (H, W, 3)) or its raw features (float32 (C, h, w), the model's base);
+    /// `features`: the feature callable for images (default: pixels, which pixel models need no callable
     /// for); `mode`: "clip" (clip the solution to [-1, 1]) or "box" (exact box solve).
     #[new]
     #[pyo3(signature = (model, theta, goal, features=None, mode="clip"))]
@@ -844,7 +857,8 @@ impl PyServo {
         self.set_goal_any(py, goal)
     }
 
-    /// The normalized action (float32 (4,), in [-1, 1]) for raw features float32 (C, 32, 32).
+    /// The normalized action (float32 (4,), in [-1, 1]) for raw features float32 (C, h, w) at
+    /// the model's pyramid base.
     fn act<'py>(
         &mut self,
         py: Python<'py>,

@@ -12,8 +12,8 @@ use crate::errors::{guard, AnyError, IntoPy};
 use crate::learn::PyModel;
 
 /// The servo terms (SPEC 4; `vs_dynamics::BilinearDynamics::servo_terms`) of a batch: raw
-/// features float32 (N, C, 32, 32) and raw goal features float32 (N, C, 32, 32) (one goal per
-/// row), standardized with the model's standardizer and pyramided as `ServoPolicy` does.
+/// features float32 (N, C, h, w) and raw goal features float32 (N, C, h, w) (h x w the model's
+/// base; one goal per row), standardized with the model's standardizer and pyramided as `ServoPolicy` does.
 /// With z = y* - f(y, 0) and J the Jacobian of (channel c, level l), flat index k = l * C + c,
 /// returns (zz float64 (N, n_cl) = z^T z / |y|, jz float64 (N, n_cl, 4) = J^T z / |y|,
 /// jj float64 (N, n_cl, 10) = J^T J / |y| as the packed upper triangle, row by row:

@@ -59,7 +59,8 @@ def serve(spec: str, weights: Optional[str], threads: Optional[int], inp: Binary
     import vservo
 
     _hello(out, {
-        "ok": True, "kind": ex.kind, "channels": ex.channels, "height": 32, "width": 32,
+        "ok": True, "kind": ex.kind, "channels": ex.channels,
+        "height": ex.map_size[0], "width": ex.map_size[1],
         "fingerprint": ex.fingerprint,
         "versions": {"torch": torch.__version__, "vservo": getattr(vservo, "__version__", "?"),
                      "threads": torch.get_num_threads(), "backend": ex.backend},

@@ -37,6 +37,8 @@ use vs_dynamics::policy::ServoPolicy;
 use vs_dynamics::servo::{BoxMode, Theta};
 use vs_features::{check_model, Backend, OnnxFeatures, OnnxOptions};
 
+/// The frames the onboard loop takes (width, height): the benchmark camera's.
+const IMAGE: (usize, usize) = (128, 128);
 const USAGE: &str = "usage: onboard (--run RUN_DIR [--method M] | --model MODEL --theta THETA \
 [--mode clip|exact]) [--features FILE.onnx|pixels] (--frames DIR [--loops N] | --sim [--seed S] [--cars train|novel]) [--backend ort|tract] \
 [--threads N] [--actions-out FILE.json] [--quiet]";
@@ -322,7 +324,7 @@ fn main() -> Result<()> {
         ServoSource::Missing => unreachable!("parse_args always sets the servo"),
     };
     let mut features = open_features(&a)?;
-    check_model(features.as_ref(), &model, &model_path)?;
+    check_model(features.as_ref(), &model, &model_path, IMAGE)?;
     let standardizer = model
         .standardizer
         .clone()
@@ -336,7 +338,7 @@ fn main() -> Result<()> {
         (None, false) => bail!("give exactly one of --frames DIR and --sim\n{USAGE}"),
     };
 
-    let (w, h) = (128, 128);
+    let (w, h) = IMAGE;
     let (fh, fw) = features.map_size(w, h)?;
     let mut raw = vec![FeatureMaps::zeros(features.channels(), fh, fw)];
     let mut frame = source.first()?;
