@@ -82,8 +82,9 @@ impl std::str::FromStr for Method {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct RunConfig {
-    /// Features: "pixels", "efficientnet-lite0:<layer>[@upsample]" or "vgg16:<layer>" (the
-    /// torch extractors run in vservo's Python sidecar).
+    /// Features: "pixels", "efficientnet-lite0:<layer>[@<mode>]" or "vgg16:<layer>[@<mode>]"
+    /// (modes: `vs_features::RESOLUTION_MODES`; the torch extractors run in vservo's Python
+    /// sidecar).
     pub features: String,
     /// Weights file of a torch extractor (VGG16's ImageNet weights; EfficientNet-Lite0 uses
     /// the ones its PyPI package ships when unset).
@@ -152,6 +153,10 @@ impl Default for RunConfig {
 /// README); block4, validation's pick before block6 and block7 were measured, runs in a
 /// fraction of its time.
 pub const DEFAULT_RUN_FEATURES: &str = "efficientnet-lite0:block7";
+/// The main job's budget (issue 21): its default features are validation's pick among the
+/// configurations whose whole default run fits this many minutes on the project's 2-core
+/// machine (`fqi sweep --budget-minutes`).
+pub const MAIN_JOB_BUDGET_MINUTES: f64 = 20.0;
 
 impl RunConfig {
     /// The `fqi` binary's default run (no `--config`): [`DEFAULT_RUN_FEATURES`] and the methods

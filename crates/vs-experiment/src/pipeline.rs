@@ -855,7 +855,30 @@ pub struct SweepResults {
     /// The extractor whose FQI theta had the lowest validation cost (validation's pick),
     /// with that cost; None when no run had FQI.
     pub validation_pick: Option<(String, f64)>,
+    /// The budget of a whole run, in seconds (None: no budget).
+    #[serde(default)]
+    pub budget_seconds: Option<f64>,
+    /// Each run's whole-run time as a fresh run would take it: its wall time with the shared
+    /// data set's build time in place of its own (a run that reused the images counts the
+    /// run that rendered them), in the order of `runs`.
+    #[serde(default)]
+    pub fresh_seconds: Vec<f64>,
+    /// Validation's pick among the runs whose `fresh_seconds` fit the budget.
+    #[serde(default)]
+    pub budget_pick: Option<(String, f64)>,
     pub seconds: f64,
+}
+
+/// Lowest FQI validation cost of a run (its curve's best point), if it ran FQI.
+fn fqi_validation(r: &RunResults) -> Option<f64> {
+    let fqi = r.results.iter().find(|m| m.method == Method::Fqi)?;
+    let best = fqi.curve.iter().map(|p| p.mean).fold(f64::INFINITY, f64::min);
+    best.is_finite().then_some(best)
+}
+
+/// Seconds of the stage `name` of a run (0 when absent).
+fn stage_seconds(r: &RunResults, name: &str) -> f64 {
+    r.stages.iter().filter(|s| s.name == name).map(|s| s.seconds).sum()
 }
 
 /// The directory name of one extractor's run inside a sweep ("efficientnet-lite0:block3"
@@ -877,12 +900,14 @@ pub fn sweep_slug(features: &str) -> String {
 /// images are rendered once), into `out/<slug>`; a run whose results.json already holds the
 /// same config is reused, so an interrupted sweep resumes where it stopped. Writes the merged
 /// `out/results.md`, `out/results.json` and prints validation's pick (the extractor whose
-/// FQI validation cost is lowest).
+/// FQI validation cost is lowest), overall and among the runs that fit `budget_seconds` as
+/// fresh runs (see [`SweepResults::fresh_seconds`]).
 pub fn sweep(
     cfg: &RunConfig,
     features: &[String],
     out: &Path,
     cache: &Path,
+    budget_seconds: Option<f64>,
     progress: Progress,
 ) -> Result<SweepResults> {
     let t0 = Instant::now();
@@ -933,24 +958,43 @@ pub fn sweep(
             .collect();
         write(&out.join("results.md"), &results_markdown(&rows))?;
     }
-    let validation_pick = runs
-        .iter()
-        .filter_map(|r| {
-            let fqi = r.results.iter().find(|m| m.method == Method::Fqi)?;
-            let best = fqi
-                .curve
-                .iter()
-                .map(|p| p.mean)
-                .fold(f64::INFINITY, f64::min);
-            best.is_finite().then(|| (r.config.features.clone(), best))
-        })
-        .min_by(|a, b| a.1.total_cmp(&b.1));
+    let pick = |within: &dyn Fn(usize) -> bool| {
+        runs.iter()
+            .enumerate()
+            .filter(|(i, _)| within(*i))
+            .filter_map(|(_, r)| Some((r.config.features.clone(), fqi_validation(r)?)))
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+    };
+    let validation_pick = pick(&|_| true);
     if let Some((f, v)) = &validation_pick {
         eprintln!("sweep: validation picks {f} (FQI validation cost {v:.3})");
+    }
+    const DATA: &str = "dynamics data";
+    let data_build = runs
+        .iter()
+        .map(|r| stage_seconds(r, DATA))
+        .fold(0.0, f64::max);
+    let fresh_seconds: Vec<f64> = runs
+        .iter()
+        .map(|r| r.seconds - stage_seconds(r, DATA) + data_build)
+        .collect();
+    let budget_pick = budget_seconds.and_then(|b| pick(&|i| fresh_seconds[i] <= b));
+    if let Some(b) = budget_seconds {
+        match &budget_pick {
+            Some((f, v)) => eprintln!(
+                "sweep: within the budget of {:.0} s a run, validation picks {f} (FQI \
+                 validation cost {v:.3})",
+                b
+            ),
+            None => eprintln!("sweep: no run with FQI fits the budget of {b:.0} s"),
+        }
     }
     let res = SweepResults {
         runs,
         validation_pick,
+        budget_seconds,
+        fresh_seconds,
+        budget_pick,
         seconds: t0.elapsed().as_secs_f64(),
     };
     write(

@@ -76,6 +76,11 @@ struct SweepArgs {
     /// Feature extractors, comma-separated (e.g. pixels,efficientnet-lite0:block2).
     #[arg(long, value_delimiter = ',', required = true)]
     layers: Vec<String>,
+    /// The main job's budget in minutes: validation also picks among the runs whose whole run
+    /// (as a fresh run, the shared data set counted once in each) fits it.
+    #[arg(long, default_value_t = vs_experiment::config::MAIN_JOB_BUDGET_MINUTES as f32,
+          value_parser = float_in(0.1..=10_000.0))]
+    budget_minutes: f32,
     #[command(flatten)]
     run: RunArgs,
 }
@@ -118,9 +123,11 @@ struct RunArgs {
     /// Car speed, m/s (paper 1.0; the authors' code 2.5; 0..=30).
     #[arg(long, value_parser = float_in(limits::CAR_SPEED), allow_negative_numbers = true)]
     car_speed: Option<f32>,
-    /// Features: pixels, efficientnet-lite0:<block1..block7>[@upsample] or
-    /// vgg16:<conv1_2|conv2_2|conv3_3|conv4_3|conv5_3> (torch extractors run in vservo's
-    /// Python sidecar: `bash scripts/setup-python.sh`, or set VSERVO_PYTHON), or
+    /// Features: pixels, efficientnet-lite0:<block1..block7>[@MODE] or
+    /// vgg16:<conv1_2|conv2_2|conv3_3|conv4_3|conv5_3>[@MODE], MODE the resolution: dilate
+    /// (default, 32x32), os8 (16x16), native (the plain network's own size, block7 4x4),
+    /// os8-32 / native-32 (resized to 32x32), upsample (EfficientNet-Lite0); torch extractors
+    /// run in vservo's Python sidecar (`bash scripts/setup-python.sh`, or set VSERVO_PYTHON); or
     /// onnx:FILE.onnx (an export of `python -m vservo.export`, run natively, no Python)
     /// [default: efficientnet-lite0:block7, the layer validation picked].
     #[arg(long)]
@@ -390,10 +397,21 @@ fn real_main(cli: Cli) -> Result<()> {
                 .clone()
                 .unwrap_or_else(|| PathBuf::from("runs/sweep"));
             let cache = a.run.cache.clone().unwrap_or_else(|| CACHE.into());
-            let res = sweep(&cfg, &a.layers, &out, &cache, progress)?;
+            let budget = f64::from(a.budget_minutes) * 60.0;
+            let res = sweep(&cfg, &a.layers, &out, &cache, Some(budget), progress)?;
             println!("{}", std::fs::read_to_string(out.join("results.md"))?);
+            for (r, fresh) in res.runs.iter().zip(&res.fresh_seconds) {
+                println!("{}: {fresh:.0} s as a fresh run", r.config.features);
+            }
             if let Some((f, v)) = &res.validation_pick {
                 println!("validation picks {f} (FQI validation cost {v:.3})");
+            }
+            match &res.budget_pick {
+                Some((f, v)) => println!(
+                    "within {:.0} min a run, validation picks {f} (FQI validation cost {v:.3})",
+                    a.budget_minutes
+                ),
+                None => println!("no run with FQI fits {:.0} min", a.budget_minutes),
             }
             eprintln!("sweep directory: {} ({:.0} s)", out.display(), res.seconds);
         }
