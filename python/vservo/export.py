@@ -11,7 +11,8 @@ dynamic batch dimension, and ``FILE.json`` beside it, which the Rust loader
 
 * ``kind``: the feature kind models record (``"efficientnet-lite0:block3"``), the same as the
   torch extractor's, so a model trained on torch features runs with the ONNX runtime;
-* ``channels``, ``map_size`` (32 x 32, or the layer's own size: ``@native``, ``@os8``), ``input`` (name, layout, dtype, shape), ``output``;
+* ``channels``, ``map_size`` (32 x 32, or the layer's own size: ``@native``, ``@os8``),
+  ``input`` (name, layout, dtype, shape), ``output``;
 * ``fingerprint``: the torch extractor's (a digest of its weights file);
 * ``onnx``: file name, size in bytes, SHA-256 and opset (a truncated or replaced ONNX file is
   caught before parsing);
@@ -137,7 +138,8 @@ def export(spec: str, out: str, weights: Optional[str] = None, layout: str = "nh
            pretrained: bool = True, opset: Optional[int] = None, check: bool = True,
            threads: Optional[int] = None, verbose: bool = False) -> Dict[str, Any]:
     """Export the extractor of ``spec`` (``efficientnet-lite0:<layer>[@<mode>]`` or
-    ``vgg16:<layer>[@<mode>]``, modes of :mod:`vservo.features.resolution`) to ``out`` (ONNX) and its JSON sidecar; returns the sidecar's content.
+    ``vgg16:<layer>[@<mode>]``, modes of :mod:`vservo.features.resolution`) to ``out`` (ONNX)
+    and its JSON sidecar; returns the sidecar's content.
 
     ``weights``: a weights file (VGG16 needs one: no package ships its ImageNet weights);
     ``pretrained=False``: seeded random weights (tests); ``opset``: the ONNX opset (default:

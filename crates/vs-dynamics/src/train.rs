@@ -2096,8 +2096,8 @@ mod tests {
     /// the final train / validation losses are checked against [`reference_mean_loss`]),
     /// on raw f16 frames pooled on the fly (batch 32, n_f = 5, levels 32/16/8) and on explicit
     /// pyramids (odd batch, n_f = 3, levels 48, 24 and 12 wide: the last without a fast kernel).
-    fn lc_training_hash() -> u64 {
-        let mut h = 0xcbf2_9ce4_8422_2325u64;
+    fn lc_training_hashes() -> [u64; 2] {
+        let mut hashes = [0u64; 2];
         let mut rng = ChaCha8Rng::seed_from_u64(4242);
         // Raw f16 frames, as deep features are trained.
         let (c, frames) = (4, 24);
@@ -2131,7 +2131,8 @@ mod tests {
             (&raw_set, &[(32, 32), (16, 16), (8, 8)], 5, 32, 12),
             (&pyr_set, &[(8, 48), (4, 24), (2, 12)], 3, 7, 103),
         ];
-        for (set, sizes, nf, batch_size, iterations) in runs {
+        for (r, (set, sizes, nf, batch_size, iterations)) in runs.into_iter().enumerate() {
+            let mut h = 0xcbf2_9ce4_8422_2325u64;
             let channels = set.frames.channels();
             let mut m =
                 BilinearDynamics::glorot(channels, sizes, Variant::LocallyConnected, nf, &mut rng)
@@ -2183,8 +2184,9 @@ mod tests {
                     "loss {got} vs reference {want}"
                 );
             }
+            hashes[r] = h;
         }
-        h
+        hashes
     }
 
     /// The mean data loss over `idx` as the plain f64 loop of the definition (the baseline
@@ -2215,18 +2217,24 @@ mod tests {
     }
 
     /// Training reproduces bitwise what the code that measured the README's tables computed
-    /// (the hash was recorded with that code, before the kernels were rewritten for speed;
-    /// since the reported losses left the hash for their own check, it covers weights, Adam
-    /// moments and loss history, and that code gives this same value).
-    /// The value belongs to the AVX2 + FMA kernels, which every x86_64 machine this project
+    /// (weights, Adam moments and loss history hashed; the reported losses have their own
+    /// check). The first run has the shapes of every table before issue 21 (32/16/8 levels):
+    /// its hash is the reference code's. The second has a level narrower than 8 columns
+    /// (2x12), which since issue 21 trains with the narrow kernel (the batch on the lanes,
+    /// other rounding than the scalar loop before it): its hash was recorded then, with the
+    /// first run's checked unchanged by the same change.
+    /// The values belong to the AVX2 + FMA kernels, which every x86_64 machine this project
     /// trains on runs; other targets take the portable kernels and round differently.
     #[test]
     fn lc_training_is_bitwise_that_of_the_reference_code() {
-        let h = lc_training_hash();
+        let h = lc_training_hashes();
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
         {
-            assert_eq!(h, 0x76c7_2777_206d_bf28, "hash {h:#018x}");
+            // The first value is also what the kernels before issue 21 give (checked then; their
+            // second was 0xa6be_6b4a_1566_129b).
+            assert_eq!(h[0], 0x4a3f_ed62_f586_274e, "tables' shapes: hash {:#018x}", h[0]);
+            assert_eq!(h[1], 0xb44e_471e_b925_4cca, "narrow level: hash {:#018x}", h[1]);
         }
         let _ = h;
     }

@@ -523,12 +523,15 @@ fn say_resuming(method: Method, done: usize, of: usize) {
 }
 
 /// Run one method: learn theta if it learns (resuming from and checkpointing into `run_dir`),
-/// then evaluate on both car sets.
+/// then evaluate on both car sets, unless an earlier method of the run (`done`) has the very
+/// same servo (theta and box mode, e.g. FQI keeping theta = 1 beside the unweighted servo):
+/// the test episodes are noise-free and seeded, so its evaluation is this one's, reused.
 fn run_method(
     method: Method,
     cfg: &RunConfig,
     src: &mut SimSource,
     run_dir: &RunDir,
+    done: &[MethodResult],
     progress: Progress,
 ) -> Result<MethodResult> {
     let t = Instant::now();
@@ -581,9 +584,26 @@ fn run_method(
             (Some(r.best_theta), r.scoring_rollouts, curve)
         }
     };
-    let policy = policy_of(theta.as_ref(), mode);
-    let train_cars = evaluate(src, &policy, &test_episodes(cfg, TRAIN_CARS))?;
-    let novel_cars = evaluate(src, &policy, &test_episodes(cfg, NOVEL_CARS))?;
+    let same = done
+        .iter()
+        .find(|r| r.theta == theta && (theta.is_none() || r.mode == mode));
+    let (train_cars, novel_cars) = match same {
+        Some(r) => {
+            eprintln!(
+                "{:>28}: the same servo as {}: its test evaluation applies",
+                method.label(),
+                r.method.label()
+            );
+            (r.train_cars.clone(), r.novel_cars.clone())
+        }
+        None => {
+            let policy = policy_of(theta.as_ref(), mode);
+            (
+                evaluate(src, &policy, &test_episodes(cfg, TRAIN_CARS))?,
+                evaluate(src, &policy, &test_episodes(cfg, NOVEL_CARS))?,
+            )
+        }
+    };
     eprintln!(
         "{:>28}: train cars {:.2} ± {:.2}, novel cars {:.2} ± {:.2} ({:.0} s)",
         method.label(),
@@ -731,7 +751,7 @@ fn execute_in(
             results.push(r);
             continue;
         }
-        let r = run_method(m, cfg, &mut src, run_dir, progress)?;
+        let r = run_method(m, cfg, &mut src, run_dir, &results, progress)?;
         stages.push(Stage {
             name: m.label().into(),
             seconds: r.seconds,

@@ -1,8 +1,9 @@
 """VGG16 made dilated as the SPEC says (section 2): torchvision's VGG16 layout with pool3 and
 pool4 removed, conv4_x dilated by 2 and conv5_x by 4, so conv3..conv5 stay at 32x32 for a
 128x128 input. Output stride 8 keeps pool3 and dilates conv5_x by 2 (conv4/conv5 at 16x16);
-output stride 16 is the plain network (conv4_3 16x16, conv5_3 8x8). The module keeps torchvision's layer indices, so torchvision's ImageNet state
-dict (``vgg16-397923af.pth``) loads into it unchanged.
+output stride 16 is the plain network (conv4_3 16x16, conv5_3 8x8). The module keeps
+torchvision's layer indices, so torchvision's ImageNet state dict (``vgg16-397923af.pth``)
+loads into it unchanged.
 
 VGG16's ImageNet weights are never downloaded: they load from a path the user gives or from
 torch's local hub cache, and a missing file is a :class:`FileNotFoundError` that names the
