@@ -146,13 +146,13 @@ impl Default for RunConfig {
     }
 }
 
-/// The features of the `fqi` binary's default run: the layer the sweep's validation rule
-/// (lowest FQI validation cost) picked among the layers measured, pixels and
-/// EfficientNet-Lite0 block1..block7 (README, "Deep features"): block7, by 0.009 over block6,
-/// far inside either's standard error. It is the slowest layer to run (stage times in the
-/// README); block4, validation's pick before block6 and block7 were measured, runs in a
-/// fraction of its time.
-pub const DEFAULT_RUN_FEATURES: &str = "efficientnet-lite0:block7";
+/// The features of the `fqi` binary's default run: validation's pick (lowest FQI
+/// validation cost) among the configurations whose whole default run fits
+/// [`MAIN_JOB_BUDGET_MINUTES`] here (issue 21, `fqi sweep --budget-minutes 20`, measured
+/// 2026-12-18, docs/results.md "Deep features at pixel cost"): block1, whose run takes ~4.5
+/// minutes. The layers validation preferred without a budget (block7 and block6, 2-2.3 h a
+/// run; block7@os8, 35 min) stay options (`--features`).
+pub const DEFAULT_RUN_FEATURES: &str = "efficientnet-lite0:block1";
 /// The main job's budget (issue 21): its default features are validation's pick among the
 /// configurations whose whole default run fits this many minutes on the project's 2-core
 /// machine (`fqi sweep --budget-minutes`).
