@@ -2233,8 +2233,16 @@ mod tests {
         {
             // The first value is also what the kernels before issue 21 give (checked then; their
             // second was 0xa6be_6b4a_1566_129b).
-            assert_eq!(h[0], 0x4a3f_ed62_f586_274e, "tables' shapes: hash {:#018x}", h[0]);
-            assert_eq!(h[1], 0xb44e_471e_b925_4cca, "narrow level: hash {:#018x}", h[1]);
+            assert_eq!(
+                h[0], 0x4a3f_ed62_f586_274e,
+                "tables' shapes: hash {:#018x}",
+                h[0]
+            );
+            assert_eq!(
+                h[1], 0xb44e_471e_b925_4cca,
+                "narrow level: hash {:#018x}",
+                h[1]
+            );
         }
         let _ = h;
     }

@@ -123,8 +123,9 @@ fn data_model_and_servo_round_trip_at_every_pyramid_base() {
         let std = loaded.standardizer.clone().unwrap();
         let goal = FeaturePyramid::build(&feats.frame(0), &std, 3).unwrap();
         let y = FeaturePyramid::build(&feats.frame(3), &std, 3).unwrap();
-        let mut a = ServoPolicy::from_model_file(&model, Theta::ones(model.dynamics.n_cl()), BoxMode::Clip)
-            .unwrap();
+        let mut a =
+            ServoPolicy::from_model_file(&model, Theta::ones(model.dynamics.n_cl()), BoxMode::Clip)
+                .unwrap();
         let mut b = ServoPolicy::from_model_file(&loaded, Theta::ones(9), BoxMode::Clip).unwrap();
         a.set_goal(&goal).unwrap();
         b.set_goal(&goal).unwrap();
@@ -140,9 +141,12 @@ fn data_model_and_servo_round_trip_at_every_pyramid_base() {
     let e = s.set_goal(y8).unwrap_err().to_string();
     assert!(e.contains("16") && e.contains('8'), "{e}");
     // ... and so do the training and validation losses on transitions of another resolution.
-    let data = TransitionSet::from_trajectories(vec![(vec![y8.clone(), y8.clone()], vec![[0.0; 4]])])
-        .unwrap();
-    let e = mean_loss(&m16.dynamics, &data, &[0], false).unwrap_err().to_string();
+    let data =
+        TransitionSet::from_trajectories(vec![(vec![y8.clone(), y8.clone()], vec![[0.0; 4]])])
+            .unwrap();
+    let e = mean_loss(&m16.dynamics, &data, &[0], false)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("16") && e.contains('8'), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }

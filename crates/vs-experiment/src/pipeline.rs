@@ -892,13 +892,21 @@ pub struct SweepResults {
 /// Lowest FQI validation cost of a run (its curve's best point), if it ran FQI.
 fn fqi_validation(r: &RunResults) -> Option<f64> {
     let fqi = r.results.iter().find(|m| m.method == Method::Fqi)?;
-    let best = fqi.curve.iter().map(|p| p.mean).fold(f64::INFINITY, f64::min);
+    let best = fqi
+        .curve
+        .iter()
+        .map(|p| p.mean)
+        .fold(f64::INFINITY, f64::min);
     best.is_finite().then_some(best)
 }
 
 /// Seconds of the stage `name` of a run (0 when absent).
 fn stage_seconds(r: &RunResults, name: &str) -> f64 {
-    r.stages.iter().filter(|s| s.name == name).map(|s| s.seconds).sum()
+    r.stages
+        .iter()
+        .filter(|s| s.name == name)
+        .map(|s| s.seconds)
+        .sum()
 }
 
 /// The directory name of one extractor's run inside a sweep ("efficientnet-lite0:block3"

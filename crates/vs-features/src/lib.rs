@@ -84,7 +84,8 @@ pub const VGG16_LAYERS: [&str; 5] = ["conv1_2", "conv2_2", "conv3_3", "conv4_3",
 /// plain network: EfficientNet-Lite0 block7 at 4x4), `os8-32` / `native-32` (those resized to
 /// 32x32), `upsample` (EfficientNet-Lite0 only: the plain network on an upsampled image).
 /// Without `-32` the pyramid starts at the layer's own size.
-pub const RESOLUTION_MODES: [&str; 6] = ["dilate", "os8", "native", "os8-32", "native-32", "upsample"];
+pub const RESOLUTION_MODES: [&str; 6] =
+    ["dilate", "os8", "native", "os8-32", "native-32", "upsample"];
 
 impl FeatureSpec {
     /// Parse `pixels`, `efficientnet-lite0:<layer>[@<mode>]` or `vgg16:<layer>[@<mode>]`

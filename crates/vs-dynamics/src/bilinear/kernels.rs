@@ -1371,8 +1371,12 @@ mod tests {
                 nf,
                 variant: Variant::LocallyConnected,
             };
-            let w: Vec<f32> = (0..g.w_len()).map(|_| rng.random_range(-0.3..0.3)).collect();
-            let b: Vec<f32> = (0..g.b_len()).map(|_| rng.random_range(-0.3..0.3)).collect();
+            let w: Vec<f32> = (0..g.w_len())
+                .map(|_| rng.random_range(-0.3..0.3))
+                .collect();
+            let b: Vec<f32> = (0..g.b_len())
+                .map(|_| rng.random_range(-0.3..0.3))
+                .collect();
             let ys: Vec<Vec<f32>> = (0..bs)
                 .map(|_| (0..h * wd).map(|_| rng.random_range(-2.0..2.0)).collect())
                 .collect();
@@ -1389,8 +1393,8 @@ mod tests {
                 let (y, y1, u) = (&ys[s], &y1s[s], us[s]);
                 let mut gt = vec![0.0f32; g.b_len()];
                 forward(&g, &w, &b, y, |p, a| {
-                    let r = y[p] + a[0] + u[0] * a[1] + u[1] * a[2] + u[2] * a[3] + u[3] * a[4]
-                        - y1[p];
+                    let r =
+                        y[p] + a[0] + u[0] * a[1] + u[1] * a[2] + u[2] * a[3] + u[3] * a[4] - y1[p];
                     loss0 += (r as f64).powi(2);
                     gt[g.b_index(0, p)] = r * scale;
                     for j in 0..4 {
@@ -1416,7 +1420,10 @@ mod tests {
                     .all(|(x, y)| (x - y).abs() <= 1e-5 * (1.0 + y.abs()))
             };
             assert!(close(&gb1, &gb0), "{h}x{wd} nf{nf}: bias gradients differ");
-            assert!(close(&gw1, &gw0), "{h}x{wd} nf{nf}: weight gradients differ");
+            assert!(
+                close(&gw1, &gw0),
+                "{h}x{wd} nf{nf}: weight gradients differ"
+            );
             // Weights whose every tap lies in the zero padding get no gradient.
             if (h, wd) == (1, 1) {
                 let nonzero = gw1.iter().filter(|v| **v != 0.0).count();
