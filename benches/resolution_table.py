@@ -23,11 +23,9 @@ def _stage(r, name):
     return sum(s["seconds"] for s in r.get("stages", []) if s["name"] == name)
 
 
-def rows(paths, data_build):
+def rows(runs, data_build):
     out = []
-    for p in paths:
-        with open(p) as f:
-            r = json.load(f)
+    for p, r in runs:
         rep = r.get("train_report") or {}
         val = rep.get("val_loss")
         base = rep.get("val_baseline_loss")
@@ -110,9 +108,9 @@ def main(argv=None):
     ap.add_argument("--extra", nargs="*", default=[])
     a = ap.parse_args(argv)
     paths = sorted(glob.glob(os.path.join(a.sweep, "*", "results.json")))
-    runs = [json.load(open(p)) for p in paths]
-    data_build = max((_stage(r, "dynamics data") for r in runs), default=0.0)
-    rs = rows(paths + a.extra, data_build)
+    runs = [(p, json.load(open(p))) for p in paths]
+    data_build = max((_stage(r, "dynamics data") for _, r in runs), default=0.0)
+    rs = rows(runs + [(p, json.load(open(p))) for p in a.extra], data_build)
     print(table(rs))
     if a.plot:
         plot(rs, a.plot)

@@ -85,10 +85,6 @@ class FeatureNet(nn.Module):
         return y
 
 
-#: EfficientNet-Lite0's output stride per network mode (32: the plain network).
-_EFF_OUTPUT_STRIDE = {"dilate": 4, "os8": 8, "native": 32, "upsample": 32}
-
-
 class _EffBody(nn.Module):
     def __init__(self, net: "_eff.EfficientNetLite0Net", stage: int):
         super().__init__()
@@ -232,7 +228,7 @@ class EfficientNetLite0(TorchExtractor):
                 f"unknown EfficientNet-Lite0 layer {layer!r}; offered: {', '.join(_eff.LAYERS)}"
             )
         net_mode, resize = _res.parse(mode, "efficientnet-lite0")
-        output_stride = _EFF_OUTPUT_STRIDE[net_mode]
+        output_stride = _eff.OUTPUT_STRIDE[net_mode]
         stage = int(layer[len("block"):])
         net = _eff.EfficientNetLite0Net(output_stride=output_stride)
         if pretrained:

@@ -42,6 +42,8 @@ STAGES: List[Tuple[int, int, int, int, int, int]] = [
 LAYERS = [f"block{i + 1}" for i in range(len(STAGES))]
 #: Channels of each layer.
 CHANNELS = {f"block{i + 1}": s[5] for i, s in enumerate(STAGES)}
+#: Output stride per network mode of :mod:`vservo.features.resolution` (32: the plain network).
+OUTPUT_STRIDE = {"dilate": 4, "os8": 8, "native": 32, "upsample": 32}
 BN_EPS = 1e-3
 BN_MOMENTUM = 0.01  # PyTorch convention for TF's 0.99
 

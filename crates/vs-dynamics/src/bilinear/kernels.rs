@@ -1289,10 +1289,39 @@ mod tests {
         assert_eq!(fast_shapes, 7);
     }
 
+    /// The generic passes for one sample: forward, residual, then backward from the term
+    /// gradients (written into `gt`) added to `gw` and `gb`; returns sum r^2.
+    #[cfg(feature = "train")]
+    #[allow(clippy::too_many_arguments)]
+    fn generic_sample(
+        g: &LevelGeom,
+        w: &[f32],
+        b: &[f32],
+        y: &[f32],
+        y1: &[f32],
+        u: &[f32; 4],
+        scale: f32,
+        gt: &mut [f32],
+        gw: &mut [f32],
+        gb: &mut [f32],
+    ) -> f64 {
+        use crate::bilinear::{backward, forward};
+        let mut loss = 0.0f64;
+        forward(g, w, b, y, |p, a| {
+            let r = y[p] + a[0] + u[0] * a[1] + u[1] * a[2] + u[2] * a[3] + u[3] * a[4] - y1[p];
+            loss += (r as f64).powi(2);
+            gt[g.b_index(0, p)] = r * scale;
+            for j in 0..4 {
+                gt[g.b_index(j + 1, p)] = r * scale * u[j];
+            }
+        });
+        backward(g, gt, y, gw, gb);
+        loss
+    }
+
     #[cfg(feature = "train")]
     #[test]
     fn fast_training_sample_matches_the_generic_passes() {
-        use crate::bilinear::{backward, forward};
         let mut rng = ChaCha8Rng::seed_from_u64(81);
         for &(h, wd, nf) in &[(32, 32, 5), (16, 16, 5), (8, 8, 5), (6, 24, 3)] {
             let g = LevelGeom {
@@ -1320,16 +1349,8 @@ mod tests {
                 .collect();
             let (mut gt0, mut gw0, mut gb0) =
                 (vec![0.0f32; g.b_len()], init_w.clone(), init_b.clone());
-            let mut loss0 = 0.0f64;
-            forward(&g, &w, &b, &y, |p, a| {
-                let r = y[p] + a[0] + u[0] * a[1] + u[1] * a[2] + u[2] * a[3] + u[3] * a[4] - y1[p];
-                loss0 += (r as f64).powi(2);
-                gt0[g.b_index(0, p)] = r * scale;
-                for j in 0..4 {
-                    gt0[g.b_index(j + 1, p)] = r * scale * u[j];
-                }
-            });
-            backward(&g, &gt0, &y, &mut gw0, &mut gb0);
+            let loss0 =
+                generic_sample(&g, &w, &b, &y, &y1, &u, scale, &mut gt0, &mut gw0, &mut gb0);
             let (mut gt1, mut gw1, mut gb1) = (vec![0.0f32; g.b_len()], init_w, init_b);
             let loss1 =
                 lc_train_sample(&g, &w, &b, &y, &y1, &u, scale, &mut gt1, &mut gw1, &mut gb1)
@@ -1353,7 +1374,6 @@ mod tests {
     #[cfg(feature = "train")]
     #[test]
     fn narrow_training_kernel_matches_the_generic_passes() {
-        use crate::bilinear::{backward, forward};
         let mut rng = ChaCha8Rng::seed_from_u64(83);
         // The native-resolution levels (4x4, 2x2, 1x1), odd shapes, and one the column
         // kernels also cover (8x8), with a batch inside one lane group and one across two.
@@ -1389,19 +1409,11 @@ mod tests {
             let scale = 1.0 / bs as f32;
             let (mut gw0, mut gb0) = (vec![0.0f32; g.w_len()], vec![0.0f32; g.b_len()]);
             let mut loss0 = 0.0f64;
+            let mut gt = vec![0.0f32; g.b_len()];
             for s in 0..bs {
-                let (y, y1, u) = (&ys[s], &y1s[s], us[s]);
-                let mut gt = vec![0.0f32; g.b_len()];
-                forward(&g, &w, &b, y, |p, a| {
-                    let r =
-                        y[p] + a[0] + u[0] * a[1] + u[1] * a[2] + u[2] * a[3] + u[3] * a[4] - y1[p];
-                    loss0 += (r as f64).powi(2);
-                    gt[g.b_index(0, p)] = r * scale;
-                    for j in 0..4 {
-                        gt[g.b_index(j + 1, p)] = r * scale * u[j];
-                    }
-                });
-                backward(&g, &gt, y, &mut gw0, &mut gb0);
+                loss0 += generic_sample(
+                    &g, &w, &b, &ys[s], &y1s[s], &us[s], scale, &mut gt, &mut gw0, &mut gb0,
+                );
             }
             let yr: Vec<&[f32]> = ys.iter().map(|v| v.as_slice()).collect();
             let y1r: Vec<&[f32]> = y1s.iter().map(|v| v.as_slice()).collect();
