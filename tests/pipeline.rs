@@ -211,7 +211,7 @@ fn fqi_on_simulator_rollouts_learns_from_its_own_rollouts_and_returns_what_it_va
     assert_eq!(r.history[0].theta, theta0);
     assert_eq!(
         r.history[0].validation,
-        evaluate(&mut src, &servo(&theta0), &val).unwrap()
+        Some(evaluate(&mut src, &servo(&theta0), &val).unwrap())
     );
     // FQI learned from exactly the transitions of theta0's noisy rollouts with the
     // iteration's noise seed.
@@ -237,13 +237,14 @@ fn fqi_on_simulator_rollouts_learns_from_its_own_rollouts_and_returns_what_it_va
     assert_ne!(learned, &theta0, "FQI left theta unchanged");
     assert_eq!(
         r.history[1].validation,
-        evaluate(&mut src, &servo(learned), &val).unwrap()
+        Some(evaluate(&mut src, &servo(learned), &val).unwrap())
     );
     // The returned theta is the validated one with the lower cost (the first on a tie).
-    let best = usize::from(r.history[1].validation.mean < r.history[0].validation.mean);
+    let cost = |i: usize| r.history[i].validation.as_ref().unwrap().mean;
+    let best = usize::from(cost(1) < cost(0));
     assert_eq!(r.best_index, best);
     assert_eq!(&r.best_theta, &r.history[best].theta);
-    assert_eq!(r.best_validation_cost, r.history[best].validation.mean);
+    assert_eq!(r.best_validation_cost, cost(best));
 }
 
 #[test]

@@ -269,6 +269,8 @@ impl SimSource {
         } else {
             Vec::new()
         };
+        // ... and the servo terms of the state it is taken in.
+        let mut states: Vec<Vec<ChannelTerms>> = vec![Vec::new(); if record { n } else { 0 }];
         while done.iter().any(|d| !d) {
             if vs_dynamics::cancel::cancelled() {
                 return Err(FqiError::Cancelled);
@@ -288,6 +290,7 @@ impl SimSource {
                     // phi uses the action actually taken (as the simulator realised it).
                     let u = steps[i].info.action.map(|x| x as f64);
                     phi_into(&self.slots[i].terms, &u, &mut phis[i])?;
+                    states[i].clone_from(&self.slots[i].terms);
                 }
             }
             if needs_features {
@@ -302,6 +305,7 @@ impl SimSource {
                     r.transitions.push(Transition {
                         phi: phis[i].clone(),
                         cost: info.cost as f64,
+                        state: std::mem::take(&mut states[i]),
                         next: self.slots[i].terms.clone(),
                         done: info.done,
                         failure: info.termination.is_some_and(|t| t.is_failure()),

@@ -16,256 +16,28 @@
 //! ```
 //!
 //! Everything an FQI iteration needs is in the precomputed [`Transition`]s (phi of the action
-//! taken and the servo terms of s'), so iterations do no feature or Jacobian work.
+//! taken and the servo terms of s and s'), so iterations do no feature or Jacobian work.
+//!
+//! The variants of issue 22, each an [`FqiParams`] key that is off by default (the paper):
+//! n-step or Monte-Carlo targets (`n_step`), a state-only baseline in Q (`state_baseline`,
+//! [`crate::baseline`]), a proximal term toward the theta that gathered the samples (`prox`),
+//! paired rollouts (`rollouts_per_state`), learning from all iterations' samples (`replay`),
+//! the same initial states every iteration (`fixed_states`) and selection on the rollouts'
+//! own costs instead of validation (`select`). Each sampling iteration records why FQI moved
+//! theta ([`crate::diagnose`]).
 
-use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use vs_dynamics::servo::{servo_action, BoxMode, Theta, ACTION_DIM};
+use vs_dynamics::servo::{Theta, ACTION_DIM};
 
+use crate::baseline::FreeCoefficients;
+use crate::diagnose::{diagnose, FqiDiagnostics};
+pub use crate::params::{FqiParams, Selection};
 use crate::protocol::{evaluate, EvalStats, Seeds};
-use crate::qp::{dot, fit_alpha_bias, QpReport, QpSettings, ThetaQp};
-use crate::rollout::{phi_dot_theta, Episode, PolicySpec, Rollout, RolloutSource, Transition};
-use crate::{check_finite, Checkpoints, FqiError, Progress};
-
-/// FQI hyperparameters, in one place (defaults: the paper and SPEC section 5).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
-pub struct FqiParams {
-    /// S, sampling iterations.
-    pub sampling_iters: usize,
-    /// Noisy training rollouts per sampling iteration.
-    pub rollouts_per_iter: usize,
-    /// Exploration noise std, normalized action units.
-    pub noise_std: f64,
-    /// K, FQI iterations per sampling iteration.
-    pub fqi_iters: usize,
-    /// Discount gamma in [0, 1).
-    pub gamma: f64,
-    /// Ridge weight nu on theta.
-    pub nu: f64,
-    /// How the servo (and so min_u Q) treats the action box.
-    pub mode: BoxMode,
-    /// The authors' `opt_fit_bias`: the target Q uses the bias being fitted
-    /// (q = c + gamma (alpha V' + b_new)) instead of the alpha/b step's bias.
-    pub fit_bias: bool,
-    /// Drop gamma min_u Q(s', u) on failure transitions (the car too close or out of view),
-    /// whose successor has no value; the horizon T is a time limit and keeps its bootstrap.
-    /// The authors mask nothing (false).
-    pub mask_terminal: bool,
-    /// Exploration-noise seed of sampling iteration 0; iteration s uses `noise_seed + s`.
-    pub noise_seed: u64,
-    /// The theta/b QP's formulation and tolerances.
-    pub qp: QpSettings,
-}
-
-impl Default for FqiParams {
-    fn default() -> Self {
-        Self {
-            sampling_iters: 2,
-            rollouts_per_iter: 10,
-            noise_std: 0.2,
-            fqi_iters: 10,
-            gamma: 0.9,
-            nu: 0.1,
-            mode: BoxMode::Clip,
-            fit_bias: false,
-            mask_terminal: false,
-            noise_seed: Seeds::fqi_noise(0),
-            qp: QpSettings::default(),
-        }
-    }
-}
-
-impl FqiParams {
-    /// Check ranges; every entry point calls this.
-    /// The most FQI iterations K per sampling iteration.
-    pub const MAX_FQI_ITERS: usize = 10_000;
-
-    pub fn validate(&self) -> Result<(), FqiError> {
-        if !(self.gamma.is_finite() && (0.0..1.0).contains(&self.gamma)) {
-            return Err(FqiError::InvalidParam {
-                name: "gamma",
-                value: self.gamma.to_string(),
-                reason: "the discount must lie in [0, 1)",
-            });
-        }
-        if !(self.nu.is_finite() && self.nu >= 0.0) {
-            return Err(FqiError::InvalidParam {
-                name: "nu",
-                value: self.nu.to_string(),
-                reason: "the ridge weight must be finite and >= 0",
-            });
-        }
-        crate::rollout::validate_noise(self.noise_std)?;
-        if !(1..=Self::MAX_FQI_ITERS).contains(&self.fqi_iters) {
-            return Err(FqiError::InvalidParam {
-                name: "fqi_iters",
-                value: self.fqi_iters.to_string(),
-                reason: "must lie in 1..=10000",
-            });
-        }
-        if self.rollouts_per_iter == 0 || self.rollouts_per_iter as u64 > Seeds::PER_ITER {
-            return Err(FqiError::InvalidParam {
-                name: "rollouts_per_iter",
-                value: self.rollouts_per_iter.to_string(),
-                reason: "must lie in 1..=1000 (FQI needs samples; more would overlap the next iteration's seeds)",
-            });
-        }
-        if !(1..=Seeds::MAX_FQI_ITERS).contains(&self.sampling_iters) {
-            return Err(FqiError::InvalidParam {
-                name: "sampling_iters",
-                value: self.sampling_iters.to_string(),
-                reason: "must lie in 1..=100 (more would run into CEM's training seeds)",
-            });
-        }
-        self.qp.validate()
-    }
-}
-
-/// The samples of one sampling iteration, validated once.
-#[derive(Clone, Debug)]
-pub struct SampleSet {
-    n_cl: usize,
-    transitions: Vec<Transition>,
-}
-
-impl SampleSet {
-    /// Check every transition's sizes and values against `n_cl`.
-    pub fn new(n_cl: usize, transitions: Vec<Transition>) -> Result<Self, FqiError> {
-        if transitions.is_empty() {
-            return Err(FqiError::Empty("FQI samples"));
-        }
-        for tr in &transitions {
-            if tr.phi.len() != n_cl + ACTION_DIM {
-                return Err(FqiError::Shape {
-                    what: "transition phi (n_cl + 4)",
-                    expected: n_cl + ACTION_DIM,
-                    found: tr.phi.len(),
-                });
-            }
-            if tr.next.len() != n_cl {
-                return Err(FqiError::Shape {
-                    what: "transition next-state terms (n_cl)",
-                    expected: n_cl,
-                    found: tr.next.len(),
-                });
-            }
-            check_finite("transition phi", &tr.phi)?;
-            check_finite("transition cost", &[tr.cost])?;
-            for t in &tr.next {
-                check_finite("transition next-state terms", &[t.zz])?;
-                check_finite("transition next-state terms", &t.jz)?;
-                check_finite("transition next-state terms", &t.jj)?;
-            }
-        }
-        Ok(Self { n_cl, transitions })
-    }
-
-    /// All recorded transitions of `rollouts`, in order.
-    pub fn from_rollouts(n_cl: usize, rollouts: Vec<Rollout>) -> Result<Self, FqiError> {
-        let transitions: Vec<Transition> =
-            rollouts.into_iter().flat_map(|r| r.transitions).collect();
-        Self::new(n_cl, transitions)
-    }
-
-    pub fn len(&self) -> usize {
-        self.transitions.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.transitions.is_empty()
-    }
-
-    pub fn n_cl(&self) -> usize {
-        self.n_cl
-    }
-
-    pub fn transitions(&self) -> &[Transition] {
-        &self.transitions
-    }
-
-    /// Phi, row-major N x |theta|.
-    pub fn phi_matrix(&self) -> Vec<f64> {
-        let mut phi = Vec::with_capacity(self.len() * (self.n_cl + ACTION_DIM));
-        for tr in &self.transitions {
-            phi.extend_from_slice(&tr.phi);
-        }
-        phi
-    }
-
-    /// Error unless `theta` has |theta| = n_cl + 4 entries and `out` one slot per sample.
-    fn check_lengths(&self, theta: &[f64], out: usize) -> Result<(), FqiError> {
-        if theta.len() != self.n_cl + ACTION_DIM {
-            return Err(FqiError::Shape {
-                what: "FQI samples: theta (n_cl + 4)",
-                expected: self.n_cl + ACTION_DIM,
-                found: theta.len(),
-            });
-        }
-        if out != self.len() {
-            return Err(FqiError::Shape {
-                what: "FQI samples: output buffer (one value per sample)",
-                expected: self.len(),
-                found: out,
-            });
-        }
-        Ok(())
-    }
-
-    /// V'_i = min_u phi(s'_i, u) . theta (the servo's argmin, `mode` as the policy) into `out`.
-    pub fn next_values(
-        &self,
-        theta: &[f64],
-        mode: BoxMode,
-        out: &mut [f64],
-    ) -> Result<(), FqiError> {
-        self.check_lengths(theta, out.len())?;
-        let (w, lam) = theta.split_at(self.n_cl);
-        let lambda: [f64; 4] = std::array::from_fn(|j| lam[j]);
-        out.par_iter_mut()
-            .zip(self.transitions.par_iter())
-            .try_for_each(|(v, tr)| {
-                let u = servo_action(&tr.next, w, &lambda, mode)?;
-                *v = phi_dot_theta(&tr.next, w, &lambda, &u);
-                Ok(())
-            })
-    }
-
-    /// P_i = phi(s_i, u_i) . theta into `out`.
-    pub fn predictions(&self, theta: &[f64], out: &mut [f64]) -> Result<(), FqiError> {
-        self.check_lengths(theta, out.len())?;
-        out.par_iter_mut()
-            .zip(self.transitions.par_iter())
-            .for_each(|(p, tr)| *p = dot(&tr.phi, theta));
-        Ok(())
-    }
-
-    /// sqrt(1/N sum (Q(s,u) - c - g min_u Q(s', u))^2) of Q = phi . theta + b.
-    pub fn bellman_rmse(&self, theta: &[f64], b: f64, params: &FqiParams) -> Result<f64, FqiError> {
-        let n = self.len();
-        let (mut p, mut v) = (vec![0.0; n], vec![0.0; n]);
-        self.predictions(theta, &mut p)?;
-        self.next_values(theta, params.mode, &mut v)?;
-        let sq: f64 = self
-            .transitions
-            .iter()
-            .enumerate()
-            .map(|(i, tr)| {
-                let g = discount(tr, params);
-                (p[i] + b - tr.cost - g * (v[i] + b)).powi(2)
-            })
-            .sum();
-        Ok((sq / n as f64).sqrt())
-    }
-}
-
-fn discount(tr: &Transition, params: &FqiParams) -> f64 {
-    if params.mask_terminal && tr.failure {
-        0.0
-    } else {
-        params.gamma
-    }
-}
+use crate::qp::{dot, fit_alpha_bias, QpReport, ThetaQp};
+use crate::rollout::{mix_seed, Episode, PolicySpec, Rollout, RolloutSource, Transition};
+use crate::samples::{discount, rows_dot};
+pub use crate::samples::{QFit, SampleSet};
+use crate::{Checkpoints, FqiError, Progress};
 
 /// What one FQI iteration did.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -289,11 +61,76 @@ pub struct FqiStepRecord {
 pub struct FqiIterations {
     pub theta: Theta,
     pub b: f64,
+    /// The state-only baseline's weights w (n_cl; empty without `state_baseline`).
+    pub w: Vec<f64>,
     pub steps: Vec<FqiStepRecord>,
     /// Bellman residual (RMS) of the final (theta, b), with min_u Q under the final theta.
     pub bellman_rmse: f64,
     /// Seconds spent building the QP (once per sample set).
     pub qp_setup_time: f64,
+}
+
+impl FqiIterations {
+    /// [`diagnose`] of this fit on the samples it was fitted to.
+    pub fn diagnose(
+        &self,
+        samples: &SampleSet,
+        params: &FqiParams,
+    ) -> Result<FqiDiagnostics, FqiError> {
+        let theta = self.theta.to_vec();
+        let fit = QFit {
+            theta: &theta,
+            w: &self.w,
+            b: self.b,
+        };
+        let alpha = self.steps.last().map_or(1.0, |s| s.alpha);
+        diagnose(samples, &fit, alpha, params)
+    }
+}
+
+/// The regression targets of one sample set: `q_t = cost_t + discount_t (alpha V_{boot_t} +
+/// b)`, with `V_i = min_u Q(s'_i, u)` (one-step: cost c_t, discount g_t, boot t; n-step:
+/// the discounted sum of the next n costs of the episode and the bootstrap at its last).
+struct Targets {
+    cost: Vec<f64>,
+    discount: Vec<f64>,
+    boot: Vec<usize>,
+}
+
+impl Targets {
+    fn new(samples: &SampleSet, params: &FqiParams) -> Self {
+        let trs = samples.transitions();
+        let g: Vec<f64> = trs.iter().map(|t| discount(t, params)).collect();
+        if params.n_step == 1 {
+            return Self {
+                cost: trs.iter().map(|t| t.cost).collect(),
+                discount: g,
+                boot: (0..trs.len()).collect(),
+            };
+        }
+        let ends = samples.episode_ends();
+        let (mut cost, mut disc, mut boot) = (Vec::new(), Vec::new(), Vec::new());
+        for (t, &end) in ends.iter().enumerate() {
+            let last = end.min(t + params.n_step - 1);
+            // c = sum_{j=t..=last} gamma^(j-t) c_j; the bootstrap is discounted by
+            // gamma^(last-t) times the last transition's own discount g (0 if masked)
+            let (mut c, mut scale) = (0.0, 1.0);
+            for (j, tr) in trs.iter().enumerate().take(last + 1).skip(t) {
+                c += scale * tr.cost;
+                if j < last {
+                    scale *= params.gamma;
+                }
+            }
+            cost.push(c);
+            disc.push(scale * g[last]);
+            boot.push(last);
+        }
+        Self {
+            cost,
+            discount: disc,
+            boot,
+        }
+    }
 }
 
 /// K FQI iterations (the paper's inner loop) on precomputed samples, starting from `theta0`.
@@ -307,38 +144,94 @@ pub fn fqi_iterations(
     theta0.validate(n_cl)?;
     let n = samples.len();
     let n_params = n_cl + ACTION_DIM;
-    let cost: Vec<f64> = samples.transitions.iter().map(|t| t.cost).collect();
-    let g: Vec<f64> = samples
-        .transitions
-        .iter()
-        .map(|t| discount(t, params))
-        .collect();
-    // fit_bias: Phi theta + b - (c + g (alpha V' + b)) = Phi theta + (1 - g) b - (c + g alpha V')
-    let beta: Option<Vec<f64>> = params
-        .fit_bias
-        .then(|| g.iter().map(|gi| 1.0 - gi).collect());
+    let targets = Targets::new(samples, params);
     let phi = samples.phi_matrix();
-    let mut qp = ThetaQp::new(&phi, n_params, beta.as_deref(), params.nu, &params.qp)?;
+    // The bias alone is the QP's own; a baseline or a proximal term is eliminated / appended
+    // around it (crate::baseline).
+    let (psi, psi_next) = if params.state_baseline {
+        (samples.psi_matrix(false), samples.psi_matrix(true))
+    } else {
+        (Vec::new(), Vec::new())
+    };
+    let theta_prev = theta0.to_vec();
+    let prox_rows = if params.prox > 0.0 { n_params } else { 0 };
+    let free = if params.state_baseline || prox_rows > 0 {
+        Some(FreeCoefficients::new(&psi, n, params.nu)?)
+    } else {
+        None
+    };
+    let prox_scale = (n as f64 * params.prox).sqrt();
+    let mut qp = match &free {
+        None => ThetaQp::new(&phi, n_params, None, params.nu, &params.qp)?,
+        Some(fc) => {
+            let mut rows = fc.eliminate_columns(&phi, n_params);
+            for j in 0..prox_rows {
+                rows.extend((0..n_params).map(|k| if k == j { prox_scale } else { 0.0 }));
+            }
+            let total = fc.rows() + prox_rows;
+            // The data rows keep their (already eliminated) bias column; the rest have none.
+            let beta: Vec<f64> = (0..total).map(|i| if i < n { 1.0 } else { 0.0 }).collect();
+            // 1/total |.|^2 + nu' |theta|^2 is (n / total) times the problem's objective
+            let nu = params.nu * n as f64 / total as f64;
+            ThetaQp::new(&rows, n_params, Some(&beta), nu, &params.qp)?
+        }
+    };
     drop(phi);
 
     let mut theta = theta0.to_vec();
+    let mut w = vec![0.0; psi.len() / n.max(1)];
     let mut b = 0.0;
     let (mut pred, mut vnext, mut q) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+    let (mut base, mut base_next) = (vec![0.0; n], vec![0.0; n]);
+    let mut vboot = vec![0.0; n];
     let mut steps = Vec::with_capacity(params.fqi_iters);
     for _k in 0..params.fqi_iters {
         // min_u Q(s', u) under the current theta, in closed form through the servo
         samples.next_values(&theta, params.mode, &mut vnext)?;
         samples.predictions(&theta, &mut pred)?;
-        // eq. 5: alpha >= 0 and b of both the current and the target Q
-        let ab = fit_alpha_bias(&pred, &vnext, &cost, &g, params.nu * dot(&theta, &theta))?;
-        theta.iter_mut().for_each(|t| *t *= ab.alpha);
-        let target_bias = if params.fit_bias { 0.0 } else { ab.b };
-        for i in 0..n {
-            q[i] = cost[i] + g[i] * (ab.alpha * vnext[i] + target_bias);
+        if !w.is_empty() {
+            rows_dot(&psi, &w, &mut base);
+            rows_dot(&psi_next, &w, &mut base_next);
+            for i in 0..n {
+                pred[i] += base[i];
+                vnext[i] += base_next[i];
+            }
         }
-        // eq. 6: theta >= 0 and b of the current Q against the fixed targets
-        let step = qp.solve(&q)?;
-        let data_term = step.report.objective - params.nu * dot(&step.theta, &step.theta);
+        for i in 0..n {
+            vboot[i] = vnext[targets.boot[i]];
+        }
+        // eq. 5: alpha >= 0 and b of both the current and the target Q
+        let reg = params.nu * (dot(&theta, &theta) + dot(&w, &w));
+        let ab = fit_alpha_bias(&pred, &vboot, &targets.cost, &targets.discount, reg)?;
+        theta.iter_mut().for_each(|t| *t *= ab.alpha);
+        w.iter_mut().for_each(|t| *t *= ab.alpha);
+        for i in 0..n {
+            q[i] = targets.cost[i] + targets.discount[i] * (ab.alpha * vboot[i] + ab.b);
+        }
+        // eq. 6: theta >= 0 and b (and w) of the current Q against the fixed targets
+        let (step, fit_rmse) = match &free {
+            None => {
+                let step = qp.solve(&q)?;
+                let data_term = step.report.objective - params.nu * dot(&step.theta, &step.theta);
+                (step, data_term.max(0.0).sqrt())
+            }
+            Some(fc) => {
+                let mut qe = fc.eliminate(&q);
+                qe.extend(theta_prev.iter().take(prox_rows).map(|t| prox_scale * t));
+                let mut step = qp.solve(&qe)?;
+                let mut r = q.clone();
+                samples.predictions(&step.theta, &mut pred)?;
+                for i in 0..n {
+                    r[i] -= pred[i];
+                }
+                let (bias, weights) = fc.coefficients(&r);
+                rows_dot(&psi, &weights, &mut base);
+                let sq: f64 = (0..n).map(|i| (base[i] + bias - r[i]).powi(2)).sum();
+                step.b = bias;
+                w = weights;
+                (step, (sq / n as f64).sqrt())
+            }
+        };
         theta = step.theta;
         b = step.b;
         steps.push(FqiStepRecord {
@@ -347,14 +240,20 @@ pub fn fqi_iterations(
             alpha_clamped: ab.alpha_clamped,
             bellman_rmse: ab.bellman_rmse,
             b,
-            fit_rmse: data_term.max(0.0).sqrt(),
+            fit_rmse,
             qp: step.report,
         });
     }
-    let bellman_rmse = samples.bellman_rmse(&theta, b, params)?;
+    let q_fit = QFit {
+        theta: &theta,
+        w: &w,
+        b,
+    };
+    let bellman_rmse = samples.bellman_rmse_of(&q_fit, params)?;
     Ok(FqiIterations {
         theta: Theta::from_slice(&theta)?,
         b,
+        w,
         steps,
         bellman_rmse,
         qp_setup_time: qp.setup_time(),
@@ -368,8 +267,9 @@ pub struct IterationRecord {
     pub sampling_iter: usize,
     /// The theta that was validated (and then explored with).
     pub theta: Theta,
-    /// Noise-free validation cost of `theta`.
-    pub validation: EvalStats,
+    /// Noise-free validation cost of `theta` (none when FQI selects on its rollouts).
+    #[serde(default)]
+    pub validation: Option<EvalStats>,
     /// Mean total cost of the noisy training rollouts (none for the final record).
     pub train_mean_cost: Option<f64>,
     /// Number of transitions FQI learned from.
@@ -378,12 +278,37 @@ pub struct IterationRecord {
     pub fqi: Vec<FqiStepRecord>,
     /// Bellman residual of the theta FQI returned (none for the final record).
     pub bellman_rmse: Option<f64>,
+    /// Why FQI moved theta as it did, on these samples (none for the final record and in
+    /// records written before the diagnostics existed).
+    #[serde(default)]
+    pub diagnostics: Option<FqiDiagnostics>,
+}
+
+/// What the selection compares for a record: its validation mean cost, or, without one, the
+/// mean cost of its training rollouts (infinite for a record with neither).
+pub fn selection_score(r: &IterationRecord) -> f64 {
+    match &r.validation {
+        Some(v) => v.mean,
+        None => r.train_mean_cost.unwrap_or(f64::INFINITY),
+    }
+}
+
+/// The protocol's choice among the recorded thetas: the lowest [`selection_score`] (the
+/// first of equals).
+pub fn best_index(history: &[IterationRecord]) -> usize {
+    history
+        .iter()
+        .enumerate()
+        .min_by(|a, b| selection_score(a.1).total_cmp(&selection_score(b.1)))
+        .map(|(i, _)| i)
+        .unwrap_or(0)
 }
 
 /// Everything FQI produced.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct FqiResult {
-    /// The theta with the lowest validation mean cost over the S + 1 evaluations.
+    /// The theta with the lowest validation mean cost over the S + 1 evaluations (or the
+    /// lowest rollout cost, selecting on rollouts).
     pub best_theta: Theta,
     pub best_validation_cost: f64,
     /// Index into `history` of the best theta.
@@ -493,10 +418,20 @@ impl Fqi {
         };
         let mut theta = theta0.clone();
         let mut history = Vec::with_capacity(params.sampling_iters + 1);
+        // Replay's sample pool; on resume it is gathered again from the recorded thetas
+        // (rollouts are deterministic in theta and the fixed seeds).
+        let mut pool: Vec<Transition> = Vec::new();
         if let Some(cp) = ckpt.resume.take() {
             cp.check(params, n_cl)?;
             bar.inc(cp.history.len() as u64);
             (history, theta) = (cp.history, cp.theta);
+            if params.replay {
+                for (s, rec) in history.iter().enumerate() {
+                    let rollouts =
+                        Self::sample(source, params, s, &rec.theta, &train_episodes_per_iter[s])?;
+                    pool.extend(rollouts.into_iter().flat_map(|r| r.transitions));
+                }
+            }
         }
         for (s, episodes) in train_episodes_per_iter
             .iter()
@@ -504,30 +439,31 @@ impl Fqi {
             .enumerate()
             .skip(history.len())
         {
-            let validation_stats = evaluate(source, &policy(&theta), validation)?;
-            tracing::info!(
-                sampling_iter = s,
-                validation_cost = validation_stats.mean,
-                "FQI validation"
-            );
-            let rollouts = source.rollouts(
-                &policy(&theta),
-                params.noise_std,
-                params.noise_seed.wrapping_add(s as u64),
-                episodes,
-                true,
-            )?;
-            if rollouts.len() != episodes.len() {
-                return Err(FqiError::Shape {
-                    what: "FQI: rollouts returned by the source",
-                    expected: episodes.len(),
-                    found: rollouts.len(),
-                });
-            }
+            let validation_stats = match params.select {
+                Selection::Validation => {
+                    let v = evaluate(source, &policy(&theta), validation)?;
+                    tracing::info!(
+                        sampling_iter = s,
+                        validation_cost = v.mean,
+                        "FQI validation"
+                    );
+                    Some(v)
+                }
+                Selection::Rollouts => None,
+            };
+            let rollouts = Self::sample(source, params, s, &theta, episodes)?;
             let train_mean_cost =
                 rollouts.iter().map(|r| r.total_cost).sum::<f64>() / rollouts.len() as f64;
-            let samples = SampleSet::from_rollouts(n_cl, rollouts)?;
+            // FQI learns from this iteration's samples (the paper), or from all so far (replay).
+            let new: Vec<Transition> = rollouts.into_iter().flat_map(|r| r.transitions).collect();
+            let samples = if params.replay {
+                pool.extend(new);
+                SampleSet::new(n_cl, pool.clone())?
+            } else {
+                SampleSet::new(n_cl, new)?
+            };
             let inner = fqi_iterations(&samples, &theta, params)?;
+            let diagnostics = inner.diagnose(&samples, params)?;
             history.push(IterationRecord {
                 sampling_iter: s,
                 theta: theta.clone(),
@@ -536,6 +472,7 @@ impl Fqi {
                 n_samples: samples.len(),
                 fqi: inner.steps,
                 bellman_rmse: Some(inner.bellman_rmse),
+                diagnostics: Some(diagnostics),
             });
             theta = inner.theta;
             ckpt.save(&FqiCheckpoint {
@@ -544,7 +481,10 @@ impl Fqi {
             })?;
             bar.inc(1);
         }
-        let final_stats = evaluate(source, &policy(&theta), validation)?;
+        let final_stats = match params.select {
+            Selection::Validation => Some(evaluate(source, &policy(&theta), validation)?),
+            Selection::Rollouts => None,
+        };
         history.push(IterationRecord {
             sampling_iter: params.sampling_iters,
             theta,
@@ -553,21 +493,53 @@ impl Fqi {
             n_samples: 0,
             fqi: Vec::new(),
             bellman_rmse: None,
+            diagnostics: None,
         });
         bar.inc(1);
         bar.finish_and_clear();
-        let best_index = history
-            .iter()
-            .enumerate()
-            .min_by(|a, b| a.1.validation.mean.total_cmp(&b.1.validation.mean))
-            .map(|(i, _)| i)
-            .unwrap_or(0);
+        let best_index = best_index(&history);
         Ok(FqiResult {
             best_theta: history[best_index].theta.clone(),
-            best_validation_cost: history[best_index].validation.mean,
+            best_validation_cost: selection_score(&history[best_index]),
             best_index,
             history,
         })
+    }
+
+    /// The noisy rollouts of sampling iteration `s` from `theta`: with paired rollouts the
+    /// first `rollouts_per_iter / k` initial states, each under k noise streams.
+    fn sample(
+        source: &mut dyn RolloutSource,
+        params: &FqiParams,
+        s: usize,
+        theta: &Theta,
+        episodes: &[Episode],
+    ) -> Result<Vec<Rollout>, FqiError> {
+        let policy = PolicySpec::Servo {
+            theta: theta.clone(),
+            mode: params.mode,
+        };
+        let k = params.rollouts_per_state;
+        let states = &episodes[..episodes.len() / k];
+        let noise_seed = params.noise_seed.wrapping_add(s as u64);
+        let mut rollouts = Vec::with_capacity(episodes.len());
+        for r in 0..k {
+            let seed = if r == 0 {
+                noise_seed
+            } else {
+                mix_seed(noise_seed, r as u64)
+            };
+            let batch = source.rollouts(&policy, params.noise_std, seed, states, true)?;
+            if batch.len() != states.len() {
+                return Err(FqiError::Shape {
+                    what: "FQI: rollouts returned by the source",
+                    expected: states.len(),
+                    found: batch.len(),
+                });
+            }
+            rollouts.extend(batch);
+        }
+        Ok(rollouts)
     }
 
     /// [`Fqi::run`] on the project's fixed seeds ([`Seeds::training_schedule`],
@@ -590,7 +562,11 @@ impl Fqi {
         ckpt: Checkpoints<'_, FqiCheckpoint>,
     ) -> Result<FqiResult, FqiError> {
         params.validate()?;
-        let train = Seeds::training_schedule(params.sampling_iters, params.rollouts_per_iter)?;
+        let train = if params.fixed_states {
+            vec![Seeds::training(0, params.rollouts_per_iter)?; params.sampling_iters]
+        } else {
+            Seeds::training_schedule(params.sampling_iters, params.rollouts_per_iter)?
+        };
         Self::run_checkpointed(
             source,
             params,
@@ -607,8 +583,9 @@ impl Fqi {
 mod tests {
     use super::*;
     use crate::rollout::{SyntheticParams, SyntheticSource};
+    use vs_dynamics::servo::{servo_action, BoxMode};
 
-    fn samples(src: &mut SyntheticSource, theta: &Theta, n_eps: u64) -> SampleSet {
+    pub(super) fn samples(src: &mut SyntheticSource, theta: &Theta, n_eps: u64) -> SampleSet {
         let eps: Vec<Episode> = (0..n_eps).map(|i| Episode::new("train", 50 + i)).collect();
         let policy = PolicySpec::Servo {
             theta: theta.clone(),
@@ -626,7 +603,7 @@ mod tests {
         let res =
             Fqi::run_protocol(&mut src, &params, &Theta::ones(n_cl), Progress::Hidden).unwrap();
         assert_eq!(res.history.len(), params.sampling_iters + 1);
-        let initial = res.history[0].validation.mean;
+        let initial = res.history[0].validation.as_ref().unwrap().mean;
         let best = &res.best_theta;
         let target: f64 = best.w[src.target_channels()].iter().sum();
         let distractor: f64 = best.w[src.params().n_target..].iter().sum();
@@ -669,13 +646,13 @@ mod tests {
         let min = res
             .history
             .iter()
-            .map(|r| r.validation.mean)
+            .map(|r| r.validation.as_ref().unwrap().mean)
             .fold(f64::INFINITY, f64::min);
         assert_eq!(res.best_validation_cost, min);
     }
 
     /// `r` with the QP's wall-clock solve times zeroed (the only field a rerun may change).
-    fn without_times(mut r: FqiResult) -> FqiResult {
+    pub(super) fn without_times(mut r: FqiResult) -> FqiResult {
         for rec in &mut r.history {
             for step in &mut rec.fqi {
                 step.qp.solve_time = 0.0;
@@ -880,63 +857,6 @@ mod tests {
     }
 
     #[test]
-    fn fit_bias_variant_solves_with_the_bias_inside_the_target() {
-        let mut src = SyntheticSource::new(SyntheticParams::default()).unwrap();
-        let n_cl = src.n_cl();
-        let s = samples(&mut src, &Theta::ones(n_cl), 4);
-        let p = FqiParams {
-            fqi_iters: 1,
-            fit_bias: true,
-            ..FqiParams::default()
-        };
-        let theta0 = Theta::ones(n_cl);
-        let res = fqi_iterations(&s, &theta0, &p).unwrap();
-        // by hand: Phi theta + b - (c + gamma (alpha V' + b)) = Phi theta + (1 - gamma) b - q0
-        let t0 = theta0.to_vec();
-        let lambda: [f64; 4] = std::array::from_fn(|j| t0[n_cl + j]);
-        let (mut pred, mut v, mut c) = (Vec::new(), Vec::new(), Vec::new());
-        for tr in s.transitions() {
-            pred.push(dot(&tr.phi, &t0));
-            let u = servo_action(&tr.next, &t0[..n_cl], &lambda, p.mode).unwrap();
-            v.push(crate::rollout::phi_dot_theta(
-                &tr.next,
-                &t0[..n_cl],
-                &lambda,
-                &u,
-            ));
-            c.push(tr.cost);
-        }
-        let g = vec![p.gamma; c.len()];
-        let ab = fit_alpha_bias(&pred, &v, &c, &g, p.nu * dot(&t0, &t0)).unwrap();
-        let q0: Vec<f64> = (0..c.len())
-            .map(|i| c[i] + p.gamma * ab.alpha * v[i])
-            .collect();
-        let beta = vec![1.0 - p.gamma; c.len()];
-        let st = ThetaQp::new(&s.phi_matrix(), n_cl + 4, Some(&beta), p.nu, &p.qp)
-            .unwrap()
-            .solve(&q0)
-            .unwrap();
-        let got = res.theta.to_vec();
-        for (g, t) in got.iter().zip(&st.theta) {
-            assert!((g - t).abs() < 1e-7);
-        }
-        assert!((res.b - st.b).abs() < 1e-6);
-        let plain = fqi_iterations(
-            &s,
-            &theta0,
-            &FqiParams {
-                fit_bias: false,
-                ..p.clone()
-            },
-        )
-        .unwrap();
-        assert!(
-            (plain.b - res.b).abs() > 1e-3,
-            "fit_bias must change the fitted bias"
-        );
-    }
-
-    #[test]
     fn sample_set_methods_reject_bad_lengths_and_values() {
         let mut src = SyntheticSource::new(SyntheticParams::default()).unwrap();
         let n_cl = src.n_cl();
@@ -1013,5 +933,378 @@ mod tests {
             Progress::Hidden
         )
         .is_err());
+    }
+}
+
+#[cfg(test)]
+mod variant_tests {
+    //! The Q-function variants of issue 22: n-step targets, the state-only baseline, the
+    //! proximal term, paired rollouts, and the diagnostics recorded per sampling iteration.
+    use super::tests::{samples, without_times};
+    use super::*;
+    use crate::diagnose::{correlation, discounted_returns};
+    use crate::rollout::phi_dot_theta;
+    use crate::rollout::{SyntheticParams, SyntheticSource};
+    use vs_dynamics::servo::servo_action;
+
+    #[test]
+    fn n_step_targets_sum_the_episode_costs_and_bootstrap_at_the_cut() {
+        let mut src = SyntheticSource::new(SyntheticParams::default()).unwrap();
+        let n_cl = src.n_cl();
+        let s = samples(&mut src, &Theta::ones(n_cl), 4);
+        let trs = s.transitions();
+        let ends = s.episode_ends();
+        assert!(
+            ends.windows(2).filter(|w| w[0] != w[1]).count() == 3,
+            "4 episodes"
+        );
+        for (n_step, mask_terminal) in [(1, false), (3, false), (3, true), (1000, true)] {
+            let p = FqiParams {
+                n_step,
+                mask_terminal,
+                ..FqiParams::default()
+            };
+            let t = Targets::new(&s, &p);
+            for (i, &end) in ends.iter().enumerate() {
+                let last = (i + n_step - 1).min(end);
+                let c: f64 = (i..=last)
+                    .map(|j| p.gamma.powi((j - i) as i32) * trs[j].cost)
+                    .sum();
+                let g_last = if mask_terminal && trs[last].failure {
+                    0.0
+                } else {
+                    p.gamma
+                };
+                let g = p.gamma.powi((last - i) as i32) * g_last;
+                assert_eq!(t.boot[i], last);
+                assert!((t.cost[i] - c).abs() < 1e-9 * c.abs().max(1.0));
+                assert!((t.discount[i] - g).abs() < 1e-12);
+            }
+        }
+        // n >= the horizon: the Monte-Carlo return (plus the bootstrap at the episode's end)
+        let mc = Targets::new(
+            &s,
+            &FqiParams {
+                n_step: 1000,
+                ..FqiParams::default()
+            },
+        );
+        let ret = discounted_returns(&s, 0.9);
+        for (c, r) in mc.cost.iter().zip(&ret) {
+            assert!((c - r).abs() < 1e-9 * r.abs().max(1.0));
+        }
+    }
+
+    /// The KKT conditions of `min_{theta >= 0, w, b} 1/N |Phi theta + Psi w + b - q|^2 +
+    /// nu |theta|^2 + nu |w|^2 (+ prox |theta - theta0|^2)` at FQI's solution, with q the
+    /// first iteration's targets written out by hand.
+    #[test]
+    fn the_state_baseline_and_prox_fits_are_the_optimum_of_their_qp() {
+        let mut src = SyntheticSource::new(SyntheticParams::default()).unwrap();
+        let n_cl = src.n_cl();
+        let s = samples(&mut src, &Theta::ones(n_cl), 6);
+        let theta0 = Theta {
+            w: vec![1.0, 0.5, 0.2, 2.0],
+            lambda: [0.3, 1.0, 0.1, 0.5],
+        };
+        for (state_baseline, prox) in [(true, 0.0), (false, 0.5), (true, 0.5)] {
+            let p = FqiParams {
+                fqi_iters: 1,
+                state_baseline,
+                prox,
+                ..FqiParams::default()
+            };
+            let res = fqi_iterations(&s, &theta0, &p).unwrap();
+            assert_eq!(res.w.len(), if state_baseline { n_cl } else { 0 });
+            // targets of iteration 1 by hand (w = 0 at the start)
+            let t0 = theta0.to_vec();
+            let lambda: [f64; 4] = std::array::from_fn(|j| t0[n_cl + j]);
+            let (mut pred, mut v, mut c) = (Vec::new(), Vec::new(), Vec::new());
+            for tr in s.transitions() {
+                pred.push(dot(&tr.phi, &t0));
+                let u = servo_action(&tr.next, &t0[..n_cl], &lambda, p.mode).unwrap();
+                v.push(phi_dot_theta(&tr.next, &t0[..n_cl], &lambda, &u));
+                c.push(tr.cost);
+            }
+            let g = vec![p.gamma; c.len()];
+            let ab = fit_alpha_bias(&pred, &v, &c, &g, p.nu * dot(&t0, &t0)).unwrap();
+            let q: Vec<f64> = (0..c.len())
+                .map(|i| c[i] + p.gamma * (ab.alpha * v[i] + ab.b))
+                .collect();
+            let theta = res.theta.to_vec();
+            let psi = s.psi_matrix(false);
+            let n = s.len() as f64;
+            let r: Vec<f64> = s
+                .transitions()
+                .iter()
+                .enumerate()
+                .map(|(i, tr)| {
+                    let base = if res.w.is_empty() {
+                        0.0
+                    } else {
+                        dot(&psi[i * n_cl..(i + 1) * n_cl], &res.w)
+                    };
+                    dot(&tr.phi, &theta) + base + res.b - q[i]
+                })
+                .collect();
+            let scale = q.iter().map(|x| x.abs()).fold(0.0, f64::max);
+            assert!(r.iter().sum::<f64>().abs() / n < 1e-6 * scale, "d/db");
+            for k in 0..res.w.len() {
+                let gk: f64 = (0..r.len()).map(|i| psi[i * n_cl + k] * r[i]).sum::<f64>() / n
+                    + p.nu * res.w[k];
+                assert!(gk.abs() < 1e-5 * scale, "d/dw_{k} = {gk}");
+            }
+            for j in 0..theta.len() {
+                let gj: f64 = s
+                    .transitions()
+                    .iter()
+                    .zip(&r)
+                    .map(|(tr, ri)| tr.phi[j] * ri)
+                    .sum::<f64>()
+                    / n
+                    + p.nu * theta[j]
+                    + p.prox * (theta[j] - t0[j]);
+                assert!(gj > -1e-5 * scale, "d/dtheta_{j} = {gj} < 0");
+                if theta[j] > 1e-6 {
+                    assert!(gj.abs() < 1e-5 * scale, "theta_{j} > 0 but d/dtheta = {gj}");
+                }
+            }
+        }
+        // A huge proximal weight keeps theta where the samples were gathered.
+        let p = FqiParams {
+            fqi_iters: 1,
+            prox: 1e8,
+            ..FqiParams::default()
+        };
+        let res = fqi_iterations(&s, &theta0, &p).unwrap();
+        for (a, b) in res.theta.to_vec().iter().zip(theta0.to_vec()) {
+            assert!((a - b).abs() < 1e-4, "{a} vs {b}");
+        }
+    }
+
+    /// Records which episodes and noise seeds each rollout call got.
+    struct Recording {
+        inner: SyntheticSource,
+        calls: Vec<(Vec<u64>, u64)>,
+    }
+
+    impl RolloutSource for Recording {
+        fn n_cl(&self) -> usize {
+            self.inner.n_cl()
+        }
+        fn rollouts(
+            &mut self,
+            policy: &PolicySpec,
+            noise_std: f64,
+            noise_seed: u64,
+            episodes: &[Episode],
+            record: bool,
+        ) -> Result<Vec<Rollout>, FqiError> {
+            if record {
+                self.calls
+                    .push((episodes.iter().map(|e| e.seed).collect(), noise_seed));
+            }
+            self.inner
+                .rollouts(policy, noise_std, noise_seed, episodes, record)
+        }
+    }
+
+    #[test]
+    fn paired_rollouts_repeat_each_initial_state_with_fresh_noise() {
+        let mut src = Recording {
+            inner: SyntheticSource::new(SyntheticParams::default()).unwrap(),
+            calls: Vec::new(),
+        };
+        let n_cl = src.n_cl();
+        let p = FqiParams {
+            rollouts_per_state: 2,
+            fqi_iters: 2,
+            ..FqiParams::default()
+        };
+        let res = Fqi::run_protocol(&mut src, &p, &Theta::ones(n_cl), Progress::Hidden).unwrap();
+        assert_eq!(src.calls.len(), 2 * p.sampling_iters);
+        for (s, pair) in src.calls.chunks(2).enumerate() {
+            let train: Vec<u64> = Seeds::training(s, 5)
+                .unwrap()
+                .iter()
+                .map(|e| e.seed)
+                .collect();
+            assert_eq!(pair[0].0, train);
+            assert_eq!(pair[1].0, train);
+            assert_eq!(pair[0].1, p.noise_seed + s as u64);
+            assert_ne!(pair[0].1, pair[1].1);
+        }
+        // The same initial states, other actions: the first transitions share their state.
+        assert!(res.history[0].n_samples > 0);
+        let bad = FqiParams {
+            rollouts_per_state: 3,
+            ..FqiParams::default()
+        };
+        assert!(bad.validate().is_err(), "3 does not divide 10");
+        // With one rollout per state the calls are the paper's: one per iteration, all seeds.
+        src.calls.clear();
+        Fqi::run_protocol(
+            &mut src,
+            &FqiParams::default(),
+            &Theta::ones(n_cl),
+            Progress::Hidden,
+        )
+        .unwrap();
+        assert_eq!(src.calls.len(), 2);
+        assert_eq!(src.calls[0].0.len(), 10);
+    }
+
+    #[test]
+    fn selecting_on_rollouts_runs_no_validation_and_picks_the_cheapest_iteration() {
+        let mut src = Recording {
+            inner: SyntheticSource::new(SyntheticParams::default()).unwrap(),
+            calls: Vec::new(),
+        };
+        let n_cl = src.n_cl();
+        let p = FqiParams {
+            sampling_iters: 4,
+            fqi_iters: 2,
+            select: Selection::Rollouts,
+            fixed_states: true,
+            ..FqiParams::default()
+        };
+        let res = Fqi::run_protocol(&mut src, &p, &Theta::ones(n_cl), Progress::Hidden).unwrap();
+        // Only the recorded training rollouts ran (no validation), all from iteration 0's
+        // initial states, each iteration with its own noise.
+        let first: Vec<u64> = Seeds::training(0, 10)
+            .unwrap()
+            .iter()
+            .map(|e| e.seed)
+            .collect();
+        assert_eq!(src.calls.len(), 4);
+        assert!(src.calls.iter().all(|c| c.0 == first));
+        let seeds: Vec<u64> = src.calls.iter().map(|c| c.1).collect();
+        assert_eq!(seeds, (0..4).map(|s| p.noise_seed + s).collect::<Vec<_>>());
+        assert!(res.history.iter().all(|h| h.validation.is_none()));
+        let last = res.history.last().unwrap();
+        assert!(last.train_mean_cost.is_none());
+        let costs: Vec<f64> = res.history[..4]
+            .iter()
+            .map(|h| h.train_mean_cost.unwrap())
+            .collect();
+        let best = (0..4)
+            .min_by(|&a, &b| costs[a].total_cmp(&costs[b]))
+            .unwrap();
+        assert_eq!(res.best_index, best);
+        assert_eq!(res.best_validation_cost, costs[best]);
+        assert_eq!(res.best_theta, res.history[best].theta);
+        // The default draws fresh initial states every iteration and validates S + 1 times.
+        src.calls.clear();
+        let d = Fqi::run_protocol(
+            &mut src,
+            &FqiParams::default(),
+            &Theta::ones(n_cl),
+            Progress::Hidden,
+        )
+        .unwrap();
+        assert_ne!(src.calls[0].0, src.calls[1].0);
+        assert!(d.history.iter().all(|h| h.validation.is_some()));
+    }
+
+    #[test]
+    fn replay_learns_from_every_iteration_so_far_and_resumes_bitwise() {
+        let mut src = SyntheticSource::new(SyntheticParams::default()).unwrap();
+        let n_cl = src.n_cl();
+        let p = FqiParams {
+            sampling_iters: 3,
+            fqi_iters: 2,
+            replay: true,
+            ..FqiParams::default()
+        };
+        let theta0 = Theta::ones(n_cl);
+        let plain = FqiParams {
+            replay: false,
+            ..p.clone()
+        };
+        let alone = Fqi::run_protocol(&mut src, &plain, &theta0, Progress::Hidden).unwrap();
+        let mut saved = Vec::new();
+        let mut save = |c: &FqiCheckpoint| {
+            saved.push(serde_json::to_string(c).unwrap());
+            Ok(())
+        };
+        let ckpt = Checkpoints {
+            resume: None,
+            save: Some(&mut save),
+        };
+        let full =
+            Fqi::run_protocol_checkpointed(&mut src, &p, &theta0, Progress::Hidden, ckpt).unwrap();
+        // Iteration 0 sees the same samples either way; later ones see the pool.
+        assert_eq!(full.history[0].n_samples, alone.history[0].n_samples);
+        assert_eq!(full.history[0].fqi[0].alpha, alone.history[0].fqi[0].alpha);
+        let n: Vec<usize> = full.history[..3].iter().map(|h| h.n_samples).collect();
+        assert!(n[0] < n[1] && n[1] < n[2], "the pool grows: {n:?}");
+        assert_ne!(full.history[2].theta, alone.history[2].theta);
+        let resumed = Fqi::run_protocol_checkpointed(
+            &mut src,
+            &p,
+            &theta0,
+            Progress::Hidden,
+            Checkpoints {
+                resume: Some(serde_json::from_str(&saved[1]).unwrap()),
+                save: None,
+            },
+        )
+        .unwrap();
+        assert_eq!(without_times(resumed), without_times(full));
+    }
+
+    #[test]
+    fn every_sampling_iteration_records_its_diagnostics() {
+        let mut src = SyntheticSource::new(SyntheticParams::default()).unwrap();
+        let n_cl = src.n_cl();
+        let params = FqiParams::default();
+        let res =
+            Fqi::run_protocol(&mut src, &params, &Theta::ones(n_cl), Progress::Hidden).unwrap();
+        let last = res.history.last().unwrap();
+        assert!(last.diagnostics.is_none());
+        for rec in &res.history[..params.sampling_iters] {
+            let d = rec.diagnostics.as_ref().unwrap();
+            assert_eq!(d.n_samples, rec.n_samples);
+            assert_eq!(d.alpha, rec.fqi.last().unwrap().alpha);
+            assert!(d.action_share.is_finite() && d.action_share >= 0.0);
+            assert!((-1.0..=1.0).contains(&d.mc_correlation));
+            assert!((0.0..=1.0).contains(&d.bellman_failure_share));
+        }
+        // By hand on one sample set with failures marked: the split of the squared residual.
+        let s = samples(&mut src, &Theta::ones(n_cl), 6);
+        let mut trs = s.transitions().to_vec();
+        let mut marked = 0;
+        for t in trs.iter_mut() {
+            t.failure = t.done && marked < 2;
+            marked += t.failure as usize;
+        }
+        let s = SampleSet::new(n_cl, trs).unwrap();
+        let fit = fqi_iterations(&s, &Theta::ones(n_cl), &params).unwrap();
+        let d = fit.diagnose(&s, &params).unwrap();
+        let theta = fit.theta.to_vec();
+        let r = s
+            .bellman_residuals(
+                &QFit {
+                    theta: &theta,
+                    w: &[],
+                    b: fit.b,
+                },
+                &params,
+            )
+            .unwrap();
+        let fail: f64 = s
+            .transitions()
+            .iter()
+            .zip(&r)
+            .filter(|(t, _)| t.failure)
+            .map(|(_, x)| x * x)
+            .sum();
+        let all: f64 = r.iter().map(|x| x * x).sum();
+        assert_eq!(d.n_failures, 2);
+        assert!((d.bellman_failure_share - fail / all).abs() < 1e-12);
+        assert!((fit.bellman_rmse - (all / r.len() as f64).sqrt()).abs() < 1e-9);
+        // The correlation helper against a known case.
+        assert!((correlation(&[1.0, 2.0, 3.0], &[2.0, 4.0, 6.5]) - 0.9986).abs() < 1e-3);
+        assert_eq!(correlation(&[1.0, 1.0], &[0.0, 5.0]), 0.0);
     }
 }

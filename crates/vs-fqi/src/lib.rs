@@ -12,11 +12,15 @@
 //! * [`cem`]: the cross-entropy method baseline (SPEC 6).
 //! * [`protocol`]: fixed seeds and mean +- standard error evaluation (SPEC 7).
 
+pub mod baseline;
 pub mod cem;
+pub mod diagnose;
 pub mod fqi;
+pub mod params;
 pub mod protocol;
 pub mod qp;
 pub mod rollout;
+pub mod samples;
 
 use vs_dynamics::servo::ThetaError;
 

@@ -27,6 +27,9 @@ pub struct Transition {
     pub phi: Vec<f64>,
     /// Cost c_t of the transition (SPEC section 1).
     pub cost: f64,
+    /// The servo terms of s, where the action was taken (the layout of `next`): the
+    /// state-only baseline psi(s) and the diagnostics' min_u Q(s, u) follow from them.
+    pub state: Vec<ChannelTerms>,
     /// The servo terms of s' (one per (channel, level), flat index k = l * C + c), from which
     /// min_u Q(s', u) and phi(s', u*) follow in closed form.
     pub next: Vec<ChannelTerms>,
@@ -406,12 +409,12 @@ impl SyntheticSource {
         };
         for t in 1..=p.horizon {
             let u = perturb_action(&policy_action(policy, &terms)?, noise_std, &mut noise);
-            let phi = if record {
+            let (phi, state) = if record {
                 let mut phi = vec![0.0; n_cl + ACTION_DIM];
                 phi_into(&terms, &u, &mut phi)?;
-                phi
+                (phi, terms.clone())
             } else {
-                Vec::new()
+                (Vec::new(), Vec::new())
             };
             for j in 0..4 {
                 let we: f64 = world.sample(StandardNormal);
@@ -436,6 +439,7 @@ impl SyntheticSource {
                 rollout.transitions.push(Transition {
                     phi,
                     cost,
+                    state,
                     next: terms.clone(),
                     done,
                     failure: failed,
