@@ -70,6 +70,30 @@ def test_a_run_directory_is_a_servo_bundle(pipeline_run, tiny_data):
         vservo.load_servo(str(out), goal)
 
 
+def test_diagnose_reads_fqis_record_back_from_the_run_directory(pipeline_run, tiny_model):
+    out, res = pipeline_run
+    d = vservo.diagnose(str(out / "run"))
+    fqi = res["results"][0]
+    hist = fqi["fqi_history"]
+    rows = d["rows"]
+    # One row per validation (S + 1); the chosen one is the protocol's argmin.
+    assert [r["validation"] for r in rows] == [h["validation"]["mean"] for h in hist]
+    assert [r["score"] for r in rows] == [r["validation"] for r in rows]
+    best = min(range(len(rows)), key=lambda i: rows[i]["validation"])
+    assert [r["chosen"] for r in rows] == [i == best for i in range(len(rows))]
+    assert rows[-1]["diagnostics"] is None
+    for r, h in zip(rows[:-1], hist[:-1]):
+        g = r["diagnostics"]
+        assert g["n_samples"] == h["n_samples"] and g["alpha"] == h["fqi"][-1]["alpha"]
+        assert 0.0 <= g["bellman_failure_share"] <= 1.0 and -1.0 <= g["mc_correlation"] <= 1.0
+    assert "(chosen)" in d["table"] and d["plot"].endswith("fqi-diagnostics.png")
+    assert (out / "run" / "fqi-diagnostics.png").stat().st_size > 1000
+    # Honest accounting: S = 2 validations of 10 episodes after each theta, and the final one.
+    assert fqi["selection_trajectories"] == (TINY_FQI["sampling_iters"] + 1) * 10
+    with pytest.raises(vservo.VservoError, match="results.json"):
+        vservo.diagnose(str(out))
+
+
 def test_numpy_pixel_callable_reproduces_the_rust_pixel_features(tiny_data, tiny_model):
     rust = tiny_data.with_features(None, progress=False)
     py = tiny_data.with_features(vservo.pixel_features, progress=False)

@@ -313,8 +313,17 @@ def test_sample_efficiency_figure_from_run_directories(tmp_path):
         {"budget": "small", "variants": {"servo": {"checkpoints": cps}}}))
     text = sample_efficiency(str(tmp_path / "fqi.json"), str(trpo_dir), str(tmp_path / "fig"))
     assert (tmp_path / "fig" / "sample_efficiency.png").stat().st_size > 10_000
-    assert "2100 trajectories (105x FQI's)" in text and "1.12x FQI's" in text
+    # Honest accounting: FQI's 20 training rollouts and its 3 validations of 10 episodes (a
+    # results.json without `selection_trajectories` counts them from its config: S = 2).
+    assert "50 trajectories (20 training rollouts + 30 validation rollouts)" in text, text
+    assert "2100 trajectories (42x FQI's)" in text and "1.12x FQI's" in text
     assert "never matched" in text
+    fqi["results"][1]["selection_trajectories"] = 110
+    (tmp_path / "fqi.json").write_text(json.dumps(fqi))
+    text = sample_efficiency(str(tmp_path / "fqi.json"), str(trpo_dir), str(tmp_path / "fig"))
+    assert "130 trajectories (20 training rollouts + 110 validation rollouts)" in text, text
+    del fqi["results"][1]["selection_trajectories"]
+    (tmp_path / "fqi.json").write_text(json.dumps(fqi))
     # Variants from two run directories are drawn together; one variant twice is refused.
     other = tmp_path / "trpo-position"
     other.mkdir()

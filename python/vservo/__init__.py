@@ -92,28 +92,37 @@ class EvalResult:
         return f"{self.mean:.2f} ± {self.stderr:.2f} ({len(self.costs)} trajectories)"
 
 
-def generate_dynamics_data(trajectories: int = 100, steps: int = 100, cars: str = "train",
-                           seed: int = 0, parallel: int = 16, task: Optional[Dict[str, Any]] = None,
+def _given(**kw: Any) -> Dict[str, Any]:
+    """The keywords a caller gave (not None): the rest keep the Rust parameter structs'
+    defaults (``default_params()`` lists them), which Python never restates."""
+    return {k: v for k, v in kw.items() if v is not None}
+
+
+def generate_dynamics_data(trajectories: Optional[int] = None, steps: Optional[int] = None,
+                           cars: Optional[str] = None, seed: Optional[int] = None,
+                           parallel: Optional[int] = None, task: Optional[Dict[str, Any]] = None,
                            features: Optional[FeatureFn] = None, progress: bool = True,
                            **data: Any) -> DynamicsDataset:
     """Roll out the data policy (SPEC 1, paper appendix C) and return the dynamics data set:
-    ``trajectories`` full trajectories of ``steps`` steps around ``cars`` ("train"/"novel").
-    With ``features``, the raw features of every frame are stored too. ``task`` overrides task
-    parameters (e.g. ``{"car_speed": 2.5}``); other keywords override DataParams (e.g.
-    ``policy={"avoid_occlusion": False}``)."""
-    return _core.generate_dynamics_data(trajectories, steps, cars, seed, parallel, task,
-                                        data or None, features, progress)
+    ``trajectories`` full trajectories (default DataParams': 100) of ``steps`` steps (100)
+    around ``cars`` ("train"/"novel"). With ``features``, the raw features of every frame are
+    stored too. ``task`` overrides task parameters (e.g. ``{"car_speed": 2.5}``); other
+    keywords override DataParams (e.g. ``policy={"avoid_occlusion": False}``)."""
+    data = dict(data, **_given(trajectories=trajectories, steps=steps, cars=cars, seed=seed,
+                               parallel=parallel))
+    return _core.generate_dynamics_data(task, data or None, features, progress)
 
 
-def train_dynamics(dataset: DynamicsDataset, iterations: int = 10_000,
-                   dynamics: str = "locally_connected", n_f: int = 5, seed: int = 0,
-                   features: Optional[FeatureFn] = None, progress: bool = True,
-                   **params: Any) -> BilinearDynamics:
+def train_dynamics(dataset: DynamicsDataset, iterations: Optional[int] = None,
+                   dynamics: str = "locally_connected", n_f: int = 5,
+                   seed: Optional[int] = None, features: Optional[FeatureFn] = None,
+                   progress: bool = True, **params: Any) -> BilinearDynamics:
     """Train the bilinear feature dynamics (SPEC 3) with Adam on ``dataset``'s features (or
-    ``features`` computed first, or pixel features). Other keywords override TrainParams
-    (``batch_size``, ``learning_rate``, ``val_fraction``, ``levels``, ...). The returned
-    model's ``report`` holds the training and validation losses."""
-    params = dict(params, iterations=iterations, seed=seed)
+    ``features`` computed first, or pixel features). ``iterations``, ``seed`` and the other
+    keywords override TrainParams (``batch_size``, ``learning_rate``, ``val_fraction``,
+    ``levels``, ...; defaults: ``default_params()["train"]``). The returned model's
+    ``report`` holds the training and validation losses."""
+    params = dict(params, **_given(iterations=iterations, seed=seed))
     return _core.train_dynamics(dataset, dynamics, n_f, features, progress, params)
 
 
@@ -123,25 +132,28 @@ def _learn(d: Dict[str, Any]) -> LearnResult:
                        scoring_rollouts=d.get("scoring_rollouts"))
 
 
-def fqi(model: BilinearDynamics, features: Optional[FeatureFn] = None, sampling_iters: int = 2,
-        rollouts_per_iter: int = 10, fqi_iters: int = 10, task: Optional[Dict[str, Any]] = None,
+def fqi(model: BilinearDynamics, features: Optional[FeatureFn] = None,
+        sampling_iters: Optional[int] = None, rollouts_per_iter: Optional[int] = None,
+        fqi_iters: Optional[int] = None, task: Optional[Dict[str, Any]] = None,
         parallel: int = 16, progress: bool = True, **params: Any) -> LearnResult:
     """Fitted Q-iteration for theta (SPEC 5, Algorithm 1) with the project's fixed seeds: S
     sampling iterations of noisy rollouts, K FQI iterations each, validation before each and
-    after the last; the best validated theta wins. Other keywords override FqiParams
-    (``gamma``, ``nu``, ``noise_std``, ``mode``, ``noise_seed``, ...)."""
-    params = dict(params, sampling_iters=sampling_iters, rollouts_per_iter=rollouts_per_iter,
-                  fqi_iters=fqi_iters)
+    after the last; the best validated theta wins. These and the other keywords override
+    FqiParams (``gamma``, ``nu``, ``noise_std``, ``mode``, ``noise_seed``, ``n_step``, ...;
+    defaults, the paper's: ``default_params()["fqi"]``)."""
+    params = dict(params, **_given(sampling_iters=sampling_iters,
+                                   rollouts_per_iter=rollouts_per_iter, fqi_iters=fqi_iters))
     return _learn(_core.fqi(model, features, task, parallel, progress, params))
 
 
 def cem(model: BilinearDynamics, features: Optional[FeatureFn] = None, space: str = "unweighted",
-        iterations: int = 15, task: Optional[Dict[str, Any]] = None, parallel: int = 16,
-        progress: bool = True, **params: Any) -> LearnResult:
+        iterations: Optional[int] = None, task: Optional[Dict[str, Any]] = None,
+        parallel: int = 16, progress: bool = True, **params: Any) -> LearnResult:
     """The cross-entropy method on theta (SPEC 6): ``space`` "unweighted" (one shared feature
-    weight and lambda) or "full". Other keywords override CemParams (``population_factor``,
-    ``elite_frac``, ``rollouts_per_candidate``, ``seed``, ...)."""
-    params = dict(params, iterations=iterations)
+    weight and lambda) or "full". ``iterations`` and the other keywords override CemParams
+    (``population_factor``, ``elite_frac``, ``rollouts_per_candidate``, ``seed``, ...;
+    defaults: ``default_params()["cem"]``)."""
+    params = dict(params, **_given(iterations=iterations))
     return _learn(_core.cem(model, features, space, task, parallel, progress, params))
 
 
@@ -177,6 +189,17 @@ def load_servo(run_dir: str, goal: Any, method: Optional[str] = None,
     serves, FQI when it ran); ``features``: the feature callable for images (deep-feature
     models need one)."""
     return _core.load_servo(run_dir, goal, method, features)
+
+
+def diagnose(run_dir: str) -> Dict[str, Any]:
+    """Why FQI learned what it did, from a finished ``fqi`` run directory (what ``fqi diagnose
+    RUN_DIR`` prints): ``rows``, one per sampling iteration (``validation`` cost of the theta
+    it started from, ``chosen``, and ``diagnostics``: the Bellman error split into failure and
+    other transitions, the action-dependent share of Q's variance, the Monte-Carlo
+    correlation of Q's action-dependent part with the observed returns, ``alpha``, ``b``),
+    ``table`` (markdown) and ``plot`` (``RUN_DIR/fqi-diagnostics.png``, validation cost per
+    iteration with the chosen theta marked)."""
+    return _core.diagnose(run_dir)
 
 
 def prepare_artifacts(config: Optional[Dict[str, Any]] = None, cache: str = "runs/cache",
@@ -228,6 +251,7 @@ __all__ = [
     "car_model_names",
     "cem",
     "default_params",
+    "diagnose",
     "evaluate",
     "fqi",
     "generate_dynamics_data",

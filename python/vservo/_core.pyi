@@ -59,11 +59,6 @@ class DynamicsDataset:
     ) -> "DynamicsDataset": ...
 
 def generate_dynamics_data(
-    trajectories: int = 100,
-    steps: int = 100,
-    cars: str = "train",
-    seed: int = 0,
-    parallel: int = 16,
     task: Optional[Dict[str, Any]] = None,
     data: Optional[Dict[str, Any]] = None,
     features: Optional[FeatureFn] = None,
@@ -175,6 +170,7 @@ def load_servo(
     method: Optional[str] = None,
     features: Optional[FeatureFn] = None,
 ) -> ServoPolicy: ...
+def diagnose(run_dir: str) -> Dict[str, Any]: ...
 def run_pipeline(
     config: Optional[Dict[str, Any]] = None,
     out: str = "runs/python",

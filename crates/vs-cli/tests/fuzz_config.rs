@@ -1205,6 +1205,8 @@ fn method_result_and_train_report_json_never_panic() {
             lambda: [1.0, 0.25, 0.0, 2.0],
         }),
         training_trajectories: 20,
+        selection_trajectories: 30,
+        fqi_history: None,
         train_cars: stats(vec![1.5, 2.25, 0.1 + 0.2]),
         novel_cars: stats(vec![4.0]),
         curve: vec![CurvePoint {

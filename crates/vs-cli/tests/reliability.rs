@@ -244,6 +244,53 @@ fn resume(out: &Path, threads: usize) -> Output {
 }
 
 #[test]
+fn fqi_diagnose_prints_one_row_per_validation_and_plots_the_choice() {
+    let (out, _) = baseline();
+    let o = fqi(&["diagnose", &out.display().to_string()], 2)
+        .output()
+        .unwrap();
+    check_ok("diagnose", &o);
+    let table = String::from_utf8_lossy(&o.stdout);
+    let rows: Vec<&str> = table
+        .lines()
+        .filter(|l| l.starts_with("| ") && l.chars().nth(2).is_some_and(|c| c.is_ascii_digit()))
+        .collect();
+    // S = 2 sampling iterations and the final validation; exactly one chosen theta
+    assert_eq!(rows.len(), 3, "{table}");
+    assert_eq!(table.matches("(chosen)").count(), 1, "{table}");
+    // the sampling iterations carry diagnostics, the final row none
+    assert!(!rows[0].contains('—') && !rows[1].contains('—'), "{table}");
+    assert!(rows[2].contains('—'), "{table}");
+    let v: Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap();
+    let method = v["results"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|m| m["method"] == "fqi")
+        .expect("the tiny run has FQI");
+    assert_eq!(method["selection_trajectories"], 30, "3 validations of 10");
+    let hist = method["fqi_history"].as_array().unwrap();
+    let d = &hist[0]["diagnostics"];
+    assert_eq!(
+        d["n_samples"].as_u64(),
+        hist[0]["n_samples"].as_u64(),
+        "{d}"
+    );
+    let img = image::open(out.join("fqi-diagnostics.png"))
+        .unwrap()
+        .to_rgb8();
+    assert!(img.pixels().any(|p| p.0 != [255, 255, 255]));
+    // A directory without a run: one line, failure.
+    let o = fqi(&["diagnose", "/nonexistent-run-dir"], 2)
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("results.json"), "{err}");
+}
+
+#[test]
 fn a_run_killed_in_training_resumes_to_bitwise_the_uninterrupted_results() {
     let (out, cache) = killed_run("kill-train", "train.safetensors");
     // Killed mid-training: a training checkpoint, no model in the cache yet.

@@ -18,6 +18,7 @@ pub mod artifacts;
 pub mod cache;
 pub mod config;
 pub mod datagen;
+pub mod diagnose;
 pub mod pipeline;
 pub mod report;
 pub mod resume;

@@ -403,6 +403,14 @@ pub struct MethodResult {
     pub theta: Option<Theta>,
     /// Training trajectories the method used (the paper's sample counts).
     pub training_trajectories: usize,
+    /// Validation trajectories it ran to select its result (FQI: 10 per validated theta,
+    /// S + 1 of them; CEM: 10 per iteration and the final one). Honest accounting counts both.
+    #[serde(default)]
+    pub selection_trajectories: usize,
+    /// FQI's record per sampling iteration: theta, validation cost, the K iterations and the
+    /// diagnostics (`fqi diagnose RUN_DIR` prints them); none for other methods.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fqi_history: Option<Vec<vs_fqi::fqi::IterationRecord>>,
     pub train_cars: EvalStats,
     pub novel_cars: EvalStats,
     /// Validation cost per sampling iteration (FQI) or CEM iteration.
@@ -538,9 +546,11 @@ fn run_method(
     let n_cl = src.n_cl();
     let mode = servo_mode(method, cfg);
     // A learning method yields its theta, the trajectories it used, and its learning curve.
-    let (theta, trajectories, curve) = match method {
-        Method::Zero => (None, 0, Vec::new()),
-        Method::Unweighted => (Some(Theta::ones(n_cl)), 0, Vec::new()),
+    let n_val = vs_fqi::protocol::Seeds::N_VALIDATION;
+    let mut fqi_history = None;
+    let (theta, trajectories, selection, curve) = match method {
+        Method::Zero => (None, 0, 0, Vec::new()),
+        Method::Unweighted => (Some(Theta::ones(n_cl)), 0, 0, Vec::new()),
         Method::Fqi => {
             let name = format!("learn-{}.json", method.key());
             let mut save = saver(run_dir, &name);
@@ -555,11 +565,26 @@ fn run_method(
             let r =
                 Fqi::run_protocol_checkpointed(src, &cfg.fqi, &Theta::ones(n_cl), progress, ckpt)?;
             let per = cfg.fqi.rollouts_per_iter;
-            let curve = learning_curve(
-                r.history.iter().map(|h| (h.sampling_iter, &h.validation)),
-                per,
-            );
-            (Some(r.best_theta), cfg.fqi.sampling_iters * per, curve)
+            let validated = || {
+                r.history
+                    .iter()
+                    .filter_map(|h| Some((h.sampling_iter, h.validation.as_ref()?)))
+            };
+            let curve = learning_curve(validated(), per);
+            let selection = validated().count() * n_val;
+            // Without the QP's wall-clock solve times, so that results.json stays bitwise
+            // reproducible (threads, resume); the run's stages keep the time.
+            let mut history = r.history;
+            for step in history.iter_mut().flat_map(|h| h.fqi.iter_mut()) {
+                step.qp.solve_time = 0.0;
+            }
+            fqi_history = Some(history);
+            (
+                Some(r.best_theta),
+                cfg.fqi.sampling_iters * per,
+                selection,
+                curve,
+            )
         }
         Method::Cem | Method::CemUnweighted => {
             let mut p = cfg.cem.clone();
@@ -581,7 +606,8 @@ fn run_method(
             let r = Cem::run_protocol_checkpointed(src, &p, &Theta::ones(n_cl), progress, ckpt)?;
             let per = p.population(n_cl) * p.rollouts_per_candidate;
             let curve = learning_curve(r.history.iter().map(|h| (h.iteration, &h.validation)), per);
-            (Some(r.best_theta), r.scoring_rollouts, curve)
+            let selection = r.history.len() * n_val;
+            (Some(r.best_theta), r.scoring_rollouts, selection, curve)
         }
     };
     let same = done
@@ -617,6 +643,8 @@ fn run_method(
         method,
         theta,
         training_trajectories: trajectories,
+        selection_trajectories: selection,
+        fqi_history,
         train_cars,
         novel_cars,
         curve,
@@ -861,6 +889,7 @@ fn result_rows(cfg: &RunConfig, results: &[MethodResult]) -> Vec<ResultRow> {
             features: feat.clone(),
             method: r.method.label().to_string(),
             training_trajectories: r.training_trajectories,
+            selection_trajectories: r.selection_trajectories,
             train_cars: r.train_cars.clone(),
             novel_cars: r.novel_cars.clone(),
         })

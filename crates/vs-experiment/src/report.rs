@@ -17,6 +17,9 @@ pub struct ResultRow {
     pub method: String,
     /// Number of RL training trajectories the method used (the paper's sample counts).
     pub training_trajectories: usize,
+    /// Validation trajectories it ran to select its result.
+    #[serde(default)]
+    pub selection_trajectories: usize,
     pub train_cars: EvalStats,
     pub novel_cars: EvalStats,
 }
@@ -44,12 +47,12 @@ pub fn results_markdown(rows: &[ResultRow]) -> String {
     ] {
         out.push_str(&format!("### {title}\n\n| feature dynamics |"));
         for m in &methods {
-            let n = rows
+            let (n, v) = rows
                 .iter()
                 .find(|r| r.method == *m)
-                .map(|r| r.training_trajectories)
-                .unwrap_or(0);
-            out.push_str(&format!(" {m} ({n}) |"));
+                .map(|r| (r.training_trajectories, r.selection_trajectories))
+                .unwrap_or((0, 0));
+            out.push_str(&format!(" {m} ({n} + {v}) |"));
         }
         out.push_str("\n| --- |");
         out.push_str(&" ---: |".repeat(methods.len()));
@@ -75,8 +78,9 @@ pub fn results_markdown(rows: &[ResultRow]) -> String {
     }
     out.push_str(
         "Cells: mean ± standard error of the undiscounted trajectory cost over the test \
-         trajectories (lower is better). The number after each method is how many \
-         trajectories of RL training it used.\n",
+         trajectories (lower is better). The numbers after each method are the \
+         trajectories it learned from + the validation trajectories it ran to select its \
+         result.\n",
     );
     out
 }
@@ -123,6 +127,16 @@ fn register_font() -> bool {
 /// Text needs the DejaVu font (Debian `fonts-dejavu-core`, installed by scripts/setup.sh);
 /// without it the curves are drawn without labels.
 pub fn plot_learning_curves(curves: &[(String, Vec<CurvePoint>)], path: &Path) -> Result<()> {
+    plot_curves_marked(curves, None, path)
+}
+
+/// [`plot_learning_curves`], with point `marked` of the first curve circled (the theta the
+/// protocol chose).
+pub fn plot_curves_marked(
+    curves: &[(String, Vec<CurvePoint>)],
+    marked: Option<usize>,
+    path: &Path,
+) -> Result<()> {
     use plotters::prelude::*;
     let (w, h) = (720u32, 480u32);
     let mut buf = vec![255u8; (w * h * 3) as usize];
@@ -185,6 +199,21 @@ pub fn plot_learning_curves(curves: &[(String, Vec<CurvePoint>)], path: &Path) -
                         .map(|&(x, y)| Circle::new((x, y), 4, color.filled())),
                 )
                 .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
+        }
+        if let Some(p) = marked.and_then(|i| curves.first().and_then(|(_, c)| c.get(i))) {
+            let at = (p.iteration as f64, p.mean);
+            chart
+                .draw_series(std::iter::once(Circle::new(at, 10, BLACK.stroke_width(3))))
+                .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
+            if text {
+                chart
+                    .draw_series(std::iter::once(Text::new(
+                        "chosen",
+                        (at.0, at.1 * 0.9),
+                        ("sans-serif", 16),
+                    )))
+                    .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
+            }
         }
         if text {
             chart
@@ -254,6 +283,7 @@ mod tests {
                 features: "pixel, LC".into(),
                 method: "FQI".into(),
                 training_trajectories: 20,
+                selection_trajectories: 30,
                 train_cars: c(1.0),
                 novel_cars: c(2.0),
             },
@@ -261,13 +291,14 @@ mod tests {
                 features: "pixel, LC".into(),
                 method: "zero action".into(),
                 training_trajectories: 0,
+                selection_trajectories: 0,
                 train_cars: c(9.0),
                 novel_cars: c(9.5),
             },
         ];
         let md = results_markdown(&rows);
         assert!(
-            md.contains("| feature dynamics | FQI (20) | zero action (0) |"),
+            md.contains("| feature dynamics | FQI (20 + 30) | zero action (0 + 0) |"),
             "{md}"
         );
         assert!(

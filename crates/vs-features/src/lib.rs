@@ -202,6 +202,18 @@ pub fn check_model(
     path: &Path,
     image: (usize, usize),
 ) -> Result<(), FeatureError> {
+    check_features(extractor, model, path, image, true)
+}
+
+/// [`check_model`]'s feature checks (kind, channels, map size), and its standardizer check
+/// only with `needs_standardizer` (a servo fed raw features may run without one).
+pub fn check_features(
+    extractor: &dyn FeatureExtractor,
+    model: &ModelFile,
+    path: &Path,
+    image: (usize, usize),
+    needs_standardizer: bool,
+) -> Result<(), FeatureError> {
     let (kind, channels) = (extractor.kind(), extractor.channels());
     let trained = &model.feature_kind;
     let why = match extractor.map_size(image.0, image.1) {
@@ -225,7 +237,7 @@ pub fn check_model(
                 "it was trained on {trained:?} features; the extractor computes {kind:?} (same \
                  channel count and map size, other features: use the extractor the model names)"
             )),
-            _ if model.standardizer.is_none() => {
+            _ if needs_standardizer && model.standardizer.is_none() => {
                 Some("it has no standardizer for its features".to_string())
             }
             _ => None,

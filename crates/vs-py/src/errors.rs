@@ -180,7 +180,8 @@ impl From<AnyError> for PyErr {
             AnyError::Task(e) => py_err(task_kind(&e), e.to_string()),
             AnyError::Features(e) => py_err(
                 match &e {
-                    vs_features::FeatureError::Spec { .. } => Kind::Value,
+                    vs_features::FeatureError::Spec { .. }
+                    | vs_features::FeatureError::ModelMismatch { .. } => Kind::Value,
                     _ => Kind::Other,
                 },
                 e.to_string(),

@@ -289,30 +289,20 @@ impl PyDataset {
     }
 }
 
-/// Roll out the data policy around cars of `cars` and collect `trajectories` full-length
-/// trajectories of `steps` steps (SPEC 1, paper appendix C).
+/// Roll out the data policy and collect its full-length trajectories (SPEC 1, paper
+/// appendix C). `data`: DataParams overrides (trajectories, steps, cars, seed, parallel,
+/// policy, ...) onto its defaults.
 #[pyfunction]
-#[pyo3(signature = (trajectories=100, steps=100, cars="train", seed=0, parallel=16, task=None, data=None, features=None, progress=true))]
-#[allow(clippy::too_many_arguments)]
+#[pyo3(signature = (task=None, data=None, features=None, progress=true))]
 pub fn generate_dynamics_data(
     py: Python<'_>,
-    trajectories: usize,
-    steps: usize,
-    cars: &str,
-    seed: u64,
-    parallel: usize,
     task: Option<&Bound<'_, PyDict>>,
     data: Option<&Bound<'_, PyDict>>,
     features: Option<&Bound<'_, PyAny>>,
     progress: bool,
 ) -> PyResult<PyDataset> {
     let task: TaskParams = merged(task, "task")?;
-    let mut params: DataParams = merged(data, "data")?;
-    params.trajectories = trajectories;
-    params.steps = steps;
-    params.cars = car_set(cars)?;
-    params.seed = seed;
-    params.parallel = parallel;
+    let params: DataParams = merged(data, "data")?;
     let slot = PyErrSlot::default();
     let mut ex = match features {
         Some(f) => Some(extractor_for(Some(f), PIXELS, &slot)?),
@@ -737,24 +727,12 @@ impl PyServo {
             Err(_) if features.is_none() => Box::new(PixelFeatures),
             Err(e) => return Err(e),
         };
-        if features.is_some() && extractor.kind() != file.feature_kind {
-            return Err(value_err(format!(
-                "the model was trained on {:?} features, the callable computes {:?}",
-                file.feature_kind,
-                extractor.kind()
-            )));
-        }
         if features.is_some() {
-            // A model of one resolution refuses features of another, naming both.
-            let base = file.dynamics.level_sizes().first().copied();
-            let maps = extractor.map_size(128, 128).py()?;
-            if let Some(base) = base.filter(|b| *b != maps) {
-                return Err(value_err(format!(
-                    "the model's pyramid starts at {}x{} ({:?} features), the callable gives \
-                     {}x{} maps for 128x128 frames: use the resolution the model was trained at",
-                    base.0, base.1, file.feature_kind, maps.0, maps.1
-                )));
-            }
+            // The callable must compute the model's features: kind, channels and map size (a
+            // model of one resolution refuses features of another, naming both).
+            let frames = (128, 128);
+            let path = std::path::Path::new("the servo's model");
+            vs_features::check_features(extractor.as_ref(), &file, path, frames, false).py()?;
         }
         let mut me = Self {
             servo,
@@ -1177,4 +1155,15 @@ pub fn load_servo(
     let s = vs_dynamics::BundleServo::open(&run_dir, method).py()?;
     let servo = ServoPolicy::from_model_file(&s.model, s.theta, s.mode).py()?;
     PyServo::with_servo(py, servo, s.model, goal, features)
+}
+
+/// FQI's per-iteration diagnostics of a finished run directory (what `fqi diagnose` prints):
+/// `{"rows": [...], "table": markdown, "plot": path of RUN_DIR/fqi-diagnostics.png}`.
+#[pyfunction]
+pub fn diagnose(py: Python<'_>, run_dir: PathBuf) -> PyResult<Bound<'_, PyAny>> {
+    let (rows, table, plot) = vs_experiment::diagnose::diagnose_run(&run_dir).py()?;
+    from_json(
+        py,
+        &serde_json::json!({ "rows": rows, "table": table, "plot": plot }),
+    )
 }

@@ -171,7 +171,9 @@ def fit_feature_standardizer(features: Callable[[np.ndarray], np.ndarray],
                              task: Optional[Dict[str, Any]] = None) -> "_core.Standardizer":
     """Per-channel mean/std of ``features`` over the frames of 10 data-policy trajectories of
     10 steps (seed 0, train cars): the normalization of the deep-feature CNN's input."""
-    data = _core.generate_dynamics_data(10, 10, "train", 0, 10, task, None, None, False)
+    data = _core.generate_dynamics_data(
+        task, {"trajectories": 10, "steps": 10, "cars": "train", "seed": 0, "parallel": 10},
+        None, False)
     imgs = data.images.reshape((-1,) + data.images.shape[2:])
     return _core.Standardizer.fit(np.ascontiguousarray(features(imgs), np.float32))
 

@@ -221,11 +221,29 @@ def trpo_markdown(res: Dict[str, Any]) -> str:
 # The sample-efficiency figure.
 
 
+def _selection_trajectories(fqi_json: Dict[str, Any], m: Dict[str, Any]) -> int:
+    """The validation trajectories a method ran to select its result; results.json records
+    them (``selection_trajectories``) since 2026-12-18; for older files they follow from the
+    config: one validation of the protocol's episodes per validated theta."""
+    if "selection_trajectories" in m:
+        return int(m["selection_trajectories"])
+    n_val = int(_core.protocol_seeds()["n_validation"])
+    cfg = fqi_json.get("config", {})
+    if m["method"] == "fqi":
+        return (int(cfg.get("fqi", {}).get("sampling_iters", 2)) + 1) * n_val
+    if m["method"] in ("cem", "cem-unweighted"):
+        return (int(cfg.get("cem", {}).get("iterations", 15)) + 1) * n_val
+    return 0
+
+
 def _fqi_methods(fqi_json: Dict[str, Any]) -> Dict[str, Dict[str, Any]]:
+    """Each method's test costs and the trajectories it used to learn and to select."""
     out = {}
     for m in fqi_json.get("results", []):
         n = m.get("training_trajectories", m.get("trajectories"))
-        out[m["method"]] = {"trajectories": n, "train": m["train_cars"], "novel": m["novel_cars"]}
+        v = _selection_trajectories(fqi_json, m) if n else 0
+        out[m["method"]] = {"trajectories": n + v, "learn": n, "select": v,
+                            "train": m["train_cars"], "novel": m["novel_cars"]}
     return out
 
 
@@ -302,7 +320,7 @@ def sample_efficiency(fqi_results: str, trpo_dir: Any, out: str) -> str:
             ax.errorbar(x, y, yerr=e, color=colors.get(v), marker="o", ms=4, capsize=2,
                         label=names.get(v, v))
         ax.set_xscale("log")
-        ax.set_xlabel("training trajectories used (log scale)")
+        ax.set_xlabel("trajectories used to learn and to select (log scale)")
         ax.set_title(f"test cost, {cs} cars (100 trajectories)")
         ax.grid(True, which="both", alpha=0.3)
     axes[0].set_ylabel("mean trajectory cost ± s.e. (lower is better)")
@@ -324,8 +342,10 @@ def _efficiency_text(meth: Dict[str, Any], trpo_res: Dict[str, Any], kind: str,
         return "\n".join(lines + ["No FQI result in the fqi run directory.", ""])
     f = meth["fqi"]
     nf = f["trajectories"]
-    lines.append(f"FQI ({kind}): {nf} training trajectories, test cost {fmt(f['train'])} (train "
-                 f"cars), {fmt(f['novel'])} (novel cars).")
+    lines.append(f"FQI ({kind}): {nf} trajectories ({f['learn']} training rollouts + "
+                 f"{f['select']} validation rollouts), test cost {fmt(f['train'])} (train "
+                 f"cars), {fmt(f['novel'])} (novel cars). TRPO's counts are its training "
+                 f"rollouts: it reports fixed iterations, selecting nothing by validation.")
     for key in ("cem-unweighted", "cem"):
         if key in meth:
             m = meth[key]

@@ -60,6 +60,8 @@ struct GlobalArgs {
     quiet: bool,
 }
 
+// Parsed once per process: the variants' size difference costs nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Subcommand, Debug)]
 enum Command {
     /// Generate the dynamics data set with the simulator's data policy.
@@ -69,6 +71,17 @@ enum Command {
     /// Run the pipeline once per feature extractor (the run options apply to each) and
     /// write the merged table: `fqi sweep --layers efficientnet-lite0:block1,...`.
     Sweep(SweepArgs),
+    /// Print why FQI learned what it did, per sampling iteration, from a finished run
+    /// directory (Bellman error split, the action-dependent share of Q, its Monte-Carlo
+    /// correlation with the returns, alpha, b, validation cost), and plot validation cost
+    /// per iteration with the chosen theta marked (RUN_DIR/fqi-diagnostics.png).
+    Diagnose(DiagnoseArgs),
+}
+
+#[derive(Args, Debug)]
+struct DiagnoseArgs {
+    /// A run directory written by `fqi` (holding results.json).
+    run_dir: PathBuf,
 }
 
 #[derive(Args, Debug)]
@@ -388,6 +401,11 @@ fn real_main(cli: Cli) -> Result<()> {
                 .save(&a.out)
                 .with_context(|| format!("saving {}", a.out.display()))?;
             eprintln!("wrote model to {}", a.out.display());
+        }
+        Some(Command::Diagnose(a)) => {
+            let (_, table, plot) = vs_experiment::diagnose::diagnose_run(&a.run_dir)?;
+            println!("{table}");
+            eprintln!("plot: {}", plot.display());
         }
         Some(Command::Sweep(a)) => {
             apply_run_args(&mut cfg, &a.run, cli.global.quiet);
