@@ -322,6 +322,15 @@ def test_sample_efficiency_figure_from_run_directories(tmp_path):
     (tmp_path / "fqi.json").write_text(json.dumps(fqi))
     text = sample_efficiency(str(tmp_path / "fqi.json"), str(trpo_dir), str(tmp_path / "fig"))
     assert "130 trajectories (20 training rollouts + 110 validation rollouts)" in text, text
+    # A further FQI run (another variant) is one more point, counted the same way.
+    more = tmp_path / "s10.json"
+    more.write_text(json.dumps(fqi))
+    text = sample_efficiency(str(tmp_path / "fqi.json"), str(trpo_dir), str(tmp_path / "fig"),
+                             more_fqi=[("S = 10", str(more))])
+    assert "FQI, S = 10: 130 trajectories (20 training + 110 validation rollouts)" in text, text
+    with pytest.raises(vservo.InvalidInputError, match="not found"):
+        sample_efficiency(str(tmp_path / "fqi.json"), str(trpo_dir), str(tmp_path / "fig"),
+                          more_fqi=[("x", str(tmp_path / "missing.json"))])
     del fqi["results"][1]["selection_trajectories"]
     (tmp_path / "fqi.json").write_text(json.dumps(fqi))
     # Variants from two run directories are drawn together; one variant twice is refused.

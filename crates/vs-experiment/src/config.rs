@@ -158,17 +158,37 @@ pub const DEFAULT_RUN_FEATURES: &str = "efficientnet-lite0:block1";
 /// machine (`fqi sweep --budget-minutes`).
 pub const MAIN_JOB_BUDGET_MINUTES: f64 = 20.0;
 
+/// The main job's FQI sampling iterations: the authors' S = 10 (the paper and the library
+/// default: 2). Chosen on validation (issue 22, docs/results.md "FQI that learns"): over three
+/// noise seeds on block1 S = 10 reached validation 1.88 against 4.65 for S = 2, the largest
+/// gain of every variant tried; Monte-Carlo targets tied with it (1.78) and stay an option.
+pub const MAIN_JOB_SAMPLING_ITERS: usize = 10;
+/// The main job's dynamics data trajectories (the paper: 100). Chosen on validation (issue 22):
+/// with S = 10, 1,000 trajectories gave validation 1.32 against 1.88 with 100, for ~3 more
+/// minutes of data, features and training; the run stays well inside the 20-minute budget.
+pub const MAIN_JOB_DATA_TRAJECTORIES: usize = 1_000;
+
 impl RunConfig {
-    /// The `fqi` binary's default run (no `--config`): [`DEFAULT_RUN_FEATURES`] and the methods
+    /// The `fqi` binary's default run (no `--config`): [`DEFAULT_RUN_FEATURES`], the methods
     /// zero action, unweighted servo and FQI (CEM's 2,250 rollouts through a deep extractor
-    /// take many times longer than FQI's 20, so it is opt-in with `--methods`). Everything
-    /// else is [`RunConfig::default`], the library's default (pixels, no Python needed),
-    /// which also fills the keys a `--config` file leaves out.
+    /// take many times longer than FQI's, so it is opt-in with `--methods`),
+    /// [`MAIN_JOB_DATA_TRAJECTORIES`] and [`MAIN_JOB_SAMPLING_ITERS`]. Everything else is
+    /// [`RunConfig::default`], the library's default (pixels, the paper's 100 trajectories and
+    /// S = 2, no Python needed); these values also fill the keys a `--config` file leaves out.
     pub fn main_run() -> Self {
+        let base = Self::default();
         Self {
             features: DEFAULT_RUN_FEATURES.into(),
             methods: vec![Method::Zero, Method::Unweighted, Method::Fqi],
-            ..Self::default()
+            data: DataParams {
+                trajectories: MAIN_JOB_DATA_TRAJECTORIES,
+                ..base.data.clone()
+            },
+            fqi: FqiParams {
+                sampling_iters: MAIN_JOB_SAMPLING_ITERS,
+                ..base.fqi.clone()
+            },
+            ..base
         }
     }
 }

@@ -52,7 +52,13 @@ def _trpo(a: argparse.Namespace) -> None:
 def _figure(a: argparse.Namespace) -> None:
     from .trpo_experiment import sample_efficiency
 
-    text = sample_efficiency(a.fqi, a.trpo, a.out)
+    more = []
+    for item in a.more_fqi:
+        name, sep, path = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--more-fqi wants NAME=RESULTS_JSON, got {item!r}")
+        more.append((name, path))
+    text = sample_efficiency(a.fqi, a.trpo, a.out, more_fqi=more)
     print(text)
 
 
@@ -101,6 +107,8 @@ def main(argv: Optional[List[str]] = None) -> None:
     f.add_argument("--fqi", required=True, help="results.json of an `fqi` run directory")
     f.add_argument("--trpo", required=True, nargs="+",
                    help="`trpo` run directories (their variants are drawn together)")
+    f.add_argument("--more-fqi", nargs="*", default=[], metavar="NAME=RESULTS_JSON",
+                   help="further FQI runs drawn as points (e.g. other FQI variants)")
     f.add_argument("--out", required=True, help="directory for sample_efficiency.png/.md")
     f.set_defaults(func=_figure)
 

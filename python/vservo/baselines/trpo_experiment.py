@@ -266,11 +266,13 @@ def merged_trpo_results(trpo_dirs: Sequence[str]) -> Dict[str, Any]:
     return merged
 
 
-def sample_efficiency(fqi_results: str, trpo_dir: Any, out: str) -> str:
+def sample_efficiency(fqi_results: str, trpo_dir: Any, out: str,
+                      more_fqi: Sequence[Any] = ()) -> str:
     """Draw ``out/sample_efficiency.png`` (test cost against training trajectories, log x,
     train and novel cars) and write ``out/sample_efficiency.md`` (the numbers and the ">100x"
     statement); returns the markdown. ``trpo_dir``: a ``trpo`` run directory, or a list of
-    them (see :func:`merged_trpo_results`)."""
+    them (see :func:`merged_trpo_results`). ``more_fqi``: (name, results.json) pairs of
+    further FQI runs, each drawn as one point at its learn + select count."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -281,6 +283,15 @@ def sample_efficiency(fqi_results: str, trpo_dir: Any, out: str) -> str:
         raise InvalidInputError(f"{fqi_results} not found")
     trpo_res = merged_trpo_results([trpo_dir] if isinstance(trpo_dir, str) else trpo_dir)
     meth = _fqi_methods(fqi)
+    more = []
+    for name, path in more_fqi:
+        d = _read_json(path)
+        if d is None:
+            raise InvalidInputError(f"{path} not found")
+        m = _fqi_methods(d)
+        if "fqi" not in m:
+            raise InvalidInputError(f"{path} has no FQI result")
+        more.append((name, m))
     kind = fqi.get("config", {}).get("features", "?")
     os.makedirs(out, exist_ok=True)
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.6), sharey=True)
@@ -308,6 +319,12 @@ def sample_efficiency(fqi_results: str, trpo_dir: Any, out: str) -> str:
                 m = meth[key]
                 ax.errorbar([m["trajectories"]], [m[cs]["mean"]], yerr=[m[cs]["stderr"]],
                             linestyle="none", capsize=3, label=label, **style)
+        markers = "^vP<>X"
+        for k, (name, methods) in enumerate(more):
+            m = methods["fqi"]
+            ax.errorbar([m["trajectories"]], [m[cs]["mean"]], yerr=[m[cs]["stderr"]],
+                        linestyle="none", capsize=3, marker=markers[k % len(markers)], ms=8,
+                        color="tab:pink", label=f"FQI, {name}")
         for key, label, ls in (("unweighted", "unweighted servo (0 trajectories)", "--"),
                                ("zero", "zero action", ":")):
             if key in meth:
@@ -330,6 +347,11 @@ def sample_efficiency(fqi_results: str, trpo_dir: Any, out: str) -> str:
     fig.savefig(png, dpi=120)
     plt.close(fig)
     text = _efficiency_text(meth, trpo_res, kind, png)
+    for name, m in more:
+        f = m["fqi"]
+        text += (f"FQI, {name}: {f['trajectories']} trajectories ({f['learn']} training + "
+                 f"{f['select']} validation rollouts), test cost {fmt(f['train'])} / "
+                 f"{fmt(f['novel'])}.\n")
     with open(os.path.join(out, "sample_efficiency.md"), "w") as f:
         f.write(text)
     return text

@@ -1,0 +1,83 @@
+"""Summarise `benches/fqi_variants.sh OUT ...`: one row per variant, the mean over its seeds
+of FQI's test cost (train / novel cars), its validation cost at the chosen theta, and the
+trajectories it used (training rollouts + validation rollouts), with each seed's values.
+
+    python benches/fqi_variants.py OUT [--json FILE]   (FILE: every seed's numbers)
+"""
+import argparse
+import json
+import pathlib
+import re
+import statistics
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("out", type=pathlib.Path)
+    ap.add_argument("--json", type=pathlib.Path, help="write every seed's numbers here")
+    args = ap.parse_args()
+    groups = {}
+    for res in sorted(args.out.glob("*-seed*/results.json")):
+        m = re.fullmatch(r"(.+)-seed(\d+)", res.parent.name)
+        d = json.loads(res.read_text())
+        fqi = next(r for r in d["results"] if r["method"] == "fqi")
+        hist = fqi.get("fqi_history") or []
+
+        def score(h):  # what FQI's selection compared (vs_fqi::fqi::selection_score)
+            if h.get("validation"):
+                return h["validation"]["mean"]
+            return h["train_mean_cost"] if h.get("train_mean_cost") is not None else float("inf")
+
+        chosen = min(range(len(hist)), key=lambda i: score(hist[i])) if hist else -1
+        val = hist[chosen]["validation"]["mean"] if hist and hist[chosen].get("validation") \
+            else float("nan")
+        groups.setdefault(m.group(1), []).append({
+            "seed": int(m.group(2)),
+            "train": fqi["train_cars"]["mean"],
+            "novel": fqi["novel_cars"]["mean"],
+            "val": val,
+            "chosen": chosen,
+            "n": fqi["training_trajectories"],
+            "v": fqi.get("selection_trajectories", 0),
+            "seconds": fqi["seconds"],
+            "diag": [h["diagnostics"] for h in hist if h.get("diagnostics")],
+        })
+    print("| variant | seeds | FQI train / novel (mean over seeds) | per seed train / novel | "
+          "validation at the chosen theta (— : selected on rollouts) | chosen iteration | trajectories (learn + select) | "
+          "s per run |")
+    print("| --- | ---: | ---: | --- | ---: | --- | ---: | ---: |")
+    for name, rows in groups.items():
+        rows.sort(key=lambda r: r["seed"])
+        t = statistics.mean(r["train"] for r in rows)
+        n = statistics.mean(r["novel"] for r in rows)
+        per = ", ".join(f"{r['train']:.2f} / {r['novel']:.2f}" for r in rows)
+        vals = [r["val"] for r in rows if r["val"] == r["val"]]
+        val = f"{statistics.mean(vals):.2f}" if vals else "—"
+        ch = ", ".join(str(r["chosen"]) for r in rows)
+        traj = f"{rows[0]['n']} + {rows[0]['v']}"
+        sec = statistics.mean(r["seconds"] for r in rows)
+        print(f"| {name} | {len(rows)} | {t:.2f} / {n:.2f} | {per} | {val} | {ch} | {traj} | "
+              f"{sec:.0f} |")
+
+    if args.json:
+        args.json.write_text(json.dumps(groups, indent=1))
+    print()
+    print("Diagnostics (`fqi diagnose`), mean over seeds and sampling iterations:")
+    print()
+    print("| variant | failure share of squared Bellman error | action share of Var Q | "
+          "MC correlation | alpha |")
+    print("| --- | ---: | ---: | ---: | ---: |")
+    for name, rows in groups.items():
+        d = [x for r in rows for x in r["diag"]]
+        if not d:
+            continue
+
+        def m(k):
+            return statistics.mean(x[k] for x in d)
+
+        print(f"| {name} | {100 * m('bellman_failure_share'):.0f}% | "
+              f"{100 * m('action_share'):.1f}% | {m('mc_correlation'):.3f} | {m('alpha'):.2f} |")
+
+
+if __name__ == "__main__":
+    main()
