@@ -54,7 +54,7 @@ def _figure(a: argparse.Namespace) -> None:
 
     more = []
     for item in a.more_fqi:
-        name, sep, path = item.partition("=")
+        name, sep, path = item.rpartition("=")  # the name may hold "=", the path not
         if not sep:
             raise SystemExit(f"--more-fqi wants NAME=RESULTS_JSON, got {item!r}")
         more.append((name, path))
