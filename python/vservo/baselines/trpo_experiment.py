@@ -348,12 +348,12 @@ def sample_efficiency(fqi_results: str, trpo_dir: Any, out: str,
     plt.close(fig)
     text = _efficiency_text(meth, trpo_res, kind, png)
     for name, m in more:
-        f = m["fqi"]
-        text += (f"FQI, {name}: {f['trajectories']} trajectories ({f['learn']} training + "
-                 f"{f['select']} validation rollouts), test cost {fmt(f['train'])} / "
-                 f"{fmt(f['novel'])}.\n")
-    with open(os.path.join(out, "sample_efficiency.md"), "w") as f:
-        f.write(text)
+        r = m["fqi"]
+        text += (f"FQI, {name}: {r['trajectories']} trajectories ({r['learn']} training + "
+                 f"{r['select']} validation rollouts), test cost {fmt(r['train'])} / "
+                 f"{fmt(r['novel'])}.\n")
+    with open(os.path.join(out, "sample_efficiency.md"), "w") as fh:
+        fh.write(text)
     return text
 
 
