@@ -2,13 +2,15 @@
 of FQI's test cost (train / novel cars), its validation cost at the chosen theta, and the
 trajectories it used (training rollouts + validation rollouts), with each seed's values.
 
-    python benches/fqi_variants.py OUT [--json FILE]   (FILE: every seed's numbers)
+    .venv/bin/python benches/fqi_variants.py OUT [--json FILE]   (FILE: every seed's numbers)
 """
 import argparse
 import json
 import pathlib
 import re
 import statistics
+
+import vservo
 
 
 def main():
@@ -21,16 +23,12 @@ def main():
         m = re.fullmatch(r"(.+)-seed(\d+)", res.parent.name)
         d = json.loads(res.read_text())
         fqi = next(r for r in d["results"] if r["method"] == "fqi")
-        hist = fqi.get("fqi_history") or []
-
-        def score(h):  # what FQI's selection compared (vs_fqi::fqi::selection_score)
-            if h.get("validation"):
-                return h["validation"]["mean"]
-            return h["train_mean_cost"] if h.get("train_mean_cost") is not None else float("inf")
-
-        chosen = min(range(len(hist)), key=lambda i: score(hist[i])) if hist else -1
-        val = hist[chosen]["validation"]["mean"] if hist and hist[chosen].get("validation") \
-            else float("nan")
+        # The protocol's choice and FQI's per-iteration diagnostics, from Rust (what
+        # `fqi diagnose` prints; it also writes the run's fqi-diagnostics.png).
+        rows = vservo.diagnose(str(res.parent))["rows"]
+        chosen = next(i for i, r in enumerate(rows) if r["chosen"])
+        val = rows[chosen]["validation"]
+        val = float("nan") if val is None else val
         groups.setdefault(m.group(1), []).append({
             "seed": int(m.group(2)),
             "train": fqi["train_cars"]["mean"],
@@ -40,7 +38,7 @@ def main():
             "n": fqi["training_trajectories"],
             "v": fqi.get("selection_trajectories", 0),
             "seconds": fqi["seconds"],
-            "diag": [h["diagnostics"] for h in hist if h.get("diagnostics")],
+            "diag": [r["diagnostics"] for r in rows if r["diagnostics"]],
         })
     print("| variant | seeds | FQI train / novel (mean over seeds) | per seed train / novel | "
           "validation at the chosen theta (— : selected on rollouts) | chosen iteration | trajectories (learn + select) | "

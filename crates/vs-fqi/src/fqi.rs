@@ -15,8 +15,9 @@
 //! validate theta; return the theta with the lowest validation cost of the S + 1 evaluations
 //! ```
 //!
-//! Everything an FQI iteration needs is in the precomputed [`Transition`]s (phi of the action
-//! taken and the servo terms of s and s'), so iterations do no feature or Jacobian work.
+//! Everything an FQI iteration needs is in the precomputed [`crate::rollout::Transition`]s
+//! (phi of the action taken and the servo terms of s and s'), so iterations do no feature or
+//! Jacobian work.
 //!
 //! The variants of issue 22, each an [`FqiParams`] key that is off by default (the paper):
 //! n-step or Monte-Carlo targets (`n_step`), a state-only baseline in Q (`state_baseline`,
@@ -34,7 +35,7 @@ use crate::diagnose::{diagnose, FqiDiagnostics};
 pub use crate::params::{FqiParams, Selection};
 use crate::protocol::{evaluate, EvalStats, Seeds};
 use crate::qp::{dot, fit_alpha_bias, QpReport, ThetaQp};
-use crate::rollout::{mix_seed, Episode, PolicySpec, Rollout, RolloutSource, Transition};
+use crate::rollout::{mix_seed, Episode, PolicySpec, Rollout, RolloutSource};
 use crate::samples::{discount, rows_dot};
 pub use crate::samples::{QFit, SampleSet};
 use crate::{Checkpoints, FqiError, Progress};
@@ -420,7 +421,7 @@ impl Fqi {
         let mut history = Vec::with_capacity(params.sampling_iters + 1);
         // Replay's sample pool; on resume it is gathered again from the recorded thetas
         // (rollouts are deterministic in theta and the fixed seeds).
-        let mut pool: Vec<Transition> = Vec::new();
+        let mut pool: Option<SampleSet> = None;
         if let Some(cp) = ckpt.resume.take() {
             cp.check(params, n_cl)?;
             bar.inc(cp.history.len() as u64);
@@ -429,7 +430,7 @@ impl Fqi {
                 for (s, rec) in history.iter().enumerate() {
                     let rollouts =
                         Self::sample(source, params, s, &rec.theta, &train_episodes_per_iter[s])?;
-                    pool.extend(rollouts.into_iter().flat_map(|r| r.transitions));
+                    pool = Some(SampleSet::from_rollouts(n_cl, rollouts)?.after(pool)?);
                 }
             }
         }
@@ -455,13 +456,10 @@ impl Fqi {
             let train_mean_cost =
                 rollouts.iter().map(|r| r.total_cost).sum::<f64>() / rollouts.len() as f64;
             // FQI learns from this iteration's samples (the paper), or from all so far (replay).
-            let new: Vec<Transition> = rollouts.into_iter().flat_map(|r| r.transitions).collect();
-            let samples = if params.replay {
-                pool.extend(new);
-                SampleSet::new(n_cl, pool.clone())?
-            } else {
-                SampleSet::new(n_cl, new)?
-            };
+            let mut samples = SampleSet::from_rollouts(n_cl, rollouts)?;
+            if params.replay {
+                samples = samples.after(pool.take())?;
+            }
             let inner = fqi_iterations(&samples, &theta, params)?;
             let diagnostics = inner.diagnose(&samples, params)?;
             history.push(IterationRecord {
@@ -474,6 +472,9 @@ impl Fqi {
                 bellman_rmse: Some(inner.bellman_rmse),
                 diagnostics: Some(diagnostics),
             });
+            if params.replay {
+                pool = Some(samples);
+            }
             theta = inner.theta;
             ckpt.save(&FqiCheckpoint {
                 history: history.clone(),
@@ -651,6 +652,26 @@ mod tests {
         assert_eq!(res.best_validation_cost, min);
     }
 
+    /// A protocol run that hands its checkpoints, as JSON (the pipeline stores them so), back.
+    pub(super) fn run_saving(
+        src: &mut dyn RolloutSource,
+        params: &FqiParams,
+        theta0: &Theta,
+    ) -> (FqiResult, Vec<String>) {
+        let mut saved = Vec::new();
+        let mut save = |c: &FqiCheckpoint| {
+            saved.push(serde_json::to_string(c).unwrap());
+            Ok(())
+        };
+        let ckpt = Checkpoints {
+            resume: None,
+            save: Some(&mut save),
+        };
+        let r =
+            Fqi::run_protocol_checkpointed(src, params, theta0, Progress::Hidden, ckpt).unwrap();
+        (r, saved)
+    }
+
     /// `r` with the QP's wall-clock solve times zeroed (the only field a rerun may change).
     pub(super) fn without_times(mut r: FqiResult) -> FqiResult {
         for rec in &mut r.history {
@@ -672,19 +693,8 @@ mod tests {
         };
         let theta0 = Theta::ones(n_cl);
         let plain = Fqi::run_protocol(&mut src, &params, &theta0, Progress::Hidden).unwrap();
-        let mut saved = Vec::new();
-        let mut save = |c: &FqiCheckpoint| {
-            // Through JSON, as the pipeline stores it: theta and costs must round-trip bitwise.
-            saved.push(serde_json::to_string(c).unwrap());
-            Ok(())
-        };
-        let ckpt = Checkpoints {
-            resume: None,
-            save: Some(&mut save),
-        };
-        let full =
-            Fqi::run_protocol_checkpointed(&mut src, &params, &theta0, Progress::Hidden, ckpt)
-                .unwrap();
+        // Through JSON, as the pipeline stores it: theta and costs must round-trip bitwise.
+        let (full, saved) = run_saving(&mut src, &params, &theta0);
         assert_eq!(without_times(full.clone()), without_times(plain));
         assert_eq!(saved.len(), params.sampling_iters);
         // The run's theta changes every iteration, so resuming from the wrong state shows.
@@ -940,7 +950,7 @@ mod tests {
 mod variant_tests {
     //! The Q-function variants of issue 22: n-step targets, the state-only baseline, the
     //! proximal term, paired rollouts, and the diagnostics recorded per sampling iteration.
-    use super::tests::{samples, without_times};
+    use super::tests::{run_saving, samples, without_times};
     use super::*;
     use crate::diagnose::{correlation, discounted_returns};
     use crate::rollout::phi_dot_theta;
@@ -1222,17 +1232,7 @@ mod variant_tests {
             ..p.clone()
         };
         let alone = Fqi::run_protocol(&mut src, &plain, &theta0, Progress::Hidden).unwrap();
-        let mut saved = Vec::new();
-        let mut save = |c: &FqiCheckpoint| {
-            saved.push(serde_json::to_string(c).unwrap());
-            Ok(())
-        };
-        let ckpt = Checkpoints {
-            resume: None,
-            save: Some(&mut save),
-        };
-        let full =
-            Fqi::run_protocol_checkpointed(&mut src, &p, &theta0, Progress::Hidden, ckpt).unwrap();
+        let (full, saved) = run_saving(&mut src, &p, &theta0);
         // Iteration 0 sees the same samples either way; later ones see the pool.
         assert_eq!(full.history[0].n_samples, alone.history[0].n_samples);
         assert_eq!(full.history[0].fqi[0].alpha, alone.history[0].fqi[0].alpha);

@@ -68,6 +68,22 @@ impl SampleSet {
         Self::new(n_cl, transitions)
     }
 
+    /// `earlier`'s transitions (if any) followed by these, without checking either again.
+    pub fn after(self, earlier: Option<SampleSet>) -> Result<Self, FqiError> {
+        let Some(mut pool) = earlier else {
+            return Ok(self);
+        };
+        if pool.n_cl != self.n_cl {
+            return Err(FqiError::Shape {
+                what: "FQI samples: n_cl of the samples appended",
+                expected: pool.n_cl,
+                found: self.n_cl,
+            });
+        }
+        pool.transitions.extend(self.transitions);
+        Ok(pool)
+    }
+
     pub fn len(&self) -> usize {
         self.transitions.len()
     }
