@@ -6,7 +6,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
-bash scripts/setup-python.sh
+# The default features run on torch: ask for the venv's torch tier (VSERVO_TORCH=0 for
+# --features pixels or onnx:FILE on a small disk).
+VSERVO_TORCH="${VSERVO_TORCH:-1}" bash scripts/setup-python.sh
 export VSERVO_PYTHON="$PWD/.venv/bin/python"
 # Mesa's window-system probing complains on stderr when this is unset; give it a private dir.
 export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-/tmp/vservo-runtime-$(id -u)}"

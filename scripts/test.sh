@@ -14,9 +14,20 @@ mkdir -p -m 700 "$XDG_RUNTIME_DIR"
 build_log="$(mktemp)"
 cargo test --workspace --exclude vs-py --release --no-run >"$build_log" 2>&1 &
 build_pid=$!
-# The venv (.venv: torch, gymnasium, SB3, OpenCV, ONNX, Ray; reused while pyproject.toml is
-# unchanged) and the wheel built from this checkout. Rust tests of the torch sidecar use it.
+# The venv (.venv: gymnasium, OpenCV, ONNX, Ray and, where the disk has room, torch and SB3;
+# reused while pyproject.toml is unchanged) and the wheel built from this checkout. The Rust
+# tests of ONNX Runtime and of the torch sidecar use it.
 bash scripts/setup-python.sh
+# Without the torch tier (a small disk, or VSERVO_TORCH=0) its tests are reported as
+# skipped, never passed: the Rust ones are all named needs_torch_*, the Python modules skip.
+torch_skip=()
+skipped_note=""
+if ! .venv/bin/python -c "import torch, sb3_contrib" 2>/dev/null; then
+  torch_skip=(--skip needs_torch_)
+  export VSERVO_SKIP_TIERS=torch
+  skipped_note="; the torch tier was not installed, its tests skipped"
+  echo "test: NOTE: the venv has no torch tier: its Rust and Python tests are skipped"
+fi
 build_rc=0
 wait "$build_pid" || build_rc=$?
 echo "test: Rust test build finished (exit $build_rc; its errors, if any, follow from cargo test)"
@@ -34,7 +45,7 @@ set +e
 # that a plain `cargo test` lists them as skipped; here the venv exists, so they run. (The
 # one other ignored test, write_sample_pngs, writes images for a human and checks nothing.)
 cargo test --workspace --exclude vs-py --release -- --include-ignored --skip write_sample_pngs \
-  2>&1 | tee "$rust_log"
+  "${torch_skip[@]}" 2>&1 | tee "$rust_log"
 rust_rc=${PIPESTATUS[0]}
 .venv/bin/python -m pytest -q --durations=10 python/tests 2>&1 | tee "$py_log"
 py_rc=${PIPESTATUS[0]}
@@ -50,5 +61,5 @@ read -r pp pf <<<"$py"
 # A test binary that failed to build prints no result line: count it as a failure.
 [ "$rust_rc" -ne 0 ] && [ "$rf" -eq 0 ] && rf=1
 [ "$py_rc" -ne 0 ] && [ "$pf" -eq 0 ] && pf=1
-echo "vservo: $((rp + pp)) passed, $((rf + pf)) failed (Rust $rp passed, $rf failed; Python $pp passed, $pf failed)"
+echo "vservo: $((rp + pp)) passed, $((rf + pf)) failed (Rust $rp passed, $rf failed; Python $pp passed, $pf failed$skipped_note)"
 [ $((rf + pf)) -eq 0 ]

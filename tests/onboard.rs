@@ -292,8 +292,8 @@ fn onboard_loads_its_servo_from_a_run_directory() {
 }
 
 #[test]
-#[ignore = "needs VSERVO_PYTHON"]
-fn onboard_onnx_loop_equals_the_pipeline_rollout() {
+#[ignore = "needs VSERVO_PYTHON with torch"]
+fn needs_torch_onboard_onnx_loop_equals_the_pipeline_rollout() {
     let py = common::python();
     let ex = common::exports(&py);
     let dir = ex.dir.join("onboard");

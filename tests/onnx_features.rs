@@ -2,9 +2,10 @@
 //! both backends of vs-features, against torch on frames rendered by the simulator; the
 //! loader's errors; `fqi --features onnx:FILE` with no Python.
 //!
-//! These tests need the project venv (torch, onnxruntime, vservo) for the export and the
-//! torch reference: the test command exports VSERVO_PYTHON and VSERVO_REQUIRE_PYTHON=1. Run
-//! alone without a Python they print a notice and return, unless VSERVO_REQUIRE_PYTHON=1.
+//! These tests need the project venv with torch (the export and the torch reference), so they
+//! are `#[ignore]`d in a plain `cargo test` and named `needs_torch_*`: the test command exports
+//! VSERVO_PYTHON and runs them with `--include-ignored` (with `--skip needs_torch_` where the
+//! venv has no torch tier).
 
 mod common;
 
@@ -27,8 +28,8 @@ fn options(backend: Backend) -> OnnxOptions {
 }
 
 #[test]
-#[ignore = "needs VSERVO_PYTHON"]
-fn onnx_features_equal_torch_on_rendered_frames() {
+#[ignore = "needs VSERVO_PYTHON with torch"]
+fn needs_torch_onnx_features_equal_torch_on_rendered_frames() {
     let py = python();
     let ex = exports(&py);
     let frames = rendered_frames();
@@ -101,8 +102,8 @@ fn onnx_features_equal_torch_on_rendered_frames() {
 /// reference (python/tests/reference.py: EfficientNet-Lite0 in functional ops from the state
 /// dict, F.interpolate for the resize) on rendered frames, to 1e-5 relative.
 #[test]
-#[ignore = "needs VSERVO_PYTHON"]
-fn onnx_resolution_modes_equal_the_torch_reference() {
+#[ignore = "needs VSERVO_PYTHON with torch"]
+fn needs_torch_onnx_resolution_modes_equal_the_torch_reference() {
     let py = python();
     let dir = exports(&py).dir.join("modes");
     std::fs::create_dir_all(&dir).unwrap();
@@ -225,8 +226,8 @@ fn open_err(path: &Path, backend: Backend) -> String {
 }
 
 #[test]
-#[ignore = "needs VSERVO_PYTHON"]
-fn bad_onnx_files_are_clear_errors_and_model_mismatches_are_caught_at_load() {
+#[ignore = "needs VSERVO_PYTHON with torch"]
+fn needs_torch_bad_onnx_files_are_clear_errors_and_model_mismatches_are_caught_at_load() {
     let py = python();
     let ex = exports(&py);
     let dir = ex.dir.join("bad");
@@ -359,8 +360,8 @@ fn fqi_binary() -> PathBuf {
 }
 
 #[test]
-#[ignore = "needs VSERVO_PYTHON"]
-fn fqi_pipeline_runs_on_onnx_features_with_no_python() {
+#[ignore = "needs VSERVO_PYTHON with torch"]
+fn needs_torch_fqi_pipeline_runs_on_onnx_features_with_no_python() {
     let py = python();
     let ex = exports(&py);
     let out = ex.dir.join("fqi-run");

@@ -2,10 +2,12 @@
 once per session, so the suite stays within its time budget on 2 cores.
 
 Markers (tiers): `torch` (needs the torch extra, or SB3 on torch), `ray` (needs Ray),
-`slow` (over ~20 s on 2 cores). The README's test command runs every tier; e.g.
-`pytest -m "not slow"` is the quick tier, `pytest -m "not torch and not ray"` needs only the
-wheel and numpy/gymnasium. Modules of a tier whose dependency is missing are skipped, unless
-VSERVO_REQUIRE_PYTHON=1 (the test command), where a missing dependency is a failure."""
+`slow` (over ~20 s on 2 cores). The README's test command runs every tier its venv holds;
+e.g. `pytest -m "not slow"` is the quick tier, `pytest -m "not torch and not ray"` needs only
+the wheel and numpy/gymnasium. Modules of a tier whose dependency is missing are skipped,
+unless VSERVO_REQUIRE_PYTHON=1 (the test command), where a missing dependency is a failure,
+except for the tiers named in VSERVO_SKIP_TIERS (comma-separated: the test command names
+`torch` when the machine's disk could not hold it; those modules are reported as skipped)."""
 
 import os
 import pathlib
@@ -33,14 +35,38 @@ def pytest_configure(config):
         config.addinivalue_line("markers", f"{name}: {why}")
 
 
+#: The tier of each optional dependency a test module requires (others: no tier).
+MODULE_TIERS = {
+    "torch": "torch",
+    "torchvision": "torch",
+    "stable_baselines3": "torch",
+    "sb3_contrib": "torch",
+    "ray": "ray",
+}
+
+
 def require(module: str):
-    """Import `module` for a tier's test module: skip the module when it is missing, except
-    under VSERVO_REQUIRE_PYTHON=1 (the README's test command), where that is an error."""
-    if os.environ.get("VSERVO_REQUIRE_PYTHON") == "1":
+    """Import `module` for a test module: skip the module when it is missing, except under
+    VSERVO_REQUIRE_PYTHON=1 (the README's test command), where that is an error unless the
+    module's tier is in VSERVO_SKIP_TIERS (the venv was set up without it, on purpose)."""
+    skipped = {t for t in os.environ.get("VSERVO_SKIP_TIERS", "").split(",") if t}
+    tier = MODULE_TIERS.get(module)
+    if os.environ.get("VSERVO_REQUIRE_PYTHON") == "1" and tier not in skipped:
         import importlib
 
         return importlib.import_module(module)
-    return pytest.importorskip(module)
+    extra = f" (the `{tier}` tier)" if tier else ""
+    return pytest.importorskip(module, reason=f"{module} is not installed{extra}")
+
+
+class ZeroPolicy:
+    """The zero action for every episode of a batch (vservo.baselines.episodes' protocol)."""
+
+    def act(self, step):
+        import numpy as np
+
+        return np.zeros((step.n, 4), np.float32)
+
 
 REPO = pathlib.Path(__file__).resolve().parents[2]
 #: Episodes of 20 steps instead of 100: same task, 5x cheaper rollouts.

@@ -1,8 +1,9 @@
 //! The torch sidecar against `vservo.features` called directly, and its errors.
 //!
-//! These tests need the project venv (torch, vservo), so they are `#[ignore]`d in a plain
-//! `cargo test`: the README's test command builds the venv, exports VSERVO_PYTHON and runs
-//! them with `--include-ignored`.
+//! These tests need the project venv with torch, so they are `#[ignore]`d in a plain
+//! `cargo test` and named `needs_torch_*`: the README's test command builds the venv, exports
+//! VSERVO_PYTHON and runs them with `--include-ignored` (with `--skip needs_torch_` where the
+//! venv has no torch tier).
 
 use std::path::PathBuf;
 use std::process::Command;
@@ -31,8 +32,8 @@ fn images(n: usize) -> Vec<Vec<u8>> {
 }
 
 #[test]
-#[ignore = "needs VSERVO_PYTHON"]
-fn sidecar_features_equal_direct_python_features() {
+#[ignore = "needs VSERVO_PYTHON with torch"]
+fn needs_torch_sidecar_features_equal_direct_python_features() {
     let py = python();
     let imgs = images(5);
     let spec = "efficientnet-lite0:block3";
@@ -84,8 +85,8 @@ fn sidecar_features_equal_direct_python_features() {
 }
 
 #[test]
-#[ignore = "needs VSERVO_PYTHON"]
-fn sidecar_errors_say_what_to_do() {
+#[ignore = "needs VSERVO_PYTHON with torch"]
+fn needs_torch_sidecar_errors_say_what_to_do() {
     let py = python();
     let opts = SidecarOptions {
         python: Some(py.clone()),
