@@ -2,7 +2,7 @@
 //! weights theta, a goal, and `act` computing the control law.
 //!
 //! u = argmin_u sum_{c,l} w_cl / |y_cl| |y*_cl - f_cl(y_cl, u)|^2 + sum_j lambda_j u_j^2,
-//! solved in closed form from [`BilinearDynamics::servo_terms`] and [`NormalEquations`],
+//! solved in closed form from [`BilinearDynamics::servo_terms`] and [`NormalEquations`](crate::servo::NormalEquations),
 //! then clipped to [-1, 1]^4 (or solved exactly over the box). After construction, every
 //! step reuses preallocated buffers: `act` and `act_from_image` allocate nothing.
 
@@ -14,7 +14,7 @@ use crate::features::{
     pixel_features_into, FeatureMaps, FeaturePyramid, Standardizer, FEATURE_SIZE,
 };
 use crate::model::ModelFile;
-use crate::servo::{BoxMode, ChannelTerms, NormalEquations};
+use crate::servo::{servo_action, BoxMode, ChannelTerms};
 
 pub use crate::servo::Theta;
 
@@ -142,19 +142,26 @@ impl ServoPolicy {
         r
     }
 
-    /// The per-(channel, level) terms of the last `act` (what FQI's features need).
+    /// Change how the action meets the box [-1, 1]^4.
+    pub fn set_mode(&mut self, mode: BoxMode) {
+        self.mode = mode;
+    }
+
+    /// The per-(channel, level) terms of the last `observe` or `act` (what FQI's features
+    /// phi and min_u Q need).
     pub fn last_terms(&self) -> &[ChannelTerms] {
         &self.terms
     }
 
-    /// The normalized action in [-1, 1]^4 for current features `y` (standardized pyramid).
-    pub fn act(&mut self, y: &FeaturePyramid) -> Result<[f32; 4]> {
+    /// The servo terms of current features `y` (standardized pyramid) against the goal: the
+    /// first half of [`ServoPolicy::act`], kept as [`ServoPolicy::last_terms`]. Non-finite
+    /// terms (NaN/inf features) are an error, never a silent u = 0 later.
+    pub fn observe(&mut self, y: &FeaturePyramid) -> Result<&[ChannelTerms]> {
         let goal = self
             .goal
             .as_ref()
             .ok_or_else(|| invalid("servo goal", "not set: call set_goal first"))?;
         self.model.servo_terms(y, goal, &mut self.terms)?;
-        // NaN/inf features would otherwise end as a silent u = 0 (singular-system rule).
         if let Some(k) = self
             .terms
             .iter()
@@ -165,9 +172,24 @@ impl ServoPolicy {
                 format!("non-finite values in (channel, level) #{k}"),
             ));
         }
-        let u = NormalEquations::accumulate(&self.terms, &self.theta.w, &self.theta.lambda)?
-            .solve(self.mode)?;
-        Ok(u.map(|v| v as f32))
+        Ok(&self.terms)
+    }
+
+    /// The action for the last observed terms, in f64: the second half of
+    /// [`ServoPolicy::act`] (which rounds it to f32).
+    pub fn action(&self) -> Result<[f64; 4]> {
+        Ok(servo_action(
+            &self.terms,
+            &self.theta.w,
+            &self.theta.lambda,
+            self.mode,
+        )?)
+    }
+
+    /// The normalized action in [-1, 1]^4 for current features `y` (standardized pyramid).
+    pub fn act(&mut self, y: &FeaturePyramid) -> Result<[f32; 4]> {
+        self.observe(y)?;
+        Ok(self.action()?.map(|v| v as f32))
     }
 
     /// [`ServoPolicy::act`] on an RGB image: pixel features, standardization, pyramid, servo.
@@ -199,6 +221,7 @@ impl ServoPolicy {
 mod tests {
     use super::*;
     use crate::bilinear::Variant;
+    use crate::servo::NormalEquations;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
@@ -306,6 +329,34 @@ mod tests {
                 assert!(d.abs() < 1e-3, "gradient {d} at the unconstrained solution");
                 assert!((uc[j] - uf32[j].clamp(-1.0, 1.0)).abs() < 1e-5);
             }
+        }
+    }
+
+    #[test]
+    fn observe_then_action_is_act_and_follows_theta_and_mode() {
+        // What the pipeline's rollouts do (observe once, then act under each policy's theta
+        // and box mode) is exactly `act`, and the terms are the model's servo terms.
+        let mut rng = ChaCha8Rng::seed_from_u64(71);
+        let (m, y, ys) = setup(&mut rng);
+        let mut servo = ServoPolicy::new(m.clone(), Theta::ones(m.n_cl()), BoxMode::Clip).unwrap();
+        assert!(servo.observe(&y).is_err(), "no goal yet");
+        servo.set_goal(&ys).unwrap();
+        let terms = servo.observe(&y).unwrap().to_vec();
+        let mut want = vec![ChannelTerms::default(); m.n_cl()];
+        m.servo_terms(&y, &ys, &mut want).unwrap();
+        assert_eq!(terms, want);
+        let mut theta = Theta::ones(m.n_cl());
+        theta.w[0] = 3.0;
+        theta.lambda = [0.01; 4];
+        for mode in [BoxMode::Clip, BoxMode::Exact] {
+            servo.set_theta(theta.clone()).unwrap();
+            servo.set_mode(mode);
+            let u = servo.action().unwrap();
+            assert_eq!(
+                u,
+                crate::servo::servo_action(&terms, &theta.w, &theta.lambda, mode).unwrap()
+            );
+            assert_eq!(servo.act(&y).unwrap(), u.map(|v| v as f32));
         }
     }
 

@@ -3,25 +3,25 @@
 //! Each step renders every live task in one batch (vs-sim's vectorised runner), extracts the
 //! features of all those frames in one call of the [`FeatureExtractor`] (pixels, the torch
 //! sidecar, ONNX: the source knows only the trait), turns each into a standardized feature
-//! pyramid, and computes the servo terms of SPEC section 4 against that episode's goal pyramid
-//! with the learned bilinear dynamics. Those terms are all the servo needs to act and all FQI
-//! needs to learn (SPEC section 5).
+//! pyramid, and hands it to that task's [`ServoPolicy`] (the one servo of the project, the
+//! one the onboard controller and Python run): its terms of SPEC section 4 against the
+//! episode's goal are all the servo needs to act and all FQI needs to learn (SPEC section 5).
 
 use std::sync::Arc;
 
 use rayon::prelude::*;
-use vs_dynamics::bilinear::BilinearDynamics;
 use vs_dynamics::extractor::FeatureExtractor;
 use vs_dynamics::features::{FeatureMaps, FeaturePyramid, Standardizer};
 use vs_dynamics::model::ModelFile;
-use vs_dynamics::servo::ChannelTerms;
+use vs_dynamics::servo::{BoxMode, ChannelTerms, Theta};
+use vs_dynamics::ServoPolicy;
 use vs_sim::cars::CarSet;
 use vs_sim::task::{build_world, TaskParams, TaskState};
 use vs_sim::vec_env::VecCarFollowing;
 
 use vs_fqi::rollout::{
-    episode_noise_rng, perturb_action, phi_into, policy_action, validate_noise, validate_policy,
-    Episode, PolicySpec, Rollout, RolloutSource, Transition,
+    episode_noise_rng, perturb_action, phi_into, validate_noise, validate_policy, Episode,
+    PolicySpec, Rollout, RolloutSource, Transition,
 };
 use vs_fqi::{FqiError, Progress};
 
@@ -41,18 +41,18 @@ fn source_err(e: impl std::fmt::Display) -> FqiError {
 /// The RGB observations of one episode, in order (the first is the goal image).
 pub type Frames = Vec<Vec<u8>>;
 
-/// Per-task scratch: features of the goal and of the current observation, and their terms.
+/// Per-task state: the task's servo (goal, theta, the terms of its latest observation) and
+/// scratch pyramids for the goal and the current observation.
 struct Slot {
+    servo: ServoPolicy,
     goal: FeaturePyramid,
     y: FeaturePyramid,
-    terms: Vec<ChannelTerms>,
 }
 
 /// Servo rollouts in the simulator with a feature extractor and a trained bilinear model.
 pub struct SimSource {
     env: VecCarFollowing,
     extractor: Box<dyn FeatureExtractor>,
-    dynamics: Arc<BilinearDynamics>,
     standardizer: Standardizer,
     n_cl: usize,
     slots: Vec<Slot>,
@@ -122,16 +122,18 @@ impl SimSource {
         }
         let n_cl = dynamics.n_cl();
         let slots = (0..env.len())
-            .map(|_| Slot {
-                goal: pyr0.clone(),
-                y: pyr0.clone(),
-                terms: vec![ChannelTerms::default(); n_cl],
+            .map(|_| {
+                Ok(Slot {
+                    servo: ServoPolicy::new(dynamics.clone(), Theta::ones(n_cl), BoxMode::Clip)
+                        .map_err(source_err)?,
+                    goal: pyr0.clone(),
+                    y: pyr0.clone(),
+                })
             })
-            .collect();
+            .collect::<Result<_, FqiError>>()?;
         Ok(Self {
             env,
             extractor,
-            dynamics,
             standardizer,
             n_cl,
             slots,
@@ -179,7 +181,7 @@ impl SimSource {
 
     /// Features and servo terms of the latest observations of the `live` tasks (and of their
     /// goals, when `goal`): one batched extractor call for all frames, then pyramids and
-    /// servo terms per task in parallel.
+    /// each task's servo's observation, in parallel.
     fn refresh(&mut self, live: &[usize], goal: bool) -> Result<(), FqiError> {
         if live.is_empty() {
             return Ok(());
@@ -203,7 +205,6 @@ impl SimSource {
             .map_err(source_err)?;
         let (goal_raw, obs_raw) = raw.split_at(if goal { live.len() } else { 0 });
         let std = &self.standardizer;
-        let dyn_ = &*self.dynamics;
         let mut picked: Vec<(usize, &mut Slot)> = self
             .slots
             .iter_mut()
@@ -216,10 +217,11 @@ impl SimSource {
             .try_for_each(|(k, (_, s))| -> Result<(), FqiError> {
                 if goal {
                     s.goal.rebuild(&goal_raw[k], std).map_err(source_err)?;
+                    s.servo.set_goal(&s.goal).map_err(source_err)?;
                 }
                 s.y.rebuild(&obs_raw[k], std).map_err(source_err)?;
-                dyn_.servo_terms(&s.y, &s.goal, &mut s.terms)
-                    .map_err(source_err)
+                s.servo.observe(&s.y).map_err(source_err)?;
+                Ok(())
             })
     }
 
@@ -279,7 +281,10 @@ impl SimSource {
                 if done[i] {
                     continue;
                 }
-                let u = policy_action(policy, &self.slots[i].terms)?;
+                let u = match policy {
+                    PolicySpec::Servo { .. } => self.slots[i].servo.action().map_err(source_err)?,
+                    PolicySpec::Zero => [0.0; 4],
+                };
                 let u = perturb_action(&u, noise_std, &mut rngs[i]);
                 actions[i] = u.map(|x| x as f32);
             }
@@ -289,8 +294,12 @@ impl SimSource {
                 for &i in &stepped {
                     // phi uses the action actually taken (as the simulator realised it).
                     let u = steps[i].info.action.map(|x| x as f64);
-                    phi_into(&self.slots[i].terms, &u, &mut phis[i])?;
-                    states[i].clone_from(&self.slots[i].terms);
+                    let terms = self.slots[i].servo.last_terms();
+                    phi_into(terms, &u, &mut phis[i])?;
+                    {
+                        states[i].clear();
+                        states[i].extend_from_slice(terms);
+                    }
                 }
             }
             if needs_features {
@@ -306,7 +315,7 @@ impl SimSource {
                         phi: phis[i].clone(),
                         cost: info.cost as f64,
                         state: std::mem::take(&mut states[i]),
-                        next: self.slots[i].terms.clone(),
+                        next: self.slots[i].servo.last_terms().to_vec(),
                         done: info.done,
                         failure: info.termination.is_some_and(|t| t.is_failure()),
                     });
@@ -343,6 +352,12 @@ impl RolloutSource for SimSource {
     ) -> Result<Vec<Rollout>, FqiError> {
         validate_policy(policy, self.n_cl)?;
         validate_noise(noise_std)?;
+        if let PolicySpec::Servo { theta, mode } = policy {
+            for s in &mut self.slots {
+                s.servo.set_theta(theta.clone()).map_err(source_err)?;
+                s.servo.set_mode(*mode);
+            }
+        }
         let mut out = Vec::with_capacity(episodes.len());
         let n_env = self.env.len();
         let bar = self.progress.bar(episodes.len() as u64, "rollouts");
