@@ -254,3 +254,30 @@ def test_feature_callables_of_any_map_size_make_their_own_pyramid(tiny_data):
     mislabeled.kind = models[16].feature_kind
     with pytest.raises(ValueError, match="16x16.*8x8"):
         vservo.ServoPolicy(models[16], None, tiny_data.images[0, 0], features=mislabeled)
+
+
+def test_no_public_signature_restates_a_rust_default():
+    """Numbers that Rust's parameter structs own (tasks in parallel, test episodes, n_f, the
+    dynamics variant, iterations...) are None in Python's signatures and the stubs: a caller
+    who leaves them out gets ``default_params()``'s values, which Python never copies."""
+    import inspect
+
+    from vservo import _core
+
+    funcs = [vservo.generate_dynamics_data, vservo.train_dynamics, vservo.fqi, vservo.cem,
+             vservo.evaluate, _core.train_dynamics, _core.fqi, _core.cem, _core.evaluate]
+    owned = {"parallel", "n", "n_f", "dynamics", "trajectories", "steps", "seed", "iterations",
+             "sampling_iters", "rollouts_per_iter", "fqi_iters"}
+    for f in funcs:
+        for name, p in inspect.signature(f).parameters.items():
+            if name in owned:
+                assert p.default is None, f"{f.__qualname__}({name}={p.default!r})"
+    # ... and None means the Rust default.
+    d = vservo.default_params()["config"]
+    assert d["parallel"] >= 1 and d["n_f"] >= 1 and d["dynamics"] in ("locally_connected",
+                                                                     "fully_connected")
+
+
+def test_evaluate_without_n_runs_every_fixed_test_episode(tiny_model):
+    r = vservo.evaluate(tiny_model, None, task={"horizon": 2}, progress=False)
+    assert len(r.costs) == vservo.default_params()["config"]["n_test"]

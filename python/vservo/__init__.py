@@ -114,14 +114,16 @@ def generate_dynamics_data(trajectories: Optional[int] = None, steps: Optional[i
 
 
 def train_dynamics(dataset: DynamicsDataset, iterations: Optional[int] = None,
-                   dynamics: str = "locally_connected", n_f: int = 5,
+                   dynamics: Optional[str] = None, n_f: Optional[int] = None,
                    seed: Optional[int] = None, features: Optional[FeatureFn] = None,
                    progress: bool = True, **params: Any) -> BilinearDynamics:
     """Train the bilinear feature dynamics (SPEC 3) with Adam on ``dataset``'s features (or
     ``features`` computed first, or pixel features). ``iterations``, ``seed`` and the other
     keywords override TrainParams (``batch_size``, ``learning_rate``, ``val_fraction``,
-    ``levels``, ...; defaults: ``default_params()["train"]``). The returned model's
-    ``report`` holds the training and validation losses."""
+    ``levels``, ...; defaults: ``default_params()["train"]``). ``dynamics``
+    ("locally_connected" / "fully_connected") and ``n_f`` default to the run config's
+    (``default_params()["config"]``). The returned model's ``report`` holds the training
+    and validation losses."""
     params = dict(params, **_given(iterations=iterations, seed=seed))
     return _core.train_dynamics(dataset, dynamics, n_f, features, progress, params)
 
@@ -135,7 +137,7 @@ def _learn(d: Dict[str, Any]) -> LearnResult:
 def fqi(model: BilinearDynamics, features: Optional[FeatureFn] = None,
         sampling_iters: Optional[int] = None, rollouts_per_iter: Optional[int] = None,
         fqi_iters: Optional[int] = None, task: Optional[Dict[str, Any]] = None,
-        parallel: int = 16, progress: bool = True, **params: Any) -> LearnResult:
+        parallel: Optional[int] = None, progress: bool = True, **params: Any) -> LearnResult:
     """Fitted Q-iteration for theta (SPEC 5, Algorithm 1) with the project's fixed seeds: S
     sampling iterations of noisy rollouts, K FQI iterations each, validation before each and
     after the last; the best validated theta wins. These and the other keywords override
@@ -148,7 +150,7 @@ def fqi(model: BilinearDynamics, features: Optional[FeatureFn] = None,
 
 def cem(model: BilinearDynamics, features: Optional[FeatureFn] = None, space: str = "unweighted",
         iterations: Optional[int] = None, task: Optional[Dict[str, Any]] = None,
-        parallel: int = 16, progress: bool = True, **params: Any) -> LearnResult:
+        parallel: Optional[int] = None, progress: bool = True, **params: Any) -> LearnResult:
     """The cross-entropy method on theta (SPEC 6): ``space`` "unweighted" (one shared feature
     weight and lambda) or "full". ``iterations`` and the other keywords override CemParams
     (``population_factor``, ``elite_frac``, ``rollouts_per_candidate``, ``seed``, ...;
@@ -158,12 +160,15 @@ def cem(model: BilinearDynamics, features: Optional[FeatureFn] = None, space: st
 
 
 def evaluate(model: BilinearDynamics, theta: Optional[Theta] = None,
-             features: Optional[FeatureFn] = None, car_set: str = "train", n: int = 100,
+             features: Optional[FeatureFn] = None, car_set: str = "train",
+             n: Optional[int] = None,
              seeds: Optional[Sequence[int]] = None, mode: str = "clip",
-             task: Optional[Dict[str, Any]] = None, parallel: int = 16,
+             task: Optional[Dict[str, Any]] = None, parallel: Optional[int] = None,
              progress: bool = True) -> EvalResult:
-    """Test cost of the servo with ``theta`` (None: the zero action) on the first ``n`` of the
-    100 fixed test episodes of ``car_set`` (SPEC 7), or on the episodes of ``seeds``."""
+    """Test cost of the servo with ``theta`` (None: the zero action) on the first ``n`` (None:
+    all) of the fixed test episodes of ``car_set`` (SPEC 7), or on the episodes of ``seeds``.
+    ``parallel`` (here and in :func:`fqi` / :func:`cem`): tasks stepped together, None for
+    the run config's (``default_params()["config"]["parallel"]``)."""
     d = _core.evaluate(model, theta, features, car_set, n,
                        None if seeds is None else [int(s) for s in seeds], mode, task, parallel,
                        progress)

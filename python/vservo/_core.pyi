@@ -98,8 +98,8 @@ class BilinearDynamics:
 
 def train_dynamics(
     dataset: DynamicsDataset,
-    dynamics: str = "locally_connected",
-    n_f: int = 5,
+    dynamics: Optional[str] = None,
+    n_f: Optional[int] = None,
     features: Optional[FeatureFn] = None,
     progress: bool = True,
     params: Optional[Dict[str, Any]] = None,
@@ -139,7 +139,7 @@ def fqi(
     model: BilinearDynamics,
     features: Optional[FeatureFn] = None,
     task: Optional[Dict[str, Any]] = None,
-    parallel: int = 16,
+    parallel: Optional[int] = None,
     progress: bool = True,
     params: Optional[Dict[str, Any]] = None,
 ) -> Dict[str, Any]: ...
@@ -148,7 +148,7 @@ def cem(
     features: Optional[FeatureFn] = None,
     space: str = "unweighted",
     task: Optional[Dict[str, Any]] = None,
-    parallel: int = 16,
+    parallel: Optional[int] = None,
     progress: bool = True,
     params: Optional[Dict[str, Any]] = None,
 ) -> Dict[str, Any]: ...
@@ -157,11 +157,11 @@ def evaluate(
     theta: Optional[Theta] = None,
     features: Optional[FeatureFn] = None,
     car_set: str = "train",
-    n: int = 100,
+    n: Optional[int] = None,
     seeds: Optional[Sequence[int]] = None,
     mode: str = "clip",
     task: Optional[Dict[str, Any]] = None,
-    parallel: int = 16,
+    parallel: Optional[int] = None,
     progress: bool = True,
 ) -> Dict[str, Any]: ...
 def load_servo(

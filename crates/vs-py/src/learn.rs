@@ -558,17 +558,23 @@ impl PyModel {
 /// (or computed with the `features` callable first); otherwise pixel features of its images.
 /// `params`: TrainParams overrides (iterations, seed, batch_size, learning_rate, ...).
 #[pyfunction]
-#[pyo3(signature = (dataset, dynamics="locally_connected", n_f=5, features=None, progress=true, params=None))]
+#[pyo3(signature = (dataset, dynamics=None, n_f=None, features=None, progress=true, params=None))]
 pub fn train_dynamics(
     py: Python<'_>,
     dataset: &PyDataset,
-    dynamics: &str,
-    n_f: usize,
+    dynamics: Option<&str>,
+    n_f: Option<usize>,
     features: Option<&Bound<'_, PyAny>>,
     progress: bool,
     params: Option<&Bound<'_, PyDict>>,
 ) -> PyResult<PyModel> {
-    let variant = Variant::parse(dynamics).py()?;
+    // None: the run config's defaults (RunConfig::default()), never restated here.
+    let run = RunConfig::default();
+    let variant = match dynamics {
+        Some(d) => Variant::parse(d).py()?,
+        None => run.dynamics,
+    };
+    let n_f = n_f.unwrap_or(run.n_f);
     let mut p: TrainParams = merged(params, "train")?;
     p.quiet = !progress;
     let slot = PyErrSlot::default();
@@ -886,12 +892,14 @@ fn source(
     model: &PyModel,
     features: Option<&Bound<'_, PyAny>>,
     task: Option<&Bound<'_, PyDict>>,
-    parallel: usize,
+    parallel: Option<usize>,
     show: bool,
     slot: &PyErrSlot,
 ) -> PyResult<(TaskParams, Box<dyn FeatureExtractor>, usize, Progress)> {
     let task: TaskParams = merged(task, "task")?;
     let ex = extractor_for(features, &model.inner.feature_kind, slot)?;
+    // None: the run config's tasks stepped together (RunConfig::default().parallel).
+    let parallel = parallel.unwrap_or_else(|| RunConfig::default().parallel);
     if parallel == 0 {
         return Err(value_err("parallel must be >= 1"));
     }
@@ -902,13 +910,13 @@ fn source(
 /// theta = 1. `params`: FqiParams overrides. Returns a dict (best_theta as a Theta,
 /// best_validation_cost, best_index, history).
 #[pyfunction]
-#[pyo3(signature = (model, features=None, task=None, parallel=16, progress=true, params=None))]
+#[pyo3(signature = (model, features=None, task=None, parallel=None, progress=true, params=None))]
 pub fn fqi<'py>(
     py: Python<'py>,
     model: &PyModel,
     features: Option<&Bound<'py, PyAny>>,
     task: Option<&Bound<'py, PyDict>>,
-    parallel: usize,
+    parallel: Option<usize>,
     progress: bool,
     params: Option<&Bound<'py, PyDict>>,
 ) -> PyResult<Bound<'py, PyAny>> {
@@ -935,7 +943,7 @@ pub fn fqi<'py>(
 /// The cross-entropy method on theta (SPEC 6): `space` "unweighted" (one shared w plus lambda)
 /// or "full". `params`: CemParams overrides. Returns a dict like `fqi`'s.
 #[pyfunction]
-#[pyo3(signature = (model, features=None, space="unweighted", task=None, parallel=16, progress=true, params=None))]
+#[pyo3(signature = (model, features=None, space="unweighted", task=None, parallel=None, progress=true, params=None))]
 #[allow(clippy::too_many_arguments)]
 pub fn cem<'py>(
     py: Python<'py>,
@@ -943,7 +951,7 @@ pub fn cem<'py>(
     features: Option<&Bound<'py, PyAny>>,
     space: &str,
     task: Option<&Bound<'py, PyDict>>,
-    parallel: usize,
+    parallel: Option<usize>,
     progress: bool,
     params: Option<&Bound<'py, PyDict>>,
 ) -> PyResult<Bound<'py, PyAny>> {
@@ -980,7 +988,7 @@ pub fn cem<'py>(
 /// policy) on the `n` fixed test episodes of `car_set` (SPEC 7), or on `seeds` if given.
 /// Returns a dict (mean, stderr, costs).
 #[pyfunction]
-#[pyo3(signature = (model, theta=None, features=None, car_set="train", n=100, seeds=None, mode="clip", task=None, parallel=16, progress=true))]
+#[pyo3(signature = (model, theta=None, features=None, car_set="train", n=None, seeds=None, mode="clip", task=None, parallel=None, progress=true))]
 #[allow(clippy::too_many_arguments)]
 pub fn evaluate<'py>(
     py: Python<'py>,
@@ -988,11 +996,11 @@ pub fn evaluate<'py>(
     theta: Option<&PyTheta>,
     features: Option<&Bound<'py, PyAny>>,
     car_set: &str,
-    n: usize,
+    n: Option<usize>,
     seeds: Option<Vec<u64>>,
     mode: &str,
     task: Option<&Bound<'py, PyDict>>,
-    parallel: usize,
+    parallel: Option<usize>,
     progress: bool,
 ) -> PyResult<Bound<'py, PyAny>> {
     self::car_set(car_set)?;
@@ -1000,6 +1008,8 @@ pub fn evaluate<'py>(
     let episodes: Vec<Episode> = match seeds {
         Some(s) => s.into_iter().map(|s| Episode::new(car_set, s)).collect(),
         None => {
+            // None: every fixed test episode of the car set.
+            let n = n.unwrap_or(Seeds::N_TEST);
             if n == 0 || n > Seeds::N_TEST {
                 return Err(value_err(format!(
                     "n must be in 1..={} (the fixed test episodes), got {n}; pass seeds=[...] for others",
