@@ -15,6 +15,16 @@ pub enum DynamicsError {
     /// An input value that cannot be used (NaN, negative size, ...).
     #[error("invalid {what}: {why}")]
     Invalid { what: String, why: String },
+    /// A parameter out of its valid range (e.g. a [`crate::train::TrainParams`] field).
+    #[error("invalid parameter {name} = {value}: valid {valid}")]
+    InvalidParam {
+        /// The field's name (e.g. `batch_size`).
+        name: &'static str,
+        /// The value found, as text.
+        value: String,
+        /// The valid range, or the rule the value breaks.
+        valid: String,
+    },
     /// Reading or writing a file failed.
     #[error("{path}: {source}")]
     Io {

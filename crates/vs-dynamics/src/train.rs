@@ -83,47 +83,57 @@ impl Default for TrainParams {
 }
 
 impl TrainParams {
-    /// Reject values that would make training meaningless or non-finite.
+    /// The most Adam iterations.
+    pub const MAX_ITERATIONS: usize = 100_000_000;
+    /// The largest mini-batch.
+    pub const MAX_BATCH_SIZE: usize = 1 << 16;
+    /// The most pyramid levels of 32x32 maps (32, 16, 8, 4, 2, 1).
+    pub const MAX_LEVELS: usize = 6;
+
+    /// Reject values that would make training meaningless or non-finite: the first one out
+    /// of its range is a [`DynamicsError::InvalidParam`] naming the field and the range.
     pub fn check(&self) -> Result<()> {
-        let pos = |name: &str, v: f64| {
+        fn bad(name: &'static str, value: impl std::fmt::Display, valid: &str) -> Result<()> {
+            Err(crate::error::DynamicsError::InvalidParam {
+                name,
+                value: value.to_string(),
+                valid: valid.to_string(),
+            })
+        }
+        let in_range = |name, v: usize, max: usize| {
+            if (1..=max).contains(&v) {
+                Ok(())
+            } else {
+                bad(name, v, &format!("1..={max}"))
+            }
+        };
+        let positive = |name, v: f64| {
             if v.is_finite() && v > 0.0 {
                 Ok(())
             } else {
-                Err(invalid(
-                    format!("train parameter {name}"),
-                    format!("{v} (must be finite and > 0)"),
-                ))
+                bad(name, v, "> 0 (finite)")
             }
         };
-        pos("learning_rate", self.learning_rate)?;
-        pos("lr_decay", self.lr_decay)?;
-        pos("epsilon", self.epsilon)?;
-        for (name, v) in [("beta1", self.beta1), ("beta2", self.beta2)] {
-            if !(0.0..1.0).contains(&v) {
-                return Err(invalid(
-                    format!("train parameter {name}"),
-                    format!("{v} (must be in [0, 1))"),
-                ));
+        let unit_open = |name, v: f64| {
+            if (0.0..1.0).contains(&v) {
+                Ok(())
+            } else {
+                bad(name, v, "[0, 1)")
             }
-        }
+        };
+        in_range("iterations", self.iterations, Self::MAX_ITERATIONS)?;
+        in_range("batch_size", self.batch_size, Self::MAX_BATCH_SIZE)?;
+        positive("learning_rate", self.learning_rate)?;
+        positive("lr_decay", self.lr_decay)?;
+        in_range("lr_decay_every", self.lr_decay_every, usize::MAX)?;
+        unit_open("beta1", self.beta1)?;
+        unit_open("beta2", self.beta2)?;
+        positive("epsilon", self.epsilon)?;
         if !(self.weight_decay.is_finite() && self.weight_decay >= 0.0) {
-            return Err(invalid(
-                "train parameter weight_decay",
-                format!("{} (must be >= 0)", self.weight_decay),
-            ));
+            return bad("weight_decay", self.weight_decay, ">= 0 (finite)");
         }
-        if !(0.0..1.0).contains(&self.val_fraction) {
-            return Err(invalid(
-                "train parameter val_fraction",
-                format!("{} (must be in [0, 1))", self.val_fraction),
-            ));
-        }
-        if self.batch_size == 0 || self.lr_decay_every == 0 || self.levels == 0 {
-            return Err(invalid(
-                "train parameters",
-                "batch_size, lr_decay_every and levels must be > 0",
-            ));
-        }
+        unit_open("val_fraction", self.val_fraction)?;
+        in_range("levels", self.levels, Self::MAX_LEVELS)?;
         Ok(())
     }
 

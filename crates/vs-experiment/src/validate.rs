@@ -10,6 +10,7 @@ use std::fmt::Display;
 use std::ops::RangeInclusive;
 
 use vs_dynamics::bilinear::Variant;
+use vs_dynamics::error::DynamicsError;
 use vs_dynamics::train::TrainParams;
 use vs_features::FeatureSpec;
 use vs_sim::task::{TaskError, TaskParams};
@@ -69,17 +70,19 @@ pub mod limits {
     /// Dynamics data trajectories.
     pub const DATA_TRAJECTORIES: RangeInclusive<usize> = 1..=100_000;
     /// Episode horizon T.
-    pub const HORIZON: RangeInclusive<usize> = 1..=100_000;
+    pub const HORIZON: RangeInclusive<usize> = 1..=vs_sim::task::TaskParams::MAX_HORIZON;
     /// Adam iterations.
-    pub const TRAIN_ITERS: RangeInclusive<usize> = 1..=100_000_000;
+    pub const TRAIN_ITERS: RangeInclusive<usize> =
+        1..=vs_dynamics::train::TrainParams::MAX_ITERATIONS;
     /// Mini-batch size.
-    pub const BATCH_SIZE: RangeInclusive<usize> = 1..=1 << 16;
+    pub const BATCH_SIZE: RangeInclusive<usize> =
+        1..=vs_dynamics::train::TrainParams::MAX_BATCH_SIZE;
     /// Pyramid levels of 32x32 maps (32, 16, 8, 4, 2, 1).
-    pub const LEVELS: RangeInclusive<usize> = 1..=6;
+    pub const LEVELS: RangeInclusive<usize> = 1..=vs_dynamics::train::TrainParams::MAX_LEVELS;
     /// Neighbourhood of the locally connected model (odd).
     pub const N_F: RangeInclusive<usize> = 1..=31;
     /// Car speed, m/s.
-    pub const CAR_SPEED: RangeInclusive<f32> = 0.0..=30.0;
+    pub const CAR_SPEED: RangeInclusive<f32> = 0.0..=vs_sim::task::TaskParams::MAX_CAR_SPEED;
 }
 
 fn in_range<T: PartialOrd + Display>(
@@ -109,15 +112,6 @@ fn non_negative(key: &str, v: f64) -> Result<(), ConfigError> {
         Ok(())
     } else {
         Err(err(key, v, ">= 0 (finite)"))
-    }
-}
-
-/// `v` in [0, 1).
-fn unit_open(key: &str, v: f64) -> Result<(), ConfigError> {
-    if (0.0..1.0).contains(&v) {
-        Ok(())
-    } else {
-        Err(err(key, v, "[0, 1)"))
     }
 }
 
@@ -151,51 +145,19 @@ fn from_fqi(section: &str, e: FqiError) -> ConfigError {
     }
 }
 
-/// Check the task parameters (every knob the simulator relies on).
+/// Check the task parameters: [`TaskParams::validate`] (every knob the simulator relies on,
+/// the one place of their rules) and the city's own, with the keys under `task.`.
 pub fn validate_task(t: &TaskParams) -> Result<(), ConfigError> {
-    positive("task.dt", t.dt as f64)?;
-    in_range("task.horizon", t.horizon, &limits::HORIZON)?;
-    if !t.car_speed.is_finite() {
-        return Err(err("task.car_speed", t.car_speed, "0..=30 (m/s)"));
-    }
-    in_range("task.car_speed", t.car_speed, &limits::CAR_SPEED)?;
-    ordered_pair("task.lane_offset", t.lane_offset, None)?;
-    non_negative("task.min_distance", t.min_distance as f64)?;
-    non_negative("task.reset_margin_start", t.reset_margin_start as f64)?;
-    non_negative("task.reset_margin_end", t.reset_margin_end as f64)?;
-    positive("task.physics.quad_radius", t.physics.quad_radius as f64)?;
-    // The renderer refuses these only once the run has started (found by fuzz_config's
-    // run_config_toml_never_panics: `cx = nan` validated).
-    let k = &t.intrinsics;
-    if ![k.fx, k.fy, k.cx, k.cy, k.near, k.far]
-        .iter()
-        .all(|v| v.is_finite())
-    {
-        return Err(err(
-            "task.intrinsics",
-            format!(
-                "fx {} fy {} cx {} cy {} near {} far {}",
-                k.fx, k.fy, k.cx, k.cy, k.near, k.far
-            ),
-            "finite fx, fy, cx, cy, near and far",
-        ));
-    }
+    t.validate().map_err(|e| match e {
+        TaskError::InvalidParam { name, value, why } => err(format!("task.{name}"), value, why),
+        e => backstop("task", e),
+    })?;
     t.city.validate().map_err(|e| {
         err(
             format!("task.city.{}", e.name),
             e.value.clone(),
             e.reason.to_string(),
         )
-    })?;
-    t.validate().map_err(|e| match e {
-        TaskError::InvalidParam { name, why } => {
-            let value = serde_json::to_value(t)
-                .ok()
-                .and_then(|v| v.get(name).map(|x| x.to_string()))
-                .unwrap_or_default();
-            err(format!("task.{name}"), value, why)
-        }
-        e => backstop("task", e),
     })
 }
 
@@ -225,23 +187,19 @@ pub fn validate_data(d: &DataParams, task: &TaskParams) -> Result<(), ConfigErro
     non_negative("data.policy.noise_std", p.noise_std as f64)
 }
 
-/// Check the training settings and the model's shape parameters.
+/// Check the training settings ([`TrainParams::check`], the one place of their rules, with
+/// the keys under `train.`) and the model's shape parameter n_f.
 pub fn validate_train(t: &TrainParams, variant: Variant, n_f: usize) -> Result<(), ConfigError> {
-    in_range("train.iterations", t.iterations, &limits::TRAIN_ITERS)?;
-    in_range("train.batch_size", t.batch_size, &limits::BATCH_SIZE)?;
-    positive("train.learning_rate", t.learning_rate)?;
-    positive("train.lr_decay", t.lr_decay)?;
-    in_range("train.lr_decay_every", t.lr_decay_every, &(1..=usize::MAX))?;
-    unit_open("train.beta1", t.beta1)?;
-    unit_open("train.beta2", t.beta2)?;
-    positive("train.epsilon", t.epsilon)?;
-    non_negative("train.weight_decay", t.weight_decay)?;
-    unit_open("train.val_fraction", t.val_fraction)?;
-    in_range("train.levels", t.levels, &limits::LEVELS)?;
+    t.check().map_err(|e| match e {
+        DynamicsError::InvalidParam { name, value, valid } => {
+            err(format!("train.{name}"), value, valid)
+        }
+        e => backstop("train", e),
+    })?;
     if variant == Variant::LocallyConnected && !(limits::N_F.contains(&n_f) && n_f % 2 == 1) {
         return Err(err("n_f", n_f, "an odd number in 1..=31"));
     }
-    t.check().map_err(|e| backstop("train", e))
+    Ok(())
 }
 
 /// Check the FQI settings: [`FqiParams::validate`], the one place of their rules, with the

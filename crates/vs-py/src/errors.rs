@@ -83,6 +83,7 @@ fn dynamics_kind(e: &DynamicsError) -> Kind {
     match e {
         DynamicsError::Shape { .. }
         | DynamicsError::Invalid { .. }
+        | DynamicsError::InvalidParam { .. }
         | DynamicsError::Theta(_)
         | DynamicsError::Servo(_) => Kind::Value,
         DynamicsError::Io { source, .. } => io_kind(source),

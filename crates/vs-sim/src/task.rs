@@ -50,8 +50,15 @@ pub enum TaskError {
     #[error("task has not been reset")]
     NotReset,
     /// A task parameter is invalid.
-    #[error("invalid task parameter {name}: {why}")]
-    InvalidParam { name: &'static str, why: String },
+    #[error("invalid task parameter {name} = {value}: {why}")]
+    InvalidParam {
+        /// The key, dotted below the task (e.g. `horizon`, `physics.quad_radius`).
+        name: &'static str,
+        /// The value found, as text.
+        value: String,
+        /// The valid range, or the rule the value breaks.
+        why: String,
+    },
     /// A car set holds no models.
     #[error("car set {0:?} has no models")]
     EmptyCarSet(CarSet),
@@ -158,41 +165,92 @@ impl Default for TaskParams {
 }
 
 impl TaskParams {
-    /// Check every value that the task relies on.
+    /// The longest episode horizon T.
+    pub const MAX_HORIZON: usize = 100_000;
+    /// The fastest car, m/s.
+    pub const MAX_CAR_SPEED: f32 = 30.0;
+
+    /// Check every value that the task relies on: the first one out of its range is the
+    /// error, naming its key (dotted below the task) and the valid range. (The city's own
+    /// parameters are checked by [`CityParams::validate`].)
     pub fn validate(&self) -> Result<(), TaskError> {
-        let bad = |name, why: &str| {
+        fn bad(
+            name: &'static str,
+            value: impl std::fmt::Debug,
+            why: &str,
+        ) -> Result<(), TaskError> {
             Err(TaskError::InvalidParam {
                 name,
+                value: format!("{value:?}"),
                 why: why.to_string(),
             })
+        }
+        let positive = |name, v: f32| {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                bad(name, v, "> 0 (finite)")
+            }
         };
-        if !(self.dt.is_finite() && self.dt > 0.0) {
-            return bad("dt", "must be finite and > 0");
+        let non_negative = |name, v: f32| {
+            if v.is_finite() && v >= 0.0 {
+                Ok(())
+            } else {
+                bad(name, v, ">= 0 (finite)")
+            }
+        };
+        positive("dt", self.dt)?;
+        if !(1..=Self::MAX_HORIZON).contains(&self.horizon) {
+            return bad(
+                "horizon",
+                self.horizon,
+                &format!("1..={}", Self::MAX_HORIZON),
+            );
         }
-        if self.horizon == 0 {
-            return bad("horizon", "must be >= 1");
+        if !(self.car_speed.is_finite() && (0.0..=Self::MAX_CAR_SPEED).contains(&self.car_speed)) {
+            return bad(
+                "car_speed",
+                self.car_speed,
+                &format!("0..={} (m/s)", Self::MAX_CAR_SPEED),
+            );
         }
-        if !(self.min_distance.is_finite() && self.min_distance >= 0.0) {
-            return bad("min_distance", "must be finite and >= 0");
+        let [lo, hi] = self.lane_offset;
+        if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
+            return bad(
+                "lane_offset",
+                self.lane_offset,
+                "finite [lo, hi] with lo <= hi",
+            );
         }
+        non_negative("min_distance", self.min_distance)?;
+        non_negative("reset_margin_start", self.reset_margin_start)?;
+        non_negative("reset_margin_end", self.reset_margin_end)?;
+        positive("physics.quad_radius", self.physics.quad_radius)?;
         if !self.desired_offset.iter().all(|v| v.is_finite()) {
-            return bad("desired_offset", "must be finite");
+            return bad("desired_offset", self.desired_offset, "finite");
         }
         if !self.bounds.is_valid() {
-            return bad("bounds", "every bound must be finite and > 0");
+            return bad("bounds", self.bounds, "every bound finite and > 0");
         }
         let k = self.intrinsics;
+        if ![k.fx, k.fy, k.cx, k.cy, k.near, k.far]
+            .iter()
+            .all(|v| v.is_finite())
+        {
+            return bad("intrinsics", k, "finite fx, fy, cx, cy, near and far");
+        }
         if k.width == 0
             || k.height == 0
             || !(k.fx > 0.0 && k.fy > 0.0 && k.near > 0.0 && k.far > k.near)
         {
             return bad(
                 "intrinsics",
-                "need a non-empty image, positive focal lengths and 0 < near < far",
+                k,
+                "a non-empty image, positive focal lengths and 0 < near < far",
             );
         }
         if !(self.mount.pitch.is_finite() && self.mount.offset.iter().all(|v| v.is_finite())) {
-            return bad("mount", "must be finite");
+            return bad("mount", self.mount, "finite");
         }
         Ok(())
     }
@@ -485,6 +543,7 @@ impl TaskCore {
         {
             return Err(TaskError::InvalidParam {
                 name: "state",
+                value: format!("quad {:?}, yaw {}", q.position, q.yaw),
                 why: "non-finite quad pose or goal".into(),
             });
         }

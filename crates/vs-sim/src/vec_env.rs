@@ -77,6 +77,7 @@ impl VecCarFollowing {
         if n == 0 {
             return Err(TaskError::InvalidParam {
                 name: "n",
+                value: "0".into(),
                 why: "need at least one task".into(),
             });
         }
