@@ -38,7 +38,7 @@ use serde_json::Value;
 use sha2::{Digest, Sha256};
 use vs_dynamics::extractor::FeatureExtractor;
 use vs_features::{Backend, FeatureSpec, OnnxFeatures, OnnxMeta, OnnxOptions};
-use vs_testkit::{fuzz_cases as cases, fuzz_runner as runner, no_panic};
+use vs_testkit::{fuzz_cases as cases, fuzz_runner as runner, json, no_panic};
 
 // ---------------------------------------------------------------------------------------------
 // Harness (vs-testkit)
@@ -585,20 +585,6 @@ fn malformed_graphs_found_by_fuzzing_are_errors() {
 // ---------------------------------------------------------------------------------------------
 // Mutated sidecars
 
-#[derive(Clone, Debug)]
-enum JsonEdit {
-    Truncate(Index),
-    FlipBit(Index, u8),
-    SetByte(Index, u8),
-    /// Replace the k-th node (any but the root) by a value.
-    Set(Index, Value),
-    /// Drop a member of an object.
-    Delete(Index),
-    /// Append a copy of the last element of an array, or drop its last element.
-    Grow(Index),
-    Shrink(Index),
-}
-
 fn json_value() -> impl Strategy<Value = Value> {
     prop_oneof![
         4 => prop_oneof![
@@ -653,104 +639,8 @@ fn json_value() -> impl Strategy<Value = Value> {
     ]
 }
 
-fn json_edit() -> impl Strategy<Value = JsonEdit> {
-    prop_oneof![
-        1 => any::<Index>().prop_map(JsonEdit::Truncate),
-        2 => (any::<Index>(), 0u8..8).prop_map(|(i, b)| JsonEdit::FlipBit(i, b)),
-        1 => (any::<Index>(), any::<u8>()).prop_map(|(i, b)| JsonEdit::SetByte(i, b)),
-        8 => (any::<Index>(), json_value()).prop_map(|(i, v)| JsonEdit::Set(i, v)),
-        2 => any::<Index>().prop_map(JsonEdit::Delete),
-        1 => any::<Index>().prop_map(JsonEdit::Grow),
-        1 => any::<Index>().prop_map(JsonEdit::Shrink),
-    ]
-}
-
-/// JSON pointers of every node below the root, with whether it is an array.
-fn nodes(v: &Value, at: &str, out: &mut Vec<(String, bool)>) {
-    let children: Vec<(String, &Value)> = match v {
-        Value::Object(m) => m
-            .iter()
-            .map(|(k, x)| (k.replace('~', "~0").replace('/', "~1"), x))
-            .collect(),
-        Value::Array(a) => a
-            .iter()
-            .enumerate()
-            .map(|(i, x)| (i.to_string(), x))
-            .collect(),
-        _ => Vec::new(),
-    };
-    for (k, x) in children {
-        let p = format!("{at}/{k}");
-        out.push((p.clone(), x.is_array()));
-        nodes(x, &p, out);
-    }
-}
-
-/// Apply `edits` to JSON text; returns the bytes and whether the untouched original was cut.
-fn apply_json(original: &str, edits: &[JsonEdit]) -> (Vec<u8>, bool) {
-    let mut bytes = original.as_bytes().to_vec();
-    let mut truncated = false;
-    for (n, e) in edits.iter().enumerate() {
-        let parsed: Option<Value> = serde_json::from_slice(&bytes).ok();
-        let mut all = Vec::new();
-        if let Some(v) = &parsed {
-            nodes(v, "", &mut all);
-        }
-        let pick = |arrays: bool, i: &Index| -> Option<String> {
-            let c: Vec<&String> = all
-                .iter()
-                .filter(|e| !arrays || e.1)
-                .map(|e| &e.0)
-                .collect();
-            (!c.is_empty()).then(|| c[i.index(c.len())].clone())
-        };
-        let edited = parsed.and_then(|mut v| {
-            match e {
-                JsonEdit::Set(i, x) => *v.pointer_mut(&pick(false, i)?)? = x.clone(),
-                JsonEdit::Delete(i) => {
-                    let p = pick(false, i)?;
-                    let (parent, key) = p.rsplit_once('/')?;
-                    v.pointer_mut(parent)?
-                        .as_object_mut()?
-                        .remove(&key.replace("~1", "/").replace("~0", "~"));
-                }
-                JsonEdit::Grow(i) => {
-                    let arr = v.pointer_mut(&pick(true, i)?)?.as_array_mut()?;
-                    let last = arr.last().cloned().unwrap_or(Value::from(1));
-                    arr.push(last);
-                }
-                JsonEdit::Shrink(i) => {
-                    v.pointer_mut(&pick(true, i)?)?.as_array_mut()?.pop();
-                }
-                _ => return None,
-            }
-            Some(v)
-        });
-        match (e, edited) {
-            (JsonEdit::Truncate(i), _) => {
-                if !bytes.is_empty() {
-                    bytes.truncate(i.index(bytes.len()));
-                    truncated |= n == 0;
-                }
-            }
-            (JsonEdit::FlipBit(i, b), _) => {
-                if !bytes.is_empty() {
-                    let k = i.index(bytes.len());
-                    bytes[k] ^= 1 << b;
-                }
-            }
-            (JsonEdit::SetByte(i, x), _) => {
-                if !bytes.is_empty() {
-                    let k = i.index(bytes.len());
-                    bytes[k] = *x;
-                }
-            }
-            (_, Some(v)) => bytes = serde_json::to_vec(&v).unwrap(),
-            (_, None) => {}
-        }
-    }
-    (bytes, truncated)
-}
+/// Member names an `Add` edit may insert into the sidecar.
+const ADDED_MEMBERS: &[&str] = &["format", "layout", "map_size", "fingerprint", "extra", ""];
 
 #[test]
 #[cfg_attr(
@@ -781,11 +671,11 @@ fn onnx_sidecar_json_never_panics() {
     }
     let strategy = (
         prop::sample::select(vec![0usize, 1]),
-        prop::collection::vec(json_edit(), 1..=3),
+        prop::collection::vec(json::edits(json_value().boxed(), ADDED_MEMBERS), 1..=3),
     );
     let result = runner().run(&strategy, |(k, edits)| {
         let (model, side) = &exports[k];
-        let (bytes, truncated) = apply_json(side, &edits);
+        let (bytes, truncated) = json::apply(side, &edits);
         let p = write_export(&dir, model, &bytes);
         tried.fetch_add(1, Ordering::Relaxed);
         if check_open(&p, truncated, "the sidecar", first_backend())? {

@@ -2,11 +2,14 @@
 //!
 //! * The fuzz harness of every loader's fuzz test: [`fuzz_runner`] (seeded by
 //!   `VSERVO_FUZZ_SEED`, default 11, with `VSERVO_FUZZ_CASES` cases, default 300),
-//!   [`no_panic`] and [`scratch`] directories.
+//!   [`no_panic`] and [`scratch`] directories, and the JSON mutator of the loaders' fuzz
+//!   tests ([`json`]).
 //! * [`python`]: the project venv's interpreter for the tests that need it. Those tests are
 //!   marked `#[ignore = "needs VSERVO_PYTHON"]`, so a plain `cargo test` lists them as
 //!   ignored instead of passing them silently; the README's test command builds the venv
 //!   and runs them with `--include-ignored`.
+
+pub mod json;
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::PathBuf;
