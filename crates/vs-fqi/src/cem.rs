@@ -21,7 +21,8 @@ use rand_distr::{Exp1, StandardNormal};
 use serde::{Deserialize, Serialize};
 use vs_dynamics::servo::{BoxMode, Theta, ACTION_DIM};
 
-use crate::protocol::{evaluate, EvalStats, Seeds};
+use crate::learner::{self, Learner};
+use crate::protocol::{EvalStats, Seeds};
 use crate::rollout::{Episode, PolicySpec, RolloutSource};
 use crate::{check_finite, Checkpoints, FqiError, Progress};
 
@@ -273,6 +274,143 @@ impl CemCheckpoint {
     }
 }
 
+/// CEM's side of the shared outer loop ([`crate::learner`]): one iteration scores a
+/// population drawn from the current distribution and refits it on the elites.
+struct CemLearner<'a> {
+    params: &'a CemParams,
+    n_cl: usize,
+    n_elite: usize,
+    /// The candidate stream (seeded with `CemParams::seed`).
+    rng: ChaCha8Rng,
+    /// Distribution mean and std of the searched parameters.
+    mean: Vec<f64>,
+    std: Vec<f64>,
+    candidates: Vec<Vec<f64>>,
+    scores: Vec<f64>,
+    scoring_rollouts: usize,
+    bar: indicatif::ProgressBar,
+}
+
+impl Learner for CemLearner<'_> {
+    type Record = CemIterationRecord;
+    type Checkpoint = CemCheckpoint;
+    const LISTS: &'static str = "CEM: episode lists (one per iteration)";
+    const EPISODES: &'static str = "CEM: episodes per candidate";
+
+    fn iterations(&self) -> usize {
+        self.params.iterations
+    }
+
+    fn episodes_per_iteration(&self) -> usize {
+        self.params.rollouts_per_candidate
+    }
+
+    fn validates(&self) -> bool {
+        true
+    }
+
+    fn policy(&self, theta: Theta) -> PolicySpec {
+        PolicySpec::Servo {
+            theta,
+            mode: self.params.mode,
+        }
+    }
+
+    fn theta(&self) -> Result<Theta, FqiError> {
+        self.params.theta_of(&self.mean, self.n_cl)
+    }
+
+    fn iterate(
+        &mut self,
+        source: &mut dyn RolloutSource,
+        i: usize,
+        episodes: &[Episode],
+        validation: Option<EvalStats>,
+    ) -> Result<CemIterationRecord, FqiError> {
+        let (params, n_cl, n_elite) = (self.params, self.n_cl, self.n_elite);
+        let validation = validation.ok_or(FqiError::Source(
+            "internal: CEM's outer loop skipped a validation".into(),
+        ))?;
+        let theta = self.theta()?;
+        let noise_seed = params.noise_seed.wrapping_add(i as u64);
+        for (cand, score) in self.candidates.iter_mut().zip(self.scores.iter_mut()) {
+            for (x, (&m, &s)) in cand.iter_mut().zip(self.mean.iter().zip(&self.std)) {
+                *x = truncated_normal_nonneg(m, s, &mut self.rng)?;
+            }
+            let candidate = PolicySpec::Servo {
+                theta: params.theta_of(cand, n_cl)?,
+                mode: params.mode,
+            };
+            let rollouts =
+                source.rollouts(&candidate, params.noise_std, noise_seed, episodes, false)?;
+            self.scoring_rollouts += rollouts.len();
+            *score =
+                rollouts.iter().map(|r| r.total_cost).sum::<f64>() / rollouts.len().max(1) as f64;
+            self.bar.inc(1);
+        }
+        let scores = &self.scores;
+        check_finite("CEM: candidate scores", scores)?;
+        let pop = scores.len();
+        let mut order: Vec<usize> = (0..pop).collect();
+        order.sort_by(|&a, &b| scores[a].total_cmp(&scores[b]));
+        let elites = &order[..n_elite];
+        // The record pairs theta(mean) with the std it was sampled with, before the update.
+        let sampled_std = self.std.clone();
+        for j in 0..self.mean.len() {
+            let c = &self.candidates;
+            let m = elites.iter().map(|&e| c[e][j]).sum::<f64>() / n_elite as f64;
+            let v = elites.iter().map(|&e| (c[e][j] - m).powi(2)).sum::<f64>() / n_elite as f64;
+            self.mean[j] = m;
+            self.std[j] = v.sqrt();
+        }
+        tracing::info!(
+            iteration = i,
+            validation_cost = validation.mean,
+            elite_cost = scores[order[0]],
+            "CEM"
+        );
+        Ok(CemIterationRecord {
+            iteration: i,
+            theta,
+            validation,
+            std: sampled_std,
+            population_mean_cost: Some(scores.iter().sum::<f64>() / pop as f64),
+            elite_mean_cost: Some(elites.iter().map(|&e| scores[e]).sum::<f64>() / n_elite as f64),
+            best_candidate_cost: Some(scores[order[0]]),
+        })
+    }
+
+    fn checkpoint(&self, history: &[CemIterationRecord]) -> CemCheckpoint {
+        CemCheckpoint {
+            history: history.to_vec(),
+            mean: self.mean.clone(),
+            std: self.std.clone(),
+            rng_word_pos: self.rng.get_word_pos(),
+            scoring_rollouts: self.scoring_rollouts,
+        }
+    }
+
+    fn last(&mut self, validation: Option<EvalStats>) -> Result<CemIterationRecord, FqiError> {
+        self.bar.finish_and_clear();
+        let validation = validation.ok_or(FqiError::Source(
+            "internal: CEM's outer loop skipped a validation".into(),
+        ))?;
+        Ok(CemIterationRecord {
+            iteration: self.params.iterations,
+            theta: self.theta()?,
+            validation,
+            std: self.std.clone(),
+            population_mean_cost: None,
+            elite_mean_cost: None,
+            best_candidate_cost: None,
+        })
+    }
+
+    fn score(record: &CemIterationRecord) -> f64 {
+        record.validation.mean
+    }
+}
+
 /// The cross-entropy method (see the module docs).
 pub struct Cem;
 
@@ -312,135 +450,44 @@ impl Cem {
         params.validate()?;
         let n_cl = source.n_cl();
         theta0.validate(n_cl)?;
-        if episodes_per_iter.len() < params.iterations {
-            return Err(FqiError::Shape {
-                what: "CEM: episode lists (one per iteration)",
-                expected: params.iterations,
-                found: episodes_per_iter.len(),
-            });
-        }
-        if let Some(bad) = episodes_per_iter[..params.iterations]
-            .iter()
-            .find(|e| e.len() != params.rollouts_per_candidate)
-        {
-            return Err(FqiError::Shape {
-                what: "CEM: episodes per candidate",
-                expected: params.rollouts_per_candidate,
-                found: bad.len(),
-            });
-        }
         let dim = params.dim(n_cl);
         let pop = params.population(n_cl);
-        let n_elite = params.n_elite(n_cl).min(pop);
-        let bar = progress.bar((params.iterations * pop) as u64, "CEM candidates");
-        let mut rng = ChaCha8Rng::seed_from_u64(params.seed);
-        let policy = |theta: Theta| PolicySpec::Servo {
-            theta,
-            mode: params.mode,
+        let mean = params.params_of(theta0);
+        let mut learner = CemLearner {
+            params,
+            n_cl,
+            n_elite: params.n_elite(n_cl).min(pop),
+            rng: ChaCha8Rng::seed_from_u64(params.seed),
+            std: mean.clone(),
+            mean,
+            candidates: vec![vec![0.0; dim]; pop],
+            scores: vec![0.0; pop],
+            scoring_rollouts: 0,
+            bar: progress.bar((params.iterations * pop) as u64, "CEM candidates"),
         };
-        let mut mean = params.params_of(theta0);
-        let mut std = mean.clone();
+        learner::check_schedule(&learner, episodes_per_iter)?;
         let mut history = Vec::with_capacity(params.iterations + 1);
-        let mut candidates = vec![vec![0.0; dim]; pop];
-        let mut scores = vec![0.0; pop];
-        let mut scoring_rollouts = 0;
         if let Some(cp) = ckpt.resume.take() {
             cp.check(params, n_cl)?;
-            bar.inc((cp.history.len() * pop) as u64);
-            rng.set_word_pos(cp.rng_word_pos);
-            (history, mean, std, scoring_rollouts) =
+            learner.bar.inc((cp.history.len() * pop) as u64);
+            learner.rng.set_word_pos(cp.rng_word_pos);
+            (history, learner.mean, learner.std, learner.scoring_rollouts) =
                 (cp.history, cp.mean, cp.std, cp.scoring_rollouts);
         }
-        for (i, episodes) in episodes_per_iter
-            .iter()
-            .take(params.iterations)
-            .enumerate()
-            .skip(history.len())
-        {
-            let theta = params.theta_of(&mean, n_cl)?;
-            let validation_stats = evaluate(source, &policy(theta.clone()), validation)?;
-            let noise_seed = params.noise_seed.wrapping_add(i as u64);
-            for (cand, score) in candidates.iter_mut().zip(scores.iter_mut()) {
-                for (x, (&m, &s)) in cand.iter_mut().zip(mean.iter().zip(&std)) {
-                    *x = truncated_normal_nonneg(m, s, &mut rng)?;
-                }
-                let rollouts = source.rollouts(
-                    &policy(params.theta_of(cand, n_cl)?),
-                    params.noise_std,
-                    noise_seed,
-                    episodes,
-                    false,
-                )?;
-                scoring_rollouts += rollouts.len();
-                *score = rollouts.iter().map(|r| r.total_cost).sum::<f64>()
-                    / rollouts.len().max(1) as f64;
-                bar.inc(1);
-            }
-            check_finite("CEM: candidate scores", &scores)?;
-            let mut order: Vec<usize> = (0..pop).collect();
-            order.sort_by(|&a, &b| scores[a].total_cmp(&scores[b]));
-            let elites = &order[..n_elite];
-            // The record pairs theta(mean) with the std it was sampled with, before the update.
-            let sampled_std = std.clone();
-            for j in 0..dim {
-                let m = elites.iter().map(|&e| candidates[e][j]).sum::<f64>() / n_elite as f64;
-                let v = elites
-                    .iter()
-                    .map(|&e| (candidates[e][j] - m).powi(2))
-                    .sum::<f64>()
-                    / n_elite as f64;
-                mean[j] = m;
-                std[j] = v.sqrt();
-            }
-            tracing::info!(
-                iteration = i,
-                validation_cost = validation_stats.mean,
-                elite_cost = scores[order[0]],
-                "CEM"
-            );
-            history.push(CemIterationRecord {
-                iteration: i,
-                theta,
-                validation: validation_stats,
-                std: sampled_std,
-                population_mean_cost: Some(scores.iter().sum::<f64>() / pop as f64),
-                elite_mean_cost: Some(
-                    elites.iter().map(|&e| scores[e]).sum::<f64>() / n_elite as f64,
-                ),
-                best_candidate_cost: Some(scores[order[0]]),
-            });
-            ckpt.save(&CemCheckpoint {
-                history: history.clone(),
-                mean: mean.clone(),
-                std: std.clone(),
-                rng_word_pos: rng.get_word_pos(),
-                scoring_rollouts,
-            })?;
-        }
-        bar.finish_and_clear();
-        let theta = params.theta_of(&mean, n_cl)?;
-        let final_stats = evaluate(source, &policy(theta.clone()), validation)?;
-        history.push(CemIterationRecord {
-            iteration: params.iterations,
-            theta,
-            validation: final_stats,
-            std,
-            population_mean_cost: None,
-            elite_mean_cost: None,
-            best_candidate_cost: None,
-        });
-        let best_index = history
-            .iter()
-            .enumerate()
-            .min_by(|a, b| a.1.validation.mean.total_cmp(&b.1.validation.mean))
-            .map(|(i, _)| i)
-            .unwrap_or(0);
+        let (history, best_index) = learner::run(
+            &mut learner,
+            source,
+            episodes_per_iter,
+            validation,
+            history,
+            &mut ckpt,
+        )?;
         Ok(CemResult {
             best_theta: history[best_index].theta.clone(),
             best_validation_cost: history[best_index].validation.mean,
             best_index,
             history,
-            scoring_rollouts,
+            scoring_rollouts: learner.scoring_rollouts,
         })
     }
 

@@ -32,6 +32,7 @@ use vs_dynamics::servo::{Theta, ACTION_DIM};
 
 use crate::baseline::FreeCoefficients;
 use crate::diagnose::{diagnose, FqiDiagnostics};
+use crate::learner::{self, Learner};
 pub use crate::params::{FqiParams, Selection};
 use crate::protocol::{evaluate, EvalStats, Seeds};
 use crate::qp::{dot, fit_alpha_bias, QpReport, ThetaQp};
@@ -297,12 +298,7 @@ pub fn selection_score(r: &IterationRecord) -> f64 {
 /// The protocol's choice among the recorded thetas: the lowest [`selection_score`] (the
 /// first of equals).
 pub fn best_index(history: &[IterationRecord]) -> usize {
-    history
-        .iter()
-        .enumerate()
-        .min_by(|a, b| selection_score(a.1).total_cmp(&selection_score(b.1)))
-        .map(|(i, _)| i)
-        .unwrap_or(0)
+    learner::best(history, selection_score)
 }
 
 /// Everything FQI produced.
@@ -355,6 +351,116 @@ impl FqiCheckpoint {
     }
 }
 
+/// FQI's side of the shared outer loop ([`crate::learner`]): one sampling iteration is the
+/// noisy rollouts of the current theta, then K FQI iterations on their samples (or on the
+/// replay pool).
+struct FqiLearner<'a> {
+    params: &'a FqiParams,
+    n_cl: usize,
+    /// The theta the next sampling iteration gathers with.
+    theta: Theta,
+    /// Replay's sample pool (every iteration's samples so far).
+    pool: Option<SampleSet>,
+    bar: indicatif::ProgressBar,
+}
+
+impl Learner for FqiLearner<'_> {
+    type Record = IterationRecord;
+    type Checkpoint = FqiCheckpoint;
+    const LISTS: &'static str = "FQI: training episode lists (one per sampling iteration)";
+    const EPISODES: &'static str = "FQI: training episodes per sampling iteration";
+
+    fn iterations(&self) -> usize {
+        self.params.sampling_iters
+    }
+
+    fn episodes_per_iteration(&self) -> usize {
+        self.params.rollouts_per_iter
+    }
+
+    fn validates(&self) -> bool {
+        self.params.select == Selection::Validation
+    }
+
+    fn policy(&self, theta: Theta) -> PolicySpec {
+        PolicySpec::Servo {
+            theta,
+            mode: self.params.mode,
+        }
+    }
+
+    fn theta(&self) -> Result<Theta, FqiError> {
+        Ok(self.theta.clone())
+    }
+
+    fn iterate(
+        &mut self,
+        source: &mut dyn RolloutSource,
+        s: usize,
+        episodes: &[Episode],
+        validation: Option<EvalStats>,
+    ) -> Result<IterationRecord, FqiError> {
+        let params = self.params;
+        if let Some(v) = &validation {
+            tracing::info!(
+                sampling_iter = s,
+                validation_cost = v.mean,
+                "FQI validation"
+            );
+        }
+        let rollouts = Fqi::sample(source, params, s, &self.theta, episodes)?;
+        let train_mean_cost =
+            rollouts.iter().map(|r| r.total_cost).sum::<f64>() / rollouts.len() as f64;
+        // FQI learns from this iteration's samples (the paper), or from all so far (replay).
+        let mut samples = SampleSet::from_rollouts(self.n_cl, rollouts)?;
+        if params.replay {
+            samples = samples.after(self.pool.take())?;
+        }
+        let inner = fqi_iterations(&samples, &self.theta, params)?;
+        let diagnostics = inner.diagnose(&samples, params)?;
+        let record = IterationRecord {
+            sampling_iter: s,
+            theta: std::mem::replace(&mut self.theta, inner.theta),
+            validation,
+            train_mean_cost: Some(train_mean_cost),
+            n_samples: samples.len(),
+            fqi: inner.steps,
+            bellman_rmse: Some(inner.bellman_rmse),
+            diagnostics: Some(diagnostics),
+        };
+        if params.replay {
+            self.pool = Some(samples);
+        }
+        self.bar.inc(1);
+        Ok(record)
+    }
+
+    fn checkpoint(&self, history: &[IterationRecord]) -> FqiCheckpoint {
+        FqiCheckpoint {
+            history: history.to_vec(),
+            theta: self.theta.clone(),
+        }
+    }
+
+    fn last(&mut self, validation: Option<EvalStats>) -> Result<IterationRecord, FqiError> {
+        self.bar.inc(1);
+        Ok(IterationRecord {
+            sampling_iter: self.params.sampling_iters,
+            theta: self.theta.clone(),
+            validation,
+            train_mean_cost: None,
+            n_samples: 0,
+            fqi: Vec::new(),
+            bellman_rmse: None,
+            diagnostics: None,
+        })
+    }
+
+    fn score(record: &IterationRecord) -> f64 {
+        selection_score(record)
+    }
+}
+
 /// Fitted Q-iteration (see the module docs).
 pub struct Fqi;
 
@@ -395,110 +501,39 @@ impl Fqi {
         params.validate()?;
         let n_cl = source.n_cl();
         theta0.validate(n_cl)?;
-        if train_episodes_per_iter.len() < params.sampling_iters {
-            return Err(FqiError::Shape {
-                what: "FQI: training episode lists (one per sampling iteration)",
-                expected: params.sampling_iters,
-                found: train_episodes_per_iter.len(),
-            });
-        }
-        if let Some(bad) = train_episodes_per_iter[..params.sampling_iters]
-            .iter()
-            .find(|e| e.len() != params.rollouts_per_iter)
-        {
-            return Err(FqiError::Shape {
-                what: "FQI: training episodes per sampling iteration",
-                expected: params.rollouts_per_iter,
-                found: bad.len(),
-            });
-        }
-        let bar = progress.bar(params.sampling_iters as u64 + 1, "FQI sampling iterations");
-        let policy = |theta: &Theta| PolicySpec::Servo {
-            theta: theta.clone(),
-            mode: params.mode,
+        let mut learner = FqiLearner {
+            params,
+            n_cl,
+            theta: theta0.clone(),
+            pool: None,
+            bar: progress.bar(params.sampling_iters as u64 + 1, "FQI sampling iterations"),
         };
-        let mut theta = theta0.clone();
+        learner::check_schedule(&learner, train_episodes_per_iter)?;
         let mut history = Vec::with_capacity(params.sampling_iters + 1);
-        // Replay's sample pool; on resume it is gathered again from the recorded thetas
-        // (rollouts are deterministic in theta and the fixed seeds).
-        let mut pool: Option<SampleSet> = None;
         if let Some(cp) = ckpt.resume.take() {
             cp.check(params, n_cl)?;
-            bar.inc(cp.history.len() as u64);
-            (history, theta) = (cp.history, cp.theta);
+            learner.bar.inc(cp.history.len() as u64);
+            (history, learner.theta) = (cp.history, cp.theta);
+            // Replay's sample pool is gathered again from the recorded thetas (rollouts are
+            // deterministic in theta and the fixed seeds).
             if params.replay {
                 for (s, rec) in history.iter().enumerate() {
                     let rollouts =
                         Self::sample(source, params, s, &rec.theta, &train_episodes_per_iter[s])?;
-                    pool = Some(SampleSet::from_rollouts(n_cl, rollouts)?.after(pool)?);
+                    learner.pool =
+                        Some(SampleSet::from_rollouts(n_cl, rollouts)?.after(learner.pool)?);
                 }
             }
         }
-        for (s, episodes) in train_episodes_per_iter
-            .iter()
-            .take(params.sampling_iters)
-            .enumerate()
-            .skip(history.len())
-        {
-            let validation_stats = match params.select {
-                Selection::Validation => {
-                    let v = evaluate(source, &policy(&theta), validation)?;
-                    tracing::info!(
-                        sampling_iter = s,
-                        validation_cost = v.mean,
-                        "FQI validation"
-                    );
-                    Some(v)
-                }
-                Selection::Rollouts => None,
-            };
-            let rollouts = Self::sample(source, params, s, &theta, episodes)?;
-            let train_mean_cost =
-                rollouts.iter().map(|r| r.total_cost).sum::<f64>() / rollouts.len() as f64;
-            // FQI learns from this iteration's samples (the paper), or from all so far (replay).
-            let mut samples = SampleSet::from_rollouts(n_cl, rollouts)?;
-            if params.replay {
-                samples = samples.after(pool.take())?;
-            }
-            let inner = fqi_iterations(&samples, &theta, params)?;
-            let diagnostics = inner.diagnose(&samples, params)?;
-            history.push(IterationRecord {
-                sampling_iter: s,
-                theta: theta.clone(),
-                validation: validation_stats,
-                train_mean_cost: Some(train_mean_cost),
-                n_samples: samples.len(),
-                fqi: inner.steps,
-                bellman_rmse: Some(inner.bellman_rmse),
-                diagnostics: Some(diagnostics),
-            });
-            if params.replay {
-                pool = Some(samples);
-            }
-            theta = inner.theta;
-            ckpt.save(&FqiCheckpoint {
-                history: history.clone(),
-                theta: theta.clone(),
-            })?;
-            bar.inc(1);
-        }
-        let final_stats = match params.select {
-            Selection::Validation => Some(evaluate(source, &policy(&theta), validation)?),
-            Selection::Rollouts => None,
-        };
-        history.push(IterationRecord {
-            sampling_iter: params.sampling_iters,
-            theta,
-            validation: final_stats,
-            train_mean_cost: None,
-            n_samples: 0,
-            fqi: Vec::new(),
-            bellman_rmse: None,
-            diagnostics: None,
-        });
-        bar.inc(1);
-        bar.finish_and_clear();
-        let best_index = best_index(&history);
+        let (history, best_index) = learner::run(
+            &mut learner,
+            source,
+            train_episodes_per_iter,
+            validation,
+            history,
+            &mut ckpt,
+        )?;
+        learner.bar.finish_and_clear();
         Ok(FqiResult {
             best_theta: history[best_index].theta.clone(),
             best_validation_cost: selection_score(&history[best_index]),

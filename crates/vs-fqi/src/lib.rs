@@ -16,6 +16,7 @@ pub mod baseline;
 pub mod cem;
 pub mod diagnose;
 pub mod fqi;
+mod learner;
 pub mod params;
 pub mod protocol;
 pub mod qp;

@@ -1,0 +1,126 @@
+//! The outer loop FQI and CEM share (SPEC sections 5-7).
+//!
+//! ```text
+//! for i in 0..iterations (continuing after a resumed history):
+//!     validate theta (noise-free, the fixed validation episodes), if the learner selects so
+//!     learn from iteration i's own episodes          // Learner::iterate
+//!     hand the state to the checkpoint hook
+//! validate the final theta; the result is the record with the lowest score (the first of equals)
+//! ```
+//!
+//! A [`Learner`] says what one iteration does (FQI: noisy rollouts and K FQI iterations;
+//! CEM: score a population, refit the distribution) and what its records and checkpoints
+//! hold; [`run`] is the loop around it, the same for both.
+
+use vs_dynamics::servo::Theta;
+
+use crate::protocol::{evaluate, EvalStats};
+use crate::rollout::{Episode, PolicySpec, RolloutSource};
+use crate::{Checkpoints, FqiError};
+
+/// One iterative theta learner, driven by [`run`].
+pub(crate) trait Learner {
+    /// What one iteration (and the final validation) records.
+    type Record;
+    /// The state a resumed run continues from.
+    type Checkpoint;
+    /// How errors name the schedule: its episode lists, and the episodes of one list.
+    const LISTS: &'static str;
+    const EPISODES: &'static str;
+
+    /// Iterations to run (the schedule may hold more lists).
+    fn iterations(&self) -> usize;
+    /// Episodes in each iteration's list.
+    fn episodes_per_iteration(&self) -> usize;
+    /// Whether theta is validated before every iteration and after the last.
+    fn validates(&self) -> bool;
+    /// The policy that acts with `theta`.
+    fn policy(&self, theta: Theta) -> PolicySpec;
+    /// The theta the next iteration starts from (and the final one, after the last).
+    fn theta(&self) -> Result<Theta, FqiError>;
+    /// Iteration `i` on its `episodes`, from [`Learner::theta`] (validated as `validation`).
+    fn iterate(
+        &mut self,
+        source: &mut dyn RolloutSource,
+        i: usize,
+        episodes: &[Episode],
+        validation: Option<EvalStats>,
+    ) -> Result<Self::Record, FqiError>;
+    /// The state after the iterations of `history`.
+    fn checkpoint(&self, history: &[Self::Record]) -> Self::Checkpoint;
+    /// The record of the final theta (validated as `validation`).
+    fn last(&mut self, validation: Option<EvalStats>) -> Result<Self::Record, FqiError>;
+    /// What the selection compares (lower is better).
+    fn score(record: &Self::Record) -> f64;
+}
+
+/// Error unless `lists` holds at least [`Learner::iterations`] lists of
+/// [`Learner::episodes_per_iteration`] episodes each.
+pub(crate) fn check_schedule<L: Learner>(
+    learner: &L,
+    lists: &[Vec<Episode>],
+) -> Result<(), FqiError> {
+    let n = learner.iterations();
+    if lists.len() < n {
+        return Err(FqiError::Shape {
+            what: L::LISTS,
+            expected: n,
+            found: lists.len(),
+        });
+    }
+    let per = learner.episodes_per_iteration();
+    if let Some(bad) = lists[..n].iter().find(|e| e.len() != per) {
+        return Err(FqiError::Shape {
+            what: L::EPISODES,
+            expected: per,
+            found: bad.len(),
+        });
+    }
+    Ok(())
+}
+
+/// The index of the lowest score (the first of equals; 0 for an empty history).
+pub(crate) fn best<R>(history: &[R], score: impl Fn(&R) -> f64) -> usize {
+    history
+        .iter()
+        .enumerate()
+        .min_by(|a, b| score(a.1).total_cmp(&score(b.1)))
+        .map(|(i, _)| i)
+        .unwrap_or(0)
+}
+
+/// The outer loop (module docs) from `history` (empty, or a resumed checkpoint's) to the
+/// end, on a schedule [`check_schedule`] accepted: the whole history, the final
+/// validation's record last, and the best index.
+pub(crate) fn run<L: Learner>(
+    learner: &mut L,
+    source: &mut dyn RolloutSource,
+    lists: &[Vec<Episode>],
+    validation: &[Episode],
+    mut history: Vec<L::Record>,
+    ckpt: &mut Checkpoints<'_, L::Checkpoint>,
+) -> Result<(Vec<L::Record>, usize), FqiError> {
+    let validate = |learner: &L, source: &mut dyn RolloutSource| -> Result<_, FqiError> {
+        if !learner.validates() {
+            return Ok(None);
+        }
+        let policy = learner.policy(learner.theta()?);
+        Ok(Some(evaluate(source, &policy, validation)?))
+    };
+    for (i, episodes) in lists
+        .iter()
+        .take(learner.iterations())
+        .enumerate()
+        .skip(history.len())
+    {
+        let v = validate(learner, source)?;
+        let record = learner.iterate(source, i, episodes, v)?;
+        history.push(record);
+        ckpt.save(&learner.checkpoint(&history))?;
+    }
+    let v = validate(learner, source)?;
+    let record = learner.last(v)?;
+    history.push(record);
+    let best = best(&history, L::score);
+    Ok((history, best))
+}
