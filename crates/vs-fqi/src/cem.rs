@@ -309,11 +309,8 @@ impl Learner for CemLearner<'_> {
         true
     }
 
-    fn policy(&self, theta: Theta) -> PolicySpec {
-        PolicySpec::Servo {
-            theta,
-            mode: self.params.mode,
-        }
+    fn mode(&self) -> BoxMode {
+        self.params.mode
     }
 
     fn theta(&self) -> Result<Theta, FqiError> {

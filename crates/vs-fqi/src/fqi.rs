@@ -28,7 +28,7 @@
 //! theta ([`crate::diagnose`]).
 
 use serde::{Deserialize, Serialize};
-use vs_dynamics::servo::{Theta, ACTION_DIM};
+use vs_dynamics::servo::{BoxMode, Theta, ACTION_DIM};
 
 use crate::baseline::FreeCoefficients;
 use crate::diagnose::{diagnose, FqiDiagnostics};
@@ -382,11 +382,8 @@ impl Learner for FqiLearner<'_> {
         self.params.select == Selection::Validation
     }
 
-    fn policy(&self, theta: Theta) -> PolicySpec {
-        PolicySpec::Servo {
-            theta,
-            mode: self.params.mode,
-        }
+    fn mode(&self) -> BoxMode {
+        self.params.mode
     }
 
     fn theta(&self) -> Result<Theta, FqiError> {

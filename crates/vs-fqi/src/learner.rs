@@ -12,7 +12,7 @@
 //! CEM: score a population, refit the distribution) and what its records and checkpoints
 //! hold; [`run`] is the loop around it, the same for both.
 
-use vs_dynamics::servo::Theta;
+use vs_dynamics::servo::{BoxMode, Theta};
 
 use crate::protocol::{evaluate, EvalStats};
 use crate::rollout::{Episode, PolicySpec, RolloutSource};
@@ -34,8 +34,15 @@ pub(crate) trait Learner {
     fn episodes_per_iteration(&self) -> usize;
     /// Whether theta is validated before every iteration and after the last.
     fn validates(&self) -> bool;
-    /// The policy that acts with `theta`.
-    fn policy(&self, theta: Theta) -> PolicySpec;
+    /// How the servo's action meets the box.
+    fn mode(&self) -> BoxMode;
+    /// The policy that acts with `theta`: the servo.
+    fn policy(&self, theta: Theta) -> PolicySpec {
+        PolicySpec::Servo {
+            theta,
+            mode: self.mode(),
+        }
+    }
     /// The theta the next iteration starts from (and the final one, after the last).
     fn theta(&self) -> Result<Theta, FqiError>;
     /// Iteration `i` on its `episodes`, from [`Learner::theta`] (validated as `validation`).
