@@ -13,7 +13,7 @@ use vs_sim::vec_env::VecCarFollowing;
 
 use crate::law::QuadKinematics;
 use crate::sources::{Controller, EpisodeGoal, SourceInput};
-use vs_fqi::protocol::{EvalStats, NOVEL_CARS, TRAIN_CARS};
+use vs_fqi::protocol::EvalStats;
 use vs_fqi::rollout::Episode;
 use vs_fqi::{FqiError, Progress};
 
@@ -23,11 +23,8 @@ fn sim_err(e: impl std::fmt::Display) -> FqiError {
 
 /// The simulator's car set for an episode's tag ("train" / "novel").
 fn car_set(tag: &str) -> Result<CarSet, FqiError> {
-    match tag {
-        TRAIN_CARS => Ok(CarSet::Train),
-        NOVEL_CARS => Ok(CarSet::Novel),
-        other => Err(FqiError::UnknownCarSet(other.to_string())),
-    }
+    tag.parse()
+        .map_err(|_| FqiError::UnknownCarSet(tag.to_string()))
 }
 
 /// One rollout to run: which episode, with which controller.

@@ -27,11 +27,8 @@ use vs_fqi::{FqiError, Progress};
 
 /// Map an episode's car-set tag to the simulator's car set.
 pub fn car_set(tag: &str) -> Result<CarSet, FqiError> {
-    match tag {
-        "train" => Ok(CarSet::Train),
-        "novel" => Ok(CarSet::Novel),
-        other => Err(FqiError::UnknownCarSet(other.to_string())),
-    }
+    tag.parse()
+        .map_err(|_| FqiError::UnknownCarSet(tag.to_string()))
 }
 
 fn source_err(e: impl std::fmt::Display) -> FqiError {
@@ -367,5 +364,22 @@ impl RolloutSource for SimSource {
         }
         bar.finish_and_clear();
         Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use vs_fqi::protocol::{NOVEL_CARS, TRAIN_CARS};
+
+    /// The protocol's car-set tags are the simulator's car-set names, parsed in one place.
+    #[test]
+    fn the_protocol_tags_are_the_simulators_car_set_names() {
+        assert_eq!(car_set(TRAIN_CARS).unwrap(), CarSet::Train);
+        assert_eq!(car_set(NOVEL_CARS).unwrap(), CarSet::Novel);
+        for set in CarSet::ALL {
+            assert_eq!(car_set(set.name()).unwrap(), set);
+        }
+        assert!(matches!(car_set("Train"), Err(FqiError::UnknownCarSet(t)) if t == "Train"));
     }
 }

@@ -34,7 +34,7 @@ use crate::baseline::FreeCoefficients;
 use crate::diagnose::{diagnose, FqiDiagnostics};
 use crate::learner::{self, Learner};
 pub use crate::params::{FqiParams, Selection};
-use crate::protocol::{evaluate, EvalStats, Seeds};
+use crate::protocol::{EvalStats, Seeds};
 use crate::qp::{dot, fit_alpha_bias, QpReport, ThetaQp};
 use crate::rollout::{mix_seed, Episode, PolicySpec, Rollout, RolloutSource};
 use crate::samples::{discount, rows_dot};
@@ -615,6 +615,7 @@ impl Fqi {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::protocol::evaluate;
     use crate::rollout::{SyntheticParams, SyntheticSource};
     use vs_dynamics::servo::{servo_action, BoxMode};
 

@@ -84,15 +84,7 @@ impl PyVecTask {
                     self.env.len()
                 )));
             }
-            let cs = match set.as_str() {
-                "train" => CarSet::Train,
-                "novel" => CarSet::Novel,
-                _ => {
-                    return Err(value_err(format!(
-                        "car set must be \"train\" or \"novel\", got {set:?}"
-                    )))
-                }
-            };
+            let cs = crate::learn::car_set(set)?;
             states.push((i, self.env.initial_state(cs, seed).py()?));
             self.sets[i] = if cs == CarSet::Train {
                 "train"

@@ -39,14 +39,8 @@ pub(crate) fn progress(show: bool) -> Progress {
     }
 }
 
-fn car_set(s: &str) -> PyResult<CarSet> {
-    match s {
-        "train" => Ok(CarSet::Train),
-        "novel" => Ok(CarSet::Novel),
-        _ => Err(value_err(format!(
-            "car set must be \"train\" or \"novel\", got {s:?}"
-        ))),
-    }
+pub(crate) fn car_set(s: &str) -> PyResult<CarSet> {
+    s.parse().map_err(value_err)
 }
 
 /// "f32", "f16" or "auto" (f32 for pixels, f16 otherwise, as the pipeline's default).
