@@ -54,17 +54,21 @@ def _cost(v):
     return f"{v[0]:.2f} ± {v[1]:.2f} / {v[2]:.2f} ± {v[3]:.2f}" if v else ""
 
 
+def _s(v):
+    return f"{v:.0f}" if v else ""
+
+
 def table(rs):
     lines = ["| features | ms/frame (features stage) | training s | val loss % no-change | "
              "unweighted train / novel | FQI train / novel | FQI validation | whole run s |",
              "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for r in rs:
         lines.append(
-            f"| `{r['features']}` | {r['ms_per_frame']:.1f} | {r['train_s']:.0f} | "
+            f"| `{r['features']}` | {r['ms_per_frame']:.1f} | {_s(r['train_s'])} | "
             f"{r['val_pct']:.1f} | {_cost(r['unweighted'])} | {_cost(r['fqi'])} | "
             f"{r['fqi_val']:.2f} | {r['whole_s']:.0f} |"
             if r["ms_per_frame"] is not None else
-            f"| `{r['features']}` | | {r['train_s']:.0f} | {r['val_pct']:.1f} | "
+            f"| `{r['features']}` | | {_s(r['train_s'])} | {r['val_pct']:.1f} | "
             f"{_cost(r['unweighted'])} | {_cost(r['fqi'])} | {r['fqi_val']:.2f} | "
             f"{r['whole_s']:.0f} |")
     return "\n".join(lines)

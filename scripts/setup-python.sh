@@ -47,7 +47,7 @@ tiers=core
 stamp="$VENV/.vservo-deps"
 want="$(cat pyproject.toml scripts/setup-python.sh <(echo "$tiers") | sha256sum | cut -c1-16)"
 if [ "$(cat "$stamp" 2>/dev/null || true)" != "$want" ]; then
-  echo "setup-python: installing the $tiers tier(s) into $VENV (first time: a few minutes$([ "$TORCH" = 1 ] && echo ', torch is large'))"
+  echo "setup-python: installing the ${tiers// / + } tier(s) into $VENV (first time: a few minutes$([ "$TORCH" = 1 ] && echo ', torch is large'))"
   "$VENV/bin/python" -m pip install -q --no-cache-dir --upgrade pip
   # The dependencies and the tier's extras in pyproject.toml (not the package: built below).
   mapfile -t deps < <(TIERS="$tiers" "$VENV/bin/python" - <<'PY'
