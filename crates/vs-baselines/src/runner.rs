@@ -1,14 +1,16 @@
 //! Rollouts of the classical baselines in the simulator: N tasks stepped in parallel and
 //! rendered in one batch (vs-sim's [`VecCarFollowing`]), fed from a queue of jobs
-//! (episode + controller). A task that finishes is reset at once with the next job, so the
-//! batch stays full when episodes end early.
+//! (episode + controller) in vs-sim's one episode loop ([`vs_sim::episodes`]): a task that
+//! finishes is reset at once with the next job, so the batch stays full when episodes end
+//! early.
 
 use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
 use vs_sim::camera::CameraIntrinsics;
 use vs_sim::cars::CarSet;
-use vs_sim::task::{build_world, SharedRenderer, TaskParams, Termination};
+use vs_sim::episodes::{self, Agent, EpisodeError, RunError, Running, Stepped};
+use vs_sim::task::{build_world, SharedRenderer, TaskParams, TaskState, Termination};
 use vs_sim::vec_env::VecCarFollowing;
 
 use crate::law::QuadKinematics;
@@ -70,6 +72,106 @@ impl BatchTiming {
     /// Steps per second of the whole loop, rendering included, all parallel tasks together.
     pub fn rate_with_rendering(&self) -> f64 {
         self.steps as f64 / self.wall_seconds.max(1e-12)
+    }
+}
+
+/// The jobs' controllers as the agent of vs-sim's episode loop.
+struct Controllers<'a> {
+    jobs: &'a [Job],
+    kin: &'a QuadKinematics,
+    intrinsics: &'a CameraIntrinsics,
+    dt: f32,
+    /// The running episode's goal, per task.
+    goals: Vec<Option<EpisodeGoal>>,
+    /// (blind, clipped) steps per job.
+    counts: Vec<(usize, usize)>,
+    /// Time in the controllers alone (sources and laws).
+    controller_time: Duration,
+    ended: &'a dyn Fn(),
+}
+
+impl Agent for Controllers<'_> {
+    type Error = FqiError;
+
+    fn start(
+        &mut self,
+        k: usize,
+        _slot: usize,
+        env: &VecCarFollowing,
+    ) -> Result<Option<TaskState>, FqiError> {
+        let Some(job) = self.jobs.get(k) else {
+            return Ok(None);
+        };
+        let ep = &job.episode;
+        Ok(Some(
+            env.initial_state(car_set(&ep.car_set)?, ep.seed)
+                .map_err(sim_err)?,
+        ))
+    }
+
+    fn begin(&mut self, env: &VecCarFollowing, fresh: &[Running]) -> Result<(), FqiError> {
+        for r in fresh {
+            let state = env.core(r.slot).state().ok_or_else(|| {
+                FqiError::Source(format!("task {} has no state after its reset", r.slot))
+            })?;
+            self.goals[r.slot] = Some(EpisodeGoal::new(state, env.goal(r.slot), self.intrinsics));
+        }
+        Ok(())
+    }
+
+    fn act(
+        &mut self,
+        env: &VecCarFollowing,
+        running: &[Running],
+        actions: &mut [[f32; 4]],
+    ) -> Result<(), FqiError> {
+        for &Running {
+            slot: i,
+            episode: j,
+        } in running
+        {
+            let goal = self.goals[i].as_ref().ok_or_else(|| {
+                FqiError::Source(format!("task {i} (job {j}) has no episode goal"))
+            })?;
+            let core = env.core(i);
+            let (Some(state), Some(mut truth)) = (core.state(), env.results()[i].truth) else {
+                return Err(FqiError::Source(format!(
+                    "task {i} lost its state or ground truth mid-episode"
+                )));
+            };
+            let controller = &self.jobs[j].controller;
+            let t0 = Instant::now();
+            if controller.variant.uses_box() {
+                // The box source's own work, timed with the controller: the visible box
+                // from the instance-id image (the same box as the ground truth's).
+                truth.bbox = env.observation(i).car_bbox();
+            }
+            let input = SourceInput {
+                truth: &truth,
+                car: &state.car,
+                driver: core.driver(),
+                dt: self.dt,
+            };
+            let step = controller.act(self.kin, self.intrinsics, goal, &input)?;
+            self.controller_time += t0.elapsed();
+            self.counts[j].0 += usize::from(step.blind);
+            self.counts[j].1 += usize::from(step.clipped);
+            actions[i] = step.u.map(|x| x as f32);
+        }
+        Ok(())
+    }
+
+    fn stepped(&mut self, _env: &VecCarFollowing, steps: &[Stepped]) -> Result<(), FqiError> {
+        for s in steps.iter().filter(|s| s.ended) {
+            self.goals[s.run.slot] = None;
+            (self.ended)();
+        }
+        Ok(())
+    }
+
+    fn cancelled(&self) -> bool {
+        // Ctrl-C from the Python bindings (`vs_dynamics::cancel`): stop at the next step.
+        vs_dynamics::cancel::cancelled()
     }
 }
 
@@ -147,113 +249,46 @@ impl ClassicalRunner {
         }
         let n = self.env.len();
         let start = Instant::now();
-        let mut ctrl = Duration::ZERO;
-        let mut steps = 0usize;
         let bar = self.progress.bar(jobs.len() as u64, msg);
-        let mut slot_job: Vec<Option<usize>> = vec![None; n];
-        let mut goals: Vec<Option<EpisodeGoal>> = vec![None; n];
-        let mut acc: Vec<ClassicalRollout> = vec![ClassicalRollout::default(); n];
-        let mut out: Vec<Option<ClassicalRollout>> = vec![None; jobs.len()];
-        let mut actions = vec![[0.0f32; 4]; n];
-        let mut next_job = 0;
-        loop {
-            // Ctrl-C from the Python bindings (`vs_dynamics::cancel`): stop at the next step.
-            if vs_dynamics::cancel::cancelled() {
-                return Err(FqiError::Cancelled);
-            }
-            // Fill every free task with the next job (one render call for all of them).
-            let mut items = Vec::new();
-            for (i, slot) in slot_job.iter_mut().enumerate() {
-                if slot.is_none() && next_job < jobs.len() {
-                    let ep = &jobs[next_job].episode;
-                    let state = self
-                        .env
-                        .initial_state(car_set(&ep.car_set)?, ep.seed)
-                        .map_err(sim_err)?;
-                    items.push((i, state));
-                    *slot = Some(next_job);
-                    acc[i] = ClassicalRollout::default();
-                    next_job += 1;
-                }
-            }
-            if !items.is_empty() {
-                let fresh: Vec<usize> = items.iter().map(|(i, _)| *i).collect();
-                self.env.reset_at(items).map_err(sim_err)?;
-                for i in fresh {
-                    let state = self.env.core(i).state().ok_or_else(|| {
-                        FqiError::Source(format!("task {i} has no state after its reset"))
-                    })?;
-                    goals[i] = Some(EpisodeGoal::new(state, self.env.goal(i), &self.intrinsics));
-                }
-            }
-            if slot_job.iter().all(Option::is_none) {
-                break;
-            }
-            for i in 0..n {
-                actions[i] = [0.0; 4];
-                let Some(j) = slot_job[i] else { continue };
-                let goal = goals[i].as_ref().ok_or_else(|| {
-                    FqiError::Source(format!("task {i} (job {j}) has no episode goal"))
-                })?;
-                let core = self.env.core(i);
-                let (Some(state), Some(mut truth)) = (core.state(), self.env.results()[i].truth)
-                else {
-                    return Err(FqiError::Source(format!(
-                        "task {i} lost its state or ground truth mid-episode"
-                    )));
-                };
-                let controller = &jobs[j].controller;
-                let t0 = Instant::now();
-                if controller.variant.uses_box() {
-                    // The box source's own work, timed with the controller: the visible box
-                    // from the instance-id image (the same box as the ground truth's).
-                    truth.bbox = self.env.observation(i).car_bbox();
-                }
-                let input = SourceInput {
-                    truth: &truth,
-                    car: &state.car,
-                    driver: core.driver(),
-                    dt: self.dt,
-                };
-                let step = controller.act(&self.kin, &self.intrinsics, goal, &input)?;
-                ctrl += t0.elapsed();
-                acc[i].blind_steps += usize::from(step.blind);
-                acc[i].clipped_steps += usize::from(step.clipped);
-                actions[i] = step.u.map(|x| x as f32);
-            }
-            let results = self.env.step(&actions).map_err(sim_err)?;
-            for i in 0..n {
-                let Some(j) = slot_job[i] else { continue };
-                let r = &results[i];
-                if !r.active {
-                    return Err(FqiError::Source(format!(
-                        "task {i} (job {j}, seed {}) did not advance",
-                        jobs[j].episode.seed
-                    )));
-                }
-                steps += 1;
-                acc[i].steps += 1;
-                acc[i].total_cost += f64::from(r.info.cost);
-                if r.info.done {
-                    acc[i].termination = r.info.termination;
-                    out[j] = Some(std::mem::take(&mut acc[i]));
-                    slot_job[i] = None;
-                    goals[i] = None;
-                    bar.inc(1);
-                }
-            }
-        }
+        let mut agent = Controllers {
+            jobs,
+            kin: &self.kin,
+            intrinsics: &self.intrinsics,
+            dt: self.dt,
+            goals: vec![None; n],
+            counts: vec![(0, 0); jobs.len()],
+            controller_time: Duration::ZERO,
+            ended: &|| bar.inc(1),
+        };
+        let outcomes = episodes::run(&mut self.env, &mut agent, None).map_err(|e| match e {
+            RunError::Agent(e) => e,
+            RunError::Episode(EpisodeError::Cancelled) => FqiError::Cancelled,
+            RunError::Episode(e) => sim_err(e),
+        })?;
         bar.finish_and_clear();
+        if outcomes.len() != jobs.len() {
+            return Err(FqiError::Source(format!(
+                "{} of {} jobs finished",
+                outcomes.len(),
+                jobs.len()
+            )));
+        }
         let timing = BatchTiming {
             wall_seconds: start.elapsed().as_secs_f64(),
-            controller_seconds: ctrl.as_secs_f64(),
-            steps,
+            controller_seconds: agent.controller_time.as_secs_f64(),
+            steps: outcomes.iter().map(|o| o.steps()).sum(),
         };
-        let out = out
+        let out = outcomes
             .into_iter()
-            .enumerate()
-            .map(|(j, r)| r.ok_or_else(|| FqiError::Source(format!("job {j} never finished"))))
-            .collect::<Result<Vec<_>, _>>()?;
+            .zip(&agent.counts)
+            .map(|(o, &(blind_steps, clipped_steps))| ClassicalRollout {
+                total_cost: o.total_cost,
+                steps: o.steps(),
+                termination: o.termination,
+                blind_steps,
+                clipped_steps,
+            })
+            .collect();
         Ok((out, timing))
     }
 

@@ -8,8 +8,9 @@ use vs_dynamics::dataset::{DatasetFeatures, DynamicsDataset, FeatureData, Featur
 use vs_dynamics::extractor::FeatureExtractor;
 use vs_dynamics::features::FeatureMaps;
 use vs_sim::cars::car_models;
+use vs_sim::episodes::{self, Agent, EpisodeError, RunError, Running, Stepped};
 use vs_sim::policy::{DataPolicy, Policy};
-use vs_sim::task::TaskParams;
+use vs_sim::task::{TaskParams, TaskState};
 use vs_sim::vec_env::VecCarFollowing;
 
 use vs_fqi::Progress;
@@ -19,8 +20,10 @@ pub use crate::config::DataParams;
 /// Roll out the data policy and collect full-length trajectories. An episode that the task
 /// ends early (the car left the view or came too close) is discarded and replaced by the
 /// next seed, so every trajectory has exactly `steps` actions and `steps + 1` images; the
-/// number discarded is recorded in the data set's metadata. Features are not computed here:
-/// [`dataset_features`] adds those of any extractor.
+/// number discarded is recorded in the data set's metadata. The trajectories are those of
+/// the first `trajectories` seeds from `seed` on that survive, in seed order (whatever the
+/// number of parallel tasks). Features are not computed here: [`dataset_features`] adds
+/// those of any extractor.
 pub fn generate(
     task: &TaskParams,
     params: &DataParams,
@@ -33,79 +36,38 @@ pub fn generate(
         env.observation(0).width as usize,
         env.observation(0).height as usize,
     );
-    let frame_bytes = w * h * 3;
     let n = params.trajectories;
+    let bar = progress.bar(n as u64, "dynamics data");
+    let mut agent = DataCollection {
+        task,
+        params,
+        policies: (0..env.len()).map(|_| None).collect(),
+        trajectories: Vec::new(),
+        running: 0,
+        kept: 0,
+        discarded: 0,
+        ended: &|| bar.inc(1),
+    };
+    episodes::run(&mut env, &mut agent, Some(params.steps)).map_err(|e| match e {
+        RunError::Agent(e) => e,
+        RunError::Episode(EpisodeError::Cancelled) => vs_dynamics::DynamicsError::Cancelled.into(),
+        RunError::Episode(e) => anyhow::Error::from(e).context("running the data policy"),
+    })?;
+    bar.finish_and_clear();
+    let discarded = agent.discarded;
+    let kept: Vec<Trajectory> = agent.trajectories.into_iter().flatten().collect();
+    if kept.len() != n {
+        bail!("the data policy kept {} of {n} trajectories", kept.len());
+    }
+    let frame_bytes = w * h * 3;
     let mut images = Vec::with_capacity(n * (params.steps + 1) * frame_bytes);
     let mut actions = Vec::with_capacity(n * params.steps * 4);
     let mut models = Vec::with_capacity(n);
-    let mut next_seed = params.seed;
-    let mut discarded = 0usize;
-    let bar = progress.bar(n as u64, "dynamics data");
-    while models.len() < n {
-        let batch = (n - models.len()).min(env.len());
-        let seeds: Vec<u64> = (0..batch).map(|k| next_seed + k as u64).collect();
-        next_seed += batch as u64;
-        let mut policies = Vec::with_capacity(batch);
-        let mut states = Vec::with_capacity(batch);
-        for (i, &seed) in seeds.iter().enumerate() {
-            let mut pol = DataPolicy::new(params.policy.clone(), task, seed);
-            let s0 = env.initial_state(params.cars, seed)?;
-            let s0 = pol.start(s0, env.core(i));
-            states.push((i, s0));
-            policies.push(pol);
-        }
-        env.reset_at(states)?;
-        let mut traj_img: Vec<Vec<u8>> =
-            (0..batch).map(|i| env.observation(i).rgb.clone()).collect();
-        let mut traj_act: Vec<Vec<f32>> = vec![Vec::with_capacity(params.steps * 4); batch];
-        let mut ok = vec![true; batch];
-        let mut acts = vec![[0.0f32; 4]; env.len()];
-        for t in 0..params.steps {
-            if vs_dynamics::cancel::cancelled() {
-                return Err(vs_dynamics::DynamicsError::Cancelled.into());
-            }
-            for i in 0..batch {
-                if ok[i] {
-                    let state = env.core(i).state().context("task has no state")?.clone();
-                    acts[i] = policies[i].act(env.observation(i), &state);
-                }
-            }
-            let steps = env.step(&acts)?.to_vec();
-            for i in 0..batch {
-                if !ok[i] {
-                    continue;
-                }
-                let s = &steps[i];
-                // A trajectory must survive all its steps (the last one may hit the horizon).
-                if s.info.done
-                    && !(t + 1 == params.steps
-                        && s.info.termination.is_some_and(|r| !r.is_failure()))
-                {
-                    ok[i] = false;
-                    continue;
-                }
-                traj_act[i].extend_from_slice(&s.info.action);
-                traj_img[i].extend_from_slice(&env.observation(i).rgb);
-            }
-        }
-        for i in 0..batch {
-            if !ok[i] {
-                discarded += 1;
-                continue;
-            }
-            if models.len() == n {
-                break;
-            }
-            images.extend_from_slice(&traj_img[i]);
-            actions.extend_from_slice(&traj_act[i]);
-            models.push(env.core(i).state().context("task has no state")?.car_model as u32);
-            bar.inc(1);
-        }
-        if discarded > 10 * n + 100 {
-            bail!("the data policy loses the car too often ({discarded} episodes discarded)");
-        }
+    for t in kept {
+        images.extend_from_slice(&t.images);
+        actions.extend_from_slice(&t.actions);
+        models.push(t.car_model);
     }
-    bar.finish_and_clear();
     let mut metadata = BTreeMap::new();
     metadata.insert("generator".into(), "vs-fqi datagen (DataPolicy)".into());
     metadata.insert("seed".into(), params.seed.to_string());
@@ -132,6 +94,116 @@ pub fn generate(
     };
     ds.check().context("generated data set is inconsistent")?;
     Ok(ds)
+}
+
+/// One kept trajectory: `steps + 1` RGB frames, `steps` normalized actions, the car model.
+struct Trajectory {
+    images: Vec<u8>,
+    actions: Vec<f32>,
+    car_model: u32,
+}
+
+/// The data policy as the agent of vs-sim's episode loop: episode k is seed `seed + k`,
+/// started only while the kept and running ones are fewer than the trajectories asked for
+/// (so no seed is run that the data set could not use).
+struct DataCollection<'a> {
+    task: &'a TaskParams,
+    params: &'a DataParams,
+    /// The running episode's data policy, per task.
+    policies: Vec<Option<DataPolicy>>,
+    /// Per started episode: its trajectory (`None` once discarded).
+    trajectories: Vec<Option<Trajectory>>,
+    running: usize,
+    kept: usize,
+    discarded: usize,
+    ended: &'a dyn Fn(),
+}
+
+impl Agent for DataCollection<'_> {
+    type Error = anyhow::Error;
+
+    fn start(&mut self, k: usize, slot: usize, env: &VecCarFollowing) -> Result<Option<TaskState>> {
+        if self.kept + self.running >= self.params.trajectories {
+            return Ok(None);
+        }
+        let seed = self.params.seed + k as u64;
+        let mut pol = DataPolicy::new(self.params.policy.clone(), self.task, seed);
+        let s0 = pol.start(env.initial_state(self.params.cars, seed)?, env.core(slot));
+        let (steps, frame) = (self.params.steps, env.observation(0).rgb.len());
+        self.trajectories.push(Some(Trajectory {
+            images: Vec::with_capacity((steps + 1) * frame),
+            actions: Vec::with_capacity(steps * 4),
+            car_model: s0.car_model as u32,
+        }));
+        self.policies[slot] = Some(pol);
+        self.running += 1;
+        Ok(Some(s0))
+    }
+
+    fn begin(&mut self, env: &VecCarFollowing, fresh: &[Running]) -> Result<()> {
+        for r in fresh {
+            if let Some(t) = &mut self.trajectories[r.episode] {
+                t.images.extend_from_slice(&env.observation(r.slot).rgb);
+            }
+        }
+        Ok(())
+    }
+
+    fn act(
+        &mut self,
+        env: &VecCarFollowing,
+        running: &[Running],
+        actions: &mut [[f32; 4]],
+    ) -> Result<()> {
+        for r in running {
+            let state = env.core(r.slot).state().context("task has no state")?;
+            let pol = self.policies[r.slot]
+                .as_mut()
+                .context("task has no data policy")?;
+            actions[r.slot] = pol.act(env.observation(r.slot), state);
+        }
+        Ok(())
+    }
+
+    fn stepped(&mut self, env: &VecCarFollowing, steps: &[Stepped]) -> Result<()> {
+        for s in steps {
+            let (k, info) = (s.run.episode, &s.step.info);
+            // A trajectory must survive all its steps (the last one may hit the horizon).
+            let survived = !info.done
+                || (info.t == self.params.steps
+                    && info.termination.is_some_and(|r| !r.is_failure()));
+            if !survived {
+                self.trajectories[k] = None;
+            }
+            if let Some(t) = &mut self.trajectories[k] {
+                t.actions.extend_from_slice(&info.action);
+                t.images.extend_from_slice(&env.observation(s.run.slot).rgb);
+            }
+            if !s.ended {
+                continue;
+            }
+            self.running -= 1;
+            self.policies[s.run.slot] = None;
+            if self.trajectories[k].is_some() {
+                self.kept += 1;
+                (self.ended)();
+            } else {
+                self.discarded += 1;
+                let n = self.params.trajectories;
+                if self.discarded > 10 * n + 100 {
+                    bail!(
+                        "the data policy loses the car too often ({} episodes discarded)",
+                        self.discarded
+                    );
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn cancelled(&self) -> bool {
+        vs_dynamics::cancel::cancelled()
+    }
 }
 
 /// Frames per extractor call when featurizing a data set (bounded memory, long batches).

@@ -1,11 +1,13 @@
 //! The simulator adapter: real car-following rollouts as a [`RolloutSource`].
 //!
-//! Each step renders every live task in one batch (vs-sim's vectorised runner), extracts the
-//! features of all those frames in one call of the [`FeatureExtractor`] (pixels, the torch
-//! sidecar, ONNX: the source knows only the trait), turns each into a standardized feature
-//! pyramid, and hands it to that task's [`ServoPolicy`] (the one servo of the project, the
-//! one the onboard controller and Python run): its terms of SPEC section 4 against the
-//! episode's goal are all the servo needs to act and all FQI needs to learn (SPEC section 5).
+//! The rollouts run in vs-sim's one episode loop ([`vs_sim::episodes`]): each step renders
+//! every live task in one batch, extracts the features of all those frames in one call of
+//! the [`FeatureExtractor`] (pixels, the torch sidecar, ONNX: the source knows only the
+//! trait), turns each into a standardized feature pyramid, and hands it to that task's
+//! [`ServoPolicy`] (the one servo of the project, the one the onboard controller and Python
+//! run): its terms of SPEC section 4 against the episode's goal are all the servo needs to
+//! act and all FQI needs to learn (SPEC section 5). A task whose episode ends starts the next
+//! one at once, so the batch stays full.
 
 use std::sync::Arc;
 
@@ -16,12 +18,13 @@ use vs_dynamics::model::ModelFile;
 use vs_dynamics::servo::{BoxMode, ChannelTerms, Theta};
 use vs_dynamics::ServoPolicy;
 use vs_sim::cars::CarSet;
+use vs_sim::episodes::{self, Agent, EpisodeError, RunError, Running, Stepped};
 use vs_sim::task::{build_world, TaskParams, TaskState};
 use vs_sim::vec_env::VecCarFollowing;
 
 use vs_fqi::rollout::{
     episode_noise_rng, perturb_action, phi_into, validate_noise, validate_policy, Episode,
-    PolicySpec, Rollout, RolloutSource, Transition,
+    NoiseRng, PolicySpec, Rollout, RolloutSource, Transition,
 };
 use vs_fqi::{FqiError, Progress};
 
@@ -35,6 +38,15 @@ fn source_err(e: impl std::fmt::Display) -> FqiError {
     FqiError::Source(e.to_string())
 }
 
+/// An error of vs-sim's episode loop as the rollout source's.
+pub fn episode_err(e: RunError<FqiError>) -> FqiError {
+    match e {
+        RunError::Agent(e) => e,
+        RunError::Episode(EpisodeError::Cancelled) => FqiError::Cancelled,
+        RunError::Episode(e) => source_err(e),
+    }
+}
+
 /// The RGB observations of one episode, in order (the first is the goal image).
 pub type Frames = Vec<Vec<u8>>;
 
@@ -46,15 +58,20 @@ struct Slot {
     y: FeaturePyramid,
 }
 
-/// Servo rollouts in the simulator with a feature extractor and a trained bilinear model.
-pub struct SimSource {
-    env: VecCarFollowing,
+/// The per-task servos and the extractor that feeds them.
+struct Servos {
     extractor: Box<dyn FeatureExtractor>,
     standardizer: Standardizer,
-    n_cl: usize,
     slots: Vec<Slot>,
     /// Raw features of one step's frames (goals first on a reset), reused every step.
     raw: Vec<FeatureMaps>,
+}
+
+/// Servo rollouts in the simulator with a feature extractor and a trained bilinear model.
+pub struct SimSource {
+    env: VecCarFollowing,
+    servos: Servos,
+    n_cl: usize,
     /// When set, the RGB observations of every step are kept (for image strips).
     capture: bool,
     captured: Vec<Frames>,
@@ -130,11 +147,13 @@ impl SimSource {
             .collect::<Result<_, FqiError>>()?;
         Ok(Self {
             env,
-            extractor,
-            standardizer,
+            servos: Servos {
+                extractor,
+                standardizer,
+                slots,
+                raw: Vec::new(),
+            },
             n_cl,
-            slots,
-            raw: Vec::new(),
             capture: false,
             captured: Vec::new(),
             renderer_info,
@@ -173,17 +192,23 @@ impl SimSource {
 
     /// The feature extractor's kind (e.g. "pixels").
     pub fn feature_kind(&self) -> &str {
-        self.extractor.kind()
+        self.servos.extractor.kind()
     }
+}
 
+impl Servos {
     /// Features and servo terms of the latest observations of the `live` tasks (and of their
     /// goals, when `goal`): one batched extractor call for all frames, then pyramids and
     /// each task's servo's observation, in parallel.
-    fn refresh(&mut self, live: &[usize], goal: bool) -> Result<(), FqiError> {
+    fn refresh(
+        &mut self,
+        env: &VecCarFollowing,
+        live: &[usize],
+        goal: bool,
+    ) -> Result<(), FqiError> {
         if live.is_empty() {
             return Ok(());
         }
-        let env = &self.env;
         let (w, h) = (
             env.observation(0).width as usize,
             env.observation(0).height as usize,
@@ -221,116 +246,123 @@ impl SimSource {
                 Ok(())
             })
     }
+}
 
-    fn run_chunk(
+/// One call of [`RolloutSource::rollouts`]: the servos as the agent of vs-sim's episode loop,
+/// recording what the call asks for.
+struct RolloutRun<'a> {
+    servos: &'a mut Servos,
+    episodes: &'a [Episode],
+    policy: &'a PolicySpec,
+    noise_std: f64,
+    /// Exploration noise, one generator per episode (SPEC 5: seeded by the episode).
+    rngs: Vec<NoiseRng>,
+    record: bool,
+    /// The zero action reads no features: unless its transitions are recorded, its rollouts
+    /// extract none (through a deep extractor that is most of a rollout's time).
+    needs_features: bool,
+    /// Transitions per episode (when recording).
+    transitions: Vec<Vec<Transition>>,
+    /// Observations per episode (when capturing).
+    frames: Option<Vec<Frames>>,
+    /// phi of the step being taken and the servo terms of the state it is taken in, per task
+    /// (when recording).
+    phis: Vec<Vec<f64>>,
+    states: Vec<Vec<ChannelTerms>>,
+    ended: &'a dyn Fn(),
+}
+
+impl Agent for RolloutRun<'_> {
+    type Error = FqiError;
+
+    fn start(
         &mut self,
-        policy: &PolicySpec,
-        noise_std: f64,
-        noise_seed: u64,
-        episodes: &[Episode],
-        record: bool,
-        out: &mut Vec<Rollout>,
-    ) -> Result<(), FqiError> {
-        let n = episodes.len();
-        let mut states: Vec<(usize, TaskState)> = Vec::with_capacity(n);
-        for (i, ep) in episodes.iter().enumerate() {
-            states.push((
-                i,
-                self.env
-                    .initial_state(car_set(&ep.car_set)?, ep.seed)
-                    .map_err(source_err)?,
-            ));
-        }
-        self.env.reset_at(states).map_err(source_err)?;
-        // The zero action reads no features: unless its transitions are recorded, its rollouts
-        // extract none (through a deep extractor that is most of a rollout's time).
-        let needs_features = record || !matches!(policy, PolicySpec::Zero);
-        let live: Vec<usize> = (0..n).collect();
-        if needs_features {
-            self.refresh(&live, true)?;
-        }
-        let mut rngs: Vec<_> = episodes
-            .iter()
-            .map(|ep| episode_noise_rng(noise_seed, ep))
-            .collect();
-        let mut rollouts = vec![Rollout::default(); n];
-        let mut frames: Vec<Frames> = vec![Vec::new(); n];
-        if self.capture {
-            for (i, f) in frames.iter_mut().enumerate() {
-                f.push(self.env.observation(i).rgb.clone());
-            }
-        }
-        let mut done = vec![false; n];
-        let mut actions = vec![[0.0f32; 4]; self.env.len()];
-        // phi of the step being taken, per task (only when recording).
-        let mut phis: Vec<Vec<f64>> = if record {
-            vec![vec![0.0; self.n_cl + 4]; n]
-        } else {
-            Vec::new()
+        k: usize,
+        _slot: usize,
+        env: &VecCarFollowing,
+    ) -> Result<Option<TaskState>, FqiError> {
+        let Some(ep) = self.episodes.get(k) else {
+            return Ok(None);
         };
-        // ... and the servo terms of the state it is taken in.
-        let mut states: Vec<Vec<ChannelTerms>> = vec![Vec::new(); if record { n } else { 0 }];
-        while done.iter().any(|d| !d) {
-            if vs_dynamics::cancel::cancelled() {
-                return Err(FqiError::Cancelled);
-            }
-            for i in 0..n {
-                if done[i] {
-                    continue;
-                }
-                let u = match policy {
-                    PolicySpec::Servo { .. } => self.slots[i].servo.action().map_err(source_err)?,
-                    PolicySpec::Zero => [0.0; 4],
-                };
-                let u = perturb_action(&u, noise_std, &mut rngs[i]);
-                actions[i] = u.map(|x| x as f32);
-            }
-            let steps = self.env.step(&actions).map_err(source_err)?.to_vec();
-            let stepped: Vec<usize> = (0..n).filter(|&i| !done[i] && steps[i].active).collect();
-            if record {
-                for &i in &stepped {
-                    // phi uses the action actually taken (as the simulator realised it).
-                    let u = steps[i].info.action.map(|x| x as f64);
-                    let terms = self.slots[i].servo.last_terms();
-                    phi_into(terms, &u, &mut phis[i])?;
-                    {
-                        states[i].clear();
-                        states[i].extend_from_slice(terms);
-                    }
-                }
-            }
-            if needs_features {
-                self.refresh(&stepped, false)?;
-            }
-            for &i in &stepped {
-                let info = &steps[i].info;
-                let r = &mut rollouts[i];
-                r.costs.push(info.cost as f64);
-                r.total_cost += info.cost as f64;
-                if record {
-                    r.transitions.push(Transition {
-                        phi: phis[i].clone(),
-                        cost: info.cost as f64,
-                        state: std::mem::take(&mut states[i]),
-                        next: self.slots[i].servo.last_terms().to_vec(),
-                        done: info.done,
-                        failure: info.termination.is_some_and(|t| t.is_failure()),
-                    });
-                }
-                if self.capture {
-                    frames[i].push(self.env.observation(i).rgb.clone());
-                }
-                done[i] = info.done;
-            }
-            if stepped.is_empty() {
-                return Err(FqiError::Source("no task advanced in a step".into()));
+        let state = env
+            .initial_state(car_set(&ep.car_set)?, ep.seed)
+            .map_err(source_err)?;
+        Ok(Some(state))
+    }
+
+    fn begin(&mut self, env: &VecCarFollowing, fresh: &[Running]) -> Result<(), FqiError> {
+        if let Some(frames) = &mut self.frames {
+            for r in fresh {
+                frames[r.episode].push(env.observation(r.slot).rgb.clone());
             }
         }
-        out.extend(rollouts);
-        if self.capture {
-            self.captured.extend(frames);
+        if self.needs_features {
+            let live: Vec<usize> = fresh.iter().map(|r| r.slot).collect();
+            self.servos.refresh(env, &live, true)?;
         }
         Ok(())
+    }
+
+    fn act(
+        &mut self,
+        _env: &VecCarFollowing,
+        running: &[Running],
+        actions: &mut [[f32; 4]],
+    ) -> Result<(), FqiError> {
+        for r in running {
+            let u = match self.policy {
+                PolicySpec::Servo { .. } => self.servos.slots[r.slot]
+                    .servo
+                    .action()
+                    .map_err(source_err)?,
+                PolicySpec::Zero => [0.0; 4],
+            };
+            let u = perturb_action(&u, self.noise_std, &mut self.rngs[r.episode]);
+            actions[r.slot] = u.map(|x| x as f32);
+        }
+        Ok(())
+    }
+
+    fn stepped(&mut self, env: &VecCarFollowing, steps: &[Stepped]) -> Result<(), FqiError> {
+        if self.record {
+            for s in steps {
+                // phi uses the action actually taken (as the simulator realised it).
+                let u = s.step.info.action.map(|x| x as f64);
+                let i = s.run.slot;
+                let terms = self.servos.slots[i].servo.last_terms();
+                phi_into(terms, &u, &mut self.phis[i])?;
+                self.states[i].clear();
+                self.states[i].extend_from_slice(terms);
+            }
+        }
+        if self.needs_features {
+            let live: Vec<usize> = steps.iter().map(|s| s.run.slot).collect();
+            self.servos.refresh(env, &live, false)?;
+        }
+        for s in steps {
+            let (i, info) = (s.run.slot, &s.step.info);
+            if self.record {
+                self.transitions[s.run.episode].push(Transition {
+                    phi: self.phis[i].clone(),
+                    cost: info.cost as f64,
+                    state: std::mem::take(&mut self.states[i]),
+                    next: self.servos.slots[i].servo.last_terms().to_vec(),
+                    done: info.done,
+                    failure: info.termination.is_some_and(|t| t.is_failure()),
+                });
+            }
+            if let Some(frames) = &mut self.frames {
+                frames[s.run.episode].push(env.observation(i).rgb.clone());
+            }
+            if s.ended {
+                (self.ended)();
+            }
+        }
+        Ok(())
+    }
+
+    fn cancelled(&self) -> bool {
+        vs_dynamics::cancel::cancelled()
     }
 }
 
@@ -349,24 +381,51 @@ impl RolloutSource for SimSource {
     ) -> Result<Vec<Rollout>, FqiError> {
         validate_policy(policy, self.n_cl)?;
         validate_noise(noise_std)?;
+        for ep in episodes {
+            car_set(&ep.car_set)?;
+        }
         if let PolicySpec::Servo { theta, mode } = policy {
-            for s in &mut self.slots {
+            for s in &mut self.servos.slots {
                 s.servo.set_theta(theta.clone()).map_err(source_err)?;
                 s.servo.set_mode(*mode);
             }
         }
-        let mut out = Vec::with_capacity(episodes.len());
-        let n_env = self.env.len();
         let bar = self.progress.bar(episodes.len() as u64, "rollouts");
-        for chunk in episodes.chunks(n_env) {
-            self.run_chunk(policy, noise_std, noise_seed, chunk, record, &mut out)?;
-            bar.inc(chunk.len() as u64);
-        }
+        let n_slots = self.env.len();
+        let width = if record { self.n_cl + 4 } else { 0 };
+        let mut run = RolloutRun {
+            servos: &mut self.servos,
+            episodes,
+            policy,
+            noise_std,
+            rngs: episodes
+                .iter()
+                .map(|ep| episode_noise_rng(noise_seed, ep))
+                .collect(),
+            record,
+            needs_features: record || !matches!(policy, PolicySpec::Zero),
+            transitions: vec![Vec::new(); episodes.len()],
+            frames: self.capture.then(|| vec![Vec::new(); episodes.len()]),
+            phis: vec![vec![0.0; width]; n_slots],
+            states: vec![Vec::new(); n_slots],
+            ended: &|| bar.inc(1),
+        };
+        let outcomes = episodes::run(&mut self.env, &mut run, None).map_err(episode_err)?;
         bar.finish_and_clear();
-        Ok(out)
+        if let Some(frames) = run.frames.take() {
+            self.captured.extend(frames);
+        }
+        Ok(outcomes
+            .into_iter()
+            .zip(run.transitions)
+            .map(|(o, transitions)| Rollout {
+                costs: o.costs.iter().map(|&c| c as f64).collect(),
+                total_cost: o.total_cost,
+                transitions,
+            })
+            .collect())
     }
 }
-
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -173,9 +173,12 @@ pub fn mix_seed(a: u64, b: u64) -> u64 {
     z ^ (z >> 31)
 }
 
+/// The generator of an episode's exploration noise.
+pub type NoiseRng = ChaCha8Rng;
+
 /// The exploration-noise stream of one episode: depends on the noise seed and the episode
 /// seed only, so it is the same whichever batch or order the episode runs in.
-pub fn episode_noise_rng(noise_seed: u64, episode: &Episode) -> ChaCha8Rng {
+pub fn episode_noise_rng(noise_seed: u64, episode: &Episode) -> NoiseRng {
     ChaCha8Rng::seed_from_u64(mix_seed(noise_seed, episode.seed))
 }
 

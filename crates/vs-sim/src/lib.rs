@@ -11,6 +11,7 @@ pub mod camera;
 pub mod car;
 pub mod cars;
 pub mod city;
+pub mod episodes;
 pub mod frame;
 pub mod mesh;
 pub mod physics;
