@@ -67,6 +67,14 @@ PY
   "$VENV/bin/python" -m pip install -q --no-cache-dir "${deps[@]}"
   echo "$want" > "$stamp"
 fi
+# torch from PyPI brings triton (GPU kernels for torch.compile; nothing here uses it). Loaded
+# after Mesa's software renderer has loaded its LLVM, triton 3.9's own LLVM segfaults the
+# process (measured 2026-12-20: `VecTask(1)` then `import triton`, torch 2.16.0); torch runs
+# without it (it only looks for the package), so the venv does not keep it.
+if "$VENV/bin/python" -c "import importlib.util as u, sys; sys.exit(u.find_spec('triton') is None)" 2>/dev/null; then
+  echo "setup-python: removing triton (GPU-only; it crashes beside the software renderer)"
+  "$VENV/bin/python" -m pip uninstall -y -q triton
+fi
 echo "setup-python: building the vservo wheel (maturin, release)"
 rm -rf target/wheels
 "$VENV/bin/maturin" build --release --quiet --out target/wheels >/dev/null

@@ -6,6 +6,7 @@ use numpy::PyArrayMethods;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 use vs_sim::cars::{car_models, CarSet};
+use vs_sim::episodes::{EpisodeOutcome, EpisodeQueue};
 use vs_sim::frame::{Frame, INSTANCE_CAR};
 use vs_sim::task::{TaskParams, Termination};
 use vs_sim::vec_env::VecCarFollowing;
@@ -323,4 +324,216 @@ pub fn car_model_names() -> Vec<(&'static str, &'static str)> {
             )
         })
         .collect()
+}
+
+/// The project's one episode loop for a Python policy (vs_sim::episodes::EpisodeQueue): a
+/// queue of episodes (car set, seed) run on the tasks of a `VecTask`, a task reset with the
+/// next episode the moment its last one ends, step costs summed and episodes ended as the
+/// Rust evaluation does. `refill`, then the policy's actions for `running`, then `step`.
+#[pyclass(name = "EpisodeQueue", module = "vservo._core")]
+pub struct PyEpisodeQueue {
+    queue: EpisodeQueue,
+    /// Episode k: `episodes[k]`, or with `stream` (car set, base + k), never ending.
+    episodes: Vec<(CarSet, u64)>,
+    stream: Option<(CarSet, u64)>,
+}
+
+type Outcome = (f64, usize, Option<&'static str>);
+
+fn outcome(o: &EpisodeOutcome) -> Outcome {
+    (o.total_cost, o.steps(), termination_name(o.termination))
+}
+
+impl PyEpisodeQueue {
+    fn episode(&self, k: usize) -> Option<(CarSet, u64)> {
+        match self.stream {
+            Some((set, base)) => Some((set, base + k as u64)),
+            None => self.episodes.get(k).copied(),
+        }
+    }
+
+    fn check_task(&self, task: &PyVecTask) -> PyResult<()> {
+        if task.env.len() != self.n_slots() {
+            return Err(value_err(format!(
+                "the queue runs on {} tasks, the VecTask has {}",
+                self.n_slots(),
+                task.env.len()
+            )));
+        }
+        Ok(())
+    }
+
+    fn n_slots(&self) -> usize {
+        self.queue.slots()
+    }
+}
+
+#[pymethods]
+impl PyEpisodeQueue {
+    /// `n` tasks running the episodes (`car_sets[k]`, `seeds[k]`) in order.
+    #[new]
+    fn new(n: usize, car_sets: Vec<String>, seeds: Vec<u64>) -> PyResult<Self> {
+        if car_sets.len() != seeds.len() {
+            return Err(value_err(format!(
+                "car_sets and seeds must have the same length ({}, {})",
+                car_sets.len(),
+                seeds.len()
+            )));
+        }
+        if n == 0 {
+            return Err(value_err("n must be >= 1"));
+        }
+        let episodes = car_sets
+            .iter()
+            .zip(seeds)
+            .map(|(s, seed)| Ok((crate::learn::car_set(s)?, seed)))
+            .collect::<PyResult<_>>()?;
+        Ok(Self {
+            queue: EpisodeQueue::new(n),
+            episodes,
+            stream: None,
+        })
+    }
+
+    /// `n` tasks running an endless stream of episodes: episode k is (`car_set`,
+    /// `seed_base` + k) (training episodes, e.g. TRPO's).
+    #[staticmethod]
+    fn stream(n: usize, car_set: &str, seed_base: u64) -> PyResult<Self> {
+        if n == 0 {
+            return Err(value_err("n must be >= 1"));
+        }
+        Ok(Self {
+            queue: EpisodeQueue::new(n),
+            episodes: Vec::new(),
+            stream: Some((crate::learn::car_set(car_set)?, seed_base)),
+        })
+    }
+
+    /// Reset the idle tasks of `task` with the next episodes (one render); returns the
+    /// started ones as (task index, episode index).
+    fn refill(
+        &mut self,
+        py: Python<'_>,
+        task: &Bound<'_, PyVecTask>,
+    ) -> PyResult<Vec<(usize, usize)>> {
+        let mut t = task.try_borrow_mut()?;
+        self.check_task(&t)?;
+        let t = &mut *t;
+        let queue = &mut self.queue;
+        let (episodes, stream) = (&self.episodes, self.stream);
+        let next = |k: usize| match stream {
+            Some((set, base)) => Some((set, base + k as u64)),
+            None => episodes.get(k).copied(),
+        };
+        let env = &mut t.env;
+        let fresh = guard(|| {
+            py.detach(|| {
+                queue.refill(env, |k, _slot, env| {
+                    next(k)
+                        .map(|(set, seed)| env.initial_state(set, seed))
+                        .transpose()
+                })
+            })
+            .py()
+        })?;
+        for r in &fresh {
+            if let Some((set, _)) = self.episode(r.episode) {
+                t.sets[r.slot] = set.name();
+            }
+        }
+        Ok(fresh.iter().map(|r| (r.slot, r.episode)).collect())
+    }
+
+    /// The running episodes as (task index, episode index), in task order.
+    fn running(&self) -> Vec<(usize, usize)> {
+        self.queue
+            .running()
+            .iter()
+            .map(|r| (r.slot, r.episode))
+            .collect()
+    }
+
+    /// Step every task of `task` (actions float32 (n, 4); idle tasks' rows are ignored).
+    /// Returns per task (cost float32 (n,), ended bool (n,), termination list, episode index
+    /// list); idle tasks give 0, False, None, None.
+    #[allow(clippy::type_complexity)]
+    fn step<'py>(
+        &mut self,
+        py: Python<'py>,
+        task: &Bound<'py, PyVecTask>,
+        actions: &Bound<'py, PyAny>,
+    ) -> PyResult<(
+        Bound<'py, PyAny>,
+        Bound<'py, PyAny>,
+        Vec<Option<&'static str>>,
+        Vec<Option<usize>>,
+    )> {
+        let mut t = task.try_borrow_mut()?;
+        self.check_task(&t)?;
+        let n = self.n_slots();
+        let a = checked::<f32>(
+            actions,
+            "actions",
+            &format!("({n}, 4) float32"),
+            &[Some(n), Some(4)],
+        )?;
+        let mut acts: Vec<[f32; 4]> = a
+            .as_slice()
+            .chunks_exact(4)
+            .map(|c| [c[0], c[1], c[2], c[3]])
+            .collect();
+        let (queue, env) = (&mut self.queue, &mut t.env);
+        let steps = guard(|| py.detach(|| queue.step(env, &mut acts)).py())?;
+        let (mut cost, mut ended) = (vec![0.0f32; n], vec![false; n]);
+        let (mut term, mut episode) = (vec![None; n], vec![None; n]);
+        for s in steps {
+            let i = s.run.slot;
+            cost[i] = s.step.info.cost;
+            ended[i] = s.ended;
+            term[i] = termination_name(s.step.info.termination);
+            episode[i] = Some(s.run.episode);
+        }
+        Ok((
+            to_numpy(py, cost, &[n])?.into_any(),
+            to_numpy(py, ended, &[n])?.into_any(),
+            term,
+            episode,
+        ))
+    }
+
+    /// Episode `k`'s outcome (total cost, steps, termination), None until it has ended.
+    fn outcome(&self, k: usize) -> Option<Outcome> {
+        self.queue.outcome(k).map(outcome)
+    }
+
+    /// Every started episode's outcome, in episode order (None: still running).
+    fn outcomes(&self) -> Vec<Option<Outcome>> {
+        (0..self.queue.started())
+            .map(|k| self.queue.outcome(k).map(outcome))
+            .collect()
+    }
+
+    /// Steps taken so far by each task's running episode (0 for an idle task).
+    fn steps(&self) -> Vec<usize> {
+        (0..self.n_slots())
+            .map(|i| self.queue.progress(i).map_or(0, |o| o.steps()))
+            .collect()
+    }
+
+    /// Episodes started so far.
+    #[getter]
+    fn started(&self) -> usize {
+        self.queue.started()
+    }
+
+    /// Episodes ended so far.
+    #[getter]
+    fn ended(&self) -> usize {
+        self.queue.started() - self.queue.running().len()
+    }
+
+    /// Number of tasks.
+    fn __len__(&self) -> usize {
+        self.n_slots()
+    }
 }

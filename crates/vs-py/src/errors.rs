@@ -15,6 +15,7 @@ use pyo3::types::PyType;
 use vs_dynamics::cancel::{self, CancelToken};
 use vs_dynamics::DynamicsError;
 use vs_fqi::FqiError;
+use vs_sim::episodes::{EpisodeError, RunError};
 use vs_sim::task::TaskError;
 
 /// Which Python exception class an error becomes (all in `vservo.errors`).
@@ -128,6 +129,17 @@ pub enum AnyError {
     Anyhow(anyhow::Error),
     Py(PyErr),
     Theta(vs_dynamics::ThetaError),
+    Episode(EpisodeError),
+}
+
+impl<E: Into<AnyError>> From<RunError<E>> for AnyError {
+    fn from(e: RunError<E>) -> Self {
+        match e {
+            RunError::Episode(EpisodeError::Task(t)) => AnyError::Task(t),
+            RunError::Episode(e) => AnyError::Episode(e),
+            RunError::Agent(e) => e.into(),
+        }
+    }
 }
 
 macro_rules! from_err {
@@ -146,6 +158,7 @@ from_err!(vs_features::FeatureError, Features);
 from_err!(anyhow::Error, Anyhow);
 from_err!(PyErr, Py);
 from_err!(vs_dynamics::ThetaError, Theta);
+from_err!(EpisodeError, Episode);
 
 fn anyhow_kind(e: &anyhow::Error) -> Kind {
     for cause in e.chain() {
@@ -190,6 +203,15 @@ impl From<AnyError> for PyErr {
             AnyError::Anyhow(e) => py_err(anyhow_kind(&e), format!("{e:#}")),
             AnyError::Py(e) => e,
             AnyError::Theta(e) => py_err(Kind::Value, e.to_string()),
+            AnyError::Episode(e) => py_err(
+                match &e {
+                    EpisodeError::Task(t) => task_kind(t),
+                    EpisodeError::Cancelled => Kind::Interrupted,
+                    EpisodeError::Actions { .. } => Kind::Value,
+                    EpisodeError::Stalled { .. } => Kind::Other,
+                },
+                e.to_string(),
+            ),
         }
     }
 }

@@ -26,6 +26,7 @@ fn _panic_for_tests() -> PyResult<()> {
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     m.add_class::<env::PyVecTask>()?;
+    m.add_class::<env::PyEpisodeQueue>()?;
     m.add_function(wrap_pyfunction!(env::car_model_names, m)?)?;
     m.add_class::<learn::PyDataset>()?;
     m.add_class::<learn::PyStandardizer>()?;

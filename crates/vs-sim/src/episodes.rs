@@ -180,9 +180,19 @@ impl EpisodeQueue {
             .collect()
     }
 
+    /// Number of tasks.
+    pub fn slots(&self) -> usize {
+        self.slots.len()
+    }
+
     /// The episode task `slot` runs, if any.
     pub fn episode_at(&self, slot: usize) -> Option<usize> {
         self.slots[slot]
+    }
+
+    /// The outcome so far of the episode task `slot` runs (`None`: the task is idle).
+    pub fn progress(&self, slot: usize) -> Option<&EpisodeOutcome> {
+        self.slots[slot].map(|_| &self.acc[slot])
     }
 
     /// Episodes started so far.

@@ -151,52 +151,42 @@ def run_episodes(policy: BatchPolicy, episodes: Sequence[Episode], n_envs: int =
                  task: Optional[Dict[str, Any]] = None, vec_task: Any = None) -> RunStats:
     """Run ``policy`` without exploration noise on ``episodes``, ``n_envs`` at a time, and
     return each episode's undiscounted cost (the sum of the task's step costs, early
-    termination rules and terminal multiplier included)."""
+    termination rules and terminal multiplier included).
+
+    The loop is the project's one episode loop (:class:`vservo._core.EpisodeQueue`, the
+    Rust evaluation's): a task whose episode ends starts the next one at once (the policy
+    sees it as ``fresh``), costs are summed and episodes ended in Rust."""
     if n_envs < 1:
         raise InvalidInputError(f"n_envs must be >= 1, got {n_envs}")
     episodes = list(episodes)
     if not episodes:
         raise InvalidInputError("no episodes to run")
-    n = min(n_envs, len(episodes))
-    vt = vec_task if vec_task is not None else _core.VecTask(n, task)
+    vt = vec_task if vec_task is not None else _core.VecTask(min(n_envs, len(episodes)), task)
     n = len(vt)
-    results: List[Optional[EpisodeResult]] = [None] * len(episodes)
+    queue = _core.EpisodeQueue(n, [e.car_set for e in episodes], [int(e.seed) for e in episodes])
+    tags: List[Any] = [None] * n
     t0 = time.perf_counter()
     policy_s, steps = 0.0, 0
-    for start in range(0, len(episodes), n):
-        chunk = episodes[start:start + n]
-        k = len(chunk)
-        idx = list(range(k))
-        vt.reset(idx, [e.car_set for e in chunk], [int(e.seed) for e in chunk])
+    while True:
+        fresh = np.zeros(n, dtype=bool)
+        for slot, k in queue.refill(vt):
+            fresh[slot] = True
+            tags[slot] = episodes[k].tag
         running = np.zeros(n, dtype=bool)
-        running[:k] = True
-        fresh = running.copy()
-        cost = np.zeros(k, dtype=np.float64)
-        length = np.zeros(k, dtype=np.int64)
-        term: List[Optional[str]] = [None] * k
-        tags = [e.tag for e in chunk] + [None] * (n - k)
-        while running.any():
-            step = Step(vt.observations(), vt.goals(), vt.truth(), fresh, running.copy(), tags, vt)
-            tp = time.perf_counter()
-            actions = np.asarray(policy.act(step), dtype=np.float32)
-            policy_s += time.perf_counter() - tp
-            if actions.shape != (n, 4):
-                raise InvalidInputError(f"policy returned actions of shape {actions.shape}, "
-                                        f"expected ({n}, 4)")
-            actions = np.ascontiguousarray(np.where(running[:, None], actions, 0.0), np.float32)
-            c, done, why, active, _t = vt.step(actions)
-            stepped = active & running
-            steps += int(stepped.sum())
-            for j in np.flatnonzero(stepped[:k]):
-                i = int(j)
-                cost[i] += float(c[i])
-                length[i] += 1
-                if done[i]:
-                    term[i] = why[i]
-                    running[i] = False
-            running &= active
-            fresh = np.zeros(n, dtype=bool)
-        for i, e in enumerate(chunk):
-            results[start + i] = EpisodeResult(e, float(cost[i]), int(length[i]), term[i])
+        for slot, _k in queue.running():
+            running[slot] = True
+        if not running.any():
+            break
+        step = Step(vt.observations(), vt.goals(), vt.truth(), fresh, running, list(tags), vt)
+        tp = time.perf_counter()
+        actions = np.asarray(policy.act(step), dtype=np.float32)
+        policy_s += time.perf_counter() - tp
+        if actions.shape != (n, 4):
+            raise InvalidInputError(f"policy returned actions of shape {actions.shape}, "
+                                    f"expected ({n}, 4)")
+        queue.step(vt, np.ascontiguousarray(actions, np.float32))
+        steps += int(running.sum())
     wall = time.perf_counter() - t0
-    return RunStats([r for r in results if r is not None], wall, policy_s, steps)
+    results = [EpisodeResult(e, cost, length, why)
+               for e, (cost, length, why) in zip(episodes, queue.outcomes())]
+    return RunStats(results, wall, policy_s, steps)

@@ -245,24 +245,25 @@ class TaskVecEnv(VecEnv):
         self.builder = builder
         self.vt = _core.VecTask(n_envs, task)
         self.car_set = car_set
-        self.next_seed = seed_base
+        self.seed_base = seed_base
         self.render_mode = None
         super().__init__(n_envs, builder.space, spaces.Box(-1.0, 1.0, (4,), np.float32))
         self.samples = 0
-        self.completed = 0
-        self.ep_cost = np.zeros(n_envs)
-        self.ep_len = np.zeros(n_envs, dtype=np.int64)
         self.finished_costs: List[float] = []
         self._actions: Optional[np.ndarray] = None
+        # The project's one episode loop, on an endless stream of training episodes; a
+        # reset starts a new stream where the last one stopped (no seed runs twice).
+        self.queue = _core.EpisodeQueue.stream(n_envs, car_set, seed_base)
+        self._before = (0, 0)  # (trajectories with samples, completed) of earlier streams
+
+    @property
+    def completed(self) -> int:
+        """Training trajectories finished so far."""
+        return self._before[1] + self.queue.ended
 
     def trajectories(self) -> int:
         """Training trajectories that gave at least one sample so far."""
-        return self.completed + int((self.ep_len > 0).sum())
-
-    def _reset_tasks(self, idx: Sequence[int]) -> None:
-        seeds = list(range(self.next_seed, self.next_seed + len(idx)))
-        self.next_seed += len(idx)
-        self.vt.reset(list(idx), [self.car_set] * len(idx), seeds)
+        return self._before[0] + self.queue.ended + sum(s > 0 for s in self.queue.steps())
 
     def _obs(self, fresh: np.ndarray) -> Any:
         step = ep.Step(self.vt.observations(), self.vt.goals(), self.vt.truth(), fresh,
@@ -270,33 +271,29 @@ class TaskVecEnv(VecEnv):
         return self.builder.build(step)
 
     def reset(self):
-        self._reset_tasks(range(self.num_envs))
-        self.ep_cost[:] = 0
-        self.ep_len[:] = 0
+        if self.queue.started:
+            self._before = (self.trajectories(), self.completed)
+            self.queue = _core.EpisodeQueue.stream(self.num_envs, self.car_set,
+                                                   self.seed_base + self.queue.started)
+        self.queue.refill(self.vt)
         return self._obs(np.ones(self.num_envs, bool))
 
     def step_async(self, actions: np.ndarray) -> None:
         self._actions = np.ascontiguousarray(np.clip(actions, -1, 1), np.float32)
 
     def step_wait(self):
-        cost, done, why, active, _t = self.vt.step(self._actions)
-        cost = cost.astype(np.float64)
+        cost, done, why, episode = self.queue.step(self.vt, self._actions)
         self.samples += self.num_envs
-        self.ep_cost += cost
-        self.ep_len += 1
         infos: List[Dict[str, Any]] = [{} for _ in range(self.num_envs)]
-        ended = np.flatnonzero(done)
-        for i in ended:
-            infos[i]["episode"] = {"r": -float(self.ep_cost[i]), "l": int(self.ep_len[i])}
+        for i in np.flatnonzero(done):
+            total, length, _why = self.queue.outcome(episode[i])
+            infos[i]["episode"] = {"r": -total, "l": length}
             infos[i]["termination"] = why[i]
-            self.finished_costs.append(float(self.ep_cost[i]))
-            self.completed += 1
-            self.ep_cost[i] = 0
-            self.ep_len[i] = 0
-        if ended.size:
-            self._reset_tasks(ended.tolist())
+            self.finished_costs.append(total)
+        # Every task that ended starts the next training episode in the same step.
         fresh = np.zeros(self.num_envs, bool)
-        fresh[ended] = True
+        for slot, _k in self.queue.refill(self.vt):
+            fresh[slot] = True
         return self._obs(fresh), (-cost).astype(np.float32), done.astype(bool), infos
 
     def close(self) -> None:

@@ -226,14 +226,15 @@ impl FrameSource for DirFrames {
 mod sim {
     use super::*;
     use vs_sim::cars::CarSet;
+    use vs_sim::episodes::{EpisodeError, EpisodeQueue};
     use vs_sim::task::TaskParams;
     use vs_sim::vec_env::VecCarFollowing;
 
     /// The benchmark episode `seed` (default task parameters, as the `fqi` pipeline), one
-    /// task, each action applied by the simulator.
+    /// task, each action applied by the simulator, in the project's one episode loop.
     pub struct SimFrames {
         env: VecCarFollowing,
-        costs: Vec<f64>,
+        queue: EpisodeQueue,
     }
 
     impl SimFrames {
@@ -243,12 +244,10 @@ mod sim {
                 .map_err(|e: String| anyhow::anyhow!("--cars: {e}"))?;
             let mut env = VecCarFollowing::new(TaskParams::default(), 1)
                 .context("building the simulator (renderer, city)")?;
-            let state = env.initial_state(set, seed)?;
-            env.reset_at(vec![(0, state)])?;
-            Ok(Self {
-                env,
-                costs: Vec::new(),
-            })
+            let mut episode = Some(env.initial_state(set, seed)?);
+            let mut queue = EpisodeQueue::new(1);
+            queue.refill(&mut env, |_, _, _| Ok::<_, EpisodeError>(episode.take()))?;
+            Ok(Self { env, queue })
         }
     }
 
@@ -259,19 +258,20 @@ mod sim {
         }
 
         fn advance(&mut self, action: [f32; 4]) -> Result<Option<Vec<u8>>> {
-            let s = self.env.step(&[action])?[0];
-            if !s.active {
+            if self.queue.episode_at(0).is_none() {
                 return Ok(None);
             }
-            self.costs.push(s.info.cost as f64);
-            if s.info.done {
+            if self.queue.step(&mut self.env, &mut [action])?[0].ended {
                 return Ok(None);
             }
             Ok(Some(self.env.observation(0).rgb.clone()))
         }
 
         fn costs(&self) -> Vec<f64> {
-            self.costs.clone()
+            let o = self.queue.outcome(0).or_else(|| self.queue.progress(0));
+            o.map_or_else(Vec::new, |o| {
+                o.costs.iter().map(|&c| f64::from(c)).collect()
+            })
         }
     }
 }

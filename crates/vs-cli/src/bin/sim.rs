@@ -15,11 +15,11 @@ use image::codecs::gif::{GifEncoder, Repeat};
 use image::{Delay, RgbImage, RgbaImage};
 use indicatif::{ProgressBar, ProgressStyle};
 use vs_sim::cars::{car_models, CarSet};
+use vs_sim::episodes::{EpisodeError, EpisodeQueue};
 use vs_sim::frame::Frame;
 use vs_sim::policy::{DataPolicy, DataPolicyParams, Policy, ZeroPolicy};
 use vs_sim::task::{
-    build_driver, build_world, trajectory_cost, CarFollowing, GroundTruth, TaskCore, TaskParams,
-    Termination,
+    build_driver, build_world, trajectory_cost, GroundTruth, TaskCore, TaskParams, Termination,
 };
 use vs_sim::vec_env::VecCarFollowing;
 
@@ -165,54 +165,61 @@ fn episode(
     }
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let horizon = params.horizon;
-    let mut task =
-        CarFollowing::new(params.clone()).context("building the task (city + renderer)")?;
-    let state = task.initial_state(cars, seed)?;
+    // One task in the project's one episode loop.
+    let mut env =
+        VecCarFollowing::new(params.clone(), 1).context("building the task (city + renderer)")?;
+    let state = env.initial_state(cars, seed)?;
     // The data policy also chooses where the quad starts (a random pose around the car).
     let (mut policy, state): (Box<dyn Policy>, _) = match policy_kind {
         PolicyKind::Zero => (Box::new(ZeroPolicy), state),
         PolicyKind::Datagen => {
             let mut p = DataPolicy::new(DataPolicyParams::default(), &params, seed);
-            let state = p.start(state, task.core());
+            let state = p.start(state, env.core(0));
             (Box::new(p), state)
         }
     };
     let goal = state.goal;
     let car_model = state.car_model;
-    let obs = task.reset_to(state.clone())?;
     policy.reset(&state);
-    let reset = TruthLog::from(&obs.truth);
-    let mut frames = vec![rgba(obs.frame)];
-    save_png(obs.frame, &out.join("frame_000.png"))?;
+    let mut queue = EpisodeQueue::new(1);
+    let mut episode = Some(state);
+    queue.refill(&mut env, |_, _, _| Ok::<_, EpisodeError>(episode.take()))?;
+    let truth = |env: &VecCarFollowing| env.results()[0].truth.context("task has no ground truth");
+    let reset = TruthLog::from(&truth(&env)?);
+    let mut frames = vec![rgba(env.observation(0))];
+    save_png(env.observation(0), &out.join("frame_000.png"))?;
     let bar = ProgressBar::new(horizon as u64);
     bar.set_style(
         ProgressStyle::with_template("{bar:40} {pos}/{len} steps {msg}")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
     let mut log = Vec::with_capacity(horizon);
-    let mut current = obs.frame.clone();
     let termination = loop {
-        let s = task.state().context("task lost its state")?.clone();
-        let u = policy.act(&current, &s);
-        let r = task.step(&u)?;
-        let p = r.observation.truth.car_in_camera;
+        let s = env.core(0).state().context("task lost its state")?.clone();
+        let u = policy.act(env.observation(0), &s);
+        let r = queue.step(&mut env, &mut [u])?[0];
+        let info = r.step.info;
+        let t = truth(&env)?;
+        let p = t.car_in_camera;
         log.push(StepLog {
-            t: r.info.t,
-            action: r.info.action,
-            cost: r.info.cost,
-            done: r.info.done,
-            termination: r.info.termination,
+            t: info.t,
+            action: info.action,
+            cost: info.cost,
+            done: info.done,
+            termination: info.termination,
             car_in_camera: [p.x, p.y, p.z],
-            bbox: r.observation.truth.bbox,
-            occluded: r.observation.truth.occluded,
-            collided: r.observation.truth.collided,
+            bbox: t.bbox,
+            occluded: t.occluded,
+            collided: t.collided,
         });
-        current.clone_from(r.observation.frame);
-        frames.push(rgba(&current));
-        save_png(&current, &out.join(format!("frame_{:03}.png", r.info.t)))?;
+        frames.push(rgba(env.observation(0)));
+        save_png(
+            env.observation(0),
+            &out.join(format!("frame_{:03}.png", info.t)),
+        )?;
         bar.inc(1);
-        if r.info.done {
-            break r.info.termination;
+        if r.ended {
+            break info.termination;
         }
     };
     bar.finish_and_clear();
