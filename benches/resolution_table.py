@@ -111,7 +111,9 @@ def main(argv=None):
     ap.add_argument("--plot")
     ap.add_argument("--extra", nargs="*", default=[])
     a = ap.parse_args(argv)
-    paths = sorted(glob.glob(os.path.join(a.sweep, "*", "results.json")))
+    # `fqi sweep` writes OUT/cells/<cell>/ (before 2026-12-20: OUT/<slug>/).
+    paths = sorted(glob.glob(os.path.join(a.sweep, "cells", "*", "results.json"))
+                   or glob.glob(os.path.join(a.sweep, "*", "results.json")))
     runs = [(p, json.load(open(p))) for p in paths]
     data_build = max((_stage(r, "dynamics data") for _, r in runs), default=0.0)
     rs = rows(runs + [(p, json.load(open(p))) for p in a.extra], data_build)

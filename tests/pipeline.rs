@@ -264,3 +264,67 @@ fn a_corrupt_model_is_an_error_on_the_evaluation_path_not_a_zero_action() {
     let e = result.expect_err("a NaN model was evaluated");
     assert!(e.to_string().contains("NaN"), "{e}");
 }
+
+/// The one sweep engine, sequentially (`fqi sweep GRID`): each cell runs once into
+/// `OUT/cells/<cell>`, the merged tables name every (cell, method), and a second sweep reuses
+/// the finished cells instead of running them again.
+#[test]
+fn a_grid_sweep_runs_each_cell_once_and_then_reuses_it() {
+    use vs_experiment::config::RunConfig;
+    use vs_experiment::sweep::{run_grid, Grid, CELLS};
+    let grid = Grid::from_toml(
+        r#"
+[base]
+parallel = 4
+strips = 0
+n_test = 2
+task = { horizon = 20 }
+data = { trajectories = 6, steps = 10, parallel = 4 }
+train = { iterations = 150 }
+fqi = { sampling_iters = 1, rollouts_per_iter = 2, fqi_iters = 2 }
+
+[grid]
+methods = [["zero", "unweighted"], ["fqi"]]
+"#,
+        "tiny",
+        None,
+    )
+    .unwrap();
+    let dir = std::env::temp_dir().join(format!("vservo-sweep-{}", std::process::id()));
+    let (out, cache) = (dir.join("out"), dir.join("cache"));
+    let base = RunConfig::default();
+    let res = run_grid(&grid, &base, &out, &cache, Some(1e6), Progress::Hidden).unwrap();
+    assert_eq!(res.cells.len(), 2);
+    assert_eq!(
+        res.runs[1].config.methods,
+        vec![vs_experiment::config::Method::Fqi]
+    );
+    assert!(res.validation_pick.is_some() && res.budget_pick == res.validation_pick);
+    let md = std::fs::read_to_string(out.join("results.md")).unwrap();
+    assert!(
+        md.contains("FQI (ours)") && md.contains("unweighted servo"),
+        "{md}"
+    );
+    let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 1 + 3, "{csv}");
+    let stamp = |c: &vs_experiment::sweep::Cell| {
+        std::fs::metadata(out.join(CELLS).join(&c.name).join("results.json"))
+            .unwrap()
+            .modified()
+            .unwrap()
+    };
+    let before: Vec<_> = grid.cells.iter().map(stamp).collect();
+    // Reuse looks at what the run computes, not at whether it printed progress (`fqi sweep
+    // --quiet` and Ray's cells differ there), nor at anything else being equal by chance.
+    let cell_dir = out.join(CELLS).join(&grid.cells[0].name);
+    let mut cfg = grid.cells[0].config(&base).unwrap();
+    cfg.train.quiet = !cfg.train.quiet;
+    assert!(vs_experiment::sweep::finished_run(&cell_dir, &cfg).is_some());
+    cfg.n_test = 1;
+    assert!(vs_experiment::sweep::finished_run(&cell_dir, &cfg).is_none());
+    let again = run_grid(&grid, &base, &out, &cache, None, Progress::Hidden).unwrap();
+    assert_eq!(grid.cells.iter().map(stamp).collect::<Vec<_>>(), before);
+    let json = |r: &vs_experiment::pipeline::RunResults| serde_json::to_value(r).unwrap();
+    assert_eq!(json(&again.runs[0]), json(&res.runs[0]));
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -1,5 +1,10 @@
 """Sweeps that outgrow one machine: a grid of pipeline runs as Ray tasks (the ``ray`` extra).
 
+This module is only the Ray scheduler of the project's one sweep engine
+(``vs_experiment::sweep``, which ``fqi sweep GRID.toml`` runs sequentially): the grid file is
+expanded, finished cells are recognised and the merged tables are written in Rust, so both
+lay out a sweep directory the same way (``DIR/cells/<cell>/``) and either resumes the other's.
+
 ``python -m vservo.sweep GRID.toml --out DIR [--address ray://host:10001 | auto] [--budget NAME]``
 
 A grid file (see ``sweeps/table1.toml``)::
@@ -45,29 +50,13 @@ chosen gain, validation cost, train and novel cars); reporting, retries and resu
 from __future__ import annotations
 
 import argparse
-import copy
 import csv
-import hashlib
-import itertools
 import json
 import os
 import sys
 import time
 from dataclasses import dataclass, field
-from typing import Any, Dict, List, Optional, Tuple
-
-try:  # Python 3.11+
-    import tomllib
-except ImportError:  # pragma: no cover - Python 3.9/3.10
-    import tomli as tomllib  # type: ignore[no-redef]
-
-METHOD_LABELS = {
-    "zero": "zero action",
-    "unweighted": "unweighted servo",
-    "cem-unweighted": "unweighted features + CEM",
-    "cem": "weighted features + CEM",
-    "fqi": "FQI (ours)",
-}
+from typing import Any, Dict, List, Optional
 
 #: Grid kinds: cells of the learning pipeline, or of the classical baselines.
 KINDS = ("pipeline", "classical")
@@ -81,6 +70,7 @@ class Cell:
     name: str
     config: Dict[str, Any]
     point: Dict[str, Any] = field(default_factory=dict)
+    label: str = ""
     status: str = "pending"
     error: Optional[str] = None
     attempts: int = 0
@@ -94,80 +84,22 @@ class Grid:
     memory_gb: Dict[str, float]
     cells: List[Cell] = field(default_factory=list)
     kind: str = "pipeline"
-
-
-def _set(cfg: Dict[str, Any], key: str, value: Any, kind: str = "pipeline") -> None:
-    if kind == "classical" and key == "variant":
-        cfg["variants"] = [value]
-        return
-    if kind == "pipeline" and key == "seed":
-        for section, names in (("data", ["seed"]), ("train", ["seed"]),
-                               ("fqi", ["noise_seed"]), ("cem", ["seed", "noise_seed"])):
-            for n in names:
-                cfg.setdefault(section, {})[n] = value
-        return
-    *path, last = key.split(".")
-    d = cfg
-    for p in path:
-        d = d.setdefault(p, {})
-    d[last] = value
-
-
-def _merge(a: Dict[str, Any], b: Dict[str, Any]) -> Dict[str, Any]:
-    out = copy.deepcopy(a)
-    for k, v in b.items():
-        if isinstance(v, dict) and isinstance(out.get(k), dict):
-            out[k] = _merge(out[k], v)
-        else:
-            out[k] = copy.deepcopy(v)
-    return out
-
-
-def _slug(point: Dict[str, Any]) -> str:
-    parts = []
-    for k, v in point.items():
-        s = "-".join(map(str, v)) if isinstance(v, list) else str(v)
-        parts.append(f"{k.split('.')[-1]}={s}")
-    text = "_".join(parts)
-    safe = "".join(c if c.isalnum() or c in "=-_." else "-" for c in text)
-    digest = hashlib.sha256(text.encode()).hexdigest()[:6]
-    return f"{safe[:80]}_{digest}"
+    #: The expanded grid as Rust gave it (handed back to merge the tables).
+    raw: Dict[str, Any] = field(default_factory=dict)
 
 
 def load_grid(path: str, budget: Optional[str] = None) -> Grid:
-    """Expand a grid file into cells (see the module docs)."""
-    with open(path, "rb") as f:
-        g = tomllib.load(f)
-    meta = g.get("sweep", {})
-    kind = meta.get("kind", "pipeline")
-    if kind not in KINDS:
-        raise ValueError(f"{path}: [sweep] kind must be one of {', '.join(map(repr, KINDS))}, got {kind!r}")
-    base = g.get("base", {})
-    if budget is not None:
-        budgets = g.get("budgets", {})
-        if budget not in budgets:
-            raise ValueError(f"{path}: no [budgets.{budget}] (have: {', '.join(budgets) or 'none'})")
-        base = _merge(base, budgets[budget])
-    axes = g.get("grid", {})
-    if not axes:
-        raise ValueError(f"{path}: [grid] needs at least one axis")
-    for k, v in axes.items():
-        if not isinstance(v, list) or not v:
-            raise ValueError(f"{path}: grid axis {k!r} must be a non-empty list")
-    mem = meta.get("memory_gb", 4)
-    memory = dict(mem) if isinstance(mem, dict) else {"default": float(mem)}
-    memory.setdefault("default", 4.0)
-    grid = Grid(name=meta.get("name", os.path.splitext(os.path.basename(path))[0]),
-                cpus_per_cell=int(meta.get("cpus_per_cell", 1)), memory_gb=memory, kind=kind)
-    keys = list(axes)
-    for values in itertools.product(*(axes[k] for k in keys)):
-        point = dict(zip(keys, values))
-        cfg = copy.deepcopy(base)
-        for k, v in point.items():
-            _set(cfg, k, v, kind)
-        if kind == "pipeline":
-            cfg.setdefault("torch_threads", grid.cpus_per_cell)
-        grid.cells.append(Cell(name=_slug(point), config=cfg, point=point))
+    """Expand a grid file into cells (see the module docs), in Rust
+    (``vs_experiment::sweep::Grid``, the expansion ``fqi sweep`` uses)."""
+    from . import _core
+
+    g = _core.sweep_grid(path, budget)
+    grid = Grid(name=g["name"], cpus_per_cell=int(g["cpus_per_cell"]),
+                memory_gb={k: float(v) for k, v in g["memory_gb"].items()}, kind=g["kind"])
+    grid.raw = g
+    for c in g["cells"]:
+        grid.cells.append(Cell(name=c["name"], config=c["overrides"],
+                               point={k: v for k, v in c["point"]}, label=c["label"]))
     return grid
 
 
@@ -185,12 +117,17 @@ def _artifact_key(cfg: Dict[str, Any], stage: str) -> str:
 
 
 def _done(cell_dir: str, cfg: Dict[str, Any], kind: str = "pipeline") -> bool:
-    """Whether a finished results.json holds this config (resume)."""
+    """Whether a finished results.json holds this config (resume): for pipeline cells the
+    engine's own check (the run's whole config, as ``fqi sweep`` decides)."""
+    from . import _core
+
+    if kind == "pipeline":
+        return _core.sweep_cell_done(cell_dir, cfg)
     try:
         with open(os.path.join(cell_dir, "results.json")) as f:
             res = json.load(f)
         with open(os.path.join(cell_dir, "sweep-config.json")) as f:
-            return json.load(f) == cfg and ("rows" if kind == "classical" else "results") in res
+            return json.load(f) == cfg and "rows" in res
     except (OSError, ValueError):
         return False
 
@@ -224,59 +161,6 @@ def _prepare(cfg: Dict[str, Any], cache: str, stage: str, threads: int) -> Dict[
     import vservo
 
     return vservo.prepare_artifacts(cfg, cache, stage, progress=False, threads=threads)
-
-
-def results_rows(cells: List[Cell], out: str) -> List[Dict[str, Any]]:
-    """One row per (cell, method) from the cells' results.json files."""
-    rows = []
-    for c in cells:
-        try:
-            with open(os.path.join(out, "cells", c.name, "results.json")) as f:
-                res = json.load(f)
-        except (OSError, ValueError):
-            continue
-        cfg = res["config"]
-        feats = f"{cfg['features']}, {cfg['dynamics'].replace('_', ' ')}"
-        for m in res["results"]:
-            rows.append({
-                "cell": c.name, "features": feats, "method": METHOD_LABELS.get(m["method"], m["method"]),
-                "trajectories": m["training_trajectories"],
-                "train_mean": m["train_cars"]["mean"], "train_se": m["train_cars"]["stderr"],
-                "train_n": len(m["train_cars"]["costs"]),
-                "novel_mean": m["novel_cars"]["mean"], "novel_se": m["novel_cars"]["stderr"],
-                "novel_n": len(m["novel_cars"]["costs"]),
-            })
-    return rows
-
-
-def write_tables(rows: List[Dict[str, Any]], out: str) -> None:
-    """``results.md`` in the main table's shape (rows: feature dynamics; columns: methods,
-    with the training trajectories each used) and ``results.csv``."""
-    features = list(dict.fromkeys(r["features"] for r in rows))
-    methods = list(dict.fromkeys(r["method"] for r in rows))
-    lines = []
-    for title, k in (("Average cost on the cars seen during learning (train cars)", "train"),
-                     ("Average cost on novel cars (never seen in training)", "novel")):
-        head = [f"{m} ({next(r['trajectories'] for r in rows if r['method'] == m)})" for m in methods]
-        lines += [f"### {title}", "", "| feature dynamics | " + " | ".join(head) + " |",
-                  "| --- |" + " ---: |" * len(methods)]
-        for f in features:
-            cells = []
-            for m in methods:
-                r = [x for x in rows if x["features"] == f and x["method"] == m]
-                cells.append(f"{r[0][k + '_mean']:.2f} ± {r[0][k + '_se']:.2f}" if r else "")
-            lines.append(f"| {f} | " + " | ".join(cells) + " |")
-        lines.append("")
-    n = max((r["train_n"] for r in rows), default=0)
-    lines.append(f"Cells: mean ± standard error of the trajectory cost over {n} test trajectories "
-                 "per car set (lower is better); after each method, the RL training "
-                 "trajectories it used.")
-    with open(os.path.join(out, "results.md"), "w") as f:
-        f.write("\n".join(lines) + "\n")
-    with open(os.path.join(out, "results.csv"), "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["cell"])
-        w.writeheader()
-        w.writerows(rows)
 
 
 def _point_suffix(point: Dict[str, Any]) -> str:
@@ -344,12 +228,15 @@ def write_classical_tables(rows: List[Dict[str, Any]], out: str) -> None:
         w.writerows(rows)
 
 
-def _write_results(grid: Grid, out: str) -> None:
-    """The merged tables of ``grid``'s kind."""
+def _write_results(grid: Grid, out: str, seconds: float = 0.0) -> None:
+    """The merged tables of ``grid``'s kind (pipeline cells: the engine's
+    ``vs_experiment::sweep::merge_dir``, as ``fqi sweep`` writes them)."""
+    from . import _core
+
     if grid.kind == "classical":
         write_classical_tables(classical_rows(grid.cells, out), out)
     else:
-        write_tables(results_rows(grid.cells, out), out)
+        _core.sweep_merge(out, grid.raw, seconds)
 
 
 def _fmt_eta(s: float) -> str:
@@ -433,10 +320,10 @@ def run_sweep(grid: Grid, out: str, cache: Optional[str] = None, address: Option
                 par = max(1, int(ray.cluster_resources().get("CPU", 1)) // cpus)
                 eta = f", ETA {_fmt_eta(sum(durations) / len(durations) * running / par)}"
             log(f"sweep: {done} done, {running} running, {failed} failed{eta}")
-            _write_results(grid, out)
+            _write_results(grid, out, time.time() - t0)
     finally:
         ray.shutdown()
-    _write_results(grid, out)
+    _write_results(grid, out, time.time() - t0)
     summary = {
         "name": grid.name,
         "kind": grid.kind,
@@ -471,7 +358,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     a = p.parse_args(argv)
     try:
         grid = load_grid(a.grid, a.budget)
-    except (OSError, ValueError, tomllib.TOMLDecodeError) as e:
+    except (OSError, ValueError) as e:
         print(f"vservo.sweep: {e}", file=sys.stderr)
         return 2
     s = run_sweep(grid, a.out, a.cache, a.address, a.cpus)

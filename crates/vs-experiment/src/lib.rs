@@ -10,9 +10,11 @@
 //!   and steps real episodes.
 //! * [`cache`]: the content-addressed, self-repairing artifact cache; [`artifacts`]: building
 //!   a run's artifacts ahead of the runs that share them.
-//! * [`pipeline`]: the stages of a run (data, features, training, each method, strips) and
-//!   the sweep over configurations; [`resume`]: the run directory and its checkpoints;
-//!   [`report`]: tables, learning curves and image strips.
+//! * [`pipeline`]: the stages of a run (data, features, training, each method, strips);
+//!   [`resume`]: the run directory and its checkpoints; [`report`]: tables, learning
+//!   curves and image strips.
+//! * [`sweep`]: the one sweep engine (grid files, cells, reuse, merged tables and
+//!   validation's picks), for `fqi sweep` and `python -m vservo.sweep`.
 
 pub mod artifacts;
 pub mod cache;
@@ -23,4 +25,5 @@ pub mod pipeline;
 pub mod report;
 pub mod resume;
 pub mod sim_source;
+pub mod sweep;
 pub mod validate;

@@ -31,7 +31,7 @@ use crate::datagen::{dataset_features, generate};
 use crate::report::{
     image_strip, plot_learning_curves, results_markdown, strip_indices, CurvePoint, ResultRow,
 };
-use crate::resume::{RunDir, RunState, CHECKPOINTS, RUN_STATE};
+use crate::resume::{RunDir, RunState};
 use crate::sim_source::SimSource;
 pub use crate::validate::ConfigError;
 use vs_fqi::cem::{Cem, CemSpace};
@@ -655,7 +655,7 @@ fn run_method(
 
 /// Write a run file atomically (a reader, e.g. a sweep deciding what to reuse, never sees
 /// half a results.json).
-fn write(path: &Path, text: &str) -> Result<()> {
+pub(crate) fn write(path: &Path, text: &str) -> Result<()> {
     vs_dynamics::write_atomic(path, text.as_bytes())
         .with_context(|| format!("writing {}", path.display()))
 }
@@ -857,27 +857,8 @@ fn execute_in(
     Ok(res)
 }
 
-#[cfg(test)]
-mod mode_tests {
-    use super::*;
-
-    #[test]
-    fn each_method_is_evaluated_under_its_own_box_mode() {
-        let mut cfg = RunConfig::default();
-        cfg.fqi.mode = BoxMode::Clip;
-        cfg.cem.mode = BoxMode::Exact;
-        assert_eq!(servo_mode(Method::Cem, &cfg), BoxMode::Exact);
-        assert_eq!(servo_mode(Method::CemUnweighted, &cfg), BoxMode::Exact);
-        assert_eq!(servo_mode(Method::Fqi, &cfg), BoxMode::Clip);
-        assert_eq!(servo_mode(Method::Unweighted, &cfg), BoxMode::Clip);
-        (cfg.fqi.mode, cfg.cem.mode) = (BoxMode::Exact, BoxMode::Clip);
-        assert_eq!(servo_mode(Method::Cem, &cfg), BoxMode::Clip);
-        assert_eq!(servo_mode(Method::Fqi, &cfg), BoxMode::Exact);
-    }
-}
-
 /// The table rows of one run's methods (feature dynamics = features and variant).
-fn result_rows(cfg: &RunConfig, results: &[MethodResult]) -> Vec<ResultRow> {
+pub(crate) fn result_rows(cfg: &RunConfig, results: &[MethodResult]) -> Vec<ResultRow> {
     let feat = format!(
         "{}, {}",
         cfg.features,
@@ -896,167 +877,21 @@ fn result_rows(cfg: &RunConfig, results: &[MethodResult]) -> Vec<ResultRow> {
         .collect()
 }
 
-/// A sweep over feature extractors: one run directory per extractor plus the merged table.
-#[derive(Clone, Debug, Serialize, Deserialize)]
-pub struct SweepResults {
-    /// Each extractor's run, in the order given.
-    pub runs: Vec<RunResults>,
-    /// The extractor whose FQI theta had the lowest validation cost (validation's pick),
-    /// with that cost; None when no run had FQI.
-    pub validation_pick: Option<(String, f64)>,
-    /// The budget of a whole run, in seconds (None: no budget).
-    #[serde(default)]
-    pub budget_seconds: Option<f64>,
-    /// Each run's whole-run time as a fresh run would take it: its wall time with the shared
-    /// data set's build time in place of its own (a run that reused the images counts the
-    /// run that rendered them), in the order of `runs`.
-    #[serde(default)]
-    pub fresh_seconds: Vec<f64>,
-    /// Validation's pick among the runs whose `fresh_seconds` fit the budget.
-    #[serde(default)]
-    pub budget_pick: Option<(String, f64)>,
-    pub seconds: f64,
-}
+#[cfg(test)]
+mod mode_tests {
+    use super::*;
 
-/// Lowest FQI validation cost of a run (its curve's best point), if it ran FQI.
-fn fqi_validation(r: &RunResults) -> Option<f64> {
-    let fqi = r.results.iter().find(|m| m.method == Method::Fqi)?;
-    let best = fqi
-        .curve
-        .iter()
-        .map(|p| p.mean)
-        .fold(f64::INFINITY, f64::min);
-    best.is_finite().then_some(best)
-}
-
-/// Seconds of the stage `name` of a run (0 when absent).
-fn stage_seconds(r: &RunResults, name: &str) -> f64 {
-    r.stages
-        .iter()
-        .filter(|s| s.name == name)
-        .map(|s| s.seconds)
-        .sum()
-}
-
-/// The directory name of one extractor's run inside a sweep ("efficientnet-lite0:block3"
-/// -> "efficientnet-lite0-block3").
-pub fn sweep_slug(features: &str) -> String {
-    features
-        .chars()
-        .map(|c| {
-            if c.is_ascii_alphanumeric() || c == '_' || c == '-' {
-                c
-            } else {
-                '-'
-            }
-        })
-        .collect()
-}
-
-/// Run the pipeline of `cfg` once per entry of `features` (sharing the cache: the data set's
-/// images are rendered once), into `out/<slug>`; a run whose results.json already holds the
-/// same config is reused, so an interrupted sweep resumes where it stopped. Writes the merged
-/// `out/results.md`, `out/results.json` and prints validation's pick (the extractor whose
-/// FQI validation cost is lowest), overall and among the runs that fit `budget_seconds` as
-/// fresh runs (see [`SweepResults::fresh_seconds`]).
-pub fn sweep(
-    cfg: &RunConfig,
-    features: &[String],
-    out: &Path,
-    cache: &Path,
-    budget_seconds: Option<f64>,
-    progress: Progress,
-) -> Result<SweepResults> {
-    let t0 = Instant::now();
-    if features.is_empty() {
-        bail!("a sweep needs at least one feature extractor");
+    #[test]
+    fn each_method_is_evaluated_under_its_own_box_mode() {
+        let mut cfg = RunConfig::default();
+        cfg.fqi.mode = BoxMode::Clip;
+        cfg.cem.mode = BoxMode::Exact;
+        assert_eq!(servo_mode(Method::Cem, &cfg), BoxMode::Exact);
+        assert_eq!(servo_mode(Method::CemUnweighted, &cfg), BoxMode::Exact);
+        assert_eq!(servo_mode(Method::Fqi, &cfg), BoxMode::Clip);
+        assert_eq!(servo_mode(Method::Unweighted, &cfg), BoxMode::Clip);
+        (cfg.fqi.mode, cfg.cem.mode) = (BoxMode::Exact, BoxMode::Clip);
+        assert_eq!(servo_mode(Method::Cem, &cfg), BoxMode::Clip);
+        assert_eq!(servo_mode(Method::Fqi, &cfg), BoxMode::Exact);
     }
-    // Every extractor's whole config must validate before any work starts.
-    for f in features {
-        let mut c = cfg.clone();
-        c.features = f.clone();
-        c.validate()?;
-    }
-    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    let mut runs = Vec::new();
-    for f in features {
-        let mut c = cfg.clone();
-        c.features = f.clone();
-        let dir = out.join(sweep_slug(f));
-        let done = std::fs::read_to_string(dir.join("results.json"))
-            .ok()
-            .and_then(|t| serde_json::from_str::<RunResults>(&t).ok())
-            .filter(|r| r.config == c);
-        let r = match done {
-            Some(r) => {
-                eprintln!("sweep: {f}: reusing {}", dir.display());
-                r
-            }
-            None => {
-                // An interrupted run of this very config continues from its checkpoints.
-                let interrupted = std::fs::read(dir.join(CHECKPOINTS).join(RUN_STATE))
-                    .ok()
-                    .and_then(|b| serde_json::from_slice::<RunState>(&b).ok())
-                    .is_some_and(|s| s.requested == c);
-                if interrupted {
-                    eprintln!("sweep: {f}: resuming {}", dir.display());
-                    resume(&dir, Some(cache), progress)?
-                } else {
-                    eprintln!("sweep: {f} -> {}", dir.display());
-                    run(&c, &dir, cache, progress)?
-                }
-            }
-        };
-        runs.push(r);
-        // The merged table so far, so a long sweep shows its progress on disk.
-        let rows: Vec<ResultRow> = runs
-            .iter()
-            .flat_map(|r| result_rows(&r.config, &r.results))
-            .collect();
-        write(&out.join("results.md"), &results_markdown(&rows))?;
-    }
-    let pick = |within: &dyn Fn(usize) -> bool| {
-        runs.iter()
-            .enumerate()
-            .filter(|(i, _)| within(*i))
-            .filter_map(|(_, r)| Some((r.config.features.clone(), fqi_validation(r)?)))
-            .min_by(|a, b| a.1.total_cmp(&b.1))
-    };
-    let validation_pick = pick(&|_| true);
-    if let Some((f, v)) = &validation_pick {
-        eprintln!("sweep: validation picks {f} (FQI validation cost {v:.3})");
-    }
-    const DATA: &str = "dynamics data";
-    let data_build = runs
-        .iter()
-        .map(|r| stage_seconds(r, DATA))
-        .fold(0.0, f64::max);
-    let fresh_seconds: Vec<f64> = runs
-        .iter()
-        .map(|r| r.seconds - stage_seconds(r, DATA) + data_build)
-        .collect();
-    let budget_pick = budget_seconds.and_then(|b| pick(&|i| fresh_seconds[i] <= b));
-    if let Some(b) = budget_seconds {
-        match &budget_pick {
-            Some((f, v)) => eprintln!(
-                "sweep: within the budget of {:.0} s a run, validation picks {f} (FQI \
-                 validation cost {v:.3})",
-                b
-            ),
-            None => eprintln!("sweep: no run with FQI fits the budget of {b:.0} s"),
-        }
-    }
-    let res = SweepResults {
-        runs,
-        validation_pick,
-        budget_seconds,
-        fresh_seconds,
-        budget_pick,
-        seconds: t0.elapsed().as_secs_f64(),
-    };
-    write(
-        &out.join("results.json"),
-        &serde_json::to_string_pretty(&res)?,
-    )?;
-    Ok(res)
 }

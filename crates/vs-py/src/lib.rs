@@ -12,6 +12,7 @@ mod extractor;
 mod learn;
 mod params;
 mod protocol;
+mod sweep;
 mod terms;
 
 use pyo3::prelude::*;
@@ -50,6 +51,9 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(protocol::eval_stats, m)?)?;
     m.add_function(wrap_pyfunction!(protocol::gain_grid, m)?)?;
     m.add_function(wrap_pyfunction!(protocol::parse_gains, m)?)?;
+    m.add_function(wrap_pyfunction!(sweep::sweep_grid, m)?)?;
+    m.add_function(wrap_pyfunction!(sweep::sweep_cell_done, m)?)?;
+    m.add_function(wrap_pyfunction!(sweep::sweep_merge, m)?)?;
     m.add_function(wrap_pyfunction!(_panic_for_tests, m)?)?;
     Ok(())
 }

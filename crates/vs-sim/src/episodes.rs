@@ -442,7 +442,7 @@ mod tests {
             outcomes[0].iter().any(|o| o.failed()),
             "lengths {lengths:?}"
         );
-        assert!(lengths.iter().any(|&l| l == 12), "lengths {lengths:?}");
+        assert!(lengths.contains(&12), "lengths {lengths:?}");
         assert_eq!(outcomes[0], outcomes[1]);
         assert_eq!(outcomes[0], outcomes[2]);
     }

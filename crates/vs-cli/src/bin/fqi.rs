@@ -17,10 +17,10 @@ use vs_dynamics::bilinear::Variant;
 use vs_dynamics::dataset::DynamicsDataset;
 use vs_experiment::datagen::{dataset_features, generate};
 use vs_experiment::pipeline::{
-    open_extractor, print_train_report, resume, run, sweep, ConfigError, Method, RunConfig,
-    RunResults,
+    open_extractor, print_train_report, resume, run, ConfigError, Method, RunConfig, RunResults,
 };
 use vs_experiment::resume::{CHECKPOINTS, RUN_STATE};
+use vs_experiment::sweep::{run_grid, Grid};
 use vs_experiment::validate::{limits, validate_data, validate_task, validate_train};
 use vs_fqi::Progress;
 use vs_sim::cars::CarSet;
@@ -68,8 +68,11 @@ enum Command {
     Data(DataArgs),
     /// Train a bilinear dynamics model from a data set.
     Train(TrainArgs),
-    /// Run the pipeline once per feature extractor (the run options apply to each) and
-    /// write the merged table: `fqi sweep --layers efficientnet-lite0:block1,...`.
+    /// Run a grid of pipeline runs one after another and write the merged table: `fqi sweep
+    /// sweeps/resolution.toml` (cells onto the library default, as `python -m vservo.sweep`
+    /// runs them on Ray: either resumes a sweep the other began), or over feature extractors
+    /// alone `fqi sweep --layers efficientnet-lite0:block1,...` (cells onto the default run).
+    /// Run options given apply to every cell before its grid point.
     Sweep(SweepArgs),
     /// Print why FQI learned what it did, per sampling iteration, from a finished run
     /// directory (Bellman error split, the action-dependent share of Q, its Monte-Carlo
@@ -86,9 +89,16 @@ struct DiagnoseArgs {
 
 #[derive(Args, Debug)]
 struct SweepArgs {
-    /// Feature extractors, comma-separated (e.g. pixels,efficientnet-lite0:block2).
-    #[arg(long, value_delimiter = ',', required = true)]
+    /// A grid file (sweeps/*.toml: [sweep], [base], [grid], [budgets.NAME]).
+    #[arg(required_unless_present = "layers", conflicts_with = "layers")]
+    grid: Option<PathBuf>,
+    /// Instead of a grid file: feature extractors, comma-separated (e.g.
+    /// pixels,efficientnet-lite0:block2), a grid of that one axis.
+    #[arg(long, value_delimiter = ',')]
     layers: Vec<String>,
+    /// A [budgets.NAME] table of the grid file, merged over its [base].
+    #[arg(long, requires = "grid")]
+    budget: Option<String>,
     /// The main job's budget in minutes: validation also picks among the runs whose whole run
     /// (as a fresh run, the shared data set counted once in each) fits it.
     #[arg(long, default_value_t = vs_experiment::config::MAIN_JOB_BUDGET_MINUTES as f32,
@@ -408,6 +418,19 @@ fn real_main(cli: Cli) -> Result<()> {
             eprintln!("plot: {}", plot.display());
         }
         Some(Command::Sweep(a)) => {
+            if a.grid.is_some() {
+                // A grid file's cells apply onto the library default, as on Ray
+                // (`python -m vservo.sweep`), so either scheduler resumes the other's sweep;
+                // its [base] is where shared settings go.
+                if cli.global.config.is_some() {
+                    return Err(Usage(
+                        "error: --config: a grid file's [base] holds the cells' shared settings"
+                            .into(),
+                    )
+                    .into());
+                }
+                cfg = RunConfig::default();
+            }
             apply_run_args(&mut cfg, &a.run, cli.global.quiet);
             let out = a
                 .run
@@ -416,10 +439,26 @@ fn real_main(cli: Cli) -> Result<()> {
                 .unwrap_or_else(|| PathBuf::from("runs/sweep"));
             let cache = a.run.cache.clone().unwrap_or_else(|| CACHE.into());
             let budget = f64::from(a.budget_minutes) * 60.0;
-            let res = sweep(&cfg, &a.layers, &out, &cache, Some(budget), progress)?;
+            let grid = match &a.grid {
+                Some(path) => {
+                    let text = std::fs::read_to_string(path)
+                        .with_context(|| format!("reading {}", path.display()))?;
+                    let name = path
+                        .file_stem()
+                        .map_or("sweep".into(), |s| s.to_string_lossy());
+                    Grid::from_toml(&text, &name, a.budget.as_deref())
+                        .with_context(|| format!("grid file {}", path.display()))?
+                }
+                None => {
+                    let values: Vec<serde_json::Value> =
+                        a.layers.iter().map(|l| l.as_str().into()).collect();
+                    Grid::axis("layers", "features", &values)?
+                }
+            };
+            let res = run_grid(&grid, &cfg, &out, &cache, Some(budget), progress)?;
             println!("{}", std::fs::read_to_string(out.join("results.md"))?);
-            for (r, fresh) in res.runs.iter().zip(&res.fresh_seconds) {
-                println!("{}: {fresh:.0} s as a fresh run", r.config.features);
+            for (label, fresh) in res.cells.iter().zip(&res.fresh_seconds) {
+                println!("{label}: {fresh:.0} s as a fresh run");
             }
             if let Some((f, v)) = &res.validation_pick {
                 println!("validation picks {f} (FQI validation cost {v:.3})");

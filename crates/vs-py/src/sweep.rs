@@ -1,0 +1,62 @@
+//! The sweep engine's pieces for `vservo.sweep` (Ray schedules the cells; everything else
+//! is `vs_experiment::sweep`, the engine `fqi sweep` runs): grid files expanded into cells,
+//! the reuse check, the merged tables.
+
+use std::path::PathBuf;
+
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+use vs_experiment::config::{overlay, RunConfig};
+use vs_experiment::sweep::{finished_run, merge_dir, Grid};
+
+use crate::errors::value_err;
+use crate::params::{from_json, to_json};
+
+/// The grid file at `path` expanded (with `[budgets.<budget>]` over `[base]`): a dict with
+/// name, kind, cpus_per_cell, memory_gb and cells (name, label, point as [key, value]
+/// pairs, overrides).
+#[pyfunction]
+#[pyo3(signature = (path, budget=None))]
+pub fn sweep_grid<'py>(
+    py: Python<'py>,
+    path: PathBuf,
+    budget: Option<String>,
+) -> PyResult<Bound<'py, PyAny>> {
+    let text = std::fs::read_to_string(&path)
+        .map_err(|e| pyo3::exceptions::PyOSError::new_err(format!("{}: {e}", path.display())))?;
+    let name = path
+        .file_stem()
+        .map_or("sweep".into(), |s| s.to_string_lossy());
+    let grid = Grid::from_toml(&text, &name, budget.as_deref())
+        .map_err(|e| value_err(format!("{}: {e:#}", path.display())))?;
+    from_json(py, &grid)
+}
+
+/// Whether `dir` holds a finished pipeline run of exactly the cell config `overrides` (onto
+/// the library default, as `vservo.run_pipeline` runs it): the sweep reuses it.
+#[pyfunction]
+pub fn sweep_cell_done(dir: PathBuf, overrides: &Bound<'_, PyDict>) -> PyResult<bool> {
+    let over = to_json(overrides.as_any())?;
+    Ok(overlay(&RunConfig::default(), over)
+        .ok()
+        .is_some_and(|cfg| finished_run(&dir, &cfg).is_some()))
+}
+
+/// Merge the finished cells of `grid` (the dict of `sweep_grid`) in the sweep directory
+/// `out` into `out/results.md`, `results.csv` and `results.json`; returns the merged
+/// results (validation's picks, each run).
+#[pyfunction]
+#[pyo3(signature = (out, grid, seconds=0.0, budget_seconds=None))]
+pub fn sweep_merge<'py>(
+    py: Python<'py>,
+    out: PathBuf,
+    grid: &Bound<'py, PyDict>,
+    seconds: f64,
+    budget_seconds: Option<f64>,
+) -> PyResult<Bound<'py, PyAny>> {
+    let grid: Grid = serde_json::from_value(to_json(grid.as_any())?)
+        .map_err(|e| value_err(format!("grid: {e}")))?;
+    let res = merge_dir(&grid, &RunConfig::default(), &out, budget_seconds, seconds)
+        .map_err(|e| value_err(format!("{e:#}")))?;
+    from_json(py, &res)
+}
