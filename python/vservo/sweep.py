@@ -104,16 +104,11 @@ def load_grid(path: str, budget: Optional[str] = None) -> Grid:
 
 
 def _artifact_key(cfg: Dict[str, Any], stage: str) -> str:
-    """What determines an artifact (mirrors the Rust cache keys, coarser is fine: it only
-    decides which cells' artifacts are built by the same task)."""
-    keep = {"task": cfg.get("task"), "data": cfg.get("data")}
-    if stage in ("features", "model"):
-        keep.update(features=cfg.get("features", "pixels"),
-                    feature_weights=cfg.get("feature_weights"),
-                    feature_dtype=cfg.get("feature_dtype"))
-    if stage == "model":
-        keep.update(train=cfg.get("train"), dynamics=cfg.get("dynamics"), n_f=cfg.get("n_f"))
-    return json.dumps(keep, sort_keys=True)
+    """Which shared artifact of ``stage`` a cell needs: the Rust cache's content key
+    (``vs_experiment::pipeline::cache_keys``); cells with one key share one build task."""
+    from . import _core
+
+    return _core.sweep_artifact_key(cfg, stage)
 
 
 def _done(cell_dir: str, cfg: Dict[str, Any], kind: str = "pipeline") -> bool:

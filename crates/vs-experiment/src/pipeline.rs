@@ -84,16 +84,24 @@ pub struct CachePaths {
 /// Where the data set, its features and the model for `cfg` live in `cache`; `fingerprint`
 /// identifies the extractor's weights ([`FeatureExtractor::fingerprint`]).
 pub fn cache_paths(cfg: &RunConfig, fingerprint: &str, cache: &Path) -> Result<CachePaths> {
-    let data_key = hash_of(&[&cfg.task, &cfg.data])?;
-    let features_key = hash_of(&[&data_key, &cfg.features, &fingerprint, &cfg.dtype()])?;
-    let mut train = cfg.train.clone();
-    train.quiet = false; // display only: not part of the model's identity
-    let model_key = hash_of(&[&features_key, &train, &cfg.dynamics, &cfg.n_f])?;
+    let [data_key, features_key, model_key] = cache_keys(cfg, fingerprint)?;
     Ok(CachePaths {
         data: cache.join(format!("data-{data_key}.safetensors")),
         features: cache.join(format!("features-{features_key}.safetensors")),
         model: cache.join(format!("model-{model_key}.safetensors")),
     })
+}
+
+/// The content keys of the data set, its features and the model for `cfg` (what each
+/// depends on, hashed); `fingerprint` identifies the extractor's weights. A sweep's
+/// scheduler groups cells by them, with the weights file standing in for the fingerprint.
+pub fn cache_keys(cfg: &RunConfig, fingerprint: &str) -> Result<[String; 3]> {
+    let data_key = hash_of(&[&cfg.task, &cfg.data])?;
+    let features_key = hash_of(&[&data_key, &cfg.features, &fingerprint, &cfg.dtype()])?;
+    let mut train = cfg.train.clone();
+    train.quiet = false; // display only: not part of the model's identity
+    let model_key = hash_of(&[&features_key, &train, &cfg.dynamics, &cfg.n_f])?;
+    Ok([data_key, features_key, model_key])
 }
 
 /// Parse `cfg.features` and open its extractor (starting the torch sidecar if needed).

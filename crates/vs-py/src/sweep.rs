@@ -7,6 +7,7 @@ use std::path::PathBuf;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 use vs_experiment::config::{overlay, RunConfig};
+use vs_experiment::pipeline::cache_keys;
 use vs_experiment::sweep::{finished_run, merge_dir, Grid};
 
 use crate::errors::value_err;
@@ -59,4 +60,29 @@ pub fn sweep_merge<'py>(
     let res = merge_dir(&grid, &RunConfig::default(), &out, budget_seconds, seconds)
         .map_err(|e| value_err(format!("{e:#}")))?;
     from_json(py, &res)
+}
+
+/// Which shared artifact of `stage` ("data", "features", "model") the cell config `overrides`
+/// needs: the cache's own content key (`vs_experiment::pipeline::cache_keys`), with the
+/// weights file standing in for the extractor's fingerprint. Cells with one key share one
+/// build. A config that does not parse gets a key of its own (its cell fails alone).
+#[pyfunction]
+pub fn sweep_artifact_key(overrides: &Bound<'_, PyDict>, stage: &str) -> PyResult<String> {
+    let k = match stage {
+        "data" => 0,
+        "features" => 1,
+        "model" => 2,
+        _ => {
+            return Err(value_err(format!(
+                "stage must be data, features or model, got {stage:?}"
+            )))
+        }
+    };
+    let over = to_json(overrides.as_any())?;
+    let Ok(cfg) = overlay(&RunConfig::default(), over.clone()) else {
+        return Ok(format!("unparsed:{over}"));
+    };
+    let weights = format!("{:?}", cfg.feature_weights);
+    let keys = cache_keys(&cfg, &weights).map_err(|e| value_err(format!("{e:#}")))?;
+    Ok(keys[k].clone())
 }

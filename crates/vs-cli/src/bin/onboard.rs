@@ -30,12 +30,12 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use vs_dynamics::bundle::BundleServo;
-use vs_dynamics::extractor::{FeatureExtractor, PixelFeatures};
+use vs_dynamics::extractor::{FeatureExtractor, PixelFeatures, PIXELS};
 use vs_dynamics::features::{FeatureMaps, FeaturePyramid};
 use vs_dynamics::model::ModelFile;
 use vs_dynamics::policy::ServoPolicy;
 use vs_dynamics::servo::{BoxMode, Theta};
-use vs_features::{check_model, Backend, OnnxFeatures, OnnxOptions};
+use vs_features::{check_model, Backend, FeatureSpec, OnnxFeatures, OnnxOptions};
 
 /// The frames the onboard loop takes (width, height): the benchmark camera's.
 const IMAGE: (usize, usize) = (128, 128);
@@ -145,7 +145,7 @@ fn parse_args() -> Result<Args> {
         _ => bail!("--run DIR, or --model and --theta, are required\n{USAGE}"),
     };
     // Pixel servos need no feature file; deep ones name their ONNX export.
-    a.features = features.unwrap_or_else(|| vs_dynamics::extractor::PIXELS.to_string());
+    a.features = features.unwrap_or_else(|| PIXELS.to_string());
     if a.sim == a.frames.is_some() {
         bail!("give exactly one of --frames DIR and --sim\n{USAGE}");
     }
@@ -277,19 +277,26 @@ mod sim {
 }
 
 fn open_features(a: &Args) -> Result<Box<dyn FeatureExtractor>> {
-    if a.features == "pixels" {
-        return Ok(Box::new(PixelFeatures));
-    }
-    let path = a.features.strip_prefix("onnx:").unwrap_or(&a.features);
+    // The project's one feature-spec parser; a bare FILE.onnx means onnx:FILE.onnx here.
+    let spec = if a.features == PIXELS || a.features.starts_with("onnx:") {
+        a.features.clone()
+    } else {
+        format!("onnx:{}", a.features)
+    };
+    let path = match FeatureSpec::parse(&spec, None)? {
+        FeatureSpec::Pixels => return Ok(Box::new(PixelFeatures)),
+        FeatureSpec::Onnx { path, .. } => path,
+        FeatureSpec::Torch { .. } => anyhow::bail!("onboard runs pixels or an ONNX export"),
+    };
     let opts = OnnxOptions {
         backend: a.backend,
         threads: a.threads,
         ort_library: None,
     };
-    let ex = OnnxFeatures::open(path, &opts)?;
+    let ex = OnnxFeatures::open(&path, &opts)?;
     eprintln!(
         "onboard: features {} ({}, {} channels) on {} with {} thread(s)",
-        path,
+        path.display(),
         ex.kind(),
         ex.channels(),
         ex.backend().name(),
