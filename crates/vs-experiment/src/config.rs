@@ -284,7 +284,7 @@ fn unknown_keys(
 }
 
 /// Overwrite `base`'s entries by `over`'s, recursively (nested tables merge).
-fn merge(base: &mut serde_json::Value, over: serde_json::Value) {
+pub fn merge(base: &mut serde_json::Value, over: serde_json::Value) {
     match (base, over) {
         (serde_json::Value::Object(b), serde_json::Value::Object(o)) => {
             for (k, v) in o {
@@ -298,6 +298,18 @@ fn merge(base: &mut serde_json::Value, over: serde_json::Value) {
         }
         (slot, v) => *slot = v,
     }
+}
+
+/// The overrides that set every seed of a run to `seed` (the data set, the model's training,
+/// FQI's and CEM's exploration noise, CEM's sampling), as `fqi --seed` and a sweep's `seed`
+/// axis set them; validation and test episodes keep their fixed seeds.
+pub fn seed_overrides(seed: u64) -> serde_json::Value {
+    serde_json::json!({
+        "data": { "seed": seed },
+        "train": { "seed": seed },
+        "fqi": { "noise_seed": seed },
+        "cem": { "seed": seed, "noise_seed": seed },
+    })
 }
 
 /// `base` with the entries of `overrides` (a JSON object, nested objects merge) applied

@@ -40,7 +40,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 use sha2::{Digest, Sha256};
 
-use crate::config::{overlay, Method, RunConfig};
+use crate::config::{merge, overlay, seed_overrides, Method, RunConfig};
 use crate::pipeline::{result_rows, resume, run, write, RunResults};
 use crate::report::{results_markdown, ResultRow};
 use crate::resume::{RunState, CHECKPOINTS, RUN_STATE};
@@ -101,16 +101,10 @@ fn set(cfg: &mut Value, key: &str, value: Value, kind: GridKind) -> Result<()> {
         return Ok(());
     }
     if kind == GridKind::Pipeline && key == "seed" {
-        for (section, names) in [
-            ("data", &["seed"][..]),
-            ("train", &["seed"][..]),
-            ("fqi", &["noise_seed"][..]),
-            ("cem", &["seed", "noise_seed"][..]),
-        ] {
-            for n in names {
-                set(cfg, &format!("{section}.{n}"), value.clone(), kind)?;
-            }
-        }
+        let seed = value
+            .as_u64()
+            .with_context(|| format!("grid axis seed: {value} is not a seed (an integer >= 0)"))?;
+        merge(cfg, seed_overrides(seed));
         return Ok(());
     }
     let mut d = cfg;
@@ -127,23 +121,6 @@ fn set(cfg: &mut Value, key: &str, value: Value, kind: GridKind) -> Result<()> {
     }
     d[last] = value;
     Ok(())
-}
-
-/// `b` merged over `a` (tables key by key, anything else replaced).
-fn merge(a: &mut Value, b: &Value) {
-    match (a, b) {
-        (Value::Object(a), Value::Object(b)) => {
-            for (k, v) in b {
-                match a.get_mut(k) {
-                    Some(x) if x.is_object() && v.is_object() => merge(x, v),
-                    _ => {
-                        a.insert(k.clone(), v.clone());
-                    }
-                }
-            }
-        }
-        (a, b) => *a = b.clone(),
-    }
 }
 
 impl Grid {
@@ -212,7 +189,7 @@ impl Grid {
                     }
                 );
             };
-            merge(&mut base, over);
+            merge(&mut base, over.clone());
         }
         if kind == GridKind::Pipeline && base.get("torch_threads").is_none() {
             base["torch_threads"] = json!(cpus_per_cell);

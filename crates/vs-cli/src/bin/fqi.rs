@@ -12,9 +12,11 @@ use std::process::ExitCode;
 
 use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand};
+use serde_json::{json, Value};
 use vs_cli::{float_in, int_in, parse_args, parse_seed};
 use vs_dynamics::bilinear::Variant;
 use vs_dynamics::dataset::DynamicsDataset;
+use vs_experiment::config::{overlay, seed_overrides};
 use vs_experiment::datagen::{dataset_features, generate};
 use vs_experiment::pipeline::{
     open_extractor, print_train_report, resume, run, ConfigError, Method, RunConfig, RunResults,
@@ -266,25 +268,72 @@ fn load_config(path: &Option<PathBuf>) -> Result<RunConfig> {
         .map_err(|e| Usage(format!("error: --config {}: {e}", p.display())).into())
 }
 
+/// The run flags given (other than --out and --cache), each with the config overrides it
+/// stands for (config.toml's key paths): the one place a run flag meets the config.
+fn run_overrides(r: &RunArgs) -> Vec<(&'static str, Value)> {
+    let mut given = Vec::new();
+    let mut add = |flag: &'static str, over: Option<Value>| {
+        if let Some(o) = over {
+            given.push((flag, o));
+        }
+    };
+    add(
+        "--methods",
+        r.methods.as_ref().map(|m| json!({ "methods": m })),
+    );
+    add("--dynamics", r.dynamics.map(|d| json!({ "dynamics": d })));
+    add(
+        "--sampling-iters",
+        r.sampling_iters
+            .map(|x| json!({ "fqi": { "sampling_iters": x } })),
+    );
+    add(
+        "--fqi-iters",
+        r.fqi_iters.map(|x| json!({ "fqi": { "fqi_iters": x } })),
+    );
+    add(
+        "--cem-iters",
+        r.cem_iters.map(|x| json!({ "cem": { "iterations": x } })),
+    );
+    add("--n-test", r.n_test.map(|x| json!({ "n_test": x })));
+    add(
+        "--data-trajectories",
+        r.data_trajectories
+            .map(|x| json!({ "data": { "trajectories": x } })),
+    );
+    add(
+        "--train-iters",
+        r.train_iters
+            .map(|x| json!({ "train": { "iterations": x } })),
+    );
+    add(
+        "--parallel",
+        r.parallel
+            .map(|x| json!({ "parallel": x, "data": { "parallel": x } })),
+    );
+    add(
+        "--car-speed",
+        r.car_speed.map(|x| json!({ "task": { "car_speed": x } })),
+    );
+    add(
+        "--features",
+        r.features.as_ref().map(|x| json!({ "features": x })),
+    );
+    add(
+        "--weights",
+        r.weights.as_ref().map(|x| json!({ "feature_weights": x })),
+    );
+    add(
+        "--torch-threads",
+        r.torch_threads.map(|x| json!({ "torch_threads": x })),
+    );
+    add("--seed", r.seed.map(seed_overrides));
+    given
+}
+
 /// The run flags given (other than --out and --cache), by name.
 fn run_flags_given(r: &RunArgs) -> Vec<&'static str> {
-    let given = [
-        ("--methods", r.methods.is_some()),
-        ("--dynamics", r.dynamics.is_some()),
-        ("--sampling-iters", r.sampling_iters.is_some()),
-        ("--fqi-iters", r.fqi_iters.is_some()),
-        ("--cem-iters", r.cem_iters.is_some()),
-        ("--n-test", r.n_test.is_some()),
-        ("--data-trajectories", r.data_trajectories.is_some()),
-        ("--train-iters", r.train_iters.is_some()),
-        ("--parallel", r.parallel.is_some()),
-        ("--car-speed", r.car_speed.is_some()),
-        ("--features", r.features.is_some()),
-        ("--weights", r.weights.is_some()),
-        ("--torch-threads", r.torch_threads.is_some()),
-        ("--seed", r.seed.is_some()),
-    ];
-    given.iter().filter(|g| g.1).map(|g| g.0).collect()
+    run_overrides(r).into_iter().map(|(flag, _)| flag).collect()
 }
 
 fn main() -> ExitCode {
@@ -431,7 +480,7 @@ fn real_main(cli: Cli) -> Result<()> {
                 }
                 cfg = RunConfig::default();
             }
-            apply_run_args(&mut cfg, &a.run, cli.global.quiet);
+            apply_run_args(&mut cfg, &a.run, cli.global.quiet)?;
             let out = a
                 .run
                 .out
@@ -474,7 +523,7 @@ fn real_main(cli: Cli) -> Result<()> {
         }
         None => {
             let r = &cli.run;
-            apply_run_args(&mut cfg, r, cli.global.quiet);
+            apply_run_args(&mut cfg, r, cli.global.quiet)?;
             cfg.validate()?;
             let out = match &r.out {
                 Some(o) => o.clone(),
@@ -493,56 +542,14 @@ fn real_main(cli: Cli) -> Result<()> {
     Ok(())
 }
 
-/// Apply the run flags given on the command line to `cfg`.
-fn apply_run_args(cfg: &mut RunConfig, r: &RunArgs, quiet: bool) {
-    if let Some(m) = &r.methods {
-        cfg.methods = m.clone();
-    }
-    if let Some(v) = r.dynamics {
-        cfg.dynamics = v;
-    }
-    if let Some(v) = r.sampling_iters {
-        cfg.fqi.sampling_iters = v;
-    }
-    if let Some(v) = r.fqi_iters {
-        cfg.fqi.fqi_iters = v;
-    }
-    if let Some(v) = r.cem_iters {
-        cfg.cem.iterations = v;
-    }
-    if let Some(v) = r.n_test {
-        cfg.n_test = v;
-    }
-    if let Some(v) = r.data_trajectories {
-        cfg.data.trajectories = v;
-    }
-    if let Some(v) = r.train_iters {
-        cfg.train.iterations = v;
-    }
-    if let Some(v) = r.parallel {
-        cfg.parallel = v;
-        cfg.data.parallel = v;
-    }
-    if let Some(v) = &r.features {
-        cfg.features = v.clone();
-    }
-    if let Some(v) = &r.weights {
-        cfg.feature_weights = Some(v.clone());
-    }
-    if let Some(v) = r.torch_threads {
-        cfg.torch_threads = Some(v);
-    }
-    if let Some(v) = r.seed {
-        cfg.data.seed = v;
-        cfg.train.seed = v;
-        cfg.fqi.noise_seed = v;
-        cfg.cem.seed = v;
-        cfg.cem.noise_seed = v;
-    }
-    if let Some(v) = r.car_speed {
-        cfg.task.car_speed = v;
+/// Apply the run flags given on the command line to `cfg` (through the config's one
+/// overlay, as a config file or Python's dicts are applied).
+fn apply_run_args(cfg: &mut RunConfig, r: &RunArgs, quiet: bool) -> Result<()> {
+    for (flag, over) in run_overrides(r) {
+        *cfg = overlay(cfg, over).with_context(|| flag)?;
     }
     cfg.train.quiet = quiet;
+    Ok(())
 }
 
 #[cfg(test)]
