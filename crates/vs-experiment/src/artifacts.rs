@@ -1,22 +1,397 @@
-//! Building a run's cached artifacts ahead of the runs that share them (sweeps): the data
-//! set's images, its features with one extractor, the dynamics model. Each stage builds only
-//! what is missing from the content-addressed cache and says what it built, so a scheduler
-//! can build every shared artifact once and count the builds.
+//! A run's cached artifacts: the data set's images, its features with one extractor, the
+//! dynamics model; their content keys ([`cache_keys`], [`cache_paths`]), and the stages
+//! that obtain each from the content-addressed cache or build it (a run's first three
+//! stages). [`prepare`] builds them ahead of the runs that share them (sweeps): each stage
+//! builds only what is missing and says what it built, so a scheduler can build every
+//! shared artifact once and count the builds.
 
 use std::path::{Path, PathBuf};
+use std::time::Instant;
 
-use anyhow::Result;
+use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use vs_dynamics::checkpoint::TrainCheckpoint;
+use vs_dynamics::dataset::{DatasetFeatures, DynamicsDataset, FeatureDtype};
+use vs_dynamics::extractor::FeatureExtractor;
+use vs_dynamics::model::ModelFile;
+use vs_dynamics::train::{train_from_dataset_checkpointed, TrainCheckpoints, TrainReport};
+use vs_features::{FeatureSpec, SidecarOptions};
 
-use crate::pipeline::{
-    cache_paths, ensure_dataset, ensure_features, open_extractor, train_model, RunConfig,
-};
+use crate::cache::{self, Obtained};
+use crate::config::RunConfig;
+use crate::datagen::{dataset_features, generate};
+use crate::resume::RunDir;
 use vs_fqi::Progress;
 
-/// How far to build.
+/// Wall time of one stage of a run (`results.json`, and the run's last line).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Stage {
+    pub name: String,
+    pub seconds: f64,
+}
+
+impl Stage {
+    pub(crate) fn new(name: &str, since: Instant) -> Self {
+        Self {
+            name: name.into(),
+            seconds: since.elapsed().as_secs_f64(),
+        }
+    }
+}
+
+/// "name 12 s, ..." of stages.
+pub fn stages_line(stages: &[Stage]) -> String {
+    stages
+        .iter()
+        .map(|s| format!("{} {:.0} s", s.name, s.seconds))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+/// The training checkpoint in a run directory's `checkpoints/`.
+const TRAIN_CHECKPOINT: &str = "train.safetensors";
+/// The training report in a run directory's `checkpoints/`.
+const TRAIN_REPORT: &str = "train-report.json";
+
+fn hash_of(parts: &[&dyn erased::Json]) -> Result<String> {
+    let mut h = Sha256::new();
+    for p in parts {
+        h.update(p.json()?.as_bytes());
+        h.update([0u8]);
+    }
+    Ok(h.finalize()
+        .iter()
+        .take(8)
+        .map(|b| format!("{b:02x}"))
+        .collect())
+}
+
+mod erased {
+    /// Serialize anything for hashing without naming its type.
+    pub trait Json {
+        fn json(&self) -> anyhow::Result<String>;
+    }
+    impl<T: serde::Serialize> Json for T {
+        fn json(&self) -> anyhow::Result<String> {
+            Ok(serde_json::to_string(self)?)
+        }
+    }
+}
+
+/// Where a run's cached artifacts live, by content.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct CachePaths {
+    /// Images and actions: depends on the task and data settings only.
+    pub data: PathBuf,
+    /// The data set's features with one extractor (kind and weights fingerprint).
+    pub features: PathBuf,
+    /// The dynamics model trained on those features.
+    pub model: PathBuf,
+}
+
+/// Where the data set, its features and the model for `cfg` live in `cache`; `fingerprint`
+/// identifies the extractor's weights ([`FeatureExtractor::fingerprint`]).
+pub fn cache_paths(cfg: &RunConfig, fingerprint: &str, cache: &Path) -> Result<CachePaths> {
+    let [data_key, features_key, model_key] = cache_keys(cfg, fingerprint)?;
+    Ok(CachePaths {
+        data: cache.join(format!("data-{data_key}.safetensors")),
+        features: cache.join(format!("features-{features_key}.safetensors")),
+        model: cache.join(format!("model-{model_key}.safetensors")),
+    })
+}
+
+/// The content keys of the data set, its features and the model for `cfg` (what each
+/// depends on, hashed); `fingerprint` identifies the extractor's weights. A sweep's
+/// scheduler groups cells by them, with the weights file standing in for the fingerprint.
+pub fn cache_keys(cfg: &RunConfig, fingerprint: &str) -> Result<[String; 3]> {
+    let data_key = hash_of(&[&cfg.task, &cfg.data])?;
+    let features_key = hash_of(&[&data_key, &cfg.features, &fingerprint, &cfg.dtype()])?;
+    let mut train = cfg.train.clone();
+    train.quiet = false; // display only: not part of the model's identity
+    let model_key = hash_of(&[&features_key, &train, &cfg.dynamics, &cfg.n_f])?;
+    Ok([data_key, features_key, model_key])
+}
+
+/// Parse `cfg.features` and open its extractor (starting the torch sidecar if needed).
+pub fn open_extractor(cfg: &RunConfig) -> Result<Box<dyn FeatureExtractor>> {
+    let spec = FeatureSpec::parse(&cfg.features, cfg.feature_weights.clone())?;
+    let options = SidecarOptions {
+        python: None,
+        threads: cfg.torch_threads,
+    };
+    Ok(vs_features::open(&spec, &options)?)
+}
+
+fn create_parent(path: &Path) -> Result<()> {
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    Ok(())
+}
+
+/// Load the cached data set or generate (and cache) it.
+pub fn ensure_dataset(cfg: &RunConfig, path: &Path, progress: Progress) -> Result<DynamicsDataset> {
+    Ok(obtain_dataset(cfg, path, progress)?.0)
+}
+
+/// [`ensure_dataset`], saying whether it was built here ([`cache::load_or_build`]: a corrupt
+/// file is moved aside and rebuilt, a concurrent builder of the same file is waited for).
+pub fn obtain_dataset(
+    cfg: &RunConfig,
+    path: &Path,
+    progress: Progress,
+) -> Result<(DynamicsDataset, Obtained)> {
+    let load = |p: &Path| {
+        DynamicsDataset::load(p).with_context(|| format!("loading cached data set {}", p.display()))
+    };
+    let mut build = || {
+        let t = Instant::now();
+        eprintln!(
+            "dynamics data: {} trajectories x {} steps ({:?} cars)",
+            cfg.data.trajectories, cfg.data.steps, cfg.data.cars
+        );
+        let ds = generate(&cfg.task, &cfg.data, progress)?;
+        create_parent(path)?;
+        ds.save(path)
+            .with_context(|| format!("saving data set {}", path.display()))?;
+        eprintln!(
+            "dynamics data: {:.1} s -> {}",
+            t.elapsed().as_secs_f64(),
+            path.display()
+        );
+        Ok(ds)
+    };
+    let r = cache::load_or_build(path, "dynamics data", &load, &mut build)?;
+    if r.1 == Obtained::Reused {
+        eprintln!("dynamics data: reusing {}", path.display());
+    }
+    Ok(r)
+}
+
+/// Load the cached features of `ds` or compute (and cache) them with `extractor`.
+pub fn ensure_features(
+    ds: &DynamicsDataset,
+    extractor: &mut dyn FeatureExtractor,
+    dtype: FeatureDtype,
+    path: &Path,
+    progress: Progress,
+) -> Result<DatasetFeatures> {
+    Ok(obtain_features(ds, extractor, dtype, path, progress)?.0)
+}
+
+/// [`ensure_features`], saying whether they were computed here (see [`obtain_dataset`]); a
+/// cached file with another frame count or kind counts as corrupt.
+pub fn obtain_features(
+    ds: &DynamicsDataset,
+    extractor: &mut dyn FeatureExtractor,
+    dtype: FeatureDtype,
+    path: &Path,
+    progress: Progress,
+) -> Result<(DatasetFeatures, Obtained)> {
+    let n_frames = ds.n_traj * (ds.horizon + 1);
+    let kind = extractor.kind().to_string();
+    let load = |p: &Path| {
+        let f = DatasetFeatures::load(p)
+            .with_context(|| format!("loading cached features {}", p.display()))?;
+        if f.n_frames() != n_frames || f.kind != kind {
+            bail!(
+                "cached features {} hold {} frames of {:?}, the data set has {} frames for {:?}",
+                p.display(),
+                f.n_frames(),
+                f.kind,
+                n_frames,
+                kind
+            );
+        }
+        Ok(f)
+    };
+    let mut build = || {
+        let t = Instant::now();
+        eprintln!("features: {} of {n_frames} frames", extractor.kind());
+        let f = dataset_features(ds, extractor, dtype, progress)?;
+        create_parent(path)?;
+        let provenance = std::collections::BTreeMap::from([
+            ("fingerprint".to_string(), extractor.fingerprint()),
+            ("n_traj".to_string(), ds.n_traj.to_string()),
+            ("horizon".to_string(), ds.horizon.to_string()),
+        ]);
+        f.save(path, &provenance)
+            .with_context(|| format!("saving features {}", path.display()))?;
+        eprintln!(
+            "features: {:.1} s ({:.2} ms/frame) -> {}",
+            t.elapsed().as_secs_f64(),
+            1e3 * t.elapsed().as_secs_f64() / n_frames as f64,
+            path.display()
+        );
+        Ok(f)
+    };
+    let r = cache::load_or_build(path, "features", &load, &mut build)?;
+    if r.1 == Obtained::Reused {
+        eprintln!("features: reusing {}", path.display());
+    }
+    Ok(r)
+}
+
+/// Load a cached model file.
+pub fn load_model(path: &Path) -> Result<ModelFile> {
+    eprintln!("dynamics model: reusing {}", path.display());
+    ModelFile::load(path).with_context(|| format!("loading cached model {}", path.display()))
+}
+
+/// Train a model on `ds` and save it to `path` (with its digest, see [`cache`]).
+pub fn train_model(
+    cfg: &RunConfig,
+    ds: &DynamicsDataset,
+    path: &Path,
+) -> Result<(ModelFile, TrainReport)> {
+    let r = train_model_checkpointed(cfg, ds, path, None)?;
+    cache::write_digest(path)?;
+    Ok(r)
+}
+
+/// Train a model on `ds` and save it to `path`; with a run directory, resume from its training
+/// checkpoint (when it belongs to this model) and write one every
+/// `cfg.train_checkpoint_every` iterations, and record the report there before the model
+/// enters the cache.
+fn train_model_checkpointed(
+    cfg: &RunConfig,
+    ds: &DynamicsDataset,
+    path: &Path,
+    run_dir: Option<&RunDir>,
+) -> Result<(ModelFile, TrainReport)> {
+    // The checkpoint is tagged with the model's cache name, which hashes everything the
+    // weights depend on: a checkpoint of other settings is never resumed.
+    let tag = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let ckpt_path = run_dir.map(|d| d.path(TRAIN_CHECKPOINT));
+    let resume =
+        ckpt_path
+            .as_deref()
+            .filter(|p| p.exists())
+            .and_then(|p| match TrainCheckpoint::load(p) {
+                Ok((c, t)) if t == tag => Some(c),
+                Ok((_, t)) => {
+                    eprintln!(
+                        "dynamics model: ignoring {} (a checkpoint of {t}, not {tag})",
+                        p.display()
+                    );
+                    None
+                }
+                Err(e) => {
+                    eprintln!(
+                    "dynamics model: ignoring unreadable checkpoint ({}); training from the start",
+                    format!("{e}").replace('\n', " ")
+                );
+                    None
+                }
+            });
+    match &resume {
+        Some(c) => eprintln!(
+            "dynamics model: resuming {} at iteration {} of {}",
+            cfg.dynamics.as_str(),
+            c.iteration,
+            cfg.train.iterations
+        ),
+        None => eprintln!(
+            "dynamics model: training {} ({} iterations)",
+            cfg.dynamics.as_str(),
+            cfg.train.iterations
+        ),
+    }
+    let mut save = |c: &TrainCheckpoint| match &ckpt_path {
+        Some(p) => c.save(p, &tag),
+        None => Ok(()),
+    };
+    let ckpt = TrainCheckpoints {
+        resume,
+        every: if run_dir.is_some() {
+            cfg.train_checkpoint_every
+        } else {
+            0
+        },
+        save: Some(&mut save),
+    };
+    let (model, report) =
+        train_from_dataset_checkpointed(ds, &cfg.train, cfg.dynamics, cfg.n_f, ckpt)?;
+    print_train_report(&report);
+    if let Some(d) = run_dir {
+        d.save_json(TRAIN_REPORT, &report)?;
+    }
+    create_parent(path)?;
+    model
+        .save(path)
+        .with_context(|| format!("saving model {}", path.display()))?;
+    Ok((model, report))
+}
+
+/// One line on how well the dynamics predict, against the no-change baseline.
+pub fn print_train_report(r: &TrainReport) {
+    match (r.val_loss, r.val_baseline_loss) {
+        (Some(v), Some(b)) => eprintln!(
+            "dynamics model: {} iterations in {:.1} s; train loss {:.4}; validation loss {:.4} vs no-change baseline {:.4} ({:.1}% of it)",
+            r.iterations,
+            r.seconds,
+            r.final_train_loss,
+            v,
+            b,
+            100.0 * v / b
+        ),
+        _ => eprintln!(
+            "dynamics model: {} iterations in {:.1} s; train loss {:.4} (no validation split)",
+            r.iterations, r.seconds, r.final_train_loss
+        ),
+    }
+}
+
+/// The model of `cfg`: cached, or trained from the (cached or generated) data set and
+/// features; a training report when it was trained by this run (now or before an
+/// interruption, as recorded in the run directory).
+pub(crate) fn obtain_model(
+    cfg: &RunConfig,
+    paths: &CachePaths,
+    extractor: &mut dyn FeatureExtractor,
+    run_dir: &RunDir,
+    progress: Progress,
+    stages: &mut Vec<Stage>,
+) -> Result<(ModelFile, Option<TrainReport>)> {
+    let t = Instant::now();
+    let load = |p: &Path| load_model(p);
+    let mut built = Vec::new();
+    let mut build = || {
+        let mut t = Instant::now();
+        let mut lap = |name: &str| {
+            built.push(Stage::new(name, t));
+            t = Instant::now();
+        };
+        let mut ds = ensure_dataset(cfg, &paths.data, progress)?;
+        lap("dynamics data");
+        ds.features = Some(ensure_features(
+            &ds,
+            extractor,
+            cfg.dtype(),
+            &paths.features,
+            progress,
+        )?);
+        lap("features");
+        let model = train_model_checkpointed(cfg, &ds, &paths.model, Some(run_dir))?.0;
+        lap("dynamics training");
+        Ok(model)
+    };
+    let (model, _) = cache::load_or_build(&paths.model, "dynamics model", &load, &mut build)?;
+    if built.is_empty() {
+        stages.push(Stage::new("dynamics model (cached)", t));
+    }
+    stages.extend(built);
+    Ok((model, run_dir.load_json_or_restart(TRAIN_REPORT)))
+}
+
+/// How far [`prepare`] builds: up to and including this artifact.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
-pub enum Stage {
+pub enum Artifact {
     /// The data set's images and actions.
     Data,
     /// ... and its features with the config's extractor.
@@ -36,15 +411,15 @@ pub struct Prepared {
     pub built: Vec<String>,
 }
 
-/// Build `cfg`'s artifacts up to `stage` in `cache` (what exists is reused).
+/// Build `cfg`'s artifacts up to `upto` in `cache` (what exists is reused).
 pub fn prepare(
     cfg: &RunConfig,
     cache: &Path,
-    stage: Stage,
+    upto: Artifact,
     progress: Progress,
 ) -> Result<Prepared> {
     let mut built = Vec::new();
-    if stage == Stage::Data {
+    if upto == Artifact::Data {
         let data = cache_paths(cfg, "", cache)?.data;
         if !data.exists() {
             ensure_dataset(cfg, &data, progress)?;
@@ -59,12 +434,12 @@ pub fn prepare(
     }
     let mut extractor = open_extractor(cfg)?;
     let paths = cache_paths(cfg, &extractor.fingerprint(), cache)?;
-    let need_model = stage == Stage::Model && !paths.model.exists();
+    let need_model = upto == Artifact::Model && !paths.model.exists();
     if paths.features.exists() && !need_model {
         return Ok(Prepared {
             data: paths.data,
             features: Some(paths.features),
-            model: (stage == Stage::Model).then_some(paths.model),
+            model: (upto == Artifact::Model).then_some(paths.model),
             built,
         });
     }
@@ -89,7 +464,7 @@ pub fn prepare(
     Ok(Prepared {
         data: paths.data,
         features: Some(paths.features),
-        model: (stage == Stage::Model).then_some(paths.model),
+        model: (upto == Artifact::Model).then_some(paths.model),
         built,
     })
 }

@@ -14,7 +14,7 @@ use vs_dynamics::model::ModelFile;
 use vs_dynamics::servo::{BoxMode, Theta};
 use vs_dynamics::train::{train_from_dataset, TrainParams, TrainReport};
 use vs_dynamics::ServoPolicy;
-use vs_experiment::artifacts::{prepare, Stage};
+use vs_experiment::artifacts::{prepare, Artifact};
 use vs_experiment::datagen::{dataset_features, generate, DataParams};
 use vs_experiment::pipeline::{run_with_extractor, RunConfig};
 use vs_experiment::sim_source::SimSource;
@@ -1110,9 +1110,9 @@ pub fn prepare_artifacts<'py>(
 ) -> PyResult<Bound<'py, PyAny>> {
     let cfg: RunConfig = merged(config, "config")?;
     let stage = match stage {
-        "data" => Stage::Data,
-        "features" => Stage::Features,
-        "model" => Stage::Model,
+        "data" => Artifact::Data,
+        "features" => Artifact::Features,
+        "model" => Artifact::Model,
         _ => {
             return Err(value_err(format!(
                 "stage must be \"data\", \"features\" or \"model\", got {stage:?}"

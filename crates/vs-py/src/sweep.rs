@@ -6,8 +6,8 @@ use std::path::PathBuf;
 
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
+use vs_experiment::artifacts::cache_keys;
 use vs_experiment::config::{overlay, RunConfig};
-use vs_experiment::pipeline::cache_keys;
 use vs_experiment::sweep::{finished_run, merge_dir, Grid};
 
 use crate::errors::value_err;
