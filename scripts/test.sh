@@ -41,10 +41,11 @@ trap 'rm -f "$rust_log" "$py_log"' EXIT
 set +e
 # (tests/dependencies.rs in vs-dynamics proves the servo crate pulls in no simulator,
 # renderer, physics, Python or torch; tests/architecture.rs that the crates layer one way.)
+# --no-fail-fast: every test binary runs and is counted, whichever fails first.
 # --include-ignored: the tests that need the venv are #[ignore = "needs VSERVO_PYTHON"] so
 # that a plain `cargo test` lists them as skipped; here the venv exists, so they run. (The
 # one other ignored test, write_sample_pngs, writes images for a human and checks nothing.)
-cargo test --workspace --exclude vs-py --release -- --include-ignored --skip write_sample_pngs \
+cargo test --workspace --exclude vs-py --release --no-fail-fast -- --include-ignored --skip write_sample_pngs \
   "${torch_skip[@]}" 2>&1 | tee "$rust_log"
 rust_rc=${PIPESTATUS[0]}
 .venv/bin/python -m pytest -q --durations=10 python/tests 2>&1 | tee "$py_log"

@@ -11,6 +11,7 @@ from skimage import data as skdata  # noqa: E402
 
 from vservo import features as vf  # noqa: E402
 from vservo.features import efficientnet as eff  # noqa: E402
+from vservo.features.state import load_state_dict  # noqa: E402
 from vservo.features import vgg  # noqa: E402
 
 pytestmark = pytest.mark.torch
@@ -31,7 +32,7 @@ def net():
 
 
 def test_efficientnet_lite0_loads_every_key_and_classifies_real_photos(net):
-    state = torch.load(eff.weights_path(), map_location="cpu", weights_only=True)
+    state = load_state_dict(eff.weights_path())
     own = net.state_dict()
     assert set(state) == set(own) and len(own) == 296
     with torch.inference_mode():
@@ -102,6 +103,33 @@ def test_vgg16_loads_a_torchvision_state_dict(tmp_path):
     ex = vf.VGG16Dilated("conv2_2", weights=str(p))
     assert torch.equal(ex.net.body[7].weight, full.features[7].weight)
     assert ex.fingerprint != "random-seed0"
+
+
+class _NotATensor:
+    pass
+
+
+def test_weight_files_load_tensors_only_and_bad_ones_name_the_file(tmp_path):
+    from vservo.features import state as st
+
+    # The packaged EfficientNet-Lite0 file (torch's legacy format) is the one known by hash.
+    assert st.sha256(eff.weights_path()) in st.KNOWN_LEGACY_FILES
+    assert len(st.load_state_dict(eff.weights_path())) == 296
+    good = tmp_path / "good.pt"
+    torch.save({"w": torch.arange(3.0)}, good)
+    assert torch.equal(st.load_state_dict(str(good))["w"], torch.arange(3.0))
+    # Pickled code never runs: a file with an arbitrary object is refused, in either format.
+    for name, zipfile in (("code.pt", True), ("code-legacy.pt", False)):
+        bad = tmp_path / name
+        torch.save({"w": _NotATensor()}, bad, _use_new_zipfile_serialization=zipfile)
+        with pytest.raises(ValueError, match=name):
+            st.load_state_dict(str(bad))
+    notdict = tmp_path / "list.pt"
+    torch.save([torch.ones(1)], notdict)
+    with pytest.raises(ValueError, match="not a state dict"):
+        st.load_state_dict(str(notdict))
+    with pytest.raises(FileNotFoundError, match="absent.pt"):
+        st.load_state_dict(str(tmp_path / "absent.pt"))
 
 
 def test_extractors_check_their_input():

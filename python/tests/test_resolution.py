@@ -10,6 +10,7 @@ torch = require("torch")
 import reference  # noqa: E402
 from vservo import features as vf  # noqa: E402
 from vservo.features import efficientnet as eff  # noqa: E402
+from vservo.features.state import load_state_dict  # noqa: E402
 from vservo.features import resolution  # noqa: E402
 from vservo.features import vgg  # noqa: E402
 
@@ -35,7 +36,7 @@ def frames(tiny_data):
 
 @pytest.fixture(scope="module")
 def state():
-    return torch.load(eff.weights_path(), map_location="cpu", weights_only=True)
+    return load_state_dict(eff.weights_path())
 
 
 def test_modes_have_one_spelling_and_name_the_choices():

@@ -187,6 +187,10 @@ def run_episodes(policy: BatchPolicy, episodes: Sequence[Episode], n_envs: int =
         queue.step(vt, np.ascontiguousarray(actions, np.float32))
         steps += int(running.sum())
     wall = time.perf_counter() - t0
-    results = [EpisodeResult(e, cost, length, why)
-               for e, (cost, length, why) in zip(episodes, queue.outcomes())]
+    results = []
+    for e, outcome in zip(episodes, queue.outcomes()):
+        if outcome is None:  # the queue drains only when every episode has ended
+            raise RuntimeError(f"episode {e.tag!r} has no outcome after the queue drained")
+        cost, length, why = outcome
+        results.append(EpisodeResult(e, cost, length, why))
     return RunStats(results, wall, policy_s, steps)

@@ -28,6 +28,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from .state import load_state_dict
+
 # (repeats, kernel, stride, expand ratio, in channels, out channels) per stage, lite0.
 STAGES: List[Tuple[int, int, int, int, int, int]] = [
     (1, 3, 1, 1, 32, 16),
@@ -158,8 +160,7 @@ def weights_path() -> str:
 def load_pretrained(net: nn.Module, path: Optional[str] = None) -> nn.Module:
     """Load the ImageNet state dict (every key must match) into ``net``."""
     p = path or weights_path()
-    state = torch.load(p, map_location="cpu", weights_only=True)
-    net.load_state_dict(state, strict=True)
+    net.load_state_dict(load_state_dict(p), strict=True)
     return net
 
 

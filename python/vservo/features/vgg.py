@@ -18,6 +18,8 @@ from typing import Dict, Optional
 import torch
 from torch import nn
 
+from .state import load_state_dict
+
 #: torchvision's file name of the ImageNet VGG16 weights.
 WEIGHTS_FILE = "vgg16-397923af.pth"
 WEIGHTS_URL = "https://download.pytorch.org/models/" + WEIGHTS_FILE
@@ -84,7 +86,7 @@ def load_weights(feats: nn.Sequential, path: Optional[str]) -> str:
             f"(weights=... in Python, --weights FILE to fqi), or copy it to "
             f"{default_weights_path()}"
         )
-    state = torch.load(p, map_location="cpu", weights_only=True)
+    state = load_state_dict(p)
     sub = {k[len("features."):]: v for k, v in state.items() if k.startswith("features.")}
     if not sub:
         raise ValueError(f"{p}: no `features.*` tensors: not a torchvision VGG16 state dict")
