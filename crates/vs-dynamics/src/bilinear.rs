@@ -736,8 +736,9 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
 }
 
 /// Backward pass of one channel of one level for one sample: with `gt` the loss gradient with
-/// respect to the term maps (bias layout), add d/dW to `gw` and d/dB to `gb`.
-#[cfg(any(feature = "train", test))]
+/// respect to the term maps (bias layout), add d/dW to `gw` and d/dB to `gb`. The reference
+/// of the kernels' tests.
+#[cfg(test)]
 pub(crate) fn backward(g: &LevelGeom, gt: &[f32], y: &[f32], gw: &mut [f32], gb: &mut [f32]) {
     for (d, &s) in gb.iter_mut().zip(gt) {
         *d += s;

@@ -19,9 +19,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
-use crate::bilinear::{
-    backward, forward, BilinearDynamics, LevelGeom, LevelModel, Variant, N_TERMS,
-};
+use crate::bilinear::{forward, BilinearDynamics, LevelGeom, LevelModel, Variant, N_TERMS};
 use crate::checkpoint::TrainCheckpoint;
 use crate::dataset::{DatasetFeatures, DynamicsDataset, FeatureData, FeatureDtype};
 use crate::error::{invalid, shape_err, Result};
@@ -504,7 +502,6 @@ struct Unit<'a> {
     v: Vec<f32>,
     mb: Vec<f32>,
     vb: Vec<f32>,
-    gt: Vec<f32>,
     fc: FcScratch,
     /// Scratch for the maps of y and y' when frames are pooled on the fly.
     sy: Vec<f32>,
@@ -558,7 +555,6 @@ fn make_units(model: &mut BilinearDynamics, with_adam: bool) -> Vec<Unit<'_>> {
                 v: adam(nw),
                 mb: adam(nb),
                 vb: adam(nb),
-                gt: vec![0.0; nb],
                 fc: FcScratch::default(),
                 sy: Vec::new(),
                 sy1: Vec::new(),
@@ -664,80 +660,54 @@ impl Unit<'_> {
     /// Zero the gradient, then accumulate the data loss 1/2 sum_batch |r|^2 / B and its
     /// gradient (plus weight decay) over the mini-batch.
     fn loss_and_grad(&mut self, data: &TransitionSet, batch: &[usize], weight_decay: f32) {
-        self.gb.fill(0.0);
-        let scale = 1.0 / batch.len() as f32;
-        let mut loss = 0.0f64;
         let (g, l, c) = (self.g, self.l, self.c);
         if g.variant == Variant::FullyConnected {
-            loss = self.fc_data_grad(data, batch);
-        } else {
-            self.gw.fill(0.0);
-            // The whole batch at once when a fast kernel exists (weights stay in L1 per row).
-            if self.sys.len() < batch.len() {
-                self.sys.resize_with(batch.len(), Vec::new);
-                self.sy1s.resize_with(batch.len(), Vec::new);
-            }
-            let ys: Vec<&[f32]> = batch
-                .iter()
-                .zip(self.sys.iter_mut())
-                .map(|(&i, s)| data.frames.map(data.transitions[i].from, c, l, s))
-                .collect();
-            let y1s: Vec<&[f32]> = batch
-                .iter()
-                .zip(self.sy1s.iter_mut())
-                .map(|(&i, s)| data.frames.map(data.transitions[i].to, c, l, s))
-                .collect();
-            let us: Vec<[f32; ACTION_DIM]> = batch.iter().map(|&i| data.transitions[i].u).collect();
-            if let Some(l2) = crate::bilinear::kernels::lc_train_batch(
-                &g,
-                self.w,
-                self.b,
-                &ys,
-                &y1s,
-                &us,
-                scale,
-                &mut self.gw,
-                &mut self.gb,
-                &mut self.scratch,
-            ) {
-                loss = l2;
-            } else {
-                for &i in batch {
-                    let tr = &data.transitions[i];
-                    let y = data.frames.map(tr.from, c, l, &mut self.sy);
-                    let y1 = data.frames.map(tr.to, c, l, &mut self.sy1);
-                    let u = tr.u;
-                    let fast = crate::bilinear::kernels::lc_train_sample(
-                        &g,
-                        self.w,
-                        self.b,
-                        y,
-                        y1,
-                        &u,
-                        scale,
-                        &mut self.gt,
-                        &mut self.gw,
-                        &mut self.gb,
-                    );
-                    if let Some(l2) = fast {
-                        loss += l2;
-                        continue;
-                    }
-                    let gt = &mut self.gt;
-                    forward(&g, self.w, self.b, y, |p, a| {
-                        let r = y[p] + a[0] + u[0] * a[1] + u[1] * a[2] + u[2] * a[3] + u[3] * a[4]
-                            - y1[p];
-                        loss += (r as f64) * (r as f64);
-                        let rs = r * scale;
-                        gt[g.b_index(0, p)] = rs;
-                        for j in 0..ACTION_DIM {
-                            gt[g.b_index(j + 1, p)] = rs * u[j];
-                        }
-                    });
-                    backward(&g, &self.gt, y, &mut self.gw, &mut self.gb);
-                }
-            }
+            self.gb.fill(0.0);
+            let loss = self.fc_data_grad(data, batch);
+            self.add_decay(loss, batch.len(), weight_decay);
+            return;
         }
+        let (mut sys, mut sy1s) = (
+            std::mem::take(&mut self.sys),
+            std::mem::take(&mut self.sy1s),
+        );
+        if sys.len() < batch.len() {
+            sys.resize_with(batch.len(), Vec::new);
+            sy1s.resize_with(batch.len(), Vec::new);
+        }
+        let ys: Vec<&[f32]> = batch
+            .iter()
+            .zip(sys.iter_mut())
+            .map(|(&i, s)| data.frames.map(data.transitions[i].from, c, l, s))
+            .collect();
+        let y1s: Vec<&[f32]> = batch
+            .iter()
+            .zip(sy1s.iter_mut())
+            .map(|(&i, s)| data.frames.map(data.transitions[i].to, c, l, s))
+            .collect();
+        let us: Vec<[f32; ACTION_DIM]> = batch.iter().map(|&i| data.transitions[i].u).collect();
+        self.lc_loss_and_grad(&ys, &y1s, &us, weight_decay);
+        (self.sys, self.sy1s) = (sys, sy1s);
+    }
+
+    /// [`Self::loss_and_grad`] of the locally connected variant on the batch's maps of this
+    /// unit's level.
+    fn lc_loss_and_grad(
+        &mut self,
+        ys: &[&[f32]],
+        y1s: &[&[f32]],
+        us: &[[f32; ACTION_DIM]],
+        weight_decay: f32,
+    ) {
+        self.gb.fill(0.0);
+        self.gw.fill(0.0);
+        let loss = self.lc_data_grad(ys, y1s, us, 1.0 / ys.len() as f32);
+        self.add_decay(loss, ys.len(), weight_decay);
+    }
+
+    /// Add weight decay to the gradient and set `self.loss` from the data term's sum |r|^2
+    /// over `n` samples and the decay term.
+    fn add_decay(&mut self, l2: f64, n: usize, weight_decay: f32) {
         let mut decay = 0.0f64;
         if weight_decay > 0.0 {
             for (d, &w) in self.gw.iter_mut().zip(self.w.iter()) {
@@ -745,7 +715,31 @@ impl Unit<'_> {
                 decay += (w as f64) * (w as f64);
             }
         }
-        self.loss = 0.5 * loss / batch.len() as f64 + 0.5 * weight_decay as f64 * decay;
+        self.loss = 0.5 * l2 / n as f64 + 0.5 * weight_decay as f64 * decay;
+    }
+
+    /// Adds the locally connected data term's gradient over the batch's maps of this unit's
+    /// level (`scale` = 1 / batch size) to `gw`, `gb`; returns sum |r|^2.
+    fn lc_data_grad(
+        &mut self,
+        ys: &[&[f32]],
+        y1s: &[&[f32]],
+        us: &[[f32; ACTION_DIM]],
+        scale: f32,
+    ) -> f64 {
+        crate::bilinear::kernels::lc_train_batch(
+            &self.g,
+            self.w,
+            self.b,
+            ys,
+            y1s,
+            us,
+            scale,
+            &mut self.gw,
+            &mut self.gb,
+            &mut self.scratch,
+        )
+        .expect("every locally connected shape has a batched kernel")
     }
 
     /// Fully connected data term as two matrix products (faer): A = W Y for the whole batch,
@@ -912,7 +906,8 @@ struct ChannelMaps {
 
 /// One training iteration of one channel's units (all its levels, in level order). Raw frames
 /// are standardized and pooled once per frame for all levels rather than once per level: the
-/// maps are the very values [`FrameStore::map`] gives each level.
+/// maps are the very values [`FrameStore::map`] gives each level (so a level without the
+/// fused kernel, 4x4 and below, steps bitwise as [`Unit::train_step`] would).
 #[allow(clippy::too_many_arguments)]
 fn train_channel(
     units: &mut [Unit<'_>],
@@ -929,7 +924,7 @@ fn train_channel(
         && units
             .iter()
             .enumerate()
-            .all(|(l, u)| u.l == l && crate::bilinear::kernels::has_fused_adam_kernel(&u.g));
+            .all(|(l, u)| u.l == l && u.g.variant == Variant::LocallyConnected);
     if !shared {
         for u in units.iter_mut() {
             u.train_step(data, batch, weight_decay, t, lr, p, with_loss);
@@ -956,7 +951,13 @@ fn train_channel(
         }
         let ys = level(&maps.ys[..batch.len()], start..start + n);
         let y1s = level(&maps.y1s[..batch.len()], start..start + n);
-        u.fused_step(&ys, &y1s, &us, weight_decay, t, lr, p, with_loss);
+        if crate::bilinear::kernels::has_fused_adam_kernel(&u.g) {
+            u.fused_step(&ys, &y1s, &us, weight_decay, t, lr, p, with_loss);
+        } else {
+            // Levels narrower than the fused kernel's 8 lanes (4x4 and below).
+            u.lc_loss_and_grad(&ys, &y1s, &us, weight_decay);
+            u.adam(t, lr, p);
+        }
         start += n;
     }
 }
@@ -1919,16 +1920,21 @@ mod tests {
     /// A small data set with smooth random raw "deep" features (8 channels, values ~0..6 like
     /// ReLU6 activations) whose maps shift with the action, so a model can learn something.
     fn feature_dataset(dtype: FeatureDtype) -> DynamicsDataset {
+        feature_dataset_at(dtype, 32)
+    }
+
+    /// Smooth moving 8-channel maps of `base` x `base` (the pyramid's base).
+    fn feature_dataset_at(dtype: FeatureDtype, base: usize) -> DynamicsDataset {
         let mut rng = ChaCha8Rng::seed_from_u64(77);
         let (n, t, c) = (6, 8, 8);
-        let mut data = Vec::with_capacity(n * (t + 1) * c * 1024);
+        let mut data = Vec::with_capacity(n * (t + 1) * c * base * base);
         let mut actions = Vec::new();
         for _ in 0..n {
             let (mut ox, mut oy) = (rng.random_range(0.0..6.0f32), rng.random_range(0.0..6.0f32));
             for k in 0..=t {
                 for ch in 0..c {
-                    for y in 0..32 {
-                        for x in 0..32 {
+                    for y in 0..base {
+                        for x in 0..base {
                             let v = 3.0
                                 + 2.5
                                     * ((x as f32 + ox) * 0.3 + ch as f32).sin()
@@ -1956,8 +1962,8 @@ mod tests {
             features: Some(DatasetFeatures {
                 kind: "test:deep".into(),
                 channels: c,
-                height: 32,
-                width: 32,
+                height: base,
+                width: base,
                 data: FeatureData::from_f32(data, dtype),
             }),
             metadata: Default::default(),
@@ -1977,7 +1983,14 @@ mod tests {
 
     #[test]
     fn raw_frames_pooled_on_the_fly_equal_stored_pyramids_bitwise() {
-        let ds = feature_dataset(FeatureDtype::F32);
+        // Base 16's 4x4 level has no fused kernel: it steps inside the shared pooling too.
+        for base in [32, 16] {
+            raw_frames_equal_stored_pyramids_at(base);
+        }
+    }
+
+    fn raw_frames_equal_stored_pyramids_at(base: usize) {
+        let ds = feature_dataset_at(FeatureDtype::F32, base);
         let p = small_params();
         let (file, report) = train_from_dataset(&ds, &p, Variant::LocallyConnected, 3).unwrap();
         // The same training on explicitly built pyramids (the pre-FrameStore path).
@@ -2007,7 +2020,7 @@ mod tests {
         let r2 = train(&mut m, &data, &split, &p).unwrap();
         assert_eq!(
             m, file.dynamics,
-            "weights differ between raw and pyramid frames"
+            "weights differ between raw and pyramid frames at base {base}"
         );
         assert_eq!(
             report.val_loss.map(f64::to_bits),
@@ -2018,8 +2031,8 @@ mod tests {
             RawFrames {
                 data: ds.features.as_ref().unwrap().data.clone(),
                 channels: 8,
-                height: 32,
-                width: 32,
+                height: base,
+                width: base,
                 levels: 3,
                 standardizer: std.clone(),
             },

@@ -197,10 +197,11 @@ fn kernel<const NF: usize, const N: usize, const FMA: bool>(
 /// One training sample of one locally connected (channel, level), fast path: forward pass,
 /// residual r = yhat' - y', loss gradient with respect to the term maps (`gt`, bias layout,
 /// scaled by `scale` = 1 / batch) and its backward pass into `gw` and `gb`. Returns sum r^2,
-/// or None when the shape is not one the fast kernels specialise (the caller falls back).
+/// or None when the shape is not one the fast kernels specialise. The per-sample reference
+/// the batched kernels are tested against (training runs the batched ones).
 #[allow(clippy::too_many_arguments)]
 #[inline]
-#[cfg(feature = "train")]
+#[cfg(all(feature = "train", test))]
 pub(crate) fn lc_train_sample(
     g: &LevelGeom,
     w: &[f32],
@@ -235,7 +236,7 @@ pub(crate) fn lc_train_sample(
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)]
-#[cfg(feature = "train")]
+#[cfg(all(feature = "train", test))]
 unsafe fn train_avx2(
     g: &LevelGeom,
     w: &[f32],
@@ -253,7 +254,7 @@ unsafe fn train_avx2(
 
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-#[cfg(feature = "train")]
+#[cfg(all(feature = "train", test))]
 fn train_dispatch<const FMA: bool>(
     g: &LevelGeom,
     w: &[f32],
@@ -278,7 +279,7 @@ fn train_dispatch<const FMA: bool>(
 
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-#[cfg(feature = "train")]
+#[cfg(all(feature = "train", test))]
 fn train_kernel<const NF: usize, const N: usize, const FMA: bool>(
     g: &LevelGeom,
     w: &[f32],
