@@ -39,6 +39,11 @@ def main():
             "v": fqi.get("selection_trajectories", 0),
             "seconds": fqi["seconds"],
             "diag": [r["diagnostics"] for r in rows if r["diagnostics"]],
+            # The dynamics model the run used (variants nf*/wd* train their own).
+            # (None where the run reused a cached model: another seed's run trained it.)
+            "model_val_pct": None if d["train_report"] is None
+            else 100 * d["train_report"]["val_loss"] / d["train_report"]["val_baseline_loss"],
+            "theta1_val": rows[0]["validation"],
         })
     print("| variant | seeds | FQI train / novel (mean over seeds) | per seed train / novel | "
           "validation at the chosen theta (— : selected on rollouts) | chosen iteration | trajectories (learn + select) | "
@@ -75,6 +80,17 @@ def main():
 
         print(f"| {name} | {100 * m('bellman_failure_share'):.0f}% | "
               f"{100 * m('action_share'):.1f}% | {m('mc_correlation'):.3f} | {m('alpha'):.2f} |")
+
+    print()
+    print("Dynamics models (the one each variant's runs used):")
+    print()
+    print("| variant | dynamics val. loss, % of no-change | validation at theta = 1 |")
+    print("| --- | ---: | ---: |")
+    for name, rows in groups.items():
+        pct = next((r["model_val_pct"] for r in rows if r["model_val_pct"] is not None), None)
+        v1 = rows[0]["theta1_val"]
+        print(f"| {name} | {'—' if pct is None else f'{pct:.1f}'} | "
+              f"{'—' if v1 is None else f'{v1:.2f}'} |")
 
 
 if __name__ == "__main__":

@@ -20,6 +20,9 @@
 #   fixed       every iteration rolls out from the same 10 initial states
 #   selroll     select on the iterations' own rollout costs (no validation), fixed states
 #   noise01/04  exploration noise std 0.1 / 0.4 (default 0.2)
+#   nf3, nf7    the dynamics model's neighbourhood n_f = 3 / 7 (default 5; a model of its own)
+#   wd0, wd5e-3, wd5e-2  the dynamics training's weight decay 0 / 5e-3 / 5e-2 (default 5e-4;
+#               a model of its own)
 #   and any "+"-joined combination, e.g. baseline+paired or s10+baseline.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -42,6 +45,12 @@ keys() {
     selroll) echo "select = \"Rollouts\""; echo "fixed_states = true" ;;
     noise01) echo "noise_std = 0.1" ;;
     noise04) echo "noise_std = 0.4" ;;
+    # The model's keys live outside [fqi]: "top:" before every table, "train:" in [train].
+    nf3) echo "top:n_f = 3" ;;
+    nf7) echo "top:n_f = 7" ;;
+    wd0) echo "train:weight_decay = 0.0" ;;
+    wd5e-3) echo "train:weight_decay = 0.005" ;;
+    wd5e-2) echo "train:weight_decay = 0.05" ;;
     *) echo "unknown variant part: $1" >&2; return 2 ;;
   esac
 }
@@ -50,11 +59,21 @@ for variant in "$@"; do
     dir="$out/$variant-seed$seed"
     [ -f "$dir/results.json" ] && continue
     cfg="$(mktemp --suffix .toml)"
+    IFS=+ read -ra parts <<<"$variant"
+    lines=()
+    for p in "${parts[@]}"; do
+      out_keys="$(keys "$p")" || exit 2
+      [ -n "$out_keys" ] && while IFS= read -r k; do lines+=("$k"); done <<<"$out_keys"
+    done
     {
+      for k in "${lines[@]}"; do [[ $k == top:* ]] && echo "${k#top:}"; done
+      if printf '%s\n' "${lines[@]}" | grep -q '^train:'; then
+        echo "[train]"
+        for k in "${lines[@]}"; do [[ $k == train:* ]] && echo "${k#train:}"; done
+      fi
       echo "[fqi]"
       echo "noise_seed = $((0xF00000 + seed * 0x10000))"
-      IFS=+ read -ra parts <<<"$variant"
-      for p in "${parts[@]}"; do keys "$p"; done
+      for k in "${lines[@]}"; do [[ $k != top:* && $k != train:* ]] && echo "$k"; done
     } >"$cfg"
     # Every variant states its S: the paper's 2 unless a part sets it (the main job's default
     # run has S = 10, so leaving it out would change what "paper" means).
