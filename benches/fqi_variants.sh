@@ -23,6 +23,9 @@
 #   nf3, nf7    the dynamics model's neighbourhood n_f = 3 / 7 (default 5; a model of its own)
 #   wd0, wd5e-3, wd5e-2  the dynamics training's weight decay 0 / 5e-3 / 5e-2 (default 5e-4;
 #               a model of its own)
+#   agg100, agg300  one round of data aggregation: the unweighted servo of the first model flies
+#               100 / 300 noisy episodes, its full-length ones join the data, the model is
+#               trained again on both (a model of its own)
 #   and any "+"-joined combination, e.g. baseline+paired or s10+baseline.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -45,12 +48,15 @@ keys() {
     selroll) echo "select = \"Rollouts\""; echo "fixed_states = true" ;;
     noise01) echo "noise_std = 0.1" ;;
     noise04) echo "noise_std = 0.4" ;;
-    # The model's keys live outside [fqi]: "top:" before every table, "train:" in [train].
+    # The model's keys live outside [fqi]: "top:" before every table, "train:" in [train],
+    # "aggregate:" in [aggregate].
     nf3) echo "top:n_f = 3" ;;
     nf7) echo "top:n_f = 7" ;;
     wd0) echo "train:weight_decay = 0.0" ;;
     wd5e-3) echo "train:weight_decay = 0.005" ;;
     wd5e-2) echo "train:weight_decay = 0.05" ;;
+    agg100) echo "aggregate:trajectories = 100" ;;
+    agg300) echo "aggregate:trajectories = 300" ;;
     *) echo "unknown variant part: $1" >&2; return 2 ;;
   esac
 }
@@ -71,9 +77,13 @@ for variant in "$@"; do
         echo "[train]"
         for k in "${lines[@]}"; do [[ $k == train:* ]] && echo "${k#train:}"; done
       fi
+      if printf '%s\n' "${lines[@]}" | grep -q '^aggregate:'; then
+        echo "[aggregate]"
+        for k in "${lines[@]}"; do [[ $k == aggregate:* ]] && echo "${k#aggregate:}"; done
+      fi
       echo "[fqi]"
       echo "noise_seed = $((0xF00000 + seed * 0x10000))"
-      for k in "${lines[@]}"; do [[ $k != top:* && $k != train:* ]] && echo "$k"; done
+      for k in "${lines[@]}"; do [[ $k != top:* && $k != train:* && $k != aggregate:* ]] && echo "$k"; done
     } >"$cfg"
     # Every variant states its S: the paper's 2 unless a part sets it (the main job's default
     # run has S = 10, so leaving it out would change what "paper" means).

@@ -328,3 +328,104 @@ methods = [["zero", "unweighted"], ["fqi"]]
     assert_eq!(json(&again.runs[0]), json(&res.runs[0]));
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// A round of data aggregation (`aggregate.trajectories`): the servo's kept trajectories are
+/// the simulator's own (replayed open-loop from their seeds, the recorded actions give the
+/// recorded frames, bitwise), and a run with it acts on a model trained on both data sets,
+/// cached apart from the first model and named in the run's servo bundle.
+#[test]
+fn aggregation_appends_the_servos_own_trajectories_and_the_run_acts_on_the_model_of_both() {
+    use vs_experiment::aggregate::{aggregated_model_path, servo_dataset};
+    use vs_experiment::config::{Method, RunConfig};
+    use vs_sim::vec_env::VecCarFollowing;
+    let t = trained();
+    let mut cfg = RunConfig::default();
+    cfg.parallel = 4;
+    cfg.data.steps = t.ds.horizon;
+    cfg.aggregate.trajectories = 4;
+    let (ds, _) = servo_dataset(&cfg, &t.model, Box::new(PixelFeatures), Progress::Hidden).unwrap();
+    let seeds: Vec<u64> = ds.metadata["seeds"]
+        .split(',')
+        .map(|s| s.parse().unwrap())
+        .collect();
+    let discarded: usize = ds.metadata["discarded_episodes"].parse().unwrap();
+    assert!(
+        ds.n_traj >= 1,
+        "no servo episode lasted {} steps",
+        ds.horizon
+    );
+    assert_eq!((seeds.len(), ds.n_traj + discarded), (ds.n_traj, 4));
+    assert_eq!(ds.horizon, t.ds.horizon);
+    let mut moved = false;
+    for (k, &seed) in seeds.iter().enumerate() {
+        let mut env = VecCarFollowing::new(cfg.task.clone(), 1).unwrap();
+        env.reset(&[(CarSet::Train, seed)]).unwrap();
+        assert!(
+            env.observation(0).rgb == ds.image(k, 0),
+            "trajectory {k}: first frame"
+        );
+        for s in 0..ds.horizon {
+            let u = ds.action(k, s);
+            moved |= u.iter().any(|&x| x != 0.0);
+            env.step(&[u]).unwrap();
+            assert!(
+                env.observation(0).rgb == ds.image(k, s + 1),
+                "trajectory {k}: frame {} is not the one its action gives",
+                s + 1
+            );
+        }
+    }
+    assert!(moved, "the servo never acted");
+
+    // The whole run.
+    let mut cfg: RunConfig = vs_experiment::config::overlay(
+        &RunConfig::default(),
+        serde_json::json!({
+            "parallel": 4, "strips": 0, "n_test": 2, "methods": ["unweighted"],
+            "task": { "horizon": 20 },
+            "data": { "trajectories": 6, "steps": 10, "parallel": 4 },
+            "train": { "iterations": 150 },
+            "aggregate": { "trajectories": 4 },
+        }),
+    )
+    .unwrap();
+    cfg.methods = vec![Method::Unweighted];
+    let dir = std::env::temp_dir().join(format!("vservo-aggregate-{}", std::process::id()));
+    let (out, cache) = (dir.join("out"), dir.join("cache"));
+    let res = vs_experiment::pipeline::run(&cfg, &out, &cache, Progress::Hidden).unwrap();
+    let names: Vec<&str> = res.stages.iter().map(|s| s.name.as_str()).collect();
+    assert!(
+        names.contains(&"aggregation: dynamics training"),
+        "{names:?}"
+    );
+    let bundle = vs_dynamics::bundle::ServoBundle::load(&out).unwrap();
+    let first = vs_experiment::artifacts::cache_paths(&cfg, "", &cache)
+        .unwrap()
+        .model;
+    let agg = aggregated_model_path(&cfg, &first).unwrap();
+    let bundled = if bundle.model.is_absolute() {
+        bundle.model.clone()
+    } else {
+        out.join(&bundle.model)
+    };
+    assert_eq!(
+        std::fs::canonicalize(&bundled).unwrap(),
+        std::fs::canonicalize(&agg).unwrap()
+    );
+    let (m0, m1) = (
+        ModelFile::load(&first).unwrap(),
+        ModelFile::load(&agg).unwrap(),
+    );
+    assert_ne!(
+        m0.dynamics, m1.dynamics,
+        "the second training changed nothing"
+    );
+    assert!(res.train_report.is_some(), "the aggregated model's report");
+    // A second run reuses the aggregated model.
+    let again =
+        vs_experiment::pipeline::run(&cfg, &dir.join("out2"), &cache, Progress::Hidden).unwrap();
+    let names: Vec<&str> = again.stages.iter().map(|s| s.name.as_str()).collect();
+    assert!(names.contains(&"aggregated model (cached)"), "{names:?}");
+    assert_eq!(again.results[0].train_cars, res.results[0].train_cars);
+    std::fs::remove_dir_all(&dir).ok();
+}

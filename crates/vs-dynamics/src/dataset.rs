@@ -330,6 +330,71 @@ impl DynamicsDataset {
         Ok(())
     }
 
+    /// Append `other`'s trajectories after this set's (a round of data aggregation): the
+    /// frame size and steps per trajectory must agree, and so must the features (both
+    /// absent, or of the same extractor, map size and storage type). The metadata is this
+    /// set's.
+    pub fn append(&mut self, other: &DynamicsDataset) -> Result<()> {
+        self.check()?;
+        other.check()?;
+        let shape = |d: &DynamicsDataset| (d.horizon, d.height, d.width);
+        if shape(self) != shape(other) {
+            return Err(invalid(
+                "appended data set",
+                format!(
+                    "T={}, {}x{} images, this set's are T={}, {}x{}",
+                    other.horizon, other.height, other.width, self.horizon, self.height, self.width
+                ),
+            ));
+        }
+        let features = match (&self.features, &other.features) {
+            (None, None) => None,
+            (Some(a), Some(b)) => {
+                let key = |f: &DatasetFeatures| {
+                    (
+                        f.kind.clone(),
+                        f.channels,
+                        f.height,
+                        f.width,
+                        f.data.dtype(),
+                    )
+                };
+                if key(a) != key(b) {
+                    return Err(invalid(
+                        "appended data set's features",
+                        format!(
+                            "{:?} ({} channels, {}x{}, {:?}), this set's are {:?} ({} channels, {}x{}, {:?})",
+                            b.kind, b.channels, b.height, b.width, b.data.dtype(),
+                            a.kind, a.channels, a.height, a.width, a.data.dtype()
+                        ),
+                    ));
+                }
+                let data = match (&a.data, &b.data) {
+                    (FeatureData::F32(x), FeatureData::F32(y)) => {
+                        FeatureData::F32(Arc::new([x.as_slice(), y.as_slice()].concat()))
+                    }
+                    (FeatureData::F16(x), FeatureData::F16(y)) => {
+                        FeatureData::F16(Arc::new([x.as_slice(), y.as_slice()].concat()))
+                    }
+                    _ => unreachable!("the storage types were compared above"),
+                };
+                Some(DatasetFeatures { data, ..a.clone() })
+            }
+            _ => {
+                return Err(invalid(
+                    "appended data set's features",
+                    "one set has features and the other not",
+                ))
+            }
+        };
+        self.n_traj += other.n_traj;
+        self.images.extend_from_slice(&other.images);
+        self.actions.extend_from_slice(&other.actions);
+        self.car_models.extend_from_slice(&other.car_models);
+        self.features = features;
+        self.check()
+    }
+
     /// Frame `t` (0..=T) of trajectory `n`, H x W x 3 bytes.
     pub fn image(&self, n: usize, t: usize) -> &[u8] {
         let sz = self.height * self.width * 3;
@@ -485,6 +550,59 @@ mod tests {
             }),
             metadata: BTreeMap::from([("seed".to_string(), "7".to_string())]),
         }
+    }
+
+    /// Appending puts the other set's trajectories after this one's, frames, actions, car
+    /// models and features alike, and refuses sets of another shape or other features.
+    #[test]
+    fn append_concatenates_trajectories_and_refuses_other_shapes_and_features() {
+        let (a, b) = (small(true), {
+            let mut b = small(true);
+            b.images.iter_mut().for_each(|x| *x = x.wrapping_add(1));
+            b.car_models = vec![1, 1, 3];
+            b
+        });
+        let mut ab = a.clone();
+        ab.append(&b).unwrap();
+        assert_eq!(ab.n_traj, 6);
+        for n in 0..3 {
+            for t in 0..=a.horizon {
+                assert_eq!(ab.image(n, t), a.image(n, t));
+                assert_eq!(ab.image(3 + n, t), b.image(n, t));
+            }
+            for t in 0..a.horizon {
+                assert_eq!(ab.action(3 + n, t), b.action(n, t));
+            }
+        }
+        assert_eq!(ab.car_models, vec![0, 4, 2, 1, 1, 3]);
+        let (fa, fb, fab) = (
+            a.features.as_ref().unwrap().data.to_f32_vec(),
+            b.features.as_ref().unwrap().data.to_f32_vec(),
+            ab.features.as_ref().unwrap().data.to_f32_vec(),
+        );
+        assert_eq!(fab, [fa, fb].concat());
+        assert_eq!(ab.metadata, a.metadata);
+
+        let refused = |b: DynamicsDataset, what: &str| {
+            let mut x = a.clone();
+            let e = x.append(&b).expect_err(what).to_string();
+            assert_eq!(x, a, "{what}: a refused append changed the set");
+            e
+        };
+        let mut longer = small(false);
+        longer.horizon = 2;
+        longer.images.truncate(3 * 3 * 64 * 32 * 3);
+        longer.actions.truncate(3 * 2 * 4);
+        refused(longer, "another T");
+        assert!(refused(small(false), "no features").contains("features"));
+        let mut other = small(true);
+        other.features.as_mut().unwrap().kind = "other".into();
+        let e = refused(other, "other features");
+        assert!(e.contains("other") && e.contains("test_kind"), "{e}");
+        let mut f16 = small(true);
+        let f = f16.features.as_mut().unwrap();
+        f.data = FeatureData::from_f32(f.data.to_f32_vec(), FeatureDtype::F16);
+        refused(f16, "f16 features");
     }
 
     #[test]

@@ -54,7 +54,7 @@ const TRAIN_CHECKPOINT: &str = "train.safetensors";
 /// The training report in a run directory's `checkpoints/`.
 const TRAIN_REPORT: &str = "train-report.json";
 
-fn hash_of(parts: &[&dyn erased::Json]) -> Result<String> {
+pub(crate) fn hash_of(parts: &[&dyn erased::Json]) -> Result<String> {
     let mut h = Sha256::new();
     for p in parts {
         h.update(p.json()?.as_bytes());
@@ -254,7 +254,7 @@ pub fn train_model(
 /// checkpoint (when it belongs to this model) and write one every
 /// `cfg.train_checkpoint_every` iterations, and record the report there before the model
 /// enters the cache.
-fn train_model_checkpointed(
+pub(crate) fn train_model_checkpointed(
     cfg: &RunConfig,
     ds: &DynamicsDataset,
     path: &Path,

@@ -116,6 +116,7 @@ pub struct RunConfig {
     pub train: TrainParams,
     pub fqi: FqiParams,
     pub cem: CemParams,
+    pub aggregate: AggregateParams,
 }
 
 impl Default for RunConfig {
@@ -142,6 +143,7 @@ impl Default for RunConfig {
             train: TrainParams::default(),
             fqi: FqiParams::default(),
             cem: CemParams::default(),
+            aggregate: AggregateParams::default(),
         }
     }
 }
@@ -202,6 +204,42 @@ impl RunConfig {
             } else {
                 FeatureDtype::F16
             })
+    }
+}
+
+/// One round of data aggregation (issue 22, "dynamics where the servo flies"): after the
+/// model of [`DataParams`] is trained, the unweighted servo (theta = 1, the FQI methods' box
+/// mode) acts through it for `trajectories` episodes with exploration noise, on the training
+/// cars from the protocol's aggregation seeds ([`Seeds::aggregate`]); the episodes that last
+/// the data set's `steps` without a failure join the data set (their first `steps` steps),
+/// and the model is trained again on the whole, with the same training settings. Every
+/// method then acts on that model. Off (`trajectories = 0`) by default: the paper's data set.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct AggregateParams {
+    /// Servo episodes to run (0: no aggregation).
+    pub trajectories: usize,
+    /// Standard deviation of the exploration noise on the servo's normalized action (FQI's
+    /// default, 0.2).
+    pub noise_std: f64,
+    /// Seed of the exploration noise.
+    pub noise_seed: u64,
+}
+
+impl Default for AggregateParams {
+    fn default() -> Self {
+        Self {
+            trajectories: 0,
+            noise_std: 0.2,
+            noise_seed: 0xA00000,
+        }
+    }
+}
+
+impl AggregateParams {
+    /// Whether a round runs.
+    pub fn enabled(&self) -> bool {
+        self.trajectories > 0
     }
 }
 
@@ -309,6 +347,7 @@ pub fn seed_overrides(seed: u64) -> serde_json::Value {
         "train": { "seed": seed },
         "fqi": { "noise_seed": seed },
         "cem": { "seed": seed, "noise_seed": seed },
+        "aggregate": { "noise_seed": seed },
     })
 }
 

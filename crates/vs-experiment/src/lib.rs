@@ -5,7 +5,8 @@
 //!
 //! * [`config`]: the run configuration and its defaults; [`validate`]: its ranges, checked
 //!   before any work starts (errors name the key path).
-//! * [`datagen`]: the dynamics data set (SPEC 1, paper appendix C) and its features.
+//! * [`datagen`]: the dynamics data set (SPEC 1, paper appendix C) and its features;
+//!   [`aggregate`]: a round of data aggregation (the servo's own trajectories join it).
 //! * [`sim_source`]: the simulator adapter, a [`vs_fqi::rollout::RolloutSource`] that renders
 //!   and steps real episodes.
 //! * [`cache`]: the content-addressed, self-repairing artifact cache; [`artifacts`]: building
@@ -16,6 +17,7 @@
 //! * [`sweep`]: the one sweep engine (grid files, cells, reuse, merged tables and
 //!   validation's picks), for `fqi sweep` and `python -m vservo.sweep`.
 
+pub mod aggregate;
 pub mod artifacts;
 pub mod cache;
 pub mod config;

@@ -407,6 +407,19 @@ fn execute_in(
         progress,
         &mut stages,
     )?;
+    let (model, model_path, extractor, train_report) = if cfg.aggregate.enabled() {
+        crate::aggregate::obtain_aggregated_model(
+            cfg,
+            &paths,
+            model,
+            extractor,
+            run_dir,
+            progress,
+            &mut stages,
+        )?
+    } else {
+        (model, paths.model.clone(), extractor, train_report)
+    };
     let t = Instant::now();
     let mut src = SimSource::new(cfg.task.clone(), cfg.parallel, &model, extractor)?;
     stages.push(Stage::new("simulator", t));
@@ -439,7 +452,7 @@ fn execute_in(
             write(&out.join(name), &serde_json::to_string_pretty(th)?)?;
         }
     }
-    if let Some(bundle) = servo_bundle(cfg, &results, &paths.model, &fingerprint)? {
+    if let Some(bundle) = servo_bundle(cfg, &results, &model_path, &fingerprint)? {
         bundle.save(out)?;
     }
     // Learning curves.

@@ -50,6 +50,17 @@ pub fn episode_err(e: RunError<FqiError>) -> FqiError {
 /// The RGB observations of one episode, in order (the first is the goal image).
 pub type Frames = Vec<Vec<u8>>;
 
+/// One episode as [`SimSource::rollouts_captured`] keeps it.
+#[derive(Clone, Debug, Default)]
+pub struct Captured {
+    /// Every observation, the first one's included.
+    pub frames: Frames,
+    /// The normalized actions the simulator realised, one per step.
+    pub actions: Vec<[f32; 4]>,
+    /// Whether the episode ended in a failure (the car lost or too close), not at the horizon.
+    pub failed: bool,
+}
+
 /// Per-task state: the task's servo (goal, theta, the terms of its latest observation) and
 /// scratch pyramids for the goal and the current observation.
 struct Slot {
@@ -74,7 +85,7 @@ pub struct SimSource {
     n_cl: usize,
     /// When set, the RGB observations of every step are kept (for image strips).
     capture: bool,
-    captured: Vec<Frames>,
+    captured: Vec<Captured>,
     renderer_info: String,
     progress: Progress,
 }
@@ -183,11 +194,32 @@ impl SimSource {
         policy: &PolicySpec,
         episodes: &[Episode],
     ) -> Result<Vec<(Rollout, Frames)>, FqiError> {
+        Ok(self
+            .rollouts_captured(policy, 0.0, 0, episodes)?
+            .into_iter()
+            .map(|(r, c)| (r, c.frames))
+            .collect())
+    }
+
+    /// Run `policy` from `episodes` with exploration noise (as [`RolloutSource::rollouts`]
+    /// does) and also return each episode's observations, actions and how it ended.
+    pub fn rollouts_captured(
+        &mut self,
+        policy: &PolicySpec,
+        noise_std: f64,
+        noise_seed: u64,
+        episodes: &[Episode],
+    ) -> Result<Vec<(Rollout, Captured)>, FqiError> {
         self.capture = true;
-        let out = self.rollouts(policy, 0.0, 0, episodes, false);
+        let out = self.rollouts(policy, noise_std, noise_seed, episodes, false);
         self.capture = false;
-        let frames = std::mem::take(&mut self.captured);
-        Ok(out?.into_iter().zip(frames).collect())
+        let captured = std::mem::take(&mut self.captured);
+        Ok(out?.into_iter().zip(captured).collect())
+    }
+
+    /// The feature extractor back (the source is done).
+    pub fn into_extractor(self) -> Box<dyn FeatureExtractor> {
+        self.servos.extractor
     }
 
     /// The feature extractor's kind (e.g. "pixels").
@@ -263,8 +295,8 @@ struct RolloutRun<'a> {
     needs_features: bool,
     /// Transitions per episode (when recording).
     transitions: Vec<Vec<Transition>>,
-    /// Observations per episode (when capturing).
-    frames: Option<Vec<Frames>>,
+    /// Observations, actions and endings per episode (when capturing).
+    frames: Option<Vec<Captured>>,
     /// phi of the step being taken and the servo terms of the state it is taken in, per task
     /// (when recording).
     phis: Vec<Vec<f64>>,
@@ -293,7 +325,9 @@ impl Agent for RolloutRun<'_> {
     fn begin(&mut self, env: &VecCarFollowing, fresh: &[Running]) -> Result<(), FqiError> {
         if let Some(frames) = &mut self.frames {
             for r in fresh {
-                frames[r.episode].push(env.observation(r.slot).rgb.clone());
+                frames[r.episode]
+                    .frames
+                    .push(env.observation(r.slot).rgb.clone());
             }
         }
         if self.needs_features {
@@ -352,7 +386,10 @@ impl Agent for RolloutRun<'_> {
                 });
             }
             if let Some(frames) = &mut self.frames {
-                frames[s.run.episode].push(env.observation(i).rgb.clone());
+                let c = &mut frames[s.run.episode];
+                c.frames.push(env.observation(i).rgb.clone());
+                c.actions.push(info.action);
+                c.failed = info.termination.is_some_and(|t| t.is_failure());
             }
             if s.ended {
                 (self.ended)();
@@ -405,7 +442,9 @@ impl RolloutSource for SimSource {
             record,
             needs_features: record || !matches!(policy, PolicySpec::Zero),
             transitions: vec![Vec::new(); episodes.len()],
-            frames: self.capture.then(|| vec![Vec::new(); episodes.len()]),
+            frames: self
+                .capture
+                .then(|| vec![Captured::default(); episodes.len()]),
             phis: vec![vec![0.0; width]; n_slots],
             states: vec![Vec::new(); n_slots],
             ended: &|| bar.inc(1),

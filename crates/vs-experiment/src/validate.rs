@@ -15,8 +15,8 @@ use vs_dynamics::train::TrainParams;
 use vs_features::FeatureSpec;
 use vs_sim::task::{TaskError, TaskParams};
 
-use crate::config::DataParams;
 use crate::config::RunConfig;
+use crate::config::{AggregateParams, DataParams};
 use vs_fqi::cem::CemParams;
 use vs_fqi::fqi::FqiParams;
 use vs_fqi::protocol::Seeds;
@@ -213,6 +213,20 @@ pub fn validate_cem(c: &CemParams) -> Result<(), ConfigError> {
     c.validate().map_err(|e| from_fqi("cem", e))
 }
 
+/// Check the aggregation round's settings (its episodes come from the protocol's aggregation
+/// seeds, so their number is bounded like the data set's).
+pub fn validate_aggregate(a: &AggregateParams) -> Result<(), ConfigError> {
+    in_range(
+        "aggregate.trajectories",
+        a.trajectories,
+        &(0..=*limits::DATA_TRAJECTORIES.end()),
+    )?;
+    if !(a.noise_std.is_finite() && (0.0..=1.0).contains(&a.noise_std)) {
+        return Err(err("aggregate.noise_std", a.noise_std, "[0, 1]"));
+    }
+    Ok(())
+}
+
 impl RunConfig {
     /// Check every value of the run before any work starts; the first one out of range is the
     /// error. The feature spec is parsed (an `onnx:FILE` export's sidecar is read), but no
@@ -263,6 +277,7 @@ impl RunConfig {
         validate_train(&self.train, self.dynamics, self.n_f)?;
         validate_fqi(&self.fqi)?;
         validate_cem(&self.cem)?;
+        validate_aggregate(&self.aggregate)?;
         debug_assert!(Seeds::N_TEST == *limits::N_TEST.end());
         Ok(())
     }

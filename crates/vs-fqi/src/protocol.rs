@@ -11,6 +11,7 @@
 //! | FQI training rollouts, sampling iteration s | 100_000 + 1_000 s .. + n |
 //! | CEM candidate rollouts, CEM iteration i | 200_000 + 1_000 i .. + n |
 //! | test (100) | 1_000_000 .. 1_000_100 |
+//! | data aggregation (the servo's own dynamics data) | 2_000_000 .. + n |
 //!
 //! Exploration noise seeds are separate streams ([`Seeds::fqi_noise`], [`Seeds::cem_noise`]).
 
@@ -37,6 +38,9 @@ impl Seeds {
     pub const TRAIN_BASE: u64 = 100_000;
     pub const CEM_BASE: u64 = 200_000;
     pub const TEST_BASE: u64 = 1_000_000;
+    pub const AGGREGATE_BASE: u64 = 2_000_000;
+    /// Aggregation episodes at most (below 3_000_000).
+    pub const MAX_AGGREGATE: usize = 1_000_000;
     /// Room per iteration inside the training and CEM ranges.
     pub const PER_ITER: u64 = 1_000;
     /// FQI sampling iterations whose training seeds stay below the CEM range (100).
@@ -104,6 +108,19 @@ impl Seeds {
     /// The 100 test episodes with car-set tag `car_set`: the seeds are the same for every set.
     pub fn test(car_set: &str) -> Vec<Episode> {
         Self::range(Self::TEST_BASE, Self::N_TEST, car_set)
+    }
+
+    /// The `n` episodes whose servo rollouts join the dynamics data in a round of data
+    /// aggregation (train cars, like the data set); `n` must be at most [`Self::MAX_AGGREGATE`].
+    pub fn aggregate(n: usize) -> Result<Vec<Episode>, FqiError> {
+        if n > Self::MAX_AGGREGATE {
+            return Err(FqiError::InvalidParam {
+                name: "aggregation episodes",
+                value: n.to_string(),
+                reason: "at most 1,000,000",
+            });
+        }
+        Ok(Self::range(Self::AGGREGATE_BASE, n, TRAIN_CARS))
     }
 
     /// Exploration-noise seed of FQI sampling iteration `iter`.
@@ -206,6 +223,8 @@ mod tests {
             push(Seeds::cem(i, 1000).unwrap());
         }
         push(Seeds::test(TRAIN_CARS));
+        push(Seeds::aggregate(Seeds::MAX_AGGREGATE).unwrap());
+        assert!(Seeds::aggregate(Seeds::MAX_AGGREGATE + 1).is_err());
         assert!(Seeds::training(0, 1001).is_err());
         // One iteration further would reuse CEM's (resp. the test episodes') seeds.
         assert!(Seeds::training(Seeds::MAX_FQI_ITERS, 1).is_err());
