@@ -126,6 +126,18 @@ pub fn servo_dataset(
     Ok((ds, src.into_extractor()))
 }
 
+/// What [`obtain_aggregated_model`] gives the run.
+pub(crate) struct Aggregated {
+    /// The model trained on the data set and the servo's trajectories.
+    pub model: ModelFile,
+    /// Its cache file.
+    pub path: PathBuf,
+    /// The extractor, back from the servo's rollouts.
+    pub extractor: Box<dyn FeatureExtractor>,
+    /// Its training report, when this call trained it.
+    pub report: Option<TrainReport>,
+}
+
 /// The run's model after the aggregation round (cached at [`aggregated_model_path`]), its
 /// path, the extractor back and, when this call trained it, its training report. `first` is
 /// the model of the run's data set.
@@ -137,12 +149,7 @@ pub(crate) fn obtain_aggregated_model(
     run_dir: &RunDir,
     progress: Progress,
     stages: &mut Vec<Stage>,
-) -> Result<(
-    ModelFile,
-    PathBuf,
-    Box<dyn FeatureExtractor>,
-    Option<TrainReport>,
-)> {
+) -> Result<Aggregated> {
     let path = aggregated_model_path(cfg, &paths.model)?;
     let t = Instant::now();
     let mut extractor = Some(extractor);
@@ -188,5 +195,10 @@ pub(crate) fn obtain_aggregated_model(
     }
     stages.extend(built);
     let extractor = extractor.context("the extractor was used up")?;
-    Ok((model, path, extractor, report))
+    Ok(Aggregated {
+        model,
+        path,
+        extractor,
+        report,
+    })
 }

@@ -408,7 +408,7 @@ fn execute_in(
         &mut stages,
     )?;
     let (model, model_path, extractor, train_report) = if cfg.aggregate.enabled() {
-        crate::aggregate::obtain_aggregated_model(
+        let a = crate::aggregate::obtain_aggregated_model(
             cfg,
             &paths,
             model,
@@ -416,7 +416,8 @@ fn execute_in(
             run_dir,
             progress,
             &mut stages,
-        )?
+        )?;
+        (a.model, a.path, a.extractor, a.report)
     } else {
         (model, paths.model.clone(), extractor, train_report)
     };
