@@ -347,8 +347,8 @@ impl DynamicsDataset {
                 ),
             ));
         }
-        let features = match (&self.features, &other.features) {
-            (None, None) => None,
+        match (&self.features, &other.features) {
+            (None, None) => {}
             (Some(a), Some(b)) => {
                 let key = |f: &DatasetFeatures| {
                     (
@@ -369,16 +369,6 @@ impl DynamicsDataset {
                         ),
                     ));
                 }
-                let data = match (&a.data, &b.data) {
-                    (FeatureData::F32(x), FeatureData::F32(y)) => {
-                        FeatureData::F32(Arc::new([x.as_slice(), y.as_slice()].concat()))
-                    }
-                    (FeatureData::F16(x), FeatureData::F16(y)) => {
-                        FeatureData::F16(Arc::new([x.as_slice(), y.as_slice()].concat()))
-                    }
-                    _ => unreachable!("the storage types were compared above"),
-                };
-                Some(DatasetFeatures { data, ..a.clone() })
             }
             _ => {
                 return Err(invalid(
@@ -386,12 +376,19 @@ impl DynamicsDataset {
                     "one set has features and the other not",
                 ))
             }
-        };
+        }
+        // Checked: nothing below fails. The features grow in place unless shared.
+        if let (Some(a), Some(b)) = (&mut self.features, &other.features) {
+            match (&mut a.data, &b.data) {
+                (FeatureData::F32(x), FeatureData::F32(y)) => Arc::make_mut(x).extend_from_slice(y),
+                (FeatureData::F16(x), FeatureData::F16(y)) => Arc::make_mut(x).extend_from_slice(y),
+                _ => unreachable!("the storage types were compared above"),
+            }
+        }
         self.n_traj += other.n_traj;
         self.images.extend_from_slice(&other.images);
         self.actions.extend_from_slice(&other.actions);
         self.car_models.extend_from_slice(&other.car_models);
-        self.features = features;
         self.check()
     }
 

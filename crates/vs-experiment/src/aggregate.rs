@@ -84,8 +84,7 @@ pub fn servo_dataset(
     let mut seeds = Vec::new();
     for (ep, (_, c)) in episodes.iter().zip(runs) {
         // Lasted `steps` steps, and not by failing at the last of them.
-        let failed_in_window = c.failed && c.actions.len() <= steps;
-        if c.actions.len() < steps || failed_in_window {
+        if c.actions.len() < steps || (c.failed && c.actions.len() == steps) {
             discarded += 1;
             continue;
         }

@@ -296,7 +296,7 @@ struct RolloutRun<'a> {
     /// Transitions per episode (when recording).
     transitions: Vec<Vec<Transition>>,
     /// Observations, actions and endings per episode (when capturing).
-    frames: Option<Vec<Captured>>,
+    captured: Option<Vec<Captured>>,
     /// phi of the step being taken and the servo terms of the state it is taken in, per task
     /// (when recording).
     phis: Vec<Vec<f64>>,
@@ -323,9 +323,9 @@ impl Agent for RolloutRun<'_> {
     }
 
     fn begin(&mut self, env: &VecCarFollowing, fresh: &[Running]) -> Result<(), FqiError> {
-        if let Some(frames) = &mut self.frames {
+        if let Some(captured) = &mut self.captured {
             for r in fresh {
-                frames[r.episode]
+                captured[r.episode]
                     .frames
                     .push(env.observation(r.slot).rgb.clone());
             }
@@ -385,8 +385,8 @@ impl Agent for RolloutRun<'_> {
                     failure: info.termination.is_some_and(|t| t.is_failure()),
                 });
             }
-            if let Some(frames) = &mut self.frames {
-                let c = &mut frames[s.run.episode];
+            if let Some(captured) = &mut self.captured {
+                let c = &mut captured[s.run.episode];
                 c.frames.push(env.observation(i).rgb.clone());
                 c.actions.push(info.action);
                 c.failed = info.termination.is_some_and(|t| t.is_failure());
@@ -442,7 +442,7 @@ impl RolloutSource for SimSource {
             record,
             needs_features: record || !matches!(policy, PolicySpec::Zero),
             transitions: vec![Vec::new(); episodes.len()],
-            frames: self
+            captured: self
                 .capture
                 .then(|| vec![Captured::default(); episodes.len()]),
             phis: vec![vec![0.0; width]; n_slots],
@@ -451,8 +451,8 @@ impl RolloutSource for SimSource {
         };
         let outcomes = episodes::run(&mut self.env, &mut run, None).map_err(episode_err)?;
         bar.finish_and_clear();
-        if let Some(frames) = run.frames.take() {
-            self.captured.extend(frames);
+        if let Some(captured) = run.captured.take() {
+            self.captured.extend(captured);
         }
         Ok(outcomes
             .into_iter()
