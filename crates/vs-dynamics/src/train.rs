@@ -2244,8 +2244,10 @@ mod tests {
     /// check). The first run has the shapes of every table before issue 21 (32/16/8 levels):
     /// its hash is the reference code's. The second has a level narrower than 8 columns
     /// (2x12), which since issue 21 trains with the narrow kernel (the batch on the lanes,
-    /// other rounding than the scalar loop before it): its hash was recorded then, with the
-    /// first run's checked unchanged by the same change.
+    /// other rounding than the scalar loop before it): its hash was recorded with the
+    /// explicit AVX2 narrow kernel (each weight's gradient summed lane-wise, eight weights'
+    /// lanes reduced together; the previous narrow kernel's was 0xb44e_471e_b925_4cca), with
+    /// the first run's checked unchanged by the same change.
     /// The values belong to the AVX2 + FMA kernels, which every x86_64 machine this project
     /// trains on runs; other targets take the portable kernels and round differently.
     #[test]
@@ -2262,7 +2264,7 @@ mod tests {
                 h[0]
             );
             assert_eq!(
-                h[1], 0xb44e_471e_b925_4cca,
+                h[1], 0xe7fd_c271_e12e_e56e,
                 "narrow level: hash {:#018x}",
                 h[1]
             );

@@ -538,11 +538,12 @@ fn has_fast_training_kernel(g: &LevelGeom) -> bool {
         && g.w % 8 == 0
 }
 
-/// True when [`lc_train_batch_adam`] runs for this shape on this CPU (the fused step exists
-/// only as AVX2 + FMA code; elsewhere training computes the gradient and steps separately).
+/// True when [`lc_train_batch_adam`] runs for this shape on this CPU: every locally connected
+/// shape with AVX2 + FMA (the register-blocked kernel where it applies, the narrow one
+/// elsewhere); without them training computes the gradient and steps separately.
 #[cfg(feature = "train")]
 pub(crate) fn has_fused_adam_kernel(g: &LevelGeom) -> bool {
-    has_fast_training_kernel(g) && avx2_fma()
+    g.variant == Variant::LocallyConnected && avx2_fma()
 }
 
 /// Scratch of the batched training kernels (sized on first use).
@@ -559,33 +560,92 @@ pub(crate) struct TrainScratch {
     l2: Vec<f32>,
     /// Every sample's sum r^2.
     losses: Vec<f64>,
-    /// The narrow kernel's maps, position-major with the batch on the lanes.
-    narrow: Vec<[f32; narrow::LANES]>,
+    /// The narrow kernels' working memory.
+    narrow: narrow::Scratch,
 }
 
 /// The training data term for locally connected maps narrower than the column kernels' 8
 /// lanes (any shape in fact): the samples of the batch are the vector lanes. For each output
 /// position, each term's map a_t = W_t * y + B_t of up to [`LANES`] samples at once, the
-/// residual, then each weight's gradient as one dot product over the lanes; taps outside the
+/// residual, then each weight's gradient as a dot product over the lanes; taps outside the
 /// map (zero padding) are skipped, so a 1x1 level costs one tap instead of n_f^2.
+/// With AVX2 + FMA: explicit 8-lane code, each weight's products summed lane-wise over the
+/// batch and the lanes of eight weights reduced together (one transpose-add for eight sums);
+/// the fused variant [`train_batch_adam`] steps each output row's weights with Adam as soon
+/// as the row's gradient is complete. Elsewhere a portable version of the same loops.
 #[cfg(feature = "train")]
 pub(crate) mod narrow {
-    use super::{LevelGeom, N_TERMS};
+    use super::{AdamStep, LevelGeom, N_TERMS};
 
     /// Samples per lane group.
     pub const LANES: usize = 32;
     type Lanes = [f32; LANES];
 
-    /// Sum of one lane group in 8 partial sums (vectorisable).
-    #[inline(always)]
-    fn hsum(v: &Lanes) -> f32 {
-        let mut acc = [0.0f32; 8];
-        for k in 0..LANES / 8 {
-            for i in 0..8 {
-                acc[i] += v[k * 8 + i];
+    /// The narrow kernels' working memory (sized on first use).
+    #[derive(Default)]
+    pub struct Scratch {
+        /// Every lane group's y then y' maps, position-major: [group][2 h w] x lanes (lanes
+        /// past the batch zero).
+        maps: Vec<Lanes>,
+        /// Every lane group's term factors: [group][term] x lanes (1 for the drift, u_j; 0 past
+        /// the batch, which zeroes those lanes' residuals).
+        mult: Vec<[Lanes; N_TERMS]>,
+        /// One output position's (term, tap) pairs' gradients, lane-wise: [term * taps + tap]
+        /// x 8 lanes, padded to a multiple of 8 entries.
+        acc: Vec<[f32; 8]>,
+        /// The in-map taps of one output position: (offset of the weight in its term's block
+        /// `(dy * n_f + dx) * w + x`, input position).
+        taps: Vec<(usize, usize)>,
+        /// The sums of `acc`'s entries.
+        sums: Vec<f32>,
+        /// One output row's weight gradient (laid out as the row's weights) and bias gradient.
+        grow: Vec<f32>,
+        gbrow: Vec<f32>,
+    }
+
+    /// Lays out the batch's maps and term factors by lane group; returns the group count.
+    fn fill(
+        g: &LevelGeom,
+        ys: &[&[f32]],
+        y1s: &[&[f32]],
+        us: &[[f32; 4]],
+        s: &mut Scratch,
+    ) -> usize {
+        let hw = g.h * g.w;
+        let groups = ys.len().div_ceil(LANES);
+        // Every lane of the batch is written below; those past it must be zero.
+        if s.maps.len() != groups * 2 * hw || ys.len() % LANES != 0 {
+            s.maps.clear();
+            s.maps.resize(groups * 2 * hw, [0.0; LANES]);
+        }
+        s.mult.clear();
+        s.mult.resize(groups, [[0.0; LANES]; N_TERMS]);
+        for (i, ((y, y1), u)) in ys.iter().zip(y1s).zip(us).enumerate() {
+            let (grp, l) = (i / LANES, i % LANES);
+            let (y, y1) = (&y[..hw], &y1[..hw]);
+            let maps = &mut s.maps[grp * 2 * hw..(grp + 1) * 2 * hw];
+            for p in 0..hw {
+                maps[p][l] = y[p];
+                maps[hw + p][l] = y1[p];
+            }
+            let mult = &mut s.mult[grp];
+            mult[0][l] = 1.0;
+            for j in 0..4 {
+                mult[j + 1][l] = u[j];
             }
         }
-        ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]))
+        groups
+    }
+
+    /// The lengths every narrow kernel indexes (a panic names a caller's bug, not bad data).
+    fn check(g: &LevelGeom, w: &[f32], b: &[f32], ys: &[&[f32]], y1s: &[&[f32]], us: &[[f32; 4]]) {
+        assert!(ys.len() == y1s.len() && ys.len() == us.len());
+        assert!(w.len() == g.w_len() && b.len() == g.b_len());
+        let hw = g.h * g.w;
+        assert!(
+            ys.iter().chain(y1s).all(|m| m.len() >= hw),
+            "maps shorter than the level"
+        );
     }
 
     /// Adds the gradient of 1/2 sum_batch |r|^2 * `scale` over the batch to `gw` and `gb`;
@@ -601,44 +661,301 @@ pub(crate) mod narrow {
         scale: f32,
         gw: &mut [f32],
         gb: &mut [f32],
-        maps: &mut Vec<Lanes>,
+        s: &mut Scratch,
     ) -> f64 {
-        assert!(ys.len() == y1s.len() && ys.len() == us.len());
-        assert!(w.len() == g.w_len() && gw.len() == w.len());
-        assert!(b.len() == g.b_len() && gb.len() == b.len());
+        check(g, w, b, ys, y1s, us);
+        assert!(gw.len() == w.len() && gb.len() == b.len());
         #[cfg(target_arch = "x86_64")]
         {
             if super::avx2_fma() {
-                // SAFETY: the CPU has AVX2 and FMA; the body is safe code.
-                return unsafe { train_batch_avx2(g, w, b, ys, y1s, us, scale, gw, gb, maps) };
+                let groups = fill(g, ys, y1s, us, s);
+                let (row_w, row_b) = (N_TERMS * g.nf * g.nf * g.w, N_TERMS * g.w);
+                let mut loss = 0.0f64;
+                for row in 0..g.h {
+                    // SAFETY: the CPU has AVX2 and FMA; `fill` laid out `groups` groups.
+                    loss += unsafe { avx2::row(g, w, b, row, groups, scale, s) };
+                    let gwr = &mut gw[row * row_w..(row + 1) * row_w];
+                    for (d, &v) in gwr.iter_mut().zip(&s.grow) {
+                        *d += v;
+                    }
+                    let gbr = &mut gb[row * row_b..(row + 1) * row_b];
+                    for (d, &v) in gbr.iter_mut().zip(&s.gbrow) {
+                        *d += v;
+                    }
+                }
+                return loss;
             }
         }
-        body::<false>(g, w, b, ys, y1s, us, scale, gw, gb, maps)
+        portable(g, w, b, ys, y1s, us, scale, gw, gb, s)
+    }
+
+    /// [`train_batch`]'s gradient (from zero), weight decay added, then one Adam step on `w`,
+    /// `b` and their moments, row by row: exactly the separate passes' operations on the same
+    /// gradient (zeroed gradient plus the data term, plus decay, then `Unit::adam`'s
+    /// expression), so bitwise theirs. Returns sum r^2, or None without AVX2 + FMA.
+    #[allow(clippy::too_many_arguments)]
+    pub fn train_batch_adam(
+        g: &LevelGeom,
+        w: &mut [f32],
+        b: &mut [f32],
+        ys: &[&[f32]],
+        y1s: &[&[f32]],
+        us: &[[f32; 4]],
+        scale: f32,
+        step: AdamStep,
+        (m, v): (&mut [f32], &mut [f32]),
+        (mb, vb): (&mut [f32], &mut [f32]),
+        s: &mut Scratch,
+    ) -> Option<f64> {
+        check(g, w, b, ys, y1s, us);
+        assert!(m.len() == w.len() && v.len() == w.len());
+        assert!(mb.len() == b.len() && vb.len() == b.len());
+        #[cfg(target_arch = "x86_64")]
+        {
+            if super::avx2_fma() {
+                let groups = fill(g, ys, y1s, us, s);
+                let (row_w, row_b) = (N_TERMS * g.nf * g.nf * g.w, N_TERMS * g.w);
+                let mut loss = 0.0f64;
+                for row in 0..g.h {
+                    // SAFETY: the CPU has AVX2 and FMA; `fill` laid out `groups` groups. A row
+                    // reads only its own weights and biases, so stepping them after is safe.
+                    loss += unsafe { avx2::row(g, w, b, row, groups, scale, s) };
+                    let (rw, rb) = (
+                        row * row_w..(row + 1) * row_w,
+                        row * row_b..(row + 1) * row_b,
+                    );
+                    // SAFETY: the CPU has AVX2 and FMA.
+                    unsafe {
+                        avx2::adam(
+                            &mut w[rw.clone()],
+                            &s.grow,
+                            &mut m[rw.clone()],
+                            &mut v[rw],
+                            &step,
+                            true,
+                        );
+                        avx2::adam(
+                            &mut b[rb.clone()],
+                            &s.gbrow,
+                            &mut mb[rb.clone()],
+                            &mut vb[rb],
+                            &step,
+                            false,
+                        );
+                    }
+                }
+                return Some(loss);
+            }
+        }
+        let _ = (scale, step, m, v, mb, vb, s);
+        None
+    }
+
+    /// Adam on one row's parameters from its data gradient: the training loop's separate
+    /// passes, operation for operation (the gradient starts at zero, `add_decay` adds the
+    /// weights' decay, then `Unit::adam`).
+    #[inline(always)]
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+    fn adam(x: &mut [f32], grad: &[f32], m: &mut [f32], v: &mut [f32], s: &AdamStep, decay: bool) {
+        let (b1, b2, c1, c2, lr, eps) = (s.b1, s.b2, s.c1, s.c2, s.lr, s.eps);
+        let decay = decay && s.weight_decay > 0.0;
+        for (((x, &gr), m), v) in x.iter_mut().zip(grad).zip(m.iter_mut()).zip(v.iter_mut()) {
+            let mut g = 0.0f32 + gr;
+            if decay {
+                g += s.weight_decay * *x;
+            }
+            *m = b1 * *m + (1.0 - b1) * g;
+            *v = b2 * *v + (1.0 - b2) * g * g;
+            *x -= lr * (*m * c1) / ((*v * c2).sqrt() + eps);
+        }
     }
 
     #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    #[allow(clippy::too_many_arguments)]
-    unsafe fn train_batch_avx2(
-        g: &LevelGeom,
-        w: &[f32],
-        b: &[f32],
-        ys: &[&[f32]],
-        y1s: &[&[f32]],
-        us: &[[f32; 4]],
-        scale: f32,
-        gw: &mut [f32],
-        gb: &mut [f32],
-        maps: &mut Vec<Lanes>,
-    ) -> f64 {
-        body::<true>(g, w, b, ys, y1s, us, scale, gw, gb, maps)
+    mod avx2 {
+        use super::{AdamStep, LevelGeom, Scratch, LANES, N_TERMS};
+        use std::arch::x86_64::*;
+
+        /// [`super::adam`] compiled for 8 lanes (no contraction into FMAs: bitwise the same).
+        ///
+        /// # Safety
+        /// AVX2 and FMA are available.
+        #[target_feature(enable = "avx2,fma")]
+        pub(super) unsafe fn adam(
+            x: &mut [f32],
+            grad: &[f32],
+            m: &mut [f32],
+            v: &mut [f32],
+            s: &AdamStep,
+            decay: bool,
+        ) {
+            super::adam(x, grad, m, v, s, decay)
+        }
+
+        /// Sums of eight 8-lane vectors: out[j] = sum of v[j]'s lanes.
+        #[inline]
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn hsum8(v: &[[f32; 8]]) -> [f32; 8] {
+            let l = |i: usize| _mm256_loadu_ps(v[i].as_ptr());
+            // [a01 a23 b01 b23 | a45 a67 b45 b67], ...
+            let t0 = _mm256_hadd_ps(l(0), l(1));
+            let t1 = _mm256_hadd_ps(l(2), l(3));
+            let t2 = _mm256_hadd_ps(l(4), l(5));
+            let t3 = _mm256_hadd_ps(l(6), l(7));
+            // [a0-3 b0-3 c0-3 d0-3 | a4-7 b4-7 c4-7 d4-7], the same for e..h
+            let u0 = _mm256_hadd_ps(t0, t1);
+            let u1 = _mm256_hadd_ps(t2, t3);
+            let lo = _mm256_permute2f128_ps::<0x20>(u0, u1);
+            let hi = _mm256_permute2f128_ps::<0x31>(u0, u1);
+            let mut out = [0.0f32; 8];
+            _mm256_storeu_ps(out.as_mut_ptr(), _mm256_add_ps(lo, hi));
+            out
+        }
+
+        /// One output row: every position's forward pass, residual and gradient over every
+        /// lane group; writes the row's weight gradient to `s.grow` and bias gradient to
+        /// `s.gbrow` (taps in the zero padding get 0). Returns the row's sum r^2.
+        ///
+        /// # Safety
+        /// AVX2 and FMA are available; `s` holds `groups` lane groups laid out by `fill`
+        /// for `g`; `w`, `b` have the level's lengths.
+        #[target_feature(enable = "avx2,fma")]
+        pub(super) unsafe fn row(
+            g: &LevelGeom,
+            w: &[f32],
+            b: &[f32],
+            row: usize,
+            groups: usize,
+            scale: f32,
+            s: &mut Scratch,
+        ) -> f64 {
+            let (h, wd, nf) = (g.h, g.w, g.nf);
+            let (r, hw, block) = (nf / 2, h * wd, nf * nf * wd);
+            let row_w = N_TERMS * block;
+            let wr = &w[row * row_w..(row + 1) * row_w];
+            assert!(s.maps.len() >= groups * 2 * hw && s.mult.len() >= groups);
+            s.grow.clear();
+            s.grow.resize(row_w, 0.0);
+            s.gbrow.clear();
+            s.gbrow.resize(N_TERMS * wd, 0.0);
+            let scale = _mm256_set1_ps(scale);
+            let mut loss = _mm256_setzero_pd();
+            // Input rows row + dy - r inside the map.
+            let (dy0, dy1) = (r.saturating_sub(row), nf.min(h + r - row));
+            for x in 0..wd {
+                let (dx0, dx1) = (r.saturating_sub(x), nf.min(wd + r - x));
+                s.taps.clear();
+                for dy in dy0..dy1 {
+                    for dx in dx0..dx1 {
+                        s.taps
+                            .push(((dy * nf + dx) * wd + x, (row + dy - r) * wd + x + dx - r));
+                    }
+                }
+                let k = s.taps.len();
+                // The first lane group writes the entries, later ones add to them (padding
+                // entries are never read back).
+                let entries = (N_TERMS * k).next_multiple_of(8);
+                if s.acc.len() < entries {
+                    s.acc.resize(entries, [0.0; 8]);
+                }
+                let mut gb_acc = [_mm256_setzero_ps(); N_TERMS];
+                let p = row * wd + x;
+                for grp in 0..groups {
+                    let maps = s.maps.as_ptr().add(grp * 2 * hw) as *const f32;
+                    let lanes =
+                        |pos: usize, i: usize| _mm256_loadu_ps(maps.add(pos * LANES + 8 * i));
+                    let mult = &s.mult[grp];
+                    let factor = |t: usize, i: usize| _mm256_loadu_ps(mult[t].as_ptr().add(8 * i));
+                    // Forward: each term's map from its bias over the in-map taps.
+                    let mut a = [[_mm256_setzero_ps(); 4]; N_TERMS];
+                    for (t, at) in a.iter_mut().enumerate() {
+                        *at = [_mm256_set1_ps(b[(row * N_TERMS + t) * wd + x]); 4];
+                        let wt = &wr[t * block..(t + 1) * block];
+                        for &(wo, q) in &s.taps {
+                            let wv = _mm256_set1_ps(wt[wo]);
+                            for (i, ai) in at.iter_mut().enumerate() {
+                                *ai = _mm256_fmadd_ps(wv, lanes(q, i), *ai);
+                            }
+                        }
+                    }
+                    // Residual (lanes past the batch have factor 0 for the drift).
+                    let mut res = [_mm256_setzero_ps(); 4];
+                    for (i, ri) in res.iter_mut().enumerate() {
+                        let mut pred = _mm256_add_ps(lanes(p, i), a[0][i]);
+                        for (t, at) in a.iter().enumerate().skip(1) {
+                            pred = _mm256_add_ps(pred, _mm256_mul_ps(factor(t, i), at[i]));
+                        }
+                        *ri = _mm256_mul_ps(_mm256_sub_ps(pred, lanes(hw + p, i)), factor(0, i));
+                        let lo = _mm256_cvtps_pd(_mm256_castps256_ps128(*ri));
+                        let hi = _mm256_cvtps_pd(_mm256_extractf128_ps::<1>(*ri));
+                        loss = _mm256_fmadd_pd(lo, lo, loss);
+                        loss = _mm256_fmadd_pd(hi, hi, loss);
+                        *ri = _mm256_mul_ps(*ri, scale);
+                    }
+                    // Gradient: each term's d loss / d a_t, then every tap's products added
+                    // lane-wise.
+                    for (t, gb) in gb_acc.iter_mut().enumerate() {
+                        let gt: [__m256; 4] =
+                            std::array::from_fn(|i| _mm256_mul_ps(res[i], factor(t, i)));
+                        *gb = _mm256_add_ps(
+                            *gb,
+                            _mm256_add_ps(_mm256_add_ps(gt[0], gt[1]), _mm256_add_ps(gt[2], gt[3])),
+                        );
+                        let acc = &mut s.acc[t * k..(t + 1) * k];
+                        for (&(_, q), e) in s.taps.iter().zip(acc.iter_mut()) {
+                            let mut v = if grp == 0 {
+                                _mm256_mul_ps(gt[0], lanes(q, 0))
+                            } else {
+                                _mm256_fmadd_ps(gt[0], lanes(q, 0), _mm256_loadu_ps(e.as_ptr()))
+                            };
+                            for (i, gi) in gt.iter().enumerate().skip(1) {
+                                v = _mm256_fmadd_ps(*gi, lanes(q, i), v);
+                            }
+                            _mm256_storeu_ps(e.as_mut_ptr(), v);
+                        }
+                    }
+                }
+                // Eight (term, tap) sums at a time, then into the row's gradient.
+                s.sums.clear();
+                for chunk in s.acc[..entries].chunks_exact(8) {
+                    s.sums.extend_from_slice(&hsum8(chunk));
+                }
+                for (t, sums) in s.sums.chunks_exact(k).take(N_TERMS).enumerate() {
+                    let gt = &mut s.grow[t * block..(t + 1) * block];
+                    for (&(wo, _), &v) in s.taps.iter().zip(sums) {
+                        gt[wo] = v;
+                    }
+                }
+                let mut gbs = [[0.0f32; 8]; 8];
+                for (t, v) in gb_acc.iter().enumerate() {
+                    _mm256_storeu_ps(gbs[t].as_mut_ptr(), *v);
+                }
+                let sums = hsum8(&gbs);
+                for t in 0..N_TERMS {
+                    s.gbrow[t * wd + x] = sums[t];
+                }
+            }
+            let mut l = [0.0f64; 4];
+            _mm256_storeu_pd(l.as_mut_ptr(), loss);
+            (l[0] + l[1]) + (l[2] + l[3])
+        }
     }
 
-    /// `FMA`: fused multiply-adds (only where the CPU has them: elsewhere `mul_add` is a
-    /// library call).
+    /// Sum of one lane group in 8 partial sums (vectorisable).
     #[inline(always)]
+    fn hsum(v: &Lanes) -> f32 {
+        let mut acc = [0.0f32; 8];
+        for k in 0..LANES / 8 {
+            for i in 0..8 {
+                acc[i] += v[k * 8 + i];
+            }
+        }
+        ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]))
+    }
+
+    /// [`train_batch`] without AVX2 + FMA: the same loops in portable code (each weight's
+    /// gradient reduced over its lane group at once).
     #[allow(clippy::too_many_arguments)]
-    fn body<const FMA: bool>(
+    pub(super) fn portable(
         g: &LevelGeom,
         w: &[f32],
         b: &[f32],
@@ -648,31 +965,17 @@ pub(crate) mod narrow {
         scale: f32,
         gw: &mut [f32],
         gb: &mut [f32],
-        maps: &mut Vec<Lanes>,
+        s: &mut Scratch,
     ) -> f64 {
         let (h, wd, nf) = (g.h, g.w, g.nf);
         let (r, hw) = (nf / 2, h * wd);
         let row_w = N_TERMS * nf * nf * wd;
+        let groups = fill(g, ys, y1s, us, s);
         let mut loss = 0.0f64;
-        let mut start = 0;
-        while start < ys.len() {
-            let n = (ys.len() - start).min(LANES);
-            // y then y', position-major, lanes = samples (unused lanes zero).
-            maps.clear();
-            maps.resize(2 * hw, [0.0; LANES]);
-            // mult[t]: the factor of term t per lane (1 for the drift, u_j), 0 off the batch.
-            let mut mult = [[0.0f32; LANES]; N_TERMS];
-            for s in 0..n {
-                let (y, y1) = (ys[start + s], y1s[start + s]);
-                for p in 0..hw {
-                    maps[p][s] = y[p];
-                    maps[hw + p][s] = y1[p];
-                }
-                mult[0][s] = 1.0;
-                for j in 0..4 {
-                    mult[j + 1][s] = us[start + s][j];
-                }
-            }
+        for grp in 0..groups {
+            let n = (ys.len() - grp * LANES).min(LANES);
+            let maps = &s.maps[grp * 2 * hw..(grp + 1) * 2 * hw];
+            let mult = &s.mult[grp];
             for row in 0..h {
                 // Input rows row + dy - r inside the map.
                 let (dy0, dy1) = (r.saturating_sub(row), nf.min(h + r - row));
@@ -689,11 +992,7 @@ pub(crate) mod narrow {
                                 let wv = wr[((t * nf + dy) * nf + dx) * wd + x];
                                 let q = &maps[q0 + x + dx - r];
                                 for l in 0..LANES {
-                                    a[l] = if FMA {
-                                        wv.mul_add(q[l], a[l])
-                                    } else {
-                                        wv * q[l] + a[l]
-                                    };
+                                    a[l] += wv * q[l];
                                 }
                             }
                         }
@@ -734,7 +1033,6 @@ pub(crate) mod narrow {
                     }
                 }
             }
-            start += n;
         }
         loss
     }
@@ -779,6 +1077,21 @@ pub(crate) fn lc_train_batch_adam(
 ) -> Option<f64> {
     if !has_fused_adam_kernel(g) {
         return None;
+    }
+    if !has_fast_training_kernel(g) {
+        return narrow::train_batch_adam(
+            g,
+            w,
+            b,
+            ys,
+            y1s,
+            us,
+            scale,
+            step,
+            (m, v),
+            (mb, vb),
+            &mut scratch.narrow,
+        );
     }
     assert!(ys.len() == y1s.len() && ys.len() == us.len());
     assert!(w.len() == g.w_len() && m.len() == w.len() && v.len() == w.len());
@@ -1418,25 +1731,125 @@ mod tests {
             }
             let yr: Vec<&[f32]> = ys.iter().map(|v| v.as_slice()).collect();
             let y1r: Vec<&[f32]> = y1s.iter().map(|v| v.as_slice()).collect();
-            let (mut gw1, mut gb1) = (vec![0.0f32; g.w_len()], vec![0.0f32; g.b_len()]);
-            let mut maps = Vec::new();
-            let loss1 = narrow::train_batch(
-                &g, &w, &b, &yr, &y1r, &us, scale, &mut gw1, &mut gb1, &mut maps,
-            );
-            assert!(
-                (loss0 - loss1).abs() <= 1e-5 * loss0,
-                "{h}x{wd}: loss {loss0} vs {loss1}"
-            );
             let close = |a: &[f32], b: &[f32]| {
                 a.iter()
                     .zip(b)
                     .all(|(x, y)| (x - y).abs() <= 1e-5 * (1.0 + y.abs()))
             };
+            let mut scratch = narrow::Scratch::default();
+            // The portable loops (the kernel of CPUs without AVX2 + FMA), checked here too.
+            let (mut gwp, mut gbp) = (vec![0.0f32; g.w_len()], vec![0.0f32; g.b_len()]);
+            let lossp = narrow::portable(
+                &g,
+                &w,
+                &b,
+                &yr,
+                &y1r,
+                &us,
+                scale,
+                &mut gwp,
+                &mut gbp,
+                &mut scratch,
+            );
+            assert!(
+                (loss0 - lossp).abs() <= 1e-5 * loss0,
+                "{h}x{wd}: portable loss"
+            );
+            assert!(
+                close(&gbp, &gb0) && close(&gwp, &gw0),
+                "{h}x{wd} nf{nf}: portable gradients differ"
+            );
+            let (mut gw1, mut gb1) = (vec![0.0f32; g.w_len()], vec![0.0f32; g.b_len()]);
+            let loss1 = narrow::train_batch(
+                &g,
+                &w,
+                &b,
+                &yr,
+                &y1r,
+                &us,
+                scale,
+                &mut gw1,
+                &mut gb1,
+                &mut scratch,
+            );
+            assert!(
+                (loss0 - loss1).abs() <= 1e-5 * loss0,
+                "{h}x{wd}: loss {loss0} vs {loss1}"
+            );
             assert!(close(&gb1, &gb0), "{h}x{wd} nf{nf}: bias gradients differ");
             assert!(
                 close(&gw1, &gw0),
                 "{h}x{wd} nf{nf}: weight gradients differ"
             );
+            // The fused step: bitwise the gradient above (from zero) plus decay, then Adam
+            // (`Unit::adam`'s expression), on weights, biases and both moments.
+            let step = AdamStep {
+                b1: 0.9,
+                b2: 0.999,
+                c1: 1.0 / (1.0 - 0.9f32 * 0.9),
+                c2: 1.0 / (1.0 - 0.999f32 * 0.999),
+                lr: 1e-3,
+                eps: 1e-8,
+                weight_decay: 5e-4,
+            };
+            let moments = |n: usize, rng: &mut ChaCha8Rng| -> (Vec<f32>, Vec<f32>) {
+                (
+                    (0..n).map(|_| rng.random_range(-0.01..0.01)).collect(),
+                    (0..n).map(|_| rng.random_range(0.0..1e-4)).collect(),
+                )
+            };
+            let (m0, v0) = moments(g.w_len(), &mut rng);
+            let (mb0, vb0) = moments(g.b_len(), &mut rng);
+            let separate = |x: &mut [f32], gr: &[f32], m: &mut [f32], v: &mut [f32], d: f32| {
+                for i in 0..x.len() {
+                    let mut g = 0.0f32 + gr[i];
+                    if d > 0.0 {
+                        g += d * x[i];
+                    }
+                    m[i] = step.b1 * m[i] + (1.0 - step.b1) * g;
+                    v[i] = step.b2 * v[i] + (1.0 - step.b2) * g * g;
+                    x[i] -= step.lr * (m[i] * step.c1) / ((v[i] * step.c2).sqrt() + step.eps);
+                }
+            };
+            let (mut ws, mut bs_, mut ms, mut vs, mut mbs, mut vbs) = (
+                w.clone(),
+                b.clone(),
+                m0.clone(),
+                v0.clone(),
+                mb0.clone(),
+                vb0.clone(),
+            );
+            separate(&mut ws, &gw1, &mut ms, &mut vs, step.weight_decay);
+            separate(&mut bs_, &gb1, &mut mbs, &mut vbs, 0.0);
+            let (mut wf, mut bf, mut mf, mut vf, mut mbf, mut vbf) =
+                (w.clone(), b.clone(), m0, v0, mb0, vb0);
+            if let Some(lf) = narrow::train_batch_adam(
+                &g,
+                &mut wf,
+                &mut bf,
+                &yr,
+                &y1r,
+                &us,
+                scale,
+                step,
+                (&mut mf, &mut vf),
+                (&mut mbf, &mut vbf),
+                &mut scratch,
+            ) {
+                assert_eq!(lf.to_bits(), loss1.to_bits(), "{h}x{wd}: fused loss");
+                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert!(
+                    bits(&wf) == bits(&ws) && bits(&mf) == bits(&ms) && bits(&vf) == bits(&vs),
+                    "{h}x{wd} nf{nf}: fused weights differ from the separate passes"
+                );
+                assert!(
+                    bits(&bf) == bits(&bs_) && bits(&mbf) == bits(&mbs) && bits(&vbf) == bits(&vbs),
+                    "{h}x{wd} nf{nf}: fused biases differ from the separate passes"
+                );
+                assert!(wf != w, "the step moved the weights");
+            } else {
+                assert!(!avx2_fma(), "the fused narrow step exists with AVX2 + FMA");
+            }
             // Weights whose every tap lies in the zero padding get no gradient.
             if (h, wd) == (1, 1) {
                 let nonzero = gw1.iter().filter(|v| **v != 0.0).count();
