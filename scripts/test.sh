@@ -4,6 +4,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
+echo "test: machine set up (${SECONDS} s)"
 # Mesa's window-system probing complains on stderr when this is unset; give it a private dir.
 export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-/tmp/vservo-runtime-$(id -u)}"
 mkdir -p -m 700 "$XDG_RUNTIME_DIR"
@@ -18,6 +19,7 @@ build_pid=$!
 # reused while pyproject.toml is unchanged) and the wheel built from this checkout. The Rust
 # tests of ONNX Runtime and of the torch sidecar use it.
 bash scripts/setup-python.sh
+echo "test: venv and wheel ready (${SECONDS} s)"
 # Without the torch tier (a small disk, or VSERVO_TORCH=0) its tests are reported as
 # skipped, never passed: the Rust ones are all named needs_torch_*, the Python modules skip.
 torch_skip=()
@@ -30,7 +32,7 @@ if ! .venv/bin/python -c "import torch, sb3_contrib" 2>/dev/null; then
 fi
 build_rc=0
 wait "$build_pid" || build_rc=$?
-echo "test: Rust test build finished (exit $build_rc; its errors, if any, follow from cargo test)"
+echo "test: Rust test build finished (exit $build_rc, ${SECONDS} s; its errors, if any, follow from cargo test)"
 rm -f "$build_log"
 export VSERVO_PYTHON="$PWD/.venv/bin/python"
 export VSERVO_REQUIRE_PYTHON=1
@@ -48,8 +50,10 @@ set +e
 cargo test --workspace --exclude vs-py --release --no-fail-fast -- --include-ignored --skip write_sample_pngs \
   "${torch_skip[@]}" 2>&1 | tee "$rust_log"
 rust_rc=${PIPESTATUS[0]}
+echo "test: Rust tests done (${SECONDS} s)"
 .venv/bin/python -m pytest -q --durations=10 python/tests 2>&1 | tee "$py_log"
 py_rc=${PIPESTATUS[0]}
+echo "test: Python tests done (${SECONDS} s)"
 set -e
 
 # One closing line for the whole suite (cargo prints one line per test binary, pytest one).

@@ -1737,50 +1737,53 @@ mod tests {
                     .all(|(x, y)| (x - y).abs() <= 1e-5 * (1.0 + y.abs()))
             };
             let mut scratch = narrow::Scratch::default();
-            // The portable loops (the kernel of CPUs without AVX2 + FMA), checked here too.
-            let (mut gwp, mut gbp) = (vec![0.0f32; g.w_len()], vec![0.0f32; g.b_len()]);
-            let lossp = narrow::portable(
-                &g,
-                &w,
-                &b,
-                &yr,
-                &y1r,
-                &us,
-                scale,
-                &mut gwp,
-                &mut gbp,
-                &mut scratch,
-            );
-            assert!(
-                (loss0 - lossp).abs() <= 1e-5 * loss0,
-                "{h}x{wd}: portable loss"
-            );
-            assert!(
-                close(&gbp, &gb0) && close(&gwp, &gw0),
-                "{h}x{wd} nf{nf}: portable gradients differ"
-            );
-            let (mut gw1, mut gb1) = (vec![0.0f32; g.w_len()], vec![0.0f32; g.b_len()]);
-            let loss1 = narrow::train_batch(
-                &g,
-                &w,
-                &b,
-                &yr,
-                &y1r,
-                &us,
-                scale,
-                &mut gw1,
-                &mut gb1,
-                &mut scratch,
-            );
-            assert!(
-                (loss0 - loss1).abs() <= 1e-5 * loss0,
-                "{h}x{wd}: loss {loss0} vs {loss1}"
-            );
-            assert!(close(&gb1, &gb0), "{h}x{wd} nf{nf}: bias gradients differ");
-            assert!(
-                close(&gw1, &gw0),
-                "{h}x{wd} nf{nf}: weight gradients differ"
-            );
+            // The portable loops (the kernel of CPUs without AVX2 + FMA) are checked here
+            // too; the dispatched kernel's results feed the fused step's check below.
+            type Kernel = fn(
+                &LevelGeom,
+                &[f32],
+                &[f32],
+                &[&[f32]],
+                &[&[f32]],
+                &[[f32; 4]],
+                f32,
+                &mut [f32],
+                &mut [f32],
+                &mut narrow::Scratch,
+            ) -> f64;
+            let kernels: [(&str, Kernel); 2] = [
+                ("portable", narrow::portable),
+                ("dispatched", narrow::train_batch),
+            ];
+            let (mut gw1, mut gb1, mut loss1) = (Vec::new(), Vec::new(), 0.0);
+            for (name, kernel) in kernels {
+                let (mut gw, mut gb) = (vec![0.0f32; g.w_len()], vec![0.0f32; g.b_len()]);
+                let loss = kernel(
+                    &g,
+                    &w,
+                    &b,
+                    &yr,
+                    &y1r,
+                    &us,
+                    scale,
+                    &mut gw,
+                    &mut gb,
+                    &mut scratch,
+                );
+                assert!(
+                    (loss0 - loss).abs() <= 1e-5 * loss0,
+                    "{name} {h}x{wd}: loss {loss0} vs {loss}"
+                );
+                assert!(
+                    close(&gb, &gb0),
+                    "{name} {h}x{wd} nf{nf}: bias gradients differ"
+                );
+                assert!(
+                    close(&gw, &gw0),
+                    "{name} {h}x{wd} nf{nf}: weight gradients differ"
+                );
+                (gw1, gb1, loss1) = (gw, gb, loss);
+            }
             // The fused step: bitwise the gradient above (from zero) plus decay, then Adam
             // (`Unit::adam`'s expression), on weights, biases and both moments.
             let step = AdamStep {
