@@ -907,7 +907,7 @@ struct ChannelMaps {
 /// One training iteration of one channel's units (all its levels, in level order). Raw frames
 /// are standardized and pooled once per frame for all levels rather than once per level: the
 /// maps are the very values [`FrameStore::map`] gives each level (so a level without the
-/// fused kernel, 4x4 and below, steps bitwise as [`Unit::train_step`] would).
+/// fused kernel, on CPUs without AVX2 + FMA, steps bitwise as [`Unit::train_step`] would).
 #[allow(clippy::too_many_arguments)]
 fn train_channel(
     units: &mut [Unit<'_>],
@@ -954,7 +954,7 @@ fn train_channel(
         if crate::bilinear::kernels::has_fused_adam_kernel(&u.g) {
             u.fused_step(&ys, &y1s, &us, weight_decay, t, lr, p, with_loss);
         } else {
-            // Levels narrower than the fused kernel's 8 lanes (4x4 and below).
+            // CPUs without AVX2 + FMA: the gradient, then a separate Adam pass.
             u.lc_loss_and_grad(&ys, &y1s, &us, weight_decay);
             u.adam(t, lr, p);
         }

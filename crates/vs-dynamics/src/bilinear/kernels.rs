@@ -637,6 +637,31 @@ pub(crate) mod narrow {
         groups
     }
 
+    /// Lays out the batch, then `row(r, scratch)` for each output row r in order (each writes
+    /// that row's gradient into the scratch and acts on it); returns the sum of their losses.
+    #[cfg(target_arch = "x86_64")]
+    fn by_rows(
+        g: &LevelGeom,
+        ys: &[&[f32]],
+        y1s: &[&[f32]],
+        us: &[[f32; 4]],
+        s: &mut Scratch,
+        mut row: impl FnMut(usize, &mut Scratch) -> f64,
+    ) -> f64 {
+        fill(g, ys, y1s, us, s);
+        (0..g.h).map(|r| row(r, s)).sum()
+    }
+
+    /// The index ranges of output row `row`'s weights and biases.
+    #[cfg(target_arch = "x86_64")]
+    fn row_ranges(g: &LevelGeom, row: usize) -> (std::ops::Range<usize>, std::ops::Range<usize>) {
+        let (row_w, row_b) = (N_TERMS * g.nf * g.nf * g.w, N_TERMS * g.w);
+        (
+            row * row_w..(row + 1) * row_w,
+            row * row_b..(row + 1) * row_b,
+        )
+    }
+
     /// The lengths every narrow kernel indexes (a panic names a caller's bug, not bad data).
     fn check(g: &LevelGeom, w: &[f32], b: &[f32], ys: &[&[f32]], y1s: &[&[f32]], us: &[[f32; 4]]) {
         assert!(ys.len() == y1s.len() && ys.len() == us.len());
@@ -668,22 +693,18 @@ pub(crate) mod narrow {
         #[cfg(target_arch = "x86_64")]
         {
             if super::avx2_fma() {
-                let groups = fill(g, ys, y1s, us, s);
-                let (row_w, row_b) = (N_TERMS * g.nf * g.nf * g.w, N_TERMS * g.w);
-                let mut loss = 0.0f64;
-                for row in 0..g.h {
-                    // SAFETY: the CPU has AVX2 and FMA; `fill` laid out `groups` groups.
-                    loss += unsafe { avx2::row(g, w, b, row, groups, scale, s) };
-                    let gwr = &mut gw[row * row_w..(row + 1) * row_w];
-                    for (d, &v) in gwr.iter_mut().zip(&s.grow) {
+                return by_rows(g, ys, y1s, us, s, |row, s| {
+                    let (rw, rb) = row_ranges(g, row);
+                    // SAFETY: the CPU has AVX2 and FMA; `by_rows` laid out the lane groups.
+                    let loss = unsafe { avx2::row(g, w, b, row, scale, s) };
+                    for (d, &v) in gw[rw].iter_mut().zip(&s.grow) {
                         *d += v;
                     }
-                    let gbr = &mut gb[row * row_b..(row + 1) * row_b];
-                    for (d, &v) in gbr.iter_mut().zip(&s.gbrow) {
+                    for (d, &v) in gb[rb].iter_mut().zip(&s.gbrow) {
                         *d += v;
                     }
-                }
-                return loss;
+                    loss
+                });
             }
         }
         portable(g, w, b, ys, y1s, us, scale, gw, gb, s)
@@ -713,19 +734,12 @@ pub(crate) mod narrow {
         #[cfg(target_arch = "x86_64")]
         {
             if super::avx2_fma() {
-                let groups = fill(g, ys, y1s, us, s);
-                let (row_w, row_b) = (N_TERMS * g.nf * g.nf * g.w, N_TERMS * g.w);
-                let mut loss = 0.0f64;
-                for row in 0..g.h {
-                    // SAFETY: the CPU has AVX2 and FMA; `fill` laid out `groups` groups. A row
-                    // reads only its own weights and biases, so stepping them after is safe.
-                    loss += unsafe { avx2::row(g, w, b, row, groups, scale, s) };
-                    let (rw, rb) = (
-                        row * row_w..(row + 1) * row_w,
-                        row * row_b..(row + 1) * row_b,
-                    );
-                    // SAFETY: the CPU has AVX2 and FMA.
+                return Some(by_rows(g, ys, y1s, us, s, |row, s| {
+                    let (rw, rb) = row_ranges(g, row);
+                    // SAFETY: the CPU has AVX2 and FMA; `by_rows` laid out the lane groups. A
+                    // row reads only its own weights and biases, so stepping them after is safe.
                     unsafe {
+                        let loss = avx2::row(g, w, b, row, scale, s);
                         avx2::adam(
                             &mut w[rw.clone()],
                             &s.grow,
@@ -742,9 +756,9 @@ pub(crate) mod narrow {
                             &step,
                             false,
                         );
+                        loss
                     }
-                }
-                return Some(loss);
+                }));
             }
         }
         let _ = (scale, step, m, v, mb, vb, s);
@@ -816,15 +830,14 @@ pub(crate) mod narrow {
         /// `s.gbrow` (taps in the zero padding get 0). Returns the row's sum r^2.
         ///
         /// # Safety
-        /// AVX2 and FMA are available; `s` holds `groups` lane groups laid out by `fill`
-        /// for `g`; `w`, `b` have the level's lengths.
+        /// AVX2 and FMA are available; `s` holds the lane groups `fill` laid out for `g`;
+        /// `w`, `b` have the level's lengths.
         #[target_feature(enable = "avx2,fma")]
         pub(super) unsafe fn row(
             g: &LevelGeom,
             w: &[f32],
             b: &[f32],
             row: usize,
-            groups: usize,
             scale: f32,
             s: &mut Scratch,
         ) -> f64 {
@@ -832,7 +845,8 @@ pub(crate) mod narrow {
             let (r, hw, block) = (nf / 2, h * wd, nf * nf * wd);
             let row_w = N_TERMS * block;
             let wr = &w[row * row_w..(row + 1) * row_w];
-            assert!(s.maps.len() >= groups * 2 * hw && s.mult.len() >= groups);
+            let groups = s.mult.len();
+            assert!(s.maps.len() >= groups * 2 * hw);
             s.grow.clear();
             s.grow.resize(row_w, 0.0);
             s.gbrow.clear();
