@@ -15,11 +15,18 @@
 #   mc          Monte-Carlo targets (n_step = 100, the horizon)
 #   nstep10     10-step targets
 #   prox        + 1.0 |theta - theta_s|^2
-#   s4, rpi5    S = 4; 5 rollouts per iteration
+#   s4, s1, rpi5  S = 4, S = 1 (a screen: validation of the start and one refit); 5 rollouts
+#               per iteration
 #   replay      learn from every sampling iteration's samples so far
 #   fixed       every iteration rolls out from the same 10 initial states
 #   selroll     select on the iterations' own rollout costs (no validation), fixed states
 #   noise01/04  exploration noise std 0.1 / 0.4 (default 0.2)
+#   st10, st20  the training episodes of iterations 10.. / 20.. (fqi.state_offset): other
+#               initial states than the default schedule's, for state replicates
+#   gamma0, gamma05, gamma07  discount 0 / 0.5 / 0.7 (default 0.9, the paper's)
+#   initia, initia2, initex, initir, initsnr  FQI's start from the model's per-term fit:
+#               fqi.init = InverseAction, InverseActionSquared, Explained, InverseResidual,
+#               SignalToNoise (default Ones)
 #   nf3, nf7    the dynamics model's neighbourhood n_f = 3 / 7 (default 5; a model of its own)
 #   wd0, wd5e-3, wd5e-2  the dynamics training's weight decay 0 / 5e-3 / 5e-2 (default 5e-4;
 #               a model of its own)
@@ -37,6 +44,7 @@ keys() {
     paper) ;;
     s10) echo "sampling_iters = 10" ;;
     s4) echo "sampling_iters = 4" ;;
+    s1) echo "sampling_iters = 1" ;;
     baseline) echo "state_baseline = true" ;;
     paired) echo "rollouts_per_state = 2" ;;
     mc) echo "n_step = 100" ;;
@@ -48,6 +56,16 @@ keys() {
     selroll) echo "select = \"Rollouts\""; echo "fixed_states = true" ;;
     noise01) echo "noise_std = 0.1" ;;
     noise04) echo "noise_std = 0.4" ;;
+    st10) echo "state_offset = 10" ;;
+    st20) echo "state_offset = 20" ;;
+    gamma0) echo "gamma = 0.0" ;;
+    gamma05) echo "gamma = 0.5" ;;
+    gamma07) echo "gamma = 0.7" ;;
+    initia) echo 'init = "InverseAction"' ;;
+    initia2) echo 'init = "InverseActionSquared"' ;;
+    initex) echo 'init = "Explained"' ;;
+    initir) echo 'init = "InverseResidual"' ;;
+    initsnr) echo 'init = "SignalToNoise"' ;;
     # The model's keys live outside [fqi]: "top:" before every table, "train:" in [train],
     # "aggregate:" in [aggregate].
     nf3) echo "top:n_f = 3" ;;

@@ -429,3 +429,56 @@ fn aggregation_appends_the_servos_own_trajectories_and_the_run_acts_on_the_model
     assert_eq!(again.results[0].train_cars, res.results[0].train_cars);
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn a_model_derived_fqi_start_is_the_models_held_out_fit_and_the_first_theta_fqi_validates() {
+    use vs_dynamics::quality::{channel_fit, ChannelFit};
+    use vs_dynamics::train::dataset_transitions;
+    use vs_experiment::config::RunConfig;
+    use vs_fqi::fqi::ThetaInit;
+    let cfg: RunConfig = vs_experiment::config::overlay(
+        &RunConfig::default(),
+        serde_json::json!({
+            "parallel": 4, "strips": 0, "n_test": 2, "methods": ["fqi"],
+            "task": { "horizon": 20 },
+            "data": { "trajectories": 6, "steps": 10, "parallel": 4 },
+            "train": { "iterations": 150, "val_fraction": 0.34 },
+            "fqi": { "init": "InverseAction", "sampling_iters": 1, "rollouts_per_iter": 2 },
+        }),
+    )
+    .unwrap();
+    let dir = std::env::temp_dir().join(format!("vservo-init-{}", std::process::id()));
+    let (out, cache) = (dir.join("out"), dir.join("cache"));
+    let res = vs_experiment::pipeline::run(&cfg, &out, &cache, Progress::Hidden).unwrap();
+    let names: Vec<&str> = res.stages.iter().map(|s| s.name.as_str()).collect();
+    assert!(names.contains(&"per-term model fit"), "{names:?}");
+    // The recorded fit is the model's on the trajectories its training held out ...
+    let recorded: Vec<ChannelFit> =
+        serde_json::from_str(&std::fs::read_to_string(out.join("model-fit.json")).unwrap())
+            .unwrap();
+    let paths = vs_experiment::artifacts::cache_paths(&cfg, "", &cache).unwrap();
+    let model = ModelFile::load(&paths.model).unwrap();
+    let mut ds = DynamicsDataset::load(&paths.data).unwrap();
+    ds.features = Some(vs_dynamics::dataset::DatasetFeatures::load(&paths.features).unwrap());
+    let set = dataset_transitions(&ds, &cfg.train, model.standardizer.clone()).unwrap();
+    assert_eq!(
+        set.split.val.len(),
+        2 * 10,
+        "two of six trajectories held out"
+    );
+    let want = channel_fit(&model.dynamics, &set.data, &set.split.val).unwrap();
+    assert_eq!(recorded, want);
+    // ... and FQI's first rollouts and first validation used the start it gives.
+    let start = ThetaInit::InverseAction
+        .theta(model.dynamics.n_cl(), &want)
+        .unwrap();
+    assert_ne!(start, Theta::ones(model.dynamics.n_cl()));
+    let history = res.results[0].fqi_history.as_ref().unwrap();
+    assert_eq!(history[0].theta, start);
+    // A model-derived start with aggregation is a config error, not a silent mismatch.
+    let mut agg = cfg.clone();
+    agg.aggregate.trajectories = 4;
+    let e = agg.validate().unwrap_err();
+    assert_eq!(e.key, "fqi.init");
+    std::fs::remove_dir_all(&dir).ok();
+}

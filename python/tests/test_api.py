@@ -188,6 +188,9 @@ def test_bad_inputs_raise_documented_exceptions(tmp_path, tiny_data, tiny_model)
         vservo.train_dynamics(tiny_data, itertions=5, progress=False)
     with pytest.raises(ValueError):
         vservo.Theta([1.0, -1.0], [1, 1, 1, 1])
+    # A model-derived FQI start needs the model's data set: a clear error, not theta = 1.
+    with pytest.raises(ValueError, match="run_pipeline"):
+        vservo.fqi(tiny_model, task=TINY_TASK, progress=False, init="InverseAction")
     with pytest.raises(ValueError):
         vservo.evaluate(tiny_model, vservo.Theta.ones(3), n=1, task=TINY_TASK, progress=False)
     # A panic inside Rust arrives as an exception; the process survives.

@@ -24,6 +24,8 @@ pub mod features;
 mod io;
 pub mod model;
 pub mod policy;
+#[cfg(feature = "train")]
+pub mod quality;
 pub mod servo;
 #[cfg(feature = "train")]
 pub mod train;
@@ -43,6 +45,7 @@ pub use policy::ServoPolicy;
 pub use servo::{BoxMode, ChannelTerms, NormalEquations, ServoError, Theta, ThetaError};
 #[cfg(feature = "train")]
 pub use train::{
-    train, train_checkpointed, train_from_dataset, train_from_dataset_checkpointed,
-    TrainCheckpoints, TrainParams, TrainReport, Transition, TransitionSet,
+    dataset_transitions, train, train_checkpointed, train_from_dataset,
+    train_from_dataset_checkpointed, DatasetTransitions, TrainCheckpoints, TrainParams,
+    TrainReport, Transition, TransitionSet,
 };

@@ -435,7 +435,7 @@ impl TransitionSet {
         )
     }
 
-    fn check_indices(&self, what: &str, idx: &[usize]) -> Result<()> {
+    pub(crate) fn check_indices(&self, what: &str, idx: &[usize]) -> Result<()> {
         if let Some(&i) = idx.iter().find(|&&i| i >= self.transitions.len()) {
             return Err(invalid(
                 what,
@@ -1284,28 +1284,25 @@ pub fn train_checkpointed(
     })
 }
 
-/// One call from a data set to a trained model: features of every frame (the data set's
-/// precomputed features, or pixel features of its images), a standardizer fitted on the
-/// training trajectories only, pyramids of `params.levels` levels, a train/validation split
-/// by trajectory, Glorot initialisation and Adam. The model is ready to save.
-pub fn train_from_dataset(
-    ds: &DynamicsDataset,
-    params: &TrainParams,
-    variant: Variant,
-    n_f: usize,
-) -> Result<(ModelFile, TrainReport)> {
-    train_from_dataset_checkpointed(ds, params, variant, n_f, TrainCheckpoints::none())
+/// A data set as training sees it: its transitions over standardized raw frames, the
+/// train/validation split by trajectory, and the standardizer.
+pub struct DatasetTransitions {
+    /// The features' kind ("pixels" when the data set has no precomputed features).
+    pub kind: String,
+    pub data: TransitionSet,
+    pub split: Split,
+    pub standardizer: Standardizer,
 }
 
-/// [`train_from_dataset`] with [`train_checkpointed`]'s resume and checkpoint hook (the
-/// checkpoint holds the weights, so resuming skips nothing but the Adam iterations done).
-pub fn train_from_dataset_checkpointed(
+/// The transitions [`train_from_dataset`] trains on, with `params`' levels and split (the
+/// same trajectories held out for the same `params.seed` and `val_fraction`). With
+/// `standardizer` None one is fitted on the training trajectories (what training does); pass
+/// a trained model's to score it on the very frames it was validated on.
+pub fn dataset_transitions(
     ds: &DynamicsDataset,
     params: &TrainParams,
-    variant: Variant,
-    n_f: usize,
-    ckpt: TrainCheckpoints<'_>,
-) -> Result<(ModelFile, TrainReport)> {
+    standardizer: Option<Standardizer>,
+) -> Result<DatasetTransitions> {
     ds.check()?;
     params.check()?;
     let n_frames = ds.n_traj * (ds.horizon + 1);
@@ -1338,12 +1335,25 @@ pub fn train_from_dataset_checkpointed(
     };
     let ids: Vec<usize> = (0..ds.n_traj).collect();
     let val = val_trajectories(&ids, params.val_fraction, params.seed);
-    // Statistics over the training trajectories only, one frame at a time.
-    let standardizer = Standardizer::fit(
-        (0..n_frames)
-            .filter(|i| !val.contains(&(i / (ds.horizon + 1))))
-            .map(|i| feats.frame(i)),
-    )?;
+    // Statistics over the training trajectories only, one frame at a time (or the model's).
+    let standardizer = match standardizer {
+        Some(s) => {
+            s.check()?;
+            if s.channels() != feats.channels {
+                return Err(shape_err(
+                    "standardizer channels for this data set",
+                    feats.channels,
+                    s.channels(),
+                ));
+            }
+            s
+        }
+        None => Standardizer::fit(
+            (0..n_frames)
+                .filter(|i| !val.contains(&(i / (ds.horizon + 1))))
+                .map(|i| feats.frame(i)),
+        )?,
+    };
     let mut transitions = Vec::with_capacity(ds.n_traj * ds.horizon);
     for n in 0..ds.n_traj {
         for t in 0..ds.horizon {
@@ -1366,6 +1376,42 @@ pub fn train_from_dataset_checkpointed(
     };
     let data = TransitionSet::from_raw(raw, transitions)?;
     let split = data.split_by_trajectory(params.val_fraction, params.seed)?;
+    Ok(DatasetTransitions {
+        kind,
+        data,
+        split,
+        standardizer,
+    })
+}
+
+/// One call from a data set to a trained model: features of every frame (the data set's
+/// precomputed features, or pixel features of its images), a standardizer fitted on the
+/// training trajectories only, pyramids of `params.levels` levels, a train/validation split
+/// by trajectory, Glorot initialisation and Adam. The model is ready to save.
+pub fn train_from_dataset(
+    ds: &DynamicsDataset,
+    params: &TrainParams,
+    variant: Variant,
+    n_f: usize,
+) -> Result<(ModelFile, TrainReport)> {
+    train_from_dataset_checkpointed(ds, params, variant, n_f, TrainCheckpoints::none())
+}
+
+/// [`train_from_dataset`] with [`train_checkpointed`]'s resume and checkpoint hook (the
+/// checkpoint holds the weights, so resuming skips nothing but the Adam iterations done).
+pub fn train_from_dataset_checkpointed(
+    ds: &DynamicsDataset,
+    params: &TrainParams,
+    variant: Variant,
+    n_f: usize,
+    ckpt: TrainCheckpoints<'_>,
+) -> Result<(ModelFile, TrainReport)> {
+    let DatasetTransitions {
+        kind,
+        data,
+        split,
+        standardizer,
+    } = dataset_transitions(ds, params, None)?;
     let (channels, sizes) = (data.frames.channels(), data.frames.level_sizes());
     let mut rng = ChaCha8Rng::seed_from_u64(params.seed.wrapping_add(0x1417));
     let mut dynamics = BilinearDynamics::glorot(channels, &sizes, variant, n_f, &mut rng)?;

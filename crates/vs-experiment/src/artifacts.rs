@@ -15,7 +15,10 @@ use vs_dynamics::checkpoint::TrainCheckpoint;
 use vs_dynamics::dataset::{DatasetFeatures, DynamicsDataset, FeatureDtype};
 use vs_dynamics::extractor::FeatureExtractor;
 use vs_dynamics::model::ModelFile;
-use vs_dynamics::train::{train_from_dataset_checkpointed, TrainCheckpoints, TrainReport};
+use vs_dynamics::quality::{channel_fit, ChannelFit};
+use vs_dynamics::train::{
+    dataset_transitions, train_from_dataset_checkpointed, TrainCheckpoints, TrainReport,
+};
 use vs_features::{FeatureSpec, SidecarOptions};
 
 use crate::cache::{self, Obtained};
@@ -386,6 +389,44 @@ pub(crate) fn obtain_model(
     }
     stages.extend(built);
     Ok((model, run_dir.load_json_or_restart(TRAIN_REPORT)))
+}
+
+/// How well `model` predicts each (channel, level) on the trajectories its training held out
+/// (the data set and features of `paths`, loaded from the cache or built; the split of
+/// `cfg.train`): what a model-derived FQI start ([`vs_fqi::fqi::ThetaInit`]) weights by.
+pub fn model_fit(
+    cfg: &RunConfig,
+    paths: &CachePaths,
+    model: &ModelFile,
+    extractor: &mut dyn FeatureExtractor,
+    progress: Progress,
+) -> Result<Vec<ChannelFit>> {
+    let t = Instant::now();
+    let mut ds = ensure_dataset(cfg, &paths.data, progress)?;
+    ds.features = Some(ensure_features(
+        &ds,
+        extractor,
+        cfg.dtype(),
+        &paths.features,
+        progress,
+    )?);
+    let set = dataset_transitions(&ds, &cfg.train, model.standardizer.clone())
+        .context("the model's held-out transitions")?;
+    if set.split.val.is_empty() {
+        bail!(
+            "fqi.init = {:?} scores the model on its held-out trajectories, and train.val_fraction = {} holds out none",
+            cfg.fqi.init,
+            cfg.train.val_fraction
+        );
+    }
+    let fit = channel_fit(&model.dynamics, &set.data, &set.split.val)
+        .context("scoring the model per (channel, level)")?;
+    eprintln!(
+        "dynamics model: per-term fit on {} held-out transitions ({:.1} s)",
+        set.split.val.len(),
+        t.elapsed().as_secs_f64()
+    );
+    Ok(fit)
 }
 
 /// How far [`prepare`] builds: up to and including this artifact.

@@ -175,9 +175,11 @@ fn say_resuming(method: Method, done: usize, of: usize) {
 /// then evaluate on both car sets, unless an earlier method of the run (`done`) has the very
 /// same servo (theta and box mode, e.g. FQI keeping theta = 1 beside the unweighted servo):
 /// the test episodes are noise-free and seeded, so its evaluation is this one's, reused.
+/// FQI starts from `fqi_theta0` (`fqi.init`), the other learners from theta = 1.
 fn run_method(
     method: Method,
     cfg: &RunConfig,
+    fqi_theta0: &Theta,
     src: &mut SimSource,
     run_dir: &RunDir,
     done: &[MethodResult],
@@ -203,8 +205,7 @@ fn run_method(
                 resume,
                 save: Some(&mut save),
             };
-            let r =
-                Fqi::run_protocol_checkpointed(src, &cfg.fqi, &Theta::ones(n_cl), progress, ckpt)?;
+            let r = Fqi::run_protocol_checkpointed(src, &cfg.fqi, fqi_theta0, progress, ckpt)?;
             let per = cfg.fqi.rollouts_per_iter;
             let validated = || {
                 r.history
@@ -421,6 +422,21 @@ fn execute_in(
     } else {
         (model, paths.model.clone(), extractor, train_report)
     };
+    let mut extractor = extractor;
+    let fit = if cfg.fqi.init.needs_fit() && cfg.methods.contains(&Method::Fqi) {
+        let t = Instant::now();
+        let fit = crate::artifacts::model_fit(cfg, &paths, &model, extractor.as_mut(), progress)?;
+        stages.push(Stage::new("per-term model fit", t));
+        // What the start was computed from, beside the run's results.
+        write(
+            &run_dir.root().join("model-fit.json"),
+            &serde_json::to_string_pretty(&fit)?,
+        )?;
+        fit
+    } else {
+        Vec::new()
+    };
+    let theta0 = cfg.fqi.init.theta(model.dynamics.n_cl(), &fit)?;
     let t = Instant::now();
     let mut src = SimSource::new(cfg.task.clone(), cfg.parallel, &model, extractor)?;
     stages.push(Stage::new("simulator", t));
@@ -434,7 +450,7 @@ fn execute_in(
             results.push(r);
             continue;
         }
-        let r = run_method(m, cfg, &mut src, run_dir, &results, progress)?;
+        let r = run_method(m, cfg, &theta0, &mut src, run_dir, &results, progress)?;
         stages.push(Stage {
             name: m.label().into(),
             seconds: r.seconds,

@@ -278,6 +278,15 @@ impl RunConfig {
         validate_fqi(&self.fqi)?;
         validate_cem(&self.cem)?;
         validate_aggregate(&self.aggregate)?;
+        if self.fqi.init.needs_fit() && self.aggregate.enabled() {
+            // The start is scored on the data set's held-out trajectories, which an aggregated
+            // model (trained on its own split of more data) may have trained on.
+            return Err(err(
+                "fqi.init",
+                format!("{:?}", self.fqi.init),
+                "Ones when [aggregate] runs (a model-derived start is scored on the first data set's hold-out)",
+            ));
+        }
         debug_assert!(Seeds::N_TEST == *limits::N_TEST.end());
         Ok(())
     }

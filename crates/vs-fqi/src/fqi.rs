@@ -33,7 +33,7 @@ use vs_dynamics::servo::{BoxMode, Theta, ACTION_DIM};
 use crate::baseline::FreeCoefficients;
 use crate::diagnose::{diagnose, FqiDiagnostics};
 use crate::learner::{self, Learner};
-pub use crate::params::{FqiParams, Selection};
+pub use crate::params::{FqiParams, Selection, ThetaInit};
 use crate::protocol::{EvalStats, Seeds};
 use crate::qp::{dot, fit_alpha_bias, QpReport, ThetaQp};
 use crate::rollout::{mix_seed, Episode, PolicySpec, Rollout, RolloutSource};
@@ -595,10 +595,13 @@ impl Fqi {
         ckpt: Checkpoints<'_, FqiCheckpoint>,
     ) -> Result<FqiResult, FqiError> {
         params.validate()?;
+        let (off, n) = (params.state_offset, params.rollouts_per_iter);
         let train = if params.fixed_states {
-            vec![Seeds::training(0, params.rollouts_per_iter)?; params.sampling_iters]
+            vec![Seeds::training(off, n)?; params.sampling_iters]
         } else {
-            Seeds::training_schedule(params.sampling_iters, params.rollouts_per_iter)?
+            (off..off + params.sampling_iters)
+                .map(|s| Seeds::training(s, n))
+                .collect::<Result<_, _>>()?
         };
         Self::run_checkpointed(
             source,
@@ -1195,6 +1198,36 @@ mod variant_tests {
         .unwrap();
         assert_eq!(src.calls.len(), 2);
         assert_eq!(src.calls[0].0.len(), 10);
+        // An offset moves the schedule to later iterations' initial states, the noise stays.
+        src.calls.clear();
+        let shifted = FqiParams {
+            state_offset: 7,
+            ..FqiParams::default()
+        };
+        Fqi::run_protocol(&mut src, &shifted, &Theta::ones(n_cl), Progress::Hidden).unwrap();
+        for (s, call) in src.calls.iter().enumerate() {
+            let want: Vec<u64> = Seeds::training(7 + s, 10)
+                .unwrap()
+                .iter()
+                .map(|e| e.seed)
+                .collect();
+            assert_eq!(call.0, want);
+            assert_eq!(call.1, shifted.noise_seed + s as u64);
+        }
+        let too_far = FqiParams {
+            state_offset: 99,
+            ..FqiParams::default()
+        };
+        assert!(
+            too_far.validate().is_err(),
+            "iterations 99 and 100 of 0..100"
+        );
+        assert!(FqiParams {
+            state_offset: 98,
+            ..FqiParams::default()
+        }
+        .validate()
+        .is_ok());
     }
 
     #[test]

@@ -2,7 +2,8 @@
 //! (the paper's) and their validation.
 
 use serde::{Deserialize, Serialize};
-use vs_dynamics::servo::BoxMode;
+use vs_dynamics::quality::ChannelFit;
+use vs_dynamics::servo::{BoxMode, Theta};
 
 use crate::protocol::Seeds;
 use crate::qp::QpSettings;
@@ -59,6 +60,16 @@ pub struct FqiParams {
     /// Regularisation toward the theta the samples were gathered with:
     /// `+ prox |theta - theta_s|^2` in the theta/b QP (0: none, the paper's).
     pub prox: f64,
+    /// The theta FQI starts from: the servo of its first rollouts and the first candidate
+    /// validation sees (see [`ThetaInit`]; the paper's theta = 1 by default). The run
+    /// pipeline (vs-experiment) computes it from the model and its data set; [`crate::fqi::Fqi::run`]
+    /// itself starts from the theta0 it is given.
+    pub init: ThetaInit,
+    /// Sampling iteration s rolls out from the protocol's training episodes of iteration
+    /// s + state_offset (0: the paper's schedule). Runs that differ only in
+    /// `noise_seed` share their initial states; offsets 0, S, 2S, ... give disjoint ones, so
+    /// replicates that vary both measure how much a result depends on the states drawn.
+    pub state_offset: usize,
 }
 
 impl Default for FqiParams {
@@ -81,6 +92,8 @@ impl Default for FqiParams {
             replay: false,
             select: Selection::Validation,
             fixed_states: false,
+            init: ThetaInit::Ones,
+            state_offset: 0,
         }
     }
 }
@@ -155,6 +168,13 @@ impl FqiParams {
                 reason: "must lie in 1..=100 (more would run into CEM's training seeds)",
             });
         }
+        if self.state_offset > Seeds::MAX_FQI_ITERS - self.sampling_iters {
+            return Err(FqiError::InvalidParam {
+                name: "state_offset",
+                value: self.state_offset.to_string(),
+                reason: "sampling_iters + state_offset must be at most 100 (the training seeds' iterations)",
+            });
+        }
         self.qp.validate()
     }
 }
@@ -170,4 +190,143 @@ pub enum Selection {
     /// validation trajectories; the candidates are theta_0 .. theta_(S-1) (the last fit has
     /// no rollouts of its own and is not a candidate).
     Rollouts,
+}
+
+/// FQI's initial theta: the paper's w = 1, or weights read off the dynamics model's
+/// per-term prediction statistics on its held-out transitions ([`ChannelFit`]), each scaled
+/// to a mean weight of 1 (lambda = 1 in every case). A model-derived start costs no
+/// trajectories; FQI's later fits and its selection on validation proceed as usual.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub enum ThetaInit {
+    /// w = 1 (the paper).
+    #[default]
+    Ones,
+    /// w proportional to 1 / residual: the weighted least-squares servo that trusts each
+    /// term by the inverse of its prediction error.
+    InverseResidual,
+    /// w proportional to action / residual: how far the action moves a term's prediction
+    /// against how wrong it is (signal to noise of the part the servo steers).
+    SignalToNoise,
+    /// w proportional to max(0, 1 - residual / no_change): the share of each term's change
+    /// the model explains.
+    Explained,
+    /// w proportional to 1 / action: every term's expected share of the servo's normal
+    /// matrix made equal, so that the terms the model says respond most to the action do
+    /// not dominate the step.
+    InverseAction,
+    /// w proportional to 1 / action^2: [`ThetaInit::InverseAction`], sharper.
+    InverseActionSquared,
+}
+
+impl ThetaInit {
+    /// Whether this start needs the model's [`ChannelFit`].
+    pub fn needs_fit(self) -> bool {
+        self != Self::Ones
+    }
+
+    /// The initial theta of `n_cl` terms; `fit` (one per term, the servo's order) is read
+    /// unless this is [`ThetaInit::Ones`]. An error when the statistics are not finite or
+    /// give no positive weight.
+    pub fn theta(self, n_cl: usize, fit: &[ChannelFit]) -> Result<Theta, FqiError> {
+        if self == Self::Ones {
+            return Ok(Theta::ones(n_cl));
+        }
+        if fit.len() != n_cl {
+            return Err(FqiError::Shape {
+                what: "FQI init: model statistics (one per term)",
+                expected: n_cl,
+                found: fit.len(),
+            });
+        }
+        // A term the model predicts exactly would get an infinite weight; floor the error at
+        // a millionth of the mean.
+        let mean_res = fit.iter().map(|f| f.residual).sum::<f64>() / n_cl.max(1) as f64;
+        let floor = 1e-6 * mean_res.max(f64::MIN_POSITIVE);
+        let mean_act = fit.iter().map(|f| f.action).sum::<f64>() / n_cl.max(1) as f64;
+        let floor_act = 1e-6 * mean_act.max(f64::MIN_POSITIVE);
+        let raw: Vec<f64> = fit
+            .iter()
+            .map(|f| match self {
+                Self::Ones => 1.0,
+                Self::InverseResidual => 1.0 / f.residual.max(floor),
+                Self::SignalToNoise => f.action / f.residual.max(floor),
+                Self::Explained => f.explained().max(0.0),
+                Self::InverseAction => 1.0 / f.action.max(floor_act),
+                Self::InverseActionSquared => f.action.max(floor_act).powi(-2),
+            })
+            .collect();
+        let sum: f64 = raw.iter().sum();
+        if !(sum.is_finite() && sum > 0.0) || raw.iter().any(|w| !w.is_finite() || *w < 0.0) {
+            return Err(FqiError::InvalidParam {
+                name: "init",
+                value: format!("{self:?}"),
+                reason: "the model's per-term statistics give no finite positive weights",
+            });
+        }
+        let scale = n_cl as f64 / sum;
+        Ok(Theta {
+            w: raw.iter().map(|w| w * scale).collect(),
+            lambda: [1.0; 4],
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn fit(residual: f64, no_change: f64, action: f64) -> ChannelFit {
+        ChannelFit {
+            residual,
+            no_change,
+            action,
+            zero_action: residual + action,
+        }
+    }
+
+    #[test]
+    fn model_derived_starts_weight_terms_by_their_statistics_with_mean_one() {
+        let fits = [fit(1.0, 2.0, 3.0), fit(2.0, 2.0, 1.0), fit(0.5, 4.0, 0.5)];
+        let near = |a: &[f64], b: &[f64]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-12);
+        assert_eq!(ThetaInit::Ones.theta(3, &[]).unwrap(), Theta::ones(3));
+        // 1 / residual = 1, 0.5, 2 (sum 3.5), scaled to a sum of 3
+        let t = ThetaInit::InverseResidual.theta(3, &fits).unwrap();
+        assert!(near(&t.w, &[3.0 / 3.5, 1.5 / 3.5, 6.0 / 3.5]), "{:?}", t.w);
+        assert_eq!(t.lambda, [1.0; 4]);
+        // action / residual = 3, 0.5, 1 (sum 4.5)
+        let t = ThetaInit::SignalToNoise.theta(3, &fits).unwrap();
+        assert!(near(&t.w, &[2.0, 1.0 / 3.0, 2.0 / 3.0]), "{:?}", t.w);
+        // 1 / action = 1/3, 1, 2 (sum 10/3); squared 1/9, 1, 4 (sum 46/9)
+        let t = ThetaInit::InverseAction.theta(3, &fits).unwrap();
+        assert!(near(&t.w, &[0.3, 0.9, 1.8]), "{:?}", t.w);
+        let t = ThetaInit::InverseActionSquared.theta(3, &fits).unwrap();
+        assert!(
+            near(&t.w, &[3.0 / 46.0, 27.0 / 46.0, 108.0 / 46.0]),
+            "{:?}",
+            t.w
+        );
+        // explained = 0.5, 0, 0.875 (sum 1.375)
+        let t = ThetaInit::Explained.theta(3, &fits).unwrap();
+        assert!(near(&t.w, &[1.5 / 1.375, 0.0, 2.625 / 1.375]), "{:?}", t.w);
+    }
+
+    #[test]
+    fn model_derived_starts_reject_unusable_statistics() {
+        let nothing_explained = [fit(2.0, 1.0, 1.0), fit(3.0, 3.0, 1.0)];
+        assert!(ThetaInit::Explained.theta(2, &nothing_explained).is_err());
+        assert!(ThetaInit::SignalToNoise
+            .theta(2, &[fit(1.0, 1.0, 0.0), fit(1.0, 1.0, 0.0)])
+            .is_err());
+        assert!(ThetaInit::InverseResidual
+            .theta(2, &[fit(f64::NAN, 1.0, 1.0), fit(1.0, 1.0, 1.0)])
+            .is_err());
+        assert!(ThetaInit::InverseResidual
+            .theta(3, &nothing_explained)
+            .is_err());
+        // an exact term gets a large finite weight, not infinity
+        let t = ThetaInit::InverseResidual
+            .theta(2, &[fit(0.0, 1.0, 1.0), fit(1.0, 1.0, 1.0)])
+            .unwrap();
+        assert!(t.w.iter().all(|w| w.is_finite()) && t.w[0] > 1e3 * t.w[1]);
+    }
 }

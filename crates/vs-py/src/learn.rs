@@ -915,6 +915,12 @@ pub fn fqi<'py>(
     params: Option<&Bound<'py, PyDict>>,
 ) -> PyResult<Bound<'py, PyAny>> {
     let p: FqiParams = merged(params, "fqi")?;
+    if p.init.needs_fit() {
+        return Err(value_err(format!(
+            "init = {:?} scores the model on its data set's held-out trajectories, which a model alone does not carry: run it through run_pipeline (config {{\"fqi\": {{\"init\": ...}}}}); here FQI starts from theta = 1",
+            p.init
+        )));
+    }
     let slot = PyErrSlot::default();
     let (task, ex, n, prog) = source(model, features, task, parallel, progress, &slot)?;
     let file = &model.inner;
