@@ -24,9 +24,9 @@
 #   st10, st20  the training episodes of iterations 10.. / 20.. (fqi.state_offset): other
 #               initial states than the default schedule's, for state replicates
 #   gamma0, gamma05, gamma07  discount 0 / 0.5 / 0.7 (default 0.9, the paper's)
-#   initia, initia2, initex, initir, initsnr  FQI's start from the model's per-term fit:
-#               fqi.init = InverseAction, InverseActionSquared, Explained, InverseResidual,
-#               SignalToNoise (default Ones)
+#   initia, initia2, initlow, initex, initir, initsnr  FQI's start from the model's
+#               per-term fit: fqi.init = InverseAction, InverseActionSquared, LowAction,
+#               Explained, InverseResidual, SignalToNoise (default Ones)
 #   nf3, nf7    the dynamics model's neighbourhood n_f = 3 / 7 (default 5; a model of its own)
 #   wd0, wd5e-3, wd5e-2  the dynamics training's weight decay 0 / 5e-3 / 5e-2 (default 5e-4;
 #               a model of its own)
@@ -63,6 +63,7 @@ keys() {
     gamma07) echo "gamma = 0.7" ;;
     initia) echo 'init = "InverseAction"' ;;
     initia2) echo 'init = "InverseActionSquared"' ;;
+    initlow) echo 'init = "LowAction"' ;;
     initex) echo 'init = "Explained"' ;;
     initir) echo 'init = "InverseResidual"' ;;
     initsnr) echo 'init = "SignalToNoise"' ;;

@@ -216,6 +216,9 @@ pub enum ThetaInit {
     InverseAction,
     /// w proportional to 1 / action^2: [`ThetaInit::InverseAction`], sharper.
     InverseActionSquared,
+    /// w = 1 on the half of the terms with the smallest action response (ties at the median
+    /// included), 0 on the rest: a sparse start.
+    LowAction,
 }
 
 impl ThetaInit {
@@ -244,6 +247,11 @@ impl ThetaInit {
         let floor = 1e-6 * mean_res.max(f64::MIN_POSITIVE);
         let mean_act = fit.iter().map(|f| f.action).sum::<f64>() / n_cl.max(1) as f64;
         let floor_act = 1e-6 * mean_act.max(f64::MIN_POSITIVE);
+        let median_act = {
+            let mut a: Vec<f64> = fit.iter().map(|f| f.action).collect();
+            a.sort_by(f64::total_cmp);
+            a[(a.len().max(1) - 1) / 2]
+        };
         let raw: Vec<f64> = fit
             .iter()
             .map(|f| match self {
@@ -253,6 +261,7 @@ impl ThetaInit {
                 Self::Explained => f.explained().max(0.0),
                 Self::InverseAction => 1.0 / f.action.max(floor_act),
                 Self::InverseActionSquared => f.action.max(floor_act).powi(-2),
+                Self::LowAction => f64::from(u8::from(f.action <= median_act)),
             })
             .collect();
         let sum: f64 = raw.iter().sum();
@@ -305,6 +314,9 @@ mod tests {
             "{:?}",
             t.w
         );
+        // action 3, 1, 0.5: median 1, so the last two terms, 1.5 each
+        let t = ThetaInit::LowAction.theta(3, &fits).unwrap();
+        assert!(near(&t.w, &[0.0, 1.5, 1.5]), "{:?}", t.w);
         // explained = 0.5, 0, 0.875 (sum 1.375)
         let t = ThetaInit::Explained.theta(3, &fits).unwrap();
         assert!(near(&t.w, &[1.5 / 1.375, 0.0, 2.625 / 1.375]), "{:?}", t.w);
