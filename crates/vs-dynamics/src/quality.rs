@@ -6,7 +6,11 @@ use rayon::prelude::*;
 
 use crate::bilinear::{BilinearDynamics, Parallelism};
 use crate::error::{invalid, Result};
-use crate::servo::{sym4_index, ChannelTerms, ACTION_DIM};
+use crate::features::FeaturePyramid;
+use crate::servo::{ChannelTerms, ACTION_DIM};
+
+/// Transitions per parallel task of [`channel_fit`].
+const FIT_CHUNK: usize = 64;
 use crate::train::TransitionSet;
 
 /// One (channel, level) term's prediction statistics, each the mean over the transitions of
@@ -34,17 +38,6 @@ impl ChannelFit {
             0.0
         }
     }
-
-    /// (zero_action - residual) / action: how much of the change the model attributes to the
-    /// action actually happens on held-out data, 1 for a Jacobian that is right, 0 or below for
-    /// one that only fits noise (0 for a term the action does not move).
-    pub fn action_reliability(&self) -> f64 {
-        if self.action > 0.0 {
-            (self.zero_action - self.residual) / self.action
-        } else {
-            0.0
-        }
-    }
 }
 
 /// [`ChannelFit`] of every term (flat index k = l * C + c, the servo's) over the transitions
@@ -62,57 +55,51 @@ pub fn channel_fit(
     }
     let n_cl = model.n_cl();
     let c_n = model.channels;
-    let sums = idx
-        .par_iter()
-        .try_fold(
-            || {
-                (
-                    vec![ChannelFit::default(); n_cl],
-                    vec![ChannelTerms::default(); n_cl],
-                )
-            },
-            |(mut acc, mut terms), &i| -> Result<_> {
+    // Fixed chunks summed in order: the same result on any number of threads.
+    let partial = idx
+        .par_chunks(FIT_CHUNK)
+        .map(|chunk| -> Result<Vec<ChannelFit>> {
+            let mut acc = vec![ChannelFit::default(); n_cl];
+            let mut terms = vec![ChannelTerms::default(); n_cl];
+            let mut last: Option<(usize, FeaturePyramid)> = None;
+            for &i in chunk {
                 let tr = &data.transitions[i];
-                let y = data.frames.pyramid(tr.from)?;
+                // Consecutive transitions of a trajectory share a frame: build it once.
+                let y = match last.take() {
+                    Some((frame, p)) if frame == tr.from => p,
+                    _ => data.frames.pyramid(tr.from)?,
+                };
                 let y1 = data.frames.pyramid(tr.to)?;
                 // With the goal y* = y', z = y' - f(y, 0): |z - J u|^2 is the model's error.
                 model.servo_terms_with(&y, &y1, &mut terms, Parallelism::Sequential)?;
                 let u: [f64; ACTION_DIM] = std::array::from_fn(|j| tr.u[j] as f64);
                 for (k, (a, t)) in acc.iter_mut().zip(&terms).enumerate() {
                     let (c, l) = (k % c_n, k / c_n);
-                    let (y0, y1) = (y.map(c, l), y1.map(c, l));
-                    let nc: f64 = y0
+                    let (m0, m1) = (y.map(c, l), y1.map(c, l));
+                    let nc: f64 = m0
                         .iter()
-                        .zip(y1)
+                        .zip(m1)
                         .map(|(&p, &q)| ((q - p) as f64).powi(2))
                         .sum();
-                    let mut quad = 0.0;
-                    for r in 0..ACTION_DIM {
-                        for s in 0..ACTION_DIM {
-                            quad += u[r] * t.jj[sym4_index(r, s)] * u[s];
-                        }
-                    }
                     a.residual += t.error(&u);
-                    a.no_change += nc / y0.len() as f64;
-                    a.action += quad;
+                    a.no_change += nc / m0.len() as f64;
+                    a.action += t.action_sq(&u);
                     a.zero_action += t.zz;
                 }
-                Ok((acc, terms))
-            },
-        )
-        .map(|r| r.map(|(acc, _)| acc))
-        .try_reduce(
-            || vec![ChannelFit::default(); n_cl],
-            |mut a, b| {
-                for (x, y) in a.iter_mut().zip(b) {
-                    x.residual += y.residual;
-                    x.no_change += y.no_change;
-                    x.action += y.action;
-                    x.zero_action += y.zero_action;
-                }
-                Ok(a)
-            },
-        )?;
+                last = Some((tr.to, y1));
+            }
+            Ok(acc)
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let mut sums = vec![ChannelFit::default(); n_cl];
+    for part in partial {
+        for (x, y) in sums.iter_mut().zip(part) {
+            x.residual += y.residual;
+            x.no_change += y.no_change;
+            x.action += y.action;
+            x.zero_action += y.zero_action;
+        }
+    }
     let n = idx.len() as f64;
     Ok(sums
         .into_iter()
@@ -137,6 +124,11 @@ mod tests {
 
     /// A random model and transitions between random frames.
     fn setup(seed: u64) -> (BilinearDynamics, TransitionSet, Vec<usize>) {
+        setup_n(seed, 5)
+    }
+
+    /// `n` transitions along one trajectory of random frames.
+    fn setup_n(seed: u64, n: usize) -> (BilinearDynamics, TransitionSet, Vec<usize>) {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let (c, h) = (3, 8);
         let model = BilinearDynamics::glorot(
@@ -147,7 +139,7 @@ mod tests {
             &mut rng,
         )
         .unwrap();
-        let frames: Vec<FeaturePyramid> = (0..6)
+        let frames: Vec<FeaturePyramid> = (0..n + 1)
             .map(|_| {
                 let mut m = FeatureMaps::zeros(c, h, h);
                 m.data
@@ -156,7 +148,7 @@ mod tests {
                 FeaturePyramid::build(&m, &Standardizer::identity(c), 2).unwrap()
             })
             .collect();
-        let transitions: Vec<Transition> = (0..5)
+        let transitions: Vec<Transition> = (0..n)
             .map(|i| Transition {
                 from: i,
                 to: i + 1,
@@ -165,7 +157,7 @@ mod tests {
             })
             .collect();
         let data = TransitionSet::new(frames, transitions).unwrap();
-        (model, data, (0..5).collect())
+        (model, data, (0..n).collect())
     }
 
     #[test]
@@ -212,6 +204,28 @@ mod tests {
                 );
             }
             assert!(g.explained() < 1.0);
+        }
+    }
+
+    #[test]
+    fn channel_fit_is_the_same_on_any_number_of_threads() {
+        let (model, data, idx) = setup_n(9, 3 * FIT_CHUNK + 5);
+        let on = |threads: usize| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| channel_fit(&model, &data, &idx).unwrap())
+        };
+        let one = on(1);
+        assert_eq!(on(4), one);
+        // Out of order, so that no frame is reused: the same statistics up to rounding.
+        let mut shuffled = idx.clone();
+        shuffled.reverse();
+        let back = channel_fit(&model, &data, &shuffled).unwrap();
+        for (a, b) in one.iter().zip(&back) {
+            assert!((a.residual - b.residual).abs() <= 1e-9 * a.residual.max(1e-9));
+            assert!((a.action - b.action).abs() <= 1e-9 * a.action.max(1e-9));
         }
     }
 

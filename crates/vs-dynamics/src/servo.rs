@@ -38,14 +38,19 @@ pub struct ChannelTerms {
 impl ChannelTerms {
     /// |z - J u|^2 / |y| for this (channel, level): FQI's feature phi_cl(s, u).
     pub fn error(&self, u: &[f64; 4]) -> f64 {
+        let lin: f64 = (0..4).map(|i| u[i] * self.jz[i]).sum();
+        self.zz - 2.0 * lin + self.action_sq(u)
+    }
+
+    /// |J u|^2 / |y|: how far action `u` moves this term's prediction.
+    pub fn action_sq(&self, u: &[f64; 4]) -> f64 {
         let mut quad = 0.0;
         for i in 0..4 {
             for j in 0..4 {
                 quad += u[i] * self.jj[sym4_index(i, j)] * u[j];
             }
         }
-        let lin: f64 = (0..4).map(|i| u[i] * self.jz[i]).sum();
-        self.zz - 2.0 * lin + quad
+        quad
     }
 }
 
