@@ -27,6 +27,8 @@
 #   initia, initia2, initlow, initex, initir, initsnr  FQI's start from the model's
 #               per-term fit: fqi.init = InverseAction, InverseActionSquared, LowAction,
 #               Explained, InverseResidual, SignalToNoise (default Ones)
+#   support     the terms the start weights 0 stay 0 (fqi.fixed_support; with initlow: FQI
+#               re-weights the start's half of the terms)
 #   nf3, nf7    the dynamics model's neighbourhood n_f = 3 / 7 (default 5; a model of its own)
 #   wd0, wd5e-3, wd5e-2  the dynamics training's weight decay 0 / 5e-3 / 5e-2 (default 5e-4;
 #               a model of its own)
@@ -67,6 +69,7 @@ keys() {
     initex) echo 'init = "Explained"' ;;
     initir) echo 'init = "InverseResidual"' ;;
     initsnr) echo 'init = "SignalToNoise"' ;;
+    support) echo "fixed_support = true" ;;
     # The model's keys live outside [fqi]: "top:" before every table, "train:" in [train],
     # "aggregate:" in [aggregate].
     nf3) echo "top:n_f = 3" ;;

@@ -23,8 +23,9 @@
 //! n-step or Monte-Carlo targets (`n_step`), a state-only baseline in Q (`state_baseline`,
 //! [`crate::baseline`]), a proximal term toward the theta that gathered the samples (`prox`),
 //! paired rollouts (`rollouts_per_state`), learning from all iterations' samples (`replay`),
-//! the same initial states every iteration (`fixed_states`) and selection on the rollouts'
-//! own costs instead of validation (`select`). Each sampling iteration records why FQI moved
+//! the same initial states every iteration (`fixed_states`), selection on the rollouts'
+//! own costs instead of validation (`select`) and fits held to the start's support
+//! (`fixed_support`). Each sampling iteration records why FQI moved
 //! theta ([`crate::diagnose`]).
 
 use serde::{Deserialize, Serialize};
@@ -141,13 +142,47 @@ pub fn fqi_iterations(
     theta0: &Theta,
     params: &FqiParams,
 ) -> Result<FqiIterations, FqiError> {
+    fqi_iterations_within(samples, theta0, None, params)
+}
+
+/// [`fqi_iterations`] with the feature weights outside `support` (one flag per term; `None`:
+/// every term) held at 0 in every fit; lambda is always free.
+pub fn fqi_iterations_within(
+    samples: &SampleSet,
+    theta0: &Theta,
+    support: Option<&[bool]>,
+    params: &FqiParams,
+) -> Result<FqiIterations, FqiError> {
     params.validate()?;
     let n_cl = samples.n_cl();
     theta0.validate(n_cl)?;
+    if let Some(sup) = support {
+        if sup.len() != n_cl {
+            return Err(FqiError::Shape {
+                what: "FQI: support (one flag per term)",
+                expected: n_cl,
+                found: sup.len(),
+            });
+        }
+    }
+    let frozen: Vec<usize> =
+        support.map_or_else(Vec::new, |sup| (0..n_cl).filter(|&j| !sup[j]).collect());
     let n = samples.len();
     let n_params = n_cl + ACTION_DIM;
     let targets = Targets::new(samples, params);
-    let phi = samples.phi_matrix();
+    let mut phi = samples.phi_matrix();
+    // A frozen term's column is 0, so the data cannot ask for its weight; the ridge (or, at
+    // nu = 0, the explicit reset after each fit) keeps it at 0.
+    for row in phi.chunks_exact_mut(n_params) {
+        for &j in &frozen {
+            row[j] = 0.0;
+        }
+    }
+    let mut theta0 = theta0.clone();
+    for &j in &frozen {
+        theta0.w[j] = 0.0;
+    }
+    let theta0 = &theta0;
     // The bias alone is the QP's own; a baseline or a proximal term is eliminated / appended
     // around it (crate::baseline).
     let (psi, psi_next) = if params.state_baseline {
@@ -235,6 +270,9 @@ pub fn fqi_iterations(
             }
         };
         theta = step.theta;
+        for &j in &frozen {
+            theta[j] = 0.0;
+        }
         b = step.b;
         steps.push(FqiStepRecord {
             alpha: ab.alpha,
@@ -361,6 +399,8 @@ struct FqiLearner<'a> {
     theta: Theta,
     /// Replay's sample pool (every iteration's samples so far).
     pool: Option<SampleSet>,
+    /// With `fixed_support`, the terms the run's start weights above 0.
+    support: Option<Vec<bool>>,
     bar: indicatif::ProgressBar,
 }
 
@@ -413,7 +453,7 @@ impl Learner for FqiLearner<'_> {
         if params.replay {
             samples = samples.after(self.pool.take())?;
         }
-        let inner = fqi_iterations(&samples, &self.theta, params)?;
+        let inner = fqi_iterations_within(&samples, &self.theta, self.support.as_deref(), params)?;
         let diagnostics = inner.diagnose(&samples, params)?;
         let record = IterationRecord {
             sampling_iter: s,
@@ -503,6 +543,9 @@ impl Fqi {
             n_cl,
             theta: theta0.clone(),
             pool: None,
+            support: params
+                .fixed_support
+                .then(|| theta0.w.iter().map(|&w| w > 0.0).collect()),
             bar: progress.bar(params.sampling_iters as u64 + 1, "FQI sampling iterations"),
         };
         learner::check_schedule(&learner, train_episodes_per_iter)?;
@@ -985,12 +1028,13 @@ mod tests {
 #[cfg(test)]
 mod variant_tests {
     //! The Q-function variants of issue 22: n-step targets, the state-only baseline, the
-    //! proximal term, paired rollouts, and the diagnostics recorded per sampling iteration.
+    //! proximal term, paired rollouts, a fixed support, and the diagnostics recorded per
+    //! sampling iteration.
     use super::tests::{run_saving, samples, without_times};
     use super::*;
     use crate::diagnose::{correlation, discounted_returns};
     use crate::rollout::phi_dot_theta;
-    use crate::rollout::{SyntheticParams, SyntheticSource};
+    use crate::rollout::{SyntheticParams, SyntheticSource, Transition};
     use vs_dynamics::servo::servo_action;
 
     #[test]
@@ -1125,6 +1169,94 @@ mod variant_tests {
         let res = fqi_iterations(&s, &theta0, &p).unwrap();
         for (a, b) in res.theta.to_vec().iter().zip(theta0.to_vec()) {
             assert!((a - b).abs() < 1e-4, "{a} vs {b}");
+        }
+    }
+
+    /// Holding terms at 0 is FQI on the sample set without those terms: the same weights on
+    /// the rest, the same lambda and b (with and without the proximal term).
+    #[test]
+    fn fqi_within_a_support_is_fqi_on_the_samples_without_the_other_terms() {
+        let mut src = SyntheticSource::new(SyntheticParams::default()).unwrap();
+        let n_cl = src.n_cl();
+        assert_eq!(n_cl, 4);
+        let s = samples(&mut src, &Theta::ones(n_cl), 6);
+        let support = [true, false, true, true];
+        let keep = |v: &[f64]| -> Vec<f64> {
+            v.iter()
+                .enumerate()
+                .filter(|(j, _)| *j >= n_cl || support[*j])
+                .map(|(_, x)| *x)
+                .collect()
+        };
+        let reduced: Vec<Transition> = s
+            .transitions()
+            .iter()
+            .map(|t| Transition {
+                phi: keep(&t.phi),
+                state: [0, 2, 3].map(|k| t.state[k]).to_vec(),
+                next: [0, 2, 3].map(|k| t.next[k]).to_vec(),
+                ..t.clone()
+            })
+            .collect();
+        let reduced = SampleSet::new(3, reduced).unwrap();
+        let theta0 = Theta {
+            w: vec![1.0, 0.5, 0.2, 2.0],
+            lambda: [0.3, 1.0, 0.1, 0.5],
+        };
+        let theta0_reduced = Theta::from_slice(&keep(&theta0.to_vec())).unwrap();
+        for prox in [0.0, 0.5] {
+            let p = FqiParams {
+                fqi_iters: 3,
+                prox,
+                ..FqiParams::default()
+            };
+            let full = fqi_iterations_within(&s, &theta0, Some(&support), &p).unwrap();
+            let alone = fqi_iterations(&reduced, &theta0_reduced, &p).unwrap();
+            assert_eq!(full.theta.w[1], 0.0);
+            let (a, b) = (keep(&full.theta.to_vec()), alone.theta.to_vec());
+            let scale = b.iter().fold(0.0_f64, |m, x| m.max(x.abs()));
+            for (x, y) in a.iter().zip(&b) {
+                assert!((x - y).abs() < 1e-6 * scale, "{a:?} vs {b:?}");
+            }
+            assert!((full.b - alone.b).abs() < 1e-6 * alone.b.abs().max(1.0));
+            // without the support the frozen term does get weight on these samples
+            let free = fqi_iterations(&s, &theta0, &p).unwrap();
+            assert!(free.theta.w[1] > 0.0, "{:?}", free.theta.w);
+        }
+        assert!(
+            fqi_iterations_within(&s, &theta0, Some(&support[..3]), &FqiParams::default()).is_err()
+        );
+    }
+
+    /// `fixed_support` keeps every theta of a run on the start's support, even when the
+    /// terms left out are the ones FQI would weight.
+    #[test]
+    fn a_run_with_fixed_support_never_weights_the_terms_its_start_leaves_out() {
+        let mut src = SyntheticSource::new(SyntheticParams::default()).unwrap();
+        let n_cl = src.n_cl();
+        let targets = src.target_channels();
+        let mut theta0 = Theta::ones(n_cl);
+        for k in targets.clone() {
+            theta0.w[k] = 0.0;
+        }
+        for fixed_support in [false, true] {
+            let params = FqiParams {
+                fixed_support,
+                ..FqiParams::default()
+            };
+            let res = Fqi::run_protocol(&mut src, &params, &theta0, Progress::Hidden).unwrap();
+            let on_targets = res.history[1..]
+                .iter()
+                .map(|r| r.theta.w[targets.clone()].iter().sum::<f64>())
+                .fold(0.0, f64::max);
+            if fixed_support {
+                assert_eq!(on_targets, 0.0);
+            } else {
+                assert!(
+                    on_targets > 0.0,
+                    "FQI left the target channels alone anyway"
+                );
+            }
         }
     }
 

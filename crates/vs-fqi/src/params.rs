@@ -70,6 +70,10 @@ pub struct FqiParams {
     /// `noise_seed` share their initial states; offsets 0, S, 2S, ... give disjoint ones, so
     /// replicates that vary both measure how much a result depends on the states drawn.
     pub state_offset: usize,
+    /// The terms FQI's start weights 0 stay at 0 in every fit (lambda stays free): FQI then
+    /// re-weights only the start's support, e.g. [`ThetaInit::LowAction`]'s half of the
+    /// terms. No effect from a start with every weight positive (the paper: false).
+    pub fixed_support: bool,
 }
 
 impl Default for FqiParams {
@@ -94,6 +98,7 @@ impl Default for FqiParams {
             fixed_states: false,
             init: ThetaInit::Ones,
             state_offset: 0,
+            fixed_support: false,
         }
     }
 }
