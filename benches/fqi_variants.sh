@@ -15,7 +15,7 @@
 #   mc          Monte-Carlo targets (n_step = 100, the horizon)
 #   nstep10     10-step targets
 #   prox        + 1.0 |theta - theta_s|^2
-#   s4, s1, rpi5  S = 4, S = 1 (a screen: validation of the start and one refit); 5 rollouts
+#   s4, s6, s1, rpi5  S = 4, 6, S = 1 (a screen: validation of the start and one refit); 5 rollouts
 #               per iteration
 #   replay      learn from every sampling iteration's samples so far
 #   fixed       every iteration rolls out from the same 10 initial states
@@ -46,6 +46,7 @@ keys() {
     paper) ;;
     s10) echo "sampling_iters = 10" ;;
     s4) echo "sampling_iters = 4" ;;
+    s6) echo "sampling_iters = 6" ;;
     s1) echo "sampling_iters = 1" ;;
     baseline) echo "state_baseline = true" ;;
     paired) echo "rollouts_per_state = 2" ;;

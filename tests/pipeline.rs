@@ -480,5 +480,12 @@ fn a_model_derived_fqi_start_is_the_models_held_out_fit_and_the_first_theta_fqi_
     agg.aggregate.trajectories = 4;
     let e = agg.validate().unwrap_err();
     assert_eq!(e.key, "fqi.init");
+    // So is a fixed support from theta = 1, which weights every term (a no-op otherwise).
+    let mut ones = cfg.clone();
+    ones.fqi.init = ThetaInit::Ones;
+    ones.fqi.fixed_support = true;
+    assert_eq!(ones.validate().unwrap_err().key, "fqi.fixed_support");
+    ones.fqi.init = ThetaInit::LowAction;
+    ones.validate().unwrap();
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -18,7 +18,7 @@ use vs_sim::task::{TaskError, TaskParams};
 use crate::config::RunConfig;
 use crate::config::{AggregateParams, DataParams};
 use vs_fqi::cem::CemParams;
-use vs_fqi::fqi::FqiParams;
+use vs_fqi::fqi::{FqiParams, ThetaInit};
 use vs_fqi::protocol::Seeds;
 use vs_fqi::FqiError;
 
@@ -285,6 +285,14 @@ impl RunConfig {
                 "fqi.init",
                 format!("{:?}", self.fqi.init),
                 "Ones when [aggregate] runs (a model-derived start is scored on the first data set's hold-out)",
+            ));
+        }
+        if self.fqi.fixed_support && self.fqi.init == ThetaInit::Ones {
+            // theta = 1 weights every term: the key would silently do nothing.
+            return Err(err(
+                "fqi.fixed_support",
+                true,
+                "false unless fqi.init gives a sparse start (\"LowAction\"): theta = 1 weights every term",
             ));
         }
         debug_assert!(Seeds::N_TEST == *limits::N_TEST.end());

@@ -921,6 +921,11 @@ pub fn fqi<'py>(
             p.init
         )));
     }
+    if p.fixed_support {
+        return Err(value_err(
+            "fixed_support = True holds FQI to its start's support, and here FQI starts from theta = 1 (every term): use run_pipeline with {\"fqi\": {\"init\": \"LowAction\", \"fixed_support\": true}}",
+        ));
+    }
     let slot = PyErrSlot::default();
     let (task, ex, n, prog) = source(model, features, task, parallel, progress, &slot)?;
     let file = &model.inner;
