@@ -29,6 +29,7 @@
 #               Explained, InverseResidual, SignalToNoise (default Ones)
 #   support     the terms the start weights 0 stay 0 (fqi.fixed_support; with initlow: FQI
 #               re-weights the start's half of the terms)
+#   low25, low33, low67  LowAction keeps 25% / 33% / 67% of the terms (default 50%)
 #   nf3, nf7    the dynamics model's neighbourhood n_f = 3 / 7 (default 5; a model of its own)
 #   wd0, wd5e-3, wd5e-2  the dynamics training's weight decay 0 / 5e-3 / 5e-2 (default 5e-4;
 #               a model of its own)
@@ -71,6 +72,9 @@ keys() {
     initir) echo 'init = "InverseResidual"' ;;
     initsnr) echo 'init = "SignalToNoise"' ;;
     support) echo "fixed_support = true" ;;
+    low25) echo "low_action_share = 0.25" ;;
+    low33) echo "low_action_share = 0.33" ;;
+    low67) echo "low_action_share = 0.67" ;;
     # The model's keys live outside [fqi]: "top:" before every table, "train:" in [train],
     # "aggregate:" in [aggregate].
     nf3) echo "top:n_f = 3" ;;

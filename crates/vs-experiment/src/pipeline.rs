@@ -436,7 +436,7 @@ fn execute_in(
     } else {
         Vec::new()
     };
-    let theta0 = cfg.fqi.init.theta(model.dynamics.n_cl(), &fit)?;
+    let theta0 = cfg.fqi.theta0(model.dynamics.n_cl(), &fit)?;
     let t = Instant::now();
     let mut src = SimSource::new(cfg.task.clone(), cfg.parallel, &model, extractor)?;
     stages.push(Stage::new("simulator", t));

@@ -74,6 +74,10 @@ pub struct FqiParams {
     /// re-weights only the start's support, e.g. [`ThetaInit::LowAction`]'s half of the
     /// terms. No effect from a start with every weight positive (the paper: false).
     pub fixed_support: bool,
+    /// The share of the terms [`ThetaInit::LowAction`] keeps: the `ceil(share n_cl)` with
+    /// the smallest action response (ties included). 0.5 by default; no effect on the other
+    /// starts.
+    pub low_action_share: f64,
 }
 
 impl Default for FqiParams {
@@ -99,6 +103,7 @@ impl Default for FqiParams {
             init: ThetaInit::Ones,
             state_offset: 0,
             fixed_support: false,
+            low_action_share: 0.5,
         }
     }
 }
@@ -180,7 +185,21 @@ impl FqiParams {
                 reason: "sampling_iters + state_offset must be at most 100 (the training seeds' iterations)",
             });
         }
+        if !(self.low_action_share > 0.0 && self.low_action_share <= 1.0) {
+            return Err(FqiError::InvalidParam {
+                name: "low_action_share",
+                value: self.low_action_share.to_string(),
+                reason: "the share of terms LowAction keeps must lie in (0, 1]",
+            });
+        }
         self.qp.validate()
+    }
+
+    /// FQI's start for `n_cl` terms: [`ThetaInit::theta`] of `init`, LowAction keeping
+    /// `low_action_share` of the terms.
+    pub fn theta0(&self, n_cl: usize, fit: &[ChannelFit]) -> Result<Theta, FqiError> {
+        self.validate()?;
+        self.init.theta_keeping(n_cl, fit, self.low_action_share)
     }
 }
 
@@ -222,7 +241,8 @@ pub enum ThetaInit {
     /// w proportional to 1 / action^2: [`ThetaInit::InverseAction`], sharper.
     InverseActionSquared,
     /// w = 1 on the half of the terms with the smallest action response (ties at the median
-    /// included), 0 on the rest: a sparse start.
+    /// included; another share: `FqiParams::low_action_share`), 0 on the rest: a sparse
+    /// start.
     LowAction,
 }
 
@@ -234,8 +254,26 @@ impl ThetaInit {
 
     /// The initial theta of `n_cl` terms; `fit` (one per term, the servo's order) is read
     /// unless this is [`ThetaInit::Ones`]. An error when the statistics are not finite or
-    /// give no positive weight.
+    /// give no positive weight. LowAction keeps half of the terms.
     pub fn theta(self, n_cl: usize, fit: &[ChannelFit]) -> Result<Theta, FqiError> {
+        self.theta_keeping(n_cl, fit, 0.5)
+    }
+
+    /// [`ThetaInit::theta`], LowAction keeping the `ceil(share n_cl)` terms with the
+    /// smallest action response (and any tied with the last of them).
+    pub fn theta_keeping(
+        self,
+        n_cl: usize,
+        fit: &[ChannelFit],
+        share: f64,
+    ) -> Result<Theta, FqiError> {
+        if !(share > 0.0 && share <= 1.0) {
+            return Err(FqiError::InvalidParam {
+                name: "low_action_share",
+                value: share.to_string(),
+                reason: "the share of terms LowAction keeps must lie in (0, 1]",
+            });
+        }
         if self == Self::Ones {
             return Ok(Theta::ones(n_cl));
         }
@@ -252,10 +290,11 @@ impl ThetaInit {
         let floor = 1e-6 * mean_res.max(f64::MIN_POSITIVE);
         let mean_act = fit.iter().map(|f| f.action).sum::<f64>() / n_cl.max(1) as f64;
         let floor_act = 1e-6 * mean_act.max(f64::MIN_POSITIVE);
-        let median_act = {
+        let kept_act = {
             let mut a: Vec<f64> = fit.iter().map(|f| f.action).collect();
             a.sort_by(f64::total_cmp);
-            a[(a.len().max(1) - 1) / 2]
+            let k = ((share * a.len() as f64).ceil() as usize).clamp(1, a.len().max(1));
+            a[k - 1]
         };
         let raw: Vec<f64> = fit
             .iter()
@@ -266,7 +305,7 @@ impl ThetaInit {
                 Self::Explained => f.explained().max(0.0),
                 Self::InverseAction => 1.0 / f.action.max(floor_act),
                 Self::InverseActionSquared => f.action.max(floor_act).powi(-2),
-                Self::LowAction => f64::from(u8::from(f.action <= median_act)),
+                Self::LowAction => f64::from(u8::from(f.action <= kept_act)),
             })
             .collect();
         let sum: f64 = raw.iter().sum();
@@ -322,6 +361,20 @@ mod tests {
         // action 3, 1, 0.5: median 1, so the last two terms, 1.5 each
         let t = ThetaInit::LowAction.theta(3, &fits).unwrap();
         assert!(near(&t.w, &[0.0, 1.5, 1.5]), "{:?}", t.w);
+        // a third keeps the least moving term alone; all keeps all; (0, 1] only
+        let t = ThetaInit::LowAction.theta_keeping(3, &fits, 0.3).unwrap();
+        assert!(near(&t.w, &[0.0, 0.0, 3.0]), "{:?}", t.w);
+        let t = ThetaInit::LowAction.theta_keeping(3, &fits, 1.0).unwrap();
+        assert!(near(&t.w, &[1.0, 1.0, 1.0]), "{:?}", t.w);
+        for bad in [0.0, 1.5, f64::NAN] {
+            assert!(ThetaInit::LowAction.theta_keeping(3, &fits, bad).is_err());
+        }
+        let p = FqiParams {
+            init: ThetaInit::LowAction,
+            low_action_share: 0.3,
+            ..FqiParams::default()
+        };
+        assert_eq!(p.theta0(3, &fits).unwrap().w, vec![0.0, 0.0, 3.0]);
         // explained = 0.5, 0, 0.875 (sum 1.375)
         let t = ThetaInit::Explained.theta(3, &fits).unwrap();
         assert!(near(&t.w, &[1.5 / 1.375, 0.0, 2.625 / 1.375]), "{:?}", t.w);
