@@ -20,7 +20,7 @@
 #   replay      learn from every sampling iteration's samples so far
 #   fixed       every iteration rolls out from the same 10 initial states
 #   selroll     select on the iterations' own rollout costs (no validation), fixed states
-#   noise01/04  exploration noise std 0.1 / 0.4 (default 0.2)
+#   noise005/01/04  exploration noise std 0.05 / 0.1 / 0.4 (default 0.2)
 #   st10, st20  the training episodes of iterations 10.. / 20.. (fqi.state_offset): other
 #               initial states than the default schedule's, for state replicates
 #   gamma0, gamma05, gamma07  discount 0 / 0.5 / 0.7 (default 0.9, the paper's)
@@ -58,6 +58,7 @@ keys() {
     replay) echo "replay = true" ;;
     fixed) echo "fixed_states = true" ;;
     selroll) echo "select = \"Rollouts\""; echo "fixed_states = true" ;;
+    noise005) echo "noise_std = 0.05" ;;
     noise01) echo "noise_std = 0.1" ;;
     noise04) echo "noise_std = 0.4" ;;
     st10) echo "state_offset = 10" ;;
