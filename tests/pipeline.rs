@@ -194,7 +194,7 @@ fn fqi_on_simulator_rollouts_learns_from_its_own_rollouts_and_returns_what_it_va
         fqi_iters: 2,
         ..FqiParams::default()
     };
-    let train = Seeds::training_schedule(1, 3).unwrap();
+    let train = Seeds::training_schedule(0, 1, 3).unwrap();
     let val: Vec<Episode> = Seeds::validation().into_iter().take(3).collect();
     let theta0 = Theta::ones(src.n_cl());
     let r = Fqi::run(&mut src, &params, &theta0, &train, &val, Progress::Hidden).unwrap();

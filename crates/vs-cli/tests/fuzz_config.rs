@@ -586,8 +586,12 @@ fn exercise_config(cfg: &RunConfig) -> Result<(), TestCaseError> {
     let paths = cache_paths(cfg, "pixels", Path::new("cache"))
         .map_err(|e| TestCaseError::fail(e.to_string()))?;
     prop_assert!(paths.data != paths.model);
-    let train = Seeds::training_schedule(cfg.fqi.sampling_iters, cfg.fqi.rollouts_per_iter)
-        .map_err(|e| TestCaseError::fail(e.to_string()))?;
+    let train = Seeds::training_schedule(
+        cfg.fqi.state_offset,
+        cfg.fqi.sampling_iters,
+        cfg.fqi.rollouts_per_iter,
+    )
+    .map_err(|e| TestCaseError::fail(e.to_string()))?;
     prop_assert_eq!(train.len(), cfg.fqi.sampling_iters);
     let cem = Seeds::cem_schedule(cfg.cem.iterations, cfg.cem.rollouts_per_candidate)
         .map_err(|e| TestCaseError::fail(e.to_string()))?;

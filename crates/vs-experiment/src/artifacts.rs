@@ -369,16 +369,7 @@ pub(crate) fn obtain_model(
             built.push(Stage::new(name, t));
             t = Instant::now();
         };
-        let mut ds = ensure_dataset(cfg, &paths.data, progress)?;
-        lap("dynamics data");
-        ds.features = Some(ensure_features(
-            &ds,
-            extractor,
-            cfg.dtype(),
-            &paths.features,
-            progress,
-        )?);
-        lap("features");
+        let ds = dataset_with_features(cfg, paths, &mut *extractor, progress, &mut lap)?;
         let model = train_model_checkpointed(cfg, &ds, &paths.model, Some(run_dir))?.0;
         lap("dynamics training");
         Ok(model)
@@ -389,6 +380,28 @@ pub(crate) fn obtain_model(
     }
     stages.extend(built);
     Ok((model, run_dir.load_json_or_restart(TRAIN_REPORT)))
+}
+
+/// The data set of `paths` with its features, each loaded from the cache or built; `lap`
+/// is told when each is ready ("dynamics data", "features").
+fn dataset_with_features(
+    cfg: &RunConfig,
+    paths: &CachePaths,
+    extractor: &mut dyn FeatureExtractor,
+    progress: Progress,
+    lap: &mut dyn FnMut(&str),
+) -> Result<DynamicsDataset> {
+    let mut ds = ensure_dataset(cfg, &paths.data, progress)?;
+    lap("dynamics data");
+    ds.features = Some(ensure_features(
+        &ds,
+        extractor,
+        cfg.dtype(),
+        &paths.features,
+        progress,
+    )?);
+    lap("features");
+    Ok(ds)
 }
 
 /// How well `model` predicts each (channel, level) on the trajectories its training held out
@@ -402,14 +415,7 @@ pub fn model_fit(
     progress: Progress,
 ) -> Result<Vec<ChannelFit>> {
     let t = Instant::now();
-    let mut ds = ensure_dataset(cfg, &paths.data, progress)?;
-    ds.features = Some(ensure_features(
-        &ds,
-        extractor,
-        cfg.dtype(),
-        &paths.features,
-        progress,
-    )?);
+    let ds = dataset_with_features(cfg, paths, extractor, progress, &mut |_| {})?;
     let set = dataset_transitions(&ds, &cfg.train, model.standardizer.clone())
         .context("the model's held-out transitions")?;
     if set.split.val.is_empty() {

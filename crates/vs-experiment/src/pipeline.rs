@@ -408,7 +408,7 @@ fn execute_in(
         progress,
         &mut stages,
     )?;
-    let (model, model_path, extractor, train_report) = if cfg.aggregate.enabled() {
+    let (model, model_path, mut extractor, train_report) = if cfg.aggregate.enabled() {
         let a = crate::aggregate::obtain_aggregated_model(
             cfg,
             &paths,
@@ -422,7 +422,6 @@ fn execute_in(
     } else {
         (model, paths.model.clone(), extractor, train_report)
     };
-    let mut extractor = extractor;
     let fit = if cfg.fqi.init.needs_fit() && cfg.methods.contains(&Method::Fqi) {
         let t = Instant::now();
         let fit = crate::artifacts::model_fit(cfg, &paths, &model, extractor.as_mut(), progress)?;

@@ -178,11 +178,10 @@ pub fn fqi_iterations_within(
             row[j] = 0.0;
         }
     }
-    let mut theta0 = theta0.clone();
+    let mut start = theta0.to_vec();
     for &j in &frozen {
-        theta0.w[j] = 0.0;
+        start[j] = 0.0;
     }
-    let theta0 = &theta0;
     // The bias alone is the QP's own; a baseline or a proximal term is eliminated / appended
     // around it (crate::baseline).
     let (psi, psi_next) = if params.state_baseline {
@@ -190,7 +189,7 @@ pub fn fqi_iterations_within(
     } else {
         (Vec::new(), Vec::new())
     };
-    let theta_prev = theta0.to_vec();
+    let theta_prev = start.clone();
     let prox_rows = if params.prox > 0.0 { n_params } else { 0 };
     let free = if params.state_baseline || prox_rows > 0 {
         Some(FreeCoefficients::new(&psi, n, params.nu)?)
@@ -215,7 +214,7 @@ pub fn fqi_iterations_within(
     };
     drop(phi);
 
-    let mut theta = theta0.to_vec();
+    let mut theta = start;
     let mut w = vec![0.0; psi.len() / n.max(1)];
     let mut b = 0.0;
     let (mut pred, mut vnext, mut q) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
@@ -642,9 +641,7 @@ impl Fqi {
         let train = if params.fixed_states {
             vec![Seeds::training(off, n)?; params.sampling_iters]
         } else {
-            (off..off + params.sampling_iters)
-                .map(|s| Seeds::training(s, n))
-                .collect::<Result<_, _>>()?
+            Seeds::training_schedule(off, params.sampling_iters, n)?
         };
         Self::run_checkpointed(
             source,

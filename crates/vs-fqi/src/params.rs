@@ -103,7 +103,7 @@ impl Default for FqiParams {
             init: ThetaInit::Ones,
             state_offset: 0,
             fixed_support: false,
-            low_action_share: 0.5,
+            low_action_share: ThetaInit::LOW_ACTION_SHARE,
         }
     }
 }
@@ -185,13 +185,7 @@ impl FqiParams {
                 reason: "sampling_iters + state_offset must be at most 100 (the training seeds' iterations)",
             });
         }
-        if !(self.low_action_share > 0.0 && self.low_action_share <= 1.0) {
-            return Err(FqiError::InvalidParam {
-                name: "low_action_share",
-                value: self.low_action_share.to_string(),
-                reason: "the share of terms LowAction keeps must lie in (0, 1]",
-            });
-        }
+        check_share(self.low_action_share)?;
         self.qp.validate()
     }
 
@@ -246,7 +240,22 @@ pub enum ThetaInit {
     LowAction,
 }
 
+/// Error unless `share` (of the terms LowAction keeps) lies in (0, 1].
+fn check_share(share: f64) -> Result<(), FqiError> {
+    if share > 0.0 && share <= 1.0 {
+        return Ok(());
+    }
+    Err(FqiError::InvalidParam {
+        name: "low_action_share",
+        value: share.to_string(),
+        reason: "the share of terms LowAction keeps must lie in (0, 1]",
+    })
+}
+
 impl ThetaInit {
+    /// The share of the terms [`ThetaInit::LowAction`] keeps unless told otherwise.
+    pub const LOW_ACTION_SHARE: f64 = 0.5;
+
     /// Whether this start needs the model's [`ChannelFit`].
     pub fn needs_fit(self) -> bool {
         self != Self::Ones
@@ -256,7 +265,7 @@ impl ThetaInit {
     /// unless this is [`ThetaInit::Ones`]. An error when the statistics are not finite or
     /// give no positive weight. LowAction keeps half of the terms.
     pub fn theta(self, n_cl: usize, fit: &[ChannelFit]) -> Result<Theta, FqiError> {
-        self.theta_keeping(n_cl, fit, 0.5)
+        self.theta_keeping(n_cl, fit, Self::LOW_ACTION_SHARE)
     }
 
     /// [`ThetaInit::theta`], LowAction keeping the `ceil(share n_cl)` terms with the
@@ -267,13 +276,7 @@ impl ThetaInit {
         fit: &[ChannelFit],
         share: f64,
     ) -> Result<Theta, FqiError> {
-        if !(share > 0.0 && share <= 1.0) {
-            return Err(FqiError::InvalidParam {
-                name: "low_action_share",
-                value: share.to_string(),
-                reason: "the share of terms LowAction keeps must lie in (0, 1]",
-            });
-        }
+        check_share(share)?;
         if self == Self::Ones {
             return Ok(Theta::ones(n_cl));
         }
@@ -293,8 +296,9 @@ impl ThetaInit {
         let kept_act = {
             let mut a: Vec<f64> = fit.iter().map(|f| f.action).collect();
             a.sort_by(f64::total_cmp);
-            let k = ((share * a.len() as f64).ceil() as usize).clamp(1, a.len().max(1));
-            a[k - 1]
+            let k = ((share * a.len() as f64).ceil() as usize).max(1);
+            // no terms: no weight, the error below
+            a.get(k - 1).copied().unwrap_or(f64::NEG_INFINITY)
         };
         let raw: Vec<f64> = fit
             .iter()

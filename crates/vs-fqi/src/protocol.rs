@@ -77,9 +77,16 @@ impl Seeds {
         ))
     }
 
-    /// Training episodes for sampling iterations 0..n_iters, `n` each.
-    pub fn training_schedule(n_iters: usize, n: usize) -> Result<Vec<Vec<Episode>>, FqiError> {
-        (0..n_iters).map(|s| Self::training(s, n)).collect()
+    /// Training episodes for sampling iterations first..first + n_iters, `n` each (first = 0:
+    /// the paper's schedule; see `FqiParams::state_offset`).
+    pub fn training_schedule(
+        first: usize,
+        n_iters: usize,
+        n: usize,
+    ) -> Result<Vec<Vec<Episode>>, FqiError> {
+        (first..first + n_iters)
+            .map(|s| Self::training(s, n))
+            .collect()
     }
 
     /// `n` episodes that score CEM candidates in CEM iteration `iter` (the same for every
@@ -229,7 +236,7 @@ mod tests {
         // One iteration further would reuse CEM's (resp. the test episodes') seeds.
         assert!(Seeds::training(Seeds::MAX_FQI_ITERS, 1).is_err());
         assert!(Seeds::cem(Seeds::MAX_CEM_ITERS, 1).is_err());
-        assert!(Seeds::training_schedule(Seeds::MAX_FQI_ITERS + 1, 10).is_err());
+        assert!(Seeds::training_schedule(0, Seeds::MAX_FQI_ITERS + 1, 10).is_err());
         let a = Seeds::test(TRAIN_CARS);
         let b = Seeds::test(NOVEL_CARS);
         assert_eq!(a.len(), 100);
