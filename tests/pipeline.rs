@@ -443,7 +443,8 @@ fn a_model_derived_fqi_start_is_the_models_held_out_fit_and_the_first_theta_fqi_
             "task": { "horizon": 20 },
             "data": { "trajectories": 6, "steps": 10, "parallel": 4 },
             "train": { "iterations": 150, "val_fraction": 0.34 },
-            "fqi": { "init": "InverseAction", "sampling_iters": 1, "rollouts_per_iter": 2 },
+            "fqi": { "init": "InverseAction", "sampling_iters": 1, "rollouts_per_iter": 2,
+                     "validation_episodes": 3 },
         }),
     )
     .unwrap();
@@ -475,6 +476,27 @@ fn a_model_derived_fqi_start_is_the_models_held_out_fit_and_the_first_theta_fqi_
     assert_ne!(start, Theta::ones(model.dynamics.n_cl()));
     let history = res.results[0].fqi_history.as_ref().unwrap();
     assert_eq!(history[0].theta, start);
+    // The selection validated both candidates on the run's 3 episodes, and counts them.
+    assert!(history
+        .iter()
+        .all(|h| h.validation.as_ref().unwrap().costs.len() == 3));
+    assert_eq!(res.results[0].selection_trajectories, 2 * 3);
+    assert_eq!(res.results[0].training_trajectories, 2);
+    // Learning on the validation rollouts flies no training trajectories of its own.
+    let mut lov = cfg.clone();
+    lov.fqi.learn_on_validation = true;
+    lov.fqi.noise_std = 0.0;
+    lov.fqi.rollouts_per_iter = 3;
+    let r = vs_experiment::pipeline::run(&lov, &dir.join("lov"), &cache, Progress::Hidden).unwrap();
+    let (m, h) = (&r.results[0], r.results[0].fqi_history.as_ref().unwrap());
+    assert_eq!(
+        (m.training_trajectories, m.selection_trajectories),
+        (0, 2 * 3)
+    );
+    assert_eq!(
+        h[0].train_mean_cost,
+        Some(h[0].validation.as_ref().unwrap().mean)
+    );
     // A model-derived start with aggregation is a config error, not a silent mismatch.
     let mut agg = cfg.clone();
     agg.aggregate.trajectories = 4;
@@ -487,5 +509,8 @@ fn a_model_derived_fqi_start_is_the_models_held_out_fit_and_the_first_theta_fqi_
     assert_eq!(ones.validate().unwrap_err().key, "fqi.fixed_support");
     ones.fqi.init = ThetaInit::LowAction;
     ones.validate().unwrap();
+    // No validation episodes would leave nothing to select on.
+    ones.fqi.validation_episodes = 0;
+    assert_eq!(ones.validate().unwrap_err().key, "fqi.validation_episodes");
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -193,6 +193,8 @@ def test_bad_inputs_raise_documented_exceptions(tmp_path, tiny_data, tiny_model)
         vservo.fqi(tiny_model, task=TINY_TASK, progress=False, init="InverseAction")
     with pytest.raises(ValueError, match="run_pipeline"):
         vservo.fqi(tiny_model, task=TINY_TASK, progress=False, fixed_support=True)
+    with pytest.raises(ValueError, match="validation_episodes"):
+        vservo.fqi(tiny_model, task=TINY_TASK, progress=False, validation_episodes=0)
     with pytest.raises(ValueError):
         vservo.evaluate(tiny_model, vservo.Theta.ones(3), n=1, task=TINY_TASK, progress=False)
     # A panic inside Rust arrives as an exception; the process survives.

@@ -189,6 +189,7 @@ fn run_method(
     let n_cl = src.n_cl();
     let mode = servo_mode(method, cfg);
     // A learning method yields its theta, the trajectories it used, and its learning curve.
+    // CEM validates on the protocol's 10 episodes; FQI on its `validation_episodes`.
     let n_val = vs_fqi::protocol::Seeds::N_VALIDATION;
     let mut fqi_history = None;
     let (theta, trajectories, selection, curve) = match method {
@@ -212,8 +213,14 @@ fn run_method(
                     .iter()
                     .filter_map(|h| Some((h.sampling_iter, h.validation.as_ref()?)))
             };
-            let curve = learning_curve(validated(), per);
-            let selection = validated().count() * n_val;
+            // Learning on the validation rollouts, iteration s has flown s validations.
+            let curve_per = if cfg.fqi.learn_on_validation {
+                cfg.fqi.validation_episodes
+            } else {
+                per
+            };
+            let curve = learning_curve(validated(), curve_per);
+            let selection = validated().count() * cfg.fqi.validation_episodes;
             // Without the QP's wall-clock solve times, so that results.json stays bitwise
             // reproducible (threads, resume); the run's stages keep the time.
             let mut history = r.history;
@@ -221,12 +228,13 @@ fn run_method(
                 step.qp.solve_time = 0.0;
             }
             fqi_history = Some(history);
-            (
-                Some(r.best_theta),
-                cfg.fqi.sampling_iters * per,
-                selection,
-                curve,
-            )
+            // Learning on the validation rollouts flies no trajectories of its own.
+            let training = if cfg.fqi.learn_on_validation {
+                0
+            } else {
+                cfg.fqi.sampling_iters * per
+            };
+            (Some(r.best_theta), training, selection, curve)
         }
         Method::Cem | Method::CemUnweighted => {
             let mut p = cfg.cem.clone();

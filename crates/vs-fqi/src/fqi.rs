@@ -618,7 +618,8 @@ impl Fqi {
     }
 
     /// [`Fqi::run`] on the project's fixed seeds ([`Seeds::training_schedule`],
-    /// [`Seeds::validation`]).
+    /// [`Seeds::validation_from`] of `validation_offset` and `validation_episodes`; with
+    /// `learn_on_validation` the validation episodes are the training episodes too).
     pub fn run_protocol(
         source: &mut dyn RolloutSource,
         params: &FqiParams,
@@ -637,21 +638,19 @@ impl Fqi {
         ckpt: Checkpoints<'_, FqiCheckpoint>,
     ) -> Result<FqiResult, FqiError> {
         params.validate()?;
+        let validation =
+            Seeds::validation_from(params.validation_offset, params.validation_episodes)?;
         let (off, n) = (params.state_offset, params.rollouts_per_iter);
-        let train = if params.fixed_states {
+        let train = if params.learn_on_validation {
+            // Noise-free rollouts of the validated theta on the validation episodes: the
+            // validation's own trajectories (`FqiParams::learn_on_validation`).
+            vec![validation.clone(); params.sampling_iters]
+        } else if params.fixed_states {
             vec![Seeds::training(off, n)?; params.sampling_iters]
         } else {
             Seeds::training_schedule(off, params.sampling_iters, n)?
         };
-        Self::run_checkpointed(
-            source,
-            params,
-            theta0,
-            &train,
-            &Seeds::validation(),
-            progress,
-            ckpt,
-        )
+        Self::run_checkpointed(source, params, theta0, &train, &validation, progress, ckpt)
     }
 }
 
@@ -726,6 +725,126 @@ mod tests {
             .map(|r| r.validation.as_ref().unwrap().mean)
             .fold(f64::INFINITY, f64::min);
         assert_eq!(res.best_validation_cost, min);
+    }
+
+    /// `validation_episodes` sets how many of the protocol's validation episodes score each
+    /// candidate: the start's first 10 costs are the shared validation's, the selection is
+    /// the argmin over the longer set, and an empty or overlong set is refused.
+    #[test]
+    fn fqi_validates_each_candidate_on_its_validation_episodes() {
+        let mut src = SyntheticSource::new(SyntheticParams::default()).unwrap();
+        let n_cl = src.n_cl();
+        let params = FqiParams {
+            validation_episodes: 25,
+            ..FqiParams::default()
+        };
+        let ones = Theta::ones(n_cl);
+        let res = Fqi::run_protocol(&mut src, &params, &ones, Progress::Hidden).unwrap();
+        for rec in &res.history {
+            assert_eq!(rec.validation.as_ref().unwrap().costs.len(), 25);
+        }
+        let shared = evaluate(
+            &mut src,
+            &PolicySpec::Servo {
+                theta: ones.clone(),
+                mode: params.mode,
+            },
+            &Seeds::validation(),
+        )
+        .unwrap();
+        let start = res.history[0].validation.as_ref().unwrap();
+        assert_eq!(start.costs[..Seeds::N_VALIDATION], shared.costs[..]);
+        assert_ne!(start.mean, shared.mean);
+        let min = res
+            .history
+            .iter()
+            .map(|r| r.validation.as_ref().unwrap().mean)
+            .fold(f64::INFINITY, f64::min);
+        assert_eq!(res.best_validation_cost, min);
+        for n in [0, Seeds::MAX_VALIDATION + 1] {
+            let bad = FqiParams {
+                validation_episodes: n,
+                ..FqiParams::default()
+            };
+            let err = Fqi::run_protocol(&mut src, &bad, &ones, Progress::Hidden).unwrap_err();
+            assert!(err.to_string().contains("validation_episodes"), "{err}");
+        }
+    }
+
+    /// Learning on the validation rollouts: every sampling iteration's samples are the
+    /// noise-free trajectories its validation flew (the same costs, episode by episode, on
+    /// the offset validation episodes), and the settings that would break that are refused.
+    #[test]
+    fn fqi_learning_on_validation_fits_the_validation_trajectories() {
+        let mut src = SyntheticSource::new(SyntheticParams::default()).unwrap();
+        let n_cl = src.n_cl();
+        let params = FqiParams {
+            learn_on_validation: true,
+            noise_std: 0.0,
+            rollouts_per_iter: 12,
+            validation_episodes: 12,
+            validation_offset: 30,
+            ..FqiParams::default()
+        };
+        let ones = Theta::ones(n_cl);
+        let res = Fqi::run_protocol(&mut src, &params, &ones, Progress::Hidden).unwrap();
+        let episodes = Seeds::validation_from(30, 12).unwrap();
+        for rec in &res.history[..params.sampling_iters] {
+            let v = rec.validation.as_ref().unwrap();
+            let flown = src
+                .rollouts(
+                    &PolicySpec::Servo {
+                        theta: rec.theta.clone(),
+                        mode: params.mode,
+                    },
+                    0.0,
+                    params.noise_seed,
+                    &episodes,
+                    true,
+                )
+                .unwrap();
+            let costs: Vec<f64> = flown.iter().map(|r| r.total_cost).collect();
+            assert_eq!(v.costs, costs);
+            assert_eq!(rec.train_mean_cost, Some(v.mean));
+            assert_eq!(
+                rec.n_samples,
+                flown.iter().map(|r| r.transitions.len()).sum::<usize>()
+            );
+        }
+        assert_ne!(res.history[1].theta, ones, "FQI did not refit");
+        let refused = [
+            FqiParams {
+                noise_std: 0.2,
+                ..params.clone()
+            },
+            FqiParams {
+                rollouts_per_iter: 10,
+                ..params.clone()
+            },
+            FqiParams {
+                rollouts_per_iter: 12,
+                rollouts_per_state: 2,
+                ..params.clone()
+            },
+            FqiParams {
+                select: Selection::Rollouts,
+                ..params.clone()
+            },
+            FqiParams {
+                state_offset: 3,
+                ..params.clone()
+            },
+        ];
+        for bad in refused {
+            let err = Fqi::run_protocol(&mut src, &bad, &ones, Progress::Hidden).unwrap_err();
+            assert!(err.to_string().contains("learn_on_validation"), "{err}");
+        }
+        let beyond = FqiParams {
+            validation_offset: Seeds::MAX_VALIDATION - 11,
+            ..params
+        };
+        let err = Fqi::run_protocol(&mut src, &beyond, &ones, Progress::Hidden).unwrap_err();
+        assert!(err.to_string().contains("validation_offset"), "{err}");
     }
 
     /// A protocol run that hands its checkpoints, as JSON (the pipeline stores them so), back.

@@ -78,6 +78,22 @@ pub struct FqiParams {
     /// the smallest action response (ties included). 0.5 by default; no effect on the other
     /// starts.
     pub low_action_share: f64,
+    /// The validation episodes FQI's selection scores each candidate theta on: n of the
+    /// protocol's validation seeds from `validation_offset` ([`Seeds::validation_from`]; the
+    /// paper's first 10, shared by every method). More episodes make the choice among the S + 1 candidates less noisy and
+    /// cost n trajectories per candidate. No effect with `select = Rollouts`.
+    pub validation_episodes: usize,
+    /// FQI's validation episodes start this many seeds into the validation range (0: the
+    /// protocol's shared set, seeds 1,000..): replicates that move it draw other selection
+    /// (and, with `learn_on_validation`, other training) states, never the test episodes.
+    pub validation_offset: usize,
+    /// Learn from the validation rollouts: with `noise_std = 0` a sampling iteration's
+    /// rollouts of theta_s on the validation episodes are the very trajectories its
+    /// validation flies (the simulator is deterministic), so FQI fits theta_(s+1) on them
+    /// and a run costs only its (S + 1) validations. Needs `rollouts_per_iter =
+    /// validation_episodes`, one rollout per state, the default schedule and validation's
+    /// selection (the paper: separate noisy training rollouts, false).
+    pub learn_on_validation: bool,
 }
 
 impl Default for FqiParams {
@@ -104,6 +120,9 @@ impl Default for FqiParams {
             state_offset: 0,
             fixed_support: false,
             low_action_share: ThetaInit::LOW_ACTION_SHARE,
+            validation_episodes: Seeds::N_VALIDATION,
+            validation_offset: 0,
+            learn_on_validation: false,
         }
     }
 }
@@ -186,6 +205,43 @@ impl FqiParams {
             });
         }
         check_share(self.low_action_share)?;
+        if !(1..=Seeds::MAX_VALIDATION).contains(&self.validation_episodes) {
+            return Err(FqiError::InvalidParam {
+                name: "validation_episodes",
+                value: self.validation_episodes.to_string(),
+                reason: "must lie in 1..=99000 (more would run into the training seeds)",
+            });
+        }
+        if self.validation_offset > Seeds::MAX_VALIDATION - self.validation_episodes {
+            return Err(FqiError::InvalidParam {
+                name: "validation_offset",
+                value: self.validation_offset.to_string(),
+                reason: "validation_offset + validation_episodes must be at most 99000 (the validation seeds)",
+            });
+        }
+        if self.learn_on_validation {
+            let why = if self.noise_std != 0.0 {
+                Some("needs noise_std = 0: only noise-free rollouts are the validation's own trajectories")
+            } else if self.rollouts_per_iter != self.validation_episodes {
+                Some("needs rollouts_per_iter = validation_episodes: every validation episode is a training rollout")
+            } else if self.rollouts_per_state != 1 {
+                Some("needs rollouts_per_state = 1: noise-free rollouts of one state are all the same")
+            } else if self.select != Selection::Validation
+                || self.fixed_states
+                || self.state_offset != 0
+            {
+                Some("needs select = Validation, fixed_states = false and state_offset = 0 (the validation episodes are the schedule; move them with validation_offset)")
+            } else {
+                None
+            };
+            if let Some(reason) = why {
+                return Err(FqiError::InvalidParam {
+                    name: "learn_on_validation",
+                    value: "true".into(),
+                    reason,
+                });
+            }
+        }
         self.qp.validate()
     }
 
@@ -201,7 +257,8 @@ impl FqiParams {
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub enum Selection {
     /// The paper's: the lowest noise-free cost on the validation episodes, evaluated before
-    /// each sampling iteration and after the last (S + 1 validations of 10 trajectories).
+    /// each sampling iteration and after the last (S + 1 validations of
+    /// `validation_episodes` trajectories, 10 by default).
     #[default]
     Validation,
     /// The lowest mean cost of a sampling iteration's own noisy training rollouts: no

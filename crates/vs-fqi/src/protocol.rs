@@ -7,7 +7,7 @@
 //!
 //! | use | seeds |
 //! | --- | --- |
-//! | validation (10) | 1_000 .. 1_010 |
+//! | validation (10; FQI's selection may use others, `FqiParams::validation_episodes`, `validation_offset`) | 1_000 .. 100_000 |
 //! | FQI training rollouts, sampling iteration s | 100_000 + 1_000 s .. + n |
 //! | CEM candidate rollouts, CEM iteration i | 200_000 + 1_000 i .. + n |
 //! | test (100) | 1_000_000 .. 1_000_100 |
@@ -32,6 +32,8 @@ pub struct Seeds;
 impl Seeds {
     /// Validation episodes: 10, shared by every method.
     pub const N_VALIDATION: usize = 10;
+    /// Validation episodes at most (their seeds stay below the training range).
+    pub const MAX_VALIDATION: usize = (Self::TRAIN_BASE - Self::VALIDATION_BASE) as usize;
     /// Test episodes: 100, shared by every method and both car sets.
     pub const N_TEST: usize = 100;
     pub const VALIDATION_BASE: u64 = 1_000;
@@ -58,6 +60,24 @@ impl Seeds {
     /// The 10 validation episodes (train cars, as in the paper).
     pub fn validation() -> Vec<Episode> {
         Self::range(Self::VALIDATION_BASE, Self::N_VALIDATION, TRAIN_CARS)
+    }
+
+    /// `n` validation episodes from the `offset`-th validation seed on (offset 0, n = 10:
+    /// [`Seeds::validation`]); `offset + n` must be at most [`Self::MAX_VALIDATION`].
+    pub fn validation_from(offset: usize, n: usize) -> Result<Vec<Episode>, FqiError> {
+        if offset.saturating_add(n) > Self::MAX_VALIDATION {
+            return Err(FqiError::InvalidParam {
+                name: "validation episodes",
+                value: format!("{offset} + {n}"),
+                reason:
+                    "at most 99000 from the first, or their seeds would be the training episodes'",
+            });
+        }
+        Ok(Self::range(
+            Self::VALIDATION_BASE + offset as u64,
+            n,
+            TRAIN_CARS,
+        ))
     }
 
     /// `n` training episodes of FQI sampling iteration `iter`; `n` must be at most 1000.
@@ -221,7 +241,18 @@ mod tests {
                 assert!(all.insert(e.seed), "seed {} used twice", e.seed);
             }
         };
-        push(Seeds::validation());
+        // FQI's longest validation set starts with the shared 10 and stops below training.
+        assert_eq!(
+            Seeds::validation_from(0, Seeds::N_VALIDATION).unwrap(),
+            Seeds::validation()
+        );
+        push(Seeds::validation_from(0, Seeds::MAX_VALIDATION).unwrap());
+        assert!(Seeds::validation_from(0, Seeds::MAX_VALIDATION + 1).is_err());
+        assert!(Seeds::validation_from(Seeds::MAX_VALIDATION, 1).is_err());
+        assert_eq!(
+            Seeds::validation_from(10, 10).unwrap()[0].seed,
+            Seeds::VALIDATION_BASE + 10
+        );
         // Every iteration the schedules allow, at the largest size they allow.
         for s in 0..Seeds::MAX_FQI_ITERS {
             push(Seeds::training(s, 1000).unwrap());
