@@ -15,13 +15,20 @@
 #   mc          Monte-Carlo targets (n_step = 100, the horizon)
 #   nstep10     10-step targets
 #   prox        + 1.0 |theta - theta_s|^2
-#   s4, s6, s1, rpi5  S = 4, 6, S = 1 (a screen: validation of the start and one refit); 5 rollouts
-#               per iteration
+#   sN, rpi5    S = N (e.g. s4, s10; s1 is a screen: validation of the start and one
+#               refit); 5 rollouts per iteration
 #   replay      learn from every sampling iteration's samples so far
 #   fixed       every iteration rolls out from the same 10 initial states
 #   selroll     select on the iterations' own rollout costs (no validation), fixed states
-#   noise005/01/04  exploration noise std 0.05 / 0.1 / 0.4 (default 0.2)
-#   st10, st20  the training episodes of iterations 10.. / 20.. (fqi.state_offset): other
+#   noise0/005/01/04  exploration noise std 0 / 0.05 / 0.1 / 0.4 (default 0.2)
+#   valN        FQI's selection validates each candidate on N episodes (fqi.validation_episodes;
+#               default 10, the protocol's shared set); val110 is a diagnostic of the selection
+#               (benches/fqi_selection.py), over any budget
+#   voN         FQI's validation episodes start N seeds later (fqi.validation_offset):
+#               replicates with other selection states
+#   lovN        learn on the validation rollouts (fqi.learn_on_validation: noise 0, N
+#               validation episodes that are the training rollouts too)
+#   stN         the training episodes of iterations N.. (fqi.state_offset; st10, st20): other
 #               initial states than the default schedule's, for state replicates
 #   gamma0, gamma05, gamma07  discount 0 / 0.5 / 0.7 (default 0.9, the paper's)
 #   initia, initia2, initlow, initex, initir, initsnr  FQI's start from the model's
@@ -45,10 +52,6 @@ fqi="${CARGO_TARGET_DIR:-target}/release/fqi"
 keys() {
   case "$1" in
     paper) ;;
-    s10) echo "sampling_iters = 10" ;;
-    s4) echo "sampling_iters = 4" ;;
-    s6) echo "sampling_iters = 6" ;;
-    s1) echo "sampling_iters = 1" ;;
     baseline) echo "state_baseline = true" ;;
     paired) echo "rollouts_per_state = 2" ;;
     mc) echo "n_step = 100" ;;
@@ -58,11 +61,10 @@ keys() {
     replay) echo "replay = true" ;;
     fixed) echo "fixed_states = true" ;;
     selroll) echo "select = \"Rollouts\""; echo "fixed_states = true" ;;
+    noise0) echo "noise_std = 0.0" ;;
     noise005) echo "noise_std = 0.05" ;;
     noise01) echo "noise_std = 0.1" ;;
     noise04) echo "noise_std = 0.4" ;;
-    st10) echo "state_offset = 10" ;;
-    st20) echo "state_offset = 20" ;;
     gamma0) echo "gamma = 0.0" ;;
     gamma05) echo "gamma = 0.5" ;;
     gamma07) echo "gamma = 0.7" ;;
@@ -85,6 +87,15 @@ keys() {
     wd5e-2) echo "train:weight_decay = 0.05" ;;
     agg100) echo "aggregate:trajectories = 100" ;;
     agg300) echo "aggregate:trajectories = 300" ;;
+    # Numbered parts: sN, stN, valN, voN, lovN.
+    s[0-9]*) echo "sampling_iters = ${1#s}" ;;
+    st[0-9]*) echo "state_offset = ${1#st}" ;;
+    val[0-9]*) echo "validation_episodes = ${1#val}" ;;
+    vo[0-9]*) echo "validation_offset = ${1#vo}" ;;
+    lov[0-9]*)
+      echo "learn_on_validation = true"; echo "noise_std = 0.0"
+      echo "rollouts_per_iter = ${1#lov}"; echo "validation_episodes = ${1#lov}"
+      ;;
     *) echo "unknown variant part: $1" >&2; return 2 ;;
   esac
 }
