@@ -90,9 +90,10 @@ pub struct FqiParams {
     /// Learn from the validation rollouts: with `noise_std = 0` a sampling iteration's
     /// rollouts of theta_s on the validation episodes are the very trajectories its
     /// validation flies (the simulator is deterministic), so FQI fits theta_(s+1) on them
-    /// and a run costs only its (S + 1) validations. Needs `rollouts_per_iter =
-    /// validation_episodes`, one rollout per state, the default schedule and validation's
-    /// selection (the paper: separate noisy training rollouts, false).
+    /// and a run needs only the trajectories of its (S + 1) validations (the simulator flies
+    /// each of them twice, to the same result; a robot would record them once). Needs
+    /// `rollouts_per_iter = validation_episodes`, one rollout per state, the default schedule
+    /// and validation's selection (the paper: separate noisy training rollouts, false).
     pub learn_on_validation: bool,
 }
 
