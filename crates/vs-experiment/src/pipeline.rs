@@ -213,13 +213,9 @@ fn run_method(
                     .iter()
                     .filter_map(|h| Some((h.sampling_iter, h.validation.as_ref()?)))
             };
-            // Learning on the validation rollouts, iteration s has flown s validations.
-            let curve_per = if cfg.fqi.learn_on_validation {
-                cfg.fqi.validation_episodes
-            } else {
-                per
-            };
-            let curve = learning_curve(validated(), curve_per);
+            // (Learning on the validation rollouts, `per` is validation_episodes: FqiParams
+            // checks it, so iteration s's x is its s validations.)
+            let curve = learning_curve(validated(), per);
             let selection = validated().count() * cfg.fqi.validation_episodes;
             // Without the QP's wall-clock solve times, so that results.json stays bitwise
             // reproducible (threads, resume); the run's stages keep the time.

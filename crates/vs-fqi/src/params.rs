@@ -80,8 +80,9 @@ pub struct FqiParams {
     pub low_action_share: f64,
     /// The validation episodes FQI's selection scores each candidate theta on: n of the
     /// protocol's validation seeds from `validation_offset` ([`Seeds::validation_from`]; the
-    /// paper's first 10, shared by every method). More episodes make the choice among the S + 1 candidates less noisy and
-    /// cost n trajectories per candidate. No effect with `select = Rollouts`.
+    /// paper's first 10, shared by every method). More episodes make the choice among the
+    /// S + 1 candidates less noisy and cost n trajectories per candidate. No effect with
+    /// `select = Rollouts`.
     pub validation_episodes: usize,
     /// FQI's validation episodes start this many seeds into the validation range (0: the
     /// protocol's shared set, seeds 1,000..): replicates that move it draw other selection
