@@ -10,7 +10,7 @@ use vs_dynamics::bilinear::Variant;
 use vs_dynamics::dataset::FeatureDtype;
 use vs_dynamics::train::TrainParams;
 use vs_fqi::cem::CemParams;
-use vs_fqi::fqi::FqiParams;
+use vs_fqi::fqi::{FqiParams, ThetaInit};
 use vs_fqi::protocol::Seeds;
 use vs_sim::cars::CarSet;
 use vs_sim::policy::DataPolicyParams;
@@ -169,12 +169,19 @@ pub const MAIN_JOB_SAMPLING_ITERS: usize = 10;
 /// with S = 10, 1,000 trajectories gave validation 1.32 against 1.88 with 100, for ~3 more
 /// minutes of data, features and training; the run stays well inside the 20-minute budget.
 pub const MAIN_JOB_DATA_TRAJECTORIES: usize = 1_000;
+/// The main job's FQI start: the model's sparse `LowAction` start, FQI held to its support
+/// ([`FqiParams::fixed_support`]; the paper and the library default: theta = 1). Chosen on
+/// validation (issue 22, docs/results.md "The selection's episodes"): on the main job's model
+/// S = 10 from it scored 2.70 on 100 held-out validation episodes over five runs (each within
+/// 2.54-2.78) against 3.04 (2.80-3.29) from theta = 1; the per-term fit it needs adds ~30 s.
+pub const MAIN_JOB_FQI_INIT: ThetaInit = ThetaInit::LowAction;
 
 impl RunConfig {
     /// The `fqi` binary's default run (no `--config`): [`DEFAULT_RUN_FEATURES`], the methods
     /// zero action, unweighted servo and FQI (CEM's 2,250 rollouts through a deep extractor
     /// take many times longer than FQI's, so it is opt-in with `--methods`),
-    /// [`MAIN_JOB_DATA_TRAJECTORIES`] and [`MAIN_JOB_SAMPLING_ITERS`]. Everything else is
+    /// [`MAIN_JOB_DATA_TRAJECTORIES`], [`MAIN_JOB_SAMPLING_ITERS`] and FQI from
+    /// [`MAIN_JOB_FQI_INIT`] held to its support. Everything else is
     /// [`RunConfig::default`], the library's default (pixels, the paper's 100 trajectories and
     /// S = 2, no Python needed); these values also fill the keys a `--config` file leaves out.
     pub fn main_run() -> Self {
@@ -188,6 +195,8 @@ impl RunConfig {
             },
             fqi: FqiParams {
                 sampling_iters: MAIN_JOB_SAMPLING_ITERS,
+                init: MAIN_JOB_FQI_INIT,
+                fixed_support: true,
                 ..base.fqi.clone()
             },
             ..base

@@ -284,7 +284,7 @@ impl RunConfig {
             return Err(err(
                 "fqi.init",
                 format!("{:?}", self.fqi.init),
-                "Ones when [aggregate] runs (a model-derived start is scored on the first data set's hold-out)",
+                "Ones when [aggregate] runs, with fqi.fixed_support = false (a model-derived start is scored on the first data set's hold-out)",
             ));
         }
         if self.fqi.fixed_support && self.fqi.init == ThetaInit::Ones {
@@ -292,7 +292,7 @@ impl RunConfig {
             return Err(err(
                 "fqi.fixed_support",
                 true,
-                "false unless fqi.init gives a sparse start (\"LowAction\"): theta = 1 weights every term",
+                "false unless fqi.init gives a sparse start (\"LowAction\", the main job's): theta = 1 weights every term",
             ));
         }
         debug_assert!(Seeds::N_TEST == *limits::N_TEST.end());
@@ -353,6 +353,25 @@ mod tests {
     fn the_default_configs_are_valid() {
         RunConfig::default().validate().unwrap();
         RunConfig::main_run().validate().unwrap();
+    }
+
+    /// The main job starts FQI from LowAction held to its support; a config that turns on
+    /// `[aggregate]` (which needs the paper's theta = 1) over it is told which key to change,
+    /// and runs once it sets the paper's start.
+    #[test]
+    fn the_main_job_runs_fqi_from_the_sparse_start_and_aggregation_names_what_to_change() {
+        let main = RunConfig::main_run();
+        assert_eq!(main.fqi.init, ThetaInit::LowAction);
+        assert!(main.fqi.fixed_support);
+        let agg = "[aggregate]\ntrajectories = 100\n";
+        let e = RunConfig::from_toml_over(agg, &main).unwrap().validate().unwrap_err();
+        assert_eq!(e.key, "fqi.init", "{e}");
+        assert!(e.to_string().contains("fqi.fixed_support = false"), "{e}");
+        let only_init = format!("{agg}[fqi]\ninit = \"Ones\"\n");
+        let e = RunConfig::from_toml_over(&only_init, &main).unwrap().validate().unwrap_err();
+        assert_eq!(e.key, "fqi.fixed_support", "{e}");
+        let both = format!("{agg}[fqi]\ninit = \"Ones\"\nfixed_support = false\n");
+        RunConfig::from_toml_over(&both, &main).unwrap().validate().unwrap();
     }
 
     /// Each entry breaks one value; validation must name exactly that key. (Before this
