@@ -8,8 +8,10 @@ touching the test episodes.
     .venv/bin/python benches/fqi_heldout.py RUN_DIR... [--first 200] [--n 100] [--json FILE]
         [--trpo docs/results/trpo-servo/results.json]
 
-(`--trpo`: TRPO-50's last theta on the servo's weights too, flown with the first run's model
-and features: the yardstick on the same episodes.)
+(`--trpo`: TRPO-50's last theta on the servo's weights too, flown with the first run's model,
+features and servo window: the yardstick on the same episodes. Each run's theta flies under
+the spatial window its run learned with, `servo.json`'s; `--window S` flies every theta under
+a window of std S instead, `--window 0` under none.)
 
 Prints one row per run and one per variant (the runs' names without `-seedK`, `+stK`, `+voK`:
 their replicates), mean +- standard error over episodes.
@@ -34,6 +36,7 @@ def main():
     ap.add_argument("--n", type=int, default=100)
     ap.add_argument("--json", type=pathlib.Path)
     ap.add_argument("--trpo", type=pathlib.Path, help="TRPO on the servo's weights: results.json")
+    ap.add_argument("--window", type=float, help="fly every theta under this servo window (0: none)")
     args = ap.parse_args()
     seeds = [VALIDATION_BASE + args.first + i for i in range(args.n)]
     extractors, models, out = {}, {}, {}
@@ -49,11 +52,14 @@ def main():
         if args.trpo and run == args.runs[0]:
             trpo = json.loads(args.trpo.read_text())["variants"]["servo"]["checkpoints"][-1]
             thetas.append(("TRPO-50 on the servo's weights", trpo["theta"]))
+        window = (bundle["servos"]["fqi"].get("window") or {}).get("sigma")
+        if args.window is not None:
+            window = args.window or None
         for name, t in thetas:
             theta = vservo.Theta(t["w"], t["lambda"])
             r = vservo.evaluate(models[bundle["model"]], theta, extractors[spec], seeds=seeds,
                                 mode=bundle["servos"]["fqi"]["mode"].lower(), task=cfg["task"],
-                                progress=False)
+                                progress=False, window=window)
             out[name] = {"mean": r.mean, "stderr": r.stderr, "costs": list(r.costs)}
             print(f"| {name} | {r.mean:.2f} ± {r.stderr:.2f} |", flush=True)
     groups = {}

@@ -7,7 +7,8 @@
 #
 # FQI_FLAGS (environment) adds flags to every run, e.g. FQI_FLAGS="--data-trajectories 1000".
 #
-# Variants (FQI keys over the main job's defaults; S = sampling_iters, 2 unless set):
+# Variants (FQI keys over the main job's defaults; S = sampling_iters, 2 unless set; the start
+# theta = 1, the paper's, unless set):
 #   paper       S = 2, 10 rollouts per iteration, one-step targets (SPEC 5)
 #   s10         S = 10 (the authors' configs)
 #   baseline    + a state-only baseline psi(s) . w in Q
@@ -43,6 +44,8 @@
 #   agg100, agg300  one round of data aggregation: the unweighted servo of the first model flies
 #               100 / 300 noisy episodes, its full-length ones join the data, the model is
 #               trained again on both (a model of its own)
+#   winN        the servo's spatial window, std 0.N of the image width (servo_window; win125:
+#               16 px of 128, win1875: 24 px), for every servo of the run
 #   and any "+"-joined combination, e.g. baseline+paired or s10+baseline.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -87,7 +90,8 @@ keys() {
     wd5e-2) echo "train:weight_decay = 0.05" ;;
     agg100) echo "aggregate:trajectories = 100" ;;
     agg300) echo "aggregate:trajectories = 300" ;;
-    # Numbered parts: sN, stN, valN, voN, lovN.
+    # Numbered parts: sN, stN, valN, voN, lovN, winN.
+    win[0-9]*) echo "top:servo_window = 0.${1#win}" ;;
     s[0-9]*) echo "sampling_iters = ${1#s}" ;;
     st[0-9]*) echo "state_offset = ${1#st}" ;;
     val[0-9]*) echo "validation_episodes = ${1#val}" ;;
@@ -127,6 +131,10 @@ for variant in "$@"; do
     # Every variant states its S: the paper's 2 unless a part sets it (the main job's default
     # run has S = 10, so leaving it out would change what "paper" means).
     grep -q '^sampling_iters' "$cfg" || echo "sampling_iters = 2" >>"$cfg"
+    # ... and its start: the paper's theta = 1 unless a part sets one (the main job's default
+    # start is LowAction held to its support since 2026-12-24).
+    grep -q '^init' "$cfg" || echo 'init = "Ones"' >>"$cfg"
+    grep -q '^fixed_support' "$cfg" || echo "fixed_support = false" >>"$cfg"
     echo "== $variant seed $seed ($(date +%T))"
     # shellcheck disable=SC2086  # FQI_FLAGS: extra `fqi` flags, e.g. --data-trajectories 1000
     "$fqi" --features "$features" --methods fqi --config "$cfg" --out "$dir" --cache "$cache" \

@@ -84,7 +84,18 @@ fn pipeline_run(
     theta: &Theta,
     episode: &Episode,
 ) -> PipelineRun {
+    pipeline_run_windowed(model, extractor, theta, episode, None)
+}
+
+fn pipeline_run_windowed(
+    model: &ModelFile,
+    extractor: Box<dyn FeatureExtractor>,
+    theta: &Theta,
+    episode: &Episode,
+    window: Option<vs_dynamics::Window>,
+) -> PipelineRun {
     let mut src = SimSource::new(TaskParams::default(), 1, model, extractor).unwrap();
+    src.set_window(window).unwrap();
     let policy = PolicySpec::Servo {
         theta: theta.clone(),
         mode: BoxMode::Clip,
@@ -241,6 +252,7 @@ fn onboard_loads_its_servo_from_a_run_directory() {
         BundledServo {
             theta: Some("theta.json".into()),
             mode: BoxMode::Clip,
+            window: None,
         },
     );
     ServoBundle::new(
@@ -248,7 +260,7 @@ fn onboard_loads_its_servo_from_a_run_directory() {
         "pixels",
         "pixels",
         "fqi",
-        servos,
+        servos.clone(),
     )
     .unwrap()
     .save(&dir)
@@ -288,6 +300,81 @@ fn onboard_loads_its_servo_from_a_run_directory() {
         .unwrap();
     let err = String::from_utf8_lossy(&st.stderr);
     assert!(!st.status.success() && err.contains("fqi"), "{err}");
+
+    // A windowed servo: `--window` flies the pipeline's windowed rollout, and a bundle that
+    // records the window gives the same loop through `--run`.
+    let window = vs_dynamics::Window::centered(0.125).unwrap();
+    let pipe = pipeline_run_windowed(
+        &model,
+        Box::new(PixelFeatures),
+        &theta,
+        &episode,
+        Some(window),
+    );
+    let windowed = onboard_run(
+        &dir,
+        &model,
+        &theta,
+        "pixels",
+        &["--window", "0.125"],
+        &episode,
+    );
+    assert_same_loop(&windowed, &pipe);
+    assert_ne!(
+        windowed.actions, by_files.actions,
+        "the window changed nothing"
+    );
+    servos.get_mut("fqi").unwrap().window = Some(window);
+    ServoBundle::new(
+        "model.safetensors".into(),
+        "pixels",
+        "pixels",
+        "fqi",
+        servos,
+    )
+    .unwrap()
+    .save(&dir)
+    .unwrap();
+    let st = Command::new(onboard_binary())
+        .arg("--run")
+        .arg(&dir)
+        .args(["--sim", "--quiet", "--cars", "train", "--seed", "1000005"])
+        .arg("--actions-out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let doc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    let actions: Vec<[f32; 4]> = doc["actions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|a| std::array::from_fn(|j| a[j].as_f64().unwrap() as f32))
+        .collect();
+    assert_eq!(actions, windowed.actions, "--run reads the bundle's window");
+    // The window is the bundle's with --run, and a bad one is refused naming the flag.
+    for (args, want) in [
+        (
+            vec!["--run", dir.to_str().unwrap(), "--window", "0.1", "--sim"],
+            "--window",
+        ),
+        (
+            vec!["--model", "m", "--theta", "t", "--window", "0", "--sim"],
+            "--window",
+        ),
+    ] {
+        let st = Command::new(onboard_binary()).args(&args).output().unwrap();
+        let err = String::from_utf8_lossy(&st.stderr);
+        assert!(
+            !st.status.success() && err.contains(want),
+            "{args:?}: {err}"
+        );
+    }
     std::fs::remove_dir_all(&dir).ok();
 }
 

@@ -514,3 +514,50 @@ fn a_model_derived_fqi_start_is_the_models_held_out_fit_and_the_first_theta_fqi_
     assert_eq!(ones.validate().unwrap_err().key, "fqi.validation_episodes");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn a_windowed_run_flies_its_servos_under_the_window_and_bundles_it() {
+    use vs_experiment::config::RunConfig;
+    let base: RunConfig = vs_experiment::config::overlay(
+        &RunConfig::default(),
+        serde_json::json!({
+            "parallel": 4, "strips": 0, "n_test": 3, "methods": ["unweighted"],
+            "task": { "horizon": 20 },
+            "data": { "trajectories": 6, "steps": 10, "parallel": 4 },
+            "train": { "iterations": 150 },
+        }),
+    )
+    .unwrap();
+    let windowed: RunConfig =
+        vs_experiment::config::overlay(&base, serde_json::json!({ "servo_window": 0.125 }))
+            .unwrap();
+    let dir = std::env::temp_dir().join(format!("vservo-window-{}", std::process::id()));
+    let cache = dir.join("cache");
+    let (plain_out, win_out) = (dir.join("plain"), dir.join("window"));
+    let plain = vs_experiment::pipeline::run(&base, &plain_out, &cache, Progress::Hidden).unwrap();
+    let win = vs_experiment::pipeline::run(&windowed, &win_out, &cache, Progress::Hidden).unwrap();
+    // The window is the servo's, not the model's: the second run reuses the first's model.
+    let names: Vec<&str> = win.stages.iter().map(|s| s.name.as_str()).collect();
+    assert!(names.contains(&"dynamics model (cached)"), "{names:?}");
+    assert_ne!(
+        plain.results[0].train_cars, win.results[0].train_cars,
+        "the window changed no test trajectory"
+    );
+    let servo_window = |out: &std::path::Path| {
+        vs_dynamics::bundle::ServoBundle::load(out).unwrap().servos["unweighted"].window
+    };
+    assert_eq!(servo_window(&plain_out), None);
+    let want = vs_dynamics::Window::centered(0.125).unwrap();
+    assert_eq!(servo_window(&win_out), Some(want));
+    let loaded = vs_dynamics::ServoPolicy::load(&win_out, None).unwrap();
+    assert_eq!(loaded.window(), Some(want));
+    // An out-of-range window is a config error naming the key, before any work.
+    let bad: RunConfig =
+        vs_experiment::config::overlay(&base, serde_json::json!({ "servo_window": 0.0 })).unwrap();
+    let e = format!(
+        "{:#}",
+        vs_experiment::pipeline::run(&bad, &dir.join("bad"), &cache, Progress::Hidden).unwrap_err()
+    );
+    assert!(e.contains("servo_window"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+}

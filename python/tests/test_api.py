@@ -288,3 +288,23 @@ def test_no_public_signature_restates_a_rust_default():
 def test_evaluate_without_n_runs_every_fixed_test_episode(tiny_model):
     r = vservo.evaluate(tiny_model, None, task={"horizon": 2}, progress=False)
     assert len(r.costs) == vservo.default_params()["config"]["n_test"]
+
+
+def test_a_servo_window_weighs_the_image_centre_and_bad_windows_are_value_errors(tiny_data,
+                                                                                tiny_model):
+    goal, frame = tiny_data.images[0, 0], tiny_data.images[0, 3]
+    theta = vservo.Theta.ones(tiny_model.n_cl)
+    plain = vservo.ServoPolicy(tiny_model, theta, goal)
+    win = vservo.ServoPolicy(tiny_model, theta, goal, window=0.125)
+    assert plain.window is None and win.window == 0.125
+    assert not np.array_equal(plain.act_image(frame), win.act_image(frame))
+    for bad in (0.0, -1.0, float("nan"), 9.0):
+        with pytest.raises(ValueError, match="sigma"):
+            vservo.ServoPolicy(tiny_model, theta, goal, window=bad)
+        with pytest.raises(ValueError, match="sigma"):
+            vservo.evaluate(tiny_model, theta, n=1, task={"horizon": 2}, progress=False,
+                            window=bad)
+    kw = dict(n=2, task={"horizon": 15}, progress=False)
+    a = vservo.evaluate(tiny_model, theta, window=0.125, **kw)
+    assert a.costs == vservo.evaluate(tiny_model, theta, window=0.125, **kw).costs
+    assert a.costs != vservo.evaluate(tiny_model, theta, **kw).costs

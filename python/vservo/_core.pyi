@@ -146,12 +146,15 @@ class ServoPolicy:
         goal: npt.NDArray[Any],
         features: Optional[FeatureFn] = None,
         mode: str = "clip",
+        window: Optional[float] = None,
     ) -> None: ...
     def set_goal(self, goal: npt.NDArray[Any]) -> None: ...
     def act(self, features: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]: ...
     def act_image(self, rgb: npt.NDArray[np.uint8]) -> npt.NDArray[np.float32]: ...
     @property
     def theta(self) -> Theta: ...
+    @property
+    def window(self) -> Optional[float]: ...
 
 def fqi(
     model: BilinearDynamics,
@@ -160,6 +163,7 @@ def fqi(
     parallel: Optional[int] = None,
     progress: bool = True,
     params: Optional[Dict[str, Any]] = None,
+    window: Optional[float] = None,
 ) -> Dict[str, Any]: ...
 def cem(
     model: BilinearDynamics,
@@ -169,6 +173,7 @@ def cem(
     parallel: Optional[int] = None,
     progress: bool = True,
     params: Optional[Dict[str, Any]] = None,
+    window: Optional[float] = None,
 ) -> Dict[str, Any]: ...
 def evaluate(
     model: BilinearDynamics,
@@ -181,6 +186,7 @@ def evaluate(
     task: Optional[Dict[str, Any]] = None,
     parallel: Optional[int] = None,
     progress: bool = True,
+    window: Optional[float] = None,
 ) -> Dict[str, Any]: ...
 def load_servo(
     run_dir: str,

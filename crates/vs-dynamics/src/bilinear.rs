@@ -35,7 +35,7 @@ use rayon::prelude::*;
 
 use crate::error::{invalid, shape_err, Result};
 use crate::features::{cl_index, FeaturePyramid};
-use crate::servo::{sym4_index, ChannelTerms, ACTION_DIM};
+use crate::servo::{sym4_index, ChannelTerms, WindowWeights, ACTION_DIM};
 
 /// Number of term maps per channel: the drift plus one per action component.
 pub const N_TERMS: usize = ACTION_DIM + 1;
@@ -525,6 +525,20 @@ impl BilinearDynamics {
         out: &mut [ChannelTerms],
         parallelism: Parallelism,
     ) -> Result<()> {
+        self.servo_terms_windowed(y, y_star, None, out, parallelism)
+    }
+
+    /// [`BilinearDynamics::servo_terms_with`] under a spatial window
+    /// ([`crate::servo::Window`]): position p of level l contributes with weight
+    /// `window.levels[l][p]^2` (None: every position 1, the paper's servo).
+    pub fn servo_terms_windowed(
+        &self,
+        y: &FeaturePyramid,
+        y_star: &FeaturePyramid,
+        window: Option<&WindowWeights>,
+        out: &mut [ChannelTerms],
+        parallelism: Parallelism,
+    ) -> Result<()> {
         // The fields are public: the buffers must match the layout before slicing them.
         self.check_structure()?;
         self.expect_input("servo features y", y)?;
@@ -536,12 +550,24 @@ impl BilinearDynamics {
                 out.len(),
             ));
         }
+        if let Some(win) = window {
+            let sizes = self.level_sizes();
+            let found: Vec<usize> = win.levels.iter().map(Vec::len).collect();
+            let want: Vec<usize> = sizes.iter().map(|&(h, w)| h * w).collect();
+            if found != want {
+                return Err(invalid(
+                    "servo window weights",
+                    format!("level sizes {found:?}, the model's maps have {want:?}"),
+                ));
+            }
+        }
         let c_n = self.channels;
         let one = |k: usize, t: &mut ChannelTerms| {
             let (c, l) = (k % c_n, k / c_n);
             let g = self.geom(l);
             let (w, b) = channel_params(&g, &self.levels[l], c);
-            *t = channel_terms(&g, w, b, y.map(c, l), y_star.map(c, l));
+            let sw = window.map(|win| win.levels[l].as_slice());
+            *t = channel_terms(&g, w, b, y.map(c, l), y_star.map(c, l), sw);
         };
         let total: usize = self.levels.iter().map(|l| l.w.len()).sum();
         // Without the `parallel` feature there is no pool: every choice runs on this thread.
@@ -581,11 +607,12 @@ pub(crate) fn channel_terms(
     b: &[f32],
     y: &[f32],
     y_star: &[f32],
+    sw: Option<&[f32]>,
 ) -> ChannelTerms {
-    if let Some(t) = crate::bilinear::kernels::lc_terms(g, w, b, y, y_star) {
+    if let Some(t) = crate::bilinear::kernels::lc_terms(g, w, b, y, y_star, sw) {
         return t;
     }
-    channel_terms_generic(g, w, b, y, y_star)
+    channel_terms_generic(g, w, b, y, y_star, sw)
 }
 
 /// The generic (any shape) version of [`channel_terms`], accumulating in f64.
@@ -595,13 +622,15 @@ pub(crate) fn channel_terms_generic(
     b: &[f32],
     y: &[f32],
     y_star: &[f32],
+    sw: Option<&[f32]>,
 ) -> ChannelTerms {
     let mut zz = 0.0f64;
     let mut jz = [0.0f64; 4];
     let mut jj = [0.0f64; 10];
     forward(g, w, b, y, |p, a| {
-        let z = (y_star[p] - (y[p] + a[0])) as f64;
-        let j = [a[1] as f64, a[2] as f64, a[3] as f64, a[4] as f64];
+        let s = sw.map_or(1.0, |s| s[p] as f64);
+        let z = (y_star[p] - (y[p] + a[0])) as f64 * s;
+        let j = [a[1] as f64, a[2] as f64, a[3] as f64, a[4] as f64].map(|v| v * s);
         zz += z * z;
         for i in 0..4 {
             jz[i] += j[i] * z;

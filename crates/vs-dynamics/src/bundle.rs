@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{invalid, DynamicsError, Result};
 use crate::model::ModelFile;
-use crate::servo::{BoxMode, Theta};
+use crate::servo::{BoxMode, Theta, Window};
 
 /// The bundle's file name in a run directory.
 pub const SERVO_BUNDLE: &str = "servo.json";
@@ -21,13 +21,15 @@ pub const SERVO_BUNDLE: &str = "servo.json";
 pub const BUNDLE_FORMAT: &str = "vservo-servo-bundle";
 pub const BUNDLE_VERSION: u32 = 1;
 
-/// One method's servo: its theta file (None: theta = 1, every weight and lambda 1) and
-/// the box mode it was evaluated under.
+/// One method's servo: its theta file (None: theta = 1, every weight and lambda 1), the box
+/// mode it was evaluated under and its spatial window (absent: none, the paper's servo).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct BundledServo {
     /// The theta file, relative to the run directory.
     pub theta: Option<PathBuf>,
     pub mode: BoxMode,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub window: Option<Window>,
 }
 
 /// The contents of `servo.json`.
@@ -132,7 +134,7 @@ impl ServoBundle {
         dir: impl AsRef<Path>,
         method: Option<&str>,
         n_cl: usize,
-    ) -> Result<(Theta, BoxMode)> {
+    ) -> Result<(Theta, BoxMode, Option<Window>)> {
         let name = method.unwrap_or(&self.serve);
         let s = self.servos.get(name).ok_or_else(|| {
             invalid(
@@ -150,7 +152,18 @@ impl ServoBundle {
             Some(t) => Theta::load(dir.as_ref().join(t))?,
             None => Theta::ones(n_cl),
         };
-        Ok((theta, s.mode))
+        if let Some(w) = &s.window {
+            w.validate().map_err(|e| {
+                invalid(
+                    format!(
+                        "servo {name:?} of {}",
+                        dir.as_ref().join(SERVO_BUNDLE).display()
+                    ),
+                    e.to_string(),
+                )
+            })?;
+        }
+        Ok((theta, s.mode, s.window))
     }
 }
 
@@ -161,6 +174,7 @@ pub struct BundleServo {
     pub model: ModelFile,
     pub theta: Theta,
     pub mode: BoxMode,
+    pub window: Option<Window>,
 }
 
 impl BundleServo {
@@ -182,12 +196,13 @@ impl BundleServo {
                 ),
             ));
         }
-        let (theta, mode) = bundle.servo(dir, method, model.dynamics.n_cl())?;
+        let (theta, mode, window) = bundle.servo(dir, method, model.dynamics.n_cl())?;
         Ok(Self {
             bundle,
             model,
             theta,
             mode,
+            window,
         })
     }
 }
@@ -203,6 +218,7 @@ mod tests {
             BundledServo {
                 theta: None,
                 mode: BoxMode::Clip,
+                window: None,
             },
         );
         servos.insert(
@@ -210,6 +226,7 @@ mod tests {
             BundledServo {
                 theta: Some("theta-fqi.json".into()),
                 mode: BoxMode::Exact,
+                window: Some(Window::centered(0.2).unwrap()),
             },
         );
         ServoBundle::new("model.safetensors".into(), "pixels", "fp", "fqi", servos).unwrap()
@@ -235,10 +252,26 @@ mod tests {
             lambda: [1.0, 0.5, 0.25, 2.0],
         };
         theta.save(d.join("theta-fqi.json")).unwrap();
-        let (t, mode) = back.servo(&d, None, 3).unwrap();
-        assert_eq!((t, mode), (theta, BoxMode::Exact));
-        let (t, mode) = back.servo(&d, Some("unweighted"), 3).unwrap();
-        assert_eq!((t, mode), (Theta::ones(3), BoxMode::Clip));
+        let got = back.servo(&d, None, 3).unwrap();
+        assert_eq!(
+            got,
+            (theta, BoxMode::Exact, Some(Window::centered(0.2).unwrap()))
+        );
+        let got = back.servo(&d, Some("unweighted"), 3).unwrap();
+        assert_eq!(got, (Theta::ones(3), BoxMode::Clip, None));
+        // A servo without a window writes no key: bundles of earlier runs load unchanged.
+        let text = std::fs::read_to_string(d.join(SERVO_BUNDLE)).unwrap();
+        assert_eq!(text.matches("\"window\"").count(), 1, "{text}");
+        // A window out of range in the file is an error naming the servo.
+        let bad = text.replace("\"sigma\": 0.2", "\"sigma\": -1.0");
+        assert_ne!(bad, text);
+        std::fs::write(d.join(SERVO_BUNDLE), bad).unwrap();
+        let e = ServoBundle::load(&d)
+            .unwrap()
+            .servo(&d, None, 3)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("fqi") && e.contains("sigma"), "{e}");
         let e = back.servo(&d, Some("cem"), 3).unwrap_err().to_string();
         assert!(e.contains("cem") && e.contains("fqi"), "{e}");
         std::fs::remove_dir_all(d).ok();

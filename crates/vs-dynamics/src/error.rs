@@ -124,6 +124,13 @@ pub enum ServoError {
         index: usize,
         value: f64,
     },
+    /// A spatial window that cannot weigh a feature map.
+    #[error("servo window: {what} = {value}: valid {valid}")]
+    Window {
+        what: &'static str,
+        value: f64,
+        valid: &'static str,
+    },
 }
 
 /// A theta that cannot be used (re-exported by [`crate::servo`]).

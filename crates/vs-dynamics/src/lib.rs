@@ -42,7 +42,9 @@ pub use features::{cl_index, pixel_features, FeatureMaps, FeaturePyramid, Standa
 pub use io::write_atomic;
 pub use model::{ModelFile, ModelHeader};
 pub use policy::ServoPolicy;
-pub use servo::{BoxMode, ChannelTerms, NormalEquations, ServoError, Theta, ThetaError};
+pub use servo::{
+    BoxMode, ChannelTerms, NormalEquations, ServoError, Theta, ThetaError, Window, WindowWeights,
+};
 #[cfg(feature = "train")]
 pub use train::{
     dataset_transitions, train, train_checkpointed, train_from_dataset,

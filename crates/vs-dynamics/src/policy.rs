@@ -9,12 +9,13 @@
 use std::sync::Arc;
 
 use crate::bilinear::BilinearDynamics;
+use crate::bilinear::Parallelism;
 use crate::error::{invalid, Result};
 use crate::features::{
     pixel_features_into, FeatureMaps, FeaturePyramid, Standardizer, FEATURE_SIZE,
 };
 use crate::model::ModelFile;
-use crate::servo::{servo_action, BoxMode, ChannelTerms};
+use crate::servo::{servo_action, BoxMode, ChannelTerms, Window, WindowWeights};
 
 pub use crate::servo::Theta;
 
@@ -24,6 +25,9 @@ pub struct ServoPolicy {
     model: Arc<BilinearDynamics>,
     theta: Theta,
     mode: BoxMode,
+    /// The spatial window on the feature errors and its per-level weights (None: the paper's
+    /// servo, every position weighs 1).
+    window: Option<(Window, WindowWeights)>,
     standardizer: Option<Standardizer>,
     goal: Option<FeaturePyramid>,
     terms: Vec<ChannelTerms>,
@@ -54,6 +58,7 @@ impl ServoPolicy {
         Ok(Self {
             theta,
             mode,
+            window: None,
             standardizer: None,
             goal: None,
             terms,
@@ -77,7 +82,34 @@ impl ServoPolicy {
     /// serves, FQI when it ran). The model's feature spec is checked against the bundle's.
     pub fn load(dir: impl AsRef<std::path::Path>, method: Option<&str>) -> Result<Self> {
         let s = crate::bundle::BundleServo::open(dir, method)?;
-        Self::from_model_file(&s.model, s.theta, s.mode)
+        let mut servo = Self::from_model_file(&s.model, s.theta, s.mode)?;
+        servo.set_window(s.window)?;
+        Ok(servo)
+    }
+
+    /// Weigh the feature errors by a spatial window ([`Window`], validated; None: the
+    /// paper's servo). Its weights are computed once here, for the model's level sizes.
+    pub fn set_window(&mut self, window: Option<Window>) -> Result<()> {
+        self.window = match window {
+            Some(w) => {
+                w.validate()
+                    .map_err(|e| invalid("servo window", e.to_string()))?;
+                Some((w, w.pyramid_weights(&self.model.level_sizes())))
+            }
+            None => None,
+        };
+        Ok(())
+    }
+
+    /// [`ServoPolicy::set_window`], builder style.
+    pub fn with_window(mut self, window: Option<Window>) -> Result<Self> {
+        self.set_window(window)?;
+        Ok(self)
+    }
+
+    /// The spatial window, if any.
+    pub fn window(&self) -> Option<Window> {
+        self.window.as_ref().map(|(w, _)| *w)
     }
 
     /// Use `s` to standardize raw features in the image methods.
@@ -161,7 +193,13 @@ impl ServoPolicy {
             .goal
             .as_ref()
             .ok_or_else(|| invalid("servo goal", "not set: call set_goal first"))?;
-        self.model.servo_terms(y, goal, &mut self.terms)?;
+        self.model.servo_terms_windowed(
+            y,
+            goal,
+            self.window.as_ref().map(|(_, w)| w),
+            &mut self.terms,
+            Parallelism::Auto,
+        )?;
         if let Some(k) = self
             .terms
             .iter()
@@ -330,6 +368,66 @@ mod tests {
                 assert!((uc[j] - uf32[j].clamp(-1.0, 1.0)).abs() < 1e-5);
             }
         }
+    }
+
+    /// A windowed servo's terms are the objective through predict() with every position's
+    /// squared error weighted by the window (m = sqrt-weight^2), and the window changes the
+    /// action; an invalid window is refused and leaves the servo as it was.
+    #[test]
+    fn a_windowed_servo_weighs_each_position_by_its_window() {
+        let mut rng = ChaCha8Rng::seed_from_u64(72);
+        let (m, y, ys) = setup(&mut rng);
+        let win = Window::centered(0.2).unwrap();
+        let weights = win.pyramid_weights(&m.level_sizes());
+        let theta = Theta {
+            w: (0..m.n_cl()).map(|_| rng.random_range(0.1..2.0)).collect(),
+            lambda: [0.01, 0.02, 0.0, 0.05],
+        };
+        let mut servo = ServoPolicy::new(m.clone(), theta.clone(), BoxMode::Clip).unwrap();
+        servo.set_goal(&ys).unwrap();
+        let plain = servo.act(&y).unwrap();
+        let bad = Window {
+            sigma: 0.2,
+            center: [1.5, 0.5],
+        };
+        assert!(servo.set_window(Some(bad)).is_err());
+        assert_eq!(servo.window(), None, "a refused window leaves none");
+        servo.set_window(Some(win)).unwrap();
+        assert_eq!(servo.window(), Some(win));
+        let windowed = servo.act(&y).unwrap();
+        assert_ne!(plain, windowed);
+        let terms = servo.last_terms().to_vec();
+        for _ in 0..5 {
+            let u: [f32; 4] = std::array::from_fn(|_| rng.random_range(-1.0..1.0));
+            let p = m.predict(&y, &u).unwrap();
+            let mut want = 0.0;
+            for l in 0..m.n_levels() {
+                for c in 0..m.channels {
+                    let e: f64 = p
+                        .map(c, l)
+                        .iter()
+                        .zip(ys.map(c, l))
+                        .zip(&weights.levels[l])
+                        .map(|((a, b), s)| (s * s) as f64 * ((a - b) as f64).powi(2))
+                        .sum();
+                    want += theta.w[crate::features::cl_index(c, l, m.channels)] * e
+                        / p.map(c, l).len() as f64;
+                }
+            }
+            let u64: [f64; 4] = u.map(|v| v as f64);
+            let got: f64 = terms
+                .iter()
+                .zip(&theta.w)
+                .map(|(t, w)| w * t.error(&u64))
+                .sum();
+            assert!(
+                (got - want).abs() <= 1e-4 * (1.0 + want.abs()),
+                "{got} vs {want}"
+            );
+        }
+        // Clearing the window gives the paper's servo back.
+        servo.set_window(None).unwrap();
+        assert_eq!(servo.act(&y).unwrap(), plain);
     }
 
     #[test]

@@ -54,6 +54,99 @@ impl ChannelTerms {
     }
 }
 
+/// A spatial window on the servo's feature errors (not in the paper; issue 22): position p of
+/// every level weighs its squared error and its Jacobian rows by
+/// m(p) = exp(-|p - center|^2 / (2 sigma^2)), scaled so that m has mean 1 on each level
+/// (theta and lambda keep their meaning and scale). Positions are in fractions of the image
+/// width from the top-left corner (`center = [x, y]`; the map's cell centres), so one window
+/// fits every level and resolution mode. The task puts the target at the image centre of the
+/// goal, `Window::centered`; a static background the goal shows (crosswalks, stop lines,
+/// kerbs) then weighs little against the target, which the plain servo would rather let go
+/// than move off the background it matches.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Window {
+    /// Standard deviation, in fractions of the image width (0.125: 16 px of 128).
+    pub sigma: f64,
+    /// Centre `[x, y]`, in fractions of the image width and height.
+    pub center: [f64; 2],
+}
+
+impl Window {
+    /// Sigmas the window accepts (fractions of the image width).
+    pub const SIGMA: std::ops::RangeInclusive<f64> = 0.01..=4.0;
+
+    /// A window of std `sigma` centred on the image.
+    pub fn centered(sigma: f64) -> Result<Self, ServoError> {
+        let w = Self {
+            sigma,
+            center: [0.5, 0.5],
+        };
+        w.validate()?;
+        Ok(w)
+    }
+
+    /// Check sigma (finite, within [`Window::SIGMA`]) and the centre (finite, in [0, 1]^2).
+    pub fn validate(&self) -> Result<(), ServoError> {
+        if !(self.sigma.is_finite() && Self::SIGMA.contains(&self.sigma)) {
+            return Err(ServoError::Window {
+                what: "sigma",
+                value: self.sigma,
+                valid: "0.01..=4 (fractions of the image width)",
+            });
+        }
+        for (what, v) in [("center x", self.center[0]), ("center y", self.center[1])] {
+            if !(v.is_finite() && (0.0..=1.0).contains(&v)) {
+                return Err(ServoError::Window {
+                    what,
+                    value: v,
+                    valid: "0..=1 (fractions of the image)",
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// The square roots of the weights m(p) of an `h` x `w` map, row-major (the servo
+    /// multiplies z and J by them, so that the terms weigh by m).
+    pub fn sqrt_weights(&self, h: usize, w: usize) -> Vec<f32> {
+        let (hf, wf) = (h as f64, w as f64);
+        let aspect = hf / wf;
+        let mut m: Vec<f64> = (0..h * w)
+            .map(|p| {
+                let (i, j) = ((p / w) as f64, (p % w) as f64);
+                let dx = (j + 0.5) / wf - self.center[0];
+                let dy = ((i + 0.5) / hf - self.center[1]) * aspect;
+                (-(dx * dx + dy * dy) / (2.0 * self.sigma * self.sigma)).exp()
+            })
+            .collect();
+        let mean = m.iter().sum::<f64>() / m.len().max(1) as f64;
+        // A window far narrower than a cell may underflow everywhere: weigh the map evenly
+        // rather than by 0 / 0.
+        if !(mean > 0.0 && mean.is_finite()) {
+            m.iter_mut().for_each(|v| *v = 1.0);
+        } else {
+            m.iter_mut().for_each(|v| *v /= mean);
+        }
+        m.into_iter().map(|v| v.sqrt() as f32).collect()
+    }
+
+    /// [`Window::sqrt_weights`] of every level of a pyramid with `sizes` (h, w).
+    pub fn pyramid_weights(&self, sizes: &[(usize, usize)]) -> WindowWeights {
+        WindowWeights {
+            levels: sizes
+                .iter()
+                .map(|&(h, w)| self.sqrt_weights(h, w))
+                .collect(),
+        }
+    }
+}
+
+/// A [`Window`]'s square-root weights per pyramid level (row-major maps).
+#[derive(Clone, Debug, PartialEq)]
+pub struct WindowWeights {
+    pub levels: Vec<Vec<f32>>,
+}
+
 /// How the servo treats the action bounds [-1, 1]^4.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub enum BoxMode {
@@ -362,6 +455,46 @@ mod tests {
         let w: Vec<f64> = (0..6).map(|_| rng.random_range(0.0..2.0)).collect();
         let lambda = std::array::from_fn(|_| rng.random_range(0.0..0.5));
         (terms, w, lambda)
+    }
+
+    #[test]
+    fn a_window_weighs_the_centre_most_with_mean_one_and_refuses_bad_values() {
+        let w = Window::centered(0.125).unwrap();
+        for (h, wd) in [(32, 32), (16, 16), (8, 8), (4, 8)] {
+            let s = w.sqrt_weights(h, wd);
+            assert_eq!(s.len(), h * wd);
+            let mean: f64 = s.iter().map(|v| (v * v) as f64).sum::<f64>() / s.len() as f64;
+            assert!((mean - 1.0).abs() < 1e-5, "{h}x{wd}: mean {mean}");
+            // Symmetric about the centre, largest there, smallest in the corners.
+            let at = |i: usize, j: usize| s[i * wd + j];
+            assert_eq!(at(0, 0), at(h - 1, wd - 1));
+            assert!(at(h / 2, wd / 2) > at(0, wd / 2) && at(0, wd / 2) > at(0, 0));
+        }
+        // Off-centre: the weight follows the centre.
+        let off = Window {
+            sigma: 0.1,
+            center: [0.25, 0.5],
+        };
+        let s = off.sqrt_weights(8, 8);
+        assert!(s[4 * 8 + 1] > s[4 * 8 + 6]);
+        // A window narrower than a cell between cell centres still weighs something finite.
+        let tiny = Window {
+            sigma: 0.01,
+            center: [0.0, 0.0],
+        };
+        assert!(tiny.sqrt_weights(8, 8).iter().all(|v| v.is_finite()));
+        for bad in [0.0, -0.1, f64::NAN, f64::INFINITY, 5.0] {
+            let e = Window::centered(bad).unwrap_err().to_string();
+            assert!(e.contains("sigma"), "{e}");
+        }
+        let e = Window {
+            sigma: 0.1,
+            center: [0.5, -0.1],
+        }
+        .validate()
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("center y"), "{e}");
     }
 
     #[test]

@@ -99,6 +99,11 @@ pub struct RunConfig {
     pub dynamics: Variant,
     /// Neighbourhood of the locally connected model (SPEC: 5).
     pub n_f: usize,
+    /// The servo's spatial window ([`vs_dynamics::Window`], centred on the image where the
+    /// task puts the car): its std in fractions of the image width, for every method's
+    /// servo (its learning, validation and test); unset: none, the paper's servo (every
+    /// position weighs 1). Not part of the data's or the model's identity.
+    pub servo_window: Option<f64>,
     /// Methods to run, in table order.
     pub methods: Vec<Method>,
     /// Test trajectories per car set (SPEC: 100).
@@ -128,6 +133,7 @@ impl Default for RunConfig {
             feature_dtype: None,
             dynamics: Variant::LocallyConnected,
             n_f: 5,
+            servo_window: None,
             methods: vec![
                 Method::Zero,
                 Method::Unweighted,
@@ -205,6 +211,13 @@ impl RunConfig {
 }
 
 impl RunConfig {
+    /// The servo's window, from [`RunConfig::servo_window`] (None when unset; an invalid sigma
+    /// is an error of [`RunConfig::validate`], which names the key).
+    pub fn window(&self) -> Option<vs_dynamics::Window> {
+        self.servo_window
+            .and_then(|s| vs_dynamics::Window::centered(s).ok())
+    }
+
     /// The feature storage type: `feature_dtype`, or f32 for pixels and f16 otherwise.
     pub fn dtype(&self) -> FeatureDtype {
         self.feature_dtype

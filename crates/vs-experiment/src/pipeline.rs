@@ -133,6 +133,7 @@ fn servo_bundle(
             let servo = BundledServo {
                 theta: Some(file),
                 mode: r.mode,
+                window: cfg.window(),
             };
             (r.method.key().to_string(), servo)
         })
@@ -442,6 +443,7 @@ fn execute_in(
     let theta0 = cfg.fqi.theta0(model.dynamics.n_cl(), &fit)?;
     let t = Instant::now();
     let mut src = SimSource::new(cfg.task.clone(), cfg.parallel, &model, extractor)?;
+    src.set_window(cfg.window())?;
     stages.push(Stage::new("simulator", t));
     src.set_progress(progress);
     let renderer = src.renderer_info().to_string();

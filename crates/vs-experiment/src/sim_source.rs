@@ -172,6 +172,14 @@ impl SimSource {
         })
     }
 
+    /// Every task's servo weighs its feature errors by `window` (None: the paper's servo).
+    pub fn set_window(&mut self, window: Option<vs_dynamics::Window>) -> Result<(), FqiError> {
+        for slot in &mut self.servos.slots {
+            slot.servo.set_window(window).map_err(source_err)?;
+        }
+        Ok(())
+    }
+
     /// The vectorised environment (for its city and parameters).
     pub fn env(&self) -> &VecCarFollowing {
         &self.env

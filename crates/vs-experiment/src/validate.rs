@@ -287,6 +287,15 @@ impl RunConfig {
                 "Ones when [aggregate] runs, with fqi.fixed_support = false (a model-derived start is scored on the first data set's hold-out)",
             ));
         }
+        if let Some(sigma) = self.servo_window {
+            if vs_dynamics::Window::centered(sigma).is_err() {
+                return Err(err(
+                    "servo_window",
+                    sigma,
+                    "0.01..=4 (the window's std in fractions of the image width), or unset",
+                ));
+            }
+        }
         if self.fqi.fixed_support && self.fqi.init == ThetaInit::Ones {
             // theta = 1 weights every term: the key would silently do nothing.
             return Err(err(
@@ -364,14 +373,23 @@ mod tests {
         assert_eq!(main.fqi.init, ThetaInit::LowAction);
         assert!(main.fqi.fixed_support);
         let agg = "[aggregate]\ntrajectories = 100\n";
-        let e = RunConfig::from_toml_over(agg, &main).unwrap().validate().unwrap_err();
+        let e = RunConfig::from_toml_over(agg, &main)
+            .unwrap()
+            .validate()
+            .unwrap_err();
         assert_eq!(e.key, "fqi.init", "{e}");
         assert!(e.to_string().contains("fqi.fixed_support = false"), "{e}");
         let only_init = format!("{agg}[fqi]\ninit = \"Ones\"\n");
-        let e = RunConfig::from_toml_over(&only_init, &main).unwrap().validate().unwrap_err();
+        let e = RunConfig::from_toml_over(&only_init, &main)
+            .unwrap()
+            .validate()
+            .unwrap_err();
         assert_eq!(e.key, "fqi.fixed_support", "{e}");
         let both = format!("{agg}[fqi]\ninit = \"Ones\"\nfixed_support = false\n");
-        RunConfig::from_toml_over(&both, &main).unwrap().validate().unwrap();
+        RunConfig::from_toml_over(&both, &main)
+            .unwrap()
+            .validate()
+            .unwrap();
     }
 
     /// Each entry breaks one value; validation must name exactly that key. (Before this
@@ -388,6 +406,9 @@ mod tests {
             ("methods", |c| {
                 c.methods = vec![Method::Fqi, Method::Zero, Method::Fqi]
             }),
+            ("servo_window", |c| c.servo_window = Some(0.0)),
+            ("servo_window", |c| c.servo_window = Some(f64::NAN)),
+            ("servo_window", |c| c.servo_window = Some(4.5)),
             ("n_test", |c| c.n_test = 0),
             ("n_test", |c| c.n_test = 101),
             ("parallel", |c| c.parallel = 0),

@@ -813,7 +813,7 @@ impl PyServo {
     /// `features`: the feature callable for images (default: pixels, which pixel models need no callable
     /// for); `mode`: "clip" (clip the solution to [-1, 1]) or "box" (exact box solve).
     #[new]
-    #[pyo3(signature = (model, theta, goal, features=None, mode="clip"))]
+    #[pyo3(signature = (model, theta, goal, features=None, mode="clip", window=None))]
     fn new(
         py: Python<'_>,
         model: &PyModel,
@@ -821,12 +821,16 @@ impl PyServo {
         goal: &Bound<'_, PyAny>,
         features: Option<&Bound<'_, PyAny>>,
         mode: &str,
+        window: Option<f64>,
     ) -> PyResult<Self> {
         let file = model.inner.clone();
         let theta = theta
             .map(|t| t.inner.clone())
             .unwrap_or_else(|| Theta::ones(file.dynamics.n_cl()));
-        let servo = ServoPolicy::from_model_file(&file, theta, box_mode(mode)?).py()?;
+        let window = servo_window(window)?;
+        let servo = ServoPolicy::from_model_file(&file, theta, box_mode(mode)?)
+            .and_then(|s| s.with_window(window))
+            .py()?;
         Self::with_servo(py, servo, file, goal, features)
     }
 
@@ -877,6 +881,12 @@ impl PyServo {
             inner: self.servo.theta().clone(),
         }
     }
+
+    /// The spatial window's std (fractions of the image width), or None.
+    #[getter]
+    fn window(&self) -> Option<f64> {
+        self.servo.window().map(|w| w.sigma)
+    }
 }
 
 // ----------------------------------------------------------------------------------------
@@ -900,11 +910,20 @@ fn source(
     Ok((task, ex, parallel, progress(show)))
 }
 
+/// The servo window of a `window=` argument: its std in fractions of the image width, centred
+/// on the image (None: no window, the paper's servo); a sigma out of range is a ValueError.
+fn servo_window(sigma: Option<f64>) -> PyResult<Option<vs_dynamics::Window>> {
+    sigma
+        .map(|s| vs_dynamics::Window::centered(s).map_err(|e| value_err(e.to_string())))
+        .transpose()
+}
+
 /// Fitted Q-iteration for the servo weights (SPEC 5) with the project's fixed seeds, from
 /// theta = 1. `params`: FqiParams overrides. Returns a dict (best_theta as a Theta,
 /// best_validation_cost, best_index, history).
 #[pyfunction]
-#[pyo3(signature = (model, features=None, task=None, parallel=None, progress=true, params=None))]
+#[pyo3(signature = (model, features=None, task=None, parallel=None, progress=true, params=None, window=None))]
+#[allow(clippy::too_many_arguments)]
 pub fn fqi<'py>(
     py: Python<'py>,
     model: &PyModel,
@@ -913,7 +932,9 @@ pub fn fqi<'py>(
     parallel: Option<usize>,
     progress: bool,
     params: Option<&Bound<'py, PyDict>>,
+    window: Option<f64>,
 ) -> PyResult<Bound<'py, PyAny>> {
+    let window = servo_window(window)?;
     let p: FqiParams = merged(params, "fqi")?;
     if p.init.needs_fit() {
         return Err(value_err(format!(
@@ -932,6 +953,7 @@ pub fn fqi<'py>(
     let r = run_long(py, &slot, || -> anyhow::Result<_> {
         let mut src = SimSource::new(task, n, file, ex)?;
         src.set_progress(prog);
+        src.set_window(window)?;
         let theta0 = Theta::ones(file.dynamics.n_cl());
         Ok(Fqi::run_protocol(&mut src, &p, &theta0, prog)?)
     })?;
@@ -948,7 +970,7 @@ pub fn fqi<'py>(
 /// The cross-entropy method on theta (SPEC 6): `space` "unweighted" (one shared w plus lambda)
 /// or "full". `params`: CemParams overrides. Returns a dict like `fqi`'s.
 #[pyfunction]
-#[pyo3(signature = (model, features=None, space="unweighted", task=None, parallel=None, progress=true, params=None))]
+#[pyo3(signature = (model, features=None, space="unweighted", task=None, parallel=None, progress=true, params=None, window=None))]
 #[allow(clippy::too_many_arguments)]
 pub fn cem<'py>(
     py: Python<'py>,
@@ -959,7 +981,9 @@ pub fn cem<'py>(
     parallel: Option<usize>,
     progress: bool,
     params: Option<&Bound<'py, PyDict>>,
+    window: Option<f64>,
 ) -> PyResult<Bound<'py, PyAny>> {
+    let window = servo_window(window)?;
     let mut p: CemParams = merged(params, "cem")?;
     p.space = match space {
         "unweighted" => CemSpace::Unweighted,
@@ -976,6 +1000,7 @@ pub fn cem<'py>(
     let r = run_long(py, &slot, || -> anyhow::Result<_> {
         let mut src = SimSource::new(task, n, file, ex)?;
         src.set_progress(prog);
+        src.set_window(window)?;
         let theta0 = Theta::ones(file.dynamics.n_cl());
         Ok(Cem::run_protocol(&mut src, &p, &theta0, prog)?)
     })?;
@@ -993,7 +1018,7 @@ pub fn cem<'py>(
 /// policy) on the `n` fixed test episodes of `car_set` (SPEC 7), or on `seeds` if given.
 /// Returns a dict (mean, stderr, costs).
 #[pyfunction]
-#[pyo3(signature = (model, theta=None, features=None, car_set="train", n=None, seeds=None, mode="clip", task=None, parallel=None, progress=true))]
+#[pyo3(signature = (model, theta=None, features=None, car_set="train", n=None, seeds=None, mode="clip", task=None, parallel=None, progress=true, window=None))]
 #[allow(clippy::too_many_arguments)]
 pub fn evaluate<'py>(
     py: Python<'py>,
@@ -1007,8 +1032,10 @@ pub fn evaluate<'py>(
     task: Option<&Bound<'py, PyDict>>,
     parallel: Option<usize>,
     progress: bool,
+    window: Option<f64>,
 ) -> PyResult<Bound<'py, PyAny>> {
     self::car_set(car_set)?;
+    let window = servo_window(window)?;
     let mode = box_mode(mode)?;
     let episodes: Vec<Episode> = match seeds {
         Some(s) => s.into_iter().map(|s| Episode::new(car_set, s)).collect(),
@@ -1040,6 +1067,7 @@ pub fn evaluate<'py>(
     let r = run_long(py, &slot, || -> anyhow::Result<_> {
         let mut src = SimSource::new(task, n_env, file, ex)?;
         src.set_progress(prog);
+        src.set_window(window)?;
         Ok(eval_protocol(&mut src, &policy, &episodes)?)
     })?;
     from_json(py, &r)
@@ -1168,7 +1196,9 @@ pub fn load_servo(
     features: Option<&Bound<'_, PyAny>>,
 ) -> PyResult<PyServo> {
     let s = vs_dynamics::BundleServo::open(&run_dir, method).py()?;
-    let servo = ServoPolicy::from_model_file(&s.model, s.theta, s.mode).py()?;
+    let servo = ServoPolicy::from_model_file(&s.model, s.theta, s.mode)
+        .and_then(|p| p.with_window(s.window))
+        .py()?;
     PyServo::with_servo(py, servo, s.model, goal, features)
 }
 

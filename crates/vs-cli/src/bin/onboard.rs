@@ -20,7 +20,9 @@
 //!
 //! Options: `--backend ort|tract`, `--threads N` (intra-op threads of the feature runtime),
 //! `--mode clip|exact` (with --model: the servo's box handling; default clip, the
-//! pipeline's; with --run the bundle records it), `--method M` (with --run: which of the
+//! pipeline's; with --run the bundle records it), `--window SIGMA` (with --model: the servo's
+//! spatial window, its std in fractions of the image width; default none; with --run the
+//! bundle records it), `--method M` (with --run: which of the
 //! run's servos, default the one its bundle serves), `--loops N`
 //! (replay the frame directory N times for a steadier rate), `--quiet` (no per-frame lines).
 
@@ -34,13 +36,13 @@ use vs_dynamics::extractor::{FeatureExtractor, PixelFeatures, PIXELS};
 use vs_dynamics::features::{FeatureMaps, FeaturePyramid};
 use vs_dynamics::model::ModelFile;
 use vs_dynamics::policy::ServoPolicy;
-use vs_dynamics::servo::{BoxMode, Theta};
+use vs_dynamics::servo::{BoxMode, Theta, Window};
 use vs_features::{check_model, Backend, FeatureSpec, OnnxFeatures, OnnxOptions};
 
 /// The frames the onboard loop takes (width, height): the benchmark camera's.
 const IMAGE: (usize, usize) = (128, 128);
 const USAGE: &str = "usage: onboard (--run RUN_DIR [--method M] | --model MODEL --theta THETA \
-[--mode clip|exact]) [--features FILE.onnx|pixels] (--frames DIR [--loops N] | --sim [--seed S] [--cars train|novel]) [--backend ort|tract] \
+[--mode clip|exact] [--window SIGMA]) [--features FILE.onnx|pixels] (--frames DIR [--loops N] | --sim [--seed S] [--cars train|novel]) [--backend ort|tract] \
 [--threads N] [--actions-out FILE.json] [--quiet]";
 
 #[derive(Debug, Default)]
@@ -50,11 +52,12 @@ enum ServoSource {
         dir: PathBuf,
         method: Option<String>,
     },
-    /// `--model MODEL --theta THETA [--mode M]`.
+    /// `--model MODEL --theta THETA [--mode M] [--window SIGMA]`.
     Files {
         model: PathBuf,
         theta: PathBuf,
         mode: BoxMode,
+        window: Option<Window>,
     },
     #[default]
     Missing,
@@ -87,6 +90,7 @@ fn parse_args() -> Result<Args> {
     let mut model = None;
     let mut theta = None;
     let mut mode = None;
+    let mut window = None;
     let mut run = None;
     let mut method = None;
     let mut features = None;
@@ -115,6 +119,10 @@ fn parse_args() -> Result<Args> {
                     m => bail!("--mode {m:?}: use clip or exact"),
                 })
             }
+            "--window" => {
+                let sigma: f64 = val("--window")?.parse().context("--window")?;
+                window = Some(Window::centered(sigma).context("--window")?);
+            }
             "--actions-out" => a.actions_out = Some(PathBuf::from(val("--actions-out")?)),
             "--quiet" => a.quiet = true,
             "-h" | "--help" => {
@@ -126,8 +134,8 @@ fn parse_args() -> Result<Args> {
     }
     a.servo = match (run, model, theta) {
         (Some(dir), None, None) => {
-            if mode.is_some() {
-                bail!("--mode comes from the run's bundle with --run\n{USAGE}");
+            if mode.is_some() || window.is_some() {
+                bail!("--mode and --window come from the run's bundle with --run\n{USAGE}");
             }
             ServoSource::Run { dir, method }
         }
@@ -139,6 +147,7 @@ fn parse_args() -> Result<Args> {
                 model,
                 theta,
                 mode: mode.unwrap_or_default(),
+                window,
             }
         }
         (Some(_), _, _) => bail!("give --run DIR or --model and --theta, not both\n{USAGE}"),
@@ -314,19 +323,24 @@ fn median(v: &[f64]) -> f64 {
 fn main() -> Result<()> {
     let a = parse_args()?;
     // Load and check everything before the first frame.
-    let (model, model_path, theta, mode) = match &a.servo {
+    let (model, model_path, theta, mode, window) = match &a.servo {
         ServoSource::Run { dir, method } => {
             let s = BundleServo::open(dir, method.as_deref())
                 .with_context(|| format!("loading the servo of the run {}", dir.display()))?;
             let path = s.bundle.model_path(dir);
-            (s.model, path, s.theta, s.mode)
+            (s.model, path, s.theta, s.mode, s.window)
         }
-        ServoSource::Files { model, theta, mode } => {
+        ServoSource::Files {
+            model,
+            theta,
+            mode,
+            window,
+        } => {
             let m = ModelFile::load(model)
                 .with_context(|| format!("loading the model {}", model.display()))?;
             let t =
                 Theta::load(theta).with_context(|| format!("loading theta {}", theta.display()))?;
-            (m, model.clone(), t, *mode)
+            (m, model.clone(), t, *mode, *window)
         }
         ServoSource::Missing => unreachable!("parse_args always sets the servo"),
     };
@@ -338,6 +352,7 @@ fn main() -> Result<()> {
         .context("the model has no standardizer")?;
     let levels = model.dynamics.n_levels();
     let mut servo = ServoPolicy::from_model_file(&model, theta, mode)
+        .and_then(|s| s.with_window(window))
         .with_context(|| format!("the servo weights for the model {}", model_path.display()))?;
     let mut source: Box<dyn FrameSource> = match (&a.frames, a.sim) {
         (Some(dir), _) => Box::new(DirFrames::new(dir, a.loops)?),

@@ -25,6 +25,7 @@ pub(crate) fn lc_terms(
     b: &[f32],
     y: &[f32],
     ys: &[f32],
+    sw: Option<&[f32]>,
 ) -> Option<ChannelTerms> {
     if g.variant != Variant::LocallyConnected || !(g.nf == 3 || g.nf == 5) {
         return None;
@@ -37,10 +38,10 @@ pub(crate) fn lc_terms(
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
         {
             // SAFETY: the CPU supports the features the function is compiled for.
-            return Some(unsafe { lc_terms_avx2(g, w, b, y, ys) });
+            return Some(unsafe { lc_terms_avx2(g, w, b, y, ys, sw) });
         }
     }
-    Some(dispatch::<false>(g, w, b, y, ys))
+    Some(dispatch::<false>(g, w, b, y, ys, sw))
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -51,8 +52,9 @@ unsafe fn lc_terms_avx2(
     b: &[f32],
     y: &[f32],
     ys: &[f32],
+    sw: Option<&[f32]>,
 ) -> ChannelTerms {
-    dispatch::<true>(g, w, b, y, ys)
+    dispatch::<true>(g, w, b, y, ys, sw)
 }
 
 #[inline(always)]
@@ -62,14 +64,15 @@ fn dispatch<const FMA: bool>(
     b: &[f32],
     y: &[f32],
     ys: &[f32],
+    sw: Option<&[f32]>,
 ) -> ChannelTerms {
     match (g.nf, g.w % 32 == 0, g.w % 16 == 0) {
-        (5, true, _) => kernel::<5, 32, FMA>(g, w, b, y, ys),
-        (5, false, true) => kernel::<5, 16, FMA>(g, w, b, y, ys),
-        (5, false, false) => kernel::<5, 8, FMA>(g, w, b, y, ys),
-        (_, true, _) => kernel::<3, 32, FMA>(g, w, b, y, ys),
-        (_, false, true) => kernel::<3, 16, FMA>(g, w, b, y, ys),
-        (_, false, false) => kernel::<3, 8, FMA>(g, w, b, y, ys),
+        (5, true, _) => kernel::<5, 32, FMA>(g, w, b, y, ys, sw),
+        (5, false, true) => kernel::<5, 16, FMA>(g, w, b, y, ys, sw),
+        (5, false, false) => kernel::<5, 8, FMA>(g, w, b, y, ys, sw),
+        (_, true, _) => kernel::<3, 32, FMA>(g, w, b, y, ys, sw),
+        (_, false, true) => kernel::<3, 16, FMA>(g, w, b, y, ys, sw),
+        (_, false, false) => kernel::<3, 8, FMA>(g, w, b, y, ys, sw),
     }
 }
 
@@ -116,6 +119,7 @@ fn kernel<const NF: usize, const N: usize, const FMA: bool>(
     b: &[f32],
     y: &[f32],
     y_star: &[f32],
+    sw: Option<&[f32]>,
 ) -> ChannelTerms {
     let (h, wd) = (g.h, g.w);
     let pw = wd + NF - 1;
@@ -126,6 +130,7 @@ fn kernel<const NF: usize, const N: usize, const FMA: bool>(
             && b.len() == h * N_TERMS * wd
             && y.len() == h * wd
             && y_star.len() == h * wd
+            && sw.is_none_or(|s| s.len() == h * wd)
     );
     assert!((h + NF - 1) * pw <= MAX_PAD && wd % N == 0);
 
@@ -158,9 +163,15 @@ fn kernel<const NF: usize, const N: usize, const FMA: bool>(
             }
             let yr: &[f32; N] = y[row * wd + x0..row * wd + x0 + N].try_into().unwrap();
             let sr: &[f32; N] = y_star[row * wd + x0..row * wd + x0 + N].try_into().unwrap();
+            let wr: Option<&[f32; N]> =
+                sw.map(|s| s[row * wd + x0..row * wd + x0 + N].try_into().unwrap());
             for i in 0..N {
-                let z = sr[i] - (yr[i] + a[0][i]);
-                let j = [a[1][i], a[2][i], a[3][i], a[4][i]];
+                let mut z = sr[i] - (yr[i] + a[0][i]);
+                let mut j = [a[1][i], a[2][i], a[3][i], a[4][i]];
+                if let Some(wr) = wr {
+                    z *= wr[i];
+                    j = j.map(|v| v * wr[i]);
+                }
                 lanes[0][i] = madd::<FMA>(lanes[0][i], z, z);
                 for k in 0..4 {
                     lanes[1 + k][i] = madd::<FMA>(lanes[1 + k][i], j[k], z);
@@ -1584,37 +1595,41 @@ mod tests {
                 .collect();
             let y: Vec<f32> = (0..h * wd).map(|_| rng.random_range(-2.0..2.0)).collect();
             let ys: Vec<f32> = (0..h * wd).map(|_| rng.random_range(-2.0..2.0)).collect();
-            let want = channel_terms_generic(&g, &w, &b, &y, &ys);
-            let close = |a: f64, b: f64| (a - b).abs() <= 2e-5 * (1.0 + b.abs());
-            let check = |got: &ChannelTerms, what: &str| {
-                assert!(
-                    close(got.zz, want.zz),
-                    "{what} {h}x{wd} nf{nf}: zz {} vs {}",
-                    got.zz,
-                    want.zz
-                );
-                assert!(
-                    got.jz.iter().zip(&want.jz).all(|(a, b)| close(*a, *b)),
-                    "{what} jz"
-                );
-                assert!(
-                    got.jj.iter().zip(&want.jj).all(|(a, b)| close(*a, *b)),
-                    "{what} jj"
-                );
-            };
-            match lc_terms(&g, &w, &b, &y, &ys) {
-                Some(got) => {
-                    fast_shapes += 1;
-                    check(&got, "runtime-selected");
-                    check(&dispatch::<false>(&g, &w, &b, &y, &ys), "baseline");
+            // Without a window and under one (random positive square-root weights).
+            let win: Vec<f32> = (0..h * wd).map(|_| rng.random_range(0.0..2.0)).collect();
+            for sw in [None, Some(win.as_slice())] {
+                let want = channel_terms_generic(&g, &w, &b, &y, &ys, sw);
+                let close = |a: f64, b: f64| (a - b).abs() <= 2e-5 * (1.0 + b.abs());
+                let check = |got: &ChannelTerms, what: &str| {
+                    assert!(
+                        close(got.zz, want.zz),
+                        "{what} {h}x{wd} nf{nf}: zz {} vs {}",
+                        got.zz,
+                        want.zz
+                    );
+                    assert!(
+                        got.jz.iter().zip(&want.jz).all(|(a, b)| close(*a, *b)),
+                        "{what} jz"
+                    );
+                    assert!(
+                        got.jj.iter().zip(&want.jj).all(|(a, b)| close(*a, *b)),
+                        "{what} jj"
+                    );
+                };
+                match lc_terms(&g, &w, &b, &y, &ys, sw) {
+                    Some(got) => {
+                        fast_shapes += 1;
+                        check(&got, "runtime-selected");
+                        check(&dispatch::<false>(&g, &w, &b, &y, &ys, sw), "baseline");
+                    }
+                    None => assert!(
+                        wd % 8 != 0 || !(nf == 3 || nf == 5),
+                        "{h}x{wd} nf{nf} should be fast"
+                    ),
                 }
-                None => assert!(
-                    wd % 8 != 0 || !(nf == 3 || nf == 5),
-                    "{h}x{wd} nf{nf} should be fast"
-                ),
             }
         }
-        assert_eq!(fast_shapes, 7);
+        assert_eq!(fast_shapes, 14);
     }
 
     /// The generic passes for one sample: forward, residual, then backward from the term

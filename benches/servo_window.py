@@ -1,0 +1,64 @@
+"""The servo's spatial window (issue 22): fixed thetas flown under windows of several widths on
+the held-out validation episodes (train cars, validation seeds 1,200..1,299, which no FQI run
+selects or learns on; see benches/fqi_heldout.py), to choose a window on validation alone.
+
+    .venv/bin/python benches/servo_window.py RUN_DIR --windows 0,0.0625,0.125,0.1875,0.25
+        [--trpo docs/results/trpo-servo/results.json] [--runs RUN_DIR...] [--json FILE]
+
+RUN_DIR gives the model, the features and the task (its servo.json and config.toml). Thetas:
+theta = 1 (the unweighted servo), TRPO-50's last theta on the servo's weights with --trpo, and
+the FQI theta of each --runs directory. Window 0 is none (the paper's servo); the others are
+the window's std in fractions of the image width (0.125: 16 px of 128). Prints mean +-
+standard error over the episodes, the median and how many cost over 3 (the drifts).
+"""
+import argparse
+import json
+import pathlib
+import statistics
+import tomllib
+
+import vservo
+from vservo.baselines.episodes import VALIDATION_BASE
+from vservo.features import open_extractor
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("run", type=pathlib.Path)
+    ap.add_argument("--windows", default="0,0.0625,0.125,0.1875,0.25")
+    ap.add_argument("--trpo", type=pathlib.Path)
+    ap.add_argument("--runs", type=pathlib.Path, nargs="*", default=[])
+    ap.add_argument("--first", type=int, default=200)
+    ap.add_argument("--n", type=int, default=100)
+    ap.add_argument("--json", type=pathlib.Path)
+    args = ap.parse_args()
+    bundle = json.loads((args.run / "servo.json").read_text())
+    cfg = tomllib.loads((args.run / "config.toml").read_text())
+    ex = open_extractor(bundle["features"], backend="onnxruntime")
+    model = vservo.BilinearDynamics.load(bundle["model"])
+    seeds = [VALIDATION_BASE + args.first + i for i in range(args.n)]
+    thetas = [("theta = 1", vservo.Theta.ones(model.n_cl))]
+    if args.trpo:
+        t = json.loads(args.trpo.read_text())["variants"]["servo"]["checkpoints"][-1]["theta"]
+        thetas.append(("TRPO-50 on the servo's weights", vservo.Theta(t["w"], t["lambda"])))
+    for r in args.runs:
+        t = json.loads((r / "theta-fqi.json").read_text())
+        thetas.append((r.name, vservo.Theta(t["w"], t["lambda"])))
+    out = {}
+    print("| theta | window | held-out validation | median | episodes over 3 |")
+    print("| --- | ---: | ---: | ---: | ---: |")
+    for name, theta in thetas:
+        for w in [float(x) for x in args.windows.split(",")]:
+            r = vservo.evaluate(model, theta, ex, seeds=seeds, task=cfg["task"], progress=False,
+                                window=w or None)
+            over = sum(c > 3 for c in r.costs)
+            med = statistics.median(r.costs)
+            print(f"| {name} | {w:g} | {r.mean:.2f} ± {r.stderr:.2f} | {med:.2f} | {over} |",
+                  flush=True)
+            out[f"{name} @ {w:g}"] = {"mean": r.mean, "stderr": r.stderr, "costs": list(r.costs)}
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
