@@ -116,6 +116,9 @@ for variant in "$@"; do
     done
     {
       for k in "${lines[@]}"; do [[ $k == top:* ]] && echo "${k#top:}"; done
+      # No servo window unless a part sets one (the main job's default has one since
+      # 2026-12-24; 0 turns it off).
+      printf '%s\n' "${lines[@]}" | grep -q '^top:servo_window' || echo "servo_window = 0.0"
       if printf '%s\n' "${lines[@]}" | grep -q '^train:'; then
         echo "[train]"
         for k in "${lines[@]}"; do [[ $k == train:* ]] && echo "${k#train:}"; done

@@ -364,7 +364,7 @@ fn onboard_loads_its_servo_from_a_run_directory() {
             "--window",
         ),
         (
-            vec!["--model", "m", "--theta", "t", "--window", "0", "--sim"],
+            vec!["--model", "m", "--theta", "t", "--window", "-1", "--sim"],
             "--window",
         ),
     ] {

@@ -553,7 +553,7 @@ fn a_windowed_run_flies_its_servos_under_the_window_and_bundles_it() {
     assert_eq!(loaded.window(), Some(want));
     // An out-of-range window is a config error naming the key, before any work.
     let bad: RunConfig =
-        vs_experiment::config::overlay(&base, serde_json::json!({ "servo_window": 0.0 })).unwrap();
+        vs_experiment::config::overlay(&base, serde_json::json!({ "servo_window": -0.5 })).unwrap();
     let e = format!(
         "{:#}",
         vs_experiment::pipeline::run(&bad, &dir.join("bad"), &cache, Progress::Hidden).unwrap_err()

@@ -298,7 +298,8 @@ def test_a_servo_window_weighs_the_image_centre_and_bad_windows_are_value_errors
     win = vservo.ServoPolicy(tiny_model, theta, goal, window=0.125)
     assert plain.window is None and win.window == 0.125
     assert not np.array_equal(plain.act_image(frame), win.act_image(frame))
-    for bad in (0.0, -1.0, float("nan"), 9.0):
+    assert vservo.ServoPolicy(tiny_model, theta, goal, window=0.0).window is None  # 0: none
+    for bad in (0.005, -1.0, float("nan"), 9.0):
         with pytest.raises(ValueError, match="sigma"):
             vservo.ServoPolicy(tiny_model, theta, goal, window=bad)
         with pytest.raises(ValueError, match="sigma"):

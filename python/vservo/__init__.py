@@ -144,7 +144,7 @@ def fqi(model: BilinearDynamics, features: Optional[FeatureFn] = None,
     after the last; the best validated theta wins. These and the other keywords override
     FqiParams (``gamma``, ``nu``, ``noise_std``, ``mode``, ``noise_seed``, ``n_step``, ...;
     defaults, the paper's: ``default_params()["fqi"]``). ``window``: the servo's spatial
-    window, its std in fractions of the image width, centred on the image (None: none, the
+    window, its std in fractions of the image width, centred on the image (None or 0: none, the
     paper's servo; here and in :func:`cem`, :func:`evaluate`, :class:`ServoPolicy`)."""
     params = dict(params, **_given(sampling_iters=sampling_iters,
                                    rollouts_per_iter=rollouts_per_iter, fqi_iters=fqi_iters))

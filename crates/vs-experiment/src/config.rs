@@ -101,8 +101,9 @@ pub struct RunConfig {
     pub n_f: usize,
     /// The servo's spatial window ([`vs_dynamics::Window`], centred on the image where the
     /// task puts the car): its std in fractions of the image width, for every method's
-    /// servo (its learning, validation and test); unset: none, the paper's servo (every
-    /// position weighs 1). Not part of the data's or the model's identity.
+    /// servo (its learning, validation and test); unset or 0: none, the paper's servo (every
+    /// position weighs 1; `servo_window = 0` turns the main job's off). Not part of the
+    /// data's or the model's identity.
     pub servo_window: Option<f64>,
     /// Methods to run, in table order.
     pub methods: Vec<Method>,
@@ -181,19 +182,27 @@ pub const MAIN_JOB_DATA_TRAJECTORIES: usize = 1_000;
 /// S = 10 from it scored 2.70 on 100 held-out validation episodes over five runs (each within
 /// 2.54-2.78) against 3.04 (2.80-3.29) from theta = 1; the per-term fit it needs adds ~30 s.
 pub const MAIN_JOB_FQI_INIT: ThetaInit = ThetaInit::LowAction;
+/// The main job's servo window ([`RunConfig::servo_window`]; the paper and the library
+/// default: none). Chosen on validation (issue 22, docs/results.md "The servo's spatial
+/// window"): on 100 held-out validation episodes of the main job's model, FQI from
+/// [`MAIN_JOB_FQI_INIT`] with S = 10 scored 1.19 over three runs at 0.125 against 1.35 at
+/// 0.1875 and 1.59 at 0.0625 (2.70 without a window); theta = 1 alone scores 1.14 there.
+pub const MAIN_JOB_SERVO_WINDOW: f64 = 0.125;
 
 impl RunConfig {
     /// The `fqi` binary's default run (no `--config`): [`DEFAULT_RUN_FEATURES`], the methods
     /// zero action, unweighted servo and FQI (CEM's 2,250 rollouts through a deep extractor
     /// take many times longer than FQI's, so it is opt-in with `--methods`),
-    /// [`MAIN_JOB_DATA_TRAJECTORIES`], [`MAIN_JOB_SAMPLING_ITERS`] and FQI from
-    /// [`MAIN_JOB_FQI_INIT`] held to its support. Everything else is
+    /// [`MAIN_JOB_DATA_TRAJECTORIES`], [`MAIN_JOB_SAMPLING_ITERS`], FQI from
+    /// [`MAIN_JOB_FQI_INIT`] held to its support and every servo under
+    /// [`MAIN_JOB_SERVO_WINDOW`]. Everything else is
     /// [`RunConfig::default`], the library's default (pixels, the paper's 100 trajectories and
     /// S = 2, no Python needed); these values also fill the keys a `--config` file leaves out.
     pub fn main_run() -> Self {
         let base = Self::default();
         Self {
             features: DEFAULT_RUN_FEATURES.into(),
+            servo_window: Some(MAIN_JOB_SERVO_WINDOW),
             methods: vec![Method::Zero, Method::Unweighted, Method::Fqi],
             data: DataParams {
                 trajectories: MAIN_JOB_DATA_TRAJECTORIES,
@@ -211,10 +220,11 @@ impl RunConfig {
 }
 
 impl RunConfig {
-    /// The servo's window, from [`RunConfig::servo_window`] (None when unset; an invalid sigma
-    /// is an error of [`RunConfig::validate`], which names the key).
+    /// The servo's window, from [`RunConfig::servo_window`] (None when unset or 0; an invalid
+    /// sigma is an error of [`RunConfig::validate`], which names the key).
     pub fn window(&self) -> Option<vs_dynamics::Window> {
         self.servo_window
+            .filter(|&s| s != 0.0)
             .and_then(|s| vs_dynamics::Window::centered(s).ok())
     }
 

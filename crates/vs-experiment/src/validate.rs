@@ -288,11 +288,11 @@ impl RunConfig {
             ));
         }
         if let Some(sigma) = self.servo_window {
-            if vs_dynamics::Window::centered(sigma).is_err() {
+            if sigma != 0.0 && vs_dynamics::Window::centered(sigma).is_err() {
                 return Err(err(
                     "servo_window",
                     sigma,
-                    "0.01..=4 (the window's std in fractions of the image width), or unset",
+                    "0.01..=4 (the window's std in fractions of the image width), or 0 / unset for none",
                 ));
             }
         }
@@ -372,6 +372,7 @@ mod tests {
         let main = RunConfig::main_run();
         assert_eq!(main.fqi.init, ThetaInit::LowAction);
         assert!(main.fqi.fixed_support);
+        assert_eq!(main.window(), vs_dynamics::Window::centered(0.125).ok());
         let agg = "[aggregate]\ntrajectories = 100\n";
         let e = RunConfig::from_toml_over(agg, &main)
             .unwrap()
@@ -390,6 +391,10 @@ mod tests {
             .unwrap()
             .validate()
             .unwrap();
+        // `servo_window = 0` turns the main job's window off.
+        let off = RunConfig::from_toml_over("servo_window = 0.0\n", &main).unwrap();
+        off.validate().unwrap();
+        assert_eq!(off.window(), None);
     }
 
     /// Each entry breaks one value; validation must name exactly that key. (Before this
@@ -406,7 +411,8 @@ mod tests {
             ("methods", |c| {
                 c.methods = vec![Method::Fqi, Method::Zero, Method::Fqi]
             }),
-            ("servo_window", |c| c.servo_window = Some(0.0)),
+            ("servo_window", |c| c.servo_window = Some(0.005)),
+            ("servo_window", |c| c.servo_window = Some(-0.5)),
             ("servo_window", |c| c.servo_window = Some(f64::NAN)),
             ("servo_window", |c| c.servo_window = Some(4.5)),
             ("n_test", |c| c.n_test = 0),

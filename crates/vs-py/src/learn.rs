@@ -911,9 +911,11 @@ fn source(
 }
 
 /// The servo window of a `window=` argument: its std in fractions of the image width, centred
-/// on the image (None: no window, the paper's servo); a sigma out of range is a ValueError.
+/// on the image (None or 0: no window, the paper's servo); a sigma out of range is a
+/// ValueError.
 fn servo_window(sigma: Option<f64>) -> PyResult<Option<vs_dynamics::Window>> {
     sigma
+        .filter(|&s| s != 0.0)
         .map(|s| vs_dynamics::Window::centered(s).map_err(|e| value_err(e.to_string())))
         .transpose()
 }

@@ -21,8 +21,8 @@
 //! Options: `--backend ort|tract`, `--threads N` (intra-op threads of the feature runtime),
 //! `--mode clip|exact` (with --model: the servo's box handling; default clip, the
 //! pipeline's; with --run the bundle records it), `--window SIGMA` (with --model: the servo's
-//! spatial window, its std in fractions of the image width; default none; with --run the
-//! bundle records it), `--method M` (with --run: which of the
+//! spatial window, its std in fractions of the image width; default and 0 none; with --run
+//! the bundle records it), `--method M` (with --run: which of the
 //! run's servos, default the one its bundle serves), `--loops N`
 //! (replay the frame directory N times for a steadier rate), `--quiet` (no per-frame lines).
 
@@ -121,7 +121,11 @@ fn parse_args() -> Result<Args> {
             }
             "--window" => {
                 let sigma: f64 = val("--window")?.parse().context("--window")?;
-                window = Some(Window::centered(sigma).context("--window")?);
+                // 0: none (the paper's servo), as the config key.
+                window = match sigma {
+                    0.0 => None,
+                    s => Some(Window::centered(s).context("--window")?),
+                };
             }
             "--actions-out" => a.actions_out = Some(PathBuf::from(val("--actions-out")?)),
             "--quiet" => a.quiet = true,
