@@ -561,3 +561,41 @@ fn a_windowed_run_flies_its_servos_under_the_window_and_bundles_it() {
     assert!(e.contains("servo_window"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// The main job's defaults start FQI from the model's per-term fit on its held-out
+/// trajectories: a run without FQI needs none (a data set too small to hold any out still
+/// runs), and a run with FQI on such a data set is told why it cannot start.
+#[test]
+fn a_run_of_the_main_jobs_defaults_fits_the_fqi_start_only_when_fqi_runs() {
+    use vs_experiment::config::RunConfig;
+    let cfg: RunConfig = vs_experiment::config::overlay(
+        &RunConfig::main_run(),
+        serde_json::json!({
+            "features": "pixels", "parallel": 4, "strips": 0, "n_test": 2,
+            "methods": ["zero", "unweighted"], "task": { "horizon": 12 },
+            "data": { "trajectories": 4, "steps": 8, "parallel": 4 },
+            "train": { "iterations": 30 },
+        }),
+    )
+    .unwrap();
+    let dir = std::env::temp_dir().join(format!("vservo-mainfit-{}", std::process::id()));
+    let cache = dir.join("cache");
+    let res = vs_experiment::pipeline::run(&cfg, &dir.join("a"), &cache, Progress::Hidden).unwrap();
+    let names: Vec<&str> = res.stages.iter().map(|s| s.name.as_str()).collect();
+    assert!(!names.contains(&"per-term model fit"), "{names:?}");
+    let with_fqi: RunConfig = vs_experiment::config::overlay(
+        &cfg,
+        serde_json::json!({ "methods": ["fqi"], "train": { "val_fraction": 0.0 } }),
+    )
+    .unwrap();
+    let e = format!(
+        "{:#}",
+        vs_experiment::pipeline::run(&with_fqi, &dir.join("b"), &cache, Progress::Hidden)
+            .unwrap_err()
+    );
+    assert!(
+        e.contains("fqi.init") && e.contains("holds out none"),
+        "{e}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}

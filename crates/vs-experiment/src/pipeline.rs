@@ -440,7 +440,12 @@ fn execute_in(
     } else {
         Vec::new()
     };
-    let theta0 = cfg.fqi.theta0(model.dynamics.n_cl(), &fit)?;
+    // Only FQI starts from it: a run without FQI needs no per-term fit (and has none).
+    let theta0 = if cfg.methods.contains(&Method::Fqi) {
+        cfg.fqi.theta0(model.dynamics.n_cl(), &fit)?
+    } else {
+        Theta::ones(model.dynamics.n_cl())
+    };
     let t = Instant::now();
     let mut src = SimSource::new(cfg.task.clone(), cfg.parallel, &model, extractor)?;
     src.set_window(cfg.window())?;
