@@ -234,6 +234,32 @@ fn onboard_pixel_loop_equals_the_pipeline_rollout() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// `onboard --run DIR` on the benchmark episode of train-car seed 1,000,005: its actions.
+fn onboard_run_dir(dir: &Path) -> Vec<[f32; 4]> {
+    let out = dir.join("actions-run.json");
+    let st = Command::new(onboard_binary())
+        .arg("--run")
+        .arg(dir)
+        .args(["--sim", "--quiet", "--cars", "train", "--seed", "1000005"])
+        .arg("--actions-out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "onboard --run failed:\n{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let doc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    doc["actions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|a| std::array::from_fn(|j| a[j].as_f64().unwrap() as f32))
+        .collect()
+}
+
 #[test]
 fn onboard_loads_its_servo_from_a_run_directory() {
     use std::collections::BTreeMap;
@@ -265,28 +291,7 @@ fn onboard_loads_its_servo_from_a_run_directory() {
     .unwrap()
     .save(&dir)
     .unwrap();
-    let out = dir.join("actions-run.json");
-    let st = Command::new(onboard_binary())
-        .arg("--run")
-        .arg(&dir)
-        .args(["--sim", "--quiet", "--cars", "train", "--seed", "1000005"])
-        .arg("--actions-out")
-        .arg(&out)
-        .output()
-        .unwrap();
-    assert!(
-        st.status.success(),
-        "onboard --run failed:\n{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
-    let doc: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
-    let actions: Vec<[f32; 4]> = doc["actions"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|a| std::array::from_fn(|j| a[j].as_f64().unwrap() as f32))
-        .collect();
+    let actions = onboard_run_dir(&dir);
     assert_eq!(
         actions, by_files.actions,
         "--run DIR acts as --model/--theta"
@@ -335,27 +340,7 @@ fn onboard_loads_its_servo_from_a_run_directory() {
     .unwrap()
     .save(&dir)
     .unwrap();
-    let st = Command::new(onboard_binary())
-        .arg("--run")
-        .arg(&dir)
-        .args(["--sim", "--quiet", "--cars", "train", "--seed", "1000005"])
-        .arg("--actions-out")
-        .arg(&out)
-        .output()
-        .unwrap();
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
-    let doc: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
-    let actions: Vec<[f32; 4]> = doc["actions"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|a| std::array::from_fn(|j| a[j].as_f64().unwrap() as f32))
-        .collect();
+    let actions = onboard_run_dir(&dir);
     assert_eq!(actions, windowed.actions, "--run reads the bundle's window");
     // The window is the bundle's with --run, and a bad one is refused naming the flag.
     for (args, want) in [

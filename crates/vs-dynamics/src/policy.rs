@@ -301,15 +301,29 @@ mod tests {
         ys: &FeaturePyramid,
         u: &[f32; 4],
     ) -> f64 {
+        objective_windowed(m, theta, y, ys, u, None)
+    }
+
+    /// [`objective`] with each position's squared error weighed by a window's weights.
+    fn objective_windowed(
+        m: &BilinearDynamics,
+        theta: &Theta,
+        y: &FeaturePyramid,
+        ys: &FeaturePyramid,
+        u: &[f32; 4],
+        window: Option<&WindowWeights>,
+    ) -> f64 {
         let p = m.predict(y, u).unwrap();
         let mut s = 0.0;
         for l in 0..m.n_levels() {
+            let weight = |i: usize| window.map_or(1.0, |w| (w.levels[l][i] as f64).powi(2));
             for c in 0..m.channels {
                 let e: f64 = p
                     .map(c, l)
                     .iter()
                     .zip(ys.map(c, l))
-                    .map(|(a, b)| ((a - b) as f64).powi(2))
+                    .enumerate()
+                    .map(|(i, (a, b))| weight(i) * ((a - b) as f64).powi(2))
                     .sum();
                 s += theta.w[crate::features::cl_index(c, l, m.channels)] * e
                     / p.map(c, l).len() as f64;
@@ -399,27 +413,16 @@ mod tests {
         let terms = servo.last_terms().to_vec();
         for _ in 0..5 {
             let u: [f32; 4] = std::array::from_fn(|_| rng.random_range(-1.0..1.0));
-            let p = m.predict(&y, &u).unwrap();
-            let mut want = 0.0;
-            for l in 0..m.n_levels() {
-                for c in 0..m.channels {
-                    let e: f64 = p
-                        .map(c, l)
-                        .iter()
-                        .zip(ys.map(c, l))
-                        .zip(&weights.levels[l])
-                        .map(|((a, b), s)| (s * s) as f64 * ((a - b) as f64).powi(2))
-                        .sum();
-                    want += theta.w[crate::features::cl_index(c, l, m.channels)] * e
-                        / p.map(c, l).len() as f64;
-                }
-            }
+            let want = objective_windowed(&m, &theta, &y, &ys, &u, Some(&weights));
             let u64: [f64; 4] = u.map(|v| v as f64);
             let got: f64 = terms
                 .iter()
                 .zip(&theta.w)
                 .map(|(t, w)| w * t.error(&u64))
-                .sum();
+                .sum::<f64>()
+                + (0..4)
+                    .map(|j| theta.lambda[j] * u64[j] * u64[j])
+                    .sum::<f64>();
             assert!(
                 (got - want).abs() <= 1e-4 * (1.0 + want.abs()),
                 "{got} vs {want}"
