@@ -3,11 +3,13 @@ the held-out validation episodes (train cars, validation seeds 1,200..1,299, whi
 selects or learns on; see benches/fqi_heldout.py), to choose a window on validation alone.
 
     .venv/bin/python benches/servo_window.py RUN_DIR --windows 0,0.0625,0.125,0.1875,0.25
-        [--trpo docs/results/trpo-servo/results.json] [--runs RUN_DIR...] [--json FILE]
+        [--trpo docs/results/trpo-servo/results.json] [--runs RUN_DIR...] [--lambdas 0.3,3]
+        [--json FILE]
 
 RUN_DIR gives the model, the features and the task (its servo.json and config.toml). Thetas:
 theta = 1 (the unweighted servo), TRPO-50's last theta on the servo's weights with --trpo, and
-the FQI theta of each --runs directory. Window 0 is none (the paper's servo); the others are
+the FQI theta of each --runs directory; `--lambdas` adds theta = 1 with every lambda_j set to
+each value. Window 0 is none (the paper's servo); the others are
 the window's std in fractions of the image width (0.125: 16 px of 128). Prints mean +-
 standard error over the episodes, the median and how many cost over 3 (the drifts).
 """
@@ -30,6 +32,7 @@ def main():
     ap.add_argument("--runs", type=pathlib.Path, nargs="*", default=[])
     ap.add_argument("--first", type=int, default=200)
     ap.add_argument("--n", type=int, default=100)
+    ap.add_argument("--lambdas", default="", help="theta = 1 with lambda = each of these too")
     ap.add_argument("--json", type=pathlib.Path)
     args = ap.parse_args()
     bundle = json.loads((args.run / "servo.json").read_text())
@@ -38,6 +41,8 @@ def main():
     model = vservo.BilinearDynamics.load(bundle["model"])
     seeds = [VALIDATION_BASE + args.first + i for i in range(args.n)]
     thetas = [("theta = 1", vservo.Theta.ones(model.n_cl))]
+    for lam in [float(x) for x in args.lambdas.split(",") if x]:
+        thetas.append((f"w = 1, lambda = {lam:g}", vservo.Theta([1.0] * model.n_cl, [lam] * 4)))
     if args.trpo:
         t = json.loads(args.trpo.read_text())["variants"]["servo"]["checkpoints"][-1]["theta"]
         thetas.append(("TRPO-50 on the servo's weights", vservo.Theta(t["w"], t["lambda"])))
