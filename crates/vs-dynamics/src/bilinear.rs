@@ -551,13 +551,21 @@ impl BilinearDynamics {
             ));
         }
         if let Some(win) = window {
-            let sizes = self.level_sizes();
-            let found: Vec<usize> = win.levels.iter().map(Vec::len).collect();
-            let want: Vec<usize> = sizes.iter().map(|&(h, w)| h * w).collect();
-            if found != want {
+            // Checked on every call without allocating (the servo's hot path).
+            let fits = win.levels.len() == self.levels.len()
+                && win
+                    .levels
+                    .iter()
+                    .zip(&self.levels)
+                    .all(|(w, l)| w.len() == l.height * l.width);
+            if !fits {
+                let found: Vec<usize> = win.levels.iter().map(Vec::len).collect();
                 return Err(invalid(
                     "servo window weights",
-                    format!("level sizes {found:?}, the model's maps have {want:?}"),
+                    format!(
+                        "level sizes {found:?}, the model's maps are {:?}",
+                        self.level_sizes()
+                    ),
                 ));
             }
         }

@@ -69,10 +69,17 @@ fn pixel_servo_steps_allocate_nothing() {
     )
     .unwrap();
     let y = FeaturePyramid::from_standardized(base, 3).unwrap();
-    for mode in [BoxMode::Clip, BoxMode::Exact] {
+    // Without and with a spatial window (its weights are computed once, at set_window).
+    let windows = [None, vs_dynamics::Window::centered(0.125).ok()];
+    for (mode, window) in [BoxMode::Clip, BoxMode::Exact]
+        .into_iter()
+        .flat_map(|m| windows.map(|w| (m, w)))
+    {
         let mut servo = ServoPolicy::new(model.clone(), Theta::ones(9), mode)
             .unwrap()
             .with_standardizer(std.clone())
+            .unwrap()
+            .with_window(window)
             .unwrap();
         servo.set_goal_image(&images[0], 128, 128).unwrap();
         let before = allocs();
