@@ -81,10 +81,12 @@ impl ServoPolicy {
     /// model file, and the theta and box mode of `method` (None: the method the bundle
     /// serves, FQI when it ran). The model's feature spec is checked against the bundle's.
     pub fn load(dir: impl AsRef<std::path::Path>, method: Option<&str>) -> Result<Self> {
-        let s = crate::bundle::BundleServo::open(dir, method)?;
-        let mut servo = Self::from_model_file(&s.model, s.theta, s.mode)?;
-        servo.set_window(s.window)?;
-        Ok(servo)
+        Self::from_bundle(&crate::bundle::BundleServo::open(dir, method)?)
+    }
+
+    /// The servo of a loaded bundle: its model file, theta, box mode and window.
+    pub fn from_bundle(s: &crate::bundle::BundleServo) -> Result<Self> {
+        Self::from_model_file(&s.model, s.theta.clone(), s.mode)?.with_window(s.window)
     }
 
     /// Weigh the feature errors by a spatial window ([`Window`], validated; None: the

@@ -85,6 +85,16 @@ impl Window {
         Ok(w)
     }
 
+    /// The window of a user-facing sigma (the config key, Python's `window=`, `onboard
+    /// --window`): 0 is none (the paper's servo), anything else a centred window, checked.
+    pub fn from_sigma(sigma: f64) -> Result<Option<Self>, ServoError> {
+        if sigma == 0.0 {
+            Ok(None)
+        } else {
+            Self::centered(sigma).map(Some)
+        }
+    }
+
     /// Check sigma (finite, within [`Window::SIGMA`]) and the centre (finite, in [0, 1]^2).
     pub fn validate(&self) -> Result<(), ServoError> {
         if !(self.sigma.is_finite() && Self::SIGMA.contains(&self.sigma)) {
@@ -487,6 +497,10 @@ mod tests {
             let e = Window::centered(bad).unwrap_err().to_string();
             assert!(e.contains("sigma"), "{e}");
         }
+        // The user-facing sigma: 0 is none, anything else must be a valid window.
+        assert_eq!(Window::from_sigma(0.0), Ok(None));
+        assert_eq!(Window::from_sigma(0.125), Ok(Some(w)));
+        assert!(Window::from_sigma(-0.1).is_err());
         let e = Window {
             sigma: 0.1,
             center: [0.5, -0.1],

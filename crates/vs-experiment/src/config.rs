@@ -224,8 +224,7 @@ impl RunConfig {
     /// sigma is an error of [`RunConfig::validate`], which names the key).
     pub fn window(&self) -> Option<vs_dynamics::Window> {
         self.servo_window
-            .filter(|&s| s != 0.0)
-            .and_then(|s| vs_dynamics::Window::centered(s).ok())
+            .and_then(|s| vs_dynamics::Window::from_sigma(s).ok().flatten())
     }
 
     /// The feature storage type: `feature_dtype`, or f32 for pixels and f16 otherwise.

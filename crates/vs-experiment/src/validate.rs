@@ -288,7 +288,7 @@ impl RunConfig {
             ));
         }
         if let Some(sigma) = self.servo_window {
-            if sigma != 0.0 && vs_dynamics::Window::centered(sigma).is_err() {
+            if vs_dynamics::Window::from_sigma(sigma).is_err() {
                 return Err(err(
                     "servo_window",
                     sigma,

@@ -914,10 +914,10 @@ fn source(
 /// on the image (None or 0: no window, the paper's servo); a sigma out of range is a
 /// ValueError.
 fn servo_window(sigma: Option<f64>) -> PyResult<Option<vs_dynamics::Window>> {
-    sigma
-        .filter(|&s| s != 0.0)
-        .map(|s| vs_dynamics::Window::centered(s).map_err(|e| value_err(e.to_string())))
-        .transpose()
+    match sigma {
+        Some(s) => vs_dynamics::Window::from_sigma(s).map_err(|e| value_err(e.to_string())),
+        None => Ok(None),
+    }
 }
 
 /// Fitted Q-iteration for the servo weights (SPEC 5) with the project's fixed seeds, from
@@ -1198,9 +1198,7 @@ pub fn load_servo(
     features: Option<&Bound<'_, PyAny>>,
 ) -> PyResult<PyServo> {
     let s = vs_dynamics::BundleServo::open(&run_dir, method).py()?;
-    let servo = ServoPolicy::from_model_file(&s.model, s.theta, s.mode)
-        .and_then(|p| p.with_window(s.window))
-        .py()?;
+    let servo = ServoPolicy::from_bundle(&s).py()?;
     PyServo::with_servo(py, servo, s.model, goal, features)
 }
 

@@ -121,11 +121,7 @@ fn parse_args() -> Result<Args> {
             }
             "--window" => {
                 let sigma: f64 = val("--window")?.parse().context("--window")?;
-                // 0: none (the paper's servo), as the config key.
-                window = match sigma {
-                    0.0 => None,
-                    s => Some(Window::centered(s).context("--window")?),
-                };
+                window = Window::from_sigma(sigma).context("--window")?;
             }
             "--actions-out" => a.actions_out = Some(PathBuf::from(val("--actions-out")?)),
             "--quiet" => a.quiet = true,
