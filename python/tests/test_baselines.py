@@ -32,6 +32,24 @@ def test_servo_terms_checks_its_arguments(tiny_model):
     bad[0, 0, 0, 0] = np.nan
     with pytest.raises(vservo.InvalidInputError, match="non-finite"):
         _core.servo_terms(tiny_model, bad, ok)
+    for sigma in (-0.1, float("nan"), 5.0):
+        with pytest.raises(ValueError, match="sigma"):
+            _core.servo_terms(tiny_model, ok, ok, sigma)
+
+
+def test_servo_terms_under_a_window(tiny_model):
+    rng = np.random.default_rng(0)
+    f = rng.normal(size=(2, 3, 32, 32)).astype(np.float32)
+    g = rng.normal(size=(2, 3, 32, 32)).astype(np.float32)
+    plain = _core.servo_terms(tiny_model, f, g)
+    for a, b in zip(plain, _core.servo_terms(tiny_model, f, g, 0.0)):  # 0: none
+        np.testing.assert_array_equal(a, b)
+    win = _core.servo_terms(tiny_model, f, g, 0.15)
+    assert all(a.shape == b.shape for a, b in zip(plain, win))
+    assert np.abs(win[0] - plain[0]).max() > 1e-3 * np.abs(plain[0]).max()
+    # A window far wider than the image weighs every position ~1: the plain terms.
+    for a, b in zip(plain, _core.servo_terms(tiny_model, f, g, 4.0)):
+        np.testing.assert_allclose(b, a, rtol=0, atol=2e-2 * np.abs(a).max())
 
 
 # --------------------------------------------------------------------------------- IBVS law
@@ -211,3 +229,22 @@ def test_opencv_budgets_give_the_documented_gain_grids():
     assert parse_gains("0.5,1.5") == [0.5, 1.5]
     with pytest.raises(InvalidInputError):
         parse_gains("1:2")
+
+
+def test_trpo_reads_the_model_and_window_of_a_run_bundle(tmp_path):
+    import json
+
+    from vservo.baselines.trpo_experiment import bundled_model, bundled_window
+
+    servo = {"theta": "theta-fqi.json", "mode": "Clip"}
+    bundle = {"format": "vservo-servo-bundle", "version": 1, "model": "m.safetensors",
+              "serve": "fqi", "servos": {"fqi": dict(servo), "unweighted": dict(servo)}}
+    bundle["servos"]["unweighted"]["window"] = {"sigma": 0.25, "center": [0.5, 0.5]}
+    (tmp_path / "servo.json").write_text(json.dumps(bundle))
+    assert bundled_model(str(tmp_path)) == str(tmp_path / "m.safetensors")
+    assert bundled_window(str(tmp_path)) is None  # the served servo flies none
+    bundle["serve"] = "unweighted"
+    (tmp_path / "servo.json").write_text(json.dumps(bundle))
+    assert bundled_window(str(tmp_path)) == 0.25
+    with pytest.raises(vservo.InvalidInputError, match="not found"):
+        bundled_window(str(tmp_path / "nowhere"))

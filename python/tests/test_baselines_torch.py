@@ -34,10 +34,11 @@ def test_torch_servo_equals_rust_servo(tiny_data, tiny_model):
     f, g0 = _features_and_goals(tiny_data)
     rng = np.random.default_rng(1)
     # The second case (goals 4x brighter, lambda small) saturates some actions: the clipping
-    # is compared too.
-    for brighter, scale in ((1.0, 1.0), (4.0, 1e-3)):
+    # is compared too. The third flies the servo's spatial window (the terms come windowed).
+    us = []
+    for brighter, scale, window in ((1.0, 1.0, None), (4.0, 1e-3, None), (1.0, 1.0, 0.2)):
         g = g0 * np.float32(brighter)
-        zz, jz, jj = st.servo_terms(tiny_model, f, g)
+        zz, jz, jj = st.servo_terms(tiny_model, f, g, window)
         assert zz.shape == (len(f), tiny_model.n_cl)
         assert jj.shape == (len(f), tiny_model.n_cl, 10)
         w = rng.uniform(0.0, 2.0, tiny_model.n_cl)
@@ -45,10 +46,17 @@ def test_torch_servo_equals_rust_servo(tiny_data, tiny_model):
         u = st.servo_action(torch.from_numpy(jz), torch.from_numpy(jj), torch.from_numpy(w),
                             torch.from_numpy(lam)).numpy()
         th = vservo.Theta(w.tolist(), lam.tolist())
-        rust = np.stack([vservo.ServoPolicy(tiny_model, th, g[i]).act(f[i]) for i in range(len(f))])
+        rust = np.stack([vservo.ServoPolicy(tiny_model, th, g[i], window=window).act(f[i])
+                         for i in range(len(f))])
         np.testing.assert_allclose(u, rust, rtol=0, atol=1e-5)
         assert np.abs(u).max() <= 1.0
-    assert (np.abs(u) == 1.0).any(), "the second case should saturate some actions"
+        us.append(u)
+        if window:  # the window changes the servo (else this case proves nothing)
+            plain = st.servo_terms(tiny_model, f, g)
+            u0 = st.servo_action(torch.from_numpy(plain[1]), torch.from_numpy(plain[2]),
+                                 torch.from_numpy(w), torch.from_numpy(lam)).numpy()
+            assert np.abs(u0 - u).max() > 1e-3
+    assert (np.abs(us[1]) == 1.0).any(), "the second case should saturate some actions"
 
 
 def test_torch_servo_is_the_minimiser_and_differentiable(tiny_data, tiny_model):
@@ -160,3 +168,37 @@ def test_each_trpo_variant_trains_counts_and_runs_an_episode(variant, tiny_model
         f = vservo.pixel_features(vt.observations())[0]
         g = vservo.pixel_features(vt.goals())[0]
         np.testing.assert_allclose(a, vservo.ServoPolicy(tiny_model, th, g).act(f), atol=1e-5)
+
+
+def test_trpo_on_the_servo_weights_under_a_window_flies_the_windowed_servo(tiny_model):
+    """``servo_window``: the policy mean and the tests are the windowed Rust servo."""
+    from vservo.baselines import trpo
+
+    torch.set_num_threads(1)
+    sigma = 0.2
+    cfg = trpo.TrpoConfig(iterations=1, samples_per_iter=32, n_envs=4, n_test=2, task=TINY,
+                          checkpoints=(1,), critic_batch=16, validate_every=0,
+                          servo_window=sigma)
+    r = trpo.train("servo", cfg, model=tiny_model, progress=False)
+    pol = r.extra["policy"]
+    th = pol.theta()
+    policy = trpo.SB3BatchPolicy(pol, r.extra["builder_fn"]())
+    vt = _core.VecTask(1, TINY)
+    vt.reset([0], ["train"], [ep.TEST_BASE])
+    vt.step(np.array([[0.3, -0.2, 0.1, 0.2]], np.float32))
+    step = ep.Step(vt.observations(), vt.goals(), vt.truth(), np.ones(1, bool),
+                   np.ones(1, bool), [None], vt)
+    a = policy.act(step)[0]
+    f = vservo.pixel_features(vt.observations())[0]
+    g = vservo.pixel_features(vt.goals())[0]
+    np.testing.assert_allclose(a, vservo.ServoPolicy(tiny_model, th, g, window=sigma).act(f),
+                               atol=1e-5)
+    assert np.abs(a - vservo.ServoPolicy(tiny_model, th, g).act(f)).max() > 1e-3
+    # The checkpoint's test costs are the windowed servo's.
+    test = r.checkpoints[-1]
+    for cs in ("train", "novel"):
+        want = vservo.evaluate(tiny_model, th, car_set=cs, n=2, task=TINY, window=sigma,
+                               progress=False)
+        assert test[cs]["mean"] == pytest.approx(float(np.mean(want.costs)), rel=1e-9)
+    with pytest.raises(vservo.InvalidInputError, match="servo variant only"):
+        trpo.train("position", trpo.TrpoConfig(iterations=1, servo_window=sigma), progress=False)

@@ -243,7 +243,10 @@ class QuadKinematics:
     ) -> Tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], float]: ...
 
 def servo_terms(
-    model: BilinearDynamics, features: npt.NDArray[np.float32], goals: npt.NDArray[np.float32]
+    model: BilinearDynamics,
+    features: npt.NDArray[np.float32],
+    goals: npt.NDArray[np.float32],
+    window: Optional[float] = None,
 ) -> Tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64]]: ...
 def _panic_for_tests() -> None: ...
 

@@ -913,7 +913,7 @@ fn source(
 /// The servo window of a `window=` argument: its std in fractions of the image width, centred
 /// on the image (None or 0: no window, the paper's servo); a sigma out of range is a
 /// ValueError.
-fn servo_window(sigma: Option<f64>) -> PyResult<Option<vs_dynamics::Window>> {
+pub(crate) fn servo_window(sigma: Option<f64>) -> PyResult<Option<vs_dynamics::Window>> {
     match sigma {
         Some(s) => vs_dynamics::Window::from_sigma(s).map_err(|e| value_err(e.to_string())),
         None => Ok(None),

@@ -1,11 +1,12 @@
 //! The servo's per-(channel, level) terms of a batch of observations, for a model and its
 //! goals: what a differentiable re-implementation of the servo's solve (the TRPO baseline on
 //! the servo's weights, `vservo.baselines.servo_torch`) needs. Conversion only: the terms
-//! are `BilinearDynamics::servo_terms` on the standardized pyramids the servo builds.
+//! are `BilinearDynamics::servo_terms_windowed` on the standardized pyramids the servo builds.
 
 use pyo3::prelude::*;
 use vs_dynamics::features::{FeatureMaps, FeaturePyramid, Standardizer};
 use vs_dynamics::servo::ChannelTerms;
+use vs_dynamics::Parallelism;
 
 use crate::arrays::{finite_f32, to_numpy};
 use crate::errors::{guard, AnyError, IntoPy};
@@ -18,13 +19,17 @@ use crate::learn::PyModel;
 /// returns (zz float64 (N, n_cl) = z^T z / |y|, jz float64 (N, n_cl, 4) = J^T z / |y|,
 /// jj float64 (N, n_cl, 10) = J^T J / |y| as the packed upper triangle, row by row:
 /// (0,0) (0,1) (0,2) (0,3) (1,1) (1,2) (1,3) (2,2) (2,3) (3,3)).
+/// `window`: the sigma of the servo's spatial window (`vs_dynamics::Window::from_sigma`; None
+/// or 0: none), so that the terms are those of `ServoPolicy(..., window=sigma)`.
 #[pyfunction]
+#[pyo3(signature = (model, features, goals, window=None))]
 #[allow(clippy::type_complexity)]
 pub fn servo_terms<'py>(
     py: Python<'py>,
     model: &PyModel,
     features: &Bound<'py, PyAny>,
     goals: &Bound<'py, PyAny>,
+    window: Option<f64>,
 ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>, Bound<'py, PyAny>)> {
     let d = &model.inner.dynamics;
     let (c, (h, w)) = (d.channels, d.level_sizes()[0]);
@@ -47,6 +52,7 @@ pub fn servo_terms<'py>(
         .standardizer
         .clone()
         .unwrap_or_else(|| Standardizer::identity(c));
+    let weights = crate::learn::servo_window(window)?.map(|w| w.pyramid_weights(&d.level_sizes()));
     let n_cl = d.n_cl();
     let (fs, gs) = (f.as_slice(), g.as_slice());
     let terms = guard(|| {
@@ -58,7 +64,13 @@ pub fn servo_terms<'py>(
                 Ok(FeaturePyramid::build(&raw, &std, d.n_levels())?)
             };
             for (i, chunk) in out.chunks_exact_mut(n_cl).enumerate() {
-                d.servo_terms(&pyramid(i, fs)?, &pyramid(i, gs)?, chunk)?;
+                d.servo_terms_windowed(
+                    &pyramid(i, fs)?,
+                    &pyramid(i, gs)?,
+                    weights.as_ref(),
+                    chunk,
+                    Parallelism::Auto,
+                )?;
             }
             Ok(out)
         })

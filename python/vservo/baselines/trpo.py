@@ -82,6 +82,9 @@ class TrpoConfig:
     seed: int = 0
     #: Fixed std of the servo-weights policy (paper: 0.2).
     servo_std: float = 0.2
+    #: The servo variant's spatial window sigma (``servo_window``; None: none, the paper's
+    #: servo): the policy mean and the evaluations fly the windowed servo.
+    servo_window: Optional[float] = None
     #: Initial std of the end-to-end policies (paper: 1).
     log_std_init: float = 0.0
     #: Side of the images the pixel CNN sees (128: the camera's; smaller: block means).
@@ -203,10 +206,12 @@ class ServoTermsObs(ObsBuilder):
     standardized finest-level features of the current and goal images for the critic (y)."""
 
     def __init__(self, model: "_core.BilinearDynamics",
-                 features: Optional[Callable[[np.ndarray], np.ndarray]] = None):
+                 features: Optional[Callable[[np.ndarray], np.ndarray]] = None,
+                 window: Optional[float] = None):
         from ..pixels import pixel_features
 
         self.model = model
+        self.window = window
         self.features = features or pixel_features
         n_cl, c = model.n_cl, model.channels
         std = model.standardizer
@@ -225,7 +230,7 @@ class ServoTermsObs(ObsBuilder):
     def build(self, step: ep.Step) -> Dict[str, np.ndarray]:
         f = self._raw(step.images)
         g = self._goal.get(step)
-        zz, jz, jj = servo_terms(self.model, f, g)
+        zz, jz, jj = servo_terms(self.model, f, g, self.window)
         y = np.concatenate([self.std.apply(f), self.std.apply(g)], axis=1).astype(np.float16)
         return {"zz": zz, "jz": jz, "jj": jj, "y": y}
 
@@ -555,7 +560,8 @@ def _eval_task(run: _Run) -> Any:
 
 
 def _servo_evaluator(model: "_core.BilinearDynamics",
-                     features: Optional[Callable[[np.ndarray], np.ndarray]]):
+                     features: Optional[Callable[[np.ndarray], np.ndarray]],
+                     window: Optional[float] = None):
     def evaluate(run: _Run, episodes: List[ep.Episode]) -> List[float]:
         th = run.model.policy.theta()
         sets = {e.car_set for e in episodes}
@@ -563,7 +569,7 @@ def _servo_evaluator(model: "_core.BilinearDynamics",
         for cs in sorted(sets):
             seeds = [e.seed for e in episodes if e.car_set == cs]
             r = _core.evaluate(model, th, features, cs, len(seeds), seeds, "clip", run.cfg.task,
-                               run.cfg.n_envs, False)
+                               run.cfg.n_envs, False, window)
             out += r["costs"]
         return out
 
@@ -587,6 +593,8 @@ def train(variant: str, cfg: Optional[TrpoConfig] = None,
         raise InvalidInputError(f"unknown TRPO variant {variant!r}; offered: {', '.join(VARIANTS)}")
     if cfg.iterations < 1:
         raise InvalidInputError(f"iterations must be >= 1, got {cfg.iterations}")
+    if cfg.servo_window is not None and variant != "servo":
+        raise InvalidInputError(f"servo_window applies to the servo variant only, not {variant!r}")
     t0 = time.perf_counter()
     policy_kwargs: Dict[str, Any]
     if variant == "servo":
@@ -597,11 +605,11 @@ def train(variant: str, cfg: Optional[TrpoConfig] = None,
                                     "features=<callable>")
 
         def builder_fn() -> ObsBuilder:
-            return ServoTermsObs(model, features)
+            return ServoTermsObs(model, features, cfg.servo_window)
 
         policy: Any = ServoWeightsPolicy
         policy_kwargs = {"servo_std": cfg.servo_std}
-        evaluator = _servo_evaluator(model, features)
+        evaluator = _servo_evaluator(model, features, cfg.servo_window)
     elif variant == "position":
         builder_fn = PositionObs
         policy = "MlpPolicy"

@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -34,6 +34,25 @@ PIXEL_SIZE = {"small": 32, "full": 32}
 
 def bundled_model(run_dir: str) -> str:
     """The dynamics model file an ``fqi`` run directory used, from its ``servo.json``."""
+    return os.path.join(run_dir, _bundle(run_dir)[1]["model"])
+
+
+def bundled_window(run_dir: str) -> Optional[float]:
+    """The window sigma of the servo an ``fqi`` run directory serves (its ``servo.json``),
+    None where it flies none."""
+    path, bundle = _bundle(run_dir)
+    servos = bundle.get("servos")
+    served = servos.get(bundle.get("serve")) if isinstance(servos, dict) else None
+    win = served.get("window") if isinstance(served, dict) else None
+    if win is None:
+        return None
+    sigma = win.get("sigma") if isinstance(win, dict) else None
+    if not isinstance(sigma, (int, float)):
+        raise InvalidInputError(f"{path}: the served servo's window has no sigma")
+    return float(sigma)
+
+
+def _bundle(run_dir: str) -> Tuple[str, Dict[str, Any]]:
     path = os.path.join(run_dir, "servo.json")
     try:
         with open(path) as f:
@@ -47,7 +66,7 @@ def bundled_model(run_dir: str) -> str:
     model = bundle.get("model") if isinstance(bundle, dict) else None
     if not isinstance(model, str):
         raise InvalidInputError(f"{path}: no model file recorded")
-    return os.path.join(run_dir, model)
+    return path, bundle
 
 
 def _features_for(kind: str, threads: int):
@@ -72,10 +91,12 @@ def run_trpo(out: str, budget: str = "small", variants: Sequence[str] = ("servo"
              run_dir: Optional[str] = None, layer: str = "block3",
              pixel_size: Optional[int] = None, n_envs: int = 16, seed: int = 0, threads: int = 2,
              iterations: Optional[int] = None, task: Optional[Dict[str, Any]] = None,
-             progress: bool = True) -> Dict[str, Any]:
+             window: Optional[float] = None, progress: bool = True) -> Dict[str, Any]:
     """Train and test each TRPO variant; writes ``out/results.json`` and ``out/results.md``.
     The servo variant acts through the dynamics model of ``run_dir`` (an ``fqi`` run
-    directory: the model its servo.json records) or of ``model_path``."""
+    directory: the model its servo.json records) or of ``model_path``, under the spatial
+    window ``window`` (a sigma; 0: none; None: the window of the servo ``run_dir`` serves,
+    none with ``model_path``)."""
     import torch
 
     from . import trpo
@@ -95,12 +116,18 @@ def run_trpo(out: str, budget: str = "small", variants: Sequence[str] = ("servo"
         if v not in trpo.VARIANTS:
             raise InvalidInputError(f"unknown variant {v!r}; offered: {', '.join(trpo.VARIANTS)}")
         iters = iterations or BUDGETS[budget][v]
-        if v in done and done[v]["config"]["iterations"] == iters:
+        sigma = None
+        if v == "servo":
+            sigma = window if window is not None else (
+                bundled_window(run_dir) if run_dir and not model_path else None)
+            sigma = sigma or None  # 0: none
+        if (v in done and done[v]["config"]["iterations"] == iters
+                and done[v]["config"].get("servo_window") == sigma):
             if progress:
                 print(f"[trpo] {v}: kept from {path}", flush=True)
             continue
         cfg = trpo.TrpoConfig(iterations=iters, n_envs=n_envs, seed=seed, pixel_size=size,
-                              task=task)
+                              task=task, servo_window=sigma)
         kw: Dict[str, Any] = {}
         info: Dict[str, Any] = {}
         if v == "servo":
@@ -116,7 +143,7 @@ def run_trpo(out: str, budget: str = "small", variants: Sequence[str] = ("servo"
             kind = model.feature_kind
             kw["model"] = model
             kw["features"] = _features_for(kind, threads)
-            info = {"model": mp, "feature_kind": kind}
+            info = {"model": mp, "feature_kind": kind, "servo_window": sigma}
         elif v == "features":
             from ..features import EfficientNetLite0
 
@@ -168,7 +195,9 @@ def table_rows(res: Dict[str, Any]) -> List[Dict[str, Any]]:
             if c is None:
                 continue
             if v == "servo":
-                label = f"{kind} feature dynamics + TRPO, {it} iterations"
+                sigma = d["config"].get("servo_window")
+                win = f", servo window {sigma:g}" if sigma else ""
+                label = f"{kind} feature dynamics + TRPO{win}, {it} iterations"
             elif v == "features":
                 label = f"TRPO end to end: {kind} features (CNN), {it} iterations"
             elif v == "pixels":
