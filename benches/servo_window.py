@@ -37,7 +37,9 @@ def main():
     args = ap.parse_args()
     bundle = json.loads((args.run / "servo.json").read_text())
     cfg = tomllib.loads((args.run / "config.toml").read_text())
-    ex = open_extractor(bundle["features"], backend="onnxruntime")
+    # Pixel models take no extractor (vservo.evaluate computes the pixel features itself).
+    ex = (None if bundle["features"] == "pixels"
+          else open_extractor(bundle["features"], backend="onnxruntime"))
     model = vservo.BilinearDynamics.load(bundle["model"])
     seeds = [VALIDATION_BASE + args.first + i for i in range(args.n)]
     thetas = [("theta = 1", vservo.Theta.ones(model.n_cl))]

@@ -214,6 +214,15 @@ def test_sample_efficiency_figure_from_run_directories(tmp_path):
     with pytest.raises(vservo.InvalidInputError, match="more than one"):
         sample_efficiency(str(tmp_path / "fqi.json"), [str(trpo_dir), str(trpo_dir)],
                           str(tmp_path / "fig3"))
+    # A servo run under a spatial window is a servo of its own, beside the paper's.
+    win = tmp_path / "trpo-win"
+    win.mkdir()
+    (win / "results.json").write_text(json.dumps(
+        {"budget": "small", "variants": {"servo": {"checkpoints": cps,
+                                                   "config": {"servo_window": 0.125}}}}))
+    text = sample_efficiency(str(tmp_path / "fqi.json"), [str(trpo_dir), str(win)],
+                             str(tmp_path / "fig4"))
+    assert "TRPO servo:" in text and "TRPO servo-window-0.125:" in text, text
 
 
 def test_opencv_budgets_give_the_documented_gain_grids():

@@ -288,6 +288,10 @@ def merged_trpo_results(trpo_dirs: Sequence[str]) -> Dict[str, Any]:
             raise InvalidInputError(f"{d}/results.json not found")
         budgets.append(res.get("budget"))
         for v, r in res.get("variants", {}).items():
+            # A servo run under a spatial window is a servo of its own (drawn beside the
+            # paper's).
+            sigma = r.get("config", {}).get("servo_window") if v == "servo" else None
+            v = f"servo-window-{sigma:g}" if sigma else v
             if v in merged["variants"]:
                 raise InvalidInputError(f"TRPO variant {v!r} is in more than one of {trpo_dirs}")
             merged["variants"][v] = r
@@ -323,7 +327,7 @@ def sample_efficiency(fqi_results: str, trpo_dir: Any, out: str,
         more.append((name, m))
     kind = fqi.get("config", {}).get("features", "?")
     os.makedirs(out, exist_ok=True)
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.6), sharey=True)
+    fig, axes = plt.subplots(1, 2, figsize=(16, 4.6), sharey=True)
     colors = {"servo": "tab:orange", "position": "tab:green", "pixels": "tab:purple",
               "features": "tab:brown"}
     # Each TRPO variant is labelled with the features it ran on (the servo's dynamics may
@@ -333,7 +337,12 @@ def sample_efficiency(fqi_results: str, trpo_dir: Any, out: str,
     def _kind_of(v: str) -> str:
         return str(variants.get(v, {}).get("info", {}).get("feature_kind", "deep"))
 
-    names = {"servo": f"{_kind_of('servo')} dynamics + TRPO (servo weights)",
+    for v in variants:
+        if v.startswith("servo-window-"):
+            colors[v] = "tab:olive"
+    names = {v: f"{_kind_of(v)} dynamics + TRPO (servo weights, window {v.rsplit('-', 1)[1]})"
+             for v in variants if v.startswith("servo-window-")}
+    names |= {"servo": f"{_kind_of('servo')} dynamics + TRPO (servo weights)",
              "position": "TRPO: ground-truth position (MLP)",
              "pixels": "TRPO: raw pixels (CNN)",
              "features": f"TRPO: {_kind_of('features')} features (CNN)"}
@@ -370,10 +379,11 @@ def sample_efficiency(fqi_results: str, trpo_dir: Any, out: str,
         ax.set_title(f"test cost, {cs} cars (100 trajectories)")
         ax.grid(True, which="both", alpha=0.3)
     axes[0].set_ylabel("mean trajectory cost ± s.e. (lower is better)")
-    axes[1].legend(fontsize=7, loc="upper right")
+    # Outside the axes: the points sit where an inside legend would hide them.
+    axes[1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.tight_layout()
     png = os.path.join(out, "sample_efficiency.png")
-    fig.savefig(png, dpi=120)
+    fig.savefig(png, dpi=120, bbox_inches="tight")
     plt.close(fig)
     text = _efficiency_text(meth, trpo_res, kind, png)
     for name, m in more:
