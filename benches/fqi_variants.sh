@@ -46,6 +46,8 @@
 #               trained again on both (a model of its own)
 #   winN        the servo's spatial window, std 0.N of the image width (servo_window; win125:
 #               16 px of 128, win1875: 24 px), for every servo of the run
+#   ffN         the servo's feedforward of its prediction residual at rate 0.N
+#               (servo_feedforward; ff2: 0.2, ff1: 0.1), for every servo of the run
 #   and any "+"-joined combination, e.g. baseline+paired or s10+baseline.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -90,8 +92,9 @@ keys() {
     wd5e-2) echo "train:weight_decay = 0.05" ;;
     agg100) echo "aggregate:trajectories = 100" ;;
     agg300) echo "aggregate:trajectories = 300" ;;
-    # Numbered parts: sN, stN, valN, voN, lovN, winN.
+    # Numbered parts: sN, stN, valN, voN, lovN, winN, ffN.
     win[0-9]*) echo "top:servo_window = 0.${1#win}" ;;
+    ff[0-9]*) echo "top:servo_feedforward = 0.${1#ff}" ;;
     s[0-9]*) echo "sampling_iters = ${1#s}" ;;
     st[0-9]*) echo "state_offset = ${1#st}" ;;
     val[0-9]*) echo "validation_episodes = ${1#val}" ;;
@@ -119,6 +122,7 @@ for variant in "$@"; do
       # No servo window unless a part sets one (the main job's default has one since
       # 2026-12-24; 0 turns it off).
       printf '%s\n' "${lines[@]}" | grep -q '^top:servo_window' || echo "servo_window = 0.0"
+      printf '%s\n' "${lines[@]}" | grep -q '^top:servo_feedforward' || echo "servo_feedforward = 0.0"
       if printf '%s\n' "${lines[@]}" | grep -q '^train:'; then
         echo "[train]"
         for k in "${lines[@]}"; do [[ $k == train:* ]] && echo "${k#train:}"; done

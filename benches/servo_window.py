@@ -4,12 +4,13 @@ selects or learns on; see benches/fqi_heldout.py), to choose a window on validat
 
     .venv/bin/python benches/servo_window.py RUN_DIR --windows 0,0.0625,0.125,0.1875,0.25
         [--trpo docs/results/trpo-servo/results.json] [--runs RUN_DIR...] [--lambdas 0.3,3]
-        [--json FILE]
+        [--feedforwards 0,0.1] [--json FILE]
 
 RUN_DIR gives the model, the features and the task (its servo.json and config.toml). Thetas:
 theta = 1 (the unweighted servo), TRPO-50's last theta on the servo's weights with --trpo, and
 the FQI theta of each --runs directory; `--lambdas` adds theta = 1 with every lambda_j set to
-each value. Window 0 is none (the paper's servo); the others are
+each value; `--feedforwards` flies each under the servo's feedforward of its prediction
+residual at each rate (0: none). Window 0 is none (the paper's servo); the others are
 the window's std in fractions of the image width (0.125: 16 px of 128). Prints mean +-
 standard error over the episodes, the median and how many cost over 3 (the drifts).
 """
@@ -32,6 +33,8 @@ def main():
     ap.add_argument("--runs", type=pathlib.Path, nargs="*", default=[])
     ap.add_argument("--first", type=int, default=200)
     ap.add_argument("--n", type=int, default=100)
+    ap.add_argument("--feedforwards", default="0",
+                    help="feedforward rates of the servo's residual mean (0: none)")
     ap.add_argument("--lambdas", default="", help="theta = 1 with lambda = each of these too")
     ap.add_argument("--json", type=pathlib.Path)
     args = ap.parse_args()
@@ -52,17 +55,19 @@ def main():
         t = json.loads((r / "theta-fqi.json").read_text())
         thetas.append((r.name, vservo.Theta(t["w"], t["lambda"])))
     out = {}
-    print("| theta | window | held-out validation | median | episodes over 3 |")
-    print("| --- | ---: | ---: | ---: | ---: |")
+    print("| theta | window | feedforward | held-out validation | median | episodes over 3 |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: |")
     for name, theta in thetas:
         for w in [float(x) for x in args.windows.split(",")]:
-            r = vservo.evaluate(model, theta, ex, seeds=seeds, task=cfg["task"], progress=False,
-                                window=w or None)
-            over = sum(c > 3 for c in r.costs)
-            med = statistics.median(r.costs)
-            print(f"| {name} | {w:g} | {r.mean:.2f} ± {r.stderr:.2f} | {med:.2f} | {over} |",
-                  flush=True)
-            out[f"{name} @ {w:g}"] = {"mean": r.mean, "stderr": r.stderr, "costs": list(r.costs)}
+            for ff in [float(x) for x in args.feedforwards.split(",")]:
+                r = vservo.evaluate(model, theta, ex, seeds=seeds, task=cfg["task"],
+                                    progress=False, window=w or None, feedforward=ff or None)
+                over = sum(c > 3 for c in r.costs)
+                med = statistics.median(r.costs)
+                print(f"| {name} | {w:g} | {ff:g} | {r.mean:.2f} ± {r.stderr:.2f} | {med:.2f} "
+                      f"| {over} |", flush=True)
+                key = f"{name} @ {w:g}" + (f" ff {ff:g}" if ff else "")
+                out[key] = {"mean": r.mean, "stderr": r.stderr, "costs": list(r.costs)}
     if args.json:
         args.json.write_text(json.dumps(out, indent=1))
 

@@ -84,7 +84,7 @@ fn pipeline_run(
     theta: &Theta,
     episode: &Episode,
 ) -> PipelineRun {
-    pipeline_run_windowed(model, extractor, theta, episode, None)
+    pipeline_run_windowed(model, extractor, theta, episode, None, None)
 }
 
 fn pipeline_run_windowed(
@@ -93,9 +93,11 @@ fn pipeline_run_windowed(
     theta: &Theta,
     episode: &Episode,
     window: Option<vs_dynamics::Window>,
+    feedforward: Option<vs_dynamics::Feedforward>,
 ) -> PipelineRun {
     let mut src = SimSource::new(TaskParams::default(), 1, model, extractor).unwrap();
     src.set_window(window).unwrap();
+    src.set_feedforward(feedforward).unwrap();
     let policy = PolicySpec::Servo {
         theta: theta.clone(),
         mode: BoxMode::Clip,
@@ -279,6 +281,7 @@ fn onboard_loads_its_servo_from_a_run_directory() {
             theta: Some("theta.json".into()),
             mode: BoxMode::Clip,
             window: None,
+            feedforward: None,
         },
     );
     ServoBundle::new(
@@ -315,6 +318,7 @@ fn onboard_loads_its_servo_from_a_run_directory() {
         &theta,
         &episode,
         Some(window),
+        None,
     );
     let windowed = onboard_run(
         &dir,
@@ -335,13 +339,54 @@ fn onboard_loads_its_servo_from_a_run_directory() {
         "pixels",
         "pixels",
         "fqi",
-        servos,
+        servos.clone(),
     )
     .unwrap()
     .save(&dir)
     .unwrap();
     let actions = onboard_run_dir(&dir);
     assert_eq!(actions, windowed.actions, "--run reads the bundle's window");
+    // The feedforward of the prediction residual likewise: `--feedforward` flies the
+    // pipeline's rollout (the servo predicts from the action it applied), and `--run` reads
+    // it from the bundle.
+    let ff = vs_dynamics::Feedforward::from_rate(0.2).unwrap();
+    let pipe = pipeline_run_windowed(
+        &model,
+        Box::new(PixelFeatures),
+        &theta,
+        &episode,
+        Some(window),
+        ff,
+    );
+    let fed = onboard_run(
+        &dir,
+        &model,
+        &theta,
+        "pixels",
+        &["--window", "0.125", "--feedforward", "0.2"],
+        &episode,
+    );
+    assert_same_loop(&fed, &pipe);
+    assert_ne!(
+        fed.actions, windowed.actions,
+        "the feedforward changed nothing"
+    );
+    servos.get_mut("fqi").unwrap().feedforward = ff;
+    ServoBundle::new(
+        "model.safetensors".into(),
+        "pixels",
+        "pixels",
+        "fqi",
+        servos.clone(),
+    )
+    .unwrap()
+    .save(&dir)
+    .unwrap();
+    assert_eq!(
+        onboard_run_dir(&dir),
+        fed.actions,
+        "--run reads the bundle's feedforward"
+    );
     // The window is the bundle's with --run, and a bad one is refused naming the flag.
     for (args, want) in [
         (
@@ -351,6 +396,28 @@ fn onboard_loads_its_servo_from_a_run_directory() {
         (
             vec!["--model", "m", "--theta", "t", "--window", "-1", "--sim"],
             "--window",
+        ),
+        (
+            vec![
+                "--run",
+                dir.to_str().unwrap(),
+                "--feedforward",
+                "0.2",
+                "--sim",
+            ],
+            "--feedforward",
+        ),
+        (
+            vec![
+                "--model",
+                "m",
+                "--theta",
+                "t",
+                "--feedforward",
+                "2",
+                "--sim",
+            ],
+            "--feedforward",
         ),
     ] {
         let st = Command::new(onboard_binary()).args(&args).output().unwrap();

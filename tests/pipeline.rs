@@ -551,6 +551,36 @@ fn a_windowed_run_flies_its_servos_under_the_window_and_bundles_it() {
     assert_eq!(servo_window(&win_out), Some(want));
     let loaded = vs_dynamics::ServoPolicy::load(&win_out, None).unwrap();
     assert_eq!(loaded.window(), Some(want));
+    // The feedforward likewise: the servo's, in the bundle, the model reused.
+    let fed: RunConfig =
+        vs_experiment::config::overlay(&windowed, serde_json::json!({ "servo_feedforward": 0.2 }))
+            .unwrap();
+    let ff_out = dir.join("feedforward");
+    let ff = vs_experiment::pipeline::run(&fed, &ff_out, &cache, Progress::Hidden).unwrap();
+    let names: Vec<&str> = ff.stages.iter().map(|s| s.name.as_str()).collect();
+    assert!(names.contains(&"dynamics model (cached)"), "{names:?}");
+    assert_ne!(
+        win.results[0].train_cars, ff.results[0].train_cars,
+        "the feedforward changed no test trajectory"
+    );
+    let bundled = &vs_dynamics::bundle::ServoBundle::load(&ff_out)
+        .unwrap()
+        .servos["unweighted"];
+    let want_ff = vs_dynamics::Feedforward::from_rate(0.2).unwrap();
+    assert_eq!((bundled.window, bundled.feedforward), (Some(want), want_ff));
+    assert_eq!(
+        vs_dynamics::bundle::ServoBundle::load(&win_out)
+            .unwrap()
+            .servos["unweighted"]
+            .feedforward,
+        None
+    );
+    assert_eq!(
+        vs_dynamics::ServoPolicy::load(&ff_out, None)
+            .unwrap()
+            .feedforward(),
+        want_ff
+    );
     // An out-of-range window is a config error naming the key, before any work.
     let bad: RunConfig =
         vs_experiment::config::overlay(&base, serde_json::json!({ "servo_window": -0.5 })).unwrap();

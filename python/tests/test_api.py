@@ -309,3 +309,32 @@ def test_a_servo_window_weighs_the_image_centre_and_bad_windows_are_value_errors
     a = vservo.evaluate(tiny_model, theta, window=0.125, **kw)
     assert a.costs == vservo.evaluate(tiny_model, theta, window=0.125, **kw).costs
     assert a.costs != vservo.evaluate(tiny_model, theta, **kw).costs
+
+
+def test_the_feedforward_acts_from_the_second_step_on_and_bad_rates_are_value_errors(tiny_data,
+                                                                                     tiny_model):
+    frames = tiny_data.images[0, 1:5]
+    goal = tiny_data.images[0, 0]
+    theta = vservo.Theta.ones(tiny_model.n_cl)
+    plain = vservo.ServoPolicy(tiny_model, theta, goal)
+    fed = vservo.ServoPolicy(tiny_model, theta, goal, feedforward=0.2)
+    assert plain.feedforward is None and fed.feedforward == 0.2
+    # No residual before the first action: the first step is the plain servo's.
+    np.testing.assert_array_equal(plain.act_image(frames[0]), fed.act_image(frames[0]))
+    later = [(plain.act_image(f), fed.act_image(f)) for f in frames[1:]]
+    assert any(not np.array_equal(a, b) for a, b in later)
+    # A new goal starts a new episode.
+    fed.set_goal(goal)
+    np.testing.assert_array_equal(fed.act_image(frames[0]),
+                                  vservo.ServoPolicy(tiny_model, theta, goal).act_image(frames[0]))
+    assert vservo.ServoPolicy(tiny_model, theta, goal, feedforward=0.0).feedforward is None
+    for bad in (-0.1, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="rate"):
+            vservo.ServoPolicy(tiny_model, theta, goal, feedforward=bad)
+        with pytest.raises(ValueError, match="rate"):
+            vservo.evaluate(tiny_model, theta, n=1, task={"horizon": 2}, progress=False,
+                            feedforward=bad)
+    kw = dict(n=2, task={"horizon": 15}, progress=False)
+    a = vservo.evaluate(tiny_model, theta, feedforward=0.2, **kw)
+    assert a.costs == vservo.evaluate(tiny_model, theta, feedforward=0.2, **kw).costs
+    assert a.costs != vservo.evaluate(tiny_model, theta, **kw).costs

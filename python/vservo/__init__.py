@@ -138,29 +138,34 @@ def fqi(model: BilinearDynamics, features: Optional[FeatureFn] = None,
         sampling_iters: Optional[int] = None, rollouts_per_iter: Optional[int] = None,
         fqi_iters: Optional[int] = None, task: Optional[Dict[str, Any]] = None,
         parallel: Optional[int] = None, progress: bool = True, window: Optional[float] = None,
-        **params: Any) -> LearnResult:
+        feedforward: Optional[float] = None, **params: Any) -> LearnResult:
     """Fitted Q-iteration for theta (SPEC 5, Algorithm 1) with the project's fixed seeds: S
     sampling iterations of noisy rollouts, K FQI iterations each, validation before each and
     after the last; the best validated theta wins. These and the other keywords override
     FqiParams (``gamma``, ``nu``, ``noise_std``, ``mode``, ``noise_seed``, ``n_step``, ...;
     defaults, the paper's: ``default_params()["fqi"]``). ``window``: the servo's spatial
     window, its std in fractions of the image width, centred on the image (None or 0: none, the
-    paper's servo; here and in :func:`cem`, :func:`evaluate`, :class:`ServoPolicy`)."""
+    paper's servo; here and in :func:`cem`, :func:`evaluate`, :class:`ServoPolicy`).
+    ``feedforward``: the rate of the servo's exponential mean of its prediction residuals,
+    which it expects again (the target's own motion; None or 0: none, the paper's servo;
+    likewise in those)."""
     params = dict(params, **_given(sampling_iters=sampling_iters,
                                    rollouts_per_iter=rollouts_per_iter, fqi_iters=fqi_iters))
-    return _learn(_core.fqi(model, features, task, parallel, progress, params, window))
+    return _learn(_core.fqi(model, features, task, parallel, progress, params, window,
+                            feedforward))
 
 
 def cem(model: BilinearDynamics, features: Optional[FeatureFn] = None, space: str = "unweighted",
         iterations: Optional[int] = None, task: Optional[Dict[str, Any]] = None,
         parallel: Optional[int] = None, progress: bool = True, window: Optional[float] = None,
-        **params: Any) -> LearnResult:
+        feedforward: Optional[float] = None, **params: Any) -> LearnResult:
     """The cross-entropy method on theta (SPEC 6): ``space`` "unweighted" (one shared feature
     weight and lambda) or "full". ``iterations`` and the other keywords override CemParams
     (``population_factor``, ``elite_frac``, ``rollouts_per_candidate``, ``seed``, ...;
-    defaults: ``default_params()["cem"]``); ``window`` as in :func:`fqi`."""
+    defaults: ``default_params()["cem"]``); ``window`` and ``feedforward`` as in :func:`fqi`."""
     params = dict(params, **_given(iterations=iterations))
-    return _learn(_core.cem(model, features, space, task, parallel, progress, params, window))
+    return _learn(_core.cem(model, features, space, task, parallel, progress, params, window,
+                            feedforward))
 
 
 def evaluate(model: BilinearDynamics, theta: Optional[Theta] = None,
@@ -168,15 +173,16 @@ def evaluate(model: BilinearDynamics, theta: Optional[Theta] = None,
              n: Optional[int] = None,
              seeds: Optional[Sequence[int]] = None, mode: str = "clip",
              task: Optional[Dict[str, Any]] = None, parallel: Optional[int] = None,
-             progress: bool = True, window: Optional[float] = None) -> EvalResult:
+             progress: bool = True, window: Optional[float] = None,
+             feedforward: Optional[float] = None) -> EvalResult:
     """Test cost of the servo with ``theta`` (None: the zero action) on the first ``n`` (None:
     all) of the fixed test episodes of ``car_set`` (SPEC 7), or on the episodes of ``seeds``.
     ``parallel`` (here and in :func:`fqi` / :func:`cem`): tasks stepped together, None for
-    the run config's (``default_params()["config"]["parallel"]``); ``window`` as in
-    :func:`fqi`."""
+    the run config's (``default_params()["config"]["parallel"]``); ``window`` and
+    ``feedforward`` as in :func:`fqi`."""
     d = _core.evaluate(model, theta, features, car_set, n,
                        None if seeds is None else [int(s) for s in seeds], mode, task, parallel,
-                       progress, window)
+                       progress, window, feedforward)
     return EvalResult(mean=d["mean"], stderr=d["stderr"], costs=d["costs"])
 
 

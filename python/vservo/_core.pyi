@@ -147,6 +147,7 @@ class ServoPolicy:
         features: Optional[FeatureFn] = None,
         mode: str = "clip",
         window: Optional[float] = None,
+        feedforward: Optional[float] = None,
     ) -> None: ...
     def set_goal(self, goal: npt.NDArray[Any]) -> None: ...
     def act(self, features: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]: ...
@@ -155,6 +156,8 @@ class ServoPolicy:
     def theta(self) -> Theta: ...
     @property
     def window(self) -> Optional[float]: ...
+    @property
+    def feedforward(self) -> Optional[float]: ...
 
 def fqi(
     model: BilinearDynamics,
@@ -164,6 +167,7 @@ def fqi(
     progress: bool = True,
     params: Optional[Dict[str, Any]] = None,
     window: Optional[float] = None,
+    feedforward: Optional[float] = None,
 ) -> Dict[str, Any]: ...
 def cem(
     model: BilinearDynamics,
@@ -174,6 +178,7 @@ def cem(
     progress: bool = True,
     params: Optional[Dict[str, Any]] = None,
     window: Optional[float] = None,
+    feedforward: Optional[float] = None,
 ) -> Dict[str, Any]: ...
 def evaluate(
     model: BilinearDynamics,
@@ -187,6 +192,7 @@ def evaluate(
     parallel: Optional[int] = None,
     progress: bool = True,
     window: Optional[float] = None,
+    feedforward: Optional[float] = None,
 ) -> Dict[str, Any]: ...
 def load_servo(
     run_dir: str,

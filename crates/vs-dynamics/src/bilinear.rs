@@ -475,6 +475,39 @@ impl BilinearDynamics {
         Ok(out)
     }
 
+    /// [`BilinearDynamics::predict`] into `out` (a pyramid of this model's layout), allocating
+    /// nothing: the servo's feedforward predicts every step with it.
+    pub fn predict_into(
+        &self,
+        y: &FeaturePyramid,
+        u: &[f64; 4],
+        out: &mut FeaturePyramid,
+    ) -> Result<()> {
+        self.check_structure()?;
+        self.expect_input("predict input", y)?;
+        self.expect_input("predict output", out)?;
+        if !u.iter().all(|v| v.is_finite()) {
+            return Err(invalid("predict action", format!("{u:?} is not finite")));
+        }
+        let uf = u.map(|v| v as f32);
+        for (l, lvl) in self.levels.iter().enumerate() {
+            let g = self.geom(l);
+            for c in 0..self.channels {
+                let (w, b) = channel_params(&g, lvl, c);
+                let yc = y.map(c, l);
+                let o = out.levels[l].channel_mut(c);
+                forward(&g, w, b, yc, |p, a| {
+                    let mut s = a[0];
+                    for j in 0..ACTION_DIM {
+                        s += uf[j] * a[j + 1];
+                    }
+                    o[p] = yc[p] + s;
+                });
+            }
+        }
+        Ok(())
+    }
+
     /// `(f(y, 0), J)`: the prediction at u = 0 and the exact Jacobian d yhat' / d u
     /// (J_cj = W_cj * y_c + B_cj: the model is linear in u).
     pub fn jacobian(&self, y: &FeaturePyramid) -> Result<(FeaturePyramid, Jacobian)> {

@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{invalid, DynamicsError, Result};
 use crate::model::ModelFile;
-use crate::servo::{BoxMode, Theta, Window};
+use crate::servo::{BoxMode, Feedforward, Theta, Window};
 
 /// The bundle's file name in a run directory.
 pub const SERVO_BUNDLE: &str = "servo.json";
@@ -22,7 +22,8 @@ pub const BUNDLE_FORMAT: &str = "vservo-servo-bundle";
 pub const BUNDLE_VERSION: u32 = 1;
 
 /// One method's servo: its theta file (None: theta = 1, every weight and lambda 1), the box
-/// mode it was evaluated under and its spatial window (absent: none, the paper's servo).
+/// mode it was evaluated under, its spatial window and its feedforward of the prediction
+/// residual (absent: none, the paper's servo).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct BundledServo {
     /// The theta file, relative to the run directory.
@@ -30,6 +31,18 @@ pub struct BundledServo {
     pub mode: BoxMode,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub window: Option<Window>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub feedforward: Option<Feedforward>,
+}
+
+/// One bundled servo, resolved: its theta (loaded), box mode, window and feedforward
+/// (checked).
+#[derive(Clone, Debug, PartialEq)]
+pub struct ResolvedServo {
+    pub theta: Theta,
+    pub mode: BoxMode,
+    pub window: Option<Window>,
+    pub feedforward: Option<Feedforward>,
 }
 
 /// The contents of `servo.json`.
@@ -128,13 +141,13 @@ impl ServoBundle {
     }
 
     /// The servo of `method` (None: the one the bundle serves): its theta (loaded from the
-    /// run directory `dir`, or theta = 1 for `n_cl` weights) and box mode.
+    /// run directory `dir`, or theta = 1 for `n_cl` weights), box mode, window and feedforward.
     pub fn servo(
         &self,
         dir: impl AsRef<Path>,
         method: Option<&str>,
         n_cl: usize,
-    ) -> Result<(Theta, BoxMode, Option<Window>)> {
+    ) -> Result<ResolvedServo> {
         let name = method.unwrap_or(&self.serve);
         let s = self.servos.get(name).ok_or_else(|| {
             invalid(
@@ -152,18 +165,27 @@ impl ServoBundle {
             Some(t) => Theta::load(dir.as_ref().join(t))?,
             None => Theta::ones(n_cl),
         };
+        let bad = |e: crate::servo::ServoError| {
+            invalid(
+                format!(
+                    "servo {name:?} of {}",
+                    dir.as_ref().join(SERVO_BUNDLE).display()
+                ),
+                e.to_string(),
+            )
+        };
         if let Some(w) = &s.window {
-            w.validate().map_err(|e| {
-                invalid(
-                    format!(
-                        "servo {name:?} of {}",
-                        dir.as_ref().join(SERVO_BUNDLE).display()
-                    ),
-                    e.to_string(),
-                )
-            })?;
+            w.validate().map_err(bad)?;
         }
-        Ok((theta, s.mode, s.window))
+        if let Some(f) = &s.feedforward {
+            f.validate().map_err(bad)?;
+        }
+        Ok(ResolvedServo {
+            theta,
+            mode: s.mode,
+            window: s.window,
+            feedforward: s.feedforward,
+        })
     }
 }
 
@@ -175,6 +197,7 @@ pub struct BundleServo {
     pub theta: Theta,
     pub mode: BoxMode,
     pub window: Option<Window>,
+    pub feedforward: Option<Feedforward>,
 }
 
 impl BundleServo {
@@ -196,13 +219,14 @@ impl BundleServo {
                 ),
             ));
         }
-        let (theta, mode, window) = bundle.servo(dir, method, model.dynamics.n_cl())?;
+        let s = bundle.servo(dir, method, model.dynamics.n_cl())?;
         Ok(Self {
             bundle,
             model,
-            theta,
-            mode,
-            window,
+            theta: s.theta,
+            mode: s.mode,
+            window: s.window,
+            feedforward: s.feedforward,
         })
     }
 }
@@ -219,6 +243,7 @@ mod tests {
                 theta: None,
                 mode: BoxMode::Clip,
                 window: None,
+                feedforward: None,
             },
         );
         servos.insert(
@@ -227,6 +252,7 @@ mod tests {
                 theta: Some("theta-fqi.json".into()),
                 mode: BoxMode::Exact,
                 window: Some(Window::centered(0.2).unwrap()),
+                feedforward: Feedforward::from_rate(0.1).unwrap(),
             },
         );
         ServoBundle::new("model.safetensors".into(), "pixels", "fp", "fqi", servos).unwrap()
@@ -255,13 +281,42 @@ mod tests {
         let got = back.servo(&d, None, 3).unwrap();
         assert_eq!(
             got,
-            (theta, BoxMode::Exact, Some(Window::centered(0.2).unwrap()))
+            ResolvedServo {
+                theta,
+                mode: BoxMode::Exact,
+                window: Some(Window::centered(0.2).unwrap()),
+                feedforward: Some(Feedforward {
+                    rate: 0.1,
+                    gain: 1.0
+                }),
+            }
         );
         let got = back.servo(&d, Some("unweighted"), 3).unwrap();
-        assert_eq!(got, (Theta::ones(3), BoxMode::Clip, None));
-        // A servo without a window writes no key: bundles of earlier runs load unchanged.
+        assert_eq!(
+            got,
+            ResolvedServo {
+                theta: Theta::ones(3),
+                mode: BoxMode::Clip,
+                window: None,
+                feedforward: None
+            }
+        );
+        // A servo without a window or feedforward writes no key: bundles of earlier runs
+        // load unchanged.
         let text = std::fs::read_to_string(d.join(SERVO_BUNDLE)).unwrap();
         assert_eq!(text.matches("\"window\"").count(), 1, "{text}");
+        assert_eq!(text.matches("\"feedforward\"").count(), 1, "{text}");
+        // A feedforward out of range in the file is an error naming the servo.
+        let bad = text.replace("\"rate\": 0.1", "\"rate\": 2.0");
+        assert_ne!(bad, text);
+        std::fs::write(d.join(SERVO_BUNDLE), &bad).unwrap();
+        let e = ServoBundle::load(&d)
+            .unwrap()
+            .servo(&d, None, 3)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("fqi") && e.contains("rate"), "{e}");
+        std::fs::write(d.join(SERVO_BUNDLE), &text).unwrap();
         // A window out of range in the file is an error naming the servo.
         let bad = text.replace("\"sigma\": 0.2", "\"sigma\": -1.0");
         assert_ne!(bad, text);

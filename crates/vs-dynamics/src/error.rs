@@ -131,6 +131,13 @@ pub enum ServoError {
         value: f64,
         valid: &'static str,
     },
+    /// A feedforward of the prediction residual that cannot be used.
+    #[error("servo feedforward: {what} = {value}: valid {valid}")]
+    Feedforward {
+        what: &'static str,
+        value: f64,
+        valid: &'static str,
+    },
 }
 
 /// A theta that cannot be used (re-exported by [`crate::servo`]).

@@ -31,7 +31,7 @@ pub mod servo;
 pub mod train;
 
 pub use bilinear::{BilinearDynamics, Jacobian, LevelModel, Parallelism, Variant};
-pub use bundle::{BundleServo, BundledServo, ServoBundle, SERVO_BUNDLE};
+pub use bundle::{BundleServo, BundledServo, ResolvedServo, ServoBundle, SERVO_BUNDLE};
 #[cfg(feature = "train")]
 pub use checkpoint::TrainCheckpoint;
 #[cfg(feature = "train")]
@@ -43,7 +43,8 @@ pub use io::write_atomic;
 pub use model::{ModelFile, ModelHeader};
 pub use policy::ServoPolicy;
 pub use servo::{
-    BoxMode, ChannelTerms, NormalEquations, ServoError, Theta, ThetaError, Window, WindowWeights,
+    BoxMode, ChannelTerms, Feedforward, NormalEquations, ServoError, Theta, ThetaError, Window,
+    WindowWeights,
 };
 #[cfg(feature = "train")]
 pub use train::{

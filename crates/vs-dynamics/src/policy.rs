@@ -15,7 +15,7 @@ use crate::features::{
     pixel_features_into, FeatureMaps, FeaturePyramid, Standardizer, FEATURE_SIZE,
 };
 use crate::model::ModelFile;
-use crate::servo::{servo_action, BoxMode, ChannelTerms, Window, WindowWeights};
+use crate::servo::{servo_action, BoxMode, ChannelTerms, Feedforward, Window, WindowWeights};
 
 pub use crate::servo::Theta;
 
@@ -28,6 +28,9 @@ pub struct ServoPolicy {
     /// The spatial window on the feature errors and its per-level weights (None: the paper's
     /// servo, every position weighs 1).
     window: Option<(Window, WindowWeights)>,
+    /// The feedforward of the prediction residual and its state within the episode (None:
+    /// the paper's servo).
+    feedforward: Option<FeedforwardState>,
     standardizer: Option<Standardizer>,
     goal: Option<FeaturePyramid>,
     terms: Vec<ChannelTerms>,
@@ -35,6 +38,98 @@ pub struct ServoPolicy {
     raw: FeatureMaps,
     current: FeaturePyramid,
     identity: Standardizer,
+}
+
+/// What the feedforward ([`Feedforward`]) carries from one step to the next, in buffers
+/// made once.
+#[derive(Clone, Debug)]
+struct FeedforwardState {
+    ff: Feedforward,
+    /// The latest observation y_t (what the applied action acts on).
+    last_y: FeaturePyramid,
+    /// f(y_t, u_t): the prediction the next observation is compared with.
+    pred: FeaturePyramid,
+    /// The exponential mean R of the residuals.
+    mean: FeaturePyramid,
+    /// The goal the servo servos on, y* - gain R.
+    goal: FeaturePyramid,
+    /// `last_y` holds an observation that no action has been applied to yet.
+    observed: bool,
+    /// `pred` holds the prediction for the next observation.
+    predicted: bool,
+    /// `mean` holds at least one residual of this episode.
+    started: bool,
+}
+
+impl FeedforwardState {
+    fn new(ff: Feedforward, sizes: &[(usize, usize)], channels: usize) -> Result<Self> {
+        let zeros = || {
+            FeaturePyramid::from_levels(
+                sizes
+                    .iter()
+                    .map(|&(h, w)| FeatureMaps::zeros(channels, h, w))
+                    .collect(),
+            )
+        };
+        Ok(Self {
+            ff,
+            last_y: zeros()?,
+            pred: zeros()?,
+            mean: zeros()?,
+            goal: zeros()?,
+            observed: false,
+            predicted: false,
+            started: false,
+        })
+    }
+
+    /// A new episode: no residual yet.
+    fn clear(&mut self) {
+        self.observed = false;
+        self.predicted = false;
+        self.started = false;
+    }
+
+    /// Take observation `y` (against goal `y_star`): update the residuals' mean with
+    /// y - f(y_prev, u_prev) when a prediction is pending, and the goal the servo servos on.
+    fn observe(&mut self, y: &FeaturePyramid, y_star: &FeaturePyramid) {
+        let a = self.ff.rate as f32;
+        if self.predicted {
+            for ((m, yl), pl) in self
+                .mean
+                .levels
+                .iter_mut()
+                .zip(&y.levels)
+                .zip(&self.pred.levels)
+            {
+                for ((m, &yv), &pv) in m.data.iter_mut().zip(&yl.data).zip(&pl.data) {
+                    let r = yv - pv;
+                    *m = if self.started { *m + a * (r - *m) } else { r };
+                }
+            }
+            self.started = true;
+        }
+        self.predicted = false;
+        let gain = self.ff.gain as f32;
+        for (((g, gs), m), (ly, yl)) in self
+            .goal
+            .levels
+            .iter_mut()
+            .zip(&y_star.levels)
+            .zip(&self.mean.levels)
+            .zip(self.last_y.levels.iter_mut().zip(&y.levels))
+        {
+            ly.data.copy_from_slice(&yl.data);
+            if self.started {
+                for ((g, &s), &m) in g.data.iter_mut().zip(&gs.data).zip(&m.data) {
+                    *g = s - gain * m;
+                }
+            } else {
+                g.data.copy_from_slice(&gs.data);
+            }
+        }
+        self.observed = true;
+    }
 }
 
 impl ServoPolicy {
@@ -59,6 +154,7 @@ impl ServoPolicy {
             theta,
             mode,
             window: None,
+            feedforward: None,
             standardizer: None,
             goal: None,
             terms,
@@ -84,9 +180,61 @@ impl ServoPolicy {
         Self::from_bundle(&crate::bundle::BundleServo::open(dir, method)?)
     }
 
-    /// The servo of a loaded bundle: its model file, theta, box mode and window.
+    /// The servo of a loaded bundle: its model file, theta, box mode, window and feedforward.
     pub fn from_bundle(s: &crate::bundle::BundleServo) -> Result<Self> {
-        Self::from_model_file(&s.model, s.theta.clone(), s.mode)?.with_window(s.window)
+        Self::from_model_file(&s.model, s.theta.clone(), s.mode)?
+            .with_window(s.window)?
+            .with_feedforward(s.feedforward)
+    }
+
+    /// Feed the prediction residual forward ([`Feedforward`], validated; None: the paper's
+    /// servo). Its buffers are made here; the state starts empty and a new goal clears it.
+    /// With it the servo must learn which action was applied after every observation:
+    /// [`ServoPolicy::act`] assumes its own, [`ServoPolicy::observe`] callers call
+    /// [`ServoPolicy::applied`].
+    pub fn set_feedforward(&mut self, feedforward: Option<Feedforward>) -> Result<()> {
+        self.feedforward = match feedforward {
+            Some(f) => {
+                f.validate()
+                    .map_err(|e| invalid("servo feedforward", e.to_string()))?;
+                Some(FeedforwardState::new(
+                    f,
+                    &self.model.level_sizes(),
+                    self.model.channels,
+                )?)
+            }
+            None => None,
+        };
+        Ok(())
+    }
+
+    /// [`ServoPolicy::set_feedforward`], builder style.
+    pub fn with_feedforward(mut self, feedforward: Option<Feedforward>) -> Result<Self> {
+        self.set_feedforward(feedforward)?;
+        Ok(self)
+    }
+
+    /// The feedforward, if any.
+    pub fn feedforward(&self) -> Option<Feedforward> {
+        self.feedforward.as_ref().map(|s| s.ff)
+    }
+
+    /// The action `u` (normalized) was applied after the last observation: with a
+    /// feedforward, predict f(y, u), which the next observation's residual is taken against
+    /// (without one, nothing to do). Allocates nothing.
+    pub fn applied(&mut self, u: &[f64; 4]) -> Result<()> {
+        if let Some(st) = &mut self.feedforward {
+            if !st.observed {
+                return Err(invalid(
+                    "servo feedforward",
+                    "an action applied with no observation before it: call observe first",
+                ));
+            }
+            self.model.predict_into(&st.last_y, u, &mut st.pred)?;
+            st.observed = false;
+            st.predicted = true;
+        }
+        Ok(())
     }
 
     /// Weigh the feature errors by a spatial window ([`Window`], validated; None: the
@@ -164,6 +312,9 @@ impl ServoPolicy {
             Some(g) => g.clone_from(y_star),
             None => self.goal = Some(y_star.clone()),
         }
+        if let Some(st) = &mut self.feedforward {
+            st.clear();
+        }
         Ok(())
     }
 
@@ -191,10 +342,16 @@ impl ServoPolicy {
     /// first half of [`ServoPolicy::act`], kept as [`ServoPolicy::last_terms`]. Non-finite
     /// terms (NaN/inf features) are an error, never a silent u = 0 later.
     pub fn observe(&mut self, y: &FeaturePyramid) -> Result<&[ChannelTerms]> {
-        let goal = self
+        let mut goal = self
             .goal
             .as_ref()
             .ok_or_else(|| invalid("servo goal", "not set: call set_goal first"))?;
+        // Checked before the feedforward copies y.
+        self.model.expect_input("servo features y", y)?;
+        if let Some(st) = &mut self.feedforward {
+            st.observe(y, goal);
+            goal = &st.goal;
+        }
         self.model.servo_terms_windowed(
             y,
             goal,
@@ -229,7 +386,9 @@ impl ServoPolicy {
     /// The normalized action in [-1, 1]^4 for current features `y` (standardized pyramid).
     pub fn act(&mut self, y: &FeaturePyramid) -> Result<[f32; 4]> {
         self.observe(y)?;
-        Ok(self.action()?.map(|v| v as f32))
+        let u = self.action()?;
+        self.applied(&u)?;
+        Ok(u.map(|v| v as f32))
     }
 
     /// [`ServoPolicy::act`] on an RGB image: pixel features, standardization, pyramid, servo.
@@ -461,6 +620,119 @@ mod tests {
             );
             assert_eq!(servo.act(&y).unwrap(), u.map(|v| v as f32));
         }
+    }
+
+    #[test]
+    fn the_feedforward_servos_on_the_goal_minus_the_mean_residual() {
+        // With the feedforward, step t's action is the plain servo's for the goal
+        // y* - gain R_t, R the exponential mean of y_t - f(y_{t-1}, u_{t-1}); a new goal
+        // clears it.
+        let mut rng = ChaCha8Rng::seed_from_u64(73);
+        let (m, y0, ys) = setup(&mut rng);
+        let (_, y1, y2) = setup(&mut rng);
+        let ff = Feedforward {
+            rate: 0.25,
+            gain: 0.8,
+        };
+        let theta = Theta::ones(m.n_cl());
+        let mut servo = ServoPolicy::new(m.clone(), theta.clone(), BoxMode::Clip)
+            .unwrap()
+            .with_feedforward(Some(ff))
+            .unwrap();
+        assert_eq!(servo.feedforward(), Some(ff));
+        let mut plain = ServoPolicy::new(m.clone(), theta, BoxMode::Clip).unwrap();
+        let shifted = |mean: &FeaturePyramid| {
+            let mut g = ys.clone();
+            for (gl, ml) in g.levels.iter_mut().zip(&mean.levels) {
+                for (a, b) in gl.data.iter_mut().zip(&ml.data) {
+                    *a -= ff.gain as f32 * b;
+                }
+            }
+            g
+        };
+        let resid = |y: &FeaturePyramid, prev: &FeaturePyramid, u: &[f32; 4]| {
+            let mut r = y.clone();
+            let p = m.predict(prev, u).unwrap();
+            for (rl, pl) in r.levels.iter_mut().zip(&p.levels) {
+                for (a, b) in rl.data.iter_mut().zip(&pl.data) {
+                    *a -= b;
+                }
+            }
+            r
+        };
+        servo.set_goal(&ys).unwrap();
+        plain.set_goal(&ys).unwrap();
+        // The first step has no residual yet: the plain servo.
+        let u0 = servo.act(&y0).unwrap();
+        assert_eq!(u0, plain.act(&y0).unwrap());
+        // The second servos on y* - gain r1 (the mean starts with the first residual).
+        let r1 = resid(&y1, &y0, &u0);
+        let u1 = servo.act(&y1).unwrap();
+        plain.set_goal(&shifted(&r1)).unwrap();
+        let want1 = plain.act(&y1).unwrap();
+        // The third on y* - gain (r1 + rate (r2 - r1)).
+        let r2 = resid(&y2, &y1, &u1);
+        let mut mean = r1.clone();
+        for (ml, rl) in mean.levels.iter_mut().zip(&r2.levels) {
+            for (a, b) in ml.data.iter_mut().zip(&rl.data) {
+                *a += ff.rate as f32 * (b - *a);
+            }
+        }
+        let u2 = servo.act(&y2).unwrap();
+        plain.set_goal(&shifted(&mean)).unwrap();
+        let want2 = plain.act(&y2).unwrap();
+        for (got, want) in [(u1, want1), (u2, want2)] {
+            for j in 0..4 {
+                assert!((got[j] - want[j]).abs() < 1e-5, "{got:?} vs {want:?}");
+            }
+        }
+        assert_ne!(u1, u0, "the residual moved the servo");
+        // A new goal is a new episode: no residual.
+        servo.set_goal(&ys).unwrap();
+        assert_eq!(servo.act(&y0).unwrap(), u0);
+        // observe() callers say which action was applied; twice without an observation is
+        // an error, not a stale prediction.
+        servo.observe(&y1).unwrap();
+        servo.applied(&[0.1, 0.0, -0.2, 0.3]).unwrap();
+        assert!(servo.applied(&[0.0; 4]).is_err());
+        // Without a feedforward, applied() does nothing.
+        plain.applied(&[0.0; 4]).unwrap();
+        // predict_into is predict.
+        let mut out = y0.clone();
+        m.predict_into(&y1, &[0.3, -0.1, 0.2, 0.05], &mut out)
+            .unwrap();
+        assert_eq!(out, m.predict(&y1, &[0.3, -0.1, 0.2, 0.05]).unwrap());
+    }
+
+    #[test]
+    fn a_feedforward_out_of_range_is_refused() {
+        assert_eq!(Feedforward::from_rate(0.0).unwrap(), None);
+        assert_eq!(
+            Feedforward::from_rate(0.2).unwrap(),
+            Some(Feedforward {
+                rate: 0.2,
+                gain: 1.0
+            })
+        );
+        for rate in [-0.1, 1.5, f64::NAN, 1e-4] {
+            assert!(Feedforward::from_rate(rate).is_err(), "{rate}");
+        }
+        let (m, _, _) = setup(&mut ChaCha8Rng::seed_from_u64(1));
+        let mut s = ServoPolicy::new(m.clone(), Theta::ones(m.n_cl()), BoxMode::Clip).unwrap();
+        for bad in [
+            Feedforward {
+                rate: 0.5,
+                gain: 5.0,
+            },
+            Feedforward {
+                rate: 0.5,
+                gain: f64::INFINITY,
+            },
+        ] {
+            let e = s.set_feedforward(Some(bad)).unwrap_err().to_string();
+            assert!(e.contains("gain"), "{e}");
+        }
+        assert_eq!(s.feedforward(), None);
     }
 
     #[test]

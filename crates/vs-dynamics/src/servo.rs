@@ -151,6 +151,62 @@ impl Window {
     }
 }
 
+/// The servo's feedforward of its prediction residual (not in the paper; issue 22). The
+/// bilinear model predicts how the features move with the camera; what it does not explain
+/// step after step is mostly the target's own motion (the car drives on). The servo keeps
+/// an exponential mean R of the residuals r_t = y_t - f(y_{t-1}, u_{t-1}) and expects that
+/// motion again: it servos on the goal y* - gain R, i.e. on z = y* - f(y, 0) - gain R, so
+/// that y_{t+1} = f(y_t, u) + R meets y*. Against a steadily moving target this removes the
+/// one-step servo's lag, like the integral action of a classical controller. The mean
+/// starts with the first residual of an episode (a new goal clears it).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Feedforward {
+    /// The exponential mean's rate alpha: R <- (1 - alpha) R + alpha r (1: the last
+    /// residual alone).
+    pub rate: f64,
+    /// How much of R the servo expects again (1: all of it).
+    pub gain: f64,
+}
+
+impl Feedforward {
+    /// Rates the feedforward accepts.
+    pub const RATE: std::ops::RangeInclusive<f64> = 0.001..=1.0;
+    /// Gains the feedforward accepts.
+    pub const GAIN: std::ops::RangeInclusive<f64> = 0.0..=4.0;
+
+    /// The feedforward of a user-facing rate (the config key, Python's `feedforward=`,
+    /// `onboard --feedforward`): 0 is none (the paper's servo), anything else that rate with
+    /// gain 1, checked.
+    pub fn from_rate(rate: f64) -> Result<Option<Self>, ServoError> {
+        if rate == 0.0 {
+            return Ok(None);
+        }
+        let f = Self { rate, gain: 1.0 };
+        f.validate()?;
+        Ok(Some(f))
+    }
+
+    /// Check the rate (finite, within [`Feedforward::RATE`]) and the gain (finite, within
+    /// [`Feedforward::GAIN`]).
+    pub fn validate(&self) -> Result<(), ServoError> {
+        if !(self.rate.is_finite() && Self::RATE.contains(&self.rate)) {
+            return Err(ServoError::Feedforward {
+                what: "rate",
+                value: self.rate,
+                valid: "0.001..=1",
+            });
+        }
+        if !(self.gain.is_finite() && Self::GAIN.contains(&self.gain)) {
+            return Err(ServoError::Feedforward {
+                what: "gain",
+                value: self.gain,
+                valid: "0..=4",
+            });
+        }
+        Ok(())
+    }
+}
+
 /// A [`Window`]'s square-root weights per pyramid level (row-major maps).
 #[derive(Clone, Debug, PartialEq)]
 pub struct WindowWeights {

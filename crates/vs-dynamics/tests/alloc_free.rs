@@ -69,17 +69,22 @@ fn pixel_servo_steps_allocate_nothing() {
     )
     .unwrap();
     let y = FeaturePyramid::from_standardized(base, 3).unwrap();
-    // Without and with a spatial window (its weights are computed once, at set_window).
+    // Without and with a spatial window (its weights are computed once, at set_window), and
+    // with the feedforward of the prediction residual (its buffers made at set_feedforward).
     let windows = [None, vs_dynamics::Window::centered(0.125).ok()];
-    for (mode, window) in [BoxMode::Clip, BoxMode::Exact]
+    let feedforwards = [None, vs_dynamics::Feedforward::from_rate(0.2).unwrap()];
+    for (mode, window, feedforward) in [BoxMode::Clip, BoxMode::Exact]
         .into_iter()
         .flat_map(|m| windows.map(|w| (m, w)))
+        .flat_map(|(m, w)| feedforwards.map(|f| (m, w, f)))
     {
         let mut servo = ServoPolicy::new(model.clone(), Theta::ones(9), mode)
             .unwrap()
             .with_standardizer(std.clone())
             .unwrap()
             .with_window(window)
+            .unwrap()
+            .with_feedforward(feedforward)
             .unwrap();
         servo.set_goal_image(&images[0], 128, 128).unwrap();
         let before = allocs();
@@ -97,7 +102,7 @@ fn pixel_servo_steps_allocate_nothing() {
         assert_eq!(
             after - before,
             0,
-            "{mode:?}: {} allocations in 8 servo steps",
+            "{mode:?} {window:?} {feedforward:?}: {} allocations in 8 servo steps",
             after - before
         );
         // The counter does see allocations on this thread.

@@ -105,6 +105,11 @@ pub struct RunConfig {
     /// position weighs 1; `servo_window = 0` turns the main job's off). Not part of the
     /// data's or the model's identity.
     pub servo_window: Option<f64>,
+    /// The servo's feedforward of its prediction residual ([`vs_dynamics::Feedforward`]):
+    /// the rate of the residuals' exponential mean, gain 1, for every method's servo (its
+    /// learning, validation and test); unset or 0: none, the paper's servo. Not part of the
+    /// data's or the model's identity.
+    pub servo_feedforward: Option<f64>,
     /// Methods to run, in table order.
     pub methods: Vec<Method>,
     /// Test trajectories per car set (SPEC: 100).
@@ -135,6 +140,7 @@ impl Default for RunConfig {
             dynamics: Variant::LocallyConnected,
             n_f: 5,
             servo_window: None,
+            servo_feedforward: None,
             methods: vec![
                 Method::Zero,
                 Method::Unweighted,
@@ -225,6 +231,13 @@ impl RunConfig {
     pub fn window(&self) -> Option<vs_dynamics::Window> {
         self.servo_window
             .and_then(|s| vs_dynamics::Window::from_sigma(s).ok().flatten())
+    }
+
+    /// The servo's feedforward, from [`RunConfig::servo_feedforward`] (None when unset or 0;
+    /// an invalid rate is an error of [`RunConfig::validate`], which names the key).
+    pub fn feedforward(&self) -> Option<vs_dynamics::Feedforward> {
+        self.servo_feedforward
+            .and_then(|r| vs_dynamics::Feedforward::from_rate(r).ok().flatten())
     }
 
     /// The feature storage type: `feature_dtype`, or f32 for pixels and f16 otherwise.

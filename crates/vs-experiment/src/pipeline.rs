@@ -134,6 +134,7 @@ fn servo_bundle(
                 theta: Some(file),
                 mode: r.mode,
                 window: cfg.window(),
+                feedforward: cfg.feedforward(),
             };
             (r.method.key().to_string(), servo)
         })
@@ -449,6 +450,7 @@ fn execute_in(
     let t = Instant::now();
     let mut src = SimSource::new(cfg.task.clone(), cfg.parallel, &model, extractor)?;
     src.set_window(cfg.window())?;
+    src.set_feedforward(cfg.feedforward())?;
     stages.push(Stage::new("simulator", t));
     src.set_progress(progress);
     let renderer = src.renderer_info().to_string();

@@ -180,6 +180,20 @@ impl SimSource {
         Ok(())
     }
 
+    /// Every task's servo feeds its prediction residual forward with `feedforward` (None:
+    /// the paper's servo).
+    pub fn set_feedforward(
+        &mut self,
+        feedforward: Option<vs_dynamics::Feedforward>,
+    ) -> Result<(), FqiError> {
+        for slot in &mut self.servos.slots {
+            slot.servo
+                .set_feedforward(feedforward)
+                .map_err(source_err)?;
+        }
+        Ok(())
+    }
+
     /// The vectorised environment (for its city and parameters).
     pub fn env(&self) -> &VecCarFollowing {
         &self.env
@@ -378,6 +392,15 @@ impl Agent for RolloutRun<'_> {
             }
         }
         if self.needs_features {
+            // The servo learns the action the simulator realised (its feedforward predicts
+            // from it), then observes where it led.
+            for s in steps {
+                let u = s.step.info.action.map(|x| x as f64);
+                self.servos.slots[s.run.slot]
+                    .servo
+                    .applied(&u)
+                    .map_err(source_err)?;
+            }
             let live: Vec<usize> = steps.iter().map(|s| s.run.slot).collect();
             self.servos.refresh(env, &live, false)?;
         }

@@ -296,6 +296,15 @@ impl RunConfig {
                 ));
             }
         }
+        if let Some(rate) = self.servo_feedforward {
+            if vs_dynamics::Feedforward::from_rate(rate).is_err() {
+                return Err(err(
+                    "servo_feedforward",
+                    rate,
+                    "0.001..=1 (the rate of the residuals' exponential mean), or 0 / unset for none",
+                ));
+            }
+        }
         if self.fqi.fixed_support && self.fqi.init == ThetaInit::Ones {
             // theta = 1 weights every term: the key would silently do nothing.
             return Err(err(
@@ -415,6 +424,11 @@ mod tests {
             ("servo_window", |c| c.servo_window = Some(-0.5)),
             ("servo_window", |c| c.servo_window = Some(f64::NAN)),
             ("servo_window", |c| c.servo_window = Some(4.5)),
+            ("servo_feedforward", |c| c.servo_feedforward = Some(-0.1)),
+            ("servo_feedforward", |c| c.servo_feedforward = Some(1.5)),
+            ("servo_feedforward", |c| {
+                c.servo_feedforward = Some(f64::NAN)
+            }),
             ("n_test", |c| c.n_test = 0),
             ("n_test", |c| c.n_test = 101),
             ("parallel", |c| c.parallel = 0),

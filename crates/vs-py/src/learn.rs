@@ -813,7 +813,8 @@ impl PyServo {
     /// `features`: the feature callable for images (default: pixels, which pixel models need no callable
     /// for); `mode`: "clip" (clip the solution to [-1, 1]) or "box" (exact box solve).
     #[new]
-    #[pyo3(signature = (model, theta, goal, features=None, mode="clip", window=None))]
+    #[pyo3(signature = (model, theta, goal, features=None, mode="clip", window=None, feedforward=None))]
+    #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
         model: &PyModel,
@@ -822,14 +823,17 @@ impl PyServo {
         features: Option<&Bound<'_, PyAny>>,
         mode: &str,
         window: Option<f64>,
+        feedforward: Option<f64>,
     ) -> PyResult<Self> {
         let file = model.inner.clone();
         let theta = theta
             .map(|t| t.inner.clone())
             .unwrap_or_else(|| Theta::ones(file.dynamics.n_cl()));
         let window = servo_window(window)?;
+        let feedforward = servo_feedforward(feedforward)?;
         let servo = ServoPolicy::from_model_file(&file, theta, box_mode(mode)?)
             .and_then(|s| s.with_window(window))
+            .and_then(|s| s.with_feedforward(feedforward))
             .py()?;
         Self::with_servo(py, servo, file, goal, features)
     }
@@ -887,6 +891,12 @@ impl PyServo {
     fn window(&self) -> Option<f64> {
         self.servo.window().map(|w| w.sigma)
     }
+
+    /// The feedforward's rate (its residuals' exponential mean), or None.
+    #[getter]
+    fn feedforward(&self) -> Option<f64> {
+        self.servo.feedforward().map(|f| f.rate)
+    }
 }
 
 // ----------------------------------------------------------------------------------------
@@ -920,11 +930,20 @@ pub(crate) fn servo_window(sigma: Option<f64>) -> PyResult<Option<vs_dynamics::W
     }
 }
 
+/// The feedforward of a `feedforward=` argument: the rate of the servo's residual mean, gain
+/// 1 (None or 0: none, the paper's servo); a rate out of range is a ValueError.
+fn servo_feedforward(rate: Option<f64>) -> PyResult<Option<vs_dynamics::Feedforward>> {
+    match rate {
+        Some(r) => vs_dynamics::Feedforward::from_rate(r).map_err(|e| value_err(e.to_string())),
+        None => Ok(None),
+    }
+}
+
 /// Fitted Q-iteration for the servo weights (SPEC 5) with the project's fixed seeds, from
 /// theta = 1. `params`: FqiParams overrides. Returns a dict (best_theta as a Theta,
 /// best_validation_cost, best_index, history).
 #[pyfunction]
-#[pyo3(signature = (model, features=None, task=None, parallel=None, progress=true, params=None, window=None))]
+#[pyo3(signature = (model, features=None, task=None, parallel=None, progress=true, params=None, window=None, feedforward=None))]
 #[allow(clippy::too_many_arguments)]
 pub fn fqi<'py>(
     py: Python<'py>,
@@ -935,8 +954,10 @@ pub fn fqi<'py>(
     progress: bool,
     params: Option<&Bound<'py, PyDict>>,
     window: Option<f64>,
+    feedforward: Option<f64>,
 ) -> PyResult<Bound<'py, PyAny>> {
     let window = servo_window(window)?;
+    let feedforward = servo_feedforward(feedforward)?;
     let p: FqiParams = merged(params, "fqi")?;
     if p.init.needs_fit() {
         return Err(value_err(format!(
@@ -956,6 +977,7 @@ pub fn fqi<'py>(
         let mut src = SimSource::new(task, n, file, ex)?;
         src.set_progress(prog);
         src.set_window(window)?;
+        src.set_feedforward(feedforward)?;
         let theta0 = Theta::ones(file.dynamics.n_cl());
         Ok(Fqi::run_protocol(&mut src, &p, &theta0, prog)?)
     })?;
@@ -972,7 +994,7 @@ pub fn fqi<'py>(
 /// The cross-entropy method on theta (SPEC 6): `space` "unweighted" (one shared w plus lambda)
 /// or "full". `params`: CemParams overrides. Returns a dict like `fqi`'s.
 #[pyfunction]
-#[pyo3(signature = (model, features=None, space="unweighted", task=None, parallel=None, progress=true, params=None, window=None))]
+#[pyo3(signature = (model, features=None, space="unweighted", task=None, parallel=None, progress=true, params=None, window=None, feedforward=None))]
 #[allow(clippy::too_many_arguments)]
 pub fn cem<'py>(
     py: Python<'py>,
@@ -984,8 +1006,10 @@ pub fn cem<'py>(
     progress: bool,
     params: Option<&Bound<'py, PyDict>>,
     window: Option<f64>,
+    feedforward: Option<f64>,
 ) -> PyResult<Bound<'py, PyAny>> {
     let window = servo_window(window)?;
+    let feedforward = servo_feedforward(feedforward)?;
     let mut p: CemParams = merged(params, "cem")?;
     p.space = match space {
         "unweighted" => CemSpace::Unweighted,
@@ -1003,6 +1027,7 @@ pub fn cem<'py>(
         let mut src = SimSource::new(task, n, file, ex)?;
         src.set_progress(prog);
         src.set_window(window)?;
+        src.set_feedforward(feedforward)?;
         let theta0 = Theta::ones(file.dynamics.n_cl());
         Ok(Cem::run_protocol(&mut src, &p, &theta0, prog)?)
     })?;
@@ -1020,7 +1045,7 @@ pub fn cem<'py>(
 /// policy) on the `n` fixed test episodes of `car_set` (SPEC 7), or on `seeds` if given.
 /// Returns a dict (mean, stderr, costs).
 #[pyfunction]
-#[pyo3(signature = (model, theta=None, features=None, car_set="train", n=None, seeds=None, mode="clip", task=None, parallel=None, progress=true, window=None))]
+#[pyo3(signature = (model, theta=None, features=None, car_set="train", n=None, seeds=None, mode="clip", task=None, parallel=None, progress=true, window=None, feedforward=None))]
 #[allow(clippy::too_many_arguments)]
 pub fn evaluate<'py>(
     py: Python<'py>,
@@ -1035,9 +1060,11 @@ pub fn evaluate<'py>(
     parallel: Option<usize>,
     progress: bool,
     window: Option<f64>,
+    feedforward: Option<f64>,
 ) -> PyResult<Bound<'py, PyAny>> {
     self::car_set(car_set)?;
     let window = servo_window(window)?;
+    let feedforward = servo_feedforward(feedforward)?;
     let mode = box_mode(mode)?;
     let episodes: Vec<Episode> = match seeds {
         Some(s) => s.into_iter().map(|s| Episode::new(car_set, s)).collect(),
@@ -1070,6 +1097,7 @@ pub fn evaluate<'py>(
         let mut src = SimSource::new(task, n_env, file, ex)?;
         src.set_progress(prog);
         src.set_window(window)?;
+        src.set_feedforward(feedforward)?;
         Ok(eval_protocol(&mut src, &policy, &episodes)?)
     })?;
     from_json(py, &r)

@@ -36,13 +36,13 @@ use vs_dynamics::extractor::{FeatureExtractor, PixelFeatures, PIXELS};
 use vs_dynamics::features::{FeatureMaps, FeaturePyramid};
 use vs_dynamics::model::ModelFile;
 use vs_dynamics::policy::ServoPolicy;
-use vs_dynamics::servo::{BoxMode, Theta, Window};
+use vs_dynamics::servo::{BoxMode, Feedforward, Theta, Window};
 use vs_features::{check_model, Backend, FeatureSpec, OnnxFeatures, OnnxOptions};
 
 /// The frames the onboard loop takes (width, height): the benchmark camera's.
 const IMAGE: (usize, usize) = (128, 128);
 const USAGE: &str = "usage: onboard (--run RUN_DIR [--method M] | --model MODEL --theta THETA \
-[--mode clip|exact] [--window SIGMA]) [--features FILE.onnx|pixels] (--frames DIR [--loops N] | --sim [--seed S] [--cars train|novel]) [--backend ort|tract] \
+[--mode clip|exact] [--window SIGMA] [--feedforward RATE]) [--features FILE.onnx|pixels] (--frames DIR [--loops N] | --sim [--seed S] [--cars train|novel]) [--backend ort|tract] \
 [--threads N] [--actions-out FILE.json] [--quiet]";
 
 #[derive(Debug, Default)]
@@ -52,12 +52,13 @@ enum ServoSource {
         dir: PathBuf,
         method: Option<String>,
     },
-    /// `--model MODEL --theta THETA [--mode M] [--window SIGMA]`.
+    /// `--model MODEL --theta THETA [--mode M] [--window SIGMA] [--feedforward RATE]`.
     Files {
         model: PathBuf,
         theta: PathBuf,
         mode: BoxMode,
         window: Option<Window>,
+        feedforward: Option<Feedforward>,
     },
     #[default]
     Missing,
@@ -91,6 +92,7 @@ fn parse_args() -> Result<Args> {
     let mut theta = None;
     let mut mode = None;
     let mut window = None;
+    let mut feedforward = None;
     let mut run = None;
     let mut method = None;
     let mut features = None;
@@ -123,6 +125,10 @@ fn parse_args() -> Result<Args> {
                 let sigma: f64 = val("--window")?.parse().context("--window")?;
                 window = Window::from_sigma(sigma).context("--window")?;
             }
+            "--feedforward" => {
+                let rate: f64 = val("--feedforward")?.parse().context("--feedforward")?;
+                feedforward = Feedforward::from_rate(rate).context("--feedforward")?;
+            }
             "--actions-out" => a.actions_out = Some(PathBuf::from(val("--actions-out")?)),
             "--quiet" => a.quiet = true,
             "-h" | "--help" => {
@@ -134,8 +140,10 @@ fn parse_args() -> Result<Args> {
     }
     a.servo = match (run, model, theta) {
         (Some(dir), None, None) => {
-            if mode.is_some() || window.is_some() {
-                bail!("--mode and --window come from the run's bundle with --run\n{USAGE}");
+            if mode.is_some() || window.is_some() || feedforward.is_some() {
+                bail!(
+                    "--mode, --window and --feedforward come from the run's bundle with --run\n{USAGE}"
+                );
             }
             ServoSource::Run { dir, method }
         }
@@ -148,6 +156,7 @@ fn parse_args() -> Result<Args> {
                 theta,
                 mode: mode.unwrap_or_default(),
                 window,
+                feedforward,
             }
         }
         (Some(_), _, _) => bail!("give --run DIR or --model and --theta, not both\n{USAGE}"),
@@ -323,24 +332,25 @@ fn median(v: &[f64]) -> f64 {
 fn main() -> Result<()> {
     let a = parse_args()?;
     // Load and check everything before the first frame.
-    let (model, model_path, theta, mode, window) = match &a.servo {
+    let (model, model_path, theta, mode, window, feedforward) = match &a.servo {
         ServoSource::Run { dir, method } => {
             let s = BundleServo::open(dir, method.as_deref())
                 .with_context(|| format!("loading the servo of the run {}", dir.display()))?;
             let path = s.bundle.model_path(dir);
-            (s.model, path, s.theta, s.mode, s.window)
+            (s.model, path, s.theta, s.mode, s.window, s.feedforward)
         }
         ServoSource::Files {
             model,
             theta,
             mode,
             window,
+            feedforward,
         } => {
             let m = ModelFile::load(model)
                 .with_context(|| format!("loading the model {}", model.display()))?;
             let t =
                 Theta::load(theta).with_context(|| format!("loading theta {}", theta.display()))?;
-            (m, model.clone(), t, *mode, *window)
+            (m, model.clone(), t, *mode, *window, *feedforward)
         }
         ServoSource::Missing => unreachable!("parse_args always sets the servo"),
     };
@@ -353,6 +363,7 @@ fn main() -> Result<()> {
     let levels = model.dynamics.n_levels();
     let mut servo = ServoPolicy::from_model_file(&model, theta, mode)
         .and_then(|s| s.with_window(window))
+        .and_then(|s| s.with_feedforward(feedforward))
         .with_context(|| format!("the servo weights for the model {}", model_path.display()))?;
     let mut source: Box<dyn FrameSource> = match (&a.frames, a.sim) {
         (Some(dir), _) => Box::new(DirFrames::new(dir, a.loops)?),
