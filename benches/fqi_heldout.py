@@ -11,7 +11,8 @@ touching the test episodes.
 (`--trpo`: TRPO-50's last theta on the servo's weights too, flown with the first run's model,
 features and servo window: the yardstick on the same episodes. Each run's theta flies under
 the spatial window its run learned with, `servo.json`'s; `--window S` flies every theta under
-a window of std S instead, `--window 0` under none.)
+a window of std S instead, `--window 0` under none; likewise the servo's feedforward,
+`--feedforward R`.)
 
 Prints one row per run and one per variant (the runs' names without `-seedK`, `+stK`, `+voK`:
 their replicates), mean +- standard error over episodes.
@@ -37,6 +38,8 @@ def main():
     ap.add_argument("--json", type=pathlib.Path)
     ap.add_argument("--trpo", type=pathlib.Path, help="TRPO on the servo's weights: results.json")
     ap.add_argument("--window", type=float, help="fly every theta under this servo window (0: none)")
+    ap.add_argument("--feedforward", type=float,
+                    help="fly every theta under this servo feedforward rate (0: none)")
     args = ap.parse_args()
     seeds = [VALIDATION_BASE + args.first + i for i in range(args.n)]
     extractors, models, out = {}, {}, {}
@@ -55,11 +58,14 @@ def main():
         window = (bundle["servos"]["fqi"].get("window") or {}).get("sigma")
         if args.window is not None:
             window = args.window or None
+        ff = (bundle["servos"]["fqi"].get("feedforward") or {}).get("rate")
+        if args.feedforward is not None:
+            ff = args.feedforward or None
         for name, t in thetas:
             theta = vservo.Theta(t["w"], t["lambda"])
             r = vservo.evaluate(models[bundle["model"]], theta, extractors[spec], seeds=seeds,
                                 mode=bundle["servos"]["fqi"]["mode"].lower(), task=cfg["task"],
-                                progress=False, window=window)
+                                progress=False, window=window, feedforward=ff)
             out[name] = {"mean": r.mean, "stderr": r.stderr, "costs": list(r.costs)}
             print(f"| {name} | {r.mean:.2f} ± {r.stderr:.2f} |", flush=True)
     groups = {}

@@ -592,11 +592,11 @@ fn a_windowed_run_flies_its_servos_under_the_window_and_bundles_it() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// The main job's defaults start FQI from the model's per-term fit on its held-out
-/// trajectories: a run without FQI needs none (a data set too small to hold any out still
+/// A start from the model's per-term fit on its held-out trajectories (the main job's until
+/// the feedforward): a run without FQI needs none (a data set too small to hold any out still
 /// runs), and a run with FQI on such a data set is told why it cannot start.
 #[test]
-fn a_run_of_the_main_jobs_defaults_fits_the_fqi_start_only_when_fqi_runs() {
+fn a_run_fits_the_fqi_start_only_when_fqi_runs() {
     use vs_experiment::config::RunConfig;
     let cfg: RunConfig = vs_experiment::config::overlay(
         &RunConfig::main_run(),
@@ -605,6 +605,7 @@ fn a_run_of_the_main_jobs_defaults_fits_the_fqi_start_only_when_fqi_runs() {
             "methods": ["zero", "unweighted"], "task": { "horizon": 12 },
             "data": { "trajectories": 4, "steps": 8, "parallel": 4 },
             "train": { "iterations": 30 },
+            "fqi": { "init": "LowAction", "fixed_support": true },
         }),
     )
     .unwrap();

@@ -401,27 +401,26 @@ fn two_runs_sharing_a_fresh_cache_both_finish_and_build_each_artifact_once() {
     assert!(err.contains("dynamics model: reusing"), "{err}");
     assert!(!err.contains("corrupt"), "{err}");
     // Each run records where its time went: a run that built the model its data, features and
-    // training, one that reused it the loading; then the model's per-term fit (the main
-    // job's FQI starts from it), the simulator and each method.
+    // training, one that reused it the loading; then the simulator and each method (the main
+    // job's FQI starts from theta = 1: no per-term fit).
     let built = stages(&baseline().0);
     assert_eq!(
-        built[..5],
+        built[..4],
         [
             "dynamics data",
             "features",
             "dynamics training",
-            "per-term model fit",
             "simulator"
         ],
         "{built:?}"
     );
     let reused = stages(&third);
     assert_eq!(
-        reused[..3],
-        ["dynamics model (cached)", "per-term model fit", "simulator"],
+        reused[..2],
+        ["dynamics model (cached)", "simulator"],
         "{reused:?}"
     );
-    assert_eq!(built[5..], reused[3..], "the methods' stages");
+    assert_eq!(built[4..], reused[2..], "the methods' stages");
     // The run that waited reused the model (no training report); all else is equal.
     let strip = |mut v: Value| {
         v.as_object_mut().unwrap().remove("train_report");

@@ -10,7 +10,7 @@ use vs_dynamics::bilinear::Variant;
 use vs_dynamics::dataset::FeatureDtype;
 use vs_dynamics::train::TrainParams;
 use vs_fqi::cem::CemParams;
-use vs_fqi::fqi::{FqiParams, ThetaInit};
+use vs_fqi::fqi::FqiParams;
 use vs_fqi::protocol::Seeds;
 use vs_sim::cars::CarSet;
 use vs_sim::policy::DataPolicyParams;
@@ -173,35 +173,34 @@ pub const DEFAULT_RUN_FEATURES: &str = "efficientnet-lite0:block1";
 /// machine (`fqi sweep --budget-minutes`).
 pub const MAIN_JOB_BUDGET_MINUTES: f64 = 20.0;
 
-/// The main job's FQI sampling iterations: the authors' S = 10 (the paper and the library
-/// default: 2). Chosen on validation (issue 22, docs/results.md "FQI that learns"): over three
-/// noise seeds on block1 S = 10 reached validation 1.88 against 4.65 for S = 2, the largest
-/// gain of every variant tried; Monte-Carlo targets tied with it (1.78) and stay an option.
-pub const MAIN_JOB_SAMPLING_ITERS: usize = 10;
 /// The main job's dynamics data trajectories (the paper: 100). Chosen on validation (issue 22):
 /// with S = 10, 1,000 trajectories gave validation 1.32 against 1.88 with 100, for ~3 more
 /// minutes of data, features and training; the run stays well inside the 20-minute budget.
 pub const MAIN_JOB_DATA_TRAJECTORIES: usize = 1_000;
-/// The main job's FQI start: the model's sparse `LowAction` start, FQI held to its support
-/// ([`FqiParams::fixed_support`]; the paper and the library default: theta = 1). Chosen on
-/// validation (issue 22, docs/results.md "The selection's episodes"): on the main job's model
-/// S = 10 from it scored 2.70 on 100 held-out validation episodes over five runs (each within
-/// 2.54-2.78) against 3.04 (2.80-3.29) from theta = 1; the per-term fit it needs adds ~30 s.
-pub const MAIN_JOB_FQI_INIT: ThetaInit = ThetaInit::LowAction;
 /// The main job's servo window ([`RunConfig::servo_window`]; the paper and the library
 /// default: none). Chosen on validation (issue 22, docs/results.md "The servo's spatial
-/// window"): on 100 held-out validation episodes of the main job's model, FQI from
-/// [`MAIN_JOB_FQI_INIT`] with S = 10 scored 1.19 over three runs at 0.125 against 1.35 at
-/// 0.1875 and 1.59 at 0.0625 (2.70 without a window); theta = 1 alone scores 1.14 there.
+/// window"): on 100 held-out validation episodes of the main job's model, FQI from its sparse
+/// start with S = 10 scored 1.19 over three runs at 0.125 against 1.35 at 0.1875 and 1.59 at
+/// 0.0625 (2.70 without a window); with the feedforward, theta = 1 scores 0.56 at 0.125
+/// against 0.70 at 0.0625 and 0.82 at 0.1875.
 pub const MAIN_JOB_SERVO_WINDOW: f64 = 0.125;
+/// The main job's servo feedforward rate ([`RunConfig::servo_feedforward`]; the paper and
+/// the library default: none). Chosen on validation (issue 22, docs/results.md "The servo's
+/// feedforward"): on 100 held-out validation episodes of the main job's model under
+/// [`MAIN_JOB_SERVO_WINDOW`], theta = 1 scores 0.56 at rates 0.1 and 0.2 and 0.70 at 0.5,
+/// against 1.14 without (0.60 at 0.2 against 0.66 at 0.1 on the 100-trajectory model). With
+/// it FQI keeps its start in every run, and theta = 1 (0.56) beats the sparse `LowAction`
+/// start (0.77), so the main job runs the paper's FQI (S = 2 from theta = 1): S = 10 from
+/// theta = 1 kept theta = 1 too, at 4x the trajectories.
+pub const MAIN_JOB_SERVO_FEEDFORWARD: f64 = 0.2;
 
 impl RunConfig {
     /// The `fqi` binary's default run (no `--config`): [`DEFAULT_RUN_FEATURES`], the methods
     /// zero action, unweighted servo and FQI (CEM's 2,250 rollouts through a deep extractor
     /// take many times longer than FQI's, so it is opt-in with `--methods`),
-    /// [`MAIN_JOB_DATA_TRAJECTORIES`], [`MAIN_JOB_SAMPLING_ITERS`], FQI from
-    /// [`MAIN_JOB_FQI_INIT`] held to its support and every servo under
-    /// [`MAIN_JOB_SERVO_WINDOW`]. Everything else is
+    /// [`MAIN_JOB_DATA_TRAJECTORIES`] and every servo under [`MAIN_JOB_SERVO_WINDOW`] with
+    /// [`MAIN_JOB_SERVO_FEEDFORWARD`]; FQI is the paper's (S = 2 from theta = 1). Everything
+    /// else is
     /// [`RunConfig::default`], the library's default (pixels, the paper's 100 trajectories and
     /// S = 2, no Python needed); these values also fill the keys a `--config` file leaves out.
     pub fn main_run() -> Self {
@@ -209,16 +208,11 @@ impl RunConfig {
         Self {
             features: DEFAULT_RUN_FEATURES.into(),
             servo_window: Some(MAIN_JOB_SERVO_WINDOW),
+            servo_feedforward: Some(MAIN_JOB_SERVO_FEEDFORWARD),
             methods: vec![Method::Zero, Method::Unweighted, Method::Fqi],
             data: DataParams {
                 trajectories: MAIN_JOB_DATA_TRAJECTORIES,
                 ..base.data.clone()
-            },
-            fqi: FqiParams {
-                sampling_iters: MAIN_JOB_SAMPLING_ITERS,
-                init: MAIN_JOB_FQI_INIT,
-                fixed_support: true,
-                ..base.fqi.clone()
             },
             ..base
         }

@@ -373,37 +373,51 @@ mod tests {
         RunConfig::main_run().validate().unwrap();
     }
 
-    /// The main job starts FQI from LowAction held to its support; a config that turns on
-    /// `[aggregate]` (which needs the paper's theta = 1) over it is told which key to change,
-    /// and runs once it sets the paper's start.
+    /// The main job flies the paper's FQI (S = 2 from theta = 1) on the servo under its window
+    /// and feedforward; a config that starts FQI from LowAction held to its support and turns
+    /// on `[aggregate]` (which needs the paper's theta = 1) is told which key to change, and
+    /// runs once it sets the paper's start.
     #[test]
-    fn the_main_job_runs_fqi_from_the_sparse_start_and_aggregation_names_what_to_change() {
+    fn the_main_job_runs_the_papers_fqi_on_its_servo_and_aggregation_names_what_to_change() {
         let main = RunConfig::main_run();
-        assert_eq!(main.fqi.init, ThetaInit::LowAction);
-        assert!(main.fqi.fixed_support);
+        assert_eq!(main.fqi.init, ThetaInit::Ones);
+        assert!(!main.fqi.fixed_support);
+        assert_eq!(main.fqi.sampling_iters, 2);
         assert_eq!(main.window(), vs_dynamics::Window::centered(0.125).ok());
+        assert_eq!(
+            main.feedforward(),
+            vs_dynamics::Feedforward::from_rate(0.2).unwrap()
+        );
+        let sparse = "[fqi]\ninit = \"LowAction\"\nfixed_support = true\n";
+        let sparse_main = RunConfig::from_toml_over(sparse, &main).unwrap();
+        sparse_main.validate().unwrap();
         let agg = "[aggregate]\ntrajectories = 100\n";
-        let e = RunConfig::from_toml_over(agg, &main)
+        let e = RunConfig::from_toml_over(agg, &sparse_main)
             .unwrap()
             .validate()
             .unwrap_err();
         assert_eq!(e.key, "fqi.init", "{e}");
         assert!(e.to_string().contains("fqi.fixed_support = false"), "{e}");
         let only_init = format!("{agg}[fqi]\ninit = \"Ones\"\n");
-        let e = RunConfig::from_toml_over(&only_init, &main)
+        let e = RunConfig::from_toml_over(&only_init, &sparse_main)
             .unwrap()
             .validate()
             .unwrap_err();
         assert_eq!(e.key, "fqi.fixed_support", "{e}");
         let both = format!("{agg}[fqi]\ninit = \"Ones\"\nfixed_support = false\n");
-        RunConfig::from_toml_over(&both, &main)
+        RunConfig::from_toml_over(&both, &sparse_main)
             .unwrap()
             .validate()
             .unwrap();
-        // `servo_window = 0` turns the main job's window off.
-        let off = RunConfig::from_toml_over("servo_window = 0.0\n", &main).unwrap();
+        RunConfig::from_toml_over(agg, &main)
+            .unwrap()
+            .validate()
+            .unwrap();
+        // `servo_window = 0` and `servo_feedforward = 0` turn the main job's off.
+        let off = RunConfig::from_toml_over("servo_window = 0.0\nservo_feedforward = 0.0\n", &main)
+            .unwrap();
         off.validate().unwrap();
-        assert_eq!(off.window(), None);
+        assert_eq!((off.window(), off.feedforward()), (None, None));
     }
 
     /// Each entry breaks one value; validation must name exactly that key. (Before this
