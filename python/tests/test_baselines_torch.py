@@ -170,15 +170,18 @@ def test_each_trpo_variant_trains_counts_and_runs_an_episode(variant, tiny_model
         np.testing.assert_allclose(a, vservo.ServoPolicy(tiny_model, th, g).act(f), atol=1e-5)
 
 
-def test_trpo_on_the_servo_weights_under_a_window_flies_the_windowed_servo(tiny_model):
-    """``servo_window``: the policy mean and the tests are the windowed Rust servo."""
+@pytest.mark.parametrize("feedforward", [None, 0.2])
+def test_trpo_on_the_servo_weights_under_a_window_flies_the_windowed_servo(tiny_model,
+                                                                           feedforward):
+    """``servo_window`` (and ``servo_feedforward``): the policy mean and the tests are the
+    Rust servo under them, step after step (the feedforward carries state)."""
     from vservo.baselines import trpo
 
     torch.set_num_threads(1)
     sigma = 0.2
     cfg = trpo.TrpoConfig(iterations=1, samples_per_iter=32, n_envs=4, n_test=2, task=TINY,
                           checkpoints=(1,), critic_batch=16, validate_every=0,
-                          servo_window=sigma)
+                          servo_window=sigma, servo_feedforward=feedforward)
     r = trpo.train("servo", cfg, model=tiny_model, progress=False)
     pol = r.extra["policy"]
     th = pol.theta()
@@ -186,19 +189,23 @@ def test_trpo_on_the_servo_weights_under_a_window_flies_the_windowed_servo(tiny_
     vt = _core.VecTask(1, TINY)
     vt.reset([0], ["train"], [ep.TEST_BASE])
     vt.step(np.array([[0.3, -0.2, 0.1, 0.2]], np.float32))
-    step = ep.Step(vt.observations(), vt.goals(), vt.truth(), np.ones(1, bool),
-                   np.ones(1, bool), [None], vt)
-    a = policy.act(step)[0]
-    f = vservo.pixel_features(vt.observations())[0]
-    g = vservo.pixel_features(vt.goals())[0]
-    np.testing.assert_allclose(a, vservo.ServoPolicy(tiny_model, th, g, window=sigma).act(f),
-                               atol=1e-5)
-    assert np.abs(a - vservo.ServoPolicy(tiny_model, th, g).act(f)).max() > 1e-3
-    # The checkpoint's test costs are the windowed servo's.
+    rust = vservo.ServoPolicy(tiny_model, th, vt.goals()[0], window=sigma,
+                              feedforward=feedforward)
+    plain = vservo.ServoPolicy(tiny_model, th, vt.goals()[0])
+    differs = False
+    for k in range(4):
+        step = ep.Step(vt.observations(), vt.goals(), vt.truth(), np.array([k == 0]),
+                       np.ones(1, bool), [None], vt)
+        a = policy.act(step)[0]
+        np.testing.assert_allclose(a, rust.act_image(vt.observations()[0]), atol=1e-5)
+        differs |= np.abs(a - plain.act_image(vt.observations()[0])).max() > 1e-3
+        vt.step(a[None])
+    assert differs, "the window (and feedforward) changed nothing"
+    # The checkpoint's test costs are the servo's under them.
     test = r.checkpoints[-1]
     for cs in ("train", "novel"):
         want = vservo.evaluate(tiny_model, th, car_set=cs, n=2, task=TINY, window=sigma,
-                               progress=False)
+                               feedforward=feedforward, progress=False)
         assert test[cs]["mean"] == pytest.approx(float(np.mean(want.costs)), rel=1e-9)
     with pytest.raises(vservo.InvalidInputError, match="servo variant only"):
         trpo.train("position", trpo.TrpoConfig(iterations=1, servo_window=sigma), progress=False)

@@ -932,7 +932,7 @@ pub(crate) fn servo_window(sigma: Option<f64>) -> PyResult<Option<vs_dynamics::W
 
 /// The feedforward of a `feedforward=` argument: the rate of the servo's residual mean, gain
 /// 1 (None or 0: none, the paper's servo); a rate out of range is a ValueError.
-fn servo_feedforward(rate: Option<f64>) -> PyResult<Option<vs_dynamics::Feedforward>> {
+pub(crate) fn servo_feedforward(rate: Option<f64>) -> PyResult<Option<vs_dynamics::Feedforward>> {
     match rate {
         Some(r) => vs_dynamics::Feedforward::from_rate(r).map_err(|e| value_err(e.to_string())),
         None => Ok(None),

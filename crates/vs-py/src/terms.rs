@@ -5,8 +5,8 @@
 
 use pyo3::prelude::*;
 use vs_dynamics::features::{FeatureMaps, FeaturePyramid, Standardizer};
-use vs_dynamics::servo::ChannelTerms;
-use vs_dynamics::Parallelism;
+use vs_dynamics::servo::{BoxMode, ChannelTerms, Theta};
+use vs_dynamics::{Parallelism, ServoPolicy};
 
 use crate::arrays::{finite_f32, to_numpy};
 use crate::errors::{guard, AnyError, IntoPy};
@@ -84,4 +84,156 @@ pub fn servo_terms<'py>(
         to_numpy(py, jz, &[n, n_cl, 4])?.into_any(),
         to_numpy(py, jj, &[n, n_cl, 10])?.into_any(),
     ))
+}
+
+/// The servo terms of N tasks over their episodes: one `ServoPolicy` per task (theta = 1; the
+/// terms do not depend on theta), so that a servo with state between steps (the feedforward
+/// of its prediction residual) gives the terms `ServoPolicy(..., window, feedforward)` acts
+/// on. Per step: `set_goals` for the tasks that (re)started, `terms` of every task's current
+/// raw features, then `applied` with the actions the tasks took.
+#[pyclass(name = "ServoTermsBatch", module = "vservo._core")]
+pub struct PyServoTermsBatch {
+    servos: Vec<ServoPolicy>,
+    std: Standardizer,
+    channels: usize,
+    size: (usize, usize),
+    n_levels: usize,
+    n_cl: usize,
+}
+
+impl PyServoTermsBatch {
+    fn layout(&self, rows: &str) -> String {
+        format!(
+            "({rows}, {}, {}, {}) float32",
+            self.channels, self.size.0, self.size.1
+        )
+    }
+
+    fn pyramid(&self, data: &[f32], i: usize) -> Result<FeaturePyramid, AnyError> {
+        let n = self.channels * self.size.0 * self.size.1;
+        let raw = FeatureMaps::new(
+            self.channels,
+            self.size.0,
+            self.size.1,
+            data[i * n..(i + 1) * n].to_vec(),
+        )?;
+        Ok(FeaturePyramid::build(&raw, &self.std, self.n_levels)?)
+    }
+}
+
+#[pymethods]
+impl PyServoTermsBatch {
+    /// `n` tasks of `model`'s servo under `window` (a sigma) and `feedforward` (a rate);
+    /// None or 0: none.
+    #[new]
+    #[pyo3(signature = (model, n, window=None, feedforward=None))]
+    fn new(
+        model: &PyModel,
+        n: usize,
+        window: Option<f64>,
+        feedforward: Option<f64>,
+    ) -> PyResult<Self> {
+        if n == 0 {
+            return Err(crate::errors::value_err("n must be >= 1"));
+        }
+        let window = crate::learn::servo_window(window)?;
+        let feedforward = crate::learn::servo_feedforward(feedforward)?;
+        let d = std::sync::Arc::new(model.inner.dynamics.clone());
+        let servos = (0..n)
+            .map(|_| {
+                ServoPolicy::new(d.clone(), Theta::ones(d.n_cl()), BoxMode::Clip)
+                    .and_then(|s| s.with_window(window))
+                    .and_then(|s| s.with_feedforward(feedforward))
+            })
+            .collect::<Result<Vec<_>, _>>()
+            .py()?;
+        Ok(Self {
+            servos,
+            std: model
+                .inner
+                .standardizer
+                .clone()
+                .unwrap_or_else(|| Standardizer::identity(d.channels)),
+            channels: d.channels,
+            size: d.level_sizes()[0],
+            n_levels: d.n_levels(),
+            n_cl: d.n_cl(),
+        })
+    }
+
+    /// New goals (raw goal features float32 (k, C, h, w)) for the tasks `indices` (a new
+    /// episode each: the feedforward's state is cleared).
+    fn set_goals(&mut self, indices: Vec<usize>, goals: &Bound<'_, PyAny>) -> PyResult<()> {
+        let layout = self.layout("k");
+        let (c, (h, w)) = (self.channels, self.size);
+        let g = finite_f32(
+            goals,
+            "goals",
+            &layout,
+            &[Some(indices.len()), Some(c), Some(h), Some(w)],
+        )?;
+        for (k, &i) in indices.iter().enumerate() {
+            if i >= self.servos.len() {
+                return Err(crate::errors::value_err(format!(
+                    "task index {i} out of range (n = {})",
+                    self.servos.len()
+                )));
+            }
+            let p = self.pyramid(g.as_slice(), k).py()?;
+            self.servos[i].set_goal(&p).py()?;
+        }
+        Ok(())
+    }
+
+    /// The terms (zz, jz, jj as `servo_terms` returns them) of every task's current raw
+    /// features float32 (n, C, h, w); every task needs a goal.
+    #[allow(clippy::type_complexity)]
+    fn terms<'py>(
+        &mut self,
+        py: Python<'py>,
+        features: &Bound<'py, PyAny>,
+    ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>, Bound<'py, PyAny>)> {
+        let layout = self.layout("n");
+        let (n, c, (h, w)) = (self.servos.len(), self.channels, self.size);
+        let f = finite_f32(
+            features,
+            "features",
+            &layout,
+            &[Some(n), Some(c), Some(h), Some(w)],
+        )?;
+        let (mut zz, mut jz, mut jj) = (
+            Vec::with_capacity(n * self.n_cl),
+            Vec::with_capacity(n * self.n_cl * 4),
+            Vec::with_capacity(n * self.n_cl * 10),
+        );
+        for i in 0..n {
+            let p = self.pyramid(f.as_slice(), i).py()?;
+            let terms = guard(|| self.servos[i].observe(&p).map(|t| t.to_vec()).py())?;
+            zz.extend(terms.iter().map(|t| t.zz));
+            jz.extend(terms.iter().flat_map(|t| t.jz));
+            jj.extend(terms.iter().flat_map(|t| t.jj));
+        }
+        Ok((
+            to_numpy(py, zz, &[n, self.n_cl])?.into_any(),
+            to_numpy(py, jz, &[n, self.n_cl, 4])?.into_any(),
+            to_numpy(py, jj, &[n, self.n_cl, 10])?.into_any(),
+        ))
+    }
+
+    /// The normalized actions float (n, 4) the tasks took after the last `terms` (the
+    /// feedforward predicts from them).
+    fn applied(&mut self, actions: &Bound<'_, PyAny>) -> PyResult<()> {
+        let n = self.servos.len();
+        let a = crate::arrays::checked::<f32>(
+            actions,
+            "actions",
+            "(n, 4) float32",
+            &[Some(n), Some(4)],
+        )?;
+        for (i, s) in self.servos.iter_mut().enumerate() {
+            let u: [f64; 4] = std::array::from_fn(|j| a.as_slice()[i * 4 + j] as f64);
+            s.applied(&u).py()?;
+        }
+        Ok(())
+    }
 }

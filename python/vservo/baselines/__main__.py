@@ -46,7 +46,7 @@ def _trpo(a: argparse.Namespace) -> None:
              variants=[s.strip() for s in a.variants.split(",") if s.strip()],
              model_path=a.model, run_dir=a.run, layer=a.layer, pixel_size=a.pixel_size, n_envs=a.n_envs,
              seed=a.seed, threads=a.threads, iterations=a.iterations, window=a.window,
-             progress=not a.quiet)
+             feedforward=a.feedforward, progress=not a.quiet)
     print(open(os.path.join(a.out, "results.md")).read())
 
 
@@ -102,6 +102,9 @@ def main(argv: Optional[List[str]] = None) -> None:
     t.add_argument("--window", type=float, default=None,
                    help="the servo variant's spatial window sigma (0: none; default: the window "
                         "of the servo --run serves, none with --model)")
+    t.add_argument("--feedforward", type=float, default=None,
+                   help="the servo variant's feedforward rate (0: none; default: the "
+                        "feedforward of the servo --run serves, none with --model)")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--threads", type=int, default=2, help="torch threads")
     t.add_argument("--quiet", action="store_true")

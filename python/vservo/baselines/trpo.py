@@ -85,6 +85,8 @@ class TrpoConfig:
     #: The servo variant's spatial window sigma (``servo_window``; None: none, the paper's
     #: servo): the policy mean and the evaluations fly the windowed servo.
     servo_window: Optional[float] = None
+    #: The servo variant's feedforward rate (``servo_feedforward``; None: none).
+    servo_feedforward: Optional[float] = None
     #: Initial std of the end-to-end policies (paper: 1).
     log_std_init: float = 0.0
     #: Side of the images the pixel CNN sees (128: the camera's; smaller: block means).
@@ -117,6 +119,10 @@ class ObsBuilder:
 
     def build(self, step: ep.Step) -> Any:  # pragma: no cover - interface
         raise NotImplementedError
+
+    def applied(self, actions: np.ndarray) -> None:
+        """The actions (n, 4) the tasks took after the last :meth:`build` (for builders with
+        state between steps; the others ignore it)."""
 
 
 def _block_mean(images: np.ndarray, size: int) -> np.ndarray:
@@ -207,11 +213,15 @@ class ServoTermsObs(ObsBuilder):
 
     def __init__(self, model: "_core.BilinearDynamics",
                  features: Optional[Callable[[np.ndarray], np.ndarray]] = None,
-                 window: Optional[float] = None):
+                 window: Optional[float] = None, feedforward: Optional[float] = None):
         from ..pixels import pixel_features
 
         self.model = model
         self.window = window
+        # The feedforward carries state from step to step: the terms come from one Rust
+        # servo per task, told the actions taken (:meth:`applied`).
+        self.feedforward = feedforward or None
+        self._batch: Optional["_core.ServoTermsBatch"] = None
         self.features = features or pixel_features
         n_cl, c = model.n_cl, model.channels
         std = model.standardizer
@@ -230,9 +240,25 @@ class ServoTermsObs(ObsBuilder):
     def build(self, step: ep.Step) -> Dict[str, np.ndarray]:
         f = self._raw(step.images)
         g = self._goal.get(step)
-        zz, jz, jj = servo_terms(self.model, f, g, self.window)
+        if self.feedforward is None:
+            zz, jz, jj = servo_terms(self.model, f, g, self.window)
+        else:
+            fresh = np.flatnonzero(step.fresh)
+            if self._batch is None or self._n != len(f):
+                self._batch = _core.ServoTermsBatch(self.model, len(f), self.window,
+                                                    self.feedforward)
+                self._n, fresh = len(f), np.arange(len(f))
+            if fresh.size:
+                self._batch.set_goals([int(i) for i in fresh], np.ascontiguousarray(g[fresh]))
+            zz, jz, jj = self._batch.terms(f)
         y = np.concatenate([self.std.apply(f), self.std.apply(g)], axis=1).astype(np.float16)
         return {"zz": zz, "jz": jz, "jj": jj, "y": y}
+
+    def applied(self, actions: np.ndarray) -> None:
+        """The actions (n, 4) the tasks took after the last :meth:`build` (clipped to the box,
+        as the task clips them): the feedforward predicts from them."""
+        if self._batch is not None:
+            self._batch.applied(np.ascontiguousarray(np.clip(actions, -1.0, 1.0), np.float32))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -288,6 +314,7 @@ class TaskVecEnv(VecEnv):
 
     def step_wait(self):
         cost, done, why, episode = self.queue.step(self.vt, self._actions)
+        self.builder.applied(self._actions)
         self.samples += self.num_envs
         infos: List[Dict[str, Any]] = [{} for _ in range(self.num_envs)]
         for i in np.flatnonzero(done):
@@ -423,7 +450,9 @@ class SB3BatchPolicy:
         obs = self.builder.build(step)
         with torch.no_grad():
             a, _ = self.policy.predict(obs, deterministic=True)
-        return np.asarray(a, dtype=np.float32)
+        a = np.asarray(a, dtype=np.float32)
+        self.builder.applied(a)
+        return a
 
 
 @dataclass
@@ -561,7 +590,7 @@ def _eval_task(run: _Run) -> Any:
 
 def _servo_evaluator(model: "_core.BilinearDynamics",
                      features: Optional[Callable[[np.ndarray], np.ndarray]],
-                     window: Optional[float] = None):
+                     window: Optional[float] = None, feedforward: Optional[float] = None):
     def evaluate(run: _Run, episodes: List[ep.Episode]) -> List[float]:
         th = run.model.policy.theta()
         sets = {e.car_set for e in episodes}
@@ -569,7 +598,7 @@ def _servo_evaluator(model: "_core.BilinearDynamics",
         for cs in sorted(sets):
             seeds = [e.seed for e in episodes if e.car_set == cs]
             r = _core.evaluate(model, th, features, cs, len(seeds), seeds, "clip", run.cfg.task,
-                               run.cfg.n_envs, False, window)
+                               run.cfg.n_envs, False, window, feedforward)
             out += r["costs"]
         return out
 
@@ -593,8 +622,9 @@ def train(variant: str, cfg: Optional[TrpoConfig] = None,
         raise InvalidInputError(f"unknown TRPO variant {variant!r}; offered: {', '.join(VARIANTS)}")
     if cfg.iterations < 1:
         raise InvalidInputError(f"iterations must be >= 1, got {cfg.iterations}")
-    if cfg.servo_window is not None and variant != "servo":
-        raise InvalidInputError(f"servo_window applies to the servo variant only, not {variant!r}")
+    if (cfg.servo_window is not None or cfg.servo_feedforward is not None) and variant != "servo":
+        raise InvalidInputError("servo_window and servo_feedforward apply to the servo variant "
+                                f"only, not {variant!r}")
     t0 = time.perf_counter()
     policy_kwargs: Dict[str, Any]
     if variant == "servo":
@@ -605,11 +635,11 @@ def train(variant: str, cfg: Optional[TrpoConfig] = None,
                                     "features=<callable>")
 
         def builder_fn() -> ObsBuilder:
-            return ServoTermsObs(model, features, cfg.servo_window)
+            return ServoTermsObs(model, features, cfg.servo_window, cfg.servo_feedforward)
 
         policy: Any = ServoWeightsPolicy
         policy_kwargs = {"servo_std": cfg.servo_std}
-        evaluator = _servo_evaluator(model, features, cfg.servo_window)
+        evaluator = _servo_evaluator(model, features, cfg.servo_window, cfg.servo_feedforward)
     elif variant == "position":
         builder_fn = PositionObs
         policy = "MlpPolicy"

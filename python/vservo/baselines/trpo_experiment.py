@@ -52,6 +52,21 @@ def bundled_window(run_dir: str) -> Optional[float]:
     return float(sigma)
 
 
+def bundled_feedforward(run_dir: str) -> Optional[float]:
+    """The feedforward rate of the servo an ``fqi`` run directory serves (its
+    ``servo.json``), None where it has none."""
+    path, bundle = _bundle(run_dir)
+    servos = bundle.get("servos")
+    served = servos.get(bundle.get("serve")) if isinstance(servos, dict) else None
+    ff = served.get("feedforward") if isinstance(served, dict) else None
+    if ff is None:
+        return None
+    rate = ff.get("rate") if isinstance(ff, dict) else None
+    if not isinstance(rate, (int, float)):
+        raise InvalidInputError(f"{path}: the served servo's feedforward has no rate")
+    return float(rate)
+
+
 def _bundle(run_dir: str) -> Tuple[str, Dict[str, Any]]:
     path = os.path.join(run_dir, "servo.json")
     try:
@@ -91,12 +106,13 @@ def run_trpo(out: str, budget: str = "small", variants: Sequence[str] = ("servo"
              run_dir: Optional[str] = None, layer: str = "block3",
              pixel_size: Optional[int] = None, n_envs: int = 16, seed: int = 0, threads: int = 2,
              iterations: Optional[int] = None, task: Optional[Dict[str, Any]] = None,
-             window: Optional[float] = None, progress: bool = True) -> Dict[str, Any]:
+             window: Optional[float] = None, feedforward: Optional[float] = None,
+             progress: bool = True) -> Dict[str, Any]:
     """Train and test each TRPO variant; writes ``out/results.json`` and ``out/results.md``.
     The servo variant acts through the dynamics model of ``run_dir`` (an ``fqi`` run
     directory: the model its servo.json records) or of ``model_path``, under the spatial
     window ``window`` (a sigma; 0: none; None: the window of the servo ``run_dir`` serves,
-    none with ``model_path``)."""
+    none with ``model_path``) and feedforward ``feedforward`` (a rate, likewise)."""
     import torch
 
     from . import trpo
@@ -121,13 +137,19 @@ def run_trpo(out: str, budget: str = "small", variants: Sequence[str] = ("servo"
             sigma = window if window is not None else (
                 bundled_window(run_dir) if run_dir and not model_path else None)
             sigma = sigma or None  # 0: none
+            rate = feedforward if feedforward is not None else (
+                bundled_feedforward(run_dir) if run_dir and not model_path else None)
+            rate = rate or None
+        else:
+            rate = None
         if (v in done and done[v]["config"]["iterations"] == iters
-                and done[v]["config"].get("servo_window") == sigma):
+                and done[v]["config"].get("servo_window") == sigma
+                and done[v]["config"].get("servo_feedforward") == rate):
             if progress:
                 print(f"[trpo] {v}: kept from {path}", flush=True)
             continue
         cfg = trpo.TrpoConfig(iterations=iters, n_envs=n_envs, seed=seed, pixel_size=size,
-                              task=task, servo_window=sigma)
+                              task=task, servo_window=sigma, servo_feedforward=rate)
         kw: Dict[str, Any] = {}
         info: Dict[str, Any] = {}
         if v == "servo":
@@ -143,7 +165,8 @@ def run_trpo(out: str, budget: str = "small", variants: Sequence[str] = ("servo"
             kind = model.feature_kind
             kw["model"] = model
             kw["features"] = _features_for(kind, threads)
-            info = {"model": mp, "feature_kind": kind, "servo_window": sigma}
+            info = {"model": mp, "feature_kind": kind, "servo_window": sigma,
+                    "servo_feedforward": rate}
         elif v == "features":
             from ..features import EfficientNetLite0
 
@@ -197,6 +220,8 @@ def table_rows(res: Dict[str, Any]) -> List[Dict[str, Any]]:
             if v == "servo":
                 sigma = d["config"].get("servo_window")
                 win = f", servo window {sigma:g}" if sigma else ""
+                rate = d["config"].get("servo_feedforward")
+                win += f", feedforward {rate:g}" if rate else ""
                 label = f"{kind} feature dynamics + TRPO{win}, {it} iterations"
             elif v == "features":
                 label = f"TRPO end to end: {kind} features (CNN), {it} iterations"
@@ -291,7 +316,8 @@ def merged_trpo_results(trpo_dirs: Sequence[str]) -> Dict[str, Any]:
             # A servo run under a spatial window is a servo of its own (drawn beside the
             # paper's).
             sigma = r.get("config", {}).get("servo_window") if v == "servo" else None
-            v = f"servo-window-{sigma:g}" if sigma else v
+            rate = r.get("config", {}).get("servo_feedforward") if v == "servo" else None
+            v = (f"servo-window-{sigma:g}" if sigma else v) + (f"-ff-{rate:g}" if rate else "")
             if v in merged["variants"]:
                 raise InvalidInputError(f"TRPO variant {v!r} is in more than one of {trpo_dirs}")
             merged["variants"][v] = r
@@ -337,11 +363,16 @@ def sample_efficiency(fqi_results: str, trpo_dir: Any, out: str,
     def _kind_of(v: str) -> str:
         return str(variants.get(v, {}).get("info", {}).get("feature_kind", "deep"))
 
+    def _servo_name(v: str) -> str:
+        c = variants[v].get("config", {})
+        parts = [f"window {c['servo_window']:g}"] if c.get("servo_window") else []
+        parts += [f"feedforward {c['servo_feedforward']:g}"] if c.get("servo_feedforward") else []
+        return f"{_kind_of(v)} dynamics + TRPO (servo weights, {', '.join(parts)})"
+
     for v in variants:
-        if v.startswith("servo-window-"):
-            colors[v] = "tab:olive"
-    names = {v: f"{_kind_of(v)} dynamics + TRPO (servo weights, window {v.rsplit('-', 1)[1]})"
-             for v in variants if v.startswith("servo-window-")}
+        if v.startswith("servo-"):
+            colors[v] = "tab:olive" if "-ff-" not in v else "tab:cyan"
+    names = {v: _servo_name(v) for v in variants if v.startswith("servo-")}
     names |= {"servo": f"{_kind_of('servo')} dynamics + TRPO (servo weights)",
              "position": "TRPO: ground-truth position (MLP)",
              "pixels": "TRPO: raw pixels (CNN)",
