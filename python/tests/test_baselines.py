@@ -257,3 +257,35 @@ def test_trpo_reads_the_model_and_window_of_a_run_bundle(tmp_path):
     assert bundled_window(str(tmp_path)) == 0.25
     with pytest.raises(vservo.InvalidInputError, match="not found"):
         bundled_window(str(tmp_path / "nowhere"))
+
+
+def test_servo_terms_batch_is_the_servos_terms_and_checks_its_arguments(tiny_model):
+    rng = np.random.default_rng(3)
+    f = rng.normal(size=(2, 3, 32, 32)).astype(np.float32)
+    g = rng.normal(size=(2, 3, 32, 32)).astype(np.float32)
+    b = _core.ServoTermsBatch(tiny_model, 2, 0.15)
+    b.set_goals([0, 1], g)
+    # Without a feedforward it has no state: the batch function's terms, step after step.
+    for _ in range(2):
+        for a, w in zip(b.terms(f), _core.servo_terms(tiny_model, f, g, 0.15)):
+            np.testing.assert_allclose(a, w, rtol=1e-12, atol=1e-15)
+        b.applied(np.zeros((2, 4), np.float32))
+    # With one, the second step's terms move with the residual.
+    fed = _core.ServoTermsBatch(tiny_model, 2, 0.15, 0.2)
+    fed.set_goals([0, 1], g)
+    first = fed.terms(f)
+    fed.applied(np.full((2, 4), 0.3, np.float32))
+    assert np.abs(fed.terms(f)[1] - first[1]).max() > 0
+    fed.applied(np.zeros((2, 4), np.float32))
+    with pytest.raises(ValueError, match="observe"):
+        fed.applied(np.zeros((2, 4), np.float32))  # no observation since the last action
+    with pytest.raises(ValueError, match="n must be"):
+        _core.ServoTermsBatch(tiny_model, 0)
+    with pytest.raises(ValueError, match="out of range"):
+        b.set_goals([5], g[:1])
+    with pytest.raises(ValueError, match="features"):
+        b.terms(f[:1])
+    with pytest.raises(ValueError, match="goal"):
+        _core.ServoTermsBatch(tiny_model, 1).terms(f[:1])
+    with pytest.raises(ValueError, match="rate"):
+        _core.ServoTermsBatch(tiny_model, 1, None, 3.0)
