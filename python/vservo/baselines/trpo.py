@@ -222,6 +222,7 @@ class ServoTermsObs(ObsBuilder):
         # servo per task, told the actions taken (:meth:`applied`).
         self.feedforward = feedforward or None
         self._batch: Optional["_core.ServoTermsBatch"] = None
+        self._n = 0  # the tasks _batch serves
         self.features = features or pixel_features
         n_cl, c = model.n_cl, model.channels
         std = model.standardizer

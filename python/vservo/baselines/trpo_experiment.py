@@ -137,19 +137,19 @@ def run_trpo(out: str, budget: str = "small", variants: Sequence[str] = ("servo"
             sigma = window if window is not None else (
                 bundled_window(run_dir) if run_dir and not model_path else None)
             sigma = sigma or None  # 0: none
-            rate = feedforward if feedforward is not None else (
+            ff_rate = feedforward if feedforward is not None else (
                 bundled_feedforward(run_dir) if run_dir and not model_path else None)
-            rate = rate or None
+            ff_rate = ff_rate or None
         else:
-            rate = None
+            ff_rate = None
         if (v in done and done[v]["config"]["iterations"] == iters
                 and done[v]["config"].get("servo_window") == sigma
-                and done[v]["config"].get("servo_feedforward") == rate):
+                and done[v]["config"].get("servo_feedforward") == ff_rate):
             if progress:
                 print(f"[trpo] {v}: kept from {path}", flush=True)
             continue
         cfg = trpo.TrpoConfig(iterations=iters, n_envs=n_envs, seed=seed, pixel_size=size,
-                              task=task, servo_window=sigma, servo_feedforward=rate)
+                              task=task, servo_window=sigma, servo_feedforward=ff_rate)
         kw: Dict[str, Any] = {}
         info: Dict[str, Any] = {}
         if v == "servo":
@@ -166,7 +166,7 @@ def run_trpo(out: str, budget: str = "small", variants: Sequence[str] = ("servo"
             kw["model"] = model
             kw["features"] = _features_for(kind, threads)
             info = {"model": mp, "feature_kind": kind, "servo_window": sigma,
-                    "servo_feedforward": rate}
+                    "servo_feedforward": ff_rate}
         elif v == "features":
             from ..features import EfficientNetLite0
 
