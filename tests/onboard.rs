@@ -8,11 +8,13 @@
 
 mod common;
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use rand::{Rng, SeedableRng};
 use vs_dynamics::bilinear::Variant;
+use vs_dynamics::bundle::{BundledServo, ServoBundle};
 use vs_dynamics::extractor::{FeatureExtractor, PixelFeatures};
 use vs_dynamics::model::ModelFile;
 use vs_dynamics::servo::{servo_action, BoxMode, Theta};
@@ -236,6 +238,20 @@ fn onboard_pixel_loop_equals_the_pipeline_rollout() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// `dir/servo.json` for a pixel model `model.safetensors`, serving FQI from `servos`.
+fn save_pixel_bundle(dir: &Path, servos: &BTreeMap<String, BundledServo>) {
+    ServoBundle::new(
+        "model.safetensors".into(),
+        "pixels",
+        "pixels",
+        "fqi",
+        servos.clone(),
+    )
+    .unwrap()
+    .save(dir)
+    .unwrap();
+}
+
 /// `onboard --run DIR` on the benchmark episode of train-car seed 1,000,005: its actions.
 fn onboard_run_dir(dir: &Path) -> Vec<[f32; 4]> {
     let out = dir.join("actions-run.json");
@@ -264,9 +280,6 @@ fn onboard_run_dir(dir: &Path) -> Vec<[f32; 4]> {
 
 #[test]
 fn onboard_loads_its_servo_from_a_run_directory() {
-    use std::collections::BTreeMap;
-    use vs_dynamics::bundle::{BundledServo, ServoBundle};
-
     let dir = std::env::temp_dir().join(format!("vservo-onboard-run-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let model = tiny_model(&mut PixelFeatures);
@@ -284,16 +297,7 @@ fn onboard_loads_its_servo_from_a_run_directory() {
             feedforward: None,
         },
     );
-    ServoBundle::new(
-        "model.safetensors".into(),
-        "pixels",
-        "pixels",
-        "fqi",
-        servos.clone(),
-    )
-    .unwrap()
-    .save(&dir)
-    .unwrap();
+    save_pixel_bundle(&dir, &servos);
     let actions = onboard_run_dir(&dir);
     assert_eq!(
         actions, by_files.actions,
@@ -334,16 +338,7 @@ fn onboard_loads_its_servo_from_a_run_directory() {
         "the window changed nothing"
     );
     servos.get_mut("fqi").unwrap().window = Some(window);
-    ServoBundle::new(
-        "model.safetensors".into(),
-        "pixels",
-        "pixels",
-        "fqi",
-        servos.clone(),
-    )
-    .unwrap()
-    .save(&dir)
-    .unwrap();
+    save_pixel_bundle(&dir, &servos);
     let actions = onboard_run_dir(&dir);
     assert_eq!(actions, windowed.actions, "--run reads the bundle's window");
     // The feedforward of the prediction residual likewise: `--feedforward` flies the
@@ -372,16 +367,7 @@ fn onboard_loads_its_servo_from_a_run_directory() {
         "the feedforward changed nothing"
     );
     servos.get_mut("fqi").unwrap().feedforward = ff;
-    ServoBundle::new(
-        "model.safetensors".into(),
-        "pixels",
-        "pixels",
-        "fqi",
-        servos.clone(),
-    )
-    .unwrap()
-    .save(&dir)
-    .unwrap();
+    save_pixel_bundle(&dir, &servos);
     assert_eq!(
         onboard_run_dir(&dir),
         fed.actions,

@@ -346,9 +346,9 @@ impl ServoPolicy {
             .goal
             .as_ref()
             .ok_or_else(|| invalid("servo goal", "not set: call set_goal first"))?;
-        // Checked before the feedforward copies y.
-        self.model.expect_input("servo features y", y)?;
         if let Some(st) = &mut self.feedforward {
+            // Checked before the feedforward copies y (servo_terms_windowed checks it too).
+            self.model.expect_input("servo features y", y)?;
             st.observe(y, goal);
             goal = &st.goal;
         }

@@ -58,11 +58,8 @@ pub fn servo_terms<'py>(
     let terms = guard(|| {
         py.detach(|| -> Result<Vec<ChannelTerms>, AnyError> {
             let mut out = vec![ChannelTerms::default(); n * n_cl];
-            let size = c * h * w;
-            let pyramid = |i: usize, data: &[f32]| -> Result<FeaturePyramid, AnyError> {
-                let raw = FeatureMaps::new(c, h, w, data[i * size..(i + 1) * size].to_vec())?;
-                Ok(FeaturePyramid::build(&raw, &std, d.n_levels())?)
-            };
+            let pyramid =
+                |i: usize, data: &[f32]| row_pyramid(data, i, c, (h, w), &std, d.n_levels());
             for (i, chunk) in out.chunks_exact_mut(n_cl).enumerate() {
                 d.servo_terms_windowed(
                     &pyramid(i, fs)?,
@@ -110,15 +107,23 @@ impl PyServoTermsBatch {
     }
 
     fn pyramid(&self, data: &[f32], i: usize) -> Result<FeaturePyramid, AnyError> {
-        let n = self.channels * self.size.0 * self.size.1;
-        let raw = FeatureMaps::new(
-            self.channels,
-            self.size.0,
-            self.size.1,
-            data[i * n..(i + 1) * n].to_vec(),
-        )?;
-        Ok(FeaturePyramid::build(&raw, &self.std, self.n_levels)?)
+        row_pyramid(data, i, self.channels, self.size, &self.std, self.n_levels)
     }
+}
+
+/// The standardized pyramid of row `i` of a (N, c, h, w) batch of raw features, as
+/// `ServoPolicy` builds it.
+fn row_pyramid(
+    data: &[f32],
+    i: usize,
+    c: usize,
+    (h, w): (usize, usize),
+    std: &Standardizer,
+    n_levels: usize,
+) -> Result<FeaturePyramid, AnyError> {
+    let n = c * h * w;
+    let raw = FeatureMaps::new(c, h, w, data[i * n..(i + 1) * n].to_vec())?;
+    Ok(FeaturePyramid::build(&raw, std, n_levels)?)
 }
 
 #[pymethods]

@@ -43,7 +43,7 @@ from torch import nn
 from .. import _core
 from ..errors import InvalidInputError
 from . import episodes as ep
-from .servo_torch import servo_action, servo_terms
+from .servo_torch import servo_action
 
 try:  # the `rl` extra
     from sb3_contrib import TRPO
@@ -218,8 +218,9 @@ class ServoTermsObs(ObsBuilder):
 
         self.model = model
         self.window = window
-        # The feedforward carries state from step to step: the terms come from one Rust
-        # servo per task, told the actions taken (:meth:`applied`).
+        # The terms come from one Rust servo per task, which keeps its goal's pyramid and,
+        # with a feedforward, its state from step to step (told the actions taken,
+        # :meth:`applied`).
         self.feedforward = feedforward or None
         self._batch: Optional["_core.ServoTermsBatch"] = None
         self._n = 0  # the tasks _batch serves
@@ -241,17 +242,14 @@ class ServoTermsObs(ObsBuilder):
     def build(self, step: ep.Step) -> Dict[str, np.ndarray]:
         f = self._raw(step.images)
         g = self._goal.get(step)
-        if self.feedforward is None:
-            zz, jz, jj = servo_terms(self.model, f, g, self.window)
-        else:
-            fresh = np.flatnonzero(step.fresh)
-            if self._batch is None or self._n != len(f):
-                self._batch = _core.ServoTermsBatch(self.model, len(f), self.window,
-                                                    self.feedforward)
-                self._n, fresh = len(f), np.arange(len(f))
-            if fresh.size:
-                self._batch.set_goals([int(i) for i in fresh], np.ascontiguousarray(g[fresh]))
-            zz, jz, jj = self._batch.terms(f)
+        fresh = np.flatnonzero(step.fresh)
+        if self._batch is None or self._n != len(f):
+            self._batch = _core.ServoTermsBatch(self.model, len(f), self.window,
+                                                self.feedforward)
+            self._n, fresh = len(f), np.arange(len(f))
+        if fresh.size:
+            self._batch.set_goals([int(i) for i in fresh], np.ascontiguousarray(g[fresh]))
+        zz, jz, jj = self._batch.terms(f)
         y = np.concatenate([self.std.apply(f), self.std.apply(g)], axis=1).astype(np.float16)
         return {"zz": zz, "jz": jz, "jj": jj, "y": y}
 

@@ -40,31 +40,28 @@ def bundled_model(run_dir: str) -> str:
 def bundled_window(run_dir: str) -> Optional[float]:
     """The window sigma of the servo an ``fqi`` run directory serves (its ``servo.json``),
     None where it flies none."""
-    path, bundle = _bundle(run_dir)
-    servos = bundle.get("servos")
-    served = servos.get(bundle.get("serve")) if isinstance(servos, dict) else None
-    win = served.get("window") if isinstance(served, dict) else None
-    if win is None:
-        return None
-    sigma = win.get("sigma") if isinstance(win, dict) else None
-    if not isinstance(sigma, (int, float)):
-        raise InvalidInputError(f"{path}: the served servo's window has no sigma")
-    return float(sigma)
+    return _served_setting(run_dir, "window", "sigma")
 
 
 def bundled_feedforward(run_dir: str) -> Optional[float]:
     """The feedforward rate of the servo an ``fqi`` run directory serves (its
     ``servo.json``), None where it has none."""
+    return _served_setting(run_dir, "feedforward", "rate")
+
+
+def _served_setting(run_dir: str, key: str, field: str) -> Optional[float]:
+    """``servos[serve][key][field]`` of a run's bundle; None where the served servo has no
+    ``key``."""
     path, bundle = _bundle(run_dir)
     servos = bundle.get("servos")
     served = servos.get(bundle.get("serve")) if isinstance(servos, dict) else None
-    ff = served.get("feedforward") if isinstance(served, dict) else None
-    if ff is None:
+    setting = served.get(key) if isinstance(served, dict) else None
+    if setting is None:
         return None
-    rate = ff.get("rate") if isinstance(ff, dict) else None
-    if not isinstance(rate, (int, float)):
-        raise InvalidInputError(f"{path}: the served servo's feedforward has no rate")
-    return float(rate)
+    value = setting.get(field) if isinstance(setting, dict) else None
+    if not isinstance(value, (int, float)):
+        raise InvalidInputError(f"{path}: the served servo's {key} has no {field}")
+    return float(value)
 
 
 def _bundle(run_dir: str) -> Tuple[str, Dict[str, Any]]:
@@ -132,16 +129,14 @@ def run_trpo(out: str, budget: str = "small", variants: Sequence[str] = ("servo"
         if v not in trpo.VARIANTS:
             raise InvalidInputError(f"unknown variant {v!r}; offered: {', '.join(trpo.VARIANTS)}")
         iters = iterations or BUDGETS[budget][v]
-        sigma = None
+        sigma = ff_rate = None
         if v == "servo":
-            sigma = window if window is not None else (
-                bundled_window(run_dir) if run_dir and not model_path else None)
-            sigma = sigma or None  # 0: none
-            ff_rate = feedforward if feedforward is not None else (
-                bundled_feedforward(run_dir) if run_dir and not model_path else None)
-            ff_rate = ff_rate or None
-        else:
-            ff_rate = None
+            # Given: that value (0: none); else the served servo's with --run.
+            run = None if model_path else run_dir
+            sigma = (window if window is not None
+                     else bundled_window(run) if run else None) or None
+            ff_rate = (feedforward if feedforward is not None
+                       else bundled_feedforward(run) if run else None) or None
         if (v in done and done[v]["config"]["iterations"] == iters
                 and done[v]["config"].get("servo_window") == sigma
                 and done[v]["config"].get("servo_feedforward") == ff_rate):
