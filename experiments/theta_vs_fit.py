@@ -3,7 +3,7 @@ Spearman rank correlations between the weights and each statistic of a run's mod
 (written by an `fqi` run with a model-derived `fqi.init`), per level the weights beside the
 statistics.
 
-    .venv/bin/python benches/theta_vs_fit.py RUN_DIR THETA
+    .venv/bin/python experiments/theta_vs_fit.py RUN_DIR THETA
 
 THETA: a theta JSON file ({"w": [...], "lambda": [...]}, e.g. RUN_DIR/theta-fqi.json), or
 docs/results/trpo-servo/results.json (the last checkpoint's theta of TRPO on the servo's

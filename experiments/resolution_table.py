@@ -2,7 +2,7 @@
 `fqi sweep --layers ...` (one run per feature spec), and its plot: test cost against the
 whole run's wall time, one point per configuration, the Pareto front drawn.
 
-    .venv/bin/python benches/resolution_table.py runs/res [--plot docs/resolution.png]
+    .venv/bin/python experiments/resolution_table.py runs/res [--plot docs/resolution.png]
         [--extra docs/results/block7.json ...]
 
 `--extra` adds runs measured elsewhere (results.json files, e.g. the dilated rows of an

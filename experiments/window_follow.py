@@ -1,13 +1,13 @@
 """Where should the servo's spatial window sit? (issue 22, docs/results.md "The servo's spatial
 window"). An oracle measurement on the held-out validation episodes (validation seeds
-1,200..1,299): theta's servo through a numpy copy (benches/servo_prior_levels.py's terms, with
+1,200..1,299): theta's servo through a numpy copy (experiments/servo_prior_levels.py's terms, with
 per-position weights m(p), mean 1 per level, as `vs_dynamics::Window`), its window
 
 * `center`: centred on the image, where the goal shows the car (the servo's `servo_window`);
 * `car`: centred on the car's current ground-truth box (an oracle tracker);
 * `union`: the mean of the two (where the car is and where it should be).
 
-    .venv/bin/python benches/window_follow.py RUN_DIR --sigma 0.125 [--n 100] [--windows center,car,union]
+    .venv/bin/python experiments/window_follow.py RUN_DIR --sigma 0.125 [--n 100] [--windows center,car,union]
 
 RUN_DIR gives the model, the features and the task (its servo.json and config.toml); theta = 1
 unless --theta FILE (a theta JSON). The `car` and `union` rows see ground truth: they bound what

@@ -5,7 +5,7 @@ validation range: the runs of docs/results.md select and learn on 1,000..1,199 a
 variants on trajectories that neither their selection nor their learning saw, without
 touching the test episodes.
 
-    .venv/bin/python benches/fqi_heldout.py RUN_DIR... [--first 200] [--n 100] [--json FILE]
+    .venv/bin/python experiments/heldout_validation_column.py RUN_DIR... [--first 200] [--n 100] [--json FILE]
         [--trpo docs/results/trpo-servo/results.json]
 
 (`--trpo`: TRPO-50's last theta on the servo's weights too, flown with the first run's model,

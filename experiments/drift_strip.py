@@ -2,7 +2,7 @@
 image, then frames 25, 50, 75 and 100 of the servo with TRPO-50's theta, one row per episode,
 without and with a window.
 
-    .venv/bin/python benches/drift_strip.py RUN_DIR --trpo docs/results/trpo-servo/results.json \
+    .venv/bin/python experiments/drift_strip.py RUN_DIR --trpo docs/results/trpo-servo/results.json \
         --episodes 1,16,0 [--window 0.125] --out docs/strips/drift.png
 
 RUN_DIR gives the model, the features and the task; episode k is validation seed 1,200 + k.

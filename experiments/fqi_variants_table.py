@@ -1,8 +1,8 @@
-"""Summarise `benches/fqi_variants.sh OUT ...`: one row per variant, the mean over its seeds
-of FQI's test cost (train / novel cars), its validation cost at the chosen theta, and the
-trajectories it used (training rollouts + validation rollouts), with each seed's values.
+"""Summarise `experiments/fqi_variants_table.sh OUT ...`: one row per variant, the mean over
+its seeds of FQI's test cost (train / novel cars), its validation cost at the chosen theta, and
+the trajectories it used (training rollouts + validation rollouts), with each seed's values.
 
-    .venv/bin/python benches/fqi_variants.py OUT [--json FILE]   (FILE: every seed's numbers)
+    .venv/bin/python experiments/fqi_variants_table.py OUT [--json FILE]   (FILE: every seed's numbers)
 """
 import argparse
 import json

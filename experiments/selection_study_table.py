@@ -1,11 +1,11 @@
 """How well FQI's validation picks among its candidates (issue 22): for runs whose selection
 validated each candidate theta on more than the protocol's 10 episodes (`fqi.validation_episodes
-= N`, e.g. the `val110` variant of benches/fqi_variants.sh), the candidates are the same as with
-10 (each sampling iteration rolls out the latest theta, whatever the selection), so one run
-shows what a 10-episode choice picks and how that choice scores on the other N - 10
+= N`, e.g. the `val110` variant of experiments/fqi_variants_table.sh), the candidates are the
+same as with 10 (each sampling iteration rolls out the latest theta, whatever the selection), so
+one run shows what a 10-episode choice picks and how that choice scores on the other N - 10
 episodes, beside the choice the held-out episodes would make and the one all N make.
 
-    .venv/bin/python benches/fqi_selection.py RUN_DIR... [--json FILE]
+    .venv/bin/python experiments/selection_study_table.py RUN_DIR... [--json FILE]
 
 Per run: each candidate's mean cost on the first 10 episodes and on the held-out rest; the
 iteration each rule picks and its held-out cost; the Spearman correlation of the two

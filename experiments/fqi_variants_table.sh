@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # FQI variants (issue 22), each on the same cached dynamics model, episodes and budget: one
 # `fqi --methods fqi` run per variant and exploration-noise seed, into OUT/<variant>-seed<k>.
-# Finished runs (results.json present) are kept. Summarise with benches/fqi_variants.py OUT.
+# Finished runs (results.json present) are kept. Summarise with
+# experiments/fqi_variants_table.py OUT.
 #
-#   bash benches/fqi_variants.sh OUT CACHE FEATURES "0 1 2" VARIANT...
+#   bash experiments/fqi_variants_table.sh OUT CACHE FEATURES "0 1 2" VARIANT...
 #
 # FQI_FLAGS (environment) adds flags to every run, e.g. FQI_FLAGS="--data-trajectories 1000".
 #
@@ -24,7 +25,7 @@
 #   noise0/005/01/04  exploration noise std 0 / 0.05 / 0.1 / 0.4 (default 0.2)
 #   valN        FQI's selection validates each candidate on N episodes (fqi.validation_episodes;
 #               default 10, the protocol's shared set); val110 is a diagnostic of the selection
-#               (benches/fqi_selection.py), over any budget
+#               (experiments/selection_study_table.py), over any budget
 #   voN         FQI's validation episodes start N seeds later (fqi.validation_offset):
 #               replicates with other selection states
 #   lovN        learn on the validation rollouts (fqi.learn_on_validation: noise 0, N

@@ -10,7 +10,7 @@ spatial window"), on the held-out validation episodes (validation seeds 1,200..1
 * `levels`: the pyramid's levels reweighted (theta's w of level l times a factor), through
   `vservo.evaluate`.
 
-    .venv/bin/python benches/servo_prior_levels.py RUN_DIR --trpo docs/results/trpo-servo/results.json \
+    .venv/bin/python experiments/servo_prior_levels.py RUN_DIR --trpo docs/results/trpo-servo/results.json \
         {prior --mus 0,0.3,1,3,10 | levels}
 
 Thetas: TRPO-50's last theta on the servo's weights and RUN_DIR's FQI theta.

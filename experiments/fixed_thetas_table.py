@@ -1,8 +1,9 @@
 """The servo's spatial window (issue 22): fixed thetas flown under windows of several widths on
 the held-out validation episodes (train cars, validation seeds 1,200..1,299, which no FQI run
-selects or learns on; see benches/fqi_heldout.py), to choose a window on validation alone.
+selects or learns on; see experiments/heldout_validation_column.py), to choose a window on
+validation alone.
 
-    .venv/bin/python benches/servo_window.py RUN_DIR --windows 0,0.0625,0.125,0.1875,0.25
+    .venv/bin/python experiments/fixed_thetas_table.py RUN_DIR --windows 0,0.0625,0.125,0.1875,0.25
         [--trpo docs/results/trpo-servo/results.json] [--runs RUN_DIR...] [--lambdas 0.3,3]
         [--feedforwards 0,0.1] [--json FILE]
 
