@@ -1,6 +1,7 @@
 """Image strips of held-out validation episodes (issue 22, the servo's spatial window): the goal
 image, then frames 25, 50, 75 and 100 of the servo with TRPO-50's theta, one row per episode,
-without and with a window.
+without and with a window (`--window SIGMA`: the servo spec {"window": SIGMA}, the paper's
+servo otherwise).
 
     .venv/bin/python experiments/drift_strip.py RUN_DIR --trpo docs/results/trpo-servo/results.json \
         --episodes 1,16,0 [--window 0.125] --out docs/strips/drift.png
@@ -28,7 +29,7 @@ def main():
     ap.add_argument("--window", type=float)
     ap.add_argument("--out", type=pathlib.Path, required=True)
     args = ap.parse_args()
-    bundle = json.loads((args.run / "servo.json").read_text())
+    bundle = vservo.read_servo_bundle(str(args.run))  # model file, features, ...
     cfg = tomllib.loads((args.run / "config.toml").read_text())
     ex = open_extractor(bundle["features"], backend="onnxruntime")
     model = vservo.BilinearDynamics.load(bundle["model"])
@@ -38,7 +39,8 @@ def main():
     rows = []
     for k in [int(e) for e in args.episodes.split(",")]:
         obs, _ = env.reset(options={"episode_seed": VALIDATION_BASE + 200 + k})
-        servo = vservo.ServoPolicy(model, theta, obs["goal"], ex, window=args.window)
+        servo = vservo.ServoPolicy(model, theta, obs["goal"], ex,
+                                   servo={"window": args.window or 0.0})
         frames, cost = [obs["goal"]], 0.0
         while True:
             obs, r, term, trunc, info = env.step(servo.act_image(obs["image"]))

@@ -12,7 +12,8 @@ theta = 1 (the unweighted servo), TRPO-50's last theta on the servo's weights wi
 the FQI theta of each --runs directory; `--lambdas` adds theta = 1 with every lambda_j set to
 each value; `--feedforwards` flies each under the servo's feedforward of its prediction
 residual at each rate (0: none). Window 0 is none (the paper's servo); the others are
-the window's std in fractions of the image width (0.125: 16 px of 128). Prints mean +-
+the window's std in fractions of the image width (0.125: 16 px of 128). Each is the servo
+spec {"mode": "clip", "window": W, "feedforward": F} (the run's own spec is not used). Prints mean +-
 standard error over the episodes, the median and how many cost over 3 (the drifts).
 """
 import argparse
@@ -39,7 +40,7 @@ def main():
     ap.add_argument("--lambdas", default="", help="theta = 1 with lambda = each of these too")
     ap.add_argument("--json", type=pathlib.Path)
     args = ap.parse_args()
-    bundle = json.loads((args.run / "servo.json").read_text())
+    bundle = vservo.read_servo_bundle(str(args.run))  # model file, features, ...
     cfg = tomllib.loads((args.run / "config.toml").read_text())
     # Pixel models take no extractor (vservo.evaluate computes the pixel features itself).
     ex = (None if bundle["features"] == "pixels"
@@ -61,8 +62,9 @@ def main():
     for name, theta in thetas:
         for w in [float(x) for x in args.windows.split(",")]:
             for ff in [float(x) for x in args.feedforwards.split(",")]:
+                servo = {"mode": "clip", "window": w, "feedforward": ff}  # 0: none
                 r = vservo.evaluate(model, theta, ex, seeds=seeds, task=cfg["task"],
-                                    progress=False, window=w or None, feedforward=ff or None)
+                                    progress=False, servo=servo)
                 over = sum(c > 3 for c in r.costs)
                 med = statistics.median(r.costs)
                 print(f"| {name} | {w:g} | {ff:g} | {r.mean:.2f} ± {r.stderr:.2f} | {med:.2f} "

@@ -45,10 +45,10 @@
 #   agg100, agg300  one round of data aggregation: the unweighted servo of the first model flies
 #               100 / 300 noisy episodes, its full-length ones join the data, the model is
 #               trained again on both (a model of its own)
-#   winN        the servo's spatial window, std 0.N of the image width (servo_window; win125:
-#               16 px of 128, win1875: 24 px), for every servo of the run
+#   winN        the servo's spatial window, std 0.N of the image width ([servo] window;
+#               win125: 16 px of 128, win1875: 24 px), for every servo of the run
 #   ffN         the servo's feedforward of its prediction residual at rate 0.N
-#               (servo_feedforward; ff2: 0.2, ff1: 0.1), for every servo of the run
+#               ([servo] feedforward; ff2: 0.2, ff1: 0.1), for every servo of the run
 #   and any "+"-joined combination, e.g. baseline+paired or s10+baseline.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -85,7 +85,7 @@ keys() {
     low33) echo "low_action_share = 0.33" ;;
     low67) echo "low_action_share = 0.67" ;;
     # The model's keys live outside [fqi]: "top:" before every table, "train:" in [train],
-    # "aggregate:" in [aggregate].
+    # "aggregate:" in [aggregate]; the servo's in [servo] ("servo:").
     nf3) echo "top:n_f = 3" ;;
     nf7) echo "top:n_f = 7" ;;
     wd0) echo "train:weight_decay = 0.0" ;;
@@ -94,8 +94,8 @@ keys() {
     agg100) echo "aggregate:trajectories = 100" ;;
     agg300) echo "aggregate:trajectories = 300" ;;
     # Numbered parts: sN, stN, valN, voN, lovN, winN, ffN.
-    win[0-9]*) echo "top:servo_window = 0.${1#win}" ;;
-    ff[0-9]*) echo "top:servo_feedforward = 0.${1#ff}" ;;
+    win[0-9]*) echo "servo:window = 0.${1#win}" ;;
+    ff[0-9]*) echo "servo:feedforward = 0.${1#ff}" ;;
     s[0-9]*) echo "sampling_iters = ${1#s}" ;;
     st[0-9]*) echo "state_offset = ${1#st}" ;;
     val[0-9]*) echo "validation_episodes = ${1#val}" ;;
@@ -120,10 +120,13 @@ for variant in "$@"; do
     done
     {
       for k in "${lines[@]}"; do [[ $k == top:* ]] && echo "${k#top:}"; done
-      # No servo window unless a part sets one (the main job's default has one since
-      # 2026-12-24; 0 turns it off).
-      printf '%s\n' "${lines[@]}" | grep -q '^top:servo_window' || echo "servo_window = 0.0"
-      printf '%s\n' "${lines[@]}" | grep -q '^top:servo_feedforward' || echo "servo_feedforward = 0.0"
+      # The servo: clip, and no window or feedforward unless a part sets one (the main job's
+      # base config has both since 2026-12-24; 0 turns each off).
+      echo "[servo]"
+      echo 'mode = "clip"'
+      for k in "${lines[@]}"; do [[ $k == servo:* ]] && echo "${k#servo:}"; done
+      printf '%s\n' "${lines[@]}" | grep -q '^servo:window' || echo "window = 0.0"
+      printf '%s\n' "${lines[@]}" | grep -q '^servo:feedforward' || echo "feedforward = 0.0"
       if printf '%s\n' "${lines[@]}" | grep -q '^train:'; then
         echo "[train]"
         for k in "${lines[@]}"; do [[ $k == train:* ]] && echo "${k#train:}"; done
@@ -134,7 +137,9 @@ for variant in "$@"; do
       fi
       echo "[fqi]"
       echo "noise_seed = $((0xF00000 + seed * 0x10000))"
-      for k in "${lines[@]}"; do [[ $k != top:* && $k != train:* && $k != aggregate:* ]] && echo "$k"; done
+      for k in "${lines[@]}"; do
+        [[ $k != top:* && $k != servo:* && $k != train:* && $k != aggregate:* ]] && echo "$k"
+      done
     } >"$cfg"
     # Every variant states its S: the paper's 2 unless a part sets it (the main job's default
     # run has S = 10, so leaving it out would change what "paper" means).

@@ -9,10 +9,10 @@ touching the test episodes.
         [--trpo docs/results/trpo-servo/results.json]
 
 (`--trpo`: TRPO-50's last theta on the servo's weights too, flown with the first run's model,
-features and servo window: the yardstick on the same episodes. Each run's theta flies under
-the spatial window its run learned with, `servo.json`'s; `--window S` flies every theta under
-a window of std S instead, `--window 0` under none; likewise the servo's feedforward,
-`--feedforward R`.)
+features and servo: the yardstick on the same episodes. Each run's theta flies under the
+servo spec its run learned with, `servo.json`'s (box mode, spatial window, feedforward);
+`--window S` flies every theta under a window of std S instead, `--window 0` under none;
+likewise the servo's feedforward, `--feedforward R`.)
 
 Prints one row per run and one per variant (the runs' names without `-seedK`, `+stK`, `+voK`:
 their replicates), mean +- standard error over episodes.
@@ -44,28 +44,28 @@ def main():
     seeds = [VALIDATION_BASE + args.first + i for i in range(args.n)]
     extractors, models, out = {}, {}, {}
     for run in args.runs:
-        bundle = json.loads((run / "servo.json").read_text())
+        # The FQI servo as the run recorded it: model file, features, servo spec.
+        bundle = vservo.read_servo_bundle(str(run), "fqi")
         cfg = tomllib.loads((run / "config.toml").read_text())
         spec = bundle["features"]
-        if spec not in extractors:
-            extractors[spec] = open_extractor(spec, backend="onnxruntime")
+        if spec not in extractors:  # pixel models take none (evaluate computes the pixels)
+            extractors[spec] = (None if spec == "pixels"
+                                else open_extractor(spec, backend="onnxruntime"))
         if bundle["model"] not in models:
             models[bundle["model"]] = vservo.BilinearDynamics.load(bundle["model"])
         thetas = [(run.name, json.loads((run / "theta-fqi.json").read_text()))]
         if args.trpo and run == args.runs[0]:
             trpo = json.loads(args.trpo.read_text())["variants"]["servo"]["checkpoints"][-1]
             thetas.append(("TRPO-50 on the servo's weights", trpo["theta"]))
-        window = (bundle["servos"]["fqi"].get("window") or {}).get("sigma")
+        servo = dict(bundle["servo"])  # the spec's dict form: mode, window, feedforward
         if args.window is not None:
-            window = args.window or None
-        ff = (bundle["servos"]["fqi"].get("feedforward") or {}).get("rate")
+            servo["window"] = args.window
         if args.feedforward is not None:
-            ff = args.feedforward or None
+            servo["feedforward"] = args.feedforward
         for name, t in thetas:
             theta = vservo.Theta(t["w"], t["lambda"])
             r = vservo.evaluate(models[bundle["model"]], theta, extractors[spec], seeds=seeds,
-                                mode=bundle["servos"]["fqi"]["mode"].lower(), task=cfg["task"],
-                                progress=False, window=window, feedforward=ff)
+                                task=cfg["task"], progress=False, servo=servo)
             out[name] = {"mean": r.mean, "stderr": r.stderr, "costs": list(r.costs)}
             print(f"| {name} | {r.mean:.2f} ± {r.stderr:.2f} |", flush=True)
     groups = {}

@@ -71,7 +71,7 @@ def main():
     ap.add_argument("--mus", default="0,0.3,1,3,10")
     ap.add_argument("--n", type=int, default=100)
     args = ap.parse_args()
-    bundle = json.loads((args.run / "servo.json").read_text())
+    bundle = vservo.read_servo_bundle(str(args.run))  # model file, features, ...
     task = tomllib.loads((args.run / "config.toml").read_text())["task"]
     ex = open_extractor(bundle["features"], backend="onnxruntime")
     model = vservo.BilinearDynamics.load(bundle["model"])
@@ -88,8 +88,9 @@ def main():
         else:
             for scales in LEVEL_SCALES:
                 w = np.array(t["w"]).reshape(len(scales), -1) * np.array(scales)[:, None]
+                # The paper's servo (no window, no feedforward), as prior_cost's.
                 r = vservo.evaluate(model, vservo.Theta(list(w.ravel()), t["lambda"]), ex,
-                                    seeds=seeds, task=task, progress=False)
+                                    seeds=seeds, task=task, progress=False, servo="paper")
                 print(f"{name} levels x{scales}: {r.mean:.2f} ± {r.stderr:.2f}", flush=True)
 
 

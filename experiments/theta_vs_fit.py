@@ -29,7 +29,7 @@ def load_theta(path):
 def main():
     run = pathlib.Path(sys.argv[1])
     fit = json.loads((run / "model-fit.json").read_text())
-    model = vservo.BilinearDynamics.load(json.loads((run / "servo.json").read_text())["model"])
+    model = vservo.BilinearDynamics.load(vservo.read_servo_bundle(str(run))["model"])
     theta = load_theta(sys.argv[2])
     w = np.array(theta["w"])
     if len(w) != len(fit):

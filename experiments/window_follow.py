@@ -3,7 +3,7 @@ window"). An oracle measurement on the held-out validation episodes (validation 
 1,200..1,299): theta's servo through a numpy copy (experiments/servo_prior_levels.py's terms, with
 per-position weights m(p), mean 1 per level, as `vs_dynamics::Window`), its window
 
-* `center`: centred on the image, where the goal shows the car (the servo's `servo_window`);
+* `center`: centred on the image, where the goal shows the car (the servo spec's `window`);
 * `car`: centred on the car's current ground-truth box (an oracle tracker);
 * `union`: the mean of the two (where the car is and where it should be).
 
@@ -103,7 +103,7 @@ def main():
     args = ap.parse_args()
     global ALPHA
     ALPHA = args.alpha
-    bundle = json.loads((args.run / "servo.json").read_text())
+    bundle = vservo.read_servo_bundle(str(args.run))  # model file, features, ...
     task = tomllib.loads((args.run / "config.toml").read_text())["task"]
     ex = open_extractor(bundle["features"], backend="onnxruntime")
     model = vservo.BilinearDynamics.load(bundle["model"])

@@ -98,8 +98,12 @@ fn pipeline_run_windowed(
     feedforward: Option<vs_dynamics::Feedforward>,
 ) -> PipelineRun {
     let mut src = SimSource::new(TaskParams::default(), 1, model, extractor).unwrap();
-    src.set_window(window).unwrap();
-    src.set_feedforward(feedforward).unwrap();
+    src.set_servo(vs_dynamics::ServoSpec {
+        mode: BoxMode::Clip,
+        window,
+        feedforward,
+    })
+    .unwrap();
     let policy = PolicySpec::Servo {
         theta: theta.clone(),
         mode: BoxMode::Clip,
@@ -121,6 +125,9 @@ fn pipeline_run_windowed(
         costs: r.costs,
     }
 }
+
+/// `onboard --servo paper`: the servo the plain pipeline rollouts fly.
+const PAPER: &[&str] = &["--servo", "paper"];
 
 struct OnboardRun {
     actions: Vec<[f32; 4]>,
@@ -212,7 +219,7 @@ fn onboard_pixel_loop_equals_the_pipeline_rollout() {
         Episode::new("novel", 1_000_004),
     ] {
         let pipe = pipeline_run(&model, Box::new(PixelFeatures), &theta, &episode);
-        let onboard = onboard_run(&dir, &model, &theta, "pixels", &[], &episode);
+        let onboard = onboard_run(&dir, &model, &theta, "pixels", PAPER, &episode);
         assert_same_loop(&onboard, &pipe);
     }
     // A model of other features is refused before the loop starts.
@@ -286,15 +293,13 @@ fn onboard_loads_its_servo_from_a_run_directory() {
     let theta = theta_for(model.dynamics.n_cl());
     let episode = Episode::new("train", 1_000_005);
     // onboard_run writes model.safetensors and theta.json into `dir`: the bundle names them.
-    let by_files = onboard_run(&dir, &model, &theta, "pixels", &[], &episode);
+    let by_files = onboard_run(&dir, &model, &theta, "pixels", PAPER, &episode);
     let mut servos = BTreeMap::new();
     servos.insert(
         "fqi".to_string(),
         BundledServo {
             theta: Some("theta.json".into()),
-            mode: BoxMode::Clip,
-            window: None,
-            feedforward: None,
+            servo: vs_dynamics::ServoSpec::paper(),
         },
     );
     save_pixel_bundle(&dir, &servos);
@@ -313,8 +318,8 @@ fn onboard_loads_its_servo_from_a_run_directory() {
     let err = String::from_utf8_lossy(&st.stderr);
     assert!(!st.status.success() && err.contains("fqi"), "{err}");
 
-    // A windowed servo: `--window` flies the pipeline's windowed rollout, and a bundle that
-    // records the window gives the same loop through `--run`.
+    // A windowed servo: `--servo window=SIGMA` flies the pipeline's windowed rollout, and a
+    // bundle that records the window gives the same loop through `--run`.
     let window = vs_dynamics::Window::centered(0.125).unwrap();
     let pipe = pipeline_run_windowed(
         &model,
@@ -329,7 +334,7 @@ fn onboard_loads_its_servo_from_a_run_directory() {
         &model,
         &theta,
         "pixels",
-        &["--window", "0.125"],
+        &["--servo", "window=0.125"],
         &episode,
     );
     assert_same_loop(&windowed, &pipe);
@@ -337,11 +342,11 @@ fn onboard_loads_its_servo_from_a_run_directory() {
         windowed.actions, by_files.actions,
         "the window changed nothing"
     );
-    servos.get_mut("fqi").unwrap().window = Some(window);
+    servos.get_mut("fqi").unwrap().servo.window = Some(window);
     save_pixel_bundle(&dir, &servos);
     let actions = onboard_run_dir(&dir);
     assert_eq!(actions, windowed.actions, "--run reads the bundle's window");
-    // The feedforward of the prediction residual likewise: `--feedforward` flies the
+    // The feedforward of the prediction residual likewise: `--servo` with it flies the
     // pipeline's rollout (the servo predicts from the action it applied), and `--run` reads
     // it from the bundle.
     let ff = vs_dynamics::Feedforward::from_rate(0.2).unwrap();
@@ -358,40 +363,31 @@ fn onboard_loads_its_servo_from_a_run_directory() {
         &model,
         &theta,
         "pixels",
-        &["--window", "0.125", "--feedforward", "0.2"],
+        &["--servo", "mode=clip,window=0.125,feedforward=0.2"],
         &episode,
     );
     assert_same_loop(&fed, &pipe);
+    // Without --servo, --model flies the base config's servo (the main job's: this one).
+    let default = onboard_run(&dir, &model, &theta, "pixels", &[], &episode);
+    assert_eq!(default.actions, fed.actions, "--model's default servo");
     assert_ne!(
         fed.actions, windowed.actions,
         "the feedforward changed nothing"
     );
-    servos.get_mut("fqi").unwrap().feedforward = ff;
+    servos.get_mut("fqi").unwrap().servo.feedforward = ff;
     save_pixel_bundle(&dir, &servos);
     assert_eq!(
         onboard_run_dir(&dir),
         fed.actions,
         "--run reads the bundle's feedforward"
     );
-    // The window is the bundle's with --run, and a bad one is refused naming the flag.
+    // The servo is the bundle's with --run, a bad one is refused saying what is wrong, and
+    // the flags of the earlier format say where they went.
+    let run = dir.to_str().unwrap();
     for (args, want) in [
         (
-            vec!["--run", dir.to_str().unwrap(), "--window", "0.1", "--sim"],
-            "--window",
-        ),
-        (
-            vec!["--model", "m", "--theta", "t", "--window", "-1", "--sim"],
-            "--window",
-        ),
-        (
-            vec![
-                "--run",
-                dir.to_str().unwrap(),
-                "--feedforward",
-                "0.2",
-                "--sim",
-            ],
-            "--feedforward",
+            vec!["--run", run, "--servo", "window=0.1", "--sim"],
+            "--servo",
         ),
         (
             vec![
@@ -399,11 +395,37 @@ fn onboard_loads_its_servo_from_a_run_directory() {
                 "m",
                 "--theta",
                 "t",
-                "--feedforward",
-                "2",
+                "--servo",
+                "window=-1",
                 "--sim",
             ],
-            "--feedforward",
+            "sigma",
+        ),
+        (
+            vec![
+                "--model",
+                "m",
+                "--theta",
+                "t",
+                "--servo",
+                "feedforward=2",
+                "--sim",
+            ],
+            "rate",
+        ),
+        (
+            vec![
+                "--model", "m", "--theta", "t", "--servo", "mode=box", "--sim",
+            ],
+            "\"exact\"",
+        ),
+        (
+            vec!["--model", "m", "--theta", "t", "--window", "0.1", "--sim"],
+            "--servo window=",
+        ),
+        (
+            vec!["--model", "m", "--theta", "t", "--mode", "exact", "--sim"],
+            "--servo mode=",
         ),
     ] {
         let st = Command::new(onboard_binary()).args(&args).output().unwrap();
@@ -436,7 +458,7 @@ fn needs_torch_onboard_onnx_loop_equals_the_pipeline_rollout() {
         &model,
         &theta,
         &ex.nhwc.display().to_string(),
-        &["--backend", backend],
+        &["--backend", backend, "--servo", "paper"],
         &episode,
     );
     assert_same_loop(&onboard, &pipe);

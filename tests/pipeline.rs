@@ -292,7 +292,7 @@ methods = [["zero", "unweighted"], ["fqi"]]
     .unwrap();
     let dir = std::env::temp_dir().join(format!("vservo-sweep-{}", std::process::id()));
     let (out, cache) = (dir.join("out"), dir.join("cache"));
-    let base = RunConfig::default();
+    let base = RunConfig::paper();
     let res = run_grid(&grid, &base, &out, &cache, Some(1e6), Progress::Hidden).unwrap();
     assert_eq!(res.cells.len(), 2);
     assert_eq!(
@@ -339,7 +339,7 @@ fn aggregation_appends_the_servos_own_trajectories_and_the_run_acts_on_the_model
     use vs_experiment::config::{Method, RunConfig};
     use vs_sim::vec_env::VecCarFollowing;
     let t = trained();
-    let mut cfg = RunConfig::default();
+    let mut cfg = RunConfig::paper();
     cfg.parallel = 4;
     cfg.data.steps = t.ds.horizon;
     cfg.aggregate.trajectories = 4;
@@ -379,7 +379,7 @@ fn aggregation_appends_the_servos_own_trajectories_and_the_run_acts_on_the_model
 
     // The whole run.
     let mut cfg: RunConfig = vs_experiment::config::overlay(
-        &RunConfig::default(),
+        &RunConfig::paper(),
         serde_json::json!({
             "parallel": 4, "strips": 0, "n_test": 2, "methods": ["unweighted"],
             "task": { "horizon": 20 },
@@ -437,7 +437,7 @@ fn a_model_derived_fqi_start_is_the_models_held_out_fit_and_the_first_theta_fqi_
     use vs_experiment::config::RunConfig;
     use vs_fqi::fqi::ThetaInit;
     let cfg: RunConfig = vs_experiment::config::overlay(
-        &RunConfig::default(),
+        &RunConfig::paper(),
         serde_json::json!({
             "parallel": 4, "strips": 0, "n_test": 2, "methods": ["fqi"],
             "task": { "horizon": 20 },
@@ -519,7 +519,7 @@ fn a_model_derived_fqi_start_is_the_models_held_out_fit_and_the_first_theta_fqi_
 fn a_windowed_run_flies_its_servos_under_the_window_and_bundles_it() {
     use vs_experiment::config::RunConfig;
     let base: RunConfig = vs_experiment::config::overlay(
-        &RunConfig::default(),
+        &RunConfig::paper(),
         serde_json::json!({
             "parallel": 4, "strips": 0, "n_test": 3, "methods": ["unweighted"],
             "task": { "horizon": 20 },
@@ -529,7 +529,7 @@ fn a_windowed_run_flies_its_servos_under_the_window_and_bundles_it() {
     )
     .unwrap();
     let windowed: RunConfig =
-        vs_experiment::config::overlay(&base, serde_json::json!({ "servo_window": 0.125 }))
+        vs_experiment::config::overlay(&base, serde_json::json!({ "servo": { "window": 0.125 } }))
             .unwrap();
     let dir = std::env::temp_dir().join(format!("vservo-window-{}", std::process::id()));
     let cache = dir.join("cache");
@@ -544,17 +544,21 @@ fn a_windowed_run_flies_its_servos_under_the_window_and_bundles_it() {
         "the window changed no test trajectory"
     );
     let servo_window = |out: &std::path::Path| {
-        vs_dynamics::bundle::ServoBundle::load(out).unwrap().servos["unweighted"].window
+        vs_dynamics::bundle::ServoBundle::load(out).unwrap().servos["unweighted"]
+            .servo
+            .window
     };
     assert_eq!(servo_window(&plain_out), None);
     let want = vs_dynamics::Window::centered(0.125).unwrap();
     assert_eq!(servo_window(&win_out), Some(want));
     let loaded = vs_dynamics::ServoPolicy::load(&win_out, None).unwrap();
-    assert_eq!(loaded.window(), Some(want));
+    assert_eq!(loaded.spec().window, Some(want));
     // The feedforward likewise: the servo's, in the bundle, the model reused.
-    let fed: RunConfig =
-        vs_experiment::config::overlay(&windowed, serde_json::json!({ "servo_feedforward": 0.2 }))
-            .unwrap();
+    let fed: RunConfig = vs_experiment::config::overlay(
+        &windowed,
+        serde_json::json!({ "servo": { "feedforward": 0.2 } }),
+    )
+    .unwrap();
     let ff_out = dir.join("feedforward");
     let ff = vs_experiment::pipeline::run(&fed, &ff_out, &cache, Progress::Hidden).unwrap();
     let names: Vec<&str> = ff.stages.iter().map(|s| s.name.as_str()).collect();
@@ -567,28 +571,34 @@ fn a_windowed_run_flies_its_servos_under_the_window_and_bundles_it() {
         .unwrap()
         .servos["unweighted"];
     let want_ff = vs_dynamics::Feedforward::from_rate(0.2).unwrap();
-    assert_eq!((bundled.window, bundled.feedforward), (Some(want), want_ff));
+    assert_eq!(
+        (bundled.servo.window, bundled.servo.feedforward),
+        (Some(want), want_ff)
+    );
     assert_eq!(
         vs_dynamics::bundle::ServoBundle::load(&win_out)
             .unwrap()
             .servos["unweighted"]
+            .servo
             .feedforward,
         None
     );
     assert_eq!(
         vs_dynamics::ServoPolicy::load(&ff_out, None)
             .unwrap()
-            .feedforward(),
+            .spec()
+            .feedforward,
         want_ff
     );
     // An out-of-range window is a config error naming the key, before any work.
     let bad: RunConfig =
-        vs_experiment::config::overlay(&base, serde_json::json!({ "servo_window": -0.5 })).unwrap();
+        vs_experiment::config::overlay(&base, serde_json::json!({ "servo": { "window": -0.5 } }))
+            .unwrap();
     let e = format!(
         "{:#}",
         vs_experiment::pipeline::run(&bad, &dir.join("bad"), &cache, Progress::Hidden).unwrap_err()
     );
-    assert!(e.contains("servo_window"), "{e}");
+    assert!(e.contains("servo.window"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -599,7 +609,7 @@ fn a_windowed_run_flies_its_servos_under_the_window_and_bundles_it() {
 fn a_run_fits_the_fqi_start_only_when_fqi_runs() {
     use vs_experiment::config::RunConfig;
     let cfg: RunConfig = vs_experiment::config::overlay(
-        &RunConfig::main_run(),
+        &RunConfig::default(),
         serde_json::json!({
             "features": "pixels", "parallel": 4, "strips": 0, "n_test": 2,
             "methods": ["zero", "unweighted"], "task": { "horizon": 12 },

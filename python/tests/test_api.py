@@ -3,6 +3,9 @@ the servo, and errors that are exceptions (never a crash)."""
 
 import json
 import math
+import os
+import pathlib
+import re
 
 import numpy as np
 import pytest
@@ -11,8 +14,18 @@ import vservo
 from conftest import TINY_DATA, TINY_FQI, TINY_TASK, TINY_TRAIN
 
 
+#: The paper's servo in its dict form (what ``ServoPolicy.servo`` gives back; 0.0: none), and
+#: the base config's (the main job's: ``servo=None``).
+PAPER = {"mode": "clip", "window": 0.0, "feedforward": 0.0}
+MAIN_JOB = {"mode": "clip", "window": 0.125, "feedforward": 0.2}
+
+
 def _config():
+    # Every key the run depends on is stated: the base config is the main job's (deep
+    # features, 1,000 trajectories, a windowed servo with a feedforward).
     return {
+        "features": "pixels",
+        "servo": dict(PAPER),
         "methods": ["fqi"],
         "n_test": 2,
         "parallel": 4,
@@ -35,7 +48,8 @@ def pipeline_run(tmp_path_factory):
 def test_python_steps_give_exactly_the_theta_of_the_rust_pipeline(pipeline_run, tiny_model):
     out, res = pipeline_run
     rust_theta = res["results"][0]["theta"]
-    r = vservo.fqi(tiny_model, task=TINY_TASK, parallel=4, progress=False, **TINY_FQI)
+    r = vservo.fqi(tiny_model, task=TINY_TASK, parallel=4, progress=False, servo="paper",
+                   **TINY_FQI)
     assert r.theta.w.tolist() == rust_theta["w"]
     assert r.theta.lambda_.tolist() == rust_theta["lambda"]
     # Every iteration agrees, including the learned theta's validation (not just the start).
@@ -46,7 +60,8 @@ def test_python_steps_give_exactly_the_theta_of_the_rust_pipeline(pipeline_run, 
     # ... and the file the run directory holds loads to the same theta.
     assert vservo.Theta.load(str(out / "run" / "theta-fqi.json")) == r.theta
     # The evaluation numbers agree too.
-    ev = vservo.evaluate(tiny_model, r.theta, n=2, task=TINY_TASK, parallel=4, progress=False)
+    ev = vservo.evaluate(tiny_model, r.theta, n=2, task=TINY_TASK, parallel=4, progress=False,
+                         servo="paper")
     assert ev.costs == res["results"][0]["train_cars"]["costs"]
 
 
@@ -56,14 +71,17 @@ def test_a_run_directory_is_a_servo_bundle(pipeline_run, tiny_data):
     bundle = json.loads((run / "servo.json").read_text())
     assert bundle["serve"] == "fqi" and bundle["features"] == "pixels"
     assert bundle["servos"]["fqi"]["theta"] == "theta-fqi.json"
-    # The servo loaded from the directory alone is the one built from its parts.
-    model = vservo.BilinearDynamics.load(bundle["model"])
+    # Each servo records its spec beside its theta (the run's [servo]).
+    assert {k: bundle["servos"]["fqi"][k] for k in PAPER} == PAPER
+    # The servo loaded from the directory alone is the one built from its parts (the model
+    # file's path is the bundle's, resolved against the run directory).
+    model = vservo.BilinearDynamics.load(str(run / bundle["model"]))
     theta = vservo.Theta.load(str(run / "theta-fqi.json"))
     goal, frame = tiny_data.images[1, 0], tiny_data.images[1, 4]
     loaded = vservo.load_servo(str(run), goal)
-    assert loaded.theta == theta
+    assert loaded.theta == theta and loaded.servo == PAPER
     assert np.array_equal(loaded.act_image(frame),
-                          vservo.ServoPolicy(model, theta, goal).act_image(frame))
+                          vservo.ServoPolicy(model, theta, goal, servo="paper").act_image(frame))
     with pytest.raises(vservo.VservoError, match="cem"):
         vservo.load_servo(str(run), goal, method="cem")
     with pytest.raises(vservo.VservoError, match="servo.json"):
@@ -136,7 +154,8 @@ def test_servo_acts_on_images_and_features_alike(tiny_data, tiny_model):
     goal = tiny_data.images[0, 0]
     frame = tiny_data.images[0, 3]
     theta = vservo.Theta.ones(tiny_model.n_cl)
-    s = vservo.ServoPolicy(tiny_model, theta, goal)
+    # The paper's servo: without a feedforward an action depends on this frame alone.
+    s = vservo.ServoPolicy(tiny_model, theta, goal, servo="paper")
     u_img = s.act_image(frame)
     u_feat = s.act(vservo.pixel_features(frame[None])[0])
     assert u_img.dtype == np.float32 and u_img.shape == (4,)
@@ -146,7 +165,8 @@ def test_servo_acts_on_images_and_features_alike(tiny_data, tiny_model):
     # gives a different action.
     assert not np.array_equal(s.act_image(goal), u_img)
     # A goal given as features is the same goal.
-    s2 = vservo.ServoPolicy(tiny_model, theta, vservo.pixel_features(goal[None])[0])
+    s2 = vservo.ServoPolicy(tiny_model, theta, vservo.pixel_features(goal[None])[0],
+                            servo="paper")
     assert np.array_equal(s2.act_image(frame), u_img)
 
 
@@ -294,21 +314,26 @@ def test_a_servo_window_weighs_the_image_centre_and_bad_windows_are_value_errors
                                                                                 tiny_model):
     goal, frame = tiny_data.images[0, 0], tiny_data.images[0, 3]
     theta = vservo.Theta.ones(tiny_model.n_cl)
-    plain = vservo.ServoPolicy(tiny_model, theta, goal)
-    win = vservo.ServoPolicy(tiny_model, theta, goal, window=0.125)
-    assert plain.window is None and win.window == 0.125
+    plain = vservo.ServoPolicy(tiny_model, theta, goal, servo="paper")
+    win = vservo.ServoPolicy(tiny_model, theta, goal, servo={"window": 0.125})
+    assert plain.servo["window"] == 0.0 and win.servo == dict(PAPER, window=0.125)
     assert not np.array_equal(plain.act_image(frame), win.act_image(frame))
-    assert vservo.ServoPolicy(tiny_model, theta, goal, window=0.0).window is None  # 0: none
-    for bad in (0.005, -1.0, float("nan"), 9.0):
+    assert vservo.ServoPolicy(tiny_model, theta, goal,
+                              servo={"window": 0.0}).servo == PAPER  # 0: none
+    for bad in (0.005, -1.0, 9.0):
         with pytest.raises(ValueError, match="sigma"):
-            vservo.ServoPolicy(tiny_model, theta, goal, window=bad)
+            vservo.ServoPolicy(tiny_model, theta, goal, servo={"window": bad})
         with pytest.raises(ValueError, match="sigma"):
             vservo.evaluate(tiny_model, theta, n=1, task={"horizon": 2}, progress=False,
-                            window=bad)
+                            servo=f"window={bad}")
+    with pytest.raises(ValueError, match="sigma"):
+        vservo.ServoPolicy(tiny_model, theta, goal, servo="window=nan")
+    with pytest.raises(ValueError):  # NaN is not JSON: refused before the spec is read
+        vservo.ServoPolicy(tiny_model, theta, goal, servo={"window": float("nan")})
     kw = dict(n=2, task={"horizon": 15}, progress=False)
-    a = vservo.evaluate(tiny_model, theta, window=0.125, **kw)
-    assert a.costs == vservo.evaluate(tiny_model, theta, window=0.125, **kw).costs
-    assert a.costs != vservo.evaluate(tiny_model, theta, **kw).costs
+    a = vservo.evaluate(tiny_model, theta, servo={"window": 0.125}, **kw)
+    assert a.costs == vservo.evaluate(tiny_model, theta, servo="window=0.125", **kw).costs
+    assert a.costs != vservo.evaluate(tiny_model, theta, servo="paper", **kw).costs
 
 
 def test_the_feedforward_acts_from_the_second_step_on_and_bad_rates_are_value_errors(tiny_data,
@@ -316,25 +341,254 @@ def test_the_feedforward_acts_from_the_second_step_on_and_bad_rates_are_value_er
     frames = tiny_data.images[0, 1:5]
     goal = tiny_data.images[0, 0]
     theta = vservo.Theta.ones(tiny_model.n_cl)
-    plain = vservo.ServoPolicy(tiny_model, theta, goal)
-    fed = vservo.ServoPolicy(tiny_model, theta, goal, feedforward=0.2)
-    assert plain.feedforward is None and fed.feedforward == 0.2
+    plain = vservo.ServoPolicy(tiny_model, theta, goal, servo="paper")
+    fed = vservo.ServoPolicy(tiny_model, theta, goal, servo={"feedforward": 0.2})
+    assert plain.servo["feedforward"] == 0.0 and fed.servo == dict(PAPER, feedforward=0.2)
     # No residual before the first action: the first step is the plain servo's.
     np.testing.assert_array_equal(plain.act_image(frames[0]), fed.act_image(frames[0]))
     later = [(plain.act_image(f), fed.act_image(f)) for f in frames[1:]]
     assert any(not np.array_equal(a, b) for a, b in later)
     # A new goal starts a new episode.
     fed.set_goal(goal)
-    np.testing.assert_array_equal(fed.act_image(frames[0]),
-                                  vservo.ServoPolicy(tiny_model, theta, goal).act_image(frames[0]))
-    assert vservo.ServoPolicy(tiny_model, theta, goal, feedforward=0.0).feedforward is None
-    for bad in (-0.1, 1.5, float("nan")):
+    np.testing.assert_array_equal(
+        fed.act_image(frames[0]),
+        vservo.ServoPolicy(tiny_model, theta, goal, servo="paper").act_image(frames[0]))
+    assert vservo.ServoPolicy(tiny_model, theta, goal,
+                              servo="feedforward=0").servo == PAPER  # 0: none
+    for bad in (-0.1, 1.5):
         with pytest.raises(ValueError, match="rate"):
-            vservo.ServoPolicy(tiny_model, theta, goal, feedforward=bad)
+            vservo.ServoPolicy(tiny_model, theta, goal, servo={"feedforward": bad})
         with pytest.raises(ValueError, match="rate"):
             vservo.evaluate(tiny_model, theta, n=1, task={"horizon": 2}, progress=False,
-                            feedforward=bad)
+                            servo=f"feedforward={bad}")
+    with pytest.raises(ValueError):
+        vservo.ServoPolicy(tiny_model, theta, goal, servo={"feedforward": float("nan")})
     kw = dict(n=2, task={"horizon": 15}, progress=False)
-    a = vservo.evaluate(tiny_model, theta, feedforward=0.2, **kw)
-    assert a.costs == vservo.evaluate(tiny_model, theta, feedforward=0.2, **kw).costs
-    assert a.costs != vservo.evaluate(tiny_model, theta, **kw).costs
+    a = vservo.evaluate(tiny_model, theta, servo={"feedforward": 0.2}, **kw)
+    assert a.costs == vservo.evaluate(tiny_model, theta, servo="feedforward=0.2", **kw).costs
+    assert a.costs != vservo.evaluate(tiny_model, theta, servo="paper", **kw).costs
+
+
+# ------------------------------------------------------------------------------ servo specs
+
+
+def test_every_form_of_a_servo_spec_gives_the_same_servo(tiny_data, tiny_model):
+    """``servo=`` as None (the base config's, the main job's), a str or a dict (short or full
+    window and feedforward) is one spec, read by Rust's one parser: the same ``.servo`` dict
+    and the same actions step after step (the feedforward carries state); the dict that
+    ``.servo`` gives back reads to the same servo again."""
+    goal, frames = tiny_data.images[0, 0], tiny_data.images[0, 1:6]
+    theta = vservo.Theta.ones(tiny_model.n_cl)
+    assert vservo.default_params()["config"]["servo"] == MAIN_JOB
+    forms = [None, "mode=clip,window=0.125,feedforward=0.2", " window=0.125, feedforward=0.2 ",
+             MAIN_JOB, {"window": 0.125, "feedforward": 0.2},
+             {"mode": "clip", "window": {"sigma": 0.125, "center": [0.5, 0.5]},
+              "feedforward": {"rate": 0.2, "gain": 1.0}}]
+
+    def actions(servo):
+        return [servo.act_image(f) for f in frames]
+
+    servos = [vservo.ServoPolicy(tiny_model, theta, goal, servo=f) for f in forms]
+    assert all(s.servo == MAIN_JOB for s in servos), [s.servo for s in servos]
+    want = actions(servos[0])
+    for form, s in zip(forms[1:], servos[1:]):
+        for a, b in zip(actions(s), want):
+            np.testing.assert_array_equal(a, b, err_msg=repr(form))
+    back = vservo.ServoPolicy(tiny_model, theta, goal, servo=servos[0].servo)
+    assert back.servo == MAIN_JOB
+    for a, b in zip(actions(back), want):
+        np.testing.assert_array_equal(a, b)
+    # The paper's servo: "paper", keys left out, 0 for none.
+    for form in ("paper", "", "mode=clip", "window=0,feedforward=0", {}, PAPER,
+                 {"window": 0, "feedforward": 0}):
+        assert vservo.ServoPolicy(tiny_model, theta, goal, servo=form).servo == PAPER, form
+    paper = actions(vservo.ServoPolicy(tiny_model, theta, goal, servo="paper"))
+    assert any(not np.array_equal(a, b) for a, b in zip(paper, want)), "the forms prove nothing"
+    # A window off the centre and a gain other than 1 come back in full; exact mode too.
+    odd = {"mode": "exact", "window": {"sigma": 0.1, "center": [0.5, 0.4]},
+           "feedforward": {"rate": 0.3, "gain": 0.5}}
+    s = vservo.ServoPolicy(tiny_model, theta, goal, servo=odd)
+    assert s.servo == odd
+    assert vservo.ServoPolicy(tiny_model, theta, goal, servo=s.servo).servo == odd
+    # The learners and the evaluation read every form alike.
+    kw = dict(n=2, task={"horizon": 15}, parallel=2, progress=False)
+    costs = [vservo.evaluate(tiny_model, theta, servo=f, **kw).costs for f in forms[:4]]
+    assert all(c == costs[0] for c in costs), costs
+
+
+def test_bad_servo_specs_are_value_errors_that_say_what_is_wrong(tiny_data, tiny_model):
+    goal = tiny_data.images[0, 0]
+    theta = vservo.Theta.ones(tiny_model.n_cl)
+    cases = [
+        ("windw=0.1", 'unknown key "windw"'),
+        ({"windw": 0.1, "mode": "clip"}, 'unknown key "windw"'),
+        ("mode=box", '"exact"'),  # the exact box solve's name now
+        ({"mode": "box"}, '"exact"'),
+        ({"mode": "fast"}, "fast"),
+        ({"window": 5.0}, "sigma"),
+        ("window=-0.1", "sigma"),
+        ({"window": 0.005}, "sigma"),
+        ({"window": "wide"}, "sigma"),
+        ({"feedforward": 1.5}, "rate"),
+        ("feedforward=-0.1", "rate"),
+        ({"feedforward": {"rate": 0.2, "gain": 9.0}}, "gain"),
+        ("window", "key=value"),
+        ("window=0.1,window=0.2", "twice"),
+    ]
+    for bad, msg in cases:
+        with pytest.raises(vservo.InvalidInputError, match=re.escape(msg)) as e:
+            vservo.ServoPolicy(tiny_model, theta, goal, servo=bad)
+        assert isinstance(e.value, ValueError) and "servo" in str(e.value), str(e.value)
+    # Every entry point reads it with the same parser, before any work.
+    quick = dict(task={"horizon": 2}, progress=False)
+    f = np.zeros((1, 3, 32, 32), np.float32)
+    for call in (lambda s: vservo.evaluate(tiny_model, theta, n=1, servo=s, **quick),
+                 lambda s: vservo.fqi(tiny_model, servo=s, **quick),
+                 lambda s: vservo.cem(tiny_model, servo=s, **quick),
+                 lambda s: vservo._core.servo_terms(tiny_model, f, f, s),
+                 lambda s: vservo._core.ServoTermsBatch(tiny_model, 1, s)):
+        with pytest.raises(vservo.InvalidInputError, match='unknown key "windw"'):
+            call("windw=0.1")
+        with pytest.raises(vservo.InvalidInputError, match='"exact"'):
+            call({"mode": "box"})
+        with pytest.raises(TypeError, match="servo must be"):
+            call(0.125)
+    # Anything but None, a str or a dict is a TypeError.
+    for bad in (0.125, 1, ["window=0.1"], ("paper",), b"paper"):
+        with pytest.raises(TypeError, match="servo must be None, a str .* or a dict"):
+            vservo.ServoPolicy(tiny_model, theta, goal, servo=bad)
+    # The loose settings of before are gone; as FQI / CEM keywords they say where they went.
+    with pytest.raises(TypeError):
+        vservo.ServoPolicy(tiny_model, theta, goal, window=0.125)
+    with pytest.raises(TypeError):
+        vservo.evaluate(tiny_model, theta, n=1, window=0.125, **quick)
+    for kw in ({"mode": "exact"}, {"window": 0.125}, {"feedforward": 0.2}):
+        for learn in (vservo.fqi, vservo.cem):
+            with pytest.raises(vservo.InvalidInputError, match="servo spec"):
+                learn(tiny_model, progress=False, **kw)
+    # The stateless terms of one step have no feedforward: the base config's is refused.
+    with pytest.raises(vservo.InvalidInputError, match="ServoTermsBatch"):
+        vservo._core.servo_terms(tiny_model, f, f)
+    zz, _, _ = vservo._core.servo_terms(tiny_model, f, f, {"window": 0.125, "feedforward": 0})
+    assert zz.shape == (1, tiny_model.n_cl)
+
+
+# ----------------------------------------------------------------------- configs and bundles
+
+#: A tiny run as a TOML file, and the same run as a dict: the pipeline reads both onto the
+#: base config alike.
+TINY_TOML = """
+features = "pixels"
+methods = ["zero", "unweighted"]
+n_test = 2
+parallel = 4
+strips = 0
+
+[servo]
+window = 0.25
+feedforward = 0.1
+
+[task]
+horizon = 20
+
+[data]
+trajectories = 6
+steps = 10
+seed = 0
+parallel = 4
+
+[train]
+iterations = 150
+seed = 0
+"""
+TINY_DICT = {
+    "features": "pixels",
+    "methods": ["zero", "unweighted"],
+    "n_test": 2,
+    "parallel": 4,
+    "strips": 0,
+    "servo": {"window": 0.25, "feedforward": 0.1},
+    "task": TINY_TASK,
+    "data": {k: TINY_DATA[k] for k in ("trajectories", "steps", "seed", "parallel")},
+    "train": TINY_TRAIN,
+}
+
+
+def _timeless(x):
+    """A results.json without what the clock decides (seconds, rates, dates)."""
+    if isinstance(x, dict):
+        return {k: _timeless(v) for k, v in x.items()
+                if not re.search(r"second|_s$|rate|time|date|wall|created|elapsed", k)}
+    if isinstance(x, list):
+        return [_timeless(v) for v in x]
+    return x
+
+
+def test_run_pipeline_reads_a_toml_file_as_the_same_dict(pipeline_run, tmp_path):
+    out, _ = pipeline_run
+    try:
+        import tomllib
+    except ImportError:  # Python < 3.11
+        tomllib = None
+    if tomllib is not None:
+        assert tomllib.loads(TINY_TOML) == TINY_DICT
+    path = tmp_path / "tiny.toml"
+    path.write_text(TINY_TOML)
+    cache = str(out / "cache")  # the data set and model of the module's run
+    by_dict = vservo.run_pipeline(TINY_DICT, out=str(tmp_path / "dict"), cache=cache,
+                                  progress=False)
+    by_path = vservo.run_pipeline(str(path), out=str(tmp_path / "path"), cache=cache,
+                                  progress=False)
+    by_pathlike = vservo.run_pipeline(pathlib.Path(path), out=str(tmp_path / "pathlike"),
+                                      cache=cache, progress=False)
+    assert by_dict["config"] == by_path["config"] == by_pathlike["config"]
+    assert by_dict["config"]["servo"] == {"mode": "clip", "window": 0.25, "feedforward": 0.1}
+    assert by_dict["config"]["features"] == "pixels"
+    assert [m["method"] for m in by_dict["results"]] == ["zero", "unweighted"]
+    assert _timeless(by_dict["results"]) == _timeless(by_path["results"])
+    assert _timeless(by_path["results"]) == _timeless(by_pathlike["results"])
+    # A run directory's config.toml is a config file too: it gives the same run again.
+    again = vservo.run_pipeline(str(tmp_path / "path" / "config.toml"),
+                                out=str(tmp_path / "again"), cache=cache, progress=False)
+    assert again["config"] == by_path["config"]
+    assert _timeless(again["results"]) == _timeless(by_path["results"])
+    # ... and prepare_artifacts takes the same forms (the artifacts are the cached ones).
+    a = vservo.prepare_artifacts(str(path), cache, "model", progress=False)
+    b = vservo.prepare_artifacts(TINY_DICT, cache, "model", progress=False)
+    assert a == b and a["built"] == []
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        vservo.run_pipeline(str(tmp_path / "missing.toml"), out=str(tmp_path / "never"),
+                            progress=False)
+    bad = tmp_path / "old.toml"
+    bad.write_text("servo_window = 0.125\n")
+    with pytest.raises(vservo.InvalidInputError, match=r"servo\.window"):
+        vservo.run_pipeline(str(bad), out=str(tmp_path / "never"), progress=False)
+    with pytest.raises(TypeError, match="config must be"):
+        vservo.run_pipeline(3, out=str(tmp_path / "never"), progress=False)
+    assert not (tmp_path / "never").exists()
+
+
+def test_read_servo_bundle_gives_the_served_servo_of_a_run_directory(pipeline_run, tmp_path):
+    out, _ = pipeline_run
+    run = out / "run"
+    b = vservo.read_servo_bundle(str(run))
+    assert b["method"] == "fqi" and b["features"] == "pixels" and b["servo"] == PAPER
+    assert os.path.isfile(b["model"])
+    assert b["theta"] == vservo.Theta.load(str(run / "theta-fqi.json"))
+    assert b["fingerprint"] == json.loads((run / "servo.json").read_text())["fingerprint"]
+    model = vservo.BilinearDynamics.load(b["model"])
+    assert model.feature_kind == "pixels" and model.n_cl == b["theta"].n_cl
+    assert vservo._core.read_servo_bundle(run)["model"] == b["model"]  # a PathLike too
+    with pytest.raises(vservo.VservoError, match="cem"):
+        vservo.read_servo_bundle(str(run), "cem")
+    with pytest.raises(vservo.VservoError, match="servo.json"):
+        vservo.read_servo_bundle(str(out))
+    # A run under a servo of its own serves it: the spec of its [servo].
+    cfg = dict(TINY_DICT, methods=["unweighted"])
+    vservo.run_pipeline(cfg, out=str(tmp_path / "win"), cache=str(out / "cache"),
+                        progress=False)
+    w = vservo.read_servo_bundle(str(tmp_path / "win"))
+    assert w["method"] == "unweighted" and w["features"] == "pixels"
+    assert w["servo"] == {"mode": "clip", "window": 0.25, "feedforward": 0.1}
+    assert w["theta"] == vservo.Theta.ones(model.n_cl) and os.path.isfile(w["model"])
+    assert os.path.samefile(w["model"], b["model"])  # the one cached model

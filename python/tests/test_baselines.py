@@ -4,6 +4,7 @@ sample-efficiency figure. The torch servo, the batched runner against the Rust e
 TRPO are in test_baselines_torch.py."""
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -25,30 +26,37 @@ TINY = {"horizon": 10}
 def test_servo_terms_checks_its_arguments(tiny_model):
     ok = np.zeros((2, 3, 32, 32), np.float32)
     with pytest.raises(vservo.InvalidInputError, match="goals"):
-        _core.servo_terms(tiny_model, ok, np.zeros((3, 3, 32, 32), np.float32))
+        _core.servo_terms(tiny_model, ok, np.zeros((3, 3, 32, 32), np.float32), "paper")
     with pytest.raises(vservo.InvalidInputError, match="features"):
-        _core.servo_terms(tiny_model, ok.astype(np.float64), ok)
+        _core.servo_terms(tiny_model, ok.astype(np.float64), ok, "paper")
     bad = ok.copy()
     bad[0, 0, 0, 0] = np.nan
     with pytest.raises(vservo.InvalidInputError, match="non-finite"):
-        _core.servo_terms(tiny_model, bad, ok)
-    for sigma in (-0.1, float("nan"), 5.0):
+        _core.servo_terms(tiny_model, bad, ok, "paper")
+    for sigma in ("-0.1", "nan", "5.0"):
         with pytest.raises(ValueError, match="sigma"):
-            _core.servo_terms(tiny_model, ok, ok, sigma)
+            _core.servo_terms(tiny_model, ok, ok, f"window={sigma}")
+    # One step's terms carry no state: a spec with a feedforward (the base config's, None,
+    # has one) is refused, with where to go instead.
+    for servo in (None, "window=0.125,feedforward=0.2"):
+        with pytest.raises(ValueError, match="ServoTermsBatch"):
+            _core.servo_terms(tiny_model, ok, ok, servo)
 
 
 def test_servo_terms_under_a_window(tiny_model):
     rng = np.random.default_rng(0)
     f = rng.normal(size=(2, 3, 32, 32)).astype(np.float32)
     g = rng.normal(size=(2, 3, 32, 32)).astype(np.float32)
-    plain = _core.servo_terms(tiny_model, f, g)
-    for a, b in zip(plain, _core.servo_terms(tiny_model, f, g, 0.0)):  # 0: none
+    plain = _core.servo_terms(tiny_model, f, g, "paper")
+    for a, b in zip(plain, _core.servo_terms(tiny_model, f, g, {"window": 0.0})):  # 0: none
         np.testing.assert_array_equal(a, b)
-    win = _core.servo_terms(tiny_model, f, g, 0.15)
+    win = _core.servo_terms(tiny_model, f, g, {"window": 0.15})
+    for a, b in zip(win, _core.servo_terms(tiny_model, f, g, "window=0.15,feedforward=0")):
+        np.testing.assert_array_equal(a, b)  # the str form is the same spec
     assert all(a.shape == b.shape for a, b in zip(plain, win))
     assert np.abs(win[0] - plain[0]).max() > 1e-3 * np.abs(plain[0]).max()
     # A window far wider than the image weighs every position ~1: the plain terms.
-    for a, b in zip(plain, _core.servo_terms(tiny_model, f, g, 4.0)):
+    for a, b in zip(plain, _core.servo_terms(tiny_model, f, g, {"window": 4.0})):
         np.testing.assert_allclose(b, a, rtol=0, atol=2e-2 * np.abs(a).max())
 
 
@@ -214,15 +222,29 @@ def test_sample_efficiency_figure_from_run_directories(tmp_path):
     with pytest.raises(vservo.InvalidInputError, match="more than one"):
         sample_efficiency(str(tmp_path / "fqi.json"), [str(trpo_dir), str(trpo_dir)],
                           str(tmp_path / "fig3"))
-    # A servo run under a spatial window is a servo of its own, beside the paper's.
-    win = tmp_path / "trpo-win"
-    win.mkdir()
-    (win / "results.json").write_text(json.dumps(
-        {"budget": "small", "variants": {"servo": {"checkpoints": cps,
-                                                   "config": {"servo_window": 0.125}}}}))
-    text = sample_efficiency(str(tmp_path / "fqi.json"), [str(trpo_dir), str(win)],
-                             str(tmp_path / "fig4"))
-    assert "TRPO servo:" in text and "TRPO servo-window-0.125:" in text, text
+    # A servo run under a spatial window is a servo of its own, beside the paper's: results
+    # record the servo spec ("servo"), those before 2026-12-24 its window and feedforward
+    # ("servo_window", "servo_feedforward"; docs/results/trpo-servo-window*), read alike.
+    for k, config, name in [
+            (4, {"servo_window": 0.125}, "servo-window-0.125"),
+            (5, {"servo_window": 0.125, "servo_feedforward": 0.2}, "servo-window-0.125-ff-0.2"),
+            (6, {"servo": {"mode": "clip", "window": 0.125, "feedforward": 0.0}},
+             "servo-window-0.125"),
+            (7, {"servo": {"mode": "clip", "window": {"sigma": 0.125, "center": [0.5, 0.5]},
+                           "feedforward": 0.2}}, "servo-window-0.125-ff-0.2"),
+            (8, {"servo": {"mode": "clip", "window": 0.0, "feedforward": 0.0}}, None)]:
+        win = tmp_path / f"trpo-win{k}"
+        win.mkdir()
+        (win / "results.json").write_text(json.dumps(
+            {"budget": "small", "variants": {"servo": {"checkpoints": cps, "config": config}}}))
+        if name is None:  # the paper's servo is the plain servo: one variant twice
+            with pytest.raises(vservo.InvalidInputError, match="more than one"):
+                sample_efficiency(str(tmp_path / "fqi.json"), [str(trpo_dir), str(win)],
+                                  str(tmp_path / f"fig{k}"))
+            continue
+        text = sample_efficiency(str(tmp_path / "fqi.json"), [str(trpo_dir), str(win)],
+                                 str(tmp_path / f"fig{k}"))
+        assert "TRPO servo:" in text and f"TRPO {name}:" in text, text
 
 
 def test_opencv_budgets_give_the_documented_gain_grids():
@@ -240,38 +262,51 @@ def test_opencv_budgets_give_the_documented_gain_grids():
         parse_gains("1:2")
 
 
-def test_trpo_reads_the_model_and_window_of_a_run_bundle(tmp_path):
-    import json
+def test_trpo_reads_the_model_and_servo_of_a_run_bundle(tmp_path, tiny_model):
+    """``baselines trpo --run DIR`` flies the model and the servo spec the run serves, read by
+    Rust (``read_servo_bundle``), bundles of earlier runs (box mode "Clip", a full window,
+    no key for none) included."""
+    from vservo.baselines.trpo_experiment import bundled_servo, recorded_servo, servo_settings
 
-    from vservo.baselines.trpo_experiment import bundled_model, bundled_window
-
-    servo = {"theta": "theta-fqi.json", "mode": "Clip"}
+    tiny_model.save(str(tmp_path / "m.safetensors"))
+    servo = {"theta": None, "mode": "Clip"}
     bundle = {"format": "vservo-servo-bundle", "version": 1, "model": "m.safetensors",
-              "serve": "fqi", "servos": {"fqi": dict(servo), "unweighted": dict(servo)}}
+              "features": "pixels", "fingerprint": "pixels", "serve": "fqi",
+              "servos": {"fqi": dict(servo), "unweighted": dict(servo)}}
     bundle["servos"]["unweighted"]["window"] = {"sigma": 0.25, "center": [0.5, 0.5]}
     (tmp_path / "servo.json").write_text(json.dumps(bundle))
-    assert bundled_model(str(tmp_path)) == str(tmp_path / "m.safetensors")
-    assert bundled_window(str(tmp_path)) is None  # the served servo flies none
+    b = bundled_servo(str(tmp_path))
+    assert os.path.samefile(b["model"], tmp_path / "m.safetensors")
+    assert b["servo"] == {"mode": "clip", "window": 0.0, "feedforward": 0.0}  # none served
     bundle["serve"] = "unweighted"
     (tmp_path / "servo.json").write_text(json.dumps(bundle))
-    assert bundled_window(str(tmp_path)) == 0.25
+    b = bundled_servo(str(tmp_path))
+    assert b["method"] == "unweighted"
+    assert b["servo"] == {"mode": "clip", "window": 0.25, "feedforward": 0.0}
+    assert servo_settings(b["servo"]) == ("clip", 0.25, 0.0)
     with pytest.raises(vservo.InvalidInputError, match="not found"):
-        bundled_window(str(tmp_path / "nowhere"))
+        bundled_servo(str(tmp_path / "nowhere"))
+    # What a TRPO result records: the spec, or (before 2026-12-24) its window and feedforward.
+    assert recorded_servo({"servo": b["servo"]}) == b["servo"]
+    assert recorded_servo({"servo_window": 0.25}) == b["servo"]
+    assert recorded_servo({"servo_window": None, "servo_feedforward": 0.2}) == {
+        "mode": "clip", "window": 0.0, "feedforward": 0.2}
+    assert recorded_servo({}) == {"mode": "clip", "window": 0.0, "feedforward": 0.0}
 
 
 def test_servo_terms_batch_is_the_servos_terms_and_checks_its_arguments(tiny_model):
     rng = np.random.default_rng(3)
     f = rng.normal(size=(2, 3, 32, 32)).astype(np.float32)
     g = rng.normal(size=(2, 3, 32, 32)).astype(np.float32)
-    b = _core.ServoTermsBatch(tiny_model, 2, 0.15)
+    b = _core.ServoTermsBatch(tiny_model, 2, {"window": 0.15})
     b.set_goals([0, 1], g)
     # Without a feedforward it has no state: the batch function's terms, step after step.
     for _ in range(2):
-        for a, w in zip(b.terms(f), _core.servo_terms(tiny_model, f, g, 0.15)):
+        for a, w in zip(b.terms(f), _core.servo_terms(tiny_model, f, g, {"window": 0.15})):
             np.testing.assert_allclose(a, w, rtol=1e-12, atol=1e-15)
         b.applied(np.zeros((2, 4), np.float32))
     # With one, the second step's terms move with the residual.
-    fed = _core.ServoTermsBatch(tiny_model, 2, 0.15, 0.2)
+    fed = _core.ServoTermsBatch(tiny_model, 2, "window=0.15,feedforward=0.2")
     fed.set_goals([0, 1], g)
     first = fed.terms(f)
     fed.applied(np.full((2, 4), 0.3, np.float32))
@@ -286,6 +321,6 @@ def test_servo_terms_batch_is_the_servos_terms_and_checks_its_arguments(tiny_mod
     with pytest.raises(ValueError, match="features"):
         b.terms(f[:1])
     with pytest.raises(ValueError, match="goal"):
-        _core.ServoTermsBatch(tiny_model, 1).terms(f[:1])
+        _core.ServoTermsBatch(tiny_model, 1).terms(f[:1])  # None: the base config's servo
     with pytest.raises(ValueError, match="rate"):
-        _core.ServoTermsBatch(tiny_model, 1, None, 3.0)
+        _core.ServoTermsBatch(tiny_model, 1, {"feedforward": 3.0})

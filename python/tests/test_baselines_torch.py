@@ -36,9 +36,10 @@ def test_torch_servo_equals_rust_servo(tiny_data, tiny_model):
     # The second case (goals 4x brighter, lambda small) saturates some actions: the clipping
     # is compared too. The third flies the servo's spatial window (the terms come windowed).
     us = []
-    for brighter, scale, window in ((1.0, 1.0, None), (4.0, 1e-3, None), (1.0, 1.0, 0.2)):
+    for brighter, scale, window in ((1.0, 1.0, 0.0), (4.0, 1e-3, 0.0), (1.0, 1.0, 0.2)):
         g = g0 * np.float32(brighter)
-        zz, jz, jj = st.servo_terms(tiny_model, f, g, window)
+        spec = {"mode": "clip", "window": window, "feedforward": 0.0}
+        zz, jz, jj = st.servo_terms(tiny_model, f, g, spec)
         assert zz.shape == (len(f), tiny_model.n_cl)
         assert jj.shape == (len(f), tiny_model.n_cl, 10)
         w = rng.uniform(0.0, 2.0, tiny_model.n_cl)
@@ -46,13 +47,13 @@ def test_torch_servo_equals_rust_servo(tiny_data, tiny_model):
         u = st.servo_action(torch.from_numpy(jz), torch.from_numpy(jj), torch.from_numpy(w),
                             torch.from_numpy(lam)).numpy()
         th = vservo.Theta(w.tolist(), lam.tolist())
-        rust = np.stack([vservo.ServoPolicy(tiny_model, th, g[i], window=window).act(f[i])
+        rust = np.stack([vservo.ServoPolicy(tiny_model, th, g[i], servo=spec).act(f[i])
                          for i in range(len(f))])
         np.testing.assert_allclose(u, rust, rtol=0, atol=1e-5)
         assert np.abs(u).max() <= 1.0
         us.append(u)
         if window:  # the window changes the servo (else this case proves nothing)
-            plain = st.servo_terms(tiny_model, f, g)
+            plain = st.servo_terms(tiny_model, f, g)  # the default: the paper's servo
             u0 = st.servo_action(torch.from_numpy(plain[1]), torch.from_numpy(plain[2]),
                                  torch.from_numpy(w), torch.from_numpy(lam)).numpy()
             assert np.abs(u0 - u).max() > 1e-3
@@ -93,12 +94,12 @@ def test_python_episodes_equal_the_rust_evaluation(tiny_model):
     task = {"horizon": 20}
     seeds = [ep.TEST_BASE + i for i in range(3)]
     rust0 = vservo.evaluate(tiny_model, None, car_set="novel", seeds=seeds, task=task,
-                            progress=False).costs
+                            progress=False, servo="paper").costs
     zero = ep.run_episodes(ZeroPolicy(), [ep.Episode("novel", s) for s in seeds], n_envs=2, task=task)
     np.testing.assert_allclose(zero.costs, rust0, rtol=1e-9)
     theta = vservo.Theta.ones(tiny_model.n_cl)
     rust1 = vservo.evaluate(tiny_model, theta, car_set="train", seeds=seeds, task=task,
-                            progress=False).costs
+                            progress=False, servo="paper").costs
     py1 = ep.run_episodes(_TorchServo(tiny_model), [ep.Episode("train", s) for s in seeds],
                           n_envs=2, task=task)
     np.testing.assert_allclose(py1.costs, rust1, rtol=1e-4)
@@ -109,7 +110,7 @@ class _TorchServo:
     def __init__(self, model):
         from vservo.baselines.trpo import ServoTermsObs
 
-        self.obs = ServoTermsObs(model)
+        self.obs = ServoTermsObs(model, servo="paper")
         self.w = torch.ones(model.n_cl, dtype=torch.float64)
         self.lam = torch.ones(4, dtype=torch.float64)
 
@@ -167,31 +168,38 @@ def test_each_trpo_variant_trains_counts_and_runs_an_episode(variant, tiny_model
         a = policy.act(step)[0]
         f = vservo.pixel_features(vt.observations())[0]
         g = vservo.pixel_features(vt.goals())[0]
-        np.testing.assert_allclose(a, vservo.ServoPolicy(tiny_model, th, g).act(f), atol=1e-5)
+        # ... under the servo the run flew (None: the base config's), recorded resolved.
+        assert r.config["servo"] == vservo.default_params()["config"]["servo"]
+        rust = vservo.ServoPolicy(tiny_model, th, g, servo=r.config["servo"])
+        np.testing.assert_allclose(a, rust.act(f), atol=1e-5)
+    else:
+        assert r.config["servo"] is None
 
 
-@pytest.mark.parametrize("feedforward", [None, 0.2])
+@pytest.mark.parametrize("feedforward", [0.0, 0.2])
 def test_trpo_on_the_servo_weights_under_a_window_flies_the_windowed_servo(tiny_model,
                                                                            feedforward):
-    """``servo_window`` (and ``servo_feedforward``): the policy mean and the tests are the
-    Rust servo under them, step after step (the feedforward carries state)."""
+    """``TrpoConfig.servo`` (a window, and a feedforward): the policy mean and the tests are
+    the Rust servo under that spec, step after step (the feedforward carries state)."""
     from vservo.baselines import trpo
 
     torch.set_num_threads(1)
     sigma = 0.2
+    # The str form; the run records the spec resolved, as a dict.
+    spec = f"window={sigma},feedforward={feedforward}"
     cfg = trpo.TrpoConfig(iterations=1, samples_per_iter=32, n_envs=4, n_test=2, task=TINY,
-                          checkpoints=(1,), critic_batch=16, validate_every=0,
-                          servo_window=sigma, servo_feedforward=feedforward)
+                          checkpoints=(1,), critic_batch=16, validate_every=0, servo=spec)
     r = trpo.train("servo", cfg, model=tiny_model, progress=False)
+    assert r.config["servo"] == {"mode": "clip", "window": sigma, "feedforward": feedforward}
+    assert cfg.servo == spec  # the caller's config is left as it was
     pol = r.extra["policy"]
     th = pol.theta()
     policy = trpo.SB3BatchPolicy(pol, r.extra["builder_fn"]())
     vt = _core.VecTask(1, TINY)
     vt.reset([0], ["train"], [ep.TEST_BASE])
     vt.step(np.array([[0.3, -0.2, 0.1, 0.2]], np.float32))
-    rust = vservo.ServoPolicy(tiny_model, th, vt.goals()[0], window=sigma,
-                              feedforward=feedforward)
-    plain = vservo.ServoPolicy(tiny_model, th, vt.goals()[0])
+    rust = vservo.ServoPolicy(tiny_model, th, vt.goals()[0], servo=spec)
+    plain = vservo.ServoPolicy(tiny_model, th, vt.goals()[0], servo="paper")
     differs = False
     for k in range(4):
         step = ep.Step(vt.observations(), vt.goals(), vt.truth(), np.array([k == 0]),
@@ -204,8 +212,16 @@ def test_trpo_on_the_servo_weights_under_a_window_flies_the_windowed_servo(tiny_
     # The checkpoint's test costs are the servo's under them.
     test = r.checkpoints[-1]
     for cs in ("train", "novel"):
-        want = vservo.evaluate(tiny_model, th, car_set=cs, n=2, task=TINY, window=sigma,
-                               feedforward=feedforward, progress=False)
+        want = vservo.evaluate(tiny_model, th, car_set=cs, n=2, task=TINY, servo=r.config["servo"],
+                               progress=False)
         assert test[cs]["mean"] == pytest.approx(float(np.mean(want.costs)), rel=1e-9)
     with pytest.raises(vservo.InvalidInputError, match="servo variant only"):
-        trpo.train("position", trpo.TrpoConfig(iterations=1, servo_window=sigma), progress=False)
+        trpo.train("position", trpo.TrpoConfig(iterations=1, servo={"window": sigma}),
+                   progress=False)
+    # The torch solve is the clip mode's; a bad spec is refused before any training.
+    with pytest.raises(vservo.InvalidInputError, match="clip mode only"):
+        trpo.train("servo", trpo.TrpoConfig(iterations=1, servo="mode=exact"), model=tiny_model,
+                   progress=False)
+    with pytest.raises(vservo.InvalidInputError, match='unknown key "windw"'):
+        trpo.train("servo", trpo.TrpoConfig(iterations=1, servo="windw=0.1"), model=tiny_model,
+                   progress=False)

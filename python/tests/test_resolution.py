@@ -164,7 +164,7 @@ def test_servo_on_a_4x4_pyramid_equals_a_numpy_solve_on_a_rendered_episode(tiny_
     task = vservo.VecTask(1, TINY_TASK)
     task.reset([0], ["train"], [7])
     goal = ex(task.goals())[0]
-    servo = vservo.ServoPolicy(model, vservo.Theta(list(w), lam), goal)
+    servo = vservo.ServoPolicy(model, vservo.Theta(list(w), lam), goal, servo="paper")
     for _ in range(6):
         feats = ex(task.observations())[0]
         u = servo.act(feats)

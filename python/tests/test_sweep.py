@@ -21,6 +21,10 @@ cpus_per_cell = 1
 memory_gb = 1
 
 [base]
+# Pixels and the paper's servo (the base config is the main job's: deep features, a window
+# and a feedforward, 1,000 trajectories; the data set's size is stated below).
+features = "pixels"
+servo = { mode = "clip", window = 0.0, feedforward = 0.0 }
 parallel = 4
 strips = 0
 task = { horizon = 20 }

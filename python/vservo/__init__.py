@@ -18,13 +18,41 @@ Features are pluggable: any callable mapping uint8 images (N, 128, 128, 3) to fl
 evaluation and the servo (e.g. ``vservo.features.EfficientNetLite0("block3")``). H x W is
 32 x 32, or what its ``map_size`` attribute says (probed on one frame when it has no
 ``channels``): the pyramid starts there (e.g. 4 x 4 for ``block7@native``).
+
+The servo spec
+--------------
+
+How a servo acts besides its model and theta (its box mode, its spatial window and the
+feedforward of its prediction residual) is one value, the *servo spec*, which every entry
+point takes as ``servo=`` (:class:`ServoPolicy`, :func:`fqi`, :func:`cem`, :func:`evaluate`,
+``vservo._core.servo_terms`` / ``ServoTermsBatch``, the TRPO baseline) and which a run
+config holds as its ``[servo]`` table. One parser (Rust's) reads all of its forms:
+
+* ``None``: the base config's servo, the main job's
+  (``default_params()["config"]["servo"]``: ``{"mode": "clip", "window": 0.125,
+  "feedforward": 0.2}``);
+* a str: ``"mode=clip,window=0.125,feedforward=0.2"`` (keys optional, a key left out is the
+  paper's), or ``"paper"``: the paper's servo, ``{"mode": "clip", "window": 0,
+  "feedforward": 0}``;
+* a dict with the keys ``"mode"``, ``"window"``, ``"feedforward"`` (each optional, likewise).
+
+``mode``: ``"clip"`` (the unconstrained minimiser clipped to the box [-1, 1]^4, the
+paper's) or ``"exact"`` (the exact minimiser over the box; once spelled ``"box"``).
+``window``: the std of a spatial window centred on the image, in fractions of the image
+width (0: none, every position weighs 1), or ``{"sigma": S, "center": [x, y]}``.
+``feedforward``: the rate of the servo's exponential mean of its prediction residuals,
+which it expects again (the target's own motion; gain 1; 0: none), or
+``{"rate": R, "gain": G}``. An unknown key or a bad value raises ValueError
+(:class:`InvalidInputError`) naming it; anything but None, a str or a dict raises TypeError.
+:attr:`ServoPolicy.servo` gives a servo's spec back as a dict (0.0 for none), which reads
+back to the same servo.
 """
 
 from __future__ import annotations
 
 import os
 from dataclasses import dataclass, field
-from typing import Any, Callable, Dict, List, Optional, Sequence
+from typing import Any, Callable, Dict, List, Optional, Sequence, Union
 
 import numpy as np
 
@@ -66,6 +94,15 @@ __version__: str = _core.__version__
 #: ``map_size`` (32 x 32 by default).
 FeatureFn = Callable[[np.ndarray], np.ndarray]
 
+#: A servo spec: a str (``"mode=clip,window=0.125,feedforward=0.2"``, ``"paper"``) or a dict
+#: (``{"mode": "clip", "window": 0.125, "feedforward": 0.2}``); ``servo=None`` is the base
+#: config's. See "The servo spec" in the module docs.
+ServoSpec = Union[str, Dict[str, Any]]
+
+#: A run config: RunConfig overrides (a dict, the shape of a run directory's config.toml) or
+#: the path of a TOML config file (``"configs/paper.toml"``), each over the base config.
+RunConfigLike = Union[Dict[str, Any], str, "os.PathLike[str]"]
+
 
 @dataclass
 class LearnResult:
@@ -104,10 +141,11 @@ def generate_dynamics_data(trajectories: Optional[int] = None, steps: Optional[i
                            features: Optional[FeatureFn] = None, progress: bool = True,
                            **data: Any) -> DynamicsDataset:
     """Roll out the data policy (SPEC 1, paper appendix C) and return the dynamics data set:
-    ``trajectories`` full trajectories (default DataParams': 100) of ``steps`` steps (100)
-    around ``cars`` ("train"/"novel"). With ``features``, the raw features of every frame are
-    stored too. ``task`` overrides task parameters (e.g. ``{"car_speed": 2.5}``); other
-    keywords override DataParams (e.g. ``policy={"avoid_occlusion": False}``)."""
+    ``trajectories`` full trajectories of ``steps`` steps (defaults:
+    ``default_params()["data"]``) around ``cars`` ("train"/"novel"). With ``features``, the
+    raw features of every frame are stored too. ``task`` overrides task parameters (e.g.
+    ``{"car_speed": 2.5}``); other keywords override DataParams (e.g.
+    ``policy={"avoid_occlusion": False}``)."""
     data = dict(data, **_given(trajectories=trajectories, steps=steps, cars=cars, seed=seed,
                                parallel=parallel))
     return _core.generate_dynamics_data(task, data or None, features, progress)
@@ -128,6 +166,16 @@ def train_dynamics(dataset: DynamicsDataset, iterations: Optional[int] = None,
     return _core.train_dynamics(dataset, dynamics, n_f, features, progress, params)
 
 
+def _no_servo_keys(fn: str, params: Dict[str, Any]) -> None:
+    """The servo's settings are ``servo=``'s now, not keywords of the parameter structs: say
+    so rather than "unknown parameter"."""
+    moved = sorted(k for k in ("mode", "window", "feedforward") if k in params)
+    if moved:
+        keys = ", ".join(f'"{k}": {params[k]!r}' for k in moved)
+        raise InvalidInputError(f"{fn}: {', '.join(moved)} belong to the servo spec now: "
+                                f"servo={{{keys}}} (see vservo's \"The servo spec\")")
+
+
 def _learn(d: Dict[str, Any]) -> LearnResult:
     return LearnResult(theta=d["best_theta"], best_validation_cost=d["best_validation_cost"],
                        best_index=d["best_index"], history=d["history"],
@@ -137,74 +185,80 @@ def _learn(d: Dict[str, Any]) -> LearnResult:
 def fqi(model: BilinearDynamics, features: Optional[FeatureFn] = None,
         sampling_iters: Optional[int] = None, rollouts_per_iter: Optional[int] = None,
         fqi_iters: Optional[int] = None, task: Optional[Dict[str, Any]] = None,
-        parallel: Optional[int] = None, progress: bool = True, window: Optional[float] = None,
-        feedforward: Optional[float] = None, **params: Any) -> LearnResult:
+        parallel: Optional[int] = None, progress: bool = True,
+        servo: Optional[ServoSpec] = None, **params: Any) -> LearnResult:
     """Fitted Q-iteration for theta (SPEC 5, Algorithm 1) with the project's fixed seeds: S
     sampling iterations of noisy rollouts, K FQI iterations each, validation before each and
     after the last; the best validated theta wins. These and the other keywords override
-    FqiParams (``gamma``, ``nu``, ``noise_std``, ``mode``, ``noise_seed``, ``n_step``, ...;
-    defaults, the paper's: ``default_params()["fqi"]``). ``window``: the servo's spatial
-    window, its std in fractions of the image width, centred on the image (None or 0: none, the
-    paper's servo; here and in :func:`cem`, :func:`evaluate`, :class:`ServoPolicy`).
-    ``feedforward``: the rate of the servo's exponential mean of its prediction residuals,
-    which it expects again (the target's own motion; None or 0: none, the paper's servo;
-    likewise in those)."""
+    FqiParams (``gamma``, ``nu``, ``noise_std``, ``noise_seed``, ``n_step``, ...; defaults,
+    the paper's: ``default_params()["fqi"]``). ``servo``: the servo spec every rollout,
+    validation and the result fly (its box mode too; None: the base config's, see "The servo
+    spec" in the module docs; here and in :func:`cem`, :func:`evaluate`)."""
+    _no_servo_keys("fqi", params)
     params = dict(params, **_given(sampling_iters=sampling_iters,
                                    rollouts_per_iter=rollouts_per_iter, fqi_iters=fqi_iters))
-    return _learn(_core.fqi(model, features, task, parallel, progress, params, window,
-                            feedforward))
+    return _learn(_core.fqi(model, features, task, parallel, progress, params, servo))
 
 
 def cem(model: BilinearDynamics, features: Optional[FeatureFn] = None, space: str = "unweighted",
         iterations: Optional[int] = None, task: Optional[Dict[str, Any]] = None,
-        parallel: Optional[int] = None, progress: bool = True, window: Optional[float] = None,
-        feedforward: Optional[float] = None, **params: Any) -> LearnResult:
+        parallel: Optional[int] = None, progress: bool = True,
+        servo: Optional[ServoSpec] = None, **params: Any) -> LearnResult:
     """The cross-entropy method on theta (SPEC 6): ``space`` "unweighted" (one shared feature
     weight and lambda) or "full". ``iterations`` and the other keywords override CemParams
     (``population_factor``, ``elite_frac``, ``rollouts_per_candidate``, ``seed``, ...;
-    defaults: ``default_params()["cem"]``); ``window`` and ``feedforward`` as in :func:`fqi`."""
+    defaults: ``default_params()["cem"]``); ``servo`` as in :func:`fqi`."""
+    _no_servo_keys("cem", params)
     params = dict(params, **_given(iterations=iterations))
-    return _learn(_core.cem(model, features, space, task, parallel, progress, params, window,
-                            feedforward))
+    return _learn(_core.cem(model, features, space, task, parallel, progress, params, servo))
 
 
 def evaluate(model: BilinearDynamics, theta: Optional[Theta] = None,
              features: Optional[FeatureFn] = None, car_set: str = "train",
-             n: Optional[int] = None,
-             seeds: Optional[Sequence[int]] = None, mode: str = "clip",
+             n: Optional[int] = None, seeds: Optional[Sequence[int]] = None,
              task: Optional[Dict[str, Any]] = None, parallel: Optional[int] = None,
-             progress: bool = True, window: Optional[float] = None,
-             feedforward: Optional[float] = None) -> EvalResult:
+             progress: bool = True, servo: Optional[ServoSpec] = None) -> EvalResult:
     """Test cost of the servo with ``theta`` (None: the zero action) on the first ``n`` (None:
     all) of the fixed test episodes of ``car_set`` (SPEC 7), or on the episodes of ``seeds``.
     ``parallel`` (here and in :func:`fqi` / :func:`cem`): tasks stepped together, None for
-    the run config's (``default_params()["config"]["parallel"]``); ``window`` and
-    ``feedforward`` as in :func:`fqi`."""
+    the run config's (``default_params()["config"]["parallel"]``); ``servo``: the servo
+    spec, as in :func:`fqi`."""
     d = _core.evaluate(model, theta, features, car_set, n,
-                       None if seeds is None else [int(s) for s in seeds], mode, task, parallel,
-                       progress, window, feedforward)
+                       None if seeds is None else [int(s) for s in seeds], task, parallel,
+                       progress, servo)
     return EvalResult(mean=d["mean"], stderr=d["stderr"], costs=d["costs"])
 
 
-def run_pipeline(config: Optional[Dict[str, Any]] = None, out: str = "runs/python",
+def run_pipeline(config: Optional[RunConfigLike] = None, out: str = "runs/python",
                  cache: str = "runs/cache", features: Optional[FeatureFn] = None,
                  progress: bool = True, threads: Optional[int] = None) -> Dict[str, Any]:
     """The whole ``fqi`` pipeline (what ``cargo run --release --bin fqi`` runs) for ``config``
-    (RunConfig overrides, the shape of a run directory's config.toml: ``{"methods": ["fqi"],
-    "n_test": 10, "train": {"iterations": 500}, ...}``). Writes the run directory ``out``;
-    returns the content of its results.json. ``threads`` sizes the Rust thread pool (default:
-    all cores)."""
+    over the base config (the main job's, ``default_params()["config"]``): None for the base
+    itself, a dict of RunConfig overrides (the shape of a run directory's config.toml:
+    ``{"features": "pixels", "methods": ["fqi"], "n_test": 10, "train": {"iterations": 500},
+    "servo": {"window": 0}, ...}``), or the path of a TOML config file (``"configs/paper.toml"``,
+    a run's ``config.toml``), read as ``fqi --config FILE`` reads it. Writes the run
+    directory ``out``; returns the content of its results.json. ``threads`` sizes the Rust
+    thread pool (default: all cores)."""
     return _core.run_pipeline(config, out, cache, features, progress, threads)
 
 
 def load_servo(run_dir: str, goal: Any, method: Optional[str] = None,
                features: Optional[FeatureFn] = None) -> ServoPolicy:
     """The servo an ``fqi`` run directory recorded (its ``servo.json``: the model file, each
-    method's theta and box mode), with goal ``goal`` (an image or raw features, as for
-    :class:`ServoPolicy`). ``method``: which of the run's servos (default: the one the bundle
-    serves, FQI when it ran); ``features``: the feature callable for images (deep-feature
-    models need one)."""
+    method's theta and servo spec, which :func:`read_servo_bundle` returns), with goal
+    ``goal`` (an image or raw features, as for :class:`ServoPolicy`). ``method``: which of
+    the run's servos (default: the one the bundle serves, FQI when it ran); ``features``: the
+    feature callable for images (deep-feature models need one)."""
     return _core.load_servo(run_dir, goal, method, features)
+
+
+def read_servo_bundle(run_dir: str, method: Optional[str] = None) -> Dict[str, Any]:
+    """What an ``fqi`` run directory's ``servo.json`` records of one servo (``method``;
+    default: the one the bundle serves), checked as :func:`load_servo` checks it: a dict
+    ``{"model": the model file's path, "features", "fingerprint", "method", "servo": its spec
+    (the dict form of ``servo=``), "theta": its Theta}``."""
+    return _core.read_servo_bundle(run_dir, method)
 
 
 def diagnose(run_dir: str) -> Dict[str, Any]:
@@ -218,10 +272,11 @@ def diagnose(run_dir: str) -> Dict[str, Any]:
     return _core.diagnose(run_dir)
 
 
-def prepare_artifacts(config: Optional[Dict[str, Any]] = None, cache: str = "runs/cache",
+def prepare_artifacts(config: Optional[RunConfigLike] = None, cache: str = "runs/cache",
                       stage: str = "model", progress: bool = True,
                       threads: Optional[int] = None) -> Dict[str, Any]:
-    """Build ``config``'s cached artifacts up to ``stage`` ("data", "features", "model"),
+    """Build ``config``'s cached artifacts (``config`` as in :func:`run_pipeline`: None, a
+    dict of overrides or a TOML file's path) up to ``stage`` ("data", "features", "model"),
     reusing what the cache holds; returns their paths and ``built`` (what this call made)."""
     return _core.prepare_artifacts(config, cache, stage, progress, threads)
 
@@ -257,7 +312,9 @@ __all__ = [
     "InvalidInputError",
     "LearnResult",
     "PixelFeatures",
+    "RunConfigLike",
     "ServoPolicy",
+    "ServoSpec",
     "Standardizer",
     "Theta",
     "VecTask",
@@ -274,6 +331,7 @@ __all__ = [
     "load_servo",
     "pixel_features",
     "prepare_artifacts",
+    "read_servo_bundle",
     "register",
     "run_classical",
     "run_pipeline",

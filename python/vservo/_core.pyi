@@ -1,6 +1,7 @@
 """Type stubs of the Rust extension module ``vservo._core`` (see crates/vs-py)."""
 
-from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
+import os
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import numpy.typing as npt
@@ -8,6 +9,11 @@ import numpy.typing as npt
 __version__: str
 
 FeatureFn = Callable[[npt.NDArray[np.uint8]], npt.NDArray[np.float32]]
+#: A servo spec (``servo=``): a str ("mode=clip,window=0.125,feedforward=0.2", "paper") or a
+#: dict {"mode", "window", "feedforward"}; None is the base config's.
+_ServoSpec = Union[str, Dict[str, Any]]
+#: A run config (``config=``): a dict of RunConfig overrides or a TOML config file's path.
+_RunConfig = Union[Dict[str, Any], str, os.PathLike[str]]
 
 class VecTask:
     def __init__(self, n: int, task: Optional[Dict[str, Any]] = None) -> None: ...
@@ -145,9 +151,7 @@ class ServoPolicy:
         theta: Optional[Theta],
         goal: npt.NDArray[Any],
         features: Optional[FeatureFn] = None,
-        mode: str = "clip",
-        window: Optional[float] = None,
-        feedforward: Optional[float] = None,
+        servo: Optional[_ServoSpec] = None,
     ) -> None: ...
     def set_goal(self, goal: npt.NDArray[Any]) -> None: ...
     def act(self, features: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]: ...
@@ -155,9 +159,7 @@ class ServoPolicy:
     @property
     def theta(self) -> Theta: ...
     @property
-    def window(self) -> Optional[float]: ...
-    @property
-    def feedforward(self) -> Optional[float]: ...
+    def servo(self) -> Dict[str, Any]: ...
 
 def fqi(
     model: BilinearDynamics,
@@ -166,8 +168,7 @@ def fqi(
     parallel: Optional[int] = None,
     progress: bool = True,
     params: Optional[Dict[str, Any]] = None,
-    window: Optional[float] = None,
-    feedforward: Optional[float] = None,
+    servo: Optional[_ServoSpec] = None,
 ) -> Dict[str, Any]: ...
 def cem(
     model: BilinearDynamics,
@@ -177,8 +178,7 @@ def cem(
     parallel: Optional[int] = None,
     progress: bool = True,
     params: Optional[Dict[str, Any]] = None,
-    window: Optional[float] = None,
-    feedforward: Optional[float] = None,
+    servo: Optional[_ServoSpec] = None,
 ) -> Dict[str, Any]: ...
 def evaluate(
     model: BilinearDynamics,
@@ -187,12 +187,10 @@ def evaluate(
     car_set: str = "train",
     n: Optional[int] = None,
     seeds: Optional[Sequence[int]] = None,
-    mode: str = "clip",
     task: Optional[Dict[str, Any]] = None,
     parallel: Optional[int] = None,
     progress: bool = True,
-    window: Optional[float] = None,
-    feedforward: Optional[float] = None,
+    servo: Optional[_ServoSpec] = None,
 ) -> Dict[str, Any]: ...
 def load_servo(
     run_dir: str,
@@ -200,9 +198,10 @@ def load_servo(
     method: Optional[str] = None,
     features: Optional[FeatureFn] = None,
 ) -> ServoPolicy: ...
+def read_servo_bundle(run_dir: Union[str, os.PathLike[str]], method: Optional[str] = None) -> Dict[str, Any]: ...
 def diagnose(run_dir: str) -> Dict[str, Any]: ...
 def run_pipeline(
-    config: Optional[Dict[str, Any]] = None,
+    config: Optional[_RunConfig] = None,
     out: str = "runs/python",
     cache: str = "runs/cache",
     features: Optional[FeatureFn] = None,
@@ -210,7 +209,7 @@ def run_pipeline(
     threads: Optional[int] = None,
 ) -> Dict[str, Any]: ...
 def prepare_artifacts(
-    config: Optional[Dict[str, Any]] = None,
+    config: Optional[_RunConfig] = None,
     cache: str = "runs/cache",
     stage: str = "model",
     progress: bool = True,
@@ -252,15 +251,14 @@ def servo_terms(
     model: BilinearDynamics,
     features: npt.NDArray[np.float32],
     goals: npt.NDArray[np.float32],
-    window: Optional[float] = None,
+    servo: Optional[_ServoSpec] = None,
 ) -> Tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64]]: ...
 class ServoTermsBatch:
     def __init__(
         self,
         model: BilinearDynamics,
         n: int,
-        window: Optional[float] = None,
-        feedforward: Optional[float] = None,
+        servo: Optional[_ServoSpec] = None,
     ) -> None: ...
     def set_goals(self, indices: Sequence[int], goals: npt.NDArray[np.float32]) -> None: ...
     def terms(

@@ -128,7 +128,12 @@ def _done(cell_dir: str, cfg: Dict[str, Any], kind: str = "pipeline") -> bool:
 
 
 def _memory_bytes(grid: Grid, cfg: Dict[str, Any]) -> int:
-    gb = grid.memory_gb.get(cfg.get("features", "pixels"), grid.memory_gb["default"])
+    """Ray memory of a cell: its features' entry of ``memory_gb`` (a cell that names none
+    runs the base config's, the main job's features), else the default."""
+    from . import _core
+
+    features = cfg.get("features") or _core.default_params()["config"]["features"]
+    gb = grid.memory_gb.get(features, grid.memory_gb["default"])
     return int(gb * 2**30)
 
 

@@ -572,7 +572,7 @@ fn apply_toml(original: &str, edits: &[TomlEdit]) -> Vec<u8> {
 /// default run ([`RunConfig::from_toml_over`], the binary's own loader). Errors are the message.
 fn load_config(bytes: &[u8]) -> Result<RunConfig, String> {
     let text = std::str::from_utf8(bytes).map_err(|e| e.to_string())?;
-    RunConfig::from_toml_over(text, &RunConfig::main_run()).map_err(|e| e.to_string())
+    RunConfig::from_toml_over(text, &RunConfig::default()).map_err(|e| e.to_string())
 }
 
 /// Use a config that validated: what a run does with it before any simulation.

@@ -681,3 +681,54 @@ fn bad_invocations_exit_2_with_one_line_before_any_work() {
     }
     let _ = std::fs::remove_dir_all(&d);
 }
+
+/// One base config for every entry point: the same config file through `fqi --config` and
+/// through `vservo.run_pipeline(FILE)` gives the same run (config.toml, thetas, every cost of
+/// results.json), and so does the file's dict.
+#[test]
+#[ignore = "needs VSERVO_PYTHON"]
+fn the_same_config_gives_the_same_run_from_the_cli_and_from_python() {
+    let (cli, cache) = baseline();
+    let d = scratch("python-entry");
+    let (from_file, from_dict) = (d.join("file"), d.join("dict"));
+    let script = format!(
+        "import tomllib, vservo\n\
+         cfg = {config:?}\n\
+         vservo.run_pipeline(cfg, out={a:?}, cache={cache:?}, progress=False)\n\
+         vservo.run_pipeline(tomllib.load(open(cfg, 'rb')), out={b:?}, cache={cache:?}, progress=False)\n",
+        config = config().display().to_string(),
+        a = from_file.display().to_string(),
+        b = from_dict.display().to_string(),
+        cache = cache.display().to_string(),
+    );
+    let o = Command::new(vs_testkit::python())
+        .args(["-c", &script])
+        .env("RAYON_NUM_THREADS", "2")
+        .output()
+        .unwrap();
+    check_ok("vservo.run_pipeline", &o);
+    let read = |dir: &Path, name: &str| std::fs::read_to_string(dir.join(name)).unwrap();
+    for py in [&from_file, &from_dict] {
+        // (`--quiet` also quiets the model's training log: the one key that may differ.)
+        let config = |dir: &Path| read(dir, "config.toml").replace("quiet = true", "quiet = false");
+        assert_eq!(config(py), config(cli), "{}", py.display());
+        assert_eq!(
+            results(py)["results"],
+            results(cli)["results"],
+            "{}",
+            py.display()
+        );
+        for m in ["unweighted", "cem-unweighted", "fqi"] {
+            let f = format!("theta-{m}.json");
+            assert_eq!(read(py, &f), read(cli, &f), "{f} of {}", py.display());
+        }
+    }
+    // The run is the main job's servo (the base config's): the file sets none.
+    let cfg = read(cli, "config.toml");
+    assert!(
+        cfg.contains("[servo]")
+            && cfg.contains("window = 0.125")
+            && cfg.contains("feedforward = 0.2"),
+        "{cfg}"
+    );
+}

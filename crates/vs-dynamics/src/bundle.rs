@@ -1,10 +1,12 @@
 //! A servo bundle: what a run directory records so that the servo it learned can be loaded
 //! from it alone ([`crate::ServoPolicy::load`], `vservo.load_servo`, `onboard --run DIR`).
 //!
-//! `servo.json` names the model file the run used (the cached model, by absolute path, or a
-//! path relative to the directory), the feature spec and the extractor's weights
-//! fingerprint the model was trained on, each learned method's theta file, the method it
-//! serves by default (the paper's method when it ran) and each method's box mode.
+//! `servo.json` names the model file the run used (the cached model, by a path relative to
+//! the run directory, so that a run directory moved together with its cache still loads;
+//! bundles of runs before 2026-12-24 hold an absolute path, which loads while the file stays
+//! there), the feature spec and the extractor's weights fingerprint the model was trained
+//! on, each learned method's theta file, the method it serves by default (the paper's method
+//! when it ran) and each method's [`ServoSpec`].
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -13,7 +15,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{invalid, DynamicsError, Result};
 use crate::model::ModelFile;
-use crate::servo::{BoxMode, Feedforward, Theta, Window};
+use crate::servo::Theta;
+use crate::spec::ServoSpec;
 
 /// The bundle's file name in a run directory.
 pub const SERVO_BUNDLE: &str = "servo.json";
@@ -21,28 +24,22 @@ pub const SERVO_BUNDLE: &str = "servo.json";
 pub const BUNDLE_FORMAT: &str = "vservo-servo-bundle";
 pub const BUNDLE_VERSION: u32 = 1;
 
-/// One method's servo: its theta file (None: theta = 1, every weight and lambda 1), the box
-/// mode it was evaluated under, its spatial window and its feedforward of the prediction
-/// residual (absent: none, the paper's servo).
+/// One method's servo: its theta file (None: theta = 1, every weight and lambda 1) and the
+/// spec it was evaluated under (its keys `mode`, `window` and `feedforward` beside `theta`;
+/// a key absent in the file is the paper's).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct BundledServo {
     /// The theta file, relative to the run directory.
     pub theta: Option<PathBuf>,
-    pub mode: BoxMode,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub window: Option<Window>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub feedforward: Option<Feedforward>,
+    #[serde(flatten)]
+    pub servo: ServoSpec,
 }
 
-/// One bundled servo, resolved: its theta (loaded), box mode, window and feedforward
-/// (checked).
+/// One bundled servo, resolved: its theta (loaded) and spec (checked).
 #[derive(Clone, Debug, PartialEq)]
 pub struct ResolvedServo {
     pub theta: Theta,
-    pub mode: BoxMode,
-    pub window: Option<Window>,
-    pub feedforward: Option<Feedforward>,
+    pub servo: ServoSpec,
 }
 
 /// The contents of `servo.json`.
@@ -165,7 +162,7 @@ impl ServoBundle {
             Some(t) => Theta::load(dir.as_ref().join(t))?,
             None => Theta::ones(n_cl),
         };
-        let bad = |e: crate::servo::ServoError| {
+        s.servo.validate().map_err(|e| {
             invalid(
                 format!(
                     "servo {name:?} of {}",
@@ -173,18 +170,10 @@ impl ServoBundle {
                 ),
                 e.to_string(),
             )
-        };
-        if let Some(w) = &s.window {
-            w.validate().map_err(bad)?;
-        }
-        if let Some(f) = &s.feedforward {
-            f.validate().map_err(bad)?;
-        }
+        })?;
         Ok(ResolvedServo {
             theta,
-            mode: s.mode,
-            window: s.window,
-            feedforward: s.feedforward,
+            servo: s.servo,
         })
     }
 }
@@ -195,9 +184,7 @@ pub struct BundleServo {
     pub bundle: ServoBundle,
     pub model: ModelFile,
     pub theta: Theta,
-    pub mode: BoxMode,
-    pub window: Option<Window>,
-    pub feedforward: Option<Feedforward>,
+    pub servo: ServoSpec,
 }
 
 impl BundleServo {
@@ -224,9 +211,7 @@ impl BundleServo {
             bundle,
             model,
             theta: s.theta,
-            mode: s.mode,
-            window: s.window,
-            feedforward: s.feedforward,
+            servo: s.servo,
         })
     }
 }
@@ -234,6 +219,7 @@ impl BundleServo {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::servo::{BoxMode, Feedforward, Window};
 
     fn bundle() -> ServoBundle {
         let mut servos = BTreeMap::new();
@@ -241,21 +227,25 @@ mod tests {
             "unweighted".to_string(),
             BundledServo {
                 theta: None,
-                mode: BoxMode::Clip,
-                window: None,
-                feedforward: None,
+                servo: ServoSpec::paper(),
             },
         );
         servos.insert(
             "fqi".to_string(),
             BundledServo {
                 theta: Some("theta-fqi.json".into()),
-                mode: BoxMode::Exact,
-                window: Some(Window::centered(0.2).unwrap()),
-                feedforward: Feedforward::from_rate(0.1).unwrap(),
+                servo: fqi_spec(),
             },
         );
         ServoBundle::new("model.safetensors".into(), "pixels", "fp", "fqi", servos).unwrap()
+    }
+
+    fn fqi_spec() -> ServoSpec {
+        ServoSpec {
+            mode: BoxMode::Exact,
+            window: Some(Window::centered(0.2).unwrap()),
+            feedforward: Feedforward::from_rate(0.1).unwrap(),
+        }
     }
 
     fn scratch(name: &str) -> PathBuf {
@@ -283,12 +273,7 @@ mod tests {
             got,
             ResolvedServo {
                 theta,
-                mode: BoxMode::Exact,
-                window: Some(Window::centered(0.2).unwrap()),
-                feedforward: Some(Feedforward {
-                    rate: 0.1,
-                    gain: 1.0
-                }),
+                servo: fqi_spec(),
             }
         );
         let got = back.servo(&d, Some("unweighted"), 3).unwrap();
@@ -296,18 +281,32 @@ mod tests {
             got,
             ResolvedServo {
                 theta: Theta::ones(3),
-                mode: BoxMode::Clip,
-                window: None,
-                feedforward: None
+                servo: ServoSpec::paper(),
             }
         );
-        // A servo without a window or feedforward writes no key: bundles of earlier runs
-        // load unchanged.
+        // Each servo writes its spec in the short form, 0 for none.
         let text = std::fs::read_to_string(d.join(SERVO_BUNDLE)).unwrap();
-        assert_eq!(text.matches("\"window\"").count(), 1, "{text}");
-        assert_eq!(text.matches("\"feedforward\"").count(), 1, "{text}");
+        assert!(
+            text.contains("\"window\": 0.2") && text.contains("\"window\": 0.0"),
+            "{text}"
+        );
+        assert!(text.contains("\"mode\": \"exact\""), "{text}");
+        // A bundle of an earlier run (box modes "Clip" / "Exact", a full window, no key for
+        // none) loads to the same servos.
+        let old = text
+            .replace("\"mode\": \"exact\"", "\"mode\": \"Exact\"")
+            .replace("\"mode\": \"clip\"", "\"mode\": \"Clip\"")
+            .replace(
+                "\"window\": 0.2",
+                "\"window\": {\"sigma\": 0.2, \"center\": [0.5, 0.5]}",
+            )
+            .replace(",\n      \"window\": 0.0,\n      \"feedforward\": 0.0", "");
+        assert!(!old.contains("0.0"), "{old}");
+        std::fs::write(d.join(SERVO_BUNDLE), &old).unwrap();
+        assert_eq!(ServoBundle::load(&d).unwrap(), b);
+        std::fs::write(d.join(SERVO_BUNDLE), &text).unwrap();
         // A feedforward out of range in the file is an error naming the servo.
-        let bad = text.replace("\"rate\": 0.1", "\"rate\": 2.0");
+        let bad = text.replace("\"feedforward\": 0.1", "\"feedforward\": 2.0");
         assert_ne!(bad, text);
         std::fs::write(d.join(SERVO_BUNDLE), &bad).unwrap();
         let e = ServoBundle::load(&d)
@@ -318,7 +317,7 @@ mod tests {
         assert!(e.contains("fqi") && e.contains("rate"), "{e}");
         std::fs::write(d.join(SERVO_BUNDLE), &text).unwrap();
         // A window out of range in the file is an error naming the servo.
-        let bad = text.replace("\"sigma\": 0.2", "\"sigma\": -1.0");
+        let bad = text.replace("\"window\": 0.2", "\"window\": -1.0");
         assert_ne!(bad, text);
         std::fs::write(d.join(SERVO_BUNDLE), bad).unwrap();
         let e = ServoBundle::load(&d)

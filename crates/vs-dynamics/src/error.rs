@@ -138,6 +138,10 @@ pub enum ServoError {
         value: f64,
         valid: &'static str,
     },
+    /// A servo spec ([`crate::ServoSpec`]) that cannot be read: an unknown key, a value of
+    /// the wrong form, or an unknown box mode.
+    #[error("servo spec: {0}")]
+    Spec(String),
 }
 
 /// A theta that cannot be used (re-exported by [`crate::servo`]).

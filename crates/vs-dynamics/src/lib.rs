@@ -27,6 +27,7 @@ pub mod policy;
 #[cfg(feature = "train")]
 pub mod quality;
 pub mod servo;
+pub mod spec;
 #[cfg(feature = "train")]
 pub mod train;
 
@@ -46,6 +47,7 @@ pub use servo::{
     BoxMode, ChannelTerms, Feedforward, NormalEquations, ServoError, Theta, ThetaError, Window,
     WindowWeights,
 };
+pub use spec::ServoSpec;
 #[cfg(feature = "train")]
 pub use train::{
     dataset_transitions, train, train_checkpointed, train_from_dataset,

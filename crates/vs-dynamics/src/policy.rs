@@ -16,6 +16,7 @@ use crate::features::{
 };
 use crate::model::ModelFile;
 use crate::servo::{servo_action, BoxMode, ChannelTerms, Feedforward, Window, WindowWeights};
+use crate::spec::ServoSpec;
 
 pub use crate::servo::Theta;
 
@@ -134,12 +135,14 @@ impl FeedforwardState {
 
 impl ServoPolicy {
     /// A servo for `model` with weights `theta` (validated: one finite w >= 0 per
-    /// (channel, level), k = l * C + c, and finite lambda >= 0).
+    /// (channel, level), k = l * C + c, and finite lambda >= 0) acting as `spec` says
+    /// ([`ServoSpec`], validated; a bare [`BoxMode`] is the paper's servo in that mode).
     pub fn new(
         model: impl Into<Arc<BilinearDynamics>>,
         theta: Theta,
-        mode: BoxMode,
+        spec: impl Into<ServoSpec>,
     ) -> Result<Self> {
+        let spec = spec.into();
         let model = model.into();
         model.check()?;
         theta.validate(model.n_cl())?;
@@ -150,9 +153,9 @@ impl ServoPolicy {
             .collect();
         let current = FeaturePyramid::from_levels(levels)?;
         let terms = vec![ChannelTerms::default(); model.n_cl()];
-        Ok(Self {
+        let mut servo = Self {
             theta,
-            mode,
+            mode: spec.mode,
             window: None,
             feedforward: None,
             standardizer: None,
@@ -162,13 +165,20 @@ impl ServoPolicy {
             current,
             identity: Standardizer::identity(model.channels),
             model,
-        })
+        };
+        servo.set_spec(spec)?;
+        Ok(servo)
     }
 
-    /// A servo from a loaded model file; its standardizer (if any) is used by the image methods.
-    pub fn from_model_file(file: &ModelFile, theta: Theta, mode: BoxMode) -> Result<Self> {
+    /// A servo from a loaded model file, acting as `spec` says; the file's standardizer (if
+    /// any) is used by the image methods.
+    pub fn from_model_file(
+        file: &ModelFile,
+        theta: Theta,
+        spec: impl Into<ServoSpec>,
+    ) -> Result<Self> {
         file.check()?;
-        let mut s = Self::new(file.dynamics.clone(), theta, mode)?;
+        let mut s = Self::new(file.dynamics.clone(), theta, spec)?;
         s.standardizer = file.standardizer.clone();
         Ok(s)
     }
@@ -180,11 +190,30 @@ impl ServoPolicy {
         Self::from_bundle(&crate::bundle::BundleServo::open(dir, method)?)
     }
 
-    /// The servo of a loaded bundle: its model file, theta, box mode, window and feedforward.
+    /// The servo of a loaded bundle: its model file, theta and spec.
     pub fn from_bundle(s: &crate::bundle::BundleServo) -> Result<Self> {
-        Self::from_model_file(&s.model, s.theta.clone(), s.mode)?
-            .with_window(s.window)?
-            .with_feedforward(s.feedforward)
+        Self::from_model_file(&s.model, s.theta.clone(), s.servo)
+    }
+
+    /// Act as `spec` says from now on (validated first: a refused spec leaves the servo as
+    /// it was). A window's weights and a feedforward's buffers are made here; a feedforward's
+    /// state starts empty.
+    pub fn set_spec(&mut self, spec: ServoSpec) -> Result<()> {
+        spec.validate()
+            .map_err(|e| invalid("servo spec", e.to_string()))?;
+        self.set_window(spec.window)?;
+        self.set_feedforward(spec.feedforward)?;
+        self.mode = spec.mode;
+        Ok(())
+    }
+
+    /// How this servo acts besides its model and theta.
+    pub fn spec(&self) -> ServoSpec {
+        ServoSpec {
+            mode: self.mode,
+            window: self.window.as_ref().map(|(w, _)| *w),
+            feedforward: self.feedforward.as_ref().map(|s| s.ff),
+        }
     }
 
     /// Feed the prediction residual forward ([`Feedforward`], validated; None: the paper's
@@ -192,7 +221,7 @@ impl ServoPolicy {
     /// With it the servo must learn which action was applied after every observation:
     /// [`ServoPolicy::act`] assumes its own, [`ServoPolicy::observe`] callers call
     /// [`ServoPolicy::applied`].
-    pub fn set_feedforward(&mut self, feedforward: Option<Feedforward>) -> Result<()> {
+    fn set_feedforward(&mut self, feedforward: Option<Feedforward>) -> Result<()> {
         self.feedforward = match feedforward {
             Some(f) => {
                 f.validate()
@@ -206,17 +235,6 @@ impl ServoPolicy {
             None => None,
         };
         Ok(())
-    }
-
-    /// [`ServoPolicy::set_feedforward`], builder style.
-    pub fn with_feedforward(mut self, feedforward: Option<Feedforward>) -> Result<Self> {
-        self.set_feedforward(feedforward)?;
-        Ok(self)
-    }
-
-    /// The feedforward, if any.
-    pub fn feedforward(&self) -> Option<Feedforward> {
-        self.feedforward.as_ref().map(|s| s.ff)
     }
 
     /// The action `u` (normalized) was applied after the last observation: with a
@@ -239,7 +257,7 @@ impl ServoPolicy {
 
     /// Weigh the feature errors by a spatial window ([`Window`], validated; None: the
     /// paper's servo). Its weights are computed once here, for the model's level sizes.
-    pub fn set_window(&mut self, window: Option<Window>) -> Result<()> {
+    fn set_window(&mut self, window: Option<Window>) -> Result<()> {
         self.window = match window {
             Some(w) => {
                 w.validate()
@@ -249,17 +267,6 @@ impl ServoPolicy {
             None => None,
         };
         Ok(())
-    }
-
-    /// [`ServoPolicy::set_window`], builder style.
-    pub fn with_window(mut self, window: Option<Window>) -> Result<Self> {
-        self.set_window(window)?;
-        Ok(self)
-    }
-
-    /// The spatial window, if any.
-    pub fn window(&self) -> Option<Window> {
-        self.window.as_ref().map(|(w, _)| *w)
     }
 
     /// Use `s` to standardize raw features in the image methods.
@@ -566,9 +573,9 @@ mod tests {
             center: [1.5, 0.5],
         };
         assert!(servo.set_window(Some(bad)).is_err());
-        assert_eq!(servo.window(), None, "a refused window leaves none");
+        assert_eq!(servo.spec().window, None, "a refused window leaves none");
         servo.set_window(Some(win)).unwrap();
-        assert_eq!(servo.window(), Some(win));
+        assert_eq!(servo.spec().window, Some(win));
         let windowed = servo.act(&y).unwrap();
         assert_ne!(plain, windowed);
         let terms = servo.last_terms().to_vec();
@@ -635,11 +642,12 @@ mod tests {
             gain: 0.8,
         };
         let theta = Theta::ones(m.n_cl());
-        let mut servo = ServoPolicy::new(m.clone(), theta.clone(), BoxMode::Clip)
-            .unwrap()
-            .with_feedforward(Some(ff))
-            .unwrap();
-        assert_eq!(servo.feedforward(), Some(ff));
+        let spec = ServoSpec {
+            feedforward: Some(ff),
+            ..ServoSpec::paper()
+        };
+        let mut servo = ServoPolicy::new(m.clone(), theta.clone(), spec).unwrap();
+        assert_eq!(servo.spec(), spec);
         let mut plain = ServoPolicy::new(m.clone(), theta, BoxMode::Clip).unwrap();
         let shifted = |mean: &FeaturePyramid| {
             let mut g = ys.clone();
@@ -732,7 +740,7 @@ mod tests {
             let e = s.set_feedforward(Some(bad)).unwrap_err().to_string();
             assert!(e.contains("gain"), "{e}");
         }
-        assert_eq!(s.feedforward(), None);
+        assert_eq!(s.spec(), ServoSpec::paper());
     }
 
     #[test]

@@ -74,12 +74,14 @@ pub struct Window {
 impl Window {
     /// Sigmas the window accepts (fractions of the image width).
     pub const SIGMA: std::ops::RangeInclusive<f64> = 0.01..=4.0;
+    /// The image centre, where the task's goal shows the target.
+    pub const CENTER: [f64; 2] = [0.5, 0.5];
 
     /// A window of std `sigma` centred on the image.
     pub fn centered(sigma: f64) -> Result<Self, ServoError> {
         let w = Self {
             sigma,
-            center: [0.5, 0.5],
+            center: Self::CENTER,
         };
         w.validate()?;
         Ok(w)
@@ -213,14 +215,57 @@ pub struct WindowWeights {
     pub levels: Vec<Vec<f32>>,
 }
 
-/// How the servo treats the action bounds [-1, 1]^4.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+/// How the servo treats the action bounds [-1, 1]^4. Spelled `"clip"` and `"exact"` in
+/// configs, bundles, Python and on the command line (files written before 2026-12-24 said
+/// `"Clip"` / `"Exact"`, which still load).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
 pub enum BoxMode {
     /// Unconstrained minimiser, then clipped (the authors' default).
     #[default]
     Clip,
     /// Exact minimiser over the box.
     Exact,
+}
+
+impl<'de> serde::Deserialize<'de> for BoxMode {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let s = String::deserialize(d)?;
+        s.parse().map_err(|e| match e {
+            // The message alone: whoever reads the spec names it once.
+            ServoError::Spec(m) => serde::de::Error::custom(m),
+            e => serde::de::Error::custom(e),
+        })
+    }
+}
+
+impl BoxMode {
+    /// The mode's one spelling.
+    pub fn key(self) -> &'static str {
+        match self {
+            BoxMode::Clip => "clip",
+            BoxMode::Exact => "exact",
+        }
+    }
+}
+
+impl std::str::FromStr for BoxMode {
+    type Err = ServoError;
+
+    /// `"clip"` or `"exact"`; `"box"` (Python's spelling before 2026-12-24) is refused with
+    /// the word to use instead.
+    fn from_str(s: &str) -> Result<Self, ServoError> {
+        match s {
+            "clip" | "Clip" => Ok(BoxMode::Clip),
+            "exact" | "Exact" => Ok(BoxMode::Exact),
+            "box" => Err(ServoError::Spec(
+                "box mode \"box\" is spelled \"exact\" now (the exact solve over the box)".into(),
+            )),
+            other => Err(ServoError::Spec(format!(
+                "box mode {other:?}: valid \"clip\" or \"exact\""
+            ))),
+        }
+    }
 }
 
 /// The weighted normal equations H u = g of the servo, H = sum w jj + diag(lambda), g = sum w jz.

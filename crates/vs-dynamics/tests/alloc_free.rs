@@ -69,8 +69,8 @@ fn pixel_servo_steps_allocate_nothing() {
     )
     .unwrap();
     let y = FeaturePyramid::from_standardized(base, 3).unwrap();
-    // Without and with a spatial window (its weights are computed once, at set_window), and
-    // with the feedforward of the prediction residual (its buffers made at set_feedforward).
+    // Without and with a spatial window (its weights are computed once, at set_spec), and
+    // with the feedforward of the prediction residual (its buffers made at set_spec).
     let windows = [None, vs_dynamics::Window::centered(0.125).ok()];
     let feedforwards = [None, vs_dynamics::Feedforward::from_rate(0.2).unwrap()];
     for (mode, window, feedforward) in [BoxMode::Clip, BoxMode::Exact]
@@ -78,13 +78,14 @@ fn pixel_servo_steps_allocate_nothing() {
         .flat_map(|m| windows.map(|w| (m, w)))
         .flat_map(|(m, w)| feedforwards.map(|f| (m, w, f)))
     {
-        let mut servo = ServoPolicy::new(model.clone(), Theta::ones(9), mode)
+        let spec = vs_dynamics::ServoSpec {
+            mode,
+            window,
+            feedforward,
+        };
+        let mut servo = ServoPolicy::new(model.clone(), Theta::ones(9), spec)
             .unwrap()
             .with_standardizer(std.clone())
-            .unwrap()
-            .with_window(window)
-            .unwrap()
-            .with_feedforward(feedforward)
             .unwrap();
         servo.set_goal_image(&images[0], 128, 128).unwrap();
         let before = allocs();

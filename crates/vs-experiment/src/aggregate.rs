@@ -40,7 +40,10 @@ pub fn aggregated_model_path(cfg: &RunConfig, first_model: &Path) -> Result<Path
         .file_stem()
         .and_then(|s| s.to_str())
         .context("the model path has no file name")?;
-    let key = crate::artifacts::hash_of(&[&name, &cfg.aggregate, &cfg.fqi.mode])?;
+    // The mode as its Debug name ("Clip"), which is how it was serialized when these keys
+    // were made: cached aggregated models keep their keys.
+    let mode = format!("{:?}", cfg.servo.mode);
+    let key = crate::artifacts::hash_of(&[&name, &cfg.aggregate, &mode])?;
     Ok(first_model.with_file_name(format!("model-agg-{key}.safetensors")))
 }
 
@@ -61,7 +64,7 @@ pub fn servo_dataset(
     src.set_progress(progress);
     let policy = PolicySpec::Servo {
         theta: Theta::ones(model.dynamics.n_cl()),
-        mode: cfg.fqi.mode,
+        mode: cfg.servo.mode,
     };
     let runs = src.rollouts_captured(&policy, a.noise_std, a.noise_seed, &episodes)?;
     let (w, h) = {

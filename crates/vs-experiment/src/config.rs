@@ -2,6 +2,11 @@
 //! directory as `config.toml`), the methods it compares ([`Method`]) and the dynamics data
 //! settings ([`DataParams`]), each with its documented default. Validation lives in
 //! [`crate::validate`]; the stages that consume a config in [`crate::pipeline`].
+//!
+//! There is one base config: [`RunConfig::default`], the main job's. Every entry point
+//! (`fqi`, `fqi sweep`, `vservo.run_pipeline`, the Ray sweep) applies a config's keys onto
+//! it, so the same file gives the same run from each. The paper's settings are a shipped
+//! config, `configs/paper.toml` ([`RunConfig::paper`]), that any of them takes.
 
 use std::path::PathBuf;
 
@@ -9,6 +14,7 @@ use serde::{Deserialize, Serialize};
 use vs_dynamics::bilinear::Variant;
 use vs_dynamics::dataset::FeatureDtype;
 use vs_dynamics::train::TrainParams;
+use vs_dynamics::{Feedforward, ServoSpec, Window};
 use vs_fqi::cem::CemParams;
 use vs_fqi::fqi::FqiParams;
 use vs_fqi::protocol::Seeds;
@@ -99,17 +105,6 @@ pub struct RunConfig {
     pub dynamics: Variant,
     /// Neighbourhood of the locally connected model (SPEC: 5).
     pub n_f: usize,
-    /// The servo's spatial window ([`vs_dynamics::Window`], centred on the image where the
-    /// task puts the car): its std in fractions of the image width, for every method's
-    /// servo (its learning, validation and test); unset or 0: none, the paper's servo (every
-    /// position weighs 1; `servo_window = 0` turns the main job's off). Not part of the
-    /// data's or the model's identity.
-    pub servo_window: Option<f64>,
-    /// The servo's feedforward of its prediction residual ([`vs_dynamics::Feedforward`]):
-    /// the rate of the residuals' exponential mean, gain 1, for every method's servo (its
-    /// learning, validation and test); unset or 0: none, the paper's servo. Not part of the
-    /// data's or the model's identity.
-    pub servo_feedforward: Option<f64>,
     /// Methods to run, in table order.
     pub methods: Vec<Method>,
     /// Test trajectories per car set (SPEC: 100).
@@ -122,6 +117,11 @@ pub struct RunConfig {
     /// iterations (0: never), for `fqi --resume`. Not part of the model's identity: results
     /// are bitwise the same for any value.
     pub train_checkpoint_every: usize,
+    /// How every method's servo acts (its learning, validation and test): box mode, spatial
+    /// window and feedforward of the prediction residual ([`ServoSpec`], the `[servo]`
+    /// table: `mode = "clip"`, `window = 0.125`, `feedforward = 0.2`; 0 is none). Not part
+    /// of the data's or the model's identity.
+    pub servo: ServoSpec,
     pub task: TaskParams,
     pub data: DataParams,
     pub train: TrainParams,
@@ -131,28 +131,31 @@ pub struct RunConfig {
 }
 
 impl Default for RunConfig {
+    /// The main job (`bash scripts/run.sh`, `fqi` without arguments): [`DEFAULT_RUN_FEATURES`],
+    /// the methods zero action, unweighted servo and FQI (CEM's 2,250 rollouts through a deep
+    /// extractor take many times longer than FQI's, so it is opt-in with `methods`),
+    /// [`MAIN_JOB_DATA_TRAJECTORIES`] and every servo under [`main_job_servo`]; FQI is the
+    /// paper's (S = 2 from theta = 1). Every entry point starts from it; the paper's settings
+    /// are [`RunConfig::paper`].
     fn default() -> Self {
         Self {
-            features: "pixels".into(),
+            features: DEFAULT_RUN_FEATURES.into(),
             feature_weights: None,
             torch_threads: None,
             feature_dtype: None,
             dynamics: Variant::LocallyConnected,
             n_f: 5,
-            servo_window: None,
-            servo_feedforward: None,
-            methods: vec![
-                Method::Zero,
-                Method::Unweighted,
-                Method::CemUnweighted,
-                Method::Fqi,
-            ],
+            methods: vec![Method::Zero, Method::Unweighted, Method::Fqi],
             n_test: Seeds::N_TEST,
             parallel: 16,
             strips: 3,
             train_checkpoint_every: 500,
+            servo: main_job_servo(),
             task: TaskParams::default(),
-            data: DataParams::default(),
+            data: DataParams {
+                trajectories: MAIN_JOB_DATA_TRAJECTORIES,
+                ..DataParams::default()
+            },
             train: TrainParams::default(),
             fqi: FqiParams::default(),
             cem: CemParams::default(),
@@ -177,14 +180,14 @@ pub const MAIN_JOB_BUDGET_MINUTES: f64 = 20.0;
 /// with S = 10, 1,000 trajectories gave validation 1.32 against 1.88 with 100, for ~3 more
 /// minutes of data, features and training; the run stays well inside the 20-minute budget.
 pub const MAIN_JOB_DATA_TRAJECTORIES: usize = 1_000;
-/// The main job's servo window ([`RunConfig::servo_window`]; the paper and the library
+/// The main job's servo window (`servo.window`, [`main_job_servo`]; the paper and the library
 /// default: none). Chosen on validation (issue 22, docs/results.md "The servo's spatial
 /// window"): on 100 held-out validation episodes of the main job's model, FQI from its sparse
 /// start with S = 10 scored 1.19 over three runs at 0.125 against 1.35 at 0.1875 and 1.59 at
 /// 0.0625 (2.70 without a window); with the feedforward, theta = 1 scores 0.56 at 0.125
 /// against 0.70 at 0.0625 and 0.82 at 0.1875.
 pub const MAIN_JOB_SERVO_WINDOW: f64 = 0.125;
-/// The main job's servo feedforward rate ([`RunConfig::servo_feedforward`]; the paper and
+/// The main job's servo feedforward rate (`servo.feedforward`, [`main_job_servo`]; the paper and
 /// the library default: none). Chosen on validation (issue 22, docs/results.md "The servo's
 /// feedforward"): on 100 held-out validation episodes of the main job's model under
 /// [`MAIN_JOB_SERVO_WINDOW`], theta = 1 scores 0.56 at rates 0.1 and 0.2 and 0.70 at 0.5,
@@ -194,44 +197,40 @@ pub const MAIN_JOB_SERVO_WINDOW: f64 = 0.125;
 /// theta = 1 kept theta = 1 too, at 4x the trajectories.
 pub const MAIN_JOB_SERVO_FEEDFORWARD: f64 = 0.2;
 
-impl RunConfig {
-    /// The `fqi` binary's default run (no `--config`): [`DEFAULT_RUN_FEATURES`], the methods
-    /// zero action, unweighted servo and FQI (CEM's 2,250 rollouts through a deep extractor
-    /// take many times longer than FQI's, so it is opt-in with `--methods`),
-    /// [`MAIN_JOB_DATA_TRAJECTORIES`] and every servo under [`MAIN_JOB_SERVO_WINDOW`] with
-    /// [`MAIN_JOB_SERVO_FEEDFORWARD`]; FQI is the paper's (S = 2 from theta = 1). Everything
-    /// else is
-    /// [`RunConfig::default`], the library's default (pixels, the paper's 100 trajectories and
-    /// S = 2, no Python needed); these values also fill the keys a `--config` file leaves out.
-    pub fn main_run() -> Self {
-        let base = Self::default();
-        Self {
-            features: DEFAULT_RUN_FEATURES.into(),
-            servo_window: Some(MAIN_JOB_SERVO_WINDOW),
-            servo_feedforward: Some(MAIN_JOB_SERVO_FEEDFORWARD),
-            methods: vec![Method::Zero, Method::Unweighted, Method::Fqi],
-            data: DataParams {
-                trajectories: MAIN_JOB_DATA_TRAJECTORIES,
-                ..base.data.clone()
-            },
-            ..base
-        }
+/// The main job's servo: clip, [`MAIN_JOB_SERVO_WINDOW`] and [`MAIN_JOB_SERVO_FEEDFORWARD`].
+pub fn main_job_servo() -> ServoSpec {
+    ServoSpec {
+        mode: vs_dynamics::BoxMode::Clip,
+        window: Some(Window {
+            sigma: MAIN_JOB_SERVO_WINDOW,
+            center: Window::CENTER,
+        }),
+        feedforward: Some(Feedforward {
+            rate: MAIN_JOB_SERVO_FEEDFORWARD,
+            gain: 1.0,
+        }),
     }
 }
 
-impl RunConfig {
-    /// The servo's window, from [`RunConfig::servo_window`] (None when unset or 0; an invalid
-    /// sigma is an error of [`RunConfig::validate`], which names the key).
-    pub fn window(&self) -> Option<vs_dynamics::Window> {
-        self.servo_window
-            .and_then(|s| vs_dynamics::Window::from_sigma(s).ok().flatten())
-    }
+/// `configs/paper.toml`: the paper's settings as keys over the base config.
+pub const PAPER_CONFIG: &str = include_str!("../../../configs/paper.toml");
 
-    /// The servo's feedforward, from [`RunConfig::servo_feedforward`] (None when unset or 0;
-    /// an invalid rate is an error of [`RunConfig::validate`], which names the key).
-    pub fn feedforward(&self) -> Option<vs_dynamics::Feedforward> {
-        self.servo_feedforward
-            .and_then(|r| vs_dynamics::Feedforward::from_rate(r).ok().flatten())
+/// Keys a config could hold before 2026-12-24, with the key that holds their value now.
+const MOVED_KEYS: [(&str, &str); 4] = [
+    ("servo_window", "servo.window"),
+    ("servo_feedforward", "servo.feedforward"),
+    ("fqi.mode", "servo.mode"),
+    ("cem.mode", "servo.mode"),
+];
+
+impl RunConfig {
+    /// The paper's settings ([`PAPER_CONFIG`], `configs/paper.toml`, over the base config):
+    /// pixels, the paper's 100 data trajectories, the paper's servo (clip, no window, no
+    /// feedforward), and the methods of its comparison (zero, unweighted, CEM on the
+    /// unweighted servo, FQI).
+    pub fn paper() -> Self {
+        Self::from_toml_over(PAPER_CONFIG, &Self::default())
+            .expect("configs/paper.toml applies onto the base config")
     }
 
     /// The feature storage type: `feature_dtype`, or f32 for pixels and f16 otherwise.
@@ -327,6 +326,12 @@ pub enum OverrideError {
         keys: Vec<String>,
         valid: Vec<String>,
     },
+    /// A key of an earlier config format, with the key that holds its value now.
+    #[error("`{old}` is `{new}` now (the [servo] table: mode, window, feedforward)")]
+    Moved {
+        old: &'static str,
+        new: &'static str,
+    },
     /// The text is not TOML, or a value has the wrong type; `line` is 1-based with the line's
     /// text, when the parser knows it.
     #[error("{}{message}", line.as_ref().map(|(n, src)| format!("line {n} ({src}): ")).unwrap_or_default())]
@@ -403,6 +408,12 @@ pub fn overlay<T: Serialize + serde::de::DeserializeOwned>(
     let mut value = serde_json::to_value(base).map_err(parse)?;
     let mut unknown = unknown_keys(&overrides, &value, "");
     unknown.sort();
+    if let Some((old, new)) = unknown
+        .iter()
+        .find_map(|(k, _)| MOVED_KEYS.iter().find(|(old, _)| old == k))
+    {
+        return Err(OverrideError::Moved { old, new });
+    }
     if let Some((_, valid)) = unknown.first() {
         let mut valid = valid.clone();
         valid.sort();
@@ -416,9 +427,19 @@ pub fn overlay<T: Serialize + serde::de::DeserializeOwned>(
 }
 
 impl RunConfig {
-    /// A config file's TOML applied onto `base` (the `fqi` binary's is
-    /// [`RunConfig::main_run`], so a file with one key changes that key of the default run
-    /// and nothing else). Syntax and type errors name the line; unknown keys are errors.
+    /// Config file `path` (TOML; a run directory's `config.toml` works) applied onto the base
+    /// config: what `fqi --config FILE`, `vservo.run_pipeline(FILE)` and the other entry
+    /// points read. The error names the file, and the line or the key.
+    pub fn from_file(path: &std::path::Path) -> anyhow::Result<RunConfig> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        Self::from_toml_over(&text, &Self::default())
+            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
+    }
+
+    /// A config file's TOML applied onto `base` (every entry point's is
+    /// [`RunConfig::default`], so a file with one key changes that key of the main job and
+    /// nothing else). Syntax and type errors name the line; unknown keys are errors.
     pub fn from_toml_over(text: &str, base: &RunConfig) -> Result<RunConfig, OverrideError> {
         // Typed first, for errors that name the line and the expected type.
         let located = |e: toml::de::Error| OverrideError::Parse {
@@ -440,7 +461,7 @@ mod tests {
 
     #[test]
     fn a_config_file_changes_only_its_keys_of_the_base() {
-        let base = RunConfig::main_run();
+        let base = RunConfig::default();
         let c = RunConfig::from_toml_over("n_test = 7\n[fqi]\nnu = 0.5\n", &base).unwrap();
         let mut want = base.clone();
         want.n_test = 7;
@@ -464,6 +485,84 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.starts_with("line 2 (n_test = \"many\"): "), "{e}");
+    }
+
+    /// configs/paper.toml is the paper's settings over the base: the library default of the
+    /// sessions before the base became the main job's, field for field.
+    #[test]
+    fn the_paper_config_is_the_papers_settings_over_the_base() {
+        let base = RunConfig::default();
+        let paper = RunConfig::paper();
+        let want = RunConfig {
+            features: "pixels".into(),
+            methods: vec![
+                Method::Zero,
+                Method::Unweighted,
+                Method::CemUnweighted,
+                Method::Fqi,
+            ],
+            servo: ServoSpec::paper(),
+            data: DataParams {
+                trajectories: 100,
+                ..base.data.clone()
+            },
+            ..base.clone()
+        };
+        assert_eq!(paper, want);
+        assert_eq!(
+            DataParams::default().trajectories,
+            100,
+            "the paper's data set"
+        );
+        // The base is the main job's.
+        assert_eq!(base.features, DEFAULT_RUN_FEATURES);
+        assert_eq!(base.servo, main_job_servo());
+        assert_eq!(base.data.trajectories, MAIN_JOB_DATA_TRAJECTORIES);
+        assert_eq!(
+            base.methods,
+            [Method::Zero, Method::Unweighted, Method::Fqi]
+        );
+    }
+
+    /// The servo is one table; a config written for a run reads back to the same servo
+    /// whatever the base, and the keys of the earlier format say where they went.
+    #[test]
+    fn the_servo_is_one_table_and_moved_keys_say_where_they_went() {
+        let base = RunConfig::default();
+        let c = RunConfig::from_toml_over(
+            "[servo]\nmode = \"exact\"\nwindow = 0.0625\nfeedforward = 0\n",
+            &base,
+        )
+        .unwrap();
+        assert_eq!(
+            c.servo,
+            "mode=exact,window=0.0625,feedforward=0".parse().unwrap()
+        );
+        let written = toml::to_string(&RunConfig::paper()).unwrap();
+        assert!(written.contains("[servo]"), "{written}");
+        assert_eq!(
+            RunConfig::from_toml_over(&written, &base).unwrap(),
+            RunConfig::paper()
+        );
+        for (old, new) in [
+            ("servo_window = 0.1\n", "servo.window"),
+            ("servo_feedforward = 0.1\n", "servo.feedforward"),
+            ("[fqi]\nmode = \"Exact\"\n", "servo.mode"),
+            ("[cem]\nmode = \"Clip\"\n", "servo.mode"),
+        ] {
+            let e = RunConfig::from_toml_over(old, &base)
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(new), "{old}: {e}");
+        }
+        let e = RunConfig::from_toml_over("[servo]\nmode = \"box\"\n", &base)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("\"exact\""), "{e}");
+        let e = RunConfig::from_toml_over("[servo]\nwindw = 0.1\n", &base)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("servo.windw"), "{e}");
     }
 
     #[test]

@@ -21,6 +21,7 @@ use vs_dynamics::bundle::{BundledServo, ServoBundle};
 use vs_dynamics::extractor::FeatureExtractor;
 use vs_dynamics::servo::{BoxMode, Theta};
 use vs_dynamics::train::TrainReport;
+use vs_dynamics::ServoSpec;
 
 use crate::artifacts::{cache_paths, obtain_model};
 pub use crate::artifacts::{open_extractor, print_train_report, stages_line, Stage};
@@ -32,7 +33,7 @@ use crate::resume::{RunDir, RunState};
 use crate::sim_source::SimSource;
 pub use crate::validate::ConfigError;
 use vs_fqi::cem::{Cem, CemSpace};
-use vs_fqi::fqi::Fqi;
+use vs_fqi::fqi::{Fqi, FqiParams};
 use vs_fqi::protocol::{evaluate, EvalStats, Seeds, NOVEL_CARS, TRAIN_CARS};
 use vs_fqi::rollout::{Episode, PolicySpec, RolloutSource};
 use vs_fqi::{Checkpoints, FqiError, Progress};
@@ -106,23 +107,33 @@ fn learning_curve<'a>(
         .collect()
 }
 
-/// The box mode a method's servo learns and is evaluated under: CEM's own for the CEM
-/// baselines, FQI's otherwise.
-fn servo_mode(method: Method, cfg: &RunConfig) -> BoxMode {
-    match method {
-        Method::Cem | Method::CemUnweighted => cfg.cem.mode,
-        Method::Zero | Method::Unweighted | Method::Fqi => cfg.fqi.mode,
+/// `path` as seen from directory `dir` (both made absolute; `..` where they part), so that a
+/// run directory moved together with its cache still finds the model.
+fn relative_to(path: &Path, dir: &Path) -> Result<PathBuf> {
+    let abs = |p: &Path| {
+        std::path::absolute(p).with_context(|| format!("the absolute path of {}", p.display()))
+    };
+    let (path, dir) = (abs(path)?, abs(dir)?);
+    let (p, d): (Vec<_>, Vec<_>) = (path.components().collect(), dir.components().collect());
+    let common = p.iter().zip(&d).take_while(|(a, b)| a == b).count();
+    if common == 0 {
+        // Nothing shared (another drive): the absolute path.
+        return Ok(path);
     }
+    let mut rel: PathBuf = d[common..].iter().map(|_| "..").collect();
+    rel.extend(&p[common..]);
+    Ok(rel)
 }
 
-/// The servo bundle of a run ([`ServoBundle`], `servo.json`): the model file (absolute), the
-/// feature spec and fingerprint, and every evaluated servo's theta file and box mode; it
-/// serves the paper's method when it ran, else the best-informed one that did. None when
-/// the run evaluated no servo (the zero action only).
+/// The servo bundle of a run ([`ServoBundle`], `servo.json`): the model file (relative to
+/// the run directory `run_dir`), the feature spec and fingerprint, and every evaluated
+/// servo's theta file and spec; it serves the paper's method when it ran, else the
+/// best-informed one that did. None when the run evaluated no servo (the zero action only).
 fn servo_bundle(
     cfg: &RunConfig,
     results: &[MethodResult],
     model: &Path,
+    run_dir: &Path,
     fingerprint: &str,
 ) -> Result<Option<ServoBundle>> {
     let servos: BTreeMap<String, BundledServo> = results
@@ -132,9 +143,10 @@ fn servo_bundle(
             let file = PathBuf::from(format!("theta-{}.json", r.method.key()));
             let servo = BundledServo {
                 theta: Some(file),
-                mode: r.mode,
-                window: cfg.window(),
-                feedforward: cfg.feedforward(),
+                servo: ServoSpec {
+                    mode: r.mode,
+                    ..cfg.servo
+                },
             };
             (r.method.key().to_string(), servo)
         })
@@ -148,8 +160,7 @@ fn servo_bundle(
     let Some(serve) = preference.iter().find(|m| servos.contains_key(m.key())) else {
         return Ok(None);
     };
-    let model = std::path::absolute(model)
-        .with_context(|| format!("the absolute path of {}", model.display()))?;
+    let model = relative_to(model, run_dir)?;
     let bundle = ServoBundle::new(model, &cfg.features, fingerprint, serve.key(), servos)?;
     Ok(Some(bundle))
 }
@@ -189,7 +200,7 @@ fn run_method(
 ) -> Result<MethodResult> {
     let t = Instant::now();
     let n_cl = src.n_cl();
-    let mode = servo_mode(method, cfg);
+    let mode = cfg.servo.mode;
     // A learning method yields its theta, the trajectories it used, and its learning curve.
     // CEM validates on the protocol's 10 episodes; FQI on its `validation_episodes`.
     let n_val = vs_fqi::protocol::Seeds::N_VALIDATION;
@@ -208,7 +219,11 @@ fn run_method(
                 resume,
                 save: Some(&mut save),
             };
-            let r = Fqi::run_protocol_checkpointed(src, &cfg.fqi, fqi_theta0, progress, ckpt)?;
+            let p = FqiParams {
+                mode,
+                ..cfg.fqi.clone()
+            };
+            let r = Fqi::run_protocol_checkpointed(src, &p, fqi_theta0, progress, ckpt)?;
             let per = cfg.fqi.rollouts_per_iter;
             let validated = || {
                 r.history
@@ -236,6 +251,7 @@ fn run_method(
         }
         Method::Cem | Method::CemUnweighted => {
             let mut p = cfg.cem.clone();
+            p.mode = mode;
             p.space = if method == Method::Cem {
                 CemSpace::Full
             } else {
@@ -449,8 +465,7 @@ fn execute_in(
     };
     let t = Instant::now();
     let mut src = SimSource::new(cfg.task.clone(), cfg.parallel, &model, extractor)?;
-    src.set_window(cfg.window())?;
-    src.set_feedforward(cfg.feedforward())?;
+    src.set_servo(cfg.servo)?;
     stages.push(Stage::new("simulator", t));
     src.set_progress(progress);
     let renderer = src.renderer_info().to_string();
@@ -481,7 +496,7 @@ fn execute_in(
             write(&out.join(name), &serde_json::to_string_pretty(th)?)?;
         }
     }
-    if let Some(bundle) = servo_bundle(cfg, &results, &model_path, &fingerprint)? {
+    if let Some(bundle) = servo_bundle(cfg, &results, &model_path, out, &fingerprint)? {
         bundle.save(out)?;
     }
     // Learning curves.
@@ -561,20 +576,29 @@ pub(crate) fn result_rows(cfg: &RunConfig, results: &[MethodResult]) -> Vec<Resu
 }
 
 #[cfg(test)]
-mod mode_tests {
+mod bundle_tests {
     use super::*;
 
     #[test]
-    fn each_method_is_evaluated_under_its_own_box_mode() {
-        let mut cfg = RunConfig::default();
-        cfg.fqi.mode = BoxMode::Clip;
-        cfg.cem.mode = BoxMode::Exact;
-        assert_eq!(servo_mode(Method::Cem, &cfg), BoxMode::Exact);
-        assert_eq!(servo_mode(Method::CemUnweighted, &cfg), BoxMode::Exact);
-        assert_eq!(servo_mode(Method::Fqi, &cfg), BoxMode::Clip);
-        assert_eq!(servo_mode(Method::Unweighted, &cfg), BoxMode::Clip);
-        (cfg.fqi.mode, cfg.cem.mode) = (BoxMode::Exact, BoxMode::Clip);
-        assert_eq!(servo_mode(Method::Cem, &cfg), BoxMode::Clip);
-        assert_eq!(servo_mode(Method::Fqi, &cfg), BoxMode::Exact);
+    fn the_model_path_is_relative_to_the_run_directory() {
+        let rel = |p: &str, d: &str| relative_to(Path::new(p), Path::new(d)).unwrap();
+        assert_eq!(
+            rel("/w/runs/cache/ab/model.safetensors", "/w/runs/run-1"),
+            PathBuf::from("../cache/ab/model.safetensors")
+        );
+        assert_eq!(
+            rel("/w/runs/run-1/model.safetensors", "/w/runs/run-1"),
+            PathBuf::from("model.safetensors")
+        );
+        assert_eq!(
+            rel("/tmp/c/m.safetensors", "/w/runs/a/b"),
+            PathBuf::from("../../../../tmp/c/m.safetensors")
+        );
+        // Relative inputs are taken from the working directory.
+        let cwd = std::env::current_dir().unwrap();
+        assert_eq!(
+            relative_to(Path::new("cache/m"), &cwd.join("runs/r")).unwrap(),
+            PathBuf::from("../../cache/m")
+        );
     }
 }

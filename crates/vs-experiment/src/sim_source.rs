@@ -172,23 +172,13 @@ impl SimSource {
         })
     }
 
-    /// Every task's servo weighs its feature errors by `window` (None: the paper's servo).
-    pub fn set_window(&mut self, window: Option<vs_dynamics::Window>) -> Result<(), FqiError> {
+    /// Every task's servo acts as `spec` says: its window and feedforward (the box mode is
+    /// each rollout's policy's, [`PolicySpec::Servo`]).
+    pub fn set_servo(&mut self, spec: vs_dynamics::ServoSpec) -> Result<(), FqiError> {
         for slot in &mut self.servos.slots {
-            slot.servo.set_window(window).map_err(source_err)?;
-        }
-        Ok(())
-    }
-
-    /// Every task's servo feeds its prediction residual forward with `feedforward` (None:
-    /// the paper's servo).
-    pub fn set_feedforward(
-        &mut self,
-        feedforward: Option<vs_dynamics::Feedforward>,
-    ) -> Result<(), FqiError> {
-        for slot in &mut self.servos.slots {
+            let mode = slot.servo.mode();
             slot.servo
-                .set_feedforward(feedforward)
+                .set_spec(vs_dynamics::ServoSpec { mode, ..spec })
                 .map_err(source_err)?;
         }
         Ok(())

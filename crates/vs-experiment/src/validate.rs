@@ -287,21 +287,21 @@ impl RunConfig {
                 "Ones when [aggregate] runs, with fqi.fixed_support = false (a model-derived start is scored on the first data set's hold-out)",
             ));
         }
-        if let Some(sigma) = self.servo_window {
-            if vs_dynamics::Window::from_sigma(sigma).is_err() {
+        if let Some(w) = &self.servo.window {
+            if let Err(e) = w.validate() {
                 return Err(err(
-                    "servo_window",
-                    sigma,
-                    "0.01..=4 (the window's std in fractions of the image width), or 0 / unset for none",
+                    "servo.window",
+                    w.sigma,
+                    format!("0.01..=4 (the window's std in fractions of the image width), or 0 for none ({e})"),
                 ));
             }
         }
-        if let Some(rate) = self.servo_feedforward {
-            if vs_dynamics::Feedforward::from_rate(rate).is_err() {
+        if let Some(f) = &self.servo.feedforward {
+            if let Err(e) = f.validate() {
                 return Err(err(
-                    "servo_feedforward",
-                    rate,
-                    "0.001..=1 (the rate of the residuals' exponential mean), or 0 / unset for none",
+                    "servo.feedforward",
+                    f.rate,
+                    format!("0.001..=1 (the rate of the residuals' exponential mean), or 0 for none ({e})"),
                 ));
             }
         }
@@ -370,7 +370,7 @@ mod tests {
     #[test]
     fn the_default_configs_are_valid() {
         RunConfig::default().validate().unwrap();
-        RunConfig::main_run().validate().unwrap();
+        RunConfig::paper().validate().unwrap();
     }
 
     /// The main job flies the paper's FQI (S = 2 from theta = 1) on the servo under its window
@@ -379,13 +379,13 @@ mod tests {
     /// runs once it sets the paper's start.
     #[test]
     fn the_main_job_runs_the_papers_fqi_on_its_servo_and_aggregation_names_what_to_change() {
-        let main = RunConfig::main_run();
+        let main = RunConfig::default();
         assert_eq!(main.fqi.init, ThetaInit::Ones);
         assert!(!main.fqi.fixed_support);
         assert_eq!(main.fqi.sampling_iters, 2);
-        assert_eq!(main.window(), vs_dynamics::Window::centered(0.125).ok());
+        assert_eq!(main.servo.window, vs_dynamics::Window::centered(0.125).ok());
         assert_eq!(
-            main.feedforward(),
+            main.servo.feedforward,
             vs_dynamics::Feedforward::from_rate(0.2).unwrap()
         );
         let sparse = "[fqi]\ninit = \"LowAction\"\nfixed_support = true\n";
@@ -413,17 +413,28 @@ mod tests {
             .unwrap()
             .validate()
             .unwrap();
-        // `servo_window = 0` and `servo_feedforward = 0` turn the main job's off.
-        let off = RunConfig::from_toml_over("servo_window = 0.0\nservo_feedforward = 0.0\n", &main)
-            .unwrap();
+        // `window = 0` and `feedforward = 0` turn the main job's off.
+        let off =
+            RunConfig::from_toml_over("[servo]\nwindow = 0\nfeedforward = 0.0\n", &main).unwrap();
         off.validate().unwrap();
-        assert_eq!((off.window(), off.feedforward()), (None, None));
+        assert_eq!(off.servo, vs_dynamics::ServoSpec::paper());
     }
 
     /// Each entry breaks one value; validation must name exactly that key. (Before this
     /// module, `n_test = 0` failed after the model was loaded, and several of these -
     /// `fqi.sampling_iters = 101`, `cem.iterations = 801`, `task.car_speed = -1`,
     /// `data.policy.tightness = 0` - were never checked at all.)
+    fn set_window(c: &mut RunConfig, sigma: f64) {
+        c.servo.window = Some(vs_dynamics::Window {
+            sigma,
+            center: vs_dynamics::Window::CENTER,
+        });
+    }
+
+    fn set_rate(c: &mut RunConfig, rate: f64) {
+        c.servo.feedforward = Some(vs_dynamics::Feedforward { rate, gain: 1.0 });
+    }
+
     #[test]
     fn every_bad_value_is_named_with_its_valid_range() {
         type Edit = fn(&mut RunConfig);
@@ -434,15 +445,13 @@ mod tests {
             ("methods", |c| {
                 c.methods = vec![Method::Fqi, Method::Zero, Method::Fqi]
             }),
-            ("servo_window", |c| c.servo_window = Some(0.005)),
-            ("servo_window", |c| c.servo_window = Some(-0.5)),
-            ("servo_window", |c| c.servo_window = Some(f64::NAN)),
-            ("servo_window", |c| c.servo_window = Some(4.5)),
-            ("servo_feedforward", |c| c.servo_feedforward = Some(-0.1)),
-            ("servo_feedforward", |c| c.servo_feedforward = Some(1.5)),
-            ("servo_feedforward", |c| {
-                c.servo_feedforward = Some(f64::NAN)
-            }),
+            ("servo.window", |c| set_window(c, 0.005)),
+            ("servo.window", |c| set_window(c, -0.5)),
+            ("servo.window", |c| set_window(c, f64::NAN)),
+            ("servo.window", |c| set_window(c, 4.5)),
+            ("servo.feedforward", |c| set_rate(c, -0.1)),
+            ("servo.feedforward", |c| set_rate(c, 1.5)),
+            ("servo.feedforward", |c| set_rate(c, f64::NAN)),
             ("n_test", |c| c.n_test = 0),
             ("n_test", |c| c.n_test = 101),
             ("parallel", |c| c.parallel = 0),

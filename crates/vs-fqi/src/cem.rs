@@ -50,6 +50,9 @@ pub struct CemParams {
     pub rollouts_per_candidate: usize,
     /// Exploration noise of the scoring rollouts.
     pub noise_std: f64,
+    /// The box mode of the servo CEM searches: a run takes it from its
+    /// [`vs_dynamics::ServoSpec`] (`servo.mode`), so it is not a key of its own in a config.
+    #[serde(skip)]
     pub mode: BoxMode,
     pub space: CemSpace,
     /// Seeds the candidate draws.

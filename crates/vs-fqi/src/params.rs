@@ -25,7 +25,10 @@ pub struct FqiParams {
     pub gamma: f64,
     /// Ridge weight nu on theta.
     pub nu: f64,
-    /// How the servo (and so min_u Q) treats the action box.
+    /// How the servo (and so min_u Q) treats the action box: the box mode of the servo FQI
+    /// learns, which a run takes from its [`vs_dynamics::ServoSpec`] (the run config's
+    /// `servo.mode`, Python's `servo=`), so it is not a key of its own in a config.
+    #[serde(skip)]
     pub mode: BoxMode,
     /// Drop gamma min_u Q(s', u) on failure transitions (the car too close or out of view),
     /// whose successor has no value; the horizon T is a time limit and keeps its bootstrap.

@@ -11,7 +11,7 @@ use vs_dynamics::dataset::{DatasetFeatures, DynamicsDataset, FeatureData, Featur
 use vs_dynamics::extractor::{FeatureExtractor, PixelFeatures, PIXELS};
 use vs_dynamics::features::{FeatureMaps, FeaturePyramid, Standardizer, FEATURE_SIZE};
 use vs_dynamics::model::ModelFile;
-use vs_dynamics::servo::{BoxMode, Theta};
+use vs_dynamics::servo::Theta;
 use vs_dynamics::train::{train_from_dataset, TrainParams, TrainReport};
 use vs_dynamics::ServoPolicy;
 use vs_experiment::artifacts::{prepare, Artifact};
@@ -29,7 +29,7 @@ use vs_sim::task::TaskParams;
 use crate::arrays::{checked, finite_f32, to_numpy};
 use crate::errors::{guard, run_long, value_err, IntoPy, PyErrSlot};
 use crate::extractor::PyExtractor;
-use crate::params::{from_json, merged};
+use crate::params::{from_json, merged, run_config, servo_spec};
 
 pub(crate) fn progress(show: bool) -> Progress {
     if show {
@@ -52,16 +52,6 @@ fn feature_dtype(s: &str, kind: &str) -> PyResult<FeatureDtype> {
         "auto" => Ok(FeatureDtype::F16),
         _ => Err(value_err(format!(
             "dtype must be \"f32\", \"f16\" or \"auto\", got {s:?}"
-        ))),
-    }
-}
-
-fn box_mode(s: &str) -> PyResult<BoxMode> {
-    match s {
-        "clip" => Ok(BoxMode::Clip),
-        "box" | "exact" => Ok(BoxMode::Exact),
-        _ => Err(value_err(format!(
-            "mode must be \"clip\" or \"box\" (exact box-constrained solve), got {s:?}"
         ))),
     }
 }
@@ -811,30 +801,22 @@ impl PyServo {
     /// `model`: a BilinearDynamics; `theta`: a Theta (or None for theta = 1); `goal`: the goal
     /// image x* (uint8 (H, W, 3)) or its raw features (float32 (C, h, w), the model's base);
     /// `features`: the feature callable for images (default: pixels, which pixel models need no callable
-    /// for); `mode`: "clip" (clip the solution to [-1, 1]) or "box" (exact box solve).
+    /// for); `servo`: how the servo acts (see [`servo_spec`]).
     #[new]
-    #[pyo3(signature = (model, theta, goal, features=None, mode="clip", window=None, feedforward=None))]
-    #[allow(clippy::too_many_arguments)]
+    #[pyo3(signature = (model, theta, goal, features=None, servo=None))]
     fn new(
         py: Python<'_>,
         model: &PyModel,
         theta: Option<&PyTheta>,
         goal: &Bound<'_, PyAny>,
         features: Option<&Bound<'_, PyAny>>,
-        mode: &str,
-        window: Option<f64>,
-        feedforward: Option<f64>,
+        servo: Option<&Bound<'_, PyAny>>,
     ) -> PyResult<Self> {
         let file = model.inner.clone();
         let theta = theta
             .map(|t| t.inner.clone())
             .unwrap_or_else(|| Theta::ones(file.dynamics.n_cl()));
-        let window = servo_window(window)?;
-        let feedforward = servo_feedforward(feedforward)?;
-        let servo = ServoPolicy::from_model_file(&file, theta, box_mode(mode)?)
-            .and_then(|s| s.with_window(window))
-            .and_then(|s| s.with_feedforward(feedforward))
-            .py()?;
+        let servo = ServoPolicy::from_model_file(&file, theta, servo_spec(servo)?).py()?;
         Self::with_servo(py, servo, file, goal, features)
     }
 
@@ -886,16 +868,11 @@ impl PyServo {
         }
     }
 
-    /// The spatial window's std (fractions of the image width), or None.
+    /// How the servo acts: a dict {"mode", "window", "feedforward"} (0: none), the form
+    /// `servo=` takes.
     #[getter]
-    fn window(&self) -> Option<f64> {
-        self.servo.window().map(|w| w.sigma)
-    }
-
-    /// The feedforward's rate (its residuals' exponential mean), or None.
-    #[getter]
-    fn feedforward(&self) -> Option<f64> {
-        self.servo.feedforward().map(|f| f.rate)
+    fn servo<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        from_json(py, &self.servo.spec())
     }
 }
 
@@ -920,30 +897,11 @@ fn source(
     Ok((task, ex, parallel, progress(show)))
 }
 
-/// The servo window of a `window=` argument: its std in fractions of the image width, centred
-/// on the image (None or 0: no window, the paper's servo); a sigma out of range is a
-/// ValueError.
-pub(crate) fn servo_window(sigma: Option<f64>) -> PyResult<Option<vs_dynamics::Window>> {
-    match sigma {
-        Some(s) => vs_dynamics::Window::from_sigma(s).map_err(|e| value_err(e.to_string())),
-        None => Ok(None),
-    }
-}
-
-/// The feedforward of a `feedforward=` argument: the rate of the servo's residual mean, gain
-/// 1 (None or 0: none, the paper's servo); a rate out of range is a ValueError.
-pub(crate) fn servo_feedforward(rate: Option<f64>) -> PyResult<Option<vs_dynamics::Feedforward>> {
-    match rate {
-        Some(r) => vs_dynamics::Feedforward::from_rate(r).map_err(|e| value_err(e.to_string())),
-        None => Ok(None),
-    }
-}
-
 /// Fitted Q-iteration for the servo weights (SPEC 5) with the project's fixed seeds, from
 /// theta = 1. `params`: FqiParams overrides. Returns a dict (best_theta as a Theta,
 /// best_validation_cost, best_index, history).
 #[pyfunction]
-#[pyo3(signature = (model, features=None, task=None, parallel=None, progress=true, params=None, window=None, feedforward=None))]
+#[pyo3(signature = (model, features=None, task=None, parallel=None, progress=true, params=None, servo=None))]
 #[allow(clippy::too_many_arguments)]
 pub fn fqi<'py>(
     py: Python<'py>,
@@ -953,12 +911,11 @@ pub fn fqi<'py>(
     parallel: Option<usize>,
     progress: bool,
     params: Option<&Bound<'py, PyDict>>,
-    window: Option<f64>,
-    feedforward: Option<f64>,
+    servo: Option<&Bound<'py, PyAny>>,
 ) -> PyResult<Bound<'py, PyAny>> {
-    let window = servo_window(window)?;
-    let feedforward = servo_feedforward(feedforward)?;
-    let p: FqiParams = merged(params, "fqi")?;
+    let spec = servo_spec(servo)?;
+    let mut p: FqiParams = merged(params, "fqi")?;
+    p.mode = spec.mode;
     if p.init.needs_fit() {
         return Err(value_err(format!(
             "init = {:?} scores the model on its data set's held-out trajectories, which a model alone does not carry: run it through run_pipeline (config {{\"fqi\": {{\"init\": ...}}}}); here FQI starts from theta = 1",
@@ -976,8 +933,7 @@ pub fn fqi<'py>(
     let r = run_long(py, &slot, || -> anyhow::Result<_> {
         let mut src = SimSource::new(task, n, file, ex)?;
         src.set_progress(prog);
-        src.set_window(window)?;
-        src.set_feedforward(feedforward)?;
+        src.set_servo(spec)?;
         let theta0 = Theta::ones(file.dynamics.n_cl());
         Ok(Fqi::run_protocol(&mut src, &p, &theta0, prog)?)
     })?;
@@ -994,7 +950,7 @@ pub fn fqi<'py>(
 /// The cross-entropy method on theta (SPEC 6): `space` "unweighted" (one shared w plus lambda)
 /// or "full". `params`: CemParams overrides. Returns a dict like `fqi`'s.
 #[pyfunction]
-#[pyo3(signature = (model, features=None, space="unweighted", task=None, parallel=None, progress=true, params=None, window=None, feedforward=None))]
+#[pyo3(signature = (model, features=None, space="unweighted", task=None, parallel=None, progress=true, params=None, servo=None))]
 #[allow(clippy::too_many_arguments)]
 pub fn cem<'py>(
     py: Python<'py>,
@@ -1005,12 +961,11 @@ pub fn cem<'py>(
     parallel: Option<usize>,
     progress: bool,
     params: Option<&Bound<'py, PyDict>>,
-    window: Option<f64>,
-    feedforward: Option<f64>,
+    servo: Option<&Bound<'py, PyAny>>,
 ) -> PyResult<Bound<'py, PyAny>> {
-    let window = servo_window(window)?;
-    let feedforward = servo_feedforward(feedforward)?;
+    let spec = servo_spec(servo)?;
     let mut p: CemParams = merged(params, "cem")?;
+    p.mode = spec.mode;
     p.space = match space {
         "unweighted" => CemSpace::Unweighted,
         "full" => CemSpace::Full,
@@ -1026,8 +981,7 @@ pub fn cem<'py>(
     let r = run_long(py, &slot, || -> anyhow::Result<_> {
         let mut src = SimSource::new(task, n, file, ex)?;
         src.set_progress(prog);
-        src.set_window(window)?;
-        src.set_feedforward(feedforward)?;
+        src.set_servo(spec)?;
         let theta0 = Theta::ones(file.dynamics.n_cl());
         Ok(Cem::run_protocol(&mut src, &p, &theta0, prog)?)
     })?;
@@ -1045,7 +999,7 @@ pub fn cem<'py>(
 /// policy) on the `n` fixed test episodes of `car_set` (SPEC 7), or on `seeds` if given.
 /// Returns a dict (mean, stderr, costs).
 #[pyfunction]
-#[pyo3(signature = (model, theta=None, features=None, car_set="train", n=None, seeds=None, mode="clip", task=None, parallel=None, progress=true, window=None, feedforward=None))]
+#[pyo3(signature = (model, theta=None, features=None, car_set="train", n=None, seeds=None, task=None, parallel=None, progress=true, servo=None))]
 #[allow(clippy::too_many_arguments)]
 pub fn evaluate<'py>(
     py: Python<'py>,
@@ -1055,17 +1009,14 @@ pub fn evaluate<'py>(
     car_set: &str,
     n: Option<usize>,
     seeds: Option<Vec<u64>>,
-    mode: &str,
     task: Option<&Bound<'py, PyDict>>,
     parallel: Option<usize>,
     progress: bool,
-    window: Option<f64>,
-    feedforward: Option<f64>,
+    servo: Option<&Bound<'py, PyAny>>,
 ) -> PyResult<Bound<'py, PyAny>> {
     self::car_set(car_set)?;
-    let window = servo_window(window)?;
-    let feedforward = servo_feedforward(feedforward)?;
-    let mode = box_mode(mode)?;
+    let spec = servo_spec(servo)?;
+    let mode = spec.mode;
     let episodes: Vec<Episode> = match seeds {
         Some(s) => s.into_iter().map(|s| Episode::new(car_set, s)).collect(),
         None => {
@@ -1096,15 +1047,15 @@ pub fn evaluate<'py>(
     let r = run_long(py, &slot, || -> anyhow::Result<_> {
         let mut src = SimSource::new(task, n_env, file, ex)?;
         src.set_progress(prog);
-        src.set_window(window)?;
-        src.set_feedforward(feedforward)?;
+        src.set_servo(spec)?;
         Ok(eval_protocol(&mut src, &policy, &episodes)?)
     })?;
     from_json(py, &r)
 }
 
 /// The whole `fqi` pipeline (data, features, model, methods, evaluation, report) for a config
-/// (a dict of RunConfig overrides, the shape of a run directory's config.toml), writing the
+/// (a dict of RunConfig overrides, the shape of a run directory's config.toml, or a TOML
+/// file's path, over the base config as `fqi --config` reads it), writing the
 /// run directory `out` and caching artifacts in `cache`. `features`: a feature callable
 /// (default: the config's `features`, which must then be "pixels" or a spec the torch
 /// sidecar serves). Returns results.json's content as a dict.
@@ -1113,14 +1064,14 @@ pub fn evaluate<'py>(
 #[pyo3(signature = (config=None, out=PathBuf::from("runs/python"), cache=PathBuf::from("runs/cache"), features=None, progress=true, threads=None))]
 pub fn run_pipeline<'py>(
     py: Python<'py>,
-    config: Option<&Bound<'py, PyDict>>,
+    config: Option<&Bound<'py, PyAny>>,
     out: PathBuf,
     cache: PathBuf,
     features: Option<&Bound<'py, PyAny>>,
     progress: bool,
     threads: Option<usize>,
 ) -> PyResult<Bound<'py, PyAny>> {
-    let cfg: RunConfig = merged(config, "config")?;
+    let cfg: RunConfig = run_config(config)?;
     let slot = PyErrSlot::default();
     let ex = match features {
         Some(f) => Some(extractor_for(Some(f), PIXELS, &slot)?),
@@ -1171,13 +1122,13 @@ pub(crate) fn in_pool<T: Send>(
 #[pyo3(signature = (config=None, cache=PathBuf::from("runs/cache"), stage="model", progress=true, threads=None))]
 pub fn prepare_artifacts<'py>(
     py: Python<'py>,
-    config: Option<&Bound<'py, PyDict>>,
+    config: Option<&Bound<'py, PyAny>>,
     cache: PathBuf,
     stage: &str,
     progress: bool,
     threads: Option<usize>,
 ) -> PyResult<Bound<'py, PyAny>> {
-    let cfg: RunConfig = merged(config, "config")?;
+    let cfg: RunConfig = run_config(config)?;
     let stage = match stage {
         "data" => Artifact::Data,
         "features" => Artifact::Features,
@@ -1228,6 +1179,34 @@ pub fn load_servo(
     let s = vs_dynamics::BundleServo::open(&run_dir, method).py()?;
     let servo = ServoPolicy::from_bundle(&s).py()?;
     PyServo::with_servo(py, servo, s.model, goal, features)
+}
+
+/// What a run directory's `servo.json` records of one servo: a dict {"model": the model
+/// file's path (resolved against the run directory), "features", "fingerprint", "method":
+/// the servo's method, "servo": its spec (the `servo=` dict form), "theta": its Theta}.
+/// `method`: which servo (default: the one the bundle serves). The model is loaded and
+/// checked against the bundle, as `load_servo` does.
+#[pyfunction]
+#[pyo3(signature = (run_dir, method=None))]
+pub fn read_servo_bundle<'py>(
+    py: Python<'py>,
+    run_dir: PathBuf,
+    method: Option<&str>,
+) -> PyResult<Bound<'py, PyAny>> {
+    let s = vs_dynamics::BundleServo::open(&run_dir, method).py()?;
+    let b = &s.bundle;
+    let d = from_json(
+        py,
+        &serde_json::json!({
+            "model": b.model_path(&run_dir),
+            "features": b.features,
+            "fingerprint": b.fingerprint,
+            "method": method.unwrap_or(&b.serve),
+            "servo": s.servo,
+        }),
+    )?;
+    d.set_item("theta", PyTheta { inner: s.theta })?;
+    Ok(d)
 }
 
 /// FQI's per-iteration diagnostics of a finished run directory (what `fqi diagnose` prints):

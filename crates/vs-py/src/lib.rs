@@ -41,6 +41,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(learn::evaluate, m)?)?;
     m.add_function(wrap_pyfunction!(learn::run_pipeline, m)?)?;
     m.add_function(wrap_pyfunction!(learn::load_servo, m)?)?;
+    m.add_function(wrap_pyfunction!(learn::read_servo_bundle, m)?)?;
     m.add_function(wrap_pyfunction!(learn::diagnose, m)?)?;
     m.add_function(wrap_pyfunction!(learn::prepare_artifacts, m)?)?;
     m.add_function(wrap_pyfunction!(learn::default_params, m)?)?;

@@ -39,3 +39,57 @@ pub fn merged<T: Serialize + DeserializeOwned + Default>(
     vs_experiment::config::overlay(&T::default(), over)
         .map_err(|e| value_err(format!("{what}: {e}")))
 }
+
+/// A Python `servo=` argument as a [`vs_dynamics::ServoSpec`]: None is the base config's
+/// servo (the main job's, what every entry point starts from), a str the spec's string form
+/// (`"mode=clip,window=0.125,feedforward=0.2"`, `"paper"`), a dict its table form
+/// (`{"mode": "clip", "window": 0.125, "feedforward": 0.2}`); both are read by the servo
+/// crate's one parser. A bad spec is a ValueError naming what is wrong.
+pub fn servo_spec(servo: Option<&Bound<'_, PyAny>>) -> PyResult<vs_dynamics::ServoSpec> {
+    let bad = |e: vs_dynamics::ServoError| value_err(e.to_string());
+    match servo {
+        None => Ok(vs_experiment::config::RunConfig::default().servo),
+        Some(s) if s.is_none() => Ok(vs_experiment::config::RunConfig::default().servo),
+        Some(s) => {
+            if let Ok(text) = s.extract::<String>() {
+                text.parse().map_err(bad)
+            } else if s.cast::<PyDict>().is_ok() {
+                vs_dynamics::ServoSpec::from_json(to_json(s)?).map_err(bad)
+            } else {
+                Err(pyo3::exceptions::PyTypeError::new_err(format!(
+                    "servo must be None, a str (\"mode=clip,window=0.125,feedforward=0.2\", \"paper\") or a dict, got {}",
+                    s.get_type().name()?
+                )))
+            }
+        }
+    }
+}
+
+/// A Python `config=` argument as the run config: None is the base config (the main job's),
+/// a dict its overrides (the shape of a run directory's config.toml), a str or path a TOML
+/// config file (`configs/paper.toml`, a run's `config.toml`) over the base, as `fqi --config`
+/// reads it.
+pub fn run_config(config: Option<&Bound<'_, PyAny>>) -> PyResult<vs_experiment::config::RunConfig> {
+    use vs_experiment::config::RunConfig;
+    let Some(c) = config.filter(|c| !c.is_none()) else {
+        return Ok(RunConfig::default());
+    };
+    if let Ok(d) = c.cast::<PyDict>() {
+        return merged(Some(d), "config");
+    }
+    match c.extract::<std::path::PathBuf>() {
+        Ok(path) => {
+            if !path.exists() {
+                return Err(crate::errors::py_err(
+                    crate::errors::Kind::NotFound,
+                    format!("config file {} does not exist", path.display()),
+                ));
+            }
+            RunConfig::from_file(&path).map_err(|e| value_err(format!("config {e}")))
+        }
+        Err(_) => Err(pyo3::exceptions::PyTypeError::new_err(format!(
+            "config must be None, a dict of overrides or a TOML file's path, got {}",
+            c.get_type().name()?
+        ))),
+    }
+}

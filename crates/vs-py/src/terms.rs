@@ -5,7 +5,7 @@
 
 use pyo3::prelude::*;
 use vs_dynamics::features::{FeatureMaps, FeaturePyramid, Standardizer};
-use vs_dynamics::servo::{BoxMode, ChannelTerms, Theta};
+use vs_dynamics::servo::{ChannelTerms, Theta};
 use vs_dynamics::{Parallelism, ServoPolicy};
 
 use crate::arrays::{finite_f32, to_numpy};
@@ -19,17 +19,18 @@ use crate::learn::PyModel;
 /// returns (zz float64 (N, n_cl) = z^T z / |y|, jz float64 (N, n_cl, 4) = J^T z / |y|,
 /// jj float64 (N, n_cl, 10) = J^T J / |y| as the packed upper triangle, row by row:
 /// (0,0) (0,1) (0,2) (0,3) (1,1) (1,2) (1,3) (2,2) (2,3) (3,3)).
-/// `window`: the sigma of the servo's spatial window (`vs_dynamics::Window::from_sigma`; None
-/// or 0: none), so that the terms are those of `ServoPolicy(..., window=sigma)`.
+/// `servo`: the servo whose terms these are (`servo=` as everywhere; its window weighs the
+/// terms, so that they are those of `ServoPolicy(..., servo=servo)`). The terms of one step
+/// carry no state: a servo with a feedforward is [`PyServoTermsBatch`]'s, a ValueError here.
 #[pyfunction]
-#[pyo3(signature = (model, features, goals, window=None))]
+#[pyo3(signature = (model, features, goals, servo=None))]
 #[allow(clippy::type_complexity)]
 pub fn servo_terms<'py>(
     py: Python<'py>,
     model: &PyModel,
     features: &Bound<'py, PyAny>,
     goals: &Bound<'py, PyAny>,
-    window: Option<f64>,
+    servo: Option<&Bound<'py, PyAny>>,
 ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>, Bound<'py, PyAny>)> {
     let d = &model.inner.dynamics;
     let (c, (h, w)) = (d.channels, d.level_sizes()[0]);
@@ -52,7 +53,13 @@ pub fn servo_terms<'py>(
         .standardizer
         .clone()
         .unwrap_or_else(|| Standardizer::identity(c));
-    let weights = crate::learn::servo_window(window)?.map(|w| w.pyramid_weights(&d.level_sizes()));
+    let spec = crate::params::servo_spec(servo)?;
+    if spec.feedforward.is_some() {
+        return Err(crate::errors::value_err(
+            "servo_terms: a servo with a feedforward carries state from step to step: use ServoTermsBatch (or servo={..., \"feedforward\": 0})",
+        ));
+    }
+    let weights = spec.window.map(|w| w.pyramid_weights(&d.level_sizes()));
     let n_cl = d.n_cl();
     let (fs, gs) = (f.as_slice(), g.as_slice());
     let terms = guard(|| {
@@ -128,28 +135,17 @@ fn row_pyramid(
 
 #[pymethods]
 impl PyServoTermsBatch {
-    /// `n` tasks of `model`'s servo under `window` (a sigma) and `feedforward` (a rate);
-    /// None or 0: none.
+    /// `n` tasks of `model`'s servo acting as `servo` says (`servo=` as everywhere).
     #[new]
-    #[pyo3(signature = (model, n, window=None, feedforward=None))]
-    fn new(
-        model: &PyModel,
-        n: usize,
-        window: Option<f64>,
-        feedforward: Option<f64>,
-    ) -> PyResult<Self> {
+    #[pyo3(signature = (model, n, servo=None))]
+    fn new(model: &PyModel, n: usize, servo: Option<&Bound<'_, PyAny>>) -> PyResult<Self> {
         if n == 0 {
             return Err(crate::errors::value_err("n must be >= 1"));
         }
-        let window = crate::learn::servo_window(window)?;
-        let feedforward = crate::learn::servo_feedforward(feedforward)?;
+        let spec = crate::params::servo_spec(servo)?;
         let d = std::sync::Arc::new(model.inner.dynamics.clone());
         let servos = (0..n)
-            .map(|_| {
-                ServoPolicy::new(d.clone(), Theta::ones(d.n_cl()), BoxMode::Clip)
-                    .and_then(|s| s.with_window(window))
-                    .and_then(|s| s.with_feedforward(feedforward))
-            })
+            .map(|_| ServoPolicy::new(d.clone(), Theta::ones(d.n_cl()), spec))
             .collect::<Result<Vec<_>, _>>()
             .py()?;
         Ok(Self {

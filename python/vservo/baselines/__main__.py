@@ -45,8 +45,8 @@ def _trpo(a: argparse.Namespace) -> None:
     run_trpo(a.out, budget=a.budget,
              variants=[s.strip() for s in a.variants.split(",") if s.strip()],
              model_path=a.model, run_dir=a.run, layer=a.layer, pixel_size=a.pixel_size, n_envs=a.n_envs,
-             seed=a.seed, threads=a.threads, iterations=a.iterations, window=a.window,
-             feedforward=a.feedforward, progress=not a.quiet)
+             seed=a.seed, threads=a.threads, iterations=a.iterations, servo=a.servo,
+             progress=not a.quiet)
     print(open(os.path.join(a.out, "results.md")).read())
 
 
@@ -99,12 +99,11 @@ def main(argv: Optional[List[str]] = None) -> None:
     t.add_argument("--iterations", type=int, default=None,
                    help="override every variant's iterations (smoke runs)")
     t.add_argument("--n-envs", type=int, default=16)
-    t.add_argument("--window", type=float, default=None,
-                   help="the servo variant's spatial window sigma (0: none; default: the window "
-                        "of the servo --run serves, none with --model)")
-    t.add_argument("--feedforward", type=float, default=None,
-                   help="the servo variant's feedforward rate (0: none; default: the "
-                        "feedforward of the servo --run serves, none with --model)")
+    t.add_argument("--servo", default=None, metavar="SPEC",
+                   help="the servo variant's servo spec, e.g. 'window=0.125,feedforward=0.2' "
+                        "or 'paper' (keys mode, window, feedforward; a key left out is the "
+                        "paper's, 0: none; default: the servo --run serves, the base config's "
+                        "with --model)")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--threads", type=int, default=2, help="torch threads")
     t.add_argument("--quiet", action="store_true")

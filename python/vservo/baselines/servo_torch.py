@@ -13,7 +13,7 @@ u = 0 (Cholesky fails), and the solution is clipped to the action box.
 
 from __future__ import annotations
 
-from typing import Optional, Tuple
+from typing import Any, Dict, Tuple, Union
 
 import numpy as np
 import torch
@@ -25,14 +25,17 @@ SYM4 = [(0, 0), (0, 1), (0, 2), (0, 3), (1, 1), (1, 2), (1, 3), (2, 2), (2, 3), 
 
 
 def servo_terms(model: "_core.BilinearDynamics", features: np.ndarray,
-                goals: np.ndarray, window: Optional[float] = None
+                goals: np.ndarray, servo: Union[str, Dict[str, Any]] = "paper"
                 ) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The servo terms of a batch (``vservo._core.servo_terms``): raw features and raw goal
     features float32 (N, C, 32, 32) -> zz (N, n_cl), jz (N, n_cl, 4), jj (N, n_cl, 10), all
-    float64, index k = l * C + c. ``window``: the servo's spatial window sigma (None or 0:
-    none), the terms of ``ServoPolicy(..., window=window)``."""
+    float64, index k = l * C + c. ``servo``: the servo spec whose terms these are (see
+    "The servo spec" in :mod:`vservo`; default the paper's): its window weighs them, so they
+    are those of ``ServoPolicy(..., servo=servo)``. These terms of one step carry no state,
+    so a spec with a feedforward is a ValueError (``_core.ServoTermsBatch`` serves those,
+    :class:`vservo.baselines.trpo.ServoTermsObs`); the torch solve below is the clip mode's."""
     return _core.servo_terms(model, np.ascontiguousarray(features, np.float32),
-                             np.ascontiguousarray(goals, np.float32), window)
+                             np.ascontiguousarray(goals, np.float32), servo)
 
 
 def unpack_jj(jj: torch.Tensor) -> torch.Tensor:

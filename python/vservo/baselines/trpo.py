@@ -29,10 +29,11 @@ trajectories are not training data and are counted apart.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import time
 from dataclasses import asdict, dataclass, field
-from typing import Any, Callable, Dict, List, Optional, Sequence, cast
+from typing import Any, Callable, Dict, List, Optional, Sequence, Union, cast
 
 import gymnasium as gym
 import numpy as np
@@ -64,6 +65,19 @@ LABELS = {
 #: Position scale of the ``position`` observation (the goal depth is about 30 m).
 POSITION_SCALE = 30.0
 
+#: A servo spec (see "The servo spec" in :mod:`vservo`): a str or a dict.
+ServoSpec = Union[str, Dict[str, Any]]
+
+
+def resolve_servo(model: "_core.BilinearDynamics",
+                  servo: Optional[ServoSpec] = None) -> Dict[str, Any]:
+    """The dict form of servo spec ``servo`` (None: the base config's), as the Rust parser
+    reads it (:attr:`vservo.ServoPolicy.servo`: every key, 0.0 for none); a bad spec is a
+    ValueError naming what is wrong."""
+    h, w = model.levels[0]
+    goal = np.zeros((model.channels, h, w), np.float32)
+    return dict(_core.ServoPolicy(model, None, goal, None, servo).servo)
+
 
 @dataclass
 class TrpoConfig:
@@ -82,11 +96,12 @@ class TrpoConfig:
     seed: int = 0
     #: Fixed std of the servo-weights policy (paper: 0.2).
     servo_std: float = 0.2
-    #: The servo variant's spatial window sigma (``servo_window``; None: none, the paper's
-    #: servo): the policy mean and the evaluations fly the windowed servo.
-    servo_window: Optional[float] = None
-    #: The servo variant's feedforward rate (``servo_feedforward``; None: none).
-    servo_feedforward: Optional[float] = None
+    #: The servo variant's servo spec (a str or a dict, see "The servo spec" in
+    #: :mod:`vservo`; None: the base config's; ``baselines trpo --run DIR``: the servo the
+    #: run serves): the policy mean and the evaluations fly that servo (its window and
+    #: feedforward; the torch solve is the clip mode's). :func:`train` records it resolved,
+    #: as a dict.
+    servo: Optional[ServoSpec] = None
     #: Initial std of the end-to-end policies (paper: 1).
     log_std_init: float = 0.0
     #: Side of the images the pixel CNN sees (128: the camera's; smaller: block means).
@@ -213,15 +228,14 @@ class ServoTermsObs(ObsBuilder):
 
     def __init__(self, model: "_core.BilinearDynamics",
                  features: Optional[Callable[[np.ndarray], np.ndarray]] = None,
-                 window: Optional[float] = None, feedforward: Optional[float] = None):
+                 servo: Optional[ServoSpec] = None):
         from ..pixels import pixel_features
 
         self.model = model
-        self.window = window
-        # The terms come from one Rust servo per task, which keeps its goal's pyramid and,
-        # with a feedforward, its state from step to step (told the actions taken,
-        # :meth:`applied`).
-        self.feedforward = feedforward or None
+        # The terms come from one Rust servo per task under ``servo`` (None: the base
+        # config's), which keeps its goal's pyramid and, with a feedforward, its state from
+        # step to step (told the actions taken, :meth:`applied`).
+        self.servo = servo
         self._batch: Optional["_core.ServoTermsBatch"] = None
         self._n = 0  # the tasks _batch serves
         self.features = features or pixel_features
@@ -244,8 +258,7 @@ class ServoTermsObs(ObsBuilder):
         g = self._goal.get(step)
         fresh = np.flatnonzero(step.fresh)
         if self._batch is None or self._n != len(f):
-            self._batch = _core.ServoTermsBatch(self.model, len(f), self.window,
-                                                self.feedforward)
+            self._batch = _core.ServoTermsBatch(self.model, len(f), self.servo)
             self._n, fresh = len(f), np.arange(len(f))
         if fresh.size:
             self._batch.set_goals([int(i) for i in fresh], np.ascontiguousarray(g[fresh]))
@@ -589,15 +602,15 @@ def _eval_task(run: _Run) -> Any:
 
 def _servo_evaluator(model: "_core.BilinearDynamics",
                      features: Optional[Callable[[np.ndarray], np.ndarray]],
-                     window: Optional[float] = None, feedforward: Optional[float] = None):
+                     servo: Optional[ServoSpec] = None):
     def evaluate(run: _Run, episodes: List[ep.Episode]) -> List[float]:
         th = run.model.policy.theta()
         sets = {e.car_set for e in episodes}
         out: List[float] = []
         for cs in sorted(sets):
             seeds = [e.seed for e in episodes if e.car_set == cs]
-            r = _core.evaluate(model, th, features, cs, len(seeds), seeds, "clip", run.cfg.task,
-                               run.cfg.n_envs, False, window, feedforward)
+            r = _core.evaluate(model, th, features, cs, len(seeds), seeds, run.cfg.task,
+                               run.cfg.n_envs, False, servo)
             out += r["costs"]
         return out
 
@@ -614,16 +627,17 @@ def train(variant: str, cfg: Optional[TrpoConfig] = None,
     checkpoints and at the end.
 
     ``servo`` needs ``model`` (a BilinearDynamics) and, for deep models, ``features`` (the
-    model's feature callable); ``features`` needs ``features`` (a callable; its input is
+    model's feature callable), and flies ``cfg.servo`` (recorded resolved in the result's
+    ``config["servo"]``); ``features`` needs ``features`` (a callable; its input is
     standardized with ``standardizer``, by default one fitted on 110 data-policy frames)."""
     cfg = cfg or TrpoConfig()
     if variant not in VARIANTS:
         raise InvalidInputError(f"unknown TRPO variant {variant!r}; offered: {', '.join(VARIANTS)}")
     if cfg.iterations < 1:
         raise InvalidInputError(f"iterations must be >= 1, got {cfg.iterations}")
-    if (cfg.servo_window is not None or cfg.servo_feedforward is not None) and variant != "servo":
-        raise InvalidInputError("servo_window and servo_feedforward apply to the servo variant "
-                                f"only, not {variant!r}")
+    if cfg.servo is not None and variant != "servo":
+        raise InvalidInputError(f"servo (the servo spec) applies to the servo variant only, not "
+                                f"{variant!r}")
     t0 = time.perf_counter()
     policy_kwargs: Dict[str, Any]
     if variant == "servo":
@@ -632,13 +646,19 @@ def train(variant: str, cfg: Optional[TrpoConfig] = None,
         if model.feature_kind != "pixels" and features is None:
             raise InvalidInputError(f"this model uses {model.feature_kind!r} features: pass "
                                     "features=<callable>")
+        spec = resolve_servo(model, cfg.servo)
+        if spec["mode"] != "clip":
+            raise InvalidInputError(f"servo mode {spec['mode']!r}: the torch servo (the policy "
+                                    "mean) solves the clip mode only")
+        # The run records the servo it flew, resolved (every key), whatever form was given.
+        cfg = dataclasses.replace(cfg, servo=spec)
 
         def builder_fn() -> ObsBuilder:
-            return ServoTermsObs(model, features, cfg.servo_window, cfg.servo_feedforward)
+            return ServoTermsObs(model, features, spec)
 
         policy: Any = ServoWeightsPolicy
         policy_kwargs = {"servo_std": cfg.servo_std}
-        evaluator = _servo_evaluator(model, features, cfg.servo_window, cfg.servo_feedforward)
+        evaluator = _servo_evaluator(model, features, spec)
     elif variant == "position":
         builder_fn = PositionObs
         policy = "MlpPolicy"

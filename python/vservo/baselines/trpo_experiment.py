@@ -9,10 +9,9 @@ and every TRPO variant, and states the paper's ">100x" comparison from our numbe
 
 from __future__ import annotations
 
-import json
 import os
 import time
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
@@ -32,53 +31,39 @@ BUDGETS: Dict[str, Dict[str, int]] = {
 PIXEL_SIZE = {"small": 32, "full": 32}
 
 
-def bundled_model(run_dir: str) -> str:
-    """The dynamics model file an ``fqi`` run directory used, from its ``servo.json``."""
-    return os.path.join(run_dir, _bundle(run_dir)[1]["model"])
-
-
-def bundled_window(run_dir: str) -> Optional[float]:
-    """The window sigma of the servo an ``fqi`` run directory serves (its ``servo.json``),
-    None where it flies none."""
-    return _served_setting(run_dir, "window", "sigma")
-
-
-def bundled_feedforward(run_dir: str) -> Optional[float]:
-    """The feedforward rate of the servo an ``fqi`` run directory serves (its
-    ``servo.json``), None where it has none."""
-    return _served_setting(run_dir, "feedforward", "rate")
-
-
-def _served_setting(run_dir: str, key: str, field: str) -> Optional[float]:
-    """``servos[serve][key][field]`` of a run's bundle; None where the served servo has no
-    ``key``."""
-    path, bundle = _bundle(run_dir)
-    servos = bundle.get("servos")
-    served = servos.get(bundle.get("serve")) if isinstance(servos, dict) else None
-    setting = served.get(key) if isinstance(served, dict) else None
-    if setting is None:
-        return None
-    value = setting.get(field) if isinstance(setting, dict) else None
-    if not isinstance(value, (int, float)):
-        raise InvalidInputError(f"{path}: the served servo's {key} has no {field}")
-    return float(value)
-
-
-def _bundle(run_dir: str) -> Tuple[str, Dict[str, Any]]:
-    path = os.path.join(run_dir, "servo.json")
-    try:
-        with open(path) as f:
-            bundle = json.load(f)
-    except FileNotFoundError:
+def bundled_servo(run_dir: str) -> Dict[str, Any]:
+    """The servo an ``fqi`` run directory serves, as its ``servo.json`` records it
+    (``vservo._core.read_servo_bundle``: ``model``, the model file's path; ``servo``, its
+    spec as a dict; ``features``, ``method``, ``theta``, ...)."""
+    if not os.path.isfile(os.path.join(run_dir, "servo.json")):
         raise InvalidInputError(
-            f"{path} not found: pass the run directory of an `fqi` run that evaluated a servo"
-        ) from None
-    except json.JSONDecodeError as e:
-        raise InvalidInputError(f"{path}: not a servo bundle ({e})") from None
-    model = bundle.get("model") if isinstance(bundle, dict) else None
-    if not isinstance(model, str):
-        raise InvalidInputError(f"{path}: no model file recorded")
-    return path, bundle
+            f"{os.path.join(run_dir, 'servo.json')} not found: pass the run directory of an "
+            "`fqi` run that evaluated a servo")
+    return _core.read_servo_bundle(run_dir)
+
+
+def recorded_servo(config: Dict[str, Any]) -> Dict[str, Any]:
+    """The servo spec a TRPO result's ``config`` records: ``servo`` (a dict, results since
+    2026-12-24) or, in earlier files, the keys ``servo_window`` (a sigma) and
+    ``servo_feedforward`` (a rate), absent or None for none (the paper's servo)."""
+    spec = config.get("servo")
+    if isinstance(spec, dict):
+        return spec
+    return {"mode": "clip", "window": config.get("servo_window") or 0.0,
+            "feedforward": config.get("servo_feedforward") or 0.0}
+
+
+def _number(v: Any, key: str) -> float:
+    """A spec's window sigma / feedforward rate, given short (a number) or in full (a dict)."""
+    if isinstance(v, dict):
+        v = v.get(key)
+    return float(v or 0.0)
+
+
+def servo_settings(spec: Dict[str, Any]) -> Tuple[str, float, float]:
+    """(mode, window sigma, feedforward rate) of a servo spec dict (0.0: none)."""
+    return (str(spec.get("mode", "clip")), _number(spec.get("window"), "sigma"),
+            _number(spec.get("feedforward"), "rate"))
 
 
 def _features_for(kind: str, threads: int):
@@ -103,13 +88,15 @@ def run_trpo(out: str, budget: str = "small", variants: Sequence[str] = ("servo"
              run_dir: Optional[str] = None, layer: str = "block3",
              pixel_size: Optional[int] = None, n_envs: int = 16, seed: int = 0, threads: int = 2,
              iterations: Optional[int] = None, task: Optional[Dict[str, Any]] = None,
-             window: Optional[float] = None, feedforward: Optional[float] = None,
+             servo: Optional[Union[str, Dict[str, Any]]] = None,
              progress: bool = True) -> Dict[str, Any]:
     """Train and test each TRPO variant; writes ``out/results.json`` and ``out/results.md``.
     The servo variant acts through the dynamics model of ``run_dir`` (an ``fqi`` run
-    directory: the model its servo.json records) or of ``model_path``, under the spatial
-    window ``window`` (a sigma; 0: none; None: the window of the servo ``run_dir`` serves,
-    none with ``model_path``) and feedforward ``feedforward`` (a rate, likewise)."""
+    directory: the model its servo.json records) or of ``model_path``, as servo spec
+    ``servo`` says (a str or a dict, see "The servo spec" in :mod:`vservo`; None: the spec of
+    the servo ``run_dir`` serves, the base config's with ``model_path``). A variant already
+    in ``out/results.json`` with the same iterations (and, for the servo, the same spec) is
+    kept."""
     import torch
 
     from . import trpo
@@ -129,39 +116,38 @@ def run_trpo(out: str, budget: str = "small", variants: Sequence[str] = ("servo"
         if v not in trpo.VARIANTS:
             raise InvalidInputError(f"unknown variant {v!r}; offered: {', '.join(trpo.VARIANTS)}")
         iters = iterations or BUDGETS[budget][v]
-        sigma = ff_rate = None
-        if v == "servo":
-            # Given: that value (0: none); else the served servo's with --run.
-            run = None if model_path else run_dir
-            sigma = (window if window is not None
-                     else bundled_window(run) if run else None) or None
-            ff_rate = (feedforward if feedforward is not None
-                       else bundled_feedforward(run) if run else None) or None
-        if (v in done and done[v]["config"]["iterations"] == iters
-                and done[v]["config"].get("servo_window") == sigma
-                and done[v]["config"].get("servo_feedforward") == ff_rate):
-            if progress:
-                print(f"[trpo] {v}: kept from {path}", flush=True)
-            continue
-        cfg = trpo.TrpoConfig(iterations=iters, n_envs=n_envs, seed=seed, pixel_size=size,
-                              task=task, servo_window=sigma, servo_feedforward=ff_rate)
-        kw: Dict[str, Any] = {}
-        info: Dict[str, Any] = {}
+        spec: Optional[Dict[str, Any]] = None
+        model = None
         if v == "servo":
             if model_path and run_dir:
                 raise InvalidInputError("pass a run directory or a model file, not both")
-            mp = model_path or (bundled_model(run_dir) if run_dir else None)
+            bundle = bundled_servo(run_dir) if run_dir else None
+            mp = model_path or (bundle["model"] if bundle else None)
             if mp is None:
                 raise InvalidInputError(
                     "no dynamics model for the servo variant: pass --run DIR (an fqi run "
                     "directory) or --model FILE; make one with `cargo run --release --bin fqi "
-                    "-- --features pixels --out runs/pixels`")
+                    "-- --config configs/paper.toml --out runs/pixels`")
             model = _core.BilinearDynamics.load(mp)
+            # Given: that spec; else the served servo's with --run, the base config's with
+            # --model. Resolved (every key), to compare with what a finished run recorded.
+            spec = trpo.resolve_servo(model, servo if servo is not None
+                                      else bundle["servo"] if bundle else None)
+        if (v in done and done[v]["config"]["iterations"] == iters
+                and (v != "servo" or recorded_servo(done[v]["config"]) == spec)):
+            if progress:
+                print(f"[trpo] {v}: kept from {path}", flush=True)
+            continue
+        cfg = trpo.TrpoConfig(iterations=iters, n_envs=n_envs, seed=seed, pixel_size=size,
+                              task=task, servo=spec)
+        kw: Dict[str, Any] = {}
+        info: Dict[str, Any] = {}
+        if v == "servo":
+            assert model is not None
             kind = model.feature_kind
             kw["model"] = model
             kw["features"] = _features_for(kind, threads)
-            info = {"model": mp, "feature_kind": kind, "servo_window": sigma,
-                    "servo_feedforward": ff_rate}
+            info = {"model": mp, "feature_kind": kind, "servo": spec}
         elif v == "features":
             from ..features import EfficientNetLite0
 
@@ -213,10 +199,10 @@ def table_rows(res: Dict[str, Any]) -> List[Dict[str, Any]]:
             if c is None:
                 continue
             if v == "servo":
-                sigma = d["config"].get("servo_window")
+                mode, sigma, rate = servo_settings(recorded_servo(d["config"]))
                 win = f", servo window {sigma:g}" if sigma else ""
-                rate = d["config"].get("servo_feedforward")
                 win += f", feedforward {rate:g}" if rate else ""
+                win += f", {mode} mode" if mode != "clip" else ""
                 label = f"{kind} feature dynamics + TRPO{win}, {it} iterations"
             elif v == "features":
                 label = f"TRPO end to end: {kind} features (CNN), {it} iterations"
@@ -308,11 +294,11 @@ def merged_trpo_results(trpo_dirs: Sequence[str]) -> Dict[str, Any]:
             raise InvalidInputError(f"{d}/results.json not found")
         budgets.append(res.get("budget"))
         for v, r in res.get("variants", {}).items():
-            # A servo run under a spatial window is a servo of its own (drawn beside the
-            # paper's).
-            sigma = r.get("config", {}).get("servo_window") if v == "servo" else None
-            rate = r.get("config", {}).get("servo_feedforward") if v == "servo" else None
-            v = (f"servo-window-{sigma:g}" if sigma else v) + (f"-ff-{rate:g}" if rate else "")
+            # A servo run under a spatial window (or a feedforward) is a servo of its own
+            # (drawn beside the paper's).
+            if v == "servo":
+                _mode, sigma, rate = servo_settings(recorded_servo(r.get("config", {})))
+                v = (f"servo-window-{sigma:g}" if sigma else v) + (f"-ff-{rate:g}" if rate else "")
             if v in merged["variants"]:
                 raise InvalidInputError(f"TRPO variant {v!r} is in more than one of {trpo_dirs}")
             merged["variants"][v] = r
@@ -359,9 +345,9 @@ def sample_efficiency(fqi_results: str, trpo_dir: Any, out: str,
         return str(variants.get(v, {}).get("info", {}).get("feature_kind", "deep"))
 
     def _servo_name(v: str) -> str:
-        c = variants[v].get("config", {})
-        parts = [f"window {c['servo_window']:g}"] if c.get("servo_window") else []
-        parts += [f"feedforward {c['servo_feedforward']:g}"] if c.get("servo_feedforward") else []
+        _mode, sigma, rate = servo_settings(recorded_servo(variants[v].get("config", {})))
+        parts = [f"window {sigma:g}"] if sigma else []
+        parts += [f"feedforward {rate:g}"] if rate else []
         return f"{_kind_of(v)} dynamics + TRPO (servo weights, {', '.join(parts)})"
 
     for v in variants:

@@ -71,9 +71,9 @@ enum Command {
     /// Train a bilinear dynamics model from a data set.
     Train(TrainArgs),
     /// Run a grid of pipeline runs one after another and write the merged table: `fqi sweep
-    /// sweeps/resolution.toml` (cells onto the library default, as `python -m vservo.sweep`
-    /// runs them on Ray: either resumes a sweep the other began), or over feature extractors
-    /// alone `fqi sweep --layers efficientnet-lite0:block1,...` (cells onto the default run).
+    /// sweeps/resolution.toml` (cells onto the base config, the main job's, as `python -m
+    /// vservo.sweep` runs them on Ray: either resumes a sweep the other began), or over
+    /// feature extractors alone `fqi sweep --layers efficientnet-lite0:block1,...`.
     /// Run options given apply to every cell before its grid point.
     Sweep(SweepArgs),
     /// Print why FQI learned what it did, per sampling iteration, from a finished run
@@ -255,17 +255,13 @@ fn config_line(e: &ConfigError, flags: &[(&str, &str)]) -> String {
     }
 }
 
-/// The run's config: [`RunConfig::main_run`] (the documented default run), with a config
+/// The run's config: [`RunConfig::default`] (the base config, the main job's), with a config
 /// file's keys applied onto it.
 fn load_config(path: &Option<PathBuf>) -> Result<RunConfig> {
-    let base = RunConfig::main_run();
     let Some(p) = path else {
-        return Ok(base);
+        return Ok(RunConfig::default());
     };
-    let text = std::fs::read_to_string(p)
-        .map_err(|e| Usage(format!("error: --config {}: {e}", p.display())))?;
-    RunConfig::from_toml_over(&text, &base)
-        .map_err(|e| Usage(format!("error: --config {}: {e}", p.display())).into())
+    RunConfig::from_file(p).map_err(|e| Usage(format!("error: --config {e}")).into())
 }
 
 /// The run flags given (other than --out and --cache), each with the config overrides it
@@ -468,7 +464,7 @@ fn real_main(cli: Cli) -> Result<()> {
         }
         Some(Command::Sweep(a)) => {
             if a.grid.is_some() {
-                // A grid file's cells apply onto the library default, as on Ray
+                // A grid file's cells apply onto the base config, as on Ray
                 // (`python -m vservo.sweep`), so either scheduler resumes the other's sweep;
                 // its [base] is where shared settings go.
                 if cli.global.config.is_some() {
@@ -562,7 +558,7 @@ mod tests {
         let help = Cli::command().render_long_help().to_string();
         let want = vs_experiment::pipeline::DEFAULT_RUN_FEATURES;
         assert!(help.contains(want), "--help does not name {want}:\n{help}");
-        let methods = RunConfig::main_run()
+        let methods = RunConfig::default()
             .methods
             .iter()
             .map(|m| m.key())
@@ -573,6 +569,6 @@ mod tests {
 
     #[test]
     fn no_config_means_the_default_run() {
-        assert_eq!(load_config(&None).unwrap(), RunConfig::main_run());
+        assert_eq!(load_config(&None).unwrap(), RunConfig::default());
     }
 }

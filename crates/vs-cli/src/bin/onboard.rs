@@ -19,10 +19,9 @@
 //! writes the actions (and, with `--sim`, the simulator's per-step costs).
 //!
 //! Options: `--backend ort|tract`, `--threads N` (intra-op threads of the feature runtime),
-//! `--mode clip|exact` (with --model: the servo's box handling; default clip, the
-//! pipeline's; with --run the bundle records it), `--window SIGMA` (with --model: the servo's
-//! spatial window, its std in fractions of the image width; default and 0 none; with --run
-//! the bundle records it), `--method M` (with --run: which of the
+//! `--servo SPEC` (with --model: how the servo acts, e.g.
+//! `mode=clip,window=0.125,feedforward=0.2` or `paper`; default the base config's, the main
+//! job's; with --run the bundle records it), `--method M` (with --run: which of the
 //! run's servos, default the one its bundle serves), `--loops N`
 //! (replay the frame directory N times for a steadier rate), `--quiet` (no per-frame lines).
 
@@ -36,13 +35,14 @@ use vs_dynamics::extractor::{FeatureExtractor, PixelFeatures, PIXELS};
 use vs_dynamics::features::{FeatureMaps, FeaturePyramid};
 use vs_dynamics::model::ModelFile;
 use vs_dynamics::policy::ServoPolicy;
-use vs_dynamics::servo::{BoxMode, Feedforward, Theta, Window};
+use vs_dynamics::servo::Theta;
+use vs_dynamics::ServoSpec;
 use vs_features::{check_model, Backend, FeatureSpec, OnnxFeatures, OnnxOptions};
 
 /// The frames the onboard loop takes (width, height): the benchmark camera's.
 const IMAGE: (usize, usize) = (128, 128);
 const USAGE: &str = "usage: onboard (--run RUN_DIR [--method M] | --model MODEL --theta THETA \
-[--mode clip|exact] [--window SIGMA] [--feedforward RATE]) [--features FILE.onnx|pixels] (--frames DIR [--loops N] | --sim [--seed S] [--cars train|novel]) [--backend ort|tract] \
+[--servo mode=clip,window=SIGMA,feedforward=RATE|paper]) [--features FILE.onnx|pixels] (--frames DIR [--loops N] | --sim [--seed S] [--cars train|novel]) [--backend ort|tract] \
 [--threads N] [--actions-out FILE.json] [--quiet]";
 
 #[derive(Debug, Default)]
@@ -52,13 +52,11 @@ enum ServoSource {
         dir: PathBuf,
         method: Option<String>,
     },
-    /// `--model MODEL --theta THETA [--mode M] [--window SIGMA] [--feedforward RATE]`.
+    /// `--model MODEL --theta THETA [--servo SPEC]`.
     Files {
         model: PathBuf,
         theta: PathBuf,
-        mode: BoxMode,
-        window: Option<Window>,
-        feedforward: Option<Feedforward>,
+        servo: ServoSpec,
     },
     #[default]
     Missing,
@@ -90,9 +88,7 @@ fn parse_args() -> Result<Args> {
     let mut it = std::env::args().skip(1);
     let mut model = None;
     let mut theta = None;
-    let mut mode = None;
-    let mut window = None;
-    let mut feedforward = None;
+    let mut spec = None;
     let mut run = None;
     let mut method = None;
     let mut features = None;
@@ -114,21 +110,14 @@ fn parse_args() -> Result<Args> {
             "--loops" => a.loops = val("--loops")?.parse().context("--loops")?,
             "--backend" => a.backend = Some(Backend::parse(&val("--backend")?)?),
             "--threads" => a.threads = Some(val("--threads")?.parse().context("--threads")?),
-            "--mode" => {
-                mode = Some(match val("--mode")?.as_str() {
-                    "clip" => BoxMode::Clip,
-                    "exact" => BoxMode::Exact,
-                    m => bail!("--mode {m:?}: use clip or exact"),
-                })
+            "--servo" => {
+                let v = val("--servo")?;
+                spec = Some(v.parse::<ServoSpec>().with_context(|| format!("--servo {v:?}"))?);
             }
-            "--window" => {
-                let sigma: f64 = val("--window")?.parse().context("--window")?;
-                window = Window::from_sigma(sigma).context("--window")?;
-            }
-            "--feedforward" => {
-                let rate: f64 = val("--feedforward")?.parse().context("--feedforward")?;
-                feedforward = Feedforward::from_rate(rate).context("--feedforward")?;
-            }
+            old @ ("--mode" | "--window" | "--feedforward") => bail!(
+                "{old} is part of --servo now: --servo {}=VALUE (e.g. --servo mode=clip,window=0.125,feedforward=0.2)",
+                &old[2..]
+            ),
             "--actions-out" => a.actions_out = Some(PathBuf::from(val("--actions-out")?)),
             "--quiet" => a.quiet = true,
             "-h" | "--help" => {
@@ -140,10 +129,8 @@ fn parse_args() -> Result<Args> {
     }
     a.servo = match (run, model, theta) {
         (Some(dir), None, None) => {
-            if mode.is_some() || window.is_some() || feedforward.is_some() {
-                bail!(
-                    "--mode, --window and --feedforward come from the run's bundle with --run\n{USAGE}"
-                );
+            if spec.is_some() {
+                bail!("--servo comes from the run's bundle with --run\n{USAGE}");
             }
             ServoSource::Run { dir, method }
         }
@@ -154,9 +141,7 @@ fn parse_args() -> Result<Args> {
             ServoSource::Files {
                 model,
                 theta,
-                mode: mode.unwrap_or_default(),
-                window,
-                feedforward,
+                servo: spec.unwrap_or_else(|| vs_experiment::config::RunConfig::default().servo),
             }
         }
         (Some(_), _, _) => bail!("give --run DIR or --model and --theta, not both\n{USAGE}"),
@@ -332,25 +317,23 @@ fn median(v: &[f64]) -> f64 {
 fn main() -> Result<()> {
     let a = parse_args()?;
     // Load and check everything before the first frame.
-    let (model, model_path, theta, mode, window, feedforward) = match &a.servo {
+    let (model, model_path, theta, spec) = match &a.servo {
         ServoSource::Run { dir, method } => {
             let s = BundleServo::open(dir, method.as_deref())
                 .with_context(|| format!("loading the servo of the run {}", dir.display()))?;
             let path = s.bundle.model_path(dir);
-            (s.model, path, s.theta, s.mode, s.window, s.feedforward)
+            (s.model, path, s.theta, s.servo)
         }
         ServoSource::Files {
             model,
             theta,
-            mode,
-            window,
-            feedforward,
+            servo,
         } => {
             let m = ModelFile::load(model)
                 .with_context(|| format!("loading the model {}", model.display()))?;
             let t =
                 Theta::load(theta).with_context(|| format!("loading theta {}", theta.display()))?;
-            (m, model.clone(), t, *mode, *window, *feedforward)
+            (m, model.clone(), t, *servo)
         }
         ServoSource::Missing => unreachable!("parse_args always sets the servo"),
     };
@@ -361,9 +344,7 @@ fn main() -> Result<()> {
         .clone()
         .context("the model has no standardizer")?;
     let levels = model.dynamics.n_levels();
-    let mut servo = ServoPolicy::from_model_file(&model, theta, mode)
-        .and_then(|s| s.with_window(window))
-        .and_then(|s| s.with_feedforward(feedforward))
+    let mut servo = ServoPolicy::from_model_file(&model, theta, spec)
         .with_context(|| format!("the servo weights for the model {}", model_path.display()))?;
     let mut source: Box<dyn FrameSource> = match (&a.frames, a.sim) {
         (Some(dir), _) => Box::new(DirFrames::new(dir, a.loops)?),
