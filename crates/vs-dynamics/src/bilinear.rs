@@ -572,6 +572,96 @@ impl BilinearDynamics {
         out: &mut [ChannelTerms],
         parallelism: Parallelism,
     ) -> Result<()> {
+        self.servo_terms_impl(y, y_star, window, out, None, parallelism)
+    }
+
+    /// [`BilinearDynamics::servo_terms_windowed`] that also keeps the term maps it computed
+    /// in `maps` (made by [`BilinearDynamics::term_maps_buffer`]), so that
+    /// [`BilinearDynamics::predict_from_maps`] gives f(y, u) for the action solved from these
+    /// terms without a second pass over the weights (the servo's feedforward).
+    pub fn servo_terms_keeping_maps(
+        &self,
+        y: &FeaturePyramid,
+        y_star: &FeaturePyramid,
+        window: Option<&WindowWeights>,
+        out: &mut [ChannelTerms],
+        maps: &mut TermMaps,
+        parallelism: Parallelism,
+    ) -> Result<()> {
+        self.check_term_maps(maps)?;
+        self.servo_terms_impl(y, y_star, window, out, Some(maps), parallelism)
+    }
+
+    /// A buffer for the term maps of every (channel, level) of this model.
+    pub fn term_maps_buffer(&self) -> TermMaps {
+        let maps = (0..self.n_cl())
+            .map(|k| {
+                let l = &self.levels[k / self.channels];
+                vec![0.0; N_TERMS * l.height * l.width]
+            })
+            .collect();
+        TermMaps { maps }
+    }
+
+    fn check_term_maps(&self, maps: &TermMaps) -> Result<()> {
+        let fits = maps.maps.len() == self.n_cl()
+            && maps.maps.iter().enumerate().all(|(k, m)| {
+                let l = &self.levels[k / self.channels];
+                m.len() == N_TERMS * l.height * l.width
+            });
+        if fits {
+            Ok(())
+        } else {
+            Err(invalid(
+                "servo term maps",
+                "not this model's layout: make them with term_maps_buffer",
+            ))
+        }
+    }
+
+    /// f(y, u) = y + a_0 + sum_j u_j a_(j+1) into `out` from the term maps `maps` that
+    /// [`BilinearDynamics::servo_terms_keeping_maps`] kept for `y`: what
+    /// [`BilinearDynamics::predict_into`] computes (up to float rounding: the servo's kernel
+    /// may accumulate with FMA), with no pass over the weights. Allocates nothing.
+    pub fn predict_from_maps(
+        &self,
+        y: &FeaturePyramid,
+        maps: &TermMaps,
+        u: &[f64; 4],
+        out: &mut FeaturePyramid,
+    ) -> Result<()> {
+        self.check_term_maps(maps)?;
+        self.expect_input("predict input", y)?;
+        self.expect_input("predict output", out)?;
+        if !u.iter().all(|v| v.is_finite()) {
+            return Err(invalid("predict action", format!("{u:?} is not finite")));
+        }
+        let uf = u.map(|v| v as f32);
+        for (k, m) in maps.maps.iter().enumerate() {
+            let (c, l) = (k % self.channels, k / self.channels);
+            let yc = y.map(c, l);
+            let hw = yc.len();
+            let o = out.levels[l].channel_mut(c);
+            for (p, (o, &yv)) in o.iter_mut().zip(yc).enumerate() {
+                let mut s = m[p];
+                for j in 0..ACTION_DIM {
+                    s += uf[j] * m[(j + 1) * hw + p];
+                }
+                *o = yv + s;
+            }
+        }
+        Ok(())
+    }
+
+    fn servo_terms_impl(
+        &self,
+        y: &FeaturePyramid,
+        y_star: &FeaturePyramid,
+        window: Option<&WindowWeights>,
+        out: &mut [ChannelTerms],
+        maps: Option<&mut TermMaps>,
+        parallelism: Parallelism,
+    ) -> Result<()> {
         // The fields are public: the buffers must match the layout before slicing them.
         self.check_structure()?;
         self.expect_input("servo features y", y)?;
@@ -603,12 +693,13 @@ impl BilinearDynamics {
             }
         }
         let c_n = self.channels;
-        let one = |k: usize, t: &mut ChannelTerms| {
+        let one = |k: usize, t: &mut ChannelTerms, m: Option<&mut Vec<f32>>| {
             let (c, l) = (k % c_n, k / c_n);
             let g = self.geom(l);
             let (w, b) = channel_params(&g, &self.levels[l], c);
             let sw = window.map(|win| win.levels[l].as_slice());
-            *t = channel_terms(&g, w, b, y.map(c, l), y_star.map(c, l), sw);
+            let m = m.map(|m| m.as_mut_slice());
+            *t = channel_terms(&g, w, b, y.map(c, l), y_star.map(c, l), sw, m);
         };
         let total: usize = self.levels.iter().map(|l| l.w.len()).sum();
         // Without the `parallel` feature there is no pool: every choice runs on this thread.
@@ -618,15 +709,38 @@ impl BilinearDynamics {
                 Parallelism::Sequential => false,
                 Parallelism::Parallel => true,
             };
-        if parallel {
+        match (parallel, maps) {
             #[cfg(feature = "parallel")]
-            out.par_iter_mut().enumerate().for_each(|(k, t)| one(k, t));
-        } else {
-            out.iter_mut().enumerate().for_each(|(k, t)| one(k, t));
+            (true, Some(maps)) => out
+                .par_iter_mut()
+                .zip(maps.maps.par_iter_mut())
+                .enumerate()
+                .for_each(|(k, (t, m))| one(k, t, Some(m))),
+            #[cfg(feature = "parallel")]
+            (true, None) => out
+                .par_iter_mut()
+                .enumerate()
+                .for_each(|(k, t)| one(k, t, None)),
+            (_, Some(maps)) => out
+                .iter_mut()
+                .zip(maps.maps.iter_mut())
+                .enumerate()
+                .for_each(|(k, (t, m))| one(k, t, Some(m))),
+            (_, None) => out
+                .iter_mut()
+                .enumerate()
+                .for_each(|(k, t)| one(k, t, None)),
         }
         debug_assert_eq!(cl_index(c_n - 1, self.levels.len() - 1, c_n), out.len() - 1);
         Ok(())
     }
+}
+
+/// The term maps a_t(p) = (W_t * y + B_t)(p), t = 0..5, of every (channel, level) (k = l * C
+/// + c, each `[t][p]`), as [`BilinearDynamics::servo_terms_keeping_maps`] keeps them.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct TermMaps {
+    maps: Vec<Vec<f32>>,
 }
 
 /// Weights and biases of channel `c` of one level.
@@ -649,9 +763,19 @@ pub(crate) fn channel_terms(
     y: &[f32],
     y_star: &[f32],
     sw: Option<&[f32]>,
+    mut maps: Option<&mut [f32]>,
 ) -> ChannelTerms {
-    if let Some(t) = crate::bilinear::kernels::lc_terms(g, w, b, y, y_star, sw) {
+    if let Some(t) = crate::bilinear::kernels::lc_terms(g, w, b, y, y_star, sw, maps.as_deref_mut())
+    {
         return t;
+    }
+    if let Some(m) = maps {
+        let hw = g.h * g.w;
+        forward(g, w, b, y, |p, a| {
+            for (t, &v) in a.iter().enumerate() {
+                m[t * hw + p] = v;
+            }
+        });
     }
     channel_terms_generic(g, w, b, y, y_star, sw)
 }

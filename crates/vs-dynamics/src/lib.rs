@@ -31,7 +31,7 @@ pub mod spec;
 #[cfg(feature = "train")]
 pub mod train;
 
-pub use bilinear::{BilinearDynamics, Jacobian, LevelModel, Parallelism, Variant};
+pub use bilinear::{BilinearDynamics, Jacobian, LevelModel, Parallelism, TermMaps, Variant};
 pub use bundle::{BundleServo, BundledServo, ResolvedServo, ServoBundle, SERVO_BUNDLE};
 #[cfg(feature = "train")]
 pub use checkpoint::TrainCheckpoint;

@@ -8,8 +8,8 @@
 
 use std::sync::Arc;
 
-use crate::bilinear::BilinearDynamics;
 use crate::bilinear::Parallelism;
+use crate::bilinear::{BilinearDynamics, TermMaps};
 use crate::error::{invalid, Result};
 use crate::features::{
     pixel_features_into, FeatureMaps, FeaturePyramid, Standardizer, FEATURE_SIZE,
@@ -48,6 +48,8 @@ struct FeedforwardState {
     ff: Feedforward,
     /// The latest observation y_t (what the applied action acts on).
     last_y: FeaturePyramid,
+    /// The model's term maps at y_t, kept by the servo's terms: f(y_t, u) for any u.
+    maps: TermMaps,
     /// f(y_t, u_t): the prediction the next observation is compared with.
     pred: FeaturePyramid,
     /// The exponential mean R of the residuals.
@@ -63,7 +65,8 @@ struct FeedforwardState {
 }
 
 impl FeedforwardState {
-    fn new(ff: Feedforward, sizes: &[(usize, usize)], channels: usize) -> Result<Self> {
+    fn new(ff: Feedforward, model: &BilinearDynamics) -> Result<Self> {
+        let (sizes, channels) = (model.level_sizes(), model.channels);
         let zeros = || {
             FeaturePyramid::from_levels(
                 sizes
@@ -75,6 +78,7 @@ impl FeedforwardState {
         Ok(Self {
             ff,
             last_y: zeros()?,
+            maps: model.term_maps_buffer(),
             pred: zeros()?,
             mean: zeros()?,
             goal: zeros()?,
@@ -226,11 +230,7 @@ impl ServoPolicy {
             Some(f) => {
                 f.validate()
                     .map_err(|e| invalid("servo feedforward", e.to_string()))?;
-                Some(FeedforwardState::new(
-                    f,
-                    &self.model.level_sizes(),
-                    self.model.channels,
-                )?)
+                Some(FeedforwardState::new(f, &self.model)?)
             }
             None => None,
         };
@@ -248,7 +248,8 @@ impl ServoPolicy {
                     "an action applied with no observation before it: call observe first",
                 ));
             }
-            self.model.predict_into(&st.last_y, u, &mut st.pred)?;
+            self.model
+                .predict_from_maps(&st.last_y, &st.maps, u, &mut st.pred)?;
             st.observed = false;
             st.predicted = true;
         }
@@ -353,19 +354,31 @@ impl ServoPolicy {
             .goal
             .as_ref()
             .ok_or_else(|| invalid("servo goal", "not set: call set_goal first"))?;
-        if let Some(st) = &mut self.feedforward {
-            // Checked before the feedforward copies y (servo_terms_windowed checks it too).
-            self.model.expect_input("servo features y", y)?;
-            st.observe(y, goal);
-            goal = &st.goal;
+        let window = self.window.as_ref().map(|(_, w)| w);
+        match &mut self.feedforward {
+            Some(st) => {
+                // Checked before the feedforward copies y (servo_terms_windowed checks it too).
+                self.model.expect_input("servo features y", y)?;
+                st.observe(y, goal);
+                goal = &st.goal;
+                // The terms keep the model's term maps at y: `applied` predicts from them.
+                self.model.servo_terms_keeping_maps(
+                    y,
+                    goal,
+                    window,
+                    &mut self.terms,
+                    &mut st.maps,
+                    Parallelism::Auto,
+                )?;
+            }
+            None => self.model.servo_terms_windowed(
+                y,
+                goal,
+                window,
+                &mut self.terms,
+                Parallelism::Auto,
+            )?,
         }
-        self.model.servo_terms_windowed(
-            y,
-            goal,
-            self.window.as_ref().map(|(_, w)| w),
-            &mut self.terms,
-            Parallelism::Auto,
-        )?;
         if let Some(k) = self
             .terms
             .iter()

@@ -17,7 +17,9 @@ use crate::servo::{sym4_index, ChannelTerms};
 /// Largest padded map (H + n_f - 1) * (W + n_f - 1) the fast kernel handles (36 x 36 and a margin).
 const MAX_PAD: usize = 1600;
 
-/// The fast kernel, or None when the shape is not one it specialises.
+/// The fast kernel, or None when the shape is not one it specialises. With `maps` (length
+/// N_TERMS * h * w, layout `[t][p]`) it also keeps the term maps a_t(p) it computed: the
+/// prediction f(y, u) = y + a_0 + sum_j u_j a_(j+1) of any action (the servo's feedforward).
 #[inline]
 pub(crate) fn lc_terms(
     g: &LevelGeom,
@@ -26,6 +28,7 @@ pub(crate) fn lc_terms(
     y: &[f32],
     ys: &[f32],
     sw: Option<&[f32]>,
+    maps: Option<&mut [f32]>,
 ) -> Option<ChannelTerms> {
     if g.variant != Variant::LocallyConnected || !(g.nf == 3 || g.nf == 5) {
         return None;
@@ -38,10 +41,10 @@ pub(crate) fn lc_terms(
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
         {
             // SAFETY: the CPU supports the features the function is compiled for.
-            return Some(unsafe { lc_terms_avx2(g, w, b, y, ys, sw) });
+            return Some(unsafe { lc_terms_avx2(g, w, b, y, ys, sw, maps) });
         }
     }
-    Some(dispatch::<false>(g, w, b, y, ys, sw))
+    Some(dispatch::<false>(g, w, b, y, ys, sw, maps))
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -53,8 +56,9 @@ unsafe fn lc_terms_avx2(
     y: &[f32],
     ys: &[f32],
     sw: Option<&[f32]>,
+    maps: Option<&mut [f32]>,
 ) -> ChannelTerms {
-    dispatch::<true>(g, w, b, y, ys, sw)
+    dispatch::<true>(g, w, b, y, ys, sw, maps)
 }
 
 #[inline(always)]
@@ -65,14 +69,15 @@ fn dispatch<const FMA: bool>(
     y: &[f32],
     ys: &[f32],
     sw: Option<&[f32]>,
+    maps: Option<&mut [f32]>,
 ) -> ChannelTerms {
     match (g.nf, g.w % 32 == 0, g.w % 16 == 0) {
-        (5, true, _) => kernel::<5, 32, FMA>(g, w, b, y, ys, sw),
-        (5, false, true) => kernel::<5, 16, FMA>(g, w, b, y, ys, sw),
-        (5, false, false) => kernel::<5, 8, FMA>(g, w, b, y, ys, sw),
-        (_, true, _) => kernel::<3, 32, FMA>(g, w, b, y, ys, sw),
-        (_, false, true) => kernel::<3, 16, FMA>(g, w, b, y, ys, sw),
-        (_, false, false) => kernel::<3, 8, FMA>(g, w, b, y, ys, sw),
+        (5, true, _) => kernel::<5, 32, FMA>(g, w, b, y, ys, sw, maps),
+        (5, false, true) => kernel::<5, 16, FMA>(g, w, b, y, ys, sw, maps),
+        (5, false, false) => kernel::<5, 8, FMA>(g, w, b, y, ys, sw, maps),
+        (_, true, _) => kernel::<3, 32, FMA>(g, w, b, y, ys, sw, maps),
+        (_, false, true) => kernel::<3, 16, FMA>(g, w, b, y, ys, sw, maps),
+        (_, false, false) => kernel::<3, 8, FMA>(g, w, b, y, ys, sw, maps),
     }
 }
 
@@ -120,6 +125,7 @@ fn kernel<const NF: usize, const N: usize, const FMA: bool>(
     y: &[f32],
     y_star: &[f32],
     sw: Option<&[f32]>,
+    mut maps: Option<&mut [f32]>,
 ) -> ChannelTerms {
     let (h, wd) = (g.h, g.w);
     let pw = wd + NF - 1;
@@ -131,6 +137,7 @@ fn kernel<const NF: usize, const N: usize, const FMA: bool>(
             && y.len() == h * wd
             && y_star.len() == h * wd
             && sw.is_none_or(|s| s.len() == h * wd)
+            && maps.as_ref().is_none_or(|m| m.len() == N_TERMS * h * wd)
     );
     assert!((h + NF - 1) * pw <= MAX_PAD && wd % N == 0);
 
@@ -160,6 +167,12 @@ fn kernel<const NF: usize, const N: usize, const FMA: bool>(
                     }
                 }
                 *at = acc;
+            }
+            if let Some(m) = maps.as_deref_mut() {
+                for (t, at) in a.iter().enumerate() {
+                    let o = t * h * wd + row * wd + x0;
+                    m[o..o + N].copy_from_slice(at);
+                }
             }
             let yr: &[f32; N] = y[row * wd + x0..row * wd + x0 + N].try_into().unwrap();
             let sr: &[f32; N] = y_star[row * wd + x0..row * wd + x0 + N].try_into().unwrap();
@@ -1616,11 +1629,26 @@ mod tests {
                         "{what} jj"
                     );
                 };
-                match lc_terms(&g, &w, &b, &y, &ys, sw) {
+                let mut maps = vec![f32::NAN; N_TERMS * h * wd];
+                match lc_terms(&g, &w, &b, &y, &ys, sw, Some(&mut maps)) {
                     Some(got) => {
                         fast_shapes += 1;
                         check(&got, "runtime-selected");
-                        check(&dispatch::<false>(&g, &w, &b, &y, &ys, sw), "baseline");
+                        check(
+                            &dispatch::<false>(&g, &w, &b, &y, &ys, sw, None),
+                            "baseline",
+                        );
+                        // The kept term maps are the generic forward pass's.
+                        crate::bilinear::forward(&g, &w, &b, &y, |p, a| {
+                            for t in 0..N_TERMS {
+                                let m = maps[t * h * wd + p];
+                                assert!(
+                                    (m - a[t]).abs() <= 1e-5 * (1.0 + a[t].abs()),
+                                    "{h}x{wd} nf{nf}: map {t} at {p}: {m} vs {}",
+                                    a[t]
+                                );
+                            }
+                        });
                     }
                     None => assert!(
                         wd % 8 != 0 || !(nf == 3 || nf == 5),
