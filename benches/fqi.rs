@@ -19,7 +19,8 @@ use criterion::{criterion_group, criterion_main, Criterion};
 use vs_dynamics::servo::{BoxMode, Theta};
 use vs_fqi::fqi::{fqi_iterations, FqiIterations, FqiParams, SampleSet};
 use vs_fqi::qp::{fit_alpha_bias, QpFormulation, QpSettings, ThetaQp};
-use vs_fqi::rollout::{Episode, PolicySpec, RolloutSource, SyntheticParams, SyntheticSource};
+use vs_fqi::rollout::{PolicySpec, RolloutSource, SyntheticParams, SyntheticSource};
+use vs_protocol::{CarSet, Episode};
 
 const N_CL: usize = 512 * 3;
 const PAPER_SECONDS: f64 = 650.0;
@@ -34,7 +35,7 @@ fn conv4_3_sized_samples() -> SampleSet {
         ..SyntheticParams::default()
     })
     .expect("synthetic source");
-    let episodes: Vec<Episode> = (0..10).map(|i| Episode::new("train", i)).collect();
+    let episodes: Vec<Episode> = (0..10).map(|i| Episode::new(CarSet::Train, i)).collect();
     let policy = PolicySpec::Servo {
         theta: Theta::ones(N_CL),
         mode: BoxMode::Clip,

@@ -1,7 +1,8 @@
 //! The layout as its architecture (docs/architecture.md): no import cycle between the
-//! modules of any crate, and the dependencies between crates point one way: the algorithms
-//! (vs-fqi) know no simulator, renderer or ONNX runtime, clap lives only in the CLI crate,
-//! the bindings and the binaries sit on top.
+//! modules of any crate, and the dependencies between crates point one way: the evaluation
+//! protocol (vs-protocol) knows no other vs-* crate, the algorithms (vs-fqi) know no
+//! simulator, renderer or ONNX runtime, the classical baselines know no learning algorithm,
+//! clap lives only in the CLI crate, the bindings and the binaries sit on top.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -225,15 +226,22 @@ fn crate_dependencies_point_one_way() {
         .collect();
     let of = |c: &str| deps.get(c).unwrap_or_else(|| panic!("no crate {c}"));
     // The layers (docs/architecture.md), each allowed to use only those before it.
-    let layers: [(&str, &[&str]); 8] = [
+    let layers: [(&str, &[&str]); 9] = [
         ("vs-sim", &[]),
         ("vs-dynamics", &[]),
+        ("vs-protocol", &[]),
         ("vs-features", &["vs-dynamics"]),
-        ("vs-fqi", &["vs-dynamics"]),
-        ("vs-baselines", &["vs-sim", "vs-dynamics", "vs-fqi"]),
+        ("vs-fqi", &["vs-dynamics", "vs-protocol"]),
+        ("vs-baselines", &["vs-sim", "vs-dynamics", "vs-protocol"]),
         (
             "vs-experiment",
-            &["vs-sim", "vs-dynamics", "vs-features", "vs-fqi"],
+            &[
+                "vs-sim",
+                "vs-dynamics",
+                "vs-features",
+                "vs-protocol",
+                "vs-fqi",
+            ],
         ),
         (
             "vs-cli",
@@ -241,6 +249,7 @@ fn crate_dependencies_point_one_way() {
                 "vs-sim",
                 "vs-dynamics",
                 "vs-features",
+                "vs-protocol",
                 "vs-fqi",
                 "vs-baselines",
                 "vs-experiment",
@@ -252,6 +261,7 @@ fn crate_dependencies_point_one_way() {
                 "vs-sim",
                 "vs-dynamics",
                 "vs-features",
+                "vs-protocol",
                 "vs-fqi",
                 "vs-baselines",
                 "vs-experiment",
@@ -270,6 +280,23 @@ fn crate_dependencies_point_one_way() {
     // The algorithms know no simulator, renderer, physics or ONNX runtime.
     for heavy in ["wgpu", "rapier3d", "ort", "tract-onnx", "pyo3", "clap"] {
         assert!(!of("vs-fqi").contains(heavy), "vs-fqi depends on {heavy}");
+    }
+    // The classical baselines are judged by the protocol, not built on the learning crate:
+    // they and the algorithms share vs-protocol and know nothing of each other.
+    assert!(
+        !of("vs-baselines").contains("vs-fqi"),
+        "vs-baselines depends on vs-fqi: the protocol it needs is vs-protocol's"
+    );
+    assert!(
+        !of("vs-fqi").contains("vs-baselines"),
+        "vs-fqi depends on vs-baselines"
+    );
+    // The protocol is a leaf: serde, thiserror and indicatif, nothing heavier.
+    for d in of("vs-protocol") {
+        assert!(
+            ["serde", "thiserror", "indicatif"].contains(&d.as_str()),
+            "vs-protocol depends on {d}: it holds episodes, seeds and statistics only"
+        );
     }
     // clap only in the CLI crate.
     for (c, d) in &deps {

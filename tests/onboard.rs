@@ -23,8 +23,8 @@ use vs_dynamics::FeatureDtype;
 use vs_experiment::datagen::{dataset_features, generate, DataParams};
 use vs_experiment::sim_source::SimSource;
 use vs_features::{OnnxFeatures, OnnxOptions};
-use vs_fqi::rollout::{Episode, PolicySpec, RolloutSource};
-use vs_fqi::Progress;
+use vs_fqi::rollout::{PolicySpec, RolloutSource};
+use vs_protocol::{CarSet, Episode, Progress};
 use vs_sim::task::TaskParams;
 
 /// The onboard binary beside this test binary.
@@ -155,7 +155,7 @@ fn onboard_run(
         .args(["--features", features, "--sim", "--quiet"])
         .args([
             "--cars",
-            &episode.car_set,
+            episode.car_set.name(),
             "--seed",
             &episode.seed.to_string(),
         ])
@@ -215,8 +215,8 @@ fn onboard_pixel_loop_equals_the_pipeline_rollout() {
     let model = tiny_model(&mut PixelFeatures);
     let theta = theta_for(model.dynamics.n_cl());
     for episode in [
-        Episode::new("train", 1_000_003),
-        Episode::new("novel", 1_000_004),
+        Episode::new(CarSet::Train, 1_000_003),
+        Episode::new(CarSet::Novel, 1_000_004),
     ] {
         let pipe = pipeline_run(&model, Box::new(PixelFeatures), &theta, &episode);
         let onboard = onboard_run(&dir, &model, &theta, "pixels", PAPER, &episode);
@@ -291,7 +291,7 @@ fn onboard_loads_its_servo_from_a_run_directory() {
     std::fs::create_dir_all(&dir).unwrap();
     let model = tiny_model(&mut PixelFeatures);
     let theta = theta_for(model.dynamics.n_cl());
-    let episode = Episode::new("train", 1_000_005);
+    let episode = Episode::new(CarSet::Train, 1_000_005);
     // onboard_run writes model.safetensors and theta.json into `dir`: the bundle names them.
     let by_files = onboard_run(&dir, &model, &theta, "pixels", PAPER, &episode);
     let mut servos = BTreeMap::new();
@@ -451,7 +451,7 @@ fn needs_torch_onboard_onnx_loop_equals_the_pipeline_rollout() {
     let model = tiny_model(&mut f);
     assert_eq!(model.feature_kind, common::SPEC);
     let theta = theta_for(model.dynamics.n_cl());
-    let episode = Episode::new("train", 1_000_005);
+    let episode = Episode::new(CarSet::Train, 1_000_005);
     let pipe = pipeline_run(&model, Box::new(open()), &theta, &episode);
     let onboard = onboard_run(
         &dir,

@@ -14,9 +14,8 @@ use vs_dynamics::train::{train_from_dataset, TrainParams, TrainReport};
 use vs_experiment::datagen::{generate, DataParams};
 use vs_experiment::sim_source::SimSource;
 use vs_fqi::fqi::{Fqi, FqiParams};
-use vs_fqi::protocol::{evaluate, Seeds};
-use vs_fqi::rollout::{Episode, PolicySpec, RolloutSource};
-use vs_fqi::Progress;
+use vs_fqi::rollout::{evaluate, PolicySpec, RolloutSource};
+use vs_protocol::{Episode, Progress, Seeds};
 use vs_sim::cars::CarSet;
 use vs_sim::task::TaskParams;
 
@@ -113,7 +112,10 @@ fn evaluation_is_deterministic_and_shares_initial_states_across_car_sets() {
         theta: Theta::ones(src.n_cl()),
         mode: BoxMode::Clip,
     };
-    let eps: Vec<Episode> = Seeds::test("train").into_iter().take(5).collect();
+    let eps: Vec<Episode> = Seeds::test(vs_protocol::CarSet::Train)
+        .into_iter()
+        .take(5)
+        .collect();
     let a = evaluate(&mut src, &servo, &eps).unwrap();
     let b = evaluate(&mut src, &servo, &eps).unwrap();
     assert_eq!(a, b, "same seeds must give the same costs");
@@ -164,7 +166,10 @@ fn zero_action_rollouts_extract_no_features_unless_recorded() {
         Box::new(Counting(frames.clone())),
     )
     .unwrap();
-    let eps: Vec<Episode> = Seeds::test("train").into_iter().take(3).collect();
+    let eps: Vec<Episode> = Seeds::test(vs_protocol::CarSet::Train)
+        .into_iter()
+        .take(3)
+        .collect();
     let z = evaluate(&mut src, &PolicySpec::Zero, &eps).unwrap();
     assert_eq!(frames.load(Ordering::Relaxed), 0);
     // The same costs as through a source whose features are computed.
@@ -258,7 +263,10 @@ fn a_corrupt_model_is_an_error_on_the_evaluation_path_not_a_zero_action() {
         theta: Theta::ones(bad.dynamics.n_cl()),
         mode: BoxMode::Clip,
     };
-    let eps: Vec<Episode> = Seeds::test("train").into_iter().take(1).collect();
+    let eps: Vec<Episode> = Seeds::test(vs_protocol::CarSet::Train)
+        .into_iter()
+        .take(1)
+        .collect();
     let result = SimSource::new(TaskParams::default(), 1, &bad, Box::new(PixelFeatures))
         .and_then(|mut src| evaluate(&mut src, &servo, &eps));
     let e = result.expect_err("a NaN model was evaluated");

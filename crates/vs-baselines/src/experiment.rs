@@ -10,8 +10,8 @@ use crate::gains::{gain_grid, search_gains, GainSearch};
 use crate::law::InteractionAt;
 use crate::runner::{BatchTiming, ClassicalRollout, ClassicalRunner, Job};
 use crate::sources::{Controller, Variant};
-use vs_fqi::protocol::{EvalStats, Seeds, NOVEL_CARS, TRAIN_CARS};
-use vs_fqi::{FqiError, Progress};
+use crate::BaselineError;
+use vs_protocol::{CarSet, EvalStats, Progress, Seeds};
 
 /// Settings of the experiment.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -103,29 +103,29 @@ pub struct ClassicalResults {
 }
 
 /// Check the configuration.
-pub fn validate_config(cfg: &ClassicalConfig) -> Result<(), FqiError> {
+pub fn validate_config(cfg: &ClassicalConfig) -> Result<(), BaselineError> {
     if cfg.variants.is_empty() {
-        return Err(FqiError::Empty("classical: no variants"));
+        return Err(BaselineError::Empty("classical: no variants"));
     }
     if cfg.gains.is_empty() {
-        return Err(FqiError::Empty("classical: no gains"));
+        return Err(BaselineError::Empty("classical: no gains"));
     }
     if let Some(g) = cfg.gains.iter().find(|g| !(g.is_finite() && **g >= 0.0)) {
-        return Err(FqiError::InvalidParam {
+        return Err(BaselineError::InvalidParam {
             name: "gains",
             value: g.to_string(),
             reason: "every gain must be finite and >= 0",
         });
     }
     if cfg.n_test == 0 || cfg.n_test > Seeds::N_TEST {
-        return Err(FqiError::InvalidParam {
+        return Err(BaselineError::InvalidParam {
             name: "n_test",
             value: cfg.n_test.to_string(),
             reason: "test trajectories per car set must be in 1..=100",
         });
     }
     if cfg.parallel == 0 {
-        return Err(FqiError::InvalidParam {
+        return Err(BaselineError::InvalidParam {
             name: "parallel",
             value: "0".into(),
             reason: "need at least one task",
@@ -139,17 +139,17 @@ pub fn validate_config(cfg: &ClassicalConfig) -> Result<(), FqiError> {
 pub fn run_classical(
     cfg: &ClassicalConfig,
     progress: Progress,
-) -> Result<ClassicalResults, FqiError> {
+) -> Result<ClassicalResults, BaselineError> {
     validate_config(cfg)?;
     let start = Instant::now();
     let mut runner = ClassicalRunner::new(cfg.task.clone(), cfg.parallel)?;
     runner.set_progress(progress);
     let validation = Seeds::validation();
-    let train: Vec<_> = Seeds::test(TRAIN_CARS)
+    let train: Vec<_> = Seeds::test(CarSet::Train)
         .into_iter()
         .take(cfg.n_test)
         .collect();
-    let novel: Vec<_> = Seeds::test(NOVEL_CARS)
+    let novel: Vec<_> = Seeds::test(CarSet::Novel)
         .into_iter()
         .take(cfg.n_test)
         .collect();
@@ -179,8 +179,8 @@ pub fn run_classical(
         let jobs: Vec<Job> = train
             .iter()
             .chain(&novel)
-            .map(|e| Job {
-                episode: e.clone(),
+            .map(|&episode| Job {
+                episode,
                 controller,
             })
             .collect();

@@ -7,15 +7,14 @@ use serde::{Deserialize, Serialize};
 use crate::law::InteractionAt;
 use crate::runner::{BatchTiming, ClassicalRunner, Job};
 use crate::sources::{Controller, Variant};
-use vs_fqi::protocol::EvalStats;
-use vs_fqi::rollout::Episode;
-use vs_fqi::FqiError;
+use crate::BaselineError;
+use vs_protocol::{Episode, EvalStats};
 
 /// `lo, lo + step, ..., hi` (inclusive, up to rounding), each rounded to 1e-9 so that
 /// 0.05:2.0:0.05 gives exactly 0.05, 0.1, ..., 2.0 (40 values).
-pub fn gain_grid(lo: f64, hi: f64, step: f64) -> Result<Vec<f64>, FqiError> {
+pub fn gain_grid(lo: f64, hi: f64, step: f64) -> Result<Vec<f64>, BaselineError> {
     let bad = |value: String, reason| {
-        Err(FqiError::InvalidParam {
+        Err(BaselineError::InvalidParam {
             name: "gain grid",
             value,
             reason,
@@ -43,20 +42,22 @@ pub fn gain_grid(lo: f64, hi: f64, step: f64) -> Result<Vec<f64>, FqiError> {
 }
 
 /// Parse `lo:hi:step` (a grid) or `g1,g2,...` (a list).
-pub fn parse_gains(s: &str) -> Result<Vec<f64>, FqiError> {
+pub fn parse_gains(s: &str) -> Result<Vec<f64>, BaselineError> {
     let num = |t: &str| {
-        t.trim().parse::<f64>().map_err(|e| FqiError::InvalidParam {
-            name: "gains",
-            value: format!("{t:?} in {s:?} ({e})"),
-            reason: "expected a number (lo:hi:step or a comma-separated list)",
-        })
+        t.trim()
+            .parse::<f64>()
+            .map_err(|e| BaselineError::InvalidParam {
+                name: "gains",
+                value: format!("{t:?} in {s:?} ({e})"),
+                reason: "expected a number (lo:hi:step or a comma-separated list)",
+            })
     };
     let parts: Vec<&str> = s.split(':').collect();
     let gains = match parts.as_slice() {
         [lo, hi, step] => gain_grid(num(lo)?, num(hi)?, num(step)?)?,
         [list] => list.split(',').map(num).collect::<Result<Vec<_>, _>>()?,
         _ => {
-            return Err(FqiError::InvalidParam {
+            return Err(BaselineError::InvalidParam {
                 name: "gains",
                 value: s.to_string(),
                 reason: "expected lo:hi:step or a comma-separated list",
@@ -64,10 +65,10 @@ pub fn parse_gains(s: &str) -> Result<Vec<f64>, FqiError> {
         }
     };
     if gains.is_empty() {
-        return Err(FqiError::Empty("gains"));
+        return Err(BaselineError::Empty("gains"));
     }
     if let Some(g) = gains.iter().find(|g| !(g.is_finite() && **g >= 0.0)) {
-        return Err(FqiError::InvalidParam {
+        return Err(BaselineError::InvalidParam {
             name: "gains",
             value: g.to_string(),
             reason: "every gain must be finite and >= 0",
@@ -104,12 +105,12 @@ impl GainSearch {
 }
 
 /// Pick the gain with the lowest mean validation cost.
-pub fn select_gain(gains: &[f64], stats: Vec<EvalStats>) -> Result<GainSearch, FqiError> {
+pub fn select_gain(gains: &[f64], stats: Vec<EvalStats>) -> Result<GainSearch, BaselineError> {
     if gains.is_empty() {
-        return Err(FqiError::Empty("gain search: no gains"));
+        return Err(BaselineError::Empty("gain search: no gains"));
     }
     if stats.len() != gains.len() {
-        return Err(FqiError::Shape {
+        return Err(BaselineError::Shape {
             what: "gain search: validation results per gain",
             expected: gains.len(),
             found: stats.len(),
@@ -136,15 +137,15 @@ pub fn search_gains(
     interaction: InteractionAt,
     gains: &[f64],
     episodes: &[Episode],
-) -> Result<(GainSearch, BatchTiming), FqiError> {
+) -> Result<(GainSearch, BatchTiming), BaselineError> {
     if episodes.is_empty() {
-        return Err(FqiError::Empty("gain search: no validation episodes"));
+        return Err(BaselineError::Empty("gain search: no validation episodes"));
     }
     let jobs: Vec<Job> = gains
         .iter()
         .flat_map(|&gain| {
-            episodes.iter().map(move |e| Job {
-                episode: e.clone(),
+            episodes.iter().map(move |&episode| Job {
+                episode,
                 controller: Controller {
                     variant,
                     gain,

@@ -27,7 +27,7 @@
 
 use nalgebra::{DMatrix, DVector, Isometry3, Matrix2x6, Matrix6x4, Vector3};
 
-use vs_fqi::FqiError;
+use crate::BaselineError;
 
 /// Number of controlled degrees of freedom: (vx, vy, vz, wz).
 pub const N_DOF: usize = 4;
@@ -50,16 +50,16 @@ impl QuadKinematics {
         dt: f64,
         high: [f64; 4],
         body_from_camera: Isometry3<f64>,
-    ) -> Result<Self, FqiError> {
+    ) -> Result<Self, BaselineError> {
         if !(dt.is_finite() && dt > 0.0) {
-            return Err(FqiError::InvalidParam {
+            return Err(BaselineError::InvalidParam {
                 name: "dt",
                 value: dt.to_string(),
                 reason: "step length must be finite and > 0",
             });
         }
         if let Some(h) = high.iter().find(|h| !(h.is_finite() && **h > 0.0)) {
-            return Err(FqiError::InvalidParam {
+            return Err(BaselineError::InvalidParam {
                 name: "action bounds",
                 value: h.to_string(),
                 reason: "every bound must be finite and > 0",
@@ -68,7 +68,7 @@ impl QuadKinematics {
         let t = body_from_camera.translation.vector;
         let q = body_from_camera.rotation.coords;
         if !(t.iter().all(|v| v.is_finite()) && q.iter().all(|v| v.is_finite())) {
-            return Err(FqiError::InvalidParam {
+            return Err(BaselineError::InvalidParam {
                 name: "body_from_camera",
                 value: format!("{body_from_camera:?}"),
                 reason: "camera mount must be finite",
@@ -140,12 +140,16 @@ pub fn point_interaction(x: f64, y: f64, z: f64) -> Matrix2x6<f64> {
     )
 }
 
-fn check_points(what: &'static str, points: &[[f64; 2]], depths: &[f64]) -> Result<(), FqiError> {
+fn check_points(
+    what: &'static str,
+    points: &[[f64; 2]],
+    depths: &[f64],
+) -> Result<(), BaselineError> {
     if points.is_empty() {
-        return Err(FqiError::Empty("IBVS: no image points"));
+        return Err(BaselineError::Empty("IBVS: no image points"));
     }
     if depths.len() != points.len() {
-        return Err(FqiError::Shape {
+        return Err(BaselineError::Shape {
             what,
             expected: points.len(),
             found: depths.len(),
@@ -153,7 +157,7 @@ fn check_points(what: &'static str, points: &[[f64; 2]], depths: &[f64]) -> Resu
     }
     for (i, p) in points.iter().enumerate() {
         if let Some(v) = p.iter().find(|v| !v.is_finite()) {
-            return Err(FqiError::NonFinite {
+            return Err(BaselineError::NonFinite {
                 what,
                 index: i,
                 value: *v,
@@ -165,7 +169,7 @@ fn check_points(what: &'static str, points: &[[f64; 2]], depths: &[f64]) -> Resu
         .enumerate()
         .find(|(_, z)| !(z.is_finite() && **z > 0.0))
     {
-        return Err(FqiError::InvalidParam {
+        return Err(BaselineError::InvalidParam {
             name: "IBVS depth",
             value: format!("{z} at point {i}"),
             reason: "depths must be finite and > 0 (points in front of the camera)",
@@ -180,7 +184,7 @@ pub fn interaction_matrix(
     kin: &QuadKinematics,
     points: &[[f64; 2]],
     depths: &[f64],
-) -> Result<DMatrix<f64>, FqiError> {
+) -> Result<DMatrix<f64>, BaselineError> {
     check_points("IBVS: depths per point", points, depths)?;
     let m = kin.camera_twist_matrix();
     let mut l = DMatrix::zeros(2 * points.len(), N_DOF);
@@ -197,7 +201,7 @@ pub fn step_jacobian(
     kin: &QuadKinematics,
     points: &[[f64; 2]],
     depths: &[f64],
-) -> Result<DMatrix<f64>, FqiError> {
+) -> Result<DMatrix<f64>, BaselineError> {
     let mut j = interaction_matrix(kin, points, depths)?;
     for c in 0..N_DOF {
         j.column_mut(c).scale_mut(kin.high[c] * kin.dt);
@@ -265,9 +269,9 @@ pub struct LawOutput {
     pub error: f64,
 }
 
-fn check_gain(gain: f64) -> Result<(), FqiError> {
+fn check_gain(gain: f64) -> Result<(), BaselineError> {
     if !(gain.is_finite() && gain >= 0.0) {
-        return Err(FqiError::InvalidParam {
+        return Err(BaselineError::InvalidParam {
             name: "gain",
             value: gain.to_string(),
             reason: "gain must be finite and >= 0",
@@ -278,14 +282,14 @@ fn check_gain(gain: f64) -> Result<(), FqiError> {
 
 /// Minimum-norm least squares J^+ e through the SVD (singular values below 1e-9 of the
 /// largest count as zero).
-fn pinv_solve(j: DMatrix<f64>, e: &DVector<f64>) -> Result<DVector<f64>, FqiError> {
+fn pinv_solve(j: DMatrix<f64>, e: &DVector<f64>) -> Result<DVector<f64>, BaselineError> {
     let svd = j.svd(true, true);
     let smax = svd.singular_values.max();
     if !(smax.is_finite() && smax > 0.0) {
         return Ok(DVector::zeros(N_DOF));
     }
     svd.solve(e, 1e-9 * smax)
-        .map_err(|why| FqiError::InvalidParam {
+        .map_err(|why| BaselineError::InvalidParam {
             name: "IBVS interaction matrix",
             value: format!("largest singular value {smax}"),
             reason: why,
@@ -306,10 +310,10 @@ pub fn ibvs_action(
     goal_points: &[[f64; 2]],
     depths: &[f64],
     goal_depths: &[f64],
-) -> Result<LawOutput, FqiError> {
+) -> Result<LawOutput, BaselineError> {
     check_gain(law.gain)?;
     if goal_points.len() != points.len() {
-        return Err(FqiError::Shape {
+        return Err(BaselineError::Shape {
             what: "IBVS: goal points per current point",
             expected: points.len(),
             found: goal_points.len(),
@@ -337,7 +341,7 @@ pub fn ibvs_action(
     let du = pinv_solve(j, &e)?;
     let unclipped: [f64; 4] = std::array::from_fn(|k| -law.gain * du[k]);
     if let Some((k, v)) = unclipped.iter().enumerate().find(|(_, v)| !v.is_finite()) {
-        return Err(FqiError::NonFinite {
+        return Err(BaselineError::NonFinite {
             what: "IBVS action",
             index: k,
             value: *v,
@@ -391,7 +395,7 @@ pub fn yaw_of(iso: &Isometry3<f64>) -> f64 {
     x.y.atan2(x.x)
 }
 
-fn check_pose(what: &'static str, p: &Isometry3<f64>) -> Result<(), FqiError> {
+fn check_pose(what: &'static str, p: &Isometry3<f64>) -> Result<(), BaselineError> {
     let vals = p
         .translation
         .vector
@@ -400,7 +404,7 @@ fn check_pose(what: &'static str, p: &Isometry3<f64>) -> Result<(), FqiError> {
         .copied();
     for (i, v) in vals.enumerate() {
         if !v.is_finite() {
-            return Err(FqiError::NonFinite {
+            return Err(BaselineError::NonFinite {
                 what,
                 index: i,
                 value: v,
@@ -422,7 +426,7 @@ pub fn pbvs_error(
     rotation: PoseRotation,
     car_in_camera: &Isometry3<f64>,
     goal_in_camera: &Isometry3<f64>,
-) -> Result<([f64; 3], f64), FqiError> {
+) -> Result<([f64; 3], f64), BaselineError> {
     check_pose("PBVS: car pose in the camera", car_in_camera)?;
     check_pose("PBVS: goal pose in the camera", goal_in_camera)?;
     let b_o = kin.body_from_camera * car_in_camera;
@@ -447,7 +451,7 @@ pub fn pbvs_action(
     law: &PbvsLaw,
     car_in_camera: &Isometry3<f64>,
     goal_in_camera: &Isometry3<f64>,
-) -> Result<LawOutput, FqiError> {
+) -> Result<LawOutput, BaselineError> {
     check_gain(law.gain)?;
     let (t, yaw) = pbvs_error(kin, law.rotation, car_in_camera, goal_in_camera)?;
     let a = [t[0], t[1], t[2], yaw].map(|e| law.gain * e / kin.dt);
@@ -622,15 +626,15 @@ mod tests {
         let p = [[0.0, 0.0], [0.1, 0.0]];
         assert!(matches!(
             ibvs_action(&k, &law, &[], &[], &[], &[]),
-            Err(FqiError::Empty(_))
+            Err(BaselineError::Empty(_))
         ));
         assert!(matches!(
             ibvs_action(&k, &law, &p, &p[..1], &[30.0; 2], &[30.0]),
-            Err(FqiError::Shape { .. })
+            Err(BaselineError::Shape { .. })
         ));
         assert!(matches!(
             ibvs_action(&k, &law, &p, &p, &[30.0], &[30.0; 2]),
-            Err(FqiError::Shape { .. })
+            Err(BaselineError::Shape { .. })
         ));
         assert!(ibvs_action(&k, &law, &p, &p, &[30.0, -1.0], &[30.0; 2]).is_err());
         assert!(ibvs_action(

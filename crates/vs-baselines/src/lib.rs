@@ -12,6 +12,9 @@
 //! * [`runner`]: parallel rollouts in the simulator with batched rendering.
 //! * [`gains`]: the gain grid and the selection on the validation trajectories.
 //! * [`experiment`]: the whole experiment and its markdown table.
+//!
+//! The episodes, seeds and statistics they are judged by are the evaluation protocol's
+//! (vs-protocol), the same as the learned servo's; this crate knows no learning algorithm.
 
 pub mod experiment;
 pub mod gains;
@@ -27,3 +30,43 @@ pub use law::{
 };
 pub use runner::{ClassicalRollout, ClassicalRunner, Job};
 pub use sources::{Controller, EpisodeGoal, Variant};
+
+use vs_protocol::ProtocolError;
+
+/// Everything that can go wrong in the classical baselines; each variant says where and why.
+#[derive(Debug, thiserror::Error)]
+pub enum BaselineError {
+    /// A parameter is out of its valid range (a gain, the grid, the kinematics).
+    #[error("invalid parameter `{name}` = {value}: {reason}")]
+    InvalidParam {
+        name: &'static str,
+        value: String,
+        reason: &'static str,
+    },
+    /// Two pieces of data that must agree in size do not (points and depths).
+    #[error("shape mismatch in {what}: expected {expected}, found {found}")]
+    Shape {
+        what: &'static str,
+        expected: usize,
+        found: usize,
+    },
+    /// A required collection is empty.
+    #[error("empty input: {0}")]
+    Empty(&'static str),
+    /// A NaN or infinity in input data.
+    #[error("non-finite value in {what} at index {index}: {value}")]
+    NonFinite {
+        what: &'static str,
+        index: usize,
+        value: f64,
+    },
+    /// The simulator failed (renderer, task, episode loop).
+    #[error("simulator failed: {0}")]
+    Simulator(String),
+    /// The work was cancelled through `vs_dynamics::cancel` (e.g. Ctrl-C from Python).
+    #[error("cancelled")]
+    Cancelled,
+    /// The evaluation protocol refused a request; its message as is.
+    #[error(transparent)]
+    Protocol(#[from] ProtocolError),
+}

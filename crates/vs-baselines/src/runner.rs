@@ -8,25 +8,26 @@ use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
 use vs_sim::camera::CameraIntrinsics;
-use vs_sim::cars::CarSet;
+use vs_sim::cars::CarSet as SimCars;
 use vs_sim::episodes::{self, Agent, EpisodeError, RunError, Running, Stepped};
 use vs_sim::task::{build_world, SharedRenderer, TaskParams, TaskState, Termination};
 use vs_sim::vec_env::VecCarFollowing;
 
 use crate::law::QuadKinematics;
 use crate::sources::{Controller, EpisodeGoal, SourceInput};
-use vs_fqi::protocol::EvalStats;
-use vs_fqi::rollout::Episode;
-use vs_fqi::{FqiError, Progress};
+use crate::BaselineError;
+use vs_protocol::{CarSet, Episode, EvalStats, Progress};
 
-fn sim_err(e: impl std::fmt::Display) -> FqiError {
-    FqiError::Source(e.to_string())
+fn sim_err(e: impl std::fmt::Display) -> BaselineError {
+    BaselineError::Simulator(e.to_string())
 }
 
-/// The simulator's car set for an episode's tag ("train" / "novel").
-fn car_set(tag: &str) -> Result<CarSet, FqiError> {
-    tag.parse()
-        .map_err(|_| FqiError::UnknownCarSet(tag.to_string()))
+/// The simulator's cars for the protocol's car set (the same names: see the tests).
+fn sim_cars(set: CarSet) -> SimCars {
+    match set {
+        CarSet::Train => SimCars::Train,
+        CarSet::Novel => SimCars::Novel,
+    }
 }
 
 /// One rollout to run: which episode, with which controller.
@@ -91,28 +92,28 @@ struct Controllers<'a> {
 }
 
 impl Agent for Controllers<'_> {
-    type Error = FqiError;
+    type Error = BaselineError;
 
     fn start(
         &mut self,
         k: usize,
         _slot: usize,
         env: &VecCarFollowing,
-    ) -> Result<Option<TaskState>, FqiError> {
+    ) -> Result<Option<TaskState>, BaselineError> {
         let Some(job) = self.jobs.get(k) else {
             return Ok(None);
         };
         let ep = &job.episode;
         Ok(Some(
-            env.initial_state(car_set(&ep.car_set)?, ep.seed)
+            env.initial_state(sim_cars(ep.car_set), ep.seed)
                 .map_err(sim_err)?,
         ))
     }
 
-    fn begin(&mut self, env: &VecCarFollowing, fresh: &[Running]) -> Result<(), FqiError> {
+    fn begin(&mut self, env: &VecCarFollowing, fresh: &[Running]) -> Result<(), BaselineError> {
         for r in fresh {
             let state = env.core(r.slot).state().ok_or_else(|| {
-                FqiError::Source(format!("task {} has no state after its reset", r.slot))
+                BaselineError::Simulator(format!("task {} has no state after its reset", r.slot))
             })?;
             self.goals[r.slot] = Some(EpisodeGoal::new(state, env.goal(r.slot), self.intrinsics));
         }
@@ -124,18 +125,18 @@ impl Agent for Controllers<'_> {
         env: &VecCarFollowing,
         running: &[Running],
         actions: &mut [[f32; 4]],
-    ) -> Result<(), FqiError> {
+    ) -> Result<(), BaselineError> {
         for &Running {
             slot: i,
             episode: j,
         } in running
         {
             let goal = self.goals[i].as_ref().ok_or_else(|| {
-                FqiError::Source(format!("task {i} (job {j}) has no episode goal"))
+                BaselineError::Simulator(format!("task {i} (job {j}) has no episode goal"))
             })?;
             let core = env.core(i);
             let (Some(state), Some(mut truth)) = (core.state(), env.results()[i].truth) else {
-                return Err(FqiError::Source(format!(
+                return Err(BaselineError::Simulator(format!(
                     "task {i} lost its state or ground truth mid-episode"
                 )));
             };
@@ -161,7 +162,7 @@ impl Agent for Controllers<'_> {
         Ok(())
     }
 
-    fn stepped(&mut self, _env: &VecCarFollowing, steps: &[Stepped]) -> Result<(), FqiError> {
+    fn stepped(&mut self, _env: &VecCarFollowing, steps: &[Stepped]) -> Result<(), BaselineError> {
         for s in steps.iter().filter(|s| s.ended) {
             self.goals[s.run.slot] = None;
             (self.ended)();
@@ -187,7 +188,7 @@ pub struct ClassicalRunner {
 
 impl ClassicalRunner {
     /// `parallel` tasks with `params`, with their own city and renderer.
-    pub fn new(params: TaskParams, parallel: usize) -> Result<Self, FqiError> {
+    pub fn new(params: TaskParams, parallel: usize) -> Result<Self, BaselineError> {
         let (city, renderer) = build_world(&params).map_err(sim_err)?;
         Self::with_world(params, parallel, city, renderer)
     }
@@ -198,7 +199,7 @@ impl ClassicalRunner {
         parallel: usize,
         city: std::sync::Arc<vs_sim::city::City>,
         renderer: SharedRenderer,
-    ) -> Result<Self, FqiError> {
+    ) -> Result<Self, BaselineError> {
         let kin = QuadKinematics::from_task(&params)?;
         let (intrinsics, dt) = (params.intrinsics, params.dt);
         let renderer_info = renderer
@@ -242,10 +243,9 @@ impl ClassicalRunner {
         &mut self,
         jobs: &[Job],
         msg: &'static str,
-    ) -> Result<(Vec<ClassicalRollout>, BatchTiming), FqiError> {
+    ) -> Result<(Vec<ClassicalRollout>, BatchTiming), BaselineError> {
         for j in jobs {
             j.controller.validate()?;
-            car_set(&j.episode.car_set)?;
         }
         let n = self.env.len();
         let start = Instant::now();
@@ -262,12 +262,12 @@ impl ClassicalRunner {
         };
         let outcomes = episodes::run(&mut self.env, &mut agent, None).map_err(|e| match e {
             RunError::Agent(e) => e,
-            RunError::Episode(EpisodeError::Cancelled) => FqiError::Cancelled,
+            RunError::Episode(EpisodeError::Cancelled) => BaselineError::Cancelled,
             RunError::Episode(e) => sim_err(e),
         })?;
         bar.finish_and_clear();
         if outcomes.len() != jobs.len() {
-            return Err(FqiError::Source(format!(
+            return Err(BaselineError::Simulator(format!(
                 "{} of {} jobs finished",
                 outcomes.len(),
                 jobs.len()
@@ -299,16 +299,31 @@ impl ClassicalRunner {
         controller: &Controller,
         episodes: &[Episode],
         msg: &'static str,
-    ) -> Result<(EvalStats, Vec<ClassicalRollout>, BatchTiming), FqiError> {
+    ) -> Result<(EvalStats, Vec<ClassicalRollout>, BatchTiming), BaselineError> {
         let jobs: Vec<Job> = episodes
             .iter()
-            .map(|e| Job {
-                episode: e.clone(),
+            .map(|&episode| Job {
+                episode,
                 controller: *controller,
             })
             .collect();
         let (rollouts, timing) = self.run(&jobs, msg)?;
         let stats = EvalStats::from_costs(rollouts.iter().map(|r| r.total_cost).collect())?;
         Ok((stats, rollouts, timing))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The protocol's car sets are the simulator's halves of the same name.
+    #[test]
+    fn each_protocol_car_set_is_the_simulators_of_its_name() {
+        for set in CarSet::ALL {
+            assert_eq!(sim_cars(set).name(), set.name());
+            assert_eq!(set.name().parse::<SimCars>(), Ok(sim_cars(set)));
+        }
+        assert_eq!(SimCars::ALL.len(), CarSet::ALL.len());
     }
 }

@@ -29,11 +29,11 @@ use vs_sim::task::{GroundTruth, TaskParams, TaskState};
 use crate::law::{
     ibvs_action, pbvs_action, IbvsLaw, InteractionAt, PbvsLaw, PoseRotation, QuadKinematics,
 };
-use vs_fqi::FqiError;
+use crate::BaselineError;
 
 impl QuadKinematics {
     /// The kinematics the task applies: its dt, action bounds and camera mount.
-    pub fn from_task(params: &TaskParams) -> Result<Self, FqiError> {
+    pub fn from_task(params: &TaskParams) -> Result<Self, BaselineError> {
         let high = params.bounds.high().map(f64::from);
         let mount = params.mount.mount().body_from_camera().cast::<f64>();
         Self::new(f64::from(params.dt), high, mount)
@@ -288,9 +288,9 @@ pub fn car_pose(input: &SourceInput<'_>, next_frame: bool) -> Isometry3<f64> {
 
 impl Controller {
     /// Check the gain.
-    pub fn validate(&self) -> Result<(), FqiError> {
+    pub fn validate(&self) -> Result<(), BaselineError> {
         if self.variant.has_gain() && !(self.gain.is_finite() && self.gain >= 0.0) {
-            return Err(FqiError::InvalidParam {
+            return Err(BaselineError::InvalidParam {
                 name: "gain",
                 value: format!("{} for {}", self.gain, self.variant),
                 reason: "gain must be finite and >= 0",
@@ -306,7 +306,7 @@ impl Controller {
         k: &CameraIntrinsics,
         goal: &EpisodeGoal,
         input: &SourceInput<'_>,
-    ) -> Result<ControlStep, FqiError> {
+    ) -> Result<ControlStep, BaselineError> {
         let out = match self.variant {
             Variant::Zero => return Ok(ControlStep::zero(false)),
             Variant::IbvsBbox | Variant::IbvsNextBbox => {

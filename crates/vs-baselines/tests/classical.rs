@@ -12,10 +12,9 @@ use vs_baselines::{
     ibvs_action, pbvs_action, pbvs_error, search_gains, step_jacobian, Controller, IbvsLaw,
     InteractionAt, PbvsLaw, PoseRotation, QuadKinematics, Variant,
 };
-use vs_fqi::protocol::EvalStats;
-use vs_fqi::rollout::Episode;
+use vs_protocol::{CarSet, Episode, EvalStats};
 use vs_sim::camera::CameraMount;
-use vs_sim::cars::CarSet;
+use vs_sim::cars::CarSet as SimCars;
 use vs_sim::city::City;
 use vs_sim::quad::{ActionBounds, QuadState};
 use vs_sim::task::{build_world, MountParams, SharedRenderer, TaskParams};
@@ -256,7 +255,7 @@ fn the_predicted_next_frame_box_matches_the_next_rendered_box() {
         ..short_task(10)
     };
     let mut env = VecCarFollowing::with_renderer(params.clone(), 2, city, renderer).unwrap();
-    env.reset(&[(CarSet::Train, 1_000_000), (CarSet::Novel, 1_000_001)])
+    env.reset(&[(SimCars::Train, 1_000_000), (SimCars::Novel, 1_000_001)])
         .unwrap();
     let k = params.intrinsics;
     for _ in 0..5 {
@@ -303,8 +302,8 @@ fn every_variant_runs_a_short_episode_and_pbvs_next_tracks_exactly() {
     let (city, renderer) = world();
     let mut runner = ClassicalRunner::with_world(short_task(20), 3, city, renderer).unwrap();
     let eps = [
-        Episode::new("train", 1_000_000),
-        Episode::new("novel", 1_000_003),
+        Episode::new(CarSet::Train, 1_000_000),
+        Episode::new(CarSet::Novel, 1_000_003),
     ];
     let mut zero_cost = 0.0;
     for variant in Variant::ALL {
@@ -341,24 +340,27 @@ fn every_variant_runs_a_short_episode_and_pbvs_next_tracks_exactly() {
         zero_cost > 0.05,
         "the car drives away under the zero action: {zero_cost}"
     );
-    // Bad input: an unknown car set and a negative gain are errors, not panics.
+    // Bad input: a negative gain is an error, not a panic (an unknown car set cannot be
+    // written: the protocol's `CarSet` parses names, see vs-protocol).
     let bad = Controller {
         variant: Variant::IbvsBbox,
         gain: -1.0,
         interaction: InteractionAt::Current,
     };
-    assert!(runner.evaluate(&bad, &eps, "test").is_err());
-    let ok = Controller { gain: 0.5, ..bad };
-    assert!(runner
-        .evaluate(&ok, &[Episode::new("moon", 0)], "test")
-        .is_err());
+    assert!(matches!(
+        runner.evaluate(&bad, &eps, "test"),
+        Err(vs_baselines::BaselineError::InvalidParam { name: "gain", .. })
+    ));
 }
 
 #[test]
 fn gain_search_returns_the_argmin_of_separate_evaluations() {
     let (city, renderer) = world();
     let mut runner = ClassicalRunner::with_world(short_task(15), 4, city, renderer).unwrap();
-    let eps = [Episode::new("train", 1_000), Episode::new("train", 1_001)];
+    let eps = [
+        Episode::new(CarSet::Train, 1_000),
+        Episode::new(CarSet::Train, 1_001),
+    ];
     let gains = [0.0, 0.3, 1.0, 1.9];
     let (search, _) = search_gains(
         &mut runner,

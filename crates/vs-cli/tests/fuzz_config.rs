@@ -51,9 +51,9 @@ use vs_experiment::report::CurvePoint;
 use vs_experiment::resume::{RunDir, RunState, RUN_STATE};
 use vs_fqi::cem::{Cem, CemCheckpoint, CemParams};
 use vs_fqi::fqi::{Fqi, FqiCheckpoint, FqiParams};
-use vs_fqi::protocol::{EvalStats, Seeds};
 use vs_fqi::rollout::{RolloutSource, SyntheticParams, SyntheticSource};
-use vs_fqi::{Checkpoints, Progress};
+use vs_fqi::Checkpoints;
+use vs_protocol::{EvalStats, Progress, Seeds};
 use vs_testkit::{fuzz_cases as cases, fuzz_runner as runner, json, no_panic};
 
 // ---------------------------------------------------------------------------------------------

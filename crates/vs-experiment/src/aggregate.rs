@@ -19,9 +19,8 @@ use vs_dynamics::extractor::FeatureExtractor;
 use vs_dynamics::model::ModelFile;
 use vs_dynamics::servo::Theta;
 use vs_dynamics::train::TrainReport;
-use vs_fqi::protocol::Seeds;
 use vs_fqi::rollout::PolicySpec;
-use vs_fqi::Progress;
+use vs_protocol::{Progress, Seeds};
 use vs_sim::cars::CarSet;
 
 use crate::artifacts::{

@@ -25,7 +25,7 @@ use crate::cache::{self, Obtained};
 use crate::config::RunConfig;
 use crate::datagen::{dataset_features, generate};
 use crate::resume::RunDir;
-use vs_fqi::Progress;
+use vs_protocol::Progress;
 
 /// Wall time of one stage of a run (`results.json`, and the run's last line).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -17,7 +17,7 @@ use vs_dynamics::train::TrainParams;
 use vs_dynamics::{Feedforward, ServoSpec, Window};
 use vs_fqi::cem::CemParams;
 use vs_fqi::fqi::FqiParams;
-use vs_fqi::protocol::Seeds;
+use vs_protocol::Seeds;
 use vs_sim::cars::CarSet;
 use vs_sim::policy::DataPolicyParams;
 use vs_sim::task::TaskParams;
@@ -259,7 +259,7 @@ pub struct AggregateParams {
     /// Standard deviation of the exploration noise on the servo's normalized action (FQI's
     /// default, 0.2).
     pub noise_std: f64,
-    /// Seed of the exploration noise.
+    /// Seed of the exploration noise (default [`Seeds::aggregate_noise`]).
     pub noise_seed: u64,
 }
 
@@ -268,7 +268,7 @@ impl Default for AggregateParams {
         Self {
             trajectories: 0,
             noise_std: 0.2,
-            noise_seed: 0xA00000,
+            noise_seed: Seeds::aggregate_noise(),
         }
     }
 }
@@ -291,6 +291,7 @@ pub struct DataParams {
     /// Which cars (paper: the 5 training cars).
     pub cars: CarSet,
     /// Seed of the first trajectory; trajectory i uses `seed + i` (retries move further on).
+    /// Default [`Seeds::DATA_BASE`], below the validation seeds.
     pub seed: u64,
     /// The data policy's knobs.
     pub policy: DataPolicyParams,
@@ -304,7 +305,7 @@ impl Default for DataParams {
             trajectories: 100,
             steps: 100,
             cars: CarSet::Train,
-            seed: 0,
+            seed: Seeds::DATA_BASE,
             policy: DataPolicyParams::default(),
             parallel: 16,
         }

@@ -13,7 +13,7 @@ use vs_sim::policy::{DataPolicy, Policy};
 use vs_sim::task::{TaskParams, TaskState};
 use vs_sim::vec_env::VecCarFollowing;
 
-use vs_fqi::Progress;
+use vs_protocol::Progress;
 
 pub use crate::config::DataParams;
 

@@ -34,9 +34,9 @@ use crate::sim_source::SimSource;
 pub use crate::validate::ConfigError;
 use vs_fqi::cem::{Cem, CemSpace};
 use vs_fqi::fqi::{Fqi, FqiParams};
-use vs_fqi::protocol::{evaluate, EvalStats, Seeds, NOVEL_CARS, TRAIN_CARS};
-use vs_fqi::rollout::{Episode, PolicySpec, RolloutSource};
-use vs_fqi::{Checkpoints, FqiError, Progress};
+use vs_fqi::rollout::{evaluate, PolicySpec, RolloutSource};
+use vs_fqi::{Checkpoints, FqiError};
+use vs_protocol::{CarSet, Episode, EvalStats, Progress, Seeds};
 
 /// What one method produced.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -77,7 +77,7 @@ pub struct RunResults {
     pub stages: Vec<Stage>,
 }
 
-fn test_episodes(cfg: &RunConfig, set: &str) -> Vec<Episode> {
+fn test_episodes(cfg: &RunConfig, set: CarSet) -> Vec<Episode> {
     Seeds::test(set).into_iter().take(cfg.n_test).collect()
 }
 
@@ -203,7 +203,7 @@ fn run_method(
     let mode = cfg.servo.mode;
     // A learning method yields its theta, the trajectories it used, and its learning curve.
     // CEM validates on the protocol's 10 episodes; FQI on its `validation_episodes`.
-    let n_val = vs_fqi::protocol::Seeds::N_VALIDATION;
+    let n_val = Seeds::N_VALIDATION;
     let mut fqi_history = None;
     let (theta, trajectories, selection, curve) = match method {
         Method::Zero => (None, 0, 0, Vec::new()),
@@ -289,8 +289,8 @@ fn run_method(
         None => {
             let policy = policy_of(theta.as_ref(), mode);
             (
-                evaluate(src, &policy, &test_episodes(cfg, TRAIN_CARS))?,
-                evaluate(src, &policy, &test_episodes(cfg, NOVEL_CARS))?,
+                evaluate(src, &policy, &test_episodes(cfg, CarSet::Train))?,
+                evaluate(src, &policy, &test_episodes(cfg, CarSet::Novel))?,
             )
         }
     };
@@ -517,7 +517,7 @@ fn execute_in(
         for r in &results {
             let policy = policy_of(r.theta.as_ref(), r.mode);
             let key = r.method.key();
-            for set in [TRAIN_CARS, NOVEL_CARS] {
+            for set in CarSet::ALL {
                 let eps: Vec<Episode> = test_episodes(cfg, set)
                     .into_iter()
                     .take(cfg.strips)

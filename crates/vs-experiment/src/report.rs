@@ -6,7 +6,7 @@ use std::path::Path;
 use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
 
-use vs_fqi::protocol::EvalStats;
+use vs_protocol::EvalStats;
 
 /// One cell group of the results table: a method evaluated with one feature dynamics.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -17,21 +17,24 @@ use vs_dynamics::features::{FeatureMaps, FeaturePyramid, Standardizer};
 use vs_dynamics::model::ModelFile;
 use vs_dynamics::servo::{BoxMode, ChannelTerms, Theta};
 use vs_dynamics::ServoPolicy;
-use vs_sim::cars::CarSet;
+use vs_protocol::{CarSet, Episode, Progress};
+use vs_sim::cars::CarSet as SimCars;
 use vs_sim::episodes::{self, Agent, EpisodeError, RunError, Running, Stepped};
 use vs_sim::task::{build_world, TaskParams, TaskState};
 use vs_sim::vec_env::VecCarFollowing;
 
 use vs_fqi::rollout::{
-    episode_noise_rng, perturb_action, phi_into, validate_noise, validate_policy, Episode,
-    NoiseRng, PolicySpec, Rollout, RolloutSource, Transition,
+    episode_noise_rng, perturb_action, phi_into, validate_noise, validate_policy, NoiseRng,
+    PolicySpec, Rollout, RolloutSource, Transition,
 };
-use vs_fqi::{FqiError, Progress};
+use vs_fqi::FqiError;
 
-/// Map an episode's car-set tag to the simulator's car set.
-pub fn car_set(tag: &str) -> Result<CarSet, FqiError> {
-    tag.parse()
-        .map_err(|_| FqiError::UnknownCarSet(tag.to_string()))
+/// The simulator's cars for the protocol's car set (the same names: see the tests).
+pub fn sim_cars(set: CarSet) -> SimCars {
+    match set {
+        CarSet::Train => SimCars::Train,
+        CarSet::Novel => SimCars::Novel,
+    }
 }
 
 fn source_err(e: impl std::fmt::Display) -> FqiError {
@@ -329,7 +332,7 @@ impl Agent for RolloutRun<'_> {
             return Ok(None);
         };
         let state = env
-            .initial_state(car_set(&ep.car_set)?, ep.seed)
+            .initial_state(sim_cars(ep.car_set), ep.seed)
             .map_err(source_err)?;
         Ok(Some(state))
     }
@@ -439,9 +442,6 @@ impl RolloutSource for SimSource {
     ) -> Result<Vec<Rollout>, FqiError> {
         validate_policy(policy, self.n_cl)?;
         validate_noise(noise_std)?;
-        for ep in episodes {
-            car_set(&ep.car_set)?;
-        }
         if let PolicySpec::Servo { theta, mode } = policy {
             for s in &mut self.servos.slots {
                 s.servo.set_theta(theta.clone()).map_err(source_err)?;
@@ -489,16 +489,14 @@ impl RolloutSource for SimSource {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use vs_fqi::protocol::{NOVEL_CARS, TRAIN_CARS};
 
-    /// The protocol's car-set tags are the simulator's car-set names, parsed in one place.
+    /// The protocol's car sets are the simulator's halves of the same name.
     #[test]
-    fn the_protocol_tags_are_the_simulators_car_set_names() {
-        assert_eq!(car_set(TRAIN_CARS).unwrap(), CarSet::Train);
-        assert_eq!(car_set(NOVEL_CARS).unwrap(), CarSet::Novel);
+    fn each_protocol_car_set_is_the_simulators_of_its_name() {
         for set in CarSet::ALL {
-            assert_eq!(car_set(set.name()).unwrap(), set);
+            assert_eq!(sim_cars(set).name(), set.name());
+            assert_eq!(set.name().parse::<SimCars>(), Ok(sim_cars(set)));
         }
-        assert!(matches!(car_set("Train"), Err(FqiError::UnknownCarSet(t)) if t == "Train"));
+        assert_eq!(SimCars::ALL.len(), CarSet::ALL.len());
     }
 }

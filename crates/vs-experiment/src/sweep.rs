@@ -44,7 +44,7 @@ use crate::config::{merge, overlay, seed_overrides, Method, RunConfig};
 use crate::pipeline::{result_rows, resume, run, write, RunResults};
 use crate::report::{results_markdown, ResultRow};
 use crate::resume::{RunState, CHECKPOINTS, RUN_STATE};
-use vs_fqi::Progress;
+use vs_protocol::Progress;
 
 /// The sub-directory of a sweep directory that holds one run directory per cell.
 pub const CELLS: &str = "cells";

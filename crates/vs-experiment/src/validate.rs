@@ -19,8 +19,8 @@ use crate::config::RunConfig;
 use crate::config::{AggregateParams, DataParams};
 use vs_fqi::cem::CemParams;
 use vs_fqi::fqi::{FqiParams, ThetaInit};
-use vs_fqi::protocol::Seeds;
 use vs_fqi::FqiError;
+use vs_protocol::Seeds;
 
 /// A configuration value out of its valid range.
 #[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
@@ -46,7 +46,7 @@ fn err(key: impl Into<String>, value: impl Display, valid: impl Into<String>) ->
 pub mod limits {
     use std::ops::RangeInclusive;
 
-    use vs_fqi::protocol::Seeds;
+    use vs_protocol::Seeds;
 
     /// Test trajectories per car set (there are 100 test seeds).
     pub const N_TEST: RangeInclusive<usize> = 1..=Seeds::N_TEST;

@@ -21,10 +21,11 @@ use rand_distr::{Exp1, StandardNormal};
 use serde::{Deserialize, Serialize};
 use vs_dynamics::servo::{BoxMode, Theta, ACTION_DIM};
 
+use vs_protocol::{Episode, EvalStats, Progress, Seeds};
+
 use crate::learner::{self, Learner};
-use crate::protocol::{EvalStats, Seeds};
-use crate::rollout::{Episode, PolicySpec, RolloutSource};
-use crate::{check_finite, Checkpoints, FqiError, Progress};
+use crate::rollout::{PolicySpec, RolloutSource};
+use crate::{check_finite, Checkpoints, FqiError};
 
 /// Which parameters CEM searches.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]

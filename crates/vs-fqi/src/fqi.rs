@@ -30,17 +30,17 @@
 
 use serde::{Deserialize, Serialize};
 use vs_dynamics::servo::{BoxMode, Theta, ACTION_DIM};
+use vs_protocol::{Episode, EvalStats, Progress, Seeds};
 
 use crate::baseline::FreeCoefficients;
 use crate::diagnose::{diagnose, FqiDiagnostics};
 use crate::learner::{self, Learner};
 pub use crate::params::{FqiParams, Selection, ThetaInit};
-use crate::protocol::{EvalStats, Seeds};
 use crate::qp::{dot, fit_alpha_bias, QpReport, ThetaQp};
-use crate::rollout::{mix_seed, Episode, PolicySpec, Rollout, RolloutSource};
+use crate::rollout::{mix_seed, PolicySpec, Rollout, RolloutSource};
 use crate::samples::{discount, rows_dot};
 pub use crate::samples::{QFit, SampleSet};
-use crate::{Checkpoints, FqiError, Progress};
+use crate::{Checkpoints, FqiError};
 
 /// What one FQI iteration did.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -657,12 +657,14 @@ impl Fqi {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::protocol::evaluate;
-    use crate::rollout::{SyntheticParams, SyntheticSource};
+    use crate::rollout::{evaluate, SyntheticParams, SyntheticSource};
     use vs_dynamics::servo::{servo_action, BoxMode};
+    use vs_protocol::CarSet;
 
     pub(super) fn samples(src: &mut SyntheticSource, theta: &Theta, n_eps: u64) -> SampleSet {
-        let eps: Vec<Episode> = (0..n_eps).map(|i| Episode::new("train", 50 + i)).collect();
+        let eps: Vec<Episode> = (0..n_eps)
+            .map(|i| Episode::new(CarSet::Train, 50 + i))
+            .collect();
         let policy = PolicySpec::Servo {
             theta: theta.clone(),
             mode: BoxMode::Clip,
@@ -707,7 +709,7 @@ mod tests {
             theta: theta.clone(),
             mode: params.mode,
         };
-        for set in ["train", "novel"] {
+        for set in CarSet::ALL {
             let eps: Vec<Episode> = Seeds::test(set).into_iter().take(50).collect();
             let learned = evaluate(&mut src, &policy(best), &eps).unwrap().mean;
             let ones = evaluate(&mut src, &policy(&Theta::ones(n_cl)), &eps)

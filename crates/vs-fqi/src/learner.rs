@@ -13,9 +13,9 @@
 //! hold; [`run`] is the loop around it, the same for both.
 
 use vs_dynamics::servo::{BoxMode, Theta};
+use vs_protocol::{Episode, EvalStats};
 
-use crate::protocol::{evaluate, EvalStats};
-use crate::rollout::{Episode, PolicySpec, RolloutSource};
+use crate::rollout::{evaluate, PolicySpec, RolloutSource};
 use crate::{Checkpoints, FqiError};
 
 /// One iterative theta learner, driven by [`run`].

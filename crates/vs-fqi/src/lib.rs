@@ -1,5 +1,5 @@
-//! vs-fqi: the learning algorithms: fitted Q-iteration, CEM and the evaluation protocol
-//! (SPEC sections 5-7).
+//! vs-fqi: the learning algorithms: fitted Q-iteration and CEM (SPEC sections 5-6), judged
+//! by the evaluation protocol of vs-protocol (SPEC 7).
 //!
 //! The algorithms here are generic over a [`rollout::RolloutSource`]: anything that can run a
 //! servo policy from a list of seeded episodes and report per-step costs and, when asked, the
@@ -10,7 +10,10 @@
 //! * [`fqi`]: fitted Q-iteration for the servo weights theta (SPEC 5, the paper's Algorithm 1).
 //! * [`qp`]: the two FQI solves: the closed-form alpha/b step and the theta/b QP (clarabel).
 //! * [`cem`]: the cross-entropy method baseline (SPEC 6).
-//! * [`protocol`]: fixed seeds and mean +- standard error evaluation (SPEC 7).
+//! * [`rollout`]: the rollout seam, the servo's [`rollout::evaluate`] on a list of episodes.
+//!
+//! Episodes, seeds, mean ± standard error and the progress switch are vs-protocol's
+//! (`vs_protocol::{Episode, Seeds, EvalStats, Progress}`); this crate re-exports none of them.
 
 pub mod baseline;
 pub mod cem;
@@ -18,12 +21,12 @@ pub mod diagnose;
 pub mod fqi;
 mod learner;
 pub mod params;
-pub mod protocol;
 pub mod qp;
 pub mod rollout;
 pub mod samples;
 
 use vs_dynamics::servo::ThetaError;
+use vs_protocol::ProtocolError;
 
 /// Everything that can go wrong in vs-fqi's algorithms; each variant says where and why.
 #[derive(Debug, thiserror::Error)]
@@ -72,9 +75,10 @@ pub enum FqiError {
         status: qp::QpStatus,
         iterations: u32,
     },
-    /// An episode's car-set tag is not known to the rollout source.
-    #[error("unknown car set {0:?}")]
-    UnknownCarSet(String),
+    /// The evaluation protocol refused a request (a seed range overrun, statistics of no
+    /// episodes or of a non-finite cost); its message as is.
+    #[error(transparent)]
+    Protocol(#[from] ProtocolError),
     /// The rollout source failed (simulator, renderer, features...).
     #[error("rollout source failed: {0}")]
     Source(String),
@@ -123,34 +127,5 @@ pub(crate) fn check_finite(what: &'static str, values: &[f64]) -> Result<(), Fqi
             value: values[index],
         }),
         None => Ok(()),
-    }
-}
-
-/// Whether long-running algorithms draw indicatif progress bars (on stderr) or stay silent.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-pub enum Progress {
-    /// No output (tests, batch jobs).
-    #[default]
-    Hidden,
-    /// A progress bar on stderr.
-    Bar,
-}
-
-impl Progress {
-    /// A bar of `len` steps titled `msg`, or a hidden one.
-    pub fn bar(self, len: u64, msg: &'static str) -> indicatif::ProgressBar {
-        match self {
-            Progress::Hidden => indicatif::ProgressBar::hidden(),
-            Progress::Bar => {
-                let bar = indicatif::ProgressBar::new(len);
-                if let Ok(style) = indicatif::ProgressStyle::with_template(
-                    "{msg} [{elapsed_precise}] {bar:30} {pos}/{len} {per_sec}",
-                ) {
-                    bar.set_style(style);
-                }
-                bar.set_message(msg);
-                bar
-            }
-        }
     }
 }

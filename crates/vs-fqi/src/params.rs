@@ -4,8 +4,8 @@
 use serde::{Deserialize, Serialize};
 use vs_dynamics::quality::ChannelFit;
 use vs_dynamics::servo::{BoxMode, Theta};
+use vs_protocol::Seeds;
 
-use crate::protocol::Seeds;
 use crate::qp::QpSettings;
 use crate::FqiError;
 

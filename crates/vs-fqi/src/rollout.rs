@@ -1,9 +1,10 @@
 //! The interface between the learning algorithms and the world they act in.
 //!
-//! A [`RolloutSource`] runs a [`PolicySpec`] from a list of [`Episode`]s (opaque seed plus a
-//! car-set tag) and returns one [`Rollout`] per episode: per-step costs and, when recorded,
-//! the [`Transition`]s FQI learns from, with everything phi and min_u Q need precomputed
-//! (SPEC section 5), so that no feature or Jacobian work happens inside FQI iterations.
+//! A [`RolloutSource`] runs a [`PolicySpec`] from a list of the protocol's [`Episode`]s (a
+//! seed and a car set) and returns one [`Rollout`] per episode: per-step costs and, when
+//! recorded, the [`Transition`]s FQI learns from, with everything phi and min_u Q need
+//! precomputed (SPEC section 5), so that no feature or Jacobian work happens inside FQI
+//! iterations. [`evaluate`] is the protocol's test of a servo on such a source (SPEC 7).
 //!
 //! [`SyntheticSource`] is a toy world whose "features" are exact linear functions of a hidden
 //! state: some channels see the target, the others a distractor that drifts away from it.
@@ -16,6 +17,7 @@ use rand_distr::StandardNormal;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use vs_dynamics::servo::{servo_action, BoxMode, ChannelTerms, Theta, ACTION_DIM};
+use vs_protocol::{CarSet, Episode, EvalStats};
 
 use crate::FqiError;
 
@@ -60,24 +62,6 @@ pub enum PolicySpec {
     Zero,
 }
 
-/// One episode, identified by an opaque seed and a car-set tag (e.g. "train" / "novel").
-/// The source derives the initial state, and which car of the set, from the seed alone, so the
-/// same seed gives the same initial state for every car set and every method (SPEC 7).
-#[derive(Clone, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
-pub struct Episode {
-    pub car_set: String,
-    pub seed: u64,
-}
-
-impl Episode {
-    pub fn new(car_set: impl Into<String>, seed: u64) -> Self {
-        Self {
-            car_set: car_set.into(),
-            seed,
-        }
-    }
-}
-
 /// Anything that can run servo rollouts: the simulator adapter, or [`SyntheticSource`].
 pub trait RolloutSource {
     /// Number of (channel, level) terms, n_cl; |theta| = n_cl + 4.
@@ -98,6 +82,29 @@ pub trait RolloutSource {
         episodes: &[Episode],
         record: bool,
     ) -> Result<Vec<Rollout>, FqiError>;
+}
+
+/// Run `policy` without exploration noise from each episode and summarize the trajectory
+/// costs: mean ± standard error (SPEC 7).
+pub fn evaluate(
+    source: &mut dyn RolloutSource,
+    policy: &PolicySpec,
+    episodes: &[Episode],
+) -> Result<EvalStats, FqiError> {
+    if episodes.is_empty() {
+        return Err(FqiError::Empty("evaluation: no episodes"));
+    }
+    let rollouts = source.rollouts(policy, 0.0, 0, episodes, false)?;
+    if rollouts.len() != episodes.len() {
+        return Err(FqiError::Shape {
+            what: "evaluation: rollouts returned by the source",
+            expected: episodes.len(),
+            found: rollouts.len(),
+        });
+    }
+    Ok(EvalStats::from_costs(
+        rollouts.iter().map(|r| r.total_cost).collect(),
+    )?)
 }
 
 /// phi(s, u) of SPEC section 5 into `out` (length n_cl + 4): `terms[k].error(u)` then u_j^2.
@@ -266,14 +273,14 @@ impl Default for SyntheticParams {
 /// `z_k = -M_k x_k` and `J_k = -g M_k`. The cost is |e| at the state reached: only the target
 /// matters, so the best servo puts all weight on the target channels.
 ///
-/// Car sets: "train" and "novel" (novel uses other target observation matrices: a new
-/// appearance of the same target). Initial state and drifts depend on the episode seed only.
+/// Car sets: [`CarSet::Novel`] uses other target observation matrices than
+/// [`CarSet::Train`] (a new appearance of the same target). Initial state and drifts depend on the episode seed only.
 #[derive(Clone, Debug)]
 pub struct SyntheticSource {
     params: SyntheticParams,
-    /// Row-major feature_dim x 4 observation matrices, per channel, for "train".
+    /// Row-major feature_dim x 4 observation matrices, per channel, for the train cars.
     obs_train: Vec<Vec<f64>>,
-    /// The same for "novel" (target channels differ, distractor channels are shared).
+    /// The same for the novel cars (target channels differ, distractor channels are shared).
     obs_novel: Vec<Vec<f64>>,
 }
 
@@ -355,11 +362,10 @@ impl SyntheticSource {
         0..self.params.n_target
     }
 
-    fn observation(&self, car_set: &str) -> Result<&[Vec<f64>], FqiError> {
+    fn observation(&self, car_set: CarSet) -> &[Vec<f64>] {
         match car_set {
-            "train" => Ok(&self.obs_train),
-            "novel" => Ok(&self.obs_novel),
-            other => Err(FqiError::UnknownCarSet(other.to_string())),
+            CarSet::Train => &self.obs_train,
+            CarSet::Novel => &self.obs_novel,
         }
     }
 
@@ -396,7 +402,7 @@ impl SyntheticSource {
         record: bool,
     ) -> Result<Rollout, FqiError> {
         let p = &self.params;
-        let obs = self.observation(&episode.car_set)?;
+        let obs = self.observation(episode.car_set);
         let n_cl = self.n_cl();
         let mut world = ChaCha8Rng::seed_from_u64(mix_seed(episode.seed, 0x5EED));
         let mut noise = episode_noise_rng(noise_seed, episode);
@@ -501,7 +507,7 @@ mod tests {
             theta: Theta::ones(src.n_cl()),
             mode: BoxMode::Clip,
         };
-        let eps = [Episode::new("train", 3)];
+        let eps = [Episode::new(CarSet::Train, 3)];
         let r = &src.rollouts(&policy, 0.2, 11, &eps, true).unwrap()[0];
         assert_eq!(r.transitions.len(), r.costs.len());
         assert!((r.total_cost - r.costs.iter().sum::<f64>()).abs() < 1e-12);
@@ -528,7 +534,10 @@ mod tests {
     fn rollouts_are_deterministic_per_seed_and_differ_across_seeds() {
         let mut src = source();
         let policy = PolicySpec::Zero;
-        let eps = [Episode::new("train", 1), Episode::new("train", 2)];
+        let eps = [
+            Episode::new(CarSet::Train, 1),
+            Episode::new(CarSet::Train, 2),
+        ];
         let a = src.rollouts(&policy, 0.2, 5, &eps, false).unwrap();
         let b = src.rollouts(&policy, 0.2, 5, &eps, false).unwrap();
         assert_eq!(a, b);
@@ -551,7 +560,7 @@ mod tests {
                 &PolicySpec::Zero,
                 0.0,
                 0,
-                &[Episode::new("train", 9)],
+                &[Episode::new(CarSet::Train, 9)],
                 false,
             )
             .unwrap()[0];
@@ -665,7 +674,7 @@ mod tests {
             theta: Theta::ones(3),
             mode: BoxMode::Clip,
         };
-        let eps = [Episode::new("train", 0)];
+        let eps = [Episode::new(CarSet::Train, 0)];
         assert!(matches!(
             src.rollouts(&bad, 0.0, 0, &eps, false),
             Err(FqiError::Theta(_))
@@ -673,14 +682,61 @@ mod tests {
         assert!(src
             .rollouts(&PolicySpec::Zero, -1.0, 0, &eps, false)
             .is_err());
-        assert!(matches!(
-            src.rollouts(&PolicySpec::Zero, 0.0, 0, &[Episode::new("moon", 0)], false),
-            Err(FqiError::UnknownCarSet(_))
-        ));
         assert!(SyntheticSource::new(SyntheticParams {
             n_target: 0,
             ..SyntheticParams::default()
         })
         .is_err());
+    }
+
+    #[test]
+    fn evaluation_is_deterministic_and_uses_the_same_initial_states_for_every_method() {
+        let mut src = source();
+        let n_cl = src.n_cl();
+        let eps = vs_protocol::Seeds::validation();
+        let ones = PolicySpec::Servo {
+            theta: Theta::ones(n_cl),
+            mode: BoxMode::Clip,
+        };
+        let mut w = vec![0.0; n_cl];
+        w[0] = 1.0;
+        let target_only = PolicySpec::Servo {
+            theta: Theta {
+                w,
+                lambda: [0.1; 4],
+            },
+            mode: BoxMode::Clip,
+        };
+        let a = evaluate(&mut src, &ones, &eps).unwrap();
+        let b = evaluate(&mut src, &ones, &eps).unwrap();
+        assert_eq!(a, b);
+        let c = evaluate(&mut src, &target_only, &eps).unwrap();
+        assert_ne!(a.costs, c.costs);
+        // Same initial states: the first transition of the zero-error reset state has the same
+        // next-state terms whichever policy acts, when the first action is the same (u = 0 for
+        // any servo at zero error), so the recorded s_1 must coincide across methods.
+        let ra = src.rollouts(&ones, 0.0, 0, &eps, true).unwrap();
+        let rc = src.rollouts(&target_only, 0.0, 0, &eps, true).unwrap();
+        let rz = src.rollouts(&PolicySpec::Zero, 0.0, 0, &eps, true).unwrap();
+        for ((x, y), z) in ra.iter().zip(&rc).zip(&rz) {
+            assert_eq!(x.transitions[0].next, y.transitions[0].next);
+            assert_eq!(x.transitions[0].next, z.transitions[0].next);
+        }
+        // different seeds give different initial conditions (drift directions)
+        assert_ne!(ra[0].transitions[0].next, ra[1].transitions[0].next);
+        // novel cars: same seeds, same dynamics (target error identical under u = 0), but a
+        // different appearance of the target channels
+        let novel: Vec<Episode> = eps
+            .iter()
+            .map(|e| Episode::new(CarSet::Novel, e.seed))
+            .collect();
+        let zt = src
+            .rollouts(&PolicySpec::Zero, 0.0, 0, &eps, false)
+            .unwrap();
+        let zn = src
+            .rollouts(&PolicySpec::Zero, 0.0, 0, &novel, false)
+            .unwrap();
+        assert_eq!(zt, zn);
+        assert!(evaluate(&mut src, &ones, &[]).is_err());
     }
 }

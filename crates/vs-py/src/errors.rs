@@ -12,9 +12,11 @@ use std::time::Duration;
 use pyo3::exceptions::{PyException, PyKeyboardInterrupt};
 use pyo3::prelude::*;
 use pyo3::types::PyType;
+use vs_baselines::BaselineError;
 use vs_dynamics::cancel::{self, CancelToken};
 use vs_dynamics::DynamicsError;
 use vs_fqi::FqiError;
+use vs_protocol::ProtocolError;
 use vs_sim::episodes::{EpisodeError, RunError};
 use vs_sim::task::TaskError;
 
@@ -94,16 +96,37 @@ fn dynamics_kind(e: &DynamicsError) -> Kind {
     }
 }
 
+fn protocol_kind(e: &ProtocolError) -> Kind {
+    match e {
+        ProtocolError::InvalidParam { .. }
+        | ProtocolError::Empty(_)
+        | ProtocolError::NonFinite { .. }
+        | ProtocolError::UnknownCarSet(_) => Kind::Value,
+    }
+}
+
 fn fqi_kind(e: &FqiError) -> Kind {
     match e {
         FqiError::InvalidParam { .. }
         | FqiError::Shape { .. }
         | FqiError::Empty(_)
         | FqiError::NonFinite { .. }
-        | FqiError::Theta(_)
-        | FqiError::UnknownCarSet(_) => Kind::Value,
+        | FqiError::Theta(_) => Kind::Value,
+        FqiError::Protocol(p) => protocol_kind(p),
         FqiError::Cancelled => Kind::Interrupted,
         _ => Kind::Other,
+    }
+}
+
+fn baseline_kind(e: &BaselineError) -> Kind {
+    match e {
+        BaselineError::InvalidParam { .. }
+        | BaselineError::Shape { .. }
+        | BaselineError::Empty(_)
+        | BaselineError::NonFinite { .. } => Kind::Value,
+        BaselineError::Protocol(p) => protocol_kind(p),
+        BaselineError::Cancelled => Kind::Interrupted,
+        BaselineError::Simulator(_) => Kind::Other,
     }
 }
 
@@ -124,6 +147,8 @@ fn task_kind(e: &TaskError) -> Kind {
 pub enum AnyError {
     Dynamics(DynamicsError),
     Fqi(FqiError),
+    Protocol(ProtocolError),
+    Baseline(BaselineError),
     Task(TaskError),
     Features(vs_features::FeatureError),
     Anyhow(anyhow::Error),
@@ -153,6 +178,8 @@ macro_rules! from_err {
 }
 from_err!(DynamicsError, Dynamics);
 from_err!(FqiError, Fqi);
+from_err!(ProtocolError, Protocol);
+from_err!(BaselineError, Baseline);
 from_err!(TaskError, Task);
 from_err!(vs_features::FeatureError, Features);
 from_err!(anyhow::Error, Anyhow);
@@ -167,6 +194,12 @@ fn anyhow_kind(e: &anyhow::Error) -> Kind {
         }
         if let Some(f) = cause.downcast_ref::<FqiError>() {
             return fqi_kind(f);
+        }
+        if let Some(p) = cause.downcast_ref::<ProtocolError>() {
+            return protocol_kind(p);
+        }
+        if let Some(b) = cause.downcast_ref::<BaselineError>() {
+            return baseline_kind(b);
         }
         if let Some(t) = cause.downcast_ref::<TaskError>() {
             return task_kind(t);
@@ -191,6 +224,8 @@ impl From<AnyError> for PyErr {
         match e {
             AnyError::Dynamics(e) => py_err(dynamics_kind(&e), e.to_string()),
             AnyError::Fqi(e) => py_err(fqi_kind(&e), e.to_string()),
+            AnyError::Protocol(e) => py_err(protocol_kind(&e), e.to_string()),
+            AnyError::Baseline(e) => py_err(baseline_kind(&e), e.to_string()),
             AnyError::Task(e) => py_err(task_kind(&e), e.to_string()),
             AnyError::Features(e) => py_err(
                 match &e {

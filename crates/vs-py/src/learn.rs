@@ -20,9 +20,8 @@ use vs_experiment::pipeline::{run_with_extractor, RunConfig};
 use vs_experiment::sim_source::SimSource;
 use vs_fqi::cem::{Cem, CemParams, CemSpace};
 use vs_fqi::fqi::{Fqi, FqiParams};
-use vs_fqi::protocol::{evaluate as eval_protocol, Seeds};
-use vs_fqi::rollout::{Episode, PolicySpec};
-use vs_fqi::Progress;
+use vs_fqi::rollout::{evaluate as eval_protocol, PolicySpec};
+use vs_protocol::{Episode, Progress, Seeds};
 use vs_sim::cars::CarSet;
 use vs_sim::task::TaskParams;
 
@@ -1014,7 +1013,7 @@ pub fn evaluate<'py>(
     progress: bool,
     servo: Option<&Bound<'py, PyAny>>,
 ) -> PyResult<Bound<'py, PyAny>> {
-    self::car_set(car_set)?;
+    let car_set: vs_protocol::CarSet = car_set.parse().py()?;
     let spec = servo_spec(servo)?;
     let mode = spec.mode;
     let episodes: Vec<Episode> = match seeds {

@@ -50,6 +50,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(terms::servo_terms, m)?)?;
     m.add_class::<terms::PyServoTermsBatch>()?;
     m.add_function(wrap_pyfunction!(protocol::protocol_seeds, m)?)?;
+    m.add_function(wrap_pyfunction!(protocol::protocol_car_sets, m)?)?;
     m.add_function(wrap_pyfunction!(protocol::eval_stats, m)?)?;
     m.add_function(wrap_pyfunction!(protocol::gain_grid, m)?)?;
     m.add_function(wrap_pyfunction!(protocol::parse_gains, m)?)?;

@@ -4,12 +4,13 @@
 
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
-use vs_fqi::protocol::{EvalStats, Seeds};
+use vs_protocol::{CarSet, EvalStats, Seeds};
 
 use crate::errors::{guard, IntoPy};
 
 /// The protocol's seed ranges: `validation_base`, `n_validation`, `test_base`, `n_test`,
-/// `train_base`, `cem_base`, `per_iter` (vs_fqi::protocol::Seeds).
+/// `train_base`, `cem_base`, `per_iter`, `aggregate_base`, `trpo_base` (TRPO's training
+/// stream) and `data_base` (the data set's default first seed) (vs_protocol::Seeds).
 #[pyfunction]
 pub fn protocol_seeds(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
     let d = PyDict::new(py);
@@ -20,7 +21,17 @@ pub fn protocol_seeds(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
     d.set_item("train_base", Seeds::TRAIN_BASE)?;
     d.set_item("cem_base", Seeds::CEM_BASE)?;
     d.set_item("per_iter", Seeds::PER_ITER)?;
+    d.set_item("aggregate_base", Seeds::AGGREGATE_BASE)?;
+    d.set_item("trpo_base", Seeds::TRPO_BASE)?;
+    d.set_item("data_base", Seeds::DATA_BASE)?;
     Ok(d)
+}
+
+/// The protocol's car-set names, train first (the order of every results table):
+/// `["train", "novel"]` (vs_protocol::CarSet::ALL).
+#[pyfunction]
+pub fn protocol_car_sets() -> Vec<&'static str> {
+    CarSet::ALL.map(CarSet::name).to_vec()
 }
 
 /// (mean, standard error) of trajectory costs, as every results table reports them (sample

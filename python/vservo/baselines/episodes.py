@@ -18,14 +18,19 @@ import numpy as np
 from .. import _core
 from ..errors import InvalidInputError
 
-#: Seeds of the evaluation protocol, read from the Rust protocol (vs_fqi::protocol::Seeds).
+#: Seeds of the evaluation protocol, read from the Rust protocol (vs_protocol::Seeds).
 _SEEDS = _core.protocol_seeds()
 VALIDATION_BASE: int = _SEEDS["validation_base"]
 N_VALIDATION: int = _SEEDS["n_validation"]
 TEST_BASE: int = _SEEDS["test_base"]
 N_TEST: int = _SEEDS["n_test"]
-#: Seeds of TRPO's training episodes (disjoint from every range of the protocol).
-TRPO_BASE = 3_000_000
+#: The first seed of TRPO's endless stream of training episodes, above every other range of
+#: the protocol (vs_protocol::Seeds::TRPO_BASE).
+TRPO_BASE: int = _SEEDS["trpo_base"]
+#: The protocol's car sets, train first, the order of every results table
+#: (vs_protocol::CarSet::ALL).
+CAR_SETS: Tuple[str, ...] = tuple(_core.protocol_car_sets())
+TRAIN_CARS, NOVEL_CARS = CAR_SETS
 
 
 @dataclass(frozen=True)
@@ -40,7 +45,7 @@ class Episode:
 
 def validation_episodes() -> List[Episode]:
     """The 10 validation episodes (train cars, seeds 1000..1009)."""
-    return [Episode("train", VALIDATION_BASE + i) for i in range(N_VALIDATION)]
+    return [Episode(TRAIN_CARS, VALIDATION_BASE + i) for i in range(N_VALIDATION)]
 
 
 def test_episodes(car_set: str, n: int = N_TEST) -> List[Episode]:
@@ -141,7 +146,7 @@ class RunStats:
 
 def mean_stderr(costs: Sequence[float]) -> Tuple[float, float]:
     """Mean and standard error (sample std with n - 1, over sqrt n; 0 for one value), from
-    the Rust protocol (vs_fqi::protocol::EvalStats), as every results table reports them."""
+    the Rust protocol (vs_protocol::EvalStats), as every results table reports them."""
     if len(costs) == 0:
         raise InvalidInputError("no costs")
     return _core.eval_stats([float(c) for c in costs])

@@ -145,7 +145,7 @@ def run_opencv(out: str, sources: Sequence[str], gains: Sequence[float], n_test:
     if "zero" not in rows:
         t0 = time.perf_counter()
         row: Dict[str, Any] = {"label": "zero action", "gain": None}
-        for cs in ("train", "novel"):
+        for cs in ep.CAR_SETS:
             r = ep.run_episodes(ZeroPolicy(), ep.test_episodes(cs, n_test), n_envs, task)
             row[cs] = _stats(r.costs)
             row[f"failures_{cs}"] = r.failures
@@ -175,7 +175,7 @@ def run_opencv(out: str, sources: Sequence[str], gains: Sequence[float], n_test:
         row = {"label": label, "gain": gain, "validation": points[best], "search": points,
                "search_seconds": search_s, "search_counters": _counters(pol)}
         loop = []
-        for cs in ("train", "novel"):
+        for cs in ep.CAR_SETS:
             pol = make(gain, task)
             r = ep.run_episodes(pol, ep.test_episodes(cs, n_test), n_envs, task)
             row[cs] = _stats(r.costs)
@@ -230,7 +230,7 @@ def opencv_markdown(res: Dict[str, Any], order: Sequence[str]) -> str:
     ]
     for sid in order:
         r = rows[sid]
-        c = [r.get(f"counters_{cs}") for cs in ("train", "novel")]
+        c = [r.get(f"counters_{cs}") for cs in ep.CAR_SETS]
         if c[0] is None:
             blind = clipped = "—"
         else:

@@ -196,7 +196,7 @@ def fit_feature_standardizer(features: Callable[[np.ndarray], np.ndarray],
     """Per-channel mean/std of ``features`` over the frames of 10 data-policy trajectories of
     10 steps (seed 0, train cars): the normalization of the deep-feature CNN's input."""
     data = _core.generate_dynamics_data(
-        task, {"trajectories": 10, "steps": 10, "cars": "train", "seed": 0, "parallel": 10},
+        task, {"trajectories": 10, "steps": 10, "cars": ep.TRAIN_CARS, "seed": 0, "parallel": 10},
         None, False)
     imgs = data.images.reshape((-1,) + data.images.shape[2:])
     return _core.Standardizer.fit(np.ascontiguousarray(features(imgs), np.float32))
@@ -283,7 +283,7 @@ class TaskVecEnv(VecEnv):
     ``seed_base``, ``seed_base + 1``, ..., disjoint from validation and test). Reward: minus
     the step cost. Counts samples and trajectories."""
 
-    def __init__(self, builder: ObsBuilder, n_envs: int = 16, car_set: str = "train",
+    def __init__(self, builder: ObsBuilder, n_envs: int = 16, car_set: str = ep.TRAIN_CARS,
                  task: Optional[Dict[str, Any]] = None, seed_base: int = ep.TRPO_BASE):
         self.builder = builder
         self.vt = _core.VecTask(n_envs, task)
@@ -528,7 +528,7 @@ class _Run:
         self.builder_fn = builder_fn
         self.evaluator = evaluator
         self.progress = progress
-        self.env = TaskVecEnv(builder_fn(), cfg.n_envs, "train", cfg.task)
+        self.env = TaskVecEnv(builder_fn(), cfg.n_envs, ep.TRAIN_CARS, cfg.task)
         self.result = TrpoResult(variant, LABELS[variant], _cfg_json(cfg))
         self._rollout_stats: Dict[int, Dict[str, Any]] = {}
         self._logged: set = set()
@@ -561,7 +561,7 @@ class _Run:
         if k in self.cfg.checkpoints or k == self.cfg.iterations:
             row: Dict[str, Any] = {"iteration": k, "samples": st["samples"],
                                    "trajectories": st["trajectories"]}
-            for cs in ("train", "novel"):
+            for cs in ep.CAR_SETS:
                 costs = self.evaluator(self, ep.test_episodes(cs, self.cfg.n_test))
                 self.result.test_trajectories += len(costs)
                 m, s = ep.mean_stderr(costs)

@@ -358,7 +358,7 @@ def sample_efficiency(fqi_results: str, trpo_dir: Any, out: str,
              "position": "TRPO: ground-truth position (MLP)",
              "pixels": "TRPO: raw pixels (CNN)",
              "features": f"TRPO: {_kind_of('features')} features (CNN)"}
-    for ax, cs in zip(axes, ("train", "novel")):
+    for ax, cs in zip(axes, ep.CAR_SETS):
         for key, label, style in (("fqi", f"FQI ({kind})", dict(color="tab:red", marker="*",
                                                                   ms=14)),
                                   ("cem-unweighted", "unweighted features + CEM",

@@ -18,7 +18,7 @@ use vs_baselines::{
 };
 use vs_cli::{float_in, int_in, parse_args};
 use vs_experiment::validate::{limits, validate_task};
-use vs_fqi::Progress;
+use vs_protocol::Progress;
 
 #[derive(Parser, Debug)]
 #[command(

@@ -24,7 +24,7 @@ use vs_experiment::pipeline::{
 use vs_experiment::resume::{CHECKPOINTS, RUN_STATE};
 use vs_experiment::sweep::{run_grid, Grid};
 use vs_experiment::validate::{limits, validate_data, validate_task, validate_train};
-use vs_fqi::Progress;
+use vs_protocol::Progress;
 use vs_sim::cars::CarSet;
 
 /// The default artifact cache.
