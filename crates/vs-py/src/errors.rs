@@ -210,6 +210,12 @@ fn anyhow_kind(e: &anyhow::Error) -> Kind {
         if let Some(io) = cause.downcast_ref::<std::io::Error>() {
             return io_kind(io);
         }
+        if cause
+            .downcast_ref::<vs_experiment::validate::ConfigError>()
+            .is_some()
+        {
+            return Kind::Value;
+        }
         if cause.downcast_ref::<toml::de::Error>().is_some()
             || cause.downcast_ref::<serde_json::Error>().is_some()
         {

@@ -16,12 +16,11 @@ use vs_dynamics::train::{train_from_dataset, TrainParams, TrainReport};
 use vs_dynamics::ServoPolicy;
 use vs_experiment::artifacts::{prepare, Artifact};
 use vs_experiment::datagen::{dataset_features, generate, DataParams};
+use vs_experiment::on_model::{cem_space, episodes as on_model_episodes, OnModel};
 use vs_experiment::pipeline::{run_with_extractor, RunConfig};
-use vs_experiment::sim_source::SimSource;
-use vs_fqi::cem::{Cem, CemParams, CemSpace};
-use vs_fqi::fqi::{Fqi, FqiParams};
-use vs_fqi::rollout::{evaluate as eval_protocol, PolicySpec};
-use vs_protocol::{Episode, Progress, Seeds};
+use vs_fqi::cem::CemParams;
+use vs_fqi::fqi::FqiParams;
+use vs_protocol::Progress;
 use vs_sim::cars::CarSet;
 use vs_sim::task::TaskParams;
 
@@ -878,27 +877,47 @@ impl PyServo {
 // ----------------------------------------------------------------------------------------
 // FQI, CEM, evaluation, the pipeline.
 
-fn source(
-    model: &PyModel,
+/// The model and servo every learner and evaluation below flies (the shared setup lives in
+/// [`OnModel`]), the extractor of `features`, and the error slot the extractor reports into.
+fn on_model<'a>(
+    model: &'a PyModel,
     features: Option<&Bound<'_, PyAny>>,
     task: Option<&Bound<'_, PyDict>>,
     parallel: Option<usize>,
     show: bool,
-    slot: &PyErrSlot,
-) -> PyResult<(TaskParams, Box<dyn FeatureExtractor>, usize, Progress)> {
-    let task: TaskParams = merged(task, "task")?;
-    let ex = extractor_for(features, &model.inner.feature_kind, slot)?;
-    // None: the run config's tasks stepped together (RunConfig::default().parallel).
-    let parallel = parallel.unwrap_or_else(|| RunConfig::default().parallel);
-    if parallel == 0 {
-        return Err(value_err("parallel must be >= 1"));
-    }
-    Ok((task, ex, parallel, progress(show)))
+    servo: Option<&Bound<'_, PyAny>>,
+) -> PyResult<(OnModel<'a>, Box<dyn FeatureExtractor>, PyErrSlot)> {
+    let slot = PyErrSlot::default();
+    let on = OnModel {
+        model: &model.inner,
+        task: merged(task, "task")?,
+        parallel,
+        servo: servo_spec(servo)?,
+        progress: progress(show),
+    };
+    let ex = extractor_for(features, &model.inner.feature_kind, &slot)?;
+    Ok((on, ex, slot))
 }
 
-/// Fitted Q-iteration for the servo weights (SPEC 5) with the project's fixed seeds, from
-/// theta = 1. `params`: FqiParams overrides. Returns a dict (best_theta as a Theta,
-/// best_validation_cost, best_index, history).
+/// A learner's result as a dict, `best_theta` as a Theta.
+fn learned<'py>(
+    py: Python<'py>,
+    r: &impl serde::Serialize,
+    best: &Theta,
+) -> PyResult<Bound<'py, PyAny>> {
+    let d = from_json(py, r)?;
+    d.set_item(
+        "best_theta",
+        PyTheta {
+            inner: best.clone(),
+        },
+    )?;
+    Ok(d)
+}
+
+/// Fitted Q-iteration for the servo weights (method.md section 5) with the project's fixed
+/// seeds, from theta = 1. `params`: FqiParams overrides. Returns a dict (best_theta as a
+/// Theta, best_validation_cost, best_index, history).
 #[pyfunction]
 #[pyo3(signature = (model, features=None, task=None, parallel=None, progress=true, params=None, servo=None))]
 #[allow(clippy::too_many_arguments)]
@@ -912,42 +931,14 @@ pub fn fqi<'py>(
     params: Option<&Bound<'py, PyDict>>,
     servo: Option<&Bound<'py, PyAny>>,
 ) -> PyResult<Bound<'py, PyAny>> {
-    let spec = servo_spec(servo)?;
-    let mut p: FqiParams = merged(params, "fqi")?;
-    p.mode = spec.mode;
-    if p.init.needs_fit() {
-        return Err(value_err(format!(
-            "init = {:?} scores the model on its data set's held-out trajectories, which a model alone does not carry: run it through run_pipeline (config {{\"fqi\": {{\"init\": ...}}}}); here FQI starts from theta = 1",
-            p.init
-        )));
-    }
-    if p.fixed_support {
-        return Err(value_err(
-            "fixed_support = True holds FQI to its start's support, and here FQI starts from theta = 1 (every term): use run_pipeline with {\"fqi\": {\"init\": \"LowAction\", \"fixed_support\": true}}",
-        ));
-    }
-    let slot = PyErrSlot::default();
-    let (task, ex, n, prog) = source(model, features, task, parallel, progress, &slot)?;
-    let file = &model.inner;
-    let r = run_long(py, &slot, || -> anyhow::Result<_> {
-        let mut src = SimSource::new(task, n, file, ex)?;
-        src.set_progress(prog);
-        src.set_servo(spec)?;
-        let theta0 = Theta::ones(file.dynamics.n_cl());
-        Ok(Fqi::run_protocol(&mut src, &p, &theta0, prog)?)
-    })?;
-    let d = from_json(py, &r)?;
-    d.set_item(
-        "best_theta",
-        PyTheta {
-            inner: r.best_theta,
-        },
-    )?;
-    Ok(d)
+    let p: FqiParams = merged(params, "fqi")?;
+    let (on, ex, slot) = on_model(model, features, task, parallel, progress, servo)?;
+    let r = run_long(py, &slot, || on.fqi(ex, p))?;
+    learned(py, &r, &r.best_theta)
 }
 
-/// The cross-entropy method on theta (SPEC 6): `space` "unweighted" (one shared w plus lambda)
-/// or "full". `params`: CemParams overrides. Returns a dict like `fqi`'s.
+/// The cross-entropy method on theta (method.md section 5): `space` "unweighted" (one shared
+/// w plus lambda) or "full". `params`: CemParams overrides. Returns a dict like `fqi`'s.
 #[pyfunction]
 #[pyo3(signature = (model, features=None, space="unweighted", task=None, parallel=None, progress=true, params=None, servo=None))]
 #[allow(clippy::too_many_arguments)]
@@ -962,41 +953,16 @@ pub fn cem<'py>(
     params: Option<&Bound<'py, PyDict>>,
     servo: Option<&Bound<'py, PyAny>>,
 ) -> PyResult<Bound<'py, PyAny>> {
-    let spec = servo_spec(servo)?;
-    let mut p: CemParams = merged(params, "cem")?;
-    p.mode = spec.mode;
-    p.space = match space {
-        "unweighted" => CemSpace::Unweighted,
-        "full" => CemSpace::Full,
-        _ => {
-            return Err(value_err(format!(
-                "space must be \"unweighted\" or \"full\", got {space:?}"
-            )))
-        }
-    };
-    let slot = PyErrSlot::default();
-    let (task, ex, n, prog) = source(model, features, task, parallel, progress, &slot)?;
-    let file = &model.inner;
-    let r = run_long(py, &slot, || -> anyhow::Result<_> {
-        let mut src = SimSource::new(task, n, file, ex)?;
-        src.set_progress(prog);
-        src.set_servo(spec)?;
-        let theta0 = Theta::ones(file.dynamics.n_cl());
-        Ok(Cem::run_protocol(&mut src, &p, &theta0, prog)?)
-    })?;
-    let d = from_json(py, &r)?;
-    d.set_item(
-        "best_theta",
-        PyTheta {
-            inner: r.best_theta,
-        },
-    )?;
-    Ok(d)
+    let p: CemParams = merged(params, "cem")?;
+    let space = cem_space(space).py()?;
+    let (on, ex, slot) = on_model(model, features, task, parallel, progress, servo)?;
+    let r = run_long(py, &slot, || on.cem(ex, p, space))?;
+    learned(py, &r, &r.best_theta)
 }
 
 /// Mean +- standard error of trajectory cost of the servo with `theta` (None: the zero-action
-/// policy) on the `n` fixed test episodes of `car_set` (SPEC 7), or on `seeds` if given.
-/// Returns a dict (mean, stderr, costs).
+/// policy) on the `n` fixed test episodes of `car_set` (method.md section 6), or on `seeds`
+/// if given. Returns a dict (mean, stderr, costs).
 #[pyfunction]
 #[pyo3(signature = (model, theta=None, features=None, car_set="train", n=None, seeds=None, task=None, parallel=None, progress=true, servo=None))]
 #[allow(clippy::too_many_arguments)]
@@ -1014,41 +980,10 @@ pub fn evaluate<'py>(
     servo: Option<&Bound<'py, PyAny>>,
 ) -> PyResult<Bound<'py, PyAny>> {
     let car_set: vs_protocol::CarSet = car_set.parse().py()?;
-    let spec = servo_spec(servo)?;
-    let mode = spec.mode;
-    let episodes: Vec<Episode> = match seeds {
-        Some(s) => s.into_iter().map(|s| Episode::new(car_set, s)).collect(),
-        None => {
-            // None: every fixed test episode of the car set.
-            let n = n.unwrap_or(Seeds::N_TEST);
-            if n == 0 || n > Seeds::N_TEST {
-                return Err(value_err(format!(
-                    "n must be in 1..={} (the fixed test episodes), got {n}; pass seeds=[...] for others",
-                    Seeds::N_TEST
-                )));
-            }
-            Seeds::test(car_set).into_iter().take(n).collect()
-        }
-    };
-    if episodes.is_empty() {
-        return Err(value_err("no episodes to evaluate"));
-    }
-    let policy = match theta {
-        Some(t) => PolicySpec::Servo {
-            theta: t.inner.clone(),
-            mode,
-        },
-        None => PolicySpec::Zero,
-    };
-    let slot = PyErrSlot::default();
-    let (task, ex, n_env, prog) = source(model, features, task, parallel, progress, &slot)?;
-    let file = &model.inner;
-    let r = run_long(py, &slot, || -> anyhow::Result<_> {
-        let mut src = SimSource::new(task, n_env, file, ex)?;
-        src.set_progress(prog);
-        src.set_servo(spec)?;
-        Ok(eval_protocol(&mut src, &policy, &episodes)?)
-    })?;
+    let episodes = on_model_episodes(car_set, n, seeds).py()?;
+    let theta = theta.map(|t| t.inner.clone());
+    let (on, ex, slot) = on_model(model, features, task, parallel, progress, servo)?;
+    let r = run_long(py, &slot, || on.evaluate(ex, theta, &episodes))?;
     from_json(py, &r)
 }
 
