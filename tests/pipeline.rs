@@ -492,7 +492,7 @@ fn a_model_derived_fqi_start_is_the_models_held_out_fit_and_the_first_theta_fqi_
     assert_eq!(res.results[0].training_trajectories, 2);
     // Learning on the validation rollouts flies no training trajectories of its own.
     let mut lov = cfg.clone();
-    lov.fqi.learn_on_validation = true;
+    lov.fqi.selection.learn_on_validation = true;
     lov.fqi.noise_std = 0.0;
     lov.fqi.rollouts_per_iter = 3;
     let r = vs_experiment::pipeline::run(&lov, &dir.join("lov"), &cache, Progress::Hidden).unwrap();
@@ -512,13 +512,13 @@ fn a_model_derived_fqi_start_is_the_models_held_out_fit_and_the_first_theta_fqi_
     assert_eq!(e.key, "fqi.init");
     // So is a fixed support from theta = 1, which weights every term (a no-op otherwise).
     let mut ones = cfg.clone();
-    ones.fqi.init = ThetaInit::Ones;
-    ones.fqi.fixed_support = true;
+    ones.fqi.start.init = ThetaInit::Ones;
+    ones.fqi.start.fixed_support = true;
     assert_eq!(ones.validate().unwrap_err().key, "fqi.fixed_support");
-    ones.fqi.init = ThetaInit::LowAction;
+    ones.fqi.start.init = ThetaInit::LowAction;
     ones.validate().unwrap();
     // No validation episodes would leave nothing to select on.
-    ones.fqi.validation_episodes = 0;
+    ones.fqi.selection.validation_episodes = 0;
     assert_eq!(ones.validate().unwrap_err().key, "fqi.validation_episodes");
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -587,7 +587,7 @@ fn exercise_config(cfg: &RunConfig) -> Result<(), TestCaseError> {
         .map_err(|e| TestCaseError::fail(e.to_string()))?;
     prop_assert!(paths.data != paths.model);
     let train = Seeds::training_schedule(
-        cfg.fqi.state_offset,
+        cfg.fqi.sampling.state_offset,
         cfg.fqi.sampling_iters,
         cfg.fqi.rollouts_per_iter,
     )

@@ -421,7 +421,7 @@ pub fn model_fit(
     if set.split.val.is_empty() {
         bail!(
             "fqi.init = {:?} scores the model on its held-out trajectories, and train.val_fraction = {} holds out none",
-            cfg.fqi.init,
+            cfg.fqi.start.init,
             cfg.train.val_fraction
         );
     }

@@ -63,14 +63,14 @@ impl OnModel<'_> {
         extractor: Box<dyn FeatureExtractor>,
         params: FqiParams,
     ) -> Result<FqiResult> {
-        if params.init.needs_fit() {
+        if params.start.init.needs_fit() {
             return Err(bad(
                 "fqi.init",
-                format!("{:?}", params.init),
+                format!("{:?}", params.start.init),
                 "Ones here: the start is scored on a data set's held-out trajectories, which a model alone does not carry (run it through run_pipeline, config {\"fqi\": {\"init\": ...}})",
             ));
         }
-        if params.fixed_support {
+        if params.start.fixed_support {
             return Err(bad(
                 "fqi.fixed_support",
                 true,

@@ -233,7 +233,7 @@ fn run_method(
             // (Learning on the validation rollouts, `per` is validation_episodes: FqiParams
             // checks it, so iteration s's x is its s validations.)
             let curve = learning_curve(validated(), per);
-            let selection = validated().count() * cfg.fqi.validation_episodes;
+            let selection = validated().count() * cfg.fqi.selection.validation_episodes;
             // Without the QP's wall-clock solve times, so that results.json stays bitwise
             // reproducible (threads, resume); the run's stages keep the time.
             let mut history = r.history;
@@ -242,7 +242,7 @@ fn run_method(
             }
             fqi_history = Some(history);
             // Learning on the validation rollouts flies no trajectories of its own.
-            let training = if cfg.fqi.learn_on_validation {
+            let training = if cfg.fqi.selection.learn_on_validation {
                 0
             } else {
                 cfg.fqi.sampling_iters * per
@@ -444,7 +444,7 @@ fn execute_in(
     } else {
         (model, paths.model.clone(), extractor, train_report)
     };
-    let fit = if cfg.fqi.init.needs_fit() && cfg.methods.contains(&Method::Fqi) {
+    let fit = if cfg.fqi.start.init.needs_fit() && cfg.methods.contains(&Method::Fqi) {
         let t = Instant::now();
         let fit = crate::artifacts::model_fit(cfg, &paths, &model, extractor.as_mut(), progress)?;
         stages.push(Stage::new("per-term model fit", t));

@@ -278,12 +278,12 @@ impl RunConfig {
         validate_fqi(&self.fqi)?;
         validate_cem(&self.cem)?;
         validate_aggregate(&self.aggregate)?;
-        if self.fqi.init.needs_fit() && self.aggregate.enabled() {
+        if self.fqi.start.init.needs_fit() && self.aggregate.enabled() {
             // The start is scored on the data set's held-out trajectories, which an aggregated
             // model (trained on its own split of more data) may have trained on.
             return Err(err(
                 "fqi.init",
-                format!("{:?}", self.fqi.init),
+                format!("{:?}", self.fqi.start.init),
                 "Ones when [aggregate] runs, with fqi.fixed_support = false (a model-derived start is scored on the first data set's hold-out)",
             ));
         }
@@ -305,7 +305,7 @@ impl RunConfig {
                 ));
             }
         }
-        if self.fqi.fixed_support && self.fqi.init == ThetaInit::Ones {
+        if self.fqi.start.fixed_support && self.fqi.start.init == ThetaInit::Ones {
             // theta = 1 weights every term: the key would silently do nothing.
             return Err(err(
                 "fqi.fixed_support",
@@ -380,8 +380,8 @@ mod tests {
     #[test]
     fn the_main_job_runs_the_papers_fqi_on_its_servo_and_aggregation_names_what_to_change() {
         let main = RunConfig::default();
-        assert_eq!(main.fqi.init, ThetaInit::Ones);
-        assert!(!main.fqi.fixed_support);
+        assert_eq!(main.fqi.start.init, ThetaInit::Ones);
+        assert!(!main.fqi.start.fixed_support);
         assert_eq!(main.fqi.sampling_iters, 2);
         assert_eq!(main.servo.window, vs_dynamics::Window::centered(0.125).ok());
         assert_eq!(

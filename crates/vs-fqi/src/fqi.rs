@@ -35,7 +35,9 @@ use vs_protocol::{Episode, EvalStats, Progress, Seeds};
 use crate::baseline::FreeCoefficients;
 use crate::diagnose::{diagnose, FqiDiagnostics};
 use crate::learner::{self, Learner};
-pub use crate::params::{FqiParams, Selection, ThetaInit};
+pub use crate::params::{
+    FqiParams, FqiSampling, FqiSelection, FqiStart, FqiTargets, Selection, ThetaInit,
+};
 use crate::qp::{dot, fit_alpha_bias, QpReport, ThetaQp};
 use crate::rollout::{mix_seed, PolicySpec, Rollout, RolloutSource};
 use crate::samples::{discount, rows_dot};
@@ -104,7 +106,7 @@ impl Targets {
     fn new(samples: &SampleSet, params: &FqiParams) -> Self {
         let trs = samples.transitions();
         let g: Vec<f64> = trs.iter().map(|t| discount(t, params)).collect();
-        if params.n_step == 1 {
+        if params.targets.n_step == 1 {
             return Self {
                 cost: trs.iter().map(|t| t.cost).collect(),
                 discount: g,
@@ -114,7 +116,7 @@ impl Targets {
         let ends = samples.episode_ends();
         let (mut cost, mut disc, mut boot) = (Vec::new(), Vec::new(), Vec::new());
         for (t, &end) in ends.iter().enumerate() {
-            let last = end.min(t + params.n_step - 1);
+            let last = end.min(t + params.targets.n_step - 1);
             // c = sum_{j=t..=last} gamma^(j-t) c_j; the bootstrap is discounted by
             // gamma^(last-t) times the last transition's own discount g (0 if masked)
             let (mut c, mut scale) = (0.0, 1.0);
@@ -184,19 +186,19 @@ pub fn fqi_iterations_within(
     }
     // The bias alone is the QP's own; a baseline or a proximal term is eliminated / appended
     // around it (crate::baseline).
-    let (psi, psi_next) = if params.state_baseline {
+    let (psi, psi_next) = if params.targets.state_baseline {
         (samples.psi_matrix(false), samples.psi_matrix(true))
     } else {
         (Vec::new(), Vec::new())
     };
     let theta_prev = start.clone();
-    let prox_rows = if params.prox > 0.0 { n_params } else { 0 };
-    let free = if params.state_baseline || prox_rows > 0 {
+    let prox_rows = if params.start.prox > 0.0 { n_params } else { 0 };
+    let free = if params.targets.state_baseline || prox_rows > 0 {
         Some(FreeCoefficients::new(&psi, n, params.nu)?)
     } else {
         None
     };
-    let prox_scale = (n as f64 * params.prox).sqrt();
+    let prox_scale = (n as f64 * params.start.prox).sqrt();
     let mut qp = match &free {
         None => ThetaQp::new(&phi, n_params, None, params.nu, &params.qp)?,
         Some(fc) => {
@@ -418,7 +420,7 @@ impl Learner for FqiLearner<'_> {
     }
 
     fn validates(&self) -> bool {
-        self.params.select == Selection::Validation
+        self.params.selection.select == Selection::Validation
     }
 
     fn mode(&self) -> BoxMode {
@@ -449,7 +451,7 @@ impl Learner for FqiLearner<'_> {
             rollouts.iter().map(|r| r.total_cost).sum::<f64>() / rollouts.len() as f64;
         // FQI learns from this iteration's samples (the paper), or from all so far (replay).
         let mut samples = SampleSet::from_rollouts(self.n_cl, rollouts)?;
-        if params.replay {
+        if params.sampling.replay {
             samples = samples.after(self.pool.take())?;
         }
         let inner = fqi_iterations_within(&samples, &self.theta, self.support.as_deref(), params)?;
@@ -464,7 +466,7 @@ impl Learner for FqiLearner<'_> {
             bellman_rmse: Some(inner.bellman_rmse),
             diagnostics: Some(diagnostics),
         };
-        if params.replay {
+        if params.sampling.replay {
             self.pool = Some(samples);
         }
         self.bar.inc(1);
@@ -543,6 +545,7 @@ impl Fqi {
             theta: theta0.clone(),
             pool: None,
             support: params
+                .start
                 .fixed_support
                 .then(|| theta0.w.iter().map(|&w| w > 0.0).collect()),
             bar: progress.bar(params.sampling_iters as u64 + 1, "FQI sampling iterations"),
@@ -555,7 +558,7 @@ impl Fqi {
             (history, learner.theta) = (cp.history, cp.theta);
             // Replay's sample pool is gathered again from the recorded thetas (rollouts are
             // deterministic in theta and the fixed seeds).
-            if params.replay {
+            if params.sampling.replay {
                 for (s, rec) in history.iter().enumerate() {
                     let rollouts =
                         Self::sample(source, params, s, &rec.theta, &train_episodes_per_iter[s])?;
@@ -594,7 +597,7 @@ impl Fqi {
             theta: theta.clone(),
             mode: params.mode,
         };
-        let k = params.rollouts_per_state;
+        let k = params.sampling.rollouts_per_state;
         let states = &episodes[..episodes.len() / k];
         let noise_seed = params.noise_seed.wrapping_add(s as u64);
         let mut rollouts = Vec::with_capacity(episodes.len());
@@ -638,14 +641,16 @@ impl Fqi {
         ckpt: Checkpoints<'_, FqiCheckpoint>,
     ) -> Result<FqiResult, FqiError> {
         params.validate()?;
-        let validation =
-            Seeds::validation_from(params.validation_offset, params.validation_episodes)?;
-        let (off, n) = (params.state_offset, params.rollouts_per_iter);
-        let train = if params.learn_on_validation {
+        let validation = Seeds::validation_from(
+            params.selection.validation_offset,
+            params.selection.validation_episodes,
+        )?;
+        let (off, n) = (params.sampling.state_offset, params.rollouts_per_iter);
+        let train = if params.selection.learn_on_validation {
             // Noise-free rollouts of the validated theta on the validation episodes: the
             // validation's own trajectories (`FqiParams::learn_on_validation`).
             vec![validation.clone(); params.sampling_iters]
-        } else if params.fixed_states {
+        } else if params.sampling.fixed_states {
             vec![Seeds::training(off, n)?; params.sampling_iters]
         } else {
             Seeds::training_schedule(off, params.sampling_iters, n)?
@@ -737,7 +742,10 @@ mod tests {
         let mut src = SyntheticSource::new(SyntheticParams::default()).unwrap();
         let n_cl = src.n_cl();
         let params = FqiParams {
-            validation_episodes: 25,
+            selection: FqiSelection {
+                validation_episodes: 25,
+                ..Default::default()
+            },
             ..FqiParams::default()
         };
         let ones = Theta::ones(n_cl);
@@ -765,7 +773,10 @@ mod tests {
         assert_eq!(res.best_validation_cost, min);
         for n in [0, Seeds::MAX_VALIDATION + 1] {
             let bad = FqiParams {
-                validation_episodes: n,
+                selection: FqiSelection {
+                    validation_episodes: n,
+                    ..Default::default()
+                },
                 ..FqiParams::default()
             };
             let err = Fqi::run_protocol(&mut src, &bad, &ones, Progress::Hidden).unwrap_err();
@@ -781,11 +792,14 @@ mod tests {
         let mut src = SyntheticSource::new(SyntheticParams::default()).unwrap();
         let n_cl = src.n_cl();
         let params = FqiParams {
-            learn_on_validation: true,
             noise_std: 0.0,
             rollouts_per_iter: 12,
-            validation_episodes: 12,
-            validation_offset: 30,
+            selection: FqiSelection {
+                learn_on_validation: true,
+                validation_episodes: 12,
+                validation_offset: 30,
+                ..Default::default()
+            },
             ..FqiParams::default()
         };
         let ones = Theta::ones(n_cl);
@@ -825,15 +839,24 @@ mod tests {
             },
             FqiParams {
                 rollouts_per_iter: 12,
-                rollouts_per_state: 2,
+                sampling: FqiSampling {
+                    rollouts_per_state: 2,
+                    ..params.sampling.clone()
+                },
                 ..params.clone()
             },
             FqiParams {
-                select: Selection::Rollouts,
+                selection: FqiSelection {
+                    select: Selection::Rollouts,
+                    ..params.selection.clone()
+                },
                 ..params.clone()
             },
             FqiParams {
-                state_offset: 3,
+                sampling: FqiSampling {
+                    state_offset: 3,
+                    ..params.sampling.clone()
+                },
                 ..params.clone()
             },
         ];
@@ -842,7 +865,10 @@ mod tests {
             assert!(err.to_string().contains("learn_on_validation"), "{err}");
         }
         let beyond = FqiParams {
-            validation_offset: Seeds::MAX_VALIDATION - 11,
+            selection: FqiSelection {
+                validation_offset: Seeds::MAX_VALIDATION - 11,
+                ..params.selection.clone()
+            },
             ..params
         };
         let err = Fqi::run_protocol(&mut src, &beyond, &ones, Progress::Hidden).unwrap_err();
@@ -983,7 +1009,7 @@ mod tests {
             let mut phi_next = vec![0.0; n_cl + 4];
             crate::rollout::phi_into(&tr.next, &u, &mut phi_next).unwrap();
             v.push(dot(&phi_next, theta));
-            g.push(if p.mask_terminal && tr.failure {
+            g.push(if p.targets.mask_terminal && tr.failure {
                 0.0
             } else {
                 p.gamma
@@ -1027,7 +1053,10 @@ mod tests {
         for mask_terminal in [false, true] {
             let p = FqiParams {
                 fqi_iters: 1,
-                mask_terminal,
+                targets: FqiTargets {
+                    mask_terminal,
+                    ..Default::default()
+                },
                 ..FqiParams::default()
             };
             let res = fqi_iterations(&s, &theta0, &p).unwrap();
@@ -1055,7 +1084,10 @@ mod tests {
         let fit = |mask_terminal| {
             let p = FqiParams {
                 fqi_iters: 1,
-                mask_terminal,
+                targets: FqiTargets {
+                    mask_terminal,
+                    ..Default::default()
+                },
                 ..FqiParams::default()
             };
             fqi_iterations(&horizon_only, &theta0, &p).unwrap().theta
@@ -1168,8 +1200,11 @@ mod variant_tests {
         );
         for (n_step, mask_terminal) in [(1, false), (3, false), (3, true), (1000, true)] {
             let p = FqiParams {
-                n_step,
-                mask_terminal,
+                targets: FqiTargets {
+                    n_step,
+                    mask_terminal,
+                    ..Default::default()
+                },
                 ..FqiParams::default()
             };
             let t = Targets::new(&s, &p);
@@ -1193,7 +1228,10 @@ mod variant_tests {
         let mc = Targets::new(
             &s,
             &FqiParams {
-                n_step: 1000,
+                targets: FqiTargets {
+                    n_step: 1000,
+                    ..Default::default()
+                },
                 ..FqiParams::default()
             },
         );
@@ -1218,8 +1256,14 @@ mod variant_tests {
         for (state_baseline, prox) in [(true, 0.0), (false, 0.5), (true, 0.5)] {
             let p = FqiParams {
                 fqi_iters: 1,
-                state_baseline,
-                prox,
+                targets: FqiTargets {
+                    state_baseline,
+                    ..Default::default()
+                },
+                start: FqiStart {
+                    prox,
+                    ..Default::default()
+                },
                 ..FqiParams::default()
             };
             let res = fqi_iterations(&s, &theta0, &p).unwrap();
@@ -1271,7 +1315,7 @@ mod variant_tests {
                     .sum::<f64>()
                     / n
                     + p.nu * theta[j]
-                    + p.prox * (theta[j] - t0[j]);
+                    + p.start.prox * (theta[j] - t0[j]);
                 assert!(gj > -1e-5 * scale, "d/dtheta_{j} = {gj} < 0");
                 if theta[j] > 1e-6 {
                     assert!(gj.abs() < 1e-5 * scale, "theta_{j} > 0 but d/dtheta = {gj}");
@@ -1281,7 +1325,10 @@ mod variant_tests {
         // A huge proximal weight keeps theta where the samples were gathered.
         let p = FqiParams {
             fqi_iters: 1,
-            prox: 1e8,
+            start: FqiStart {
+                prox: 1e8,
+                ..Default::default()
+            },
             ..FqiParams::default()
         };
         let res = fqi_iterations(&s, &theta0, &p).unwrap();
@@ -1325,7 +1372,10 @@ mod variant_tests {
         for prox in [0.0, 0.5] {
             let p = FqiParams {
                 fqi_iters: 3,
-                prox,
+                start: FqiStart {
+                    prox,
+                    ..Default::default()
+                },
                 ..FqiParams::default()
             };
             let full = fqi_iterations_within(&s, &theta0, Some(&support), &p).unwrap();
@@ -1359,7 +1409,10 @@ mod variant_tests {
         }
         for fixed_support in [false, true] {
             let params = FqiParams {
-                fixed_support,
+                start: FqiStart {
+                    fixed_support,
+                    ..Default::default()
+                },
                 ..FqiParams::default()
             };
             let res = Fqi::run_protocol(&mut src, &params, &theta0, Progress::Hidden).unwrap();
@@ -1413,8 +1466,11 @@ mod variant_tests {
         };
         let n_cl = src.n_cl();
         let p = FqiParams {
-            rollouts_per_state: 2,
             fqi_iters: 2,
+            sampling: FqiSampling {
+                rollouts_per_state: 2,
+                ..Default::default()
+            },
             ..FqiParams::default()
         };
         let res = Fqi::run_protocol(&mut src, &p, &Theta::ones(n_cl), Progress::Hidden).unwrap();
@@ -1433,7 +1489,10 @@ mod variant_tests {
         // The same initial states, other actions: the first transitions share their state.
         assert!(res.history[0].n_samples > 0);
         let bad = FqiParams {
-            rollouts_per_state: 3,
+            sampling: FqiSampling {
+                rollouts_per_state: 3,
+                ..Default::default()
+            },
             ..FqiParams::default()
         };
         assert!(bad.validate().is_err(), "3 does not divide 10");
@@ -1451,7 +1510,10 @@ mod variant_tests {
         // An offset moves the schedule to later iterations' initial states, the noise stays.
         src.calls.clear();
         let shifted = FqiParams {
-            state_offset: 7,
+            sampling: FqiSampling {
+                state_offset: 7,
+                ..Default::default()
+            },
             ..FqiParams::default()
         };
         Fqi::run_protocol(&mut src, &shifted, &Theta::ones(n_cl), Progress::Hidden).unwrap();
@@ -1465,7 +1527,10 @@ mod variant_tests {
             assert_eq!(call.1, shifted.noise_seed + s as u64);
         }
         let too_far = FqiParams {
-            state_offset: 99,
+            sampling: FqiSampling {
+                state_offset: 99,
+                ..Default::default()
+            },
             ..FqiParams::default()
         };
         assert!(
@@ -1473,7 +1538,10 @@ mod variant_tests {
             "iterations 99 and 100 of 0..100"
         );
         assert!(FqiParams {
-            state_offset: 98,
+            sampling: FqiSampling {
+                state_offset: 98,
+                ..Default::default()
+            },
             ..FqiParams::default()
         }
         .validate()
@@ -1490,8 +1558,14 @@ mod variant_tests {
         let p = FqiParams {
             sampling_iters: 4,
             fqi_iters: 2,
-            select: Selection::Rollouts,
-            fixed_states: true,
+            selection: FqiSelection {
+                select: Selection::Rollouts,
+                ..Default::default()
+            },
+            sampling: FqiSampling {
+                fixed_states: true,
+                ..Default::default()
+            },
             ..FqiParams::default()
         };
         let res = Fqi::run_protocol(&mut src, &p, &Theta::ones(n_cl), Progress::Hidden).unwrap();
@@ -1539,12 +1613,18 @@ mod variant_tests {
         let p = FqiParams {
             sampling_iters: 3,
             fqi_iters: 2,
-            replay: true,
+            sampling: FqiSampling {
+                replay: true,
+                ..Default::default()
+            },
             ..FqiParams::default()
         };
         let theta0 = Theta::ones(n_cl);
         let plain = FqiParams {
-            replay: false,
+            sampling: FqiSampling {
+                replay: false,
+                ..p.sampling.clone()
+            },
             ..p.clone()
         };
         let alone = Fqi::run_protocol(&mut src, &plain, &theta0, Progress::Hidden).unwrap();

@@ -9,7 +9,9 @@ use vs_protocol::Seeds;
 use crate::qp::QpSettings;
 use crate::FqiError;
 
-/// FQI hyperparameters, in one place (defaults: the paper and SPEC section 5).
+/// FQI hyperparameters (defaults: the paper and method.md section 5): Algorithm 1's own
+/// (S, N, sigma, K, gamma, nu, the QP), then each group of the variants of issue 22, all off
+/// by default. The groups are flattened: in a config they are plain `[fqi]` keys.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct FqiParams {
@@ -30,29 +32,67 @@ pub struct FqiParams {
     /// `servo.mode`, Python's `servo=`), so it is not a key of its own in a config.
     #[serde(skip)]
     pub mode: BoxMode,
-    /// Drop gamma min_u Q(s', u) on failure transitions (the car too close or out of view),
-    /// whose successor has no value; the horizon T is a time limit and keeps its bootstrap.
-    /// The authors mask nothing (false).
-    pub mask_terminal: bool,
     /// Exploration-noise seed of sampling iteration 0; iteration s uses `noise_seed + s`.
     pub noise_seed: u64,
     /// The theta/b QP's formulation and tolerances.
     pub qp: QpSettings,
+    /// How the regression targets and Q are formed (the paper: one-step
+    /// bootstrap, no mask, no baseline).
+    #[serde(flatten)]
+    pub targets: FqiTargets,
+    /// Which samples each sampling iteration learns from (the paper: fresh
+    /// initial states, one rollout each, the current iteration's samples only).
+    #[serde(flatten)]
+    pub sampling: FqiSampling,
+    /// Where FQI starts and how far a fit may move from it (the paper: theta = 1,
+    /// every term free, no proximal term).
+    #[serde(flatten)]
+    pub start: FqiStart,
+    /// Which theta is returned (the paper: the lowest validation cost on the
+    /// protocol's 10 shared episodes, separate training rollouts).
+    #[serde(flatten)]
+    pub selection: FqiSelection,
+}
+
+/// How the regression targets and Q are formed (the paper: one-step
+/// bootstrap, no mask, no baseline).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct FqiTargets {
+    /// n of the n-step targets `sum_{j<n} gamma^j c_{t+j} + gamma^n min_u Q(s_{t+n}, u)`
+    /// (cut at the episode's end); 1 is the paper's one-step bootstrap, >= the horizon the
+    /// Monte-Carlo return (with the horizon's bootstrap).
+    pub n_step: usize,
+    /// Drop gamma min_u Q(s', u) on failure transitions (the car too close or out of view),
+    /// whose successor has no value; the horizon T is a time limit and keeps its bootstrap.
+    /// The authors mask nothing (false).
+    pub mask_terminal: bool,
     /// Add a state-only baseline to the Q-function: `Q = phi(s, u) . theta + psi(s) . w + b`
     /// with psi(s) the n_cl feature errors at s before acting (`|z_k|^2 / |y_k|`), w free
     /// (ridge nu). The greedy servo is unchanged; theta then has to explain only how the cost
     /// depends on the action. The paper has none (false).
     pub state_baseline: bool,
-    /// n of the n-step targets `sum_{j<n} gamma^j c_{t+j} + gamma^n min_u Q(s_{t+n}, u)`
-    /// (cut at the episode's end); 1 is the paper's one-step bootstrap, >= the horizon the
-    /// Monte-Carlo return (with the horizon's bootstrap).
-    pub n_step: usize,
+}
+
+impl Default for FqiTargets {
+    fn default() -> Self {
+        Self {
+            n_step: 1,
+            mask_terminal: false,
+            state_baseline: false,
+        }
+    }
+}
+
+/// Which samples each sampling iteration learns from (the paper: fresh
+/// initial states, one rollout each, the current iteration's samples only).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct FqiSampling {
     /// Paired rollouts: each initial state of a sampling iteration is rolled out this many
     /// times with different exploration noise (`rollouts_per_iter / rollouts_per_state`
     /// initial states). 1 is the paper's (every rollout its own initial state).
     pub rollouts_per_state: usize,
-    /// How the returned theta is chosen (see [`Selection`]).
-    pub select: Selection,
     /// Every sampling iteration rolls out from the same initial states (iteration 0's seeds)
     /// instead of fresh ones (the paper: fresh, false); with `select = Rollouts` the
     /// iterations' costs are then compared on the same states.
@@ -60,19 +100,34 @@ pub struct FqiParams {
     /// Learn from every sampling iteration's samples so far instead of the current one's
     /// (the paper: the current one's only, false).
     pub replay: bool,
-    /// Regularisation toward the theta the samples were gathered with:
-    /// `+ prox |theta - theta_s|^2` in the theta/b QP (0: none, the paper's).
-    pub prox: f64,
-    /// The theta FQI starts from: the servo of its first rollouts and the first candidate
-    /// validation sees (see [`ThetaInit`]; the paper's theta = 1 by default). The run
-    /// pipeline (vs-experiment) computes it from the model and its data set; [`crate::fqi::Fqi::run`]
-    /// itself starts from the theta0 it is given.
-    pub init: ThetaInit,
     /// Sampling iteration s rolls out from the protocol's training episodes of iteration
     /// s + state_offset (0: the paper's schedule). Runs that differ only in
     /// `noise_seed` share their initial states; offsets 0, S, 2S, ... give disjoint ones, so
     /// replicates that vary both measure how much a result depends on the states drawn.
     pub state_offset: usize,
+}
+
+impl Default for FqiSampling {
+    fn default() -> Self {
+        Self {
+            rollouts_per_state: 1,
+            fixed_states: false,
+            replay: false,
+            state_offset: 0,
+        }
+    }
+}
+
+/// Where FQI starts and how far a fit may move from it (the paper: theta = 1,
+/// every term free, no proximal term).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct FqiStart {
+    /// The theta FQI starts from: the servo of its first rollouts and the first candidate
+    /// validation sees (see [`ThetaInit`]; the paper's theta = 1 by default). The run
+    /// pipeline (vs-experiment) computes it from the model and its data set; [`crate::fqi::Fqi::run`]
+    /// itself starts from the theta0 it is given.
+    pub init: ThetaInit,
     /// The terms FQI's start weights 0 stay at 0 in every fit (lambda stays free): FQI then
     /// re-weights only the start's support, e.g. [`ThetaInit::LowAction`]'s half of the
     /// terms. No effect from a start with every weight positive (the paper: false).
@@ -81,6 +136,29 @@ pub struct FqiParams {
     /// the smallest action response (ties included). 0.5 by default; no effect on the other
     /// starts.
     pub low_action_share: f64,
+    /// Regularisation toward the theta the samples were gathered with:
+    /// `+ prox |theta - theta_s|^2` in the theta/b QP (0: none, the paper's).
+    pub prox: f64,
+}
+
+impl Default for FqiStart {
+    fn default() -> Self {
+        Self {
+            init: ThetaInit::Ones,
+            fixed_support: false,
+            low_action_share: ThetaInit::LOW_ACTION_SHARE,
+            prox: 0.0,
+        }
+    }
+}
+
+/// Which theta is returned (the paper: the lowest validation cost on the
+/// protocol's 10 shared episodes, separate training rollouts).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct FqiSelection {
+    /// How the returned theta is chosen (see [`Selection`]).
+    pub select: Selection,
     /// The validation episodes FQI's selection scores each candidate theta on: n of the
     /// protocol's validation seeds from `validation_offset` ([`Seeds::validation_from`]; the
     /// paper's first 10, shared by every method). More episodes make the choice among the
@@ -101,6 +179,17 @@ pub struct FqiParams {
     pub learn_on_validation: bool,
 }
 
+impl Default for FqiSelection {
+    fn default() -> Self {
+        Self {
+            select: Selection::Validation,
+            validation_episodes: Seeds::N_VALIDATION,
+            validation_offset: 0,
+            learn_on_validation: false,
+        }
+    }
+}
+
 impl Default for FqiParams {
     fn default() -> Self {
         Self {
@@ -111,23 +200,12 @@ impl Default for FqiParams {
             gamma: 0.9,
             nu: 0.1,
             mode: BoxMode::Clip,
-            mask_terminal: false,
             noise_seed: Seeds::fqi_noise(0),
             qp: QpSettings::default(),
-            state_baseline: false,
-            n_step: 1,
-            rollouts_per_state: 1,
-            prox: 0.0,
-            replay: false,
-            select: Selection::Validation,
-            fixed_states: false,
-            init: ThetaInit::Ones,
-            state_offset: 0,
-            fixed_support: false,
-            low_action_share: ThetaInit::LOW_ACTION_SHARE,
-            validation_episodes: Seeds::N_VALIDATION,
-            validation_offset: 0,
-            learn_on_validation: false,
+            targets: FqiTargets::default(),
+            sampling: FqiSampling::default(),
+            start: FqiStart::default(),
+            selection: FqiSelection::default(),
         }
     }
 }
@@ -169,29 +247,29 @@ impl FqiParams {
                 reason: "must lie in 1..=1000 (FQI needs samples; more would overlap the next iteration's seeds)",
             });
         }
-        if !(1..=Self::MAX_N_STEP).contains(&self.n_step) {
+        if !(1..=Self::MAX_N_STEP).contains(&self.targets.n_step) {
             return Err(FqiError::InvalidParam {
                 name: "n_step",
-                value: self.n_step.to_string(),
+                value: self.targets.n_step.to_string(),
                 reason:
                     "must lie in 1..=100000 (1: one-step bootstrap; >= the horizon: Monte-Carlo)",
             });
         }
-        if self.rollouts_per_state == 0
+        if self.sampling.rollouts_per_state == 0
             || !self
                 .rollouts_per_iter
-                .is_multiple_of(self.rollouts_per_state)
+                .is_multiple_of(self.sampling.rollouts_per_state)
         {
             return Err(FqiError::InvalidParam {
                 name: "rollouts_per_state",
-                value: self.rollouts_per_state.to_string(),
+                value: self.sampling.rollouts_per_state.to_string(),
                 reason: "must be >= 1 and divide rollouts_per_iter",
             });
         }
-        if !(self.prox.is_finite() && self.prox >= 0.0) {
+        if !(self.start.prox.is_finite() && self.start.prox >= 0.0) {
             return Err(FqiError::InvalidParam {
                 name: "prox",
-                value: self.prox.to_string(),
+                value: self.start.prox.to_string(),
                 reason: "the proximal weight must be finite and >= 0",
             });
         }
@@ -202,38 +280,40 @@ impl FqiParams {
                 reason: "must lie in 1..=100 (more would run into CEM's training seeds)",
             });
         }
-        if self.state_offset > Seeds::MAX_FQI_ITERS - self.sampling_iters {
+        if self.sampling.state_offset > Seeds::MAX_FQI_ITERS - self.sampling_iters {
             return Err(FqiError::InvalidParam {
                 name: "state_offset",
-                value: self.state_offset.to_string(),
+                value: self.sampling.state_offset.to_string(),
                 reason: "sampling_iters + state_offset must be at most 100 (the training seeds' iterations)",
             });
         }
-        check_share(self.low_action_share)?;
-        if !(1..=Seeds::MAX_VALIDATION).contains(&self.validation_episodes) {
+        check_share(self.start.low_action_share)?;
+        if !(1..=Seeds::MAX_VALIDATION).contains(&self.selection.validation_episodes) {
             return Err(FqiError::InvalidParam {
                 name: "validation_episodes",
-                value: self.validation_episodes.to_string(),
+                value: self.selection.validation_episodes.to_string(),
                 reason: "must lie in 1..=99000 (more would run into the training seeds)",
             });
         }
-        if self.validation_offset > Seeds::MAX_VALIDATION - self.validation_episodes {
+        if self.selection.validation_offset
+            > Seeds::MAX_VALIDATION - self.selection.validation_episodes
+        {
             return Err(FqiError::InvalidParam {
                 name: "validation_offset",
-                value: self.validation_offset.to_string(),
+                value: self.selection.validation_offset.to_string(),
                 reason: "validation_offset + validation_episodes must be at most 99000 (the validation seeds)",
             });
         }
-        if self.learn_on_validation {
+        if self.selection.learn_on_validation {
             let why = if self.noise_std != 0.0 {
                 Some("needs noise_std = 0: only noise-free rollouts are the validation's own trajectories")
-            } else if self.rollouts_per_iter != self.validation_episodes {
+            } else if self.rollouts_per_iter != self.selection.validation_episodes {
                 Some("needs rollouts_per_iter = validation_episodes: every validation episode is a training rollout")
-            } else if self.rollouts_per_state != 1 {
+            } else if self.sampling.rollouts_per_state != 1 {
                 Some("needs rollouts_per_state = 1: noise-free rollouts of one state are all the same")
-            } else if self.select != Selection::Validation
-                || self.fixed_states
-                || self.state_offset != 0
+            } else if self.selection.select != Selection::Validation
+                || self.sampling.fixed_states
+                || self.sampling.state_offset != 0
             {
                 Some("needs select = Validation, fixed_states = false and state_offset = 0 (the validation episodes are the schedule; move them with validation_offset)")
             } else {
@@ -254,7 +334,9 @@ impl FqiParams {
     /// `low_action_share` of the terms.
     pub fn theta0(&self, n_cl: usize, fit: &[ChannelFit]) -> Result<Theta, FqiError> {
         self.validate()?;
-        self.init.theta_keeping(n_cl, fit, self.low_action_share)
+        self.start
+            .init
+            .theta_keeping(n_cl, fit, self.start.low_action_share)
     }
 }
 
@@ -436,8 +518,11 @@ mod tests {
             assert!(ThetaInit::LowAction.theta_keeping(3, &fits, bad).is_err());
         }
         let p = FqiParams {
-            init: ThetaInit::LowAction,
-            low_action_share: 0.3,
+            start: FqiStart {
+                init: ThetaInit::LowAction,
+                low_action_share: 0.3,
+                ..Default::default()
+            },
             ..FqiParams::default()
         };
         assert_eq!(p.theta0(3, &fits).unwrap().w, vec![0.0, 0.0, 3.0]);

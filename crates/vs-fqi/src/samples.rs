@@ -242,7 +242,7 @@ pub struct QFit<'a> {
 }
 
 pub(crate) fn discount(tr: &Transition, params: &FqiParams) -> f64 {
-    if params.mask_terminal && tr.failure {
+    if params.targets.mask_terminal && tr.failure {
         0.0
     } else {
         params.gamma
