@@ -8,6 +8,8 @@
 
 use std::ops::RangeInclusive;
 
+pub mod stress;
+
 use clap::builder::{PossibleValuesParser, TypedValueParser};
 use vs_experiment::config::Method;
 use vs_sim::cars::CarSet;

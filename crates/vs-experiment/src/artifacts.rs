@@ -104,11 +104,28 @@ pub fn cache_paths(cfg: &RunConfig, fingerprint: &str, cache: &Path) -> Result<C
     })
 }
 
+/// The task as the data's cache key hashes it: its JSON, without the stress knobs (issue 36,
+/// the task's last field) while they are off, which is the task exactly as it serialized
+/// before they existed, so that the paper's task keeps its artifacts' keys.
+fn task_key(task: &vs_sim::task::TaskParams) -> Result<Box<serde_json::value::RawValue>> {
+    let full = serde_json::to_string(task)?;
+    let json = if task.stress.is_default() {
+        let tail = format!(",\"stress\":{}}}", serde_json::to_string(&task.stress)?);
+        let head = full
+            .strip_suffix(&tail)
+            .context("the task's stress knobs are not its last field")?;
+        format!("{head}}}")
+    } else {
+        full
+    };
+    Ok(serde_json::value::RawValue::from_string(json)?)
+}
+
 /// The content keys of the data set, its features and the model for `cfg` (what each
 /// depends on, hashed); `fingerprint` identifies the extractor's weights. A sweep's
 /// scheduler groups cells by them, with the weights file standing in for the fingerprint.
 pub fn cache_keys(cfg: &RunConfig, fingerprint: &str) -> Result<[String; 3]> {
-    let data_key = hash_of(&[&cfg.task, &cfg.data])?;
+    let data_key = hash_of(&[&task_key(&cfg.task)?, &cfg.data])?;
     let features_key = hash_of(&[&data_key, &cfg.features, &fingerprint, &cfg.dtype()])?;
     let mut train = cfg.train.clone();
     train.quiet = false; // display only: not part of the model's identity

@@ -28,5 +28,6 @@ pub mod pipeline;
 pub mod report;
 pub mod resume;
 pub mod sim_source;
+pub mod stress;
 pub mod sweep;
 pub mod validate;

@@ -83,6 +83,14 @@ pub mod limits {
     pub const N_F: RangeInclusive<usize> = 1..=31;
     /// Car speed, m/s.
     pub const CAR_SPEED: RangeInclusive<f32> = 0.0..=vs_sim::task::TaskParams::MAX_CAR_SPEED;
+    /// Stress knobs (issue 36; `task.stress.*`, checked by `TaskParams::validate` through
+    /// `StressParams::check`): action delay in steps, image noise std in uint8 levels,
+    /// exposure gain (> 0).
+    pub const ACTION_DELAY: RangeInclusive<usize> =
+        0..=vs_sim::stress::StressParams::MAX_ACTION_DELAY;
+    pub const IMAGE_NOISE: RangeInclusive<f32> =
+        0.0..=vs_sim::stress::StressParams::MAX_IMAGE_NOISE;
+    pub const EXPOSURE_MAX: f32 = vs_sim::stress::StressParams::MAX_EXPOSURE;
 }
 
 fn in_range<T: PartialOrd + Display>(

@@ -19,5 +19,6 @@ pub mod policy;
 pub mod quad;
 pub mod render;
 pub mod roads;
+pub mod stress;
 pub mod task;
 pub mod vec_env;

@@ -19,6 +19,7 @@
 //! [`crate::vec_env::VecCarFollowing`] can step many episodes in parallel and render all of
 //! their views in one batch.
 
+use std::collections::VecDeque;
 use std::sync::{Arc, Mutex};
 
 use nalgebra::{Isometry3, Point3, Vector3};
@@ -33,6 +34,7 @@ use crate::frame::{Frame, View};
 use crate::physics::{Physics, PhysicsError, PhysicsParams};
 use crate::quad::{ActionBounds, QuadState};
 use crate::render::{RenderError, Renderer};
+use crate::stress::StressParams;
 
 /// Errors of the task.
 #[derive(Debug, thiserror::Error)]
@@ -141,6 +143,10 @@ pub struct TaskParams {
     pub reset_margin_end: f32,
     /// Collision sizes.
     pub physics: PhysicsParams,
+    /// Stress conditions (issue 36: action delay, image noise, exposure), all off by
+    /// default. Kept the last field: the data's cache key leaves it out while it is off
+    /// (`vs_experiment::artifacts::cache_keys`), as the task serialized before it existed.
+    pub stress: StressParams,
 }
 
 impl Default for TaskParams {
@@ -160,6 +166,7 @@ impl Default for TaskParams {
             reset_margin_start: 30.0,
             reset_margin_end: 0.0,
             physics: PhysicsParams::default(),
+            stress: StressParams::default(),
         }
     }
 }
@@ -251,6 +258,9 @@ impl TaskParams {
         }
         if !(self.mount.pitch.is_finite() && self.mount.offset.iter().all(|v| v.is_finite())) {
             return bad("mount", self.mount, "finite");
+        }
+        if let Err((name, value, why)) = self.stress.check() {
+            return Err(TaskError::InvalidParam { name, value, why });
         }
         Ok(())
     }
@@ -413,7 +423,8 @@ pub struct StepInfo {
     pub cost: f32,
     pub done: bool,
     pub termination: Option<Termination>,
-    /// The realized (clipped) normalized action.
+    /// The realized (clipped) normalized action: the one applied, which with
+    /// `stress.action_delay` = k is the action given k steps earlier (zero for the first k).
     pub action: [f32; 4],
 }
 
@@ -436,6 +447,8 @@ pub struct TaskCore {
     state: Option<TaskState>,
     mount: CameraMount,
     intrinsics: CameraIntrinsics,
+    /// Actions waiting to be applied (`stress.action_delay` of them after a reset).
+    pending: VecDeque<[f32; 4]>,
 }
 
 impl TaskCore {
@@ -457,6 +470,7 @@ impl TaskCore {
             driver,
             physics,
             state: None,
+            pending: VecDeque::new(),
         })
     }
 
@@ -550,6 +564,11 @@ impl TaskCore {
         let (lo, hi) = model.bbox();
         self.physics.set_car_box(lo, hi);
         self.state = Some(state);
+        self.pending.clear();
+        self.pending.extend(std::iter::repeat_n(
+            [0.0; 4],
+            self.params.stress.action_delay,
+        ));
         self.sync_physics(&[0.0; 4]);
         Ok(self.view().expect("state was just set"))
     }
@@ -589,6 +608,13 @@ impl TaskCore {
         if state.done {
             return Err(TaskError::EpisodeDone { t: state.t });
         }
+        // With an action delay, `u` joins the queue and the oldest waiting action is applied.
+        let u = if self.pending.is_empty() {
+            u
+        } else {
+            self.pending.push_back(u);
+            self.pending.pop_front().expect("queue is not empty")
+        };
         self.driver.step(&mut state.car, params.dt);
         let action = state.quad.step(&u, &params.bounds, params.dt);
         state.t += 1;
@@ -753,6 +779,14 @@ impl CarFollowing {
             .lock()
             .map_err(|_| TaskError::RendererPoisoned)?;
         r.render_into(&self.views, &mut self.frames)?;
+        drop(r);
+        let stress = &self.core.params().stress;
+        if let Some(s) = self.core.state() {
+            for (i, f) in self.frames.iter_mut().enumerate().take(self.views.len()) {
+                let (t, stream) = if i == 0 { (s.t, 0) } else { (0, 1) };
+                stress.apply_image(&mut f.rgb, s.seed, t, stream);
+            }
+        }
         Ok(())
     }
 

@@ -187,9 +187,17 @@ impl VecCarFollowing {
         let mut next = 0;
         for (&i, goal) in self.slots.iter().zip(&goal_at) {
             std::mem::swap(&mut self.obs[i], &mut self.rendered[next]);
+            let core = &self.cores[i];
+            let stress = &core.params().stress;
+            if let Some(s) = core.state() {
+                stress.apply_image(&mut self.obs[i].rgb, s.seed, s.t, 0);
+            }
             match goal {
                 Some(g) => {
                     std::mem::swap(&mut self.goals[i], &mut self.rendered[*g]);
+                    if let Some(s) = core.state() {
+                        stress.apply_image(&mut self.goals[i].rgb, s.seed, 0, 1);
+                    }
                     next = g + 1;
                 }
                 None => {
@@ -273,7 +281,23 @@ impl VecCarFollowing {
         for (k, &i) in self.slots.iter().enumerate() {
             std::mem::swap(&mut self.obs[i], &mut self.rendered[k]);
         }
-        let (cores, obs) = (&self.cores, &self.obs);
+        let cores = &self.cores;
+        if !cores[0].params().stress.image_untouched() {
+            self.obs
+                .par_iter_mut()
+                .zip(self.results.par_iter())
+                .enumerate()
+                .filter(|(_, (_, r))| r.active)
+                .for_each(|(i, (f, _))| {
+                    if let Some(s) = cores[i].state() {
+                        cores[i]
+                            .params()
+                            .stress
+                            .apply_image(&mut f.rgb, s.seed, s.t, 0);
+                    }
+                });
+        }
+        let obs = &self.obs;
         self.results
             .par_iter_mut()
             .enumerate()

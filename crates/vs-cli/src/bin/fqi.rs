@@ -81,6 +81,25 @@ enum Command {
     /// correlation with the returns, alpha, b, validation cost), and plot validation cost
     /// per iteration with the chosen theta marked (RUN_DIR/fqi-diagnostics.png).
     Diagnose(DiagnoseArgs),
+    /// Fly a finished run's served servo, the paper's servo on its model, ground-truth-box
+    /// IBVS and the zero action on each stress condition (car speed, action delay, image
+    /// noise, exposure, camera height) and write RUN_DIR/stress.md and stress.json.
+    Stress(StressArgs),
+}
+
+#[derive(Args, Debug)]
+struct StressArgs {
+    /// A run directory written by `fqi` (holding config.toml and servo.json).
+    run_dir: PathBuf,
+    /// Test episodes per car set and condition.
+    #[arg(long, default_value_t = 100, value_parser = int_in(1..=100))]
+    n_test: usize,
+    /// Only these conditions (comma-separated names; default: all).
+    #[arg(long, value_delimiter = ',')]
+    conditions: Vec<String>,
+    /// IBVS's gain (the one `baselines classical` selected on validation).
+    #[arg(long, default_value_t = vs_cli::stress::IBVS_GAIN)]
+    ibvs_gain: f64,
 }
 
 #[derive(Args, Debug)]
@@ -461,6 +480,16 @@ fn real_main(cli: Cli) -> Result<()> {
             let (_, table, plot) = vs_experiment::diagnose::diagnose_run(&a.run_dir)?;
             println!("{table}");
             eprintln!("plot: {}", plot.display());
+        }
+        Some(Command::Stress(a)) => {
+            let r =
+                vs_cli::stress::stress(&a.run_dir, a.n_test, a.conditions, a.ibvs_gain, progress)?;
+            println!("{}", vs_experiment::stress::stress_markdown(&r));
+            eprintln!(
+                "wrote {}/stress.md and stress.json ({:.0} s)",
+                a.run_dir.display(),
+                r.seconds
+            );
         }
         Some(Command::Sweep(a)) => {
             if a.grid.is_some() {

@@ -1,0 +1,186 @@
+//! `fqi stress RUN_DIR` end to end (issue 36) on a tiny pixel run (horizon 8, 3 data
+//! trajectories, 300 Adam iterations, methods zero, unweighted and fqi): every condition,
+//! 2 test episodes per car set; stress.md and stress.json hold one cell per (condition, car
+//! set, method), the default condition's learned servo costs are the run's own results, and
+//! bad arguments are refused with status 2.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+
+use serde_json::Value;
+
+/// The tiny run: a shorter method list than the reliability tests' (no CEM).
+const TINY_STRESS: &str = r#"
+features = "pixels"
+n_test = 2
+parallel = 4
+strips = 0
+methods = ["zero", "unweighted", "fqi"]
+
+[task]
+horizon = 8
+
+[data]
+trajectories = 3
+steps = 8
+parallel = 4
+
+[train]
+iterations = 300
+
+[fqi]
+sampling_iters = 2
+rollouts_per_iter = 2
+fqi_iters = 2
+"#;
+
+fn fqi(args: &[&str]) -> Output {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_fqi"));
+    c.args(args).stdout(Stdio::piped()).stderr(Stdio::piped());
+    if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
+        let rt = std::env::temp_dir().join("vservo-stress-runtime");
+        std::fs::create_dir_all(&rt).unwrap();
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::set_permissions(&rt, std::fs::Permissions::from_mode(0o700)).unwrap();
+        c.env("XDG_RUNTIME_DIR", rt);
+    }
+    c.output().unwrap()
+}
+
+fn check_ok(what: &str, o: &Output) {
+    assert!(
+        o.status.success(),
+        "{what} failed ({}):\n{}",
+        o.status,
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
+/// A finished tiny run: its directory.
+fn tiny_run() -> PathBuf {
+    let d = std::env::temp_dir().join(format!("vservo-stress-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    let config = d.join("tiny.toml");
+    std::fs::write(&config, TINY_STRESS).unwrap();
+    let (out, cache) = (d.join("run"), d.join("cache"));
+    let o = fqi(&[
+        "--config",
+        config.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--cache",
+        cache.to_str().unwrap(),
+        "--quiet",
+    ]);
+    check_ok("the tiny run", &o);
+    out
+}
+
+fn json(path: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+#[test]
+fn stress_flies_every_method_on_every_condition() {
+    let run = tiny_run();
+    let dir = run.to_str().unwrap();
+    let o = fqi(&["stress", dir, "--n-test", "2", "--quiet"]);
+    check_ok("fqi stress", &o);
+    let md = std::fs::read_to_string(run.join("stress.md")).unwrap();
+    let r = json(&run.join("stress.json"));
+    let names: Vec<&str> = r["conditions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        names,
+        [
+            "default",
+            "speed-0",
+            "speed-2.5",
+            "speed-4",
+            "delay-1",
+            "delay-2",
+            "noise",
+            "dark",
+            "bright",
+            "height-20"
+        ]
+    );
+    let methods: Vec<&str> = r["methods"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| m.as_str().unwrap())
+        .collect();
+    assert_eq!(methods, ["served", "paper", "zero", "ibvs-gt-box"]);
+    assert_eq!(r["n_test"], 2);
+    assert_eq!(r["horizon"], 8);
+    let cells = r["cells"].as_array().unwrap();
+    assert_eq!(cells.len(), names.len() * 2 * methods.len());
+    for c in cells {
+        let costs = c["cost"]["costs"].as_array().unwrap();
+        assert_eq!(costs.len(), 2, "{c}");
+        let kept = c["kept"].as_f64().unwrap();
+        let steps = c["steps_to_loss"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&kept), "{c}");
+        assert!(steps > 0.0 && steps <= 8.0, "{c}");
+        if kept == 1.0 {
+            assert_eq!(steps, 8.0, "{c}");
+        }
+        assert!(c["cost"]["mean"].as_f64().unwrap().is_finite());
+    }
+    for n in &names {
+        assert!(
+            md.contains(&format!("| {n} |")),
+            "stress.md lacks {n}:\n{md}"
+        );
+    }
+    assert!(
+        md.contains("## train cars") && md.contains("## novel cars"),
+        "{md}"
+    );
+    // The default condition is the run's own test: the served servo and the zero action cost
+    // what results.json says (the same episodes through the same loop).
+    let res = json(&run.join("results.json"));
+    let served = r["served"].as_str().unwrap();
+    let text = serde_json::to_string(&res).unwrap();
+    for set in ["train", "novel"] {
+        for (col, method) in [("served", served), ("zero", "zero")] {
+            let cell = cells
+                .iter()
+                .find(|c| c["condition"] == "default" && c["cars"] == set && c["method"] == col)
+                .unwrap();
+            let mean = cell["cost"]["mean"].as_f64().unwrap();
+            // results.json records each method's test stats; the served method's must be
+            // among them with this very mean.
+            assert!(
+                text.contains(&format!("{mean}")),
+                "{method} on {set}: mean {mean} not among results.json's numbers"
+            );
+        }
+    }
+    // Bad arguments: status 2 or a one-line error, before any work.
+    let bad = fqi(&["stress", dir, "--n-test", "0"]);
+    assert_eq!(
+        bad.status.code(),
+        Some(2),
+        "{}",
+        String::from_utf8_lossy(&bad.stderr)
+    );
+    let bad = fqi(&[
+        "stress",
+        dir,
+        "--conditions",
+        "fog",
+        "--n-test",
+        "1",
+        "--quiet",
+    ]);
+    assert!(!bad.status.success());
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(err.contains("unknown stress condition \"fog\""), "{err}");
+}
