@@ -226,10 +226,12 @@ fn crate_dependencies_point_one_way() {
         .collect();
     let of = |c: &str| deps.get(c).unwrap_or_else(|| panic!("no crate {c}"));
     // The layers (docs/architecture.md), each allowed to use only those before it.
-    let layers: [(&str, &[&str]); 9] = [
+    let layers: [(&str, &[&str]); 10] = [
         ("vs-sim", &[]),
         ("vs-dynamics", &[]),
         ("vs-protocol", &[]),
+        // ROS 2 bags (MCAP + CDR): a leaf the binaries use, knowing no vs-* crate.
+        ("vs-bag", &[]),
         ("vs-features", &["vs-dynamics"]),
         ("vs-fqi", &["vs-dynamics", "vs-protocol"]),
         ("vs-baselines", &["vs-sim", "vs-dynamics", "vs-protocol"]),
@@ -256,6 +258,7 @@ fn crate_dependencies_point_one_way() {
             ],
         ),
         (
+                "vs-bag",
             "vs-py",
             &[
                 "vs-sim",

@@ -8,6 +8,7 @@
 
 use std::ops::RangeInclusive;
 
+pub mod bag;
 pub mod stress;
 
 use clap::builder::{PossibleValuesParser, TypedValueParser};

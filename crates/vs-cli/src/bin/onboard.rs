@@ -6,6 +6,8 @@
 //!         --features FILE.onnx --frames DIR
 //!     cargo run --release --bin onboard -- --model MODEL \
 //!         --theta THETA --features FILE.onnx --sim [--seed S --cars train|novel]
+//!     cargo run --release --bin onboard -- --run RUN_DIR --features FILE.onnx \
+//!         --bag IN [--image-topic /camera/image_raw] --out OUT [--goal IMAGE]
 //!
 //! The first frame is the goal image x* (set once); every frame (the first included) then
 //! goes frame -> features (the ONNX export, or `pixels`) -> standardized pyramid ->
@@ -13,6 +15,15 @@
 //! a directory of 128x128 PNGs in name order (e.g. what `sim episode --out DIR` writes), or
 //! from the simulator itself: `--sim` runs the closed loop on
 //! the benchmark episode of `--seed` (the pipeline's seeds, SPEC 7) and applies each action.
+//! `--bag IN` reads the frames of a ROS 2 bag instead (issue 36; `vs_cli::bag`, vs-bag):
+//! `sensor_msgs/msg/Image` (rgb8, bgr8, mono8, rgba8, bgra8) or `CompressedImage` (jpeg, png)
+//! on `--image-topic` (default `/camera/image_raw`, what `sim episode --bag` writes), in
+//! recorded order, each resized to 128x128 where it differs; `--out OUT` writes one
+//! `geometry_msgs/msg/TwistStamped` per frame on `/vservo/cmd_vel` (the action in m/s and
+//! rad/s, in the quad's body frame, by the task's action bounds: the run's config with
+//! --run, else the default task's), stamped with its image's header stamp and logged at its
+//! image's log time: a ROS 2 bag too. `--goal IMAGE` (with --frames or --bag) takes the goal
+//! x* from an image file instead of the first frame.
 //!
 //! Output: one line per frame, `t u_vx u_vy u_vz u_wz` (normalized actions), then a summary
 //! on stderr (frames/s of features + servo, the backend); `--actions-out FILE.json` also
@@ -43,7 +54,8 @@ use vs_features::{check_model, Backend, FeatureSpec, OnnxFeatures, OnnxOptions};
 const IMAGE: (usize, usize) = (128, 128);
 const USAGE: &str = "usage: onboard (--run RUN_DIR [--method M] | --model MODEL --theta THETA \
 [--servo mode=clip,window=SIGMA,feedforward=RATE|paper]) [--features FILE.onnx|pixels] (--frames DIR [--loops N] | --sim [--seed S] [--cars train|novel]) [--backend ort|tract] \
-[--threads N] [--actions-out FILE.json] [--quiet]";
+[--threads N] [--actions-out FILE.json] [--quiet]
+       onboard ... --bag IN [--image-topic T] [--out OUT] [--goal IMAGE]";
 
 #[derive(Debug, Default)]
 enum ServoSource {
@@ -68,6 +80,13 @@ struct Args {
     servo: ServoSource,
     features: String,
     frames: Option<PathBuf>,
+    /// `--bag IN`: a ROS 2 bag's image topic.
+    bag: Option<PathBuf>,
+    image_topic: String,
+    /// `--out OUT`: the actions as a ROS 2 bag (with --bag).
+    out: Option<PathBuf>,
+    /// `--goal IMAGE`: x* from an image file instead of the first frame.
+    goal: Option<PathBuf>,
     sim: bool,
     seed: u64,
     cars: String,
@@ -82,6 +101,7 @@ fn parse_args() -> Result<Args> {
     let mut a = Args {
         seed: 1_000_000, // the first test episode (SPEC 7)
         cars: "train".into(),
+        image_topic: vs_cli::bag::IMAGE_TOPIC.into(),
         loops: 1,
         ..Args::default()
     };
@@ -104,6 +124,10 @@ fn parse_args() -> Result<Args> {
             "--theta" => theta = Some(PathBuf::from(val("--theta")?)),
             "--features" => features = Some(val("--features")?),
             "--frames" => a.frames = Some(PathBuf::from(val("--frames")?)),
+            "--bag" => a.bag = Some(PathBuf::from(val("--bag")?)),
+            "--image-topic" => a.image_topic = val("--image-topic")?,
+            "--out" => a.out = Some(PathBuf::from(val("--out")?)),
+            "--goal" => a.goal = Some(PathBuf::from(val("--goal")?)),
             "--sim" => a.sim = true,
             "--seed" => a.seed = val("--seed")?.parse().context("--seed")?,
             "--cars" => a.cars = val("--cars")?,
@@ -149,8 +173,19 @@ fn parse_args() -> Result<Args> {
     };
     // Pixel servos need no feature file; deep ones name their ONNX export.
     a.features = features.unwrap_or_else(|| PIXELS.to_string());
-    if a.sim == a.frames.is_some() {
-        bail!("give exactly one of --frames DIR and --sim\n{USAGE}");
+    if usize::from(a.sim) + usize::from(a.frames.is_some()) + usize::from(a.bag.is_some()) != 1 {
+        bail!("give exactly one of --frames DIR, --bag IN and --sim\n{USAGE}");
+    }
+    if a.out.is_some() && a.bag.is_none() {
+        bail!("--out OUT writes the actions as a ROS 2 bag: it goes with --bag IN\n{USAGE}");
+    }
+    if a.goal.is_some() && a.sim {
+        bail!(
+            "--goal goes with --frames or --bag: the simulator's goal is its episode's x*\n{USAGE}"
+        );
+    }
+    if a.loops != 1 && a.bag.is_some() {
+        bail!("--loops replays a frame directory; a bag is read once");
     }
     if a.loops == 0 {
         bail!("--loops must be at least 1");
@@ -166,6 +201,48 @@ trait FrameSource {
     /// Per-step costs (simulator only).
     fn costs(&self) -> Vec<f64> {
         Vec::new()
+    }
+    /// The last frame's (log time, header stamp) in nanoseconds (bags only).
+    fn stamp(&self) -> Option<(u64, u64)> {
+        None
+    }
+}
+
+/// The image topic of a ROS 2 bag, frame by frame, in recorded order.
+struct BagFrames<'a> {
+    camera: vs_cli::bag::BagCamera<'a>,
+    stamp: Option<(u64, u64)>,
+}
+
+impl<'a> BagFrames<'a> {
+    fn new(bag: &'a vs_bag::BagReader, topic: &str) -> Result<Self> {
+        let size = (IMAGE.0 as u32, IMAGE.1 as u32);
+        Ok(Self {
+            camera: vs_cli::bag::BagCamera::new(bag, topic, size)?,
+            stamp: None,
+        })
+    }
+
+    fn next(&mut self) -> Result<Option<Vec<u8>>> {
+        Ok(self.camera.next_frame()?.map(|(log, stamp, rgb)| {
+            self.stamp = Some((log, stamp));
+            rgb
+        }))
+    }
+}
+
+impl FrameSource for BagFrames<'_> {
+    fn first(&mut self) -> Result<Vec<u8>> {
+        self.next()?
+            .context("the image topic ended before its first frame")
+    }
+
+    fn advance(&mut self, _action: [f32; 4]) -> Result<Option<Vec<u8>>> {
+        self.next()
+    }
+
+    fn stamp(&self) -> Option<(u64, u64)> {
+        self.stamp
     }
 }
 
@@ -346,35 +423,72 @@ fn main() -> Result<()> {
     let levels = model.dynamics.n_levels();
     let mut servo = ServoPolicy::from_model_file(&model, theta, spec)
         .with_context(|| format!("the servo weights for the model {}", model_path.display()))?;
-    let mut source: Box<dyn FrameSource> = match (&a.frames, a.sim) {
-        (Some(dir), _) => Box::new(DirFrames::new(dir, a.loops)?),
-        (None, true) => Box::new(sim::SimFrames::new(&a.cars, a.seed)?),
-        (None, false) => bail!("give exactly one of --frames DIR and --sim\n{USAGE}"),
+    // The output twist's units: the task's action bounds (the run's config with --run).
+    let bounds = match &a.servo {
+        ServoSource::Run { dir, .. } if a.out.is_some() && dir.join("config.toml").is_file() => {
+            let p = dir.join("config.toml");
+            vs_experiment::config::RunConfig::from_file(&p)
+                .with_context(|| format!("the action bounds of the run: {}", p.display()))?
+                .task
+                .bounds
+        }
+        _ => vs_experiment::config::RunConfig::default().task.bounds,
     };
-
     let (w, h) = IMAGE;
+    let goal_image = match &a.goal {
+        Some(p) => Some(vs_cli::bag::read_image(p, (w as u32, h as u32))?),
+        None => None,
+    };
+    let bag_reader;
+    let mut source: Box<dyn FrameSource + '_> = match (&a.frames, &a.bag, a.sim) {
+        (Some(dir), _, _) => Box::new(DirFrames::new(dir, a.loops)?),
+        (None, Some(path), _) => {
+            bag_reader = vs_bag::BagReader::open(path)
+                .with_context(|| format!("opening the bag {}", path.display()))?;
+            Box::new(BagFrames::new(&bag_reader, &a.image_topic)?)
+        }
+        (None, None, true) => Box::new(sim::SimFrames::new(&a.cars, a.seed)?),
+        (None, None, false) => {
+            bail!("give exactly one of --frames DIR, --bag IN and --sim\n{USAGE}")
+        }
+    };
+    if let Some(out) = &a.out {
+        // Refuse an existing output before the first frame, not after the last.
+        if out.exists() && std::fs::read_dir(out).map_or(true, |mut d| d.next().is_some()) {
+            bail!(
+                "{} exists already: name a new directory for the output bag",
+                out.display()
+            );
+        }
+    }
+
     let (fh, fw) = features.map_size(w, h)?;
     let mut raw = vec![FeatureMaps::zeros(features.channels(), fh, fw)];
     let mut frame = source.first()?;
-    features.extract(&[&frame], w, h, &mut raw)?;
+    // The goal image x*: the first frame (whose features then serve its own step), or --goal.
+    features.extract(&[goal_image.as_ref().unwrap_or(&frame)], w, h, &mut raw)?;
     let mut y = FeaturePyramid::build(&raw[0], &standardizer, levels)?;
     servo.set_goal(&y)?;
+    let mut y_is_frame = goal_image.is_none();
 
     let mut out = std::io::BufWriter::new(std::io::stdout().lock());
     let mut actions: Vec<[f32; 4]> = Vec::new();
+    let mut stamps: Vec<(u64, u64)> = Vec::new();
     let (mut t_feat, mut t_servo) = (Vec::new(), Vec::new());
     let t_all = Instant::now();
     loop {
         // The goal frame's features are y already; every later frame is featurized here.
         let t0 = Instant::now();
-        if !actions.is_empty() {
+        let featurized = !y_is_frame;
+        if featurized {
             features.extract(&[&frame], w, h, &mut raw)?;
             y.rebuild(&raw[0], &standardizer)?;
         }
+        y_is_frame = false;
         let t1 = Instant::now();
         let u = servo.act(&y)?;
         let t2 = Instant::now();
-        if !actions.is_empty() {
+        if featurized {
             t_feat.push((t1 - t0).as_secs_f64());
         }
         t_servo.push((t2 - t1).as_secs_f64());
@@ -382,6 +496,9 @@ fn main() -> Result<()> {
             writeln!(out, "{} {} {} {} {}", actions.len(), u[0], u[1], u[2], u[3])?;
         }
         actions.push(u);
+        if let Some(s) = source.stamp() {
+            stamps.push(s);
+        }
         match source.advance(u)? {
             Some(f) => frame = f,
             None => break,
@@ -404,6 +521,19 @@ fn main() -> Result<()> {
         if n > 0 { 1.0 / loop_s } else { f64::NAN },
         wall
     );
+    if let Some(path) = &a.out {
+        let t = Instant::now();
+        vs_cli::bag::write_actions(path, &stamps, &actions, &bounds)
+            .with_context(|| format!("writing the output bag {}", path.display()))?;
+        eprintln!(
+            "onboard: {} actions written to the ROS 2 bag {} ({:.3} s); {:.0} frames/s end to \
+             end (bag read and decode, features, servo, bag write)",
+            actions.len(),
+            path.display(),
+            t.elapsed().as_secs_f64(),
+            actions.len() as f64 / (wall + t.elapsed().as_secs_f64())
+        );
+    }
     if let Some(p) = &a.actions_out {
         let doc = serde_json::json!({
             "model": model_path,

@@ -5,7 +5,12 @@
 //! ```
 //! writes `frame_000.png` (the goal image x*) .. `frame_T.png`, an animated
 //! `episode.gif` and `episode.json` (per step: action, cost, done, car pose in the camera
-//! frame, bbox; plus car model, seed, total cost and the task parameters).
+//! frame, bbox, the quad's and the car's world poses, the step's stamp; plus car model, seed,
+//! total cost and the task parameters). `--bag DIR` also writes the episode as a ROS 2 bag
+//! (MCAP, CDR; `vs_cli::bag`): `/camera/image_raw` (rgb8) and `/camera/camera_info` per
+//! frame, `/vservo/cmd_vel` (TwistStamped, m/s and rad/s in the quad's body frame) per step,
+//! stamped with the frame it was decided on, and `/quad/pose`, `/car/pose` (PoseStamped in
+//! the world) per frame; stamps are simulation time, t * dt from 0.
 
 use std::path::{Path, PathBuf};
 
@@ -14,6 +19,8 @@ use clap::{Parser, Subcommand, ValueEnum};
 use image::codecs::gif::{GifEncoder, Repeat};
 use image::{Delay, RgbImage, RgbaImage};
 use indicatif::{ProgressBar, ProgressStyle};
+use vs_cli::bag;
+use vs_sim::camera::CameraMount;
 use vs_sim::cars::{car_models, CarSet};
 use vs_sim::episodes::{EpisodeError, EpisodeQueue};
 use vs_sim::frame::Frame;
@@ -66,6 +73,10 @@ enum Command {
         /// GIF frame delay, milliseconds.
         #[arg(long, default_value_t = 100)]
         gif_delay_ms: u32,
+        /// Also write the episode as a ROS 2 bag directory (metadata.yaml + MCAP); it must
+        /// not exist yet.
+        #[arg(long)]
+        bag: Option<PathBuf>,
     },
     /// Time the vectorised runner: `n` tasks x `steps` steps of the data policy, with and
     /// without rendering.
@@ -82,6 +93,9 @@ enum Command {
 #[derive(serde::Serialize)]
 struct StepLog {
     t: usize,
+    /// Simulation time of the state after this step, t * dt in nanoseconds (the bag's stamp
+    /// of frame t; this step's action is stamped with frame t - 1's).
+    stamp_ns: u64,
     action: [f32; 4],
     cost: f32,
     done: bool,
@@ -90,6 +104,10 @@ struct StepLog {
     bbox: Option<[u32; 4]>,
     occluded: bool,
     collided: bool,
+    /// The quad's body pose (x forward, y left, z up) in the world: [x, y, z, qx, qy, qz, qw].
+    quad_pose: [f32; 7],
+    /// The car's pose in the world, as quad_pose.
+    car_pose: [f32; 7],
 }
 
 #[derive(serde::Serialize)]
@@ -113,17 +131,30 @@ struct TruthLog {
     car_in_camera: [f32; 3],
     bbox: Option<[u32; 4]>,
     occluded: bool,
+    stamp_ns: u64,
+    quad_pose: [f32; 7],
+    car_pose: [f32; 7],
 }
 
-impl From<&GroundTruth> for TruthLog {
-    fn from(t: &GroundTruth) -> Self {
+impl TruthLog {
+    fn new(t: &GroundTruth, mount: &CameraMount) -> Self {
         let p = t.car_in_camera;
+        let (quad_pose, car_pose) = poses(t, mount);
         Self {
             car_in_camera: [p.x, p.y, p.z],
             bbox: t.bbox,
             occluded: t.occluded,
+            stamp_ns: 0,
+            quad_pose,
+            car_pose,
         }
     }
+}
+
+/// The quad's body pose and the car's pose in the world, from the ground truth's camera pose.
+fn poses(t: &GroundTruth, mount: &CameraMount) -> ([f32; 7], [f32; 7]) {
+    let world_from_body = t.world_from_camera * mount.body_from_camera().inverse();
+    (bag::pose7(&world_from_body), bag::pose7(&t.world_from_car))
 }
 
 fn save_png(frame: &Frame, path: &Path) -> Result<()> {
@@ -150,6 +181,7 @@ fn episode(
     config: Option<&Path>,
     car_speed: Option<f32>,
     gif_delay_ms: u32,
+    bag_dir: Option<&Path>,
 ) -> Result<()> {
     let mut params = match config {
         Some(p) => {
@@ -185,7 +217,19 @@ fn episode(
     let mut episode = Some(state);
     queue.refill(&mut env, |_, _, _| Ok::<_, EpisodeError>(episode.take()))?;
     let truth = |env: &VecCarFollowing| env.results()[0].truth.context("task has no ground truth");
-    let reset = TruthLog::from(&truth(&env)?);
+    let mount = params.mount.mount();
+    let dt_ns = bag::step_ns(params.dt);
+    let reset = TruthLog::new(&truth(&env)?, &mount);
+    let mut bag = match bag_dir {
+        Some(d) => {
+            let mut b = bag::EpisodeBag::create(d, params.intrinsics, params.bounds)
+                .with_context(|| format!("creating the bag {}", d.display()))?;
+            b.frame(0, env.observation(0))?;
+            b.poses(0, &reset.quad_pose, &reset.car_pose)?;
+            Some(b)
+        }
+        None => None,
+    };
     let mut frames = vec![rgba(env.observation(0))];
     save_png(env.observation(0), &out.join("frame_000.png"))?;
     let bar = ProgressBar::new(horizon as u64);
@@ -201,8 +245,16 @@ fn episode(
         let info = r.step.info;
         let t = truth(&env)?;
         let p = t.car_in_camera;
+        let (quad_pose, car_pose) = poses(&t, &mount);
+        let stamp_ns = info.t as u64 * dt_ns;
+        if let Some(b) = bag.as_mut() {
+            b.action(stamp_ns - dt_ns, &info.action)?;
+            b.frame(stamp_ns, env.observation(0))?;
+            b.poses(stamp_ns, &quad_pose, &car_pose)?;
+        }
         log.push(StepLog {
             t: info.t,
+            stamp_ns,
             action: info.action,
             cost: info.cost,
             done: info.done,
@@ -211,6 +263,8 @@ fn episode(
             bbox: t.bbox,
             occluded: t.occluded,
             collided: t.collided,
+            quad_pose,
+            car_pose,
         });
         frames.push(rgba(env.observation(0)));
         save_png(
@@ -223,6 +277,10 @@ fn episode(
         }
     };
     bar.finish_and_clear();
+    if let Some(b) = bag {
+        let d = b.finish()?;
+        println!("{}: ROS 2 bag (MCAP) of the episode", d.display());
+    }
     let costs: Vec<f32> = log.iter().map(|s| s.cost).collect();
     let total_cost = trajectory_cost(&costs);
 
@@ -356,6 +414,7 @@ fn main() -> Result<()> {
             config,
             car_speed,
             gif_delay_ms,
+            bag,
         } => episode(
             cars,
             seed,
@@ -364,6 +423,7 @@ fn main() -> Result<()> {
             config.as_deref(),
             car_speed,
             gif_delay_ms,
+            bag.as_deref(),
         ),
         Command::Bench { n, steps, cars } => bench(n, steps, cars),
     }
