@@ -143,15 +143,13 @@ impl FeatureExtractor for Counting {
     fn channels(&self) -> usize {
         PixelFeatures.channels()
     }
-    fn extract(
+    fn extract_frames(
         &mut self,
-        images: &[&[u8]],
-        width: usize,
-        height: usize,
+        frames: vs_dynamics::Frames<'_>,
         out: &mut [FeatureMaps],
     ) -> vs_dynamics::Result<()> {
-        self.0.fetch_add(images.len(), Ordering::Relaxed);
-        PixelFeatures.extract(images, width, height, out)
+        self.0.fetch_add(frames.images.len(), Ordering::Relaxed);
+        PixelFeatures.extract_frames(frames, out)
     }
 }
 

@@ -110,10 +110,11 @@ class _NotATensor:
 
 
 def test_weight_files_load_tensors_only_and_bad_ones_name_the_file(tmp_path):
+    from vservo import _core
     from vservo.features import state as st
 
     # The packaged EfficientNet-Lite0 file (torch's legacy format) is the one known by hash.
-    assert st.sha256(eff.weights_path()) in st.KNOWN_LEGACY_FILES
+    assert _core.file_sha256(eff.weights_path()) in st.KNOWN_LEGACY_FILES
     assert len(st.load_state_dict(eff.weights_path())) == 296
     good = tmp_path / "good.pt"
     torch.save({"w": torch.arange(3.0)}, good)

@@ -34,7 +34,6 @@ export fails otherwise.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import os
 import platform
@@ -43,6 +42,8 @@ import tempfile
 from typing import Any, Dict, Optional
 
 import numpy as np
+
+from . import _core
 
 #: Layouts the exported graph can take as input.
 LAYOUTS = ("nhwc-uint8", "nchw-float")
@@ -59,14 +60,6 @@ def sidecar_path(onnx_path: str) -> str:
     """``FILE.json`` for ``FILE.onnx`` (the extension replaced, or appended if none)."""
     root, ext = os.path.splitext(onnx_path)
     return (root if ext else onnx_path) + ".json"
-
-
-def _sha256(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def _check_frames(n: int = 4, size: int = IMAGE_SIZE) -> np.ndarray:
@@ -217,7 +210,7 @@ def export(spec: str, out: str, weights: Optional[str] = None, layout: str = "nh
         "weights": os.path.abspath(weights) if weights else ("random" if not pretrained
                                                             else "package"),
         "onnx": {"file": os.path.basename(out), "bytes": os.path.getsize(out),
-                 "sha256": _sha256(out), "opset": opsets.get("ai.onnx")},
+                 "sha256": _core.file_sha256(out), "opset": opsets.get("ai.onnx")},
         "versions": versions,
     }
     if check:

@@ -50,7 +50,6 @@ chosen gain, validation cost, train and novel cars); reporting, retries and resu
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import os
 import sys
@@ -112,19 +111,11 @@ def _artifact_key(cfg: Dict[str, Any], stage: str) -> str:
 
 
 def _done(cell_dir: str, cfg: Dict[str, Any], kind: str = "pipeline") -> bool:
-    """Whether a finished results.json holds this config (resume): for pipeline cells the
-    engine's own check (the run's whole config, as ``fqi sweep`` decides)."""
+    """Whether a finished results.json holds this config (resume): the engine's own check
+    (the run's whole config, as ``fqi sweep`` decides; a classical cell's ClassicalConfig)."""
     from . import _core
 
-    if kind == "pipeline":
-        return _core.sweep_cell_done(cell_dir, cfg)
-    try:
-        with open(os.path.join(cell_dir, "results.json")) as f:
-            res = json.load(f)
-        with open(os.path.join(cell_dir, "sweep-config.json")) as f:
-            return json.load(f) == cfg and "rows" in res
-    except (OSError, ValueError):
-        return False
+    return _core.sweep_cell_done(cell_dir, cfg, kind)
 
 
 def _memory_bytes(grid: Grid, cfg: Dict[str, Any]) -> int:
@@ -163,80 +154,12 @@ def _prepare(cfg: Dict[str, Any], cache: str, stage: str, threads: int) -> Dict[
     return vservo.prepare_artifacts(cfg, cache, stage, progress=False, threads=threads)
 
 
-def _point_suffix(point: Dict[str, Any]) -> str:
-    """The cell's axes other than its variant, e.g. " (car_speed=2.5)" ("" when none)."""
-    rest = [f"{k.split('.')[-1]}={v}" for k, v in point.items() if k != "variant"]
-    return f" ({', '.join(rest)})" if rest else ""
-
-
-def classical_rows(cells: List[Cell], out: str) -> List[Dict[str, Any]]:
-    """One row per (cell, variant) from the classical cells' results.json files."""
-    rows = []
-    for c in cells:
-        try:
-            with open(os.path.join(out, "cells", c.name, "results.json")) as f:
-                res = json.load(f)
-        except (OSError, ValueError):
-            continue
-        for r in res.get("rows", []):
-            search = r.get("search")
-            val = search["points"][search["best"]]["validation"] if search else None
-            rows.append({
-                "cell": c.name, "variant": r["variant"],
-                "method": r["label"] + _point_suffix(c.point), "gain": r["gain"],
-                "validation_mean": val["mean"] if val else None,
-                "validation_se": val["stderr"] if val else None,
-                "validation_n": len(val["costs"]) if val else None,
-                "train_mean": r["train_cars"]["mean"], "train_se": r["train_cars"]["stderr"],
-                "train_n": len(r["train_cars"]["costs"]),
-                "novel_mean": r["novel_cars"]["mean"], "novel_se": r["novel_cars"]["stderr"],
-                "novel_n": len(r["novel_cars"]["costs"]),
-                "train_failures": r["train_summary"]["failures"],
-                "novel_failures": r["novel_summary"]["failures"],
-                "gains_tried": len(search["points"]) if search else 0,
-            })
-    return rows
-
-
-def _fmt_cost(mean: float, se: float) -> str:
-    """mean ± s.e. as the classical table writes it (4 decimals below 0.1)."""
-    return f"{mean:.4f} ± {se:.4f}" if abs(mean) < 0.1 else f"{mean:.2f} ± {se:.2f}"
-
-
-def write_classical_tables(rows: List[Dict[str, Any]], out: str) -> None:
-    """``results.md`` in the classical baselines' shape (``baselines classical``: method,
-    chosen gain, validation cost, train and novel cars) and ``results.csv``."""
-    lines = ["### Classical visual servoing with ground-truth sources (IBVS, PBVS)", "",
-             "| method | (gain) | validation (train cars) | train cars | novel cars |",
-             "| --- | ---: | ---: | ---: | ---: |"]
-    for r in rows:
-        gain = "—" if r["gain"] is None else f"({r['gain']:.2f})"
-        val = "—" if r["validation_mean"] is None else _fmt_cost(r["validation_mean"], r["validation_se"])
-        lines.append(f"| {r['method']} | {gain} | {val} | {_fmt_cost(r['train_mean'], r['train_se'])} "
-                     f"| {_fmt_cost(r['novel_mean'], r['novel_se'])} |")
-    n = max((r["train_n"] for r in rows), default=0)
-    nv = max((r["validation_n"] or 0 for r in rows), default=0)
-    lines += ["", f"Cells: mean ± standard error of the undiscounted trajectory cost over {n} test "
-              "trajectories per car set (lower is better). The gain (in parentheses) is the one "
-              f"with the lowest mean cost on the {nv} validation trajectories (train cars); each "
-              "cell's results.md has its failures, blind and clipped steps and rates."]
-    with open(os.path.join(out, "results.md"), "w") as f:
-        f.write("\n".join(lines) + "\n")
-    with open(os.path.join(out, "results.csv"), "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["cell"])
-        w.writeheader()
-        w.writerows(rows)
-
-
 def _write_results(grid: Grid, out: str, seconds: float = 0.0) -> None:
-    """The merged tables of ``grid``'s kind (pipeline cells: the engine's
-    ``vs_experiment::sweep::merge_dir``, as ``fqi sweep`` writes them)."""
+    """The merged tables of ``grid``'s kind, by the engine (``vs_experiment::sweep::merge_dir``
+    as ``fqi sweep`` writes them; classical cells ``vs_baselines::merge_classical``)."""
     from . import _core
 
-    if grid.kind == "classical":
-        write_classical_tables(classical_rows(grid.cells, out), out)
-    else:
-        _core.sweep_merge(out, grid.raw, seconds)
+    _core.sweep_merge(out, grid.raw, seconds)
 
 
 def _fmt_eta(s: float) -> str:

@@ -1,6 +1,7 @@
 //! The classical-baselines experiment: gain selection on the validation trajectories, then
 //! the test trajectories with train and novel cars, for every variant; and its table.
 
+use std::path::Path;
 use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
@@ -301,4 +302,216 @@ pub fn classical_markdown(res: &ClassicalResults) -> String {
         cfg.task.min_distance, res.wall_seconds
     ));
     out
+}
+
+/// A finished run of exactly `cfg` in `dir` (its results.json), if there is one: a sweep of
+/// classical cells reuses it (resume).
+pub fn finished_classical(dir: &Path, cfg: &ClassicalConfig) -> Option<ClassicalResults> {
+    std::fs::read_to_string(dir.join("results.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<ClassicalResults>(&t).ok())
+        .filter(|r| r.config == *cfg)
+}
+
+/// One row of a sweep's merged classical table: one variant of one cell.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct MergedRow {
+    /// The cell's directory name.
+    pub cell: String,
+    pub variant: Variant,
+    /// The variant's label, with the cell's other axes in parentheses when it has any.
+    pub method: String,
+    pub gain: Option<f64>,
+    /// The chosen gain's validation cost (`None` for the zero action).
+    pub validation: Option<EvalStats>,
+    pub train_cars: EvalStats,
+    pub novel_cars: EvalStats,
+    pub train_failures: usize,
+    pub novel_failures: usize,
+    pub gains_tried: usize,
+}
+
+/// The merged rows of a classical sweep's finished cells `(name, other axes, config)`: each
+/// cell's run in `cells_dir/<name>` of exactly its config ([`finished_classical`]), a row per
+/// variant, in cell order; unfinished cells are left out.
+pub fn merge_classical(
+    cells: impl IntoIterator<Item = (String, String, ClassicalConfig)>,
+    cells_dir: &Path,
+) -> Vec<MergedRow> {
+    let mut rows = Vec::new();
+    for (cell, extra, cfg) in cells {
+        let Some(res) = finished_classical(&cells_dir.join(&cell), &cfg) else {
+            continue;
+        };
+        for r in res.rows {
+            rows.push(MergedRow {
+                cell: cell.clone(),
+                variant: r.variant,
+                method: if extra.is_empty() {
+                    r.label
+                } else {
+                    format!("{} ({extra})", r.label)
+                },
+                gain: r.gain,
+                validation: r.search.as_ref().map(|s| s.validation().clone()),
+                gains_tried: r.search.as_ref().map_or(0, |s| s.points.len()),
+                train_cars: r.train_cars,
+                novel_cars: r.novel_cars,
+                train_failures: r.train_summary.failures,
+                novel_failures: r.novel_summary.failures,
+            });
+        }
+    }
+    rows
+}
+
+/// A sweep's merged classical table as markdown, in the shape of [`classical_markdown`]'s
+/// cost table (method, chosen gain, validation cost, train and novel cars).
+pub fn merged_markdown(rows: &[MergedRow]) -> String {
+    let mut out = String::from(
+        "### Classical visual servoing with ground-truth sources (IBVS, PBVS)\n\n\
+         | method | (gain) | validation (train cars) | train cars | novel cars |\n\
+         | --- | ---: | ---: | ---: | ---: |\n",
+    );
+    for r in rows {
+        out.push_str(&format!(
+            "| {} | {} | {} | {} | {} |\n",
+            r.method,
+            r.gain.map_or("—".to_string(), |g| format!("({g:.2})")),
+            r.validation.as_ref().map_or("—".to_string(), fmt_cost),
+            fmt_cost(&r.train_cars),
+            fmt_cost(&r.novel_cars),
+        ));
+    }
+    let n = rows
+        .iter()
+        .map(|r| r.train_cars.costs.len())
+        .max()
+        .unwrap_or(0);
+    let nv = rows
+        .iter()
+        .filter_map(|r| r.validation.as_ref().map(|v| v.costs.len()))
+        .max()
+        .unwrap_or(0);
+    out.push_str(&format!(
+        "\nCells: mean ± standard error of the undiscounted trajectory cost over {n} test \
+         trajectories per car set (lower is better). The gain (in parentheses) is the one \
+         with the lowest mean cost on the {nv} validation trajectories (train cars); each \
+         cell's results.md has its failures, blind and clipped steps and rates.\n"
+    ));
+    out
+}
+
+/// The merged rows as CSV, one line per row (empty fields where a row has no gain).
+pub fn merged_csv(rows: &[MergedRow]) -> String {
+    let mut out = String::from(
+        "cell,variant,method,gain,validation_mean,validation_se,validation_n,train_mean,\
+         train_se,train_n,novel_mean,novel_se,novel_n,train_failures,novel_failures,\
+         gains_tried\n",
+    );
+    let q = |s: &str| format!("\"{}\"", s.replace('"', "\"\""));
+    for r in rows {
+        let v = r.validation.as_ref();
+        out.push_str(&format!(
+            "{},{},{},{},{},{},{},{},{},{}\n",
+            q(&r.cell),
+            r.variant.id(),
+            q(&r.method),
+            r.gain.map(|g| g.to_string()).unwrap_or_default(),
+            v.map_or(",,".to_string(), EvalStats::csv_fields),
+            r.train_cars.csv_fields(),
+            r.novel_cars.csv_fields(),
+            r.train_failures,
+            r.novel_failures,
+            r.gains_tried,
+        ));
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::gains::select_gain_by_costs;
+
+    fn row(variant: Variant, search: Option<GainSearch>, train: f64) -> VariantResult {
+        let stats = |m: f64| EvalStats::from_costs(vec![m - 1.0, m + 1.0]).unwrap();
+        VariantResult {
+            variant,
+            label: variant.label().to_string(),
+            gain: search.as_ref().map(GainSearch::gain),
+            search,
+            train_cars: stats(train),
+            novel_cars: stats(train + 2.0),
+            train_summary: RolloutSummary {
+                failures: 1,
+                ..Default::default()
+            },
+            novel_summary: RolloutSummary::default(),
+            search_timing: None,
+            test_timing: BatchTiming::default(),
+        }
+    }
+
+    #[test]
+    fn a_sweep_merges_the_finished_runs_of_exactly_their_configs() {
+        let dir = std::env::temp_dir().join(format!("vs-classical-merge-{}", std::process::id()));
+        let cfg = ClassicalConfig {
+            gains: vec![0.5, 1.0],
+            n_test: 2,
+            ..Default::default()
+        };
+        let search = select_gain_by_costs(&cfg.gains, &[3.0, 3.0, 1.0, 2.0]).unwrap();
+        let res = ClassicalResults {
+            config: cfg.clone(),
+            renderer: String::new(),
+            rows: vec![
+                row(Variant::Zero, None, 7.0),
+                row(Variant::PbvsPose, Some(search), 0.05),
+            ],
+            wall_seconds: 1.0,
+        };
+        std::fs::create_dir_all(dir.join("a")).unwrap();
+        let json = serde_json::to_string_pretty(&res).unwrap();
+        std::fs::write(dir.join("a").join("results.json"), json).unwrap();
+        assert_eq!(finished_classical(&dir.join("a"), &cfg), Some(res));
+        let other = ClassicalConfig {
+            n_test: 3,
+            ..cfg.clone()
+        };
+        assert!(finished_classical(&dir.join("a"), &other).is_none());
+        assert!(finished_classical(&dir.join("missing"), &cfg).is_none());
+
+        let cells = [
+            ("a".to_string(), "car_speed=2.5".to_string(), cfg.clone()),
+            ("a".to_string(), String::new(), other),
+            ("missing".to_string(), String::new(), cfg),
+        ];
+        let rows = merge_classical(cells, &dir);
+        let _ = std::fs::remove_dir_all(&dir);
+        assert_eq!(rows.len(), 2, "only the run of its own config counts");
+        assert_eq!(
+            rows[1].method,
+            format!("{} (car_speed=2.5)", Variant::PbvsPose.label())
+        );
+        assert_eq!((rows[1].gain, rows[1].gains_tried), (Some(1.0), 2));
+        assert_eq!(rows[1].validation.as_ref().unwrap().mean, 1.5);
+        assert_eq!((rows[0].gain, rows[0].train_failures), (None, 1));
+        let md = merged_markdown(&rows);
+        assert!(
+            md.contains("| (1.00) | 1.50 ± 0.50 | 0.0500 ± 1.0000 | 2.05 ± 1.00 |"),
+            "{md}"
+        );
+        assert!(md.contains("over 2 test trajectories") && md.contains("on the 2 validation"));
+        let csv = merged_csv(&rows);
+        let lines: Vec<&str> = csv.lines().collect();
+        assert_eq!(lines.len(), 3);
+        // The zero row's fields hold no comma: one field per column.
+        assert_eq!(lines[0].split(',').count(), lines[1].split(',').count());
+        assert!(
+            lines[1]
+                .starts_with("\"a\",zero,\"zero action (car_speed=2.5)\",,,,,7,1,2,9,1,2,1,0,0"),
+            "{csv}"
+        );
+    }
 }

@@ -130,6 +130,37 @@ pub fn select_gain(gains: &[f64], stats: Vec<EvalStats>) -> Result<GainSearch, B
     Ok(GainSearch { points, best })
 }
 
+/// The gain search's batch: every gain on every validation episode, gain-major (the
+/// episodes of `gains[0]` first), as [`search_gains`] rolls it out and
+/// [`select_gain_by_costs`] reads its costs.
+pub fn gain_search_batch(gains: &[f64], episodes: &[Episode]) -> Vec<(f64, Episode)> {
+    gains
+        .iter()
+        .flat_map(|&gain| episodes.iter().map(move |&episode| (gain, episode)))
+        .collect()
+}
+
+/// [`select_gain`] on the costs of a [`gain_search_batch`] (one per (gain, episode),
+/// gain-major): each gain's statistics over its episodes, then the argmin.
+pub fn select_gain_by_costs(gains: &[f64], costs: &[f64]) -> Result<GainSearch, BaselineError> {
+    if gains.is_empty() {
+        return Err(BaselineError::Empty("gain search: no gains"));
+    }
+    let per_gain = costs.len() / gains.len();
+    if per_gain == 0 || costs.len() != per_gain * gains.len() {
+        return Err(BaselineError::Shape {
+            what: "gain search: costs (the same number of episodes per gain)",
+            expected: gains.len() * per_gain.max(1),
+            found: costs.len(),
+        });
+    }
+    let stats = costs
+        .chunks(per_gain)
+        .map(|c| EvalStats::from_costs(c.to_vec()))
+        .collect::<Result<Vec<_>, _>>()?;
+    select_gain(gains, stats)
+}
+
 /// Roll out `variant` with every gain on every episode (one batch), then [`select_gain`].
 pub fn search_gains(
     runner: &mut ClassicalRunner,
@@ -141,25 +172,20 @@ pub fn search_gains(
     if episodes.is_empty() {
         return Err(BaselineError::Empty("gain search: no validation episodes"));
     }
-    let jobs: Vec<Job> = gains
-        .iter()
-        .flat_map(|&gain| {
-            episodes.iter().map(move |&episode| Job {
-                episode,
-                controller: Controller {
-                    variant,
-                    gain,
-                    interaction,
-                },
-            })
+    let jobs: Vec<Job> = gain_search_batch(gains, episodes)
+        .into_iter()
+        .map(|(gain, episode)| Job {
+            episode,
+            controller: Controller {
+                variant,
+                gain,
+                interaction,
+            },
         })
         .collect();
     let (rollouts, timing) = runner.run(&jobs, "gain search")?;
-    let stats = rollouts
-        .chunks(episodes.len())
-        .map(|c| EvalStats::from_costs(c.iter().map(|r| r.total_cost).collect()))
-        .collect::<Result<Vec<_>, _>>()?;
-    Ok((select_gain(gains, stats)?, timing))
+    let costs: Vec<f64> = rollouts.iter().map(|r| r.total_cost).collect();
+    Ok((select_gain_by_costs(gains, &costs)?, timing))
 }
 
 #[cfg(test)]
@@ -210,5 +236,27 @@ mod tests {
         assert_eq!(select_gain(&gains, stats).unwrap().gain(), 0.4);
         assert!(select_gain(&gains, vec![]).is_err());
         assert!(select_gain(&[], vec![]).is_err());
+    }
+
+    #[test]
+    fn the_batch_is_gain_major_and_its_costs_select_as_the_stats_do() {
+        let eps = vs_protocol::Seeds::validation();
+        let batch = gain_search_batch(&[0.5, 1.0], &eps[..3]);
+        let seen: Vec<(f64, u64)> = batch.iter().map(|(g, e)| (*g, e.seed)).collect();
+        let s0 = eps[0].seed;
+        assert_eq!(
+            seen,
+            [0.5, 0.5, 0.5, 1.0, 1.0, 1.0]
+                .iter()
+                .zip([s0, s0 + 1, s0 + 2, s0, s0 + 1, s0 + 2])
+                .map(|(&g, s)| (g, s))
+                .collect::<Vec<_>>()
+        );
+        let s = select_gain_by_costs(&[0.5, 1.0], &[3.0, 1.0, 2.0, 1.0, 1.0, 1.0]).unwrap();
+        assert_eq!((s.best, s.gain()), (1, 1.0));
+        assert_eq!(s.points[0].validation.costs, vec![3.0, 1.0, 2.0]);
+        assert!(select_gain_by_costs(&[0.5, 1.0], &[1.0, 2.0, 3.0]).is_err());
+        assert!(select_gain_by_costs(&[], &[1.0]).is_err());
+        assert!(select_gain_by_costs(&[1.0], &[]).is_err());
     }
 }

@@ -22,8 +22,14 @@ pub mod law;
 pub mod runner;
 pub mod sources;
 
-pub use experiment::{classical_markdown, run_classical, ClassicalConfig, ClassicalResults};
-pub use gains::{gain_grid, parse_gains, search_gains, select_gain, GainSearch};
+pub use experiment::{
+    classical_markdown, finished_classical, merge_classical, merged_csv, merged_markdown,
+    run_classical, ClassicalConfig, ClassicalResults, MergedRow,
+};
+pub use gains::{
+    gain_grid, gain_search_batch, parse_gains, search_gains, select_gain, select_gain_by_costs,
+    GainSearch,
+};
 pub use law::{
     ibvs_action, interaction_matrix, pbvs_action, pbvs_error, step_jacobian, IbvsLaw,
     InteractionAt, LawOutput, PbvsLaw, PoseRotation, QuadKinematics,

@@ -36,14 +36,33 @@ pub trait FeatureExtractor: Send {
     }
 
     /// Features of `images` into `out` (same length; each entry is reshaped as needed, so a
-    /// caller that reuses `out` across calls allocates nothing after the first).
+    /// caller that reuses `out` across calls allocates nothing after the first). The batch is
+    /// checked here ([`check_batch`]) and an empty one returns at once, so that every
+    /// extractor's [`FeatureExtractor::extract_frames`] sees a checked, non-empty batch.
     fn extract(
         &mut self,
         images: &[&[u8]],
         width: usize,
         height: usize,
         out: &mut [FeatureMaps],
-    ) -> Result<()>;
+    ) -> Result<()> {
+        check_batch(images, width, height, out)?;
+        if images.is_empty() {
+            return Ok(());
+        }
+        self.extract_frames(
+            Frames {
+                images,
+                width,
+                height,
+            },
+            out,
+        )
+    }
+
+    /// Features of a batch that [`FeatureExtractor::extract`] checked (non-empty, one output
+    /// per frame) into `out`, each entry reshaped as needed.
+    fn extract_frames(&mut self, frames: Frames<'_>, out: &mut [FeatureMaps]) -> Result<()>;
 
     /// Convenience: features of `images` as a new vector.
     fn extract_vec(
@@ -72,15 +91,18 @@ impl<E: FeatureExtractor + ?Sized> FeatureExtractor for Box<E> {
     fn map_size(&self, width: usize, height: usize) -> Result<(usize, usize)> {
         (**self).map_size(width, height)
     }
-    fn extract(
-        &mut self,
-        images: &[&[u8]],
-        width: usize,
-        height: usize,
-        out: &mut [FeatureMaps],
-    ) -> Result<()> {
-        (**self).extract(images, width, height, out)
+    fn extract_frames(&mut self, frames: Frames<'_>, out: &mut [FeatureMaps]) -> Result<()> {
+        (**self).extract_frames(frames, out)
     }
+}
+
+/// A batch of frames, checked by [`FeatureExtractor::extract`]: each of `images` row-major
+/// interleaved RGB of `height` x `width` x 3 bytes.
+#[derive(Clone, Copy, Debug)]
+pub struct Frames<'a> {
+    pub images: &'a [&'a [u8]],
+    pub width: usize,
+    pub height: usize,
 }
 
 /// Error unless `width` x `height` images give 32 x 32 maps by whole blocks.
@@ -151,14 +173,8 @@ impl FeatureExtractor for PixelFeatures {
         3
     }
 
-    fn extract(
-        &mut self,
-        images: &[&[u8]],
-        width: usize,
-        height: usize,
-        out: &mut [FeatureMaps],
-    ) -> Result<()> {
-        check_batch(images, width, height, out)?;
+    fn extract_frames(&mut self, frames: Frames<'_>, out: &mut [FeatureMaps]) -> Result<()> {
+        let (images, width, height) = (frames.images, frames.width, frames.height);
         let run = |(im, o): (&&[u8], &mut FeatureMaps)| {
             reshape(o, 3, FEATURE_SIZE, FEATURE_SIZE);
             pixel_features_into(im, width, height, o)

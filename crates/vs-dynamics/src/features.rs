@@ -150,12 +150,37 @@ pub fn pixel_features_into(
     height: usize,
     out: &mut FeatureMaps,
 ) -> Result<()> {
-    if width == 0 || height == 0 || width % FEATURE_SIZE != 0 || height % FEATURE_SIZE != 0 {
+    check_blocks(rgb, width, height, FEATURE_SIZE)?;
+    out.expect_shape("pixel feature output", 3, FEATURE_SIZE, FEATURE_SIZE)?;
+    let scale = 1.0 / ((width / FEATURE_SIZE) * (height / FEATURE_SIZE)) as f32;
+    block_sums(rgb, width, height, FEATURE_SIZE, |k, s| {
+        out.data[k] = s as f32 * scale
+    });
+    Ok(())
+}
+
+/// RGB block means down to `size` x `size` as bytes, rounded half up (the integer mean
+/// `(sum + n / 2) / n` of each block of n pixels), channels first: 3 x `size` x `size`.
+/// The same blocks as [`pixel_features`] (which keeps the means unrounded, at 32); `width`
+/// and `height` must be positive multiples of `size`. Images a policy sees at a lower
+/// resolution than the camera's (the TRPO baselines' pixel observations).
+pub fn block_means_u8(rgb: &[u8], width: usize, height: usize, size: usize) -> Result<Vec<u8>> {
+    check_blocks(rgb, width, height, size)?;
+    let n = ((width / size) * (height / size)) as u32;
+    let mut out = vec![0u8; 3 * size * size];
+    // A mean of bytes rounds to at most 255.
+    block_sums(rgb, width, height, size, |k, s| {
+        out[k] = ((s + n / 2) / n) as u8
+    });
+    Ok(out)
+}
+
+/// Whether `rgb` is `width` x `height` interleaved RGB that divides into `size` x `size` blocks.
+fn check_blocks(rgb: &[u8], width: usize, height: usize, size: usize) -> Result<()> {
+    if size == 0 || width == 0 || height == 0 || width % size != 0 || height % size != 0 {
         return Err(invalid(
             "image size",
-            format!(
-                "{width}x{height} must be a positive multiple of {FEATURE_SIZE} in each direction"
-            ),
+            format!("{width}x{height} must be a positive multiple of {size} in each direction"),
         ));
     }
     if rgb.len() != width * height * 3 {
@@ -165,28 +190,37 @@ pub fn pixel_features_into(
             rgb.len(),
         ));
     }
-    out.expect_shape("pixel feature output", 3, FEATURE_SIZE, FEATURE_SIZE)?;
-    let (fx, fy) = (width / FEATURE_SIZE, height / FEATURE_SIZE);
-    let scale = 1.0 / (fx * fy) as f32;
-    for by in 0..FEATURE_SIZE {
-        let mut sums = [[0u32; 3]; FEATURE_SIZE];
-        for row in by * fy..(by + 1) * fy {
-            let line = &rgb[row * width * 3..(row + 1) * width * 3];
-            for (bx, s) in sums.iter_mut().enumerate() {
-                for px in line[bx * fx * 3..(bx + 1) * fx * 3].chunks_exact(3) {
+    Ok(())
+}
+
+/// The exact integer sum of every channel of every block of the `size` x `size` grid over a
+/// checked image, handed to `emit` with its flat index `(c * size + by) * size + bx`
+/// (channels first); no allocation.
+fn block_sums(
+    rgb: &[u8],
+    width: usize,
+    height: usize,
+    size: usize,
+    mut emit: impl FnMut(usize, u32),
+) {
+    let (fx, fy) = (width / size, height / size);
+    let plane = size * size;
+    for by in 0..size {
+        for bx in 0..size {
+            let mut s = [0u32; 3];
+            for row in by * fy..(by + 1) * fy {
+                let line = &rgb[(row * width + bx * fx) * 3..(row * width + (bx + 1) * fx) * 3];
+                for px in line.chunks_exact(3) {
                     s[0] += px[0] as u32;
                     s[1] += px[1] as u32;
                     s[2] += px[2] as u32;
                 }
             }
-        }
-        for (bx, s) in sums.iter().enumerate() {
             for (c, &v) in s.iter().enumerate() {
-                out.data[(c * FEATURE_SIZE + by) * FEATURE_SIZE + bx] = v as f32 * scale;
+                emit(c * plane + by * size + bx, v);
             }
         }
     }
-    Ok(())
 }
 
 /// Per-channel standardization (y - mean_c) / std_c, with statistics over a training set.
@@ -551,7 +585,7 @@ mod tests {
     }
 
     #[test]
-    fn pixel_features_are_block_means() {
+    fn pixel_features_and_byte_block_means_are_block_means() {
         let (w, h) = (128, 64);
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let rgb: Vec<u8> = (0..w * h * 3).map(|_| rng.random()).collect();
@@ -569,6 +603,30 @@ mod tests {
         }
         assert!(pixel_features(&rgb, 100, 64).is_err());
         assert!(pixel_features(&rgb[1..], w, h).is_err());
+
+        // Byte block means round the same blocks half up: at 32 those of the pixel features
+        // (sums of 8 pixels: exact in f32).
+        let b = block_means_u8(&rgb, w, h, 32).unwrap();
+        for (m, &v) in f.data.iter().zip(&b) {
+            assert_eq!(v as f32, (m + 0.5).floor());
+        }
+        // At 16 each block sums four blocks of the pixel features (8 pixels each).
+        let b = block_means_u8(&rgb, w, h, 16).unwrap();
+        for (k, &v) in b.iter().enumerate() {
+            let (c, by, bx) = (k / 256, k / 16 % 16, k % 16);
+            let quad =
+                [(0, 0), (0, 1), (1, 0), (1, 1)].map(|(dy, dx)| f.get(c, 2 * by + dy, 2 * bx + dx));
+            let sum = quad.iter().map(|m| (m * 8.0) as u32).sum::<u32>();
+            assert_eq!(v as u32, (sum + 16) / 32);
+        }
+        assert!(block_means_u8(&rgb, w, h, 0).is_err());
+        assert!(block_means_u8(&rgb, w, h, 48).is_err());
+        // Size 1 x 1 blocks are the image itself, channels first.
+        let tiny: Vec<u8> = (0..2 * 2 * 3).map(|i| i as u8 * 20).collect();
+        assert_eq!(
+            block_means_u8(&tiny, 2, 2, 2).unwrap(),
+            vec![0, 60, 120, 180, 20, 80, 140, 200, 40, 100, 160, 220]
+        );
     }
 
     #[test]

@@ -38,8 +38,10 @@ pub use checkpoint::TrainCheckpoint;
 #[cfg(feature = "train")]
 pub use dataset::{DatasetFeatures, DynamicsDataset, FeatureData, FeatureDtype};
 pub use error::{DynamicsError, Result};
-pub use extractor::{FeatureExtractor, PixelFeatures};
-pub use features::{cl_index, pixel_features, FeatureMaps, FeaturePyramid, Standardizer};
+pub use extractor::{FeatureExtractor, Frames, PixelFeatures};
+pub use features::{
+    block_means_u8, cl_index, pixel_features, FeatureMaps, FeaturePyramid, Standardizer,
+};
 pub use io::write_atomic;
 pub use model::{ModelFile, ModelHeader};
 pub use policy::ServoPolicy;

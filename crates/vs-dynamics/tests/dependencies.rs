@@ -1,42 +1,71 @@
 //! vs-dynamics is what an onboard controller embeds: its dependency tree must hold no
 //! simulator, renderer, physics engine, Python or torch (SPEC section 4, CONVENTIONS).
 
-#[test]
-fn dependency_tree_has_no_simulator_renderer_or_python() {
-    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
-    let manifest = concat!(env!("CARGO_MANIFEST_DIR"), "/Cargo.toml");
-    let out = std::process::Command::new(cargo)
-        .args([
-            "tree",
-            "--offline",
-            "--manifest-path",
-            manifest,
-            "-p",
-            "vs-dynamics",
-            "-e",
-            "normal,build",
-            "--prefix",
-            "none",
-        ])
+use std::ffi::OsStr;
+
+/// The workspace root.
+const ROOT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../..");
+
+/// Run `cargo <args> --offline --manifest-path <workspace>` (in the lean build's own target
+/// directory, target/lean, when `lean`) and return its stdout; a failure fails the test with
+/// cargo's stderr.
+fn cargo<I: AsRef<OsStr>>(args: impl IntoIterator<Item = I>, lean: bool) -> String {
+    let mut cmd = std::process::Command::new(env!("CARGO"));
+    let mut args: Vec<std::ffi::OsString> = args.into_iter().map(|a| a.as_ref().into()).collect();
+    let what = args
+        .iter()
+        .map(|a| a.to_string_lossy().into_owned())
+        .collect::<Vec<_>>()
+        .join(" ");
+    args.splice(
+        1..1,
+        [
+            "--offline".into(),
+            "--manifest-path".into(),
+            format!("{ROOT}/Cargo.toml").into(),
+        ],
+    );
+    cmd.args(args);
+    if lean {
+        cmd.env("CARGO_TARGET_DIR", format!("{ROOT}/target/lean"));
+    }
+    let out = cmd
         .output()
-        .expect("run cargo tree");
+        .unwrap_or_else(|e| panic!("run cargo {what}: {e}"));
     assert!(
         out.status.success(),
-        "cargo tree failed: {}",
+        "cargo {what} failed:\n{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let tree = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        tree.lines()
-            .next()
-            .is_some_and(|l| l.starts_with("vs-dynamics")),
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+/// The crate names in vs-dynamics' dependency tree (itself first) along `edges`, with the
+/// features `features` (e.g. `--no-default-features`).
+fn tree_names(features: &[&str], edges: &str) -> Vec<String> {
+    let mut args = vec!["tree", "-p", "vs-dynamics"];
+    args.extend(features);
+    args.extend(["-e", edges, "--prefix", "none"]);
+    let tree = cargo(args, false);
+    let names: Vec<String> = tree
+        .lines()
+        .filter_map(|l| l.split_whitespace().next())
+        .map(str::to_string)
+        .collect();
+    assert_eq!(
+        names.first().map(String::as_str),
+        Some("vs-dynamics"),
         "unexpected output:\n{tree}"
     );
+    names
+}
+
+#[test]
+fn dependency_tree_has_no_simulator_renderer_or_python() {
     let forbidden = [
         "wgpu", "rapier", "pyo3", "numpy", "tch", "torch", "vs-sim", "vs-fqi", "vs-py", "winit",
     ];
-    for line in tree.lines() {
-        let name = line.split_whitespace().next().unwrap_or("");
+    for name in tree_names(&[], "normal,build") {
         for f in forbidden {
             assert!(
                 !(name == f
@@ -54,61 +83,9 @@ fn dependency_tree_has_no_simulator_renderer_or_python() {
 /// on the lock of the build running this test nor rebuilds from scratch on every run.
 #[test]
 fn lean_build_has_no_training_progress_bars_or_thread_pool() {
-    let cargo = env!("CARGO");
-    let root = concat!(env!("CARGO_MANIFEST_DIR"), "/../..");
-    let workspace = format!("{root}/Cargo.toml");
-    let build = std::process::Command::new(cargo)
-        .args([
-            "build",
-            "--offline",
-            "--release",
-            "--manifest-path",
-            &workspace,
-            "-p",
-            "vs-dynamics",
-            "--no-default-features",
-            "--lib",
-        ])
-        .env("CARGO_TARGET_DIR", format!("{root}/target/lean"))
-        .output()
-        .expect("run cargo build");
-    assert!(
-        build.status.success(),
-        "the lean build (cargo build -p vs-dynamics --no-default-features --lib) failed:\n{}",
-        String::from_utf8_lossy(&build.stderr)
-    );
-
-    let out = std::process::Command::new(cargo)
-        .args([
-            "tree",
-            "--offline",
-            "--manifest-path",
-            &workspace,
-            "-p",
-            "vs-dynamics",
-            "--no-default-features",
-            "-e",
-            "normal",
-            "--prefix",
-            "none",
-        ])
-        .output()
-        .expect("run cargo tree");
-    assert!(
-        out.status.success(),
-        "cargo tree failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let tree = String::from_utf8_lossy(&out.stdout);
-    let names: Vec<&str> = tree
-        .lines()
-        .filter_map(|l| l.split_whitespace().next())
-        .collect();
-    assert_eq!(
-        names.first(),
-        Some(&"vs-dynamics"),
-        "unexpected output:\n{tree}"
-    );
+    let lean = ["-p", "vs-dynamics", "--no-default-features"];
+    cargo(["build", "--release", "--lib"].iter().chain(&lean), true);
+    let names = tree_names(&["--no-default-features"], "normal");
     // The thread pool, the progress bars, and what only training needs (dense linear algebra,
     // random initialisation and sampling, f16 feature sets).
     let absent = [
@@ -123,13 +100,16 @@ fn lean_build_has_no_training_progress_bars_or_thread_pool() {
     ];
     for name in absent {
         assert!(
-            !names.contains(&name),
-            "the lean vs-dynamics build depends on {name}:\n{tree}"
+            !names.iter().any(|n| n == name),
+            "the lean vs-dynamics build depends on {name}: {names:?}"
         );
     }
     // The loader and the servo stay in.
     for name in ["safetensors", "nalgebra", "serde_json"] {
-        assert!(names.contains(&name), "lean tree lacks {name}:\n{tree}");
+        assert!(
+            names.iter().any(|n| n == name),
+            "lean tree lacks {name}: {names:?}"
+        );
     }
 }
 
@@ -205,36 +185,25 @@ fn lean_servo_gives_bitwise_the_full_builds_actions() {
         .collect();
 
     // The lean build's, from the files.
-    let root = concat!(env!("CARGO_MANIFEST_DIR"), "/../..");
-    let out = std::process::Command::new(env!("CARGO"))
-        .args([
-            "run",
-            "--offline",
-            "--release",
-            "--quiet",
-            "--manifest-path",
-            &format!("{root}/Cargo.toml"),
-            "-p",
-            "vs-dynamics",
-            "--no-default-features",
-            "--example",
-            "lean_servo",
-            "--",
-        ])
-        .args([&model_path, &theta_path, &feats_path])
-        .env("CARGO_TARGET_DIR", format!("{root}/target/lean"))
-        .output()
-        .expect("run cargo run --example lean_servo");
-    let _ = std::fs::remove_dir_all(&dir);
-    assert!(
-        out.status.success(),
-        "the lean servo example failed:\n{}",
-        String::from_utf8_lossy(&out.stderr)
+    let out = cargo(
+        [
+            OsStr::new("run"),
+            OsStr::new("--release"),
+            OsStr::new("--quiet"),
+            OsStr::new("-p"),
+            OsStr::new("vs-dynamics"),
+            OsStr::new("--no-default-features"),
+            OsStr::new("--example"),
+            OsStr::new("lean_servo"),
+            OsStr::new("--"),
+            model_path.as_os_str(),
+            theta_path.as_os_str(),
+            feats_path.as_os_str(),
+        ],
+        true,
     );
-    let got: Vec<String> = String::from_utf8_lossy(&out.stdout)
-        .lines()
-        .map(str::to_string)
-        .collect();
+    let _ = std::fs::remove_dir_all(&dir);
+    let got: Vec<String> = out.lines().map(str::to_string).collect();
     assert_eq!(got, expected, "lean build vs full build actions");
     assert!(
         expected.iter().any(|a| a != "[0.0, 0.0, 0.0, 0.0]"),

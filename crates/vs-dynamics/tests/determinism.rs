@@ -3,6 +3,8 @@
 //! runs inside rayon pools of 1, 2 and 3 threads (a pool's `install` also governs every
 //! `par_iter` inside it).
 
+mod common;
+
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use vs_dynamics::train::{train, TrainReport};
@@ -23,21 +25,13 @@ fn in_pool<T: Send>(threads: usize, f: impl FnOnce() -> T + Send) -> T {
 fn dataset() -> DynamicsDataset {
     let mut rng = ChaCha8Rng::seed_from_u64(21);
     let (n, t) = (5, 6);
-    DynamicsDataset {
-        n_traj: n,
-        horizon: t,
-        height: 128,
-        width: 128,
-        images: (0..n * (t + 1) * 128 * 128 * 3)
-            .map(|_| rng.random())
-            .collect(),
-        actions: (0..n * t * 4)
-            .map(|_| rng.random_range(-1.0..1.0))
-            .collect(),
-        car_models: vec![0; n],
-        features: None,
-        metadata: Default::default(),
-    }
+    let images = (0..n * (t + 1) * 128 * 128 * 3)
+        .map(|_| rng.random())
+        .collect();
+    let actions = (0..n * t * 4)
+        .map(|_| rng.random_range(-1.0..1.0))
+        .collect();
+    common::frames_dataset(n, t, images, actions)
 }
 
 fn params() -> TrainParams {

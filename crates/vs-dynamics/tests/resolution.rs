@@ -3,6 +3,8 @@
 //! round-trip through their files; the pyramid's base size is a property of the data set and
 //! the model, and one of one resolution refuses the other.
 
+mod common;
+
 use std::collections::BTreeMap;
 
 use rand::{Rng, SeedableRng};
@@ -46,17 +48,7 @@ fn dataset(rng: &mut ChaCha8Rng) -> DynamicsDataset {
             }
         }
     }
-    DynamicsDataset {
-        n_traj,
-        horizon,
-        height: SIZE,
-        width: SIZE,
-        images,
-        actions,
-        car_models: vec![0; n_traj],
-        features: None,
-        metadata: BTreeMap::new(),
-    }
+    common::frames_dataset(n_traj, horizon, images, actions)
 }
 
 /// RGB block means at `base` x `base`: a stand-in extractor of that resolution.

@@ -294,6 +294,17 @@ fn hex(bytes: &[u8]) -> String {
 }
 
 impl Cell {
+    /// The cell's point but for the axis `shown` (which a table shows in a column of its
+    /// own), as `key=value, ...` with dotted keys by their last part ("" when none).
+    pub fn other_axes(&self, shown: &str) -> String {
+        self.point
+            .iter()
+            .filter(|(k, _)| k != shown)
+            .map(|(k, v)| format!("{}={}", k.rsplit('.').next().unwrap_or(k), text_of(v)))
+            .collect::<Vec<_>>()
+            .join(", ")
+    }
+
     /// The cell's whole run config: its overrides applied onto `base` (the scheduler's),
     /// validated (errors name the key path).
     pub fn config(&self, base: &RunConfig) -> Result<RunConfig> {
@@ -432,15 +443,7 @@ pub fn write_merged(out: &Path, grid: &Grid, res: &SweepResults) -> Result<()> {
         .iter()
         .map(|label| {
             let cell = grid.cells.iter().find(|c| &c.label == label);
-            cell.map(|c| {
-                c.point
-                    .iter()
-                    .filter(|(k, _)| k != "features")
-                    .map(|(k, v)| format!("{}={}", k.rsplit('.').next().unwrap_or(k), text_of(v)))
-                    .collect::<Vec<_>>()
-                    .join(", ")
-            })
-            .unwrap_or_default()
+            cell.map(|c| c.other_axes("features")).unwrap_or_default()
         })
         .collect();
     let rows = merged_rows(res, &extra);
@@ -454,18 +457,14 @@ pub fn write_merged(out: &Path, grid: &Grid, res: &SweepResults) -> Result<()> {
         for row in rows.iter().skip(k).take(r.results.len()) {
             let q = |s: &str| format!("\"{}\"", s.replace('"', "\"\""));
             csv.push_str(&format!(
-                "{},{},{},{},{},{},{},{},{},{},{}\n",
+                "{},{},{},{},{},{},{}\n",
                 q(label),
                 q(&row.features),
                 q(&row.method),
                 row.training_trajectories,
                 row.selection_trajectories,
-                row.train_cars.mean,
-                row.train_cars.stderr,
-                row.train_cars.costs.len(),
-                row.novel_cars.mean,
-                row.novel_cars.stderr,
-                row.novel_cars.costs.len(),
+                row.train_cars.csv_fields(),
+                row.novel_cars.csv_fields(),
             ));
         }
         k += r.results.len();

@@ -24,7 +24,7 @@ use std::path::{Path, PathBuf};
 use serde::Deserialize;
 use sha2::{Digest, Sha256};
 use vs_dynamics::error::{DynamicsError, Result as DynResult};
-use vs_dynamics::extractor::{check_batch, reshape, FeatureExtractor};
+use vs_dynamics::extractor::{reshape, FeatureExtractor, Frames};
 use vs_dynamics::features::FeatureMaps;
 
 use crate::FeatureError;
@@ -1046,18 +1046,9 @@ impl FeatureExtractor for OnnxFeatures {
         Ok(self.meta.map)
     }
 
-    fn extract(
-        &mut self,
-        images: &[&[u8]],
-        width: usize,
-        height: usize,
-        out: &mut [FeatureMaps],
-    ) -> DynResult<()> {
-        check_batch(images, width, height, out)?;
+    fn extract_frames(&mut self, frames: Frames<'_>, out: &mut [FeatureMaps]) -> DynResult<()> {
+        let (images, width, height) = (frames.images, frames.width, frames.height);
         let (fh, fw) = self.map_size(width, height)?;
-        if images.is_empty() {
-            return Ok(());
-        }
         let plane = self.meta.channels * fh * fw;
         let step = self.backend.max_batch().max(1);
         for (k, (imgs, outs)) in images.chunks(step).zip(out.chunks_mut(step)).enumerate() {

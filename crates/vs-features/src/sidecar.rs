@@ -14,7 +14,7 @@ use std::sync::{Arc, Mutex};
 
 use serde::Deserialize;
 use vs_dynamics::error::{DynamicsError, Result as DynResult};
-use vs_dynamics::extractor::{check_batch, reshape, FeatureExtractor};
+use vs_dynamics::extractor::{reshape, FeatureExtractor, Frames};
 use vs_dynamics::features::FeatureMaps;
 
 use crate::FeatureError;
@@ -278,17 +278,8 @@ impl FeatureExtractor for TorchSidecar {
         Ok(self.map)
     }
 
-    fn extract(
-        &mut self,
-        images: &[&[u8]],
-        width: usize,
-        height: usize,
-        out: &mut [FeatureMaps],
-    ) -> DynResult<()> {
-        check_batch(images, width, height, out)?;
-        if images.is_empty() {
-            return Ok(());
-        }
+    fn extract_frames(&mut self, frames: Frames<'_>, out: &mut [FeatureMaps]) -> DynResult<()> {
+        let (images, width, height) = (frames.images, frames.width, frames.height);
         let mut head = Vec::with_capacity(16);
         head.extend_from_slice(REQ);
         for v in [images.len(), height, width] {

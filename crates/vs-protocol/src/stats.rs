@@ -42,6 +42,12 @@ impl EvalStats {
             costs,
         })
     }
+
+    /// The three CSV fields `mean,stderr,n` of a results table (the columns `*_mean`,
+    /// `*_se`, `*_n`).
+    pub fn csv_fields(&self) -> String {
+        format!("{},{},{}", self.mean, self.stderr, self.costs.len())
+    }
 }
 
 #[cfg(test)]
@@ -55,6 +61,10 @@ mod tests {
         // sample var = (4 + 1 + 0 + 9) / 3 = 14/3; stderr = sqrt(14/3 / 4)
         assert!((s.stderr - (14.0f64 / 12.0).sqrt()).abs() < 1e-12);
         assert_eq!(s.costs, vec![1.0, 2.0, 3.0, 6.0]);
+        assert_eq!(
+            EvalStats::from_costs(vec![1.0, 2.0]).unwrap().csv_fields(),
+            "1.5,0.5,2"
+        );
         assert_eq!(EvalStats::from_costs(vec![5.0]).unwrap().stderr, 0.0);
         assert!(matches!(
             EvalStats::from_costs(vec![]),

@@ -8,28 +8,31 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
+use serde_json::Value;
 use vs_baselines::experiment::validate_config;
 use vs_baselines::{classical_markdown, parse_gains, run_classical as run, ClassicalConfig};
 use vs_experiment::validate::validate_task;
 
-use crate::errors::{run_long, value_err, IntoPy, PyErrSlot};
+use crate::errors::{run_long, value_err, PyErrSlot};
 use crate::learn::{in_pool, progress, thread_pool};
-use crate::params::{from_json, merged};
+use crate::params::{from_json, to_json};
 
-/// `config` with a `gains` string ("lo:hi:step" or "g1,g2,...", as `baselines --gains`)
-/// replaced by its list of gains.
-fn with_gain_list<'py>(config: &Bound<'py, PyDict>) -> PyResult<Bound<'py, PyDict>> {
-    let c = config.copy()?;
-    if let Some(g) = c.get_item("gains")? {
-        if let Ok(s) = g.extract::<String>() {
-            let gains = parse_gains(&s).map_err(|e| value_err(format!("config: {e}")))?;
-            c.set_item("gains", gains)?;
-        }
+/// The ClassicalConfig of the overrides `over` (JSON of a Python dict: ClassicalConfig's
+/// keys, `gains` a list or a "lo:hi:step" / "g1,g2,..." string, as `baselines --gains`),
+/// validated; the message names what is wrong.
+pub fn classical_config(mut over: Value) -> Result<ClassicalConfig, String> {
+    if let Some(Value::String(s)) = over.get("gains") {
+        let gains = parse_gains(s).map_err(|e| format!("config: {e}"))?;
+        over["gains"] = gains.into();
     }
-    Ok(c)
+    let cfg: ClassicalConfig = vs_experiment::config::overlay(&ClassicalConfig::default(), over)
+        .map_err(|e| format!("config: {e}"))?;
+    validate_task(&cfg.task).map_err(|e| format!("config: {e}"))?;
+    validate_config(&cfg).map_err(|e| e.to_string())?;
+    Ok(cfg)
 }
 
-fn write(path: &Path, text: &str) -> anyhow::Result<()> {
+pub fn write(path: &Path, text: &str) -> anyhow::Result<()> {
     vs_dynamics::write_atomic(path, text.as_bytes())
         .with_context(|| format!("writing {}", path.display()))
 }
@@ -50,10 +53,11 @@ pub fn run_classical<'py>(
     progress: bool,
     threads: Option<usize>,
 ) -> PyResult<Bound<'py, PyAny>> {
-    let over = config.map(with_gain_list).transpose()?;
-    let cfg: ClassicalConfig = merged(over.as_ref(), "config")?;
-    validate_task(&cfg.task).map_err(|e| value_err(format!("config: {e}")))?;
-    validate_config(&cfg).py()?;
+    let over = match config {
+        Some(c) => to_json(c.as_any())?,
+        None => Value::Object(Default::default()),
+    };
+    let cfg = classical_config(over).map_err(value_err)?;
     let pool = thread_pool(threads)?;
     let slot = PyErrSlot::default();
     let r = run_long(py, &slot, || -> anyhow::Result<_> {

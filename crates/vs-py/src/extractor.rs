@@ -8,7 +8,7 @@ use numpy::ndarray::Array4;
 use numpy::IntoPyArray;
 use pyo3::prelude::*;
 use vs_dynamics::error::{DynamicsError, Result as DynResult};
-use vs_dynamics::extractor::{check_batch, reshape, FeatureExtractor};
+use vs_dynamics::extractor::{reshape, FeatureExtractor, Frames};
 use vs_dynamics::features::FeatureMaps;
 
 use crate::arrays::finite_f32;
@@ -132,17 +132,8 @@ impl FeatureExtractor for PyExtractor {
         Ok(self.map)
     }
 
-    fn extract(
-        &mut self,
-        images: &[&[u8]],
-        width: usize,
-        height: usize,
-        out: &mut [FeatureMaps],
-    ) -> DynResult<()> {
-        check_batch(images, width, height, out)?;
-        if images.is_empty() {
-            return Ok(());
-        }
+    fn extract_frames(&mut self, frames: Frames<'_>, out: &mut [FeatureMaps]) -> DynResult<()> {
+        let (images, width, height) = (frames.images, frames.width, frames.height);
         let n = images.len();
         let mut flat = Vec::with_capacity(n * height * width * 3);
         for im in images {

@@ -316,16 +316,54 @@ pub struct PyStandardizer {
     pub inner: Standardizer,
 }
 
-fn maps_of(a: &[f32], shape: &[usize]) -> Vec<FeatureMaps> {
-    let (c, h, w) = (shape[1], shape[2], shape[3]);
-    a.chunks_exact(c * h * w)
+/// Raw feature maps float32 (N, C, H, W), finite, as maps, with the array's shape.
+fn maps_arg(features: &Bound<'_, PyAny>, name: &str) -> PyResult<(Vec<FeatureMaps>, Vec<usize>)> {
+    let a = finite_f32(features, name, "(N, C, H, W) float32", &[None; 4])?;
+    let (c, h, w) = (a.shape[1], a.shape[2], a.shape[3]);
+    let maps = a
+        .as_slice()
+        .chunks_exact(c * h * w)
         .map(|d| FeatureMaps {
             channels: c,
             height: h,
             width: w,
             data: d.to_vec(),
         })
-        .collect()
+        .collect();
+    Ok((maps, a.shape))
+}
+
+/// The pyramid of `model` for raw features float32 (C, h, w) at its base level: standardized
+/// by its standardizer (none: identity), then pooled to its levels.
+fn model_pyramid(
+    model: &ModelFile,
+    features: &Bound<'_, PyAny>,
+    name: &str,
+) -> PyResult<FeaturePyramid> {
+    let c = model.dynamics.channels;
+    let (h, w) = model
+        .dynamics
+        .level_sizes()
+        .first()
+        .copied()
+        .unwrap_or((FEATURE_SIZE, FEATURE_SIZE));
+    let a = finite_f32(
+        features,
+        name,
+        &format!("({c}, {h}, {w}) float32"),
+        &[Some(c), Some(h), Some(w)],
+    )?;
+    let raw = FeatureMaps::new(c, h, w, a.as_slice().to_vec()).py()?;
+    raw_pyramid(model, &raw)
+}
+
+/// The pyramid of `model` for raw base-level maps `raw`.
+fn raw_pyramid(model: &ModelFile, raw: &FeatureMaps) -> PyResult<FeaturePyramid> {
+    let std = model
+        .standardizer
+        .clone()
+        .unwrap_or_else(|| Standardizer::identity(raw.channels));
+    FeaturePyramid::build(raw, &std, model.dynamics.n_levels()).py()
 }
 
 #[pymethods]
@@ -334,13 +372,7 @@ impl PyStandardizer {
     #[staticmethod]
     fn fit(features: &Bound<'_, PyAny>) -> PyResult<Self> {
         guard(|| {
-            let a = finite_f32(
-                features,
-                "features",
-                "(N, C, H, W) float32",
-                &[None, None, None, None],
-            )?;
-            let maps = maps_of(a.as_slice(), &a.shape);
+            let (maps, _) = maps_arg(features, "features")?;
             Ok(Self {
                 inner: Standardizer::fit(&maps).py()?,
             })
@@ -374,17 +406,12 @@ impl PyStandardizer {
         features: &Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyAny>> {
         guard(|| {
-            let a = finite_f32(
-                features,
-                "features",
-                "(N, C, H, W) float32",
-                &[None, None, None, None],
-            )?;
-            let mut out = Vec::with_capacity(a.as_slice().len());
-            for m in maps_of(a.as_slice(), &a.shape) {
+            let (maps, shape) = maps_arg(features, "features")?;
+            let mut out = Vec::with_capacity(shape.iter().product());
+            for m in maps {
                 out.extend(self.inner.apply(&m).py()?.data);
             }
-            Ok(to_numpy(py, out, &a.shape)?.into_any())
+            Ok(to_numpy(py, out, &shape)?.into_any())
         })
     }
 
@@ -403,26 +430,7 @@ pub struct PyModel {
 
 impl PyModel {
     fn pyramid_of(&self, features: &Bound<'_, PyAny>, name: &str) -> PyResult<FeaturePyramid> {
-        let m = &self.inner;
-        let c = m.dynamics.channels;
-        let (h, w) = m
-            .dynamics
-            .level_sizes()
-            .first()
-            .copied()
-            .unwrap_or((FEATURE_SIZE, FEATURE_SIZE));
-        let a = finite_f32(
-            features,
-            name,
-            &format!("({c}, {h}, {w}) float32"),
-            &[Some(c), Some(h), Some(w)],
-        )?;
-        let raw = FeatureMaps::new(c, h, w, a.as_slice().to_vec()).py()?;
-        let std = m
-            .standardizer
-            .clone()
-            .unwrap_or_else(|| Standardizer::identity(c));
-        FeaturePyramid::build(&raw, &std, m.dynamics.n_levels()).py()
+        model_pyramid(&self.inner, features, name)
     }
 }
 
@@ -732,15 +740,6 @@ impl PyServo {
         Ok(me)
     }
 
-    fn raw_pyramid(&self, raw: &FeatureMaps) -> PyResult<FeaturePyramid> {
-        let std = self
-            .model
-            .standardizer
-            .clone()
-            .unwrap_or_else(|| Standardizer::identity(raw.channels));
-        FeaturePyramid::build(raw, &std, self.model.dynamics.n_levels()).py()
-    }
-
     fn image_pyramid(
         &mut self,
         py: Python<'_>,
@@ -756,21 +755,7 @@ impl PyServo {
             .map_err(|_| value_err("the servo's extractor failed earlier (poisoned)"))?;
         let img = a.as_slice();
         let maps = run_long(py, &slot, || ex.extract_vec(&[img], w, h))?;
-        self.raw_pyramid(&maps[0])
-    }
-
-    fn feature_pyramid(&self, features: &Bound<'_, PyAny>, name: &str) -> PyResult<FeaturePyramid> {
-        let d = &self.model.dynamics;
-        let (h, w) = d.level_sizes()[0];
-        let c = d.channels;
-        let a = finite_f32(
-            features,
-            name,
-            &format!("({c}, {h}, {w}) float32"),
-            &[Some(c), Some(h), Some(w)],
-        )?;
-        let raw = FeatureMaps::new(c, h, w, a.as_slice().to_vec()).py()?;
-        self.raw_pyramid(&raw)
+        raw_pyramid(&self.model, &maps[0])
     }
 
     fn set_goal_any(&mut self, py: Python<'_>, goal: &Bound<'_, PyAny>) -> PyResult<()> {
@@ -788,7 +773,7 @@ impl PyServo {
         let y = if is_image {
             self.image_pyramid(py, goal, "goal")?
         } else {
-            self.feature_pyramid(goal, "goal")?
+            model_pyramid(&self.model, goal, "goal")?
         };
         self.servo.set_goal(&y).py()
     }
@@ -830,7 +815,7 @@ impl PyServo {
         py: Python<'py>,
         features: &Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyAny>> {
-        let y = self.feature_pyramid(features, "features")?;
+        let y = model_pyramid(&self.model, features, "features")?;
         let u = guard(|| self.servo.act(&y).py())?;
         Ok(to_numpy(py, u.to_vec(), &[4])?.into_any())
     }

@@ -9,6 +9,7 @@ mod classical_run;
 mod env;
 mod errors;
 mod extractor;
+mod files;
 mod learn;
 mod params;
 mod protocol;
@@ -55,6 +56,10 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(protocol::gain_grid, m)?)?;
     m.add_function(wrap_pyfunction!(protocol::parse_gains, m)?)?;
     m.add_function(wrap_pyfunction!(sweep::sweep_grid, m)?)?;
+    m.add_function(wrap_pyfunction!(protocol::gain_search_batch, m)?)?;
+    m.add_function(wrap_pyfunction!(protocol::select_gain, m)?)?;
+    m.add_function(wrap_pyfunction!(files::block_means, m)?)?;
+    m.add_function(wrap_pyfunction!(files::file_sha256, m)?)?;
     m.add_function(wrap_pyfunction!(sweep::sweep_cell_done, m)?)?;
     m.add_function(wrap_pyfunction!(sweep::sweep_merge, m)?)?;
     m.add_function(wrap_pyfunction!(sweep::sweep_artifact_key, m)?)?;

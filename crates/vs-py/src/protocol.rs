@@ -55,3 +55,28 @@ pub fn gain_grid(lo: f64, hi: f64, step: f64) -> PyResult<Vec<f64>> {
 pub fn parse_gains(gains: &str) -> PyResult<Vec<f64>> {
     guard(|| vs_baselines::parse_gains(gains).py())
 }
+
+/// The gain search's batch on the protocol's validation episodes: every gain on every
+/// episode, gain-major, as `(gain, car_set, seed)` (vs_baselines::gain_search_batch, the
+/// batch `baselines classical` rolls out).
+#[pyfunction]
+pub fn gain_search_batch(gains: Vec<f64>) -> Vec<(f64, &'static str, u64)> {
+    vs_baselines::gain_search_batch(&gains, &Seeds::validation())
+        .into_iter()
+        .map(|(g, e)| (g, e.car_set.name(), e.seed))
+        .collect()
+}
+
+/// The gain search's outcome from the costs of its batch (one per (gain, episode),
+/// gain-major, as `gain_search_batch` lays it out): a dict `{"points": [{"gain",
+/// "validation": {"mean", "stderr", "costs"}}], "best"}`, best the lowest mean validation
+/// cost (the smallest such gain on ties) (vs_baselines::select_gain_by_costs).
+#[pyfunction]
+pub fn select_gain<'py>(
+    py: Python<'py>,
+    gains: Vec<f64>,
+    costs: Vec<f64>,
+) -> PyResult<Bound<'py, PyAny>> {
+    let s = guard(|| vs_baselines::select_gain_by_costs(&gains, &costs).py())?;
+    crate::params::from_json(py, &s)
+}

@@ -122,9 +122,10 @@ def policy_rate(make: Callable[[], Any], task: Optional[Dict[str, Any]] = None,
 def run_opencv(out: str, sources: Sequence[str], gains: Sequence[float], n_test: int = 100,
                n_envs: int = 16, task: Optional[Dict[str, Any]] = None,
                progress: bool = True) -> Dict[str, Any]:
-    """Gain selection on the 10 validation trajectories and test on ``n_test`` trajectories of
-    each car set, for each OpenCV point source; writes ``out/results.json`` (resumable: a
-    source already there with the same gains and n_test is kept) and ``out/results.md``."""
+    """Gain selection on the 10 validation trajectories (the Rust baselines' batch and
+    selection) and test on ``n_test`` trajectories of each car set, for each OpenCV point
+    source; writes ``out/results.json`` (resumable: a source already there with the same gains
+    and n_test is kept) and ``out/results.md``."""
     import cv2
 
     from .opencv import surf_available
@@ -159,14 +160,14 @@ def run_opencv(out: str, sources: Sequence[str], gains: Sequence[float], n_test:
             continue
         label, make = known[sid]
         t0 = time.perf_counter()
-        val = ep.validation_episodes()
-        batch = [ep.Episode(e.car_set, e.seed, tag=g) for g in gains for e in val]
+        # The Rust gain search's batch and selection (vs_baselines::gain_search_batch,
+        # select_gain_by_costs): every gain on the validation episodes, the lowest mean wins.
+        batch = [ep.Episode(cs, seed, tag=g) for g, cs, seed in _core.gain_search_batch(gains)]
         pol = make(None, task)
         r = ep.run_episodes(pol, batch, n_envs, task)
-        points = []
-        for k, g in enumerate(gains):
-            points.append({"gain": g, **_stats(r.costs[k * len(val):(k + 1) * len(val)])})
-        best = min(range(len(points)), key=lambda k: (points[k]["mean"], k))
+        search = _core.select_gain(list(gains), [float(c) for c in r.costs])
+        points = [{"gain": p["gain"], **p["validation"]} for p in search["points"]]
+        best = search["best"]
         gain = points[best]["gain"]
         search_s = time.perf_counter() - t0
         if progress:

@@ -140,17 +140,6 @@ class ObsBuilder:
         state between steps; the others ignore it)."""
 
 
-def _block_mean(images: np.ndarray, size: int) -> np.ndarray:
-    n, h, w, c = images.shape
-    if h % size or w % size:
-        raise InvalidInputError(f"pixel_size {size} must divide the image size {h}x{w}")
-    f = h // size
-    if f == 1:
-        return images
-    s = images.reshape(n, size, f, size, f, c).astype(np.uint32).sum(axis=(2, 4))
-    return ((s + (f * f) // 2) // (f * f)).astype(np.uint8)
-
-
 class GoalCache:
     """Per-task goal-derived arrays, recomputed for tasks that start an episode."""
 
@@ -184,10 +173,12 @@ class PixelObs(ObsBuilder):
     def __init__(self, size: int = 64):
         self.size = size
         self.space = spaces.Box(0, 255, (6, size, size), np.uint8)
-        self._goal = GoalCache(lambda g: _block_mean(g, size).transpose(0, 3, 1, 2).copy())
+        # Block means rounded to bytes, channels first: the Rust pixel blocks
+        # (vs_dynamics::block_means_u8).
+        self._goal = GoalCache(lambda g: _core.block_means(np.ascontiguousarray(g), size))
 
     def build(self, step: ep.Step) -> np.ndarray:
-        cur = _block_mean(step.images, self.size).transpose(0, 3, 1, 2)
+        cur = _core.block_means(np.ascontiguousarray(step.images), self.size)
         return np.ascontiguousarray(np.concatenate([cur, self._goal.get(step)], axis=1))
 
 

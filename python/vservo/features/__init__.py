@@ -18,7 +18,6 @@ Inference runs batched under :func:`torch.inference_mode` with a configurable th
 
 from __future__ import annotations
 
-import hashlib
 import os
 from typing import Optional, Tuple
 
@@ -27,6 +26,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from .. import _core
 from . import efficientnet as _eff
 from . import resolution as _res
 from . import vgg as _vgg
@@ -96,11 +96,8 @@ class _EffBody(nn.Module):
 
 
 def _file_digest(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()[:16]
+    """The first 16 hex digits of the file's SHA-256 (the Rust cache's digest)."""
+    return _core.file_sha256(path)[:16]
 
 
 def _onnxruntime_available() -> bool:
