@@ -235,6 +235,8 @@ fn crate_dependencies_point_one_way() {
         ("vs-features", &["vs-dynamics"]),
         ("vs-fqi", &["vs-dynamics", "vs-protocol"]),
         ("vs-baselines", &["vs-sim", "vs-dynamics", "vs-protocol"]),
+        // vs-experiment composes: the imitate method's ground-truth teacher is a classical
+        // law (vs-baselines) handed to a vs-fqi algorithm that knows no simulator (issue 35).
         (
             "vs-experiment",
             &[
@@ -243,6 +245,7 @@ fn crate_dependencies_point_one_way() {
                 "vs-features",
                 "vs-protocol",
                 "vs-fqi",
+                "vs-baselines",
             ],
         ),
         (
@@ -255,10 +258,10 @@ fn crate_dependencies_point_one_way() {
                 "vs-fqi",
                 "vs-baselines",
                 "vs-experiment",
+                "vs-bag",
             ],
         ),
         (
-                "vs-bag",
             "vs-py",
             &[
                 "vs-sim",

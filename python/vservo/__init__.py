@@ -213,6 +213,26 @@ def cem(model: BilinearDynamics, features: Optional[FeatureFn] = None, space: st
     return _learn(_core.cem(model, features, space, task, parallel, progress, params, servo))
 
 
+def imitate(model: BilinearDynamics, features: Optional[FeatureFn] = None,
+            rounds: Optional[int] = None, rollouts_per_round: Optional[int] = None,
+            reg: Optional[float] = None, teacher: Optional[str] = None,
+            task: Optional[Dict[str, Any]] = None, parallel: Optional[int] = None,
+            progress: bool = True, servo: Optional[ServoSpec] = None,
+            **params: Any) -> Dict[str, Any]:
+    """Imitation of a ground-truth teacher (issue 35): DAgger rounds in which ``teacher``
+    (a classical baseline id, default "ibvs-bbox" at ``teacher_gain`` 1.30) labels the states
+    the servo visits, and theta is fitted by inverse optimal control (the teacher's action
+    makes the servo's gradient vanish: a nonnegative least squares with mean(w) = 1,
+    regularized by ``reg`` toward theta = 1). These and the other keywords override the
+    ``[imitate]`` table (``first``, ``passes``, ``aggregate``, ``validation_episodes``,
+    ``residual_episodes``). Returns a dict: ``best_theta`` (a Theta), ``result`` (rounds,
+    validations, trajectories) and ``held_out`` (the residual on train and novel cars)."""
+    _no_servo_keys("imitate", params)
+    params = dict(params, **_given(rounds=rounds, rollouts_per_round=rollouts_per_round,
+                                   reg=reg, teacher=teacher))
+    return _core.imitate(model, features, task, parallel, progress, params, servo)
+
+
 def evaluate(model: BilinearDynamics, theta: Optional[Theta] = None,
              features: Optional[FeatureFn] = None, car_set: str = "train",
              n: Optional[int] = None, seeds: Optional[Sequence[int]] = None,
@@ -328,6 +348,7 @@ __all__ = [
     "evaluate",
     "fqi",
     "generate_dynamics_data",
+    "imitate",
     "load_servo",
     "pixel_features",
     "prepare_artifacts",

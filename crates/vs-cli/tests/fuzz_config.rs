@@ -1033,6 +1033,7 @@ fn method_result_and_train_report_json_never_panic() {
         training_trajectories: 20,
         selection_trajectories: 30,
         fqi_history: None,
+        imitation: None,
         train_cars: stats(vec![1.5, 2.25, 0.1 + 0.2]),
         novel_cars: stats(vec![4.0]),
         curve: vec![CurvePoint {

@@ -36,16 +36,19 @@ pub enum Method {
     Cem,
     /// Fitted Q-iteration (the paper's method).
     Fqi,
+    /// theta fitted to reproduce a ground-truth teacher, DAgger (issue 35; `[imitate]`).
+    Imitate,
 }
 
 impl Method {
     /// Every method, in the order of the results tables.
-    pub const ALL: [Method; 5] = [
+    pub const ALL: [Method; 6] = [
         Method::Zero,
         Method::Unweighted,
         Method::CemUnweighted,
         Method::Cem,
         Method::Fqi,
+        Method::Imitate,
     ];
 
     /// The method's name in configs, on the command line and in file names (kebab-case).
@@ -56,6 +59,7 @@ impl Method {
             Method::CemUnweighted => "cem-unweighted",
             Method::Cem => "cem",
             Method::Fqi => "fqi",
+            Method::Imitate => "imitate",
         }
     }
 
@@ -66,6 +70,7 @@ impl Method {
             Method::CemUnweighted => "unweighted features + CEM",
             Method::Cem => "weighted features + CEM",
             Method::Fqi => "FQI (ours)",
+            Method::Imitate => "imitation of a ground-truth teacher",
         }
     }
 }
@@ -128,6 +133,8 @@ pub struct RunConfig {
     pub fqi: FqiParams,
     pub cem: CemParams,
     pub aggregate: AggregateParams,
+    /// The `imitate` method: DAgger rounds, regularization, the ground-truth teacher.
+    pub imitate: crate::imitate::ImitateConfig,
 }
 
 impl Default for RunConfig {
@@ -160,6 +167,7 @@ impl Default for RunConfig {
             fqi: FqiParams::default(),
             cem: CemParams::default(),
             aggregate: AggregateParams::default(),
+            imitate: crate::imitate::ImitateConfig::default(),
         }
     }
 }

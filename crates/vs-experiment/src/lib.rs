@@ -23,6 +23,7 @@ pub mod cache;
 pub mod config;
 pub mod datagen;
 pub mod diagnose;
+pub mod imitate;
 pub mod on_model;
 pub mod pipeline;
 pub mod report;

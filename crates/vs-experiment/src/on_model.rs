@@ -103,6 +103,22 @@ impl OnModel<'_> {
         Ok(Cem::run_protocol(&mut src, &p, &theta0, self.progress)?)
     }
 
+    /// `imitate` (issue 35): DAgger on the ground-truth teacher of `cfg`, from theta = 1
+    /// (its `mode` the servo's), with the held-out residual.
+    pub fn imitate(
+        &self,
+        extractor: Box<dyn FeatureExtractor>,
+        cfg: crate::imitate::ImitateConfig,
+    ) -> Result<crate::imitate::ImitationRecord> {
+        let mut src = self.source(extractor)?;
+        Ok(crate::imitate::imitate(
+            &mut src,
+            &cfg,
+            self.servo.mode,
+            self.progress,
+        )?)
+    }
+
     /// Mean ± standard error of the trajectory cost of the servo with `theta` (None: the
     /// zero action) on `episodes`.
     pub fn evaluate(

@@ -53,6 +53,10 @@ pub struct MethodResult {
     /// diagnostics (`fqi diagnose RUN_DIR` prints them); none for other methods.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub fqi_history: Option<Vec<vs_fqi::fqi::IterationRecord>>,
+    /// imitate's record: its DAgger rounds (fit, residual, validation) and the held-out
+    /// residual on both car sets; none for other methods.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub imitation: Option<crate::imitate::ImitationRecord>,
     pub train_cars: EvalStats,
     pub novel_cars: EvalStats,
     /// Validation cost per sampling iteration (FQI) or CEM iteration.
@@ -205,6 +209,7 @@ fn run_method(
     // CEM validates on the protocol's 10 episodes; FQI on its `validation_episodes`.
     let n_val = Seeds::N_VALIDATION;
     let mut fqi_history = None;
+    let mut imitation = None;
     let (theta, trajectories, selection, curve) = match method {
         Method::Zero => (None, 0, 0, Vec::new()),
         Method::Unweighted => (Some(Theta::ones(n_cl)), 0, 0, Vec::new()),
@@ -273,6 +278,22 @@ fn run_method(
             let selection = r.history.len() * n_val;
             (Some(r.best_theta), r.scoring_rollouts, selection, curve)
         }
+        Method::Imitate => {
+            let rec = crate::imitate::imitate(src, &cfg.imitate, mode, progress)?;
+            let r = &rec.result;
+            let per = cfg.imitate.params.rollouts_per_round;
+            let validated = std::iter::once((0, &r.validation_theta0))
+                .chain(r.rounds.iter().map(|x| (x.round + 1, &x.validation)));
+            let curve = learning_curve(validated, per);
+            let out = (
+                Some(r.best_theta.clone()),
+                r.training_trajectories,
+                r.selection_trajectories,
+                curve,
+            );
+            imitation = Some(rec);
+            out
+        }
     };
     let same = done
         .iter()
@@ -309,6 +330,7 @@ fn run_method(
         training_trajectories: trajectories,
         selection_trajectories: selection,
         fqi_history,
+        imitation,
         train_cars,
         novel_cars,
         curve,

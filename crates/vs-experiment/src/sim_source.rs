@@ -64,6 +64,19 @@ pub struct Captured {
     pub failed: bool,
 }
 
+/// A teacher that acts on the simulator's ground truth, supplied by the composing layer
+/// ([`crate::imitate`]'s IBVS on the ground-truth box): it labels every state a rollout
+/// visits, and may fly the rollout itself.
+pub trait StepTeacher {
+    /// An episode starts in task `slot` (its goal image and state are set).
+    fn begin(&mut self, env: &VecCarFollowing, slot: usize) -> Result<(), FqiError>;
+    /// Its normalized action in task `slot`'s current state, or None where it sees nothing.
+    fn act(&mut self, env: &VecCarFollowing, slot: usize) -> Result<Option<[f64; 4]>, FqiError>;
+}
+
+/// A teacher's labels, per episode one per step (None where it saw nothing).
+pub type Labels = Vec<Vec<Option<[f64; 4]>>>;
+
 /// Per-task state: the task's servo (goal, theta, the terms of its latest observation) and
 /// scratch pyramids for the goal and the current observation.
 struct Slot {
@@ -232,6 +245,27 @@ impl SimSource {
         Ok(out?.into_iter().zip(captured).collect())
     }
 
+    /// Noise-free rollouts from `episodes` with every step recorded and labelled by
+    /// `teacher`; the teacher flies them when `teacher_acts`, else `policy` does (the servo
+    /// terms recorded are `policy`'s servo's either way: window, feedforward on the actions
+    /// realised).
+    pub fn rollouts_taught(
+        &mut self,
+        teacher: &mut dyn StepTeacher,
+        teacher_acts: bool,
+        policy: &PolicySpec,
+        episodes: &[Episode],
+    ) -> Result<(Vec<Rollout>, Labels), FqiError> {
+        self.run(
+            policy,
+            0.0,
+            0,
+            episodes,
+            true,
+            Some((teacher, teacher_acts)),
+        )
+    }
+
     /// The feature extractor back (the source is done).
     pub fn into_extractor(self) -> Box<dyn FeatureExtractor> {
         self.servos.extractor
@@ -317,6 +351,11 @@ struct RolloutRun<'a> {
     phis: Vec<Vec<f64>>,
     states: Vec<Vec<ChannelTerms>>,
     ended: &'a dyn Fn(),
+    /// The teacher labelling every step, and whether it flies ([`SimSource::rollouts_taught`]).
+    teacher: Option<(&'a mut dyn StepTeacher, bool)>,
+    /// Its label of the step being taken, per task, and the labels per episode.
+    pending: Vec<Option<[f64; 4]>>,
+    labels: Labels,
 }
 
 impl Agent for RolloutRun<'_> {
@@ -349,16 +388,30 @@ impl Agent for RolloutRun<'_> {
             let live: Vec<usize> = fresh.iter().map(|r| r.slot).collect();
             self.servos.refresh(env, &live, true)?;
         }
+        if let Some((teacher, _)) = &mut self.teacher {
+            for r in fresh {
+                teacher.begin(env, r.slot)?;
+            }
+        }
         Ok(())
     }
 
     fn act(
         &mut self,
-        _env: &VecCarFollowing,
+        env: &VecCarFollowing,
         running: &[Running],
         actions: &mut [[f32; 4]],
     ) -> Result<(), FqiError> {
         for r in running {
+            if let Some((teacher, flies)) = &mut self.teacher {
+                let label = teacher.act(env, r.slot)?;
+                self.pending[r.slot] = label;
+                if *flies {
+                    // A blind teacher holds still (the classical runner's rule).
+                    actions[r.slot] = label.unwrap_or([0.0; 4]).map(|x| x as f32);
+                    continue;
+                }
+            }
             let u = match self.policy {
                 PolicySpec::Servo { .. } => self.servos.slots[r.slot]
                     .servo
@@ -409,6 +462,9 @@ impl Agent for RolloutRun<'_> {
                     failure: info.termination.is_some_and(|t| t.is_failure()),
                 });
             }
+            if self.teacher.is_some() {
+                self.labels[s.run.episode].push(self.pending[i].take());
+            }
             if let Some(captured) = &mut self.captured {
                 let c = &mut captured[s.run.episode];
                 c.frames.push(env.observation(i).rgb.clone());
@@ -440,6 +496,23 @@ impl RolloutSource for SimSource {
         episodes: &[Episode],
         record: bool,
     ) -> Result<Vec<Rollout>, FqiError> {
+        Ok(self
+            .run(policy, noise_std, noise_seed, episodes, record, None)?
+            .0)
+    }
+}
+
+impl SimSource {
+    /// [`RolloutSource::rollouts`], labelled by a teacher when one is given.
+    fn run(
+        &mut self,
+        policy: &PolicySpec,
+        noise_std: f64,
+        noise_seed: u64,
+        episodes: &[Episode],
+        record: bool,
+        teacher: Option<(&mut dyn StepTeacher, bool)>,
+    ) -> Result<(Vec<Rollout>, Labels), FqiError> {
         validate_policy(policy, self.n_cl)?;
         validate_noise(noise_std)?;
         if let PolicySpec::Servo { theta, mode } = policy {
@@ -469,13 +542,16 @@ impl RolloutSource for SimSource {
             phis: vec![vec![0.0; width]; n_slots],
             states: vec![Vec::new(); n_slots],
             ended: &|| bar.inc(1),
+            labels: vec![Vec::new(); if teacher.is_some() { episodes.len() } else { 0 }],
+            pending: vec![None; n_slots],
+            teacher: teacher.map(|(t, flies)| (t as &mut dyn StepTeacher, flies)),
         };
         let outcomes = episodes::run(&mut self.env, &mut run, None).map_err(episode_err)?;
         bar.finish_and_clear();
         if let Some(captured) = run.captured.take() {
             self.captured.extend(captured);
         }
-        Ok(outcomes
+        let rollouts = outcomes
             .into_iter()
             .zip(run.transitions)
             .map(|(o, transitions)| Rollout {
@@ -483,7 +559,8 @@ impl RolloutSource for SimSource {
                 total_cost: o.total_cost,
                 transitions,
             })
-            .collect())
+            .collect();
+        Ok((rollouts, run.labels))
     }
 }
 #[cfg(test)]

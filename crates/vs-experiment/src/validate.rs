@@ -260,7 +260,7 @@ impl RunConfig {
                 .collect();
             format!("[{}]", v.join(","))
         };
-        const METHODS: &str = "zero, unweighted, cem-unweighted, cem, fqi";
+        const METHODS: &str = "zero, unweighted, cem-unweighted, cem, fqi, imitate";
         if self.methods.is_empty() {
             return Err(err(
                 "methods",
@@ -285,6 +285,9 @@ impl RunConfig {
         validate_train(&self.train, self.dynamics, self.n_f)?;
         validate_fqi(&self.fqi)?;
         validate_cem(&self.cem)?;
+        self.imitate
+            .validate()
+            .map_err(|e| from_fqi("imitate", e))?;
         validate_aggregate(&self.aggregate)?;
         if self.fqi.start.init.needs_fit() && self.aggregate.enabled() {
             // The start is scored on the data set's held-out trajectories, which an aggregated

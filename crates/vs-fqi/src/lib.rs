@@ -10,6 +10,7 @@
 //! * [`fqi`]: fitted Q-iteration for the servo weights theta (SPEC 5, the paper's Algorithm 1).
 //! * [`qp`]: the two FQI solves: the closed-form alpha/b step and the theta/b QP (clarabel).
 //! * [`cem`]: the cross-entropy method baseline (SPEC 6).
+//! * [`imitate`]: a privileged teacher distilled into theta by inverse optimal control, DAgger.
 //! * [`rollout`]: the rollout seam, the servo's [`rollout::evaluate`] on a list of episodes.
 //!
 //! Episodes, seeds, mean ± standard error and the progress switch are vs-protocol's
@@ -19,6 +20,7 @@ pub mod baseline;
 pub mod cem;
 pub mod diagnose;
 pub mod fqi;
+pub mod imitate;
 mod learner;
 pub mod params;
 pub mod qp;

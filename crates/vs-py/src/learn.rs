@@ -945,6 +945,38 @@ pub fn cem<'py>(
     learned(py, &r, &r.best_theta)
 }
 
+/// Imitation of a ground-truth teacher (issue 35): DAgger rounds in which IBVS on the
+/// ground-truth box (or `teacher`) labels the states the servo visits, theta fitted by
+/// inverse optimal control. `params`: the `[imitate]` table's overrides (rounds,
+/// rollouts_per_round, reg, first, passes, aggregate, validation_episodes, teacher,
+/// teacher_gain, residual_episodes). Returns a dict (teacher, result with best_theta as a
+/// Theta, rounds and trajectories, held_out residuals).
+#[pyfunction]
+#[pyo3(signature = (model, features=None, task=None, parallel=None, progress=true, params=None, servo=None))]
+#[allow(clippy::too_many_arguments)]
+pub fn imitate<'py>(
+    py: Python<'py>,
+    model: &PyModel,
+    features: Option<&Bound<'py, PyAny>>,
+    task: Option<&Bound<'py, PyDict>>,
+    parallel: Option<usize>,
+    progress: bool,
+    params: Option<&Bound<'py, PyDict>>,
+    servo: Option<&Bound<'py, PyAny>>,
+) -> PyResult<Bound<'py, PyAny>> {
+    let p: vs_experiment::imitate::ImitateConfig = merged(params, "imitate")?;
+    let (on, ex, slot) = on_model(model, features, task, parallel, progress, servo)?;
+    let r = run_long(py, &slot, || on.imitate(ex, p))?;
+    let d = from_json(py, &r)?;
+    d.set_item(
+        "best_theta",
+        PyTheta {
+            inner: r.result.best_theta.clone(),
+        },
+    )?;
+    Ok(d)
+}
+
 /// Mean +- standard error of trajectory cost of the servo with `theta` (None: the zero-action
 /// policy) on the `n` fixed test episodes of `car_set` (method.md section 6), or on `seeds`
 /// if given. Returns a dict (mean, stderr, costs).

@@ -39,6 +39,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(learn::train_dynamics, m)?)?;
     m.add_function(wrap_pyfunction!(learn::fqi, m)?)?;
     m.add_function(wrap_pyfunction!(learn::cem, m)?)?;
+    m.add_function(wrap_pyfunction!(learn::imitate, m)?)?;
     m.add_function(wrap_pyfunction!(learn::evaluate, m)?)?;
     m.add_function(wrap_pyfunction!(learn::run_pipeline, m)?)?;
     m.add_function(wrap_pyfunction!(learn::load_servo, m)?)?;
@@ -55,11 +56,11 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(protocol::eval_stats, m)?)?;
     m.add_function(wrap_pyfunction!(protocol::gain_grid, m)?)?;
     m.add_function(wrap_pyfunction!(protocol::parse_gains, m)?)?;
-    m.add_function(wrap_pyfunction!(sweep::sweep_grid, m)?)?;
     m.add_function(wrap_pyfunction!(protocol::gain_search_batch, m)?)?;
     m.add_function(wrap_pyfunction!(protocol::select_gain, m)?)?;
     m.add_function(wrap_pyfunction!(files::block_means, m)?)?;
     m.add_function(wrap_pyfunction!(files::file_sha256, m)?)?;
+    m.add_function(wrap_pyfunction!(sweep::sweep_grid, m)?)?;
     m.add_function(wrap_pyfunction!(sweep::sweep_cell_done, m)?)?;
     m.add_function(wrap_pyfunction!(sweep::sweep_merge, m)?)?;
     m.add_function(wrap_pyfunction!(sweep::sweep_artifact_key, m)?)?;
