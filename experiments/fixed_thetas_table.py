@@ -5,11 +5,11 @@ validation alone.
 
     .venv/bin/python experiments/fixed_thetas_table.py RUN_DIR --windows 0,0.0625,0.125,0.1875,0.25
         [--trpo docs/results/trpo-servo/results.json] [--runs RUN_DIR...] [--lambdas 0.3,3]
-        [--feedforwards 0,0.1] [--json FILE]
+        [--feedforwards 0,0.1] [--theta-files THETA.json...] [--json FILE]
 
 RUN_DIR gives the model, the features and the task (its servo.json and config.toml). Thetas:
 theta = 1 (the unweighted servo), TRPO-50's last theta on the servo's weights with --trpo, and
-the FQI theta of each --runs directory; `--lambdas` adds theta = 1 with every lambda_j set to
+the FQI theta of each --runs directory, each --theta-files file; `--lambdas` adds theta = 1 with every lambda_j set to
 each value; `--feedforwards` flies each under the servo's feedforward of its prediction
 residual at each rate (0: none). Window 0 is none (the paper's servo); the others are
 the window's std in fractions of the image width (0.125: 16 px of 128). Each is the servo
@@ -33,6 +33,8 @@ def main():
     ap.add_argument("--windows", default="0,0.0625,0.125,0.1875,0.25")
     ap.add_argument("--trpo", type=pathlib.Path)
     ap.add_argument("--runs", type=pathlib.Path, nargs="*", default=[])
+    ap.add_argument("--theta-files", type=pathlib.Path, nargs="*", default=[],
+                    help='theta JSON files ({"w": [...], "lambda": [...]}), each named by its stem')
     ap.add_argument("--first", type=int, default=200)
     ap.add_argument("--n", type=int, default=100)
     ap.add_argument("--feedforwards", default="0",
@@ -56,6 +58,9 @@ def main():
     for r in args.runs:
         t = json.loads((r / "theta-fqi.json").read_text())
         thetas.append((r.name, vservo.Theta(t["w"], t["lambda"])))
+    for f in args.theta_files:
+        t = json.loads(f.read_text())
+        thetas.append((f.stem, vservo.Theta(t["w"], t["lambda"])))
     out = {}
     print("| theta | window | feedforward | held-out validation | median | episodes over 3 |")
     print("| --- | ---: | ---: | ---: | ---: | ---: |")

@@ -17,12 +17,16 @@
 #   mc          Monte-Carlo targets (n_step = 100, the horizon)
 #   nstep10     10-step targets
 #   prox        + 1.0 |theta - theta_s|^2
-#   sN, rpi5    S = N (e.g. s4, s10; s1 is a screen: validation of the start and one
-#               refit); 5 rollouts per iteration
+#   sN          S = N (e.g. s4, s10; s1 is a screen: validation of the start and one
+#               refit)
 #   replay      learn from every sampling iteration's samples so far
 #   fixed       every iteration rolls out from the same 10 initial states
 #   selroll     select on the iterations' own rollout costs (no validation), fixed states
-#   noise0/005/01/04  exploration noise std 0 / 0.05 / 0.1 / 0.4 (default 0.2)
+#   noise0, noise0N  exploration noise std 0 / 0.N (noise002: 0.02, noise005: 0.05,
+#               noise04: 0.4; default 0.2)
+#   rpiN, rpsN  N rollouts per sampling iteration (default 10) / per initial state (paired
+#               rollouts: rpi10+rps5 is 2 initial states x 5 noise draws)
+#   proxN       + N |theta - theta_s|^2 (a trust region toward the theta that flew the samples)
 #   valN        FQI's selection validates each candidate on N episodes (fqi.validation_episodes;
 #               default 10, the protocol's shared set); val110 is a diagnostic of the selection
 #               (experiments/selection_study_table.py), over any budget
@@ -63,14 +67,14 @@ keys() {
     mc) echo "n_step = 100" ;;
     nstep10) echo "n_step = 10" ;;
     prox) echo "prox = 1.0" ;;
-    rpi5) echo "rollouts_per_iter = 5" ;;
+    prox[0-9]*) echo "prox = ${1#prox}" ;;
+    rpi[0-9]*) echo "rollouts_per_iter = ${1#rpi}" ;;
+    rps[0-9]*) echo "rollouts_per_state = ${1#rps}" ;;
     replay) echo "replay = true" ;;
     fixed) echo "fixed_states = true" ;;
     selroll) echo "select = \"Rollouts\""; echo "fixed_states = true" ;;
     noise0) echo "noise_std = 0.0" ;;
-    noise005) echo "noise_std = 0.05" ;;
-    noise01) echo "noise_std = 0.1" ;;
-    noise04) echo "noise_std = 0.4" ;;
+    noise0[0-9]*) echo "noise_std = 0.${1#noise0}" ;;
     gamma0) echo "gamma = 0.0" ;;
     gamma05) echo "gamma = 0.5" ;;
     gamma07) echo "gamma = 0.7" ;;
