@@ -6,6 +6,7 @@ import math
 import os
 import pathlib
 import re
+import warnings
 
 import numpy as np
 import pytest
@@ -416,14 +417,28 @@ def test_every_form_of_a_servo_spec_gives_the_same_servo(tiny_data, tiny_model):
     assert all(c == costs[0] for c in costs), costs
 
 
+def test_the_old_box_spelling_is_read_as_exact_with_a_warning(tiny_data, tiny_model):
+    goal = tiny_data.images[0, 0]
+    theta = vservo.Theta.ones(tiny_model.n_cl)
+    for old in ("mode=box,window=0.125", {"mode": "box", "window": 0.125}):
+        with pytest.warns(FutureWarning, match='"box" is read as "exact"'):
+            s = vservo.ServoPolicy(tiny_model, theta, goal, servo=old)
+        assert s.servo["mode"] == "exact", s.servo
+    # The new spelling is quiet, and a config's [servo] table reads the old one alike.
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        vservo.ServoPolicy(tiny_model, theta, goal, servo="mode=exact")
+    with pytest.warns(FutureWarning, match='"box" is read as "exact"'):
+        with pytest.raises(ValueError, match="stage must be"):  # after the config is read
+            vservo._core.prepare_artifacts({"servo": {"mode": "box"}}, stage="none")
+
+
 def test_bad_servo_specs_are_value_errors_that_say_what_is_wrong(tiny_data, tiny_model):
     goal = tiny_data.images[0, 0]
     theta = vservo.Theta.ones(tiny_model.n_cl)
     cases = [
         ("windw=0.1", 'unknown key "windw"'),
         ({"windw": 0.1, "mode": "clip"}, 'unknown key "windw"'),
-        ("mode=box", '"exact"'),  # the exact box solve's name now
-        ({"mode": "box"}, '"exact"'),
         ({"mode": "fast"}, "fast"),
         ({"window": 5.0}, "sigma"),
         ("window=-0.1", "sigma"),
@@ -449,8 +464,6 @@ def test_bad_servo_specs_are_value_errors_that_say_what_is_wrong(tiny_data, tiny
                  lambda s: vservo._core.ServoTermsBatch(tiny_model, 1, s)):
         with pytest.raises(vservo.InvalidInputError, match='unknown key "windw"'):
             call("windw=0.1")
-        with pytest.raises(vservo.InvalidInputError, match='"exact"'):
-            call({"mode": "box"})
         with pytest.raises(TypeError, match="servo must be"):
             call(0.125)
     # Anything but None, a str or a dict is a TypeError.

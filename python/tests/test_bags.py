@@ -208,6 +208,16 @@ def test_a_rosbags_bag_replays_with_the_actions_of_the_frame_folder(episode, ser
     assert np.array_equal(got, want)
 
 
+def test_a_onboard_reads_the_old_box_spelling_as_exact_and_says_so(episode, servo_files,
+                                                                    tmp_path):
+    src = ["--frames", episode["dir"]]
+    want, r = onboard(servo_files, tmp_path, src, "--servo", "mode=exact,window=0.125")
+    assert "note:" not in r.stderr
+    got, r = onboard(servo_files, tmp_path, src, "--servo", "mode=box,window=0.125")
+    assert np.array_equal(got, want)
+    assert r.stderr.count('note: box mode "box" is read as "exact"') == 1, r.stderr
+
+
 @pytest.mark.parametrize("kind", ["mono8", "jpeg", "bgr8-256px", "png-320x240"])
 def test_a_other_encodings_and_sizes_replay(episode, servo_files, tmp_path, kind):
     frames = episode["frames"][:12]

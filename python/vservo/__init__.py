@@ -37,7 +37,8 @@ config holds as its ``[servo]`` table. One parser (Rust's) reads all of its form
 * a dict with the keys ``"mode"``, ``"window"``, ``"feedforward"`` (each optional, likewise).
 
 ``mode``: ``"clip"`` (the unconstrained minimiser clipped to the box [-1, 1]^4, the
-paper's) or ``"exact"`` (the exact minimiser over the box; once spelled ``"box"``).
+paper's) or ``"exact"`` (the exact minimiser over the box; the old spelling ``"box"``
+reads as ``"exact"``, with a FutureWarning).
 ``window``: the std of a spatial window centred on the image, in fractions of the image
 width (0: none, every position weighs 1), or ``{"sigma": S, "center": [x, y]}``.
 ``feedforward``: the rate of the servo's exponential mean of its prediction residuals,

@@ -34,7 +34,7 @@ pub use law::{
     ibvs_action, interaction_matrix, pbvs_action, pbvs_error, step_jacobian, IbvsLaw,
     InteractionAt, LawOutput, PbvsLaw, PoseRotation, QuadKinematics,
 };
-pub use runner::{ClassicalRollout, ClassicalRunner, Job};
+pub use runner::{sim_cars, ClassicalRollout, ClassicalRunner, Job};
 pub use sources::{Controller, EpisodeGoal, Variant};
 
 use vs_protocol::ProtocolError;

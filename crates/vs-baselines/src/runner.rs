@@ -22,8 +22,9 @@ fn sim_err(e: impl std::fmt::Display) -> BaselineError {
     BaselineError::Simulator(e.to_string())
 }
 
-/// The simulator's cars for the protocol's car set (the same names: see the tests).
-fn sim_cars(set: CarSet) -> SimCars {
+/// The simulator's cars for the protocol's car set (the same names: see the tests); every
+/// simulator adapter (this runner, vs-experiment's rollout source) maps through it.
+pub fn sim_cars(set: CarSet) -> SimCars {
     match set {
         CarSet::Train => SimCars::Train,
         CarSet::Novel => SimCars::Novel,

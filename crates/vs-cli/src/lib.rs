@@ -86,6 +86,14 @@ pub fn parse_args<T: clap::Parser>() -> T {
     }
 }
 
+/// Pass on to stderr, once each, what the servo's parsers noted while reading the command
+/// line or a config: an old spelling read as its new one (box mode "box" as "exact").
+pub fn print_spelling_notes() {
+    for note in vs_dynamics::servo::take_spelling_notes() {
+        eprintln!("note: {note}");
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

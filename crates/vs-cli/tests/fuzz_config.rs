@@ -930,17 +930,10 @@ fn fqi_checkpoint_json_never_panics() {
     let (root, dir) = checkpoint_dir("learn-fqi");
     let mut src = world();
     let theta0 = Theta::ones(src.n_cl());
-    let mut saved = Vec::new();
-    let mut save = |c: &FqiCheckpoint| {
-        saved.push(serde_json::to_string(c).unwrap());
-        Ok(())
-    };
-    let ckpt = Checkpoints {
-        resume: None,
-        save: Some(&mut save),
-    };
-    Fqi::run_protocol_checkpointed(&mut src, &fqi_params(), &theta0, Progress::Hidden, ckpt)
-        .unwrap();
+    let (run, saved) = Checkpoints::<FqiCheckpoint>::collect_json(|ckpt| {
+        Fqi::run_protocol_checkpointed(&mut src, &fqi_params(), &theta0, Progress::Hidden, ckpt)
+    });
+    run.unwrap();
     assert_eq!(saved.len(), 2);
     let name = "learn-fqi.json";
     let src = std::cell::RefCell::new(src);
@@ -978,17 +971,10 @@ fn cem_checkpoint_json_never_panics() {
     let (root, dir) = checkpoint_dir("learn-cem");
     let mut src = world();
     let theta0 = Theta::ones(src.n_cl());
-    let mut saved = Vec::new();
-    let mut save = |c: &CemCheckpoint| {
-        saved.push(serde_json::to_string(c).unwrap());
-        Ok(())
-    };
-    let ckpt = Checkpoints {
-        resume: None,
-        save: Some(&mut save),
-    };
-    Cem::run_protocol_checkpointed(&mut src, &cem_params(), &theta0, Progress::Hidden, ckpt)
-        .unwrap();
+    let (run, saved) = Checkpoints::<CemCheckpoint>::collect_json(|ckpt| {
+        Cem::run_protocol_checkpointed(&mut src, &cem_params(), &theta0, Progress::Hidden, ckpt)
+    });
+    run.unwrap();
     assert_eq!(saved.len(), 2);
     let name = "learn-cem.json";
     let src = std::cell::RefCell::new(src);

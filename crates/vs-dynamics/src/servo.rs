@@ -249,18 +249,40 @@ impl BoxMode {
     }
 }
 
+/// What a parser says when it reads box mode `"box"`: the mode's one spelling is `"exact"`.
+pub const BOX_SPELLING_NOTE: &str = "box mode \"box\" is read as \"exact\" (the exact solve over \
+     the box), its one spelling since 2026-12-24: write \"exact\"";
+
+std::thread_local! {
+    static SPELLING_NOTES: std::cell::RefCell<Vec<&'static str>> =
+        const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// The notes the servo's parsers left on this thread since the last call: an old spelling
+/// read as its new one (today only [`BOX_SPELLING_NOTE`]). The parsers accept the old
+/// spelling and say so here, since the lean servo build has no logger; an entry point
+/// (the binaries, the Python bindings) passes them on to its user, once each.
+pub fn take_spelling_notes() -> Vec<&'static str> {
+    SPELLING_NOTES.with(|n| {
+        let mut v = std::mem::take(&mut *n.borrow_mut());
+        v.dedup();
+        v
+    })
+}
+
 impl std::str::FromStr for BoxMode {
     type Err = ServoError;
 
-    /// `"clip"` or `"exact"`; `"box"` (Python's spelling before 2026-12-24) is refused with
-    /// the word to use instead.
+    /// `"clip"` or `"exact"`; `"box"` (Python's spelling before 2026-12-24) reads as
+    /// `"exact"` and leaves [`BOX_SPELLING_NOTE`] for the caller ([`take_spelling_notes`]).
     fn from_str(s: &str) -> Result<Self, ServoError> {
         match s {
             "clip" | "Clip" => Ok(BoxMode::Clip),
             "exact" | "Exact" => Ok(BoxMode::Exact),
-            "box" => Err(ServoError::Spec(
-                "box mode \"box\" is spelled \"exact\" now (the exact solve over the box)".into(),
-            )),
+            "box" => {
+                SPELLING_NOTES.with(|n| n.borrow_mut().push(BOX_SPELLING_NOTE));
+                Ok(BoxMode::Exact)
+            }
             other => Err(ServoError::Spec(format!(
                 "box mode {other:?}: valid \"clip\" or \"exact\""
             ))),

@@ -273,9 +273,28 @@ mod tests {
     }
 
     #[test]
+    fn the_old_box_spelling_reads_as_exact_and_says_so() {
+        use crate::servo::{take_spelling_notes, BOX_SPELLING_NOTE};
+        let _ = take_spelling_notes();
+        let s: ServoSpec = "mode=box,window=0.125".parse().unwrap();
+        assert_eq!(s.mode, BoxMode::Exact);
+        assert_eq!(take_spelling_notes(), vec![BOX_SPELLING_NOTE]);
+        // The table form and serde (configs, bundles) read it alike; the note is left once.
+        let t = ServoSpec::from_json(serde_json::json!({"mode": "box"})).unwrap();
+        let u: ServoSpec = serde_json::from_str(r#"{"mode": "box"}"#).unwrap();
+        assert_eq!((t.mode, u.mode), (BoxMode::Exact, BoxMode::Exact));
+        assert_eq!(take_spelling_notes(), vec![BOX_SPELLING_NOTE]);
+        assert!(take_spelling_notes().is_empty());
+        // The new spelling leaves no note, and the written form is "exact".
+        let e: ServoSpec = "mode=exact".parse().unwrap();
+        assert!(take_spelling_notes().is_empty());
+        assert_eq!(e, ServoSpec { window: None, ..s });
+        assert!(serde_json::to_string(&t).unwrap().contains("\"exact\""));
+    }
+
+    #[test]
     fn bad_specs_are_errors_that_say_what_is_wrong() {
         let cases = [
-            ("mode=box", "\"exact\""),
             ("mode=fast", "\"fast\""),
             ("windw=0.1", "unknown key \"windw\""),
             ("window", "key=value"),

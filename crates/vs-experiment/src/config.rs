@@ -564,10 +564,14 @@ mod tests {
                 .to_string();
             assert!(e.contains(new), "{old}: {e}");
         }
-        let e = RunConfig::from_toml_over("[servo]\nmode = \"box\"\n", &base)
-            .unwrap_err()
-            .to_string();
-        assert!(e.contains("\"exact\""), "{e}");
+        // The old spelling of the exact box solve reads as it, and says so.
+        let _ = vs_dynamics::servo::take_spelling_notes();
+        let c = RunConfig::from_toml_over("[servo]\nmode = \"box\"\n", &base).unwrap();
+        assert_eq!(c.servo.mode, vs_dynamics::servo::BoxMode::Exact);
+        assert_eq!(
+            vs_dynamics::servo::take_spelling_notes(),
+            [vs_dynamics::servo::BOX_SPELLING_NOTE]
+        );
         let e = RunConfig::from_toml_over("[servo]\nwindw = 0.1\n", &base)
             .unwrap_err()
             .to_string();

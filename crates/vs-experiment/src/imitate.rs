@@ -12,7 +12,7 @@ use vs_fqi::imitate::{
     residuals, run, Actor, ImitateParams, ImitationResult, LabelledRollout, LabelledState,
     Residuals, TeacherSource,
 };
-use vs_fqi::rollout::{PolicySpec, Rollout, RolloutSource};
+use vs_fqi::rollout::{PolicySpec, Rollout, RolloutRequest, RolloutSource};
 use vs_fqi::FqiError;
 use vs_protocol::{CarSet, Episode, Progress, Seeds};
 use vs_sim::camera::CameraIntrinsics;
@@ -166,16 +166,8 @@ impl RolloutSource for TaughtSource<'_> {
         self.src.n_cl()
     }
 
-    fn rollouts(
-        &mut self,
-        policy: &PolicySpec,
-        noise_std: f64,
-        noise_seed: u64,
-        episodes: &[Episode],
-        record: bool,
-    ) -> Result<Vec<Rollout>, FqiError> {
-        self.src
-            .rollouts(policy, noise_std, noise_seed, episodes, record)
+    fn run_rollouts(&mut self, req: RolloutRequest<'_>) -> Result<Vec<Rollout>, FqiError> {
+        self.src.run_rollouts(req)
     }
 }
 

@@ -17,25 +17,18 @@ use vs_dynamics::features::{FeatureMaps, FeaturePyramid, Standardizer};
 use vs_dynamics::model::ModelFile;
 use vs_dynamics::servo::{BoxMode, ChannelTerms, Theta};
 use vs_dynamics::ServoPolicy;
-use vs_protocol::{CarSet, Episode, Progress};
-use vs_sim::cars::CarSet as SimCars;
+use vs_protocol::{Episode, Progress};
 use vs_sim::episodes::{self, Agent, EpisodeError, RunError, Running, Stepped};
 use vs_sim::task::{build_world, TaskParams, TaskState};
 use vs_sim::vec_env::VecCarFollowing;
 
 use vs_fqi::rollout::{
     episode_noise_rng, perturb_action, phi_into, validate_noise, validate_policy, NoiseRng,
-    PolicySpec, Rollout, RolloutSource, Transition,
+    PolicySpec, Rollout, RolloutRequest, RolloutSource, Transition,
 };
 use vs_fqi::FqiError;
 
-/// The simulator's cars for the protocol's car set (the same names: see the tests).
-pub fn sim_cars(set: CarSet) -> SimCars {
-    match set {
-        CarSet::Train => SimCars::Train,
-        CarSet::Novel => SimCars::Novel,
-    }
-}
+pub use vs_baselines::sim_cars;
 
 fn source_err(e: impl std::fmt::Display) -> FqiError {
     FqiError::Source(e.to_string())
@@ -256,14 +249,14 @@ impl SimSource {
         policy: &PolicySpec,
         episodes: &[Episode],
     ) -> Result<(Vec<Rollout>, Labels), FqiError> {
-        self.run(
+        let req = RolloutRequest {
             policy,
-            0.0,
-            0,
+            noise_std: 0.0,
+            noise_seed: 0,
             episodes,
-            true,
-            Some((teacher, teacher_acts)),
-        )
+            record: true,
+        };
+        self.run(req, Some((teacher, teacher_acts)))
     }
 
     /// The feature extractor back (the source is done).
@@ -488,31 +481,25 @@ impl RolloutSource for SimSource {
         self.n_cl
     }
 
-    fn rollouts(
-        &mut self,
-        policy: &PolicySpec,
-        noise_std: f64,
-        noise_seed: u64,
-        episodes: &[Episode],
-        record: bool,
-    ) -> Result<Vec<Rollout>, FqiError> {
-        Ok(self
-            .run(policy, noise_std, noise_seed, episodes, record, None)?
-            .0)
+    fn run_rollouts(&mut self, req: RolloutRequest<'_>) -> Result<Vec<Rollout>, FqiError> {
+        Ok(self.run(req, None)?.0)
     }
 }
 
 impl SimSource {
-    /// [`RolloutSource::rollouts`], labelled by a teacher when one is given.
+    /// [`RolloutSource::run_rollouts`], labelled by a teacher when one is given.
     fn run(
         &mut self,
-        policy: &PolicySpec,
-        noise_std: f64,
-        noise_seed: u64,
-        episodes: &[Episode],
-        record: bool,
+        req: RolloutRequest<'_>,
         teacher: Option<(&mut dyn StepTeacher, bool)>,
     ) -> Result<(Vec<Rollout>, Labels), FqiError> {
+        let RolloutRequest {
+            policy,
+            noise_std,
+            noise_seed,
+            episodes,
+            record,
+        } = req;
         validate_policy(policy, self.n_cl)?;
         validate_noise(noise_std)?;
         if let PolicySpec::Servo { theta, mode } = policy {
@@ -561,19 +548,5 @@ impl SimSource {
             })
             .collect();
         Ok((rollouts, run.labels))
-    }
-}
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// The protocol's car sets are the simulator's halves of the same name.
-    #[test]
-    fn each_protocol_car_set_is_the_simulators_of_its_name() {
-        for set in CarSet::ALL {
-            assert_eq!(sim_cars(set).name(), set.name());
-            assert_eq!(set.name().parse::<SimCars>(), Ok(sim_cars(set)));
-        }
-        assert_eq!(SimCars::ALL.len(), CarSet::ALL.len());
     }
 }

@@ -468,21 +468,24 @@ fn onnxruntime_in_venv(venv: &Path) -> Option<PathBuf> {
 }
 
 /// One batch of input, in the graph's layout.
+#[derive(Clone, Copy)]
 enum Input<'a> {
     U8(&'a [u8]),
     F32(&'a [f32]),
 }
 
+/// One run of a graph: the input batch, its shape, and the output shape it must give.
+#[derive(Clone, Copy)]
+struct Job<'a> {
+    shape: [usize; 4],
+    input: Input<'a>,
+    out_shape: [usize; 4],
+}
+
 /// A loaded graph that maps one input batch to one output batch.
 trait Engine: Send {
-    /// Run `input` of `shape`; write the output (checked against `out_shape`) into `out`.
-    fn run(
-        &mut self,
-        shape: [usize; 4],
-        input: Input<'_>,
-        out_shape: [usize; 4],
-        out: &mut [f32],
-    ) -> Result<(), String>;
+    /// Run `job.input`; write the output (checked against `job.out_shape`) into `out`.
+    fn run(&mut self, job: Job<'_>, out: &mut [f32]) -> Result<(), String>;
 }
 
 fn check_out_shape(got: &[usize], want: [usize; 4]) -> Result<(), String> {
@@ -698,32 +701,23 @@ mod tract_backend {
     }
 
     impl Engine for TractEngine {
-        fn run(
-            &mut self,
-            shape: [usize; 4],
-            input: Input<'_>,
-            out_shape: [usize; 4],
-            out: &mut [f32],
-        ) -> Result<(), String> {
-            let r = guarded("running the graph", || {
-                self.run_unguarded(shape, input, out_shape, out)
-            });
+        fn run(&mut self, job: Job<'_>, out: &mut [f32]) -> Result<(), String> {
+            let r = guarded("running the graph", || self.run_unguarded(job, out));
             if r.is_err() {
                 // A plan that failed (or panicked) mid-run is not reused.
-                self.plans.remove(&shape[0]);
+                self.plans.remove(&job.shape[0]);
             }
             r
         }
     }
 
     impl TractEngine {
-        fn run_unguarded(
-            &mut self,
-            shape: [usize; 4],
-            input: Input<'_>,
-            out_shape: [usize; 4],
-            out: &mut [f32],
-        ) -> Result<(), String> {
+        fn run_unguarded(&mut self, job: Job<'_>, out: &mut [f32]) -> Result<(), String> {
+            let Job {
+                shape,
+                input,
+                out_shape,
+            } = job;
             let t = match input {
                 Input::U8(d) => Tensor::from_shape(&shape, d),
                 Input::F32(d) => Tensor::from_shape(&shape, d),
@@ -878,13 +872,12 @@ mod ort_backend {
     }
 
     impl Engine for OrtEngine {
-        fn run(
-            &mut self,
-            shape: [usize; 4],
-            input: Input<'_>,
-            out_shape: [usize; 4],
-            out: &mut [f32],
-        ) -> Result<(), String> {
+        fn run(&mut self, job: Job<'_>, out: &mut [f32]) -> Result<(), String> {
+            let Job {
+                shape,
+                input,
+                out_shape,
+            } = job;
             let err = |e: ort::Error| format!("ONNX Runtime: {e}");
             let outputs = match input {
                 Input::U8(d) => {
@@ -1100,8 +1093,13 @@ impl OnnxFeatures {
                 Input::F32(&self.input_f32)
             }
         };
+        let job = Job {
+            shape,
+            input,
+            out_shape,
+        };
         self.engine
-            .run(shape, input, out_shape, &mut self.output)
+            .run(job, &mut self.output)
             .map_err(|m| (None, m))?;
         for (o, chunk) in out.iter_mut().zip(self.output.chunks_exact(plane)) {
             reshape(o, self.meta.channels, fh, fw);

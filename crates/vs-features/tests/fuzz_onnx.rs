@@ -79,13 +79,60 @@ fn first_backend() -> Backend {
 }
 
 /// "tract 12, ort 10": inputs opened per backend.
-fn per_backend(backends: &[Backend], opened: &[AtomicUsize]) -> String {
-    backends
-        .iter()
-        .zip(opened)
-        .map(|(b, n)| format!("{} {}", b.name(), n.load(Ordering::Relaxed)))
-        .collect::<Vec<_>>()
-        .join(", ")
+/// A fuzz target's tally over every backend: the inputs tried, and how many each opened.
+struct Tally {
+    backends: Vec<Backend>,
+    tried: AtomicUsize,
+    opened: Vec<AtomicUsize>,
+}
+
+impl Tally {
+    fn new() -> Self {
+        let backends = backends();
+        let opened = backends.iter().map(|_| AtomicUsize::new(0)).collect();
+        Self {
+            backends,
+            tried: AtomicUsize::new(0),
+            opened,
+        }
+    }
+
+    /// [`check_open`] `path` with every backend; `check` sees whether each opened it.
+    fn open_each(
+        &self,
+        path: &Path,
+        truncated: bool,
+        what: &str,
+        mut check: impl FnMut(bool) -> Result<(), TestCaseError>,
+    ) -> Result<(), TestCaseError> {
+        for (b, n) in self.backends.iter().zip(&self.opened) {
+            self.tried.fetch_add(1, Ordering::Relaxed);
+            let ok = check_open(path, truncated, what, *b)?;
+            check(ok)?;
+            if ok {
+                n.fetch_add(1, Ordering::Relaxed);
+            }
+        }
+        Ok(())
+    }
+
+    /// Print the tally of the fuzz target `target` and remove its scratch `dir`.
+    fn report(&self, target: &str, dir: &Path) {
+        let opened = self
+            .backends
+            .iter()
+            .zip(&self.opened)
+            .map(|(b, n)| format!("{} {}", b.name(), n.load(Ordering::Relaxed)))
+            .collect::<Vec<_>>()
+            .join(", ");
+        eprintln!(
+            "fuzz OnnxFeatures::open ({target}): {} inputs tried ({} generated cases; opened: \
+             {opened})",
+            self.tried.load(Ordering::Relaxed),
+            cases(),
+        );
+        std::fs::remove_dir_all(dir).ok();
+    }
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -758,9 +805,7 @@ fn apply_bytes(original: &[u8], edits: &[ByteEdit]) -> (Vec<u8>, bool) {
 fn onnx_model_bytes_never_panic() {
     let dir = scratch("model-bytes");
     let exports: Vec<(Model, bool)> = vec![(nhwc_model(), true), (nchw_model(), false)];
-    let backends = backends();
-    let tried = AtomicUsize::new(0);
-    let opened: Vec<AtomicUsize> = backends.iter().map(|_| AtomicUsize::new(0)).collect();
+    let tally = Tally::new();
     let strategy = (
         prop::sample::select(vec![0usize, 1]),
         prop::collection::vec(byte_edit(), 1..=3),
@@ -774,26 +819,15 @@ fn onnx_model_bytes_never_panic() {
         let side = sidecar_for(model, *nhwc, if resync { &bytes } else { &original });
         let p = write_export(&dir, &bytes, side.to_string().as_bytes());
         let changed = bytes != original;
-        for (b, n) in backends.iter().zip(&opened) {
-            tried.fetch_add(1, Ordering::Relaxed);
-            let ok = check_open(&p, truncated && !resync, "the model", *b)?;
+        tally.open_each(&p, truncated && !resync, "the model", |ok| {
             prop_assert!(
                 !(ok && changed && !resync),
                 "a changed model opened with the sidecar of the original"
             );
-            if ok {
-                n.fetch_add(1, Ordering::Relaxed);
-            }
-        }
-        Ok(())
+            Ok(())
+        })
     });
-    eprintln!(
-        "fuzz OnnxFeatures::open (model bytes): {} inputs tried ({} generated cases; opened: {})",
-        tried.load(Ordering::Relaxed),
-        cases(),
-        per_backend(&backends, &opened)
-    );
-    std::fs::remove_dir_all(&dir).ok();
+    tally.report("model bytes", &dir);
     if let Err(e) = result {
         panic!("model bytes: {e}");
     }
@@ -1092,9 +1126,7 @@ fn apply_graph(m: &mut Model, e: &GraphEdit) {
 fn onnx_model_graphs_never_panic() {
     let dir = scratch("graphs");
     let exports: Vec<(Model, bool)> = vec![(nhwc_model(), true), (nchw_model(), false)];
-    let backends = backends();
-    let tried = AtomicUsize::new(0);
-    let opened: Vec<AtomicUsize> = backends.iter().map(|_| AtomicUsize::new(0)).collect();
+    let tally = Tally::new();
     let strategy = (
         prop::sample::select(vec![0usize, 1]),
         prop::collection::vec(graph_edit(), 1..=3),
@@ -1110,21 +1142,9 @@ fn onnx_model_graphs_never_panic() {
         // bytes: the graph checks and tract see the change.
         let side = sidecar_for(base, *nhwc, &bytes);
         let p = write_export(&dir, &bytes, side.to_string().as_bytes());
-        for (b, n) in backends.iter().zip(&opened) {
-            tried.fetch_add(1, Ordering::Relaxed);
-            if check_open(&p, false, "the graph", *b)? {
-                n.fetch_add(1, Ordering::Relaxed);
-            }
-        }
-        Ok(())
+        tally.open_each(&p, false, "the graph", |_| Ok(()))
     });
-    eprintln!(
-        "fuzz OnnxFeatures::open (graphs): {} inputs tried ({} generated cases; opened: {})",
-        tried.load(Ordering::Relaxed),
-        cases(),
-        per_backend(&backends, &opened)
-    );
-    std::fs::remove_dir_all(&dir).ok();
+    tally.report("graphs", &dir);
     if let Err(e) = result {
         panic!("graphs: {e}");
     }

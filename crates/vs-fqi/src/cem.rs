@@ -417,29 +417,10 @@ pub struct Cem;
 
 impl Cem {
     /// Run CEM from `theta0`. `episodes_per_iter[i]` score every candidate of iteration i
-    /// (each `rollouts_per_candidate` long); `validation` picks the returned theta.
+    /// (each `rollouts_per_candidate` long); `validation` picks the returned theta. Continues
+    /// from `ckpt.resume` if given and hands the state to `ckpt.save` after every iteration
+    /// ([`Checkpoints::none`] for neither).
     pub fn run(
-        source: &mut dyn RolloutSource,
-        params: &CemParams,
-        theta0: &Theta,
-        episodes_per_iter: &[Vec<Episode>],
-        validation: &[Episode],
-        progress: Progress,
-    ) -> Result<CemResult, FqiError> {
-        Self::run_checkpointed(
-            source,
-            params,
-            theta0,
-            episodes_per_iter,
-            validation,
-            progress,
-            Checkpoints::none(),
-        )
-    }
-
-    /// [`Cem::run`], continuing from `ckpt.resume` if given and handing the state to
-    /// `ckpt.save` after every iteration.
-    pub fn run_checkpointed(
         source: &mut dyn RolloutSource,
         params: &CemParams,
         theta0: &Theta,
@@ -502,7 +483,7 @@ impl Cem {
         Self::run_protocol_checkpointed(source, params, theta0, progress, Checkpoints::none())
     }
 
-    /// [`Cem::run_protocol`] with [`Cem::run_checkpointed`]'s resume and hook.
+    /// [`Cem::run_protocol`] with [`Cem::run`]'s resume and hook.
     pub fn run_protocol_checkpointed(
         source: &mut dyn RolloutSource,
         params: &CemParams,
@@ -512,7 +493,7 @@ impl Cem {
     ) -> Result<CemResult, FqiError> {
         params.validate()?;
         let eps = Seeds::cem_schedule(params.iterations, params.rollouts_per_candidate)?;
-        Self::run_checkpointed(
+        Self::run(
             source,
             params,
             theta0,
@@ -527,7 +508,7 @@ impl Cem {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::rollout::{Rollout, SyntheticParams, SyntheticSource};
+    use crate::rollout::{Rollout, RolloutRequest, SyntheticParams, SyntheticSource};
 
     /// A source whose trajectory cost is a known function of theta: |theta - theta*|^2 plus a
     /// little noise that depends on the episode seed and noise seed (like real rollouts).
@@ -536,18 +517,37 @@ mod tests {
         target: Vec<f64>,
     }
 
+    impl QuadraticSource {
+        /// Two channels (|theta| = 6), the optimum at `target`.
+        fn two_channels(target: &[f64]) -> Self {
+            Self {
+                n_cl: 2,
+                target: target.to_vec(),
+            }
+        }
+    }
+
+    /// CEM over the full theta for `iterations` iterations, the other settings the defaults.
+    fn full_space(iterations: usize) -> CemParams {
+        CemParams {
+            iterations,
+            space: CemSpace::Full,
+            ..CemParams::default()
+        }
+    }
+
     impl RolloutSource for QuadraticSource {
         fn n_cl(&self) -> usize {
             self.n_cl
         }
-        fn rollouts(
-            &mut self,
-            policy: &PolicySpec,
-            noise_std: f64,
-            noise_seed: u64,
-            episodes: &[Episode],
-            _record: bool,
-        ) -> Result<Vec<Rollout>, FqiError> {
+        fn run_rollouts(&mut self, req: RolloutRequest<'_>) -> Result<Vec<Rollout>, FqiError> {
+            let RolloutRequest {
+                policy,
+                noise_std,
+                noise_seed,
+                episodes,
+                ..
+            } = req;
             let PolicySpec::Servo { theta, .. } = policy else {
                 return Err(FqiError::Source("servo policies only".into()));
             };
@@ -604,15 +604,8 @@ mod tests {
     #[test]
     fn cem_improves_a_simple_objective() {
         let target = vec![0.2, 3.0, 0.5, 0.05, 1.5, 0.1];
-        let mut src = QuadraticSource {
-            n_cl: 2,
-            target: target.clone(),
-        };
-        let params = CemParams {
-            iterations: 12,
-            space: CemSpace::Full,
-            ..CemParams::default()
-        };
+        let mut src = QuadraticSource::two_channels(&target);
+        let params = full_space(12);
         let theta0 = Theta::ones(2);
         let res = Cem::run_protocol(&mut src, &params, &theta0, Progress::Hidden).unwrap();
         let start = res.history[0].validation.mean;
@@ -650,10 +643,7 @@ mod tests {
         // The optimum (w = 2.5 for every feature, lambda = (0.3, 2, 0.05, 1)) lies in the
         // unweighted space, 2.3 away from theta = 1 there.
         let optimum = [2.5, 0.3, 2.0, 0.05, 1.0];
-        let mut src = QuadraticSource {
-            n_cl: 2,
-            target: vec![2.5, 2.5, 0.3, 2.0, 0.05, 1.0],
-        };
+        let mut src = QuadraticSource::two_channels(&[2.5, 2.5, 0.3, 2.0, 0.05, 1.0]);
         let params = CemParams {
             iterations: 8,
             ..CemParams::default()
@@ -684,10 +674,7 @@ mod tests {
 
     #[test]
     fn history_pairs_each_theta_with_the_std_it_was_sampled_with() {
-        let mut src = QuadraticSource {
-            n_cl: 2,
-            target: vec![0.2, 3.0, 0.5, 0.05, 1.5, 0.1],
-        };
+        let mut src = QuadraticSource::two_channels(&[0.2, 3.0, 0.5, 0.05, 1.5, 0.1]);
         let theta0 = Theta {
             w: vec![1.0, 2.0],
             lambda: [0.5, 1.0, 1.5, 0.25],
@@ -718,30 +705,15 @@ mod tests {
 
     #[test]
     fn a_run_resumed_after_any_iteration_equals_the_uninterrupted_run() {
-        let mut src = QuadraticSource {
-            n_cl: 2,
-            target: vec![0.2, 3.0, 0.5, 0.05, 1.5, 0.1],
-        };
-        let params = CemParams {
-            iterations: 4,
-            space: CemSpace::Full,
-            ..CemParams::default()
-        };
+        let mut src = QuadraticSource::two_channels(&[0.2, 3.0, 0.5, 0.05, 1.5, 0.1]);
+        let params = full_space(4);
         let theta0 = Theta::ones(2);
         let plain = Cem::run_protocol(&mut src, &params, &theta0, Progress::Hidden).unwrap();
-        let mut saved = Vec::new();
-        let mut save = |c: &CemCheckpoint| {
-            // Through JSON, as the pipeline stores it (the stream position is a u128).
-            saved.push(serde_json::to_string(c).unwrap());
-            Ok(())
-        };
-        let ckpt = Checkpoints {
-            resume: None,
-            save: Some(&mut save),
-        };
-        let full =
+        // Through JSON, as the pipeline stores it (the stream position is a u128).
+        let (full, saved) = Checkpoints::collect_json(|ckpt| {
             Cem::run_protocol_checkpointed(&mut src, &params, &theta0, Progress::Hidden, ckpt)
-                .unwrap();
+        });
+        let full = full.unwrap();
         assert_eq!(full, plain);
         assert_eq!(saved.len(), params.iterations);
         for (k, json) in saved.iter().enumerate() {
@@ -774,11 +746,7 @@ mod tests {
     fn full_cem_improves_the_synthetic_servo() {
         let mut src = SyntheticSource::new(SyntheticParams::default()).unwrap();
         let n_cl = src.n_cl();
-        let params = CemParams {
-            iterations: 5,
-            space: CemSpace::Full,
-            ..CemParams::default()
-        };
+        let params = full_space(5);
         let res =
             Cem::run_protocol(&mut src, &params, &Theta::ones(n_cl), Progress::Hidden).unwrap();
         assert!(
@@ -791,10 +759,7 @@ mod tests {
 
     #[test]
     fn bad_parameters_are_errors() {
-        let mut src = QuadraticSource {
-            n_cl: 2,
-            target: vec![0.0; 6],
-        };
+        let mut src = QuadraticSource::two_channels(&[0.0; 6]);
         let theta0 = Theta::ones(2);
         let bad = CemParams {
             elite_frac: 0.0,
@@ -808,7 +773,8 @@ mod tests {
             &theta0,
             &[],
             &Seeds::validation(),
-            Progress::Hidden
+            Progress::Hidden,
+            Checkpoints::none(),
         )
         .is_err());
         assert!(Cem::run_protocol(&mut src, &p, &Theta::ones(3), Progress::Hidden).is_err());

@@ -881,18 +881,10 @@ mod tests {
         params: &FqiParams,
         theta0: &Theta,
     ) -> (FqiResult, Vec<String>) {
-        let mut saved = Vec::new();
-        let mut save = |c: &FqiCheckpoint| {
-            saved.push(serde_json::to_string(c).unwrap());
-            Ok(())
-        };
-        let ckpt = Checkpoints {
-            resume: None,
-            save: Some(&mut save),
-        };
-        let r =
-            Fqi::run_protocol_checkpointed(src, params, theta0, Progress::Hidden, ckpt).unwrap();
-        (r, saved)
+        let (r, saved) = Checkpoints::collect_json(|ckpt| {
+            Fqi::run_protocol_checkpointed(src, params, theta0, Progress::Hidden, ckpt)
+        });
+        (r.unwrap(), saved)
     }
 
     /// `r` with the QP's wall-clock solve times zeroed (the only field a rerun may change).
@@ -1184,7 +1176,7 @@ mod variant_tests {
     use super::*;
     use crate::diagnose::{correlation, discounted_returns};
     use crate::rollout::phi_dot_theta;
-    use crate::rollout::{SyntheticParams, SyntheticSource, Transition};
+    use crate::rollout::{RolloutRequest, SyntheticParams, SyntheticSource, Transition};
     use vs_dynamics::servo::servo_action;
 
     #[test]
@@ -1441,20 +1433,14 @@ mod variant_tests {
         fn n_cl(&self) -> usize {
             self.inner.n_cl()
         }
-        fn rollouts(
-            &mut self,
-            policy: &PolicySpec,
-            noise_std: f64,
-            noise_seed: u64,
-            episodes: &[Episode],
-            record: bool,
-        ) -> Result<Vec<Rollout>, FqiError> {
-            if record {
-                self.calls
-                    .push((episodes.iter().map(|e| e.seed).collect(), noise_seed));
+        fn run_rollouts(&mut self, req: RolloutRequest<'_>) -> Result<Vec<Rollout>, FqiError> {
+            if req.record {
+                self.calls.push((
+                    req.episodes.iter().map(|e| e.seed).collect(),
+                    req.noise_seed,
+                ));
             }
-            self.inner
-                .rollouts(policy, noise_std, noise_seed, episodes, record)
+            self.inner.run_rollouts(req)
         }
     }
 

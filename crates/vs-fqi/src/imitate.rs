@@ -40,7 +40,7 @@ use vs_dynamics::servo::{servo_action, sym4_index, BoxMode, ChannelTerms, Theta,
 use vs_protocol::{Episode, EvalStats, Progress, Seeds};
 
 use crate::qp::QpStatus;
-use crate::rollout::{evaluate, PolicySpec, RolloutSource};
+use crate::rollout::{evaluate, PolicySpec, Rollout, RolloutRequest, RolloutSource};
 use crate::FqiError;
 
 /// One state the teacher labelled: the servo's terms there (window and feedforward as the
@@ -837,16 +837,8 @@ impl RolloutSource for ServoTeacher<'_> {
         self.source.n_cl()
     }
 
-    fn rollouts(
-        &mut self,
-        policy: &PolicySpec,
-        noise_std: f64,
-        noise_seed: u64,
-        episodes: &[Episode],
-        record: bool,
-    ) -> Result<Vec<crate::rollout::Rollout>, FqiError> {
-        self.source
-            .rollouts(policy, noise_std, noise_seed, episodes, record)
+    fn run_rollouts(&mut self, req: RolloutRequest<'_>) -> Result<Vec<Rollout>, FqiError> {
+        self.source.run_rollouts(req)
     }
 }
 

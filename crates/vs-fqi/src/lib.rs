@@ -120,6 +120,24 @@ impl<C> Checkpoints<'_, C> {
     }
 }
 
+impl<C: serde::Serialize> Checkpoints<'_, C> {
+    /// Run `run` from scratch with a hook that keeps every checkpoint as JSON (as the
+    /// pipeline stores them; the stream positions are u128s): `run`'s result and the
+    /// checkpoints, in order.
+    pub fn collect_json<R>(run: impl FnOnce(Checkpoints<'_, C>) -> R) -> (R, Vec<String>) {
+        let mut saved = Vec::new();
+        let mut save = |c: &C| {
+            saved.push(serde_json::to_string(c).map_err(|e| FqiError::Checkpoint(e.to_string()))?);
+            Ok(())
+        };
+        let r = run(Checkpoints {
+            resume: None,
+            save: Some(&mut save),
+        });
+        (r, saved)
+    }
+}
+
 /// Check that every value is finite; `what` names the data in the error.
 pub(crate) fn check_finite(what: &'static str, values: &[f64]) -> Result<(), FqiError> {
     match values.iter().position(|v| !v.is_finite()) {

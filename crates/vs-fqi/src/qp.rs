@@ -433,7 +433,7 @@ impl ThetaQp {
         let (n, m) = (n_params, n_samples);
         let nnf = m as f64 * nu;
         let zeros_q;
-        let solver = match settings.formulation {
+        let backend = match settings.formulation {
             QpFormulation::WorkingSet => {
                 if !(settings.working_set_tol.is_finite() && settings.working_set_tol > 0.0) {
                     return Err(FqiError::InvalidParam {
@@ -457,132 +457,106 @@ impl ThetaQp {
                 let mm = faer::Mat::<f64>::from_fn(m, n, |i, j| {
                     (phi[i * n + j] - beta[i] * coef[j]) * col_scale[j]
                 });
-                let mut gram = faer::Mat::<f64>::zeros(n, n);
-                faer::linalg::matmul::matmul(
-                    &mut gram,
-                    faer::Accum::Replace,
-                    mm.transpose(),
-                    &mm,
-                    1.0,
-                    faer::Par::rayon(0),
-                );
-                for j in 0..n {
-                    gram[(j, j)] += nnf * col_scale[j] * col_scale[j];
-                }
-                let backend = Backend::WorkingSet {
+                let gram = regularized_gram(&mm, nnf, &col_scale);
+                Backend::WorkingSet {
                     m: mm,
                     gram,
                     settings: Box::new(clarabel_settings),
                     tol: settings.working_set_tol,
-                };
-                return Ok(Self {
-                    n_samples,
-                    n_params,
-                    nu,
-                    phi: phi.to_vec(),
-                    beta,
-                    col_scale,
-                    backend,
-                    setup_time: start.elapsed().as_secs_f64(),
-                });
+                }
             }
-            QpFormulation::Residual => {
-                // x = (t [n], b, r [m]); minimise N/2 * objective = 1/2 |r|^2 + N nu/2 |S t|^2
-                // s.t. Phi S t + beta b - r = q (zero cone), -t <= 0 (nonnegative cone).
-                let nx = n + 1 + m;
-                let p_diag: Vec<f64> = (0..n)
-                    .map(|j| nnf * col_scale[j] * col_scale[j])
-                    .chain(std::iter::once(0.0))
-                    .chain(std::iter::repeat_n(1.0, m))
-                    .collect();
-                let p = diagonal_csc(&p_diag);
-                let mut colptr = Vec::with_capacity(nx + 1);
-                let mut rowval = Vec::with_capacity(n * (m + 1) + 2 * m);
-                let mut nzval = Vec::with_capacity(n * (m + 1) + 2 * m);
-                colptr.push(0);
-                for j in 0..n {
+            formulation => {
+                let solver = if formulation == QpFormulation::Residual {
+                    // x = (t [n], b, r [m]); minimise N/2 * objective = 1/2 |r|^2 + N nu/2 |S t|^2
+                    // s.t. Phi S t + beta b - r = q (zero cone), -t <= 0 (nonnegative cone).
+                    let nx = n + 1 + m;
+                    let p_diag: Vec<f64> = (0..n)
+                        .map(|j| nnf * col_scale[j] * col_scale[j])
+                        .chain(std::iter::once(0.0))
+                        .chain(std::iter::repeat_n(1.0, m))
+                        .collect();
+                    let p = diagonal_csc(&p_diag);
+                    let mut colptr = Vec::with_capacity(nx + 1);
+                    let mut rowval = Vec::with_capacity(n * (m + 1) + 2 * m);
+                    let mut nzval = Vec::with_capacity(n * (m + 1) + 2 * m);
+                    colptr.push(0);
+                    for j in 0..n {
+                        for i in 0..m {
+                            rowval.push(i);
+                            nzval.push(phi[i * n + j] * col_scale[j]);
+                        }
+                        rowval.push(m + j);
+                        nzval.push(-1.0);
+                        colptr.push(rowval.len());
+                    }
+                    for (i, &bi) in beta.iter().enumerate() {
+                        rowval.push(i);
+                        nzval.push(bi);
+                    }
+                    colptr.push(rowval.len());
                     for i in 0..m {
                         rowval.push(i);
-                        nzval.push(phi[i * n + j] * col_scale[j]);
+                        nzval.push(-1.0);
+                        colptr.push(rowval.len());
                     }
-                    rowval.push(m + j);
-                    nzval.push(-1.0);
-                    colptr.push(rowval.len());
+                    let a = CscMatrix::new(m + n, nx, colptr, rowval, nzval);
+                    zeros_q = vec![0.0; nx];
+                    let rhs = vec![0.0; m + n];
+                    let cones = [
+                        SupportedConeT::ZeroConeT(m),
+                        SupportedConeT::NonnegativeConeT(n),
+                    ];
+                    DefaultSolver::new(&p, &zeros_q, &a, &rhs, &cones, clarabel_settings)
+                } else {
+                    // x = (t [n], b); M = [Phi S, beta]; minimise 1/2 |M x - q|^2 + N nu/2 |S t|^2
+                    // = 1/2 x^T (M^T M + diag) x - (M^T q)^T x, s.t. -t <= 0.
+                    let nx = n + 1;
+                    let mm = faer::Mat::<f64>::from_fn(m, nx, |i, j| {
+                        if j < n {
+                            phi[i * n + j] * col_scale[j]
+                        } else {
+                            beta[i]
+                        }
+                    });
+                    let g = regularized_gram(&mm, nnf, &col_scale);
+                    let mut colptr = Vec::with_capacity(nx + 1);
+                    let mut rowval = Vec::with_capacity(nx * (nx + 1) / 2);
+                    let mut nzval = Vec::with_capacity(nx * (nx + 1) / 2);
+                    colptr.push(0);
+                    for j in 0..nx {
+                        for i in 0..=j {
+                            rowval.push(i);
+                            nzval.push(g[(i, j)]);
+                        }
+                        colptr.push(rowval.len());
+                    }
+                    let p = CscMatrix::new(nx, nx, colptr, rowval, nzval);
+                    let a = CscMatrix::new(
+                        n,
+                        nx,
+                        (0..=nx).map(|j| j.min(n)).collect(),
+                        (0..n).collect(),
+                        vec![-1.0; n],
+                    );
+                    zeros_q = vec![0.0; nx];
+                    let rhs = vec![0.0; n];
+                    let cones = [SupportedConeT::NonnegativeConeT(n)];
+                    DefaultSolver::new(&p, &zeros_q, &a, &rhs, &cones, clarabel_settings)
                 }
-                for (i, &bi) in beta.iter().enumerate() {
-                    rowval.push(i);
-                    nzval.push(bi);
+                .map_err(|e| FqiError::QpSetup {
+                    context: "theta/b QP",
+                    message: e.to_string(),
+                })?;
+                let rhs = match formulation {
+                    QpFormulation::Residual => vec![0.0; m + n],
+                    _ => vec![0.0; n + 1],
+                };
+                Backend::Full {
+                    formulation,
+                    solver: Box::new(solver),
+                    rhs,
                 }
-                colptr.push(rowval.len());
-                for i in 0..m {
-                    rowval.push(i);
-                    nzval.push(-1.0);
-                    colptr.push(rowval.len());
-                }
-                let a = CscMatrix::new(m + n, nx, colptr, rowval, nzval);
-                zeros_q = vec![0.0; nx];
-                let rhs = vec![0.0; m + n];
-                let cones = [
-                    SupportedConeT::ZeroConeT(m),
-                    SupportedConeT::NonnegativeConeT(n),
-                ];
-                DefaultSolver::new(&p, &zeros_q, &a, &rhs, &cones, clarabel_settings)
             }
-            QpFormulation::Dense => {
-                // x = (t [n], b); M = [Phi S, beta]; minimise 1/2 |M x - q|^2 + N nu/2 |S t|^2
-                // = 1/2 x^T (M^T M + diag) x - (M^T q)^T x, s.t. -t <= 0.
-                let nx = n + 1;
-                let mm = faer::Mat::<f64>::from_fn(m, nx, |i, j| {
-                    if j < n {
-                        phi[i * n + j] * col_scale[j]
-                    } else {
-                        beta[i]
-                    }
-                });
-                let mut g = faer::Mat::<f64>::zeros(nx, nx);
-                faer::linalg::matmul::matmul(
-                    &mut g,
-                    faer::Accum::Replace,
-                    mm.transpose(),
-                    &mm,
-                    1.0,
-                    faer::Par::rayon(0),
-                );
-                for j in 0..n {
-                    g[(j, j)] += nnf * col_scale[j] * col_scale[j];
-                }
-                let mut colptr = Vec::with_capacity(nx + 1);
-                let mut rowval = Vec::with_capacity(nx * (nx + 1) / 2);
-                let mut nzval = Vec::with_capacity(nx * (nx + 1) / 2);
-                colptr.push(0);
-                for j in 0..nx {
-                    for i in 0..=j {
-                        rowval.push(i);
-                        nzval.push(g[(i, j)]);
-                    }
-                    colptr.push(rowval.len());
-                }
-                let p = CscMatrix::new(nx, nx, colptr, rowval, nzval);
-                let a = CscMatrix::new(
-                    n,
-                    nx,
-                    (0..=nx).map(|j| j.min(n)).collect(),
-                    (0..n).collect(),
-                    vec![-1.0; n],
-                );
-                zeros_q = vec![0.0; nx];
-                let rhs = vec![0.0; n];
-                let cones = [SupportedConeT::NonnegativeConeT(n)];
-                DefaultSolver::new(&p, &zeros_q, &a, &rhs, &cones, clarabel_settings)
-            }
-        }
-        .map_err(|e| FqiError::QpSetup {
-            context: "theta/b QP",
-            message: e.to_string(),
-        })?;
-        let rhs = match settings.formulation {
-            QpFormulation::Residual => vec![0.0; m + n],
-            _ => vec![0.0; n + 1],
         };
         Ok(Self {
             n_samples,
@@ -591,11 +565,7 @@ impl ThetaQp {
             phi: phi.to_vec(),
             beta,
             col_scale,
-            backend: Backend::Full {
-                formulation: settings.formulation,
-                solver: Box::new(solver),
-                rhs,
-            },
+            backend,
             setup_time: start.elapsed().as_secs_f64(),
         })
     }
@@ -952,6 +922,25 @@ fn clarabel_settings(s: &QpSettings) -> Result<DefaultSettings<f64>, FqiError> {
             context: "clarabel settings",
             message: e.to_string(),
         })
+}
+
+/// `M^T M` plus the ridge `N nu s_j^2` on the first `col_scale.len()` diagonal entries: the
+/// Hessian of `1/2 |M x - q|^2 + N nu/2 |S t|^2` (the theta columns come first in `M`).
+fn regularized_gram(mm: &faer::Mat<f64>, nnf: f64, col_scale: &[f64]) -> faer::Mat<f64> {
+    let nx = mm.ncols();
+    let mut g = faer::Mat::<f64>::zeros(nx, nx);
+    faer::linalg::matmul::matmul(
+        &mut g,
+        faer::Accum::Replace,
+        mm.transpose(),
+        mm,
+        1.0,
+        faer::Par::rayon(0),
+    );
+    for (j, &s) in col_scale.iter().enumerate() {
+        g[(j, j)] += nnf * s * s;
+    }
+    g
 }
 
 fn diagonal_csc(d: &[f64]) -> CscMatrix<f64> {

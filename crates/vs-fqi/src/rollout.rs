@@ -62,18 +62,35 @@ pub enum PolicySpec {
     Zero,
 }
 
+/// One batch of rollouts asked of a [`RolloutSource`]: which policy, its exploration noise,
+/// from which episodes, and whether every step is recorded.
+#[derive(Clone, Copy, Debug)]
+pub struct RolloutRequest<'a> {
+    pub policy: &'a PolicySpec,
+    /// Std of the Gaussian exploration noise (normalized action units); 0 for none.
+    pub noise_std: f64,
+    /// Seed of the noise streams, one per episode ([`episode_noise_rng`]).
+    pub noise_seed: u64,
+    pub episodes: &'a [Episode],
+    /// Return every step's [`Transition`].
+    pub record: bool,
+}
+
 /// Anything that can run servo rollouts: the simulator adapter, or [`SyntheticSource`].
 pub trait RolloutSource {
     /// Number of (channel, level) terms, n_cl; |theta| = n_cl + 4.
     fn n_cl(&self) -> usize;
 
-    /// Run `policy` once from each episode's initial state, in order.
+    /// Run `req.policy` once from each episode's initial state, in order.
     ///
     /// Exploration: with `noise_std > 0`, each action is the policy's action plus Gaussian
     /// noise of std `noise_std` (normalized action units) truncated to [-1, 1] (see
     /// [`perturb_action`]), drawn from [`episode_noise_rng`]`(noise_seed, episode)`; the
     /// recorded phi uses the action actually taken. With `record`, every step's
     /// [`Transition`] is returned.
+    fn run_rollouts(&mut self, req: RolloutRequest<'_>) -> Result<Vec<Rollout>, FqiError>;
+
+    /// [`RolloutSource::run_rollouts`] with the request's fields as arguments.
     fn rollouts(
         &mut self,
         policy: &PolicySpec,
@@ -81,7 +98,15 @@ pub trait RolloutSource {
         noise_seed: u64,
         episodes: &[Episode],
         record: bool,
-    ) -> Result<Vec<Rollout>, FqiError>;
+    ) -> Result<Vec<Rollout>, FqiError> {
+        self.run_rollouts(RolloutRequest {
+            policy,
+            noise_std,
+            noise_seed,
+            episodes,
+            record,
+        })
+    }
 }
 
 /// Run `policy` without exploration noise from each episode and summarize the trajectory
@@ -473,20 +498,13 @@ impl RolloutSource for SyntheticSource {
         self.params.n_target + self.params.n_distractor
     }
 
-    fn rollouts(
-        &mut self,
-        policy: &PolicySpec,
-        noise_std: f64,
-        noise_seed: u64,
-        episodes: &[Episode],
-        record: bool,
-    ) -> Result<Vec<Rollout>, FqiError> {
-        validate_policy(policy, self.n_cl())?;
-        validate_noise(noise_std)?;
+    fn run_rollouts(&mut self, req: RolloutRequest<'_>) -> Result<Vec<Rollout>, FqiError> {
+        validate_policy(req.policy, self.n_cl())?;
+        validate_noise(req.noise_std)?;
         let this = &*self;
-        episodes
+        req.episodes
             .par_iter()
-            .map(|ep| this.run_episode(policy, noise_std, noise_seed, ep, record))
+            .map(|ep| this.run_episode(req.policy, req.noise_std, req.noise_seed, ep, req.record))
             .collect()
     }
 }

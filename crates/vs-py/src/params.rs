@@ -40,6 +40,17 @@ pub fn merged<T: Serialize + DeserializeOwned + Default>(
         .map_err(|e| value_err(format!("{what}: {e}")))
 }
 
+/// `parsed`, after passing on what the servo's parsers noted while reading it (an old
+/// spelling read as its new one, e.g. box mode "box" as "exact") as a `FutureWarning`.
+fn noted<T>(py: Python<'_>, parsed: PyResult<T>) -> PyResult<T> {
+    for note in vs_dynamics::servo::take_spelling_notes() {
+        let msg = std::ffi::CString::new(note).expect("a note has no NUL");
+        let category = py.get_type::<pyo3::exceptions::PyFutureWarning>();
+        PyErr::warn(py, category.as_any(), &msg, 1)?;
+    }
+    parsed
+}
+
 /// A Python `servo=` argument as a [`vs_dynamics::ServoSpec`]: None is the base config's
 /// servo (the main job's, what every entry point starts from), a str the spec's string form
 /// (`"mode=clip,window=0.125,feedforward=0.2"`, `"paper"`), a dict its table form
@@ -52,9 +63,10 @@ pub fn servo_spec(servo: Option<&Bound<'_, PyAny>>) -> PyResult<vs_dynamics::Ser
         Some(s) if s.is_none() => Ok(vs_experiment::config::RunConfig::default().servo),
         Some(s) => {
             if let Ok(text) = s.extract::<String>() {
-                text.parse().map_err(bad)
+                noted(s.py(), text.parse().map_err(bad))
             } else if s.cast::<PyDict>().is_ok() {
-                vs_dynamics::ServoSpec::from_json(to_json(s)?).map_err(bad)
+                let json = to_json(s)?;
+                noted(s.py(), vs_dynamics::ServoSpec::from_json(json).map_err(bad))
             } else {
                 Err(pyo3::exceptions::PyTypeError::new_err(format!(
                     "servo must be None, a str (\"mode=clip,window=0.125,feedforward=0.2\", \"paper\") or a dict, got {}",
@@ -75,7 +87,7 @@ pub fn run_config(config: Option<&Bound<'_, PyAny>>) -> PyResult<vs_experiment::
         return Ok(RunConfig::default());
     };
     if let Ok(d) = c.cast::<PyDict>() {
-        return merged(Some(d), "config");
+        return noted(c.py(), merged(Some(d), "config"));
     }
     match c.extract::<std::path::PathBuf>() {
         Ok(path) => {
@@ -85,7 +97,8 @@ pub fn run_config(config: Option<&Bound<'_, PyAny>>) -> PyResult<vs_experiment::
                     format!("config file {} does not exist", path.display()),
                 ));
             }
-            RunConfig::from_file(&path).map_err(|e| value_err(format!("config {e}")))
+            let read = RunConfig::from_file(&path).map_err(|e| value_err(format!("config {e}")));
+            noted(c.py(), read)
         }
         Err(_) => Err(pyo3::exceptions::PyTypeError::new_err(format!(
             "config must be None, a dict of overrides or a TOML file's path, got {}",

@@ -280,7 +280,9 @@ fn load_config(path: &Option<PathBuf>) -> Result<RunConfig> {
     let Some(p) = path else {
         return Ok(RunConfig::default());
     };
-    RunConfig::from_file(p).map_err(|e| Usage(format!("error: --config {e}")).into())
+    let cfg = RunConfig::from_file(p).map_err(|e| Usage(format!("error: --config {e}")));
+    vs_cli::print_spelling_notes();
+    Ok(cfg?)
 }
 
 /// The run flags given (other than --out and --cache), each with the config overrides it

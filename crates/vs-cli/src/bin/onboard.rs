@@ -393,6 +393,7 @@ fn median(v: &[f64]) -> f64 {
 
 fn main() -> Result<()> {
     let a = parse_args()?;
+    vs_cli::print_spelling_notes();
     // Load and check everything before the first frame.
     let (model, model_path, theta, spec) = match &a.servo {
         ServoSource::Run { dir, method } => {
