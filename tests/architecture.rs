@@ -230,7 +230,8 @@ fn crate_dependencies_point_one_way() {
         ("vs-sim", &[]),
         ("vs-dynamics", &[]),
         ("vs-protocol", &[]),
-        // ROS 2 bags (MCAP + CDR): a leaf the binaries use, knowing no vs-* crate.
+        // ROS 2 bags (MCAP + CDR): a leaf knowing no vs-* crate; the experiment crate maps
+        // episodes onto it (strips, `sim episode --bag`), the binaries read bags with it.
         ("vs-bag", &[]),
         ("vs-features", &["vs-dynamics"]),
         ("vs-fqi", &["vs-dynamics", "vs-protocol"]),
@@ -246,6 +247,7 @@ fn crate_dependencies_point_one_way() {
                 "vs-protocol",
                 "vs-fqi",
                 "vs-baselines",
+                "vs-bag",
             ],
         ),
         (

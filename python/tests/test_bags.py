@@ -327,6 +327,51 @@ def test_b_sim_episode_bag_reads_back_with_rosbags(episode):
     assert "storage_identifier: mcap" in meta and "version: 5" in meta
 
 
+def test_b_the_runs_strips_as_bags_replay_through_onboard(tmp_path):
+    """`strip_bags = true`: each strip's episode is a bag like `sim episode --bag`'s, and the
+    run's own servo replayed on it (`onboard --run`) gives back the actions it recorded."""
+    from conftest import TINY_DATA, TINY_TASK, TINY_TRAIN
+    cfg = {"features": "pixels", "servo": {"mode": "clip", "window": 0.125, "feedforward": 0.2},
+           "methods": ["unweighted"], "n_test": 1, "parallel": 2, "strips": 1,
+           "strip_bags": True, "task": TINY_TASK,
+           "data": {k: TINY_DATA[k] for k in ("trajectories", "steps", "seed", "parallel")},
+           "train": TINY_TRAIN}
+    run_dir = tmp_path / "run"
+    res = vservo.run_pipeline(cfg, out=str(run_dir), cache=str(tmp_path / "cache"),
+                              progress=False)
+    steps = TINY_TASK["horizon"]
+    p = res["config"]["task"]
+    dt = step_ns(p["dt"])
+    bounds = np.array(p["bounds"]["linear"] + [p["bounds"]["yaw_rate"]], np.float32)
+    for car_set in ["train", "novel"]:
+        bag = run_dir / "strips" / f"unweighted-{car_set}-0"
+        msgs, types = read_bag(bag)
+        assert sorted(types) == ["/camera/camera_info", "/camera/image_raw", "/car/pose",
+                                 "/quad/pose", "/vservo/cmd_vel"]
+        n = len(msgs["/vservo/cmd_vel"])
+        assert 1 <= n <= steps
+        for topic in ["/camera/image_raw", "/camera/camera_info", "/quad/pose", "/car/pose"]:
+            assert [t for t, _ in msgs[topic]] == [k * dt for k in range(n + 1)], topic
+        assert [t for t, _ in msgs["/vservo/cmd_vel"]] == [k * dt for k in range(n)]
+        # The car drives on, the quad follows 15 m over the road.
+        car = np.array([[m.pose.position.x, m.pose.position.y] for _, m in msgs["/car/pose"]])
+        assert np.linalg.norm(car[-1] - car[0]) > 0.5
+        assert all(10 < m.pose.position.z < 20 for _, m in msgs["/quad/pose"])
+        recorded = np.array([[m.twist.linear.x, m.twist.linear.y, m.twist.linear.z,
+                              m.twist.angular.z] for _, m in msgs["/vservo/cmd_vel"]],
+                            np.float32) / bounds
+        assert np.abs(recorded).max() > 0.01  # the servo moved
+        # Replayed through the onboard loop: the same servo on the same frames (the bag's
+        # first frame is the goal), the same actions but for the last frame's, which the
+        # episode never applied.
+        out = tmp_path / f"replay-{car_set}.json"
+        run(binary("onboard"), "--run", run_dir, "--method", "unweighted", "--bag", bag,
+            "--quiet", "--actions-out", out)
+        replayed = np.array(json.loads(out.read_text())["actions"], np.float32)
+        assert len(replayed) == n + 1
+        np.testing.assert_allclose(replayed[:n], recorded, atol=1e-5)
+
+
 # (c) -------------------------------------------------------------------------------------
 
 

@@ -53,7 +53,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass, field
-from typing import Any, Callable, Dict, List, Optional, Sequence, Union
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
@@ -320,6 +320,32 @@ def run_classical(config: Optional[Dict[str, Any]] = None, out: str = "runs/clas
     return _core.run_classical(config, out, progress, threads)
 
 
+def stress(run_dir: str, n_test: int = 100, conditions: Optional[List[str]] = None,
+           ibvs_gain: float = 1.30, progress: bool = True,
+           threads: Optional[int] = None) -> Dict[str, Any]:
+    """The stress suite of a finished ``fqi`` run directory (what ``fqi stress RUN_DIR``
+    runs): on each stress condition (:func:`stress_conditions`; ``conditions``: their names,
+    None: all) and car set, on the first ``n_test`` test episodes, the run's served servo,
+    the paper's servo on its model, the zero action and ground-truth-box IBVS at
+    ``ibvs_gain``. Cells of an existing ``RUN_DIR/stress.json`` flown on the same ``n_test``
+    (and gain) are kept; only missing ones fly. Writes ``RUN_DIR/stress.md`` and
+    ``stress.json``; returns the report (``conditions``, ``methods``, ``cells``: per
+    condition, car set and method ``cost`` {mean, stderr, costs}, ``kept``, the share of
+    episodes that keep the car to the horizon, ``steps_to_loss``). A bad condition name or
+    ``n_test`` raises :class:`InvalidInputError` naming the valid ones; a directory that is
+    no run raises :class:`VservoFileNotFoundError`. OpenCV-tracker IBVS joins the same
+    report through ``python -m vservo.baselines stress``."""
+    return _core.stress(run_dir, n_test, conditions, ibvs_gain, progress, threads)
+
+
+def stress_conditions(run_dir: Optional[str] = None) -> List[Tuple[str, str, Dict[str, Any]]]:
+    """The stress conditions in report order, each ``(name, what, task)``: ``task`` is the
+    run's task (``run_dir``'s config.toml; None: the default task) with the condition's one
+    change applied, a dict :class:`VecTask` takes. Defined once, in Rust
+    (``vs_experiment::stress::conditions``)."""
+    return _core.stress_conditions(run_dir)
+
+
 register()
 
 __all__ = [
@@ -357,5 +383,7 @@ __all__ = [
     "register",
     "run_classical",
     "run_pipeline",
+    "stress",
+    "stress_conditions",
     "train_dynamics",
 ]

@@ -2,7 +2,9 @@
 //! trajectories, 300 Adam iterations, methods zero, unweighted and fqi): every condition,
 //! 2 test episodes per car set; stress.md and stress.json hold one cell per (condition, car
 //! set, method), the default condition's learned servo costs are the run's own results, and
-//! bad arguments are refused with status 2.
+//! bad arguments are refused with status 2. Resume: a second call keeps every cell flown on
+//! the same n, flies only the missing ones (cells taken out of stress.json come back equal)
+//! and flies again a cell asked with another n.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
@@ -107,7 +109,8 @@ fn stress_flies_every_method_on_every_condition() {
             "noise",
             "dark",
             "bright",
-            "height-20"
+            "height-20",
+            "traffic-8"
         ]
     );
     let methods: Vec<&str> = r["methods"]
@@ -163,6 +166,31 @@ fn stress_flies_every_method_on_every_condition() {
             );
         }
     }
+    // Distractor cars change what the camera sees, not the ground truth: the zero action
+    // and ground-truth IBVS cost what they do on the default task, the image servos do not.
+    let costs = |cond: &str, set: &str, method: &str| {
+        cells
+            .iter()
+            .find(|c| c["condition"] == cond && c["cars"] == set && c["method"] == method)
+            .unwrap()["cost"]["costs"]
+            .clone()
+    };
+    for set in ["train", "novel"] {
+        for m in ["zero", "ibvs-gt-box"] {
+            assert_eq!(
+                costs("traffic-8", set, m),
+                costs("default", set, m),
+                "{m} {set}"
+            );
+        }
+    }
+    assert!(
+        ["train", "novel"]
+            .iter()
+            .any(|set| costs("traffic-8", set, "served") != costs("default", set, "served")),
+        "traffic changed no served cost"
+    );
+    resume_keeps_cells_and_flies_only_the_missing(&run);
     // Bad arguments: status 2 or a one-line error, before any work.
     let bad = fqi(&["stress", dir, "--n-test", "0"]);
     assert_eq!(
@@ -180,7 +208,91 @@ fn stress_flies_every_method_on_every_condition() {
         "1",
         "--quiet",
     ]);
-    assert!(!bad.status.success());
+    assert_eq!(bad.status.code(), Some(2));
     let err = String::from_utf8_lossy(&bad.stderr);
-    assert!(err.contains("unknown stress condition \"fog\""), "{err}");
+    assert!(
+        err.contains("error: invalid --conditions (conditions = fog): valid default, speed-0,"),
+        "the error names the valid conditions: {err}"
+    );
+}
+
+fn cells_of(r: &Value) -> Vec<Value> {
+    r["cells"].as_array().unwrap().clone()
+}
+
+fn key(c: &Value) -> (String, String, String) {
+    let s = |k: &str| c[k].as_str().unwrap().to_string();
+    (s("condition"), s("cars"), s("method"))
+}
+
+fn resume_keeps_cells_and_flies_only_the_missing(run: &Path) {
+    let dir = run.to_str().unwrap();
+    let path = run.join("stress.json");
+    let full = json(&path);
+    let all = cells_of(&full);
+    // Everything there on the same n: nothing flies, the report is unchanged.
+    let o = fqi(&["stress", dir, "--n-test", "2"]);
+    check_ok("fqi stress again", &o);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("stress: 0 cells flown, 88 kept"), "{err}");
+    assert_eq!(cells_of(&json(&path)), all);
+    // Take out a condition and one IBVS cell: only those fly, and come back equal (the same
+    // episodes through the same loops); the rest is kept as it was, order included.
+    let gone = |c: &Value| {
+        c["condition"] == "speed-4"
+            || (c["condition"] == "dark" && c["cars"] == "novel" && c["method"] == "ibvs-gt-box")
+    };
+    let mut partial = full.clone();
+    partial["cells"] = Value::Array(all.iter().filter(|c| !gone(c)).cloned().collect());
+    partial["conditions"] = Value::Array(
+        full["conditions"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|c| c["name"] != "speed-4")
+            .cloned()
+            .collect(),
+    );
+    std::fs::write(&path, serde_json::to_string_pretty(&partial).unwrap()).unwrap();
+    let o = fqi(&[
+        "stress",
+        dir,
+        "--n-test",
+        "2",
+        "--conditions",
+        "speed-4,dark",
+    ]);
+    check_ok("fqi stress, missing cells", &o);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("stress: 9 cells flown, 7 kept"), "{err}");
+    let merged = json(&path);
+    assert_eq!(
+        merged["conditions"], full["conditions"],
+        "conditions in the fixed order"
+    );
+    assert_eq!(merged["methods"], full["methods"]);
+    let back = cells_of(&merged);
+    assert_eq!(
+        back.iter().map(key).collect::<Vec<_>>(),
+        all.iter().map(key).collect::<Vec<_>>()
+    );
+    for (a, b) in back.iter().zip(&all) {
+        assert_eq!(a, b, "cell {:?}", key(a));
+    }
+    // Another n: that condition's cells fly again (and say so), the others keep theirs.
+    let o = fqi(&["stress", dir, "--n-test", "1", "--conditions", "noise"]);
+    check_ok("fqi stress, another n", &o);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("(2 episodes there, 1 asked)"), "{err}");
+    let r = json(&path);
+    assert_eq!(r["n_test"], 1);
+    for c in cells_of(&r) {
+        let n = c["cost"]["costs"].as_array().unwrap().len();
+        assert_eq!(n, if c["condition"] == "noise" { 1 } else { 2 }, "{c}");
+    }
+    let md = std::fs::read_to_string(run.join("stress.md")).unwrap();
+    assert!(
+        md.contains("(n = 2)"),
+        "stress.md shows each cell's n:\n{md}"
+    );
 }

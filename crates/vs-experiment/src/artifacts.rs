@@ -115,6 +115,13 @@ fn task_key(task: &vs_sim::task::TaskParams) -> Result<Box<serde_json::value::Ra
             .strip_suffix(&tail)
             .context("the task's stress knobs are not its last field")?;
         format!("{head}}}")
+    } else if task.stress.traffic == 0 {
+        // `traffic` came after the other knobs (the last field of the last field): a
+        // stressed task without it hashes the JSON of before, keeping its data.
+        let head = full
+            .strip_suffix(",\"traffic\":0}}")
+            .context("the stress knob traffic is not the task's last field")?;
+        format!("{head}}}}}")
     } else {
         full
     };

@@ -118,6 +118,9 @@ pub struct RunConfig {
     pub parallel: usize,
     /// Test trajectories shown as image strips, per method and car set.
     pub strips: usize,
+    /// Also write each strip's episode as a ROS 2 bag (`strips/METHOD-SET-K/`: the frames,
+    /// camera info, actions and poses, as `sim episode --bag` writes them).
+    pub strip_bags: bool,
     /// Dynamics training writes a checkpoint into the run directory every this many Adam
     /// iterations (0: never), for `fqi --resume`. Not part of the model's identity: results
     /// are bitwise the same for any value.
@@ -156,6 +159,7 @@ impl Default for RunConfig {
             n_test: Seeds::N_TEST,
             parallel: 16,
             strips: 3,
+            strip_bags: false,
             train_checkpoint_every: 500,
             servo: main_job_servo(),
             task: TaskParams::default(),

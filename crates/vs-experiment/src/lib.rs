@@ -13,7 +13,8 @@
 //!   a run's artifacts ahead of the runs that share them.
 //! * [`pipeline`]: the stages of a run (data, features, training, each method, strips);
 //!   [`resume`]: the run directory and its checkpoints; [`report`]: tables, learning
-//!   curves and image strips.
+//!   curves and image strips; [`episode_bag`]: an episode as a ROS 2 bag (the strips',
+//!   `sim episode --bag`'s).
 //! * [`sweep`]: the one sweep engine (grid files, cells, reuse, merged tables and
 //!   validation's picks), for `fqi sweep` and `python -m vservo.sweep`.
 
@@ -23,6 +24,7 @@ pub mod cache;
 pub mod config;
 pub mod datagen;
 pub mod diagnose;
+pub mod episode_bag;
 pub mod imitate;
 pub mod on_model;
 pub mod pipeline;

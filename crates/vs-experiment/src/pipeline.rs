@@ -26,6 +26,7 @@ use vs_dynamics::ServoSpec;
 use crate::artifacts::{cache_paths, obtain_model};
 pub use crate::artifacts::{open_extractor, print_train_report, stages_line, Stage};
 pub use crate::config::{Method, RunConfig, DEFAULT_RUN_FEATURES};
+use crate::episode_bag::write_episode;
 use crate::report::{
     image_strip, plot_learning_curves, results_markdown, strip_indices, CurvePoint, ResultRow,
 };
@@ -544,17 +545,36 @@ fn execute_in(
                     .into_iter()
                     .take(cfg.strips)
                     .collect();
-                for (k, (roll, frames)) in src
-                    .rollouts_with_frames(&policy, &eps)?
+                for (k, (roll, c)) in src
+                    .rollouts_captured(&policy, 0.0, 0, &eps)?
                     .into_iter()
                     .enumerate()
                 {
+                    let frames = &c.frames;
                     let idx = strip_indices(frames.len());
                     let pick: Vec<&[u8]> = idx.iter().map(|&i| frames[i].as_slice()).collect();
                     let img = image_strip(&pick, size)?;
                     let p = dir.join(format!("{key}-{set}-{k}-cost{:.2}.png", roll.total_cost));
                     img.save(&p)
                         .with_context(|| format!("writing {}", p.display()))?;
+                    if cfg.strip_bags {
+                        let b = dir.join(format!("{key}-{set}-{k}"));
+                        if b.exists() {
+                            std::fs::remove_dir_all(&b)
+                                .with_context(|| format!("replacing {}", b.display()))?;
+                        }
+                        let t = &cfg.task;
+                        write_episode(
+                            &b,
+                            t.intrinsics,
+                            t.bounds,
+                            t.dt,
+                            frames,
+                            &c.actions,
+                            &c.poses,
+                        )
+                        .with_context(|| format!("writing the bag {}", b.display()))?;
+                    }
                 }
             }
         }

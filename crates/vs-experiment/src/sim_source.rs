@@ -55,6 +55,9 @@ pub struct Captured {
     pub actions: Vec<[f32; 4]>,
     /// Whether the episode ended in a failure (the car lost or too close), not at the horizon.
     pub failed: bool,
+    /// The quad's body pose and the car's pose of every observation's state, from the
+    /// ground truth ([`crate::episode_bag::truth_poses`]; empty where the task has none).
+    pub poses: Vec<([f32; 7], [f32; 7])>,
 }
 
 /// A teacher that acts on the simulator's ground truth, supplied by the composing layer
@@ -351,6 +354,15 @@ struct RolloutRun<'a> {
     labels: Labels,
 }
 
+/// The poses of task `slot`'s current state, where its task keeps a ground truth.
+fn truth_poses_of(env: &VecCarFollowing, slot: usize) -> Option<([f32; 7], [f32; 7])> {
+    let mount = env.core(slot).params().mount.mount();
+    env.results()[slot]
+        .truth
+        .as_ref()
+        .map(|t| crate::episode_bag::truth_poses(t, &mount))
+}
+
 impl Agent for RolloutRun<'_> {
     type Error = FqiError;
 
@@ -372,9 +384,9 @@ impl Agent for RolloutRun<'_> {
     fn begin(&mut self, env: &VecCarFollowing, fresh: &[Running]) -> Result<(), FqiError> {
         if let Some(captured) = &mut self.captured {
             for r in fresh {
-                captured[r.episode]
-                    .frames
-                    .push(env.observation(r.slot).rgb.clone());
+                let c = &mut captured[r.episode];
+                c.frames.push(env.observation(r.slot).rgb.clone());
+                c.poses.extend(truth_poses_of(env, r.slot));
             }
         }
         if self.needs_features {
@@ -461,6 +473,7 @@ impl Agent for RolloutRun<'_> {
             if let Some(captured) = &mut self.captured {
                 let c = &mut captured[s.run.episode];
                 c.frames.push(env.observation(i).rgb.clone());
+                c.poses.extend(truth_poses_of(env, i));
                 c.actions.push(info.action);
                 c.failed = info.termination.is_some_and(|t| t.is_failure());
             }

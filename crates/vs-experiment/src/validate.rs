@@ -91,6 +91,8 @@ pub mod limits {
     pub const IMAGE_NOISE: RangeInclusive<f32> =
         0.0..=vs_sim::stress::StressParams::MAX_IMAGE_NOISE;
     pub const EXPOSURE_MAX: f32 = vs_sim::stress::StressParams::MAX_EXPOSURE;
+    /// Distractor cars (`task.stress.traffic`).
+    pub const TRAFFIC: RangeInclusive<usize> = 0..=vs_sim::stress::StressParams::MAX_TRAFFIC;
 }
 
 fn in_range<T: PartialOrd + Display>(
@@ -280,6 +282,13 @@ impl RunConfig {
         in_range("n_test", self.n_test, &limits::N_TEST)?;
         in_range("parallel", self.parallel, &limits::PARALLEL)?;
         in_range("strips", self.strips, &limits::N_TEST_OR_NONE)?;
+        if self.strip_bags && self.strips == 0 {
+            return Err(err(
+                "strip_bags",
+                "true".to_string(),
+                "true only with strips > 0 (the bags are the strips' episodes)",
+            ));
+        }
         validate_task(&self.task)?;
         validate_data(&self.data, &self.task)?;
         validate_train(&self.train, self.dynamics, self.n_f)?;
@@ -467,6 +476,10 @@ mod tests {
             ("n_test", |c| c.n_test = 101),
             ("parallel", |c| c.parallel = 0),
             ("strips", |c| c.strips = 101),
+            ("strip_bags", |c| {
+                c.strips = 0;
+                c.strip_bags = true
+            }),
             ("task.dt", |c| c.task.dt = 0.0),
             ("task.horizon", |c| c.task.horizon = 0),
             ("task.car_speed", |c| c.task.car_speed = -1.0),

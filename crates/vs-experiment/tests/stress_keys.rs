@@ -64,3 +64,65 @@ fn stress_keys_parse_and_bad_values_name_the_key() {
 /// the data set `runs/cache/data-ac80200e8e0b942c` was built before them, and the main job's
 /// config gives that key with them (2026-12-24).
 const EXPECTED_DATA_KEY: &str = "ac80200e8e0b942c";
+
+/// `task.stress.traffic` (distractor cars): parses, 13 is an error naming the key, and a
+/// config without traffic, stressed or not, hashes exactly as before the knob existed (the
+/// data key leaves `traffic = 0` out).
+#[test]
+fn traffic_key_parses_is_checked_and_leaves_old_keys_alone() {
+    let base = RunConfig::default();
+    let cfg = RunConfig::from_toml_over("[task.stress]\ntraffic = 8\n", &base).unwrap();
+    assert_eq!(cfg.task.stress.traffic, 8);
+    cfg.validate().unwrap();
+    assert_eq!(*limits::TRAFFIC.end(), 12);
+    let bad = RunConfig::from_toml_over("[task.stress]\ntraffic = 13\n", &base).unwrap();
+    let e = bad.validate().unwrap_err();
+    assert_eq!(e.key, "task.stress.traffic", "{e}");
+    assert!(e.to_string().contains("0..=12"), "{e}");
+    // The default config names the knob (a known key) and keeps its cache key.
+    let text = toml::to_string(&base).unwrap();
+    assert!(text.contains("traffic = 0"), "{text}");
+    assert_eq!(RunConfig::from_toml_over(&text, &base).unwrap(), base);
+    let keys = vs_experiment::artifacts::cache_keys(&base, "fp").unwrap();
+    assert_eq!(keys[0], EXPECTED_DATA_KEY);
+    // A stressed config without traffic: the same key with the knob spelt out as 0.
+    let noisy = RunConfig::from_toml_over("[task.stress]\nimage_noise = 1.0\n", &base).unwrap();
+    let noisy0 =
+        RunConfig::from_toml_over("[task.stress]\nimage_noise = 1.0\ntraffic = 0\n", &base)
+            .unwrap();
+    let k = vs_experiment::artifacts::cache_keys(&noisy, "fp").unwrap();
+    assert_eq!(
+        k,
+        vs_experiment::artifacts::cache_keys(&noisy0, "fp").unwrap()
+    );
+    // Traffic goes on over a stressed base too (its known keys name the knob).
+    let noisy_text = toml::to_string(&noisy).unwrap();
+    assert!(noisy_text.contains("traffic = 0"), "{noisy_text}");
+    let both = RunConfig::from_toml_over(
+        "[task.stress]
+traffic = 2
+",
+        &noisy,
+    )
+    .unwrap();
+    assert_eq!(
+        (both.task.stress.traffic, both.task.stress.image_noise),
+        (2, 1.0)
+    );
+    assert_eq!(
+        k[0], EXPECTED_NOISY_DATA_KEY,
+        "a stressed run's data key changed"
+    );
+    // Traffic is its own data set.
+    let busy = vs_experiment::artifacts::cache_keys(&cfg, "fp").unwrap();
+    assert_ne!(busy[0], keys[0]);
+    assert_ne!(busy[0], k[0]);
+    let text = toml::to_string(&cfg).unwrap();
+    assert!(text.contains("traffic = 8"), "{text}");
+    assert_eq!(RunConfig::from_toml_over(&text, &base).unwrap(), cfg);
+}
+
+/// The data key of the default run with `[task.stress] image_noise = 1.0`: its task JSON is
+/// the one from before `traffic` existed (the key strips `,"traffic":0`; vs-sim's `stress`
+/// unit tests pin that the knob is written last).
+const EXPECTED_NOISY_DATA_KEY: &str = "57561bdee7838513";

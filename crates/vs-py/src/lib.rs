@@ -13,6 +13,7 @@ mod files;
 mod learn;
 mod params;
 mod protocol;
+mod stress;
 mod sweep;
 mod terms;
 
@@ -64,6 +65,11 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(sweep::sweep_cell_done, m)?)?;
     m.add_function(wrap_pyfunction!(sweep::sweep_merge, m)?)?;
     m.add_function(wrap_pyfunction!(sweep::sweep_artifact_key, m)?)?;
+    m.add_function(wrap_pyfunction!(stress::stress, m)?)?;
+    m.add_function(wrap_pyfunction!(stress::stress_conditions, m)?)?;
+    m.add_function(wrap_pyfunction!(stress::stress_plan, m)?)?;
+    m.add_function(wrap_pyfunction!(stress::stress_add_cells, m)?)?;
+    m.add_function(wrap_pyfunction!(stress::stress_report, m)?)?;
     m.add_function(wrap_pyfunction!(_panic_for_tests, m)?)?;
     Ok(())
 }

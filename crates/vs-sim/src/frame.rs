@@ -4,7 +4,8 @@
 
 use nalgebra::Isometry3;
 
-/// One camera to render: where it is and where the (single) target car is.
+/// One camera to render: where it is, where the target car is, and the other cars
+/// (distractors, `task.stress.traffic`), which are drawn but never marked as the target.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct View {
     /// Pose of the camera frame (X right, Y down, Z forward) in the world.
@@ -14,9 +15,89 @@ pub struct View {
     /// Pose of the car body frame (x forward, y left, z up; origin on the ground at the
     /// centre of the car's footprint) in the world.
     pub world_from_car: Isometry3<f32>,
+    /// The distractor cars (none in the paper's task).
+    pub others: OtherCars,
 }
 
-/// Instance id written for pixels that show the target car.
+/// Most distractor cars a view holds.
+pub const MAX_OTHER_CARS: usize = 12;
+
+/// One distractor car: its model and pose (frames as [`View::world_from_car`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct OtherCar {
+    /// Index into [`crate::cars::car_models`].
+    pub car_model: usize,
+    pub world_from_car: Isometry3<f32>,
+}
+
+/// Up to [`MAX_OTHER_CARS`] distractors, inline (a [`View`] stays `Copy` and
+/// allocation-free).
+#[derive(Clone, Copy, Debug)]
+pub struct OtherCars {
+    len: usize,
+    cars: [OtherCar; MAX_OTHER_CARS],
+}
+
+impl Default for OtherCars {
+    fn default() -> Self {
+        Self {
+            len: 0,
+            cars: [OtherCar {
+                car_model: 0,
+                world_from_car: Isometry3::identity(),
+            }; MAX_OTHER_CARS],
+        }
+    }
+}
+
+impl PartialEq for OtherCars {
+    fn eq(&self, other: &Self) -> bool {
+        self.as_slice() == other.as_slice()
+    }
+}
+
+impl OtherCars {
+    /// No distractors.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Add a car; returns false (and adds nothing) when [`MAX_OTHER_CARS`] are held.
+    pub fn push(&mut self, car: OtherCar) -> bool {
+        if self.len == MAX_OTHER_CARS {
+            return false;
+        }
+        self.cars[self.len] = car;
+        self.len += 1;
+        true
+    }
+
+    /// The cars held.
+    pub fn as_slice(&self) -> &[OtherCar] {
+        &self.cars[..self.len]
+    }
+
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+}
+
+impl FromIterator<OtherCar> for OtherCars {
+    /// The first [`MAX_OTHER_CARS`] cars of `iter`.
+    fn from_iter<I: IntoIterator<Item = OtherCar>>(iter: I) -> Self {
+        let mut c = Self::new();
+        for car in iter.into_iter().take(MAX_OTHER_CARS) {
+            c.push(car);
+        }
+        c
+    }
+}
+
+/// Instance id written for pixels that show the target car (never a distractor).
 pub const INSTANCE_CAR: u8 = 1;
 /// Instance id for everything else (city, sky).
 pub const INSTANCE_NONE: u8 = 0;

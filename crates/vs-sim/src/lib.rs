@@ -21,4 +21,5 @@ pub mod render;
 pub mod roads;
 pub mod stress;
 pub mod task;
+pub mod traffic;
 pub mod vec_env;

@@ -1,4 +1,5 @@
-//! Headless wgpu renderer of the city and the target car (SPEC section 1).
+//! Headless wgpu renderer of the city, the target car and any distractor cars (SPEC
+//! section 1; distractors: issue 36's `stress.traffic`).
 //!
 //! Many views are drawn in ONE submit with ONE readback: every view gets a layer of 2D
 //! array render targets (one render pass per view, per-view uniforms at a dynamic
@@ -7,7 +8,10 @@
 //! procedural in the fragment shader. Static geometry is grouped into spatial chunks that
 //! are frustum-culled on the CPU per view.
 //!
-//! Outputs per view: RGB, an instance mask ([`INSTANCE_CAR`] on the target car) and the
+//! Every car in a view has its own uniform slot (the view's camera, the car's pose); the
+//! target's is the view's slot `i` as before distractors existed, so a view without them
+//! draws exactly as before. Outputs per view: RGB, an instance mask ([`INSTANCE_CAR`] on the
+//! target car only, never on a distractor) and the
 //! camera-frame depth Z in metres (`f32::INFINITY` where nothing was drawn). The projection
 //! is exactly [`CameraIntrinsics::project`]: pixel (u, v) covers [u, u+1) x [v, v+1) and is
 //! sampled at its centre, row 0 is the top row.
@@ -27,7 +31,7 @@ use nalgebra::{Isometry3, Matrix4, Point3, Translation3, UnitQuaternion, Vector3
 use crate::camera::{CameraIntrinsics, CameraMount};
 use crate::cars::{car_meshes, car_models};
 use crate::city::{prop_dims, City, PropKind};
-use crate::frame::{Frame, View, INSTANCE_CAR, INSTANCE_NONE};
+use crate::frame::{Frame, View, INSTANCE_CAR, INSTANCE_NONE, MAX_OTHER_CARS};
 use mesh::{mat, Mesh, Paint, Vertex};
 
 /// Errors of the renderer.
@@ -95,7 +99,17 @@ const COLOR_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Rgba8Unorm;
 const DEPTH_LIN_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::R32Uint;
 const DEPTH_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Depth32Float;
 
-/// Per-view uniform block (must match `View` in shader.wgsl).
+/// Uniform slots per view: the target car's (slot `i` for view `i`, as before distractors
+/// existed) and one per distractor (from slot `max_views + i * MAX_OTHER_CARS`).
+const SLOTS_PER_VIEW: usize = 1 + MAX_OTHER_CARS;
+
+/// One draw: pipeline, first index, index count, uniform slot (dynamic offset / stride).
+type Draw = (Group, u32, u32, u32);
+
+/// Per-view uniform block (must match `View` in shader.wgsl). One per car drawn in a view:
+/// the camera fields are the view's, `car` and `car_roads` the car's; `car_roads.z` is 0
+/// for the target car and 1 for a distractor (which the shader leaves out of the
+/// instance mask).
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable)]
 struct ViewUniform {
@@ -201,8 +215,8 @@ pub struct Renderer {
     map_result: MapResult,
     // Reused scratch (no per-call allocation in steady state).
     uniform_bytes: Vec<u8>,
-    /// Per view: (pipeline, first index, index count), in drawing order.
-    draws: Vec<Vec<(Group, u32, u32)>>,
+    /// Per view: its draws, in drawing order.
+    draws: Vec<Vec<Draw>>,
     triangles_static: usize,
     /// Frustum culling on (off only in tests, to check that culling changes no pixel).
     cull: bool,
@@ -279,7 +293,7 @@ impl Renderer {
         let view_stride = (std::mem::size_of::<ViewUniform>() as u64).div_ceil(align) * align;
         let view_buf = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("views"),
-            size: view_stride * max_views as u64,
+            size: view_stride * (max_views * SLOTS_PER_VIEW) as u64,
             usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
@@ -434,7 +448,7 @@ impl Renderer {
             staging,
             max_views,
             map_result: Arc::new(Mutex::new(None)),
-            uniform_bytes: vec![0; view_stride as usize * max_views],
+            uniform_bytes: vec![0; view_stride as usize * max_views * SLOTS_PER_VIEW],
             draws: vec![Vec::new(); max_views],
             triangles_static,
             cull: true,
@@ -474,6 +488,7 @@ impl Renderer {
             view,
             &self.intrinsics,
             self.cull,
+            (0, 1),
             &mut list,
         );
         list.iter().map(|d| d.2 as usize / 3).sum()
@@ -497,9 +512,21 @@ impl Renderer {
                     count,
                 });
             }
-            let finite = |m: &Matrix4<f32>| m.iter().all(|x| x.is_finite());
-            if !finite(&v.world_from_camera.to_homogeneous())
-                || !finite(&v.world_from_car.to_homogeneous())
+            if let Some(o) = v.others.as_slice().iter().find(|o| o.car_model >= count) {
+                return Err(RenderError::BadCarModel {
+                    view: k,
+                    model: o.car_model,
+                    count,
+                });
+            }
+            let finite = |m: &Isometry3<f32>| m.to_homogeneous().iter().all(|x| x.is_finite());
+            if !finite(&v.world_from_camera)
+                || !finite(&v.world_from_car)
+                || !v
+                    .others
+                    .as_slice()
+                    .iter()
+                    .all(|o| finite(&o.world_from_car))
             {
                 return Err(RenderError::NonFiniteView { view: k });
             }
@@ -530,13 +557,31 @@ impl Renderer {
 
         // Per-view uniforms and culled draw lists.
         let stride = self.view_stride as usize;
+        let size = std::mem::size_of::<ViewUniform>();
         let proj = projection(k);
+        let others_base = self.max_views;
+        let mut any_others = false;
         for (i, v) in views.iter().enumerate() {
             let cp = v.world_from_car.translation.vector;
             let roads = [nearest(&self.road_xs, cp.x), nearest(&self.road_ys, cp.y)];
             let u = view_uniform(v, k, &proj, roads);
-            self.uniform_bytes[i * stride..i * stride + std::mem::size_of::<ViewUniform>()]
+            self.uniform_bytes[i * stride..i * stride + size]
                 .copy_from_slice(bytemuck::bytes_of(&u));
+            let first_other = others_base + i * MAX_OTHER_CARS;
+            for (j, o) in v.others.as_slice().iter().enumerate() {
+                any_others = true;
+                let p = o.world_from_car.translation.vector;
+                let mut u = u;
+                u.car = o.world_from_car.to_homogeneous().into();
+                u.car_roads = [
+                    nearest(&self.road_xs, p.x),
+                    nearest(&self.road_ys, p.y),
+                    1.0,
+                    0.0,
+                ];
+                let at = (first_other + j) * stride;
+                self.uniform_bytes[at..at + size].copy_from_slice(bytemuck::bytes_of(&u));
+            }
             let list = &mut self.draws[i];
             draw_list(
                 &self.chunks,
@@ -546,11 +591,20 @@ impl Renderer {
                 v,
                 k,
                 self.cull,
+                (i as u32, first_other as u32),
                 list,
             );
         }
         self.queue
             .write_buffer(&self.view_buf, 0, &self.uniform_bytes[..n * stride]);
+        if any_others {
+            let (a, b) = (
+                others_base * stride,
+                (others_base + n * MAX_OTHER_CARS) * stride,
+            );
+            self.queue
+                .write_buffer(&self.view_buf, a as u64, &self.uniform_bytes[a..b]);
+        }
 
         let mut enc = self
             .device
@@ -595,10 +649,15 @@ impl Renderer {
             pass.set_index_buffer(self.index_buf.slice(..), wgpu::IndexFormat::Uint32);
             pass.set_bind_group(0, &self.bind_group, &[(i * stride) as u32]);
             let mut bound = None;
-            for &(group, first, count) in &self.draws[i] {
+            let mut slot = i as u32;
+            for &(group, first, count, s) in &self.draws[i] {
                 if bound != Some(group) {
                     pass.set_pipeline(&self.pipelines[group as usize]);
                     bound = Some(group);
+                }
+                if s != slot {
+                    pass.set_bind_group(0, &self.bind_group, &[s * stride as u32]);
+                    slot = s;
                 }
                 pass.draw_indexed(first..first + count, 0, 0..1);
             }
@@ -698,6 +757,7 @@ pub fn follow_view(world_from_car: &Isometry3<f32>, car_model: usize) -> View {
         world_from_camera: quad * CameraMount::default().body_from_camera(),
         car_model,
         world_from_car: *world_from_car,
+        others: Default::default(),
     }
 }
 
@@ -1032,8 +1092,10 @@ fn view_uniform(
     }
 }
 
-/// Fill `list` with the culled draws of one view, in drawing order: car body, props and
-/// roofs, facades, ground, car shadow, sky. Visible neighbouring chunks are merged.
+/// Fill `list` with the culled draws of one view, in drawing order: car body, distractor
+/// bodies, props and roofs, facades, ground, car shadow, distractor shadows, sky. Visible
+/// neighbouring chunks are merged. `slots`: the uniform slots of the view's target car
+/// (also bound for the scene) and of its first distractor (the others follow it).
 #[allow(clippy::too_many_arguments)] // plain data in, one list out
 fn draw_list(
     chunks: &[Chunk],
@@ -1043,13 +1105,27 @@ fn draw_list(
     v: &View,
     k: &CameraIntrinsics,
     cull: bool,
-    list: &mut Vec<(Group, u32, u32)>,
+    slots: (u32, u32),
+    list: &mut Vec<Draw>,
 ) {
     let planes = frustum_planes(v, k);
     list.clear();
-    let car = (!cull || car_visible(&planes, v)).then_some(car_ranges[v.car_model]);
+    let me = slots.0;
+    let car = (!cull || car_visible(&planes, v.car_model, &v.world_from_car))
+        .then_some(car_ranges[v.car_model]);
     if let Some(c) = car {
-        list.push((Group::Generic, c.body.0, c.body.1));
+        list.push((Group::Generic, c.body.0, c.body.1, me));
+    }
+    // Distractors: (slot, ranges) of the visible ones, without allocating.
+    let others = v
+        .others
+        .as_slice()
+        .iter()
+        .zip(slots.1..)
+        .filter(|(o, _)| !cull || car_visible(&planes, o.car_model, &o.world_from_car))
+        .map(|(o, s)| (s, car_ranges[o.car_model]));
+    for (s, c) in others.clone() {
+        list.push((Group::Generic, c.body.0, c.body.1, s));
     }
     for (g, group) in [Group::Generic, Group::Facade, Group::Ground]
         .into_iter()
@@ -1064,15 +1140,18 @@ fn draw_list(
             let merged = list.len() > start && list.last().is_some_and(|l| l.1 + l.2 == first);
             match list.last_mut() {
                 Some(last) if merged => last.2 += count,
-                _ => list.push((group, first, count)),
+                _ => list.push((group, first, count, me)),
             }
         }
     }
     if let Some(c) = car {
-        list.push((Group::Shadow, c.shadow.0, c.shadow.1));
+        list.push((Group::Shadow, c.shadow.0, c.shadow.1, me));
+    }
+    for (s, c) in others {
+        list.push((Group::Shadow, c.shadow.0, c.shadow.1, s));
     }
     if !cull || sky_visible(v, k, extent) {
-        list.push((Group::Sky, sky_range.0, sky_range.1));
+        list.push((Group::Sky, sky_range.0, sky_range.1, me));
     }
 }
 
@@ -1105,12 +1184,12 @@ fn aabb_visible(planes: &[[f32; 4]; 6], c: [f32; 3], e: [f32; 3]) -> bool {
     })
 }
 
-fn car_visible(planes: &[[f32; 4]; 6], v: &View) -> bool {
-    let corners = car_models()[v.car_model].bbox_corners();
+fn car_visible(planes: &[[f32; 4]; 6], model: usize, world_from_car: &Isometry3<f32>) -> bool {
+    let corners = car_models()[model].bbox_corners();
     let shadow_margin = 0.3;
     planes.iter().all(|p| {
         corners.iter().any(|c| {
-            let q = v.world_from_car * Point3::new(c[0], c[1], c[2]);
+            let q = world_from_car * Point3::new(c[0], c[1], c[2]);
             p[0] * q.x + p[1] * q.y + p[2] * q.z + p[3] >= -shadow_margin
         })
     })

@@ -13,6 +13,11 @@
 //!   and clipped to 0..=255. The noise of a frame is a function of the episode's seed and
 //!   the step only, so an episode's frames are the same every time it is run.
 //!
+//! * `traffic` (N distractor cars, [`crate::traffic`]): other cars from the target's car set
+//!   drive straight along the lanes around the target, drawn in every frame but never in
+//!   the target's instance mask, ground truth or cost. Their motion is a function of the
+//!   episode's seed only (its own RNG stream: the target's draws are untouched).
+//!
 //! Two other stress conditions are existing task knobs: `car_speed` (stress values 0, 2.5 as
 //! in the authors' code, and 4 m/s) and `desired_offset` (another desired camera height:
 //! [`StressParams::desired_offset_at`]).
@@ -22,6 +27,8 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
 /// The stress knobs, under the task's `stress` key (`[task.stress]` in a run config).
+/// `traffic`, the last knob, came after the others: the data's cache key leaves it out at 0
+/// (vs-experiment's `task_key`), so stressed configs from before it keep their data.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default)]
 pub struct StressParams {
@@ -32,6 +39,8 @@ pub struct StressParams {
     pub image_noise: f32,
     /// Gain on the rendered RGB (1: none; < 1 darker, > 1 brighter).
     pub exposure: f32,
+    /// Distractor cars driving around the target (0: none, the paper's task).
+    pub traffic: usize,
 }
 
 impl Default for StressParams {
@@ -40,6 +49,7 @@ impl Default for StressParams {
             action_delay: 0,
             image_noise: 0.0,
             exposure: 1.0,
+            traffic: 0,
         }
     }
 }
@@ -59,6 +69,8 @@ impl StressParams {
     pub const MAX_IMAGE_NOISE: f32 = 128.0;
     /// The largest exposure gain.
     pub const MAX_EXPOSURE: f32 = 16.0;
+    /// The most distractor cars.
+    pub const MAX_TRAFFIC: usize = crate::frame::MAX_OTHER_CARS;
 
     /// Whether these are the paper's task (every knob off).
     pub fn is_default(&self) -> bool {
@@ -93,6 +105,13 @@ impl StressParams {
                 "stress.exposure",
                 format!("{e:?}"),
                 format!("> 0 and <= {} (gain)", Self::MAX_EXPOSURE),
+            ));
+        }
+        if self.traffic > Self::MAX_TRAFFIC {
+            return Err((
+                "stress.traffic",
+                self.traffic.to_string(),
+                format!("0..={} (distractor cars)", Self::MAX_TRAFFIC),
             ));
         }
         Ok(())
@@ -177,6 +196,34 @@ mod tests {
             }),
             "stress.exposure"
         );
+        let e = StressParams { traffic: 13, ..d() }.check().unwrap_err();
+        assert_eq!((e.0, e.1.as_str()), ("stress.traffic", "13"));
+        assert!(e.2.contains("0..=12"), "{}", e.2);
+        assert!(StressParams { traffic: 12, ..d() }.check().is_ok());
+    }
+
+    #[test]
+    fn traffic_is_the_last_knob_written() {
+        // vs-experiment's data key strips `,"traffic":0` from the end of a stressed task's
+        // JSON to hash what configs from before the knob wrote: it must come last.
+        let noisy = StressParams {
+            image_noise: 8.0,
+            ..StressParams::default()
+        };
+        assert_eq!(
+            serde_json::to_string(&noisy).unwrap(),
+            r#"{"action_delay":0,"image_noise":8.0,"exposure":1.0,"traffic":0}"#
+        );
+        let busy = StressParams {
+            traffic: 8,
+            ..noisy.clone()
+        };
+        let json = serde_json::to_string(&busy).unwrap();
+        assert!(json.ends_with(r#","traffic":8}"#), "{json}");
+        assert_eq!(serde_json::from_str::<StressParams>(&json).unwrap(), busy);
+        // Configs from before the knob read as traffic 0.
+        let before = r#"{"action_delay":0,"image_noise":8.0,"exposure":1.0}"#;
+        assert_eq!(serde_json::from_str::<StressParams>(before).unwrap(), noisy);
     }
 
     #[test]

@@ -4,8 +4,9 @@
 //! An episode picks a car model uniformly from a [`CarSet`], places the car on a road,
 //! puts the quad exactly at the desired pose relative to the car's horizontal frame and
 //! renders: that first image is the goal observation x*, and the car origin in the camera
-//! frame at that moment is p*. Each step the car moves first, then the quad (clipped
-//! body-frame velocity action), then the camera renders. The transition cost is
+//! frame at that moment is p*. Each step the car moves first (and the distractor cars of
+//! `stress.traffic`, [`crate::traffic`]), then the quad (clipped body-frame velocity
+//! action), then the camera renders. The transition cost is
 //!
 //! ```text
 //! c_t = sqrt((X/Z - X*/Z*)^2 + (Y/Z - Y*/Z*)^2 + (1/Z - 1/Z*)^2)
@@ -35,6 +36,7 @@ use crate::physics::{Physics, PhysicsError, PhysicsParams};
 use crate::quad::{ActionBounds, QuadState};
 use crate::render::{RenderError, Renderer};
 use crate::stress::StressParams;
+use crate::traffic::{Traffic, TrafficSpawn};
 
 /// Errors of the task.
 #[derive(Debug, thiserror::Error)]
@@ -143,7 +145,7 @@ pub struct TaskParams {
     pub reset_margin_end: f32,
     /// Collision sizes.
     pub physics: PhysicsParams,
-    /// Stress conditions (issue 36: action delay, image noise, exposure), all off by
+    /// Stress conditions (issue 36: action delay, image noise, exposure, traffic), all off by
     /// default. Kept the last field: the data's cache key leaves it out while it is off
     /// (`vs_experiment::artifacts::cache_keys`), as the task serialized before it existed.
     pub stress: StressParams,
@@ -412,6 +414,8 @@ pub struct TaskState {
     pub done: bool,
     /// Seed the episode was reset with.
     pub seed: u64,
+    /// The distractor cars (`stress.traffic`; none in the paper's task).
+    pub traffic: Traffic,
 }
 
 /// What one step did (no rendering involved).
@@ -522,12 +526,26 @@ impl TaskCore {
         let world_from_camera = quad.world_from_camera(&self.mount);
         let world_from_car = car.world_from_car();
         let goal = world_from_camera.inverse_transform_point(&(world_from_car * Point3::origin()));
+        // From a stream of its own: the draws above are the paper's task's.
+        let traffic = Traffic::spawn(
+            self.driver.roads(),
+            &car,
+            car_model,
+            &TrafficSpawn {
+                count: self.params.stress.traffic,
+                speed: self.params.car_speed,
+                lane_offset: self.params.lane_offset,
+            },
+            seed,
+        );
         Ok(TaskState {
             goal_view: View {
                 world_from_camera,
                 car_model,
                 world_from_car,
+                others: traffic.others(),
             },
+            traffic,
             car,
             quad,
             car_model,
@@ -561,6 +579,15 @@ impl TaskCore {
                 why: "non-finite quad pose or goal".into(),
             });
         }
+        if !state.traffic.is_valid() {
+            return Err(TaskError::InvalidParam {
+                name: "state",
+                value: format!("{} distractor cars", state.traffic.cars.len()),
+                why: "distractors need known car models, finite lanes and speeds, and at most \
+                      the largest `stress.traffic`"
+                    .into(),
+            });
+        }
         let (lo, hi) = model.bbox();
         self.physics.set_car_box(lo, hi);
         self.state = Some(state);
@@ -583,11 +610,7 @@ impl TaskCore {
 
     /// The current camera view (`None` before the first reset).
     pub fn view(&self) -> Option<View> {
-        self.state.as_ref().map(|s| View {
-            world_from_camera: s.quad.world_from_camera(&self.mount),
-            car_model: s.car_model,
-            world_from_car: s.car.world_from_car(),
-        })
+        self.state.as_ref().map(|s| self.view_of(s))
     }
 
     /// Car origin in the current camera frame.
@@ -616,6 +639,7 @@ impl TaskCore {
             self.pending.pop_front().expect("queue is not empty")
         };
         self.driver.step(&mut state.car, params.dt);
+        state.traffic.step(params.dt);
         let action = state.quad.step(&u, &params.bounds, params.dt);
         state.t += 1;
         let t = state.t;
@@ -835,6 +859,7 @@ impl TaskCore {
             world_from_camera: s.quad.world_from_camera(&self.mount),
             car_model: s.car_model,
             world_from_car: s.car.world_from_car(),
+            others: s.traffic.others(),
         }
     }
 }

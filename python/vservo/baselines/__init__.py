@@ -10,6 +10,9 @@ IBVS/PBVS baselines of ``cargo run --release --bin baselines``:
   fixed validation and test seeds.
 * :mod:`vservo.baselines.experiments`: the tables, the sample-efficiency figure and the
   command line, ``python -m vservo.baselines {opencv,trpo,figure} --out DIR``.
+* :mod:`vservo.baselines.stress` (the ``cv`` extra): IBVS on OpenCV trackers (KCF, CSRT) on
+  the stress conditions of ``fqi stress``, merged into the run's stress report
+  (``python -m vservo.baselines stress RUN_DIR``).
 
 Submodules import their extras lazily: ``import vservo.baselines`` needs neither OpenCV nor
 torch.

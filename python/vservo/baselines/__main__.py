@@ -1,4 +1,4 @@
-"""``python -m vservo.baselines {opencv,trpo,figure} --out DIR``: one command per table.
+"""``python -m vservo.baselines {opencv,trpo,figure,stress}``: one command per table.
 
 * ``opencv``: IBVS on OpenCV point sources (CSRT and KCF trackers, SIFT, AKAZE, ORB), gain
   selection on the 10 validation trajectories, test on both car sets, with a budget
@@ -9,6 +9,10 @@
   with a budget (``--budget small``, the default, or ``full``, the paper's).
 * ``figure``: the sample-efficiency figure (test cost against training trajectories, log x)
   from an ``fqi`` run directory's results.json and a ``trpo`` run directory.
+* ``stress RUN_DIR``: IBVS on OpenCV tracker boxes (``--trackers kcf,csrt``, gain 1.50 each)
+  on the stress conditions of ``fqi stress RUN_DIR``, on the same test episodes; the columns
+  ``ibvs-kcf`` / ``ibvs-csrt`` join ``RUN_DIR/stress.json`` and ``stress.md`` (cells already
+  there with the same n and gain are kept). CSRT runs at ~19 steps/s: ``--n-test-csrt 10``.
 """
 
 from __future__ import annotations
@@ -61,6 +65,27 @@ def _figure(a: argparse.Namespace) -> None:
         more.append((name, path))
     text = sample_efficiency(a.fqi, a.trpo, a.out, more_fqi=more)
     print(text)
+
+
+def _stress(a: argparse.Namespace) -> None:
+    from .stress import run_tracker_stress
+
+    trackers = [s.strip() for s in a.trackers.split(",") if s.strip()]
+    n_tests = {t: n for t, n in (("kcf", a.n_test_kcf), ("csrt", a.n_test_csrt)) if n is not None}
+    conditions = [s.strip() for s in a.conditions.split(",") if s.strip()] if a.conditions else None
+    from ..errors import VservoError
+
+    try:
+        r = run_tracker_stress(a.run_dir, trackers, n_test=a.n_test, n_tests=n_tests,
+                               conditions=conditions, n_envs=a.n_envs, progress=not a.quiet)
+    except VservoError as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+    for t in r["timing"]:
+        print(f"{t['method']} {t['condition']}/{t['cars']}: {t['n']} episodes in "
+              f"{t['seconds']:.1f} s ({t['seconds_per_episode']:.2f} s/episode)",
+              file=sys.stderr)
+    print(open(os.path.join(a.run_dir, "stress.md")).read())
 
 
 def main(argv: Optional[List[str]] = None) -> None:
@@ -117,6 +142,19 @@ def main(argv: Optional[List[str]] = None) -> None:
                    help="further FQI runs drawn as points (e.g. other FQI variants)")
     f.add_argument("--out", required=True, help="directory for sample_efficiency.png/.md")
     f.set_defaults(func=_figure)
+
+    s = sub.add_parser("stress", help="IBVS on OpenCV trackers on the stress conditions")
+    s.add_argument("run_dir", help="an fqi run directory (its stress.json gains the columns)")
+    s.add_argument("--trackers", default="kcf,csrt", help="comma-separated: kcf, csrt")
+    s.add_argument("--n-test", type=int, default=100,
+                   help="test episodes per car set and condition (1..=100)")
+    s.add_argument("--n-test-kcf", type=int, default=None, help="KCF's (overrides --n-test)")
+    s.add_argument("--n-test-csrt", type=int, default=None, help="CSRT's (overrides --n-test)")
+    s.add_argument("--conditions", default=None,
+                   help="comma-separated condition names (default: all)")
+    s.add_argument("--n-envs", type=int, default=16)
+    s.add_argument("--quiet", action="store_true")
+    s.set_defaults(func=_stress)
 
     a = p.parse_args(argv)
     a.func(a)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Any, Dict, List, Optional, Protocol, Sequence, Tuple
+from typing import Any, Callable, Dict, List, Optional, Protocol, Sequence, Tuple
 
 import numpy as np
 
@@ -153,14 +153,16 @@ def mean_stderr(costs: Sequence[float]) -> Tuple[float, float]:
 
 
 def run_episodes(policy: BatchPolicy, episodes: Sequence[Episode], n_envs: int = 16,
-                 task: Optional[Dict[str, Any]] = None, vec_task: Any = None) -> RunStats:
+                 task: Optional[Dict[str, Any]] = None, vec_task: Any = None,
+                 on_step: Optional[Callable[[int], None]] = None) -> RunStats:
     """Run ``policy`` without exploration noise on ``episodes``, ``n_envs`` at a time, and
     return each episode's undiscounted cost (the sum of the task's step costs, early
     termination rules and terminal multiplier included).
 
     The loop is the project's one episode loop (:class:`vservo._core.EpisodeQueue`, the
     Rust evaluation's): a task whose episode ends starts the next one at once (the policy
-    sees it as ``fresh``), costs are summed and episodes ended in Rust."""
+    sees it as ``fresh``), costs are summed and episodes ended in Rust. ``on_step``, if given,
+    is called after every step with the number of episodes ended so far (progress bars)."""
     if n_envs < 1:
         raise InvalidInputError(f"n_envs must be >= 1, got {n_envs}")
     episodes = list(episodes)
@@ -191,6 +193,8 @@ def run_episodes(policy: BatchPolicy, episodes: Sequence[Episode], n_envs: int =
                                     f"expected ({n}, 4)")
         queue.step(vt, np.ascontiguousarray(actions, np.float32))
         steps += int(running.sum())
+        if on_step is not None:
+            on_step(queue.ended)
     wall = time.perf_counter() - t0
     results = []
     for e, outcome in zip(episodes, queue.outcomes()):

@@ -83,7 +83,9 @@ enum Command {
     Diagnose(DiagnoseArgs),
     /// Fly a finished run's served servo, the paper's servo on its model, ground-truth-box
     /// IBVS and the zero action on each stress condition (car speed, action delay, image
-    /// noise, exposure, camera height) and write RUN_DIR/stress.md and stress.json.
+    /// noise, exposure, camera height) and write RUN_DIR/stress.md and stress.json. Cells of
+    /// an existing stress.json flown on the same --n-test (and IBVS gain) are kept; only the
+    /// missing ones fly (`--conditions traffic` later adds a row).
     Stress(StressArgs),
 }
 
@@ -259,6 +261,11 @@ const DATA_FLAGS: &[(&str, &str)] = &[
     ("features", "--features"),
 ];
 const TRAIN_FLAGS: &[(&str, &str)] = &[("train.iterations", "--iterations"), ("n_f", "--n-f")];
+const STRESS_FLAGS: &[(&str, &str)] = &[
+    ("conditions", "--conditions"),
+    ("n_test", "--n-test"),
+    ("ibvs_gain", "--ibvs-gain"),
+];
 
 /// The error line of a config value out of range, naming its flag where it has one.
 fn config_line(e: &ConfigError, flags: &[(&str, &str)]) -> String {
@@ -364,6 +371,7 @@ fn main() -> ExitCode {
     let flags = match &cli.command {
         Some(Command::Data(_)) => DATA_FLAGS,
         Some(Command::Train(_)) => TRAIN_FLAGS,
+        Some(Command::Stress(_)) => STRESS_FLAGS,
         _ => RUN_FLAGS,
     };
     match real_main(cli) {

@@ -139,7 +139,7 @@ struct TruthLog {
 impl TruthLog {
     fn new(t: &GroundTruth, mount: &CameraMount) -> Self {
         let p = t.car_in_camera;
-        let (quad_pose, car_pose) = poses(t, mount);
+        let (quad_pose, car_pose) = bag::truth_poses(t, mount);
         Self {
             car_in_camera: [p.x, p.y, p.z],
             bbox: t.bbox,
@@ -149,12 +149,6 @@ impl TruthLog {
             car_pose,
         }
     }
-}
-
-/// The quad's body pose and the car's pose in the world, from the ground truth's camera pose.
-fn poses(t: &GroundTruth, mount: &CameraMount) -> ([f32; 7], [f32; 7]) {
-    let world_from_body = t.world_from_camera * mount.body_from_camera().inverse();
-    (bag::pose7(&world_from_body), bag::pose7(&t.world_from_car))
 }
 
 fn save_png(frame: &Frame, path: &Path) -> Result<()> {
@@ -245,7 +239,7 @@ fn episode(
         let info = r.step.info;
         let t = truth(&env)?;
         let p = t.car_in_camera;
-        let (quad_pose, car_pose) = poses(&t, &mount);
+        let (quad_pose, car_pose) = bag::truth_poses(&t, &mount);
         let stamp_ns = info.t as u64 * dt_ns;
         if let Some(b) = bag.as_mut() {
             b.action(stamp_ns - dt_ns, &info.action)?;

@@ -1,7 +1,7 @@
 // vs-sim city renderer. All pipelines share the vertex stage; each material group has its
 // own fragment entry point, because llvmpipe executes both sides of divergent branches:
 // one uber-shader would pay for every material on every pixel. Outputs: location 0 = RGB + instance flag in
-// alpha (1 on the target car), location 1 = bits of the camera-frame Z in metres (0 = none).
+// alpha (1 on the target car, 0 on distractor cars), location 1 = bits of the camera-frame Z in metres (0 = none).
 
 struct View {
     view_proj: mat4x4<f32>,
@@ -12,7 +12,8 @@ struct View {
     down: vec4<f32>,    // camera Y axis in the world
     fwd: vec4<f32>,     // camera Z axis in the world
     intr: vec4<f32>,    // fx, fy, cx, cy
-    car_roads: vec4<f32>, // road centre lines nearest to the car (x of N-S, y of E-W road)
+    car_roads: vec4<f32>, // road centre lines nearest to the car (x of N-S, y of E-W road),
+                          // z = 1 when the car drawn is a distractor (not the target)
 };
 
 struct Scene {
@@ -268,7 +269,9 @@ fn fs_generic(i: VOut) -> FOut {
     var lc = shade(c, nn);
     lc = select(lc, i.color, m == MAT_LIGHT);
     lc = select(lc, i.color + vec3<f32>(0.22, 0.26, 0.3) * max(nn.z, 0.0) + 0.05, m == MAT_GLASS);
-    return finish(lc, i.world, i.cam_z, (i.material & CAR_BIT) != 0u);
+    // Only the target car is marked in the instance mask, never a distractor.
+    let is_target = (i.material & CAR_BIT) != 0u && view.car_roads.z == 0.0;
+    return finish(lc, i.world, i.cam_z, is_target);
 }
 
 @fragment

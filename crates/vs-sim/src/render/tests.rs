@@ -165,6 +165,7 @@ fn depth_matches_a_known_plane() {
             world_from_camera: cam,
             car_model: 0,
             world_from_car: far_car,
+            others: Default::default(),
         }])
         .unwrap()[0];
     assert!(f.car_bbox().is_none());
@@ -188,6 +189,7 @@ fn sky_has_infinite_depth() {
         world_from_camera: cam,
         car_model: 0,
         world_from_car: car_pose(x0 - 900.0, y0, 0.0),
+        others: Default::default(),
     };
     let f = &r.render(&[v]).unwrap()[0];
     assert!(f.depth_at(64, 5).is_infinite());
@@ -346,6 +348,7 @@ fn write_sample_pngs() {
         world_from_camera: quad * CameraMount::default().body_from_camera(),
         car_model: 7,
         world_from_car: car,
+        others: Default::default(),
     });
     // Street level, looking up across the road at a street-front building's facade.
     let kerb = city.params.roads.half_width() + city.params.roads.sidewalk_width;
@@ -519,6 +522,7 @@ fn culling_changes_no_pixel_and_draws_a_small_part_of_the_city() {
         world_from_camera: level * up.body_from_camera(),
         car_model: 3,
         world_from_car: car_pose(xs[1] + 20.0, ys[1] - 4.0, 0.3),
+        others: Default::default(),
     });
     let culled = r.render(&views).unwrap();
     let follow_tris = r.visible_triangles(&views[0]);
@@ -610,4 +614,85 @@ fn other_image_sizes_keep_the_projection() {
     let o = cam_point(&view, Point3::from(view.world_from_car.translation.vector));
     let [u, v] = k.project(&o).unwrap();
     assert!((u - 40.0).abs() < 0.1 && (v - 36.0).abs() < 0.1);
+}
+
+#[test]
+fn distractors_are_drawn_unmarked_culled_exactly_and_checked() {
+    use crate::frame::{OtherCar, OtherCars, MAX_OTHER_CARS};
+    let mut g = renderer();
+    let (city, r) = &mut *g;
+    let target = lane_pose(city, 1);
+    let [x, y] = [target.translation.x, target.translation.y];
+    let plain = follow_view(&target, 2);
+    let mut busy = plain;
+    // Ahead in the target's lane, in the oncoming lane, and one far behind the camera.
+    for (model, px, py, h) in [
+        (3, x + 14.0, y, 0.0),
+        (4, x + 6.0, y + 8.0, std::f32::consts::PI),
+        (1, x - 120.0, y, 0.0),
+    ] {
+        assert!(busy.others.push(OtherCar {
+            car_model: model,
+            world_from_car: car_pose(px, py, h),
+        }));
+    }
+    let frames = r.render(&[plain, busy, plain]).unwrap();
+    let (a, b) = (&frames[0], &frames[1]);
+    assert_eq!(a, &frames[2], "a view's pixels do not depend on its batch");
+    assert_eq!(b.instance, a.instance, "distractors are never the target");
+    let nearer = b
+        .depth
+        .iter()
+        .zip(&a.depth)
+        .filter(|(p, q)| **p < **q - 0.05)
+        .count();
+    assert!(nearer > 60, "distractors cover only {nearer} px");
+    assert_eq!(
+        &r.render(&[busy]).unwrap()[0],
+        b,
+        "alone or batched, the same"
+    );
+    // Culling (the far car is culled) changes no pixel.
+    r.cull = false;
+    let all = r.render(&[busy]);
+    r.cull = true;
+    assert_eq!(differing_pixels(&all.unwrap()[0], b), 0);
+    // Bad distractors are errors naming the view.
+    let mut bad = busy;
+    bad.others = OtherCars::new();
+    bad.others.push(OtherCar {
+        car_model: 10,
+        world_from_car: target,
+    });
+    assert!(matches!(
+        r.render(&[plain, bad]),
+        Err(RenderError::BadCarModel {
+            view: 1,
+            model: 10,
+            ..
+        })
+    ));
+    let mut bad = busy;
+    bad.others = [OtherCar {
+        car_model: 0,
+        world_from_car: car_pose(f32::NAN, 0.0, 0.0),
+    }]
+    .into_iter()
+    .collect();
+    assert!(matches!(
+        r.render(&[bad]),
+        Err(RenderError::NonFiniteView { view: 0 })
+    ));
+    let mut full = OtherCars::new();
+    for _ in 0..MAX_OTHER_CARS {
+        assert!(full.push(OtherCar {
+            car_model: 0,
+            world_from_car: target,
+        }));
+    }
+    assert!(!full.push(OtherCar {
+        car_model: 0,
+        world_from_car: target,
+    }));
+    assert_eq!(full.len(), MAX_OTHER_CARS);
 }
