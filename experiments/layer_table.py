@@ -4,7 +4,7 @@ feedforward 0.2), with each layer's novel / train-car ratio, optionally the held
 validation grid of `experiments/fixed_thetas_table.py --json` per layer, and the cost-quality
 plot with the paper's servo's runs (no window, no feedforward) as a second series.
 
-    .venv/bin/python experiments/layer_table.py runs/layers38
+    .venv/bin/python experiments/layer_table.py runs/layers38 [runs/layers38c ...]
         [--grid docs/results/layers/grid-*.json] [--paper docs/results/resolution-sweep.json ...]
         [--plot docs/resolution.png] [--json docs/results/layers/table.json]
 
@@ -146,13 +146,14 @@ def plot(series, path):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("sweep")
+    ap.add_argument("sweep", nargs="+", help="fqi sweep directories (their cells together)")
     ap.add_argument("--grid", nargs="*", default=[])
     ap.add_argument("--paper", nargs="*", default=[])
     ap.add_argument("--plot")
     ap.add_argument("--json")
     a = ap.parse_args(argv)
-    paths = sorted(glob.glob(os.path.join(a.sweep, "cells", "*", "results.json")))
+    cells = (p for d in a.sweep for p in glob.glob(os.path.join(d, "cells", "*", "results.json")))
+    paths = sorted(cells, key=lambda p: os.path.basename(os.path.dirname(p)))  # layer order
     runs = load_runs(paths)
     data_build = max((_stage(r, "dynamics data") for r in runs), default=0.0)
     rs = [row(r, data_build) for r in runs]
