@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 use serde::{Deserialize, Serialize};
 use vs_sim::camera::CameraIntrinsics;
 use vs_sim::cars::CarSet as SimCars;
-use vs_sim::episodes::{self, Agent, EpisodeError, RunError, Running, Stepped};
+use vs_sim::episodes::{self, ActStep, Agent, EpisodeError, RunError, Running, Start, Stepped};
 use vs_sim::task::{build_world, SharedRenderer, TaskParams, TaskState, Termination};
 use vs_sim::vec_env::VecCarFollowing;
 
@@ -95,18 +95,14 @@ struct Controllers<'a> {
 impl Agent for Controllers<'_> {
     type Error = BaselineError;
 
-    fn start(
-        &mut self,
-        k: usize,
-        _slot: usize,
-        env: &VecCarFollowing,
-    ) -> Result<Option<TaskState>, BaselineError> {
-        let Some(job) = self.jobs.get(k) else {
+    fn start(&mut self, at: Start<'_>) -> Result<Option<TaskState>, BaselineError> {
+        let Some(job) = self.jobs.get(at.episode) else {
             return Ok(None);
         };
         let ep = &job.episode;
         Ok(Some(
-            env.initial_state(sim_cars(ep.car_set), ep.seed)
+            at.env
+                .initial_state(sim_cars(ep.car_set), ep.seed)
                 .map_err(sim_err)?,
         ))
     }
@@ -121,16 +117,12 @@ impl Agent for Controllers<'_> {
         Ok(())
     }
 
-    fn act(
-        &mut self,
-        env: &VecCarFollowing,
-        running: &[Running],
-        actions: &mut [[f32; 4]],
-    ) -> Result<(), BaselineError> {
+    fn act(&mut self, at: ActStep<'_>) -> Result<(), BaselineError> {
+        let env = at.env;
         for &Running {
             slot: i,
             episode: j,
-        } in running
+        } in at.running
         {
             let goal = self.goals[i].as_ref().ok_or_else(|| {
                 BaselineError::Simulator(format!("task {i} (job {j}) has no episode goal"))
@@ -158,7 +150,7 @@ impl Agent for Controllers<'_> {
             self.controller_time += t0.elapsed();
             self.counts[j].0 += usize::from(step.blind);
             self.counts[j].1 += usize::from(step.clipped);
-            actions[i] = step.u.map(|x| x as f32);
+            at.actions[i] = step.u.map(|x| x as f32);
         }
         Ok(())
     }

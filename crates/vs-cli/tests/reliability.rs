@@ -24,7 +24,7 @@ use serde_json::Value;
 
 mod common;
 
-use common::TINY;
+use common::{check_ok, TINY};
 
 /// A fresh directory for one test case.
 fn scratch(name: &str) -> PathBuf {
@@ -51,14 +51,7 @@ fn fqi(args: &[&str], threads: usize) -> Command {
         .env("RAYON_NUM_THREADS", threads.to_string())
         .stdout(Stdio::piped())
         .stderr(Stdio::piped());
-    // Mesa's software drivers want a private runtime directory.
-    if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
-        let rt = std::env::temp_dir().join("vservo-reliability-runtime");
-        std::fs::create_dir_all(&rt).unwrap();
-        use std::os::unix::fs::PermissionsExt;
-        std::fs::set_permissions(&rt, std::fs::Permissions::from_mode(0o700)).unwrap();
-        c.env("XDG_RUNTIME_DIR", rt);
-    }
+    common::private_runtime_dir(&mut c, "vservo-reliability-runtime");
     c
 }
 
@@ -72,15 +65,6 @@ fn run_args<'a>(out: &'a Path, cache: &'a Path) -> Vec<String> {
         cache.display().to_string(),
         "--quiet".into(),
     ]
-}
-
-fn check_ok(what: &str, o: &Output) {
-    assert!(
-        o.status.success(),
-        "{what} failed ({}):\n{}",
-        o.status,
-        String::from_utf8_lossy(&o.stderr)
-    );
 }
 
 /// A whole tiny run: (run directory, cache).

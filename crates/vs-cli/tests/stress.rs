@@ -11,51 +11,15 @@ use std::process::{Command, Output, Stdio};
 
 use serde_json::Value;
 
-/// The tiny run: a shorter method list than the reliability tests' (no CEM).
-const TINY_STRESS: &str = r#"
-features = "pixels"
-n_test = 2
-parallel = 4
-strips = 0
-methods = ["zero", "unweighted", "fqi"]
+mod common;
 
-[task]
-horizon = 8
-
-[data]
-trajectories = 3
-steps = 8
-parallel = 4
-
-[train]
-iterations = 300
-
-[fqi]
-sampling_iters = 2
-rollouts_per_iter = 2
-fqi_iters = 2
-"#;
+use common::{check_ok, TINY_STRESS};
 
 fn fqi(args: &[&str]) -> Output {
     let mut c = Command::new(env!("CARGO_BIN_EXE_fqi"));
     c.args(args).stdout(Stdio::piped()).stderr(Stdio::piped());
-    if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
-        let rt = std::env::temp_dir().join("vservo-stress-runtime");
-        std::fs::create_dir_all(&rt).unwrap();
-        use std::os::unix::fs::PermissionsExt;
-        std::fs::set_permissions(&rt, std::fs::Permissions::from_mode(0o700)).unwrap();
-        c.env("XDG_RUNTIME_DIR", rt);
-    }
+    common::private_runtime_dir(&mut c, "vservo-stress-runtime");
     c.output().unwrap()
-}
-
-fn check_ok(what: &str, o: &Output) {
-    assert!(
-        o.status.success(),
-        "{what} failed ({}):\n{}",
-        o.status,
-        String::from_utf8_lossy(&o.stderr)
-    );
 }
 
 /// A finished tiny run: its directory.

@@ -8,7 +8,7 @@ use vs_dynamics::dataset::{DatasetFeatures, DynamicsDataset, FeatureData, Featur
 use vs_dynamics::extractor::FeatureExtractor;
 use vs_dynamics::features::FeatureMaps;
 use vs_sim::cars::car_models;
-use vs_sim::episodes::{self, Agent, EpisodeError, RunError, Running, Stepped};
+use vs_sim::episodes::{self, ActStep, Agent, EpisodeError, RunError, Running, Start, Stepped};
 use vs_sim::policy::{DataPolicy, Policy};
 use vs_sim::task::{TaskParams, TaskState};
 use vs_sim::vec_env::VecCarFollowing;
@@ -122,7 +122,12 @@ struct DataCollection<'a> {
 impl Agent for DataCollection<'_> {
     type Error = anyhow::Error;
 
-    fn start(&mut self, k: usize, slot: usize, env: &VecCarFollowing) -> Result<Option<TaskState>> {
+    fn start(&mut self, at: Start<'_>) -> Result<Option<TaskState>> {
+        let Start {
+            episode: k,
+            slot,
+            env,
+        } = at;
         if self.kept + self.running >= self.params.trajectories {
             return Ok(None);
         }
@@ -149,18 +154,14 @@ impl Agent for DataCollection<'_> {
         Ok(())
     }
 
-    fn act(
-        &mut self,
-        env: &VecCarFollowing,
-        running: &[Running],
-        actions: &mut [[f32; 4]],
-    ) -> Result<()> {
-        for r in running {
+    fn act(&mut self, step: ActStep<'_>) -> Result<()> {
+        let env = step.env;
+        for r in step.running {
             let state = env.core(r.slot).state().context("task has no state")?;
             let pol = self.policies[r.slot]
                 .as_mut()
                 .context("task has no data policy")?;
-            actions[r.slot] = pol.act(env.observation(r.slot), state);
+            step.actions[r.slot] = pol.act(env.observation(r.slot), state);
         }
         Ok(())
     }

@@ -18,7 +18,7 @@ use vs_dynamics::model::ModelFile;
 use vs_dynamics::servo::{BoxMode, ChannelTerms, Theta};
 use vs_dynamics::ServoPolicy;
 use vs_protocol::{Episode, Progress};
-use vs_sim::episodes::{self, Agent, EpisodeError, RunError, Running, Stepped};
+use vs_sim::episodes::{self, ActStep, Agent, EpisodeError, RunError, Running, Start, Stepped};
 use vs_sim::task::{build_world, TaskParams, TaskState};
 use vs_sim::vec_env::VecCarFollowing;
 
@@ -366,16 +366,12 @@ fn truth_poses_of(env: &VecCarFollowing, slot: usize) -> Option<([f32; 7], [f32;
 impl Agent for RolloutRun<'_> {
     type Error = FqiError;
 
-    fn start(
-        &mut self,
-        k: usize,
-        _slot: usize,
-        env: &VecCarFollowing,
-    ) -> Result<Option<TaskState>, FqiError> {
-        let Some(ep) = self.episodes.get(k) else {
+    fn start(&mut self, at: Start<'_>) -> Result<Option<TaskState>, FqiError> {
+        let Some(ep) = self.episodes.get(at.episode) else {
             return Ok(None);
         };
-        let state = env
+        let state = at
+            .env
             .initial_state(sim_cars(ep.car_set), ep.seed)
             .map_err(source_err)?;
         Ok(Some(state))
@@ -401,19 +397,15 @@ impl Agent for RolloutRun<'_> {
         Ok(())
     }
 
-    fn act(
-        &mut self,
-        env: &VecCarFollowing,
-        running: &[Running],
-        actions: &mut [[f32; 4]],
-    ) -> Result<(), FqiError> {
-        for r in running {
+    fn act(&mut self, step: ActStep<'_>) -> Result<(), FqiError> {
+        let env = step.env;
+        for r in step.running {
             if let Some((teacher, flies)) = &mut self.teacher {
                 let label = teacher.act(env, r.slot)?;
                 self.pending[r.slot] = label;
                 if *flies {
                     // A blind teacher holds still (the classical runner's rule).
-                    actions[r.slot] = label.unwrap_or([0.0; 4]).map(|x| x as f32);
+                    step.actions[r.slot] = label.unwrap_or([0.0; 4]).map(|x| x as f32);
                     continue;
                 }
             }
@@ -425,7 +417,7 @@ impl Agent for RolloutRun<'_> {
                 PolicySpec::Zero => [0.0; 4],
             };
             let u = perturb_action(&u, self.noise_std, &mut self.rngs[r.episode]);
-            actions[r.slot] = u.map(|x| x as f32);
+            step.actions[r.slot] = u.map(|x| x as f32);
         }
         Ok(())
     }

@@ -23,7 +23,7 @@ use vs_dynamics::servo::{BoxMode, Theta, ACTION_DIM};
 
 use vs_protocol::{Episode, EvalStats, Progress, Seeds};
 
-use crate::learner::{self, Learner};
+use crate::learner::{self, Iteration, Learner};
 use crate::rollout::{PolicySpec, RolloutSource};
 use crate::{check_finite, Checkpoints, FqiError};
 
@@ -321,15 +321,10 @@ impl Learner for CemLearner<'_> {
         self.params.theta_of(&self.mean, self.n_cl)
     }
 
-    fn iterate(
-        &mut self,
-        source: &mut dyn RolloutSource,
-        i: usize,
-        episodes: &[Episode],
-        validation: Option<EvalStats>,
-    ) -> Result<CemIterationRecord, FqiError> {
+    fn iterate(&mut self, it: Iteration<'_>) -> Result<CemIterationRecord, FqiError> {
         let (params, n_cl, n_elite) = (self.params, self.n_cl, self.n_elite);
-        let validation = validation.ok_or(FqiError::Source(
+        let (i, episodes) = (it.index, it.episodes);
+        let validation = it.validation.ok_or(FqiError::Source(
             "internal: CEM's outer loop skipped a validation".into(),
         ))?;
         let theta = self.theta()?;
@@ -343,7 +338,8 @@ impl Learner for CemLearner<'_> {
                 mode: params.mode,
             };
             let rollouts =
-                source.rollouts(&candidate, params.noise_std, noise_seed, episodes, false)?;
+                it.source
+                    .rollouts(&candidate, params.noise_std, noise_seed, episodes, false)?;
             self.scoring_rollouts += rollouts.len();
             *score =
                 rollouts.iter().map(|r| r.total_cost).sum::<f64>() / rollouts.len().max(1) as f64;

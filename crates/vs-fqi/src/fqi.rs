@@ -34,7 +34,7 @@ use vs_protocol::{Episode, EvalStats, Progress, Seeds};
 
 use crate::baseline::FreeCoefficients;
 use crate::diagnose::{diagnose, FqiDiagnostics};
-use crate::learner::{self, Learner};
+use crate::learner::{self, Iteration, Learner};
 pub use crate::params::{
     FqiParams, FqiSampling, FqiSelection, FqiStart, FqiTargets, Selection, ThetaInit,
 };
@@ -431,14 +431,8 @@ impl Learner for FqiLearner<'_> {
         Ok(self.theta.clone())
     }
 
-    fn iterate(
-        &mut self,
-        source: &mut dyn RolloutSource,
-        s: usize,
-        episodes: &[Episode],
-        validation: Option<EvalStats>,
-    ) -> Result<IterationRecord, FqiError> {
-        let params = self.params;
+    fn iterate(&mut self, it: Iteration<'_>) -> Result<IterationRecord, FqiError> {
+        let (params, s, validation) = (self.params, it.index, it.validation);
         if let Some(v) = &validation {
             tracing::info!(
                 sampling_iter = s,
@@ -446,7 +440,7 @@ impl Learner for FqiLearner<'_> {
                 "FQI validation"
             );
         }
-        let rollouts = Fqi::sample(source, params, s, &self.theta, episodes)?;
+        let rollouts = Fqi::sample(it.source, params, s, &self.theta, it.episodes)?;
         let train_mean_cost =
             rollouts.iter().map(|r| r.total_cost).sum::<f64>() / rollouts.len() as f64;
         // FQI learns from this iteration's samples (the paper), or from all so far (replay).

@@ -18,6 +18,15 @@ use vs_protocol::{Episode, EvalStats};
 use crate::rollout::{evaluate, PolicySpec, RolloutSource};
 use crate::{Checkpoints, FqiError};
 
+/// One iteration of the outer loop: where its rollouts come from, its index, its episodes,
+/// and the validation of the theta it starts from (`None` when the learner does not validate).
+pub(crate) struct Iteration<'a> {
+    pub source: &'a mut dyn RolloutSource,
+    pub index: usize,
+    pub episodes: &'a [Episode],
+    pub validation: Option<EvalStats>,
+}
+
 /// One iterative theta learner, driven by [`run`].
 pub(crate) trait Learner {
     /// What one iteration (and the final validation) records.
@@ -45,14 +54,8 @@ pub(crate) trait Learner {
     }
     /// The theta the next iteration starts from (and the final one, after the last).
     fn theta(&self) -> Result<Theta, FqiError>;
-    /// Iteration `i` on its `episodes`, from [`Learner::theta`] (validated as `validation`).
-    fn iterate(
-        &mut self,
-        source: &mut dyn RolloutSource,
-        i: usize,
-        episodes: &[Episode],
-        validation: Option<EvalStats>,
-    ) -> Result<Self::Record, FqiError>;
+    /// Iteration `it.index` on its episodes, from [`Learner::theta`].
+    fn iterate(&mut self, it: Iteration<'_>) -> Result<Self::Record, FqiError>;
     /// The state after the iterations of `history`.
     fn checkpoint(&self, history: &[Self::Record]) -> Self::Checkpoint;
     /// The record of the final theta (validated as `validation`).
@@ -121,7 +124,12 @@ pub(crate) fn run<L: Learner>(
         .skip(history.len())
     {
         let v = validate(learner, source)?;
-        let record = learner.iterate(source, i, episodes, v)?;
+        let record = learner.iterate(Iteration {
+            source,
+            index: i,
+            episodes,
+            validation: v,
+        })?;
         history.push(record);
         ckpt.save(&learner.checkpoint(&history))?;
     }

@@ -257,19 +257,30 @@ impl EpisodeQueue {
     }
 }
 
+/// Where [`Agent::start`] is asked for an episode: its index in start order, the free task slot.
+#[derive(Clone, Copy)]
+pub struct Start<'a> {
+    pub episode: usize,
+    pub slot: usize,
+    pub env: &'a VecCarFollowing,
+}
+
+/// One step of [`Agent::act`]: the running episodes and where their normalized actions go
+/// (`actions[slot]`).
+pub struct ActStep<'a> {
+    pub env: &'a VecCarFollowing,
+    pub running: &'a [Running],
+    pub actions: &'a mut [[f32; 4]],
+}
+
 /// A controller of the episodes of [`run`]: where each episode starts, what to do when
 /// episodes begin, the actions of the running ones, and what to record after a step.
 pub trait Agent {
     type Error;
 
-    /// Episode `k`'s initial state on task `slot`, or `None` when no episode is to start now
-    /// (the loop ends when nothing runs and nothing starts).
-    fn start(
-        &mut self,
-        k: usize,
-        slot: usize,
-        env: &VecCarFollowing,
-    ) -> Result<Option<TaskState>, Self::Error>;
+    /// Episode `at.episode`'s initial state on task `at.slot`, or `None` when no episode is to
+    /// start now (the loop ends when nothing runs and nothing starts).
+    fn start(&mut self, at: Start<'_>) -> Result<Option<TaskState>, Self::Error>;
 
     /// The episodes `fresh` were just reset (their first observation and goal are in `env`).
     fn begin(&mut self, _env: &VecCarFollowing, _fresh: &[Running]) -> Result<(), Self::Error> {
@@ -277,12 +288,7 @@ pub trait Agent {
     }
 
     /// Normalized actions of the `running` episodes, written at `actions[slot]`.
-    fn act(
-        &mut self,
-        env: &VecCarFollowing,
-        running: &[Running],
-        actions: &mut [[f32; 4]],
-    ) -> Result<(), Self::Error>;
+    fn act(&mut self, step: ActStep<'_>) -> Result<(), Self::Error>;
 
     /// After a step: each running episode's result (its new observation is in `env`).
     fn stepped(&mut self, _env: &VecCarFollowing, _steps: &[Stepped]) -> Result<(), Self::Error> {
@@ -311,7 +317,9 @@ pub fn run<A: Agent>(
         if agent.cancelled() {
             return Err(EpisodeError::Cancelled.into());
         }
-        let fresh = queue.refill(env, |k, slot, env| agent.start(k, slot, env))?;
+        let fresh = queue.refill(env, |episode, slot, env| {
+            agent.start(Start { episode, slot, env })
+        })?;
         if !fresh.is_empty() {
             agent.begin(env, &fresh).map_err(RunError::Agent)?;
         }
@@ -320,7 +328,11 @@ pub fn run<A: Agent>(
             break;
         }
         agent
-            .act(env, &running, &mut actions)
+            .act(ActStep {
+                env,
+                running: &running,
+                actions: &mut actions,
+            })
             .map_err(RunError::Agent)?;
         let steps = queue.step(env, &mut actions)?;
         agent.stepped(env, &steps).map_err(RunError::Agent)?;
@@ -354,14 +366,9 @@ mod tests {
 
     impl Agent for Constant {
         type Error = EpisodeError;
-        fn start(
-            &mut self,
-            k: usize,
-            _slot: usize,
-            env: &VecCarFollowing,
-        ) -> Result<Option<TaskState>, EpisodeError> {
-            match self.episodes.get(k) {
-                Some(&(set, seed)) => Ok(Some(env.initial_state(set, seed)?)),
+        fn start(&mut self, at: Start<'_>) -> Result<Option<TaskState>, EpisodeError> {
+            match self.episodes.get(at.episode) {
+                Some(&(set, seed)) => Ok(Some(at.env.initial_state(set, seed)?)),
                 None => Ok(None),
             }
         }
@@ -369,15 +376,10 @@ mod tests {
             self.begun.extend(fresh.iter().map(|r| r.episode));
             Ok(())
         }
-        fn act(
-            &mut self,
-            _env: &VecCarFollowing,
-            running: &[Running],
-            actions: &mut [[f32; 4]],
-        ) -> Result<(), EpisodeError> {
+        fn act(&mut self, step: ActStep<'_>) -> Result<(), EpisodeError> {
             // Episode k pushes k/4 of `u`: the later ones lose the car sooner.
-            for r in running {
-                actions[r.slot] = self.u.map(|x| x * r.episode as f32 / 4.0);
+            for r in step.running {
+                step.actions[r.slot] = self.u.map(|x| x * r.episode as f32 / 4.0);
             }
             Ok(())
         }
@@ -514,22 +516,12 @@ mod tests {
         struct Stop;
         impl Agent for Stop {
             type Error = EpisodeError;
-            fn start(
-                &mut self,
-                k: usize,
-                _: usize,
-                env: &VecCarFollowing,
-            ) -> Result<Option<TaskState>, EpisodeError> {
-                Ok((k == 0)
-                    .then(|| env.initial_state(CarSet::Train, 1))
+            fn start(&mut self, at: Start<'_>) -> Result<Option<TaskState>, EpisodeError> {
+                Ok((at.episode == 0)
+                    .then(|| at.env.initial_state(CarSet::Train, 1))
                     .transpose()?)
             }
-            fn act(
-                &mut self,
-                _: &VecCarFollowing,
-                _: &[Running],
-                _: &mut [[f32; 4]],
-            ) -> Result<(), EpisodeError> {
+            fn act(&mut self, _: ActStep<'_>) -> Result<(), EpisodeError> {
                 Ok(())
             }
             fn cancelled(&self) -> bool {
