@@ -82,6 +82,16 @@ pub struct Condition {
     pub edit: fn(&mut TaskParams),
 }
 
+impl Condition {
+    /// `base` (a run's task) under this condition, checked as a run config's task is.
+    pub fn task_of(&self, base: &TaskParams) -> Result<TaskParams> {
+        let mut task = base.clone();
+        (self.edit)(&mut task);
+        validate_task(&task).with_context(|| format!("stress condition {}", self.name))?;
+        Ok(task)
+    }
+}
+
 /// The stress suite, in report order: the run's own task first.
 pub fn conditions() -> Vec<Condition> {
     fn stress(t: &mut TaskParams, f: impl FnOnce(&mut StressParams)) {
@@ -575,9 +585,7 @@ pub fn run_stress_with(
     let mut extractor = None;
     let (mut flown, mut kept) = (0usize, 0usize);
     for c in &chosen {
-        let mut task = cfg.task.clone();
-        (c.edit)(&mut task);
-        validate_task(&task).with_context(|| format!("stress condition {}", c.name))?;
+        let task = c.task_of(&cfg.task)?;
         let missing = |method: &str, gain: Option<f64>| {
             CarSet::ALL
                 .into_iter()
@@ -692,9 +700,7 @@ pub fn plan(
     let report = read_report(run_dir)?;
     let mut conds = Vec::new();
     for c in &chosen {
-        let mut task = cfg.task.clone();
-        (c.edit)(&mut task);
-        validate_task(&task).with_context(|| format!("stress condition {}", c.name))?;
+        let task = c.task_of(&cfg.task)?;
         let todo = CarSet::ALL
             .into_iter()
             .filter(|&cars| {
@@ -893,9 +899,7 @@ mod tests {
         names.dedup();
         assert_eq!(names.len(), all.len());
         for (i, c) in all.iter().enumerate() {
-            let mut t = base.clone();
-            (c.edit)(&mut t);
-            validate_task(&t).unwrap();
+            let t = c.task_of(&base).unwrap();
             assert_eq!(t == base, i == 0, "{}", c.name);
         }
         // The height condition keeps the car at the image centre, 2h down the optical axis.

@@ -47,8 +47,7 @@ pub fn stress_conditions<'py>(
     suite::conditions()
         .into_iter()
         .map(|c| {
-            let mut t = base.clone();
-            (c.edit)(&mut t);
+            let t = c.task_of(&base).py()?;
             Ok((c.name.to_string(), c.what.to_string(), from_json(py, &t)?))
         })
         .collect()
