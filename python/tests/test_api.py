@@ -18,7 +18,7 @@ from conftest import TINY_DATA, TINY_FQI, TINY_TASK, TINY_TRAIN
 #: The paper's servo in its dict form (what ``ServoPolicy.servo`` gives back; 0.0: none), and
 #: the base config's (the main job's: ``servo=None``).
 PAPER = {"mode": "clip", "window": 0.0, "feedforward": 0.0}
-MAIN_JOB = {"mode": "clip", "window": 0.125, "feedforward": 0.2}
+MAIN_JOB = {"mode": "clip", "window": 0.0625, "feedforward": 0.2}
 
 
 def _config():
@@ -381,9 +381,9 @@ def test_every_form_of_a_servo_spec_gives_the_same_servo(tiny_data, tiny_model):
     goal, frames = tiny_data.images[0, 0], tiny_data.images[0, 1:6]
     theta = vservo.Theta.ones(tiny_model.n_cl)
     assert vservo.default_params()["config"]["servo"] == MAIN_JOB
-    forms = [None, "mode=clip,window=0.125,feedforward=0.2", " window=0.125, feedforward=0.2 ",
-             MAIN_JOB, {"window": 0.125, "feedforward": 0.2},
-             {"mode": "clip", "window": {"sigma": 0.125, "center": [0.5, 0.5]},
+    forms = [None, "mode=clip,window=0.0625,feedforward=0.2", " window=0.0625, feedforward=0.2 ",
+             MAIN_JOB, {"window": 0.0625, "feedforward": 0.2},
+             {"mode": "clip", "window": {"sigma": 0.0625, "center": [0.5, 0.5]},
               "feedforward": {"rate": 0.2, "gain": 1.0}}]
 
     def actions(servo):

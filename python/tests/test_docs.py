@@ -125,9 +125,9 @@ def test_the_readme_rust_example_is_the_compiled_example():
 # servo.json serving theta = 1 under the main job's servo), and, since that model is a pixel
 # model, its deep-feature extractor becomes the pixel default (which needs no torch).
 MAIN_JOB_RUN = 'vservo.load_servo("runs/main", '
-MAIN_JOB_FEATURES = 'features=EfficientNetLite0("block1")'
+MAIN_JOB_FEATURES = 'features=EfficientNetLite0("block2")'
 MAIN_JOB_IMPORT = "from vservo.features import EfficientNetLite0\n"
-MAIN_JOB_SPEC = {"mode": "clip", "window": 0.125, "feedforward": 0.2}
+MAIN_JOB_SPEC = {"mode": "clip", "window": 0.0625, "feedforward": 0.2}
 
 
 def test_the_readme_main_job_python_example_runs_on_a_tiny_run(tmp_path, tiny_model, capsys):
@@ -143,9 +143,9 @@ def test_the_readme_main_job_python_example_runs_on_a_tiny_run(tmp_path, tiny_mo
     features = ROOT / "python" / "vservo" / "features" / "__init__.py"
     assert "class EfficientNetLite0" in features.read_text(encoding="utf-8")
     layers = ROOT / "crates" / "vs-features" / "src" / "lib.rs"
-    assert '"block1"' in layers.read_text(encoding="utf-8")
+    assert '"block2"' in layers.read_text(encoding="utf-8")
     # The main job's spec as its run directory records it (the README's comment says it).
-    assert "mode clip, window 0.125, feedforward 0.2" in code
+    assert "mode clip, window 0.0625, feedforward 0.2" in code
     run = tmp_path / "main"
     run.mkdir()
     tiny_model.save(str(run / "model.safetensors"))

@@ -29,7 +29,7 @@ point takes as ``servo=`` (:class:`ServoPolicy`, :func:`fqi`, :func:`cem`, :func
 config holds as its ``[servo]`` table. One parser (Rust's) reads all of its forms:
 
 * ``None``: the base config's servo, the main job's
-  (``default_params()["config"]["servo"]``: ``{"mode": "clip", "window": 0.125,
+  (``default_params()["config"]["servo"]``: ``{"mode": "clip", "window": 0.0625,
   "feedforward": 0.2}``);
 * a str: ``"mode=clip,window=0.125,feedforward=0.2"`` (keys optional, a key left out is the
   paper's), or ``"paper"``: the paper's servo, ``{"mode": "clip", "window": 0,

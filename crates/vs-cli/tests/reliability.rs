@@ -711,7 +711,7 @@ fn the_same_config_gives_the_same_run_from_the_cli_and_from_python() {
     let cfg = read(cli, "config.toml");
     assert!(
         cfg.contains("[servo]")
-            && cfg.contains("window = 0.125")
+            && cfg.contains("window = 0.0625")
             && cfg.contains("feedforward = 0.2"),
         "{cfg}"
     );

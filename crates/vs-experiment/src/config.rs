@@ -127,7 +127,7 @@ pub struct RunConfig {
     pub train_checkpoint_every: usize,
     /// How every method's servo acts (its learning, validation and test): box mode, spatial
     /// window and feedforward of the prediction residual ([`ServoSpec`], the `[servo]`
-    /// table: `mode = "clip"`, `window = 0.125`, `feedforward = 0.2`; 0 is none). Not part
+    /// table: `mode = "clip"`, `window = 0.0625`, `feedforward = 0.2`; 0 is none). Not part
     /// of the data's or the model's identity.
     pub servo: ServoSpec,
     pub task: TaskParams,
@@ -176,13 +176,15 @@ impl Default for RunConfig {
     }
 }
 
-/// The features of the `fqi` binary's default run: validation's pick (lowest FQI
-/// validation cost) among the configurations whose whole default run fits
-/// [`MAIN_JOB_BUDGET_MINUTES`] here (issue 21, `fqi sweep --budget-minutes 20`, measured
-/// 2026-12-18, docs/results.md "Deep features at pixel cost"): block1, whose run takes ~4.5
-/// minutes. The layers validation preferred without a budget (block7 and block6, 2-2.3 h a
-/// run; block7@os8, 35 min) stay options (`--features`).
-pub const DEFAULT_RUN_FEATURES: &str = "efficientnet-lite0:block1";
+/// The features of the `fqi` binary's default run: validation's pick among the
+/// configurations whose whole default run fits [`MAIN_JOB_BUDGET_MINUTES`] here. Issue 21
+/// (2026-12-18, the paper's servo) picked block1; issue 38 (2026-12-24, on the main job's
+/// servo and its 1,000 trajectories, docs/results.md "Which features") moved it to block2
+/// under a window of 0.0625: 100 held-out validation episodes score 0.31 (model seeds 0, 1,
+/// 2: 0.31, 0.36, 0.37) against block1's 0.56, 0.51, 0.63 at its own best window 0.125 (on
+/// test the two tie over those seeds: 0.50 / 0.65 against 0.50 / 0.67), at about 3.4
+/// times block1's cost a frame. Deeper layers stay options (`--features`).
+pub const DEFAULT_RUN_FEATURES: &str = "efficientnet-lite0:block2";
 /// The main job's budget (issue 21): its default features are validation's pick among the
 /// configurations whose whole default run fits this many minutes on the project's 2-core
 /// machine (`fqi sweep --budget-minutes`).
@@ -193,12 +195,13 @@ pub const MAIN_JOB_BUDGET_MINUTES: f64 = 20.0;
 /// minutes of data, features and training; the run stays well inside the 20-minute budget.
 pub const MAIN_JOB_DATA_TRAJECTORIES: usize = 1_000;
 /// The main job's servo window (`servo.window`, [`main_job_servo`]; the paper and the library
-/// default: none). Chosen on validation (issue 22, docs/results.md "The servo's spatial
-/// window"): on 100 held-out validation episodes of the main job's model, FQI from its sparse
-/// start with S = 10 scored 1.19 over three runs at 0.125 against 1.35 at 0.1875 and 1.59 at
-/// 0.0625 (2.70 without a window); with the feedforward, theta = 1 scores 0.56 at 0.125
-/// against 0.70 at 0.0625 and 0.82 at 0.1875.
-pub const MAIN_JOB_SERVO_WINDOW: f64 = 0.125;
+/// default: none), chosen on validation with the main job's features. Issue 22 chose 0.125
+/// for block1 (docs/results.md "The servo's spatial window": theta = 1 with the feedforward
+/// scores 0.56 at 0.125 against 0.70 at 0.0625 and 0.82 at 0.1875 on 100 held-out
+/// validation episodes). For block2, on the main job's model (issue 38, docs/results.md
+/// "Which features"), the same episodes score 0.31 at 0.0625 against 0.36 at 0.046875,
+/// 0.76 at 0.09375 and 0.89 at 0.125.
+pub const MAIN_JOB_SERVO_WINDOW: f64 = 0.0625;
 /// The main job's servo feedforward rate (`servo.feedforward`, [`main_job_servo`]; the paper and
 /// the library default: none). Chosen on validation (issue 22, docs/results.md "The servo's
 /// feedforward"): on 100 held-out validation episodes of the main job's model under
@@ -206,7 +209,9 @@ pub const MAIN_JOB_SERVO_WINDOW: f64 = 0.125;
 /// against 1.14 without (0.60 at 0.2 against 0.66 at 0.1 on the 100-trajectory model). With
 /// it FQI keeps its start in every run, and theta = 1 (0.56) beats the sparse `LowAction`
 /// start (0.77), so the main job runs the paper's FQI (S = 2 from theta = 1): S = 10 from
-/// theta = 1 kept theta = 1 too, at 4x the trajectories.
+/// theta = 1 kept theta = 1 too, at 4x the trajectories. (Those numbers are block1's, the main
+/// job's features until issue 38; on block2's model under its window 0.0625 the same episodes
+/// score 0.32 at rate 0.1, 0.31 at 0.2 and 0.41 at 0.3, so 0.2 stays.)
 pub const MAIN_JOB_SERVO_FEEDFORWARD: f64 = 0.2;
 
 /// The main job's servo: clip, [`MAIN_JOB_SERVO_WINDOW`] and [`MAIN_JOB_SERVO_FEEDFORWARD`].

@@ -53,7 +53,7 @@ struct Cli {
 #[derive(Args, Debug)]
 struct GlobalArgs {
     /// A TOML config (a run directory's config.toml works) applied onto the default run
-    /// (efficientnet-lite0:block1, methods zero,unweighted,fqi): the keys it leaves out keep
+    /// (efficientnet-lite0:block2, methods zero,unweighted,fqi): the keys it leaves out keep
     /// the default run's values; flags override both.
     #[arg(long, global = true)]
     config: Option<PathBuf>,
@@ -175,7 +175,7 @@ struct RunArgs {
     /// os8-32 / native-32 (resized to 32x32), upsample (EfficientNet-Lite0); torch extractors
     /// run in vservo's Python sidecar (`bash scripts/setup-python.sh`, or set VSERVO_PYTHON); or
     /// onnx:FILE.onnx (an export of `python -m vservo.export`, run natively, no Python)
-    /// [default: efficientnet-lite0:block1, validation's pick within the 20-minute budget].
+    /// [default: efficientnet-lite0:block2, validation's pick within the 20-minute budget].
     #[arg(long)]
     features: Option<String>,
     /// Weights file of a torch extractor (VGG16: torchvision's vgg16-397923af.pth).
