@@ -5,6 +5,7 @@ bound for learning these parameters, as docs/results.md's CEM on the weights is 
 
     .venv/bin/python experiments/servo_family_cem.py RUN_DIR [--iterations 8] [--population 15]
         [--elites 4] [--episodes 30] [--seed 0] [--heldout 100] [--json FILE]
+    .venv/bin/python experiments/servo_family_cem.py RUN_DIR --fresh FILE.json [--json OUT]
 
 RUN_DIR gives the model, the features, the task and the starting servo (its servo.json's
 served spec). Candidates are scored noise-free on the same `--episodes` validation episodes
@@ -58,6 +59,8 @@ def main():
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--heldout", type=int, default=100)
     ap.add_argument("--json", type=pathlib.Path)
+    ap.add_argument("--fresh", type=pathlib.Path,
+                    help="fly an earlier search's servos on validation seeds 1,300..1,399")
     args = ap.parse_args()
     bundle = vservo.read_servo_bundle(str(args.run))
     cfg = tomllib.loads((args.run / "config.toml").read_text())
@@ -67,11 +70,16 @@ def main():
     start = params_of(bundle["servo"])
     search = [VALIDATION_BASE + i for i in range(args.episodes)]
     heldout = [VALIDATION_BASE + 200 + i for i in range(args.heldout)]
+    if args.fresh:
+        earlier = json.loads(args.fresh.read_text())["heldout"]
+        fresh = [VALIDATION_BASE + 300 + i for i in range(100)]
+        table(model, ones, ex, cfg, fresh, [(k, v["servo"]) for k, v in earlier.items()],
+              args.json)
+        return
 
     def cost(p, seeds):
-        r = vservo.evaluate(model, ones, ex, seeds=seeds, task=cfg["task"], progress=False,
-                            servo=spec_of(p))
-        return r
+        return vservo.evaluate(model, ones, ex, seeds=seeds, task=cfg["task"], progress=False,
+                               servo=spec_of(p))
 
     rng = random.Random(args.seed)
     mean, std = list(start), list(STD0)
@@ -94,23 +102,33 @@ def main():
               f"{statistics.fmean(scores[i] for i in order[:args.elites]):.3f}, population mean "
               f"{statistics.fmean(scores):.3f}; mean " +
               ", ".join(f"{n} {v:.3f}" for n, v in zip(NAMES, mean)), flush=True)
-    print("| servo | held-out validation | median | episodes over 3 | start minus this, paired (+: better) |")
+    log["heldout"] = table(model, ones, ex, cfg, heldout,
+                           [("start", spec_of(start)), ("final mean", spec_of(mean)),
+                            ("best candidate", spec_of(best[1]))], None)
+    if args.json:
+        args.json.write_text(json.dumps(log, indent=1))
+
+
+def table(model, theta, ex, cfg, seeds, servos, out):
+    """Fly each (name, spec) of `servos` on `seeds`, print a row each (paired against the
+    first), and return (and write to `out`, if given) the costs by name."""
+    print("| servo | cost | median | episodes over 3 | first minus this, paired (+: better) |")
     print("| --- | ---: | ---: | ---: | ---: |")
-    base = None
-    log["heldout"] = {}
-    for name, p in [("start", start), ("final mean", mean), ("best candidate", best[1])]:
-        r = cost(p, heldout)
+    base, res = None, {}
+    for name, spec in servos:
+        r = vservo.evaluate(model, theta, ex, seeds=seeds, task=cfg["task"], progress=False,
+                            servo=spec)
         if base is None:
             base = r.costs
         d = [a - b for a, b in zip(base, r.costs)]
         se = statistics.stdev(d) / math.sqrt(len(d)) if len(d) > 1 else float("nan")
-        print(f"| {name}: {json.dumps(spec_of(p))} | {r.mean:.3f} ± {r.stderr:.3f} | "
+        print(f"| {name}: {json.dumps(spec)} | {r.mean:.3f} ± {r.stderr:.3f} | "
               f"{statistics.median(r.costs):.3f} | {sum(c > 3 for c in r.costs)} | "
               f"{statistics.fmean(d):+.3f} ± {se:.3f} |", flush=True)
-        log["heldout"][name] = {"servo": spec_of(p), "mean": r.mean, "stderr": r.stderr,
-                                "costs": list(r.costs)}
-    if args.json:
-        args.json.write_text(json.dumps(log, indent=1))
+        res[name] = {"servo": spec, "mean": r.mean, "stderr": r.stderr, "costs": list(r.costs)}
+    if out:
+        out.write_text(json.dumps({"heldout": res}, indent=1))
+    return res
 
 
 if __name__ == "__main__":
