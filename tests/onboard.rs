@@ -367,9 +367,12 @@ fn onboard_loads_its_servo_from_a_run_directory() {
         &episode,
     );
     assert_same_loop(&fed, &pipe);
-    // Without --servo, --model flies the base config's servo (the main job's: this one).
+    // Without --servo, --model flies the base config's servo (the main job's).
     let default = onboard_run(&dir, &model, &theta, "pixels", &[], &episode);
-    assert_eq!(default.actions, fed.actions, "--model's default servo");
+    let main_job = vs_experiment::config::main_job_servo().to_string();
+    let main = onboard_run(&dir, &model, &theta, "pixels", &["--servo", &main_job], &episode);
+    assert_eq!(default.actions, main.actions, "--model's default servo");
+    assert_ne!(default.actions, by_files.actions, "--model's default is the paper's servo");
     assert_ne!(
         fed.actions, windowed.actions,
         "the feedforward changed nothing"
