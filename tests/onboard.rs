@@ -372,7 +372,7 @@ fn onboard_loads_its_servo_from_a_run_directory() {
     let main_job = vs_experiment::config::main_job_servo().to_string();
     let main = onboard_run(&dir, &model, &theta, "pixels", &["--servo", &main_job], &episode);
     assert_eq!(default.actions, main.actions, "--model's default servo");
-    assert_ne!(default.actions, by_files.actions, "--model's default is the paper's servo");
+    assert_ne!(default.actions, by_files.actions, "--model's default is not the paper's servo");
     assert_ne!(
         fed.actions, windowed.actions,
         "the feedforward changed nothing"
