@@ -66,6 +66,7 @@ PY
 )
   "$VENV/bin/python" -m pip install -q --no-cache-dir "${deps[@]}"
   echo "$want" > "$stamp"
+  echo "setup-python: dependencies installed (${SECONDS} s)"
 fi
 # torch from PyPI brings triton (GPU kernels for torch.compile; nothing here uses it). Loaded
 # after Mesa's software renderer has loaded its LLVM, triton 3.9's own LLVM segfaults the
@@ -78,5 +79,6 @@ fi
 echo "setup-python: building the vservo wheel (maturin, release)"
 rm -rf target/wheels
 "$VENV/bin/maturin" build --release --quiet --out target/wheels >/dev/null
+echo "setup-python: wheel built (${SECONDS} s)"
 "$VENV/bin/python" -m pip install -q --no-cache-dir --force-reinstall --no-deps target/wheels/vservo-*.whl
 "$VENV/bin/python" -c "import vservo; print('setup-python: vservo', vservo.__version__, 'in', '$VENV', '(tiers: $tiers)')"

@@ -13,7 +13,7 @@ mkdir -p -m 700 "$XDG_RUNTIME_DIR"
 # network, cargo on the CPU); the wheel's build then waits for cargo's lock and reuses the
 # dependencies it compiled (one build of wgpu, rapier, ort and friends, not two).
 build_log="$(mktemp)"
-cargo test --workspace --exclude vs-py --release --no-run >"$build_log" 2>&1 &
+(cargo test --workspace --exclude vs-py --release --no-run && echo "test: (background) Rust test build done (${SECONDS} s)") >"$build_log" 2>&1 &
 build_pid=$!
 # The venv (.venv: gymnasium, OpenCV, ONNX, Ray and, where the disk has room, torch and SB3;
 # reused while pyproject.toml is unchanged) and the wheel built from this checkout. The Rust
@@ -32,6 +32,7 @@ if ! .venv/bin/python -c "import torch, sb3_contrib" 2>/dev/null; then
 fi
 build_rc=0
 wait "$build_pid" || build_rc=$?
+grep '^test: (background)' "$build_log" || true
 echo "test: Rust test build finished (exit $build_rc, ${SECONDS} s; its errors, if any, follow from cargo test)"
 rm -f "$build_log"
 export VSERVO_PYTHON="$PWD/.venv/bin/python"
