@@ -12,7 +12,7 @@ use crate::law::InteractionAt;
 use crate::runner::{BatchTiming, ClassicalRollout, ClassicalRunner, Job};
 use crate::sources::{Controller, Variant};
 use crate::BaselineError;
-use vs_protocol::{CarSet, EvalStats, Progress, Seeds};
+use vs_protocol::{CarSet, EvalStats, FromInput, Progress, Seeds};
 
 /// Settings of the experiment.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -106,31 +106,31 @@ pub struct ClassicalResults {
 /// Check the configuration.
 pub fn validate_config(cfg: &ClassicalConfig) -> Result<(), BaselineError> {
     if cfg.variants.is_empty() {
-        return Err(BaselineError::Empty("classical: no variants"));
+        return Err(BaselineError::empty("classical: no variants"));
     }
     if cfg.gains.is_empty() {
-        return Err(BaselineError::Empty("classical: no gains"));
+        return Err(BaselineError::empty("classical: no gains"));
     }
     if let Some(g) = cfg.gains.iter().find(|g| !(g.is_finite() && **g >= 0.0)) {
-        return Err(BaselineError::InvalidParam {
-            name: "gains",
-            value: g.to_string(),
-            reason: "every gain must be finite and >= 0",
-        });
+        return Err(BaselineError::invalid(
+            "gains",
+            g,
+            "every gain must be finite and >= 0",
+        ));
     }
     if cfg.n_test == 0 || cfg.n_test > Seeds::N_TEST {
-        return Err(BaselineError::InvalidParam {
-            name: "n_test",
-            value: cfg.n_test.to_string(),
-            reason: "test trajectories per car set must be in 1..=100",
-        });
+        return Err(BaselineError::invalid(
+            "n_test",
+            cfg.n_test,
+            "test trajectories per car set must be in 1..=100",
+        ));
     }
     if cfg.parallel == 0 {
-        return Err(BaselineError::InvalidParam {
-            name: "parallel",
-            value: "0".into(),
-            reason: "need at least one task",
-        });
+        return Err(BaselineError::invalid(
+            "parallel",
+            "0",
+            "need at least one task",
+        ));
     }
     Ok(())
 }

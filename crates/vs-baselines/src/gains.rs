@@ -8,18 +8,12 @@ use crate::law::InteractionAt;
 use crate::runner::{BatchTiming, ClassicalRunner, Job};
 use crate::sources::{Controller, Variant};
 use crate::BaselineError;
-use vs_protocol::{Episode, EvalStats};
+use vs_protocol::{Episode, EvalStats, FromInput};
 
 /// `lo, lo + step, ..., hi` (inclusive, up to rounding), each rounded to 1e-9 so that
 /// 0.05:2.0:0.05 gives exactly 0.05, 0.1, ..., 2.0 (40 values).
 pub fn gain_grid(lo: f64, hi: f64, step: f64) -> Result<Vec<f64>, BaselineError> {
-    let bad = |value: String, reason| {
-        Err(BaselineError::InvalidParam {
-            name: "gain grid",
-            value,
-            reason,
-        })
-    };
+    let bad = |value: String, reason| Err(BaselineError::invalid("gain grid", value, reason));
     if !(lo.is_finite() && hi.is_finite() && step.is_finite()) {
         return bad(
             format!("{lo}:{hi}:{step}"),
@@ -44,35 +38,35 @@ pub fn gain_grid(lo: f64, hi: f64, step: f64) -> Result<Vec<f64>, BaselineError>
 /// Parse `lo:hi:step` (a grid) or `g1,g2,...` (a list).
 pub fn parse_gains(s: &str) -> Result<Vec<f64>, BaselineError> {
     let num = |t: &str| {
-        t.trim()
-            .parse::<f64>()
-            .map_err(|e| BaselineError::InvalidParam {
-                name: "gains",
-                value: format!("{t:?} in {s:?} ({e})"),
-                reason: "expected a number (lo:hi:step or a comma-separated list)",
-            })
+        t.trim().parse::<f64>().map_err(|e| {
+            BaselineError::invalid(
+                "gains",
+                format!("{t:?} in {s:?} ({e})"),
+                "expected a number (lo:hi:step or a comma-separated list)",
+            )
+        })
     };
     let parts: Vec<&str> = s.split(':').collect();
     let gains = match parts.as_slice() {
         [lo, hi, step] => gain_grid(num(lo)?, num(hi)?, num(step)?)?,
         [list] => list.split(',').map(num).collect::<Result<Vec<_>, _>>()?,
         _ => {
-            return Err(BaselineError::InvalidParam {
-                name: "gains",
-                value: s.to_string(),
-                reason: "expected lo:hi:step or a comma-separated list",
-            })
+            return Err(BaselineError::invalid(
+                "gains",
+                s,
+                "expected lo:hi:step or a comma-separated list",
+            ))
         }
     };
     if gains.is_empty() {
-        return Err(BaselineError::Empty("gains"));
+        return Err(BaselineError::empty("gains"));
     }
     if let Some(g) = gains.iter().find(|g| !(g.is_finite() && **g >= 0.0)) {
-        return Err(BaselineError::InvalidParam {
-            name: "gains",
-            value: g.to_string(),
-            reason: "every gain must be finite and >= 0",
-        });
+        return Err(BaselineError::invalid(
+            "gains",
+            g,
+            "every gain must be finite and >= 0",
+        ));
     }
     Ok(gains)
 }
@@ -107,14 +101,14 @@ impl GainSearch {
 /// Pick the gain with the lowest mean validation cost.
 pub fn select_gain(gains: &[f64], stats: Vec<EvalStats>) -> Result<GainSearch, BaselineError> {
     if gains.is_empty() {
-        return Err(BaselineError::Empty("gain search: no gains"));
+        return Err(BaselineError::empty("gain search: no gains"));
     }
     if stats.len() != gains.len() {
-        return Err(BaselineError::Shape {
-            what: "gain search: validation results per gain",
-            expected: gains.len(),
-            found: stats.len(),
-        });
+        return Err(BaselineError::shape(
+            "gain search: validation results per gain",
+            gains.len(),
+            stats.len(),
+        ));
     }
     let points: Vec<GainPoint> = gains
         .iter()
@@ -144,15 +138,15 @@ pub fn gain_search_batch(gains: &[f64], episodes: &[Episode]) -> Vec<(f64, Episo
 /// gain-major): each gain's statistics over its episodes, then the argmin.
 pub fn select_gain_by_costs(gains: &[f64], costs: &[f64]) -> Result<GainSearch, BaselineError> {
     if gains.is_empty() {
-        return Err(BaselineError::Empty("gain search: no gains"));
+        return Err(BaselineError::empty("gain search: no gains"));
     }
     let per_gain = costs.len() / gains.len();
     if per_gain == 0 || costs.len() != per_gain * gains.len() {
-        return Err(BaselineError::Shape {
-            what: "gain search: costs (the same number of episodes per gain)",
-            expected: gains.len() * per_gain.max(1),
-            found: costs.len(),
-        });
+        return Err(BaselineError::shape(
+            "gain search: costs (the same number of episodes per gain)",
+            gains.len() * per_gain.max(1),
+            costs.len(),
+        ));
     }
     let stats = costs
         .chunks(per_gain)
@@ -170,7 +164,7 @@ pub fn search_gains(
     episodes: &[Episode],
 ) -> Result<(GainSearch, BatchTiming), BaselineError> {
     if episodes.is_empty() {
-        return Err(BaselineError::Empty("gain search: no validation episodes"));
+        return Err(BaselineError::empty("gain search: no validation episodes"));
     }
     let jobs: Vec<Job> = gain_search_batch(gains, episodes)
         .into_iter()

@@ -26,6 +26,7 @@
 //! normalized action out.
 
 use nalgebra::{DMatrix, DVector, Isometry3, Matrix2x6, Matrix6x4, Vector3};
+use vs_protocol::FromInput;
 
 use crate::BaselineError;
 
@@ -52,27 +53,27 @@ impl QuadKinematics {
         body_from_camera: Isometry3<f64>,
     ) -> Result<Self, BaselineError> {
         if !(dt.is_finite() && dt > 0.0) {
-            return Err(BaselineError::InvalidParam {
-                name: "dt",
-                value: dt.to_string(),
-                reason: "step length must be finite and > 0",
-            });
+            return Err(BaselineError::invalid(
+                "dt",
+                dt,
+                "step length must be finite and > 0",
+            ));
         }
         if let Some(h) = high.iter().find(|h| !(h.is_finite() && **h > 0.0)) {
-            return Err(BaselineError::InvalidParam {
-                name: "action bounds",
-                value: h.to_string(),
-                reason: "every bound must be finite and > 0",
-            });
+            return Err(BaselineError::invalid(
+                "action bounds",
+                h,
+                "every bound must be finite and > 0",
+            ));
         }
         let t = body_from_camera.translation.vector;
         let q = body_from_camera.rotation.coords;
         if !(t.iter().all(|v| v.is_finite()) && q.iter().all(|v| v.is_finite())) {
-            return Err(BaselineError::InvalidParam {
-                name: "body_from_camera",
-                value: format!("{body_from_camera:?}"),
-                reason: "camera mount must be finite",
-            });
+            return Err(BaselineError::invalid(
+                "body_from_camera",
+                format!("{body_from_camera:?}"),
+                "camera mount must be finite",
+            ));
         }
         Ok(Self {
             dt,
@@ -146,22 +147,14 @@ fn check_points(
     depths: &[f64],
 ) -> Result<(), BaselineError> {
     if points.is_empty() {
-        return Err(BaselineError::Empty("IBVS: no image points"));
+        return Err(BaselineError::empty("IBVS: no image points"));
     }
     if depths.len() != points.len() {
-        return Err(BaselineError::Shape {
-            what,
-            expected: points.len(),
-            found: depths.len(),
-        });
+        return Err(BaselineError::shape(what, points.len(), depths.len()));
     }
     for (i, p) in points.iter().enumerate() {
         if let Some(v) = p.iter().find(|v| !v.is_finite()) {
-            return Err(BaselineError::NonFinite {
-                what,
-                index: i,
-                value: *v,
-            });
+            return Err(BaselineError::non_finite(what, i, *v));
         }
     }
     if let Some((i, &z)) = depths
@@ -169,11 +162,11 @@ fn check_points(
         .enumerate()
         .find(|(_, z)| !(z.is_finite() && **z > 0.0))
     {
-        return Err(BaselineError::InvalidParam {
-            name: "IBVS depth",
-            value: format!("{z} at point {i}"),
-            reason: "depths must be finite and > 0 (points in front of the camera)",
-        });
+        return Err(BaselineError::invalid(
+            "IBVS depth",
+            format!("{z} at point {i}"),
+            "depths must be finite and > 0 (points in front of the camera)",
+        ));
     }
     Ok(())
 }
@@ -271,11 +264,11 @@ pub struct LawOutput {
 
 fn check_gain(gain: f64) -> Result<(), BaselineError> {
     if !(gain.is_finite() && gain >= 0.0) {
-        return Err(BaselineError::InvalidParam {
-            name: "gain",
-            value: gain.to_string(),
-            reason: "gain must be finite and >= 0",
-        });
+        return Err(BaselineError::invalid(
+            "gain",
+            gain,
+            "gain must be finite and >= 0",
+        ));
     }
     Ok(())
 }
@@ -288,12 +281,10 @@ fn pinv_solve(j: DMatrix<f64>, e: &DVector<f64>) -> Result<DVector<f64>, Baselin
     if !(smax.is_finite() && smax > 0.0) {
         return Ok(DVector::zeros(N_DOF));
     }
-    svd.solve(e, 1e-9 * smax)
-        .map_err(|why| BaselineError::InvalidParam {
-            name: "IBVS interaction matrix",
-            value: format!("largest singular value {smax}"),
-            reason: why,
-        })
+    svd.solve(e, 1e-9 * smax).map_err(|why| {
+        let value = format!("largest singular value {smax}");
+        BaselineError::invalid("IBVS interaction matrix", value, why)
+    })
 }
 
 /// The IBVS law u = -gain J^+ (s - s*) on given image points, clipped to the action box.
@@ -313,11 +304,11 @@ pub fn ibvs_action(
 ) -> Result<LawOutput, BaselineError> {
     check_gain(law.gain)?;
     if goal_points.len() != points.len() {
-        return Err(BaselineError::Shape {
-            what: "IBVS: goal points per current point",
-            expected: points.len(),
-            found: goal_points.len(),
-        });
+        return Err(BaselineError::shape(
+            "IBVS: goal points per current point",
+            points.len(),
+            goal_points.len(),
+        ));
     }
     check_points("IBVS: goal depths per goal point", goal_points, goal_depths)?;
     let j = match law.interaction {
@@ -341,11 +332,7 @@ pub fn ibvs_action(
     let du = pinv_solve(j, &e)?;
     let unclipped: [f64; 4] = std::array::from_fn(|k| -law.gain * du[k]);
     if let Some((k, v)) = unclipped.iter().enumerate().find(|(_, v)| !v.is_finite()) {
-        return Err(BaselineError::NonFinite {
-            what: "IBVS action",
-            index: k,
-            value: *v,
-        });
+        return Err(BaselineError::non_finite("IBVS action", k, *v));
     }
     Ok(LawOutput {
         u: clip_box(&unclipped),
@@ -404,11 +391,7 @@ fn check_pose(what: &'static str, p: &Isometry3<f64>) -> Result<(), BaselineErro
         .copied();
     for (i, v) in vals.enumerate() {
         if !v.is_finite() {
-            return Err(BaselineError::NonFinite {
-                what,
-                index: i,
-                value: v,
-            });
+            return Err(BaselineError::non_finite(what, i, v));
         }
     }
     Ok(())
@@ -467,6 +450,7 @@ pub fn pbvs_action(
 mod tests {
     use super::*;
     use nalgebra::{Point3, Translation3, UnitQuaternion};
+    use vs_protocol::InputError;
 
     /// The simulator's pose update in f64: T <- T * [Rz(wz dt) | v dt].
     fn step(
@@ -626,15 +610,15 @@ mod tests {
         let p = [[0.0, 0.0], [0.1, 0.0]];
         assert!(matches!(
             ibvs_action(&k, &law, &[], &[], &[], &[]),
-            Err(BaselineError::Empty(_))
+            Err(BaselineError::Input(InputError::Empty(_)))
         ));
         assert!(matches!(
             ibvs_action(&k, &law, &p, &p[..1], &[30.0; 2], &[30.0]),
-            Err(BaselineError::Shape { .. })
+            Err(BaselineError::Input(InputError::Shape { .. }))
         ));
         assert!(matches!(
             ibvs_action(&k, &law, &p, &p, &[30.0], &[30.0; 2]),
-            Err(BaselineError::Shape { .. })
+            Err(BaselineError::Input(InputError::Shape { .. }))
         ));
         assert!(ibvs_action(&k, &law, &p, &p, &[30.0, -1.0], &[30.0; 2]).is_err());
         assert!(ibvs_action(

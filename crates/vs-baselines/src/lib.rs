@@ -37,35 +37,16 @@ pub use law::{
 pub use runner::{sim_cars, ClassicalRollout, ClassicalRunner, Job};
 pub use sources::{Controller, EpisodeGoal, Variant};
 
-use vs_protocol::ProtocolError;
+use vs_protocol::{InputError, ProtocolError};
 
 /// Everything that can go wrong in the classical baselines; each variant says where and why.
 #[derive(Debug, thiserror::Error)]
 pub enum BaselineError {
-    /// A parameter is out of its valid range (a gain, the grid, the kinematics).
-    #[error("invalid parameter `{name}` = {value}: {reason}")]
-    InvalidParam {
-        name: &'static str,
-        value: String,
-        reason: &'static str,
-    },
-    /// Two pieces of data that must agree in size do not (points and depths).
-    #[error("shape mismatch in {what}: expected {expected}, found {found}")]
-    Shape {
-        what: &'static str,
-        expected: usize,
-        found: usize,
-    },
-    /// A required collection is empty.
-    #[error("empty input: {0}")]
-    Empty(&'static str),
-    /// A NaN or infinity in input data.
-    #[error("non-finite value in {what} at index {index}: {value}")]
-    NonFinite {
-        what: &'static str,
-        index: usize,
-        value: f64,
-    },
+    /// Bad input: a parameter out of its range (a gain, the grid, the kinematics), two pieces
+    /// of data that must agree in size and do not (points and depths), an empty collection, a
+    /// NaN or infinity in input data.
+    #[error(transparent)]
+    Input(#[from] InputError),
     /// The simulator failed (renderer, task, episode loop).
     #[error("simulator failed: {0}")]
     Simulator(String),

@@ -21,6 +21,7 @@
 
 use nalgebra::{Isometry3, Point3};
 use serde::{Deserialize, Serialize};
+use vs_protocol::FromInput;
 use vs_sim::camera::CameraIntrinsics;
 use vs_sim::car::{CarDriver, CarState};
 use vs_sim::frame::Frame;
@@ -290,11 +291,11 @@ impl Controller {
     /// Check the gain.
     pub fn validate(&self) -> Result<(), BaselineError> {
         if self.variant.has_gain() && !(self.gain.is_finite() && self.gain >= 0.0) {
-            return Err(BaselineError::InvalidParam {
-                name: "gain",
-                value: format!("{} for {}", self.gain, self.variant),
-                reason: "gain must be finite and >= 0",
-            });
+            return Err(BaselineError::invalid(
+                "gain",
+                format!("{} for {}", self.gain, self.variant),
+                "gain must be finite and >= 0",
+            ));
         }
         Ok(())
     }

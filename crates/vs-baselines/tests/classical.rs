@@ -12,7 +12,7 @@ use vs_baselines::{
     ibvs_action, pbvs_action, pbvs_error, search_gains, step_jacobian, Controller, IbvsLaw,
     InteractionAt, PbvsLaw, PoseRotation, QuadKinematics, Variant,
 };
-use vs_protocol::{CarSet, Episode, EvalStats};
+use vs_protocol::{CarSet, Episode, EvalStats, InputError};
 use vs_sim::camera::CameraMount;
 use vs_sim::cars::CarSet as SimCars;
 use vs_sim::city::City;
@@ -31,6 +31,12 @@ fn short_task(horizon: usize) -> TaskParams {
         horizon,
         ..TaskParams::default()
     }
+}
+
+/// A runner of `parallel` simulators on the shared world, episodes of `horizon` steps.
+fn short_runner(horizon: usize, parallel: usize) -> ClassicalRunner {
+    let (city, renderer) = world();
+    ClassicalRunner::with_world(short_task(horizon), parallel, city, renderer).unwrap()
 }
 
 /// Task parameters with a given mount (the rest default).
@@ -150,18 +156,49 @@ fn interaction_matrix_matches_finite_differences_through_the_real_mount() {
     }
 }
 
+/// A static scene of the default task: its camera mount and kinematics, the goal pose at
+/// `position` / `yaw`, and the point 30 m down the goal camera's optical axis (the car's place).
+struct StaticScene {
+    params: TaskParams,
+    mount: CameraMount,
+    kin: QuadKinematics,
+    goal: QuadState,
+    ahead: Point3<f32>,
+}
+
+impl StaticScene {
+    fn new(position: [f32; 3], yaw: f32) -> Self {
+        let params = TaskParams::default();
+        let mount = params.mount.mount();
+        let kin = QuadKinematics::from_task(&params).unwrap();
+        let goal = QuadState { position, yaw };
+        let ahead = goal.world_from_camera(&mount) * Point3::new(0.0, 0.0, 30.0);
+        Self {
+            params,
+            mount,
+            kin,
+            goal,
+            ahead,
+        }
+    }
+
+    /// The goal pose moved by `d` and turned by `dyaw`: where the servo starts.
+    fn start(&self, d: [f32; 3], dyaw: f32) -> QuadState {
+        let mut q = self.goal;
+        for (p, d) in q.position.iter_mut().zip(d) {
+            *p += d;
+        }
+        q.yaw += dyaw;
+        q
+    }
+}
+
 #[test]
 fn ibvs_with_ground_truth_points_drives_a_static_target_to_the_goal() {
-    let params = TaskParams::default();
-    let mount = params.mount.mount();
-    let kin = QuadKinematics::from_task(&params).unwrap();
-    let goal_quad = QuadState {
-        position: [10.0, 5.0, 15.05],
-        yaw: -2.0,
-    };
+    let scene = StaticScene::new([10.0, 5.0, 15.05], -2.0);
+    let (params, mount, kin, goal_quad) = (&scene.params, &scene.mount, &scene.kin, scene.goal);
     // Four corners of a car-sized box, 30 m down the goal camera's optical axis.
-    let cam = goal_quad.world_from_camera(&mount);
-    let c = cam * Point3::new(0.0, 0.0, 30.0);
+    let c = scene.ahead;
     let pts: Vec<Point3<f32>> = [
         (-2.2, -1.0, 0.0),
         (2.2, -1.0, 0.0),
@@ -171,20 +208,16 @@ fn ibvs_with_ground_truth_points_drives_a_static_target_to_the_goal() {
     .iter()
     .map(|&(x, y, z)| Point3::new(c.x + x, c.y + y, c.z + z))
     .collect();
-    let (goal_s, goal_z) = project(&goal_quad, &mount, &pts);
-    let mut quad = goal_quad;
-    quad.position[0] += 1.2;
-    quad.position[1] -= 0.9;
-    quad.position[2] += 0.8;
-    quad.yaw += 0.04;
+    let (goal_s, goal_z) = project(&goal_quad, mount, &pts);
+    let mut quad = scene.start([1.2, -0.9, 0.8], 0.04);
     let law = IbvsLaw {
         gain: 0.4,
         interaction: InteractionAt::Current,
     };
     let mut errors = Vec::new();
     for _ in 0..40 {
-        let (s, z) = project(&quad, &mount, &pts);
-        let out = ibvs_action(&kin, &law, &s, &goal_s, &z, &goal_z).unwrap();
+        let (s, z) = project(&quad, mount, &pts);
+        let out = ibvs_action(kin, &law, &s, &goal_s, &z, &goal_z).unwrap();
         errors.push(out.error);
         let u = out.u.map(|x| x as f32);
         quad.step(&u, &params.bounds, params.dt);
@@ -204,36 +237,26 @@ fn ibvs_with_ground_truth_points_drives_a_static_target_to_the_goal() {
 
 #[test]
 fn pbvs_reduces_the_pose_error_of_a_static_car() {
-    let params = TaskParams::default();
-    let mount = params.mount.mount();
-    let kin = QuadKinematics::from_task(&params).unwrap();
-    let goal_quad = QuadState {
-        position: [-20.0, 8.0, 15.05],
-        yaw: 1.2,
-    };
-    let cam = goal_quad.world_from_camera(&mount);
-    let c = cam * Point3::new(0.0, 0.0, 30.0);
+    let scene = StaticScene::new([-20.0, 8.0, 15.05], 1.2);
+    let (params, mount, kin, goal_quad) = (&scene.params, &scene.mount, &scene.kin, scene.goal);
+    let c = scene.ahead;
     let world_car = nalgebra::Isometry3::from_parts(
         nalgebra::Translation3::new(c.x, c.y, 0.0),
         nalgebra::UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 1.5),
     );
-    let pose = |q: &QuadState| (q.world_from_camera(&mount).inverse() * world_car).cast::<f64>();
+    let pose = |q: &QuadState| (q.world_from_camera(mount).inverse() * world_car).cast::<f64>();
     let goal = pose(&goal_quad);
     for rotation in [PoseRotation::Use, PoseRotation::Ignore] {
-        let mut quad = goal_quad;
-        quad.position[0] -= 1.5;
-        quad.position[1] += 1.0;
-        quad.position[2] -= 0.6;
-        quad.yaw -= 0.1;
+        let mut quad = scene.start([-1.5, 1.0, -0.6], -0.1);
         let law = PbvsLaw {
             gain: 0.5,
             rotation,
         };
         let mut errs = Vec::new();
         for _ in 0..25 {
-            let (t, yaw) = pbvs_error(&kin, rotation, &pose(&quad), &goal).unwrap();
+            let (t, yaw) = pbvs_error(kin, rotation, &pose(&quad), &goal).unwrap();
             errs.push(Vector3::from(t).norm() + yaw.abs());
-            let out = pbvs_action(&kin, &law, &pose(&quad), &goal).unwrap();
+            let out = pbvs_action(kin, &law, &pose(&quad), &goal).unwrap();
             quad.step(&out.u.map(|x| x as f32), &params.bounds, params.dt);
         }
         assert!(
@@ -299,8 +322,7 @@ fn the_predicted_next_frame_box_matches_the_next_rendered_box() {
 
 #[test]
 fn every_variant_runs_a_short_episode_and_pbvs_next_tracks_exactly() {
-    let (city, renderer) = world();
-    let mut runner = ClassicalRunner::with_world(short_task(20), 3, city, renderer).unwrap();
+    let mut runner = short_runner(20, 3);
     let eps = [
         Episode::new(CarSet::Train, 1_000_000),
         Episode::new(CarSet::Novel, 1_000_003),
@@ -349,14 +371,15 @@ fn every_variant_runs_a_short_episode_and_pbvs_next_tracks_exactly() {
     };
     assert!(matches!(
         runner.evaluate(&bad, &eps, "test"),
-        Err(vs_baselines::BaselineError::InvalidParam { name: "gain", .. })
+        Err(vs_baselines::BaselineError::Input(
+            InputError::InvalidParam { name: "gain", .. }
+        ))
     ));
 }
 
 #[test]
 fn gain_search_returns_the_argmin_of_separate_evaluations() {
-    let (city, renderer) = world();
-    let mut runner = ClassicalRunner::with_world(short_task(15), 4, city, renderer).unwrap();
+    let mut runner = short_runner(15, 4);
     let eps = [
         Episode::new(CarSet::Train, 1_000),
         Episode::new(CarSet::Train, 1_001),

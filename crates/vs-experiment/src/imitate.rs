@@ -14,7 +14,7 @@ use vs_fqi::imitate::{
 };
 use vs_fqi::rollout::{PolicySpec, Rollout, RolloutRequest, RolloutSource};
 use vs_fqi::FqiError;
-use vs_protocol::{CarSet, Episode, Progress, Seeds};
+use vs_protocol::{CarSet, Episode, FromInput, Progress, Seeds};
 use vs_sim::camera::CameraIntrinsics;
 use vs_sim::vec_env::VecCarFollowing;
 
@@ -51,25 +51,25 @@ impl ImitateConfig {
     pub fn validate(&self) -> Result<(), FqiError> {
         self.params.validate()?;
         if self.teacher == Variant::Zero {
-            return Err(FqiError::InvalidParam {
-                name: "teacher",
-                value: self.teacher.to_string(),
-                reason: "the zero action teaches nothing: a ground-truth law (ibvs-bbox, ...)",
-            });
+            return Err(FqiError::invalid(
+                "teacher",
+                self.teacher,
+                "the zero action teaches nothing: a ground-truth law (ibvs-bbox, ...)",
+            ));
         }
         if !(self.teacher_gain.is_finite() && self.teacher_gain > 0.0) {
-            return Err(FqiError::InvalidParam {
-                name: "teacher_gain",
-                value: self.teacher_gain.to_string(),
-                reason: "must be finite and > 0",
-            });
+            return Err(FqiError::invalid(
+                "teacher_gain",
+                self.teacher_gain,
+                "must be finite and > 0",
+            ));
         }
         if self.residual_episodes > Seeds::PER_ITER as usize {
-            return Err(FqiError::InvalidParam {
-                name: "residual_episodes",
-                value: self.residual_episodes.to_string(),
-                reason: "at most 1000",
-            });
+            return Err(FqiError::invalid(
+                "residual_episodes",
+                self.residual_episodes,
+                "at most 1000",
+            ));
         }
         Ok(())
     }

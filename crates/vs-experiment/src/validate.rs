@@ -20,7 +20,7 @@ use crate::config::{AggregateParams, DataParams};
 use vs_fqi::cem::CemParams;
 use vs_fqi::fqi::{FqiParams, ThetaInit};
 use vs_fqi::FqiError;
-use vs_protocol::Seeds;
+use vs_protocol::{InputError, Seeds};
 
 /// A configuration value out of its valid range.
 #[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
@@ -143,14 +143,14 @@ fn backstop(section: &str, e: impl Display) -> ConfigError {
     err(section, "(see the rule)", e.to_string())
 }
 
-/// An [`FqiError::InvalidParam`] of the FQI or CEM parameters, under `section`.
+/// An [`InputError::InvalidParam`] of the FQI or CEM parameters, under `section`.
 fn from_fqi(section: &str, e: FqiError) -> ConfigError {
     match e {
-        FqiError::InvalidParam {
+        FqiError::Input(InputError::InvalidParam {
             name,
             value,
             reason,
-        } => err(format!("{section}.{name}"), value, reason),
+        }) => err(format!("{section}.{name}"), value, reason),
         e => backstop(section, e),
     }
 }

@@ -16,6 +16,7 @@
 //! with p + 1 Cholesky solves of a (p + 1) x (p + 1) system per column, once per sample set.
 
 use crate::FqiError;
+use vs_protocol::FromInput;
 
 /// Row-major dense Cholesky factor of a symmetric positive definite matrix.
 struct Cholesky {
@@ -34,11 +35,11 @@ impl Cholesky {
                 }
                 if i == j {
                     if !(s.is_finite() && s > 0.0) {
-                        return Err(FqiError::NonFinite {
-                            what: "state baseline: normal equations (not positive definite)",
-                            index: i,
-                            value: s,
-                        });
+                        return Err(FqiError::non_finite(
+                            "state baseline: normal equations (not positive definite)",
+                            i,
+                            s,
+                        ));
                     }
                     l[i * n + i] = s.sqrt();
                 } else {
@@ -85,14 +86,14 @@ impl FreeCoefficients {
     /// `n` rows), with ridge weight `nu` on w.
     pub fn new(psi: &[f64], n: usize, nu: f64) -> Result<Self, FqiError> {
         if n == 0 {
-            return Err(FqiError::Empty("state baseline: no samples"));
+            return Err(FqiError::empty("state baseline: no samples"));
         }
         if !psi.len().is_multiple_of(n) {
-            return Err(FqiError::Shape {
-                what: "state baseline: psi length (multiple of the samples)",
-                expected: (psi.len() / n + 1) * n,
-                found: psi.len(),
-            });
+            return Err(FqiError::shape(
+                "state baseline: psi length (multiple of the samples)",
+                (psi.len() / n + 1) * n,
+                psi.len(),
+            ));
         }
         crate::check_finite("state baseline: psi", psi)?;
         let p = psi.len() / n;

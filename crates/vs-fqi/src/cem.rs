@@ -21,7 +21,7 @@ use rand_distr::{Exp1, StandardNormal};
 use serde::{Deserialize, Serialize};
 use vs_dynamics::servo::{BoxMode, Theta, ACTION_DIM};
 
-use vs_protocol::{Episode, EvalStats, Progress, Seeds};
+use vs_protocol::{Episode, EvalStats, FromInput, Progress, Seeds};
 
 use crate::learner::{self, Iteration, Learner};
 use crate::rollout::{PolicySpec, RolloutSource};
@@ -84,33 +84,33 @@ impl CemParams {
 
     pub fn validate(&self) -> Result<(), FqiError> {
         if !(1..=Self::MAX_POPULATION_FACTOR).contains(&self.population_factor) {
-            return Err(FqiError::InvalidParam {
-                name: "population_factor",
-                value: self.population_factor.to_string(),
-                reason: "must lie in 1..=1000 (population = factor x |searched parameters|)",
-            });
+            return Err(FqiError::invalid(
+                "population_factor",
+                self.population_factor,
+                "must lie in 1..=1000 (population = factor x |searched parameters|)",
+            ));
         }
         if self.rollouts_per_candidate == 0 || self.rollouts_per_candidate as u64 > Seeds::PER_ITER
         {
-            return Err(FqiError::InvalidParam {
-                name: "rollouts_per_candidate",
-                value: self.rollouts_per_candidate.to_string(),
-                reason: "must lie in 1..=1000 (more would overlap the next iteration's seeds)",
-            });
+            return Err(FqiError::invalid(
+                "rollouts_per_candidate",
+                self.rollouts_per_candidate,
+                "must lie in 1..=1000 (more would overlap the next iteration's seeds)",
+            ));
         }
         if !(1..=Seeds::MAX_CEM_ITERS).contains(&self.iterations) {
-            return Err(FqiError::InvalidParam {
-                name: "iterations",
-                value: self.iterations.to_string(),
-                reason: "must lie in 1..=800 (more would run into the test episodes' seeds)",
-            });
+            return Err(FqiError::invalid(
+                "iterations",
+                self.iterations,
+                "must lie in 1..=800 (more would run into the test episodes' seeds)",
+            ));
         }
         if !(self.elite_frac > 0.0 && self.elite_frac <= 1.0) {
-            return Err(FqiError::InvalidParam {
-                name: "elite_frac",
-                value: self.elite_frac.to_string(),
-                reason: "must lie in (0, 1]",
-            });
+            return Err(FqiError::invalid(
+                "elite_frac",
+                self.elite_frac,
+                "must lie in (0, 1]",
+            ));
         }
         crate::rollout::validate_noise(self.noise_std)
     }
@@ -147,11 +147,7 @@ impl CemParams {
     /// theta of searched parameters `p`.
     pub fn theta_of(&self, p: &[f64], n_cl: usize) -> Result<Theta, FqiError> {
         if p.len() != self.dim(n_cl) {
-            return Err(FqiError::Shape {
-                what: "CEM parameters",
-                expected: self.dim(n_cl),
-                found: p.len(),
-            });
+            return Err(FqiError::shape("CEM parameters", self.dim(n_cl), p.len()));
         }
         let theta = match self.space {
             CemSpace::Unweighted => Theta {
@@ -261,11 +257,11 @@ impl CemCheckpoint {
             )));
         }
         if self.mean.len() != dim || self.std.len() != dim {
-            return Err(FqiError::Shape {
-                what: "CEM checkpoint: mean and std (searched parameters)",
-                expected: dim,
-                found: self.mean.len().min(self.std.len()),
-            });
+            return Err(FqiError::shape(
+                "CEM checkpoint: mean and std (searched parameters)",
+                dim,
+                self.mean.len().min(self.std.len()),
+            ));
         }
         check_finite("CEM checkpoint: mean", &self.mean)?;
         check_finite("CEM checkpoint: std", &self.std)?;
@@ -505,6 +501,7 @@ impl Cem {
 mod tests {
     use super::*;
     use crate::rollout::{Rollout, RolloutRequest, SyntheticParams, SyntheticSource};
+    use vs_protocol::InputError;
 
     /// A source whose trajectory cost is a known function of theta: |theta - theta*|^2 plus a
     /// little noise that depends on the episode seed and noise seed (like real rollouts).
@@ -592,7 +589,7 @@ mod tests {
         for (m, s) in [(f64::NAN, 1.0), (0.0, f64::NAN), (0.0, f64::INFINITY)] {
             assert!(matches!(
                 truncated_normal_nonneg(m, s, &mut rng),
-                Err(FqiError::NonFinite { .. })
+                Err(FqiError::Input(InputError::NonFinite { .. }))
             ));
         }
     }

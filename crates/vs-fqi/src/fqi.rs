@@ -30,7 +30,7 @@
 
 use serde::{Deserialize, Serialize};
 use vs_dynamics::servo::{BoxMode, Theta, ACTION_DIM};
-use vs_protocol::{Episode, EvalStats, Progress, Seeds};
+use vs_protocol::{Episode, EvalStats, FromInput, Progress, Seeds};
 
 use crate::baseline::FreeCoefficients;
 use crate::diagnose::{diagnose, FqiDiagnostics};
@@ -160,11 +160,11 @@ pub fn fqi_iterations_within(
     theta0.validate(n_cl)?;
     if let Some(sup) = support {
         if sup.len() != n_cl {
-            return Err(FqiError::Shape {
-                what: "FQI: support (one flag per term)",
-                expected: n_cl,
-                found: sup.len(),
-            });
+            return Err(FqiError::shape(
+                "FQI: support (one flag per term)",
+                n_cl,
+                sup.len(),
+            ));
         }
     }
     let frozen: Vec<usize> =
@@ -603,11 +603,11 @@ impl Fqi {
             };
             let batch = source.rollouts(&policy, params.noise_std, seed, states, true)?;
             if batch.len() != states.len() {
-                return Err(FqiError::Shape {
-                    what: "FQI: rollouts returned by the source",
-                    expected: states.len(),
-                    found: batch.len(),
-                });
+                return Err(FqiError::shape(
+                    "FQI: rollouts returned by the source",
+                    states.len(),
+                    batch.len(),
+                ));
             }
             rollouts.extend(batch);
         }
@@ -659,6 +659,7 @@ mod tests {
     use crate::rollout::{evaluate, SyntheticParams, SyntheticSource};
     use vs_dynamics::servo::{servo_action, BoxMode};
     use vs_protocol::CarSet;
+    use vs_protocol::InputError;
 
     pub(super) fn samples(src: &mut SyntheticSource, theta: &Theta, n_eps: u64) -> SampleSet {
         let eps: Vec<Episode> = (0..n_eps)
@@ -1096,7 +1097,7 @@ mod tests {
         for bad in [&theta[..n_cl], &theta[..n_cl + 3], &[1.0; 2][..]] {
             assert!(matches!(
                 s.next_values(bad, BoxMode::Clip, &mut out),
-                Err(FqiError::Shape { .. })
+                Err(FqiError::Input(InputError::Shape { .. }))
             ));
             assert!(s.predictions(bad, &mut out).is_err());
             assert!(s.bellman_rmse(bad, 0.0, &params).is_err());
@@ -1125,7 +1126,7 @@ mod tests {
         trs[1].cost = f64::NAN;
         assert!(matches!(
             SampleSet::new(4, trs),
-            Err(FqiError::NonFinite { .. })
+            Err(FqiError::Input(InputError::NonFinite { .. }))
         ));
         assert!(SampleSet::new(4, Vec::new()).is_err());
         assert!(fqi_iterations(&s, &Theta::ones(3), &FqiParams::default()).is_err());

@@ -37,7 +37,7 @@ use clarabel::solver::{DefaultSettingsBuilder, DefaultSolver, IPSolver, Supporte
 use nalgebra::{Matrix4, Vector4};
 use serde::{Deserialize, Serialize};
 use vs_dynamics::servo::{servo_action, sym4_index, BoxMode, ChannelTerms, Theta, ACTION_DIM};
-use vs_protocol::{Episode, EvalStats, Progress, Seeds};
+use vs_protocol::{Episode, EvalStats, FromInput, Progress, Seeds};
 
 use crate::qp::QpStatus;
 use crate::rollout::{evaluate, PolicySpec, Rollout, RolloutRequest, RolloutSource};
@@ -134,42 +134,32 @@ impl Default for ImitateParams {
     }
 }
 
-fn invalid(name: &'static str, value: impl ToString, reason: &'static str) -> FqiError {
-    FqiError::InvalidParam {
-        name,
-        value: value.to_string(),
-        reason,
-    }
-}
-
 impl ImitateParams {
     /// Every field in its range, named as the config names it.
     pub fn validate(&self) -> Result<(), FqiError> {
         if self.rounds == 0 || self.rounds > Seeds::MAX_FQI_ITERS {
-            return Err(invalid("rounds", self.rounds, "must be 1..=99"));
+            return Err(FqiError::invalid("rounds", self.rounds, "must be 1..=99"));
         }
         if self.rollouts_per_round == 0 || self.rollouts_per_round > Seeds::PER_ITER as usize {
-            return Err(invalid(
+            return Err(FqiError::invalid(
                 "rollouts_per_round",
                 self.rollouts_per_round,
                 "must be 1..=1000",
             ));
         }
-        if !(self.reg.is_finite() && self.reg >= 0.0) {
-            return Err(invalid("reg", self.reg, "must be finite and >= 0"));
-        }
+        FqiError::check_nonnegative("reg", self.reg, "must be finite and >= 0")?;
         if self.offset + self.rounds > 90 {
-            return Err(invalid(
+            return Err(FqiError::invalid(
                 "offset",
                 self.offset,
                 "offset + rounds must be at most 90 (the held-out residual's seeds follow)",
             ));
         }
         if self.passes == 0 || self.passes > 100 {
-            return Err(invalid("passes", self.passes, "must be 1..=100"));
+            return Err(FqiError::invalid("passes", self.passes, "must be 1..=100"));
         }
         if self.validation_episodes == 0 || self.validation_episodes > Seeds::MAX_VALIDATION {
-            return Err(invalid(
+            return Err(FqiError::invalid(
                 "validation_episodes",
                 self.validation_episodes,
                 "must be 1..=99000",
@@ -223,7 +213,7 @@ fn action_stats(
     mode: BoxMode,
 ) -> Result<(f64, f64, f64), FqiError> {
     if states.is_empty() {
-        return Err(FqiError::Empty("imitation: no labelled states"));
+        return Err(FqiError::empty("imitation: no labelled states"));
     }
     let (mut num, mut den, mut uu, mut ut) = (0.0, 0.0, 0.0, 0.0);
     for s in states {
@@ -250,22 +240,22 @@ fn action_stats(
 
 fn check_states(states: &[LabelledState], n_cl: usize) -> Result<(), FqiError> {
     if states.is_empty() {
-        return Err(FqiError::Empty("imitation: no labelled states"));
+        return Err(FqiError::empty("imitation: no labelled states"));
     }
     for (i, s) in states.iter().enumerate() {
         if s.terms.len() != n_cl {
-            return Err(FqiError::Shape {
-                what: "imitation: servo terms of a labelled state",
-                expected: n_cl,
-                found: s.terms.len(),
-            });
+            return Err(FqiError::shape(
+                "imitation: servo terms of a labelled state",
+                n_cl,
+                s.terms.len(),
+            ));
         }
         if let Some(j) = s.teacher.iter().position(|x| !x.is_finite()) {
-            return Err(FqiError::NonFinite {
-                what: "imitation: teacher action",
-                index: 4 * i + j,
-                value: s.teacher[j],
-            });
+            return Err(FqiError::non_finite(
+                "imitation: teacher action",
+                4 * i + j,
+                s.teacher[j],
+            ));
         }
         for t in &s.terms {
             crate::check_finite("imitation: servo terms", &t.jj)?;
@@ -301,15 +291,13 @@ pub fn fit_theta(
     let n_cl = theta0.w.len();
     theta0.validate(n_cl)?;
     check_states(states, n_cl)?;
-    if !(reg.is_finite() && reg >= 0.0) {
-        return Err(invalid("reg", reg, "must be finite and >= 0"));
-    }
+    FqiError::check_nonnegative("reg", reg, "must be finite and >= 0")?;
     if passes == 0 {
-        return Err(invalid("passes", passes, "must be >= 1"));
+        return Err(FqiError::invalid("passes", passes, "must be >= 1"));
     }
     let mean_w0 = theta0.w.iter().sum::<f64>() / n_cl.max(1) as f64;
     if n_cl == 0 || (mean_w0 - 1.0).abs() > 1e-9 {
-        return Err(invalid(
+        return Err(FqiError::invalid(
             "theta0",
             format!("mean(w) = {mean_w0}"),
             "the fit normalizes mean(w) = 1: its start must satisfy it",
@@ -659,14 +647,7 @@ fn solve_normalized(q_mat: &[f64], lin: &[f64], n_cl: usize) -> Result<Vec<f64>,
         })?;
     solver.solve();
     let sol = &solver.solution;
-    let status = QpStatus::from(sol.status);
-    if !status.is_solved() {
-        return Err(FqiError::QpFailed {
-            context: "imitation fit",
-            status,
-            iterations: sol.iterations,
-        });
-    }
+    QpStatus::from(sol.status).usable("imitation fit", sol.iterations)?;
     let mut x: Vec<f64> = sol.x.iter().map(|v| v.max(0.0)).collect();
     // Restore the normalization exactly after clamping the solver's tiny negatives.
     let s: f64 = x[..n_cl].iter().sum();
@@ -747,11 +728,11 @@ pub fn run(
         };
         let flown = src.labelled_rollouts(&actor, &episodes)?;
         if flown.len() != episodes.len() {
-            return Err(FqiError::Shape {
-                what: "imitation: labelled rollouts returned by the source",
-                expected: episodes.len(),
-                found: flown.len(),
-            });
+            return Err(FqiError::shape(
+                "imitation: labelled rollouts returned by the source",
+                episodes.len(),
+                flown.len(),
+            ));
         }
         let rollout_cost = flown.iter().map(|f| f.total_cost).sum::<f64>() / flown.len() as f64;
         if !p.aggregate {

@@ -13,7 +13,7 @@
 //! hold; [`run`] is the loop around it, the same for both.
 
 use vs_dynamics::servo::{BoxMode, Theta};
-use vs_protocol::{Episode, EvalStats};
+use vs_protocol::{Episode, EvalStats, FromInput};
 
 use crate::rollout::{evaluate, PolicySpec, RolloutSource};
 use crate::{Checkpoints, FqiError};
@@ -72,19 +72,11 @@ pub(crate) fn check_schedule<L: Learner>(
 ) -> Result<(), FqiError> {
     let n = learner.iterations();
     if lists.len() < n {
-        return Err(FqiError::Shape {
-            what: L::LISTS,
-            expected: n,
-            found: lists.len(),
-        });
+        return Err(FqiError::shape(L::LISTS, n, lists.len()));
     }
     let per = learner.episodes_per_iteration();
     if let Some(bad) = lists[..n].iter().find(|e| e.len() != per) {
-        return Err(FqiError::Shape {
-            what: L::EPISODES,
-            expected: per,
-            found: bad.len(),
-        });
+        return Err(FqiError::shape(L::EPISODES, per, bad.len()));
     }
     Ok(())
 }

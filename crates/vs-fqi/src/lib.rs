@@ -28,35 +28,15 @@ pub mod rollout;
 pub mod samples;
 
 use vs_dynamics::servo::ThetaError;
-use vs_protocol::ProtocolError;
+use vs_protocol::{FromInput, InputError, ProtocolError};
 
 /// Everything that can go wrong in vs-fqi's algorithms; each variant says where and why.
 #[derive(Debug, thiserror::Error)]
 pub enum FqiError {
-    /// A parameter is out of its valid range.
-    #[error("invalid parameter `{name}` = {value}: {reason}")]
-    InvalidParam {
-        name: &'static str,
-        value: String,
-        reason: &'static str,
-    },
-    /// Two pieces of data that must agree in size do not.
-    #[error("shape mismatch in {what}: expected {expected}, found {found}")]
-    Shape {
-        what: &'static str,
-        expected: usize,
-        found: usize,
-    },
-    /// A required collection is empty.
-    #[error("empty input: {0}")]
-    Empty(&'static str),
-    /// A NaN or infinity in input data.
-    #[error("non-finite value in {what} at index {index}: {value}")]
-    NonFinite {
-        what: &'static str,
-        index: usize,
-        value: f64,
-    },
+    /// Bad input: a parameter out of its range, mismatched sizes, an empty collection, a NaN
+    /// or infinity in input data.
+    #[error(transparent)]
+    Input(#[from] InputError),
     /// theta has the wrong length or a negative / non-finite entry.
     #[error("invalid theta: {0}")]
     Theta(#[from] ThetaError),
@@ -141,11 +121,7 @@ impl<C: serde::Serialize> Checkpoints<'_, C> {
 /// Check that every value is finite; `what` names the data in the error.
 pub(crate) fn check_finite(what: &'static str, values: &[f64]) -> Result<(), FqiError> {
     match values.iter().position(|v| !v.is_finite()) {
-        Some(index) => Err(FqiError::NonFinite {
-            what,
-            index,
-            value: values[index],
-        }),
+        Some(index) => Err(FqiError::non_finite(what, index, values[index])),
         None => Ok(()),
     }
 }

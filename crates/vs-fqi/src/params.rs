@@ -4,7 +4,7 @@
 use serde::{Deserialize, Serialize};
 use vs_dynamics::quality::ChannelFit;
 use vs_dynamics::servo::{BoxMode, Theta};
-use vs_protocol::Seeds;
+use vs_protocol::{FromInput, Seeds};
 
 use crate::qp::QpSettings;
 use crate::FqiError;
@@ -219,90 +219,69 @@ impl FqiParams {
 
     pub fn validate(&self) -> Result<(), FqiError> {
         if !(self.gamma.is_finite() && (0.0..1.0).contains(&self.gamma)) {
-            return Err(FqiError::InvalidParam {
-                name: "gamma",
-                value: self.gamma.to_string(),
-                reason: "the discount must lie in [0, 1)",
-            });
+            return Err(FqiError::invalid(
+                "gamma",
+                self.gamma,
+                "the discount must lie in [0, 1)",
+            ));
         }
-        if !(self.nu.is_finite() && self.nu >= 0.0) {
-            return Err(FqiError::InvalidParam {
-                name: "nu",
-                value: self.nu.to_string(),
-                reason: "the ridge weight must be finite and >= 0",
-            });
-        }
+        FqiError::check_nonnegative("nu", self.nu, "the ridge weight must be finite and >= 0")?;
         crate::rollout::validate_noise(self.noise_std)?;
         if !(1..=Self::MAX_FQI_ITERS).contains(&self.fqi_iters) {
-            return Err(FqiError::InvalidParam {
-                name: "fqi_iters",
-                value: self.fqi_iters.to_string(),
-                reason: "must lie in 1..=10000",
-            });
+            return Err(FqiError::invalid(
+                "fqi_iters",
+                self.fqi_iters,
+                "must lie in 1..=10000",
+            ));
         }
         if self.rollouts_per_iter == 0 || self.rollouts_per_iter as u64 > Seeds::PER_ITER {
-            return Err(FqiError::InvalidParam {
-                name: "rollouts_per_iter",
-                value: self.rollouts_per_iter.to_string(),
-                reason: "must lie in 1..=1000 (FQI needs samples; more would overlap the next iteration's seeds)",
-            });
+            return Err(FqiError::invalid("rollouts_per_iter", self.rollouts_per_iter, "must lie in 1..=1000 (FQI needs samples; more would overlap the next iteration's seeds)"));
         }
         if !(1..=Self::MAX_N_STEP).contains(&self.targets.n_step) {
-            return Err(FqiError::InvalidParam {
-                name: "n_step",
-                value: self.targets.n_step.to_string(),
-                reason:
-                    "must lie in 1..=100000 (1: one-step bootstrap; >= the horizon: Monte-Carlo)",
-            });
+            return Err(FqiError::invalid(
+                "n_step",
+                self.targets.n_step,
+                "must lie in 1..=100000 (1: one-step bootstrap; >= the horizon: Monte-Carlo)",
+            ));
         }
         if self.sampling.rollouts_per_state == 0
             || !self
                 .rollouts_per_iter
                 .is_multiple_of(self.sampling.rollouts_per_state)
         {
-            return Err(FqiError::InvalidParam {
-                name: "rollouts_per_state",
-                value: self.sampling.rollouts_per_state.to_string(),
-                reason: "must be >= 1 and divide rollouts_per_iter",
-            });
+            return Err(FqiError::invalid(
+                "rollouts_per_state",
+                self.sampling.rollouts_per_state,
+                "must be >= 1 and divide rollouts_per_iter",
+            ));
         }
-        if !(self.start.prox.is_finite() && self.start.prox >= 0.0) {
-            return Err(FqiError::InvalidParam {
-                name: "prox",
-                value: self.start.prox.to_string(),
-                reason: "the proximal weight must be finite and >= 0",
-            });
-        }
+        FqiError::check_nonnegative(
+            "prox",
+            self.start.prox,
+            "the proximal weight must be finite and >= 0",
+        )?;
         if !(1..=Seeds::MAX_FQI_ITERS).contains(&self.sampling_iters) {
-            return Err(FqiError::InvalidParam {
-                name: "sampling_iters",
-                value: self.sampling_iters.to_string(),
-                reason: "must lie in 1..=100 (more would run into CEM's training seeds)",
-            });
+            return Err(FqiError::invalid(
+                "sampling_iters",
+                self.sampling_iters,
+                "must lie in 1..=100 (more would run into CEM's training seeds)",
+            ));
         }
         if self.sampling.state_offset > Seeds::MAX_FQI_ITERS - self.sampling_iters {
-            return Err(FqiError::InvalidParam {
-                name: "state_offset",
-                value: self.sampling.state_offset.to_string(),
-                reason: "sampling_iters + state_offset must be at most 100 (the training seeds' iterations)",
-            });
+            return Err(FqiError::invalid("state_offset", self.sampling.state_offset, "sampling_iters + state_offset must be at most 100 (the training seeds' iterations)"));
         }
         check_share(self.start.low_action_share)?;
         if !(1..=Seeds::MAX_VALIDATION).contains(&self.selection.validation_episodes) {
-            return Err(FqiError::InvalidParam {
-                name: "validation_episodes",
-                value: self.selection.validation_episodes.to_string(),
-                reason: "must lie in 1..=99000 (more would run into the training seeds)",
-            });
+            return Err(FqiError::invalid(
+                "validation_episodes",
+                self.selection.validation_episodes,
+                "must lie in 1..=99000 (more would run into the training seeds)",
+            ));
         }
         if self.selection.validation_offset
             > Seeds::MAX_VALIDATION - self.selection.validation_episodes
         {
-            return Err(FqiError::InvalidParam {
-                name: "validation_offset",
-                value: self.selection.validation_offset.to_string(),
-                reason: "validation_offset + validation_episodes must be at most 99000 (the validation seeds)",
-            });
+            return Err(FqiError::invalid("validation_offset", self.selection.validation_offset, "validation_offset + validation_episodes must be at most 99000 (the validation seeds)"));
         }
         if self.selection.learn_on_validation {
             let why = if self.noise_std != 0.0 {
@@ -320,11 +299,7 @@ impl FqiParams {
                 None
             };
             if let Some(reason) = why {
-                return Err(FqiError::InvalidParam {
-                    name: "learn_on_validation",
-                    value: "true".into(),
-                    reason,
-                });
+                return Err(FqiError::invalid("learn_on_validation", "true", reason));
             }
         }
         self.qp.validate()
@@ -389,11 +364,11 @@ fn check_share(share: f64) -> Result<(), FqiError> {
     if share > 0.0 && share <= 1.0 {
         return Ok(());
     }
-    Err(FqiError::InvalidParam {
-        name: "low_action_share",
-        value: share.to_string(),
-        reason: "the share of terms LowAction keeps must lie in (0, 1]",
-    })
+    Err(FqiError::invalid(
+        "low_action_share",
+        share,
+        "the share of terms LowAction keeps must lie in (0, 1]",
+    ))
 }
 
 impl ThetaInit {
@@ -425,11 +400,11 @@ impl ThetaInit {
             return Ok(Theta::ones(n_cl));
         }
         if fit.len() != n_cl {
-            return Err(FqiError::Shape {
-                what: "FQI init: model statistics (one per term)",
-                expected: n_cl,
-                found: fit.len(),
-            });
+            return Err(FqiError::shape(
+                "FQI init: model statistics (one per term)",
+                n_cl,
+                fit.len(),
+            ));
         }
         // A term the model predicts exactly would get an infinite weight; floor the error at
         // a millionth of the mean.
@@ -458,11 +433,11 @@ impl ThetaInit {
             .collect();
         let sum: f64 = raw.iter().sum();
         if !(sum.is_finite() && sum > 0.0) || raw.iter().any(|w| !w.is_finite() || *w < 0.0) {
-            return Err(FqiError::InvalidParam {
-                name: "init",
-                value: format!("{self:?}"),
-                reason: "the model's per-term statistics give no finite positive weights",
-            });
+            return Err(FqiError::invalid(
+                "init",
+                format!("{self:?}"),
+                "the model's per-term statistics give no finite positive weights",
+            ));
         }
         let scale = n_cl as f64 / sum;
         Ok(Theta {

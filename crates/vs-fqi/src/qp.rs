@@ -16,6 +16,7 @@ use clarabel::solver::{
     DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT,
 };
 use serde::{Deserialize, Serialize};
+use vs_protocol::FromInput;
 
 use crate::{check_finite, FqiError};
 
@@ -52,7 +53,7 @@ pub fn fit_alpha_bias(
 ) -> Result<AlphaBias, FqiError> {
     let n = pred.len();
     if n == 0 {
-        return Err(FqiError::Empty("alpha/b step: no samples"));
+        return Err(FqiError::empty("alpha/b step: no samples"));
     }
     for (what, len) in [
         ("alpha/b step: next_value", next_value.len()),
@@ -60,29 +61,25 @@ pub fn fit_alpha_bias(
         ("alpha/b step: discount", discount.len()),
     ] {
         if len != n {
-            return Err(FqiError::Shape {
-                what,
-                expected: n,
-                found: len,
-            });
+            return Err(FqiError::shape(what, n, len));
         }
     }
     check_finite("alpha/b step: pred", pred)?;
     check_finite("alpha/b step: next_value", next_value)?;
     check_finite("alpha/b step: cost", cost)?;
     if let Some(i) = discount.iter().position(|g| !(0.0..1.0).contains(g)) {
-        return Err(FqiError::InvalidParam {
-            name: "discount",
-            value: format!("{} (sample {i})", discount[i]),
-            reason: "each discount must lie in [0, 1)",
-        });
+        return Err(FqiError::invalid(
+            "discount",
+            format!("{} (sample {i})", discount[i]),
+            "each discount must lie in [0, 1)",
+        ));
     }
     if !reg.is_finite() || reg < 0.0 {
-        return Err(FqiError::InvalidParam {
-            name: "reg",
-            value: reg.to_string(),
-            reason: "nu |theta|^2 must be finite and >= 0",
-        });
+        return Err(FqiError::invalid(
+            "reg",
+            reg,
+            "nu |theta|^2 must be finite and >= 0",
+        ));
     }
     let (mut aa, mut ad, mut dd, mut ac, mut dc) = (0.0, 0.0, 0.0, 0.0, 0.0);
     for i in 0..n {
@@ -105,11 +102,11 @@ pub fn fit_alpha_bias(
     let clamped = alpha < 0.0;
     let (alpha, b) = if clamped { (0.0, dc / dd) } else { (alpha, b) };
     if !(alpha.is_finite() && b.is_finite()) {
-        return Err(FqiError::NonFinite {
-            what: "alpha/b step: solution",
-            index: 0,
-            value: if alpha.is_finite() { b } else { alpha },
-        });
+        return Err(FqiError::non_finite(
+            "alpha/b step: solution",
+            0,
+            if alpha.is_finite() { b } else { alpha },
+        ));
     }
     let mut sq = 0.0;
     for i in 0..n {
@@ -206,33 +203,27 @@ impl QpSettings {
         ];
         for (name, v) in positive {
             if !(v.is_finite() && v > 0.0) {
-                return Err(FqiError::InvalidParam {
+                return Err(FqiError::invalid(
                     name,
-                    value: v.to_string(),
-                    reason: "a tolerance must be finite and > 0",
-                });
+                    v,
+                    "a tolerance must be finite and > 0",
+                ));
             }
         }
-        if !(self.working_set_tol.is_finite() && self.working_set_tol >= 0.0) {
-            return Err(FqiError::InvalidParam {
-                name: "qp.working_set_tol",
-                value: self.working_set_tol.to_string(),
-                reason: "must be finite and >= 0",
-            });
-        }
+        FqiError::check_nonnegative(
+            "qp.working_set_tol",
+            self.working_set_tol,
+            "must be finite and >= 0",
+        )?;
         if self.max_iter == 0 {
-            return Err(FqiError::InvalidParam {
-                name: "qp.max_iter",
-                value: "0".into(),
-                reason: "must be >= 1",
-            });
+            return Err(FqiError::invalid("qp.max_iter", "0", "must be >= 1"));
         }
         if !["faer", "qdldl"].contains(&self.direct_solve_method.as_str()) {
-            return Err(FqiError::InvalidParam {
-                name: "qp.direct_solve_method",
-                value: format!("{:?}", self.direct_solve_method),
-                reason: "must be \"faer\" or \"qdldl\"",
-            });
+            return Err(FqiError::invalid(
+                "qp.direct_solve_method",
+                format!("{:?}", self.direct_solve_method),
+                "must be \"faer\" or \"qdldl\"",
+            ));
         }
         Ok(())
     }
@@ -302,6 +293,20 @@ impl QpStatus {
     /// Whether the solution can be used (full or reduced accuracy).
     pub fn is_solved(self) -> bool {
         matches!(self, Self::Solved | Self::AlmostSolved)
+    }
+
+    /// This status when the solution can be used, else [`FqiError::QpFailed`] of the solve
+    /// `context` after `iterations`.
+    pub(crate) fn usable(self, context: &'static str, iterations: u32) -> Result<Self, FqiError> {
+        if self.is_solved() {
+            Ok(self)
+        } else {
+            Err(FqiError::QpFailed {
+                context,
+                status: self,
+                iterations,
+            })
+        }
     }
 }
 
@@ -378,27 +383,23 @@ impl ThetaQp {
     ) -> Result<Self, FqiError> {
         let start = std::time::Instant::now();
         if n_params == 0 {
-            return Err(FqiError::Empty("theta/b QP: no parameters"));
+            return Err(FqiError::empty("theta/b QP: no parameters"));
         }
         if phi.is_empty() {
-            return Err(FqiError::Empty("theta/b QP: no samples"));
+            return Err(FqiError::empty("theta/b QP: no samples"));
         }
         if !phi.len().is_multiple_of(n_params) {
-            return Err(FqiError::Shape {
-                what: "theta/b QP: phi length (multiple of n_params)",
-                expected: (phi.len() / n_params + 1) * n_params,
-                found: phi.len(),
-            });
+            return Err(FqiError::shape(
+                "theta/b QP: phi length (multiple of n_params)",
+                (phi.len() / n_params + 1) * n_params,
+                phi.len(),
+            ));
         }
         let n_samples = phi.len() / n_params;
         check_finite("theta/b QP: phi", phi)?;
         let beta = match beta {
             Some(b) if b.len() != n_samples => {
-                return Err(FqiError::Shape {
-                    what: "theta/b QP: beta",
-                    expected: n_samples,
-                    found: b.len(),
-                })
+                return Err(FqiError::shape("theta/b QP: beta", n_samples, b.len()))
             }
             Some(b) => {
                 check_finite("theta/b QP: beta", b)?;
@@ -407,11 +408,11 @@ impl ThetaQp {
             None => vec![1.0; n_samples],
         };
         if !nu.is_finite() || nu < 0.0 {
-            return Err(FqiError::InvalidParam {
-                name: "nu",
-                value: nu.to_string(),
-                reason: "the ridge weight must be finite and >= 0",
-            });
+            return Err(FqiError::invalid(
+                "nu",
+                nu,
+                "the ridge weight must be finite and >= 0",
+            ));
         }
         let col_scale: Vec<f64> = (0..n_params)
             .map(|j| {
@@ -436,11 +437,11 @@ impl ThetaQp {
         let backend = match settings.formulation {
             QpFormulation::WorkingSet => {
                 if !(settings.working_set_tol.is_finite() && settings.working_set_tol > 0.0) {
-                    return Err(FqiError::InvalidParam {
-                        name: "working_set_tol",
-                        value: settings.working_set_tol.to_string(),
-                        reason: "tolerances must be finite and > 0",
-                    });
+                    return Err(FqiError::invalid(
+                        "working_set_tol",
+                        settings.working_set_tol,
+                        "tolerances must be finite and > 0",
+                    ));
                 }
                 let bb = dot(&beta, &beta);
                 // beta.Phi_j / beta.beta: projecting it off eliminates b (none if beta = 0)
@@ -593,11 +594,7 @@ impl ThetaQp {
             ("theta/b QP objective: targets q", self.n_samples, q.len()),
         ] {
             if found != expected {
-                return Err(FqiError::Shape {
-                    what,
-                    expected,
-                    found,
-                });
+                return Err(FqiError::shape(what, expected, found));
             }
         }
         Ok(objective_at(&self.phi, &self.beta, self.nu, theta, b, q))
@@ -607,11 +604,11 @@ impl ThetaQp {
     /// `Solved` or `AlmostSolved`.
     pub fn solve(&mut self, q: &[f64]) -> Result<ThetaStep, FqiError> {
         if q.len() != self.n_samples {
-            return Err(FqiError::Shape {
-                what: "theta/b QP: targets q",
-                expected: self.n_samples,
-                found: q.len(),
-            });
+            return Err(FqiError::shape(
+                "theta/b QP: targets q",
+                self.n_samples,
+                q.len(),
+            ));
         }
         check_finite("theta/b QP: targets q", q)?;
         let (n, m) = (self.n_params, self.n_samples);
@@ -663,14 +660,7 @@ impl ThetaQp {
                 solver.solve();
                 let solve_time = started.elapsed().as_secs_f64();
                 let sol = &solver.solution;
-                let status = QpStatus::from(sol.status);
-                if !status.is_solved() {
-                    return Err(FqiError::QpFailed {
-                        context: "theta/b QP",
-                        status,
-                        iterations: sol.iterations,
-                    });
-                }
+                let status = QpStatus::from(sol.status).usable("theta/b QP", sol.iterations)?;
                 let t = sol.x[..n].to_vec();
                 (
                     t,
@@ -847,14 +837,7 @@ fn solve_working_set(
         rounds += 1;
         let sol = &solver.solution;
         iterations += sol.iterations;
-        let status = QpStatus::from(sol.status);
-        if !status.is_solved() {
-            return Err(FqiError::QpFailed {
-                context: "theta/b QP (working set)",
-                status,
-                iterations,
-            });
-        }
+        let status = QpStatus::from(sol.status).usable("theta/b QP (working set)", iterations)?;
         let mut t = vec![0.0; n];
         for (&j, &x) in set.iter().zip(&sol.x) {
             t[j] = x.max(0.0);
@@ -896,11 +879,11 @@ fn clarabel_settings(s: &QpSettings) -> Result<DefaultSettings<f64>, FqiError> {
         ("refine_abstol", s.refine_abstol),
     ] {
         if !(v.is_finite() && v > 0.0) {
-            return Err(FqiError::InvalidParam {
+            return Err(FqiError::invalid(
                 name,
-                value: v.to_string(),
-                reason: "tolerances must be finite and > 0",
-            });
+                v,
+                "tolerances must be finite and > 0",
+            ));
         }
     }
     DefaultSettingsBuilder::default()
@@ -969,6 +952,7 @@ mod tests {
     use nalgebra::{DMatrix, DVector};
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
+    use vs_protocol::InputError;
 
     fn alpha_objective(
         p: &[f64],
@@ -1287,13 +1271,16 @@ mod tests {
         assert!(qp.objective(&theta, 0.0, &q).unwrap().is_finite());
         assert!(matches!(
             qp.objective(&[], 0.0, &q),
-            Err(FqiError::Shape { .. })
+            Err(FqiError::Input(InputError::Shape { .. }))
         ));
         assert!(qp.objective(&theta[1..], 0.0, &q).is_err());
         assert!(qp.objective(&theta, 0.0, &q[1..]).is_err());
         let mut qn = q.clone();
         qn[0] = f64::NAN;
-        assert!(matches!(qp.solve(&qn), Err(FqiError::NonFinite { .. })));
+        assert!(matches!(
+            qp.solve(&qn),
+            Err(FqiError::Input(InputError::NonFinite { .. }))
+        ));
         let tight = QpSettings {
             max_iter: 1,
             ..QpSettings::default()

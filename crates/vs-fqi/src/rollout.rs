@@ -17,7 +17,7 @@ use rand_distr::StandardNormal;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use vs_dynamics::servo::{servo_action, BoxMode, ChannelTerms, Theta, ACTION_DIM};
-use vs_protocol::{CarSet, Episode, EvalStats};
+use vs_protocol::{CarSet, Episode, EvalStats, FromInput};
 
 use crate::FqiError;
 
@@ -117,15 +117,15 @@ pub fn evaluate(
     episodes: &[Episode],
 ) -> Result<EvalStats, FqiError> {
     if episodes.is_empty() {
-        return Err(FqiError::Empty("evaluation: no episodes"));
+        return Err(FqiError::empty("evaluation: no episodes"));
     }
     let rollouts = source.rollouts(policy, 0.0, 0, episodes, false)?;
     if rollouts.len() != episodes.len() {
-        return Err(FqiError::Shape {
-            what: "evaluation: rollouts returned by the source",
-            expected: episodes.len(),
-            found: rollouts.len(),
-        });
+        return Err(FqiError::shape(
+            "evaluation: rollouts returned by the source",
+            episodes.len(),
+            rollouts.len(),
+        ));
     }
     Ok(EvalStats::from_costs(
         rollouts.iter().map(|r| r.total_cost).collect(),
@@ -135,11 +135,11 @@ pub fn evaluate(
 /// phi(s, u) of SPEC section 5 into `out` (length n_cl + 4): `terms[k].error(u)` then u_j^2.
 pub fn phi_into(terms: &[ChannelTerms], u: &[f64; 4], out: &mut [f64]) -> Result<(), FqiError> {
     if out.len() != terms.len() + ACTION_DIM {
-        return Err(FqiError::Shape {
-            what: "phi output (n_cl + 4)",
-            expected: terms.len() + ACTION_DIM,
-            found: out.len(),
-        });
+        return Err(FqiError::shape(
+            "phi output (n_cl + 4)",
+            terms.len() + ACTION_DIM,
+            out.len(),
+        ));
     }
     for (o, t) in out.iter_mut().zip(terms) {
         *o = t.error(u);
@@ -187,11 +187,11 @@ pub fn validate_policy(policy: &PolicySpec, n_cl: usize) -> Result<(), FqiError>
 /// Check exploration noise before rolling out.
 pub fn validate_noise(noise_std: f64) -> Result<(), FqiError> {
     if !noise_std.is_finite() || noise_std < 0.0 {
-        return Err(FqiError::InvalidParam {
-            name: "noise_std",
-            value: noise_std.to_string(),
-            reason: "exploration noise std must be finite and >= 0",
-        });
+        return Err(FqiError::invalid(
+            "noise_std",
+            noise_std,
+            "exploration noise std must be finite and >= 0",
+        ));
     }
     Ok(())
 }
@@ -313,37 +313,33 @@ impl SyntheticSource {
     /// Build the world; fails on zero channels, zero horizon or non-positive scales.
     pub fn new(params: SyntheticParams) -> Result<Self, FqiError> {
         if params.n_target == 0 {
-            return Err(FqiError::InvalidParam {
-                name: "n_target",
-                value: "0".into(),
-                reason: "at least one channel must see the target",
-            });
+            return Err(FqiError::invalid(
+                "n_target",
+                "0",
+                "at least one channel must see the target",
+            ));
         }
         if params.feature_dim == 0 || params.horizon == 0 {
-            return Err(FqiError::InvalidParam {
-                name: "feature_dim/horizon",
-                value: format!("{}/{}", params.feature_dim, params.horizon),
-                reason: "must be > 0",
-            });
+            return Err(FqiError::invalid(
+                "feature_dim/horizon",
+                format!("{}/{}", params.feature_dim, params.horizon),
+                "must be > 0",
+            ));
         }
         for (name, v) in [
             ("control_gain", params.control_gain),
             ("fail_radius", params.fail_radius),
         ] {
             if !(v.is_finite() && v > 0.0) {
-                return Err(FqiError::InvalidParam {
-                    name,
-                    value: v.to_string(),
-                    reason: "must be finite and > 0",
-                });
+                return Err(FqiError::invalid(name, v, "must be finite and > 0"));
             }
         }
         if !(0.0..=1.0).contains(&params.distractor_persistence) {
-            return Err(FqiError::InvalidParam {
-                name: "distractor_persistence",
-                value: params.distractor_persistence.to_string(),
-                reason: "must lie in [0, 1]",
-            });
+            return Err(FqiError::invalid(
+                "distractor_persistence",
+                params.distractor_persistence,
+                "must lie in [0, 1]",
+            ));
         }
         for (name, v) in [
             ("target_speed", params.target_speed),
@@ -351,13 +347,7 @@ impl SyntheticSource {
             ("target_noise", params.target_noise),
             ("distractor_noise", params.distractor_noise),
         ] {
-            if !(v.is_finite() && v >= 0.0) {
-                return Err(FqiError::InvalidParam {
-                    name,
-                    value: v.to_string(),
-                    reason: "must be finite and >= 0",
-                });
-            }
+            FqiError::check_nonnegative(name, v, "must be finite and >= 0")?;
         }
         let n_cl = params.n_target + params.n_distractor;
         let mut rng = ChaCha8Rng::seed_from_u64(params.structure_seed);

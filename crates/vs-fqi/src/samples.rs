@@ -4,6 +4,7 @@
 
 use rayon::prelude::*;
 use vs_dynamics::servo::{servo_action, BoxMode, ACTION_DIM};
+use vs_protocol::FromInput;
 
 use crate::params::FqiParams;
 use crate::qp::dot;
@@ -21,29 +22,29 @@ impl SampleSet {
     /// Check every transition's sizes and values against `n_cl`.
     pub fn new(n_cl: usize, transitions: Vec<Transition>) -> Result<Self, FqiError> {
         if transitions.is_empty() {
-            return Err(FqiError::Empty("FQI samples"));
+            return Err(FqiError::empty("FQI samples"));
         }
         for tr in &transitions {
             if tr.phi.len() != n_cl + ACTION_DIM {
-                return Err(FqiError::Shape {
-                    what: "transition phi (n_cl + 4)",
-                    expected: n_cl + ACTION_DIM,
-                    found: tr.phi.len(),
-                });
+                return Err(FqiError::shape(
+                    "transition phi (n_cl + 4)",
+                    n_cl + ACTION_DIM,
+                    tr.phi.len(),
+                ));
             }
             if tr.next.len() != n_cl {
-                return Err(FqiError::Shape {
-                    what: "transition next-state terms (n_cl)",
-                    expected: n_cl,
-                    found: tr.next.len(),
-                });
+                return Err(FqiError::shape(
+                    "transition next-state terms (n_cl)",
+                    n_cl,
+                    tr.next.len(),
+                ));
             }
             if tr.state.len() != n_cl {
-                return Err(FqiError::Shape {
-                    what: "transition state terms (n_cl)",
-                    expected: n_cl,
-                    found: tr.state.len(),
-                });
+                return Err(FqiError::shape(
+                    "transition state terms (n_cl)",
+                    n_cl,
+                    tr.state.len(),
+                ));
             }
             check_finite("transition phi", &tr.phi)?;
             check_finite("transition cost", &[tr.cost])?;
@@ -74,11 +75,11 @@ impl SampleSet {
             return Ok(self);
         };
         if pool.n_cl != self.n_cl {
-            return Err(FqiError::Shape {
-                what: "FQI samples: n_cl of the samples appended",
-                expected: pool.n_cl,
-                found: self.n_cl,
-            });
+            return Err(FqiError::shape(
+                "FQI samples: n_cl of the samples appended",
+                pool.n_cl,
+                self.n_cl,
+            ));
         }
         pool.transitions.extend(self.transitions);
         Ok(pool)
@@ -138,18 +139,18 @@ impl SampleSet {
     /// Error unless `theta` has |theta| = n_cl + 4 entries and `out` one slot per sample.
     fn check_lengths(&self, theta: &[f64], out: usize) -> Result<(), FqiError> {
         if theta.len() != self.n_cl + ACTION_DIM {
-            return Err(FqiError::Shape {
-                what: "FQI samples: theta (n_cl + 4)",
-                expected: self.n_cl + ACTION_DIM,
-                found: theta.len(),
-            });
+            return Err(FqiError::shape(
+                "FQI samples: theta (n_cl + 4)",
+                self.n_cl + ACTION_DIM,
+                theta.len(),
+            ));
         }
         if out != self.len() {
-            return Err(FqiError::Shape {
-                what: "FQI samples: output buffer (one value per sample)",
-                expected: self.len(),
-                found: out,
-            });
+            return Err(FqiError::shape(
+                "FQI samples: output buffer (one value per sample)",
+                self.len(),
+                out,
+            ));
         }
         Ok(())
     }
@@ -199,11 +200,11 @@ impl SampleSet {
         self.next_values(q.theta, params.mode, &mut v)?;
         if !q.w.is_empty() {
             if q.w.len() != self.n_cl {
-                return Err(FqiError::Shape {
-                    what: "FQI samples: baseline weights w (n_cl)",
-                    expected: self.n_cl,
-                    found: q.w.len(),
-                });
+                return Err(FqiError::shape(
+                    "FQI samples: baseline weights w (n_cl)",
+                    self.n_cl,
+                    q.w.len(),
+                ));
             }
             let (mut base, mut base_next) = (vec![0.0; n], vec![0.0; n]);
             rows_dot(&self.psi_matrix(false), q.w, &mut base);

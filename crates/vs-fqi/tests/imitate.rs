@@ -10,7 +10,7 @@ use vs_fqi::imitate::{
 };
 use vs_fqi::rollout::{PolicySpec, SyntheticParams, SyntheticSource};
 use vs_fqi::FqiError;
-use vs_protocol::{CarSet, Episode, Progress};
+use vs_protocol::{CarSet, Episode, InputError, Progress};
 
 /// Terms of a random state: J (m x 4) and z, with |y| = m.
 fn random_terms(rng: &mut ChaCha8Rng, n_cl: usize, scale: f64) -> Vec<ChannelTerms> {
@@ -59,14 +59,23 @@ fn labelled(states: &[Vec<ChannelTerms>], theta: &Theta, mode: BoxMode) -> Vec<L
         .collect()
 }
 
-#[test]
-fn the_fit_recovers_a_known_theta_from_its_servo_actions() {
+/// `n` random states of `n_cl` = 8 clusters (error scale `scale`, rng seed `seed`) labelled in
+/// clip mode by [`known_theta`]; the known theta, the labelled states and `n_cl`.
+fn known_labels(seed: u64, n: usize, scale: f64) -> (Theta, Vec<LabelledState>, usize) {
     let n_cl = 8;
     let truth = known_theta(n_cl);
-    let mut rng = ChaCha8Rng::seed_from_u64(7);
-    // Small errors: no action reaches the box, the clip mode is the plain servo.
-    let states: Vec<_> = (0..60).map(|_| random_terms(&mut rng, n_cl, 0.1)).collect();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let states: Vec<_> = (0..n)
+        .map(|_| random_terms(&mut rng, n_cl, scale))
+        .collect();
     let data = labelled(&states, &truth, BoxMode::Clip);
+    (truth, data, n_cl)
+}
+
+#[test]
+fn the_fit_recovers_a_known_theta_from_its_servo_actions() {
+    // Small errors: no action reaches the box, the clip mode is the plain servo.
+    let (truth, data, n_cl) = known_labels(7, 60, 0.1);
     assert!(data.iter().all(|s| s.teacher.iter().all(|x| x.abs() < 1.0)));
     let fit = fit_theta(&data, &Theta::ones(n_cl), 0.0, BoxMode::Clip, 3).unwrap();
     assert!(fit.residual < 1e-5, "residual {}", fit.residual);
@@ -85,12 +94,8 @@ fn the_fit_recovers_a_known_theta_from_its_servo_actions() {
 
 #[test]
 fn saturated_teacher_actions_are_reproduced_in_clip_mode() {
-    let n_cl = 8;
-    let truth = known_theta(n_cl);
-    let mut rng = ChaCha8Rng::seed_from_u64(11);
     // Large errors: many actions clip.
-    let states: Vec<_> = (0..80).map(|_| random_terms(&mut rng, n_cl, 8.0)).collect();
-    let data = labelled(&states, &truth, BoxMode::Clip);
+    let (truth, data, n_cl) = known_labels(11, 80, 8.0);
     let fit = fit_theta(&data, &Theta::ones(n_cl), 0.0, BoxMode::Clip, 6).unwrap();
     assert!(fit.saturated_share > 0.05, "{}", fit.saturated_share);
     assert!(fit.residual < 0.02, "residual {}", fit.residual);
@@ -171,7 +176,7 @@ fn bad_inputs_are_typed_errors() {
     let ones = Theta::ones(n_cl);
     assert!(matches!(
         fit_theta(&[], &ones, 0.1, BoxMode::Clip, 2),
-        Err(FqiError::Empty(_))
+        Err(FqiError::Input(InputError::Empty(_)))
     ));
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let good = LabelledState {
@@ -184,19 +189,19 @@ fn bad_inputs_are_typed_errors() {
     };
     assert!(matches!(
         fit_theta(&[good.clone(), short], &ones, 0.1, BoxMode::Clip, 2),
-        Err(FqiError::Shape { .. })
+        Err(FqiError::Input(InputError::Shape { .. }))
     ));
     let mut nan = good.clone();
     nan.teacher[2] = f64::NAN;
     assert!(matches!(
         fit_theta(&[nan], &ones, 0.1, BoxMode::Clip, 2),
-        Err(FqiError::NonFinite { .. })
+        Err(FqiError::Input(InputError::NonFinite { .. }))
     ));
     let mut inf = good.clone();
     inf.terms[1].jj[0] = f64::INFINITY;
     assert!(matches!(
         fit_theta(&[inf], &ones, 0.1, BoxMode::Clip, 2),
-        Err(FqiError::NonFinite { .. })
+        Err(FqiError::Input(InputError::NonFinite { .. }))
     ));
     for (reg, passes) in [(-1.0, 2), (f64::NAN, 2), (0.1, 0)] {
         assert!(matches!(
@@ -207,14 +212,14 @@ fn bad_inputs_are_typed_errors() {
                 BoxMode::Clip,
                 passes
             ),
-            Err(FqiError::InvalidParam { .. })
+            Err(FqiError::Input(InputError::InvalidParam { .. }))
         ));
     }
     let mut scaled = ones.clone();
     scaled.w[0] = 5.0;
     assert!(matches!(
         fit_theta(std::slice::from_ref(&good), &scaled, 0.1, BoxMode::Clip, 2),
-        Err(FqiError::InvalidParam { .. })
+        Err(FqiError::Input(InputError::InvalidParam { .. }))
     ));
     let mut neg = ones.clone();
     neg.lambda[0] = -1.0;
@@ -244,7 +249,10 @@ fn bad_inputs_are_typed_errors() {
             ..ImitateParams::default()
         },
     ] {
-        assert!(matches!(bad.validate(), Err(FqiError::InvalidParam { .. })));
+        assert!(matches!(
+            bad.validate(),
+            Err(FqiError::Input(InputError::InvalidParam { .. }))
+        ));
         let mut src = toy();
         let mut ts = ServoTeacher {
             source: &mut src,

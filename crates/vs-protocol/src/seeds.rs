@@ -18,7 +18,7 @@
 //! [`Seeds::aggregate_noise`]).
 
 use crate::episode::{CarSet, Episode};
-use crate::ProtocolError;
+use crate::{FromInput, ProtocolError};
 
 /// The project's fixed seeds (see the module table).
 #[derive(Clone, Copy, Debug, Default)]
@@ -66,12 +66,11 @@ impl Seeds {
     /// [`Seeds::validation`]); `offset + n` must be at most [`Self::MAX_VALIDATION`].
     pub fn validation_from(offset: usize, n: usize) -> Result<Vec<Episode>, ProtocolError> {
         if offset.saturating_add(n) > Self::MAX_VALIDATION {
-            return Err(ProtocolError::InvalidParam {
-                name: "validation episodes",
-                value: format!("{offset} + {n}"),
-                reason:
-                    "at most 99000 from the first, or their seeds would be the training episodes'",
-            });
+            return Err(ProtocolError::invalid(
+                "validation episodes",
+                format!("{offset} + {n}"),
+                "at most 99000 from the first, or their seeds would be the training episodes'",
+            ));
         }
         Ok(Self::range(
             Self::VALIDATION_BASE + offset as u64,
@@ -82,19 +81,14 @@ impl Seeds {
 
     /// `n` training episodes of FQI sampling iteration `iter`; `n` must be at most 1000.
     pub fn training(iter: usize, n: usize) -> Result<Vec<Episode>, ProtocolError> {
-        Self::check_per_iter(n)?;
-        if iter >= Self::MAX_FQI_ITERS {
-            return Err(ProtocolError::InvalidParam {
-                name: "FQI sampling iteration",
-                value: iter.to_string(),
-                reason: "at most 99, or its seeds would be CEM's",
-            });
-        }
-        Ok(Self::range(
-            Self::TRAIN_BASE + Self::PER_ITER * iter as u64,
+        Self::iteration(
+            Self::TRAIN_BASE,
+            Self::MAX_FQI_ITERS,
+            iter,
             n,
-            CarSet::Train,
-        ))
+            "FQI sampling iteration",
+            "at most 99, or its seeds would be CEM's",
+        )
     }
 
     /// Training episodes for sampling iterations first..first + n_iters, `n` each (first = 0:
@@ -112,19 +106,14 @@ impl Seeds {
     /// `n` episodes that score CEM candidates in CEM iteration `iter` (the same for every
     /// candidate of that iteration).
     pub fn cem(iter: usize, n: usize) -> Result<Vec<Episode>, ProtocolError> {
-        Self::check_per_iter(n)?;
-        if iter >= Self::MAX_CEM_ITERS {
-            return Err(ProtocolError::InvalidParam {
-                name: "CEM iteration",
-                value: iter.to_string(),
-                reason: "at most 799, or its seeds would be the test episodes'",
-            });
-        }
-        Ok(Self::range(
-            Self::CEM_BASE + Self::PER_ITER * iter as u64,
+        Self::iteration(
+            Self::CEM_BASE,
+            Self::MAX_CEM_ITERS,
+            iter,
             n,
-            CarSet::Train,
-        ))
+            "CEM iteration",
+            "at most 799, or its seeds would be the test episodes'",
+        )
     }
 
     /// CEM episodes for iterations 0..n_iters, `n` each.
@@ -141,11 +130,11 @@ impl Seeds {
     /// aggregation (train cars, like the data set); `n` must be at most [`Self::MAX_AGGREGATE`].
     pub fn aggregate(n: usize) -> Result<Vec<Episode>, ProtocolError> {
         if n > Self::MAX_AGGREGATE {
-            return Err(ProtocolError::InvalidParam {
-                name: "aggregation episodes",
-                value: n.to_string(),
-                reason: "at most 1,000,000",
-            });
+            return Err(ProtocolError::invalid(
+                "aggregation episodes",
+                n,
+                "at most 1,000,000",
+            ));
         }
         Ok(Self::range(Self::AGGREGATE_BASE, n, CarSet::Train))
     }
@@ -166,13 +155,35 @@ impl Seeds {
         0xA0_0000
     }
 
+    /// `n` train-car episodes of iteration `iter` (of `max_iters`) of a range that gives each
+    /// iteration [`Self::PER_ITER`] seeds from `base` on; an `iter` past the range is an
+    /// [`crate::InputError::InvalidParam`] named `name`, with `reason`.
+    fn iteration(
+        base: u64,
+        max_iters: usize,
+        iter: usize,
+        n: usize,
+        name: &'static str,
+        reason: &'static str,
+    ) -> Result<Vec<Episode>, ProtocolError> {
+        Self::check_per_iter(n)?;
+        if iter >= max_iters {
+            return Err(ProtocolError::invalid(name, iter, reason));
+        }
+        Ok(Self::range(
+            base + Self::PER_ITER * iter as u64,
+            n,
+            CarSet::Train,
+        ))
+    }
+
     fn check_per_iter(n: usize) -> Result<(), ProtocolError> {
         if n as u64 > Self::PER_ITER {
-            return Err(ProtocolError::InvalidParam {
-                name: "episodes per iteration",
-                value: n.to_string(),
-                reason: "at most 1000, or seed ranges would overlap",
-            });
+            return Err(ProtocolError::invalid(
+                "episodes per iteration",
+                n,
+                "at most 1000, or seed ranges would overlap",
+            ));
         }
         Ok(())
     }

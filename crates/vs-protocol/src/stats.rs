@@ -2,7 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::ProtocolError;
+use crate::{FromInput, ProtocolError};
 
 /// Mean +- standard error of trajectory cost over a set of episodes.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -19,14 +19,14 @@ impl EvalStats {
     /// Statistics of a list of trajectory costs; errors on an empty list or a non-finite cost.
     pub fn from_costs(costs: Vec<f64>) -> Result<Self, ProtocolError> {
         if costs.is_empty() {
-            return Err(ProtocolError::Empty("evaluation: no episodes"));
+            return Err(ProtocolError::empty("evaluation: no episodes"));
         }
         if let Some(index) = costs.iter().position(|c| !c.is_finite()) {
-            return Err(ProtocolError::NonFinite {
-                what: "evaluation: trajectory costs",
+            return Err(ProtocolError::non_finite(
+                "evaluation: trajectory costs",
                 index,
-                value: costs[index],
-            });
+                costs[index],
+            ));
         }
         let n = costs.len() as f64;
         let mean = costs.iter().sum::<f64>() / n;
@@ -53,6 +53,7 @@ impl EvalStats {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::InputError;
 
     #[test]
     fn stats_match_hand_computation() {
@@ -68,11 +69,11 @@ mod tests {
         assert_eq!(EvalStats::from_costs(vec![5.0]).unwrap().stderr, 0.0);
         assert!(matches!(
             EvalStats::from_costs(vec![]),
-            Err(ProtocolError::Empty(_))
+            Err(ProtocolError::Input(InputError::Empty(_)))
         ));
         assert!(matches!(
             EvalStats::from_costs(vec![1.0, f64::NAN]),
-            Err(ProtocolError::NonFinite { index: 1, .. })
+            Err(ProtocolError::Input(InputError::NonFinite { index: 1, .. }))
         ));
     }
 

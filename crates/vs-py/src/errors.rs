@@ -98,20 +98,13 @@ fn dynamics_kind(e: &DynamicsError) -> Kind {
 
 fn protocol_kind(e: &ProtocolError) -> Kind {
     match e {
-        ProtocolError::InvalidParam { .. }
-        | ProtocolError::Empty(_)
-        | ProtocolError::NonFinite { .. }
-        | ProtocolError::UnknownCarSet(_) => Kind::Value,
+        ProtocolError::Input(_) | ProtocolError::UnknownCarSet(_) => Kind::Value,
     }
 }
 
 fn fqi_kind(e: &FqiError) -> Kind {
     match e {
-        FqiError::InvalidParam { .. }
-        | FqiError::Shape { .. }
-        | FqiError::Empty(_)
-        | FqiError::NonFinite { .. }
-        | FqiError::Theta(_) => Kind::Value,
+        FqiError::Input(_) | FqiError::Theta(_) => Kind::Value,
         FqiError::Protocol(p) => protocol_kind(p),
         FqiError::Cancelled => Kind::Interrupted,
         _ => Kind::Other,
@@ -120,10 +113,7 @@ fn fqi_kind(e: &FqiError) -> Kind {
 
 fn baseline_kind(e: &BaselineError) -> Kind {
     match e {
-        BaselineError::InvalidParam { .. }
-        | BaselineError::Shape { .. }
-        | BaselineError::Empty(_)
-        | BaselineError::NonFinite { .. } => Kind::Value,
+        BaselineError::Input(_) => Kind::Value,
         BaselineError::Protocol(p) => protocol_kind(p),
         BaselineError::Cancelled => Kind::Interrupted,
         BaselineError::Simulator(_) => Kind::Other,
