@@ -991,47 +991,9 @@ pub(crate) fn backward(g: &LevelGeom, gt: &[f32], y: &[f32], gw: &mut [f32], gb:
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::features::FeatureMaps;
+    use crate::testing::{random_model, random_pyramid};
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
-
-    pub(crate) fn random_pyramid(
-        rng: &mut ChaCha8Rng,
-        c: usize,
-        sizes: &[(usize, usize)],
-    ) -> FeaturePyramid {
-        let levels = sizes
-            .iter()
-            .map(|&(h, w)| {
-                FeatureMaps::new(
-                    c,
-                    h,
-                    w,
-                    (0..c * h * w)
-                        .map(|_| rng.random_range(-1.5f32..1.5))
-                        .collect(),
-                )
-                .unwrap()
-            })
-            .collect();
-        FeaturePyramid::from_levels(levels).unwrap()
-    }
-
-    fn random_model(
-        rng: &mut ChaCha8Rng,
-        c: usize,
-        sizes: &[(usize, usize)],
-        v: Variant,
-        nf: usize,
-    ) -> BilinearDynamics {
-        let mut m = BilinearDynamics::glorot(c, sizes, v, nf, rng).unwrap();
-        for l in &mut m.levels {
-            for b in &mut l.b {
-                *b = rng.random_range(-0.5..0.5);
-            }
-        }
-        m
-    }
 
     /// Independent, naive evaluation of a_t(p) straight from the SPEC formula.
     fn naive_term(
@@ -1079,8 +1041,8 @@ mod tests {
             (Variant::LocallyConnected, 3),
             (Variant::FullyConnected, 0),
         ] {
-            let m = random_model(&mut rng, 2, &sizes, v, nf);
-            let y = random_pyramid(&mut rng, 2, &sizes);
+            let m = random_model(&mut rng, 2, &sizes, v, nf, 0.5);
+            let y = random_pyramid(&mut rng, 2, &sizes, 1.5);
             let (f0, jac) = m.jacobian(&y).unwrap();
             let u: [f32; 4] = [0.3, -0.7, 0.9, -0.2];
             let yu = m.predict(&y, &u).unwrap();
@@ -1136,8 +1098,8 @@ mod tests {
         // Widths above the kernel's 32-column chunk take the multi-chunk path.
         let mut rng = ChaCha8Rng::seed_from_u64(13);
         let sizes = [(3, 45)];
-        let m = random_model(&mut rng, 1, &sizes, Variant::LocallyConnected, 5);
-        let y = random_pyramid(&mut rng, 1, &sizes);
+        let m = random_model(&mut rng, 1, &sizes, Variant::LocallyConnected, 5, 0.5);
+        let y = random_pyramid(&mut rng, 1, &sizes, 1.5);
         let (_, jac) = m.jacobian(&y).unwrap();
         for p in 0..3 * 45 {
             for j in 0..4 {
@@ -1160,8 +1122,8 @@ mod tests {
             (vec![(11, 1)], 5),
             (vec![(2, 2), (1, 1)], 7),
         ] {
-            let m = random_model(&mut rng, 2, &sizes, Variant::LocallyConnected, nf);
-            let y = random_pyramid(&mut rng, 2, &sizes);
+            let m = random_model(&mut rng, 2, &sizes, Variant::LocallyConnected, nf, 0.5);
+            let y = random_pyramid(&mut rng, 2, &sizes, 1.5);
             let (f0, jac) = m.jacobian(&y).unwrap();
             for (l, &(h, w)) in sizes.iter().enumerate() {
                 for c in 0..2 {
@@ -1229,9 +1191,9 @@ mod tests {
             } else {
                 &sizes
             };
-            let m = random_model(&mut rng, c_n, sz, v, nf);
-            let y = random_pyramid(&mut rng, c_n, sz);
-            let ys = random_pyramid(&mut rng, c_n, sz);
+            let m = random_model(&mut rng, c_n, sz, v, nf, 0.5);
+            let y = random_pyramid(&mut rng, c_n, sz, 1.5);
+            let ys = random_pyramid(&mut rng, c_n, sz, 1.5);
             let mut out = vec![ChannelTerms::default(); m.n_cl()];
             m.servo_terms(&y, &ys, &mut out).unwrap();
             let (f0, jac) = m.jacobian(&y).unwrap();
@@ -1268,7 +1230,7 @@ mod tests {
             // Shape errors instead of panics.
             let mut short = vec![ChannelTerms::default(); m.n_cl() - 1];
             assert!(m.servo_terms(&y, &ys, &mut short).is_err());
-            let wrong = random_pyramid(&mut rng, c_n + 1, sz);
+            let wrong = random_pyramid(&mut rng, c_n + 1, sz, 1.5);
             assert!(m.servo_terms(&wrong, &ys, &mut out).is_err());
         }
     }
@@ -1278,7 +1240,7 @@ mod tests {
         let sizes = [(4, 4), (2, 2)];
         let m = BilinearDynamics::zeros(3, &sizes, Variant::LocallyConnected, 3).unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(12);
-        let y = random_pyramid(&mut rng, 3, &sizes);
+        let y = random_pyramid(&mut rng, 3, &sizes, 1.5);
         assert_eq!(m.predict(&y, &[1.0, -1.0, 0.5, 0.0]).unwrap(), y);
         assert!(BilinearDynamics::zeros(3, &sizes, Variant::LocallyConnected, 4).is_err());
         assert!(BilinearDynamics::zeros(0, &sizes, Variant::LocallyConnected, 3).is_err());

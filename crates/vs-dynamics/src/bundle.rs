@@ -305,26 +305,22 @@ mod tests {
         std::fs::write(d.join(SERVO_BUNDLE), &old).unwrap();
         assert_eq!(ServoBundle::load(&d).unwrap(), b);
         std::fs::write(d.join(SERVO_BUNDLE), &text).unwrap();
+        // The error of the default servo of the file with `from` replaced by `to`.
+        let servo_err = |from: &str, to: &str| {
+            let bad = text.replace(from, to);
+            assert_ne!(bad, text);
+            std::fs::write(d.join(SERVO_BUNDLE), bad).unwrap();
+            ServoBundle::load(&d)
+                .unwrap()
+                .servo(&d, None, 3)
+                .unwrap_err()
+                .to_string()
+        };
         // A feedforward out of range in the file is an error naming the servo.
-        let bad = text.replace("\"feedforward\": 0.1", "\"feedforward\": 2.0");
-        assert_ne!(bad, text);
-        std::fs::write(d.join(SERVO_BUNDLE), &bad).unwrap();
-        let e = ServoBundle::load(&d)
-            .unwrap()
-            .servo(&d, None, 3)
-            .unwrap_err()
-            .to_string();
+        let e = servo_err("\"feedforward\": 0.1", "\"feedforward\": 2.0");
         assert!(e.contains("fqi") && e.contains("rate"), "{e}");
-        std::fs::write(d.join(SERVO_BUNDLE), &text).unwrap();
         // A window out of range in the file is an error naming the servo.
-        let bad = text.replace("\"window\": 0.2", "\"window\": -1.0");
-        assert_ne!(bad, text);
-        std::fs::write(d.join(SERVO_BUNDLE), bad).unwrap();
-        let e = ServoBundle::load(&d)
-            .unwrap()
-            .servo(&d, None, 3)
-            .unwrap_err()
-            .to_string();
+        let e = servo_err("\"window\": 0.2", "\"window\": -1.0");
         assert!(e.contains("fqi") && e.contains("sigma"), "{e}");
         let e = back.servo(&d, Some("cem"), 3).unwrap_err().to_string();
         assert!(e.contains("cem") && e.contains("fqi"), "{e}");

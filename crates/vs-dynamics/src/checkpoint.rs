@@ -14,7 +14,7 @@ use std::path::Path;
 
 use crate::bilinear::LevelModel;
 use crate::error::{DynamicsError, Result};
-use crate::io::{read_bytes, write, Reader, Tensor};
+use crate::io::{read_file, write, Tensor};
 
 /// `format` of a training checkpoint file.
 pub const TRAIN_CHECKPOINT_FORMAT: &str = "vservo-train-checkpoint";
@@ -105,51 +105,55 @@ impl TrainCheckpoint {
     /// its model).
     pub fn load(path: impl AsRef<Path>) -> Result<(Self, String)> {
         let path = path.as_ref();
-        let bytes = read_bytes(path)?;
-        let r = Reader::new(path, &bytes)?;
-        r.expect_format(TRAIN_CHECKPOINT_FORMAT, TRAIN_CHECKPOINT_VERSION)?;
-        let iteration: usize = r
-            .meta("iteration")?
-            .parse()
-            .map_err(|e| r.header_err(format!("iteration is not an integer: {e}")))?;
-        let rng_word_pos: u128 = r
-            .meta("rng_word_pos")?
-            .parse()
-            .map_err(|e| r.header_err(format!("rng_word_pos is not an integer: {e}")))?;
-        let levels: Vec<[usize; 4]> = serde_json::from_str(r.meta("levels")?)
-            .map_err(|e| r.header_err(format!("levels is not valid JSON: {e}")))?;
-        let history: Vec<(usize, f64)> = serde_json::from_str(r.meta("history")?)
-            .map_err(|e| r.header_err(format!("history is not valid JSON: {e}")))?;
-        if let Some(&(i, loss)) = history.iter().find(|(_, loss)| !loss.is_finite()) {
-            return Err(r.header_err(format!("history loss at iteration {i} is {loss}")));
-        }
-        let mut parts: [Vec<LevelModel>; 3] = Default::default();
-        for (l, &[height, width, nw, nb]) in levels.iter().enumerate() {
-            for (k, (wn, bn)) in [("w", "b"), ("m_w", "m_b"), ("v_w", "v_b")]
-                .into_iter()
-                .enumerate()
-            {
-                parts[k].push(LevelModel {
-                    height,
-                    width,
-                    w: r.f32_finite(&format!("level{l}.{wn}"), &[nw])?,
-                    b: r.f32_finite(&format!("level{l}.{bn}"), &[nb])?,
-                });
-            }
-        }
-        let [weights, adam_m, adam_v] = parts;
-        let tag = r.meta("tag")?.to_string();
-        Ok((
-            Self {
-                iteration,
-                rng_word_pos,
-                weights,
-                adam_m,
-                adam_v,
-                history,
+        read_file(
+            path,
+            TRAIN_CHECKPOINT_FORMAT,
+            TRAIN_CHECKPOINT_VERSION,
+            |r| {
+                let iteration: usize = r
+                    .meta("iteration")?
+                    .parse()
+                    .map_err(|e| r.header_err(format!("iteration is not an integer: {e}")))?;
+                let rng_word_pos: u128 = r
+                    .meta("rng_word_pos")?
+                    .parse()
+                    .map_err(|e| r.header_err(format!("rng_word_pos is not an integer: {e}")))?;
+                let levels: Vec<[usize; 4]> = serde_json::from_str(r.meta("levels")?)
+                    .map_err(|e| r.header_err(format!("levels is not valid JSON: {e}")))?;
+                let history: Vec<(usize, f64)> = serde_json::from_str(r.meta("history")?)
+                    .map_err(|e| r.header_err(format!("history is not valid JSON: {e}")))?;
+                if let Some(&(i, loss)) = history.iter().find(|(_, loss)| !loss.is_finite()) {
+                    return Err(r.header_err(format!("history loss at iteration {i} is {loss}")));
+                }
+                let mut parts: [Vec<LevelModel>; 3] = Default::default();
+                for (l, &[height, width, nw, nb]) in levels.iter().enumerate() {
+                    for (k, (wn, bn)) in [("w", "b"), ("m_w", "m_b"), ("v_w", "v_b")]
+                        .into_iter()
+                        .enumerate()
+                    {
+                        parts[k].push(LevelModel {
+                            height,
+                            width,
+                            w: r.f32_finite(&format!("level{l}.{wn}"), &[nw])?,
+                            b: r.f32_finite(&format!("level{l}.{bn}"), &[nb])?,
+                        });
+                    }
+                }
+                let [weights, adam_m, adam_v] = parts;
+                let tag = r.meta("tag")?.to_string();
+                Ok((
+                    Self {
+                        iteration,
+                        rng_word_pos,
+                        weights,
+                        adam_m,
+                        adam_v,
+                        history,
+                    },
+                    tag,
+                ))
             },
-            tag,
-        ))
+        )
     }
 }
 

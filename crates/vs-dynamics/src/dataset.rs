@@ -19,9 +19,9 @@ use std::sync::Arc;
 use half::f16;
 use safetensors::Dtype;
 
-use crate::error::{invalid, shape_err, DynamicsError, Result};
+use crate::error::{invalid, shape_err, Result};
 use crate::features::FeatureMaps;
-use crate::io::{read_bytes, write, Reader, Tensor};
+use crate::io::{read_file, write, Reader, Tensor};
 use crate::servo::ACTION_DIM;
 
 /// Value of `__metadata__["format"]` in data-set files.
@@ -216,32 +216,21 @@ impl DatasetFeatures {
     /// Read a file written by [`DatasetFeatures::save`].
     pub fn load(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();
-        let bytes = read_bytes(path)?;
-        let r = Reader::new(path, &bytes)?;
-        r.expect_format(FEATURES_FORMAT, DATASET_FORMAT_VERSION)?;
-        let shape = r
-            .shape("features")
-            .ok_or_else(|| DynamicsError::MissingTensor {
-                path: path.to_path_buf(),
-                tensor: "features".into(),
-            })?;
-        if shape.len() != 4 || shape.contains(&0) {
-            return Err(DynamicsError::TensorShape {
-                path: path.to_path_buf(),
-                tensor: "features".into(),
-                expected: vec![0, 0, 32, 32],
-                found: shape,
-            });
-        }
-        let f = Self {
-            kind: r.meta("feature_kind")?.to_string(),
-            channels: shape[1],
-            height: shape[2],
-            width: shape[3],
-            data: FeatureData::read(&r, "features", &shape)?,
-        };
-        f.check().map_err(|e| r.header_err(e.to_string()))?;
-        Ok(f)
+        read_file(path, FEATURES_FORMAT, DATASET_FORMAT_VERSION, |r| {
+            let shape = r.required_shape("features")?;
+            if shape.len() != 4 || shape.contains(&0) {
+                return Err(r.shape_err("features", vec![0, 0, 32, 32], shape));
+            }
+            let f = Self {
+                kind: r.meta("feature_kind")?.to_string(),
+                channels: shape[1],
+                height: shape[2],
+                width: shape[3],
+                data: FeatureData::read(r, "features", &shape)?,
+            };
+            f.check().map_err(|e| r.header_err(e.to_string()))?;
+            Ok(f)
+        })
     }
 }
 
@@ -453,72 +442,65 @@ impl DynamicsDataset {
     /// Read a data set written by [`DynamicsDataset::save`] (or by Python with the same layout).
     pub fn load(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();
-        let bytes = read_bytes(path)?;
-        let r = Reader::new(path, &bytes)?;
-        r.expect_format(DATASET_FORMAT, DATASET_FORMAT_VERSION)?;
-        let shape = r
-            .shape("images")
-            .ok_or_else(|| DynamicsError::MissingTensor {
-                path: path.to_path_buf(),
-                tensor: "images".into(),
-            })?;
-        if shape.len() != 5 || shape[1] < 2 || shape[4] != 3 {
-            return Err(DynamicsError::TensorShape {
-                path: path.to_path_buf(),
-                tensor: "images".into(),
-                expected: vec![shape.first().copied().unwrap_or(0), 0, 0, 0, 3],
-                found: shape,
-            });
-        }
-        let (n, t, h, w) = (shape[0], shape[1] - 1, shape[2], shape[3]);
-        let images = r.u8("images", &shape)?;
-        let actions = r.f32("actions", &[n, t, ACTION_DIM])?;
-        let car_models = r.u32("car_models", &[n])?;
-        let features = if r.has("features") {
-            let fs = r.shape("features").unwrap_or_default();
-            if fs.len() != 5 || fs[0] != n || fs[1] != t + 1 {
-                return Err(DynamicsError::TensorShape {
-                    path: path.to_path_buf(),
-                    tensor: "features".into(),
-                    expected: vec![n, t + 1, fs.get(2).copied().unwrap_or(0), 32, 32],
-                    found: fs,
-                });
+        read_file(path, DATASET_FORMAT, DATASET_FORMAT_VERSION, |r| {
+            let shape = r.required_shape("images")?;
+            if shape.len() != 5 || shape[1] < 2 || shape[4] != 3 {
+                return Err(r.shape_err(
+                    "images",
+                    vec![shape.first().copied().unwrap_or(0), 0, 0, 0, 3],
+                    shape,
+                ));
             }
-            let kind = r.meta("feature_kind")?.to_string();
-            Some(DatasetFeatures {
-                kind,
-                channels: fs[2],
-                height: fs[3],
-                width: fs[4],
-                data: FeatureData::read(&r, "features", &fs)?,
-            })
-        } else {
-            None
-        };
-        let metadata = r
-            .metadata
-            .iter()
-            .filter_map(|(k, v)| k.strip_prefix("user.").map(|k| (k.to_string(), v.clone())))
-            .collect();
-        let d = Self {
-            n_traj: n,
-            horizon: t,
-            height: h,
-            width: w,
-            images,
-            actions,
-            car_models,
-            features,
-            metadata,
-        };
-        d.check().map_err(|e| r.header_err(e.to_string()))?;
-        Ok(d)
+            let (n, t, h, w) = (shape[0], shape[1] - 1, shape[2], shape[3]);
+            let images = r.u8("images", &shape)?;
+            let actions = r.f32("actions", &[n, t, ACTION_DIM])?;
+            let car_models = r.u32("car_models", &[n])?;
+            let features = if r.has("features") {
+                let fs = r.shape("features").unwrap_or_default();
+                if fs.len() != 5 || fs[0] != n || fs[1] != t + 1 {
+                    return Err(r.shape_err(
+                        "features",
+                        vec![n, t + 1, fs.get(2).copied().unwrap_or(0), 32, 32],
+                        fs,
+                    ));
+                }
+                let kind = r.meta("feature_kind")?.to_string();
+                Some(DatasetFeatures {
+                    kind,
+                    channels: fs[2],
+                    height: fs[3],
+                    width: fs[4],
+                    data: FeatureData::read(r, "features", &fs)?,
+                })
+            } else {
+                None
+            };
+            let metadata = r
+                .metadata
+                .iter()
+                .filter_map(|(k, v)| k.strip_prefix("user.").map(|k| (k.to_string(), v.clone())))
+                .collect();
+            let d = Self {
+                n_traj: n,
+                horizon: t,
+                height: h,
+                width: w,
+                images,
+                actions,
+                car_models,
+                features,
+                metadata,
+            };
+            d.check().map_err(|e| r.header_err(e.to_string()))?;
+            Ok(d)
+        })
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::error::DynamicsError;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 

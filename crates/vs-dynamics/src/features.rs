@@ -331,6 +331,16 @@ impl Standardizer {
         Ok(())
     }
 
+    /// [`Standardizer::check`], then the channel count must be `channels` (a model's; `what`
+    /// names the count in the error).
+    pub(crate) fn check_for(&self, channels: usize, what: &str) -> Result<()> {
+        self.check()?;
+        if self.channels() != channels {
+            return Err(shape_err(what, channels, self.channels()));
+        }
+        Ok(())
+    }
+
     /// Standardized copy of `maps`.
     pub fn apply(&self, maps: &FeatureMaps) -> Result<FeatureMaps> {
         let mut out = maps.clone();

@@ -23,41 +23,30 @@ pub(crate) struct Tensor<'a> {
 // Some dtypes only data sets and checkpoints write (the `train` feature).
 #[cfg_attr(not(feature = "train"), allow(dead_code))]
 impl<'a> Tensor<'a> {
-    pub fn f32(shape: Vec<usize>, data: &'a [f32]) -> Self {
+    fn of<T: bytemuck::Pod>(dtype: Dtype, shape: Vec<usize>, data: &'a [T]) -> Self {
         debug_assert_eq!(shape.iter().product::<usize>(), data.len());
         Self {
-            dtype: Dtype::F32,
+            dtype,
             shape,
             data: Cow::Borrowed(bytemuck::cast_slice(data)),
         }
+    }
+
+    pub fn f32(shape: Vec<usize>, data: &'a [f32]) -> Self {
+        Self::of(Dtype::F32, shape, data)
     }
 
     #[cfg(feature = "train")] // only feature data sets store f16
     pub fn f16(shape: Vec<usize>, data: &'a [half::f16]) -> Self {
-        debug_assert_eq!(shape.iter().product::<usize>(), data.len());
-        Self {
-            dtype: Dtype::F16,
-            shape,
-            data: Cow::Borrowed(bytemuck::cast_slice(data)),
-        }
+        Self::of(Dtype::F16, shape, data)
     }
 
     pub fn u8(shape: Vec<usize>, data: &'a [u8]) -> Self {
-        debug_assert_eq!(shape.iter().product::<usize>(), data.len());
-        Self {
-            dtype: Dtype::U8,
-            shape,
-            data: Cow::Borrowed(data),
-        }
+        Self::of(Dtype::U8, shape, data)
     }
 
     pub fn u32(shape: Vec<usize>, data: &'a [u32]) -> Self {
-        debug_assert_eq!(shape.iter().product::<usize>(), data.len());
-        Self {
-            dtype: Dtype::U32,
-            shape,
-            data: Cow::Borrowed(bytemuck::cast_slice(data)),
-        }
+        Self::of(Dtype::U32, shape, data)
     }
 }
 
@@ -174,6 +163,20 @@ pub(crate) fn read_bytes(path: &Path) -> Result<FileBytes> {
     Ok(FileBytes::Read(v))
 }
 
+/// Read the safetensors file `path`, check that it is `format` at `version`
+/// ([`Reader::expect_format`]), then decode it with `decode`.
+pub(crate) fn read_file<T>(
+    path: &Path,
+    format: &str,
+    version: u32,
+    decode: impl FnOnce(&Reader<'_>) -> Result<T>,
+) -> Result<T> {
+    let bytes = read_bytes(path)?;
+    let r = Reader::new(path, &bytes)?;
+    r.expect_format(format, version)?;
+    decode(&r)
+}
+
 /// A parsed safetensors file with typed accessors.
 pub(crate) struct Reader<'a> {
     pub path: PathBuf,
@@ -215,13 +218,7 @@ impl<'a> Reader<'a> {
     }
 
     fn view(&self, name: &str, dtype: Dtype, shape: &[usize]) -> Result<&'a [u8]> {
-        let t = self
-            .st
-            .tensor(name)
-            .map_err(|_| DynamicsError::MissingTensor {
-                path: self.path.clone(),
-                tensor: name.to_string(),
-            })?;
+        let t = self.st.tensor(name).map_err(|_| self.missing(name))?;
         if t.dtype() != dtype {
             return Err(DynamicsError::TensorDtype {
                 path: self.path.clone(),
@@ -231,12 +228,7 @@ impl<'a> Reader<'a> {
             });
         }
         if t.shape() != shape {
-            return Err(DynamicsError::TensorShape {
-                path: self.path.clone(),
-                tensor: name.to_string(),
-                expected: shape.to_vec(),
-                found: t.shape().to_vec(),
-            });
+            return Err(self.shape_err(name, shape.to_vec(), t.shape().to_vec()));
         }
         Ok(t.data())
     }
@@ -244,6 +236,11 @@ impl<'a> Reader<'a> {
     /// The shape of a tensor, if present.
     pub fn shape(&self, name: &str) -> Option<Vec<usize>> {
         self.st.tensor(name).ok().map(|t| t.shape().to_vec())
+    }
+
+    /// The shape of a tensor that must be present.
+    pub fn required_shape(&self, name: &str) -> Result<Vec<usize>> {
+        self.shape(name).ok_or_else(|| self.missing(name))
     }
 
     pub fn f32(&self, name: &str, shape: &[usize]) -> Result<Vec<f32>> {
@@ -311,6 +308,29 @@ impl<'a> Reader<'a> {
             });
         }
         Ok(())
+    }
+
+    /// The error for a tensor missing from this file.
+    fn missing(&self, tensor: &str) -> DynamicsError {
+        DynamicsError::MissingTensor {
+            path: self.path.clone(),
+            tensor: tensor.to_string(),
+        }
+    }
+
+    /// The error for a tensor of this file with another shape than `expected`.
+    pub fn shape_err(
+        &self,
+        tensor: &str,
+        expected: Vec<usize>,
+        found: Vec<usize>,
+    ) -> DynamicsError {
+        DynamicsError::TensorShape {
+            path: self.path.clone(),
+            tensor: tensor.to_string(),
+            expected,
+            found,
+        }
     }
 
     /// A header error for this file.

@@ -28,6 +28,8 @@ pub mod policy;
 pub mod quality;
 pub mod servo;
 pub mod spec;
+#[cfg(test)]
+mod testing;
 #[cfg(feature = "train")]
 pub mod train;
 

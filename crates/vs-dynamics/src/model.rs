@@ -19,7 +19,7 @@ use std::path::Path;
 use crate::bilinear::{BilinearDynamics, LevelModel, Variant, N_TERMS};
 use crate::error::{DynamicsError, Result};
 use crate::features::Standardizer;
-use crate::io::{read_bytes, write, Reader, Tensor};
+use crate::io::{read_file, write, Tensor};
 
 /// Value of `__metadata__["format"]` in model files.
 pub const MODEL_FORMAT: &str = "vservo.dynamics_model";
@@ -95,14 +95,10 @@ impl ModelFile {
     pub fn check(&self) -> Result<()> {
         self.dynamics.check()?;
         if let Some(s) = &self.standardizer {
-            s.check()?;
-            if s.channels() != self.dynamics.channels {
-                return Err(crate::error::shape_err(
-                    "standardizer channels (= model channels)",
-                    self.dynamics.channels,
-                    s.channels(),
-                ));
-            }
+            s.check_for(
+                self.dynamics.channels,
+                "standardizer channels (= model channels)",
+            )?;
         }
         Ok(())
     }
@@ -153,57 +149,56 @@ impl ModelFile {
     /// applies, the tensor and the expected vs found shape.
     pub fn load(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();
-        let bytes = read_bytes(path)?;
-        let r = Reader::new(path, &bytes)?;
-        r.expect_format(MODEL_FORMAT, MODEL_FORMAT_VERSION)?;
-        let version = MODEL_FORMAT_VERSION;
-        let h: ModelHeader = serde_json::from_str(r.meta("header")?)
-            .map_err(|e| r.header_err(format!("header is not valid JSON: {e}")))?;
-        if h.format_version != version {
-            return Err(r.header_err(format!(
-                "header version {} differs from format_version {version}",
-                h.format_version
-            )));
-        }
-        let variant = Variant::parse(&h.variant).map_err(|e| r.header_err(e.to_string()))?;
-        // The whole layout (a pyramid, n_f, sizes without overflow) is checked before any
-        // tensor is read, and each tensor must then have exactly the shape the header implies,
-        // so a corrupt header can neither index out of bounds later nor ask for a huge buffer.
-        let (n_f, _) = BilinearDynamics::check_layout(h.channels, &h.levels, variant, h.n_f)
-            .map_err(|e| r.header_err(format!("levels {:?}: {e}", h.levels)))?;
-        let mut levels = Vec::with_capacity(h.levels.len());
-        for (l, &(height, width)) in h.levels.iter().enumerate() {
-            let (ws, bs) = shapes(variant, h.channels, (height, width), n_f);
-            levels.push(LevelModel {
-                height,
-                width,
-                w: r.f32_finite(&format!("level{l}.w"), &ws)?,
-                b: r.f32_finite(&format!("level{l}.b"), &bs)?,
-            });
-        }
-        let dynamics = BilinearDynamics {
-            variant,
-            n_f,
-            channels: h.channels,
-            levels,
-        };
-        let standardizer = if h.standardization {
-            let s = Standardizer {
-                mean: r.f32_finite("standardizer.mean", &[h.channels])?,
-                std: r.f32_finite("standardizer.std", &[h.channels])?,
+        read_file(path, MODEL_FORMAT, MODEL_FORMAT_VERSION, |r| {
+            let version = MODEL_FORMAT_VERSION;
+            let h: ModelHeader = serde_json::from_str(r.meta("header")?)
+                .map_err(|e| r.header_err(format!("header is not valid JSON: {e}")))?;
+            if h.format_version != version {
+                return Err(r.header_err(format!(
+                    "header version {} differs from format_version {version}",
+                    h.format_version
+                )));
+            }
+            let variant = Variant::parse(&h.variant).map_err(|e| r.header_err(e.to_string()))?;
+            // The whole layout (a pyramid, n_f, sizes without overflow) is checked before any
+            // tensor is read, and each tensor must then have exactly the shape the header implies,
+            // so a corrupt header can neither index out of bounds later nor ask for a huge buffer.
+            let (n_f, _) = BilinearDynamics::check_layout(h.channels, &h.levels, variant, h.n_f)
+                .map_err(|e| r.header_err(format!("levels {:?}: {e}", h.levels)))?;
+            let mut levels = Vec::with_capacity(h.levels.len());
+            for (l, &(height, width)) in h.levels.iter().enumerate() {
+                let (ws, bs) = shapes(variant, h.channels, (height, width), n_f);
+                levels.push(LevelModel {
+                    height,
+                    width,
+                    w: r.f32_finite(&format!("level{l}.w"), &ws)?,
+                    b: r.f32_finite(&format!("level{l}.b"), &bs)?,
+                });
+            }
+            let dynamics = BilinearDynamics {
+                variant,
+                n_f,
+                channels: h.channels,
+                levels,
             };
-            s.check().map_err(|e| r.header_err(e.to_string()))?;
-            Some(s)
-        } else {
-            None
-        };
-        let m = Self {
-            feature_kind: h.feature_kind,
-            dynamics,
-            standardizer,
-        };
-        m.check().map_err(|e| r.header_err(e.to_string()))?;
-        Ok(m)
+            let standardizer = if h.standardization {
+                let s = Standardizer {
+                    mean: r.f32_finite("standardizer.mean", &[h.channels])?,
+                    std: r.f32_finite("standardizer.std", &[h.channels])?,
+                };
+                s.check().map_err(|e| r.header_err(e.to_string()))?;
+                Some(s)
+            } else {
+                None
+            };
+            let m = Self {
+                feature_kind: h.feature_kind,
+                dynamics,
+                standardizer,
+            };
+            m.check().map_err(|e| r.header_err(e.to_string()))?;
+            Ok(m)
+        })
     }
 }
 
@@ -229,6 +224,13 @@ pub(crate) mod tests {
                 std: vec![50.0, 40.0, 1.0e-3],
             }),
         }
+    }
+
+    /// `m` saves (to the temporary file `name`) and loads back equal.
+    fn assert_round_trips(m: &ModelFile, name: &str) {
+        let p = tmp(name);
+        m.save(&p).unwrap();
+        assert_eq!(&ModelFile::load(&p).unwrap(), m);
     }
 
     fn tmp(name: &str) -> std::path::PathBuf {
@@ -279,9 +281,7 @@ pub(crate) mod tests {
         }
         let mut m = model(Variant::LocallyConnected);
         m.standardizer = None;
-        let p = tmp("model-nostd.safetensors");
-        m.save(&p).unwrap();
-        assert_eq!(ModelFile::load(&p).unwrap(), m);
+        assert_round_trips(&m, "model-nostd.safetensors");
     }
 
     #[test]
@@ -427,9 +427,7 @@ pub(crate) mod tests {
         }
         // The valid pyramid of the same kind loads.
         let ok = raw_model(&[(32, 32), (16, 16), (8, 8)], 1);
-        let p = tmp("model-levels-ok.safetensors");
-        ok.save(&p).unwrap();
-        assert_eq!(ModelFile::load(&p).unwrap(), ok);
+        assert_round_trips(&ok, "model-levels-ok.safetensors");
     }
 
     #[test]

@@ -272,14 +272,7 @@ impl ServoPolicy {
 
     /// Use `s` to standardize raw features in the image methods.
     pub fn with_standardizer(mut self, s: Standardizer) -> Result<Self> {
-        s.check()?;
-        if s.channels() != self.model.channels {
-            return Err(crate::error::shape_err(
-                "standardizer channels",
-                self.model.channels,
-                s.channels(),
-            ));
-        }
+        s.check_for(self.model.channels, "standardizer channels")?;
         self.standardizer = Some(s);
         Ok(self)
     }
@@ -441,36 +434,15 @@ mod tests {
     use super::*;
     use crate::bilinear::Variant;
     use crate::servo::NormalEquations;
+    use crate::testing::{random_model, random_pyramid};
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
     fn setup(rng: &mut ChaCha8Rng) -> (BilinearDynamics, FeaturePyramid, FeaturePyramid) {
         let sizes = [(8, 8), (4, 4)];
-        let mut m = BilinearDynamics::glorot(2, &sizes, Variant::LocallyConnected, 3, rng).unwrap();
-        for l in &mut m.levels {
-            for b in &mut l.b {
-                *b = rng.random_range(-0.3..0.3);
-            }
-        }
-        let mk = |rng: &mut ChaCha8Rng| {
-            let levels = sizes
-                .iter()
-                .map(|&(h, w)| {
-                    FeatureMaps::new(
-                        2,
-                        h,
-                        w,
-                        (0..2 * h * w)
-                            .map(|_| rng.random_range(-1.0f32..1.0))
-                            .collect(),
-                    )
-                    .unwrap()
-                })
-                .collect();
-            FeaturePyramid::from_levels(levels).unwrap()
-        };
-        let y = mk(rng);
-        let ys = mk(rng);
+        let m = random_model(rng, 2, &sizes, Variant::LocallyConnected, 3, 0.3);
+        let y = random_pyramid(rng, 2, &sizes, 1.0);
+        let ys = random_pyramid(rng, 2, &sizes, 1.0);
         (m, y, ys)
     }
 

@@ -99,23 +99,20 @@ impl Window {
 
     /// Check sigma (finite, within [`Window::SIGMA`]) and the centre (finite, in [0, 1]^2).
     pub fn validate(&self) -> Result<(), ServoError> {
-        if !(self.sigma.is_finite() && Self::SIGMA.contains(&self.sigma)) {
-            return Err(ServoError::Window {
-                what: "sigma",
-                value: self.sigma,
-                valid: "0.01..=4 (fractions of the image width)",
-            });
+        let center = "0..=1 (fractions of the image)";
+        match first_out_of_range([
+            (
+                "sigma",
+                self.sigma,
+                Self::SIGMA,
+                "0.01..=4 (fractions of the image width)",
+            ),
+            ("center x", self.center[0], 0.0..=1.0, center),
+            ("center y", self.center[1], 0.0..=1.0, center),
+        ]) {
+            Some((what, value, valid)) => Err(ServoError::Window { what, value, valid }),
+            None => Ok(()),
         }
-        for (what, v) in [("center x", self.center[0]), ("center y", self.center[1])] {
-            if !(v.is_finite() && (0.0..=1.0).contains(&v)) {
-                return Err(ServoError::Window {
-                    what,
-                    value: v,
-                    valid: "0..=1 (fractions of the image)",
-                });
-            }
-        }
-        Ok(())
     }
 
     /// The square roots of the weights m(p) of an `h` x `w` map, row-major (the servo
@@ -191,22 +188,30 @@ impl Feedforward {
     /// Check the rate (finite, within [`Feedforward::RATE`]) and the gain (finite, within
     /// [`Feedforward::GAIN`]).
     pub fn validate(&self) -> Result<(), ServoError> {
-        if !(self.rate.is_finite() && Self::RATE.contains(&self.rate)) {
-            return Err(ServoError::Feedforward {
-                what: "rate",
-                value: self.rate,
-                valid: "0.001..=1",
-            });
+        match first_out_of_range([
+            ("rate", self.rate, Self::RATE, "0.001..=1"),
+            ("gain", self.gain, Self::GAIN, "0..=4"),
+        ]) {
+            Some((what, value, valid)) => Err(ServoError::Feedforward { what, value, valid }),
+            None => Ok(()),
         }
-        if !(self.gain.is_finite() && Self::GAIN.contains(&self.gain)) {
-            return Err(ServoError::Feedforward {
-                what: "gain",
-                value: self.gain,
-                valid: "0..=4",
-            });
-        }
-        Ok(())
     }
+}
+
+/// The first of `checks` (name, value, valid range, that range as errors state it) whose value
+/// is not finite and within its range: its name, value and stated range.
+fn first_out_of_range<const N: usize>(
+    checks: [(
+        &'static str,
+        f64,
+        std::ops::RangeInclusive<f64>,
+        &'static str,
+    ); N],
+) -> Option<(&'static str, f64, &'static str)> {
+    checks
+        .into_iter()
+        .find(|(_, value, range, _)| !(value.is_finite() && range.contains(value)))
+        .map(|(what, value, _, valid)| (what, value, valid))
 }
 
 /// A [`Window`]'s square-root weights per pyramid level (row-major maps).

@@ -50,6 +50,13 @@ fn temporaries(dir: &Path) -> Vec<String> {
         .collect()
 }
 
+/// Remove the scratch directory `dir` after checking that no atomic write left a temporary.
+fn remove_scratch(dir: &Path) {
+    let left = temporaries(dir);
+    assert!(left.is_empty(), "{left:?}");
+    std::fs::remove_dir_all(dir).ok();
+}
+
 // ---------------------------------------------------------------------------------------------
 // Mutations of a safetensors file
 
@@ -377,18 +384,8 @@ fn mutate(original: &[u8], mutations: &[Mutation]) -> (Vec<u8>, bool) {
     let mut truncated = false;
     for m in mutations {
         match m {
-            Mutation::Truncate(i) => {
-                if !bytes.is_empty() {
-                    bytes.truncate(i.index(bytes.len()));
-                    truncated = true;
-                }
-            }
-            Mutation::FlipBit(i, b) => {
-                if !bytes.is_empty() {
-                    let k = i.index(bytes.len());
-                    bytes[k] ^= 1 << b;
-                }
-            }
+            Mutation::Truncate(i) => truncated |= vs_testkit::bytes::truncate(&mut bytes, i),
+            Mutation::FlipBit(i, b) => vs_testkit::bytes::flip_bit(&mut bytes, i, *b),
             Mutation::HeaderByte(i, v) => {
                 let n = bytes
                     .get(..8)
@@ -740,15 +737,30 @@ fn fuzz_safetensors_with<T>(
         Ok(())
     });
     let n = tried.load(Ordering::Relaxed);
-    eprintln!(
+    let summary = format!(
         "fuzz {name}: {n} inputs tried ({} generated cases, {} of them still loadable)",
         cases(),
         loaded.load(Ordering::Relaxed)
     );
+    finish(&dir, &summary, name, result);
+}
+
+/// [`fuzz_safetensors_with`] the byte mutations and the metadata values of `keys`, for files
+/// whose `exercise` saves what loaded again (into the scratch directory `roundtrip`, removed
+/// afterwards).
+fn fuzz_safetensors_saving_again<T>(
+    name: &str,
+    roundtrip: &str,
+    originals: &[Vec<u8>],
+    keys: &'static [(&'static str, &'static [&'static str])],
+    load: impl Fn(&Path) -> vs_dynamics::Result<T> + Copy,
+    exercise: impl Fn(&T, &Path) + Copy,
+) {
+    let dir = scratch(roundtrip);
+    fuzz_safetensors_with(name, originals, mutation_or_meta(keys), load, |x| {
+        exercise(x, &dir)
+    });
     std::fs::remove_dir_all(&dir).ok();
-    if let Err(e) = result {
-        panic!("{name}: {e}");
-    }
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -756,16 +768,11 @@ fn fuzz_safetensors_with<T>(
 
 #[test]
 fn model_file_load_never_panics() {
-    let dir = scratch("model-originals");
-    let originals: Vec<Vec<u8>> = [Variant::LocallyConnected, Variant::FullyConnected]
-        .iter()
-        .map(|&v| {
-            let p = dir.join("m.safetensors");
-            pixel_model(v).save(&p).unwrap();
-            std::fs::read(&p).unwrap()
-        })
-        .collect();
-    std::fs::remove_dir_all(&dir).ok();
+    let originals = saved_files(
+        "model-originals",
+        [Variant::LocallyConnected, Variant::FullyConnected],
+        |v, p| pixel_model(v).save(p).unwrap(),
+    );
     fuzz_safetensors(
         "ModelFile::load",
         &originals,
@@ -813,29 +820,24 @@ fn model_file_load_never_panics_on_hand_written_layouts() {
         }
         Ok(())
     });
-    eprintln!(
+    let summary = format!(
         "fuzz ModelFile::load (hand-written layouts): {} inputs tried ({} loadable)",
         tried.load(Ordering::Relaxed),
         loaded.load(Ordering::Relaxed)
     );
-    std::fs::remove_dir_all(&dir).ok();
-    if let Err(e) = result {
-        panic!("ModelFile::load on hand-written layouts: {e}");
-    }
+    finish(
+        &dir,
+        &summary,
+        "ModelFile::load on hand-written layouts",
+        result,
+    );
 }
 
 #[test]
 fn dataset_load_never_panics() {
-    let dir = scratch("dataset-originals");
-    let originals: Vec<Vec<u8>> = [false, true]
-        .iter()
-        .map(|&f| {
-            let p = dir.join("d.safetensors");
-            small_dataset(f).save(&p).unwrap();
-            std::fs::read(&p).unwrap()
-        })
-        .collect();
-    std::fs::remove_dir_all(&dir).ok();
+    let originals = saved_files("dataset-originals", [false, true], |f, p| {
+        small_dataset(f).save(p).unwrap()
+    });
     fuzz_safetensors(
         "DynamicsDataset::load",
         &originals,
@@ -848,13 +850,13 @@ fn dataset_load_never_panics() {
 /// extractor): F32 and F16 storage, square and non-square maps, with provenance entries.
 #[test]
 fn dataset_features_load_never_panics() {
-    let dir = scratch("features-originals");
     let mut rng = ChaCha8Rng::seed_from_u64(7);
-    let mut originals = Vec::new();
-    for (kind, c, h, w, frames, dtype) in [
+    let shapes = [
         ("pixels", 3, 8, 8, 9, FeatureDtype::F32),
         ("efficientnet-lite0:block3", 5, 4, 6, 7, FeatureDtype::F16),
-    ] {
+    ];
+    let originals = saved_files("features-originals", shapes, |shape, p| {
+        let (kind, c, h, w, frames, dtype) = shape;
         let f = DatasetFeatures {
             kind: kind.into(),
             channels: c,
@@ -871,12 +873,9 @@ fn dataset_features_load_never_panics() {
             ("dataset".to_string(), "0123abcd".to_string()),
             ("fingerprint".to_string(), format!("{kind}+weights")),
         ]);
-        let p = dir.join("f.safetensors");
-        f.save(&p, &provenance).unwrap();
-        assert_eq!(DatasetFeatures::load(&p).unwrap(), f);
-        originals.push(std::fs::read(&p).unwrap());
-    }
-    std::fs::remove_dir_all(&dir).ok();
+        f.save(p, &provenance).unwrap();
+        assert_eq!(DatasetFeatures::load(p).unwrap(), f);
+    });
     const KEYS: &[(&str, &[&str])] = &[
         (
             "format",
@@ -891,15 +890,14 @@ fn dataset_features_load_never_panics() {
         ("feature_kind", &["", "pixels", "vgg16:conv3_3", "\u{0}"]),
         ("user.dataset", &["", "ffff"]),
     ];
-    let roundtrip = scratch("features-roundtrip");
-    fuzz_safetensors_with(
+    fuzz_safetensors_saving_again(
         "DatasetFeatures::load",
+        "features-roundtrip",
         &originals,
-        mutation_or_meta(KEYS),
+        KEYS,
         |p| DatasetFeatures::load(p),
-        |f| exercise_features(f, &roundtrip),
+        exercise_features,
     );
-    std::fs::remove_dir_all(&roundtrip).ok();
 }
 
 /// Use features that loaded: every frame reads, a standardizer fits, and they save and load
@@ -934,10 +932,9 @@ fn checkpoint_params() -> TrainParams {
 /// of 4 iterations of a locally connected (n_f = 1) and a fully connected model.
 #[test]
 fn train_checkpoint_load_never_panics() {
-    let dir = scratch("checkpoint-originals");
     let ds = small_dataset(true);
-    let mut originals = Vec::new();
-    for variant in [Variant::LocallyConnected, Variant::FullyConnected] {
+    let variants = [Variant::LocallyConnected, Variant::FullyConnected];
+    let originals = saved_files("checkpoint-originals", variants, |variant, p| {
         let mut taken = Vec::new();
         let mut save = |c: &TrainCheckpoint| -> vs_dynamics::Result<()> {
             taken.push(c.clone());
@@ -957,11 +954,8 @@ fn train_checkpoint_load_never_panics() {
         )
         .unwrap();
         assert_eq!(taken.len(), 1);
-        let p = dir.join("train.safetensors");
-        taken[0].save(&p, &format!("model-{variant:?}")).unwrap();
-        originals.push(std::fs::read(&p).unwrap());
-    }
-    std::fs::remove_dir_all(&dir).ok();
+        taken[0].save(p, &format!("model-{variant:?}")).unwrap();
+    });
     const KEYS: &[(&str, &[&str])] = &[
         (
             "format",
@@ -1029,15 +1023,14 @@ fn train_checkpoint_load_never_panics() {
         ),
         ("tag", &["", "model-x", "\u{0}"]),
     ];
-    let roundtrip = scratch("checkpoint-roundtrip");
-    fuzz_safetensors_with(
+    fuzz_safetensors_saving_again(
         "TrainCheckpoint::load",
+        "checkpoint-roundtrip",
         &originals,
-        mutation_or_meta(KEYS),
+        KEYS,
         |p| TrainCheckpoint::load(p),
-        |c| exercise_checkpoint(c, &ds, &roundtrip),
+        |c, dir| exercise_checkpoint(c, &ds, dir),
     );
-    std::fs::remove_dir_all(&roundtrip).ok();
 }
 
 /// Use a checkpoint that loaded: it saves and loads back equal with its tag, and resuming
@@ -1162,15 +1155,12 @@ fn theta_json_loader_never_panics_and_accepts_only_valid_thetas() {
         }
         Ok(())
     });
-    eprintln!(
+    let summary = format!(
         "fuzz Theta::from_json_str + Theta::load: {} inputs tried ({} accepted)",
         tried.load(Ordering::Relaxed),
         accepted.load(Ordering::Relaxed)
     );
-    std::fs::remove_dir_all(&dir).ok();
-    if let Err(e) = result {
-        panic!("theta loader: {e}");
-    }
+    finish(&dir, &summary, "theta loader", result);
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -1218,8 +1208,7 @@ fn readers_never_see_a_partial_file_while_saves_replace_it() {
         reads.load(Ordering::Relaxed)
     );
     assert!(reads.load(Ordering::Relaxed) > 0);
-    assert!(temporaries(&dir).is_empty(), "{:?}", temporaries(&dir));
-    std::fs::remove_dir_all(&dir).ok();
+    remove_scratch(&dir);
 }
 
 #[test]
@@ -1261,8 +1250,7 @@ fn failed_saves_leave_the_previous_file_and_no_temporary() {
     assert!(small_dataset(false).save(&sub).is_err());
     assert!(Theta::ones(3).save(&sub).is_err());
     assert!(sub.is_dir());
-    assert!(temporaries(&dir).is_empty(), "{:?}", temporaries(&dir));
-    std::fs::remove_dir_all(&dir).ok();
+    remove_scratch(&dir);
 }
 
 /// Mutated in-memory models: `save` either refuses them (and writes nothing) or writes a file
@@ -1313,15 +1301,42 @@ fn save_writes_only_what_load_accepts() {
         std::fs::remove_file(&p).ok();
         Ok(())
     });
-    eprintln!(
+    assert!(temporaries(&dir).is_empty());
+    let summary = format!(
         "fuzz ModelFile::save: {} models tried",
         tried.load(Ordering::Relaxed)
     );
-    assert!(temporaries(&dir).is_empty());
-    std::fs::remove_dir_all(&dir).ok();
+    finish(&dir, &summary, "save", result);
+}
+
+/// The end of a fuzz run: print its `summary`, remove its scratch directory `dir`, and fail
+/// (the message starting with `what`) where the runner found a failing case.
+fn finish(dir: &Path, summary: &str, what: &str, result: Result<(), impl std::fmt::Display>) {
+    eprintln!("{summary}");
+    std::fs::remove_dir_all(dir).ok();
     if let Err(e) = result {
-        panic!("save: {e}");
+        panic!("{what}: {e}");
     }
+}
+
+/// The files `save` writes for each of `items` in turn (to a path in the scratch directory
+/// `name`, removed afterwards), read back: the originals of a fuzz test.
+fn saved_files<T, const N: usize>(
+    name: &str,
+    items: [T; N],
+    mut save: impl FnMut(T, &Path),
+) -> Vec<Vec<u8>> {
+    let dir = scratch(name);
+    let p = dir.join("original.safetensors");
+    let files = items
+        .into_iter()
+        .map(|x| {
+            save(x, &p);
+            std::fs::read(&p).unwrap()
+        })
+        .collect();
+    std::fs::remove_dir_all(&dir).ok();
+    files
 }
 
 /// A fresh scratch directory of this fuzz target.

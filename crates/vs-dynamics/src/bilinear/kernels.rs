@@ -1579,6 +1579,60 @@ mod tests {
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
+    /// `n` values uniform in `range`.
+    fn uniform(rng: &mut ChaCha8Rng, n: usize, range: std::ops::Range<f32>) -> Vec<f32> {
+        (0..n).map(|_| rng.random_range(range.clone())).collect()
+    }
+
+    /// A locally connected `h` x `wd` level of neighbourhood `nf` with weights and biases
+    /// uniform in [-0.3, 0.3) (weights drawn first).
+    fn random_level(
+        rng: &mut ChaCha8Rng,
+        h: usize,
+        wd: usize,
+        nf: usize,
+    ) -> (LevelGeom, Vec<f32>, Vec<f32>) {
+        let g = LevelGeom {
+            h,
+            w: wd,
+            nf,
+            variant: Variant::LocallyConnected,
+        };
+        let w = uniform(rng, g.w_len(), -0.3..0.3);
+        let b = uniform(rng, g.b_len(), -0.3..0.3);
+        (g, w, b)
+    }
+
+    /// A batch of `bs` training samples of level `g`: all maps y, then all next maps y1
+    /// (uniform in [-2, 2)), then all actions (uniform in [-1, 1)).
+    #[cfg(feature = "train")]
+    struct Batch {
+        ys: Vec<Vec<f32>>,
+        y1s: Vec<Vec<f32>>,
+        us: Vec<[f32; 4]>,
+    }
+
+    #[cfg(feature = "train")]
+    impl Batch {
+        fn random(rng: &mut ChaCha8Rng, g: &LevelGeom, bs: usize) -> Self {
+            let hw = g.h * g.w;
+            let ys = (0..bs).map(|_| uniform(rng, hw, -2.0..2.0)).collect();
+            let y1s = (0..bs).map(|_| uniform(rng, hw, -2.0..2.0)).collect();
+            let us = (0..bs)
+                .map(|_| std::array::from_fn(|_| rng.random_range(-1.0..1.0)))
+                .collect();
+            Self { ys, y1s, us }
+        }
+
+        /// The maps y and y1 as the batched kernels take them.
+        fn slices(&self) -> (Vec<&[f32]>, Vec<&[f32]>) {
+            (
+                self.ys.iter().map(|v| v.as_slice()).collect(),
+                self.y1s.iter().map(|v| v.as_slice()).collect(),
+            )
+        }
+    }
+
     #[test]
     fn fast_kernels_match_the_generic_kernel() {
         let mut rng = ChaCha8Rng::seed_from_u64(80);
@@ -1594,22 +1648,11 @@ mod tests {
             (9, 12, 5),
             (8, 8, 7),
         ] {
-            let g = LevelGeom {
-                h,
-                w: wd,
-                nf,
-                variant: Variant::LocallyConnected,
-            };
-            let w: Vec<f32> = (0..g.w_len())
-                .map(|_| rng.random_range(-0.3..0.3))
-                .collect();
-            let b: Vec<f32> = (0..g.b_len())
-                .map(|_| rng.random_range(-0.3..0.3))
-                .collect();
-            let y: Vec<f32> = (0..h * wd).map(|_| rng.random_range(-2.0..2.0)).collect();
-            let ys: Vec<f32> = (0..h * wd).map(|_| rng.random_range(-2.0..2.0)).collect();
+            let (g, w, b) = random_level(&mut rng, h, wd, nf);
+            let y = uniform(&mut rng, h * wd, -2.0..2.0);
+            let ys = uniform(&mut rng, h * wd, -2.0..2.0);
             // Without a window and under one (random positive square-root weights).
-            let win: Vec<f32> = (0..h * wd).map(|_| rng.random_range(0.0..2.0)).collect();
+            let win = uniform(&mut rng, h * wd, 0.0..2.0);
             for sw in [None, Some(win.as_slice())] {
                 let want = channel_terms_generic(&g, &w, &b, &y, &ys, sw);
                 let close = |a: f64, b: f64| (a - b).abs() <= 2e-5 * (1.0 + b.abs());
@@ -1695,29 +1738,14 @@ mod tests {
     fn fast_training_sample_matches_the_generic_passes() {
         let mut rng = ChaCha8Rng::seed_from_u64(81);
         for &(h, wd, nf) in &[(32, 32, 5), (16, 16, 5), (8, 8, 5), (6, 24, 3)] {
-            let g = LevelGeom {
-                h,
-                w: wd,
-                nf,
-                variant: Variant::LocallyConnected,
-            };
-            let w: Vec<f32> = (0..g.w_len())
-                .map(|_| rng.random_range(-0.3..0.3))
-                .collect();
-            let b: Vec<f32> = (0..g.b_len())
-                .map(|_| rng.random_range(-0.3..0.3))
-                .collect();
-            let y: Vec<f32> = (0..h * wd).map(|_| rng.random_range(-2.0..2.0)).collect();
-            let y1: Vec<f32> = (0..h * wd).map(|_| rng.random_range(-2.0..2.0)).collect();
+            let (g, w, b) = random_level(&mut rng, h, wd, nf);
+            let y = uniform(&mut rng, h * wd, -2.0..2.0);
+            let y1 = uniform(&mut rng, h * wd, -2.0..2.0);
             let u = [0.3f32, -0.8, 0.5, 0.1];
             let scale = 0.25;
             // Generic: forward, residual, backward (starting from nonzero gradients).
-            let init_w: Vec<f32> = (0..g.w_len())
-                .map(|_| rng.random_range(-0.1..0.1))
-                .collect();
-            let init_b: Vec<f32> = (0..g.b_len())
-                .map(|_| rng.random_range(-0.1..0.1))
-                .collect();
+            let init_w = uniform(&mut rng, g.w_len(), -0.1..0.1);
+            let init_b = uniform(&mut rng, g.b_len(), -0.1..0.1);
             let (mut gt0, mut gw0, mut gb0) =
                 (vec![0.0f32; g.b_len()], init_w.clone(), init_b.clone());
             let loss0 =
@@ -1756,38 +1784,27 @@ mod tests {
             (8, 8, 5, 33),
             (4, 12, 5, 3),
         ] {
-            let g = LevelGeom {
-                h,
-                w: wd,
-                nf,
-                variant: Variant::LocallyConnected,
-            };
-            let w: Vec<f32> = (0..g.w_len())
-                .map(|_| rng.random_range(-0.3..0.3))
-                .collect();
-            let b: Vec<f32> = (0..g.b_len())
-                .map(|_| rng.random_range(-0.3..0.3))
-                .collect();
-            let ys: Vec<Vec<f32>> = (0..bs)
-                .map(|_| (0..h * wd).map(|_| rng.random_range(-2.0..2.0)).collect())
-                .collect();
-            let y1s: Vec<Vec<f32>> = (0..bs)
-                .map(|_| (0..h * wd).map(|_| rng.random_range(-2.0..2.0)).collect())
-                .collect();
-            let us: Vec<[f32; 4]> = (0..bs)
-                .map(|_| std::array::from_fn(|_| rng.random_range(-1.0..1.0)))
-                .collect();
+            let (g, w, b) = random_level(&mut rng, h, wd, nf);
+            let batch = Batch::random(&mut rng, &g, bs);
+            let (yr, y1r) = batch.slices();
             let scale = 1.0 / bs as f32;
             let (mut gw0, mut gb0) = (vec![0.0f32; g.w_len()], vec![0.0f32; g.b_len()]);
             let mut loss0 = 0.0f64;
             let mut gt = vec![0.0f32; g.b_len()];
             for s in 0..bs {
                 loss0 += generic_sample(
-                    &g, &w, &b, &ys[s], &y1s[s], &us[s], scale, &mut gt, &mut gw0, &mut gb0,
+                    &g,
+                    &w,
+                    &b,
+                    &batch.ys[s],
+                    &batch.y1s[s],
+                    &batch.us[s],
+                    scale,
+                    &mut gt,
+                    &mut gw0,
+                    &mut gb0,
                 );
             }
-            let yr: Vec<&[f32]> = ys.iter().map(|v| v.as_slice()).collect();
-            let y1r: Vec<&[f32]> = y1s.iter().map(|v| v.as_slice()).collect();
             let close = |a: &[f32], b: &[f32]| {
                 a.iter()
                     .zip(b)
@@ -1821,7 +1838,7 @@ mod tests {
                     &b,
                     &yr,
                     &y1r,
-                    &us,
+                    &batch.us,
                     scale,
                     &mut gw,
                     &mut gb,
@@ -1853,10 +1870,7 @@ mod tests {
                 weight_decay: 5e-4,
             };
             let moments = |n: usize, rng: &mut ChaCha8Rng| -> (Vec<f32>, Vec<f32>) {
-                (
-                    (0..n).map(|_| rng.random_range(-0.01..0.01)).collect(),
-                    (0..n).map(|_| rng.random_range(0.0..1e-4)).collect(),
-                )
+                (uniform(rng, n, -0.01..0.01), uniform(rng, n, 0.0..1e-4))
             };
             let (m0, v0) = moments(g.w_len(), &mut rng);
             let (mb0, vb0) = moments(g.b_len(), &mut rng);
@@ -1889,7 +1903,7 @@ mod tests {
                 &mut bf,
                 &yr,
                 &y1r,
-                &us,
+                &batch.us,
                 scale,
                 step,
                 (&mut mf, &mut vf),
@@ -1924,7 +1938,7 @@ mod tests {
                     &b,
                     &yr,
                     &y1r,
-                    &us,
+                    &batch.us,
                     scale,
                     &mut gw2,
                     &mut gb2,
@@ -1942,28 +1956,10 @@ mod tests {
     fn batched_training_kernel_equals_the_per_sample_loop_bitwise() {
         let mut rng = ChaCha8Rng::seed_from_u64(82);
         for &(h, wd, nf) in &[(32, 32, 5), (16, 16, 5), (8, 8, 5), (6, 24, 3)] {
-            let g = LevelGeom {
-                h,
-                w: wd,
-                nf,
-                variant: Variant::LocallyConnected,
-            };
-            let w: Vec<f32> = (0..g.w_len())
-                .map(|_| rng.random_range(-0.3..0.3))
-                .collect();
-            let b: Vec<f32> = (0..g.b_len())
-                .map(|_| rng.random_range(-0.3..0.3))
-                .collect();
+            let (g, w, b) = random_level(&mut rng, h, wd, nf);
             let bs = 5;
-            let ys: Vec<Vec<f32>> = (0..bs)
-                .map(|_| (0..h * wd).map(|_| rng.random_range(-2.0..2.0)).collect())
-                .collect();
-            let y1s: Vec<Vec<f32>> = (0..bs)
-                .map(|_| (0..h * wd).map(|_| rng.random_range(-2.0..2.0)).collect())
-                .collect();
-            let us: Vec<[f32; 4]> = (0..bs)
-                .map(|_| std::array::from_fn(|_| rng.random_range(-1.0..1.0)))
-                .collect();
+            let batch = Batch::random(&mut rng, &g, bs);
+            let (yr, y1r) = batch.slices();
             let (mut gw0, mut gb0, mut gt) = (
                 vec![0.0; g.w_len()],
                 vec![0.0; g.b_len()],
@@ -1972,20 +1968,27 @@ mod tests {
             let mut loss0 = 0.0f64;
             for s in 0..bs {
                 loss0 += lc_train_sample(
-                    &g, &w, &b, &ys[s], &y1s[s], &us[s], 0.2, &mut gt, &mut gw0, &mut gb0,
+                    &g,
+                    &w,
+                    &b,
+                    &batch.ys[s],
+                    &batch.y1s[s],
+                    &batch.us[s],
+                    0.2,
+                    &mut gt,
+                    &mut gw0,
+                    &mut gb0,
                 )
                 .unwrap();
             }
             let (mut gw1, mut gb1) = (vec![0.0; g.w_len()], vec![0.0; g.b_len()]);
-            let yr: Vec<&[f32]> = ys.iter().map(|v| v.as_slice()).collect();
-            let y1r: Vec<&[f32]> = y1s.iter().map(|v| v.as_slice()).collect();
             let loss1 = lc_train_batch(
                 &g,
                 &w,
                 &b,
                 &yr,
                 &y1r,
-                &us,
+                &batch.us,
                 0.2,
                 &mut gw1,
                 &mut gb1,

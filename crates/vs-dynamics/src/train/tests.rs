@@ -8,7 +8,8 @@ use super::*;
 use crate::bilinear::{BilinearDynamics, LevelModel, Variant, N_TERMS};
 use crate::checkpoint::TrainCheckpoint;
 use crate::dataset::{DatasetFeatures, DynamicsDataset, FeatureData, FeatureDtype};
-use crate::features::{FeatureMaps, FeaturePyramid, Standardizer};
+use crate::features::{FeaturePyramid, Standardizer};
+use crate::testing::{random_model, random_pyramid};
 
 fn random_set(
     rng: &mut ChaCha8Rng,
@@ -19,7 +20,9 @@ fn random_set(
 ) -> TransitionSet {
     let trajs = (0..n_traj)
         .map(|_| {
-            let fs = (0..=t_len).map(|_| random_pyramid(rng, c, sizes)).collect();
+            let fs = (0..=t_len)
+                .map(|_| random_pyramid(rng, c, sizes, 1.0))
+                .collect();
             let us = (0..t_len)
                 .map(|_| std::array::from_fn(|_| rng.random_range(-1.0f32..1.0)))
                 .collect();
@@ -27,25 +30,6 @@ fn random_set(
         })
         .collect();
     TransitionSet::from_trajectories(trajs).unwrap()
-}
-
-/// A pyramid of `c` channels at `sizes` with values uniform in [-1, 1).
-fn random_pyramid(rng: &mut ChaCha8Rng, c: usize, sizes: &[(usize, usize)]) -> FeaturePyramid {
-    let levels = sizes
-        .iter()
-        .map(|&(h, w)| {
-            FeatureMaps::new(
-                c,
-                h,
-                w,
-                (0..c * h * w)
-                    .map(|_| rng.random_range(-1.0f32..1.0))
-                    .collect(),
-            )
-            .unwrap()
-        })
-        .collect();
-    FeaturePyramid::from_levels(levels).unwrap()
 }
 
 /// A model to recover: Glorot weights scaled by 0.3, biases uniform in [-0.2, 0.2).
@@ -56,13 +40,10 @@ fn known_model(
     variant: Variant,
     n_f: usize,
 ) -> BilinearDynamics {
-    let mut truth = BilinearDynamics::glorot(c, sizes, variant, n_f, rng).unwrap();
+    let mut truth = random_model(rng, c, sizes, variant, n_f, 0.2);
     for l in &mut truth.levels {
         for w in &mut l.w {
             *w *= 0.3;
-        }
-        for b in &mut l.b {
-            *b = rng.random_range(-0.2..0.2);
         }
     }
     truth
@@ -80,7 +61,7 @@ fn known_model_set(
     let (mut frames, mut transitions) = (Vec::new(), Vec::new());
     for n in 0..n_traj {
         for _ in 0..per_traj {
-            let y = random_pyramid(rng, c, &sizes);
+            let y = random_pyramid(rng, c, &sizes, 1.0);
             let u: [f32; 4] = std::array::from_fn(|_| rng.random_range(-1.0f32..1.0));
             let base = frames.len();
             frames.push(truth.predict(&y, &u).unwrap());
@@ -97,7 +78,8 @@ fn known_model_set(
 }
 
 /// Train a fresh Glorot model of `truth`'s shape on [`known_model_set`]'s pairs, split by
-/// trajectory with `split_seed`, with no weight decay (the truth is the optimum).
+/// trajectory with `split_seed`, with no weight decay (the truth is the optimum). The
+/// validation loss must end below 1e-3 of the baseline's (predicting no change).
 fn recover(
     rng: &mut ChaCha8Rng,
     truth: &BilinearDynamics,
@@ -122,6 +104,8 @@ fn recover(
     let mut model =
         BilinearDynamics::glorot(truth.channels, &sizes, truth.variant, truth.n_f, rng).unwrap();
     let report = train(&mut model, &data, &split, &params).unwrap();
+    let (val, base) = (report.val_loss.unwrap(), report.val_baseline_loss.unwrap());
+    assert!(val < 1e-3 * base, "val {val} vs baseline {base}");
     (model, report)
 }
 
@@ -146,13 +130,16 @@ fn loss_f64(m: &BilinearDynamics, data: &TransitionSet, batch: &[usize], wd: f64
                 .sum::<f64>();
         }
     }
-    let w2: f64 = m
-        .levels
+    0.5 * s / batch.len() as f64 + 0.5 * wd * weights_squared(m)
+}
+
+/// Sum of the squared weights (not biases) of `m`, in f64.
+fn weights_squared(m: &BilinearDynamics) -> f64 {
+    m.levels
         .iter()
         .flat_map(|l| l.w.iter())
         .map(|&w| (w as f64).powi(2))
-        .sum();
-    0.5 * s / batch.len() as f64 + 0.5 * wd * w2
+        .sum()
 }
 
 #[test]
@@ -162,12 +149,7 @@ fn gradient_matches_finite_differences_for_every_parameter_kind() {
     let sizes = [(8, 8), (4, 4)];
     for (v, nf) in [(Variant::LocallyConnected, 3), (Variant::FullyConnected, 0)] {
         let data = random_set(&mut rng, 2, &sizes, 2, 3);
-        let mut m = BilinearDynamics::glorot(2, &sizes, v, nf, &mut rng).unwrap();
-        for l in &mut m.levels {
-            for b in &mut l.b {
-                *b = rng.random_range(-0.3..0.3);
-            }
-        }
+        let m = random_model(&mut rng, 2, &sizes, v, nf, 0.3);
         let batch = [0usize, 3, 5, 3];
         let wd = 0.05;
         let (loss, grad) = loss_and_gradient(&m, &data, &batch, wd).unwrap();
@@ -185,11 +167,8 @@ fn gradient_matches_finite_differences_for_every_parameter_kind() {
                     for p in [0, hw / 2] {
                         let bi = m.b_index(l, c, t, p);
                         let fd = fd_at(&m, &data, &batch, wd, h, |mm| &mut mm.levels[l].b[bi]);
-                        let an = grad.levels[l].b[bi] as f64;
-                        assert!(
-                            (fd - an).abs() < 2e-3 * (1.0 + an.abs()),
-                            "{v:?} B l{l} c{c} t{t} p{p}: fd {fd} an {an}"
-                        );
+                        let what = || format!("{v:?} B l{l} c{c} t{t} p{p}");
+                        assert_fd_agrees(fd, grad.levels[l].b[bi], what);
                         checked += 1;
                     }
                     // weights of term t (W_0 or W_j)
@@ -208,11 +187,8 @@ fn gradient_matches_finite_differences_for_every_parameter_kind() {
                     };
                     for wi in wis {
                         let fd = fd_at(&m, &data, &batch, wd, h, |mm| &mut mm.levels[l].w[wi]);
-                        let an = grad.levels[l].w[wi] as f64;
-                        assert!(
-                            (fd - an).abs() < 2e-3 * (1.0 + an.abs()),
-                            "{v:?} W l{l} c{c} t{t}: fd {fd} an {an}"
-                        );
+                        let what = || format!("{v:?} W l{l} c{c} t{t}");
+                        assert_fd_agrees(fd, grad.levels[l].w[wi], what);
                         checked += 1;
                     }
                 }
@@ -220,6 +196,17 @@ fn gradient_matches_finite_differences_for_every_parameter_kind() {
         }
         assert_eq!(checked, sizes.len() * 2 * N_TERMS * 4);
     }
+}
+
+/// Assert that the analytic gradient `an` matches the finite difference `fd` (`what` names
+/// the parameter).
+fn assert_fd_agrees(fd: f64, an: f32, what: impl Fn() -> String) {
+    let an = an as f64;
+    assert!(
+        (fd - an).abs() < 2e-3 * (1.0 + an.abs()),
+        "{}: fd {fd} an {an}",
+        what()
+    );
 }
 
 fn fd_at(
@@ -244,21 +231,18 @@ fn fd_at(
 #[test]
 fn training_recovers_a_known_bilinear_model() {
     let mut rng = ChaCha8Rng::seed_from_u64(21);
-    let sizes = [(8, 8), (4, 4)];
-    let truth = known_model(&mut rng, 1, &sizes, Variant::LocallyConnected, 3);
+    let truth = known_model(&mut rng, 1, &[(8, 8), (4, 4)], Variant::LocallyConnected, 3);
     // 6 x 30 pairs: enough equations (>= 144 x 64) to pin down the 3,200 parameters per unit.
     let (model, report) = recover(&mut rng, &truth, 6, 30, 1);
     let base = report.val_baseline_loss.unwrap();
-    let val = report.val_loss.unwrap();
     assert!(
         report.final_train_loss < 1e-3 * base,
         "train {} vs baseline {base}",
         report.final_train_loss
     );
-    assert!(val < 1e-3 * base, "val {val} vs baseline {base}");
     // The weights that matter (those inside the image) match the truth.
     let (mut err, mut norm) = (0.0f64, 0.0f64);
-    for (l, &(h, w)) in sizes.iter().enumerate() {
+    for (l, (h, w)) in truth.level_sizes().into_iter().enumerate() {
         for t in 0..N_TERMS {
             for row in 1..h - 1 {
                 for x in 1..w - 1 {
@@ -279,12 +263,9 @@ fn training_recovers_a_known_bilinear_model() {
 #[test]
 fn training_recovers_a_known_fully_connected_model() {
     let mut rng = ChaCha8Rng::seed_from_u64(24);
-    let sizes = [(4, 4), (2, 2)];
-    let truth = known_model(&mut rng, 2, &sizes, Variant::FullyConnected, 0);
+    let truth = known_model(&mut rng, 2, &[(4, 4), (2, 2)], Variant::FullyConnected, 0);
     // 200 pairs x 16 values: more equations than the 1,360 parameters of a 4x4 unit.
-    let (model, report) = recover(&mut rng, &truth, 5, 40, 3);
-    let (val, base) = (report.val_loss.unwrap(), report.val_baseline_loss.unwrap());
-    assert!(val < 1e-3 * base, "val {val} vs baseline {base}");
+    let (model, _) = recover(&mut rng, &truth, 5, 40, 3);
     let err: f64 = model
         .levels
         .iter()
@@ -292,12 +273,7 @@ fn training_recovers_a_known_fully_connected_model() {
         .flat_map(|(a, b)| a.w.iter().zip(&b.w))
         .map(|(a, b)| ((a - b) as f64).powi(2))
         .sum();
-    let norm: f64 = truth
-        .levels
-        .iter()
-        .flat_map(|l| l.w.iter())
-        .map(|&w| (w as f64).powi(2))
-        .sum();
+    let norm = weights_squared(&truth);
     assert!(err < 1e-3 * norm, "relative weight error {}", err / norm);
 }
 
