@@ -160,10 +160,17 @@ impl<'a> CdrReader<'a> {
         self.take(pad, what).map(|_| ())
     }
 
-    fn array<const N: usize>(&mut self, what: &'static str) -> Result<[u8; N], CdrError> {
+    /// An `N`-byte number, aligned to its size, in the message's byte order.
+    fn number<T, const N: usize>(
+        &mut self,
+        what: &'static str,
+        from_le: fn([u8; N]) -> T,
+        from_be: fn([u8; N]) -> T,
+    ) -> Result<T, CdrError> {
         self.align(N, what)?;
         let s = self.take(N, what)?;
-        Ok(s.try_into().expect("take returns N bytes"))
+        let b = s.try_into().expect("take returns N bytes");
+        Ok(if self.little { from_le(b) } else { from_be(b) })
     }
 
     pub fn u8(&mut self, what: &'static str) -> Result<u8, CdrError> {
@@ -175,30 +182,15 @@ impl<'a> CdrReader<'a> {
     }
 
     pub fn u32(&mut self, what: &'static str) -> Result<u32, CdrError> {
-        let b = self.array::<4>(what)?;
-        Ok(if self.little {
-            u32::from_le_bytes(b)
-        } else {
-            u32::from_be_bytes(b)
-        })
+        self.number(what, u32::from_le_bytes, u32::from_be_bytes)
     }
 
     pub fn i32(&mut self, what: &'static str) -> Result<i32, CdrError> {
-        let b = self.array::<4>(what)?;
-        Ok(if self.little {
-            i32::from_le_bytes(b)
-        } else {
-            i32::from_be_bytes(b)
-        })
+        self.number(what, i32::from_le_bytes, i32::from_be_bytes)
     }
 
     pub fn f64(&mut self, what: &'static str) -> Result<f64, CdrError> {
-        let b = self.array::<8>(what)?;
-        Ok(if self.little {
-            f64::from_le_bytes(b)
-        } else {
-            f64::from_be_bytes(b)
-        })
+        self.number(what, f64::from_le_bytes, f64::from_be_bytes)
     }
 
     pub fn string(&mut self, what: &'static str) -> Result<String, CdrError> {

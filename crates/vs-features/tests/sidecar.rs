@@ -5,7 +5,7 @@
 //! VSERVO_PYTHON and runs them with `--include-ignored` (with `--skip needs_torch_` where the
 //! venv has no torch tier).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use vs_dynamics::extractor::FeatureExtractor;
@@ -84,24 +84,31 @@ fn needs_torch_sidecar_features_equal_direct_python_features() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// Options that run `python` with torch's default threads.
+fn with_python(python: impl Into<PathBuf>) -> SidecarOptions {
+    SidecarOptions {
+        python: Some(python.into()),
+        threads: None,
+    }
+}
+
+/// The error of a sidecar start (no weights file) that must fail; `expect` says why it should.
+fn start_error(spec: &str, opts: &SidecarOptions, expect: &str) -> FeatureError {
+    TorchSidecar::start(spec, None, opts).err().expect(expect)
+}
+
 #[test]
 #[ignore = "needs VSERVO_PYTHON with torch"]
 fn needs_torch_sidecar_errors_say_what_to_do() {
-    let py = python();
-    let opts = SidecarOptions {
-        python: Some(py.clone()),
-        threads: None,
-    };
+    let opts = with_python(python());
     // A layer the package does not offer: the Python side's message, with the choices.
-    let e = TorchSidecar::start("efficientnet-lite0:block9", None, &opts)
-        .err()
-        .expect("unknown layer fails");
+    let e = start_error("efficientnet-lite0:block9", &opts, "unknown layer fails");
     assert!(matches!(e, FeatureError::Startup { .. }), "{e}");
     assert!(e.to_string().contains("block7"), "{e}");
     // VGG16 without its weights file names the file.
     let e = TorchSidecar::start(
         "vgg16:conv4_3",
-        Some(std::path::Path::new("/nonexistent/vgg16-397923af.pth")),
+        Some(Path::new("/nonexistent/vgg16-397923af.pth")),
         &opts,
     )
     .err()
@@ -111,26 +118,13 @@ fn needs_torch_sidecar_errors_say_what_to_do() {
         "{e}"
     );
     // No such interpreter: the hint says how to install the Python side.
-    let bad = SidecarOptions {
-        python: Some("/nonexistent/python".into()),
-        threads: None,
-    };
-    let e = TorchSidecar::start("efficientnet-lite0:block1", None, &bad)
-        .err()
-        .expect("missing python fails");
+    let bad = with_python("/nonexistent/python");
+    let e = start_error("efficientnet-lite0:block1", &bad, "missing python fails");
     assert!(matches!(e, FeatureError::NoPython { .. }), "{e}");
     assert!(e.to_string().contains("setup-python.sh"), "{e}");
     // A Python without vservo (the interpreter with the venv's site-packages hidden).
-    let e = TorchSidecar::start(
-        "efficientnet-lite0:block1",
-        None,
-        &SidecarOptions {
-            python: Some(PathBuf::from("/bin/sh")),
-            threads: None,
-        },
-    )
-    .err()
-    .expect("a non-Python fails");
+    let sh = with_python("/bin/sh");
+    let e = start_error("efficientnet-lite0:block1", &sh, "a non-Python fails");
     assert!(matches!(e, FeatureError::Startup { .. }), "{e}");
     // Bad batch input is an error before anything is sent.
     let mut sc = TorchSidecar::start("efficientnet-lite0:block1", None, &opts).unwrap();

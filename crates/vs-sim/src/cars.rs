@@ -175,26 +175,20 @@ impl CarModel {
             );
             // Bed side walls and tailgate as thin boxes (painted).
             let wall_h = self.belt + 0.18;
-            m.aabox(
+            m.solid_box(
                 [-hl + tr, hw - 0.16, self.belt],
                 [xb, hw - 0.06, wall_h],
                 body,
-                body,
-                false,
             );
-            m.aabox(
+            m.solid_box(
                 [-hl + tr, -hw + 0.06, self.belt],
                 [xb, -hw + 0.16, wall_h],
                 body,
-                body,
-                false,
             );
-            m.aabox(
+            m.solid_box(
                 [-hl + tr, -hw + 0.06, self.belt],
                 [-hl + tr + 0.1, hw - 0.06, wall_h],
                 body,
-                body,
-                false,
             );
         } else {
             m.loft(
@@ -239,8 +233,8 @@ impl CarModel {
             } else {
                 (hw - 0.42, hw - 0.12)
             };
-            m.aabox([hb - 0.03, y0, lz[0]], [hl, y1, lz[1]], head, head, false);
-            m.aabox([-hl, y0, lz[0]], [-hb + 0.03, y1, lz[1]], tail, tail, false);
+            m.solid_box([hb - 0.03, y0, lz[0]], [hl, y1, lz[1]], head);
+            m.solid_box([-hl, y0, lz[0]], [-hb + 0.03, y1, lz[1]], tail);
         }
 
         // Per-model extra.
@@ -250,57 +244,37 @@ impl CarModel {
             CarExtra::TaxiSign => {
                 let xm = 0.5 * (r0 + r1);
                 let sign = Paint::new([1.0, 0.92, 0.35], mat::LIGHT);
-                m.aabox(
+                m.solid_box(
                     [xm - 0.35, -0.14, top],
                     [xm + 0.35, 0.14, self.height],
                     sign,
-                    sign,
-                    false,
                 );
             }
             CarExtra::LightBar => {
                 let xm = 0.5 * (r0 + r1);
                 let red = Paint::new([0.95, 0.08, 0.05], mat::LIGHT);
                 let blue = Paint::new([0.1, 0.25, 1.0], mat::LIGHT);
-                m.aabox(
-                    [xm - 0.15, -0.6, top],
-                    [xm + 0.15, 0.0, self.height],
-                    red,
-                    red,
-                    false,
-                );
-                m.aabox(
-                    [xm - 0.15, 0.0, top],
-                    [xm + 0.15, 0.6, self.height],
-                    blue,
-                    blue,
-                    false,
-                );
+                m.solid_box([xm - 0.15, -0.6, top], [xm + 0.15, 0.0, self.height], red);
+                m.solid_box([xm - 0.15, 0.0, top], [xm + 0.15, 0.6, self.height], blue);
             }
             CarExtra::RoofRack => {
                 let rail = Paint::new([0.12, 0.12, 0.12], mat::PAINT);
                 let y = hw - 0.3;
-                m.aabox(
+                m.solid_box(
                     [r0 + 0.1, -y - 0.05, top],
                     [r1 - 0.1, -y + 0.05, self.height],
                     rail,
-                    rail,
-                    false,
                 );
-                m.aabox(
+                m.solid_box(
                     [r0 + 0.1, y - 0.05, top],
                     [r1 - 0.1, y + 0.05, self.height],
                     rail,
-                    rail,
-                    false,
                 );
                 for x in [r0 + 0.35, r1 - 0.35] {
-                    m.aabox(
+                    m.solid_box(
                         [x - 0.04, -y, self.height - 0.04],
                         [x + 0.04, y, self.height],
                         rail,
-                        rail,
-                        false,
                     );
                 }
             }
@@ -309,12 +283,10 @@ impl CarModel {
                 let z0 = self.belt + 0.2;
                 let z1 = z0 + 0.08;
                 for y in [-0.55f32, 0.45] {
-                    m.aabox(
+                    m.solid_box(
                         [-hl + tr * 0.3, y, self.belt],
                         [-hl + tr * 0.3 + 0.1, y + 0.1, z0],
                         wing,
-                        wing,
-                        false,
                     );
                 }
                 m.aabox(

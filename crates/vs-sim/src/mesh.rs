@@ -213,6 +213,11 @@ impl Mesh {
         }
     }
 
+    /// Append an axis-aligned box in one paint, without a bottom face.
+    pub fn solid_box(&mut self, min: [f32; 3], max: [f32; 3], paint: Paint) {
+        self.aabox(min, max, paint, paint, false);
+    }
+
     /// Append an axis-aligned box (no bottom face unless `bottom`).
     pub fn aabox(&mut self, min: [f32; 3], max: [f32; 3], side: Paint, top: Paint, bottom: bool) {
         let ring = |z: f32| {

@@ -252,21 +252,13 @@ impl Policy for DataPolicy {
 mod tests {
     use super::*;
     use crate::cars::CarSet;
-    use crate::city::City;
-    use crate::task::build_driver;
+    use crate::task::tests::core_with;
     use nalgebra::Point3;
-    use std::sync::Arc;
-
-    fn core(params: TaskParams) -> TaskCore {
-        let city = City::generate(&params.city);
-        let driver = build_driver(&params, &city).unwrap();
-        TaskCore::new(Arc::new(params), driver, &city).unwrap()
-    }
 
     #[test]
     fn random_start_poses_keep_the_car_in_the_image_centre() {
         let params = TaskParams::default();
-        let c = core(params.clone());
+        let c = core_with(params.clone());
         let k = params.intrinsics;
         let mut pol = DataPolicy::new(DataPolicyParams::default(), &params, 3);
         let mut azimuths = Vec::new();
@@ -311,7 +303,7 @@ mod tests {
     #[test]
     fn noise_free_policy_converges_to_the_target_around_a_moving_car() {
         let params = TaskParams::default();
-        let mut c = core(params.clone());
+        let mut c = core_with(params.clone());
         let mut pol = DataPolicy::new(
             DataPolicyParams {
                 noise_std: 0.0,
@@ -358,7 +350,7 @@ mod tests {
     #[test]
     fn noisy_actions_are_bounded_seeded_and_have_the_right_spread() {
         let params = TaskParams::default();
-        let c = core(params.clone());
+        let c = core_with(params.clone());
         let s = c.initial_state(CarSet::Train, 2).unwrap();
         let mut a = DataPolicy::new(DataPolicyParams::default(), &params, 77);
         let mut b = DataPolicy::new(DataPolicyParams::default(), &params, 77);

@@ -122,13 +122,14 @@ mod tests {
     use super::*;
     use nalgebra::Point3;
 
+    fn quad(position: [f32; 3], yaw: f32) -> QuadState {
+        QuadState { position, yaw }
+    }
+
     #[test]
     fn step_composes_body_frame_motion_like_isometries() {
         let bounds = ActionBounds::default();
-        let mut q = QuadState {
-            position: [1.0, -2.0, 15.0],
-            yaw: 0.7,
-        };
+        let mut q = quad([1.0, -2.0, 15.0], 0.7);
         let u = [0.3, -0.5, 0.2, 0.4];
         let before = q.world_from_body();
         let realized = q.step(&u, &bounds, 0.1);
@@ -152,10 +153,7 @@ mod tests {
     #[test]
     fn actions_are_clipped_to_the_box() {
         let bounds = ActionBounds::default();
-        let mut q = QuadState {
-            position: [0.0, 0.0, 10.0],
-            yaw: 0.0,
-        };
+        let mut q = quad([0.0, 0.0, 10.0], 0.0);
         let realized = q.step(&[5.0, -3.0, 0.0, 2.0], &bounds, 0.1);
         assert_eq!(realized, [1.0, -1.0, 0.0, 1.0]);
         assert!((q.position[0] - 1.0).abs() < 1e-6 && (q.position[1] + 1.0).abs() < 1e-6);
@@ -165,14 +163,8 @@ mod tests {
     #[test]
     fn velocity_to_reaches_the_target_in_one_step() {
         let bounds = ActionBounds::default();
-        let mut q = QuadState {
-            position: [3.0, 4.0, 12.0],
-            yaw: 3.1,
-        };
-        let target = QuadState {
-            position: [3.4, 3.7, 12.3],
-            yaw: -3.1,
-        };
+        let mut q = quad([3.0, 4.0, 12.0], 3.1);
+        let target = quad([3.4, 3.7, 12.3], -3.1);
         let a = q.velocity_to(&target, 0.1);
         q.step(&bounds.normalize(&a), &bounds, 0.1);
         for i in 0..3 {
@@ -183,10 +175,7 @@ mod tests {
 
     #[test]
     fn camera_sits_in_front_of_the_body_and_looks_down() {
-        let q = QuadState {
-            position: [0.0, 0.0, 15.0],
-            yaw: std::f32::consts::FRAC_PI_2,
-        };
+        let q = quad([0.0, 0.0, 15.0], std::f32::consts::FRAC_PI_2);
         let cam = q.world_from_camera(&CameraMount::default());
         let c = cam * Point3::origin();
         // Yawed to +y: the camera is ~0.087 m north of the body and 0.05 m below it.

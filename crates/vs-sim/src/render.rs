@@ -301,30 +301,8 @@ impl Renderer {
         let bgl = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
             label: Some("vs-sim bgl"),
             entries: &[
-                wgpu::BindGroupLayoutEntry {
-                    binding: 0,
-                    visibility: wgpu::ShaderStages::VERTEX_FRAGMENT,
-                    ty: wgpu::BindingType::Buffer {
-                        ty: wgpu::BufferBindingType::Uniform,
-                        has_dynamic_offset: true,
-                        min_binding_size: wgpu::BufferSize::new(
-                            std::mem::size_of::<ViewUniform>() as u64
-                        ),
-                    },
-                    count: None,
-                },
-                wgpu::BindGroupLayoutEntry {
-                    binding: 1,
-                    visibility: wgpu::ShaderStages::VERTEX_FRAGMENT,
-                    ty: wgpu::BindingType::Buffer {
-                        ty: wgpu::BufferBindingType::Uniform,
-                        has_dynamic_offset: false,
-                        min_binding_size: wgpu::BufferSize::new(
-                            std::mem::size_of::<SceneUniform>() as u64,
-                        ),
-                    },
-                    count: None,
-                },
+                uniform_layout_entry(0, true, std::mem::size_of::<ViewUniform>()),
+                uniform_layout_entry(1, false, std::mem::size_of::<SceneUniform>()),
             ],
         });
         let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
@@ -1314,16 +1292,7 @@ fn prop_mesh(m: &mut Mesh, p: &crate::city::Prop, idx: usize) {
             );
         }
         PropKind::StreetLamp => {
-            m.oriented_box([x, y], p.heading, 0.2, 0.2, [0.0, LAMP_HEIGHT], pole);
-            let (ax, ay) = (x + c * 0.5 * LAMP_ARM, y + s * 0.5 * LAMP_ARM);
-            m.oriented_box(
-                [ax, ay],
-                p.heading,
-                LAMP_ARM,
-                0.12,
-                [LAMP_HEIGHT - 0.12, LAMP_HEIGHT],
-                pole,
-            );
+            pole_and_arm(m, p, [0.2, LAMP_HEIGHT], [LAMP_ARM, 0.12, 0.12], pole);
             let (hx, hy) = (x + c * LAMP_ARM, y + s * LAMP_ARM);
             let lamp = Paint::new([1.0, 0.96, 0.82], mat::LIGHT);
             m.oriented_box(
@@ -1344,16 +1313,7 @@ fn prop_mesh(m: &mut Mesh, p: &crate::city::Prop, idx: usize) {
             );
         }
         PropKind::TrafficLight => {
-            m.oriented_box([x, y], p.heading, 0.26, 0.26, [0.0, SIGNAL_HEIGHT], pole);
-            let (ax, ay) = (x + c * 0.5 * SIGNAL_ARM, y + s * 0.5 * SIGNAL_ARM);
-            m.oriented_box(
-                [ax, ay],
-                p.heading,
-                SIGNAL_ARM,
-                0.16,
-                [SIGNAL_HEIGHT - 0.2, SIGNAL_HEIGHT],
-                pole,
-            );
+            pole_and_arm(m, p, [0.26, SIGNAL_HEIGHT], [SIGNAL_ARM, 0.16, 0.2], pole);
             // Signal head near the arm's end, lenses facing the approaching traffic
             // (direction heading + 90 degrees).
             let (hx, hy) = (x + c * (SIGNAL_ARM - 0.6), y + s * (SIGNAL_ARM - 0.6));
@@ -1376,6 +1336,43 @@ fn prop_mesh(m: &mut Mesh, p: &crate::city::Prop, idx: usize) {
             }
         }
     }
+}
+
+/// A uniform-buffer binding both shader stages read, `size` bytes per binding.
+fn uniform_layout_entry(
+    binding: u32,
+    has_dynamic_offset: bool,
+    size: usize,
+) -> wgpu::BindGroupLayoutEntry {
+    wgpu::BindGroupLayoutEntry {
+        binding,
+        visibility: wgpu::ShaderStages::VERTEX_FRAGMENT,
+        ty: wgpu::BindingType::Buffer {
+            ty: wgpu::BufferBindingType::Uniform,
+            has_dynamic_offset,
+            min_binding_size: wgpu::BufferSize::new(size as u64),
+        },
+        count: None,
+    }
+}
+
+/// A square pole at the prop's foot, `pole` = (side, height), and an arm along its heading
+/// from the pole's axis out to `arm[0]`, `arm[1]` wide and `arm[2]` thick, flush with the
+/// pole's top.
+fn pole_and_arm(m: &mut Mesh, p: &crate::city::Prop, pole: [f32; 2], arm: [f32; 3], paint: Paint) {
+    let [x, y, _] = p.position;
+    let (s, c) = p.heading.sin_cos();
+    let [side, height] = pole;
+    m.oriented_box([x, y], p.heading, side, side, [0.0, height], paint);
+    let (ax, ay) = (x + c * 0.5 * arm[0], y + s * 0.5 * arm[0]);
+    m.oriented_box(
+        [ax, ay],
+        p.heading,
+        arm[0],
+        arm[1],
+        [height - arm[2], height],
+        paint,
+    );
 }
 
 /// Cell boundaries along one axis: cut at the midlines between consecutive roads (so every

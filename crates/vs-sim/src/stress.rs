@@ -228,20 +228,16 @@ mod tests {
 
     #[test]
     fn exposure_scales_and_noise_is_seeded() {
-        let dark = StressParams {
-            exposure: 0.5,
-            ..StressParams::default()
-        };
-        let mut rgb = vec![0u8, 10, 100, 255];
-        dark.apply_image(&mut rgb, 0, 0, 0);
-        assert_eq!(rgb, vec![0, 5, 50, 128]);
-        let bright = StressParams {
-            exposure: 2.0,
-            ..StressParams::default()
-        };
-        let mut rgb = vec![0u8, 10, 100, 255];
-        bright.apply_image(&mut rgb, 0, 0, 0);
-        assert_eq!(rgb, vec![0, 20, 200, 255]);
+        // Darker, then brighter (saturating at 255).
+        for (exposure, want) in [(0.5, [0u8, 5, 50, 128]), (2.0, [0, 20, 200, 255])] {
+            let stress = StressParams {
+                exposure,
+                ..StressParams::default()
+            };
+            let mut rgb = vec![0u8, 10, 100, 255];
+            stress.apply_image(&mut rgb, 0, 0, 0);
+            assert_eq!(rgb, want, "exposure {exposure}");
+        }
         let noisy = StressParams {
             image_noise: 8.0,
             ..StressParams::default()

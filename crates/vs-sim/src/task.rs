@@ -680,6 +680,17 @@ impl TaskCore {
 /// A renderer shared by several tasks.
 pub type SharedRenderer = Arc<Mutex<Renderer>>;
 
+/// Draw `views` into `frames` with a shared renderer, held for this call only.
+pub(crate) fn render_shared(
+    renderer: &SharedRenderer,
+    views: &[View],
+    frames: &mut Vec<Frame>,
+) -> Result<(), TaskError> {
+    let mut r = renderer.lock().map_err(|_| TaskError::RendererPoisoned)?;
+    r.render_into(views, frames)?;
+    Ok(())
+}
+
 /// Build the city of `params` and a renderer for it.
 pub fn build_world(params: &TaskParams) -> Result<(Arc<City>, SharedRenderer), TaskError> {
     params.validate()?;
@@ -798,12 +809,7 @@ impl CarFollowing {
                 self.views.push(s.goal_view);
             }
         }
-        let mut r = self
-            .renderer
-            .lock()
-            .map_err(|_| TaskError::RendererPoisoned)?;
-        r.render_into(&self.views, &mut self.frames)?;
-        drop(r);
+        render_shared(&self.renderer, &self.views, &mut self.frames)?;
         let stress = &self.core.params().stress;
         if let Some(s) = self.core.state() {
             for (i, f) in self.frames.iter_mut().enumerate().take(self.views.len()) {
@@ -865,11 +871,12 @@ impl TaskCore {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use std::sync::OnceLock;
 
-    fn core_with(params: TaskParams) -> TaskCore {
+    /// A core with its own city (the policy tests use it too).
+    pub(crate) fn core_with(params: TaskParams) -> TaskCore {
         let city = City::generate(&params.city);
         let driver = build_driver(&params, &city).unwrap();
         TaskCore::new(Arc::new(params), driver, &city).unwrap()

@@ -13,8 +13,8 @@ use crate::cars::CarSet;
 use crate::city::City;
 use crate::frame::{Frame, View};
 use crate::task::{
-    build_driver, build_world, validate_action, GroundTruth, SharedRenderer, StepInfo, TaskCore,
-    TaskError, TaskParams, TaskState,
+    build_driver, build_world, render_shared, validate_action, GroundTruth, SharedRenderer,
+    StepInfo, TaskCore, TaskError, TaskParams, TaskState,
 };
 
 /// One task's result of a [`VecCarFollowing::step`].
@@ -178,12 +178,7 @@ impl VecCarFollowing {
                 self.views.push(goal_view);
             }
         }
-        let mut r = self
-            .renderer
-            .lock()
-            .map_err(|_| TaskError::RendererPoisoned)?;
-        r.render_into(&self.views, &mut self.rendered)?;
-        drop(r);
+        render_shared(&self.renderer, &self.views, &mut self.rendered)?;
         let mut next = 0;
         for (&i, goal) in self.slots.iter().zip(&goal_at) {
             std::mem::swap(&mut self.obs[i], &mut self.rendered[next]);
@@ -272,11 +267,7 @@ impl VecCarFollowing {
             }
         }
         if !self.views.is_empty() {
-            let mut r = self
-                .renderer
-                .lock()
-                .map_err(|_| TaskError::RendererPoisoned)?;
-            r.render_into(&self.views, &mut self.rendered)?;
+            render_shared(&self.renderer, &self.views, &mut self.rendered)?;
         }
         for (k, &i) in self.slots.iter().enumerate() {
             std::mem::swap(&mut self.obs[i], &mut self.rendered[k]);

@@ -35,8 +35,60 @@ fn differing_pixels(a: &Frame, b: &Frame) -> usize {
         .count()
 }
 
+/// An overview from high above: 60 m over the follow view of a car at an intersection.
+fn overview(city: &City) -> View {
+    let (xs, ys) = (&city.roads.xs, &city.roads.ys);
+    let mut high = follow_view(&car_pose(xs[2], ys[2], 0.6), 0);
+    high.world_from_camera.translation.vector.z += 60.0;
+    high
+}
+
 fn cam_point(v: &View, p: Point3<f32>) -> Point3<f32> {
     v.world_from_camera.inverse() * p
+}
+
+/// Image-plane bounds (min, max) of car-frame points, posed and projected through `view`.
+fn projected_bounds(
+    k: &CameraIntrinsics,
+    view: &View,
+    points: impl IntoIterator<Item = [f32; 3]>,
+) -> ([f32; 2], [f32; 2]) {
+    let (mut lo, mut hi) = ([f32::MAX; 2], [f32::MIN; 2]);
+    for c in points {
+        let p = cam_point(view, view.world_from_car * Point3::from(c));
+        let [u, v] = k.project(&p).unwrap();
+        lo = [lo[0].min(u), lo[1].min(v)];
+        hi = [hi[0].max(u), hi[1].max(v)];
+    }
+    (lo, hi)
+}
+
+/// Asserts that the mask bbox `bb` is within a pixel of the projection of car `model`'s
+/// mesh vertices (the exact silhouette extremes; the contact shadow left out). `context`
+/// starts the failure message.
+fn assert_mask_matches_mesh(
+    k: &CameraIntrinsics,
+    view: &View,
+    model: usize,
+    bb: [u32; 4],
+    context: &str,
+) {
+    let vertices = car_meshes()[model].vertices.iter();
+    let body = vertices.filter(|v| v.material & 0xff != mat::SHADOW);
+    let (lo, hi) = projected_bounds(k, view, body.map(|v| v.pos));
+    // Pixel i is covered when its centre i + 0.5 lies inside.
+    let expect = [
+        (lo[0] - 0.5).ceil(),
+        (lo[1] - 0.5).ceil(),
+        (hi[0] - 0.5).floor(),
+        (hi[1] - 0.5).floor(),
+    ];
+    for i in 0..4 {
+        assert!(
+            (bb[i] as f32 - expect[i]).abs() <= 1.0,
+            "{context}mask bbox {bb:?} vs projected mesh {expect:?}"
+        );
+    }
 }
 
 #[test]
@@ -70,40 +122,9 @@ fn follow_view_centres_the_car_and_mask_matches_projection() {
         );
         let f = &r.render(&[view]).unwrap()[0];
         let bb = f.car_bbox().expect("car visible");
-        // Projection of the actual mesh vertices: the exact silhouette extremes.
-        let mesh = &car_meshes()[model];
-        let (mut lo, mut hi) = ([f32::MAX; 2], [f32::MIN; 2]);
-        for v in mesh
-            .vertices
-            .iter()
-            .filter(|v| v.material & 0xff != mat::SHADOW)
-        {
-            let p = cam_point(&view, view.world_from_car * Point3::from(v.pos));
-            let [u, vv] = k.project(&p).unwrap();
-            lo = [lo[0].min(u), lo[1].min(vv)];
-            hi = [hi[0].max(u), hi[1].max(vv)];
-        }
-        // Pixel i is covered when its centre i + 0.5 lies inside.
-        let expect = [
-            (lo[0] - 0.5).ceil(),
-            (lo[1] - 0.5).ceil(),
-            (hi[0] - 0.5).floor(),
-            (hi[1] - 0.5).floor(),
-        ];
-        for i in 0..4 {
-            assert!(
-                (bb[i] as f32 - expect[i]).abs() <= 1.0,
-                "model {model}: mask bbox {bb:?} vs projected mesh {expect:?}"
-            );
-        }
+        assert_mask_matches_mesh(&k, &view, model, bb, &format!("model {model}: "));
         // ... and it sits inside the projection of the 3D box, within ~2 px of it.
-        let (mut blo, mut bhi) = ([f32::MAX; 2], [f32::MIN; 2]);
-        for c in car_models()[model].bbox_corners() {
-            let p = cam_point(&view, view.world_from_car * Point3::from(c));
-            let [u, vv] = k.project(&p).unwrap();
-            blo = [blo[0].min(u), blo[1].min(vv)];
-            bhi = [bhi[0].max(u), bhi[1].max(vv)];
-        }
+        let (blo, bhi) = projected_bounds(&k, &view, car_models()[model].bbox_corners());
         assert!(bb[0] as f32 >= blo[0] - 1.0 && bb[2] as f32 <= bhi[0] + 1.0);
         assert!(bb[1] as f32 >= blo[1] - 1.0 && bb[3] as f32 <= bhi[1] + 1.0);
         assert!(
@@ -302,34 +323,30 @@ fn write_sample_pngs() {
     let mut g = renderer();
     let (city, r) = &mut *g;
     let (xs, ys) = (city.roads.xs.clone(), city.roads.ys.clone());
-    let mut views: Vec<View> = (0..10)
-        .map(|m| {
-            // Different places: mid-block, approaching an intersection, in one, other lanes,
-            // north-bound and south-bound roads.
-            let pose = match m {
-                0 => lane_pose(city, 1),
-                1 => car_pose(xs[2] - 14.0, ys[1] - 2.0, 0.0),
-                2 => car_pose(xs[3] + 2.0, ys[2] - 6.0, 0.0),
-                3 => car_pose(
-                    xs[1] + 4.0,
-                    0.5 * (ys[2] + ys[3]),
-                    std::f32::consts::FRAC_PI_2,
-                ),
-                4 => car_pose(xs[2] + 6.0, ys[3] - 10.0, std::f32::consts::FRAC_PI_2),
-                5 => car_pose(xs[4] - 3.0, ys[2] + 20.0, -std::f32::consts::FRAC_PI_2),
-                6 => car_pose(xs[0] + 3.0, ys[0] + 30.0, std::f32::consts::FRAC_PI_2),
-                7 => car_pose(xs[2] + 30.0, ys[4] + 3.0, std::f32::consts::PI),
-                8 => car_pose(xs[1] + 0.5 * (xs[2] - xs[1]), ys[5] - 5.0, 0.0),
-                _ => car_pose(xs[5] - 20.0, ys[3] - 4.0, 0.0),
-            };
-            follow_view(&pose, m)
-        })
+    // Car model m at place m: mid-block, approaching an intersection, in one, other lanes,
+    // north-bound and south-bound roads.
+    let poses = [
+        lane_pose(city, 1),
+        car_pose(xs[2] - 14.0, ys[1] - 2.0, 0.0),
+        car_pose(xs[3] + 2.0, ys[2] - 6.0, 0.0),
+        car_pose(
+            xs[1] + 4.0,
+            0.5 * (ys[2] + ys[3]),
+            std::f32::consts::FRAC_PI_2,
+        ),
+        car_pose(xs[2] + 6.0, ys[3] - 10.0, std::f32::consts::FRAC_PI_2),
+        car_pose(xs[4] - 3.0, ys[2] + 20.0, -std::f32::consts::FRAC_PI_2),
+        car_pose(xs[0] + 3.0, ys[0] + 30.0, std::f32::consts::FRAC_PI_2),
+        car_pose(xs[2] + 30.0, ys[4] + 3.0, std::f32::consts::PI),
+        car_pose(xs[1] + 0.5 * (xs[2] - xs[1]), ys[5] - 5.0, 0.0),
+        car_pose(xs[5] - 20.0, ys[3] - 4.0, 0.0),
+    ];
+    let mut views: Vec<View> = poses
+        .iter()
+        .enumerate()
+        .map(|(m, pose)| follow_view(pose, m))
         .collect();
-    // An overview from high above.
-    let p = car_pose(xs[2], ys[2], 0.6);
-    let mut high = follow_view(&p, 0);
-    high.world_from_camera.translation.vector.z += 60.0;
-    views.push(high);
+    views.push(overview(city));
     // A data-collection style pose: low, from the side (azimuth 80 degrees off the back).
     let car = car_pose(0.5 * (xs[2] + xs[3]), ys[2] - 4.0, 0.0);
     let (h, az) = (12.0f32, 80f32.to_radians());
@@ -507,9 +524,7 @@ fn culling_changes_no_pixel_and_draws_a_small_part_of_the_city() {
         })
         .collect();
     // Plus a high overview and a horizon view that sees the sky.
-    let mut high = follow_view(&car_pose(xs[2], ys[2], 0.6), 0);
-    high.world_from_camera.translation.vector.z += 60.0;
-    views.push(high);
+    views.push(overview(city));
     let level = Isometry3::from_parts(
         Translation3::new(xs[1], ys[1] - 5.0, 10.0),
         UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 0.3),
@@ -587,29 +602,7 @@ fn other_image_sizes_keep_the_projection() {
     let f = &r.render(&[view]).unwrap()[0];
     assert_eq!((f.width, f.height, f.rgb.len()), (96, 64, 96 * 64 * 3));
     let bb = f.car_bbox().expect("car visible");
-    let (mut lo, mut hi) = ([f32::MAX; 2], [f32::MIN; 2]);
-    for v in car_meshes()[4]
-        .vertices
-        .iter()
-        .filter(|v| v.material & 0xff != mat::SHADOW)
-    {
-        let p = cam_point(&view, view.world_from_car * Point3::from(v.pos));
-        let [u, vv] = k.project(&p).unwrap();
-        lo = [lo[0].min(u), lo[1].min(vv)];
-        hi = [hi[0].max(u), hi[1].max(vv)];
-    }
-    let expect = [
-        (lo[0] - 0.5).ceil(),
-        (lo[1] - 0.5).ceil(),
-        (hi[0] - 0.5).floor(),
-        (hi[1] - 0.5).floor(),
-    ];
-    for i in 0..4 {
-        assert!(
-            (bb[i] as f32 - expect[i]).abs() <= 1.0,
-            "mask bbox {bb:?} vs projected mesh {expect:?}"
-        );
-    }
+    assert_mask_matches_mesh(&k, &view, 4, bb, "");
     // The car origin projects to the principal point.
     let o = cam_point(&view, Point3::from(view.world_from_car.translation.vector));
     let [u, v] = k.project(&o).unwrap();
