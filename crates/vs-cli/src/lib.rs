@@ -31,24 +31,31 @@ pub fn method_parser() -> impl TypedValueParser<Value = Method> {
     })
 }
 
+/// A clap value parser for a flag of type `T` in `range` (its error names the range).
+fn value_in<T>(
+    range: RangeInclusive<T>,
+) -> impl Fn(&str) -> Result<T, String> + Clone + Send + Sync + 'static
+where
+    T: std::str::FromStr + PartialOrd + std::fmt::Display + Clone + Send + Sync + 'static,
+{
+    move |s: &str| match s.trim().parse::<T>() {
+        Ok(v) if range.contains(&v) => Ok(v),
+        _ => Err(format!("valid {}..={}", range.start(), range.end())),
+    }
+}
+
 /// A clap value parser for an integer flag in `range` (its error names the range).
 pub fn int_in(
     range: RangeInclusive<usize>,
 ) -> impl Fn(&str) -> Result<usize, String> + Clone + Send + Sync + 'static {
-    move |s: &str| match s.trim().parse::<usize>() {
-        Ok(v) if range.contains(&v) => Ok(v),
-        _ => Err(format!("valid {}..={}", range.start(), range.end())),
-    }
+    value_in(range)
 }
 
 /// A clap value parser for a number flag in `range` (NaN is never in it).
 pub fn float_in(
     range: RangeInclusive<f32>,
 ) -> impl Fn(&str) -> Result<f32, String> + Clone + Send + Sync + 'static {
-    move |s: &str| match s.trim().parse::<f32>() {
-        Ok(v) if range.contains(&v) => Ok(v),
-        _ => Err(format!("valid {}..={}", range.start(), range.end())),
-    }
+    value_in(range)
 }
 
 /// A clap value parser for a seed (any u64).

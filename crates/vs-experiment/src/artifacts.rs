@@ -189,11 +189,7 @@ pub fn obtain_dataset(
         );
         Ok(ds)
     };
-    let r = cache::load_or_build(path, "dynamics data", &load, &mut build)?;
-    if r.1 == Obtained::Reused {
-        eprintln!("dynamics data: reusing {}", path.display());
-    }
-    Ok(r)
+    load_or_build_saying_reuse(path, "dynamics data", &load, &mut build)
 }
 
 /// Load the cached features of `ds` or compute (and cache) them with `extractor`.
@@ -253,9 +249,19 @@ pub fn obtain_features(
         );
         Ok(f)
     };
-    let r = cache::load_or_build(path, "features", &load, &mut build)?;
+    load_or_build_saying_reuse(path, "features", &load, &mut build)
+}
+
+/// [`cache::load_or_build`], saying on stderr when the cached `what` is reused.
+fn load_or_build_saying_reuse<T>(
+    path: &Path,
+    what: &str,
+    load: &dyn Fn(&Path) -> Result<T>,
+    build: &mut dyn FnMut() -> Result<T>,
+) -> Result<(T, Obtained)> {
+    let r = cache::load_or_build(path, what, load, build)?;
     if r.1 == Obtained::Reused {
-        eprintln!("features: reusing {}", path.display());
+        eprintln!("{what}: reusing {}", path.display());
     }
     Ok(r)
 }

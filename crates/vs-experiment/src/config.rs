@@ -246,8 +246,7 @@ impl RunConfig {
     /// feedforward), and the methods of its comparison (zero, unweighted, CEM on the
     /// unweighted servo, FQI).
     pub fn paper() -> Self {
-        Self::from_toml_over(PAPER_CONFIG, &Self::default())
-            .expect("configs/paper.toml applies onto the base config")
+        Self::from_toml(PAPER_CONFIG).expect("configs/paper.toml applies onto the base config")
     }
 
     /// The feature storage type: `feature_dtype`, or f32 for pixels and f16 otherwise.
@@ -451,8 +450,13 @@ impl RunConfig {
     pub fn from_file(path: &std::path::Path) -> anyhow::Result<RunConfig> {
         let text = std::fs::read_to_string(path)
             .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-        Self::from_toml_over(&text, &Self::default())
-            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
+        Self::from_toml(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
+    }
+
+    /// A config file's TOML applied onto the base config ([`RunConfig::default`]), as
+    /// [`RunConfig::from_file`] reads it.
+    pub fn from_toml(text: &str) -> Result<RunConfig, OverrideError> {
+        Self::from_toml_over(text, &Self::default())
     }
 
     /// A config file's TOML applied onto `base` (every entry point's is
@@ -477,6 +481,11 @@ impl RunConfig {
 mod tests {
     use super::*;
 
+    /// The error of the config file `text` (over the base config), as its message.
+    fn error_of(text: &str) -> String {
+        RunConfig::from_toml(text).unwrap_err().to_string()
+    }
+
     #[test]
     fn a_config_file_changes_only_its_keys_of_the_base() {
         let base = RunConfig::default();
@@ -499,9 +508,7 @@ mod tests {
             "{e}"
         );
         // A wrong type names its line.
-        let e = RunConfig::from_toml_over("\nn_test = \"many\"\n", &base)
-            .unwrap_err()
-            .to_string();
+        let e = error_of("\nn_test = \"many\"\n");
         assert!(e.starts_with("line 2 (n_test = \"many\"): "), "{e}");
     }
 
@@ -547,11 +554,9 @@ mod tests {
     #[test]
     fn the_servo_is_one_table_and_moved_keys_say_where_they_went() {
         let base = RunConfig::default();
-        let c = RunConfig::from_toml_over(
-            "[servo]\nmode = \"exact\"\nwindow = 0.0625\nfeedforward = 0\n",
-            &base,
-        )
-        .unwrap();
+        let c =
+            RunConfig::from_toml("[servo]\nmode = \"exact\"\nwindow = 0.0625\nfeedforward = 0\n")
+                .unwrap();
         assert_eq!(
             c.servo,
             "mode=exact,window=0.0625,feedforward=0".parse().unwrap()
@@ -568,22 +573,18 @@ mod tests {
             ("[fqi]\nmode = \"Exact\"\n", "servo.mode"),
             ("[cem]\nmode = \"Clip\"\n", "servo.mode"),
         ] {
-            let e = RunConfig::from_toml_over(old, &base)
-                .unwrap_err()
-                .to_string();
+            let e = error_of(old);
             assert!(e.contains(new), "{old}: {e}");
         }
         // The old spelling of the exact box solve reads as it, and says so.
         let _ = vs_dynamics::servo::take_spelling_notes();
-        let c = RunConfig::from_toml_over("[servo]\nmode = \"box\"\n", &base).unwrap();
+        let c = RunConfig::from_toml("[servo]\nmode = \"box\"\n").unwrap();
         assert_eq!(c.servo.mode, vs_dynamics::servo::BoxMode::Exact);
         assert_eq!(
             vs_dynamics::servo::take_spelling_notes(),
             [vs_dynamics::servo::BOX_SPELLING_NOTE]
         );
-        let e = RunConfig::from_toml_over("[servo]\nwindw = 0.1\n", &base)
-            .unwrap_err()
-            .to_string();
+        let e = error_of("[servo]\nwindw = 0.1\n");
         assert!(e.contains("servo.windw"), "{e}");
     }
 

@@ -1,6 +1,9 @@
 //! The `[imitate]` table (issue 35): its keys parse, bad values are config errors naming the
 //! key, and `imitate` is a method of `--methods`.
 
+mod common;
+
+use common::{config, refused};
 use vs_baselines::Variant;
 use vs_experiment::config::{Method, RunConfig};
 use vs_fqi::imitate::FirstActor;
@@ -8,11 +11,9 @@ use vs_fqi::imitate::FirstActor;
 #[test]
 fn imitate_keys_parse_and_bad_values_name_the_key() {
     let base = RunConfig::default();
-    let cfg = RunConfig::from_toml_over(
+    let cfg = config(
         "methods = [\"unweighted\", \"imitate\"]\n[imitate]\nrounds = 4\nrollouts_per_round = 15\nreg = 0.5\nfirst = \"student\"\nteacher = \"pbvs-next-pose\"\nteacher_gain = 0.8\n",
-        &base,
-    )
-    .unwrap();
+    );
     cfg.validate().unwrap();
     assert_eq!(cfg.methods, vec![Method::Unweighted, Method::Imitate]);
     let im = &cfg.imitate;
@@ -24,8 +25,8 @@ fn imitate_keys_parse_and_bad_values_name_the_key() {
     assert_eq!(base.imitate.teacher, Variant::IbvsBbox);
     assert_eq!(base.imitate.teacher_gain, 1.30);
     assert_eq!("imitate".parse::<Method>(), Ok(Method::Imitate));
-    assert!(RunConfig::from_toml_over("[imitate]\nepochs = 3\n", &base).is_err());
-    assert!(RunConfig::from_toml_over("[imitate]\nteacher = \"oracle\"\n", &base).is_err());
+    assert!(RunConfig::from_toml("[imitate]\nepochs = 3\n").is_err());
+    assert!(RunConfig::from_toml("[imitate]\nteacher = \"oracle\"\n").is_err());
     for (key, toml) in [
         ("imitate.rounds", "[imitate]\nrounds = 0\n"),
         (
@@ -45,8 +46,6 @@ fn imitate_keys_parse_and_bad_values_name_the_key() {
             "[imitate]\nresidual_episodes = 5000\n",
         ),
     ] {
-        let cfg = RunConfig::from_toml_over(toml, &base).unwrap();
-        let e = cfg.validate().unwrap_err();
-        assert_eq!(e.key, key, "{e}");
+        refused(toml, key);
     }
 }

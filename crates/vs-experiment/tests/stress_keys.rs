@@ -1,17 +1,18 @@
 //! The stress knobs as run-config keys (issue 36): `[task.stress]` parses, its bad values are
 //! errors naming the key, and the default config serializes as before (no `stress` key).
 
+mod common;
+
+use common::{config, refused};
 use vs_experiment::config::RunConfig;
 use vs_experiment::validate::limits;
 
 #[test]
 fn stress_keys_parse_and_bad_values_name_the_key() {
     let base = RunConfig::default();
-    let cfg = RunConfig::from_toml_over(
+    let cfg = config(
         "[task]\ncar_speed = 2.5\n[task.stress]\naction_delay = 2\nimage_noise = 8.0\nexposure = 0.5\n",
-        &base,
-    )
-    .unwrap();
+    );
     assert_eq!(cfg.task.stress.action_delay, 2);
     assert_eq!(
         (cfg.task.stress.image_noise, cfg.task.stress.exposure),
@@ -19,7 +20,7 @@ fn stress_keys_parse_and_bad_values_name_the_key() {
     );
     assert_eq!(cfg.task.car_speed, 2.5);
     cfg.validate().unwrap();
-    assert!(RunConfig::from_toml_over("[task.stress]\nlatency = 1\n", &base).is_err());
+    assert!(RunConfig::from_toml("[task.stress]\nlatency = 1\n").is_err());
     for (key, toml) in [
         (
             "task.stress.action_delay",
@@ -37,10 +38,7 @@ fn stress_keys_parse_and_bad_values_name_the_key() {
         ("task.stress.exposure", "[task.stress]\nexposure = 20.0\n"),
         ("task.car_speed", "[task]\ncar_speed = -4.0\n"),
     ] {
-        let c = RunConfig::from_toml_over(toml, &base).unwrap();
-        let e = c.validate().unwrap_err();
-        assert_eq!(e.key, key, "{toml}: {e}");
-        assert!(e.to_string().contains(key), "{e}");
+        refused(toml, key);
     }
     assert_eq!(*limits::ACTION_DELAY.end(), 50);
     // The default config writes the knobs (so that they are known keys) ...
@@ -53,7 +51,7 @@ fn stress_keys_parse_and_bad_values_name_the_key() {
         keys[0], EXPECTED_DATA_KEY,
         "the default run's data key changed"
     );
-    let stressed = RunConfig::from_toml_over("[task.stress]\nimage_noise = 1.0\n", &base).unwrap();
+    let stressed = config("[task.stress]\nimage_noise = 1.0\n");
     assert_ne!(
         vs_experiment::artifacts::cache_keys(&stressed, "fp").unwrap()[0],
         keys[0]
@@ -71,13 +69,11 @@ const EXPECTED_DATA_KEY: &str = "ac80200e8e0b942c";
 #[test]
 fn traffic_key_parses_is_checked_and_leaves_old_keys_alone() {
     let base = RunConfig::default();
-    let cfg = RunConfig::from_toml_over("[task.stress]\ntraffic = 8\n", &base).unwrap();
+    let cfg = config("[task.stress]\ntraffic = 8\n");
     assert_eq!(cfg.task.stress.traffic, 8);
     cfg.validate().unwrap();
     assert_eq!(*limits::TRAFFIC.end(), 12);
-    let bad = RunConfig::from_toml_over("[task.stress]\ntraffic = 13\n", &base).unwrap();
-    let e = bad.validate().unwrap_err();
-    assert_eq!(e.key, "task.stress.traffic", "{e}");
+    let e = refused("[task.stress]\ntraffic = 13\n", "task.stress.traffic");
     assert!(e.to_string().contains("0..=12"), "{e}");
     // The default config names the knob (a known key) and keeps its cache key.
     let text = toml::to_string(&base).unwrap();
@@ -86,10 +82,8 @@ fn traffic_key_parses_is_checked_and_leaves_old_keys_alone() {
     let keys = vs_experiment::artifacts::cache_keys(&base, "fp").unwrap();
     assert_eq!(keys[0], EXPECTED_DATA_KEY);
     // A stressed config without traffic: the same key with the knob spelt out as 0.
-    let noisy = RunConfig::from_toml_over("[task.stress]\nimage_noise = 1.0\n", &base).unwrap();
-    let noisy0 =
-        RunConfig::from_toml_over("[task.stress]\nimage_noise = 1.0\ntraffic = 0\n", &base)
-            .unwrap();
+    let noisy = config("[task.stress]\nimage_noise = 1.0\n");
+    let noisy0 = config("[task.stress]\nimage_noise = 1.0\ntraffic = 0\n");
     let k = vs_experiment::artifacts::cache_keys(&noisy, "fp").unwrap();
     assert_eq!(
         k,

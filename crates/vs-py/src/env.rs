@@ -168,29 +168,16 @@ impl PyVecTask {
     /// float32 (n, H, W), camera-frame Z in metres, inf where nothing was drawn.
     #[pyo3(signature = (goal=false))]
     fn depths<'py>(&self, py: Python<'py>, goal: bool) -> PyResult<Bound<'py, PyAny>> {
-        let (n, (h, w)) = (self.env.len(), self.size);
-        let mut data = Vec::with_capacity(n * h * w);
-        for i in 0..n {
-            data.extend_from_slice(&self.frame(i, goal).depth);
-        }
-        Ok(to_numpy(py, data, &[n, h, w])?.into_any())
+        self.planes(py, goal, |f, data| data.extend_from_slice(&f.depth))
     }
 
     /// Instance masks of the latest images (or of the goal images): uint8 (n, H, W), 1 where
     /// the target car is visible, 0 elsewhere (the instance-id render target).
     #[pyo3(signature = (goal=false))]
     fn instance_masks<'py>(&self, py: Python<'py>, goal: bool) -> PyResult<Bound<'py, PyAny>> {
-        let (n, (h, w)) = (self.env.len(), self.size);
-        let mut data = Vec::with_capacity(n * h * w);
-        for i in 0..n {
-            data.extend(
-                self.frame(i, goal)
-                    .instance
-                    .iter()
-                    .map(|&v| u8::from(v == INSTANCE_CAR)),
-            );
-        }
-        Ok(to_numpy(py, data, &[n, h, w])?.into_any())
+        self.planes(py, goal, |f, data| {
+            data.extend(f.instance.iter().map(|&v| u8::from(v == INSTANCE_CAR)))
+        })
     }
 
     /// Ground truth of every task after the last step or reset, as a dict of arrays:
@@ -261,6 +248,22 @@ impl PyVecTask {
         }
     }
 
+    /// One (H, W) plane per task of the latest images (or of the goal images), stacked to
+    /// (n, H, W): `plane` appends a frame's to the data.
+    fn planes<'py, T: numpy::Element>(
+        &self,
+        py: Python<'py>,
+        goal: bool,
+        plane: impl Fn(&Frame, &mut Vec<T>),
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let (n, (h, w)) = (self.env.len(), self.size);
+        let mut data = Vec::with_capacity(n * h * w);
+        for i in 0..n {
+            plane(self.frame(i, goal), &mut data);
+        }
+        Ok(to_numpy(py, data, &[n, h, w])?.into_any())
+    }
+
     fn frames<'py>(
         &self,
         py: Python<'py>,
@@ -269,13 +272,7 @@ impl PyVecTask {
     ) -> PyResult<Bound<'py, PyAny>> {
         let n = self.env.len();
         let (h, w) = self.size;
-        let frame = |i: usize| {
-            if goal {
-                &self.env.goal(i).rgb
-            } else {
-                &self.env.observation(i).rgb
-            }
-        };
+        let frame = |i: usize| &self.frame(i, goal).rgb;
         match out {
             Some(o) => {
                 // Validate, then write in place.

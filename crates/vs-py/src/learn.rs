@@ -967,14 +967,7 @@ pub fn imitate<'py>(
     let p: vs_experiment::imitate::ImitateConfig = merged(params, "imitate")?;
     let (on, ex, slot) = on_model(model, features, task, parallel, progress, servo)?;
     let r = run_long(py, &slot, || on.imitate(ex, p))?;
-    let d = from_json(py, &r)?;
-    d.set_item(
-        "best_theta",
-        PyTheta {
-            inner: r.result.best_theta.clone(),
-        },
-    )?;
-    Ok(d)
+    learned(py, &r, &r.result.best_theta)
 }
 
 /// Mean +- standard error of trajectory cost of the servo with `theta` (None: the zero-action

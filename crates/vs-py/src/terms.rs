@@ -8,7 +8,7 @@ use vs_dynamics::features::{FeatureMaps, FeaturePyramid, Standardizer};
 use vs_dynamics::servo::{ChannelTerms, Theta};
 use vs_dynamics::{Parallelism, ServoPolicy};
 
-use crate::arrays::{finite_f32, to_numpy};
+use crate::arrays::{finite_f32, to_numpy, Checked};
 use crate::errors::{guard, AnyError, IntoPy};
 use crate::learn::PyModel;
 
@@ -34,20 +34,9 @@ pub fn servo_terms<'py>(
 ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>, Bound<'py, PyAny>)> {
     let d = &model.inner.dynamics;
     let (c, (h, w)) = (d.channels, d.level_sizes()[0]);
-    let layout = format!("(N, {c}, {h}, {w}) float32");
-    let f = finite_f32(
-        features,
-        "features",
-        &layout,
-        &[None, Some(c), Some(h), Some(w)],
-    )?;
+    let f = feature_batch(features, "features", ("N", None), c, (h, w))?;
     let n = f.shape[0];
-    let g = finite_f32(
-        goals,
-        "goals",
-        &layout,
-        &[Some(n), Some(c), Some(h), Some(w)],
-    )?;
+    let g = feature_batch(goals, "goals", ("N", Some(n)), c, (h, w))?;
     let std = model
         .inner
         .standardizer
@@ -105,14 +94,20 @@ pub struct PyServoTermsBatch {
     n_cl: usize,
 }
 
-impl PyServoTermsBatch {
-    fn layout(&self, rows: &str) -> String {
-        format!(
-            "({rows}, {}, {}, {}) float32",
-            self.channels, self.size.0, self.size.1
-        )
-    }
+/// `obj` as a finite float32 (rows, c, h, w) batch of raw features: `rows` is its name in the
+/// error's layout and its count (None: any).
+fn feature_batch<'py>(
+    obj: &Bound<'py, PyAny>,
+    name: &str,
+    (label, rows): (&str, Option<usize>),
+    c: usize,
+    (h, w): (usize, usize),
+) -> PyResult<Checked<'py, f32>> {
+    let layout = format!("({label}, {c}, {h}, {w}) float32");
+    finite_f32(obj, name, &layout, &[rows, Some(c), Some(h), Some(w)])
+}
 
+impl PyServoTermsBatch {
     fn pyramid(&self, data: &[f32], i: usize) -> Result<FeaturePyramid, AnyError> {
         row_pyramid(data, i, self.channels, self.size, &self.std, self.n_levels)
     }
@@ -165,14 +160,8 @@ impl PyServoTermsBatch {
     /// New goals (raw goal features float32 (k, C, h, w)) for the tasks `indices` (a new
     /// episode each: the feedforward's state is cleared).
     fn set_goals(&mut self, indices: Vec<usize>, goals: &Bound<'_, PyAny>) -> PyResult<()> {
-        let layout = self.layout("k");
-        let (c, (h, w)) = (self.channels, self.size);
-        let g = finite_f32(
-            goals,
-            "goals",
-            &layout,
-            &[Some(indices.len()), Some(c), Some(h), Some(w)],
-        )?;
+        let rows = ("k", Some(indices.len()));
+        let g = feature_batch(goals, "goals", rows, self.channels, self.size)?;
         for (k, &i) in indices.iter().enumerate() {
             if i >= self.servos.len() {
                 return Err(crate::errors::value_err(format!(
@@ -194,14 +183,9 @@ impl PyServoTermsBatch {
         py: Python<'py>,
         features: &Bound<'py, PyAny>,
     ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>, Bound<'py, PyAny>)> {
-        let layout = self.layout("n");
-        let (n, c, (h, w)) = (self.servos.len(), self.channels, self.size);
-        let f = finite_f32(
-            features,
-            "features",
-            &layout,
-            &[Some(n), Some(c), Some(h), Some(w)],
-        )?;
+        let n = self.servos.len();
+        let rows = ("n", Some(n));
+        let f = feature_batch(features, "features", rows, self.channels, self.size)?;
         let (mut zz, mut jz, mut jj) = (
             Vec::with_capacity(n * self.n_cl),
             Vec::with_capacity(n * self.n_cl * 4),
