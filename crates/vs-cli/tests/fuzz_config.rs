@@ -478,23 +478,15 @@ fn apply_toml(original: &str, edits: &[TomlEdit]) -> Vec<u8> {
         let mut relined = true;
         match e {
             TomlEdit::Truncate(i) => {
-                if !bytes.is_empty() {
-                    bytes.truncate(i.index(bytes.len()));
-                }
+                vs_testkit::bytes::truncate(&mut bytes, i);
                 relined = false;
             }
             TomlEdit::FlipBit(i, b) => {
-                if !bytes.is_empty() {
-                    let k = i.index(bytes.len());
-                    bytes[k] ^= 1 << b;
-                }
+                vs_testkit::bytes::flip_bit(&mut bytes, i, *b);
                 relined = false;
             }
             TomlEdit::SetByte(i, v) => {
-                if !bytes.is_empty() {
-                    let k = i.index(bytes.len());
-                    bytes[k] = *v;
-                }
+                vs_testkit::bytes::set_byte(&mut bytes, i, *v);
                 relined = false;
             }
             TomlEdit::InsertByte(i, v) => {
@@ -572,7 +564,7 @@ fn apply_toml(original: &str, edits: &[TomlEdit]) -> Vec<u8> {
 /// default run ([`RunConfig::from_toml_over`], the binary's own loader). Errors are the message.
 fn load_config(bytes: &[u8]) -> Result<RunConfig, String> {
     let text = std::str::from_utf8(bytes).map_err(|e| e.to_string())?;
-    RunConfig::from_toml_over(text, &RunConfig::default()).map_err(|e| e.to_string())
+    RunConfig::from_toml(text).map_err(|e| e.to_string())
 }
 
 /// Use a config that validated: what a run does with it before any simulation.
@@ -603,7 +595,7 @@ fn exercise_config(cfg: &RunConfig) -> Result<(), TestCaseError> {
 fn run_config_toml_never_panics() {
     let dir = scratch("config");
     // `--out` below a regular file: a config that passes every check fails creating the run
-    // directory (exit status 1), before any work.
+    // directory, or opening its torch extractor with no Python (exit status 1), before any work.
     let blocker = dir.join("a-file");
     std::fs::write(&blocker, "").unwrap();
     let bases = base_configs();
@@ -660,6 +652,11 @@ fn run_config_toml_never_panics() {
                 .arg(blocker.join("run"))
                 .arg("--cache")
                 .arg(blocker.join("cache"))
+                // What is tested here is the binary's handling of the config, not the torch
+                // sidecar: with no interpreter, a config that names a torch extractor fails
+                // opening it (exit 1, as for the run directory) instead of starting Python and
+                // torch for each such input (a second each, most of this test's time).
+                .env("VSERVO_PYTHON", "/nonexistent/vservo-fuzz/python")
                 .env("RUST_BACKTRACE", "0")
                 .output()
                 .unwrap();
@@ -925,39 +922,40 @@ fn load_both<T: serde::de::DeserializeOwned + PartialEq + std::fmt::Debug>(
     }
 }
 
-#[test]
-fn fqi_checkpoint_json_never_panics() {
-    let (root, dir) = checkpoint_dir("learn-fqi");
+/// Run a learner's protocol on the synthetic world, saving its checkpoints, then fuzz the
+/// checkpoint file `name` (`RunDir::load_json`) and resume the run from whatever loads, as
+/// `fqi --resume` does: the resumed run has `history_len` records and a valid best theta.
+fn fuzz_learner_checkpoint<C, R>(
+    name: &'static str,
+    what: &'static str,
+    history_len: usize,
+    run: impl Fn(&mut SyntheticSource, &Theta, Checkpoints<C>) -> Result<R, vs_fqi::FqiError>,
+    summary: impl Fn(&R) -> (usize, &Theta),
+) where
+    C: serde::Serialize + serde::de::DeserializeOwned + PartialEq + Clone + std::fmt::Debug,
+{
+    let (root, dir) = checkpoint_dir(name.trim_end_matches(".json"));
     let mut src = world();
     let theta0 = Theta::ones(src.n_cl());
-    let (run, saved) = Checkpoints::<FqiCheckpoint>::collect_json(|ckpt| {
-        Fqi::run_protocol_checkpointed(&mut src, &fqi_params(), &theta0, Progress::Hidden, ckpt)
-    });
-    run.unwrap();
+    let (first, saved) = Checkpoints::<C>::collect_json(|ckpt| run(&mut src, &theta0, ckpt));
+    first.unwrap();
     assert_eq!(saved.len(), 2);
-    let name = "learn-fqi.json";
     let src = std::cell::RefCell::new(src);
     fuzz_json(
-        "RunDir::load_json (learn-fqi.json)",
+        what,
         &saved,
         &dir.path(name),
-        || load_both::<FqiCheckpoint>(&dir, name),
+        || load_both::<C>(&dir, name),
         |cp| {
-            // Resume the run from it, as `fqi --resume` does.
             let ckpt = Checkpoints {
                 resume: Some(cp.clone()),
                 save: None,
             };
             let mut s = src.borrow_mut();
-            if let Ok(r) = Fqi::run_protocol_checkpointed(
-                &mut *s,
-                &fqi_params(),
-                &theta0,
-                Progress::Hidden,
-                ckpt,
-            ) {
-                prop_assert_eq!(r.history.len(), fqi_params().sampling_iters + 1);
-                prop_assert!(r.best_theta.validate(s.n_cl()).is_ok());
+            if let Ok(r) = run(&mut s, &theta0, ckpt) {
+                let (len, best) = summary(&r);
+                prop_assert_eq!(len, history_len);
+                prop_assert!(best.validate(s.n_cl()).is_ok());
             }
             Ok(())
         },
@@ -967,43 +965,25 @@ fn fqi_checkpoint_json_never_panics() {
 }
 
 #[test]
-fn cem_checkpoint_json_never_panics() {
-    let (root, dir) = checkpoint_dir("learn-cem");
-    let mut src = world();
-    let theta0 = Theta::ones(src.n_cl());
-    let (run, saved) = Checkpoints::<CemCheckpoint>::collect_json(|ckpt| {
-        Cem::run_protocol_checkpointed(&mut src, &cem_params(), &theta0, Progress::Hidden, ckpt)
-    });
-    run.unwrap();
-    assert_eq!(saved.len(), 2);
-    let name = "learn-cem.json";
-    let src = std::cell::RefCell::new(src);
-    fuzz_json(
-        "RunDir::load_json (learn-cem.json)",
-        &saved,
-        &dir.path(name),
-        || load_both::<CemCheckpoint>(&dir, name),
-        |cp| {
-            let ckpt = Checkpoints {
-                resume: Some(cp.clone()),
-                save: None,
-            };
-            let mut s = src.borrow_mut();
-            if let Ok(r) = Cem::run_protocol_checkpointed(
-                &mut *s,
-                &cem_params(),
-                &theta0,
-                Progress::Hidden,
-                ckpt,
-            ) {
-                prop_assert_eq!(r.history.len(), cem_params().iterations + 1);
-                prop_assert!(r.best_theta.validate(s.n_cl()).is_ok());
-            }
-            Ok(())
+fn fqi_and_cem_checkpoint_json_never_panic() {
+    fuzz_learner_checkpoint::<FqiCheckpoint, _>(
+        "learn-fqi.json",
+        "RunDir::load_json (learn-fqi.json)",
+        fqi_params().sampling_iters + 1,
+        |src, theta0, ckpt| {
+            Fqi::run_protocol_checkpointed(src, &fqi_params(), theta0, Progress::Hidden, ckpt)
         },
+        |r| (r.history.len(), &r.best_theta),
     );
-    drop(dir);
-    std::fs::remove_dir_all(&root).ok();
+    fuzz_learner_checkpoint::<CemCheckpoint, _>(
+        "learn-cem.json",
+        "RunDir::load_json (learn-cem.json)",
+        cem_params().iterations + 1,
+        |src, theta0, ckpt| {
+            Cem::run_protocol_checkpointed(src, &cem_params(), theta0, Progress::Hidden, ckpt)
+        },
+        |r| (r.history.len(), &r.best_theta),
+    );
 }
 
 #[test]

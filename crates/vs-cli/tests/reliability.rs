@@ -55,6 +55,28 @@ fn fqi(args: &[&str], threads: usize) -> Command {
     c
 }
 
+/// A refused invocation (`what`): exit status 2 and one line on stderr naming every `wants`.
+fn assert_refused(what: &str, r: &std::process::Output, wants: &[&str]) {
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert_eq!(r.status.code(), Some(2), "{what}: {err}");
+    let lines: Vec<&str> = err.lines().filter(|l| !l.trim().is_empty()).collect();
+    assert_eq!(lines.len(), 1, "{what}: not one line:\n{err}");
+    for w in wants {
+        assert!(
+            lines[0].contains(w),
+            "{what}: {w:?} missing in {:?}",
+            lines[0]
+        );
+    }
+}
+
+/// `fqi` on the tiny config with `--out out --cache cache` ([`run_args`]).
+fn fqi_run(out: &Path, cache: &Path, threads: usize) -> Command {
+    let args = run_args(out, cache);
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    fqi(&args, threads)
+}
+
 fn run_args<'a>(out: &'a Path, cache: &'a Path) -> Vec<String> {
     vec![
         "--config".into(),
@@ -71,9 +93,7 @@ fn run_args<'a>(out: &'a Path, cache: &'a Path) -> Vec<String> {
 fn tiny_run(name: &str, threads: usize) -> (PathBuf, PathBuf) {
     let d = scratch(name);
     let (out, cache) = (d.join("run"), d.join("cache"));
-    let args = run_args(&out, &cache);
-    let args: Vec<&str> = args.iter().map(String::as_str).collect();
-    let o = fqi(&args, threads).output().unwrap();
+    let o = fqi_run(&out, &cache, threads).output().unwrap();
     check_ok(name, &o);
     (out, cache)
 }
@@ -187,9 +207,7 @@ fn assert_same_run(a: &Path, b: &Path, what: &str) {
 fn killed_run(name: &str, checkpoint: &str) -> (PathBuf, PathBuf) {
     let d = scratch(name);
     let (out, cache) = (d.join("run"), d.join("cache"));
-    let args = run_args(&out, &cache);
-    let args: Vec<&str> = args.iter().map(String::as_str).collect();
-    let mut child: Child = fqi(&args, 2).spawn().unwrap();
+    let mut child: Child = fqi_run(&out, &cache, 2).spawn().unwrap();
     let target = out.join("checkpoints").join(checkpoint);
     let t = Instant::now();
     while !target.exists() {
@@ -339,11 +357,7 @@ fn two_runs_sharing_a_fresh_cache_both_finish_and_build_each_artifact_once() {
     let outs = [d.join("run-a"), d.join("run-b")];
     let children: Vec<Child> = outs
         .iter()
-        .map(|out| {
-            let args = run_args(out, &cache);
-            let args: Vec<&str> = args.iter().map(String::as_str).collect();
-            fqi(&args, 1).spawn().unwrap()
-        })
+        .map(|out| fqi_run(out, &cache, 1).spawn().unwrap())
         .collect();
     let outputs: Vec<Output> = children
         .into_iter()
@@ -377,9 +391,7 @@ fn two_runs_sharing_a_fresh_cache_both_finish_and_build_each_artifact_once() {
         "temporaries: {names:?}"
     );
     let third = d.join("run-c");
-    let args = run_args(&third, &cache);
-    let args: Vec<&str> = args.iter().map(String::as_str).collect();
-    let o = fqi(&args, 2).output().unwrap();
+    let o = fqi_run(&third, &cache, 2).output().unwrap();
     check_ok("a third run", &o);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("dynamics model: reusing"), "{err}");
@@ -449,9 +461,7 @@ fn corrupt_cache_files_are_reported_moved_aside_and_rebuilt() {
     b[i] ^= 0x10;
     std::fs::write(&features, &b).unwrap();
     let out = d.join("run");
-    let args = run_args(&out, &cache);
-    let args: Vec<&str> = args.iter().map(String::as_str).collect();
-    let o = fqi(&args, 2).output().unwrap();
+    let o = fqi_run(&out, &cache, 2).output().unwrap();
     check_ok("a run on a corrupt cache", &o);
     let err = String::from_utf8_lossy(&o.stderr);
     let reports: Vec<&str> = err.lines().filter(|l| l.contains("is corrupt")).collect();
@@ -508,42 +518,29 @@ fn bad_invocations_exit_2_with_one_line_before_any_work() {
         v.extend(["--out".into(), o.clone(), "--cache".into(), c.clone()]);
         v
     };
+    // A bad value of one flag: the line names the flag and `range`.
+    let flag = |name: &'static str, value: &str, range: &'static str| {
+        (run(&[name, value]), vec![name, range])
+    };
+    let words = |w: &[&str]| -> Vec<String> { w.iter().map(|s| s.to_string()).collect() };
     // (arguments, what the one line must mention)
     let cases: Vec<(Vec<String>, Vec<&str>)> = vec![
-        (run(&["--n-test", "0"]), vec!["--n-test", "1..=100"]),
-        (run(&["--n-test", "101"]), vec!["--n-test", "1..=100"]),
-        (run(&["--n-test", "ten"]), vec!["--n-test", "1..=100"]),
-        (run(&["--parallel", "0"]), vec!["--parallel", "1..=1024"]),
-        (
-            run(&["--sampling-iters", "0"]),
-            vec!["--sampling-iters", "1..=100"],
-        ),
-        (run(&["--fqi-iters", "0"]), vec!["--fqi-iters", "1..="]),
-        (run(&["--cem-iters", "801"]), vec!["--cem-iters", "1..=800"]),
-        (
-            run(&["--data-trajectories", "0"]),
-            vec!["--data-trajectories", "1..="],
-        ),
-        (run(&["--train-iters", "0"]), vec!["--train-iters", "1..="]),
-        (run(&["--car-speed", "-1"]), vec!["--car-speed", "0..=30"]),
-        (
-            run(&["--torch-threads", "0"]),
-            vec!["--torch-threads", "1..="],
-        ),
-        (run(&["--seed", "-1"]), vec!["--seed", "0..="]),
-        (run(&["--methods", "sgd"]), vec!["--methods", "fqi"]),
-        (
-            run(&["--methods", "fqi,zero,fqi"]),
-            vec!["--methods", "at most once"],
-        ),
-        (
-            run(&["--dynamics", "conv"]),
-            vec!["--dynamics", "locally_connected"],
-        ),
-        (
-            run(&["--features", "resnet:layer1"]),
-            vec!["--features", "pixels"],
-        ),
+        flag("--n-test", "0", "1..=100"),
+        flag("--n-test", "101", "1..=100"),
+        flag("--n-test", "ten", "1..=100"),
+        flag("--parallel", "0", "1..=1024"),
+        flag("--sampling-iters", "0", "1..=100"),
+        flag("--fqi-iters", "0", "1..="),
+        flag("--cem-iters", "801", "1..=800"),
+        flag("--data-trajectories", "0", "1..="),
+        flag("--train-iters", "0", "1..="),
+        flag("--car-speed", "-1", "0..=30"),
+        flag("--torch-threads", "0", "1..="),
+        flag("--seed", "-1", "0..="),
+        flag("--methods", "sgd", "fqi"),
+        flag("--methods", "fqi,zero,fqi", "at most once"),
+        flag("--dynamics", "conv", "locally_connected"),
+        flag("--features", "resnet:layer1", "pixels"),
         (run(&["--config", &zero_test]), vec!["n_test", "1..=100"]),
         (run(&["--config", &bad_gamma]), vec!["fqi.gamma", "[0, 1)"]),
         (
@@ -561,70 +558,33 @@ fn bad_invocations_exit_2_with_one_line_before_any_work() {
         ),
         (run(&["--bogus-flag"]), vec!["--bogus-flag"]),
         (
-            vec!["--resume".into(), d.join("nothing").display().to_string()],
+            words(&["--resume", &d.join("nothing").display().to_string()]),
             vec!["--resume", "checkpoints"],
         ),
         (
-            vec!["--resume".into(), o.clone(), "--n-test".into(), "5".into()],
+            words(&["--resume", &o, "--n-test", "5"]),
             vec!["--resume", "--n-test"],
         ),
         (
-            vec![
-                "sweep".into(),
-                "--layers".into(),
-                "pixels".into(),
-                "--n-test".into(),
-                "0".into(),
-            ],
+            words(&["sweep", "--layers", "pixels", "--n-test", "0"]),
             vec!["--n-test", "1..=100"],
         ),
         (
-            vec![
-                "data".into(),
-                "--out".into(),
-                o.clone(),
-                "--steps".into(),
-                "101".into(),
-            ],
+            words(&["data", "--out", &o, "--steps", "101"]),
             vec!["--steps", "1..=100"],
         ),
         (
-            vec![
-                "data".into(),
-                "--out".into(),
-                o.clone(),
-                "--trajectories".into(),
-                "0".into(),
-            ],
+            words(&["data", "--out", &o, "--trajectories", "0"]),
             vec!["--trajectories", "1..="],
         ),
         (
-            vec![
-                "train".into(),
-                "--data".into(),
-                o.clone(),
-                "--out".into(),
-                o.clone(),
-                "--n-f".into(),
-                "4".into(),
-            ],
+            words(&["train", "--data", &o, "--out", &o, "--n-f", "4"]),
             vec!["--n-f", "odd"],
         ),
     ];
     for (args, wants) in &cases {
         let a: Vec<&str> = args.iter().map(String::as_str).collect();
-        let r = fqi(&a, 1).output().unwrap();
-        let err = String::from_utf8_lossy(&r.stderr);
-        assert_eq!(r.status.code(), Some(2), "{args:?}: {err}");
-        let lines: Vec<&str> = err.lines().filter(|l| !l.trim().is_empty()).collect();
-        assert_eq!(lines.len(), 1, "{args:?}: not one line:\n{err}");
-        for w in wants {
-            assert!(
-                lines[0].contains(w),
-                "{args:?}: {w:?} missing in {:?}",
-                lines[0]
-            );
-        }
+        assert_refused(&format!("{args:?}"), &fqi(&a, 1).output().unwrap(), wants);
         assert!(!out.exists(), "{args:?} created {}", out.display());
         assert!(!cache.exists(), "{args:?} created {}", cache.display());
     }
@@ -646,17 +606,7 @@ fn bad_invocations_exit_2_with_one_line_before_any_work() {
             .args(extra)
             .output()
             .unwrap();
-        let err = String::from_utf8_lossy(&r.stderr);
-        assert_eq!(r.status.code(), Some(2), "baselines {extra:?}: {err}");
-        let lines: Vec<&str> = err.lines().filter(|l| !l.trim().is_empty()).collect();
-        assert_eq!(lines.len(), 1, "baselines {extra:?}: not one line:\n{err}");
-        for w in wants {
-            assert!(
-                lines[0].contains(w),
-                "baselines {extra:?}: {w:?} missing in {:?}",
-                lines[0]
-            );
-        }
+        assert_refused(&format!("baselines {extra:?}"), &r, wants);
         assert!(
             !out.exists(),
             "baselines {extra:?} created {}",

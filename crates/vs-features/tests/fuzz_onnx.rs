@@ -38,7 +38,7 @@ use serde_json::Value;
 use sha2::{Digest, Sha256};
 use vs_dynamics::extractor::FeatureExtractor;
 use vs_features::{Backend, FeatureSpec, OnnxFeatures, OnnxMeta, OnnxOptions};
-use vs_testkit::{fuzz_cases as cases, fuzz_runner as runner, json, no_panic};
+use vs_testkit::{bytes, fuzz_cases as cases, fuzz_runner as runner, json, no_panic};
 
 // ---------------------------------------------------------------------------------------------
 // Harness (vs-testkit)
@@ -770,24 +770,9 @@ fn apply_bytes(original: &[u8], edits: &[ByteEdit]) -> (Vec<u8>, bool) {
     let mut truncated = false;
     for (n, e) in edits.iter().enumerate() {
         match e {
-            ByteEdit::Truncate(i) => {
-                if !b.is_empty() {
-                    b.truncate(i.index(b.len()));
-                    truncated |= n == 0;
-                }
-            }
-            ByteEdit::FlipBit(i, bit) => {
-                if !b.is_empty() {
-                    let k = i.index(b.len());
-                    b[k] ^= 1 << bit;
-                }
-            }
-            ByteEdit::SetByte(i, x) => {
-                if !b.is_empty() {
-                    let k = i.index(b.len());
-                    b[k] = *x;
-                }
-            }
+            ByteEdit::Truncate(i) => truncated |= bytes::truncate(&mut b, i) && n == 0,
+            ByteEdit::FlipBit(i, bit) => bytes::flip_bit(&mut b, i, *bit),
+            ByteEdit::SetByte(i, x) => bytes::set_byte(&mut b, i, *x),
             ByteEdit::Insert(i, x) => {
                 let k = i.index(b.len() + 1);
                 b.insert(k, *x);

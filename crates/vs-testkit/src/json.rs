@@ -162,23 +162,10 @@ pub fn apply(original: &str, edits: &[JsonEdit]) -> (Vec<u8>, bool) {
         });
         match (e, edited) {
             (JsonEdit::Truncate(i), _) => {
-                if !bytes.is_empty() {
-                    bytes.truncate(i.index(bytes.len()));
-                    truncated |= n == 0;
-                }
+                truncated |= crate::bytes::truncate(&mut bytes, i) && n == 0
             }
-            (JsonEdit::FlipBit(i, b), _) => {
-                if !bytes.is_empty() {
-                    let k = i.index(bytes.len());
-                    bytes[k] ^= 1 << b;
-                }
-            }
-            (JsonEdit::SetByte(i, x), _) => {
-                if !bytes.is_empty() {
-                    let k = i.index(bytes.len());
-                    bytes[k] = *x;
-                }
-            }
+            (JsonEdit::FlipBit(i, b), _) => crate::bytes::flip_bit(&mut bytes, i, *b),
+            (JsonEdit::SetByte(i, x), _) => crate::bytes::set_byte(&mut bytes, i, *x),
             (_, Some(v)) => {
                 let mut text = serde_json::to_string(&v).unwrap();
                 if let Some(r) = raw {

@@ -9,6 +9,7 @@
 //!   ignored instead of passing them silently; the README's test command builds the venv
 //!   and runs them with `--include-ignored`.
 
+pub mod bytes;
 pub mod json;
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
