@@ -48,12 +48,23 @@ set +e
 # --include-ignored: the tests that need the venv are #[ignore = "needs VSERVO_PYTHON"] so
 # that a plain `cargo test` lists them as skipped; here the venv exists, so they run. (The
 # one other ignored test, write_sample_pngs, writes images for a human and checks nothing.)
+#
+# The two suites run side by side (each in the background, its log printed when it ends): on
+# 2 cores neither keeps both busy alone (they wait on the Python, torch and renderer processes
+# they start), and the Python suite needs nothing of the Rust one but the binaries just built.
 cargo test --workspace --exclude vs-py --release --no-fail-fast -- --include-ignored --skip write_sample_pngs \
-  "${torch_skip[@]}" 2>&1 | tee "$rust_log"
-rust_rc=${PIPESTATUS[0]}
+  "${torch_skip[@]}" >"$rust_log" 2>&1 &
+rust_pid=$!
+.venv/bin/python -m pytest -q --durations=10 python/tests >"$py_log" 2>&1 &
+py_pid=$!
+echo "test: the Rust and the Python suites run side by side (${SECONDS} s); their logs follow as each ends"
+wait "$rust_pid"
+rust_rc=$?
+cat "$rust_log"
 echo "test: Rust tests done (${SECONDS} s)"
-.venv/bin/python -m pytest -q --durations=10 python/tests 2>&1 | tee "$py_log"
-py_rc=${PIPESTATUS[0]}
+wait "$py_pid"
+py_rc=$?
+cat "$py_log"
 echo "test: Python tests done (${SECONDS} s)"
 set -e
 
