@@ -55,13 +55,19 @@ impl OnModel<'_> {
         Ok(src)
     }
 
+    /// [`Self::source`] and the start both learners take, theta = 1.
+    fn source_and_ones(&self, extractor: Box<dyn FeatureExtractor>) -> Result<(SimSource, Theta)> {
+        let src = self.source(extractor)?;
+        Ok((src, Theta::ones(self.model.dynamics.n_cl())))
+    }
+
     /// FQI on the project's fixed seeds from theta = 1 (its `mode` is the servo's). A start
     /// the model alone cannot give (`init` scored on a data set, `fixed_support`) is an
     /// error saying to run the pipeline instead.
     pub fn fqi(
         &self,
         extractor: Box<dyn FeatureExtractor>,
-        params: FqiParams,
+        mut params: FqiParams,
     ) -> Result<FqiResult> {
         if params.start.init.needs_fit() {
             return Err(bad(
@@ -77,30 +83,31 @@ impl OnModel<'_> {
                 "false here: FQI starts from theta = 1 (every term); use run_pipeline with {\"fqi\": {\"init\": \"LowAction\", \"fixed_support\": true}}",
             ));
         }
-        let p = FqiParams {
-            mode: self.servo.mode,
-            ..params
-        };
-        let mut src = self.source(extractor)?;
-        let theta0 = Theta::ones(self.model.dynamics.n_cl());
-        Ok(Fqi::run_protocol(&mut src, &p, &theta0, self.progress)?)
+        params.mode = self.servo.mode;
+        let (mut src, theta0) = self.source_and_ones(extractor)?;
+        Ok(Fqi::run_protocol(
+            &mut src,
+            &params,
+            &theta0,
+            self.progress,
+        )?)
     }
 
     /// CEM on the project's fixed seeds in `space`, from theta = 1 (its `mode` the servo's).
     pub fn cem(
         &self,
         extractor: Box<dyn FeatureExtractor>,
-        params: CemParams,
+        mut params: CemParams,
         space: CemSpace,
     ) -> Result<CemResult> {
-        let p = CemParams {
-            mode: self.servo.mode,
-            space,
-            ..params
-        };
-        let mut src = self.source(extractor)?;
-        let theta0 = Theta::ones(self.model.dynamics.n_cl());
-        Ok(Cem::run_protocol(&mut src, &p, &theta0, self.progress)?)
+        (params.mode, params.space) = (self.servo.mode, space);
+        let (mut src, theta0) = self.source_and_ones(extractor)?;
+        Ok(Cem::run_protocol(
+            &mut src,
+            &params,
+            &theta0,
+            self.progress,
+        )?)
     }
 
     /// `imitate` (issue 35): DAgger on the ground-truth teacher of `cfg`, from theta = 1
