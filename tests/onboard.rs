@@ -370,9 +370,19 @@ fn onboard_loads_its_servo_from_a_run_directory() {
     // Without --servo, --model flies the base config's servo (the main job's).
     let default = onboard_run(&dir, &model, &theta, "pixels", &[], &episode);
     let main_job = vs_experiment::config::main_job_servo().to_string();
-    let main = onboard_run(&dir, &model, &theta, "pixels", &["--servo", &main_job], &episode);
+    let main = onboard_run(
+        &dir,
+        &model,
+        &theta,
+        "pixels",
+        &["--servo", &main_job],
+        &episode,
+    );
     assert_eq!(default.actions, main.actions, "--model's default servo");
-    assert_ne!(default.actions, by_files.actions, "--model's default is not the paper's servo");
+    assert_ne!(
+        default.actions, by_files.actions,
+        "--model's default is not the paper's servo"
+    );
     assert_ne!(
         fed.actions, windowed.actions,
         "the feedforward changed nothing"

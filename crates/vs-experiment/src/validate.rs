@@ -403,7 +403,10 @@ mod tests {
         assert_eq!(main.fqi.start.init, ThetaInit::Ones);
         assert!(!main.fqi.start.fixed_support);
         assert_eq!(main.fqi.sampling_iters, 2);
-        assert_eq!(main.servo.window, vs_dynamics::Window::centered(0.0625).ok());
+        assert_eq!(
+            main.servo.window,
+            vs_dynamics::Window::centered(0.0625).ok()
+        );
         assert_eq!(
             main.servo.feedforward,
             vs_dynamics::Feedforward::from_rate(0.2).unwrap()
