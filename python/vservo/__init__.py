@@ -40,7 +40,8 @@ config holds as its ``[servo]`` table. One parser (Rust's) reads all of its form
 paper's) or ``"exact"`` (the exact minimiser over the box; the old spelling ``"box"``
 reads as ``"exact"``, with a FutureWarning).
 ``window``: the std of a spatial window centred on the image, in fractions of the image
-width (0: none, every position weighs 1), or ``{"sigma": S, "center": [x, y]}``.
+width (0: none, every position weighs 1), or ``{"sigma": S, "center": [x, y], "growth": g}``
+(level l, 0 the finest, has std S * g**l; g = 1 if left out).
 ``feedforward``: the rate of the servo's exponential mean of its prediction residuals,
 which it expects again (the target's own motion; gain 1; 0: none), or
 ``{"rate": R, "gain": G}``. An unknown key or a bad value raises ValueError

@@ -556,6 +556,7 @@ mod tests {
         let bad = Window {
             sigma: 0.2,
             center: [1.5, 0.5],
+            growth: 1.0,
         };
         assert!(servo.set_window(Some(bad)).is_err());
         assert_eq!(servo.spec().window, None, "a refused window leaves none");

@@ -63,12 +63,21 @@ impl ChannelTerms {
 /// goal, `Window::centered`; a static background the goal shows (crosswalks, stop lines,
 /// kerbs) then weighs little against the target, which the plain servo would rather let go
 /// than move off the background it matches.
+///
+/// `growth` widens the window level by level (issue 35): level l (0: the finest map) has std
+/// sigma x growth^l, so that the coarse levels, whose cells see far, can still weigh a target
+/// that has left the fine level's window. 1 (the default) is one sigma on every level.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Window {
-    /// Standard deviation, in fractions of the image width (0.125: 16 px of 128).
+    /// Standard deviation, in fractions of the image width (0.125: 16 px of 128), on the
+    /// finest level.
     pub sigma: f64,
     /// Centre `[x, y]`, in fractions of the image width and height.
     pub center: [f64; 2],
+    /// Each coarser level's std over the finer one's (1: the same sigma on every level).
+    #[serde(default = "Window::one")]
+    pub growth: f64,
 }
 
 impl Window {
@@ -76,12 +85,19 @@ impl Window {
     pub const SIGMA: std::ops::RangeInclusive<f64> = 0.01..=4.0;
     /// The image centre, where the task's goal shows the target.
     pub const CENTER: [f64; 2] = [0.5, 0.5];
+    /// Growths the window accepts (each coarser level's sigma over the finer one's).
+    pub const GROWTH: std::ops::RangeInclusive<f64> = 0.25..=4.0;
+
+    fn one() -> f64 {
+        1.0
+    }
 
     /// A window of std `sigma` centred on the image.
     pub fn centered(sigma: f64) -> Result<Self, ServoError> {
         let w = Self {
             sigma,
             center: Self::CENTER,
+            growth: 1.0,
         };
         w.validate()?;
         Ok(w)
@@ -97,7 +113,8 @@ impl Window {
         }
     }
 
-    /// Check sigma (finite, within [`Window::SIGMA`]) and the centre (finite, in [0, 1]^2).
+    /// Check sigma (finite, within [`Window::SIGMA`]), the centre (finite, in [0, 1]^2) and
+    /// the growth (finite, within [`Window::GROWTH`]).
     pub fn validate(&self) -> Result<(), ServoError> {
         let center = "0..=1 (fractions of the image)";
         match first_out_of_range([
@@ -109,15 +126,26 @@ impl Window {
             ),
             ("center x", self.center[0], 0.0..=1.0, center),
             ("center y", self.center[1], 0.0..=1.0, center),
+            ("growth", self.growth, Self::GROWTH, "0.25..=4"),
         ]) {
             Some((what, value, valid)) => Err(ServoError::Window { what, value, valid }),
             None => Ok(()),
         }
     }
 
-    /// The square roots of the weights m(p) of an `h` x `w` map, row-major (the servo
-    /// multiplies z and J by them, so that the terms weigh by m).
+    /// The square roots of the weights m(p) of an `h` x `w` map at the finest level's sigma,
+    /// row-major (the servo multiplies z and J by them, so that the terms weigh by m).
     pub fn sqrt_weights(&self, h: usize, w: usize) -> Vec<f32> {
+        self.sqrt_weights_at(self.sigma, h, w)
+    }
+
+    /// The std of level `level` (0: the finest): sigma x growth^level.
+    pub fn level_sigma(&self, level: usize) -> f64 {
+        self.sigma * self.growth.powi(level as i32)
+    }
+
+    /// [`Window::sqrt_weights`] with std `sigma`.
+    fn sqrt_weights_at(&self, sigma: f64, h: usize, w: usize) -> Vec<f32> {
         let (hf, wf) = (h as f64, w as f64);
         let aspect = hf / wf;
         let mut m: Vec<f64> = (0..h * w)
@@ -125,7 +153,7 @@ impl Window {
                 let (i, j) = ((p / w) as f64, (p % w) as f64);
                 let dx = (j + 0.5) / wf - self.center[0];
                 let dy = ((i + 0.5) / hf - self.center[1]) * aspect;
-                (-(dx * dx + dy * dy) / (2.0 * self.sigma * self.sigma)).exp()
+                (-(dx * dx + dy * dy) / (2.0 * sigma * sigma)).exp()
             })
             .collect();
         let mean = m.iter().sum::<f64>() / m.len().max(1) as f64;
@@ -139,12 +167,14 @@ impl Window {
         m.into_iter().map(|v| v.sqrt() as f32).collect()
     }
 
-    /// [`Window::sqrt_weights`] of every level of a pyramid with `sizes` (h, w).
+    /// The square-root weights of every level of a pyramid with `sizes` (h, w), finest first,
+    /// each at its [`Window::level_sigma`].
     pub fn pyramid_weights(&self, sizes: &[(usize, usize)]) -> WindowWeights {
         WindowWeights {
             levels: sizes
                 .iter()
-                .map(|&(h, w)| self.sqrt_weights(h, w))
+                .enumerate()
+                .map(|(l, &(h, w))| self.sqrt_weights_at(self.level_sigma(l), h, w))
                 .collect(),
         }
     }
@@ -612,6 +642,7 @@ mod tests {
         let off = Window {
             sigma: 0.1,
             center: [0.25, 0.5],
+            growth: 1.0,
         };
         let s = off.sqrt_weights(8, 8);
         assert!(s[4 * 8 + 1] > s[4 * 8 + 6]);
@@ -619,6 +650,7 @@ mod tests {
         let tiny = Window {
             sigma: 0.01,
             center: [0.0, 0.0],
+            growth: 1.0,
         };
         assert!(tiny.sqrt_weights(8, 8).iter().all(|v| v.is_finite()));
         for bad in [0.0, -0.1, f64::NAN, f64::INFINITY, 5.0] {
@@ -632,11 +664,47 @@ mod tests {
         let e = Window {
             sigma: 0.1,
             center: [0.5, -0.1],
+            growth: 1.0,
         }
         .validate()
         .unwrap_err()
         .to_string();
         assert!(e.contains("center y"), "{e}");
+    }
+
+    #[test]
+    fn a_growing_window_widens_level_by_level_and_growth_one_is_one_sigma() {
+        let sizes = [(32, 32), (16, 16), (8, 8)];
+        // Growth 1: every level at the one sigma, exactly as before growth existed.
+        let flat = Window::centered(0.0625).unwrap();
+        let same = flat.pyramid_weights(&sizes);
+        for (l, &(h, w)) in sizes.iter().enumerate() {
+            assert_eq!(same.levels[l], flat.sqrt_weights(h, w), "level {l}");
+        }
+        // Growth 2: level l is the centred window of sigma 0.0625 x 2^l.
+        let grow = Window {
+            growth: 2.0,
+            ..flat
+        };
+        assert_eq!(grow.validate(), Ok(()));
+        let wide = grow.pyramid_weights(&sizes);
+        for (l, &(h, w)) in sizes.iter().enumerate() {
+            let at_level = Window::centered(0.0625 * f64::powi(2.0, l as i32)).unwrap();
+            assert_eq!(wide.levels[l], at_level.sqrt_weights(h, w), "level {l}");
+        }
+        // The finest level is unchanged; a coarser one weighs its corner more than before.
+        assert_eq!(wide.levels[0], same.levels[0]);
+        assert!(wide.levels[2][0] > same.levels[2][0]);
+        for bad in [0.0, 0.2, 5.0, f64::NAN, f64::INFINITY] {
+            let e = Window {
+                growth: bad,
+                ..flat
+            }
+            .validate()
+            .unwrap_err()
+            .to_string();
+            assert!(e.contains("growth"), "{bad}: {e}");
+        }
     }
 
     #[test]

@@ -11,7 +11,8 @@
 //!
 //! `window` is the std of a window centred on the image, in fractions of the image width, and
 //! `feedforward` the rate of the residuals' exponential mean (gain 1); 0 is none for both.
-//! Either may also be given in full (`window = { sigma = 0.1, center = [0.5, 0.4] }`,
+//! Either may also be given in full (`window = { sigma = 0.1, center = [0.5, 0.4], growth = 2 }`,
+//! growth 1 if left out,
 //! `feedforward = { rate = 0.2, gain = 0.5 }`). A spec is written back in the short form
 //! where it has one, with 0 for none, so that a written config applied onto any base gives
 //! the same servo.
@@ -148,7 +149,7 @@ mod window_form {
     pub fn serialize<S: Serializer>(w: &Option<Window>, s: S) -> Result<S::Ok, S::Error> {
         match w {
             None => s.serialize_f64(0.0),
-            Some(w) if w.center == Window::CENTER => s.serialize_f64(w.sigma),
+            Some(w) if w.center == Window::CENTER && w.growth == 1.0 => s.serialize_f64(w.sigma),
             Some(w) => w.serialize(s),
         }
     }
@@ -161,13 +162,14 @@ mod window_form {
                 Ok((sigma != 0.0).then_some(Window {
                     sigma,
                     center: Window::CENTER,
+                    growth: 1.0,
                 }))
             }
             v @ serde_json::Value::Object(_) => {
                 serde_json::from_value(v).map(Some).map_err(D::Error::custom)
             }
             v => Err(D::Error::custom(format!(
-                "window = {v}: a sigma (fraction of the image width, 0 for none) or {{ sigma, center }}"
+                "window = {v}: a sigma (fraction of the image width, 0 for none) or {{ sigma, center, growth }}"
             ))),
         }
     }
@@ -252,6 +254,7 @@ mod tests {
             window: Some(Window {
                 sigma: 0.1,
                 center: [0.5, 0.4],
+                growth: 1.0,
             }),
             feedforward: Some(Feedforward {
                 rate: 0.3,
@@ -262,6 +265,34 @@ mod tests {
         let v = serde_json::to_value(odd).unwrap();
         assert_eq!(v["window"]["center"], serde_json::json!([0.5, 0.4]));
         assert_eq!(ServoSpec::from_json(v).unwrap(), odd);
+        // A window that grows level by level keeps its full form; growth 1 is the short one,
+        // and a key the window does not have is an error naming it.
+        let grown: ServoSpec =
+            "{\"window\": {\"sigma\": 0.0625, \"center\": [0.5, 0.5], \"growth\": 2}}"
+                .parse()
+                .unwrap();
+        assert_eq!(grown.window.unwrap().growth, 2.0);
+        assert_eq!(grown.to_string().parse::<ServoSpec>().unwrap(), grown);
+        let v = serde_json::to_value(grown).unwrap();
+        assert_eq!(v["window"]["growth"], serde_json::json!(2.0));
+        let one = ServoSpec::from_json(
+            serde_json::json!({"window": {"sigma": 0.125, "center": [0.5, 0.5], "growth": 1}}),
+        )
+        .unwrap();
+        assert_eq!(
+            serde_json::to_value(one).unwrap()["window"],
+            serde_json::json!(0.125)
+        );
+        let typo = ServoSpec::from_json(serde_json::json!({"window": {"sigma": 0.1, "grwth": 2}}))
+            .unwrap_err()
+            .to_string();
+        assert!(typo.contains("grwth"), "{typo}");
+        let far = ServoSpec::from_json(
+            serde_json::json!({"window": {"sigma": 0.1, "center": [0.5, 0.5], "growth": 9}}),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(far.contains("growth"), "{far}");
         // Bundles written before the spec existed ("Clip", full tables) read too.
         let old: ServoSpec = serde_json::from_value(serde_json::json!({
             "mode": "Exact", "window": {"sigma": 0.125, "center": [0.5, 0.5]}

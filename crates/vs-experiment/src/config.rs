@@ -221,6 +221,7 @@ pub fn main_job_servo() -> ServoSpec {
         window: Some(Window {
             sigma: MAIN_JOB_SERVO_WINDOW,
             center: Window::CENTER,
+            growth: 1.0,
         }),
         feedforward: Some(Feedforward {
             rate: MAIN_JOB_SERVO_FEEDFORWARD,

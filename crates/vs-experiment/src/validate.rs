@@ -451,6 +451,7 @@ mod tests {
         c.servo.window = Some(vs_dynamics::Window {
             sigma,
             center: vs_dynamics::Window::CENTER,
+            growth: 1.0,
         });
     }
 
