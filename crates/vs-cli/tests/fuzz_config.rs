@@ -74,7 +74,8 @@ fn now_s() -> u64 {
 }
 
 impl Watchdog {
-    fn new(name: &'static str) -> Self {
+    fn new(name: &str) -> Self {
+        let name = name.to_owned();
         let started = Arc::new(AtomicU64::new(0));
         let input = Arc::new(Mutex::new(String::new()));
         let (s, i) = (started.clone(), input.clone());
@@ -758,7 +759,7 @@ const ADDED_MEMBERS: &[&str] = &["extra", "theta", "history", "w", "mean", "", "
 /// Feed mutated versions of `originals` to `load` (which reads the file at `path`) and check
 /// the promise; `exercise` uses what loaded.
 fn fuzz_json<T>(
-    name: &'static str,
+    name: &str,
     originals: &[String],
     path: &Path,
     load: impl Fn() -> anyhow::Result<T>,
@@ -927,7 +928,6 @@ fn load_both<T: serde::de::DeserializeOwned + PartialEq + std::fmt::Debug>(
 /// `fqi --resume` does: the resumed run has `history_len` records and a valid best theta.
 fn fuzz_learner_checkpoint<C, R>(
     name: &'static str,
-    what: &'static str,
     history_len: usize,
     run: impl Fn(&mut SyntheticSource, &Theta, Checkpoints<C>) -> Result<R, vs_fqi::FqiError>,
     summary: impl Fn(&R) -> (usize, &Theta),
@@ -942,7 +942,7 @@ fn fuzz_learner_checkpoint<C, R>(
     assert_eq!(saved.len(), 2);
     let src = std::cell::RefCell::new(src);
     fuzz_json(
-        what,
+        &format!("RunDir::load_json ({name})"),
         &saved,
         &dir.path(name),
         || load_both::<C>(&dir, name),
@@ -968,7 +968,6 @@ fn fuzz_learner_checkpoint<C, R>(
 fn fqi_and_cem_checkpoint_json_never_panic() {
     fuzz_learner_checkpoint::<FqiCheckpoint, _>(
         "learn-fqi.json",
-        "RunDir::load_json (learn-fqi.json)",
         fqi_params().sampling_iters + 1,
         |src, theta0, ckpt| {
             Fqi::run_protocol_checkpointed(src, &fqi_params(), theta0, Progress::Hidden, ckpt)
@@ -977,7 +976,6 @@ fn fqi_and_cem_checkpoint_json_never_panic() {
     );
     fuzz_learner_checkpoint::<CemCheckpoint, _>(
         "learn-cem.json",
-        "RunDir::load_json (learn-cem.json)",
         cem_params().iterations + 1,
         |src, theta0, ckpt| {
             Cem::run_protocol_checkpointed(src, &cem_params(), theta0, Progress::Hidden, ckpt)

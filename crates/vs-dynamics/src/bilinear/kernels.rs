@@ -1631,6 +1631,32 @@ mod tests {
                 self.y1s.iter().map(|v| v.as_slice()).collect(),
             )
         }
+
+        /// A per-sample reference over the batch: `sample(y, y1, u, gt, gw, gb)` summed from
+        /// zeroed gradients, in sample order; returns (the summed loss, gw, gb).
+        fn per_sample_loop(
+            &self,
+            g: &LevelGeom,
+            mut sample: impl FnMut(&[f32], &[f32], &[f32; 4], &mut [f32], &mut [f32], &mut [f32]) -> f64,
+        ) -> (f64, Vec<f32>, Vec<f32>) {
+            let (mut gw, mut gb, mut gt) = (
+                vec![0.0f32; g.w_len()],
+                vec![0.0f32; g.b_len()],
+                vec![0.0f32; g.b_len()],
+            );
+            let mut loss = 0.0f64;
+            for s in 0..self.us.len() {
+                loss += sample(
+                    &self.ys[s],
+                    &self.y1s[s],
+                    &self.us[s],
+                    &mut gt,
+                    &mut gw,
+                    &mut gb,
+                );
+            }
+            (loss, gw, gb)
+        }
     }
 
     #[test]
@@ -1788,23 +1814,9 @@ mod tests {
             let batch = Batch::random(&mut rng, &g, bs);
             let (yr, y1r) = batch.slices();
             let scale = 1.0 / bs as f32;
-            let (mut gw0, mut gb0) = (vec![0.0f32; g.w_len()], vec![0.0f32; g.b_len()]);
-            let mut loss0 = 0.0f64;
-            let mut gt = vec![0.0f32; g.b_len()];
-            for s in 0..bs {
-                loss0 += generic_sample(
-                    &g,
-                    &w,
-                    &b,
-                    &batch.ys[s],
-                    &batch.y1s[s],
-                    &batch.us[s],
-                    scale,
-                    &mut gt,
-                    &mut gw0,
-                    &mut gb0,
-                );
-            }
+            let (loss0, gw0, gb0) = batch.per_sample_loop(&g, |y, y1, u, gt, gw, gb| {
+                generic_sample(&g, &w, &b, y, y1, u, scale, gt, gw, gb)
+            });
             let close = |a: &[f32], b: &[f32]| {
                 a.iter()
                     .zip(b)
@@ -1960,27 +1972,9 @@ mod tests {
             let bs = 5;
             let batch = Batch::random(&mut rng, &g, bs);
             let (yr, y1r) = batch.slices();
-            let (mut gw0, mut gb0, mut gt) = (
-                vec![0.0; g.w_len()],
-                vec![0.0; g.b_len()],
-                vec![0.0; g.b_len()],
-            );
-            let mut loss0 = 0.0f64;
-            for s in 0..bs {
-                loss0 += lc_train_sample(
-                    &g,
-                    &w,
-                    &b,
-                    &batch.ys[s],
-                    &batch.y1s[s],
-                    &batch.us[s],
-                    0.2,
-                    &mut gt,
-                    &mut gw0,
-                    &mut gb0,
-                )
-                .unwrap();
-            }
+            let (loss0, gw0, gb0) = batch.per_sample_loop(&g, |y, y1, u, gt, gw, gb| {
+                lc_train_sample(&g, &w, &b, y, y1, u, 0.2, gt, gw, gb).unwrap()
+            });
             let (mut gw1, mut gb1) = (vec![0.0; g.w_len()], vec![0.0; g.b_len()]);
             let loss1 = lc_train_batch(
                 &g,
