@@ -411,6 +411,15 @@ def test_every_form_of_a_servo_spec_gives_the_same_servo(tiny_data, tiny_model):
     s = vservo.ServoPolicy(tiny_model, theta, goal, servo=odd)
     assert s.servo == odd
     assert vservo.ServoPolicy(tiny_model, theta, goal, servo=s.servo).servo == odd
+    # A window that grows level by level (growth 1 is left out of the written form, as above)
+    # reads back to itself and acts unlike the one-sigma window.
+    grown = {**odd, "window": {"sigma": 0.1, "center": [0.5, 0.4], "growth": 2.0}}
+    g = vservo.ServoPolicy(tiny_model, theta, goal, servo=grown)
+    assert g.servo == grown
+    assert any(not np.array_equal(a, b) for a, b in zip(actions(g), actions(s)))
+    with pytest.raises(ValueError, match="growth"):
+        vservo.ServoPolicy(tiny_model, theta, goal,
+                           servo={"window": {"sigma": 0.1, "center": [0.5, 0.5], "growth": 0}})
     # The learners and the evaluation read every form alike.
     kw = dict(n=2, task={"horizon": 15}, parallel=2, progress=False)
     costs = [vservo.evaluate(tiny_model, theta, servo=f, **kw).costs for f in forms[:4]]

@@ -75,8 +75,9 @@ pub struct Window {
     pub sigma: f64,
     /// Centre `[x, y]`, in fractions of the image width and height.
     pub center: [f64; 2],
-    /// Each coarser level's std over the finer one's (1: the same sigma on every level).
-    #[serde(default = "Window::one")]
+    /// Each coarser level's std over the finer one's (1: the same sigma on every level;
+    /// left out of the written form then, as before growth existed).
+    #[serde(default = "Window::one", skip_serializing_if = "Window::is_one")]
     pub growth: f64,
 }
 
@@ -90,6 +91,10 @@ impl Window {
 
     fn one() -> f64 {
         1.0
+    }
+
+    fn is_one(growth: &f64) -> bool {
+        *growth == 1.0
     }
 
     /// A window of std `sigma` centred on the image.
