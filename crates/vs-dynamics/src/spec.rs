@@ -263,7 +263,10 @@ mod tests {
         };
         assert_eq!(odd.to_string().parse::<ServoSpec>().unwrap(), odd);
         let v = serde_json::to_value(odd).unwrap();
-        assert_eq!(v["window"], serde_json::json!({"sigma": 0.1, "center": [0.5, 0.4]}));
+        assert_eq!(
+            v["window"],
+            serde_json::json!({"sigma": 0.1, "center": [0.5, 0.4]})
+        );
         assert_eq!(ServoSpec::from_json(v).unwrap(), odd);
         // A window that grows level by level keeps its full form; growth 1 is the short one,
         // and a key the window does not have is an error naming it.
