@@ -646,3 +646,46 @@ fn a_run_fits_the_fqi_start_only_when_fqi_runs() {
     );
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// The action-weight search as a method of a run: it flies at most its budget (counted as
+/// selection), its theta is theta = 1's w with the lambda it kept, its test evaluation is that
+/// theta's, and the run's servo bundle serves it.
+#[test]
+fn a_run_learns_lambda_by_search_within_its_budget_and_serves_it() {
+    use vs_experiment::config::{Method, RunConfig};
+    let cfg: RunConfig = vs_experiment::config::overlay(
+        &RunConfig::paper(),
+        serde_json::json!({
+            "features": "pixels", "parallel": 4, "strips": 0, "n_test": 2,
+            "methods": ["unweighted", "lambda-search"], "task": { "horizon": 15 },
+            "data": { "trajectories": 6, "steps": 10, "parallel": 4 },
+            "train": { "iterations": 150 },
+            "lambda_search": { "episodes": 2, "budget": 10, "score": "mean" },
+        }),
+    )
+    .unwrap();
+    let dir = std::env::temp_dir().join(format!("vservo-search-{}", std::process::id()));
+    let res =
+        vs_experiment::pipeline::run(&cfg, &dir.join("run"), &dir.join("cache"), Progress::Hidden)
+            .unwrap();
+    let m = &res.results[1];
+    assert_eq!(m.method, Method::LambdaSearch);
+    assert_eq!(
+        m.training_trajectories, 0,
+        "the search flies no training trajectories"
+    );
+    // 5 candidates of 2 episodes fit the budget, fewer than one sweep needs: all are flown.
+    assert_eq!(m.selection_trajectories, 10);
+    let theta = m.theta.clone().unwrap();
+    assert!(theta.w.iter().all(|&w| w == 1.0));
+    let bundle = vs_dynamics::bundle::ServoBundle::load(dir.join("run")).unwrap();
+    assert_eq!(bundle.serve, "lambda-search");
+    let saved = Theta::load(dir.join("run").join("theta-lambda-search.json")).unwrap();
+    assert_eq!(saved, theta);
+    // Its curve holds the moves it kept, the first being the start (theta = 1).
+    assert_eq!(m.curve[0].trajectories, 2);
+    if theta.lambda == [1.0; 4] {
+        assert_eq!(m.train_cars, res.results[0].train_cars);
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}

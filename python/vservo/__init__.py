@@ -235,6 +235,24 @@ def imitate(model: BilinearDynamics, features: Optional[FeatureFn] = None,
     return _core.imitate(model, features, task, parallel, progress, params, servo)
 
 
+def lambda_search(model: BilinearDynamics, features: Optional[FeatureFn] = None,
+                  episodes: Optional[int] = None, budget: Optional[int] = None,
+                  task: Optional[Dict[str, Any]] = None, parallel: Optional[int] = None,
+                  progress: bool = True, servo: Optional[ServoSpec] = None,
+                  **params: Any) -> Dict[str, Any]:
+    """The servo's action weights lambda learned by a coordinate search in log space (issue
+    35; method ``lambda-search``): from theta = 1, each lambda_j is multiplied or divided by
+    ``factor`` (10) while that lowers the ``score`` ("median", or "mean") of the servo flown
+    noise-free on the first ``episodes`` (8) validation episodes, until the next candidate
+    would pass ``budget`` (100) trajectories, the start's included. These and ``factor`` /
+    ``score`` override the ``[lambda_search]`` table. Returns a dict: ``best_theta`` (a
+    Theta: w = 1 and the learned lambda), ``best_score``, ``steps`` (every candidate flown:
+    lambda, validation, score, trajectories, accepted) and ``trajectories`` (all flown)."""
+    _no_servo_keys("lambda_search", params)
+    params = dict(params, **_given(episodes=episodes, budget=budget))
+    return _core.lambda_search(model, features, task, parallel, progress, params, servo)
+
+
 def evaluate(model: BilinearDynamics, theta: Optional[Theta] = None,
              features: Optional[FeatureFn] = None, car_set: str = "train",
              n: Optional[int] = None, seeds: Optional[Sequence[int]] = None,
@@ -270,7 +288,7 @@ def load_servo(run_dir: str, goal: Any, method: Optional[str] = None,
     """The servo an ``fqi`` run directory recorded (its ``servo.json``: the model file, each
     method's theta and servo spec, which :func:`read_servo_bundle` returns), with goal
     ``goal`` (an image or raw features, as for :class:`ServoPolicy`). ``method``: which of
-    the run's servos (default: the one the bundle serves, FQI when it ran); ``features``: the
+    the run's servos (default: the one the bundle serves: the action-weight search, else FQI, when run); ``features``: the
     feature callable for images (deep-feature models need one)."""
     return _core.load_servo(run_dir, goal, method, features)
 
@@ -377,6 +395,7 @@ __all__ = [
     "fqi",
     "generate_dynamics_data",
     "imitate",
+    "lambda_search",
     "load_servo",
     "pixel_features",
     "prepare_artifacts",

@@ -189,6 +189,15 @@ def imitate(
     params: Optional[Dict[str, Any]] = None,
     servo: Optional[_ServoSpec] = None,
 ) -> Dict[str, Any]: ...
+def lambda_search(
+    model: BilinearDynamics,
+    features: Optional[FeatureFn] = None,
+    task: Optional[Dict[str, Any]] = None,
+    parallel: Optional[int] = None,
+    progress: bool = True,
+    params: Optional[Dict[str, Any]] = None,
+    servo: Optional[_ServoSpec] = None,
+) -> Dict[str, Any]: ...
 def evaluate(
     model: BilinearDynamics,
     theta: Optional[Theta] = None,

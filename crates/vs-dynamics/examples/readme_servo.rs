@@ -8,7 +8,7 @@
 use vs_dynamics::ServoPolicy;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    // The method the bundle serves (FQI when it ran), with its theta, window and feedforward.
+    // The servo the bundle serves (its method, theta, window and feedforward).
     let mut servo = ServoPolicy::load("runs/pixels", None)?;
     let (w, h) = (128, 128);
     let goal: Vec<u8> = vec![0; w * h * 3]; // RGB, row-major: the goal image

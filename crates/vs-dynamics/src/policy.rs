@@ -189,7 +189,7 @@ impl ServoPolicy {
 
     /// The servo a run directory serves ([`crate::ServoBundle`], `DIR/servo.json`): its
     /// model file, and the theta and box mode of `method` (None: the method the bundle
-    /// serves, FQI when it ran). The model's feature spec is checked against the bundle's.
+    /// serves: the action-weight search, else FQI, when run). The model's feature spec is checked against the bundle's.
     pub fn load(dir: impl AsRef<std::path::Path>, method: Option<&str>) -> Result<Self> {
         Self::from_bundle(&crate::bundle::BundleServo::open(dir, method)?)
     }

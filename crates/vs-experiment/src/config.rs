@@ -17,6 +17,7 @@ use vs_dynamics::train::TrainParams;
 use vs_dynamics::{Feedforward, ServoSpec, Window};
 use vs_fqi::cem::CemParams;
 use vs_fqi::fqi::FqiParams;
+use vs_fqi::search::LambdaSearchParams;
 use vs_protocol::Seeds;
 use vs_sim::cars::CarSet;
 use vs_sim::policy::DataPolicyParams;
@@ -38,17 +39,21 @@ pub enum Method {
     Fqi,
     /// theta fitted to reproduce a ground-truth teacher, DAgger (issue 35; `[imitate]`).
     Imitate,
+    /// The action weights lambda by a coordinate search in log space on a trajectory budget
+    /// (issue 35; `[lambda_search]`).
+    LambdaSearch,
 }
 
 impl Method {
     /// Every method, in the order of the results tables.
-    pub const ALL: [Method; 6] = [
+    pub const ALL: [Method; 7] = [
         Method::Zero,
         Method::Unweighted,
         Method::CemUnweighted,
         Method::Cem,
         Method::Fqi,
         Method::Imitate,
+        Method::LambdaSearch,
     ];
 
     /// The method's name in configs, on the command line and in file names (kebab-case).
@@ -60,6 +65,7 @@ impl Method {
             Method::Cem => "cem",
             Method::Fqi => "fqi",
             Method::Imitate => "imitate",
+            Method::LambdaSearch => "lambda-search",
         }
     }
 
@@ -71,6 +77,7 @@ impl Method {
             Method::Cem => "weighted features + CEM",
             Method::Fqi => "FQI (ours)",
             Method::Imitate => "imitation of a ground-truth teacher",
+            Method::LambdaSearch => "action weights by search",
         }
     }
 }
@@ -138,12 +145,15 @@ pub struct RunConfig {
     pub aggregate: AggregateParams,
     /// The `imitate` method: DAgger rounds, regularization, the ground-truth teacher.
     pub imitate: crate::imitate::ImitateConfig,
+    /// The `lambda-search` method: episodes per candidate, trajectory budget, step factor.
+    pub lambda_search: LambdaSearchParams,
 }
 
 impl Default for RunConfig {
     /// The main job (`bash scripts/run.sh`, `fqi` without arguments): [`DEFAULT_RUN_FEATURES`],
-    /// the methods zero action, unweighted servo and FQI (CEM's 2,250 rollouts through a deep
-    /// extractor take many times longer than FQI's, so it is opt-in with `methods`),
+    /// the methods zero action, unweighted servo, FQI and the action-weight search (issue 35:
+    /// the learned servo it serves; CEM's 2,250 rollouts through a deep extractor take many
+    /// times longer than FQI's, so it is opt-in with `methods`),
     /// [`MAIN_JOB_DATA_TRAJECTORIES`] and every servo under [`main_job_servo`]; FQI is the
     /// paper's (S = 2 from theta = 1). Every entry point starts from it; the paper's settings
     /// are [`RunConfig::paper`].
@@ -155,7 +165,12 @@ impl Default for RunConfig {
             feature_dtype: None,
             dynamics: Variant::LocallyConnected,
             n_f: 5,
-            methods: vec![Method::Zero, Method::Unweighted, Method::Fqi],
+            methods: vec![
+                Method::Zero,
+                Method::Unweighted,
+                Method::Fqi,
+                Method::LambdaSearch,
+            ],
             n_test: Seeds::N_TEST,
             parallel: 16,
             strips: 3,
@@ -172,6 +187,7 @@ impl Default for RunConfig {
             cem: CemParams::default(),
             aggregate: AggregateParams::default(),
             imitate: crate::imitate::ImitateConfig::default(),
+            lambda_search: LambdaSearchParams::default(),
         }
     }
 }
@@ -546,7 +562,12 @@ mod tests {
         assert_eq!(base.data.trajectories, MAIN_JOB_DATA_TRAJECTORIES);
         assert_eq!(
             base.methods,
-            [Method::Zero, Method::Unweighted, Method::Fqi]
+            [
+                Method::Zero,
+                Method::Unweighted,
+                Method::Fqi,
+                Method::LambdaSearch
+            ]
         );
     }
 

@@ -110,6 +110,22 @@ impl OnModel<'_> {
         )?)
     }
 
+    /// The action-weight search (issue 35) from theta = 1 (its `mode` the servo's).
+    pub fn lambda_search(
+        &self,
+        extractor: Box<dyn FeatureExtractor>,
+        mut params: vs_fqi::search::LambdaSearchParams,
+    ) -> Result<vs_fqi::search::LambdaSearchResult> {
+        params.mode = self.servo.mode;
+        let (mut src, theta0) = self.source_and_ones(extractor)?;
+        Ok(vs_fqi::search::lambda_search(
+            &mut src,
+            &params,
+            &theta0,
+            self.progress,
+        )?)
+    }
+
     /// `imitate` (issue 35): DAgger on the ground-truth teacher of `cfg`, from theta = 1
     /// (its `mode` the servo's), with the held-out residual.
     pub fn imitate(

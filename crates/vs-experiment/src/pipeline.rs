@@ -36,6 +36,7 @@ pub use crate::validate::ConfigError;
 use vs_fqi::cem::{Cem, CemSpace};
 use vs_fqi::fqi::{Fqi, FqiParams};
 use vs_fqi::rollout::{evaluate, PolicySpec, RolloutSource};
+use vs_fqi::search::LambdaSearchParams;
 use vs_fqi::{Checkpoints, FqiError};
 use vs_protocol::{CarSet, Episode, EvalStats, Progress, Seeds};
 
@@ -157,6 +158,7 @@ fn servo_bundle(
         })
         .collect();
     let preference = [
+        Method::LambdaSearch,
         Method::Fqi,
         Method::Cem,
         Method::CemUnweighted,
@@ -278,6 +280,34 @@ fn run_method(
             let curve = learning_curve(r.history.iter().map(|h| (h.iteration, &h.validation)), per);
             let selection = r.history.len() * n_val;
             (Some(r.best_theta), r.scoring_rollouts, selection, curve)
+        }
+        Method::LambdaSearch => {
+            let p = LambdaSearchParams {
+                mode,
+                ..cfg.lambda_search.clone()
+            };
+            let r = vs_fqi::search::lambda_search(src, &p, &Theta::ones(n_cl), progress)?;
+            // Every candidate is a validation of the search's episodes: the points of its
+            // curve are the moves it kept, at the trajectories flown until each.
+            let curve = r
+                .steps
+                .iter()
+                .filter(|s| s.accepted)
+                .enumerate()
+                .map(|(i, s)| CurvePoint {
+                    iteration: i,
+                    trajectories: s.trajectories,
+                    mean: s.validation.mean,
+                    stderr: s.validation.stderr,
+                })
+                .collect();
+            eprintln!(
+                "{:>28}: lambda {:?} from {} trajectories",
+                method.label(),
+                r.best_theta.lambda,
+                r.trajectories
+            );
+            (Some(r.best_theta), 0, r.trajectories, curve)
         }
         Method::Imitate => {
             let rec = crate::imitate::imitate(src, &cfg.imitate, mode, progress)?;

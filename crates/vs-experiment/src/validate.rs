@@ -262,7 +262,7 @@ impl RunConfig {
                 .collect();
             format!("[{}]", v.join(","))
         };
-        const METHODS: &str = "zero, unweighted, cem-unweighted, cem, fqi, imitate";
+        const METHODS: &str = "zero, unweighted, cem-unweighted, cem, fqi, imitate, lambda-search";
         if self.methods.is_empty() {
             return Err(err(
                 "methods",
@@ -297,6 +297,9 @@ impl RunConfig {
         self.imitate
             .validate()
             .map_err(|e| from_fqi("imitate", e))?;
+        self.lambda_search
+            .validate()
+            .map_err(|e| from_fqi("lambda_search", e))?;
         validate_aggregate(&self.aggregate)?;
         if self.fqi.start.init.needs_fit() && self.aggregate.enabled() {
             // The start is scored on the data set's held-out trajectories, which an aggregated

@@ -11,6 +11,7 @@
 //! * [`qp`]: the two FQI solves: the closed-form alpha/b step and the theta/b QP (clarabel).
 //! * [`cem`]: the cross-entropy method baseline (SPEC 6).
 //! * [`imitate`]: a privileged teacher distilled into theta by inverse optimal control, DAgger.
+//! * [`search`]: the action weights lambda by a coordinate search in log space, on a budget.
 //! * [`rollout`]: the rollout seam, the servo's [`rollout::evaluate`] on a list of episodes.
 //!
 //! Episodes, seeds, mean ± standard error and the progress switch are vs-protocol's
@@ -26,6 +27,7 @@ pub mod params;
 pub mod qp;
 pub mod rollout;
 pub mod samples;
+pub mod search;
 
 use vs_dynamics::servo::ThetaError;
 use vs_protocol::{FromInput, InputError, ProtocolError};

@@ -945,6 +945,29 @@ pub fn cem<'py>(
     learned(py, &r, &r.best_theta)
 }
 
+/// The action weights lambda by a coordinate search in log space on a trajectory budget
+/// (issue 35), from theta = 1. `params`: the `[lambda_search]` table's overrides (episodes,
+/// budget, factor, score). Returns a dict (best_theta as a Theta, best_score, steps,
+/// trajectories).
+#[pyfunction]
+#[pyo3(signature = (model, features=None, task=None, parallel=None, progress=true, params=None, servo=None))]
+#[allow(clippy::too_many_arguments)]
+pub fn lambda_search<'py>(
+    py: Python<'py>,
+    model: &PyModel,
+    features: Option<&Bound<'py, PyAny>>,
+    task: Option<&Bound<'py, PyDict>>,
+    parallel: Option<usize>,
+    progress: bool,
+    params: Option<&Bound<'py, PyDict>>,
+    servo: Option<&Bound<'py, PyAny>>,
+) -> PyResult<Bound<'py, PyAny>> {
+    let p: vs_fqi::search::LambdaSearchParams = merged(params, "lambda_search")?;
+    let (on, ex, slot) = on_model(model, features, task, parallel, progress, servo)?;
+    let r = run_long(py, &slot, || on.lambda_search(ex, p))?;
+    learned(py, &r, &r.best_theta)
+}
+
 /// Imitation of a ground-truth teacher (issue 35): DAgger rounds in which IBVS on the
 /// ground-truth box (or `teacher`) labels the states the servo visits, theta fitted by
 /// inverse optimal control. `params`: the `[imitate]` table's overrides (rounds,
@@ -1109,7 +1132,7 @@ pub fn default_params(py: Python<'_>) -> PyResult<Bound<'_, PyAny>> {
 
 /// The servo a run directory recorded (its servo.json bundle: model file, theta, box mode),
 /// with goal `goal` (image or raw features, as for ServoPolicy). `method`: which of the run's
-/// servos (default: the one the bundle serves, FQI when it ran); `features`: the feature
+/// servos (default: the one the bundle serves: the action-weight search, else FQI, when run); `features`: the feature
 /// callable for images (needed for deep-feature models).
 #[pyfunction]
 #[pyo3(signature = (run_dir, goal, method=None, features=None))]

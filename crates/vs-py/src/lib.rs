@@ -41,6 +41,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(learn::fqi, m)?)?;
     m.add_function(wrap_pyfunction!(learn::cem, m)?)?;
     m.add_function(wrap_pyfunction!(learn::imitate, m)?)?;
+    m.add_function(wrap_pyfunction!(learn::lambda_search, m)?)?;
     m.add_function(wrap_pyfunction!(learn::evaluate, m)?)?;
     m.add_function(wrap_pyfunction!(learn::run_pipeline, m)?)?;
     m.add_function(wrap_pyfunction!(learn::load_servo, m)?)?;

@@ -53,7 +53,7 @@ struct Cli {
 #[derive(Args, Debug)]
 struct GlobalArgs {
     /// A TOML config (a run directory's config.toml works) applied onto the default run
-    /// (efficientnet-lite0:block2, methods zero,unweighted,fqi): the keys it leaves out keep
+    /// (efficientnet-lite0:block2, methods zero,unweighted,fqi,lambda-search): the keys it leaves out keep
     /// the default run's values; flags override both.
     #[arg(long, global = true)]
     config: Option<PathBuf>,
@@ -139,7 +139,7 @@ struct RunArgs {
     /// Cache of data sets and models, shared between runs [default: runs/cache].
     #[arg(long)]
     cache: Option<PathBuf>,
-    /// Methods to run, comma-separated [default: zero,unweighted,fqi].
+    /// Methods to run, comma-separated [default: zero,unweighted,fqi,lambda-search].
     #[arg(long, value_delimiter = ',', value_parser = vs_cli::method_parser())]
     methods: Option<Vec<Method>>,
     /// Bilinear dynamics variant.
