@@ -13,6 +13,8 @@ use std::process::ExitCode;
 use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand};
 use serde_json::{json, Value};
+use tracing_subscriber::filter::{LevelFilter, Targets};
+use tracing_subscriber::prelude::*;
 use vs_cli::{float_in, int_in, parse_args, parse_seed};
 use vs_dynamics::bilinear::Variant;
 use vs_dynamics::dataset::DynamicsDataset;
@@ -361,11 +363,16 @@ fn run_flags_given(r: &RunArgs) -> Vec<&'static str> {
 }
 
 fn main() -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()),
-        )
-        .with_writer(std::io::stderr)
+    // RUST_LOG as `target=level` pairs and a default level (`warn`, `vs_fqi=debug,info`); the
+    // regular-expression filters of EnvFilter are not needed, and their regex engine is not
+    // compiled (a bad RUST_LOG falls back to warn, as before).
+    let filter = std::env::var("RUST_LOG")
+        .ok()
+        .and_then(|s| s.parse::<Targets>().ok())
+        .unwrap_or_else(|| Targets::new().with_default(LevelFilter::WARN));
+    tracing_subscriber::registry()
+        .with(tracing_subscriber::fmt::layer().with_writer(std::io::stderr))
+        .with(filter)
         .init();
     let cli: Cli = parse_args();
     let flags = match &cli.command {
