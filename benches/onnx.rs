@@ -32,12 +32,16 @@ fn env_or(k: &str, d: &str) -> String {
         .unwrap_or_else(|| d.to_string())
 }
 
+/// The repository's root: the bench package is its `benches/` folder.
+fn repo_root() -> &'static Path {
+    Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/.."))
+}
+
 fn python() -> PathBuf {
     if let Some(p) = std::env::var_os("VSERVO_PYTHON").filter(|p| !p.is_empty()) {
         return p.into();
     }
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    root.join(".venv/bin/python")
+    repo_root().join(".venv/bin/python")
 }
 
 fn frames(n: usize) -> Vec<Vec<u8>> {
@@ -123,7 +127,7 @@ fn main() {
     .parse()
     .expect("ONNX_BENCH_THREADS");
     let py = python();
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("target/onnx-bench");
+    let dir = repo_root().join("target/onnx-bench");
     std::fs::create_dir_all(&dir).expect("bench dir");
     let model = dir.join(format!("{}-{layout}.onnx", spec.replace([':', '@'], "-")));
     if !model.exists() {
@@ -194,7 +198,7 @@ fn main() {
         }
     }
     let mut child = Command::new(&py)
-        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("benches/onnx_python.py"))
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("onnx_python.py"))
         .arg(&model)
         .arg(&spec)
         .arg(&frames_file)
