@@ -115,7 +115,7 @@ fn learning_curve<'a>(
 
 /// `path` as seen from directory `dir` (both made absolute; `..` where they part), so that a
 /// run directory moved together with its cache still finds the model.
-fn relative_to(path: &Path, dir: &Path) -> Result<PathBuf> {
+pub fn relative_to(path: &Path, dir: &Path) -> Result<PathBuf> {
     let abs = |p: &Path| {
         std::path::absolute(p).with_context(|| format!("the absolute path of {}", p.display()))
     };
@@ -645,32 +645,4 @@ pub(crate) fn result_rows(cfg: &RunConfig, results: &[MethodResult]) -> Vec<Resu
             novel_cars: r.novel_cars.clone(),
         })
         .collect()
-}
-
-#[cfg(test)]
-mod bundle_tests {
-    use super::*;
-
-    #[test]
-    fn the_model_path_is_relative_to_the_run_directory() {
-        let rel = |p: &str, d: &str| relative_to(Path::new(p), Path::new(d)).unwrap();
-        assert_eq!(
-            rel("/w/runs/cache/ab/model.safetensors", "/w/runs/run-1"),
-            PathBuf::from("../cache/ab/model.safetensors")
-        );
-        assert_eq!(
-            rel("/w/runs/run-1/model.safetensors", "/w/runs/run-1"),
-            PathBuf::from("model.safetensors")
-        );
-        assert_eq!(
-            rel("/tmp/c/m.safetensors", "/w/runs/a/b"),
-            PathBuf::from("../../../../tmp/c/m.safetensors")
-        );
-        // Relative inputs are taken from the working directory.
-        let cwd = std::env::current_dir().unwrap();
-        assert_eq!(
-            relative_to(Path::new("cache/m"), &cwd.join("runs/r")).unwrap(),
-            PathBuf::from("../../cache/m")
-        );
-    }
 }
