@@ -11,10 +11,10 @@
 # (VSERVO_TORCH_MIN_FREE_GB, default 16 GB free); otherwise it says so and goes on with core.
 # Dependencies are installed once per venv and tier, again only when pyproject.toml changes;
 # the wheel is rebuilt every time (cargo makes that incremental). pip keeps no cache: a
-# second copy of torch's wheels is the disk a small machine does not have. Nor does it
-# byte-compile what it installs (--no-compile): Python compiles the modules it imports on
-# first import instead, and the rest of torch, Ray and friends is never compiled (that took
-# 43 s of CPU of the 87 s pip spends, beside the cargo build of the test and run commands).
+# second copy of torch's wheels is the disk a small machine does not have. pip byte-compiles
+# what it installs: without that (--no-compile, tried 2026-12-25) pip saved 43 s of CPU, but
+# the test suites, whose many fresh processes (Ray's workers, torch sidecars) compile what
+# they import, ran 90 s longer.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV="${VSERVO_VENV:-.venv}"
@@ -67,7 +67,7 @@ for name, extra in p["project"]["optional-dependencies"].items():
 print("\n".join(sorted(set(deps))))
 PY
 )
-  "$VENV/bin/python" -m pip install -q --no-cache-dir --no-compile "${deps[@]}"
+  "$VENV/bin/python" -m pip install -q --no-cache-dir "${deps[@]}"
   echo "$want" > "$stamp"
   echo "setup-python: dependencies installed (${SECONDS} s)"
 fi
@@ -83,5 +83,5 @@ echo "setup-python: building the vservo wheel (maturin, release)"
 rm -rf target/wheels
 "$VENV/bin/maturin" build --release --quiet --out target/wheels >/dev/null
 echo "setup-python: wheel built (${SECONDS} s)"
-"$VENV/bin/python" -m pip install -q --no-cache-dir --no-compile --force-reinstall --no-deps target/wheels/vservo-*.whl
+"$VENV/bin/python" -m pip install -q --no-cache-dir --force-reinstall --no-deps target/wheels/vservo-*.whl
 "$VENV/bin/python" -c "import vservo; print('setup-python: vservo', vservo.__version__, 'in', '$VENV', '(tiers: $tiers)')"
