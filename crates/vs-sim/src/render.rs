@@ -47,6 +47,9 @@ pub enum RenderError {
     /// `VSERVO_WGPU_BACKEND` holds something other than `vulkan` or `gl`.
     #[error("VSERVO_WGPU_BACKEND={0:?} is not one of \"vulkan\", \"gl\"")]
     BadBackend(String),
+    /// `VSERVO_RENDER_LANES` holds something other than a count from 1 to 16.
+    #[error("VSERVO_RENDER_LANES={0:?} is not a number of renderers from 1 to {MAX_LANES}")]
+    BadLanes(String),
     /// The adapter refused to create a device.
     #[error("creating the wgpu device on {adapter}: {source}")]
     Device {
@@ -93,6 +96,8 @@ pub enum RenderError {
 const CHUNK_SIZE: f32 = 40.0;
 /// Most views per submit (layers of the render targets).
 const MAX_VIEWS_PER_SUBMIT: usize = 64;
+/// Most renderers (lanes) one [`Renderer`] draws a batch with.
+const MAX_LANES: usize = 16;
 const COLOR_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Rgba8Unorm;
 /// Camera-frame depth as raw f32 bits: integer targets are renderable on every backend
 /// (R32Float is not on GL) and the bits come back exactly.
@@ -222,11 +227,44 @@ pub struct Renderer {
     cull: bool,
     /// The city's ground box (min x, min y, max x, max y).
     extent: [f32; 4],
+    /// Further renderers of the same city and intrinsics, each on its own device: a batch's
+    /// views are split between this renderer and these, each drawing its share in its own
+    /// thread. A software rasterizer runs a submit's work largely on one thread (recording,
+    /// binning, the readback copy), so two lanes keep two cores busy.
+    /// A view's pixels do not depend on the lane that draws it.
+    lanes: Vec<Renderer>,
 }
 
 impl Renderer {
-    /// Upload `city` and the car models and build the pipeline for `intrinsics`.
+    /// Upload `city` and the car models and build the pipeline for `intrinsics`, on as many
+    /// lanes (devices drawing a batch's views in parallel): `VSERVO_RENDER_LANES` (1 to 16)
+    /// when set, else two on a software rasterizer with two or more cores, one on a GPU.
     pub fn new(city: &City, intrinsics: CameraIntrinsics) -> Result<Renderer, RenderError> {
+        let first = Self::lane(city, intrinsics)?;
+        let lanes = render_lanes(
+            std::env::var("VSERVO_RENDER_LANES").ok().as_deref(),
+            first.adapter_info.device_type,
+            std::thread::available_parallelism().map_or(1, |n| n.get()),
+        )?;
+        first.with_lanes(city, lanes)
+    }
+
+    /// This renderer (of `city`) drawing on `lanes` lanes in all.
+    pub(crate) fn with_lanes(mut self, city: &City, lanes: usize) -> Result<Renderer, RenderError> {
+        self.lanes.clear();
+        for _ in 1..lanes {
+            self.lanes.push(Self::lane(city, self.intrinsics)?);
+        }
+        Ok(self)
+    }
+
+    /// How many lanes draw this renderer's batches (1: this renderer alone).
+    pub fn lanes(&self) -> usize {
+        1 + self.lanes.len()
+    }
+
+    /// One lane: a device with the city uploaded and the pipelines built.
+    fn lane(city: &City, intrinsics: CameraIntrinsics) -> Result<Renderer, RenderError> {
         validate_intrinsics(&intrinsics)?;
         validate_city(city)?;
         let (adapter, _instance) = pick_adapter()?;
@@ -431,6 +469,7 @@ impl Renderer {
             triangles_static,
             cull: true,
             extent: city.extent(),
+            lanes: Vec::new(),
         })
     }
 
@@ -519,6 +558,37 @@ impl Renderer {
         while out.len() < views.len() {
             out.push(Frame::new(w, h));
         }
+        if self.lanes.is_empty() || views.len() < 2 {
+            return self.render_chunks(views, out);
+        }
+        // Contiguous shares, one per lane, drawn side by side; this thread draws the first.
+        let mut lanes = std::mem::take(&mut self.lanes);
+        let per = views.len().div_ceil(1 + lanes.len());
+        let cull = self.cull;
+        let result = std::thread::scope(|s| {
+            let mut shares = views.chunks(per).zip(out.chunks_mut(per));
+            let (first_views, first_out) = shares.next().expect("at least two views");
+            let others: Vec<_> = lanes
+                .iter_mut()
+                .zip(shares)
+                .map(|(lane, (v, o))| {
+                    lane.cull = cull;
+                    s.spawn(move || lane.render_chunks(v, o))
+                })
+                .collect();
+            let mut result = self.render_chunks(first_views, first_out);
+            for h in others {
+                let r = h.join().unwrap_or_else(|p| std::panic::resume_unwind(p));
+                result = result.and(r);
+            }
+            result
+        });
+        self.lanes = lanes;
+        result
+    }
+
+    /// Draw `views` into `out` (as long) on this lane, in submits of at most `max_views`.
+    fn render_chunks(&mut self, views: &[View], out: &mut [Frame]) -> Result<(), RenderError> {
         let max = self.max_views;
         for (k, batch) in views.chunks(max).enumerate() {
             let start = k * max;
@@ -817,6 +887,29 @@ fn describe(info: &wgpu::AdapterInfo) -> String {
         "{} ({:?}, {:?}, {} {})",
         info.name, info.backend, info.device_type, info.driver, info.driver_info
     )
+}
+
+/// How many lanes a renderer draws with: `VSERVO_RENDER_LANES` (`setting`, 1 to 16) when
+/// set, else two on a software rasterizer (a CPU adapter such as lavapipe or llvmpipe) with
+/// at least two cores, and one on a GPU, whose driver already works beside the calling
+/// thread. With one lane a software rasterizer kept 1.2 of 2 cores busy generating dynamics
+/// data; see docs/benchmarks.md.
+pub(crate) fn render_lanes(
+    setting: Option<&str>,
+    device: wgpu::DeviceType,
+    cores: usize,
+) -> Result<usize, RenderError> {
+    if let Some(s) = setting.map(str::trim).filter(|s| !s.is_empty()) {
+        return match s.parse::<usize>() {
+            Ok(n @ 1..=MAX_LANES) => Ok(n),
+            _ => Err(RenderError::BadLanes(s.to_string())),
+        };
+    }
+    Ok(if device == wgpu::DeviceType::Cpu {
+        cores.clamp(1, 2)
+    } else {
+        1
+    })
 }
 
 fn pick_adapter() -> Result<(wgpu::Adapter, wgpu::Instance), RenderError> {

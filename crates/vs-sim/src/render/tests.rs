@@ -315,6 +315,65 @@ fn batches_larger_than_one_submit_are_split() {
     assert!(frames.iter().all(|f| f.car_bbox().is_some()));
 }
 
+#[test]
+fn lanes_draw_the_same_pixels_as_one_renderer() {
+    let mut g = renderer();
+    let (city, r) = &mut *g;
+    // Views on several roads with distractor-free follow views, an overview and a batch
+    // longer than one submit per lane, so that every lane draws more than one submit.
+    let mut views: Vec<View> = (0..2 * r.max_views_per_submit() + 5)
+        .map(|k| follow_view(&lane_pose(city, 1 + k % 3), k % 10))
+        .collect();
+    views.push(overview(city));
+    let one = Renderer::lane(city, CameraIntrinsics::default())
+        .unwrap()
+        .with_lanes(city, 1)
+        .unwrap();
+    let mut three = Renderer::lane(city, CameraIntrinsics::default())
+        .unwrap()
+        .with_lanes(city, 3)
+        .unwrap();
+    assert_eq!((one.lanes(), three.lanes()), (1, 3));
+    let mut one = one;
+    for batch in [&views[..], &views[..2], &views[..1], &views[5..]] {
+        let a = one.render(batch).unwrap();
+        let b = three.render(batch).unwrap();
+        assert_eq!(a.len(), batch.len());
+        assert_eq!(b.len(), batch.len());
+        for (i, (x, y)) in a.iter().zip(&b).enumerate() {
+            assert_eq!(differing_pixels(x, y), 0, "view {i} of {}", batch.len());
+        }
+    }
+    // A bad view in any lane's share is an error, and the renderer draws on after it.
+    let mut bad = views[..6].to_vec();
+    bad[5].car_model = 99;
+    assert!(matches!(
+        three.render(&bad),
+        Err(RenderError::BadCarModel { view: 5, .. })
+    ));
+    assert_eq!(three.render(&views[..4]).unwrap().len(), 4);
+}
+
+#[test]
+fn lane_count_follows_the_setting_and_the_adapter() {
+    use wgpu::DeviceType::{Cpu, DiscreteGpu};
+    assert_eq!(render_lanes(None, Cpu, 2).unwrap(), 2);
+    assert_eq!(render_lanes(None, Cpu, 64).unwrap(), 2);
+    assert_eq!(render_lanes(None, Cpu, 1).unwrap(), 1);
+    assert_eq!(render_lanes(None, DiscreteGpu, 16).unwrap(), 1);
+    assert_eq!(render_lanes(Some(""), Cpu, 2).unwrap(), 2);
+    assert_eq!(render_lanes(Some(" 3 "), DiscreteGpu, 2).unwrap(), 3);
+    assert_eq!(render_lanes(Some("1"), Cpu, 8).unwrap(), 1);
+    for bad in ["0", "17", "-1", "two", "1.5"] {
+        let e = render_lanes(Some(bad), Cpu, 2).unwrap_err();
+        assert!(
+            matches!(&e, RenderError::BadLanes(s) if s == bad)
+                && e.to_string().contains("VSERVO_RENDER_LANES"),
+            "{bad}: {e}"
+        );
+    }
+}
+
 /// Not a check: writes sample images for a human to look at
 /// (`cargo test -p vs-sim write_sample_pngs -- --ignored`); the test command skips it.
 #[test]
