@@ -38,11 +38,18 @@ pub fn generate(
     );
     let n = params.trajectories;
     let bar = progress.bar(n as u64, "dynamics data");
+    let frame_bytes = w * h * 3;
+    let traj_bytes = (params.steps + 1) * frame_bytes;
     let mut agent = DataCollection {
         task,
         params,
         policies: (0..env.len()).map(|_| None).collect(),
         trajectories: Vec::new(),
+        // Zeroed by the allocator (pages mapped as they are first written): every kept
+        // trajectory's frames are written here once, in the slot it drew.
+        images: vec![0u8; n * traj_bytes],
+        free: (0..n).rev().collect(),
+        traj_bytes,
         running: 0,
         kept: 0,
         discarded: 0,
@@ -59,12 +66,21 @@ pub fn generate(
     if kept.len() != n {
         bail!("the data policy kept {} of {n} trajectories", kept.len());
     }
-    let frame_bytes = w * h * 3;
-    let mut images = Vec::with_capacity(n * (params.steps + 1) * frame_bytes);
+    if let Some(t) = kept.iter().find(|t| t.frames != params.steps + 1) {
+        bail!(
+            "a kept trajectory has {} of its {} frames",
+            t.frames,
+            params.steps + 1
+        );
+    }
+    // Trajectory j (in seed order) sits in the slot it drew; a slot freed by a discarded
+    // episode went to a later seed, so put the slots in seed order (no move without one).
+    let mut images = agent.images;
+    let slots: Vec<usize> = kept.iter().map(|t| t.slot).collect();
+    gather_blocks(&mut images, traj_bytes, &slots);
     let mut actions = Vec::with_capacity(n * params.steps * 4);
     let mut models = Vec::with_capacity(n);
     for t in kept {
-        images.extend_from_slice(&t.images);
         actions.extend_from_slice(&t.actions);
         models.push(t.car_model);
     }
@@ -96,11 +112,30 @@ pub fn generate(
     Ok(ds)
 }
 
-/// One kept trajectory: `steps + 1` RGB frames, `steps` normalized actions, the car model.
+/// One trajectory: its `steps + 1` RGB frames (in its slot of [`DataCollection::images`],
+/// `frames` of them written so far), `steps` normalized actions, the car model.
 struct Trajectory {
-    images: Vec<u8>,
+    slot: usize,
+    frames: usize,
     actions: Vec<f32>,
     car_model: u32,
+}
+
+/// Reorder `data`, blocks of `block` bytes, in place so that block j holds what block
+/// `from[j]` held (`from` a permutation of its indices, or of some of them: the rest
+/// hold what is left over).
+fn gather_blocks(data: &mut [u8], block: usize, from: &[usize]) {
+    for j in 0..from.len() {
+        // Where the block that belongs at j is now: blocks before j were moved already.
+        let mut k = from[j];
+        while k < j {
+            k = from[k];
+        }
+        if k != j {
+            let (head, tail) = data.split_at_mut(k * block);
+            head[j * block..(j + 1) * block].swap_with_slice(&mut tail[..block]);
+        }
+    }
 }
 
 /// The data policy as the agent of vs-sim's episode loop: episode k is seed `seed + k`,
@@ -113,10 +148,34 @@ struct DataCollection<'a> {
     policies: Vec<Option<DataPolicy>>,
     /// Per started episode: its trajectory (`None` once discarded).
     trajectories: Vec<Option<Trajectory>>,
+    /// The data set's frames: one slot of `traj_bytes` per kept trajectory.
+    images: Vec<u8>,
+    /// Slots no running or kept trajectory holds (the lowest last).
+    free: Vec<usize>,
+    traj_bytes: usize,
     running: usize,
     kept: usize,
     discarded: usize,
     ended: &'a dyn Fn(),
+}
+
+impl Trajectory {
+    /// Write its next frame into its slot of `images`.
+    fn push_frame(&mut self, images: &mut [u8], traj_bytes: usize, rgb: &[u8]) -> Result<()> {
+        let at = self.slot * traj_bytes + self.frames * rgb.len();
+        let end = at + rgb.len();
+        if end > (self.slot + 1) * traj_bytes || end > images.len() {
+            bail!(
+                "trajectory frame {} of {} bytes past its slot {} ({traj_bytes} bytes)",
+                self.frames,
+                rgb.len(),
+                self.slot
+            );
+        }
+        images[at..end].copy_from_slice(rgb);
+        self.frames += 1;
+        Ok(())
+    }
 }
 
 impl Agent for DataCollection<'_> {
@@ -134,10 +193,15 @@ impl Agent for DataCollection<'_> {
         let seed = self.params.seed + k as u64;
         let mut pol = DataPolicy::new(self.params.policy.clone(), self.task, seed);
         let s0 = pol.start(env.initial_state(self.params.cars, seed)?, env.core(slot));
-        let (steps, frame) = (self.params.steps, env.observation(0).rgb.len());
+        // kept + running < trajectories: a slot is free.
+        let data_slot = self
+            .free
+            .pop()
+            .context("no free slot for a started trajectory")?;
         self.trajectories.push(Some(Trajectory {
-            images: Vec::with_capacity((steps + 1) * frame),
-            actions: Vec::with_capacity(steps * 4),
+            slot: data_slot,
+            frames: 0,
+            actions: Vec::with_capacity(self.params.steps * 4),
             car_model: s0.car_model as u32,
         }));
         self.policies[slot] = Some(pol);
@@ -148,7 +212,11 @@ impl Agent for DataCollection<'_> {
     fn begin(&mut self, env: &VecCarFollowing, fresh: &[Running]) -> Result<()> {
         for r in fresh {
             if let Some(t) = &mut self.trajectories[r.episode] {
-                t.images.extend_from_slice(&env.observation(r.slot).rgb);
+                t.push_frame(
+                    &mut self.images,
+                    self.traj_bytes,
+                    &env.observation(r.slot).rgb,
+                )?;
             }
         }
         Ok(())
@@ -174,11 +242,17 @@ impl Agent for DataCollection<'_> {
                 || (info.t == self.params.steps
                     && info.termination.is_some_and(|r| !r.is_failure()));
             if !survived {
-                self.trajectories[k] = None;
+                if let Some(t) = self.trajectories[k].take() {
+                    self.free.push(t.slot);
+                }
             }
             if let Some(t) = &mut self.trajectories[k] {
                 t.actions.extend_from_slice(&info.action);
-                t.images.extend_from_slice(&env.observation(s.run.slot).rgb);
+                t.push_frame(
+                    &mut self.images,
+                    self.traj_bytes,
+                    &env.observation(s.run.slot).rgb,
+                )?;
             }
             if !s.ended {
                 continue;

@@ -4,6 +4,7 @@
 
 mod cache;
 mod config;
+mod datagen;
 mod pipeline;
 mod report;
 mod resume;
