@@ -122,8 +122,7 @@ struct Trajectory {
 }
 
 /// Reorder `data`, blocks of `block` bytes, in place so that block j holds what block
-/// `from[j]` held (`from` a permutation of its indices, or of some of them: the rest
-/// hold what is left over).
+/// `from[j]` held (`from` a permutation of the block indices).
 fn gather_blocks(data: &mut [u8], block: usize, from: &[usize]) {
     for j in 0..from.len() {
         // Where the block that belongs at j is now: blocks before j were moved already.
