@@ -112,22 +112,32 @@ fn needs_torch_onnx_resolution_modes_equal_the_torch_reference() {
     let raw = dir.join("frames.u8");
     std::fs::write(&raw, frames.concat()).unwrap();
     let reference = Path::new(env!("CARGO_MANIFEST_DIR")).join("python/tests/reference.py");
-    for (spec, side, channels) in [
+    let modes = [
         ("efficientnet-lite0:block7@native", 4, 320),
         ("efficientnet-lite0:block5@os8-32", 32, 112),
-    ] {
+    ];
+    let onnx_of = |spec: &str| dir.join(format!("{}.onnx", spec.replace([':', '@'], "-")));
+    // Both exports in one Python process (what `python -m vservo.export SPEC` runs; an export
+    // is mostly importing torch).
+    let calls: String = modes
+        .iter()
+        .map(|(spec, ..)| {
+            let out = onnx_of(spec).display().to_string();
+            format!("export({spec:?}, {out:?}, threads=2)\n")
+        })
+        .collect();
+    let st = Command::new(&py)
+        .args(["-c", &format!("from vservo.export import export\n{calls}")])
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "export of the modes: {}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    for (spec, side, channels) in modes {
         let name = spec.replace([':', '@'], "-");
-        let onnx = dir.join(format!("{name}.onnx"));
-        let st = Command::new(&py)
-            .args(["-m", "vservo.export", spec, "--threads", "2", "--out"])
-            .arg(&onnx)
-            .output()
-            .unwrap();
-        assert!(
-            st.status.success(),
-            "export {spec}: {}",
-            String::from_utf8_lossy(&st.stderr)
-        );
+        let onnx = onnx_of(spec);
         let out = dir.join(format!("{name}.f32"));
         let st = Command::new(&py)
             .arg(&reference)
