@@ -117,24 +117,11 @@ fn needs_torch_onnx_resolution_modes_equal_the_torch_reference() {
         ("efficientnet-lite0:block5@os8-32", 32, 112),
     ];
     let onnx_of = |spec: &str| dir.join(format!("{}.onnx", spec.replace([':', '@'], "-")));
-    // Both exports in one Python process (what `python -m vservo.export SPEC` runs; an export
-    // is mostly importing torch).
-    let calls: String = modes
+    let jobs: Vec<(&str, PathBuf, &str)> = modes
         .iter()
-        .map(|(spec, ..)| {
-            let out = onnx_of(spec).display().to_string();
-            format!("export({spec:?}, {out:?}, threads=2)\n")
-        })
+        .map(|(spec, ..)| (*spec, onnx_of(spec), "nhwc-uint8"))
         .collect();
-    let st = Command::new(&py)
-        .args(["-c", &format!("from vservo.export import export\n{calls}")])
-        .output()
-        .unwrap();
-    assert!(
-        st.status.success(),
-        "export of the modes: {}",
-        String::from_utf8_lossy(&st.stderr)
-    );
+    common::export_all(&py, &jobs);
     for (spec, side, channels) in modes {
         let name = spec.replace([':', '@'], "-");
         let onnx = onnx_of(spec);

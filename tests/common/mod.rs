@@ -68,23 +68,11 @@ pub fn exports(py: &Path) -> &'static Exports {
             let tmp = root.join(format!("{key}.tmp-{}", std::process::id()));
             let _ = std::fs::remove_dir_all(&tmp);
             std::fs::create_dir_all(&tmp).unwrap();
-            let calls: String = files
+            let jobs: Vec<(&str, PathBuf, &str)> = files
                 .iter()
-                .map(|(f, layout)| {
-                    let out = tmp.join(f.file_name().unwrap()).display().to_string();
-                    format!("export({SPEC:?}, {out:?}, layout={layout:?}, threads=2)\n")
-                })
+                .map(|(f, layout)| (SPEC, tmp.join(f.file_name().unwrap()), *layout))
                 .collect();
-            let st = Command::new(py)
-                .args(["-c", &format!("from vservo.export import export\n{calls}")])
-                .output()
-                .unwrap();
-            assert!(
-                st.status.success(),
-                "export failed: {}{}",
-                String::from_utf8_lossy(&st.stdout),
-                String::from_utf8_lossy(&st.stderr)
-            );
+            export_all(py, &jobs);
             assert!(complete(&tmp), "the export wrote no ONNX file or sidecar");
             if std::fs::rename(&tmp, &cache).is_err() {
                 assert!(complete(&cache), "cannot move {} into place", tmp.display());
@@ -94,6 +82,30 @@ pub fn exports(py: &Path) -> &'static Exports {
         let [(nhwc, _), (nchw, _)] = files;
         Exports { dir, nhwc, nchw }
     })
+}
+
+/// `vservo.export.export(spec, out, layout=layout, threads=2)` for each (spec, out, layout), in
+/// one Python process (what `python -m vservo.export` runs for one; an export is mostly
+/// importing torch and the exporter).
+pub fn export_all(py: &Path, jobs: &[(&str, PathBuf, &str)]) {
+    let calls: String = jobs
+        .iter()
+        .map(|(spec, out, layout)| {
+            let out = out.display().to_string();
+            format!("export({spec:?}, {out:?}, layout={layout:?}, threads=2)\n")
+        })
+        .collect();
+    let st = Command::new(py)
+        .args(["-c", &format!("from vservo.export import export\n{calls}")])
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "export of {:?} failed: {}{}",
+        jobs.iter().map(|j| j.0).collect::<Vec<_>>(),
+        String::from_utf8_lossy(&st.stdout),
+        String::from_utf8_lossy(&st.stderr)
+    );
 }
 
 /// The key of the venv's exports: a hash of the installed vservo package (every file but
