@@ -123,9 +123,8 @@ fn needs_torch_onnx_resolution_modes_equal_the_torch_reference() {
         .collect();
     common::export_all(&py, &jobs);
     for (spec, side, channels) in modes {
-        let name = spec.replace([':', '@'], "-");
         let onnx = onnx_of(spec);
-        let out = dir.join(format!("{name}.f32"));
+        let out = onnx.with_extension("f32");
         let st = Command::new(&py)
             .arg(&reference)
             .args([spec])

@@ -51,17 +51,17 @@ pub fn exports(py: &Path) -> &'static Exports {
             .expect("test binary in target/<profile>/deps")
             .join("test-exports");
         let key = export_key(py);
-        let cache = root.join(&key);
         let files = [
-            (cache.join("block3.onnx"), "nhwc-uint8"),
-            (cache.join("block3-nchw.onnx"), "nchw-float"),
+            ("block3.onnx", "nhwc-uint8"),
+            ("block3-nchw.onnx", "nchw-float"),
         ];
         let complete = |d: &Path| {
-            files.iter().all(|(f, _)| {
-                let f = d.join(f.file_name().unwrap());
+            files.iter().all(|(name, _)| {
+                let f = d.join(name);
                 f.is_file() && f.with_extension("json").is_file()
             })
         };
+        let cache = root.join(&key);
         if !complete(&cache) {
             // Export into a private directory and rename it into place: a binary running beside
             // this one sees a complete export or none.
@@ -70,7 +70,7 @@ pub fn exports(py: &Path) -> &'static Exports {
             std::fs::create_dir_all(&tmp).unwrap();
             let jobs: Vec<(&str, PathBuf, &str)> = files
                 .iter()
-                .map(|(f, layout)| (SPEC, tmp.join(f.file_name().unwrap()), *layout))
+                .map(|(name, layout)| (SPEC, tmp.join(name), *layout))
                 .collect();
             export_all(py, &jobs);
             assert!(complete(&tmp), "the export wrote no ONNX file or sidecar");
@@ -79,8 +79,11 @@ pub fn exports(py: &Path) -> &'static Exports {
                 std::fs::remove_dir_all(&tmp).unwrap();
             }
         }
-        let [(nhwc, _), (nchw, _)] = files;
-        Exports { dir, nhwc, nchw }
+        Exports {
+            nhwc: cache.join(files[0].0),
+            nchw: cache.join(files[1].0),
+            dir,
+        }
     })
 }
 
